@@ -1,0 +1,561 @@
+//! The runner's commands (`run`, `status`, `dag`, `explain`, `show`, `verify`, `gc`), generic
+//! over a [`Registry`]. A binary flattens [`Command`] into its own clap parser and calls
+//! [`dispatch`].
+
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use serde_json::json;
+
+use crate::exec::{execute, RunOptions, RunReport, Status};
+use crate::inspect::{explain, resolve, State};
+use crate::lock::LockFile;
+use crate::plan::{Plan, Registry};
+use crate::spec::Spec;
+use crate::stage::InputFiles;
+use crate::store::Store;
+
+#[derive(Args, Debug, Clone)]
+pub struct Common {
+    /// The pipeline spec.
+    #[arg(long, env = "NPF_PIPELINE", default_value = "pipeline.ron")]
+    pub pipeline: PathBuf,
+    /// The lock file (default: pipeline.lock beside the pipeline).
+    #[arg(long, env = "NPF_LOCK")]
+    pub lock: Option<PathBuf>,
+    /// Machine-readable output (JSON lines).
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug, Clone)]
+pub struct StoreArg {
+    /// The artifact store (default: artifacts/ beside the pipeline).
+    #[arg(long, env = "NPF_STORE")]
+    pub store: Option<PathBuf>,
+}
+
+#[derive(Subcommand, Debug, Clone)]
+pub enum Command {
+    /// Run studies (default: the pipeline's default study), using the cache.
+    Run {
+        studies: Vec<String>,
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        store: StoreArg,
+        /// Only nodes of this step or stage (and what they need).
+        #[arg(long)]
+        only: Option<String>,
+        /// Nodes run in parallel (default: cores).
+        #[arg(short = 'j', long)]
+        jobs: Option<usize>,
+        /// Stop everything at the first failure.
+        #[arg(long)]
+        fail_fast: bool,
+        /// Fail if any result differs from pipeline.lock, and leave the lock as it is.
+        #[arg(long)]
+        locked: bool,
+        /// Where nodes run.
+        #[arg(long, default_value = "local")]
+        executor: String,
+    },
+    /// Cached / stale / missing / pending, per node.
+    Status {
+        studies: Vec<String>,
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        store: StoreArg,
+    },
+    /// The DAG of a study (or of all studies), as text or Graphviz.
+    Dag {
+        study: Option<String>,
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        dot: bool,
+    },
+    /// Why a node would re-run, compared with the lock.
+    Explain {
+        node: String,
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        store: StoreArg,
+    },
+    /// A node's record and outputs (by name or key prefix), or a blob (by hash).
+    Show {
+        what: String,
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        store: StoreArg,
+        /// Print blob file paths instead of the record.
+        #[arg(long)]
+        path: bool,
+        /// Where pictures for people go (for stages that draw some).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// `verify STUDY`: recompute the study without the cache and compare with the lock.
+    /// `verify --store [DIR]`: re-hash every blob of a store and check every record.
+    Verify {
+        study: Option<String>,
+        #[command(flatten)]
+        common: Common,
+        /// Check a store (this one, or DIR) instead of a study.
+        #[arg(long, num_args = 0..=1)]
+        store: Option<Option<PathBuf>>,
+        #[arg(short = 'j', long)]
+        jobs: Option<usize>,
+    },
+    /// Remove records and blobs that no declared study and no lock entry reaches.
+    Gc {
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        store: StoreArg,
+        #[arg(long)]
+        dry_run: bool,
+    },
+}
+
+pub struct Ctx {
+    pub spec: Spec,
+    pub plan: Plan,
+    pub lock_path: PathBuf,
+}
+
+pub fn load(common: &Common, registry: &Registry) -> Result<Ctx> {
+    let spec = Spec::load(&common.pipeline)?;
+    let plan = Plan::build(&spec, registry)?;
+    let lock_path = common.lock.clone().unwrap_or_else(|| spec.dir().join("pipeline.lock"));
+    Ok(Ctx { spec, plan, lock_path })
+}
+
+pub fn store_dir(arg: &Option<PathBuf>, common: &Common) -> PathBuf {
+    arg.clone().unwrap_or_else(|| common.pipeline.parent().map(Path::to_path_buf).unwrap_or_default().join("artifacts"))
+}
+
+fn studies_or_default(ctx: &Ctx, studies: &[String]) -> Result<Vec<String>> {
+    if !studies.is_empty() {
+        return Ok(studies.to_vec());
+    }
+    match &ctx.plan.default_study {
+        Some(d) => Ok(vec![d.clone()]),
+        None => bail!("name a study (studies: {})", ctx.plan.studies.keys().cloned().collect::<Vec<_>>().join(", ")),
+    }
+}
+
+/// Sets a Ctrl-C handler once: the first press asks the run to stop cleanly, the second exits.
+pub fn cancel_flag() -> Arc<AtomicBool> {
+    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    FLAG.get_or_init(|| {
+        let flag = Arc::new(AtomicBool::new(false));
+        let f = flag.clone();
+        let presses = AtomicUsize::new(0);
+        let _ = ctrlc::set_handler(move || {
+            if presses.fetch_add(1, Ordering::SeqCst) == 0 {
+                eprintln!("\nstopping: running stages finish their current step; nothing partial is published (Ctrl-C again to quit now)");
+                f.store(true, Ordering::SeqCst);
+            } else {
+                std::process::exit(130);
+            }
+        });
+        flag
+    })
+    .clone()
+}
+
+/// Prints a run's result; returns the exit code.
+pub fn print_report(report: &RunReport, json: bool) -> i32 {
+    if json {
+        for r in &report.results {
+            println!("{}", serde_json::to_string(r).unwrap_or_default());
+        }
+        let failed: Vec<_> = report.results.iter().filter(|r| r.status == Status::Failed).map(|r| json!({"node": r.name, "log": r.log, "error": r.error})).collect();
+        println!(
+            "{}",
+            json!({"ran": report.count(Status::Ran), "cached": report.count(Status::Cached), "failed": report.count(Status::Failed),
+                   "skipped": report.count(Status::Skipped), "cancelled": report.cancelled, "damaged": report.damaged, "failures": failed})
+        );
+    } else {
+        for d in &report.damaged {
+            eprintln!("damaged cache entry: {d}");
+        }
+        for r in report.results.iter().filter(|r| r.status == Status::Failed) {
+            eprintln!("FAILED {}", r.name);
+            if let Some(l) = &r.log {
+                eprintln!("  log: {}", l.display());
+            }
+            for line in r.error.as_deref().unwrap_or("").lines().take(6) {
+                eprintln!("  {line}");
+            }
+        }
+        println!("{}", report.summary());
+    }
+    if report.cancelled {
+        130
+    } else if report.ok() {
+        0
+    } else {
+        1
+    }
+}
+
+pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
+    match cmd {
+        Command::Run { studies, common, store, only, jobs, fail_fast, locked, executor } => {
+            if executor != "local" {
+                bail!("unknown executor `{executor}` (executors: local)");
+            }
+            let ctx = load(&common, registry)?;
+            let studies = studies_or_default(&ctx, &studies)?;
+            let mut nodes = ctx.plan.nodes_of(&studies)?;
+            if let Some(stage) = &only {
+                nodes = ctx.plan.only_stage(&nodes, stage);
+                if nodes.is_empty() {
+                    bail!("no node of step or stage `{stage}` in {}", studies.join(", "));
+                }
+            }
+            let store = Store::open(&store_dir(&store.store, &common))?;
+            let mut opts = RunOptions { cancel: cancel_flag(), show_progress: !common.json && std::io::stderr().is_terminal(), fail_fast, ..Default::default() };
+            if let Some(j) = jobs {
+                opts.jobs = j;
+            }
+            let report = execute(&ctx.plan, &nodes, &store, &opts);
+            let mut code = print_report(&report, common.json);
+            let mut lock = LockFile::read(&ctx.lock_path)?;
+            if locked {
+                let diffs = lock_diffs(&lock, &report);
+                for d in &diffs {
+                    eprintln!("differs from {}: {d}", ctx.lock_path.display());
+                }
+                if !diffs.is_empty() && code == 0 {
+                    code = 1;
+                }
+            } else {
+                lock.update(&ctx.plan, &report);
+                lock.write(&ctx.lock_path)?;
+            }
+            Ok(code)
+        }
+        Command::Status { studies, common, store } => {
+            let ctx = load(&common, registry)?;
+            let studies = studies_or_default(&ctx, &studies)?;
+            let nodes = ctx.plan.nodes_of(&studies)?;
+            let store = Store::open(&store_dir(&store.store, &common))?;
+            let lock = LockFile::read(&ctx.lock_path)?;
+            let states = resolve(&ctx.plan, &nodes, &store, &lock);
+            let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+            for st in states.values() {
+                *counts.entry(format!("{:?}", st.state).to_lowercase()).or_default() += 1;
+                if common.json {
+                    println!("{}", serde_json::to_string(st)?);
+                } else {
+                    let k = st.key.as_deref().map(|k| &k[..10]).unwrap_or("----------");
+                    println!("{:<8} {k}  {}", format!("{:?}", st.state).to_lowercase(), st.name);
+                }
+            }
+            if common.json {
+                println!("{}", serde_json::to_string(&counts)?);
+            } else {
+                println!("{}", counts.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "));
+            }
+            Ok(0)
+        }
+        Command::Dag { study, common, dot } => {
+            let ctx = load(&common, registry)?;
+            let nodes = match &study {
+                Some(s) => ctx.plan.study_nodes(s)?.to_vec(),
+                None => ctx.plan.all_nodes(),
+            };
+            if dot {
+                println!("digraph npf {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];");
+                for &n in &nodes {
+                    println!("  n{} [label={:?}];", n.index(), ctx.plan.node(n).name);
+                }
+                for &n in &nodes {
+                    for (slot, up) in &ctx.plan.node(n).inputs {
+                        println!("  n{} -> n{} [label={:?}];", up.index(), n.index(), slot);
+                    }
+                }
+                println!("}}");
+            } else {
+                for &n in &nodes {
+                    let node = ctx.plan.node(n);
+                    let ins: Vec<String> = node.inputs.iter().map(|(s, u)| format!("{s}={}", ctx.plan.node(*u).name)).collect();
+                    println!("{}  <- {}", node.name, if ins.is_empty() { "(source)".to_string() } else { ins.join(", ") });
+                }
+                println!("{} nodes", nodes.len());
+            }
+            Ok(0)
+        }
+        Command::Explain { node, common, store } => {
+            let ctx = load(&common, registry)?;
+            let ix = find_node(&ctx.plan, &node)?;
+            let all = ctx.plan.all_nodes();
+            let store = Store::open(&store_dir(&store.store, &common))?;
+            let lock = LockFile::read(&ctx.lock_path)?;
+            let states = resolve(&ctx.plan, &all, &store, &lock);
+            let why = explain(&ctx.plan, ix, &states, &lock);
+            if common.json {
+                println!("{}", json!({"node": ctx.plan.node(ix).name, "state": states[&ix].state, "why": why}));
+            } else {
+                println!("{} ({:?})", ctx.plan.node(ix).name, states[&ix].state);
+                for w in why {
+                    println!("  {w}");
+                }
+            }
+            Ok(0)
+        }
+        Command::Show { what, common, store, path, out } => show(&what, &common, &store_dir(&store.store, &common), path, out, registry),
+        Command::Verify { study, common, store, jobs } => match (store, study) {
+            (Some(dir), None) => verify_store(&store_dir(&dir.or_else(|| std::env::var_os("NPF_STORE").map(PathBuf::from)), &common), common.json),
+            (None, Some(study)) => verify_study(&study, &common, registry, jobs),
+            (Some(_), Some(_)) => bail!("give a study or --store, not both"),
+            (None, None) => bail!("give a study (verify STUDY) or --store"),
+        },
+        Command::Gc { common, store, dry_run } => gc(&common, &store_dir(&store.store, &common), dry_run, registry),
+    }
+}
+
+fn find_node(plan: &Plan, name: &str) -> Result<petgraph::graph::NodeIndex> {
+    if let Some(ix) = plan.find(name) {
+        return Ok(ix);
+    }
+    let all = plan.all_nodes();
+    let hits: Vec<_> = all.iter().copied().filter(|n| plan.node(*n).name.starts_with(name)).collect();
+    match hits.len() {
+        1 => Ok(hits[0]),
+        0 => bail!("no node named `{name}` (try `npf dag`)"),
+        _ => bail!("`{name}` matches {} nodes: {}", hits.len(), hits.iter().take(8).map(|n| plan.node(*n).name.clone()).collect::<Vec<_>>().join(", ")),
+    }
+}
+
+fn lock_diffs(lock: &LockFile, report: &RunReport) -> Vec<String> {
+    let mut out = Vec::new();
+    for r in &report.results {
+        let Some(outputs) = &r.outputs else { continue };
+        match lock.nodes.get(&r.name) {
+            None => out.push(format!("{}: not in the lock", r.name)),
+            Some(e) => {
+                for (f, h) in outputs {
+                    if e.outputs.get(f) != Some(h) {
+                        out.push(format!("{}: `{f}` hashes to {}, lock has {}", r.name, &h[..12], e.outputs.get(f).map(|x| &x[..12]).unwrap_or("nothing")));
+                    }
+                }
+                for f in e.outputs.keys() {
+                    if !outputs.contains_key(f) {
+                        out.push(format!("{}: `{f}` is in the lock but was not produced", r.name));
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+fn verify_study(study: &str, common: &Common, registry: &Registry, jobs: Option<usize>) -> Result<i32> {
+    let ctx = load(common, registry)?;
+    let nodes = ctx.plan.study_nodes(study)?.to_vec();
+    let lock = LockFile::read(&ctx.lock_path)?;
+    let scratch = std::env::temp_dir().join(format!("flow-verify-{}", crate::nodelock::nonce()));
+    let store = Store::open(&scratch)?;
+    let mut opts = RunOptions { cancel: cancel_flag(), show_progress: !common.json && std::io::stderr().is_terminal(), ..Default::default() };
+    if let Some(j) = jobs {
+        opts.jobs = j;
+    }
+    let report = execute(&ctx.plan, &nodes, &store, &opts);
+    let _ = remove_store(&scratch);
+    let mut diffs = lock_diffs(&lock, &report);
+    for r in report.results.iter().filter(|r| r.status != Status::Ran && r.status != Status::Cached) {
+        diffs.push(format!("{}: {:?}: {}", r.name, r.status, r.error.as_deref().unwrap_or("").lines().next().unwrap_or("")));
+    }
+    let checked = report.results.iter().filter(|r| r.outputs.is_some()).count();
+    if common.json {
+        println!("{}", json!({"study": study, "nodes": checked, "differences": diffs, "ok": diffs.is_empty()}));
+    } else {
+        for d in &diffs {
+            println!("DIFFERS {d}");
+        }
+        println!("verify {study}: {checked} nodes recomputed from scratch, {} differences from {}", diffs.len(), ctx.lock_path.display());
+    }
+    Ok(if diffs.is_empty() { 0 } else { 1 })
+}
+
+fn remove_store(dir: &Path) -> std::io::Result<()> {
+    // Blobs are read-only; make them writable so that the tree can go.
+    for (_, p) in crate::store::walk_files(dir).unwrap_or_default() {
+        let _ = crate::store::make_writable(&p);
+    }
+    std::fs::remove_dir_all(dir)
+}
+
+/// Re-hashes every blob and checks every record's blobs; prints each problem.
+pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
+    if !dir.join("objects").is_dir() {
+        bail!("{}: not a store (no objects/)", dir.display());
+    }
+    let store = Store::open(dir)?;
+    let mut problems = Vec::new();
+    let blobs = store.list_blobs()?;
+    for (hash, path) in &blobs {
+        match crate::store::hash_file(path) {
+            Ok(h) if h == *hash => {}
+            Ok(h) => problems.push(format!("blob {}: content hashes to {}", path.display(), &h[..12])),
+            Err(e) => problems.push(format!("blob {}: {e}", path.display())),
+        }
+    }
+    let keys = store.list_records()?;
+    for k in &keys {
+        match store.read_record(k) {
+            Err(d) => problems.push(format!("node {k}: {d}")),
+            Ok(None) => {}
+            Ok(Some(r)) => {
+                for (file, e) in &r.outputs {
+                    if !store.blob_path(&e.hash).exists() {
+                        problems.push(format!("node {} ({k}): output `{file}`: blob {} missing", r.name, store.blob_path(&e.hash).display()));
+                    }
+                }
+            }
+        }
+    }
+    if json_out {
+        println!("{}", json!({"store": dir, "blobs": blobs.len(), "records": keys.len(), "problems": problems, "ok": problems.is_empty()}));
+    } else {
+        for p in &problems {
+            println!("BAD {p}");
+        }
+        println!("verify --store {}: {} blobs, {} records, {} problems", dir.display(), blobs.len(), keys.len(), problems.len());
+    }
+    Ok(if problems.is_empty() { 0 } else { 1 })
+}
+
+fn show(what: &str, common: &Common, dir: &Path, path: bool, out: Option<PathBuf>, registry: &Registry) -> Result<i32> {
+    let store = Store::open(dir)?;
+    // A blob hash?
+    if what.len() >= 8 && what.chars().all(|c| c.is_ascii_hexdigit()) {
+        let blobs = store.list_blobs()?;
+        let hits: Vec<_> = blobs.iter().filter(|(h, _)| h.starts_with(what)).collect();
+        if hits.len() == 1 {
+            let (hash, p) = hits[0];
+            if path {
+                println!("{}", p.display());
+                return Ok(0);
+            }
+            let mut producers = Vec::new();
+            for k in store.list_records()? {
+                if let Ok(Some(r)) = store.read_record(&k) {
+                    for (file, e) in &r.outputs {
+                        if e.hash == *hash {
+                            producers.push(json!({"node": r.name, "key": r.key, "file": file}));
+                        }
+                    }
+                }
+            }
+            println!("{}", serde_json::to_string_pretty(&json!({"blob": hash, "path": p, "produced_by": producers}))?);
+            return Ok(0);
+        }
+    }
+    let key = match store.find_key(what) {
+        Ok(Some(k)) => k,
+        _ => {
+            let ctx = load(common, registry)?;
+            let ix = find_node(&ctx.plan, what)?;
+            let lock = LockFile::read(&ctx.lock_path)?;
+            let nodes = ctx.plan.all_nodes();
+            let states = resolve(&ctx.plan, &nodes, &store, &lock);
+            let st = &states[&ix];
+            match (&st.key, &st.state) {
+                (Some(k), State::Cached) => k.clone(),
+                _ => bail!("`{}` is not in the store ({:?}); run it first", st.name, st.state),
+            }
+        }
+    };
+    let rec = store.read_record(&key).map_err(|d| anyhow::anyhow!("{d}"))?.context("record vanished")?;
+    if path {
+        for (file, e) in &rec.outputs {
+            println!("{file}\t{}", store.blob_path(&e.hash).display());
+        }
+        return Ok(0);
+    }
+    let mut pictures = Vec::new();
+    if let Some(stage) = registry.get(&rec.stage) {
+        let files = InputFiles { node_name: rec.name.clone(), files: rec.outputs.iter().map(|(f, e)| (f.clone(), store.blob_path(&e.hash))).collect() };
+        let dir = out.unwrap_or_else(|| std::env::temp_dir().join(format!("npf-show-{}", &key[..12])));
+        std::fs::create_dir_all(&dir)?;
+        pictures = stage.show(&files, &dir)?;
+        if pictures.is_empty() {
+            let _ = std::fs::remove_dir(&dir);
+        }
+    }
+    if common.json {
+        let mut v = serde_json::to_value(&rec)?;
+        v["pictures"] = json!(pictures);
+        println!("{}", serde_json::to_string_pretty(&v)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&rec)?);
+        println!("log: {}", store.root.join(&rec.log).display());
+        for p in pictures {
+            println!("picture: {}", p.display());
+        }
+    }
+    Ok(0)
+}
+
+fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result<i32> {
+    let ctx = load(common, registry)?;
+    let store = Store::open(dir)?;
+    if crate::nodelock::any_live(&store.root.join("locks")) {
+        bail!("another npf process is running on {} (live locks in locks/): gc later", dir.display());
+    }
+    let lock = LockFile::read(&ctx.lock_path)?;
+    let nodes = ctx.plan.all_nodes();
+    let states = resolve(&ctx.plan, &nodes, &store, &lock);
+    let mut keep: std::collections::HashSet<String> = lock.nodes.values().map(|e| e.key.clone()).collect();
+    keep.extend(states.values().filter_map(|s| s.key.clone()));
+    let mut keep_blobs = std::collections::HashSet::new();
+    let mut removed_records = 0;
+    for k in store.list_records()? {
+        if keep.contains(&k) {
+            if let Ok(Some(r)) = store.read_record(&k) {
+                keep_blobs.extend(r.outputs.values().map(|e| e.hash.clone()));
+                continue;
+            }
+        }
+        removed_records += 1;
+        if !dry_run {
+            let _ = std::fs::remove_file(store.record_path(&k));
+            let _ = std::fs::remove_file(store.root.join(store.log_rel(&k)));
+        }
+    }
+    let mut removed_blobs = 0;
+    let mut bytes = 0u64;
+    for (h, p) in store.list_blobs()? {
+        if !keep_blobs.contains(&h) {
+            removed_blobs += 1;
+            bytes += std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
+            if !dry_run {
+                let _ = crate::store::make_writable(&p);
+                let _ = std::fs::remove_file(&p);
+            }
+        }
+    }
+    if !dry_run {
+        store.clean_stale_staging();
+    }
+    let verb = if dry_run { "would remove" } else { "removed" };
+    if common.json {
+        println!("{}", json!({"dry_run": dry_run, "records": removed_records, "blobs": removed_blobs, "bytes": bytes}));
+    } else {
+        println!("gc: {verb} {removed_records} records and {removed_blobs} blobs ({:.1} MiB)", bytes as f64 / 1048576.0);
+    }
+    Ok(0)
+}

@@ -1,0 +1,465 @@
+//! The local executor: runs a closed set of plan nodes, independent ones in parallel.
+//!
+//! Each node: compute its key from its inputs' output hashes → use the cached record if it is
+//! intact (every blob re-hashed once per run) → otherwise take the node's lock, run the stage in a
+//! staging directory, publish blobs, then the record. A failed node skips its dependents and the
+//! rest go on (unless `fail_fast`); cancellation (Ctrl-C) lets running stages stop at their next
+//! progress report and publishes nothing partial.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::fs::{self, File};
+use std::panic::AssertUnwindSafe;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::Instant;
+
+use anyhow::{anyhow, bail, Context, Result};
+use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
+use petgraph::graph::NodeIndex;
+
+use crate::key::{node_key, source_key, Hash, Outputs};
+use crate::nodelock::{self, Acquired};
+use crate::plan::{Node, NodeKind, Plan};
+use crate::stage::{InputFiles, ProgressSink, StageCtx};
+use crate::store::{hash_file, hostname, now_ms, walk_files, InputRecord, Record, Store};
+
+#[derive(Clone)]
+pub struct RunOptions {
+    pub jobs: usize,
+    pub fail_fast: bool,
+    pub show_progress: bool,
+    pub cancel: Arc<AtomicBool>,
+}
+
+impl Default for RunOptions {
+    fn default() -> Self {
+        RunOptions {
+            jobs: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            fail_fast: false,
+            show_progress: false,
+            cancel: Arc::new(AtomicBool::new(false)),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Status {
+    Ran,
+    Cached,
+    Failed,
+    /// Not run because an input failed (or the run was stopped).
+    Skipped,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct NodeResult {
+    #[serde(skip)]
+    pub ix: NodeIndex,
+    pub name: String,
+    pub status: Status,
+    pub key: Option<Hash>,
+    pub outputs: Option<Outputs>,
+    pub error: Option<String>,
+    pub log: Option<PathBuf>,
+    pub elapsed_ms: f64,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct RunReport {
+    pub results: Vec<NodeResult>,
+    /// Damaged cache entries found (and recomputed), one line each.
+    pub damaged: Vec<String>,
+    pub cancelled: bool,
+}
+
+impl RunReport {
+    pub fn count(&self, s: Status) -> usize {
+        self.results.iter().filter(|r| r.status == s).count()
+    }
+    pub fn ok(&self) -> bool {
+        !self.cancelled && self.count(Status::Failed) == 0 && self.count(Status::Skipped) == 0
+    }
+    pub fn summary(&self) -> String {
+        let mut s = format!("ran {}, cached {}, failed {}", self.count(Status::Ran), self.count(Status::Cached), self.count(Status::Failed));
+        let skipped = self.count(Status::Skipped);
+        if skipped > 0 {
+            s.push_str(&format!(", skipped {skipped}"));
+        }
+        if self.cancelled {
+            s.push_str(" (cancelled)");
+        }
+        s
+    }
+    pub fn get(&self, ix: NodeIndex) -> Option<&NodeResult> {
+        self.results.iter().find(|r| r.ix == ix)
+    }
+}
+
+struct Shared {
+    store: Store,
+    verified: Mutex<HashSet<Hash>>,
+    damaged: Mutex<Vec<String>>,
+    cancel: Arc<AtomicBool>,
+    bars: Option<MultiProgress>,
+}
+
+struct Done {
+    key: Hash,
+    outputs: Outputs,
+    ran: bool,
+}
+
+/// What a worker needs to run one node.
+struct Job {
+    ix: NodeIndex,
+    node: Node,
+    inputs: BTreeMap<String, InputRecord>,
+}
+
+/// Runs `nodes` (which must be closed under inputs and topologically sorted).
+pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOptions) -> RunReport {
+    store.clean_stale_staging();
+    let bars = opts.show_progress.then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
+    let main_bar = bars.as_ref().map(|m| {
+        let b = m.add(ProgressBar::new(nodes.len() as u64));
+        b.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} nodes {msg}").expect("template").progress_chars("=> "));
+        b
+    });
+    let shared = Arc::new(Shared {
+        store: store.clone(),
+        verified: Mutex::new(HashSet::new()),
+        damaged: Mutex::new(Vec::new()),
+        cancel: opts.cancel.clone(),
+        bars: bars.clone(),
+    });
+    let in_set: HashSet<NodeIndex> = nodes.iter().copied().collect();
+    let mut waiting: HashMap<NodeIndex, usize> = HashMap::new();
+    let mut dependents: HashMap<NodeIndex, Vec<NodeIndex>> = HashMap::new();
+    for &n in nodes {
+        let node = plan.node(n);
+        let ups: HashSet<NodeIndex> = node.inputs.iter().map(|(_, i)| *i).filter(|i| in_set.contains(i)).collect();
+        waiting.insert(n, ups.len());
+        for u in ups {
+            dependents.entry(u).or_default().push(n);
+        }
+    }
+    let mut done: HashMap<NodeIndex, (Hash, Outputs)> = HashMap::new();
+    let mut results: HashMap<NodeIndex, NodeResult> = HashMap::new();
+    let mut ready: Vec<NodeIndex> = nodes.iter().copied().filter(|n| waiting[n] == 0).collect();
+    ready.reverse(); // pop() takes them in topological order
+
+    let (job_tx, job_rx) = mpsc::channel::<Job>();
+    let job_rx = Arc::new(Mutex::new(job_rx));
+    let (res_tx, res_rx) = mpsc::channel::<(NodeIndex, Result<Done>, f64)>();
+    let jobs = opts.jobs.max(1).min(nodes.len().max(1));
+    let mut handles = Vec::new();
+    for _ in 0..jobs {
+        let rx = job_rx.clone();
+        let tx = res_tx.clone();
+        let sh = shared.clone();
+        handles.push(std::thread::spawn(move || loop {
+            let job = match rx.lock().expect("job queue").recv() {
+                Ok(j) => j,
+                Err(_) => break,
+            };
+            let t0 = Instant::now();
+            let r = std::panic::catch_unwind(AssertUnwindSafe(|| run_node(&sh, &job)))
+                .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
+            if tx.send((job.ix, r, t0.elapsed().as_secs_f64() * 1e3)).is_err() {
+                break;
+            }
+        }));
+    }
+    drop(res_tx);
+
+    let mut running = 0usize;
+    let mut stopping = false;
+    loop {
+        if opts.cancel.load(Ordering::Relaxed) {
+            stopping = true;
+        }
+        while !stopping {
+            let Some(n) = ready.pop() else { break };
+            let node = plan.node(n).clone();
+            let inputs = node
+                .inputs
+                .iter()
+                .map(|(slot, up)| {
+                    let (key, outputs) = done[up].clone();
+                    (slot.clone(), InputRecord { name: plan.node(*up).name.clone(), key, outputs })
+                })
+                .collect();
+            job_tx.send(Job { ix: n, node, inputs }).expect("workers alive");
+            running += 1;
+        }
+        if running == 0 {
+            break;
+        }
+        let Ok((n, r, ms)) = res_rx.recv() else { break };
+        running -= 1;
+        let name = plan.node(n).name.clone();
+        match r {
+            Ok(d) => {
+                let status = if d.ran { Status::Ran } else { Status::Cached };
+                results.insert(n, NodeResult { ix: n, name, status, key: Some(d.key.clone()), outputs: Some(d.outputs.clone()), error: None, log: None, elapsed_ms: ms });
+                done.insert(n, (d.key, d.outputs));
+                for &dep in dependents.get(&n).map(|v| v.as_slice()).unwrap_or(&[]) {
+                    let w = waiting.get_mut(&dep).expect("dependent tracked");
+                    *w -= 1;
+                    if *w == 0 && !results.contains_key(&dep) {
+                        ready.push(dep);
+                    }
+                }
+            }
+            Err(e) => {
+                let log = e.downcast_ref::<StageFailure>().map(|f| f.log.clone());
+                let msg = format!("{e:#}");
+                results.insert(n, NodeResult { ix: n, name: name.clone(), status: Status::Failed, key: None, outputs: None, error: Some(msg), log, elapsed_ms: ms });
+                // Skip everything downstream.
+                let mut stack = dependents.get(&n).cloned().unwrap_or_default();
+                while let Some(d) = stack.pop() {
+                    if results.contains_key(&d) {
+                        continue;
+                    }
+                    results.insert(d, NodeResult { ix: d, name: plan.node(d).name.clone(), status: Status::Skipped, key: None, outputs: None, error: Some(format!("input `{name}` failed")), log: None, elapsed_ms: 0.0 });
+                    stack.extend(dependents.get(&d).cloned().unwrap_or_default());
+                }
+                ready.retain(|r| !results.contains_key(r));
+                if opts.fail_fast {
+                    stopping = true;
+                    opts.cancel.store(true, Ordering::Relaxed);
+                }
+            }
+        }
+        if let Some(b) = &main_bar {
+            b.set_position(results.len() as u64);
+        }
+    }
+    drop(job_tx);
+    for h in handles {
+        let _ = h.join();
+    }
+    if let Some(b) = main_bar {
+        b.finish_and_clear();
+    }
+    let cancelled = opts.cancel.load(Ordering::Relaxed) && !opts.fail_fast;
+    let mut out = Vec::new();
+    for &n in nodes {
+        out.push(results.remove(&n).unwrap_or_else(|| NodeResult {
+            ix: n,
+            name: plan.node(n).name.clone(),
+            status: Status::Skipped,
+            key: None,
+            outputs: None,
+            error: Some("not started: run stopped".into()),
+            log: None,
+            elapsed_ms: 0.0,
+        }));
+    }
+    let damaged = std::mem::take(&mut *shared.damaged.lock().expect("damaged list"));
+    RunReport { results: out, damaged, cancelled }
+}
+
+fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
+    p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_else(|| "unknown panic".into())
+}
+
+/// A stage error with the node's log file.
+#[derive(Debug)]
+pub struct StageFailure {
+    pub log: PathBuf,
+    pub message: String,
+}
+impl std::fmt::Display for StageFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.message)
+    }
+}
+impl std::error::Error for StageFailure {}
+
+impl Shared {
+    /// The cached record of `key` if it and all its blobs are intact; damage is reported and the
+    /// entry discarded so that it is recomputed.
+    fn cached(&self, name: &str, key: &str) -> Option<Record> {
+        let rec = match self.store.read_record(key) {
+            Ok(Some(r)) => r,
+            Ok(None) => return None,
+            Err(d) => {
+                self.damaged.lock().expect("damaged").push(format!("{name}: {d}"));
+                self.store.discard(key, &d);
+                return None;
+            }
+        };
+        for (file, e) in &rec.outputs {
+            if self.verified.lock().expect("verified").contains(&e.hash) {
+                continue;
+            }
+            if let Err(d) = self.store.verify_blob(file, &e.hash) {
+                self.damaged.lock().expect("damaged").push(format!("{name}: {d}; recomputing"));
+                self.store.discard(key, &d);
+                return None;
+            }
+            self.verified.lock().expect("verified").insert(e.hash.clone());
+        }
+        Some(rec)
+    }
+}
+
+fn run_node(sh: &Shared, job: &Job) -> Result<Done> {
+    let node = &job.node;
+    match &node.kind {
+        NodeKind::Source { path } => run_source(sh, node, path),
+        NodeKind::Stage(stage) => {
+            let input_outputs: BTreeMap<String, Outputs> = job.inputs.iter().map(|(k, v)| (k.clone(), v.outputs.clone())).collect();
+            let key = node_key(&node.stage, node.version, &node.params, &input_outputs);
+            loop {
+                if let Some(rec) = sh.cached(&node.name, &key) {
+                    return Ok(Done { key, outputs: rec.output_hashes(), ran: false });
+                }
+                let record_path = sh.store.record_path(&key);
+                match nodelock::acquire(&sh.store.lock_path(&key), &sh.cancel, || record_path.exists())? {
+                    Acquired::DoneByOther => continue,
+                    Acquired::Locked(lock) => {
+                        if let Some(rec) = sh.cached(&node.name, &key) {
+                            return Ok(Done { key, outputs: rec.output_hashes(), ran: false });
+                        }
+                        let r = compute(sh, job, stage.as_ref(), &key);
+                        drop(lock);
+                        return r;
+                    }
+                }
+            }
+        }
+    }
+}
+
+fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> {
+    let files = walk_files(path).with_context(|| format!("source `{}`", node.name))?;
+    let mut outputs = Outputs::new();
+    for (rel, p) in &files {
+        outputs.insert(rel.clone(), hash_file(p).with_context(|| format!("reading {}", p.display()))?);
+    }
+    let key = source_key(&node.step, &outputs);
+    if sh.cached(&node.name, &key).is_some() {
+        return Ok(Done { key, outputs, ran: false });
+    }
+    let staging = sh.store.staging_dir(&key)?;
+    for (rel, p) in &files {
+        let dest = staging.join("out").join(rel);
+        fs::create_dir_all(dest.parent().expect("parent"))?;
+        fs::copy(p, &dest)?;
+    }
+    let published = sh.store.publish_blobs(&staging.join("out"))?;
+    let _ = fs::remove_dir_all(&staging);
+    let actual: Outputs = published.iter().map(|(k, v)| (k.clone(), v.hash.clone())).collect();
+    if actual != outputs {
+        bail!("source `{}` changed while it was being read", node.name);
+    }
+    sh.store.write_record(&Record {
+        key: key.clone(),
+        name: node.name.clone(),
+        stage: node.stage.clone(),
+        version: node.version,
+        params: node.params.clone(),
+        inputs: BTreeMap::new(),
+        outputs: published,
+        host: hostname(),
+        tool: tool_version(),
+        started_unix_ms: now_ms(),
+        elapsed_ms: 0.0,
+        log: String::new(),
+    })?;
+    Ok(Done { key, outputs, ran: false })
+}
+
+pub fn tool_version() -> String {
+    format!("flow {}", env!("CARGO_PKG_VERSION"))
+}
+
+struct BarSink(ProgressBar);
+impl ProgressSink for BarSink {
+    fn set(&self, done: u64, total: u64, message: &str) {
+        self.0.set_length(total);
+        self.0.set_position(done);
+        self.0.set_message(message.to_string());
+    }
+}
+
+fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -> Result<Done> {
+    let node = &job.node;
+    // Inputs: verified blob paths, read-only.
+    let mut inputs = BTreeMap::new();
+    for (slot, rec) in &job.inputs {
+        let mut files = BTreeMap::new();
+        for (rel, hash) in &rec.outputs {
+            if !sh.verified.lock().expect("verified").contains(hash) {
+                sh.store.verify_blob(rel, hash).map_err(|d| anyhow!("input `{}` of `{}`: {d}; run again to recompute it", rec.name, node.name))?;
+                sh.verified.lock().expect("verified").insert(hash.clone());
+            }
+            files.insert(rel.clone(), sh.store.blob_path(hash));
+        }
+        inputs.insert(slot.clone(), InputFiles { node_name: rec.name.clone(), files });
+    }
+    let staging = sh.store.staging_dir(key)?;
+    let log_rel = sh.store.log_rel(key);
+    let log_path = sh.store.root.join(&log_rel);
+    let log_file = File::create(&log_path).with_context(|| format!("creating log {}", log_path.display()))?;
+    let bar = sh.bars.as_ref().map(|m| {
+        let b = m.add(ProgressBar::new(0));
+        b.set_style(ProgressStyle::with_template("  {prefix:40!} [{bar:20}] {pos}/{len} {msg}").expect("template").progress_chars("=> "));
+        b.set_prefix(node.name.clone());
+        b
+    });
+    let sink: Option<Arc<dyn ProgressSink>> = bar.clone().map(|b| Arc::new(BarSink(b)) as Arc<dyn ProgressSink>);
+    let mut ctx = StageCtx::new(node.name.clone(), node.params.clone(), inputs, staging.join("out"), sink, sh.cancel.clone());
+    let started = now_ms();
+    let t0 = Instant::now();
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(Mutex::new(log_file))
+        .with_ansi(false)
+        .with_target(false)
+        .with_max_level(tracing::Level::DEBUG)
+        .finish();
+    let result = tracing::subscriber::with_default(subscriber, || {
+        tracing::info!(node = %node.name, key, "start");
+        let r = std::panic::catch_unwind(AssertUnwindSafe(|| stage.run(&mut ctx)))
+            .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
+        match &r {
+            Ok(()) => tracing::info!("done in {:.1} ms", t0.elapsed().as_secs_f64() * 1e3),
+            Err(e) => tracing::error!("failed: {e:#}"),
+        }
+        r
+    });
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    if let Err(e) = result {
+        let _ = fs::remove_dir_all(&staging);
+        return Err(StageFailure { log: log_path, message: format!("{e:#}") }.into());
+    }
+    let elapsed_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let published = sh.store.publish_blobs(&staging.join("out"));
+    let _ = fs::remove_dir_all(&staging);
+    let published = published?;
+    for e in published.values() {
+        sh.verified.lock().expect("verified").insert(e.hash.clone());
+    }
+    let rec = Record {
+        key: key.to_string(),
+        name: node.name.clone(),
+        stage: node.stage.clone(),
+        version: node.version,
+        params: node.params.clone(),
+        inputs: job.inputs.clone(),
+        outputs: published,
+        host: hostname(),
+        tool: tool_version(),
+        started_unix_ms: started,
+        elapsed_ms,
+        log: log_rel,
+    };
+    sh.store.write_record(&rec)?;
+    Ok(Done { key: key.to_string(), outputs: rec.output_hashes(), ran: true })
+}

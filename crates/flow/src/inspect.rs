@@ -1,0 +1,159 @@
+//! Looking without running: which nodes are cached, what their keys would be, and why a node
+//! would re-run (compared with the lock).
+
+use std::collections::{BTreeMap, HashMap};
+
+use petgraph::graph::NodeIndex;
+use serde::Serialize;
+
+use crate::key::{hash_bytes, node_key, source_key, Hash, Outputs};
+use crate::lock::LockFile;
+use crate::plan::{NodeKind, Plan};
+use crate::store::{hash_file, walk_files, Store};
+
+#[derive(Debug, Clone, Serialize, PartialEq)]
+#[serde(rename_all = "lowercase")]
+pub enum State {
+    /// In the store (record present; blobs are verified when the node is used).
+    Cached,
+    /// Its key is known and differs from the lock's: something it depends on changed.
+    Stale,
+    /// Its key is known and it has never been computed (not in the lock, or the lock agrees).
+    Missing,
+    /// An input is not computed yet, so its key cannot be known.
+    Pending,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct NodeState {
+    pub name: String,
+    pub stage: String,
+    pub state: State,
+    pub key: Option<Hash>,
+    pub lock_key: Option<Hash>,
+    #[serde(skip)]
+    pub outputs: Option<Outputs>,
+}
+
+/// Computes each node's key where its inputs are known, and its cache state.
+pub fn resolve(plan: &Plan, nodes: &[NodeIndex], store: &Store, lock: &LockFile) -> BTreeMap<NodeIndex, NodeState> {
+    let mut out: BTreeMap<NodeIndex, NodeState> = BTreeMap::new();
+    let mut known: HashMap<NodeIndex, Outputs> = HashMap::new();
+    for &n in nodes {
+        let node = plan.node(n);
+        let key = match &node.kind {
+            NodeKind::Source { path } => walk_files(path).ok().and_then(|files| {
+                let mut o = Outputs::new();
+                for (rel, p) in files {
+                    o.insert(rel, hash_file(&p).ok()?);
+                }
+                Some(source_key(&node.step, &o))
+            }),
+            NodeKind::Stage(_) => {
+                let mut ins = BTreeMap::new();
+                let mut all = true;
+                for (slot, up) in &node.inputs {
+                    match known.get(up) {
+                        Some(o) => {
+                            ins.insert(slot.clone(), o.clone());
+                        }
+                        None => all = false,
+                    }
+                }
+                all.then(|| node_key(&node.stage, node.version, &node.params, &ins))
+            }
+        };
+        let lock_key = lock.nodes.get(&node.name).map(|e| e.key.clone());
+        let rec = key.as_ref().and_then(|k| store.read_record(k).ok().flatten());
+        let state = match (&key, &rec) {
+            (Some(_), Some(_)) => State::Cached,
+            (None, _) => State::Pending,
+            (Some(k), None) => {
+                if lock_key.as_ref().map(|l| l != k).unwrap_or(false) {
+                    State::Stale
+                } else {
+                    State::Missing
+                }
+            }
+        };
+        let outputs = rec.map(|r| r.output_hashes());
+        if let Some(o) = &outputs {
+            known.insert(n, o.clone());
+        }
+        out.insert(n, NodeState { name: node.name.clone(), stage: node.stage.clone(), state, key, lock_key, outputs });
+    }
+    out
+}
+
+/// Why `ix` would (or would not) re-run, compared with the lock: one line per reason.
+pub fn explain(plan: &Plan, ix: NodeIndex, states: &BTreeMap<NodeIndex, NodeState>, lock: &LockFile) -> Vec<String> {
+    let node = plan.node(ix);
+    let st = &states[&ix];
+    let mut why = Vec::new();
+    let Some(entry) = lock.nodes.get(&node.name) else {
+        why.push(format!("`{}` is not in the lock: it was never run (or its name changed)", node.name));
+        if st.state == State::Cached {
+            why.push("it is in the store all the same: it would not re-run".into());
+        }
+        return why;
+    };
+    if st.key.as_deref() == Some(entry.key.as_str()) {
+        why.push(match st.state {
+            State::Cached => format!("unchanged since the lock (key {}) and cached: would not re-run", &entry.key[..12]),
+            _ => format!("unchanged since the lock (key {}) but not in this store: would be computed", &entry.key[..12]),
+        });
+        return why;
+    }
+    if entry.stage != node.stage {
+        why.push(format!("stage changed: {} -> {}", entry.stage, node.stage));
+    }
+    diff_values("", &entry.params, &node.params, &mut why);
+    for (slot, up) in &node.inputs {
+        let upn = plan.node(*up);
+        match entry.inputs.get(slot) {
+            Some(old) if *old != upn.name => why.push(format!("input `{slot}` rewired: {old} -> {}", upn.name)),
+            None => why.push(format!("new input `{slot}` <- {}", upn.name)),
+            _ => {
+                let up_state = &states[up];
+                let up_lock = lock.nodes.get(&upn.name);
+                match (&up_state.outputs, up_lock) {
+                    (Some(now), Some(l)) if *now != l.outputs => {
+                        let files: Vec<&str> = now.iter().filter(|(k, v)| l.outputs.get(*k) != Some(v)).map(|(k, _)| k.as_str()).collect();
+                        why.push(format!("input `{slot}` ({}) has different outputs: {}", upn.name, files.join(", ")));
+                    }
+                    (None, _) => why.push(format!("input `{slot}` ({}) is not computed yet ({:?})", upn.name, up_state.state)),
+                    _ => {}
+                }
+            }
+        }
+    }
+    if why.is_empty() {
+        why.push(format!("stage version changed ({} is at version {})", node.stage, node.version));
+    }
+    why
+}
+
+fn diff_values(path: &str, old: &serde_json::Value, new: &serde_json::Value, out: &mut Vec<String>) {
+    use serde_json::Value::Object;
+    match (old, new) {
+        (Object(a), Object(b)) => {
+            let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+            for k in keys {
+                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                match (a.get(k), b.get(k)) {
+                    (Some(x), Some(y)) => diff_values(&p, x, y, out),
+                    (None, Some(y)) => out.push(format!("param `{p}` added: {y}")),
+                    (Some(x), None) => out.push(format!("param `{p}` removed (was {x})")),
+                    (None, None) => {}
+                }
+            }
+        }
+        (a, b) if a != b => out.push(format!("param `{}` changed: {a} -> {b}", if path.is_empty() { "params" } else { path })),
+        _ => {}
+    }
+}
+
+/// A short, stable fingerprint of a set of outputs (for display).
+pub fn outputs_digest(o: &Outputs) -> String {
+    hash_bytes(serde_json::to_string(o).unwrap_or_default().as_bytes())[..12].to_string()
+}

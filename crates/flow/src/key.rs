@@ -1,0 +1,113 @@
+//! Node keys: blake3 over a canonical encoding of (stage name, stage version, params, input
+//! output hashes). Nothing else — no paths, timestamps, hosts or thread counts — enters a key.
+//!
+//! The canonical encoding is type-tagged and length-prefixed, object keys are sorted (serde_json's
+//! map is a BTreeMap) and floats are written by their bit pattern, so `0.1` and `0.1000001` differ
+//! and `1` (an integer) and `1.0` (a float) differ. Params are normalised through the stage's typed
+//! params struct before they get here, so both spellings of one value reach the same key.
+
+use std::collections::BTreeMap;
+
+use serde_json::Value;
+
+pub type Hash = String; // lowercase hex blake3
+
+pub fn hash_bytes(bytes: &[u8]) -> Hash {
+    blake3::hash(bytes).to_hex().to_string()
+}
+
+fn put(h: &mut blake3::Hasher, tag: u8, bytes: &[u8]) {
+    h.update(&[tag]);
+    h.update(&(bytes.len() as u64).to_le_bytes());
+    h.update(bytes);
+}
+
+pub fn encode_value(h: &mut blake3::Hasher, v: &Value) {
+    match v {
+        Value::Null => put(h, b'n', &[]),
+        Value::Bool(b) => put(h, b'b', &[*b as u8]),
+        Value::Number(n) => {
+            if let Some(i) = n.as_i64() {
+                put(h, b'i', &i.to_le_bytes())
+            } else if let Some(u) = n.as_u64() {
+                put(h, b'u', &u.to_le_bytes())
+            } else {
+                let f = n.as_f64().unwrap_or(f64::NAN);
+                put(h, b'f', &f.to_bits().to_le_bytes())
+            }
+        }
+        Value::String(s) => put(h, b's', s.as_bytes()),
+        Value::Array(a) => {
+            put(h, b'[', &(a.len() as u64).to_le_bytes());
+            for x in a {
+                encode_value(h, x);
+            }
+        }
+        Value::Object(o) => {
+            put(h, b'{', &(o.len() as u64).to_le_bytes());
+            for (k, x) in o {
+                put(h, b'k', k.as_bytes());
+                encode_value(h, x);
+            }
+        }
+    }
+}
+
+/// The output files of one node: relative path -> content hash.
+pub type Outputs = BTreeMap<String, Hash>;
+
+/// Key of a node computed by `stage` at `version` with canonical `params` from inputs whose
+/// outputs are `inputs` (slot -> outputs). Input *output hashes* enter, not input keys: a node
+/// whose inputs were recomputed to identical bytes keeps its key (early cut-off).
+pub fn node_key(stage: &str, version: u32, params: &Value, inputs: &BTreeMap<String, Outputs>) -> Hash {
+    let mut h = blake3::Hasher::new();
+    put(&mut h, b'S', b"flow-node-key-v1");
+    put(&mut h, b'S', stage.as_bytes());
+    put(&mut h, b'V', &version.to_le_bytes());
+    encode_value(&mut h, params);
+    put(&mut h, b'I', &(inputs.len() as u64).to_le_bytes());
+    for (slot, outs) in inputs {
+        put(&mut h, b'k', slot.as_bytes());
+        put(&mut h, b'O', &(outs.len() as u64).to_le_bytes());
+        for (rel, hash) in outs {
+            put(&mut h, b'p', rel.as_bytes());
+            put(&mut h, b'h', hash.as_bytes());
+        }
+    }
+    h.finalize().to_hex().to_string()
+}
+
+/// Key of a source node (a file or directory of the project): it depends only on content.
+pub fn source_key(name: &str, outputs: &Outputs) -> Hash {
+    let mut inputs = BTreeMap::new();
+    inputs.insert("content".to_string(), outputs.clone());
+    node_key(&format!("source:{name}"), 1, &Value::Null, &inputs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn key_ignores_map_order_but_not_values_or_types() {
+        let a = json!({"a": 1, "b": 0.5});
+        let b: Value = serde_json::from_str(r#"{"b": 0.5, "a": 1}"#).unwrap();
+        let none = BTreeMap::new();
+        assert_eq!(node_key("s", 1, &a, &none), node_key("s", 1, &b, &none));
+        assert_ne!(node_key("s", 1, &a, &none), node_key("s", 2, &a, &none));
+        assert_ne!(node_key("s", 1, &a, &none), node_key("t", 1, &a, &none));
+        assert_ne!(node_key("s", 1, &json!({"a": 1, "b": 0.5000001}), &none), node_key("s", 1, &a, &none));
+        assert_ne!(node_key("s", 1, &json!({"a": 1.0, "b": 0.5}), &none), node_key("s", 1, &a, &none));
+    }
+
+    #[test]
+    fn key_depends_on_input_output_hashes() {
+        let p = json!({});
+        let mut i1 = BTreeMap::new();
+        i1.insert("x".to_string(), Outputs::from([("f".to_string(), "aa".to_string())]));
+        let mut i2 = i1.clone();
+        i2.get_mut("x").unwrap().insert("f".to_string(), "ab".to_string());
+        assert_ne!(node_key("s", 1, &p, &i1), node_key("s", 1, &p, &i2));
+    }
+}

@@ -1,0 +1,370 @@
+//! Expansion of a [`Spec`] into a petgraph DAG of nodes.
+//!
+//! A node is one step instantiated for one scene with concrete params. Nodes are identified
+//! structurally (`sid` = hash of stage, version, canonical params and the sids of its inputs), so
+//! identical nodes reached from different variants or studies are one node. The *key* of a node
+//! (see [`crate::key`]) is only known once its inputs' outputs are, at run time.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{bail, Result};
+use petgraph::graph::{DiGraph, NodeIndex};
+use serde_json::Value;
+
+use crate::key::{encode_value, Hash};
+use crate::spec::{split_dotted, value_label, Resources, Spec, StudyDecl};
+use crate::stage::{merge_into, Stage};
+
+/// The stages a binary offers.
+#[derive(Default, Clone)]
+pub struct Registry {
+    stages: BTreeMap<&'static str, Arc<dyn Stage>>,
+}
+
+impl Registry {
+    pub fn new() -> Self {
+        Self::default()
+    }
+    pub fn add<S: Stage + 'static>(&mut self, s: S) -> &mut Self {
+        self.stages.insert(s.name(), Arc::new(s));
+        self
+    }
+    pub fn get(&self, name: &str) -> Option<&Arc<dyn Stage>> {
+        self.stages.get(name)
+    }
+    pub fn names(&self) -> Vec<&'static str> {
+        self.stages.keys().copied().collect()
+    }
+}
+
+#[derive(Clone)]
+pub enum NodeKind {
+    /// A file or directory of the project, hashed by content.
+    Source { path: PathBuf },
+    Stage(Arc<dyn Stage>),
+}
+
+#[derive(Clone)]
+pub struct Node {
+    /// Readable and unique: `step[scene=book,variant=nav]`.
+    pub name: String,
+    pub step: String,
+    /// The code stage (or `source:NAME`); enters the key.
+    pub stage: String,
+    pub version: u32,
+    pub params: Value,
+    /// Slot -> upstream node, sorted by slot.
+    pub inputs: Vec<(String, NodeIndex)>,
+    pub kind: NodeKind,
+    pub resources: Resources,
+    pub sid: Hash,
+}
+
+pub struct Plan {
+    pub graph: DiGraph<Node, String>,
+    by_sid: HashMap<Hash, NodeIndex>,
+    by_name: HashMap<String, NodeIndex>,
+    /// Study -> its nodes (targets and everything upstream), topologically sorted.
+    pub studies: BTreeMap<String, Vec<NodeIndex>>,
+    pub default_study: Option<String>,
+}
+
+struct Variant {
+    name: Option<String>,
+    params: BTreeMap<String, BTreeMap<String, Value>>, // step -> param -> value
+    inputs: BTreeMap<String, BTreeMap<String, String>>, // step -> slot -> upstream
+    targets: Vec<String>,
+}
+
+impl Plan {
+    pub fn node(&self, ix: NodeIndex) -> &Node {
+        &self.graph[ix]
+    }
+    pub fn find(&self, name: &str) -> Option<NodeIndex> {
+        self.by_name.get(name).copied()
+    }
+    pub fn all_nodes(&self) -> Vec<NodeIndex> {
+        petgraph::algo::toposort(&self.graph, None).unwrap_or_default()
+    }
+    pub fn study_nodes(&self, study: &str) -> Result<&[NodeIndex]> {
+        match self.studies.get(study) {
+            Some(v) => Ok(v),
+            None => bail!(
+                "unknown study `{study}` (studies: {})",
+                self.studies.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
+        }
+    }
+    /// Nodes of several studies, deduplicated, in topological order.
+    pub fn nodes_of(&self, studies: &[String]) -> Result<Vec<NodeIndex>> {
+        let mut want = std::collections::HashSet::new();
+        for s in studies {
+            want.extend(self.study_nodes(s)?.iter().copied());
+        }
+        Ok(self.all_nodes().into_iter().filter(|n| want.contains(n)).collect())
+    }
+    /// Restricts a node set to those of `stage` steps and what they need.
+    pub fn only_stage(&self, nodes: &[NodeIndex], stage: &str) -> Vec<NodeIndex> {
+        let mut keep = std::collections::HashSet::new();
+        let mut stack: Vec<NodeIndex> =
+            nodes.iter().copied().filter(|n| self.graph[*n].step == stage || self.graph[*n].stage == stage).collect();
+        while let Some(n) = stack.pop() {
+            if keep.insert(n) {
+                stack.extend(self.graph[n].inputs.iter().map(|(_, i)| *i));
+            }
+        }
+        nodes.iter().copied().filter(|n| keep.contains(n)).collect()
+    }
+
+    pub fn build(spec: &Spec, registry: &Registry) -> Result<Plan> {
+        check_stages(spec, registry)?;
+        let mut plan = Plan {
+            graph: DiGraph::new(),
+            by_sid: HashMap::new(),
+            by_name: HashMap::new(),
+            studies: BTreeMap::new(),
+            default_study: spec.decl.default.clone(),
+        };
+        for (sname, study) in spec.decl.studies.iter() {
+            let mut nodes = Vec::new();
+            let scenes: Vec<Option<String>> = if study.scenes.is_empty() {
+                vec![None]
+            } else {
+                study.scenes.iter().cloned().map(Some).collect()
+            };
+            for variant in variants_of(spec, sname, study)? {
+                for scene in &scenes {
+                    let mut memo = HashMap::new();
+                    for t in &variant.targets {
+                        let ix = plan.instantiate(spec, registry, sname, &variant, scene.as_deref(), t, &mut memo)?;
+                        nodes.push(ix);
+                    }
+                }
+            }
+            // Close over upstream and sort.
+            let mut keep = std::collections::HashSet::new();
+            let mut stack = nodes;
+            while let Some(n) = stack.pop() {
+                if keep.insert(n) {
+                    stack.extend(plan.graph[n].inputs.iter().map(|(_, i)| *i));
+                }
+            }
+            let order = plan.all_nodes().into_iter().filter(|n| keep.contains(n)).collect();
+            plan.studies.insert(sname.to_string(), order);
+        }
+        Ok(plan)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn instantiate(
+        &mut self,
+        spec: &Spec,
+        registry: &Registry,
+        study: &str,
+        variant: &Variant,
+        scene: Option<&str>,
+        step: &str,
+        memo: &mut HashMap<String, (NodeIndex, bool)>,
+    ) -> Result<NodeIndex> {
+        Ok(self.instantiate_inner(spec, registry, study, variant, scene, step, memo)?.0)
+    }
+
+    /// Returns the node and whether the variant affected it (for its label).
+    #[allow(clippy::too_many_arguments)]
+    fn instantiate_inner(
+        &mut self,
+        spec: &Spec,
+        registry: &Registry,
+        study: &str,
+        variant: &Variant,
+        scene: Option<&str>,
+        step: &str,
+        memo: &mut HashMap<String, (NodeIndex, bool)>,
+    ) -> Result<(NodeIndex, bool)> {
+        if let Some(r) = memo.get(step) {
+            return Ok(*r);
+        }
+        let scene_label = scene.map(|s| format!("scene={s}"));
+        let (node, affected) = if let Some(tmpl) = spec.decl.sources.get(step) {
+            if tmpl.contains("{scene}") && scene.is_none() {
+                bail!(spec.err(Some(study), study, format!("study `{study}` uses source `{step}` ({tmpl}) but names no scenes")));
+            }
+            let rel = tmpl.replace("{scene}", scene.unwrap_or(""));
+            let path = spec.dir().join(&rel);
+            if !path.exists() {
+                let what = scene.map(|s| format!(", scene `{s}`")).unwrap_or_default();
+                bail!(spec.err(Some(study), scene.unwrap_or(study), format!("study `{study}`{what}: source `{step}`: `{}` does not exist", path.display())));
+            }
+            let mut h = blake3::Hasher::new();
+            h.update(b"source\0");
+            h.update(step.as_bytes());
+            h.update(b"\0");
+            h.update(rel.as_bytes());
+            let name = if tmpl.contains("{scene}") {
+                format!("{step}[{}]", scene_label.clone().unwrap_or_default())
+            } else {
+                step.to_string()
+            };
+            (
+                Node {
+                    name,
+                    step: step.to_string(),
+                    stage: format!("source:{step}"),
+                    version: 1,
+                    params: Value::String(rel),
+                    inputs: Vec::new(),
+                    kind: NodeKind::Source { path },
+                    resources: Resources::default(),
+                    sid: h.finalize().to_hex().to_string(),
+                },
+                false,
+            )
+        } else {
+            let decl = spec.decl.steps.get(step).expect("checked by Spec::parse");
+            let stage_name = decl.stage.clone().unwrap_or_else(|| step.to_string());
+            let stage = registry.get(&stage_name).expect("checked by check_stages").clone();
+            // Wiring, with the variant's rewiring.
+            let mut wiring: BTreeMap<String, String> =
+                decl.inputs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+            let mut affected = false;
+            if let Some(rw) = variant.inputs.get(step) {
+                for (slot, up) in rw {
+                    if !wiring.contains_key(slot) {
+                        bail!(spec.err(Some(study), &format!("{step}.{slot}"), format!("study `{study}`: step `{step}` has no input `{slot}` (inputs: {})", wiring.keys().cloned().collect::<Vec<_>>().join(", "))));
+                    }
+                    wiring.insert(slot.clone(), up.clone());
+                    affected = true;
+                }
+            }
+            let mut inputs = Vec::new();
+            for (slot, up) in &wiring {
+                let (ix, a) = self.instantiate_inner(spec, registry, study, variant, scene, up, memo)?;
+                affected |= a;
+                inputs.push((slot.clone(), ix));
+            }
+            let mut params = decl.params.clone().unwrap_or(Value::Object(Default::default()));
+            if let Some(ov) = variant.params.get(step) {
+                let ov = Value::Object(ov.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
+                merge_into(&mut params, &ov);
+                affected = true;
+            }
+            let params = stage.normalize_params(&params).map_err(|e| {
+                let anchor = if variant.params.contains_key(step) { study } else { step };
+                spec.err(Some(anchor), step, format!("step `{step}`: {e:#}"))
+            })?;
+            let mut h = blake3::Hasher::new();
+            h.update(b"step\0");
+            h.update(stage_name.as_bytes());
+            h.update(&stage.version().to_le_bytes());
+            encode_value(&mut h, &params);
+            for (slot, ix) in &inputs {
+                h.update(slot.as_bytes());
+                h.update(self.graph[*ix].sid.as_bytes());
+            }
+            let mut label: Vec<String> = scene_label.clone().into_iter().collect();
+            if affected {
+                if let Some(v) = &variant.name {
+                    label.push(format!("variant={v}"));
+                }
+            }
+            let name = if label.is_empty() { step.to_string() } else { format!("{step}[{}]", label.join(",")) };
+            (
+                Node {
+                    name,
+                    step: step.to_string(),
+                    stage: stage_name,
+                    version: stage.version(),
+                    params,
+                    inputs,
+                    kind: NodeKind::Stage(stage),
+                    resources: decl.resources.clone().unwrap_or_default(),
+                    sid: h.finalize().to_hex().to_string(),
+                },
+                affected,
+            )
+        };
+        let ix = if let Some(&ix) = self.by_sid.get(&node.sid) {
+            ix
+        } else {
+            let mut node = node;
+            if self.by_name.contains_key(&node.name) {
+                // Same label, different content (e.g. variants of two studies sharing a name).
+                node.name = format!("{}@{}", node.name, &node.sid[..8]);
+                node.name = node.name.replacen('[', &format!("[study={study},"), 1);
+            }
+            let inputs = node.inputs.clone();
+            let name = node.name.clone();
+            let sid = node.sid.clone();
+            let ix = self.graph.add_node(node);
+            for (slot, up) in inputs {
+                self.graph.add_edge(up, ix, slot);
+            }
+            self.by_sid.insert(sid, ix);
+            self.by_name.insert(name, ix);
+            ix
+        };
+        memo.insert(step.to_string(), (ix, affected));
+        Ok((ix, affected))
+    }
+}
+
+fn check_stages(spec: &Spec, registry: &Registry) -> Result<()> {
+    for (name, step) in spec.decl.steps.iter() {
+        let stage_name = step.stage.clone().unwrap_or_else(|| name.to_string());
+        let Some(stage) = registry.get(&stage_name) else {
+            bail!(spec.err(
+                Some(name),
+                &stage_name,
+                format!("step `{name}`: unknown stage `{stage_name}` (stages: {})", registry.names().join(", "))
+            ));
+        };
+        let declared: Vec<&str> = step.inputs.keys().collect();
+        let mut want: Vec<&str> = stage.inputs().to_vec();
+        want.sort();
+        let mut have = declared.clone();
+        have.sort();
+        if want != have {
+            bail!(spec.err(
+                Some(name),
+                name,
+                format!("step `{name}`: stage `{stage_name}` takes inputs [{}], pipeline gives [{}]", want.join(", "), have.join(", "))
+            ));
+        }
+    }
+    Ok(())
+}
+
+fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant>> {
+    let mut base = Variant { name: None, params: BTreeMap::new(), inputs: BTreeMap::new(), targets: decl.targets.clone() };
+    for (k, v) in decl.params.iter() {
+        let (s, p) = split_dotted(spec, study, k)?;
+        base.params.entry(s.to_string()).or_default().insert(p.to_string(), v.clone());
+    }
+    let mut out = Vec::new();
+    for v in &decl.variants {
+        let mut var = Variant { name: Some(v.name.clone()), params: base.params.clone(), inputs: BTreeMap::new(), targets: v.targets.clone().unwrap_or_else(|| decl.targets.clone()) };
+        for (k, val) in v.params.iter() {
+            let (s, p) = split_dotted(spec, study, k)?;
+            var.params.entry(s.to_string()).or_default().insert(p.to_string(), val.clone());
+        }
+        for (k, up) in v.inputs.iter() {
+            let (s, slot) = split_dotted(spec, study, k)?;
+            var.inputs.entry(s.to_string()).or_default().insert(slot.to_string(), up.clone());
+        }
+        out.push(var);
+    }
+    for sw in &decl.sweeps {
+        let (s, p) = split_dotted(spec, study, &sw.param)?;
+        for val in &sw.values {
+            let mut var = Variant { name: Some(format!("{}={}", sw.param, value_label(val))), params: base.params.clone(), inputs: BTreeMap::new(), targets: decl.targets.clone() };
+            var.params.entry(s.to_string()).or_default().insert(p.to_string(), val.clone());
+            out.push(var);
+        }
+    }
+    if out.is_empty() {
+        out.push(base);
+    }
+    Ok(out)
+}

@@ -1,0 +1,342 @@
+//! `pipeline.ron`: the declarative spec — sources, steps (instances of stages with inputs and
+//! default params), and studies (scenes × variants, sweeps expanding one param over a list).
+//!
+//! Parsing is strict: unknown fields, unknown names, duplicate names and cycles are errors that
+//! name `file:line:column` and list the valid choices.
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Result};
+use serde::de::{self, Deserializer, MapAccess, Visitor};
+use serde::Deserialize;
+use serde_json::Value;
+
+/// A map that rejects duplicate keys and keeps declaration order.
+#[derive(Debug, Clone)]
+pub struct UniqueMap<T>(pub Vec<(String, T)>);
+
+impl<T> Default for UniqueMap<T> {
+    fn default() -> Self {
+        UniqueMap(Vec::new())
+    }
+}
+
+impl<T> UniqueMap<T> {
+    pub fn get(&self, k: &str) -> Option<&T> {
+        self.0.iter().find(|(n, _)| n == k).map(|(_, v)| v)
+    }
+    pub fn keys(&self) -> impl Iterator<Item = &str> {
+        self.0.iter().map(|(k, _)| k.as_str())
+    }
+    pub fn iter(&self) -> impl Iterator<Item = (&str, &T)> {
+        self.0.iter().map(|(k, v)| (k.as_str(), v))
+    }
+}
+
+impl<'de, T: Deserialize<'de>> Deserialize<'de> for UniqueMap<T> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V<T>(PhantomData<T>);
+        impl<'de, T: Deserialize<'de>> Visitor<'de> for V<T> {
+            type Value = UniqueMap<T>;
+            fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+                f.write_str("a map of unique names")
+            }
+            fn visit_map<A: MapAccess<'de>>(self, mut m: A) -> Result<Self::Value, A::Error> {
+                let mut out: Vec<(String, T)> = Vec::new();
+                while let Some(k) = m.next_key::<String>()? {
+                    if out.iter().any(|(n, _)| *n == k) {
+                        return Err(de::Error::custom(format!("duplicate name `{k}`")));
+                    }
+                    let v = m.next_value::<T>()?;
+                    out.push((k, v));
+                }
+                Ok(UniqueMap(out))
+            }
+        }
+        d.deserialize_map(V(PhantomData))
+    }
+}
+
+/// Cluster resources for a step (used by the Slurm executor; never part of a key).
+#[derive(Debug, Clone, Default, Deserialize, serde::Serialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Resources {
+    pub cpus: Option<u32>,
+    /// Slurm memory spec, e.g. "4G".
+    pub mem: Option<String>,
+    /// Slurm time limit, e.g. "00:30:00".
+    pub time: Option<String>,
+    pub partition: Option<String>,
+    /// Extra `sbatch` flags, verbatim.
+    pub extra: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StepDecl {
+    /// The code stage this step instantiates; defaults to the step's name.
+    #[serde(default)]
+    pub stage: Option<String>,
+    /// Input slot -> upstream step or source name.
+    #[serde(default)]
+    pub inputs: UniqueMap<String>,
+    /// Default params (merged over the stage's own defaults).
+    #[serde(default)]
+    pub params: Option<Value>,
+    #[serde(default)]
+    pub resources: Option<Resources>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VariantDecl {
+    pub name: String,
+    /// `"step.param"` -> value.
+    #[serde(default)]
+    pub params: UniqueMap<Value>,
+    /// `"step.slot"` -> upstream step or source: rewires an input for this variant.
+    #[serde(default)]
+    pub inputs: UniqueMap<String>,
+    /// Overrides the study's targets for this variant.
+    #[serde(default)]
+    pub targets: Option<Vec<String>>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepDecl {
+    /// `"step.param"` swept over `values`; each value becomes a variant named `step.param=value`.
+    pub param: String,
+    pub values: Vec<Value>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudyDecl {
+    #[serde(default)]
+    pub description: String,
+    /// Values of `{scene}` in source paths; empty means one unnamed scene.
+    #[serde(default)]
+    pub scenes: Vec<String>,
+    /// Steps to build (with everything upstream of them).
+    pub targets: Vec<String>,
+    /// `"step.param"` -> value, applied to every variant of the study.
+    #[serde(default)]
+    pub params: UniqueMap<Value>,
+    #[serde(default)]
+    pub variants: Vec<VariantDecl>,
+    #[serde(default)]
+    pub sweeps: Vec<SweepDecl>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineDecl {
+    /// The study `npf run` runs when none is named.
+    #[serde(default)]
+    pub default: Option<String>,
+    /// Source name -> path (file or directory) relative to the pipeline file; may contain `{scene}`.
+    #[serde(default)]
+    pub sources: UniqueMap<String>,
+    pub steps: UniqueMap<StepDecl>,
+    #[serde(default)]
+    pub studies: UniqueMap<StudyDecl>,
+}
+
+/// A parsed pipeline with its text, for error positions.
+#[derive(Debug, Clone)]
+pub struct Spec {
+    pub decl: PipelineDecl,
+    pub path: PathBuf,
+    pub text: String,
+}
+
+impl Spec {
+    pub fn load(path: &Path) -> Result<Spec> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| anyhow!("{}: cannot read pipeline: {e}", path.display()))?;
+        Spec::parse(path, &text)
+    }
+
+    pub fn parse(path: &Path, text: &str) -> Result<Spec> {
+        let opts = ron::Options::default().with_default_extension(ron::extensions::Extensions::IMPLICIT_SOME);
+        let decl: PipelineDecl = opts.from_str(text).map_err(|e| {
+            anyhow!(
+                "{}:{}:{}: {}",
+                path.display(),
+                e.span.start.line,
+                e.span.start.col,
+                e.code
+            )
+        })?;
+        let spec = Spec { decl, path: path.to_path_buf(), text: text.to_string() };
+        spec.check_names()?;
+        Ok(spec)
+    }
+
+    pub fn dir(&self) -> PathBuf {
+        self.path.parent().map(Path::to_path_buf).unwrap_or_default()
+    }
+
+    /// `file:line:col` of the first `"needle"` after the first `"anchor"` (or of `anchor`).
+    pub fn pos(&self, anchor: Option<&str>, needle: &str) -> String {
+        let start = anchor
+            .and_then(|a| self.text.find(&format!("\"{a}\"")))
+            .unwrap_or(0);
+        let q = format!("\"{needle}\"");
+        let at = self.text[start..].find(&q).map(|i| i + start).or_else(|| self.text.find(needle));
+        match at {
+            Some(i) => {
+                let before = &self.text[..i];
+                let line = before.matches('\n').count() + 1;
+                let col = i - before.rfind('\n').map(|j| j + 1).unwrap_or(0) + 1;
+                format!("{}:{line}:{col}", self.path.display())
+            }
+            None => self.path.display().to_string(),
+        }
+    }
+
+    pub fn err(&self, anchor: Option<&str>, needle: &str, msg: String) -> anyhow::Error {
+        anyhow!("{}: {msg}", self.pos(anchor, needle))
+    }
+
+    /// Name checks that need no stage registry: references between steps, sources and studies,
+    /// and cycles.
+    fn check_names(&self) -> Result<()> {
+        let d = &self.decl;
+        for (s, _) in d.sources.iter() {
+            if d.steps.get(s).is_some() {
+                bail!(self.err(Some(s), s, format!("`{s}` is both a source and a step")));
+            }
+        }
+        let valid_upstream = || {
+            d.steps.keys().chain(d.sources.keys()).collect::<Vec<_>>().join(", ")
+        };
+        for (name, step) in d.steps.iter() {
+            for (slot, up) in step.inputs.iter() {
+                if d.steps.get(up).is_none() && d.sources.get(up).is_none() {
+                    bail!(self.err(
+                        Some(name),
+                        up,
+                        format!(
+                            "step `{name}`, input `{slot}`: unknown step or source `{up}` (valid: {})",
+                            valid_upstream()
+                        )
+                    ));
+                }
+            }
+        }
+        self.check_cycles()?;
+        for (sname, study) in d.studies.iter() {
+            let check_step = |t: &str| -> Result<()> {
+                if d.steps.get(t).is_none() {
+                    bail!(self.err(
+                        Some(sname),
+                        t,
+                        format!(
+                            "study `{sname}`: unknown step `{t}` (valid: {})",
+                            d.steps.keys().collect::<Vec<_>>().join(", ")
+                        )
+                    ));
+                }
+                Ok(())
+            };
+            for t in &study.targets {
+                check_step(t)?;
+            }
+            let mut seen = Vec::new();
+            for v in &study.variants {
+                if seen.contains(&v.name) {
+                    bail!(self.err(Some(sname), &v.name, format!("study `{sname}`: duplicate variant `{}`", v.name)));
+                }
+                seen.push(v.name.clone());
+                for t in v.targets.iter().flatten() {
+                    check_step(t)?;
+                }
+                for (k, _) in v.params.iter() {
+                    check_step(split_dotted(self, sname, k)?.0)?;
+                }
+                for (k, up) in v.inputs.iter() {
+                    check_step(split_dotted(self, sname, k)?.0)?;
+                    if d.steps.get(up).is_none() && d.sources.get(up).is_none() {
+                        bail!(self.err(
+                            Some(sname),
+                            up,
+                            format!("study `{sname}`, variant `{}`: unknown step or source `{up}` (valid: {})", v.name, valid_upstream())
+                        ));
+                    }
+                }
+            }
+            for (k, _) in study.params.iter() {
+                check_step(split_dotted(self, sname, k)?.0)?;
+            }
+            for sw in &study.sweeps {
+                check_step(split_dotted(self, sname, &sw.param)?.0)?;
+            }
+        }
+        if let Some(def) = &d.default {
+            if d.studies.get(def).is_none() {
+                bail!(self.err(None, def, format!("default study `{def}` is not declared (studies: {})", d.studies.keys().collect::<Vec<_>>().join(", "))));
+            }
+        }
+        Ok(())
+    }
+
+    fn check_cycles(&self) -> Result<()> {
+        // Colour DFS over step -> input edges; a grey hit is a cycle, reported in order.
+        let d = &self.decl;
+        let names: Vec<&str> = d.steps.keys().collect();
+        let mut colour: BTreeMap<&str, u8> = names.iter().map(|n| (*n, 0u8)).collect();
+        fn visit<'a>(
+            spec: &'a Spec,
+            n: &'a str,
+            colour: &mut BTreeMap<&'a str, u8>,
+            stack: &mut Vec<&'a str>,
+        ) -> Result<()> {
+            colour.insert(n, 1);
+            stack.push(n);
+            if let Some(step) = spec.decl.steps.get(n) {
+                for (_, up) in step.inputs.iter() {
+                    match colour.get(up.as_str()).copied() {
+                        Some(1) => {
+                            let i = stack.iter().position(|s| *s == up).unwrap_or(0);
+                            let mut cyc: Vec<&str> = stack[i..].to_vec();
+                            cyc.push(up);
+                            bail!(spec.err(None, up, format!("cycle: {}", cyc.join(" -> "))));
+                        }
+                        Some(0) => visit(spec, up, colour, stack)?,
+                        _ => {}
+                    }
+                }
+            }
+            stack.pop();
+            colour.insert(n, 2);
+            Ok(())
+        }
+        for n in names {
+            if colour[n] == 0 {
+                visit(self, n, &mut colour, &mut Vec::new())?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Splits `"step.param"`.
+pub fn split_dotted<'a>(spec: &Spec, study: &str, k: &'a str) -> Result<(&'a str, &'a str)> {
+    match k.split_once('.') {
+        Some((a, b)) if !a.is_empty() && !b.is_empty() => Ok((a, b)),
+        _ => Err(spec.err(Some(study), k, format!("study `{study}`: `{k}` must be written `step.param`"))),
+    }
+}
+
+/// Renders a JSON value compactly for labels (`0.07`, `true`, `"hull"` -> `hull`).
+pub fn value_label(v: &Value) -> String {
+    match v {
+        Value::String(s) => s.clone(),
+        other => other.to_string(),
+    }
+}

@@ -1,0 +1,207 @@
+//! The stage API: what a stage declares and what it receives when it runs.
+//!
+//! A stage is a pure function `(inputs, params) -> outputs`. It never touches the store: it
+//! reads its inputs through [`Inputs`] (read-only blob paths, already verified against their
+//! hashes) and writes its outputs as files under [`StageCtx::out_dir`], a private staging
+//! directory that the runner publishes atomically when `run` returns `Ok`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{bail, Context, Result};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use serde_json::Value;
+
+/// What the runner needs to know about a stage. Implement [`TypedStage`] instead: it gives
+/// typed params with unknown fields rejected.
+pub trait Stage: Send + Sync {
+    fn name(&self) -> &'static str;
+    /// Bumped when the stage's output semantics change; part of every node key.
+    fn version(&self) -> u32;
+    /// Named input slots, wired to upstream steps in `pipeline.ron`.
+    fn inputs(&self) -> &'static [&'static str];
+    /// Merges `overrides` over the stage's defaults, checks them against the params type and
+    /// returns the canonical params (the typed struct serialised again).
+    fn normalize_params(&self, overrides: &Value) -> Result<Value>;
+    fn run(&self, ctx: &mut StageCtx) -> Result<()>;
+    /// Optional pictures for people (`npf show`): writes files into `dir`, returns their paths.
+    fn show(&self, _outputs: &InputFiles, _dir: &Path) -> Result<Vec<PathBuf>> {
+        Ok(Vec::new())
+    }
+}
+
+/// A stage with a typed params struct. Params structs should use
+/// `#[serde(default, deny_unknown_fields)]` so that a typo in `pipeline.ron` is an error that
+/// lists the valid fields.
+pub trait TypedStage: Send + Sync {
+    type Params: Serialize + DeserializeOwned + Default;
+    const NAME: &'static str;
+    const VERSION: u32;
+    const INPUTS: &'static [&'static str];
+    fn run(&self, params: &Self::Params, ctx: &mut StageCtx) -> Result<()>;
+    fn show(&self, _outputs: &InputFiles, _dir: &Path) -> Result<Vec<PathBuf>> {
+        Ok(Vec::new())
+    }
+}
+
+impl<T: TypedStage> Stage for T {
+    fn name(&self) -> &'static str {
+        T::NAME
+    }
+    fn version(&self) -> u32 {
+        T::VERSION
+    }
+    fn inputs(&self) -> &'static [&'static str] {
+        T::INPUTS
+    }
+    fn normalize_params(&self, overrides: &Value) -> Result<Value> {
+        let mut merged = serde_json::to_value(T::Params::default())?;
+        merge_into(&mut merged, overrides);
+        let typed: T::Params = serde_json::from_value(merged)
+            .map_err(|e| anyhow::anyhow!("params of stage `{}`: {e}", T::NAME))?;
+        Ok(serde_json::to_value(typed)?)
+    }
+    fn run(&self, ctx: &mut StageCtx) -> Result<()> {
+        let params: T::Params = serde_json::from_value(ctx.params.clone())
+            .with_context(|| format!("params of stage `{}`", T::NAME))?;
+        TypedStage::run(self, &params, ctx)
+    }
+    fn show(&self, outputs: &InputFiles, dir: &Path) -> Result<Vec<PathBuf>> {
+        TypedStage::show(self, outputs, dir)
+    }
+}
+
+/// Deep-merges `over` into `base` (objects merge key by key; anything else replaces).
+pub fn merge_into(base: &mut Value, over: &Value) {
+    match (base, over) {
+        (Value::Object(b), Value::Object(o)) => {
+            for (k, v) in o {
+                match b.get_mut(k) {
+                    Some(slot) => merge_into(slot, v),
+                    None => {
+                        b.insert(k.clone(), v.clone());
+                    }
+                }
+            }
+        }
+        (b, o) => *b = o.clone(),
+    }
+}
+
+/// One input slot's files: relative path -> verified, read-only blob path.
+#[derive(Debug, Clone, Default)]
+pub struct InputFiles {
+    pub node_name: String,
+    pub files: BTreeMap<String, PathBuf>,
+}
+
+impl InputFiles {
+    /// The blob path of `rel`, with an error naming the node when it has no such output.
+    pub fn path(&self, rel: &str) -> Result<&Path> {
+        match self.files.get(rel) {
+            Some(p) => Ok(p),
+            None => bail!(
+                "input `{}` has no output file `{rel}` (it has: {})",
+                self.node_name,
+                self.files.keys().cloned().collect::<Vec<_>>().join(", ")
+            ),
+        }
+    }
+    pub fn read(&self, rel: &str) -> Result<Vec<u8>> {
+        let p = self.path(rel)?;
+        std::fs::read(p).with_context(|| format!("reading `{rel}` of `{}`", self.node_name))
+    }
+    pub fn read_string(&self, rel: &str) -> Result<String> {
+        String::from_utf8(self.read(rel)?)
+            .with_context(|| format!("`{rel}` of `{}` is not UTF-8", self.node_name))
+    }
+    /// Files under a relative directory prefix, sorted.
+    pub fn under<'a>(&'a self, prefix: &'a str) -> impl Iterator<Item = (&'a str, &'a Path)> + 'a {
+        self.files
+            .iter()
+            .filter(move |(k, _)| k.starts_with(prefix))
+            .map(|(k, v)| (k.as_str(), v.as_path()))
+    }
+}
+
+/// Progress reports from a stage to whoever displays them.
+pub trait ProgressSink: Send + Sync {
+    fn set(&self, done: u64, total: u64, message: &str);
+}
+
+struct NoProgress;
+impl ProgressSink for NoProgress {
+    fn set(&self, _: u64, _: u64, _: &str) {}
+}
+
+/// Everything a running stage may use.
+pub struct StageCtx {
+    pub node_name: String,
+    pub params: Value,
+    pub inputs: BTreeMap<String, InputFiles>,
+    out_dir: PathBuf,
+    progress: Arc<dyn ProgressSink>,
+    cancel: Arc<AtomicBool>,
+}
+
+impl StageCtx {
+    pub fn new(
+        node_name: String,
+        params: Value,
+        inputs: BTreeMap<String, InputFiles>,
+        out_dir: PathBuf,
+        progress: Option<Arc<dyn ProgressSink>>,
+        cancel: Arc<AtomicBool>,
+    ) -> Self {
+        StageCtx {
+            node_name,
+            params,
+            inputs,
+            out_dir,
+            progress: progress.unwrap_or_else(|| Arc::new(NoProgress)),
+            cancel,
+        }
+    }
+    pub fn input(&self, slot: &str) -> Result<&InputFiles> {
+        self.inputs.get(slot).with_context(|| format!("stage has no input slot `{slot}`"))
+    }
+    /// The staging directory the stage writes its outputs into.
+    pub fn out_dir(&self) -> &Path {
+        &self.out_dir
+    }
+    /// Path for an output file (parent directories are created).
+    pub fn out_path(&self, rel: &str) -> Result<PathBuf> {
+        if rel.is_empty() || rel.starts_with('/') || rel.split('/').any(|c| c == ".." || c.is_empty()) {
+            bail!("invalid output path `{rel}`");
+        }
+        let p = self.out_dir.join(rel);
+        if let Some(parent) = p.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        Ok(p)
+    }
+    pub fn write(&self, rel: &str, bytes: &[u8]) -> Result<()> {
+        let p = self.out_path(rel)?;
+        std::fs::write(&p, bytes).with_context(|| format!("writing output `{rel}`"))
+    }
+    pub fn write_json<T: Serialize>(&self, rel: &str, value: &T) -> Result<()> {
+        let mut s = serde_json::to_string_pretty(value)?;
+        s.push('\n');
+        self.write(rel, s.as_bytes())
+    }
+    /// Reports progress; returns an error when the run was cancelled (Ctrl-C), so that a
+    /// stage can stop with `ctx.progress(..)?`.
+    pub fn progress(&self, done: u64, total: u64, message: &str) -> Result<()> {
+        self.progress.set(done, total, message);
+        self.check_cancelled()
+    }
+    pub fn check_cancelled(&self) -> Result<()> {
+        if self.cancel.load(Ordering::Relaxed) {
+            bail!("cancelled");
+        }
+        Ok(())
+    }
+}

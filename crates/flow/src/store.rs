@@ -1,0 +1,341 @@
+//! The content-addressed store.
+//!
+//! ```text
+//! STORE/objects/ab/cdef…   blobs, named by the blake3 of their bytes, read-only
+//! STORE/nodes/<key>.json   node records: params, inputs, output blobs, timings, host, log
+//! STORE/logs/<key>.log     one log per node run
+//! STORE/tmp/               staging; published into objects/ and nodes/ by atomic rename
+//! STORE/locks/<key>.lock   per-node lock files (see `nodelock`)
+//! ```
+//!
+//! Invariants: a record is written last, by rename, after every blob it names is in place (and
+//! synced), so a record always names complete blobs; blobs are never modified in place; a blob
+//! whose bytes no longer match its name is a cache miss, reported and removed, never used.
+
+use std::collections::BTreeMap;
+use std::fs::{self, File};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use anyhow::{anyhow, bail, Context, Result};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use crate::key::{Hash, Outputs};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct OutputEntry {
+    pub hash: Hash,
+    pub size: u64,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct InputRecord {
+    pub name: String,
+    pub key: Hash,
+    pub outputs: Outputs,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Record {
+    pub key: Hash,
+    pub name: String,
+    pub stage: String,
+    pub version: u32,
+    pub params: Value,
+    pub inputs: BTreeMap<String, InputRecord>,
+    pub outputs: BTreeMap<String, OutputEntry>,
+    pub host: String,
+    pub tool: String,
+    pub started_unix_ms: u128,
+    pub elapsed_ms: f64,
+    /// Log path relative to the store.
+    pub log: String,
+}
+
+impl Record {
+    pub fn output_hashes(&self) -> Outputs {
+        self.outputs.iter().map(|(k, v)| (k.clone(), v.hash.clone())).collect()
+    }
+}
+
+/// Why a cached node cannot be used.
+#[derive(Debug, Clone)]
+pub enum Damage {
+    RecordUnreadable { path: PathBuf, error: String },
+    BlobMissing { file: String, hash: Hash, path: PathBuf },
+    BlobMismatch { file: String, hash: Hash, path: PathBuf, actual: Hash },
+}
+
+impl std::fmt::Display for Damage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Damage::RecordUnreadable { path, error } => write!(f, "record {} unreadable: {error}", path.display()),
+            Damage::BlobMissing { file, path, .. } => write!(f, "output `{file}`: blob {} missing", path.display()),
+            Damage::BlobMismatch { file, path, actual, .. } => {
+                write!(f, "output `{file}`: blob {} corrupt (content hashes to {})", path.display(), &actual[..12])
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Store {
+    pub root: PathBuf,
+}
+
+pub fn hostname() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: gethostname writes at most buf.len() bytes into buf.
+    let rc = unsafe { libc::gethostname(buf.as_mut_ptr() as *mut libc::c_char, buf.len()) };
+    if rc != 0 {
+        return "unknown".into();
+    }
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    String::from_utf8_lossy(&buf[..end]).into_owned()
+}
+
+pub fn now_ms() -> u128 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis()).unwrap_or(0)
+}
+
+/// Hashes a file by streaming it through blake3.
+pub fn hash_file(path: &Path) -> std::io::Result<Hash> {
+    let mut f = File::open(path)?;
+    let mut h = blake3::Hasher::new();
+    let mut buf = vec![0u8; 1 << 16];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().to_hex().to_string())
+}
+
+/// All files under `dir` as sorted relative paths with `/` separators. Symlinks are refused
+/// (an output must be bytes the stage wrote).
+pub fn walk_files(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
+    fn go(base: &Path, dir: &Path, out: &mut Vec<(String, PathBuf)>) -> Result<()> {
+        let mut entries: Vec<_> = fs::read_dir(dir)?.collect::<std::io::Result<_>>()?;
+        entries.sort_by_key(|e| e.file_name());
+        for e in entries {
+            let p = e.path();
+            let ft = e.file_type()?;
+            if ft.is_symlink() {
+                bail!("{}: symlinks are not allowed in artifacts", p.display());
+            } else if ft.is_dir() {
+                go(base, &p, out)?;
+            } else {
+                let rel = p.strip_prefix(base)?.to_string_lossy().replace('\\', "/");
+                out.push((rel, p));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    if dir.is_file() {
+        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        out.push((name, dir.to_path_buf()));
+        return Ok(out);
+    }
+    go(dir, dir, &mut out)?;
+    Ok(out)
+}
+
+fn fsync_dir(dir: &Path) {
+    if let Ok(f) = File::open(dir) {
+        let _ = f.sync_all();
+    }
+}
+
+impl Store {
+    pub fn open(root: &Path) -> Result<Store> {
+        for sub in ["objects", "nodes", "logs", "tmp", "locks"] {
+            fs::create_dir_all(root.join(sub))
+                .with_context(|| format!("cannot create store directory {}", root.join(sub).display()))?;
+        }
+        Ok(Store { root: root.to_path_buf() })
+    }
+
+    pub fn blob_path(&self, hash: &str) -> PathBuf {
+        let (a, b) = hash.split_at(2.min(hash.len()));
+        self.root.join("objects").join(a).join(b)
+    }
+    pub fn record_path(&self, key: &str) -> PathBuf {
+        self.root.join("nodes").join(format!("{key}.json"))
+    }
+    pub fn log_rel(&self, key: &str) -> String {
+        format!("logs/{key}.log")
+    }
+    pub fn lock_path(&self, key: &str) -> PathBuf {
+        self.root.join("locks").join(format!("{key}.lock"))
+    }
+
+    /// The record of `key`: `Ok(None)` when absent, `Err` with the damage when unreadable.
+    pub fn read_record(&self, key: &str) -> std::result::Result<Option<Record>, Damage> {
+        let path = self.record_path(key);
+        let bytes = match fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(Damage::RecordUnreadable { path, error: e.to_string() }),
+        };
+        match serde_json::from_slice::<Record>(&bytes) {
+            Ok(r) if r.key == key => Ok(Some(r)),
+            Ok(r) => Err(Damage::RecordUnreadable { path, error: format!("names key {} instead", r.key) }),
+            Err(e) => Err(Damage::RecordUnreadable { path, error: e.to_string() }),
+        }
+    }
+
+    /// Checks a blob's bytes against its name.
+    pub fn verify_blob(&self, file: &str, hash: &str) -> std::result::Result<(), Damage> {
+        let path = self.blob_path(hash);
+        match hash_file(&path) {
+            Ok(actual) if actual == hash => Ok(()),
+            Ok(actual) => Err(Damage::BlobMismatch { file: file.into(), hash: hash.into(), path, actual }),
+            Err(_) => Err(Damage::BlobMissing { file: file.into(), hash: hash.into(), path }),
+        }
+    }
+
+    /// Removes a damaged node (record, and the bad blob) so that it is recomputed.
+    pub fn discard(&self, key: &str, damage: &Damage) {
+        let _ = fs::remove_file(self.record_path(key));
+        if let Damage::BlobMismatch { path, .. } = damage {
+            let _ = make_writable(path);
+            let _ = fs::remove_file(path);
+        }
+    }
+
+    /// A fresh staging directory, named so that its owner can be told (host, pid).
+    pub fn staging_dir(&self, key: &str) -> Result<PathBuf> {
+        let nonce = crate::nodelock::nonce();
+        let dir = self.root.join("tmp").join(format!("{key}.{}.{}.{nonce}", hostname(), std::process::id()));
+        fs::create_dir_all(dir.join("out"))?;
+        Ok(dir)
+    }
+
+    /// Moves every file of `out_dir` into objects/ (by hash) and returns the outputs.
+    pub fn publish_blobs(&self, out_dir: &Path) -> Result<BTreeMap<String, OutputEntry>> {
+        let mut outputs = BTreeMap::new();
+        for (rel, path) in walk_files(out_dir)? {
+            let hash = hash_file(&path).with_context(|| format!("hashing output {rel}"))?;
+            let size = fs::metadata(&path)?.len();
+            let dest = self.blob_path(&hash);
+            if dest.exists() && self.verify_blob(&rel, &hash).is_ok() {
+                let _ = fs::remove_file(&path);
+            } else {
+                File::open(&path)?.sync_all()?;
+                let parent = dest.parent().expect("blob path has a parent");
+                fs::create_dir_all(parent)?;
+                set_readonly(&path)?;
+                fs::rename(&path, &dest).with_context(|| format!("publishing {} -> {}", path.display(), dest.display()))?;
+                fsync_dir(parent);
+            }
+            outputs.insert(rel, OutputEntry { hash, size });
+        }
+        Ok(outputs)
+    }
+
+    /// Writes a node record atomically (temp file, fsync, rename).
+    pub fn write_record(&self, rec: &Record) -> Result<()> {
+        let tmp = self.root.join("tmp").join(format!("{}.record.{}.{}", rec.key, std::process::id(), crate::nodelock::nonce()));
+        {
+            let mut f = File::create(&tmp)?;
+            f.write_all(serde_json::to_string_pretty(rec)?.as_bytes())?;
+            f.write_all(b"\n")?;
+            f.sync_all()?;
+        }
+        fs::rename(&tmp, self.record_path(&rec.key))?;
+        fsync_dir(&self.root.join("nodes"));
+        Ok(())
+    }
+
+    pub fn list_records(&self) -> Result<Vec<String>> {
+        let mut keys = Vec::new();
+        for e in fs::read_dir(self.root.join("nodes"))? {
+            let name = e?.file_name().to_string_lossy().into_owned();
+            if let Some(k) = name.strip_suffix(".json") {
+                keys.push(k.to_string());
+            }
+        }
+        keys.sort();
+        Ok(keys)
+    }
+
+    pub fn list_blobs(&self) -> Result<Vec<(Hash, PathBuf)>> {
+        let mut out = Vec::new();
+        for d in fs::read_dir(self.root.join("objects"))? {
+            let d = d?;
+            if !d.file_type()?.is_dir() {
+                continue;
+            }
+            let prefix = d.file_name().to_string_lossy().into_owned();
+            for f in fs::read_dir(d.path())? {
+                let f = f?;
+                out.push((format!("{prefix}{}", f.file_name().to_string_lossy()), f.path()));
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
+    /// Finds records whose key starts with `prefix`.
+    pub fn find_key(&self, prefix: &str) -> Result<Option<String>> {
+        let hits: Vec<String> = self.list_records()?.into_iter().filter(|k| k.starts_with(prefix)).collect();
+        match hits.len() {
+            0 => Ok(None),
+            1 => Ok(hits.into_iter().next()),
+            n => Err(anyhow!("key prefix `{prefix}` is ambiguous ({n} records)")),
+        }
+    }
+
+    /// Removes staging directories left by dead processes of this host.
+    pub fn clean_stale_staging(&self) {
+        let host = hostname();
+        let Ok(rd) = fs::read_dir(self.root.join("tmp")) else { return };
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let parts: Vec<&str> = name.split('.').collect();
+            // <key>.<host…>.<pid>.<nonce>  or  <key>.record.<pid>.<nonce>
+            if parts.len() < 4 {
+                continue;
+            }
+            let pid: i32 = parts[parts.len() - 2].parse().unwrap_or(0);
+            let owner_host = parts[1..parts.len() - 2].join(".");
+            let ours = owner_host == host || owner_host == "record";
+            if ours && pid > 0 && !crate::nodelock::pid_alive(pid) {
+                let p = e.path();
+                let _ = make_writable_tree(&p);
+                if p.is_dir() {
+                    let _ = fs::remove_dir_all(&p);
+                } else {
+                    let _ = fs::remove_file(&p);
+                }
+            }
+        }
+    }
+}
+
+fn set_readonly(p: &Path) -> std::io::Result<()> {
+    let mut perm = fs::metadata(p)?.permissions();
+    perm.set_readonly(true);
+    fs::set_permissions(p, perm)
+}
+
+#[allow(clippy::permissions_set_readonly_false)]
+pub fn make_writable(p: &Path) -> std::io::Result<()> {
+    let mut perm = fs::metadata(p)?.permissions();
+    perm.set_readonly(false);
+    fs::set_permissions(p, perm)
+}
+
+fn make_writable_tree(p: &Path) -> std::io::Result<()> {
+    if p.is_dir() {
+        for e in fs::read_dir(p)?.flatten() {
+            let _ = make_writable_tree(&e.path());
+        }
+    }
+    make_writable(p)
+}

@@ -1,0 +1,147 @@
+//! `npf bench NAME [--json]`: benchmarks that print figures and never assert.
+//!
+//! With `--json` each figure is one line `{"bench","case","metric","value","unit"}`; without, the
+//! same figures as a table. Run them from a release build.
+
+use std::time::Instant;
+
+use anyhow::{bail, Result};
+use clap::Args;
+use serde::{Deserialize, Serialize};
+
+#[derive(Args)]
+pub struct BenchArgs {
+    /// Which benchmark: noop.
+    pub name: String,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub struct Figure {
+    pub case: String,
+    pub metric: &'static str,
+    pub value: f64,
+    pub unit: &'static str,
+}
+
+pub fn print(bench: &str, figures: &[Figure], json: bool) {
+    if json {
+        for f in figures {
+            println!("{}", serde_json::json!({"bench": bench, "case": f.case, "metric": f.metric, "value": f.value, "unit": f.unit}));
+        }
+    } else {
+        println!("{:<10} {:<22} {:<18} {:>14} unit", "bench", "case", "metric", "value");
+        for f in figures {
+            println!("{:<10} {:<22} {:<18} {:>14.3} {}", bench, f.case, f.metric, f.value, f.unit);
+        }
+    }
+}
+
+pub fn run(b: BenchArgs) -> Result<i32> {
+    let figures = match b.name.as_str() {
+        "noop" => noop()?,
+        other => bail!("unknown benchmark `{other}` (benchmarks: noop)"),
+    };
+    print(&b.name, &figures, b.json);
+    Ok(0)
+}
+
+/// A benchmark-only stage: writes its index and the hashes of its two inputs.
+struct Noop;
+
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct NoopParams {
+    i: u32,
+}
+
+impl flow::TypedStage for Noop {
+    type Params = NoopParams;
+    const NAME: &'static str = "noop";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["a", "b"];
+    fn run(&self, p: &NoopParams, ctx: &mut flow::StageCtx) -> Result<()> {
+        let a = ctx.input("a")?.files.len();
+        let b = ctx.input("b")?.files.len();
+        ctx.write("out.txt", format!("{} {a} {b}\n", p.i).as_bytes())
+    }
+}
+
+/// 1,000 nodes in 10 layers of 100; each node reads two nodes of the layer before.
+fn noop() -> Result<Vec<Figure>> {
+    let dir = std::env::temp_dir().join(format!("npf-bench-noop-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join("seed.txt"), "seed\n")?;
+    let (layers, width) = (10, 100);
+    let mut text = String::from("(\n  default: \"bench\",\n  sources: { \"seed\": \"seed.txt\" },\n  steps: {\n");
+    for l in 0..layers {
+        for w in 0..width {
+            let (a, b) = if l == 0 {
+                ("seed".to_string(), "seed".to_string())
+            } else {
+                (format!("n{}_{}", l - 1, w), format!("n{}_{}", l - 1, (w + 1) % width))
+            };
+            text.push_str(&format!(
+                "    \"n{l}_{w}\": (stage: \"noop\", inputs: {{ \"a\": \"{a}\", \"b\": \"{b}\" }}, params: {{ \"i\": {} }}),\n",
+                l * width + w
+            ));
+        }
+    }
+    text.push_str("  },\n  studies: { \"bench\": (targets: [");
+    for w in 0..width {
+        text.push_str(&format!("\"n{}_{w}\", ", layers - 1));
+    }
+    text.push_str("]) },\n)\n");
+    let pipeline = dir.join("pipeline.ron");
+    std::fs::write(&pipeline, text)?;
+    let mut registry = flow::Registry::new();
+    registry.add(Noop);
+    let store = flow::Store::open(&dir.join("artifacts"))?;
+    let run_all = || -> Result<(f64, usize)> {
+        let t = Instant::now();
+        let spec = flow::Spec::load(&pipeline)?;
+        let plan = flow::Plan::build(&spec, &registry)?;
+        let nodes = plan.nodes_of(&["bench".to_string()])?;
+        let report = flow::exec::execute(&plan, &nodes, &store, &flow::exec::RunOptions::default());
+        if !report.ok() {
+            bail!("bench run failed: {}", report.summary());
+        }
+        let mut lock = flow::lock::LockFile::read(&dir.join("pipeline.lock"))?;
+        lock.update(&plan, &report);
+        lock.write(&dir.join("pipeline.lock"))?;
+        Ok((t.elapsed().as_secs_f64() * 1e3, report.count(flow::exec::Status::Ran)))
+    };
+    let (first, ran) = run_all()?;
+    let nodes = ran; // includes the source
+    let mut cached = f64::INFINITY;
+    for _ in 0..5 {
+        let (ms, ran) = run_all()?;
+        if ran != 0 {
+            bail!("cached re-run ran {ran} nodes");
+        }
+        cached = cached.min(ms);
+    }
+    let mut status = f64::INFINITY;
+    for _ in 0..5 {
+        let t = Instant::now();
+        let spec = flow::Spec::load(&pipeline)?;
+        let plan = flow::Plan::build(&spec, &registry)?;
+        let nodes = plan.nodes_of(&["bench".to_string()])?;
+        let lock = flow::lock::LockFile::read(&dir.join("pipeline.lock"))?;
+        let states = flow::inspect::resolve(&plan, &nodes, &store, &lock);
+        std::hint::black_box(states.len());
+        status = status.min(t.elapsed().as_secs_f64() * 1e3);
+    }
+    for (_, p) in flow::store::walk_files(&dir).unwrap_or_default() {
+        let _ = flow::store::make_writable(&p);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    let case = format!("nodes={}", layers * width);
+    let _ = nodes;
+    Ok(vec![
+        Figure { case: case.clone(), metric: "first_run_ms", value: first, unit: "ms" },
+        Figure { case: case.clone(), metric: "cached_rerun_ms", value: cached, unit: "ms" },
+        Figure { case, metric: "status_ms", value: status, unit: "ms" },
+    ])
+}

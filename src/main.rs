@@ -1,0 +1,37 @@
+//! `npf`: the thin binary. It registers the stages and hands the runner's commands to `flow`;
+//! the few commands of its own (`ur10`, `bench`) are in their own modules.
+
+mod bench;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "npf", version, about = "SE(3) neural potential fields for UR10 grasp reaching, as a content-addressed pipeline")]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    #[command(flatten)]
+    Flow(flow::cli::Command),
+    /// Benchmarks: one JSON object per line with --json, a table otherwise.
+    Bench(bench::BenchArgs),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let registry = stages::registry();
+    let result = match cli.command {
+        Cmd::Flow(c) => flow::cli::dispatch(c, &registry),
+        Cmd::Bench(b) => bench::run(b),
+    };
+    match result {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::exit(2);
+        }
+    }
+}
