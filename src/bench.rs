@@ -27,12 +27,21 @@ pub struct Figure {
 pub fn print(bench: &str, figures: &[Figure], json: bool) {
     if json {
         for f in figures {
-            println!("{}", serde_json::json!({"bench": bench, "case": f.case, "metric": f.metric, "value": f.value, "unit": f.unit}));
+            println!(
+                "{}",
+                serde_json::json!({"bench": bench, "case": f.case, "metric": f.metric, "value": f.value, "unit": f.unit})
+            );
         }
     } else {
-        println!("{:<10} {:<22} {:<18} {:>14} unit", "bench", "case", "metric", "value");
+        println!(
+            "{:<10} {:<22} {:<18} {:>14} unit",
+            "bench", "case", "metric", "value"
+        );
         for f in figures {
-            println!("{:<10} {:<22} {:<18} {:>14.3} {}", bench, f.case, f.metric, f.value, f.unit);
+            println!(
+                "{:<10} {:<22} {:<18} {:>14.3} {}",
+                bench, f.case, f.metric, f.value, f.unit
+            );
         }
     }
 }
@@ -74,13 +83,18 @@ fn noop() -> Result<Vec<Figure>> {
     std::fs::create_dir_all(&dir)?;
     std::fs::write(dir.join("seed.txt"), "seed\n")?;
     let (layers, width) = (10, 100);
-    let mut text = String::from("(\n  default: \"bench\",\n  sources: { \"seed\": \"seed.txt\" },\n  steps: {\n");
+    let mut text = String::from(
+        "(\n  default: \"bench\",\n  sources: { \"seed\": \"seed.txt\" },\n  steps: {\n",
+    );
     for l in 0..layers {
         for w in 0..width {
             let (a, b) = if l == 0 {
                 ("seed".to_string(), "seed".to_string())
             } else {
-                (format!("n{}_{}", l - 1, w), format!("n{}_{}", l - 1, (w + 1) % width))
+                (
+                    format!("n{}_{}", l - 1, w),
+                    format!("n{}_{}", l - 1, (w + 1) % width),
+                )
             };
             text.push_str(&format!(
                 "    \"n{l}_{w}\": (stage: \"noop\", inputs: {{ \"a\": \"{a}\", \"b\": \"{b}\" }}, params: {{ \"i\": {} }}),\n",
@@ -110,7 +124,10 @@ fn noop() -> Result<Vec<Figure>> {
         let mut lock = flow::lock::LockFile::read(&dir.join("pipeline.lock"))?;
         lock.update(&plan, &report);
         lock.write(&dir.join("pipeline.lock"))?;
-        Ok((t.elapsed().as_secs_f64() * 1e3, report.count(flow::exec::Status::Ran)))
+        Ok((
+            t.elapsed().as_secs_f64() * 1e3,
+            report.count(flow::exec::Status::Ran),
+        ))
     };
     let (first, ran) = run_all()?;
     let nodes = ran; // includes the source
@@ -140,8 +157,23 @@ fn noop() -> Result<Vec<Figure>> {
     let case = format!("nodes={}", layers * width);
     let _ = nodes;
     Ok(vec![
-        Figure { case: case.clone(), metric: "first_run_ms", value: first, unit: "ms" },
-        Figure { case: case.clone(), metric: "cached_rerun_ms", value: cached, unit: "ms" },
-        Figure { case, metric: "status_ms", value: status, unit: "ms" },
+        Figure {
+            case: case.clone(),
+            metric: "first_run_ms",
+            value: first,
+            unit: "ms",
+        },
+        Figure {
+            case: case.clone(),
+            metric: "cached_rerun_ms",
+            value: cached,
+            unit: "ms",
+        },
+        Figure {
+            case,
+            metric: "status_ms",
+            value: status,
+            unit: "ms",
+        },
     ])
 }

@@ -6,7 +6,11 @@ mod bench;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "npf", version, about = "SE(3) neural potential fields for UR10 grasp reaching, as a content-addressed pipeline")]
+#[command(
+    name = "npf",
+    version,
+    about = "SE(3) neural potential fields for UR10 grasp reaching, as a content-addressed pipeline"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Cmd,

@@ -135,12 +135,26 @@ pub struct Ctx {
 pub fn load(common: &Common, registry: &Registry) -> Result<Ctx> {
     let spec = Spec::load(&common.pipeline)?;
     let plan = Plan::build(&spec, registry)?;
-    let lock_path = common.lock.clone().unwrap_or_else(|| spec.dir().join("pipeline.lock"));
-    Ok(Ctx { spec, plan, lock_path })
+    let lock_path = common
+        .lock
+        .clone()
+        .unwrap_or_else(|| spec.dir().join("pipeline.lock"));
+    Ok(Ctx {
+        spec,
+        plan,
+        lock_path,
+    })
 }
 
 pub fn store_dir(arg: &Option<PathBuf>, common: &Common) -> PathBuf {
-    arg.clone().unwrap_or_else(|| common.pipeline.parent().map(Path::to_path_buf).unwrap_or_default().join("artifacts"))
+    arg.clone().unwrap_or_else(|| {
+        common
+            .pipeline
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
+            .join("artifacts")
+    })
 }
 
 fn studies_or_default(ctx: &Ctx, studies: &[String]) -> Result<Vec<String>> {
@@ -149,7 +163,15 @@ fn studies_or_default(ctx: &Ctx, studies: &[String]) -> Result<Vec<String>> {
     }
     match &ctx.plan.default_study {
         Some(d) => Ok(vec![d.clone()]),
-        None => bail!("name a study (studies: {})", ctx.plan.studies.keys().cloned().collect::<Vec<_>>().join(", ")),
+        None => bail!(
+            "name a study (studies: {})",
+            ctx.plan
+                .studies
+                .keys()
+                .cloned()
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
     }
 }
 
@@ -179,7 +201,12 @@ pub fn print_report(report: &RunReport, json: bool) -> i32 {
         for r in &report.results {
             println!("{}", serde_json::to_string(r).unwrap_or_default());
         }
-        let failed: Vec<_> = report.results.iter().filter(|r| r.status == Status::Failed).map(|r| json!({"node": r.name, "log": r.log, "error": r.error})).collect();
+        let failed: Vec<_> = report
+            .results
+            .iter()
+            .filter(|r| r.status == Status::Failed)
+            .map(|r| json!({"node": r.name, "log": r.log, "error": r.error}))
+            .collect();
         println!(
             "{}",
             json!({"ran": report.count(Status::Ran), "cached": report.count(Status::Cached), "failed": report.count(Status::Failed),
@@ -211,7 +238,16 @@ pub fn print_report(report: &RunReport, json: bool) -> i32 {
 
 pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
     match cmd {
-        Command::Run { studies, common, store, only, jobs, fail_fast, locked, executor } => {
+        Command::Run {
+            studies,
+            common,
+            store,
+            only,
+            jobs,
+            fail_fast,
+            locked,
+            executor,
+        } => {
             if executor != "local" {
                 bail!("unknown executor `{executor}` (executors: local)");
             }
@@ -221,11 +257,19 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             if let Some(stage) = &only {
                 nodes = ctx.plan.only_stage(&nodes, stage);
                 if nodes.is_empty() {
-                    bail!("no node of step or stage `{stage}` in {}", studies.join(", "));
+                    bail!(
+                        "no node of step or stage `{stage}` in {}",
+                        studies.join(", ")
+                    );
                 }
             }
             let store = Store::open(&store_dir(&store.store, &common))?;
-            let mut opts = RunOptions { cancel: cancel_flag(), show_progress: !common.json && std::io::stderr().is_terminal(), fail_fast, ..Default::default() };
+            let mut opts = RunOptions {
+                cancel: cancel_flag(),
+                show_progress: !common.json && std::io::stderr().is_terminal(),
+                fail_fast,
+                ..Default::default()
+            };
             if let Some(j) = jobs {
                 opts.jobs = j;
             }
@@ -246,7 +290,11 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             }
             Ok(code)
         }
-        Command::Status { studies, common, store } => {
+        Command::Status {
+            studies,
+            common,
+            store,
+        } => {
             let ctx = load(&common, registry)?;
             let studies = studies_or_default(&ctx, &studies)?;
             let nodes = ctx.plan.nodes_of(&studies)?;
@@ -255,18 +303,31 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             let states = resolve(&ctx.plan, &nodes, &store, &lock);
             let mut counts: BTreeMap<String, usize> = BTreeMap::new();
             for st in states.values() {
-                *counts.entry(format!("{:?}", st.state).to_lowercase()).or_default() += 1;
+                *counts
+                    .entry(format!("{:?}", st.state).to_lowercase())
+                    .or_default() += 1;
                 if common.json {
                     println!("{}", serde_json::to_string(st)?);
                 } else {
                     let k = st.key.as_deref().map(|k| &k[..10]).unwrap_or("----------");
-                    println!("{:<8} {k}  {}", format!("{:?}", st.state).to_lowercase(), st.name);
+                    println!(
+                        "{:<8} {k}  {}",
+                        format!("{:?}", st.state).to_lowercase(),
+                        st.name
+                    );
                 }
             }
             if common.json {
                 println!("{}", serde_json::to_string(&counts)?);
             } else {
-                println!("{}", counts.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", "));
+                println!(
+                    "{}",
+                    counts
+                        .iter()
+                        .map(|(k, v)| format!("{k} {v}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
             }
             Ok(0)
         }
@@ -277,7 +338,9 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
                 None => ctx.plan.all_nodes(),
             };
             if dot {
-                println!("digraph npf {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];");
+                println!(
+                    "digraph npf {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];"
+                );
                 for &n in &nodes {
                     println!("  n{} [label={:?}];", n.index(), ctx.plan.node(n).name);
                 }
@@ -290,14 +353,30 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             } else {
                 for &n in &nodes {
                     let node = ctx.plan.node(n);
-                    let ins: Vec<String> = node.inputs.iter().map(|(s, u)| format!("{s}={}", ctx.plan.node(*u).name)).collect();
-                    println!("{}  <- {}", node.name, if ins.is_empty() { "(source)".to_string() } else { ins.join(", ") });
+                    let ins: Vec<String> = node
+                        .inputs
+                        .iter()
+                        .map(|(s, u)| format!("{s}={}", ctx.plan.node(*u).name))
+                        .collect();
+                    println!(
+                        "{}  <- {}",
+                        node.name,
+                        if ins.is_empty() {
+                            "(source)".to_string()
+                        } else {
+                            ins.join(", ")
+                        }
+                    );
                 }
                 println!("{} nodes", nodes.len());
             }
             Ok(0)
         }
-        Command::Explain { node, common, store } => {
+        Command::Explain {
+            node,
+            common,
+            store,
+        } => {
             let ctx = load(&common, registry)?;
             let ix = find_node(&ctx.plan, &node)?;
             let all = ctx.plan.all_nodes();
@@ -306,7 +385,10 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             let states = resolve(&ctx.plan, &all, &store, &lock);
             let why = explain(&ctx.plan, ix, &states, &lock);
             if common.json {
-                println!("{}", json!({"node": ctx.plan.node(ix).name, "state": states[&ix].state, "why": why}));
+                println!(
+                    "{}",
+                    json!({"node": ctx.plan.node(ix).name, "state": states[&ix].state, "why": why})
+                );
             } else {
                 println!("{} ({:?})", ctx.plan.node(ix).name, states[&ix].state);
                 for w in why {
@@ -315,14 +397,47 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             }
             Ok(0)
         }
-        Command::Show { what, common, store, path, out } => show(&what, &common, &store_dir(&store.store, &common), path, out, registry),
-        Command::Verify { study, common, store, jobs } => match (store, study) {
-            (Some(dir), None) => verify_store(&store_dir(&dir.or_else(|| std::env::var_os("NPF_STORE").map(PathBuf::from)), &common), common.json),
+        Command::Show {
+            what,
+            common,
+            store,
+            path,
+            out,
+        } => show(
+            &what,
+            &common,
+            &store_dir(&store.store, &common),
+            path,
+            out,
+            registry,
+        ),
+        Command::Verify {
+            study,
+            common,
+            store,
+            jobs,
+        } => match (store, study) {
+            (Some(dir), None) => verify_store(
+                &store_dir(
+                    &dir.or_else(|| std::env::var_os("NPF_STORE").map(PathBuf::from)),
+                    &common,
+                ),
+                common.json,
+            ),
             (None, Some(study)) => verify_study(&study, &common, registry, jobs),
             (Some(_), Some(_)) => bail!("give a study or --store, not both"),
             (None, None) => bail!("give a study (verify STUDY) or --store"),
         },
-        Command::Gc { common, store, dry_run } => gc(&common, &store_dir(&store.store, &common), dry_run, registry),
+        Command::Gc {
+            common,
+            store,
+            dry_run,
+        } => gc(
+            &common,
+            &store_dir(&store.store, &common),
+            dry_run,
+            registry,
+        ),
     }
 }
 
@@ -331,11 +446,23 @@ fn find_node(plan: &Plan, name: &str) -> Result<petgraph::graph::NodeIndex> {
         return Ok(ix);
     }
     let all = plan.all_nodes();
-    let hits: Vec<_> = all.iter().copied().filter(|n| plan.node(*n).name.starts_with(name)).collect();
+    let hits: Vec<_> = all
+        .iter()
+        .copied()
+        .filter(|n| plan.node(*n).name.starts_with(name))
+        .collect();
     match hits.len() {
         1 => Ok(hits[0]),
         0 => bail!("no node named `{name}` (try `npf dag`)"),
-        _ => bail!("`{name}` matches {} nodes: {}", hits.len(), hits.iter().take(8).map(|n| plan.node(*n).name.clone()).collect::<Vec<_>>().join(", ")),
+        _ => bail!(
+            "`{name}` matches {} nodes: {}",
+            hits.len(),
+            hits.iter()
+                .take(8)
+                .map(|n| plan.node(*n).name.clone())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
     }
 }
 
@@ -348,12 +475,20 @@ fn lock_diffs(lock: &LockFile, report: &RunReport) -> Vec<String> {
             Some(e) => {
                 for (f, h) in outputs {
                     if e.outputs.get(f) != Some(h) {
-                        out.push(format!("{}: `{f}` hashes to {}, lock has {}", r.name, &h[..12], e.outputs.get(f).map(|x| &x[..12]).unwrap_or("nothing")));
+                        out.push(format!(
+                            "{}: `{f}` hashes to {}, lock has {}",
+                            r.name,
+                            &h[..12],
+                            e.outputs.get(f).map(|x| &x[..12]).unwrap_or("nothing")
+                        ));
                     }
                 }
                 for f in e.outputs.keys() {
                     if !outputs.contains_key(f) {
-                        out.push(format!("{}: `{f}` is in the lock but was not produced", r.name));
+                        out.push(format!(
+                            "{}: `{f}` is in the lock but was not produced",
+                            r.name
+                        ));
                     }
                 }
             }
@@ -362,30 +497,64 @@ fn lock_diffs(lock: &LockFile, report: &RunReport) -> Vec<String> {
     out
 }
 
-fn verify_study(study: &str, common: &Common, registry: &Registry, jobs: Option<usize>) -> Result<i32> {
+fn verify_study(
+    study: &str,
+    common: &Common,
+    registry: &Registry,
+    jobs: Option<usize>,
+) -> Result<i32> {
     let ctx = load(common, registry)?;
     let nodes = ctx.plan.study_nodes(study)?.to_vec();
     let lock = LockFile::read(&ctx.lock_path)?;
     let scratch = std::env::temp_dir().join(format!("flow-verify-{}", crate::nodelock::nonce()));
     let store = Store::open(&scratch)?;
-    let mut opts = RunOptions { cancel: cancel_flag(), show_progress: !common.json && std::io::stderr().is_terminal(), ..Default::default() };
+    let mut opts = RunOptions {
+        cancel: cancel_flag(),
+        show_progress: !common.json && std::io::stderr().is_terminal(),
+        ..Default::default()
+    };
     if let Some(j) = jobs {
         opts.jobs = j;
     }
     let report = execute(&ctx.plan, &nodes, &store, &opts);
     let _ = remove_store(&scratch);
     let mut diffs = lock_diffs(&lock, &report);
-    for r in report.results.iter().filter(|r| r.status != Status::Ran && r.status != Status::Cached) {
-        diffs.push(format!("{}: {:?}: {}", r.name, r.status, r.error.as_deref().unwrap_or("").lines().next().unwrap_or("")));
+    for r in report
+        .results
+        .iter()
+        .filter(|r| r.status != Status::Ran && r.status != Status::Cached)
+    {
+        diffs.push(format!(
+            "{}: {:?}: {}",
+            r.name,
+            r.status,
+            r.error
+                .as_deref()
+                .unwrap_or("")
+                .lines()
+                .next()
+                .unwrap_or("")
+        ));
     }
-    let checked = report.results.iter().filter(|r| r.outputs.is_some()).count();
+    let checked = report
+        .results
+        .iter()
+        .filter(|r| r.outputs.is_some())
+        .count();
     if common.json {
-        println!("{}", json!({"study": study, "nodes": checked, "differences": diffs, "ok": diffs.is_empty()}));
+        println!(
+            "{}",
+            json!({"study": study, "nodes": checked, "differences": diffs, "ok": diffs.is_empty()})
+        );
     } else {
         for d in &diffs {
             println!("DIFFERS {d}");
         }
-        println!("verify {study}: {checked} nodes recomputed from scratch, {} differences from {}", diffs.len(), ctx.lock_path.display());
+        println!(
+            "verify {study}: {checked} nodes recomputed from scratch, {} differences from {}",
+            diffs.len(),
+            ctx.lock_path.display()
+        );
     }
     Ok(if diffs.is_empty() { 0 } else { 1 })
 }
@@ -409,7 +578,11 @@ pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
     for (hash, path) in &blobs {
         match crate::store::hash_file(path) {
             Ok(h) if h == *hash => {}
-            Ok(h) => problems.push(format!("blob {}: content hashes to {}", path.display(), &h[..12])),
+            Ok(h) => problems.push(format!(
+                "blob {}: content hashes to {}",
+                path.display(),
+                &h[..12]
+            )),
             Err(e) => problems.push(format!("blob {}: {e}", path.display())),
         }
     }
@@ -421,24 +594,44 @@ pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
             Ok(Some(r)) => {
                 for (file, e) in &r.outputs {
                     if !store.blob_path(&e.hash).exists() {
-                        problems.push(format!("node {} ({k}): output `{file}`: blob {} missing", r.name, store.blob_path(&e.hash).display()));
+                        problems.push(format!(
+                            "node {} ({k}): output `{file}`: blob {} missing",
+                            r.name,
+                            store.blob_path(&e.hash).display()
+                        ));
                     }
                 }
             }
         }
     }
     if json_out {
-        println!("{}", json!({"store": dir, "blobs": blobs.len(), "records": keys.len(), "problems": problems, "ok": problems.is_empty()}));
+        println!(
+            "{}",
+            json!({"store": dir, "blobs": blobs.len(), "records": keys.len(), "problems": problems, "ok": problems.is_empty()})
+        );
     } else {
         for p in &problems {
             println!("BAD {p}");
         }
-        println!("verify --store {}: {} blobs, {} records, {} problems", dir.display(), blobs.len(), keys.len(), problems.len());
+        println!(
+            "verify --store {}: {} blobs, {} records, {} problems",
+            dir.display(),
+            blobs.len(),
+            keys.len(),
+            problems.len()
+        );
     }
     Ok(if problems.is_empty() { 0 } else { 1 })
 }
 
-fn show(what: &str, common: &Common, dir: &Path, path: bool, out: Option<PathBuf>, registry: &Registry) -> Result<i32> {
+fn show(
+    what: &str,
+    common: &Common,
+    dir: &Path,
+    path: bool,
+    out: Option<PathBuf>,
+    registry: &Registry,
+) -> Result<i32> {
     let store = Store::open(dir)?;
     // A blob hash?
     if what.len() >= 8 && what.chars().all(|c| c.is_ascii_hexdigit()) {
@@ -460,7 +653,12 @@ fn show(what: &str, common: &Common, dir: &Path, path: bool, out: Option<PathBuf
                     }
                 }
             }
-            println!("{}", serde_json::to_string_pretty(&json!({"blob": hash, "path": p, "produced_by": producers}))?);
+            println!(
+                "{}",
+                serde_json::to_string_pretty(
+                    &json!({"blob": hash, "path": p, "produced_by": producers})
+                )?
+            );
             return Ok(0);
         }
     }
@@ -475,11 +673,18 @@ fn show(what: &str, common: &Common, dir: &Path, path: bool, out: Option<PathBuf
             let st = &states[&ix];
             match (&st.key, &st.state) {
                 (Some(k), State::Cached) => k.clone(),
-                _ => bail!("`{}` is not in the store ({:?}); run it first", st.name, st.state),
+                _ => bail!(
+                    "`{}` is not in the store ({:?}); run it first",
+                    st.name,
+                    st.state
+                ),
             }
         }
     };
-    let rec = store.read_record(&key).map_err(|d| anyhow::anyhow!("{d}"))?.context("record vanished")?;
+    let rec = store
+        .read_record(&key)
+        .map_err(|d| anyhow::anyhow!("{d}"))?
+        .context("record vanished")?;
     if path {
         for (file, e) in &rec.outputs {
             println!("{file}\t{}", store.blob_path(&e.hash).display());
@@ -488,8 +693,16 @@ fn show(what: &str, common: &Common, dir: &Path, path: bool, out: Option<PathBuf
     }
     let mut pictures = Vec::new();
     if let Some(stage) = registry.get(&rec.stage) {
-        let files = InputFiles { node_name: rec.name.clone(), files: rec.outputs.iter().map(|(f, e)| (f.clone(), store.blob_path(&e.hash))).collect() };
-        let dir = out.unwrap_or_else(|| std::env::temp_dir().join(format!("npf-show-{}", &key[..12])));
+        let files = InputFiles {
+            node_name: rec.name.clone(),
+            files: rec
+                .outputs
+                .iter()
+                .map(|(f, e)| (f.clone(), store.blob_path(&e.hash)))
+                .collect(),
+        };
+        let dir =
+            out.unwrap_or_else(|| std::env::temp_dir().join(format!("npf-show-{}", &key[..12])));
         std::fs::create_dir_all(&dir)?;
         pictures = stage.show(&files, &dir)?;
         if pictures.is_empty() {
@@ -514,12 +727,16 @@ fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result
     let ctx = load(common, registry)?;
     let store = Store::open(dir)?;
     if crate::nodelock::any_live(&store.root.join("locks")) {
-        bail!("another npf process is running on {} (live locks in locks/): gc later", dir.display());
+        bail!(
+            "another npf process is running on {} (live locks in locks/): gc later",
+            dir.display()
+        );
     }
     let lock = LockFile::read(&ctx.lock_path)?;
     let nodes = ctx.plan.all_nodes();
     let states = resolve(&ctx.plan, &nodes, &store, &lock);
-    let mut keep: std::collections::HashSet<String> = lock.nodes.values().map(|e| e.key.clone()).collect();
+    let mut keep: std::collections::HashSet<String> =
+        lock.nodes.values().map(|e| e.key.clone()).collect();
     keep.extend(states.values().filter_map(|s| s.key.clone()));
     let mut keep_blobs = std::collections::HashSet::new();
     let mut removed_records = 0;
@@ -553,9 +770,15 @@ fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result
     }
     let verb = if dry_run { "would remove" } else { "removed" };
     if common.json {
-        println!("{}", json!({"dry_run": dry_run, "records": removed_records, "blobs": removed_blobs, "bytes": bytes}));
+        println!(
+            "{}",
+            json!({"dry_run": dry_run, "records": removed_records, "blobs": removed_blobs, "bytes": bytes})
+        );
     } else {
-        println!("gc: {verb} {removed_records} records and {removed_blobs} blobs ({:.1} MiB)", bytes as f64 / 1048576.0);
+        println!(
+            "gc: {verb} {removed_records} records and {removed_blobs} blobs ({:.1} MiB)",
+            bytes as f64 / 1048576.0
+        );
     }
     Ok(0)
 }

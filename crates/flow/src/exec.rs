@@ -35,7 +35,9 @@ pub struct RunOptions {
 impl Default for RunOptions {
     fn default() -> Self {
         RunOptions {
-            jobs: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+            jobs: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1),
             fail_fast: false,
             show_progress: false,
             cancel: Arc::new(AtomicBool::new(false)),
@@ -82,7 +84,12 @@ impl RunReport {
         !self.cancelled && self.count(Status::Failed) == 0 && self.count(Status::Skipped) == 0
     }
     pub fn summary(&self) -> String {
-        let mut s = format!("ran {}, cached {}, failed {}", self.count(Status::Ran), self.count(Status::Cached), self.count(Status::Failed));
+        let mut s = format!(
+            "ran {}, cached {}, failed {}",
+            self.count(Status::Ran),
+            self.count(Status::Cached),
+            self.count(Status::Failed)
+        );
         let skipped = self.count(Status::Skipped);
         if skipped > 0 {
             s.push_str(&format!(", skipped {skipped}"));
@@ -121,10 +128,16 @@ struct Job {
 /// Runs `nodes` (which must be closed under inputs and topologically sorted).
 pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOptions) -> RunReport {
     store.clean_stale_staging();
-    let bars = opts.show_progress.then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
+    let bars = opts
+        .show_progress
+        .then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
     let main_bar = bars.as_ref().map(|m| {
         let b = m.add(ProgressBar::new(nodes.len() as u64));
-        b.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} nodes {msg}").expect("template").progress_chars("=> "));
+        b.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} nodes {msg}")
+                .expect("template")
+                .progress_chars("=> "),
+        );
         b
     });
     let shared = Arc::new(Shared {
@@ -139,7 +152,12 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
     let mut dependents: HashMap<NodeIndex, Vec<NodeIndex>> = HashMap::new();
     for &n in nodes {
         let node = plan.node(n);
-        let ups: HashSet<NodeIndex> = node.inputs.iter().map(|(_, i)| *i).filter(|i| in_set.contains(i)).collect();
+        let ups: HashSet<NodeIndex> = node
+            .inputs
+            .iter()
+            .map(|(_, i)| *i)
+            .filter(|i| in_set.contains(i))
+            .collect();
         waiting.insert(n, ups.len());
         for u in ups {
             dependents.entry(u).or_default().push(n);
@@ -167,7 +185,10 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
             let t0 = Instant::now();
             let r = std::panic::catch_unwind(AssertUnwindSafe(|| run_node(&sh, &job)))
                 .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
-            if tx.send((job.ix, r, t0.elapsed().as_secs_f64() * 1e3)).is_err() {
+            if tx
+                .send((job.ix, r, t0.elapsed().as_secs_f64() * 1e3))
+                .is_err()
+            {
                 break;
             }
         }));
@@ -180,18 +201,30 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         if opts.cancel.load(Ordering::Relaxed) {
             stopping = true;
         }
-        while !stopping {
-            let Some(n) = ready.pop() else { break };
+        while let Some(n) = if stopping { None } else { ready.pop() } {
             let node = plan.node(n).clone();
             let inputs = node
                 .inputs
                 .iter()
                 .map(|(slot, up)| {
                     let (key, outputs) = done[up].clone();
-                    (slot.clone(), InputRecord { name: plan.node(*up).name.clone(), key, outputs })
+                    (
+                        slot.clone(),
+                        InputRecord {
+                            name: plan.node(*up).name.clone(),
+                            key,
+                            outputs,
+                        },
+                    )
                 })
                 .collect();
-            job_tx.send(Job { ix: n, node, inputs }).expect("workers alive");
+            job_tx
+                .send(Job {
+                    ix: n,
+                    node,
+                    inputs,
+                })
+                .expect("workers alive");
             running += 1;
         }
         if running == 0 {
@@ -203,7 +236,19 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         match r {
             Ok(d) => {
                 let status = if d.ran { Status::Ran } else { Status::Cached };
-                results.insert(n, NodeResult { ix: n, name, status, key: Some(d.key.clone()), outputs: Some(d.outputs.clone()), error: None, log: None, elapsed_ms: ms });
+                results.insert(
+                    n,
+                    NodeResult {
+                        ix: n,
+                        name,
+                        status,
+                        key: Some(d.key.clone()),
+                        outputs: Some(d.outputs.clone()),
+                        error: None,
+                        log: None,
+                        elapsed_ms: ms,
+                    },
+                );
                 done.insert(n, (d.key, d.outputs));
                 for &dep in dependents.get(&n).map(|v| v.as_slice()).unwrap_or(&[]) {
                     let w = waiting.get_mut(&dep).expect("dependent tracked");
@@ -216,14 +261,38 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
             Err(e) => {
                 let log = e.downcast_ref::<StageFailure>().map(|f| f.log.clone());
                 let msg = format!("{e:#}");
-                results.insert(n, NodeResult { ix: n, name: name.clone(), status: Status::Failed, key: None, outputs: None, error: Some(msg), log, elapsed_ms: ms });
+                results.insert(
+                    n,
+                    NodeResult {
+                        ix: n,
+                        name: name.clone(),
+                        status: Status::Failed,
+                        key: None,
+                        outputs: None,
+                        error: Some(msg),
+                        log,
+                        elapsed_ms: ms,
+                    },
+                );
                 // Skip everything downstream.
                 let mut stack = dependents.get(&n).cloned().unwrap_or_default();
                 while let Some(d) = stack.pop() {
                     if results.contains_key(&d) {
                         continue;
                     }
-                    results.insert(d, NodeResult { ix: d, name: plan.node(d).name.clone(), status: Status::Skipped, key: None, outputs: None, error: Some(format!("input `{name}` failed")), log: None, elapsed_ms: 0.0 });
+                    results.insert(
+                        d,
+                        NodeResult {
+                            ix: d,
+                            name: plan.node(d).name.clone(),
+                            status: Status::Skipped,
+                            key: None,
+                            outputs: None,
+                            error: Some(format!("input `{name}` failed")),
+                            log: None,
+                            elapsed_ms: 0.0,
+                        },
+                    );
                     stack.extend(dependents.get(&d).cloned().unwrap_or_default());
                 }
                 ready.retain(|r| !results.contains_key(r));
@@ -259,11 +328,18 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         }));
     }
     let damaged = std::mem::take(&mut *shared.damaged.lock().expect("damaged list"));
-    RunReport { results: out, damaged, cancelled }
+    RunReport {
+        results: out,
+        damaged,
+        cancelled,
+    }
 }
 
 fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
-    p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned()).unwrap_or_else(|| "unknown panic".into())
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".into())
 }
 
 /// A stage error with the node's log file.
@@ -287,7 +363,10 @@ impl Shared {
             Ok(Some(r)) => r,
             Ok(None) => return None,
             Err(d) => {
-                self.damaged.lock().expect("damaged").push(format!("{name}: {d}"));
+                self.damaged
+                    .lock()
+                    .expect("damaged")
+                    .push(format!("{name}: {d}"));
                 self.store.discard(key, &d);
                 return None;
             }
@@ -297,11 +376,17 @@ impl Shared {
                 continue;
             }
             if let Err(d) = self.store.verify_blob(file, &e.hash) {
-                self.damaged.lock().expect("damaged").push(format!("{name}: {d}; recomputing"));
+                self.damaged
+                    .lock()
+                    .expect("damaged")
+                    .push(format!("{name}: {d}; recomputing"));
                 self.store.discard(key, &d);
                 return None;
             }
-            self.verified.lock().expect("verified").insert(e.hash.clone());
+            self.verified
+                .lock()
+                .expect("verified")
+                .insert(e.hash.clone());
         }
         Some(rec)
     }
@@ -312,18 +397,32 @@ fn run_node(sh: &Shared, job: &Job) -> Result<Done> {
     match &node.kind {
         NodeKind::Source { path } => run_source(sh, node, path),
         NodeKind::Stage(stage) => {
-            let input_outputs: BTreeMap<String, Outputs> = job.inputs.iter().map(|(k, v)| (k.clone(), v.outputs.clone())).collect();
+            let input_outputs: BTreeMap<String, Outputs> = job
+                .inputs
+                .iter()
+                .map(|(k, v)| (k.clone(), v.outputs.clone()))
+                .collect();
             let key = node_key(&node.stage, node.version, &node.params, &input_outputs);
             loop {
                 if let Some(rec) = sh.cached(&node.name, &key) {
-                    return Ok(Done { key, outputs: rec.output_hashes(), ran: false });
+                    return Ok(Done {
+                        key,
+                        outputs: rec.output_hashes(),
+                        ran: false,
+                    });
                 }
                 let record_path = sh.store.record_path(&key);
-                match nodelock::acquire(&sh.store.lock_path(&key), &sh.cancel, || record_path.exists())? {
+                match nodelock::acquire(&sh.store.lock_path(&key), &sh.cancel, || {
+                    record_path.exists()
+                })? {
                     Acquired::DoneByOther => continue,
                     Acquired::Locked(lock) => {
                         if let Some(rec) = sh.cached(&node.name, &key) {
-                            return Ok(Done { key, outputs: rec.output_hashes(), ran: false });
+                            return Ok(Done {
+                                key,
+                                outputs: rec.output_hashes(),
+                                ran: false,
+                            });
                         }
                         let r = compute(sh, job, stage.as_ref(), &key);
                         drop(lock);
@@ -339,11 +438,18 @@ fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> 
     let files = walk_files(path).with_context(|| format!("source `{}`", node.name))?;
     let mut outputs = Outputs::new();
     for (rel, p) in &files {
-        outputs.insert(rel.clone(), hash_file(p).with_context(|| format!("reading {}", p.display()))?);
+        outputs.insert(
+            rel.clone(),
+            hash_file(p).with_context(|| format!("reading {}", p.display()))?,
+        );
     }
     let key = source_key(&node.step, &outputs);
     if sh.cached(&node.name, &key).is_some() {
-        return Ok(Done { key, outputs, ran: false });
+        return Ok(Done {
+            key,
+            outputs,
+            ran: false,
+        });
     }
     let staging = sh.store.staging_dir(&key)?;
     for (rel, p) in &files {
@@ -353,7 +459,10 @@ fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> 
     }
     let published = sh.store.publish_blobs(&staging.join("out"))?;
     let _ = fs::remove_dir_all(&staging);
-    let actual: Outputs = published.iter().map(|(k, v)| (k.clone(), v.hash.clone())).collect();
+    let actual: Outputs = published
+        .iter()
+        .map(|(k, v)| (k.clone(), v.hash.clone()))
+        .collect();
     if actual != outputs {
         bail!("source `{}` changed while it was being read", node.name);
     }
@@ -371,7 +480,11 @@ fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> 
         elapsed_ms: 0.0,
         log: String::new(),
     })?;
-    Ok(Done { key, outputs, ran: false })
+    Ok(Done {
+        key,
+        outputs,
+        ran: false,
+    })
 }
 
 pub fn tool_version() -> String {
@@ -395,25 +508,51 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         let mut files = BTreeMap::new();
         for (rel, hash) in &rec.outputs {
             if !sh.verified.lock().expect("verified").contains(hash) {
-                sh.store.verify_blob(rel, hash).map_err(|d| anyhow!("input `{}` of `{}`: {d}; run again to recompute it", rec.name, node.name))?;
+                sh.store.verify_blob(rel, hash).map_err(|d| {
+                    anyhow!(
+                        "input `{}` of `{}`: {d}; run again to recompute it",
+                        rec.name,
+                        node.name
+                    )
+                })?;
                 sh.verified.lock().expect("verified").insert(hash.clone());
             }
             files.insert(rel.clone(), sh.store.blob_path(hash));
         }
-        inputs.insert(slot.clone(), InputFiles { node_name: rec.name.clone(), files });
+        inputs.insert(
+            slot.clone(),
+            InputFiles {
+                node_name: rec.name.clone(),
+                files,
+            },
+        );
     }
     let staging = sh.store.staging_dir(key)?;
     let log_rel = sh.store.log_rel(key);
     let log_path = sh.store.root.join(&log_rel);
-    let log_file = File::create(&log_path).with_context(|| format!("creating log {}", log_path.display()))?;
+    let log_file =
+        File::create(&log_path).with_context(|| format!("creating log {}", log_path.display()))?;
     let bar = sh.bars.as_ref().map(|m| {
         let b = m.add(ProgressBar::new(0));
-        b.set_style(ProgressStyle::with_template("  {prefix:40!} [{bar:20}] {pos}/{len} {msg}").expect("template").progress_chars("=> "));
+        b.set_style(
+            ProgressStyle::with_template("  {prefix:40!} [{bar:20}] {pos}/{len} {msg}")
+                .expect("template")
+                .progress_chars("=> "),
+        );
         b.set_prefix(node.name.clone());
         b
     });
-    let sink: Option<Arc<dyn ProgressSink>> = bar.clone().map(|b| Arc::new(BarSink(b)) as Arc<dyn ProgressSink>);
-    let mut ctx = StageCtx::new(node.name.clone(), node.params.clone(), inputs, staging.join("out"), sink, sh.cancel.clone());
+    let sink: Option<Arc<dyn ProgressSink>> = bar
+        .clone()
+        .map(|b| Arc::new(BarSink(b)) as Arc<dyn ProgressSink>);
+    let mut ctx = StageCtx::new(
+        node.name.clone(),
+        node.params.clone(),
+        inputs,
+        staging.join("out"),
+        sink,
+        sh.cancel.clone(),
+    );
     let started = now_ms();
     let t0 = Instant::now();
     let subscriber = tracing_subscriber::fmt()
@@ -437,7 +576,11 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
     }
     if let Err(e) = result {
         let _ = fs::remove_dir_all(&staging);
-        return Err(StageFailure { log: log_path, message: format!("{e:#}") }.into());
+        return Err(StageFailure {
+            log: log_path,
+            message: format!("{e:#}"),
+        }
+        .into());
     }
     let elapsed_ms = t0.elapsed().as_secs_f64() * 1e3;
     let published = sh.store.publish_blobs(&staging.join("out"));
@@ -461,5 +604,9 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         log: log_rel,
     };
     sh.store.write_record(&rec)?;
-    Ok(Done { key: key.to_string(), outputs: rec.output_hashes(), ran: true })
+    Ok(Done {
+        key: key.to_string(),
+        outputs: rec.output_hashes(),
+        ran: true,
+    })
 }

@@ -36,7 +36,12 @@ pub struct NodeState {
 }
 
 /// Computes each node's key where its inputs are known, and its cache state.
-pub fn resolve(plan: &Plan, nodes: &[NodeIndex], store: &Store, lock: &LockFile) -> BTreeMap<NodeIndex, NodeState> {
+pub fn resolve(
+    plan: &Plan,
+    nodes: &[NodeIndex],
+    store: &Store,
+    lock: &LockFile,
+) -> BTreeMap<NodeIndex, NodeState> {
     let mut out: BTreeMap<NodeIndex, NodeState> = BTreeMap::new();
     let mut known: HashMap<NodeIndex, Outputs> = HashMap::new();
     for &n in nodes {
@@ -64,7 +69,9 @@ pub fn resolve(plan: &Plan, nodes: &[NodeIndex], store: &Store, lock: &LockFile)
             }
         };
         let lock_key = lock.nodes.get(&node.name).map(|e| e.key.clone());
-        let rec = key.as_ref().and_then(|k| store.read_record(k).ok().flatten());
+        let rec = key
+            .as_ref()
+            .and_then(|k| store.read_record(k).ok().flatten());
         let state = match (&key, &rec) {
             (Some(_), Some(_)) => State::Cached,
             (None, _) => State::Pending,
@@ -80,18 +87,36 @@ pub fn resolve(plan: &Plan, nodes: &[NodeIndex], store: &Store, lock: &LockFile)
         if let Some(o) = &outputs {
             known.insert(n, o.clone());
         }
-        out.insert(n, NodeState { name: node.name.clone(), stage: node.stage.clone(), state, key, lock_key, outputs });
+        out.insert(
+            n,
+            NodeState {
+                name: node.name.clone(),
+                stage: node.stage.clone(),
+                state,
+                key,
+                lock_key,
+                outputs,
+            },
+        );
     }
     out
 }
 
 /// Why `ix` would (or would not) re-run, compared with the lock: one line per reason.
-pub fn explain(plan: &Plan, ix: NodeIndex, states: &BTreeMap<NodeIndex, NodeState>, lock: &LockFile) -> Vec<String> {
+pub fn explain(
+    plan: &Plan,
+    ix: NodeIndex,
+    states: &BTreeMap<NodeIndex, NodeState>,
+    lock: &LockFile,
+) -> Vec<String> {
     let node = plan.node(ix);
     let st = &states[&ix];
     let mut why = Vec::new();
     let Some(entry) = lock.nodes.get(&node.name) else {
-        why.push(format!("`{}` is not in the lock: it was never run (or its name changed)", node.name));
+        why.push(format!(
+            "`{}` is not in the lock: it was never run (or its name changed)",
+            node.name
+        ));
         if st.state == State::Cached {
             why.push("it is in the store all the same: it would not re-run".into());
         }
@@ -99,8 +124,14 @@ pub fn explain(plan: &Plan, ix: NodeIndex, states: &BTreeMap<NodeIndex, NodeStat
     };
     if st.key.as_deref() == Some(entry.key.as_str()) {
         why.push(match st.state {
-            State::Cached => format!("unchanged since the lock (key {}) and cached: would not re-run", &entry.key[..12]),
-            _ => format!("unchanged since the lock (key {}) but not in this store: would be computed", &entry.key[..12]),
+            State::Cached => format!(
+                "unchanged since the lock (key {}) and cached: would not re-run",
+                &entry.key[..12]
+            ),
+            _ => format!(
+                "unchanged since the lock (key {}) but not in this store: would be computed",
+                &entry.key[..12]
+            ),
         });
         return why;
     }
@@ -111,35 +142,60 @@ pub fn explain(plan: &Plan, ix: NodeIndex, states: &BTreeMap<NodeIndex, NodeStat
     for (slot, up) in &node.inputs {
         let upn = plan.node(*up);
         match entry.inputs.get(slot) {
-            Some(old) if *old != upn.name => why.push(format!("input `{slot}` rewired: {old} -> {}", upn.name)),
+            Some(old) if *old != upn.name => {
+                why.push(format!("input `{slot}` rewired: {old} -> {}", upn.name))
+            }
             None => why.push(format!("new input `{slot}` <- {}", upn.name)),
             _ => {
                 let up_state = &states[up];
                 let up_lock = lock.nodes.get(&upn.name);
                 match (&up_state.outputs, up_lock) {
                     (Some(now), Some(l)) if *now != l.outputs => {
-                        let files: Vec<&str> = now.iter().filter(|(k, v)| l.outputs.get(*k) != Some(v)).map(|(k, _)| k.as_str()).collect();
-                        why.push(format!("input `{slot}` ({}) has different outputs: {}", upn.name, files.join(", ")));
+                        let files: Vec<&str> = now
+                            .iter()
+                            .filter(|(k, v)| l.outputs.get(*k) != Some(v))
+                            .map(|(k, _)| k.as_str())
+                            .collect();
+                        why.push(format!(
+                            "input `{slot}` ({}) has different outputs: {}",
+                            upn.name,
+                            files.join(", ")
+                        ));
                     }
-                    (None, _) => why.push(format!("input `{slot}` ({}) is not computed yet ({:?})", upn.name, up_state.state)),
+                    (None, _) => why.push(format!(
+                        "input `{slot}` ({}) is not computed yet ({:?})",
+                        upn.name, up_state.state
+                    )),
                     _ => {}
                 }
             }
         }
     }
     if why.is_empty() {
-        why.push(format!("stage version changed ({} is at version {})", node.stage, node.version));
+        why.push(format!(
+            "stage version changed ({} is at version {})",
+            node.stage, node.version
+        ));
     }
     why
 }
 
-fn diff_values(path: &str, old: &serde_json::Value, new: &serde_json::Value, out: &mut Vec<String>) {
+fn diff_values(
+    path: &str,
+    old: &serde_json::Value,
+    new: &serde_json::Value,
+    out: &mut Vec<String>,
+) {
     use serde_json::Value::Object;
     match (old, new) {
         (Object(a), Object(b)) => {
             let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
             for k in keys {
-                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
                 match (a.get(k), b.get(k)) {
                     (Some(x), Some(y)) => diff_values(&p, x, y, out),
                     (None, Some(y)) => out.push(format!("param `{p}` added: {y}")),
@@ -148,7 +204,10 @@ fn diff_values(path: &str, old: &serde_json::Value, new: &serde_json::Value, out
                 }
             }
         }
-        (a, b) if a != b => out.push(format!("param `{}` changed: {a} -> {b}", if path.is_empty() { "params" } else { path })),
+        (a, b) if a != b => out.push(format!(
+            "param `{}` changed: {a} -> {b}",
+            if path.is_empty() { "params" } else { path }
+        )),
         _ => {}
     }
 }

@@ -59,7 +59,12 @@ pub type Outputs = BTreeMap<String, Hash>;
 /// Key of a node computed by `stage` at `version` with canonical `params` from inputs whose
 /// outputs are `inputs` (slot -> outputs). Input *output hashes* enter, not input keys: a node
 /// whose inputs were recomputed to identical bytes keeps its key (early cut-off).
-pub fn node_key(stage: &str, version: u32, params: &Value, inputs: &BTreeMap<String, Outputs>) -> Hash {
+pub fn node_key(
+    stage: &str,
+    version: u32,
+    params: &Value,
+    inputs: &BTreeMap<String, Outputs>,
+) -> Hash {
     let mut h = blake3::Hasher::new();
     put(&mut h, b'S', b"flow-node-key-v1");
     put(&mut h, b'S', stage.as_bytes());
@@ -97,17 +102,28 @@ mod tests {
         assert_eq!(node_key("s", 1, &a, &none), node_key("s", 1, &b, &none));
         assert_ne!(node_key("s", 1, &a, &none), node_key("s", 2, &a, &none));
         assert_ne!(node_key("s", 1, &a, &none), node_key("t", 1, &a, &none));
-        assert_ne!(node_key("s", 1, &json!({"a": 1, "b": 0.5000001}), &none), node_key("s", 1, &a, &none));
-        assert_ne!(node_key("s", 1, &json!({"a": 1.0, "b": 0.5}), &none), node_key("s", 1, &a, &none));
+        assert_ne!(
+            node_key("s", 1, &json!({"a": 1, "b": 0.5000001}), &none),
+            node_key("s", 1, &a, &none)
+        );
+        assert_ne!(
+            node_key("s", 1, &json!({"a": 1.0, "b": 0.5}), &none),
+            node_key("s", 1, &a, &none)
+        );
     }
 
     #[test]
     fn key_depends_on_input_output_hashes() {
         let p = json!({});
         let mut i1 = BTreeMap::new();
-        i1.insert("x".to_string(), Outputs::from([("f".to_string(), "aa".to_string())]));
+        i1.insert(
+            "x".to_string(),
+            Outputs::from([("f".to_string(), "aa".to_string())]),
+        );
         let mut i2 = i1.clone();
-        i2.get_mut("x").unwrap().insert("f".to_string(), "ab".to_string());
+        i2.get_mut("x")
+            .unwrap()
+            .insert("f".to_string(), "ab".to_string());
         assert_ne!(node_key("s", 1, &p, &i1), node_key("s", 1, &p, &i2));
     }
 }

@@ -34,8 +34,12 @@ pub struct LockFile {
 impl LockFile {
     pub fn read(path: &Path) -> Result<LockFile> {
         match std::fs::read_to_string(path) {
-            Ok(s) => serde_json::from_str(&s).with_context(|| format!("{}: malformed lock file", path.display())),
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(LockFile { version: 1, nodes: BTreeMap::new() }),
+            Ok(s) => serde_json::from_str(&s)
+                .with_context(|| format!("{}: malformed lock file", path.display())),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(LockFile {
+                version: 1,
+                nodes: BTreeMap::new(),
+            }),
             Err(e) => bail!("{}: {e}", path.display()),
         }
     }
@@ -55,10 +59,17 @@ impl LockFile {
         self.version = 1;
         for r in &report.results {
             if let (Some(key), Some(outputs)) = (&r.key, &r.outputs) {
-                self.nodes.insert(r.name.clone(), entry(plan, r.ix, key.clone(), outputs.clone()));
+                self.nodes.insert(
+                    r.name.clone(),
+                    entry(plan, r.ix, key.clone(), outputs.clone()),
+                );
             }
         }
-        let declared: std::collections::HashSet<&str> = plan.all_nodes().iter().map(|n| plan.node(*n).name.as_str()).collect();
+        let declared: std::collections::HashSet<&str> = plan
+            .all_nodes()
+            .iter()
+            .map(|n| plan.node(*n).name.as_str())
+            .collect();
         self.nodes.retain(|k, _| declared.contains(k.as_str()));
     }
 }
@@ -69,7 +80,11 @@ pub fn entry(plan: &Plan, ix: NodeIndex, key: Hash, outputs: Outputs) -> LockEnt
         key,
         stage: node.stage.clone(),
         params: node.params.clone(),
-        inputs: node.inputs.iter().map(|(s, i)| (s.clone(), plan.node(*i).name.clone())).collect(),
+        inputs: node
+            .inputs
+            .iter()
+            .map(|(s, i)| (s.clone(), plan.node(*i).name.clone()))
+            .collect(),
         outputs,
     }
 }

@@ -25,7 +25,10 @@ pub const STALE_AFTER: Duration = Duration::from_secs(60);
 
 pub fn nonce() -> String {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let t = SystemTime::now().duration_since(SystemTime::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    let t = SystemTime::now()
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .map(|d| d.as_nanos())
+        .unwrap_or(0);
     let c = COUNTER.fetch_add(1, Ordering::Relaxed);
     let h = blake3::hash(format!("{t}-{}-{c}", std::process::id()).as_bytes());
     h.to_hex()[..12].to_string()
@@ -42,7 +45,10 @@ fn held() -> &'static Mutex<HashSet<PathBuf>> {
     HELD.get_or_init(|| {
         std::thread::spawn(|| loop {
             std::thread::sleep(HEARTBEAT);
-            let paths: Vec<PathBuf> = held().lock().map(|h| h.iter().cloned().collect()).unwrap_or_default();
+            let paths: Vec<PathBuf> = held()
+                .lock()
+                .map(|h| h.iter().cloned().collect())
+                .unwrap_or_default();
             for p in paths {
                 if let Ok(f) = OpenOptions::new().append(true).open(&p) {
                     let _ = f.set_modified(SystemTime::now());
@@ -66,7 +72,10 @@ impl Drop for NodeLock {
             h.remove(&self.path);
         }
         // Only remove the file if it is still ours.
-        if fs::read_to_string(&self.path).map(|c| c == self.content).unwrap_or(false) {
+        if fs::read_to_string(&self.path)
+            .map(|c| c == self.content)
+            .unwrap_or(false)
+        {
             let _ = fs::remove_file(&self.path);
         }
     }
@@ -80,7 +89,10 @@ pub enum Acquired {
 
 fn is_stale(path: &Path, content: &str) -> bool {
     let mut it = content.split_whitespace();
-    let (host, pid) = (it.next().unwrap_or(""), it.next().and_then(|p| p.parse::<i32>().ok()));
+    let (host, pid) = (
+        it.next().unwrap_or(""),
+        it.next().and_then(|p| p.parse::<i32>().ok()),
+    );
     if host == crate::store::hostname() {
         if let Some(pid) = pid {
             if !pid_alive(pid) {
@@ -88,22 +100,36 @@ fn is_stale(path: &Path, content: &str) -> bool {
             }
         }
     }
-    let age = fs::metadata(path).and_then(|m| m.modified()).ok().and_then(|m| SystemTime::now().duration_since(m).ok());
+    let age = fs::metadata(path)
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|m| SystemTime::now().duration_since(m).ok());
     age.map(|a| a > STALE_AFTER).unwrap_or(false)
 }
 
 /// Takes the lock at `path`, waiting while a live process holds it, taking over a stale one,
 /// and returning early when `done()` says the work was finished by the holder.
 pub fn acquire(path: &Path, cancel: &AtomicBool, done: impl Fn() -> bool) -> Result<Acquired> {
-    let content = format!("{} {} {}\n", crate::store::hostname(), std::process::id(), nonce());
+    let content = format!(
+        "{} {} {}\n",
+        crate::store::hostname(),
+        std::process::id(),
+        nonce()
+    );
     let mut wait = Duration::from_millis(5);
     loop {
         match OpenOptions::new().write(true).create_new(true).open(path) {
             Ok(mut f) => {
                 f.write_all(content.as_bytes())?;
                 f.sync_all()?;
-                held().lock().expect("lock registry").insert(path.to_path_buf());
-                return Ok(Acquired::Locked(NodeLock { path: path.to_path_buf(), content }));
+                held()
+                    .lock()
+                    .expect("lock registry")
+                    .insert(path.to_path_buf());
+                return Ok(Acquired::Locked(NodeLock {
+                    path: path.to_path_buf(),
+                    content,
+                }));
             }
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
                 if done() {
@@ -135,11 +161,15 @@ pub fn acquire(path: &Path, cancel: &AtomicBool, done: impl Fn() -> bool) -> Res
 
 /// Whether any lock under `dir` is held by a live owner (used by `gc`).
 pub fn any_live(dir: &Path) -> bool {
-    let Ok(rd) = fs::read_dir(dir) else { return false };
+    let Ok(rd) = fs::read_dir(dir) else {
+        return false;
+    };
     rd.flatten().any(|e| {
         let p = e.path();
         p.extension().map(|x| x == "lock").unwrap_or(false)
-            && fs::read_to_string(&p).map(|c| !is_stale(&p, &c)).unwrap_or(false)
+            && fs::read_to_string(&p)
+                .map(|c| !is_stale(&p, &c))
+                .unwrap_or(false)
     })
 }
 

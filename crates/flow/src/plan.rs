@@ -42,7 +42,9 @@ impl Registry {
 #[derive(Clone)]
 pub enum NodeKind {
     /// A file or directory of the project, hashed by content.
-    Source { path: PathBuf },
+    Source {
+        path: PathBuf,
+    },
     Stage(Arc<dyn Stage>),
 }
 
@@ -103,13 +105,20 @@ impl Plan {
         for s in studies {
             want.extend(self.study_nodes(s)?.iter().copied());
         }
-        Ok(self.all_nodes().into_iter().filter(|n| want.contains(n)).collect())
+        Ok(self
+            .all_nodes()
+            .into_iter()
+            .filter(|n| want.contains(n))
+            .collect())
     }
     /// Restricts a node set to those of `stage` steps and what they need.
     pub fn only_stage(&self, nodes: &[NodeIndex], stage: &str) -> Vec<NodeIndex> {
         let mut keep = std::collections::HashSet::new();
-        let mut stack: Vec<NodeIndex> =
-            nodes.iter().copied().filter(|n| self.graph[*n].step == stage || self.graph[*n].stage == stage).collect();
+        let mut stack: Vec<NodeIndex> = nodes
+            .iter()
+            .copied()
+            .filter(|n| self.graph[*n].step == stage || self.graph[*n].stage == stage)
+            .collect();
         while let Some(n) = stack.pop() {
             if keep.insert(n) {
                 stack.extend(self.graph[n].inputs.iter().map(|(_, i)| *i));
@@ -138,7 +147,15 @@ impl Plan {
                 for scene in &scenes {
                     let mut memo = HashMap::new();
                     for t in &variant.targets {
-                        let ix = plan.instantiate(spec, registry, sname, &variant, scene.as_deref(), t, &mut memo)?;
+                        let ix = plan.instantiate(
+                            spec,
+                            registry,
+                            sname,
+                            &variant,
+                            scene.as_deref(),
+                            t,
+                            &mut memo,
+                        )?;
                         nodes.push(ix);
                     }
                 }
@@ -151,7 +168,11 @@ impl Plan {
                     stack.extend(plan.graph[n].inputs.iter().map(|(_, i)| *i));
                 }
             }
-            let order = plan.all_nodes().into_iter().filter(|n| keep.contains(n)).collect();
+            let order = plan
+                .all_nodes()
+                .into_iter()
+                .filter(|n| keep.contains(n))
+                .collect();
             plan.studies.insert(sname.to_string(), order);
         }
         Ok(plan)
@@ -168,7 +189,9 @@ impl Plan {
         step: &str,
         memo: &mut HashMap<String, (NodeIndex, bool)>,
     ) -> Result<NodeIndex> {
-        Ok(self.instantiate_inner(spec, registry, study, variant, scene, step, memo)?.0)
+        Ok(self
+            .instantiate_inner(spec, registry, study, variant, scene, step, memo)?
+            .0)
     }
 
     /// Returns the node and whether the variant affected it (for its label).
@@ -189,13 +212,24 @@ impl Plan {
         let scene_label = scene.map(|s| format!("scene={s}"));
         let (node, affected) = if let Some(tmpl) = spec.decl.sources.get(step) {
             if tmpl.contains("{scene}") && scene.is_none() {
-                bail!(spec.err(Some(study), study, format!("study `{study}` uses source `{step}` ({tmpl}) but names no scenes")));
+                bail!(spec.err(
+                    Some(study),
+                    study,
+                    format!("study `{study}` uses source `{step}` ({tmpl}) but names no scenes")
+                ));
             }
             let rel = tmpl.replace("{scene}", scene.unwrap_or(""));
             let path = spec.dir().join(&rel);
             if !path.exists() {
                 let what = scene.map(|s| format!(", scene `{s}`")).unwrap_or_default();
-                bail!(spec.err(Some(study), scene.unwrap_or(study), format!("study `{study}`{what}: source `{step}`: `{}` does not exist", path.display())));
+                bail!(spec.err(
+                    Some(study),
+                    scene.unwrap_or(study),
+                    format!(
+                        "study `{study}`{what}: source `{step}`: `{}` does not exist",
+                        path.display()
+                    )
+                ));
             }
             let mut h = blake3::Hasher::new();
             h.update(b"source\0");
@@ -224,15 +258,28 @@ impl Plan {
         } else {
             let decl = spec.decl.steps.get(step).expect("checked by Spec::parse");
             let stage_name = decl.stage.clone().unwrap_or_else(|| step.to_string());
-            let stage = registry.get(&stage_name).expect("checked by check_stages").clone();
+            let stage = registry
+                .get(&stage_name)
+                .expect("checked by check_stages")
+                .clone();
             // Wiring, with the variant's rewiring.
-            let mut wiring: BTreeMap<String, String> =
-                decl.inputs.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+            let mut wiring: BTreeMap<String, String> = decl
+                .inputs
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.clone()))
+                .collect();
             let mut affected = false;
             if let Some(rw) = variant.inputs.get(step) {
                 for (slot, up) in rw {
                     if !wiring.contains_key(slot) {
-                        bail!(spec.err(Some(study), &format!("{step}.{slot}"), format!("study `{study}`: step `{step}` has no input `{slot}` (inputs: {})", wiring.keys().cloned().collect::<Vec<_>>().join(", "))));
+                        bail!(spec.err(
+                            Some(study),
+                            &format!("{step}.{slot}"),
+                            format!(
+                                "study `{study}`: step `{step}` has no input `{slot}` (inputs: {})",
+                                wiring.keys().cloned().collect::<Vec<_>>().join(", ")
+                            )
+                        ));
                     }
                     wiring.insert(slot.clone(), up.clone());
                     affected = true;
@@ -240,18 +287,26 @@ impl Plan {
             }
             let mut inputs = Vec::new();
             for (slot, up) in &wiring {
-                let (ix, a) = self.instantiate_inner(spec, registry, study, variant, scene, up, memo)?;
+                let (ix, a) =
+                    self.instantiate_inner(spec, registry, study, variant, scene, up, memo)?;
                 affected |= a;
                 inputs.push((slot.clone(), ix));
             }
-            let mut params = decl.params.clone().unwrap_or(Value::Object(Default::default()));
+            let mut params = decl
+                .params
+                .clone()
+                .unwrap_or(Value::Object(Default::default()));
             if let Some(ov) = variant.params.get(step) {
                 let ov = Value::Object(ov.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
                 merge_into(&mut params, &ov);
                 affected = true;
             }
             let params = stage.normalize_params(&params).map_err(|e| {
-                let anchor = if variant.params.contains_key(step) { study } else { step };
+                let anchor = if variant.params.contains_key(step) {
+                    study
+                } else {
+                    step
+                };
                 spec.err(Some(anchor), step, format!("step `{step}`: {e:#}"))
             })?;
             let mut h = blake3::Hasher::new();
@@ -269,7 +324,11 @@ impl Plan {
                     label.push(format!("variant={v}"));
                 }
             }
-            let name = if label.is_empty() { step.to_string() } else { format!("{step}[{}]", label.join(",")) };
+            let name = if label.is_empty() {
+                step.to_string()
+            } else {
+                format!("{step}[{}]", label.join(","))
+            };
             (
                 Node {
                     name,
@@ -317,7 +376,10 @@ fn check_stages(spec: &Spec, registry: &Registry) -> Result<()> {
             bail!(spec.err(
                 Some(name),
                 &stage_name,
-                format!("step `{name}`: unknown stage `{stage_name}` (stages: {})", registry.names().join(", "))
+                format!(
+                    "step `{name}`: unknown stage `{stage_name}` (stages: {})",
+                    registry.names().join(", ")
+                )
             ));
         };
         let declared: Vec<&str> = step.inputs.keys().collect();
@@ -329,7 +391,11 @@ fn check_stages(spec: &Spec, registry: &Registry) -> Result<()> {
             bail!(spec.err(
                 Some(name),
                 name,
-                format!("step `{name}`: stage `{stage_name}` takes inputs [{}], pipeline gives [{}]", want.join(", "), have.join(", "))
+                format!(
+                    "step `{name}`: stage `{stage_name}` takes inputs [{}], pipeline gives [{}]",
+                    want.join(", "),
+                    have.join(", ")
+                )
             ));
         }
     }
@@ -337,29 +403,56 @@ fn check_stages(spec: &Spec, registry: &Registry) -> Result<()> {
 }
 
 fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant>> {
-    let mut base = Variant { name: None, params: BTreeMap::new(), inputs: BTreeMap::new(), targets: decl.targets.clone() };
+    let mut base = Variant {
+        name: None,
+        params: BTreeMap::new(),
+        inputs: BTreeMap::new(),
+        targets: decl.targets.clone(),
+    };
     for (k, v) in decl.params.iter() {
         let (s, p) = split_dotted(spec, study, k)?;
-        base.params.entry(s.to_string()).or_default().insert(p.to_string(), v.clone());
+        base.params
+            .entry(s.to_string())
+            .or_default()
+            .insert(p.to_string(), v.clone());
     }
     let mut out = Vec::new();
     for v in &decl.variants {
-        let mut var = Variant { name: Some(v.name.clone()), params: base.params.clone(), inputs: BTreeMap::new(), targets: v.targets.clone().unwrap_or_else(|| decl.targets.clone()) };
+        let mut var = Variant {
+            name: Some(v.name.clone()),
+            params: base.params.clone(),
+            inputs: BTreeMap::new(),
+            targets: v.targets.clone().unwrap_or_else(|| decl.targets.clone()),
+        };
         for (k, val) in v.params.iter() {
             let (s, p) = split_dotted(spec, study, k)?;
-            var.params.entry(s.to_string()).or_default().insert(p.to_string(), val.clone());
+            var.params
+                .entry(s.to_string())
+                .or_default()
+                .insert(p.to_string(), val.clone());
         }
         for (k, up) in v.inputs.iter() {
             let (s, slot) = split_dotted(spec, study, k)?;
-            var.inputs.entry(s.to_string()).or_default().insert(slot.to_string(), up.clone());
+            var.inputs
+                .entry(s.to_string())
+                .or_default()
+                .insert(slot.to_string(), up.clone());
         }
         out.push(var);
     }
     for sw in &decl.sweeps {
         let (s, p) = split_dotted(spec, study, &sw.param)?;
         for val in &sw.values {
-            let mut var = Variant { name: Some(format!("{}={}", sw.param, value_label(val))), params: base.params.clone(), inputs: BTreeMap::new(), targets: decl.targets.clone() };
-            var.params.entry(s.to_string()).or_default().insert(p.to_string(), val.clone());
+            let mut var = Variant {
+                name: Some(format!("{}={}", sw.param, value_label(val))),
+                params: base.params.clone(),
+                inputs: BTreeMap::new(),
+                targets: decl.targets.clone(),
+            };
+            var.params
+                .entry(s.to_string())
+                .or_default()
+                .insert(p.to_string(), val.clone());
             out.push(var);
         }
     }

@@ -162,7 +162,8 @@ impl Spec {
     }
 
     pub fn parse(path: &Path, text: &str) -> Result<Spec> {
-        let opts = ron::Options::default().with_default_extension(ron::extensions::Extensions::IMPLICIT_SOME);
+        let opts = ron::Options::default()
+            .with_default_extension(ron::extensions::Extensions::IMPLICIT_SOME);
         let decl: PipelineDecl = opts.from_str(text).map_err(|e| {
             anyhow!(
                 "{}:{}:{}: {}",
@@ -172,13 +173,20 @@ impl Spec {
                 e.code
             )
         })?;
-        let spec = Spec { decl, path: path.to_path_buf(), text: text.to_string() };
+        let spec = Spec {
+            decl,
+            path: path.to_path_buf(),
+            text: text.to_string(),
+        };
         spec.check_names()?;
         Ok(spec)
     }
 
     pub fn dir(&self) -> PathBuf {
-        self.path.parent().map(Path::to_path_buf).unwrap_or_default()
+        self.path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
     }
 
     /// `file:line:col` of the first `"needle"` after the first `"anchor"` (or of `anchor`).
@@ -187,7 +195,10 @@ impl Spec {
             .and_then(|a| self.text.find(&format!("\"{a}\"")))
             .unwrap_or(0);
         let q = format!("\"{needle}\"");
-        let at = self.text[start..].find(&q).map(|i| i + start).or_else(|| self.text.find(needle));
+        let at = self.text[start..]
+            .find(&q)
+            .map(|i| i + start)
+            .or_else(|| self.text.find(needle));
         match at {
             Some(i) => {
                 let before = &self.text[..i];
@@ -213,7 +224,11 @@ impl Spec {
             }
         }
         let valid_upstream = || {
-            d.steps.keys().chain(d.sources.keys()).collect::<Vec<_>>().join(", ")
+            d.steps
+                .keys()
+                .chain(d.sources.keys())
+                .collect::<Vec<_>>()
+                .join(", ")
         };
         for (name, step) in d.steps.iter() {
             for (slot, up) in step.inputs.iter() {
@@ -250,7 +265,11 @@ impl Spec {
             let mut seen = Vec::new();
             for v in &study.variants {
                 if seen.contains(&v.name) {
-                    bail!(self.err(Some(sname), &v.name, format!("study `{sname}`: duplicate variant `{}`", v.name)));
+                    bail!(self.err(
+                        Some(sname),
+                        &v.name,
+                        format!("study `{sname}`: duplicate variant `{}`", v.name)
+                    ));
                 }
                 seen.push(v.name.clone());
                 for t in v.targets.iter().flatten() {
@@ -279,7 +298,14 @@ impl Spec {
         }
         if let Some(def) = &d.default {
             if d.studies.get(def).is_none() {
-                bail!(self.err(None, def, format!("default study `{def}` is not declared (studies: {})", d.studies.keys().collect::<Vec<_>>().join(", "))));
+                bail!(self.err(
+                    None,
+                    def,
+                    format!(
+                        "default study `{def}` is not declared (studies: {})",
+                        d.studies.keys().collect::<Vec<_>>().join(", ")
+                    )
+                ));
             }
         }
         Ok(())
@@ -329,7 +355,11 @@ impl Spec {
 pub fn split_dotted<'a>(spec: &Spec, study: &str, k: &'a str) -> Result<(&'a str, &'a str)> {
     match k.split_once('.') {
         Some((a, b)) if !a.is_empty() && !b.is_empty() => Ok((a, b)),
-        _ => Err(spec.err(Some(study), k, format!("study `{study}`: `{k}` must be written `step.param`"))),
+        _ => Err(spec.err(
+            Some(study),
+            k,
+            format!("study `{study}`: `{k}` must be written `step.param`"),
+        )),
     }
 }
 

@@ -166,7 +166,9 @@ impl StageCtx {
         }
     }
     pub fn input(&self, slot: &str) -> Result<&InputFiles> {
-        self.inputs.get(slot).with_context(|| format!("stage has no input slot `{slot}`"))
+        self.inputs
+            .get(slot)
+            .with_context(|| format!("stage has no input slot `{slot}`"))
     }
     /// The staging directory the stage writes its outputs into.
     pub fn out_dir(&self) -> &Path {
@@ -174,7 +176,10 @@ impl StageCtx {
     }
     /// Path for an output file (parent directories are created).
     pub fn out_path(&self, rel: &str) -> Result<PathBuf> {
-        if rel.is_empty() || rel.starts_with('/') || rel.split('/').any(|c| c == ".." || c.is_empty()) {
+        if rel.is_empty()
+            || rel.starts_with('/')
+            || rel.split('/').any(|c| c == ".." || c.is_empty())
+        {
             bail!("invalid output path `{rel}`");
         }
         let p = self.out_dir.join(rel);

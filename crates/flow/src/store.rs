@@ -56,25 +56,51 @@ pub struct Record {
 
 impl Record {
     pub fn output_hashes(&self) -> Outputs {
-        self.outputs.iter().map(|(k, v)| (k.clone(), v.hash.clone())).collect()
+        self.outputs
+            .iter()
+            .map(|(k, v)| (k.clone(), v.hash.clone()))
+            .collect()
     }
 }
 
 /// Why a cached node cannot be used.
 #[derive(Debug, Clone)]
 pub enum Damage {
-    RecordUnreadable { path: PathBuf, error: String },
-    BlobMissing { file: String, hash: Hash, path: PathBuf },
-    BlobMismatch { file: String, hash: Hash, path: PathBuf, actual: Hash },
+    RecordUnreadable {
+        path: PathBuf,
+        error: String,
+    },
+    BlobMissing {
+        file: String,
+        hash: Hash,
+        path: PathBuf,
+    },
+    BlobMismatch {
+        file: String,
+        hash: Hash,
+        path: PathBuf,
+        actual: Hash,
+    },
 }
 
 impl std::fmt::Display for Damage {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
-            Damage::RecordUnreadable { path, error } => write!(f, "record {} unreadable: {error}", path.display()),
-            Damage::BlobMissing { file, path, .. } => write!(f, "output `{file}`: blob {} missing", path.display()),
-            Damage::BlobMismatch { file, path, actual, .. } => {
-                write!(f, "output `{file}`: blob {} corrupt (content hashes to {})", path.display(), &actual[..12])
+            Damage::RecordUnreadable { path, error } => {
+                write!(f, "record {} unreadable: {error}", path.display())
+            }
+            Damage::BlobMissing { file, path, .. } => {
+                write!(f, "output `{file}`: blob {} missing", path.display())
+            }
+            Damage::BlobMismatch {
+                file, path, actual, ..
+            } => {
+                write!(
+                    f,
+                    "output `{file}`: blob {} corrupt (content hashes to {})",
+                    path.display(),
+                    &actual[..12]
+                )
             }
         }
     }
@@ -97,7 +123,10 @@ pub fn hostname() -> String {
 }
 
 pub fn now_ms() -> u128 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis()).unwrap_or(0)
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_millis())
+        .unwrap_or(0)
 }
 
 /// Hashes a file by streaming it through blake3.
@@ -137,7 +166,10 @@ pub fn walk_files(dir: &Path) -> Result<Vec<(String, PathBuf)>> {
     }
     let mut out = Vec::new();
     if dir.is_file() {
-        let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let name = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
         out.push((name, dir.to_path_buf()));
         return Ok(out);
     }
@@ -154,10 +186,13 @@ fn fsync_dir(dir: &Path) {
 impl Store {
     pub fn open(root: &Path) -> Result<Store> {
         for sub in ["objects", "nodes", "logs", "tmp", "locks"] {
-            fs::create_dir_all(root.join(sub))
-                .with_context(|| format!("cannot create store directory {}", root.join(sub).display()))?;
+            fs::create_dir_all(root.join(sub)).with_context(|| {
+                format!("cannot create store directory {}", root.join(sub).display())
+            })?;
         }
-        Ok(Store { root: root.to_path_buf() })
+        Ok(Store {
+            root: root.to_path_buf(),
+        })
     }
 
     pub fn blob_path(&self, hash: &str) -> PathBuf {
@@ -180,12 +215,23 @@ impl Store {
         let bytes = match fs::read(&path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(Damage::RecordUnreadable { path, error: e.to_string() }),
+            Err(e) => {
+                return Err(Damage::RecordUnreadable {
+                    path,
+                    error: e.to_string(),
+                })
+            }
         };
         match serde_json::from_slice::<Record>(&bytes) {
             Ok(r) if r.key == key => Ok(Some(r)),
-            Ok(r) => Err(Damage::RecordUnreadable { path, error: format!("names key {} instead", r.key) }),
-            Err(e) => Err(Damage::RecordUnreadable { path, error: e.to_string() }),
+            Ok(r) => Err(Damage::RecordUnreadable {
+                path,
+                error: format!("names key {} instead", r.key),
+            }),
+            Err(e) => Err(Damage::RecordUnreadable {
+                path,
+                error: e.to_string(),
+            }),
         }
     }
 
@@ -194,8 +240,17 @@ impl Store {
         let path = self.blob_path(hash);
         match hash_file(&path) {
             Ok(actual) if actual == hash => Ok(()),
-            Ok(actual) => Err(Damage::BlobMismatch { file: file.into(), hash: hash.into(), path, actual }),
-            Err(_) => Err(Damage::BlobMissing { file: file.into(), hash: hash.into(), path }),
+            Ok(actual) => Err(Damage::BlobMismatch {
+                file: file.into(),
+                hash: hash.into(),
+                path,
+                actual,
+            }),
+            Err(_) => Err(Damage::BlobMissing {
+                file: file.into(),
+                hash: hash.into(),
+                path,
+            }),
         }
     }
 
@@ -211,7 +266,11 @@ impl Store {
     /// A fresh staging directory, named so that its owner can be told (host, pid).
     pub fn staging_dir(&self, key: &str) -> Result<PathBuf> {
         let nonce = crate::nodelock::nonce();
-        let dir = self.root.join("tmp").join(format!("{key}.{}.{}.{nonce}", hostname(), std::process::id()));
+        let dir = self.root.join("tmp").join(format!(
+            "{key}.{}.{}.{nonce}",
+            hostname(),
+            std::process::id()
+        ));
         fs::create_dir_all(dir.join("out"))?;
         Ok(dir)
     }
@@ -230,7 +289,9 @@ impl Store {
                 let parent = dest.parent().expect("blob path has a parent");
                 fs::create_dir_all(parent)?;
                 set_readonly(&path)?;
-                fs::rename(&path, &dest).with_context(|| format!("publishing {} -> {}", path.display(), dest.display()))?;
+                fs::rename(&path, &dest).with_context(|| {
+                    format!("publishing {} -> {}", path.display(), dest.display())
+                })?;
                 fsync_dir(parent);
             }
             outputs.insert(rel, OutputEntry { hash, size });
@@ -240,7 +301,12 @@ impl Store {
 
     /// Writes a node record atomically (temp file, fsync, rename).
     pub fn write_record(&self, rec: &Record) -> Result<()> {
-        let tmp = self.root.join("tmp").join(format!("{}.record.{}.{}", rec.key, std::process::id(), crate::nodelock::nonce()));
+        let tmp = self.root.join("tmp").join(format!(
+            "{}.record.{}.{}",
+            rec.key,
+            std::process::id(),
+            crate::nodelock::nonce()
+        ));
         {
             let mut f = File::create(&tmp)?;
             f.write_all(serde_json::to_string_pretty(rec)?.as_bytes())?;
@@ -274,7 +340,10 @@ impl Store {
             let prefix = d.file_name().to_string_lossy().into_owned();
             for f in fs::read_dir(d.path())? {
                 let f = f?;
-                out.push((format!("{prefix}{}", f.file_name().to_string_lossy()), f.path()));
+                out.push((
+                    format!("{prefix}{}", f.file_name().to_string_lossy()),
+                    f.path(),
+                ));
             }
         }
         out.sort();
@@ -283,7 +352,11 @@ impl Store {
 
     /// Finds records whose key starts with `prefix`.
     pub fn find_key(&self, prefix: &str) -> Result<Option<String>> {
-        let hits: Vec<String> = self.list_records()?.into_iter().filter(|k| k.starts_with(prefix)).collect();
+        let hits: Vec<String> = self
+            .list_records()?
+            .into_iter()
+            .filter(|k| k.starts_with(prefix))
+            .collect();
         match hits.len() {
             0 => Ok(None),
             1 => Ok(hits.into_iter().next()),
@@ -294,7 +367,9 @@ impl Store {
     /// Removes staging directories left by dead processes of this host.
     pub fn clean_stale_staging(&self) {
         let host = hostname();
-        let Ok(rd) = fs::read_dir(self.root.join("tmp")) else { return };
+        let Ok(rd) = fs::read_dir(self.root.join("tmp")) else {
+            return;
+        };
         for e in rd.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
             let parts: Vec<&str> = name.split('.').collect();

@@ -1,0 +1,719 @@
+//! Runner behaviour against hand-made DAGs of test-only stages.
+//!
+//! Every stage execution appends its node name to `runs.txt` in the test's directory (outside the
+//! store), so a test can count exactly what ran — also across processes. Multi-process tests
+//! re-execute this test binary as `npf`-like child processes (see `child_entry`).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::time::Duration;
+
+use anyhow::{bail, Result};
+use flow::exec::{execute, RunOptions, RunReport, Status};
+use flow::lock::LockFile;
+use flow::{Plan, Registry, Spec, StageCtx, Store, TypedStage};
+use serde::{Deserialize, Serialize};
+
+fn record_run(ctx: &StageCtx, log: &str) {
+    use std::io::Write;
+    if !log.is_empty() {
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(log)
+            .unwrap();
+        writeln!(f, "{}", ctx.node_name).unwrap();
+    }
+}
+
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct GenParams {
+    value: i64,
+    /// Does not affect the output: for early cut-off.
+    note: String,
+    sleep_ms: u64,
+    fail: bool,
+    /// Write half the output, then sleep (to be killed mid-write).
+    hang_mid_write: bool,
+    log: String,
+}
+
+struct Gen;
+impl TypedStage for Gen {
+    type Params = GenParams;
+    const NAME: &'static str = "gen";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["seed"];
+    fn run(&self, p: &GenParams, ctx: &mut StageCtx) -> Result<()> {
+        record_run(ctx, &p.log);
+        std::thread::sleep(Duration::from_millis(p.sleep_ms));
+        if p.fail {
+            bail!("gen was told to fail\nsecond line of the error");
+        }
+        let seed = ctx.input("seed")?.read_string("seed.txt")?;
+        if p.hang_mid_write {
+            ctx.write("value.txt", b"partial")?;
+            std::thread::sleep(Duration::from_secs(30));
+        }
+        ctx.write(
+            "value.txt",
+            format!("{} {}", p.value, seed.trim()).as_bytes(),
+        )
+    }
+}
+
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct AddParams {
+    k: i64,
+    log: String,
+    sleep_ms: u64,
+}
+
+struct Add;
+impl TypedStage for Add {
+    type Params = AddParams;
+    const NAME: &'static str = "add";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["x"];
+    fn run(&self, p: &AddParams, ctx: &mut StageCtx) -> Result<()> {
+        record_run(ctx, &p.log);
+        std::thread::sleep(Duration::from_millis(p.sleep_ms));
+        let s = ctx.input("x")?.read_string("value.txt")?;
+        let v: i64 = s.split_whitespace().next().unwrap_or("0").parse()?;
+        ctx.write("value.txt", format!("{}", v + p.k).as_bytes())
+    }
+}
+
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct SumParams {
+    n: usize,
+}
+
+/// Uses rayon inside: a float reduction in a fixed order, whatever the thread count.
+struct ParSum;
+impl TypedStage for ParSum {
+    type Params = SumParams;
+    const NAME: &'static str = "parsum";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &[];
+    fn run(&self, p: &SumParams, ctx: &mut StageCtx) -> Result<()> {
+        use rayon::prelude::*;
+        let chunks: Vec<f32> = (0..64)
+            .into_par_iter()
+            .map(|c| {
+                (0..p.n)
+                    .map(|i| ((c * p.n + i) as f32 * 0.37).sin())
+                    .fold(0.0f32, |a, b| a + b)
+            })
+            .collect();
+        let total = chunks.iter().fold(0.0f32, |a, b| a + b);
+        ctx.write("sum.bin", &total.to_le_bytes())
+    }
+}
+
+fn registry() -> Registry {
+    let mut r = Registry::new();
+    r.add(Gen).add(Add).add(ParSum);
+    r
+}
+
+struct Project {
+    dir: PathBuf,
+}
+
+impl Project {
+    fn new(name: &str, pipeline: &str) -> Project {
+        let dir = std::env::temp_dir().join(format!("flow-test-{name}-{}", std::process::id()));
+        if dir.exists() {
+            remove_tree(&dir);
+        }
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("seed.txt"), "seed-1\n").unwrap();
+        let p = Project { dir };
+        p.set_pipeline(pipeline);
+        p
+    }
+    fn log(&self) -> String {
+        self.dir.join("runs.txt").display().to_string()
+    }
+    fn set_pipeline(&self, text: &str) {
+        std::fs::write(
+            self.dir.join("pipeline.ron"),
+            text.replace("LOG", &self.log()),
+        )
+        .unwrap();
+    }
+    fn store(&self) -> Store {
+        Store::open(&self.dir.join("artifacts")).unwrap()
+    }
+    fn run_with(&self, study: &str, opts: &RunOptions) -> RunReport {
+        let spec = Spec::load(&self.dir.join("pipeline.ron")).unwrap();
+        let plan = Plan::build(&spec, &registry()).unwrap();
+        let nodes = plan.nodes_of(&[study.to_string()]).unwrap();
+        let report = execute(&plan, &nodes, &self.store(), opts);
+        let mut lock = LockFile::read(&self.dir.join("pipeline.lock")).unwrap();
+        lock.update(&plan, &report);
+        lock.write(&self.dir.join("pipeline.lock")).unwrap();
+        report
+    }
+    fn run(&self, study: &str) -> RunReport {
+        self.run_with(study, &RunOptions::default())
+    }
+    /// Node names that executed a stage since the last call.
+    fn take_runs(&self) -> Vec<String> {
+        let p = self.dir.join("runs.txt");
+        let s = std::fs::read_to_string(&p).unwrap_or_default();
+        let _ = std::fs::remove_file(&p);
+        let mut v: Vec<String> = s.lines().map(String::from).collect();
+        v.sort();
+        v
+    }
+    fn child(&self, args: &[&str]) -> Child {
+        let mut full = vec![
+            "--pipeline".to_string(),
+            self.dir.join("pipeline.ron").display().to_string(),
+        ];
+        full.splice(0..0, [args[0].to_string()]);
+        full.extend(args[1..].iter().map(|s| s.to_string()));
+        Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "child_entry", "--nocapture", "--test-threads=1"])
+            .env("FLOW_TEST_CHILD", serde_json::to_string(&full).unwrap())
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    }
+}
+
+impl Drop for Project {
+    fn drop(&mut self) {
+        remove_tree(&self.dir);
+    }
+}
+
+fn remove_tree(dir: &Path) {
+    for (_, p) in flow::store::walk_files(dir).unwrap_or_default() {
+        let _ = flow::store::make_writable(&p);
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// Harness for the multi-process tests: when `FLOW_TEST_CHILD` is set, this "test" is a runner
+/// process taking the CLI arguments from it; otherwise it does nothing.
+#[test]
+fn child_entry() {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Cli {
+        #[command(subcommand)]
+        cmd: flow::cli::Command,
+    }
+    let Ok(args) = std::env::var("FLOW_TEST_CHILD") else {
+        return;
+    };
+    let args: Vec<String> = serde_json::from_str(&args).unwrap();
+    let cli = Cli::parse_from(std::iter::once("flow".to_string()).chain(args));
+    let code = match flow::cli::dispatch(cli.cmd, &registry()) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            2
+        }
+    };
+    std::process::exit(code);
+}
+
+const CHAIN: &str = r#"(
+  default: "s",
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "a": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 1, "log": "LOG" }),
+    "b": (stage: "add", inputs: { "x": "a" }, params: { "k": 10, "log": "LOG" }),
+    "c": (stage: "add", inputs: { "x": "b" }, params: { "k": 100, "log": "LOG" }),
+    "d": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 7, "log": "LOG" }),
+    "e": (stage: "add", inputs: { "x": "d" }, params: { "k": 1, "log": "LOG" }),
+  },
+  studies: { "s": (targets: ["c", "e"]) },
+)"#;
+
+#[test]
+fn param_change_reruns_exactly_downstream_and_back_reruns_nothing() {
+    let p = Project::new("downstream", CHAIN);
+    let r = p.run("s");
+    assert!(r.ok(), "{}", r.summary());
+    assert_eq!(p.take_runs(), ["a", "b", "c", "d", "e"]);
+    assert_eq!(r.count(Status::Ran), 5);
+
+    let r = p.run("s");
+    assert_eq!(r.count(Status::Ran), 0);
+    assert!(p.take_runs().is_empty());
+
+    p.set_pipeline(&CHAIN.replace("\"k\": 10", "\"k\": 20"));
+    let r = p.run("s");
+    assert!(r.ok());
+    assert_eq!(p.take_runs(), ["b", "c"]);
+
+    p.set_pipeline(CHAIN);
+    let r = p.run("s");
+    assert!(r.ok());
+    assert!(
+        p.take_runs().is_empty(),
+        "changing the param back must hit the cache"
+    );
+    assert_eq!(r.count(Status::Cached), 6);
+}
+
+#[test]
+fn identical_output_cuts_off_downstream() {
+    let p = Project::new("cutoff", CHAIN);
+    assert!(p.run("s").ok());
+    p.take_runs();
+    // `note` changes a's key but not its bytes: a re-runs, b and c stay cached.
+    p.set_pipeline(&CHAIN.replace("\"value\": 1,", "\"value\": 1, \"note\": \"changed\","));
+    let r = p.run("s");
+    assert!(r.ok());
+    assert_eq!(p.take_runs(), ["a"]);
+}
+
+#[test]
+fn touching_a_source_reruns_nothing_but_editing_it_does() {
+    let p = Project::new("mtime", CHAIN);
+    assert!(p.run("s").ok());
+    p.take_runs();
+    let f = std::fs::File::options()
+        .append(true)
+        .open(p.dir.join("seed.txt"))
+        .unwrap();
+    f.set_modified(std::time::SystemTime::now() + Duration::from_secs(100))
+        .unwrap();
+    drop(f);
+    assert!(p.run("s").ok());
+    assert!(p.take_runs().is_empty());
+    std::fs::write(p.dir.join("seed.txt"), "seed-2\n").unwrap();
+    assert!(p.run("s").ok());
+    // a and d read the seed and re-run; b and e re-run on their new inputs; b reads only the
+    // number, so its bytes are unchanged and c is cut off.
+    assert_eq!(p.take_runs(), ["a", "b", "d", "e"]);
+}
+
+#[test]
+fn failing_stage_stops_dependents_only() {
+    let p = Project::new(
+        "failing",
+        &CHAIN.replace("\"value\": 1,", "\"value\": 1, \"fail\": true,"),
+    );
+    let r = p.run("s");
+    assert!(!r.ok());
+    let st = |n: &str| {
+        r.results
+            .iter()
+            .find(|x| x.name == n)
+            .unwrap()
+            .status
+            .clone()
+    };
+    assert_eq!(st("a"), Status::Failed);
+    assert_eq!(st("b"), Status::Skipped);
+    assert_eq!(st("c"), Status::Skipped);
+    assert_eq!(st("d"), Status::Ran);
+    assert_eq!(st("e"), Status::Ran);
+    let a = r.results.iter().find(|x| x.name == "a").unwrap();
+    assert!(a.error.as_deref().unwrap().contains("gen was told to fail"));
+    let log = std::fs::read_to_string(a.log.as_ref().unwrap()).unwrap();
+    assert!(log.contains("gen was told to fail"), "log: {log}");
+    assert_eq!(r.summary(), "ran 2, cached 1, failed 1, skipped 2");
+    // Nothing of `a` was published.
+    assert!(LockFile::read(&p.dir.join("pipeline.lock"))
+        .unwrap()
+        .nodes
+        .get("a")
+        .is_none());
+}
+
+#[test]
+fn fail_fast_stops_the_rest() {
+    let text = CHAIN
+        .replace("\"value\": 1,", "\"value\": 1, \"fail\": true,")
+        .replace("\"value\": 7,", "\"value\": 7, \"sleep_ms\": 300,");
+    let p = Project::new("failfast", &text);
+    let opts = RunOptions {
+        fail_fast: true,
+        jobs: 1,
+        ..Default::default()
+    };
+    let r = p.run_with("s", &opts);
+    assert!(!r.ok());
+    assert_eq!(
+        r.count(Status::Failed)
+            + r.count(Status::Skipped)
+            + r.count(Status::Ran)
+            + r.count(Status::Cached),
+        6
+    );
+    assert!(r.count(Status::Ran) < 2, "{}", r.summary());
+}
+
+#[test]
+fn corrupted_blob_is_detected_and_recomputed() {
+    let p = Project::new("corrupt", CHAIN);
+    let r = p.run("s");
+    let b = r.results.iter().find(|x| x.name == "b").unwrap();
+    let hash = b.outputs.as_ref().unwrap()["value.txt"].clone();
+    let blob = p.store().blob_path(&hash);
+    flow::store::make_writable(&blob).unwrap();
+    std::fs::write(&blob, b"999").unwrap();
+    p.take_runs();
+    let r = p.run("s");
+    assert!(r.ok(), "{}", r.summary());
+    assert_eq!(p.take_runs(), ["b"]);
+    assert_eq!(r.damaged.len(), 1, "{:?}", r.damaged);
+    assert!(
+        r.damaged[0].contains("b:") && r.damaged[0].contains("corrupt"),
+        "{:?}",
+        r.damaged
+    );
+    assert_eq!(std::fs::read(&blob).unwrap(), b"11");
+    // A deleted blob and a garbled record too.
+    std::fs::remove_file(&blob).unwrap();
+    let c_key = r
+        .results
+        .iter()
+        .find(|x| x.name == "c")
+        .unwrap()
+        .key
+        .clone()
+        .unwrap();
+    std::fs::write(p.store().record_path(&c_key), "{ not json").unwrap();
+    let r = p.run("s");
+    assert!(r.ok());
+    assert_eq!(p.take_runs(), ["b", "c"]);
+    assert_eq!(r.damaged.len(), 2, "{:?}", r.damaged);
+}
+
+#[test]
+fn killed_mid_write_leaves_store_clean_and_next_run_recomputes() {
+    let hang = CHAIN.replace("\"value\": 1,", "\"value\": 1, \"hang_mid_write\": true,");
+    let p = Project::new("sigkill", &hang);
+    let mut child = p.child(&["run", "s", "-j", "1"]);
+    // Wait until the stage is inside its write.
+    let t0 = std::time::Instant::now();
+    while !p.take_runs_peek().contains(&"a".to_string()) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "child never started a"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let store = p.store();
+    // No record names a partial output; every blob is intact.
+    for k in store.list_records().unwrap() {
+        let rec = store.read_record(&k).unwrap().unwrap();
+        assert_ne!(rec.name, "a");
+    }
+    assert_eq!(flow::cli::verify_store(&store.root, true).unwrap(), 0);
+    // The stale lock of the dead process is taken over, and a recomputes.
+    p.set_pipeline(&hang.replace("\"hang_mid_write\": true,", "\"hang_mid_write\": false,"));
+    p.take_runs();
+    let r = p.run("s");
+    assert!(r.ok(), "{}", r.summary());
+    assert!(p.take_runs().contains(&"a".to_string()));
+    // The dead process's staging directory is gone.
+    let leftovers: Vec<_> = std::fs::read_dir(store.root.join("tmp")).unwrap().collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+}
+
+impl Project {
+    fn take_runs_peek(&self) -> Vec<String> {
+        std::fs::read_to_string(self.dir.join("runs.txt"))
+            .unwrap_or_default()
+            .lines()
+            .map(String::from)
+            .collect()
+    }
+}
+
+#[test]
+fn stale_lock_of_dead_process_is_taken_over() {
+    let p = Project::new("stalelock", CHAIN);
+    // Find a's key by a first run, then remove its record and plant a lock of a dead pid.
+    let r = p.run("s");
+    let key = r
+        .results
+        .iter()
+        .find(|x| x.name == "a")
+        .unwrap()
+        .key
+        .clone()
+        .unwrap();
+    let store = p.store();
+    std::fs::remove_file(store.record_path(&key)).unwrap();
+    let mut dead = Command::new("true").spawn().unwrap();
+    let pid = dead.id();
+    dead.wait().unwrap();
+    std::fs::write(
+        store.lock_path(&key),
+        format!("{} {pid} deadbeef\n", flow::store::hostname()),
+    )
+    .unwrap();
+    p.take_runs();
+    let t0 = std::time::Instant::now();
+    let r = p.run("s");
+    assert!(r.ok());
+    assert!(t0.elapsed() < Duration::from_secs(10));
+    assert_eq!(p.take_runs(), ["a"]);
+}
+
+#[test]
+fn two_concurrent_processes_compute_each_node_once() {
+    let slow = CHAIN
+        .replace("\"k\": 10,", "\"k\": 10, \"sleep_ms\": 300,")
+        .replace("\"k\": 1,", "\"k\": 1, \"sleep_ms\": 300,");
+    let p = Project::new("concurrent", &slow);
+    let c1 = p.child(&["run", "s"]);
+    let c2 = p.child(&["run", "s"]);
+    for c in [c1, c2] {
+        let out = c.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}\n{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    assert_eq!(
+        p.take_runs(),
+        ["a", "b", "c", "d", "e"],
+        "every node computed exactly once"
+    );
+    assert_eq!(flow::cli::verify_store(&p.store().root, true).unwrap(), 0);
+}
+
+#[test]
+fn same_key_same_bytes_with_one_and_two_threads() {
+    let text = r#"( steps: { "p": (stage: "parsum", params: { "n": 20000 }) }, studies: { "s": (targets: ["p"]) } )"#;
+    let mut hashes = Vec::new();
+    for threads in [1, 2] {
+        let p = Project::new(&format!("threads{threads}"), text);
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let r = pool.install(|| {
+            p.run_with(
+                "s",
+                &RunOptions {
+                    jobs: threads,
+                    ..Default::default()
+                },
+            )
+        });
+        let res = &r.results[0];
+        hashes.push((res.key.clone().unwrap(), res.outputs.clone().unwrap()));
+    }
+    assert_eq!(hashes[0], hashes[1]);
+}
+
+#[test]
+fn lock_verify_and_explain() {
+    let p = Project::new("verify", CHAIN);
+    assert!(p.run("s").ok());
+    let lock = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
+    assert_eq!(
+        lock.nodes.keys().collect::<Vec<_>>(),
+        ["a", "b", "c", "d", "e", "seed"]
+    );
+    let out = p.child(&["verify", "s"]).wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    // Tamper with the lock: verify names the node and file.
+    let text = std::fs::read_to_string(p.dir.join("pipeline.lock")).unwrap();
+    let hb = &lock.nodes["b"].outputs["value.txt"];
+    std::fs::write(
+        p.dir.join("pipeline.lock"),
+        text.replace(hb.as_str(), &"0".repeat(64)),
+    )
+    .unwrap();
+    let out = p.child(&["verify", "s"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(!out.status.success());
+    assert!(stdout.contains("b: `value.txt` hashes to"), "{stdout}");
+    // Explain: a changed param is named, with old and new values.
+    std::fs::write(p.dir.join("pipeline.lock"), &text).unwrap();
+    p.set_pipeline(&CHAIN.replace("\"k\": 10", "\"k\": 20"));
+    let out = p.child(&["explain", "b"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("param `k` changed: 10 -> 20"), "{stdout}");
+    let out = p.child(&["explain", "a"]).wait_with_output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("would not re-run"));
+    // Status sees b and c stale, the rest cached.
+    let out = p
+        .child(&["status", "s", "--json"])
+        .wait_with_output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.lines().last().unwrap().contains("\"cached\":4"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("\"name\":\"b\",\"stage\":\"add\",\"state\":\"stale\""),
+        "{stdout}"
+    );
+    // verify --store finds a corrupt blob.
+    let blob = p.store().blob_path(&lock.nodes["c"].outputs["value.txt"]);
+    flow::store::make_writable(&blob).unwrap();
+    std::fs::write(&blob, "x").unwrap();
+    assert_eq!(flow::cli::verify_store(&p.store().root, true).unwrap(), 1);
+}
+
+#[test]
+fn variants_and_sweeps_share_upstream_nodes() {
+    let text = CHAIN.replace(
+        r#"studies: { "s": (targets: ["c", "e"]) },"#,
+        r#"studies: {
+            "s": (targets: ["c", "e"]),
+            "sweep": (targets: ["c"], sweeps: [(param: "b.k", values: [10, 20, 30])]),
+            "var": (targets: ["c"], variants: [(name: "big", params: { "c.k": 1000 })]),
+        },"#,
+    );
+    let p = Project::new("sweep", &text);
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let plan = Plan::build(&spec, &registry()).unwrap();
+    let names = |s: &str| {
+        plan.study_nodes(s)
+            .unwrap()
+            .iter()
+            .map(|n| plan.node(*n).name.clone())
+            .collect::<Vec<_>>()
+    };
+    // b.k=10 is the default: that variant's nodes are the base nodes.
+    let sweep = names("sweep");
+    assert_eq!(sweep.len(), 1 + 1 + 3 + 3, "{sweep:?}");
+    assert!(
+        sweep.contains(&"b".to_string()) && sweep.contains(&"b[variant=b.k=20]".to_string()),
+        "{sweep:?}"
+    );
+    assert!(names("var").contains(&"c[variant=big]".to_string()));
+    assert!(p.run("s").ok());
+    p.take_runs();
+    let r = p.run("sweep");
+    assert!(r.ok());
+    assert_eq!(
+        p.take_runs(),
+        [
+            "b[variant=b.k=20]",
+            "b[variant=b.k=30]",
+            "c[variant=b.k=20]",
+            "c[variant=b.k=30]"
+        ]
+    );
+}
+
+fn parse_err(text: &str) -> String {
+    let dir = std::env::temp_dir()
+        .join(format!("flow-test-bad-{}", std::process::id()))
+        .join("bad");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("seed.txt"), "s").unwrap();
+    std::env::set_current_dir(dir.parent().unwrap()).unwrap();
+    let path = Path::new("bad/pipeline.ron");
+    match Spec::parse(path, text).and_then(|s| Plan::build(&s, &registry()).map(|_| ())) {
+        Ok(()) => panic!("accepted: {text}"),
+        Err(e) => format!("{e:#}"),
+    }
+}
+
+#[test]
+fn malformed_pipelines_get_clear_errors() {
+    let ok = r#"(
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "a": (stage: "gen", inputs: { "seed": "seed" }),
+    "b": (stage: "add", inputs: { "x": "a" }),
+  },
+  studies: { "s": (targets: ["b"]) },
+)"#;
+    // Syntax error, with line and column.
+    let e = parse_err(&ok.replace("\"b\": (stage", "\"b\" (stage"));
+    assert!(e.starts_with("bad/pipeline.ron:5:"), "{e}");
+    // Unknown field of a step, listing the valid ones.
+    let e = parse_err(&ok.replace("(stage: \"add\",", "(stage: \"add\", parms: {},"));
+    assert!(
+        e.contains("bad/pipeline.ron:5:") && e.contains("parms") && e.contains("params"),
+        "{e}"
+    );
+    // Unknown stage name, listing the stages.
+    let e = parse_err(&ok.replace("\"add\"", "\"ad\""));
+    assert!(
+        e.contains("unknown stage `ad`") && e.contains("add, gen, parsum") && e.contains(":5:"),
+        "{e}"
+    );
+    // Unknown input name.
+    let e = parse_err(&ok.replace("\"x\": \"a\"", "\"x\": \"z\""));
+    assert!(
+        e.contains("unknown step or source `z`")
+            && e.contains("valid: a, b, seed")
+            && e.contains(":5:"),
+        "{e}"
+    );
+    // Wrong input slots.
+    let e = parse_err(&ok.replace("\"x\": \"a\"", "\"y\": \"a\""));
+    assert!(e.contains("takes inputs [x], pipeline gives [y]"), "{e}");
+    // Duplicate step name.
+    let e = parse_err(&ok.replace("\"b\": (stage", "\"a\": (stage"));
+    assert!(
+        e.contains("duplicate name `a`") && e.contains("bad/pipeline.ron:5:"),
+        "{e}"
+    );
+    // A cycle, named in order.
+    let e = parse_err(
+        &ok.replace("\"seed\": \"seed\" }", "\"seed\": \"b\" }")
+            .replace("(stage: \"gen\"", "(stage: \"add\"")
+            .replace("\"seed\": \"b\"", "\"x\": \"b\""),
+    );
+    assert!(
+        e.contains("cycle: a -> b -> a") || e.contains("cycle: b -> a -> b"),
+        "{e}"
+    );
+    // Unknown param, listing the valid ones.
+    let e = parse_err(&ok.replace(
+        "(stage: \"add\",",
+        "(stage: \"add\", params: { \"kk\": 1 },",
+    ));
+    assert!(
+        e.contains("unknown field `kk`") && e.contains("`k`") && e.contains("step `b`"),
+        "{e}"
+    );
+    // Wrong param type.
+    let e = parse_err(&ok.replace(
+        "(stage: \"add\",",
+        "(stage: \"add\", params: { \"k\": \"ten\" },",
+    ));
+    assert!(e.contains("step `b`") && e.contains("invalid type"), "{e}");
+    // Unknown target in a study, and bad override syntax.
+    let e = parse_err(&ok.replace("targets: [\"b\"]", "targets: [\"q\"]"));
+    assert!(
+        e.contains("study `s`: unknown step `q`") && e.contains(":7:"),
+        "{e}"
+    );
+    let e = parse_err(&ok.replace("targets: [\"b\"]", "targets: [\"b\"], params: { \"k\": 1 }"));
+    assert!(e.contains("must be written `step.param`"), "{e}");
+    // Unknown top-level field.
+    let e = parse_err(&ok.replace("studies:", "studys:"));
+    assert!(e.contains("studys") && e.contains("studies"), "{e}");
+    // Missing source file.
+    let e = parse_err(&ok.replace("seed.txt", "nope.txt"));
+    assert!(
+        e.contains("nope.txt") && e.contains("does not exist") && e.contains("study `s`"),
+        "{e}"
+    );
+}
