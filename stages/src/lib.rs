@@ -1,6 +1,23 @@
 //! npf's stages, one module per stage: each a thin adapter from input files to the libraries
-//! (`geom`, `autodiff`) and back to output files. The registry is what the binary offers.
+//! (`geom`, later `autodiff`) and back to output files. [`registry`] is what the binary offers.
+
+pub mod common;
+pub mod fields2d;
+pub mod grasp;
+pub mod import;
+pub mod masks;
+pub mod preview;
+pub mod render;
+pub mod starts;
 
 pub fn registry() -> flow::Registry {
-    flow::Registry::new()
+    let mut r = flow::Registry::new();
+    r.add(render::Render)
+        .add(import::Import)
+        .add(masks::Masks)
+        .add(fields2d::Fields2d)
+        .add(grasp::Grasp)
+        .add(starts::Starts)
+        .add(preview::Preview);
+    r
 }

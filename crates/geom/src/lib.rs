@@ -1,1 +1,18 @@
-//! Geometry: SE(3), cameras, rendering, EDT, UR10 kinematics, collision wrappers.
+//! `geom`: SE(3), cameras, ray-cast rendering, the signed EDT and 2D potentials, UR10
+//! kinematics, scenes, grasps and start poses. It knows nothing of the runner or of training.
+//!
+//! Math types: nalgebra (f64) throughout; parry3d-f64 0.25 is chosen because it uses nalgebra
+//! too, so there is no conversion layer (parry3d ≥ 0.26 would need one, in exactly one module).
+
+// `!(x > 0.0)` is how the validators reject NaN along with non-positive values.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::nonminimal_bool)]
+
+pub mod camera;
+pub mod draw;
+pub mod edt;
+pub mod fields;
+pub mod grasp;
+pub mod io;
+pub mod render;
+pub mod scene;
+pub mod ur10;

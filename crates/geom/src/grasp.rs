@@ -1,0 +1,290 @@
+//! The target grasp (a deterministic stand-in for AnyGrasp) and the start poses.
+//!
+//! Tool frame: z is the approach direction (from the flange into the object), the fingers close
+//! along y, the finger points sit at o_l = (0, +w/2, 0) and o_r = (0, −w/2, 0), x = y × z. The
+//! TCP is `tcp_offset` along tool z from the flange.
+
+use anyhow::{bail, Result};
+use nalgebra::{
+    Isometry3, Matrix3, Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::scene::{Body, Role, Scene, Shape};
+use crate::ur10;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Grasp {
+    /// TCP position x* (m, world).
+    pub position: [f64; 3],
+    /// Tool orientation q* as [w, x, y, z].
+    pub quat_wxyz: [f64; 4],
+    /// Finger offsets in the tool frame (m).
+    pub o_l: [f64; 3],
+    pub o_r: [f64; 3],
+    pub width: f64,
+    /// The IK solution nearest the home configuration (rad).
+    pub joints: [f64; 6],
+}
+
+pub fn quat_from_wxyz(q: [f64; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+pub fn quat_to_wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
+    [q.w, q.i, q.j, q.k]
+}
+
+impl Grasp {
+    pub fn tcp_pose(&self) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(self.position[0], self.position[1], self.position[2]),
+            quat_from_wxyz(self.quat_wxyz),
+        )
+    }
+}
+
+/// The flange pose (in the robot base frame) that puts the TCP at `tcp` (world).
+pub fn flange_in_base(scene: &Scene, tcp: &Isometry3<f64>) -> Isometry3<f64> {
+    scene.robot_base().inverse() * tcp * Isometry3::translation(0.0, 0.0, -scene.gripper.tcp_offset)
+}
+
+/// The TCP pose (world) of a joint configuration.
+pub fn tcp_of(scene: &Scene, q: &ur10::Joints) -> Isometry3<f64> {
+    scene.robot_base() * ur10::fk(q) * Isometry3::translation(0.0, 0.0, scene.gripper.tcp_offset)
+}
+
+/// The IK solution for a TCP pose nearest the home configuration, if any.
+pub fn reachable(scene: &Scene, tcp: &Isometry3<f64>) -> Option<ur10::Joints> {
+    ur10::ik_nearest(&flange_in_base(scene, tcp), &ur10::HOME)
+}
+
+fn tool_rotation(closing: Vector3<f64>, approach: Vector3<f64>) -> UnitQuaternion<f64> {
+    let z = approach.normalize();
+    let y = (closing - z * closing.dot(&z)).normalize();
+    let x = y.cross(&z);
+    UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(Matrix3::from_columns(
+        &[x, y, z],
+    )))
+}
+
+/// The scene's grasp: explicit, or top-down across the goal's narrowest horizontal extent.
+pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
+    let goal = scene.goal();
+    let w = scene.gripper.width;
+    let half = [0.0, w / 2.0, 0.0];
+    let mk = |pos: Point3<f64>, q: UnitQuaternion<f64>| -> Option<Grasp> {
+        let tcp = Isometry3::from_parts(Translation3::from(pos.coords), q);
+        reachable(scene, &tcp).map(|j| Grasp {
+            position: [pos.x, pos.y, pos.z],
+            quat_wxyz: quat_to_wxyz(&q),
+            o_l: half,
+            o_r: [0.0, -w / 2.0, 0.0],
+            width: w,
+            joints: j,
+        })
+    };
+    match &scene.grasp {
+        crate::scene::GraspSpec::Explicit {
+            position,
+            quat_wxyz,
+        } => {
+            let n = quat_wxyz.iter().map(|x| x * x).sum::<f64>().sqrt();
+            if !(n > 1e-9) || position.iter().chain(quat_wxyz).any(|x| !x.is_finite()) {
+                bail!("explicit grasp needs a finite position and a non-zero quaternion");
+            }
+            let q = quat_from_wxyz(*quat_wxyz);
+            mk(Point3::new(position[0], position[1], position[2]), q)
+                .ok_or_else(|| anyhow::anyhow!("the explicit grasp has no IK solution"))
+        }
+        crate::scene::GraspSpec::Auto { depth } => {
+            let body = bodies
+                .iter()
+                .find(|b| b.role == Role::Goal)
+                .expect("one goal");
+            let (lo, hi) = body.aabb();
+            let yaw = goal.yaw_deg.to_radians();
+            let (ex, ey) = match &goal.shape {
+                Shape::Box { size } => (size[0], size[1]),
+                Shape::Cylinder { radius, .. } | Shape::Sphere { radius } => {
+                    (2.0 * radius, 2.0 * radius)
+                }
+                Shape::Mesh { .. } => (hi.x - lo.x, hi.y - lo.y),
+            };
+            let narrow = ex.min(ey);
+            if narrow >= w {
+                bail!("goal `{}` is {:.3} m across at its narrowest: too wide for the {:.3} m gripper", goal.name, narrow, w);
+            }
+            let axis = if ex <= ey { Vector3::x() } else { Vector3::y() };
+            let axis = match &goal.shape {
+                Shape::Box { .. } => Rotation3::from_axis_angle(&Vector3::z_axis(), yaw) * axis,
+                // Round goals: close across the line from the robot, so the fingers straddle it.
+                Shape::Cylinder { .. } | Shape::Sphere { .. } => {
+                    let d = Vector3::new(
+                        goal.position[0] - scene.robot.position[0],
+                        goal.position[1] - scene.robot.position[1],
+                        0.0,
+                    );
+                    Vector3::new(-d.y, d.x, 0.0).normalize()
+                }
+                Shape::Mesh { .. } => axis,
+            };
+            let top = hi.z;
+            let d = depth.clamp(0.0, (hi.z - lo.z) / 2.0);
+            let c = Point3::new(goal.position[0], goal.position[1], top - d);
+            let down = -Vector3::z();
+            let candidates = [tool_rotation(axis, down), tool_rotation(-axis, down)];
+            let mut best: Option<(f64, Grasp)> = None;
+            for q in candidates {
+                if let Some(g) = mk(c, q) {
+                    let cost: f64 = (0..6).map(|i| (g.joints[i] - ur10::HOME[i]).powi(2)).sum();
+                    if best.as_ref().map(|(b, _)| cost < *b).unwrap_or(true) {
+                        best = Some((cost, g));
+                    }
+                }
+            }
+            best.map(|(_, g)| g).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "no top-down grasp of `{}` at [{:.3}, {:.3}, {:.3}] is reachable by the UR10",
+                    goal.name,
+                    c.x,
+                    c.y,
+                    c.z
+                )
+            })
+        }
+    }
+}
+
+/// SplitMix64: small, fast, and the same everywhere.
+pub struct Rng(u64);
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed ^ 0x9E37_79B9_7F4A_7C15)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    pub fn range(&mut self, a: f64, b: f64) -> f64 {
+        a + (b - a) * self.uniform()
+    }
+    /// Standard normal (Box–Muller).
+    pub fn normal(&mut self) -> f64 {
+        let u1 = self.uniform().max(1e-300);
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+    }
+    /// A uniformly distributed unit vector.
+    pub fn unit_vector(&mut self) -> Vector3<f64> {
+        loop {
+            let v = Vector3::new(self.normal(), self.normal(), self.normal());
+            if v.norm() > 1e-9 {
+                return v.normalize();
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Start {
+    pub id: usize,
+    pub position: [f64; 3],
+    pub quat_wxyz: [f64; 4],
+    pub blocked: bool,
+    /// Distance from the TCP to the nearest object (m).
+    pub clearance: f64,
+    pub joints: [f64; 6],
+}
+
+/// Smallest distance from the segment a→b to any obstacle (goal excluded), sampled at ≤ 5 mm.
+pub fn segment_clearance(bodies: &[Body], a: &Point3<f64>, b: &Point3<f64>) -> f64 {
+    let n = (((b - a).norm() / 0.005).ceil() as usize).max(1);
+    let mut best = f64::INFINITY;
+    for i in 0..=n {
+        let p = a + (b - a) * (i as f64 / n as f64);
+        for body in bodies.iter().filter(|b| b.role == Role::Obstacle) {
+            best = best.min(body.distance_to_point(&p));
+        }
+    }
+    best
+}
+
+/// Start poses: reachable, above the table by the gripper radius, at least the gripper radius
+/// from every object, tagged blocked when the straight segment to x* passes within the gripper
+/// radius of an obstacle. Deterministic by the scene's seed.
+pub fn starts_for(scene: &Scene, bodies: &[Body], grasp: &Grasp) -> Result<Vec<Start>> {
+    let s = &scene.starts;
+    let r = scene.gripper.radius;
+    let mut rng = Rng::new(s.seed);
+    let goal = Point3::new(grasp.position[0], grasp.position[1], grasp.position[2]);
+    let q_star = quat_from_wxyz(grasp.quat_wxyz);
+    let (mut blocked, mut unblocked) = (Vec::new(), Vec::new());
+    let max_tries = 200_000;
+    for _ in 0..max_tries {
+        if blocked.len() >= s.blocked && unblocked.len() >= s.unblocked {
+            break;
+        }
+        let p = Point3::new(
+            rng.range(s.region_min[0], s.region_max[0]),
+            rng.range(s.region_min[1], s.region_max[1]),
+            rng.range(s.region_min[2], s.region_max[2]),
+        );
+        let axis = Unit::new_normalize(rng.unit_vector());
+        let angle = rng.uniform() * s.max_tilt_deg.to_radians();
+        let q = q_star * UnitQuaternion::from_axis_angle(&axis, angle);
+        if p.z < r {
+            continue;
+        }
+        let clearance = bodies
+            .iter()
+            .map(|b| b.distance_to_point(&p))
+            .fold(f64::INFINITY, f64::min);
+        if clearance < r {
+            continue;
+        }
+        let is_blocked = segment_clearance(bodies, &p, &goal) < r;
+        if (is_blocked && blocked.len() >= s.blocked)
+            || (!is_blocked && unblocked.len() >= s.unblocked)
+        {
+            continue;
+        }
+        let tcp = Isometry3::from_parts(Translation3::from(p.coords), q);
+        let Some(joints) = reachable(scene, &tcp) else {
+            continue;
+        };
+        let st = Start {
+            id: 0,
+            position: [p.x, p.y, p.z],
+            quat_wxyz: quat_to_wxyz(&q),
+            blocked: is_blocked,
+            clearance,
+            joints,
+        };
+        if is_blocked {
+            blocked.push(st);
+        } else {
+            unblocked.push(st);
+        }
+    }
+    if blocked.len() < s.blocked || unblocked.len() < s.unblocked {
+        bail!(
+            "found {}/{} blocked and {}/{} unblocked starts in {max_tries} tries: widen `starts.region_min/max` or ask for fewer",
+            blocked.len(),
+            s.blocked,
+            unblocked.len(),
+            s.unblocked
+        );
+    }
+    let mut all: Vec<Start> = blocked.into_iter().chain(unblocked).collect();
+    for (i, st) in all.iter_mut().enumerate() {
+        st.id = i;
+    }
+    Ok(all)
+}

@@ -1,0 +1,171 @@
+//! File formats: PNG (RGB8, gray8) and `.npy` (little-endian f32 / u8, C order), readable by
+//! numpy and every image tool. Readers give errors that name what is wrong.
+
+use std::io::Cursor;
+
+use anyhow::{anyhow, bail, Context, Result};
+use npyz::WriterBuilder;
+
+#[derive(Debug)]
+pub struct Image {
+    pub w: usize,
+    pub h: usize,
+    /// 1 (gray) or 3 (RGB) channels, row-major.
+    pub channels: usize,
+    pub data: Vec<u8>,
+}
+
+pub fn encode_png(w: usize, h: usize, channels: usize, data: &[u8]) -> Result<Vec<u8>> {
+    if data.len() != w * h * channels {
+        bail!(
+            "image buffer has {} bytes, {w}x{h}x{channels} needs {}",
+            data.len(),
+            w * h * channels
+        );
+    }
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
+        enc.set_color(if channels == 3 {
+            png::ColorType::Rgb
+        } else {
+            png::ColorType::Grayscale
+        });
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_compression(png::Compression::Balanced);
+        let mut wr = enc.write_header()?;
+        wr.write_image_data(data)?;
+    }
+    Ok(out)
+}
+
+/// Decodes an 8-bit gray, gray+alpha, RGB or RGBA PNG into gray or RGB (alpha dropped).
+pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
+    let mut dec = png::Decoder::new(Cursor::new(bytes));
+    dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = dec
+        .read_info()
+        .map_err(|e| anyhow!("{what}: not a readable PNG: {e}"))?;
+    let mut buf = vec![
+        0u8;
+        reader
+            .output_buffer_size()
+            .ok_or_else(|| anyhow!("{what}: PNG too large"))?
+    ];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| anyhow!("{what}: corrupt PNG: {e}"))?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    buf.truncate(info.buffer_size());
+    let (channels, data) = match info.color_type {
+        png::ColorType::Grayscale => (1, buf),
+        png::ColorType::GrayscaleAlpha => (1, buf.chunks(2).map(|c| c[0]).collect()),
+        png::ColorType::Rgb => (3, buf),
+        png::ColorType::Rgba => (3, buf.chunks(4).flat_map(|c| [c[0], c[1], c[2]]).collect()),
+        png::ColorType::Indexed => bail!("{what}: indexed PNG was not expanded"),
+    };
+    Ok(Image {
+        w,
+        h,
+        channels,
+        data,
+    })
+}
+
+pub fn encode_npy_f32(shape: &[usize], data: &[f32]) -> Result<Vec<u8>> {
+    let n: usize = shape.iter().product();
+    if n != data.len() {
+        bail!("npy: shape {shape:?} needs {n} values, got {}", data.len());
+    }
+    let mut cur = Cursor::new(Vec::new());
+    {
+        let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape)
+            .writer(&mut cur)
+            .begin_nd()?;
+        w.extend(data.iter().copied())?;
+        w.finish()?;
+    }
+    Ok(cur.into_inner())
+}
+
+pub fn encode_npy_u8(shape: &[usize], data: &[u8]) -> Result<Vec<u8>> {
+    let n: usize = shape.iter().product();
+    if n != data.len() {
+        bail!("npy: shape {shape:?} needs {n} values, got {}", data.len());
+    }
+    let mut cur = Cursor::new(Vec::new());
+    {
+        let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
+        let mut w = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape)
+            .writer(&mut cur)
+            .begin_nd()?;
+        w.extend(data.iter().copied())?;
+        w.finish()?;
+    }
+    Ok(cur.into_inner())
+}
+
+/// Reads an f32 `.npy` (C order) and checks its shape has `ndim` axes.
+pub fn decode_npy_f32(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize>, Vec<f32>)> {
+    let npy = npyz::NpyFile::new(bytes).with_context(|| format!("{what}: not a .npy file"))?;
+    let shape: Vec<usize> = npy.shape().iter().map(|&s| s as usize).collect();
+    if shape.len() != ndim {
+        bail!("{what}: expected {ndim} axes, file has shape {shape:?}");
+    }
+    if npy.order() != npyz::Order::C {
+        bail!("{what}: Fortran-order arrays are not supported");
+    }
+    let data: Vec<f32> = npy
+        .into_vec()
+        .with_context(|| format!("{what}: expected little-endian f32 data"))?;
+    if data.len() != shape.iter().product::<usize>() {
+        bail!("{what}: shape {shape:?} but {} values", data.len());
+    }
+    Ok((shape, data))
+}
+
+pub fn decode_npy_u8(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize>, Vec<u8>)> {
+    let npy = npyz::NpyFile::new(bytes).with_context(|| format!("{what}: not a .npy file"))?;
+    let shape: Vec<usize> = npy.shape().iter().map(|&s| s as usize).collect();
+    if shape.len() != ndim {
+        bail!("{what}: expected {ndim} axes, file has shape {shape:?}");
+    }
+    let data: Vec<u8> = npy
+        .into_vec()
+        .with_context(|| format!("{what}: expected u8 data"))?;
+    if data.len() != shape.iter().product::<usize>() {
+        bail!("{what}: shape {shape:?} but {} values", data.len());
+    }
+    Ok((shape, data))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn png_and_npy_round_trip() {
+        let data: Vec<u8> = (0..4 * 3 * 3).map(|i| (i * 7) as u8).collect();
+        let img = decode_png(&encode_png(4, 3, 3, &data).unwrap(), "t").unwrap();
+        assert_eq!((img.w, img.h, img.channels), (4, 3, 3));
+        assert_eq!(img.data, data);
+        let f: Vec<f32> = (0..24).map(|i| i as f32 * 0.5 - 3.0).collect();
+        let (shape, back) =
+            decode_npy_f32(&encode_npy_f32(&[2, 3, 4], &f).unwrap(), "t", 3).unwrap();
+        assert_eq!(shape, [2, 3, 4]);
+        assert_eq!(back, f);
+        assert!(decode_npy_f32(b"garbage", "x.npy", 3)
+            .unwrap_err()
+            .to_string()
+            .contains("x.npy"));
+        assert!(decode_png(b"garbage", "v.png")
+            .unwrap_err()
+            .to_string()
+            .contains("v.png"));
+    }
+}

@@ -1,0 +1,122 @@
+//! Helpers the stages share: reading the scene and the posed views from their inputs.
+
+use std::collections::BTreeMap;
+
+use anyhow::{bail, Context, Result};
+use flow::{InputFiles, StageCtx};
+use geom::camera::{parse_transforms, Transforms};
+use geom::scene::{Body, Scene};
+use serde::{Deserialize, Serialize};
+
+/// The scene from the `scene` input (one .ron file) with meshes from the `meshes` input.
+pub fn load_scene(ctx: &StageCtx) -> Result<(Scene, Vec<Body>)> {
+    let scene_in = ctx.input("scene")?;
+    let meshes = ctx.input("meshes")?;
+    scene_from(scene_in, meshes)
+}
+
+pub fn scene_from(scene_in: &InputFiles, meshes: &InputFiles) -> Result<(Scene, Vec<Body>)> {
+    let (name, path) = match scene_in.files.iter().next() {
+        Some(x) if scene_in.files.len() == 1 => x,
+        _ => bail!(
+            "input `{}` must be exactly one scene file",
+            scene_in.node_name
+        ),
+    };
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading scene {name}"))?;
+    let resolve = |p: &str| -> Result<String> { meshes.read_string(p) };
+    let scene = Scene::parse(&text, name, &resolve)?;
+    let bodies = scene.bodies(&resolve)?;
+    Ok((scene, bodies))
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ObjectInfo {
+    pub name: String,
+    /// "goal" or "obstacle".
+    pub role: String,
+    /// Value in the instance images.
+    pub id: u8,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ObjectsJson {
+    pub goal: String,
+    pub objects: Vec<ObjectInfo>,
+}
+
+/// Posed views: cameras, view names (`000`…), RGB and instance-image paths, objects.
+pub struct Views<'a> {
+    pub transforms: Transforms,
+    pub names: Vec<String>,
+    pub objects: ObjectsJson,
+    pub input: &'a InputFiles,
+}
+
+impl<'a> Views<'a> {
+    pub fn read(input: &'a InputFiles) -> Result<Views<'a>> {
+        let transforms = parse_transforms(
+            &input.read_string("transforms.json")?,
+            &format!("{}: transforms.json", input.node_name),
+        )?;
+        let objects: ObjectsJson = serde_json::from_str(&input.read_string("objects.json")?)
+            .with_context(|| format!("{}: objects.json", input.node_name))?;
+        let names = transforms
+            .file_paths
+            .iter()
+            .map(|p| {
+                let stem = p.rsplit('/').next().unwrap_or(p);
+                stem.split('.').next().unwrap_or(stem).to_string()
+            })
+            .collect();
+        Ok(Views {
+            transforms,
+            names,
+            objects,
+            input,
+        })
+    }
+    pub fn rgb(&self, i: usize) -> Result<geom::io::Image> {
+        let rel = format!("images/{}.png", self.names[i]);
+        geom::io::decode_png(&self.input.read(&rel)?, &rel)
+    }
+    pub fn instances(&self, i: usize) -> Result<geom::io::Image> {
+        let rel = format!("instances/{}.png", self.names[i]);
+        let img = geom::io::decode_png(&self.input.read(&rel)?, &rel)?;
+        if img.channels != 1 {
+            bail!("{rel}: instance images must be 8-bit gray");
+        }
+        Ok(img)
+    }
+}
+
+/// Reads `masks.json` and the binary masks of one view (object name -> mask).
+pub fn read_masks(
+    input: &InputFiles,
+    view: &str,
+    objects: &[ObjectInfo],
+) -> Result<BTreeMap<String, (usize, usize, Vec<bool>)>> {
+    let mut out = BTreeMap::new();
+    for o in objects {
+        let rel = format!("masks/{view}_{}.png", o.name);
+        let img = geom::io::decode_png(&input.read(&rel)?, &rel)?;
+        out.insert(
+            o.name.clone(),
+            (
+                img.w,
+                img.h,
+                img.data.chunks(img.channels).map(|c| c[0] > 127).collect(),
+            ),
+        );
+    }
+    Ok(out)
+}
+
+/// Writes a float array as `.npy`, refusing non-finite values (a NaN never becomes an artifact).
+pub fn write_npy_f32(ctx: &StageCtx, rel: &str, shape: &[usize], data: &[f32]) -> Result<()> {
+    if let Some(i) = data.iter().position(|x| !x.is_finite()) {
+        bail!("{rel}: non-finite value at flat index {i}");
+    }
+    ctx.write(rel, &geom::io::encode_npy_f32(shape, data)?)
+}

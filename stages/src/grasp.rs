@@ -1,0 +1,40 @@
+//! grasp: the target grasp (x*, q*, finger offsets o_l, o_r), a deterministic stand-in for
+//! AnyGrasp: top-down across the goal's narrowest horizontal extent, reachable by the UR10.
+
+use anyhow::Result;
+use flow::{StageCtx, TypedStage};
+use serde::{Deserialize, Serialize};
+
+use crate::common::load_scene;
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct GraspParams {}
+
+pub struct Grasp;
+
+impl TypedStage for Grasp {
+    type Params = GraspParams;
+    const NAME: &'static str = "grasp";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["scene", "meshes"];
+
+    fn run(&self, _: &GraspParams, ctx: &mut StageCtx) -> Result<()> {
+        let (scene, bodies) = load_scene(ctx)?;
+        let g = geom::grasp::grasp_for(&scene, &bodies)?;
+        tracing::info!("grasp at {:?}, q {:?}", g.position, g.quat_wxyz);
+        ctx.write_json("grasp.json", &g)
+    }
+}
+
+pub fn read_grasp(input: &flow::InputFiles) -> Result<geom::grasp::Grasp> {
+    let g: geom::grasp::Grasp = serde_json::from_str(&input.read_string("grasp.json")?)?;
+    if g.position
+        .iter()
+        .chain(&g.quat_wxyz)
+        .any(|x| !x.is_finite())
+    {
+        anyhow::bail!("{}: grasp.json has non-finite values", input.node_name);
+    }
+    Ok(g)
+}

@@ -1,0 +1,112 @@
+//! render: the scene's posed views — RGB and instance PNGs and nerfstudio `transforms.json`.
+
+use anyhow::{bail, Result};
+use flow::{StageCtx, TypedStage};
+use geom::scene::Role;
+use serde::{Deserialize, Serialize};
+
+use crate::common::{load_scene, ObjectInfo, ObjectsJson};
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct RenderParams {
+    /// Overrides the scene's view count (the view-count ablation).
+    pub views: Option<usize>,
+    /// Overrides the scene's image size.
+    pub width: Option<usize>,
+    pub height: Option<usize>,
+}
+
+pub struct Render;
+
+impl TypedStage for Render {
+    type Params = RenderParams;
+    const NAME: &'static str = "render";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["scene", "meshes"];
+
+    fn run(&self, p: &RenderParams, ctx: &mut StageCtx) -> Result<()> {
+        let (mut scene, bodies) = load_scene(ctx)?;
+        if let Some(v) = p.views {
+            scene.cameras.count = v;
+        }
+        if let Some(w) = p.width {
+            scene.cameras.width = w;
+        }
+        if let Some(h) = p.height {
+            scene.cameras.height = h;
+        }
+        if scene.cameras.count == 0 || scene.cameras.width == 0 || scene.cameras.height == 0 {
+            bail!("render: views, width and height must be positive");
+        }
+        if bodies.len() > 254 {
+            bail!("render: at most 254 objects fit the 8-bit instance images");
+        }
+        let cams = scene.cameras()?;
+        let table = scene.table_body();
+        let t0 = std::time::Instant::now();
+        let mut paths = Vec::new();
+        let goal_id = scene
+            .objects
+            .iter()
+            .position(|o| o.role == Role::Goal)
+            .expect("one goal") as u8
+            + 1;
+        for (i, cam) in cams.iter().enumerate() {
+            let view = geom::render::render_view(&scene, &bodies, &table, cam);
+            if !view.instance.contains(&goal_id) {
+                bail!("view {i:03}: the goal `{}` is not visible (occluded or out of frame): move the cameras or the obstacles", scene.goal().name);
+            }
+            let name = format!("{i:03}");
+            ctx.write(
+                &format!("images/{name}.png"),
+                &geom::io::encode_png(cam.w, cam.h, 3, &view.rgb)?,
+            )?;
+            ctx.write(
+                &format!("instances/{name}.png"),
+                &geom::io::encode_png(cam.w, cam.h, 1, &view.instance)?,
+            )?;
+            paths.push(format!("images/{name}.png"));
+            ctx.progress(i as u64 + 1, cams.len() as u64, "views")?;
+        }
+        let secs = t0.elapsed().as_secs_f64();
+        tracing::info!(
+            "rendered {} views of {}x{} in {:.3} s ({:.1} views/s)",
+            cams.len(),
+            cams[0].w,
+            cams[0].h,
+            secs,
+            cams.len() as f64 / secs
+        );
+        ctx.write_json(
+            "transforms.json",
+            &geom::camera::transforms_json(&cams, &paths, scene.cameras.near, scene.cameras.far),
+        )?;
+        let objects = ObjectsJson {
+            goal: scene.goal().name.clone(),
+            objects: scene
+                .objects
+                .iter()
+                .enumerate()
+                .map(|(i, o)| ObjectInfo {
+                    name: o.name.clone(),
+                    role: if o.role == Role::Goal {
+                        "goal".into()
+                    } else {
+                        "obstacle".into()
+                    },
+                    id: i as u8 + 1,
+                })
+                .collect(),
+        };
+        ctx.write_json("objects.json", &objects)
+    }
+
+    fn show(
+        &self,
+        outputs: &flow::InputFiles,
+        dir: &std::path::Path,
+    ) -> Result<Vec<std::path::PathBuf>> {
+        crate::preview::contact_sheet_from_views(outputs, None, None, None, dir)
+    }
+}

@@ -1,0 +1,48 @@
+//! starts: start poses that are reachable, above the table, clear of every object by the
+//! gripper radius, and tagged blocked/unblocked by the straight segment to x*.
+
+use anyhow::Result;
+use flow::{StageCtx, TypedStage};
+use serde::{Deserialize, Serialize};
+
+use crate::common::load_scene;
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct StartsParams {
+    /// Override the scene's counts and seed (e.g. the position-only protocol's 20 + 20).
+    pub blocked: Option<usize>,
+    pub unblocked: Option<usize>,
+    pub seed: Option<u64>,
+}
+
+pub struct Starts;
+
+impl TypedStage for Starts {
+    type Params = StartsParams;
+    const NAME: &'static str = "starts";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["scene", "meshes", "grasp"];
+
+    fn run(&self, p: &StartsParams, ctx: &mut StageCtx) -> Result<()> {
+        let (mut scene, bodies) = load_scene(ctx)?;
+        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        if let Some(b) = p.blocked {
+            scene.starts.blocked = b;
+        }
+        if let Some(u) = p.unblocked {
+            scene.starts.unblocked = u;
+        }
+        if let Some(s) = p.seed {
+            scene.starts.seed = s;
+        }
+        let starts = geom::grasp::starts_for(&scene, &bodies, &grasp)?;
+        let blocked = starts.iter().filter(|s| s.blocked).count();
+        tracing::info!("{} starts ({blocked} blocked)", starts.len());
+        ctx.write_json("starts.json", &starts)
+    }
+}
+
+pub fn read_starts(input: &flow::InputFiles) -> Result<Vec<geom::grasp::Start>> {
+    Ok(serde_json::from_str(&input.read_string("starts.json")?)?)
+}
