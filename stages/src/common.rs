@@ -91,12 +91,15 @@ impl<'a> Views<'a> {
     }
 }
 
-/// Reads `masks.json` and the binary masks of one view (object name -> mask).
+/// A binary mask: width, height, row-major pixels.
+pub type Mask = (usize, usize, Vec<bool>);
+
+/// The binary masks of one view (object name -> mask).
 pub fn read_masks(
     input: &InputFiles,
     view: &str,
     objects: &[ObjectInfo],
-) -> Result<BTreeMap<String, (usize, usize, Vec<bool>)>> {
+) -> Result<BTreeMap<String, Mask>> {
     let mut out = BTreeMap::new();
     for o in objects {
         let rel = format!("masks/{view}_{}.png", o.name);
