@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// Which benchmark: noop.
+    /// Which benchmark: noop, edt, render.
     pub name: String,
     #[arg(long)]
     pub json: bool,
@@ -49,7 +49,9 @@ pub fn print(bench: &str, figures: &[Figure], json: bool) {
 pub fn run(b: BenchArgs) -> Result<i32> {
     let figures = match b.name.as_str() {
         "noop" => noop()?,
-        other => bail!("unknown benchmark `{other}` (benchmarks: noop)"),
+        "edt" => edt(),
+        "render" => render()?,
+        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render)"),
     };
     print(&b.name, &figures, b.json);
     Ok(0)
@@ -176,4 +178,80 @@ fn noop() -> Result<Vec<Figure>> {
             unit: "ms",
         },
     ])
+}
+
+/// Signed EDT throughput on one thread: random blob masks of several sizes.
+fn edt() -> Vec<Figure> {
+    let mut out = Vec::new();
+    for &(w, h) in &[(96usize, 96usize), (512, 512), (1024, 1024)] {
+        let mut rng = geom::grasp::Rng::new(7);
+        let mut mask = vec![false; w * h];
+        for _ in 0..12 {
+            let (cx, cy, r) = (
+                rng.range(0.0, w as f64),
+                rng.range(0.0, h as f64),
+                rng.range(0.03, 0.15) * w as f64,
+            );
+            for y in 0..h {
+                for x in 0..w {
+                    if (x as f64 - cx).powi(2) + (y as f64 - cy).powi(2) < r * r {
+                        mask[y * w + x] = true;
+                    }
+                }
+            }
+        }
+        let mut o = vec![0f32; w * h];
+        let mut t = vec![0f32; w * h];
+        let mut s = geom::edt::Scratch::new(w.max(h));
+        let reps = (20_000_000 / (w * h)).max(3);
+        let mut best = f64::INFINITY;
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            for _ in 0..reps {
+                geom::edt::signed_edt_with(
+                    std::hint::black_box(&mask),
+                    w,
+                    h,
+                    &mut o,
+                    &mut t,
+                    &mut s,
+                );
+            }
+            best = best.min(t0.elapsed().as_secs_f64() / reps as f64);
+        }
+        out.push(Figure {
+            case: format!("{w}x{h}"),
+            metric: "mpix_per_s",
+            value: (w * h) as f64 / best / 1e6,
+            unit: "Mpixel/s",
+        });
+    }
+    out
+}
+
+/// Render throughput (views/s) on the bundled scenes at their default resolution, all cores.
+fn render() -> Result<Vec<Figure>> {
+    let mut out = Vec::new();
+    for name in ["book", "orange8"] {
+        let text = std::fs::read_to_string(format!("scenes/{name}.ron"))?;
+        let none = |p: &str| -> Result<String> {
+            Ok(std::fs::read_to_string(format!("scenes/meshes/{p}"))?)
+        };
+        let scene = geom::scene::Scene::parse(&text, name, &none)?;
+        let bodies = scene.bodies(&none)?;
+        let table = scene.table_body();
+        let cams = scene.cameras()?;
+        let t0 = Instant::now();
+        for c in &cams {
+            std::hint::black_box(geom::render::render_view(&scene, &bodies, &table, c));
+        }
+        let s = t0.elapsed().as_secs_f64();
+        out.push(Figure {
+            case: format!("{name},{}x{}", cams[0].w, cams[0].h),
+            metric: "views_per_s",
+            value: cams.len() as f64 / s,
+            unit: "views/s",
+        });
+    }
+    Ok(out)
 }

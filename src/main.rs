@@ -2,6 +2,7 @@
 //! the few commands of its own (`ur10`, `bench`) are in their own modules.
 
 mod bench;
+mod ur10;
 
 use clap::{Parser, Subcommand};
 
@@ -22,6 +23,9 @@ enum Cmd {
     Flow(flow::cli::Command),
     /// Benchmarks: one JSON object per line with --json, a table otherwise.
     Bench(bench::BenchArgs),
+    /// UR10 kinematics (JSON out).
+    #[command(subcommand)]
+    Ur10(ur10::Ur10Cmd),
 }
 
 fn main() {
@@ -30,6 +34,7 @@ fn main() {
     let result = match cli.command {
         Cmd::Flow(c) => flow::cli::dispatch(c, &registry),
         Cmd::Bench(b) => bench::run(b),
+        Cmd::Ur10(c) => ur10::run(c),
     };
     match result {
         Ok(code) => std::process::exit(code),

@@ -143,13 +143,9 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
                 }
             }
             best.map(|(_, g)| g).ok_or_else(|| {
-                anyhow::anyhow!(
-                    "no top-down grasp of `{}` at [{:.3}, {:.3}, {:.3}] is reachable by the UR10",
-                    goal.name,
-                    c.x,
-                    c.y,
-                    c.z
-                )
+                let b = scene.robot.position;
+                let dist = ((c.x - b[0]).powi(2) + (c.y - b[1]).powi(2) + (c.z - b[2]).powi(2)).sqrt();
+                anyhow::anyhow!("goal `{}` is out of UR10 reach: no top-down grasp at [{:.3}, {:.3}, {:.3}] ({dist:.3} m from the base) has an IK solution", goal.name, c.x, c.y, c.z)
             })
         }
     }

@@ -207,9 +207,10 @@ pub fn ik_nearest(target: &Isometry3<f64>, seed: &Joints) -> Option<Joints> {
         })
 }
 
-/// A documented home configuration: arm up and bent, tool pointing down.
+/// The documented home configuration: facing +x of the base (θ1 = π: at θ1 = 0 this DH reaches
+/// toward −x), upper arm up, forearm forward, tool pointing straight down.
 pub const HOME: Joints = [
-    0.0,
+    std::f64::consts::PI,
     -std::f64::consts::FRAC_PI_2,
     std::f64::consts::FRAC_PI_2,
     -std::f64::consts::FRAC_PI_2,
@@ -274,6 +275,14 @@ mod tests {
             with8 > 5000,
             "most generic poses have 8 solutions; got {with8}"
         );
+    }
+
+    #[test]
+    fn home_faces_plus_x_with_the_tool_down() {
+        let t = fk(&HOME);
+        let p = t.translation.vector;
+        assert!(p.x > 0.5 && p.z > 0.5, "{p}");
+        assert!((t.rotation * Vector3::z() + Vector3::z()).norm() < 1e-9);
     }
 
     #[test]

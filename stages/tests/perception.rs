@@ -1,0 +1,240 @@
+//! The perception stages end to end on the bundled `ci` scene, through the runner.
+
+use std::path::{Path, PathBuf};
+
+use flow::exec::{execute, RunOptions, RunReport};
+use flow::{Plan, Spec, Store};
+
+const PIPELINE: &str = r#"(
+    sources: { "scene": "scenes/{scene}.ron", "meshes": "scenes/meshes", "capture": "captures/{scene}" },
+    steps: {
+        "render": (inputs: { "scene": "scene", "meshes": "meshes" }),
+        "import": (inputs: { "capture": "capture" }),
+        "masks": (inputs: { "views": "render" }),
+        "fields2d": (inputs: { "masks": "masks" }),
+        "grasp": (inputs: { "scene": "scene", "meshes": "meshes" }),
+        "starts": (inputs: { "scene": "scene", "meshes": "meshes", "grasp": "grasp" }),
+        "preview": (inputs: { "views": "render", "masks": "masks", "grasp": "grasp", "starts": "starts" }),
+    },
+    studies: {
+        "rendered": (scenes: ["ci"], targets: ["fields2d", "preview"]),
+        "imported": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "imp", inputs: { "masks.views": "import" })]),
+        "noisy": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "n", params: { "masks.morph_px": 2, "masks.drop_goal_pct": 50.0, "masks.seed": 4 })]),
+    },
+)"#;
+
+struct Project {
+    dir: PathBuf,
+}
+
+impl Project {
+    fn new(name: &str) -> Project {
+        let dir =
+            std::env::temp_dir().join(format!("npf-perception-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(dir.join("scenes/meshes")).unwrap();
+        std::fs::create_dir_all(dir.join("captures/ci")).unwrap();
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        std::fs::copy(root.join("scenes/ci.ron"), dir.join("scenes/ci.ron")).unwrap();
+        std::fs::write(dir.join("scenes/meshes/README.md"), "meshes\n").unwrap();
+        std::fs::write(dir.join("captures/ci/placeholder.txt"), "").unwrap();
+        std::fs::write(dir.join("pipeline.ron"), PIPELINE).unwrap();
+        Project { dir }
+    }
+    fn run(&self, study: &str, threads: usize) -> (Plan, RunReport) {
+        let spec = Spec::load(&self.dir.join("pipeline.ron")).unwrap();
+        let plan = Plan::build(&spec, &stages::registry()).unwrap();
+        let nodes = plan.nodes_of(&[study.to_string()]).unwrap();
+        let store = Store::open(&self.dir.join("artifacts")).unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let report = pool.install(|| {
+            execute(
+                &plan,
+                &nodes,
+                &store,
+                &RunOptions {
+                    jobs: threads,
+                    ..Default::default()
+                },
+            )
+        });
+        for r in &report.results {
+            assert!(r.error.is_none(), "{}: {:?}", r.name, r.error);
+        }
+        (plan, report)
+    }
+    fn outputs(&self, report: &RunReport, name: &str) -> flow::key::Outputs {
+        report
+            .results
+            .iter()
+            .find(|r| r.name == name)
+            .unwrap_or_else(|| panic!("no node {name}"))
+            .outputs
+            .clone()
+            .unwrap()
+    }
+    fn files(&self, report: &RunReport, name: &str) -> flow::InputFiles {
+        let store = Store::open(&self.dir.join("artifacts")).unwrap();
+        flow::InputFiles {
+            node_name: name.into(),
+            files: self
+                .outputs(report, name)
+                .iter()
+                .map(|(k, h)| (k.clone(), store.blob_path(h)))
+                .collect(),
+        }
+    }
+}
+
+impl Drop for Project {
+    fn drop(&mut self) {
+        for (_, p) in flow::store::walk_files(&self.dir).unwrap_or_default() {
+            let _ = flow::store::make_writable(&p);
+        }
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+#[test]
+fn ci_scene_renders_and_produces_fields() {
+    let p = Project::new("fields");
+    let (_, r) = p.run("rendered", 2);
+    let render = p.outputs(&r, "render[scene=ci]");
+    assert_eq!(
+        render.keys().filter(|k| k.starts_with("images/")).count(),
+        12
+    );
+    assert_eq!(
+        render
+            .keys()
+            .filter(|k| k.starts_with("instances/"))
+            .count(),
+        12
+    );
+    let fields = p.files(&r, "fields2d[scene=ci]");
+    let (shape, data) = geom::io::decode_npy_f32(
+        &std::fs::read(fields.path("fields/000.npy").unwrap()).unwrap(),
+        "f",
+        3,
+    )
+    .unwrap();
+    assert_eq!(shape, [32, 32, 3]);
+    assert!(data.iter().all(|x| x.is_finite()));
+    // The field is lowest on the goal.
+    let masks = p.files(&r, "masks[scene=ci]");
+    let goal = geom::io::decode_png(
+        &std::fs::read(masks.path("masks/000_block.png").unwrap()).unwrap(),
+        "m",
+    )
+    .unwrap();
+    let (mut on, mut off) = (f32::INFINITY, f32::INFINITY);
+    for (k, px) in goal.data.iter().enumerate() {
+        if *px > 0 {
+            on = on.min(data[k * 3])
+        } else {
+            off = off.min(data[k * 3])
+        }
+    }
+    assert!(on < off, "goal pixels {on} vs elsewhere {off}");
+    assert!(p
+        .outputs(&r, "preview[scene=ci]")
+        .contains_key("contact_sheet.png"));
+}
+
+#[test]
+fn same_key_same_bytes_with_one_and_two_threads() {
+    let a = Project::new("t1");
+    let b = Project::new("t2");
+    let (_, ra) = a.run("rendered", 1);
+    let (_, rb) = b.run("rendered", 2);
+    for name in [
+        "render[scene=ci]",
+        "masks[scene=ci]",
+        "fields2d[scene=ci]",
+        "starts[scene=ci]",
+        "preview[scene=ci]",
+    ] {
+        assert_eq!(a.outputs(&ra, name), b.outputs(&rb, name), "{name}");
+    }
+}
+
+#[test]
+fn render_export_import_gives_the_same_downstream_hashes() {
+    let p = Project::new("import");
+    let (_, r) = p.run("rendered", 2);
+    let cap = p.dir.join("captures/ci");
+    std::fs::remove_file(cap.join("placeholder.txt")).unwrap();
+    stages::import::export_capture(&p.files(&r, "render[scene=ci]"), &cap).unwrap();
+    let (_, ri) = p.run("imported", 2);
+    let imported = "masks[scene=ci,variant=imp]";
+    assert_eq!(p.outputs(&r, "masks[scene=ci]"), p.outputs(&ri, imported));
+    assert_eq!(
+        p.outputs(&r, "fields2d[scene=ci]"),
+        p.outputs(&ri, "fields2d[scene=ci,variant=imp]")
+    );
+    // A corrupt capture image is a clear error naming the file.
+    let img = cap.join("images/003.png");
+    std::fs::write(&img, b"not a png").unwrap();
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let plan = Plan::build(&spec, &stages::registry()).unwrap();
+    let nodes = plan.nodes_of(&["imported".to_string()]).unwrap();
+    let rep = execute(
+        &plan,
+        &nodes,
+        &Store::open(&p.dir.join("artifacts")).unwrap(),
+        &RunOptions::default(),
+    );
+    let err = rep.results.iter().find_map(|r| r.error.clone()).unwrap();
+    assert!(
+        err.contains("images/003.png") && err.contains("PNG"),
+        "{err}"
+    );
+}
+
+#[test]
+fn mask_noise_is_exact_and_deterministic() {
+    let p = Project::new("noise");
+    let (_, clean) = p.run("rendered", 2);
+    let (_, noisy) = p.run("noisy", 2);
+    let c = p.files(&clean, "masks[scene=ci]");
+    let n = p.files(&noisy, "masks[scene=ci,variant=n]");
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(n.path("masks.json").unwrap()).unwrap()).unwrap();
+    let dropped: Vec<String> = meta["goal_dropped"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
+    let want: Vec<String> = (0..12)
+        .filter(|&i| stages::masks::drops_goal(4, i, 50.0))
+        .map(|i| format!("{i:03}"))
+        .collect();
+    assert_eq!(dropped, want);
+    assert!(!dropped.is_empty() && dropped.len() < 12);
+    let read = |f: &flow::InputFiles, rel: &str| {
+        let i = geom::io::decode_png(&std::fs::read(f.path(rel).unwrap()).unwrap(), rel).unwrap();
+        (
+            i.w,
+            i.h,
+            i.data.iter().map(|&x| x > 127).collect::<Vec<bool>>(),
+        )
+    };
+    for v in 0..12 {
+        let view = format!("{v:03}");
+        let (w, h, wall) = read(&c, &format!("masks/{view}_wall.png"));
+        let (_, _, wall_n) = read(&n, &format!("masks/{view}_wall.png"));
+        assert_eq!(
+            wall_n,
+            geom::fields::morph(&wall, w, h, 2),
+            "view {view}: dilation by exactly 2 px"
+        );
+        let (_, _, goal_n) = read(&n, &format!("masks/{view}_block.png"));
+        if dropped.contains(&view) {
+            assert!(goal_n.iter().all(|b| !b), "dropped goal mask must be empty");
+        }
+    }
+}
