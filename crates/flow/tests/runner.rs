@@ -326,11 +326,10 @@ fn failing_stage_stops_dependents_only() {
     assert!(log.contains("gen was told to fail"), "log: {log}");
     assert_eq!(r.summary(), "ran 2, cached 1, failed 1, skipped 2");
     // Nothing of `a` was published.
-    assert!(LockFile::read(&p.dir.join("pipeline.lock"))
+    assert!(!LockFile::read(&p.dir.join("pipeline.lock"))
         .unwrap()
         .nodes
-        .get("a")
-        .is_none());
+        .contains_key("a"));
 }
 
 #[test]
