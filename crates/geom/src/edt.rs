@@ -239,9 +239,9 @@ mod tests {
         assert_eq!(d[4 * w + 4], -2.0);
         assert_eq!(d[3 * w + 2], 1.0);
         assert_eq!(d[0], (18f32).sqrt());
-        let empty = signed_edt(&vec![false; 16], 4, 4);
+        let empty = signed_edt(&[false; 16], 4, 4);
         assert!(empty.iter().all(|v| *v == f32::INFINITY));
-        let full = signed_edt(&vec![true; 16], 4, 4);
+        let full = signed_edt(&[true; 16], 4, 4);
         assert!(full.iter().all(|v| *v == f32::NEG_INFINITY));
     }
 }
