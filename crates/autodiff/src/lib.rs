@@ -1,0 +1,650 @@
+//! `autodiff`: reverse-mode automatic differentiation on f32 matrices, with faer doing the matrix
+//! products. It knows nothing of fields, rays or robots.
+//!
+//! A [`Tape`] records ops; each op's forward and backward stand side by side in [`Tape::backward`]
+//! and the constructors below. Losses on *input gradients* (∂ψ/∂p) are handled without a second
+//! backward pass: forward-mode tangents are carried through a network as ordinary recorded ops
+//! ([`nn::Mlp::forward_with_tangents`]), so one reverse sweep gives ∂/∂θ of functions of ∂ψ/∂p —
+//! second derivatives included.
+//!
+//! Determinism: every reduction runs in a fixed order; matrix products are split into fixed row
+//! blocks (never by thread count) and each block uses `Par::Seq`, so results are bit-identical
+//! with 1 or N threads.
+
+pub mod nn;
+pub mod optim;
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use rayon::prelude::*;
+
+/// A dense row-major f32 matrix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mat {
+    pub r: usize,
+    pub c: usize,
+    pub d: Vec<f32>,
+}
+
+impl Mat {
+    pub fn zeros(r: usize, c: usize) -> Mat {
+        Mat {
+            r,
+            c,
+            d: vec![0.0; r * c],
+        }
+    }
+    pub fn from_vec(r: usize, c: usize, d: Vec<f32>) -> Mat {
+        assert_eq!(
+            d.len(),
+            r * c,
+            "Mat::from_vec: {r}x{c} needs {} values",
+            r * c
+        );
+        Mat { r, c, d }
+    }
+    pub fn scalar(x: f32) -> Mat {
+        Mat {
+            r: 1,
+            c: 1,
+            d: vec![x],
+        }
+    }
+    pub fn get(&self, i: usize, j: usize) -> f32 {
+        self.d[i * self.c + j]
+    }
+    fn same_shape(&self, o: &Mat, what: &str) {
+        assert!(
+            self.r == o.r && self.c == o.c,
+            "{what}: shapes {}x{} and {}x{} differ",
+            self.r,
+            self.c,
+            o.r,
+            o.c
+        );
+    }
+    fn map(&self, f: impl Fn(f32) -> f32) -> Mat {
+        Mat {
+            r: self.r,
+            c: self.c,
+            d: self.d.iter().map(|&x| f(x)).collect(),
+        }
+    }
+    fn zip(&self, o: &Mat, f: impl Fn(f32, f32) -> f32) -> Mat {
+        self.same_shape(o, "zip");
+        Mat {
+            r: self.r,
+            c: self.c,
+            d: self.d.iter().zip(&o.d).map(|(&a, &b)| f(a, b)).collect(),
+        }
+    }
+    fn add_assign(&mut self, o: &Mat) {
+        self.same_shape(o, "add_assign");
+        for (a, b) in self.d.iter_mut().zip(&o.d) {
+            *a += b;
+        }
+    }
+}
+
+/// Rows per block for matrix products: fixed, so the summation order never depends on threads.
+const BLOCK: usize = 512;
+
+fn mm_into(
+    dst: &mut [f32],
+    a: &[f32],
+    ar: usize,
+    ac: usize,
+    b: &[f32],
+    bc: usize,
+    ta: bool,
+    tb: bool,
+) {
+    // dst (m×n) = op(A) · op(B); op(X) = Xᵀ when the flag is set. Row-major views.
+    let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
+    let n = if tb { b.len() / bc.max(1) } else { bc };
+    let av = if ta {
+        MatRef::from_row_major_slice(a, ar, ac).transpose()
+    } else {
+        MatRef::from_row_major_slice(a, ar, ac)
+    };
+    let bv = if tb {
+        MatRef::from_row_major_slice(b, b.len() / bc.max(1), bc).transpose()
+    } else {
+        MatRef::from_row_major_slice(b, k, bc)
+    };
+    let dv = MatMut::from_row_major_slice_mut(dst, m, n);
+    matmul(dv, Accum::Replace, av, bv, 1.0f32, Par::Seq);
+}
+
+/// C = A · B, parallel over fixed row blocks of A.
+pub fn matmul_ab(a: &Mat, b: &Mat) -> Mat {
+    assert_eq!(a.c, b.r, "matmul: {}x{} · {}x{}", a.r, a.c, b.r, b.c);
+    let mut out = Mat::zeros(a.r, b.c);
+    if a.r == 0 || b.c == 0 {
+        return out;
+    }
+    if a.c == 0 {
+        return out;
+    }
+    out.d
+        .par_chunks_mut(BLOCK * b.c)
+        .zip(a.d.par_chunks(BLOCK * a.c))
+        .for_each(|(o, ab)| {
+            let rows = ab.len() / a.c;
+            mm_into(o, ab, rows, a.c, &b.d, b.c, false, false);
+        });
+    out
+}
+
+/// C = A · Bᵀ (B is n×k), parallel over fixed row blocks of A.
+pub fn matmul_abt(a: &Mat, b: &Mat) -> Mat {
+    assert_eq!(a.c, b.c, "matmul_abt: {}x{} · ({}x{})ᵀ", a.r, a.c, b.r, b.c);
+    let mut out = Mat::zeros(a.r, b.r);
+    if a.r == 0 || b.r == 0 || a.c == 0 {
+        return out;
+    }
+    out.d
+        .par_chunks_mut(BLOCK * b.r)
+        .zip(a.d.par_chunks(BLOCK * a.c))
+        .for_each(|(o, ab)| {
+            let rows = ab.len() / a.c;
+            mm_into(o, ab, rows, a.c, &b.d, b.c, false, true);
+        });
+    out
+}
+
+/// C = Aᵀ · B (A is m×k, B is m×n): per-block partial products summed in block order.
+pub fn matmul_atb(a: &Mat, b: &Mat) -> Mat {
+    assert_eq!(a.r, b.r, "matmul_atb: ({}x{})ᵀ · {}x{}", a.r, a.c, b.r, b.c);
+    let (k, n) = (a.c, b.c);
+    if a.r == 0 || k == 0 || n == 0 {
+        return Mat::zeros(k, n);
+    }
+    let parts: Vec<Vec<f32>> =
+        a.d.par_chunks(BLOCK * k)
+            .zip(b.d.par_chunks(BLOCK * n))
+            .map(|(ab, bb)| {
+                let rows = ab.len() / k;
+                let mut o = vec![0f32; k * n];
+                mm_into(&mut o, ab, rows, k, bb, n, true, false);
+                o
+            })
+            .collect();
+    let mut out = Mat::zeros(k, n);
+    for p in parts {
+        for (o, x) in out.d.iter_mut().zip(&p) {
+            *o += x;
+        }
+    }
+    out
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct Var(pub usize);
+
+#[derive(Debug, Clone)]
+enum Op {
+    Leaf,
+    MatMul(Var, Var),
+    AddBias(Var, Var),
+    Add(Var, Var),
+    Sub(Var, Var),
+    Mul(Var, Var),
+    Div(Var, Var),
+    Scale(Var, f32),
+    AddScalar(Var),
+    Softplus(Var),
+    Sigmoid(Var),
+    Sin(Var),
+    Cos(Var),
+    Exp(Var),
+    Log(Var),
+    Sqrt(Var),
+    Relu(Var),
+    Sum(Var),
+    /// Row sums: r×c -> r×1.
+    SumCols(Var),
+    /// r×1 -> r×c, each row's value repeated.
+    BroadcastCols(Var),
+    /// 1×c -> r×c.
+    BroadcastRows(Var),
+    ColSlice(Var, usize, usize),
+    ConcatCols(Vec<Var>),
+    GatherRows(Var, Vec<usize>),
+    /// Sum of consecutive groups of `n` rows: (g·n)×c -> g×c.
+    SegmentSum(Var, usize),
+    /// Each row repeated `n` times: g×c -> (g·n)×c.
+    RepeatRows(Var, usize),
+    /// Exclusive cumulative sum down each consecutive group of `n` rows (transmittance).
+    SegmentCumsumExcl(Var, usize),
+}
+
+struct Node {
+    val: Mat,
+    op: Op,
+}
+
+/// Records a computation; values are kept for the backward sweep.
+#[derive(Default)]
+pub struct Tape {
+    nodes: Vec<Node>,
+}
+
+impl Tape {
+    pub fn new() -> Tape {
+        Tape { nodes: Vec::new() }
+    }
+    pub fn len(&self) -> usize {
+        self.nodes.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.nodes.is_empty()
+    }
+    fn push(&mut self, val: Mat, op: Op) -> Var {
+        self.nodes.push(Node { val, op });
+        Var(self.nodes.len() - 1)
+    }
+    pub fn val(&self, v: Var) -> &Mat {
+        &self.nodes[v.0].val
+    }
+    /// A leaf: a constant or a parameter (its gradient is reported by `backward`).
+    pub fn leaf(&mut self, m: Mat) -> Var {
+        self.push(m, Op::Leaf)
+    }
+    pub fn scalar(&mut self, x: f32) -> Var {
+        self.leaf(Mat::scalar(x))
+    }
+
+    // ---- forward constructors (backward rules in `backward`, same order) ----
+    pub fn matmul(&mut self, a: Var, b: Var) -> Var {
+        let v = matmul_ab(self.val(a), self.val(b));
+        self.push(v, Op::MatMul(a, b))
+    }
+    pub fn add_bias(&mut self, x: Var, b: Var) -> Var {
+        let (xv, bv) = (self.val(x), self.val(b));
+        assert!(
+            bv.r == 1 && bv.c == xv.c,
+            "add_bias: bias {}x{} for {}x{}",
+            bv.r,
+            bv.c,
+            xv.r,
+            xv.c
+        );
+        let mut v = xv.clone();
+        for row in v.d.chunks_mut(v.c.max(1)) {
+            for (a, b) in row.iter_mut().zip(&bv.d) {
+                *a += b;
+            }
+        }
+        self.push(v, Op::AddBias(x, b))
+    }
+    pub fn add(&mut self, a: Var, b: Var) -> Var {
+        let v = self.val(a).zip(self.val(b), |x, y| x + y);
+        self.push(v, Op::Add(a, b))
+    }
+    pub fn sub(&mut self, a: Var, b: Var) -> Var {
+        let v = self.val(a).zip(self.val(b), |x, y| x - y);
+        self.push(v, Op::Sub(a, b))
+    }
+    pub fn mul(&mut self, a: Var, b: Var) -> Var {
+        let v = self.val(a).zip(self.val(b), |x, y| x * y);
+        self.push(v, Op::Mul(a, b))
+    }
+    pub fn div(&mut self, a: Var, b: Var) -> Var {
+        let v = self.val(a).zip(self.val(b), |x, y| x / y);
+        self.push(v, Op::Div(a, b))
+    }
+    pub fn scale(&mut self, a: Var, s: f32) -> Var {
+        let v = self.val(a).map(|x| x * s);
+        self.push(v, Op::Scale(a, s))
+    }
+    pub fn add_scalar(&mut self, a: Var, s: f32) -> Var {
+        let v = self.val(a).map(|x| x + s);
+        self.push(v, Op::AddScalar(a))
+    }
+    pub fn softplus(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(softplus);
+        self.push(v, Op::Softplus(a))
+    }
+    pub fn sigmoid(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(sigmoid);
+        self.push(v, Op::Sigmoid(a))
+    }
+    pub fn sin(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(f32::sin);
+        self.push(v, Op::Sin(a))
+    }
+    pub fn cos(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(f32::cos);
+        self.push(v, Op::Cos(a))
+    }
+    pub fn exp(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(f32::exp);
+        self.push(v, Op::Exp(a))
+    }
+    pub fn log(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(f32::ln);
+        self.push(v, Op::Log(a))
+    }
+    pub fn sqrt(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(f32::sqrt);
+        self.push(v, Op::Sqrt(a))
+    }
+    /// max(0, x): for hinge losses (its second derivative is zero, so never inside a network).
+    pub fn relu(&mut self, a: Var) -> Var {
+        let v = self.val(a).map(|x| x.max(0.0));
+        self.push(v, Op::Relu(a))
+    }
+    pub fn sum(&mut self, a: Var) -> Var {
+        let s: f64 = self.val(a).d.iter().map(|&x| x as f64).sum();
+        self.push(Mat::scalar(s as f32), Op::Sum(a))
+    }
+    pub fn mean(&mut self, a: Var) -> Var {
+        let n = self.val(a).d.len().max(1) as f32;
+        let s = self.sum(a);
+        self.scale(s, 1.0 / n)
+    }
+    pub fn sum_cols(&mut self, a: Var) -> Var {
+        let m = self.val(a);
+        let d: Vec<f32> = m.d.chunks(m.c.max(1)).map(|r| r.iter().sum()).collect();
+        let r = m.r;
+        self.push(Mat::from_vec(r, 1, d), Op::SumCols(a))
+    }
+    pub fn broadcast_cols(&mut self, a: Var, c: usize) -> Var {
+        let m = self.val(a);
+        assert_eq!(m.c, 1, "broadcast_cols needs a column");
+        let d: Vec<f32> =
+            m.d.iter()
+                .flat_map(|&x| std::iter::repeat_n(x, c))
+                .collect();
+        let r = m.r;
+        self.push(Mat::from_vec(r, c, d), Op::BroadcastCols(a))
+    }
+    pub fn broadcast_rows(&mut self, a: Var, r: usize) -> Var {
+        let m = self.val(a);
+        assert_eq!(m.r, 1, "broadcast_rows needs a row");
+        let d: Vec<f32> = (0..r).flat_map(|_| m.d.iter().copied()).collect();
+        let c = m.c;
+        self.push(Mat::from_vec(r, c, d), Op::BroadcastRows(a))
+    }
+    pub fn col_slice(&mut self, a: Var, start: usize, len: usize) -> Var {
+        let m = self.val(a);
+        assert!(start + len <= m.c, "col_slice out of range");
+        let d: Vec<f32> =
+            m.d.chunks(m.c)
+                .flat_map(|r| r[start..start + len].iter().copied())
+                .collect();
+        let r = m.r;
+        self.push(Mat::from_vec(r, len, d), Op::ColSlice(a, start, len))
+    }
+    pub fn concat_cols(&mut self, parts: &[Var]) -> Var {
+        let r = self.val(parts[0]).r;
+        let c: usize = parts.iter().map(|p| self.val(*p).c).sum();
+        let mut d = Vec::with_capacity(r * c);
+        for i in 0..r {
+            for p in parts {
+                let m = self.val(*p);
+                assert_eq!(m.r, r, "concat_cols: row counts differ");
+                d.extend_from_slice(&m.d[i * m.c..(i + 1) * m.c]);
+            }
+        }
+        self.push(Mat::from_vec(r, c, d), Op::ConcatCols(parts.to_vec()))
+    }
+    pub fn gather_rows(&mut self, a: Var, idx: &[usize]) -> Var {
+        let m = self.val(a);
+        let mut d = Vec::with_capacity(idx.len() * m.c);
+        for &i in idx {
+            d.extend_from_slice(&m.d[i * m.c..(i + 1) * m.c]);
+        }
+        let c = m.c;
+        self.push(
+            Mat::from_vec(idx.len(), c, d),
+            Op::GatherRows(a, idx.to_vec()),
+        )
+    }
+    pub fn segment_sum(&mut self, a: Var, n: usize) -> Var {
+        let m = self.val(a);
+        assert!(
+            n > 0 && m.r % n == 0,
+            "segment_sum: {} rows in groups of {n}",
+            m.r
+        );
+        let g = m.r / n;
+        let mut d = vec![0f32; g * m.c];
+        for i in 0..m.r {
+            let gi = i / n;
+            for j in 0..m.c {
+                d[gi * m.c + j] += m.d[i * m.c + j];
+            }
+        }
+        let c = m.c;
+        self.push(Mat::from_vec(g, c, d), Op::SegmentSum(a, n))
+    }
+    pub fn repeat_rows(&mut self, a: Var, n: usize) -> Var {
+        let m = self.val(a);
+        let mut d = Vec::with_capacity(m.r * n * m.c);
+        for i in 0..m.r {
+            for _ in 0..n {
+                d.extend_from_slice(&m.d[i * m.c..(i + 1) * m.c]);
+            }
+        }
+        let (r, c) = (m.r * n, m.c);
+        self.push(Mat::from_vec(r, c, d), Op::RepeatRows(a, n))
+    }
+    pub fn segment_cumsum_excl(&mut self, a: Var, n: usize) -> Var {
+        let m = self.val(a);
+        assert!(
+            n > 0 && m.r % n == 0,
+            "segment_cumsum_excl: {} rows in groups of {n}",
+            m.r
+        );
+        let mut d = vec![0f32; m.r * m.c];
+        for g in 0..m.r / n {
+            for j in 0..m.c {
+                let mut acc = 0f32;
+                for k in 0..n {
+                    let i = (g * n + k) * m.c + j;
+                    d[i] = acc;
+                    acc += m.d[i];
+                }
+            }
+        }
+        let (r, c) = (m.r, m.c);
+        self.push(Mat::from_vec(r, c, d), Op::SegmentCumsumExcl(a, n))
+    }
+
+    /// Gradients of the scalar `loss` with respect to every node (None where it does not reach).
+    pub fn backward(&self, loss: Var) -> Grads {
+        let lv = self.val(loss);
+        assert!(
+            lv.r == 1 && lv.c == 1,
+            "backward needs a scalar loss, got {}x{}",
+            lv.r,
+            lv.c
+        );
+        let mut g: Vec<Option<Mat>> = vec![None; self.nodes.len()];
+        g[loss.0] = Some(Mat::scalar(1.0));
+        for i in (0..=loss.0).rev() {
+            let node = &self.nodes[i];
+            if matches!(node.op, Op::Leaf) {
+                continue; // leaves keep their gradient
+            }
+            let Some(gi) = g[i].take() else { continue };
+            let acc = |v: Var, m: Mat, g: &mut Vec<Option<Mat>>| match &mut g[v.0] {
+                Some(x) => x.add_assign(&m),
+                slot => *slot = Some(m),
+            };
+            match &node.op {
+                Op::Leaf => {}
+                Op::MatMul(a, b) => {
+                    // C = A B: dA = dC Bᵀ, dB = Aᵀ dC.
+                    acc(*a, matmul_abt(&gi, self.val(*b)), &mut g);
+                    acc(*b, matmul_atb(self.val(*a), &gi), &mut g);
+                }
+                Op::AddBias(x, b) => {
+                    let mut db = vec![0f32; gi.c];
+                    for row in gi.d.chunks(gi.c.max(1)) {
+                        for (a, r) in db.iter_mut().zip(row) {
+                            *a += r;
+                        }
+                    }
+                    acc(*b, Mat::from_vec(1, gi.c, db), &mut g);
+                    acc(*x, gi.clone(), &mut g);
+                }
+                Op::Add(a, b) => {
+                    acc(*a, gi.clone(), &mut g);
+                    acc(*b, gi.clone(), &mut g);
+                }
+                Op::Sub(a, b) => {
+                    acc(*a, gi.clone(), &mut g);
+                    acc(*b, gi.map(|x| -x), &mut g);
+                }
+                Op::Mul(a, b) => {
+                    acc(*a, gi.zip(self.val(*b), |g, y| g * y), &mut g);
+                    acc(*b, gi.zip(self.val(*a), |g, x| g * x), &mut g);
+                }
+                Op::Div(a, b) => {
+                    let bv = self.val(*b);
+                    acc(*a, gi.zip(bv, |g, y| g / y), &mut g);
+                    let t = gi.zip(&node.val, |g, q| g * q);
+                    acc(*b, t.zip(bv, |gq, y| -gq / y), &mut g);
+                }
+                Op::Scale(a, s) => acc(*a, gi.map(|x| x * s), &mut g),
+                Op::AddScalar(a) => acc(*a, gi, &mut g),
+                Op::Softplus(a) => acc(*a, gi.zip(self.val(*a), |g, x| g * sigmoid(x)), &mut g),
+                Op::Sigmoid(a) => acc(*a, gi.zip(&node.val, |g, s| g * s * (1.0 - s)), &mut g),
+                Op::Sin(a) => acc(*a, gi.zip(self.val(*a), |g, x| g * x.cos()), &mut g),
+                Op::Cos(a) => acc(*a, gi.zip(self.val(*a), |g, x| -g * x.sin()), &mut g),
+                Op::Exp(a) => acc(*a, gi.zip(&node.val, |g, e| g * e), &mut g),
+                Op::Log(a) => acc(*a, gi.zip(self.val(*a), |g, x| g / x), &mut g),
+                Op::Sqrt(a) => acc(*a, gi.zip(&node.val, |g, s| g * 0.5 / s), &mut g),
+                Op::Relu(a) => acc(
+                    *a,
+                    gi.zip(self.val(*a), |g, x| if x > 0.0 { g } else { 0.0 }),
+                    &mut g,
+                ),
+                Op::Sum(a) => {
+                    let m = self.val(*a);
+                    acc(
+                        *a,
+                        Mat::from_vec(m.r, m.c, vec![gi.d[0]; m.r * m.c]),
+                        &mut g,
+                    );
+                }
+                Op::SumCols(a) => {
+                    let m = self.val(*a);
+                    let d: Vec<f32> =
+                        gi.d.iter()
+                            .flat_map(|&x| std::iter::repeat_n(x, m.c))
+                            .collect();
+                    acc(*a, Mat::from_vec(m.r, m.c, d), &mut g);
+                }
+                Op::BroadcastCols(a) => {
+                    let d: Vec<f32> = gi.d.chunks(gi.c.max(1)).map(|r| r.iter().sum()).collect();
+                    acc(*a, Mat::from_vec(gi.r, 1, d), &mut g);
+                }
+                Op::BroadcastRows(a) => {
+                    let mut d = vec![0f32; gi.c];
+                    for row in gi.d.chunks(gi.c.max(1)) {
+                        for (x, r) in d.iter_mut().zip(row) {
+                            *x += r;
+                        }
+                    }
+                    acc(*a, Mat::from_vec(1, gi.c, d), &mut g);
+                }
+                Op::ColSlice(a, start, len) => {
+                    let m = self.val(*a);
+                    let mut d = Mat::zeros(m.r, m.c);
+                    for i in 0..m.r {
+                        d.d[i * m.c + start..i * m.c + start + len]
+                            .copy_from_slice(&gi.d[i * len..(i + 1) * len]);
+                    }
+                    acc(*a, d, &mut g);
+                }
+                Op::ConcatCols(parts) => {
+                    let mut off = 0;
+                    for p in parts {
+                        let c = self.val(*p).c;
+                        let mut d = Vec::with_capacity(gi.r * c);
+                        for i in 0..gi.r {
+                            d.extend_from_slice(&gi.d[i * gi.c + off..i * gi.c + off + c]);
+                        }
+                        acc(*p, Mat::from_vec(gi.r, c, d), &mut g);
+                        off += c;
+                    }
+                }
+                Op::GatherRows(a, idx) => {
+                    let m = self.val(*a);
+                    let mut d = Mat::zeros(m.r, m.c);
+                    for (k, &i) in idx.iter().enumerate() {
+                        for j in 0..m.c {
+                            d.d[i * m.c + j] += gi.d[k * m.c + j];
+                        }
+                    }
+                    acc(*a, d, &mut g);
+                }
+                Op::SegmentSum(a, n) => {
+                    let m = self.val(*a);
+                    let mut d = Vec::with_capacity(m.r * m.c);
+                    for i in 0..m.r {
+                        d.extend_from_slice(&gi.d[(i / n) * m.c..(i / n + 1) * m.c]);
+                    }
+                    acc(*a, Mat::from_vec(m.r, m.c, d), &mut g);
+                }
+                Op::RepeatRows(a, n) => {
+                    let m = self.val(*a);
+                    let mut d = vec![0f32; m.r * m.c];
+                    for i in 0..gi.r {
+                        for j in 0..m.c {
+                            d[(i / n) * m.c + j] += gi.d[i * m.c + j];
+                        }
+                    }
+                    acc(*a, Mat::from_vec(m.r, m.c, d), &mut g);
+                }
+                Op::SegmentCumsumExcl(a, n) => {
+                    // out_k = Σ_{j<k} x_j  =>  dx_j = Σ_{k>j} dout_k (reverse exclusive cumsum).
+                    let m = self.val(*a);
+                    let mut d = vec![0f32; m.r * m.c];
+                    for grp in 0..m.r / n {
+                        for j in 0..m.c {
+                            let mut accum = 0f32;
+                            for k in (0..*n).rev() {
+                                let i = (grp * n + k) * m.c + j;
+                                d[i] = accum;
+                                accum += gi.d[i];
+                            }
+                        }
+                    }
+                    acc(*a, Mat::from_vec(m.r, m.c, d), &mut g);
+                }
+            }
+        }
+        Grads(g)
+    }
+}
+
+pub fn softplus(x: f32) -> f32 {
+    if x > 20.0 {
+        x
+    } else {
+        x.exp().ln_1p()
+    }
+}
+pub fn sigmoid(x: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+pub struct Grads(Vec<Option<Mat>>);
+
+impl Grads {
+    /// The gradient of leaf `v` (None when the loss does not depend on it). Gradients of inner
+    /// nodes are consumed by the sweep.
+    pub fn get(&self, v: Var) -> Option<&Mat> {
+        self.0.get(v.0).and_then(|g| g.as_ref())
+    }
+}

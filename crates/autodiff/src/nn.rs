@@ -1,0 +1,158 @@
+//! Small network pieces on the tape: a parameter set, an MLP with smooth (softplus) hidden
+//! activations and forward-mode tangents, and the sinusoidal encoding with its Jacobian.
+
+use crate::{Mat, Tape, Var};
+
+/// SplitMix64, for deterministic initialisation.
+pub struct Rng(u64);
+impl Rng {
+    pub fn new(seed: u64) -> Rng {
+        Rng(seed ^ 0x5851_F42D_4C95_7F2D)
+    }
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    pub fn uniform(&mut self) -> f32 {
+        ((self.next_u64() >> 40) as f32) / ((1u64 << 24) as f32)
+    }
+}
+
+/// Named parameter tensors (the model's state; saved as safetensors by the caller).
+#[derive(Debug, Clone, Default)]
+pub struct ParamSet {
+    pub names: Vec<String>,
+    pub mats: Vec<Mat>,
+}
+
+impl ParamSet {
+    pub fn add(&mut self, name: &str, m: Mat) -> usize {
+        assert!(
+            !self.names.iter().any(|n| n == name),
+            "duplicate parameter {name}"
+        );
+        self.names.push(name.to_string());
+        self.mats.push(m);
+        self.mats.len() - 1
+    }
+    pub fn index(&self, name: &str) -> Option<usize> {
+        self.names.iter().position(|n| n == name)
+    }
+    /// Puts every parameter on the tape as a leaf; returns their vars in order.
+    pub fn bind(&self, tape: &mut Tape) -> Vec<Var> {
+        self.mats.iter().map(|m| tape.leaf(m.clone())).collect()
+    }
+    pub fn count(&self) -> usize {
+        self.mats.iter().map(|m| m.d.len()).sum()
+    }
+}
+
+/// An MLP: `sizes[0]` inputs, softplus hidden layers, a linear output layer. Weights are
+/// (in × out), so a batch is rows: y = x W + b.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    pub prefix: String,
+    pub sizes: Vec<usize>,
+    /// Indices of (W, b) per layer in the ParamSet.
+    pub idx: Vec<(usize, usize)>,
+}
+
+impl Mlp {
+    /// Adds the layers' parameters to `ps` (uniform ±sqrt(6 / (in + out)), zero biases).
+    pub fn new(ps: &mut ParamSet, prefix: &str, sizes: &[usize], seed: u64) -> Mlp {
+        let mut rng = Rng::new(seed);
+        let mut idx = Vec::new();
+        for l in 0..sizes.len() - 1 {
+            let (i, o) = (sizes[l], sizes[l + 1]);
+            let lim = (6.0 / (i + o) as f32).sqrt();
+            let w: Vec<f32> = (0..i * o)
+                .map(|_| (rng.uniform() * 2.0 - 1.0) * lim)
+                .collect();
+            let wi = ps.add(&format!("{prefix}.{l}.weight"), Mat::from_vec(i, o, w));
+            let bi = ps.add(&format!("{prefix}.{l}.bias"), Mat::zeros(1, o));
+            idx.push((wi, bi));
+        }
+        Mlp {
+            prefix: prefix.to_string(),
+            sizes: sizes.to_vec(),
+            idx,
+        }
+    }
+
+    pub fn forward(&self, tape: &mut Tape, vars: &[Var], x: Var) -> Var {
+        let mut h = x;
+        let n = self.idx.len();
+        for (l, &(wi, bi)) in self.idx.iter().enumerate() {
+            let z = tape.matmul(h, vars[wi]);
+            let z = tape.add_bias(z, vars[bi]);
+            h = if l + 1 < n { tape.softplus(z) } else { z };
+        }
+        h
+    }
+
+    /// The output and its directional derivatives along each tangent `dx[k]` (same shape as x),
+    /// all as recorded ops: reverse mode over them differentiates functions of ∂y/∂x.
+    pub fn forward_with_tangents(
+        &self,
+        tape: &mut Tape,
+        vars: &[Var],
+        x: Var,
+        dx: &[Var],
+    ) -> (Var, Vec<Var>) {
+        let mut h = x;
+        let mut dh: Vec<Var> = dx.to_vec();
+        let n = self.idx.len();
+        for (l, &(wi, bi)) in self.idx.iter().enumerate() {
+            let z = tape.matmul(h, vars[wi]);
+            let z = tape.add_bias(z, vars[bi]);
+            let dz: Vec<Var> = dh.iter().map(|d| tape.matmul(*d, vars[wi])).collect();
+            if l + 1 < n {
+                h = tape.softplus(z);
+                let s = tape.sigmoid(z);
+                dh = dz.iter().map(|d| tape.mul(s, *d)).collect();
+            } else {
+                h = z;
+                dh = dz;
+            }
+        }
+        (h, dh)
+    }
+}
+
+/// γ(p) = [p, sin(2^k π p), cos(2^k π p)]_{k<L} per row, and ∂γ/∂p_j for j = 0..2 (constants:
+/// the encoding has no parameters). Returns (γ, [∂γ/∂p_0, ∂γ/∂p_1, ∂γ/∂p_2]), each n × (3 + 6L).
+pub fn encode(p: &Mat, levels: usize) -> (Mat, [Mat; 3]) {
+    assert_eq!(p.c, 3, "encode needs n×3 points");
+    let dim = 3 + 6 * levels;
+    let mut g = Mat::zeros(p.r, dim);
+    let mut dg = [
+        Mat::zeros(p.r, dim),
+        Mat::zeros(p.r, dim),
+        Mat::zeros(p.r, dim),
+    ];
+    for i in 0..p.r {
+        for j in 0..3 {
+            let x = p.d[i * 3 + j];
+            g.d[i * dim + j] = x;
+            dg[j].d[i * dim + j] = 1.0;
+            for k in 0..levels {
+                let f = (1u32 << k) as f32 * std::f32::consts::PI;
+                let (s, c) = (f * x).sin_cos();
+                let si = 3 + 6 * k + j;
+                let ci = 3 + 6 * k + 3 + j;
+                g.d[i * dim + si] = s;
+                g.d[i * dim + ci] = c;
+                dg[j].d[i * dim + si] = f * c;
+                dg[j].d[i * dim + ci] = -f * s;
+            }
+        }
+    }
+    (g, dg)
+}
+
+pub fn encoding_dim(levels: usize) -> usize {
+    3 + 6 * levels
+}

@@ -1,0 +1,98 @@
+//! Adam, global-norm gradient clipping and gradient accumulation.
+
+use crate::Mat;
+
+pub struct Adam {
+    pub lr: f32,
+    pub beta1: f32,
+    pub beta2: f32,
+    pub eps: f32,
+    m: Vec<Vec<f32>>,
+    v: Vec<Vec<f32>>,
+    t: u32,
+}
+
+impl Adam {
+    pub fn new(lr: f32, params: &[Mat]) -> Adam {
+        Adam {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            m: params.iter().map(|p| vec![0.0; p.d.len()]).collect(),
+            v: params.iter().map(|p| vec![0.0; p.d.len()]).collect(),
+            t: 0,
+        }
+    }
+    pub fn step(&mut self, params: &mut [Mat], grads: &[Mat]) {
+        self.t += 1;
+        let bc1 = 1.0 - self.beta1.powi(self.t as i32);
+        let bc2 = 1.0 - self.beta2.powi(self.t as i32);
+        for (k, (p, g)) in params.iter_mut().zip(grads).enumerate() {
+            for i in 0..p.d.len() {
+                let gi = g.d[i];
+                self.m[k][i] = self.beta1 * self.m[k][i] + (1.0 - self.beta1) * gi;
+                self.v[k][i] = self.beta2 * self.v[k][i] + (1.0 - self.beta2) * gi * gi;
+                let mh = self.m[k][i] / bc1;
+                let vh = self.v[k][i] / bc2;
+                p.d[i] -= self.lr * mh / (vh.sqrt() + self.eps);
+            }
+        }
+    }
+}
+
+/// Global L2 norm of a gradient set (summed in f64, in order).
+pub fn global_norm(grads: &[Mat]) -> f32 {
+    grads
+        .iter()
+        .flat_map(|g| g.d.iter())
+        .map(|&x| (x as f64) * (x as f64))
+        .sum::<f64>()
+        .sqrt() as f32
+}
+
+/// Scales all gradients so that their global norm is at most `max`; returns the norm before.
+pub fn clip_global_norm(grads: &mut [Mat], max: f32) -> f32 {
+    let n = global_norm(grads);
+    if n > max && n > 0.0 {
+        let s = max / n;
+        for g in grads.iter_mut() {
+            for x in g.d.iter_mut() {
+                *x *= s;
+            }
+        }
+    }
+    n
+}
+
+/// Sums gradients over mini-batches; `mean()` divides by their count.
+pub struct Accumulator {
+    pub sum: Vec<Mat>,
+    pub count: usize,
+}
+
+impl Accumulator {
+    pub fn new(params: &[Mat]) -> Accumulator {
+        Accumulator {
+            sum: params.iter().map(|p| Mat::zeros(p.r, p.c)).collect(),
+            count: 0,
+        }
+    }
+    pub fn add(&mut self, grads: &[Mat]) {
+        for (s, g) in self.sum.iter_mut().zip(grads) {
+            for (a, b) in s.d.iter_mut().zip(&g.d) {
+                *a += b;
+            }
+        }
+        self.count += 1;
+    }
+    pub fn mean(mut self) -> Vec<Mat> {
+        let k = 1.0 / self.count.max(1) as f32;
+        for s in self.sum.iter_mut() {
+            for x in s.d.iter_mut() {
+                *x *= k;
+            }
+        }
+        self.sum
+    }
+}
