@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// Which benchmark: noop, edt, render.
+    /// Which benchmark: noop, edt, render, train-step, field-eval.
     pub name: String,
     #[arg(long)]
     pub json: bool,
@@ -51,7 +51,11 @@ pub fn run(b: BenchArgs) -> Result<i32> {
         "noop" => noop()?,
         "edt" => edt(),
         "render" => render()?,
-        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render)"),
+        "train-step" => train_step(),
+        "field-eval" => field_eval(),
+        other => bail!(
+            "unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval)"
+        ),
     };
     print(&b.name, &figures, b.json);
     Ok(0)
@@ -254,4 +258,140 @@ fn render() -> Result<Vec<Figure>> {
         });
     }
     Ok(out)
+}
+
+fn psi_mlp(width: usize) -> (autodiff::nn::ParamSet, autodiff::nn::Mlp) {
+    let mut ps = autodiff::nn::ParamSet::default();
+    let sizes = [autodiff::nn::encoding_dim(6), width, width, width, width, 1];
+    let mlp = autodiff::nn::Mlp::new(&mut ps, "psi", &sizes, 1);
+    (ps, mlp)
+}
+
+fn random_points(n: usize, seed: u64) -> autodiff::Mat {
+    let mut r = geom::grasp::Rng::new(seed);
+    autodiff::Mat::from_vec(
+        n,
+        3,
+        (0..n * 3).map(|_| r.range(-1.0, 1.0) as f32).collect(),
+    )
+}
+
+/// ψ = enc(L=6) -> 4 × W softplus -> 1; loss mean‖∇ψ − t‖² + mean(1 − cos(∇ψ, t₂)) + mean(ψ²);
+/// one Adam step on a batch of 16,384 points.
+fn train_step() -> Vec<Figure> {
+    use autodiff::{Mat, Tape};
+    let b = 16384;
+    let mut out = Vec::new();
+    for w in [64usize, 128, 256] {
+        let (mut ps, mlp) = psi_mlp(w);
+        let p = random_points(b, 3);
+        let t1 = random_points(b, 4);
+        let t2 = random_points(b, 5);
+        let (enc, denc) = autodiff::nn::encode(&p, 6);
+        let mut opt = autodiff::optim::Adam::new(5e-4, &ps.mats);
+        let mut step = |ps: &mut autodiff::nn::ParamSet| {
+            let mut t = Tape::new();
+            let vars = ps.bind(&mut t);
+            let x = t.leaf(enc.clone());
+            let dx: Vec<_> = denc.iter().map(|d| t.leaf(d.clone())).collect();
+            let (psi, g) = mlp.forward_with_tangents(&mut t, &vars, x, &dx);
+            let col = |t: &mut Tape, m: &Mat, j: usize| {
+                t.leaf(Mat::from_vec(m.r, 1, m.d.chunks(3).map(|c| c[j]).collect()))
+            };
+            let mut l2 = None;
+            let mut dot = None;
+            let mut gn = None;
+            let mut tn = None;
+            for j in 0..3 {
+                let a = col(&mut t, &t1, j);
+                let d = t.sub(g[j], a);
+                let d2 = t.mul(d, d);
+                l2 = Some(match l2 {
+                    None => d2,
+                    Some(s) => t.add(s, d2),
+                });
+                let b2 = col(&mut t, &t2, j);
+                let gb = t.mul(g[j], b2);
+                dot = Some(match dot {
+                    None => gb,
+                    Some(s) => t.add(s, gb),
+                });
+                let gg = t.mul(g[j], g[j]);
+                gn = Some(match gn {
+                    None => gg,
+                    Some(s) => t.add(s, gg),
+                });
+                let bb = t.mul(b2, b2);
+                tn = Some(match tn {
+                    None => bb,
+                    Some(s) => t.add(s, bb),
+                });
+            }
+            let l2 = t.mean(l2.unwrap());
+            let gn = t.add_scalar(gn.unwrap(), 1e-12);
+            let gn = t.sqrt(gn);
+            let tn = t.sqrt(tn.unwrap());
+            let den = t.mul(gn, tn);
+            let cosv = t.div(dot.unwrap(), den);
+            let one = t.scale(cosv, -1.0);
+            let one = t.add_scalar(one, 1.0);
+            let lc = t.mean(one);
+            let p2 = t.mul(psi, psi);
+            let lp = t.mean(p2);
+            let s = t.add(l2, lc);
+            let loss = t.add(s, lp);
+            let gr = t.backward(loss);
+            let grads: Vec<Mat> = vars.iter().map(|v| gr.get(*v).unwrap().clone()).collect();
+            opt.step(&mut ps.mats, &grads);
+        };
+        step(&mut ps);
+        let reps = if w >= 256 { 3 } else { 5 };
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            step(&mut ps);
+        }
+        let ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
+        out.push(Figure {
+            case: format!("W={w},B={b}"),
+            metric: "ms_per_step",
+            value: ms,
+            unit: "ms",
+        });
+        out.push(Figure {
+            case: format!("W={w},B={b}"),
+            metric: "points_per_s",
+            value: b as f64 / (ms / 1e3),
+            unit: "points/s",
+        });
+    }
+    out
+}
+
+/// ψ and ∇ψ for small batches (the planner's queries), W = 128.
+fn field_eval() -> Vec<Figure> {
+    use autodiff::Tape;
+    let (ps, mlp) = psi_mlp(128);
+    let mut out = Vec::new();
+    for b in [3usize, 192, 3072] {
+        let p = random_points(b, 9);
+        let reps = (200_000 / b).clamp(20, 5000);
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            let (enc, denc) = autodiff::nn::encode(&p, 6);
+            let mut t = Tape::new();
+            let vars = ps.bind(&mut t);
+            let x = t.leaf(enc);
+            let dx: Vec<_> = denc.into_iter().map(|d| t.leaf(d)).collect();
+            let (psi, g) = mlp.forward_with_tangents(&mut t, &vars, x, &dx);
+            std::hint::black_box((t.val(psi).d[0], t.val(g[0]).d[0]));
+        }
+        let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;
+        out.push(Figure {
+            case: format!("W=128,B={b}"),
+            metric: "us_per_call",
+            value: us,
+            unit: "us",
+        });
+    }
+    out
 }

@@ -9,6 +9,7 @@ pub mod masks;
 pub mod preview;
 pub mod render;
 pub mod starts;
+pub mod train;
 
 pub fn registry() -> flow::Registry {
     let mut r = flow::Registry::new();
@@ -18,6 +19,7 @@ pub fn registry() -> flow::Registry {
         .add(fields2d::Fields2d)
         .add(grasp::Grasp)
         .add(starts::Starts)
-        .add(preview::Preview);
+        .add(preview::Preview)
+        .add(train::Train);
     r
 }

@@ -63,19 +63,41 @@ impl Mat {
             o.c
         );
     }
-    fn map(&self, f: impl Fn(f32) -> f32) -> Mat {
+    // Elementwise maps run in parallel over fixed chunks: each element's value does not depend
+    // on the schedule, so this stays bit-identical at any thread count.
+    fn map(&self, f: impl Fn(f32) -> f32 + Sync) -> Mat {
+        let mut d = vec![0f32; self.d.len()];
+        d.par_chunks_mut(ELEM_CHUNK)
+            .zip(self.d.par_chunks(ELEM_CHUNK))
+            .for_each(|(o, a)| {
+                for (o, &x) in o.iter_mut().zip(a) {
+                    *o = f(x);
+                }
+            });
         Mat {
             r: self.r,
             c: self.c,
-            d: self.d.iter().map(|&x| f(x)).collect(),
+            d,
         }
     }
-    fn zip(&self, o: &Mat, f: impl Fn(f32, f32) -> f32) -> Mat {
+    fn zip(&self, o: &Mat, f: impl Fn(f32, f32) -> f32 + Sync) -> Mat {
         self.same_shape(o, "zip");
+        let mut d = vec![0f32; self.d.len()];
+        d.par_chunks_mut(ELEM_CHUNK)
+            .zip(
+                self.d
+                    .par_chunks(ELEM_CHUNK)
+                    .zip(o.d.par_chunks(ELEM_CHUNK)),
+            )
+            .for_each(|(out, (a, b))| {
+                for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+                    *o = f(x, y);
+                }
+            });
         Mat {
             r: self.r,
             c: self.c,
-            d: self.d.iter().zip(&o.d).map(|(&a, &b)| f(a, b)).collect(),
+            d,
         }
     }
     fn add_assign(&mut self, o: &Mat) {
@@ -85,6 +107,8 @@ impl Mat {
         }
     }
 }
+
+const ELEM_CHUNK: usize = 1 << 15;
 
 /// Rows per block for matrix products: fixed, so the summation order never depends on threads.
 const BLOCK: usize = 512;
@@ -114,6 +138,26 @@ fn mm_into(
     };
     let dv = MatMut::from_row_major_slice_mut(dst, m, n);
     matmul(dv, Accum::Replace, av, bv, 1.0f32, Par::Seq);
+    clear_upper_simd_state();
+}
+
+/// faer's AVX kernels can leave the upper halves of the vector registers dirty; legacy-SSE code
+/// that runs next on the thread (libm's expf/log1pf, our elementwise loops) then pays a
+/// false-dependency penalty on every instruction — measured here as a 15× slowdown of
+/// softplus after a matmul. `vzeroupper` resets that state.
+#[inline]
+fn clear_upper_simd_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx")]
+        unsafe fn zeroupper() {
+            std::arch::x86_64::_mm256_zeroupper();
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX (checked above); vzeroupper only clears upper halves.
+            unsafe { zeroupper() }
+        }
+    }
 }
 
 /// C = A · B, parallel over fixed row blocks of A.
@@ -194,6 +238,8 @@ enum Op {
     Scale(Var, f32),
     AddScalar(Var),
     Softplus(Var),
+    /// Softplus whose σ(x) is the value of the given sigmoid node.
+    SoftplusWithSig(Var, Var),
     Sigmoid(Var),
     Sin(Var),
     Cos(Var),
@@ -306,6 +352,27 @@ impl Tape {
         let v = self.val(a).map(softplus);
         self.push(v, Op::Softplus(a))
     }
+    /// softplus(a) and σ(a) from one exponential per element; the softplus node's backward
+    /// reads σ from the sigmoid node instead of recomputing it.
+    pub fn softplus_sigmoid(&mut self, a: Var) -> (Var, Var) {
+        let m = self.val(a);
+        let n = m.d.len();
+        let (mut sp, mut sg) = (vec![0f32; n], vec![0f32; n]);
+        sp.par_chunks_mut(ELEM_CHUNK)
+            .zip(sg.par_chunks_mut(ELEM_CHUNK))
+            .zip(m.d.par_chunks(ELEM_CHUNK))
+            .for_each(|((p, g), x)| {
+                for ((p, g), &x) in p.iter_mut().zip(g.iter_mut()).zip(x) {
+                    let e = (-x.abs()).exp();
+                    *p = x.max(0.0) + e.ln_1p();
+                    *g = sigmoid_from(x, e);
+                }
+            });
+        let (r, c) = (m.r, m.c);
+        let sig = self.push(Mat::from_vec(r, c, sg), Op::Sigmoid(a));
+        let spv = self.push(Mat::from_vec(r, c, sp), Op::SoftplusWithSig(a, sig));
+        (spv, sig)
+    }
     pub fn sigmoid(&mut self, a: Var) -> Var {
         let v = self.val(a).map(sigmoid);
         self.push(v, Op::Sigmoid(a))
@@ -405,7 +472,7 @@ impl Tape {
     pub fn segment_sum(&mut self, a: Var, n: usize) -> Var {
         let m = self.val(a);
         assert!(
-            n > 0 && m.r % n == 0,
+            n > 0 && m.r.is_multiple_of(n),
             "segment_sum: {} rows in groups of {n}",
             m.r
         );
@@ -434,7 +501,7 @@ impl Tape {
     pub fn segment_cumsum_excl(&mut self, a: Var, n: usize) -> Var {
         let m = self.val(a);
         assert!(
-            n > 0 && m.r % n == 0,
+            n > 0 && m.r.is_multiple_of(n),
             "segment_cumsum_excl: {} rows in groups of {n}",
             m.r
         );
@@ -512,6 +579,9 @@ impl Tape {
                 Op::Scale(a, s) => acc(*a, gi.map(|x| x * s), &mut g),
                 Op::AddScalar(a) => acc(*a, gi, &mut g),
                 Op::Softplus(a) => acc(*a, gi.zip(self.val(*a), |g, x| g * sigmoid(x)), &mut g),
+                Op::SoftplusWithSig(a, sig) => {
+                    acc(*a, gi.zip(self.val(*sig), |g, s| g * s), &mut g)
+                }
                 Op::Sigmoid(a) => acc(*a, gi.zip(&node.val, |g, s| g * s * (1.0 - s)), &mut g),
                 Op::Sin(a) => acc(*a, gi.zip(self.val(*a), |g, x| g * x.cos()), &mut g),
                 Op::Cos(a) => acc(*a, gi.zip(self.val(*a), |g, x| -g * x.sin()), &mut g),
@@ -623,18 +693,19 @@ impl Tape {
     }
 }
 
+/// softplus(x) = ln(1 + eˣ), computed stably as max(x, 0) + ln(1 + e^−|x|).
 pub fn softplus(x: f32) -> f32 {
-    if x > 20.0 {
-        x
-    } else {
-        x.exp().ln_1p()
-    }
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
 }
 pub fn sigmoid(x: f32) -> f32 {
+    sigmoid_from(x, (-x.abs()).exp())
+}
+/// σ(x) given e = e^−|x| (shared with softplus).
+#[inline]
+fn sigmoid_from(x: f32, e: f32) -> f32 {
     if x >= 0.0 {
-        1.0 / (1.0 + (-x).exp())
+        1.0 / (1.0 + e)
     } else {
-        let e = x.exp();
         e / (1.0 + e)
     }
 }

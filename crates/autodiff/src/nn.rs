@@ -110,8 +110,8 @@ impl Mlp {
             let z = tape.add_bias(z, vars[bi]);
             let dz: Vec<Var> = dh.iter().map(|d| tape.matmul(*d, vars[wi])).collect();
             if l + 1 < n {
-                h = tape.softplus(z);
-                let s = tape.sigmoid(z);
+                let (sp, s) = tape.softplus_sigmoid(z);
+                h = sp;
                 dh = dz.iter().map(|d| tape.mul(s, *d)).collect();
             } else {
                 h = z;
@@ -155,4 +155,47 @@ pub fn encode(p: &Mat, levels: usize) -> (Mat, [Mat; 3]) {
 
 pub fn encoding_dim(levels: usize) -> usize {
     3 + 6 * levels
+}
+
+/// [`encode`] as recorded ops, for points that are themselves parameters (a learnable goal):
+/// returns γ(p) and ∂γ/∂p_j as tape values that depend on `p` (n×3).
+pub fn encode_on_tape(tape: &mut Tape, p: Var, levels: usize) -> (Var, [Var; 3]) {
+    let n = tape.val(p).r;
+    let mut parts = vec![p];
+    let mut dparts: [Vec<Var>; 3] = [vec![], vec![], vec![]];
+    for j in 0..3 {
+        let mut e = Mat::zeros(n, 3);
+        for i in 0..n {
+            e.d[i * 3 + j] = 1.0;
+        }
+        dparts[j].push(tape.leaf(e));
+    }
+    for k in 0..levels {
+        let f = (1u32 << k) as f32 * std::f32::consts::PI;
+        let fp = tape.scale(p, f);
+        let s = tape.sin(fp);
+        let c = tape.cos(fp);
+        parts.push(s);
+        parts.push(c);
+        for j in 0..3 {
+            // ∂ sin(f p)/∂p_j = f cos(f p) on column j only; likewise −f sin for cos.
+            let mut mask = Mat::zeros(n, 3);
+            for i in 0..n {
+                mask.d[i * 3 + j] = f;
+            }
+            let m = tape.leaf(mask);
+            let ds = tape.mul(c, m);
+            let neg = tape.scale(s, -1.0);
+            let dc = tape.mul(neg, m);
+            dparts[j].push(ds);
+            dparts[j].push(dc);
+        }
+    }
+    let g = tape.concat_cols(&parts);
+    let dg = [
+        tape.concat_cols(&dparts[0]),
+        tape.concat_cols(&dparts[1]),
+        tape.concat_cols(&dparts[2]),
+    ];
+    (g, dg)
 }

@@ -403,3 +403,36 @@ fn adam_and_clipping() {
     assert_eq!(clip_global_norm(&mut g, 1.0), 5.0);
     assert!((g[0].d[0] - 0.6).abs() < 1e-6 && (g[0].d[1] - 0.8).abs() < 1e-6);
 }
+
+#[test]
+fn encoding_on_tape_matches_the_constant_encoding_and_finite_differences() {
+    let mut r = Rng::new(12);
+    let p = rand_mat(&mut r, 3, 3, -0.5, 0.5);
+    let (g, dg) = encode(&p, 3);
+    let mut t = Tape::new();
+    let pv = t.leaf(p.clone());
+    let (gv, dgv) = autodiff::nn::encode_on_tape(&mut t, pv, 3);
+    assert_eq!(t.val(gv).c, g.c);
+    for (a, b) in t.val(gv).d.iter().zip(&g.d) {
+        assert!((a - b).abs() < 1e-6);
+    }
+    for j in 0..3 {
+        for (a, b) in t.val(dgv[j]).d.iter().zip(&dg[j].d) {
+            assert!((a - b).abs() < 1e-5);
+        }
+    }
+    check(
+        "encode_on_tape",
+        vec![p.clone()],
+        |t, v| autodiff::nn::encode_on_tape(t, v[0], 3).0,
+        1e-3,
+        3e-3,
+    );
+    check(
+        "encode_on_tape d/dp",
+        vec![p],
+        |t, v| autodiff::nn::encode_on_tape(t, v[0], 3).1[1],
+        1e-3,
+        3e-3,
+    );
+}

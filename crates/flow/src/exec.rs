@@ -479,6 +479,7 @@ fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> 
         started_unix_ms: now_ms(),
         elapsed_ms: 0.0,
         log: String::new(),
+        metrics: BTreeMap::new(),
     })?;
     Ok(Done {
         key,
@@ -602,6 +603,7 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         started_unix_ms: started,
         elapsed_ms,
         log: log_rel,
+        metrics: std::mem::take(&mut ctx.metrics),
     };
     sh.store.write_record(&rec)?;
     Ok(Done {

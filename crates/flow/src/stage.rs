@@ -145,6 +145,9 @@ pub struct StageCtx {
     out_dir: PathBuf,
     progress: Arc<dyn ProgressSink>,
     cancel: Arc<AtomicBool>,
+    /// Figures that are not artifacts (timings, throughput): kept in the node record, never in a
+    /// key or an output hash, so they may differ between runs.
+    pub metrics: BTreeMap<String, Value>,
 }
 
 impl StageCtx {
@@ -163,6 +166,7 @@ impl StageCtx {
             out_dir,
             progress: progress.unwrap_or_else(|| Arc::new(NoProgress)),
             cancel,
+            metrics: BTreeMap::new(),
         }
     }
     pub fn input(&self, slot: &str) -> Result<&InputFiles> {
@@ -202,6 +206,10 @@ impl StageCtx {
     pub fn progress(&self, done: u64, total: u64, message: &str) -> Result<()> {
         self.progress.set(done, total, message);
         self.check_cancelled()
+    }
+    /// Records a run-dependent figure (a timing) in the node record.
+    pub fn metric(&mut self, name: &str, value: impl Into<Value>) {
+        self.metrics.insert(name.to_string(), value.into());
     }
     pub fn check_cancelled(&self) -> Result<()> {
         if self.cancel.load(Ordering::Relaxed) {

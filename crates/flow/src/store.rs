@@ -52,6 +52,9 @@ pub struct Record {
     pub elapsed_ms: f64,
     /// Log path relative to the store.
     pub log: String,
+    /// Run-dependent figures reported by the stage (timings); not part of any hash.
+    #[serde(default)]
+    pub metrics: BTreeMap<String, Value>,
 }
 
 impl Record {

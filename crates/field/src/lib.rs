@@ -1,0 +1,8 @@
+//! `field`: the SE(3) neural potential field — the model ([`model`]) and its image-supervised
+//! training ([`train`]). Built on `autodiff` (which knows nothing of fields) and `geom`.
+
+// `!(x > 0.0)` rejects NaN along with non-positive values.
+#![allow(clippy::neg_cmp_op_on_partial_ord, clippy::too_many_arguments)]
+
+pub mod model;
+pub mod train;

@@ -1,0 +1,784 @@
+//! Image-supervised training (paper Sec. IV-B–IV-E).
+//!
+//! Per step, `accum` mini-batches of `rays` pixel rays: stratified samples, volume-rendering
+//! weights w_i = T_i α_i, photometric loss L_c; the projected-gradient loss L_g; and the SE(3)
+//! goal losses on `poses` poses drawn from the sampler 𝓑. Gradients are averaged over the
+//! mini-batches, clipped to a global norm, and applied with Adam.
+//!
+//! Choices where the paper is terse (all params):
+//! - L_g uses the image-plane Jacobian (∂φ/∂u = Z g_c,x / f_x, ∂φ/∂v = −Z g_c,y / f_y; v points
+//!   down), evaluates ∇ψ only at the `topk` samples of each ray with the largest rendering
+//!   weight, and treats those weights and w_aniso as constants (L_g trains ψ, not σ).
+//! - The 2D targets span orders of magnitude (β_g = 2000): `lg_mode = "direction"` compares
+//!   softly normalised vectors v / sqrt(|v|² + ε²) (ε = `lg_eps_pred` for the prediction,
+//!   `lg_eps_target` px⁻¹·potential for the target) — the direction of descent in the image is
+//!   what the projection can observe; the magnitude is set by L_mag.
+//! - L_align uses the corrected sign: 1 − cos(−g, t), g = [∇_x φ; s ∇_r φ], t = [x* − x; −s r].
+//! - L_mv (position-only): the rendered 2D gradient must vanish on the rays through the goal
+//!   mask's centroid in every view, where the observed 2D field is flat.
+
+use anyhow::{bail, Result};
+use autodiff::optim::{clip_global_norm, Accumulator, Adam};
+use autodiff::{Mat, Tape, Var};
+use geom::camera::Camera;
+use geom::grasp::Rng;
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::model::Model;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Weights {
+    pub c: f32,
+    pub g: f32,
+    pub pot: f32,
+    pub mag: f32,
+    pub align: f32,
+    pub bowl: f32,
+    pub mv: f32,
+}
+impl Default for Weights {
+    fn default() -> Self {
+        Weights {
+            c: 1.0,
+            g: 2.0,
+            pot: 50.0,
+            mag: 10.0,
+            align: 50.0,
+            bowl: 20.0,
+            mv: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub steps: usize,
+    /// Rays per mini-batch.
+    pub rays: usize,
+    /// Mini-batches accumulated per optimiser step.
+    pub accum: usize,
+    /// Stratified samples per ray.
+    pub samples: usize,
+    /// Samples per ray (largest weights) where ∇ψ enters L_g.
+    pub topk: usize,
+    /// Poses from 𝓑 per mini-batch for the SE(3) goal losses.
+    pub poses: usize,
+    pub lr: f32,
+    /// Global-norm gradient clipping.
+    pub clip: f32,
+    pub seed: u64,
+    pub weights: Weights,
+    /// β of w_aniso = exp(β(1 − (d̂·ĝ)²)); 0 switches w_aniso off.
+    pub beta_aniso: f32,
+    pub lg_mode: String,
+    pub lg_eps_pred: f32,
+    pub lg_eps_target: f32,
+    /// γ_min of L_mag.
+    pub gamma_min: f32,
+    /// Position–rotation coupling s (m/rad).
+    pub s: f32,
+    /// 𝓑: position std (m), orientation radius (rad), local fraction and radius.
+    pub sample_pos_std: f32,
+    pub sample_rot_radius: f32,
+    pub local_fraction: f32,
+    pub local_radius: f32,
+    /// Every k-th view is held out for validation.
+    pub holdout_every: usize,
+    /// Loss curves record the mean over each block of this many steps.
+    pub log_every: usize,
+    /// Validation poses for the gradient-alignment score.
+    pub val_poses: usize,
+}
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            steps: 1500,
+            rays: 256,
+            accum: 1,
+            samples: 32,
+            topk: 4,
+            poses: 256,
+            lr: 5e-4,
+            clip: 1.0,
+            seed: 0,
+            weights: Weights::default(),
+            beta_aniso: 1.0,
+            lg_mode: "direction".into(),
+            lg_eps_pred: 1e-3,
+            lg_eps_target: 1.0,
+            gamma_min: 0.1,
+            s: 0.2,
+            sample_pos_std: 0.5,
+            sample_rot_radius: std::f32::consts::PI,
+            local_fraction: 0.2,
+            local_radius: 0.2,
+            holdout_every: 8,
+            log_every: 50,
+            val_poses: 1024,
+        }
+    }
+}
+
+/// One posed view with its supervision.
+pub struct View {
+    pub cam: Camera,
+    /// h×w×3 in [0, 1].
+    pub rgb: Vec<f32>,
+    /// h×w×2: ∂φ/∂u, ∂φ/∂v.
+    pub grad: Vec<f32>,
+    /// Centroid (u, v) of the goal mask, if the goal is visible.
+    pub goal_centroid: Option<(f32, f32)>,
+}
+
+pub struct Dataset {
+    pub views: Vec<View>,
+    pub near: f32,
+    pub far: f32,
+}
+
+pub const TERMS: [&str; 7] = ["c", "g", "pot", "mag", "align", "bowl", "mv"];
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct TrainReport {
+    /// Term -> mean per logging block.
+    pub curves: std::collections::BTreeMap<String, Vec<f32>>,
+    pub total: Vec<f32>,
+    pub steps: usize,
+    pub train_views: Vec<usize>,
+    pub val_views: Vec<usize>,
+    pub psnr_val: f32,
+    pub psnr_train: f32,
+    /// Mean cos(−g, t) in the coupled SE(3) space on validation poses ("Grad. q.").
+    pub grad_alignment: f32,
+    /// Mean cos(−∇_x φ, x* − x): position part only.
+    pub grad_alignment_position: f32,
+}
+
+struct Ray {
+    o: [f32; 3],
+    d: [f32; 3],
+    view: usize,
+    u: usize,
+    v: usize,
+}
+
+fn ray_of(data: &Dataset, view: usize, u: usize, v: usize) -> Ray {
+    let (o, d) = data.views[view].cam.ray(u, v);
+    Ray {
+        o: [o.x as f32, o.y as f32, o.z as f32],
+        d: [d.x as f32, d.y as f32, d.z as f32],
+        view,
+        u,
+        v,
+    }
+}
+
+/// Sample points of rays: R·N × 3 points, N × 3 dirs per ray, and depths t.
+fn sample_points(
+    rays: &[Ray],
+    n: usize,
+    near: f32,
+    far: f32,
+    jitter: Option<&mut Rng>,
+) -> (Mat, Mat, Vec<f32>) {
+    let mut pts = Vec::with_capacity(rays.len() * n * 3);
+    let mut dirs = Vec::with_capacity(rays.len() * n * 3);
+    let mut ts = Vec::with_capacity(rays.len() * n);
+    let dt = (far - near) / n as f32;
+    let mut jitter = jitter;
+    for r in rays {
+        for i in 0..n {
+            let u = match jitter.as_deref_mut() {
+                Some(rng) => rng.uniform() as f32,
+                None => 0.5,
+            };
+            let t = near + (i as f32 + u) * dt;
+            pts.extend([
+                r.o[0] + t * r.d[0],
+                r.o[1] + t * r.d[1],
+                r.o[2] + t * r.d[2],
+            ]);
+            dirs.extend(r.d);
+            ts.push(t);
+        }
+    }
+    (
+        Mat::from_vec(rays.len() * n, 3, pts),
+        Mat::from_vec(rays.len() * n, 3, dirs),
+        ts,
+    )
+}
+
+/// Rendering weights w = T α (R·N × 1) and composited colour (R × 3).
+fn render(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    pts: &Mat,
+    dirs: &Mat,
+    n: usize,
+    dt: f32,
+) -> (Var, Var) {
+    let (sigma, rgb) = model.density_colour(t, vars, pts, dirs);
+    let sd = t.scale(sigma, dt);
+    let cum = t.segment_cumsum_excl(sd, n);
+    let neg = t.scale(cum, -1.0);
+    let trans = t.exp(neg);
+    let nsd = t.scale(sd, -1.0);
+    let e = t.exp(nsd);
+    let ne = t.scale(e, -1.0);
+    let alpha = t.add_scalar(ne, 1.0);
+    let w = t.mul(trans, alpha);
+    let wb = t.broadcast_cols(w, 3);
+    let wc = t.mul(wb, rgb);
+    let colour = t.segment_sum(wc, n);
+    (w, colour)
+}
+
+fn col(t: &mut Tape, v: Vec<f32>) -> Var {
+    let n = v.len();
+    t.leaf(Mat::from_vec(n, 1, v))
+}
+
+/// Soft-normalised 2-vectors: (a, b) / sqrt(a² + b² + ε²).
+fn soft_normalise(t: &mut Tape, a: Var, b: Var, eps: f32) -> (Var, Var) {
+    let a2 = t.mul(a, a);
+    let b2 = t.mul(b, b);
+    let s = t.add(a2, b2);
+    let s = t.add_scalar(s, eps * eps);
+    let n = t.sqrt(s);
+    (t.div(a, n), t.div(b, n))
+}
+
+/// The projected 2D gradient per ray (R × 1 each for u and v), from ∇φ at the top-k samples.
+fn projected_gradient(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    data: &Dataset,
+    rays: &[Ray],
+    w: &Mat,
+    ts: &[f32],
+    n: usize,
+    cfg: &TrainConfig,
+) -> (Var, Var) {
+    let k = cfg.topk.min(n).max(1);
+    let mut xs = Vec::with_capacity(rays.len() * k);
+    let mut coeff_u = [Vec::new(), Vec::new(), Vec::new()];
+    let mut coeff_v = [Vec::new(), Vec::new(), Vec::new()];
+    let mut wsel = Vec::with_capacity(rays.len() * k);
+    let mut dirs = Vec::with_capacity(rays.len() * k);
+    for (ri, r) in rays.iter().enumerate() {
+        let mut idx: Vec<usize> = (0..n).collect();
+        idx.sort_by(|&a, &b| w.d[ri * n + b].total_cmp(&w.d[ri * n + a]).then(a.cmp(&b)));
+        let cam = &data.views[r.view].cam;
+        let rot = cam.c2w.rotation;
+        let right = rot * Vector3::x();
+        let up = rot * Vector3::y();
+        let fwd = -(rot * Vector3::z());
+        let d = Vector3::new(r.d[0] as f64, r.d[1] as f64, r.d[2] as f64);
+        for &i in &idx[..k] {
+            let tt = ts[ri * n + i] as f64;
+            let z = tt * d.dot(&fwd);
+            xs.push([
+                r.o[0] + ts[ri * n + i] * r.d[0],
+                r.o[1] + ts[ri * n + i] * r.d[1],
+                r.o[2] + ts[ri * n + i] * r.d[2],
+            ]);
+            for j in 0..3 {
+                coeff_u[j].push((z * right[j] / cam.fx) as f32);
+                coeff_v[j].push((-z * up[j] / cam.fy) as f32);
+            }
+            wsel.push(w.d[ri * n + i]);
+            dirs.push(r.d);
+        }
+    }
+    let rot = model.grasp.rot;
+    let rots = vec![rot; xs.len()];
+    let ev = model.se3(t, vars, &xs, &rots);
+    // w_aniso from the current (detached) gradient direction.
+    let aniso: Vec<f32> = (0..xs.len())
+        .map(|i| {
+            if cfg.beta_aniso == 0.0 {
+                return 1.0;
+            }
+            let g = [
+                t.val(ev.gx[0]).d[i],
+                t.val(ev.gx[1]).d[i],
+                t.val(ev.gx[2]).d[i],
+            ];
+            let gn = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-12);
+            let c = (dirs[i][0] * g[0] + dirs[i][1] * g[1] + dirs[i][2] * g[2]) / gn;
+            (cfg.beta_aniso * (1.0 - c * c)).exp()
+        })
+        .collect();
+    let wa = col(t, wsel.iter().zip(&aniso).map(|(a, b)| a * b).collect());
+    let mut pu: Option<Var> = None;
+    let mut pv: Option<Var> = None;
+    for j in 0..3 {
+        let cu = col(t, std::mem::take(&mut coeff_u[j]));
+        let cv = col(t, std::mem::take(&mut coeff_v[j]));
+        let tu = t.mul(ev.gx[j], cu);
+        let tv = t.mul(ev.gx[j], cv);
+        pu = Some(match pu {
+            None => tu,
+            Some(p) => t.add(p, tu),
+        });
+        pv = Some(match pv {
+            None => tv,
+            Some(p) => t.add(p, tv),
+        });
+    }
+    let pu = t.mul(pu.expect("3 axes"), wa);
+    let pv = t.mul(pv.expect("3 axes"), wa);
+    (t.segment_sum(pu, k), t.segment_sum(pv, k))
+}
+
+/// A pose from 𝓑: position ~ N(x*, std² I), orientation q = exp(r) q* with |r| uniform in
+/// [0, radius] (or [0, local_radius] for the local fraction). Returns (x, R(q), r).
+pub fn sample_pose(
+    rng: &mut Rng,
+    x_star: &[f32; 3],
+    q_star: &UnitQuaternion<f64>,
+    cfg: &TrainConfig,
+) -> ([f32; 3], [[f32; 3]; 3], [f32; 3]) {
+    let x = std::array::from_fn(|j| x_star[j] + cfg.sample_pos_std * rng.normal() as f32);
+    let radius = if rng.uniform() < cfg.local_fraction as f64 {
+        cfg.local_radius
+    } else {
+        cfg.sample_rot_radius
+    } as f64;
+    let axis = rng.unit_vector();
+    let angle = rng.uniform() * radius;
+    let r = axis * angle;
+    let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), angle) * q_star;
+    let m = q.to_rotation_matrix();
+    let rot = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
+    (x, rot, [r.x as f32, r.y as f32, r.z as f32])
+}
+
+pub fn q_star(model: &Model) -> UnitQuaternion<f64> {
+    let r = model.grasp.rot;
+    let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j] as f64);
+    UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
+}
+
+/// The SE(3) goal losses on a batch of poses; returns (L_mag, L_align, L_bowl) as tape scalars
+/// (unweighted; None where the weight is 0).
+fn goal_losses(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    rng: &mut Rng,
+    cfg: &TrainConfig,
+) -> [Option<Var>; 3] {
+    let w = &cfg.weights;
+    if w.mag == 0.0 && w.align == 0.0 && w.bowl == 0.0 {
+        return [None, None, None];
+    }
+    let qs = q_star(model);
+    let x_star = model.grasp.x;
+    let mut xs = Vec::new();
+    let mut rots = Vec::new();
+    let mut rv = Vec::new();
+    for _ in 0..cfg.poses {
+        let (x, r, v) = sample_pose(rng, &x_star, &qs, cfg);
+        xs.push(x);
+        rots.push(r);
+        rv.push(v);
+    }
+    let pos_only = model.cfg.position_only;
+    let ev = model.se3(t, vars, &xs, &rots);
+    let s = if pos_only { 0.0 } else { cfg.s };
+    let sq = |t: &mut Tape, v: [Var; 3]| {
+        let a = t.mul(v[0], v[0]);
+        let b = t.mul(v[1], v[1]);
+        let c = t.mul(v[2], v[2]);
+        let ab = t.add(a, b);
+        t.add(ab, c)
+    };
+    let gx2 = sq(t, ev.gx);
+    let gr2 = sq(t, ev.gr);
+    let gr2s = t.scale(gr2, s * s);
+    let g2 = t.add(gx2, gr2s);
+    let g2e = t.add_scalar(g2, 1e-12);
+    let gnorm = t.sqrt(g2e);
+    let mag = (w.mag != 0.0).then(|| {
+        let neg = t.scale(gnorm, -1.0);
+        let h = t.add_scalar(neg, cfg.gamma_min);
+        let r = t.relu(h);
+        t.mean(r)
+    });
+    let align = (w.align != 0.0).then(|| {
+        // cos(−g, t) = −(g·t) / (|g| |t|), t = [x* − x; −s r].
+        let tx: Vec<[f32; 3]> = xs
+            .iter()
+            .map(|x| std::array::from_fn(|j| x_star[j] - x[j]))
+            .collect();
+        let tr: Vec<[f32; 3]> = rv
+            .iter()
+            .map(|r| std::array::from_fn(|j| -s * r[j]))
+            .collect();
+        let tnorm: Vec<f32> = tx
+            .iter()
+            .zip(&tr)
+            .map(|(a, b)| {
+                (a.iter().chain(b).map(|v| v * v).sum::<f32>())
+                    .sqrt()
+                    .max(1e-9)
+            })
+            .collect();
+        let mut dot: Option<Var> = None;
+        for j in 0..3 {
+            let cx = col(t, tx.iter().zip(&tnorm).map(|(v, n)| v[j] / n).collect());
+            let cr = col(
+                t,
+                tr.iter().zip(&tnorm).map(|(v, n)| s * v[j] / n).collect(),
+            );
+            let a = t.mul(ev.gx[j], cx);
+            let b = t.mul(ev.gr[j], cr);
+            let ab = t.add(a, b);
+            dot = Some(match dot {
+                None => ab,
+                Some(d) => t.add(d, ab),
+            });
+        }
+        let cosv = t.div(dot.expect("3 axes"), gnorm); // = g·t̂ / |g| = −cos(−g, t)
+        let one_minus = t.add_scalar(cosv, 1.0); // 1 − cos(−g, t) = 1 + g·t̂/|g|
+        t.mean(one_minus)
+    });
+    let bowl = (w.bowl != 0.0).then(|| {
+        let floor: Vec<f32> = xs
+            .iter()
+            .zip(&rv)
+            .map(|(x, r)| {
+                let dx = (0..3)
+                    .map(|j| (x[j] - x_star[j]).powi(2))
+                    .sum::<f32>()
+                    .sqrt();
+                let dq = if pos_only {
+                    0.0
+                } else {
+                    (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt()
+                };
+                dx + dq
+            })
+            .collect();
+        let f = col(t, floor);
+        let d = t.sub(f, ev.phi);
+        let r = t.relu(d);
+        t.mean(r)
+    });
+    [mag, align, bowl]
+}
+
+/// One mini-batch: the total loss and each term's (unweighted) value.
+fn minibatch(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    data: &Dataset,
+    train: &[usize],
+    rng: &mut Rng,
+    cfg: &TrainConfig,
+) -> Result<(Var, [f32; 7])> {
+    let w = &cfg.weights;
+    let n = cfg.samples;
+    let dt = (data.far - data.near) / n as f32;
+    let rays: Vec<Ray> = (0..cfg.rays)
+        .map(|_| {
+            let view = train[(rng.next_u64() % train.len() as u64) as usize];
+            let c = &data.views[view].cam;
+            let u = (rng.next_u64() % c.w as u64) as usize;
+            let v = (rng.next_u64() % c.h as u64) as usize;
+            ray_of(data, view, u, v)
+        })
+        .collect();
+    let mut terms: Vec<(usize, f32, Var)> = Vec::new();
+    let need_render = w.c != 0.0 || w.g != 0.0;
+    if need_render {
+        let (pts, dirs, ts) = sample_points(&rays, n, data.near, data.far, Some(&mut *rng));
+        let (wv, colour) = render(model, t, vars, &pts, &dirs, n, dt);
+        if w.c != 0.0 {
+            let gt: Vec<f32> = rays
+                .iter()
+                .flat_map(|r| {
+                    let v = &data.views[r.view];
+                    let i = (r.v * v.cam.w + r.u) * 3;
+                    [v.rgb[i], v.rgb[i + 1], v.rgb[i + 2]]
+                })
+                .collect();
+            let g = t.leaf(Mat::from_vec(rays.len(), 3, gt));
+            let d = t.sub(colour, g);
+            let d2 = t.mul(d, d);
+            terms.push((0, w.c, t.mean(d2)));
+        }
+        if w.g != 0.0 {
+            let wm = t.val(wv).clone();
+            let (pu, pv) = projected_gradient(model, t, vars, data, &rays, &wm, &ts, n, cfg);
+            let (tu, tv): (Vec<f32>, Vec<f32>) = rays
+                .iter()
+                .map(|r| {
+                    let v = &data.views[r.view];
+                    let i = (r.v * v.cam.w + r.u) * 2;
+                    (v.grad[i], v.grad[i + 1])
+                })
+                .unzip();
+            let (tu, tv) = (col(t, tu), col(t, tv));
+            let lg = match cfg.lg_mode.as_str() {
+                "direction" => {
+                    let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
+                    let (bu, bv) = soft_normalise(t, tu, tv, cfg.lg_eps_target);
+                    let du = t.sub(au, bu);
+                    let dv = t.sub(av, bv);
+                    let du2 = t.mul(du, du);
+                    let dv2 = t.mul(dv, dv);
+                    let s = t.add(du2, dv2);
+                    t.mean(s)
+                }
+                "raw" => {
+                    let du = t.sub(pu, tu);
+                    let dv = t.sub(pv, tv);
+                    let du2 = t.mul(du, du);
+                    let dv2 = t.mul(dv, dv);
+                    let s = t.add(du2, dv2);
+                    t.mean(s)
+                }
+                other => bail!("train: unknown lg_mode `{other}` (modes: direction, raw)"),
+            };
+            terms.push((1, w.g, lg));
+        }
+    }
+    if w.pot != 0.0 {
+        let ev = model.se3(t, vars, &[model.grasp.x], &[model.grasp.rot]);
+        let p2 = t.mul(ev.phi, ev.phi);
+        terms.push((2, w.pot, t.sum(p2)));
+    }
+    let [mag, align, bowl] = goal_losses(model, t, vars, rng, cfg);
+    for (i, v) in [(3, mag), (4, align), (5, bowl)] {
+        if let Some(v) = v {
+            terms.push((i, [w.mag, w.align, w.bowl][i - 3], v));
+        }
+    }
+    if w.mv != 0.0 && model.cfg.position_only {
+        let goal_rays: Vec<Ray> = train
+            .iter()
+            .filter_map(|&vi| {
+                data.views[vi]
+                    .goal_centroid
+                    .map(|(u, v)| ray_of(data, vi, u as usize, v as usize))
+            })
+            .take(16)
+            .collect();
+        if !goal_rays.is_empty() {
+            let (pts, dirs, ts) = sample_points(&goal_rays, n, data.near, data.far, None);
+            let (wv, _) = render(model, t, vars, &pts, &dirs, n, dt);
+            let wm = t.val(wv).clone();
+            let (pu, pv) = projected_gradient(model, t, vars, data, &goal_rays, &wm, &ts, n, cfg);
+            let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
+            let a2 = t.mul(au, au);
+            let b2 = t.mul(av, av);
+            let s = t.add(a2, b2);
+            terms.push((6, w.mv, t.mean(s)));
+        }
+    }
+    let mut values = [0f32; 7];
+    let mut total: Option<Var> = None;
+    for (i, wgt, v) in terms {
+        let x = t.val(v).d[0];
+        if !x.is_finite() {
+            bail!("loss term L_{} is {x}", TERMS[i]);
+        }
+        values[i] = x;
+        let wv = t.scale(v, wgt);
+        total = Some(match total {
+            None => wv,
+            Some(s) => t.add(s, wv),
+        });
+    }
+    let total = match total {
+        Some(v) => v,
+        None => bail!("train: every loss weight is 0"),
+    };
+    Ok((total, values))
+}
+
+pub fn split_views(n: usize, every: usize) -> (Vec<usize>, Vec<usize>) {
+    if every == 0 || n < 2 {
+        return ((0..n).collect(), Vec::new());
+    }
+    (0..n).partition(|i| i % every != every - 1)
+}
+
+/// Trains in place. `progress(step, total, loss)` may stop the run by returning an error.
+pub fn train(
+    model: &mut Model,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    progress: &mut dyn FnMut(usize, usize, f32) -> Result<()>,
+) -> Result<TrainReport> {
+    if data.views.is_empty() {
+        bail!("train: no views");
+    }
+    if cfg.rays == 0 || cfg.samples == 0 || cfg.accum == 0 || !(cfg.lr > 0.0) {
+        bail!("train: rays, samples, accum and lr must be positive");
+    }
+    let (train_v, val_v) = split_views(data.views.len(), cfg.holdout_every);
+    let mut opt = Adam::new(cfg.lr, &model.ps.mats);
+    let mut report = TrainReport {
+        train_views: train_v.clone(),
+        val_views: val_v.clone(),
+        ..Default::default()
+    };
+    let mut block = [0f64; 7];
+    let mut block_total = 0f64;
+    let mut block_n = 0usize;
+    for step in 0..cfg.steps {
+        let mut acc = Accumulator::new(&model.ps.mats);
+        let mut step_total = 0f32;
+        for mb in 0..cfg.accum {
+            let mut rng = Rng::new(
+                cfg.seed
+                    .wrapping_mul(0x9E37_79B9)
+                    .wrapping_add((step * cfg.accum + mb) as u64),
+            );
+            let mut t = Tape::new();
+            let vars = model.ps.bind(&mut t);
+            let (loss, values) = minibatch(model, &mut t, &vars, data, &train_v, &mut rng, cfg)
+                .map_err(|e| anyhow::anyhow!("step {step}: {e:#}"))?;
+            let total = t.val(loss).d[0];
+            step_total += total / cfg.accum as f32;
+            let g = t.backward(loss);
+            let grads: Vec<Mat> = vars
+                .iter()
+                .zip(&model.ps.mats)
+                .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
+                .collect();
+            if let Some((k, _)) = grads
+                .iter()
+                .enumerate()
+                .find(|(_, g)| g.d.iter().any(|x| !x.is_finite()))
+            {
+                bail!(
+                    "step {step}: gradient of `{}` is not finite",
+                    model.ps.names[k]
+                );
+            }
+            acc.add(&grads);
+            for i in 0..7 {
+                block[i] += values[i] as f64 / cfg.accum as f64;
+            }
+        }
+        let mut grads = acc.mean();
+        clip_global_norm(&mut grads, cfg.clip);
+        opt.step(&mut model.ps.mats, &grads);
+        block_total += step_total as f64;
+        block_n += 1;
+        if block_n == cfg.log_every.max(1) || step + 1 == cfg.steps {
+            for (i, name) in TERMS.iter().enumerate() {
+                report
+                    .curves
+                    .entry(name.to_string())
+                    .or_default()
+                    .push((block[i] / block_n as f64) as f32);
+            }
+            report.total.push((block_total / block_n as f64) as f32);
+            block = [0.0; 7];
+            block_total = 0.0;
+            block_n = 0;
+        }
+        progress(step + 1, cfg.steps, step_total)?;
+    }
+    report.steps = cfg.steps;
+    report.psnr_val = psnr(model, data, &val_v, cfg.samples);
+    report.psnr_train = psnr(
+        model,
+        data,
+        &train_v.iter().copied().step_by(8).collect::<Vec<_>>(),
+        cfg.samples,
+    );
+    let (a, ap) = grad_alignment(model, cfg);
+    report.grad_alignment = a;
+    report.grad_alignment_position = ap;
+    Ok(report)
+}
+
+/// PSNR (dB) of the rendered colour over whole views (midpoint samples).
+pub fn psnr(model: &Model, data: &Dataset, views: &[usize], samples: usize) -> f32 {
+    if views.is_empty() {
+        return f32::NAN;
+    }
+    let vars_ps = &model.ps;
+    let dt = (data.far - data.near) / samples as f32;
+    let mut se = 0f64;
+    let mut count = 0usize;
+    for &vi in views {
+        let v = &data.views[vi];
+        let rays: Vec<Ray> = (0..v.cam.h)
+            .flat_map(|y| (0..v.cam.w).map(move |x| (x, y)))
+            .map(|(x, y)| ray_of(data, vi, x, y))
+            .collect();
+        for chunk in rays.chunks(2048) {
+            let mut t = Tape::new();
+            let vars = vars_ps.bind(&mut t);
+            let (pts, dirs, _) = sample_points(chunk, samples, data.near, data.far, None);
+            let (_, colour) = render(model, &mut t, &vars, &pts, &dirs, samples, dt);
+            let c = t.val(colour);
+            for (k, r) in chunk.iter().enumerate() {
+                let i = (r.v * v.cam.w + r.u) * 3;
+                for j in 0..3 {
+                    let d = (c.d[k * 3 + j] - v.rgb[i + j]) as f64;
+                    se += d * d;
+                }
+                count += 3;
+            }
+        }
+    }
+    let mse = se / count.max(1) as f64;
+    (-10.0 * mse.max(1e-12).log10()) as f32
+}
+
+/// ("Grad. q.") mean cos(−g, t) in the coupled space, and the position-only mean
+/// cos(−∇_x φ, x* − x), on validation poses from 𝓑 (a fixed seed).
+pub fn grad_alignment(model: &Model, cfg: &TrainConfig) -> (f32, f32) {
+    let mut rng = Rng::new(0xA11CE ^ cfg.seed);
+    let qs = q_star(model);
+    let x_star = model.grasp.x;
+    let s = if model.cfg.position_only { 0.0 } else { cfg.s };
+    let mut sum = 0f64;
+    let mut sum_p = 0f64;
+    let n = cfg.val_poses.max(1);
+    let poses: Vec<_> = (0..n)
+        .map(|_| sample_pose(&mut rng, &x_star, &qs, cfg))
+        .collect();
+    for chunk in poses.chunks(512) {
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let xs: Vec<[f32; 3]> = chunk.iter().map(|p| p.0).collect();
+        let rots: Vec<[[f32; 3]; 3]> = chunk.iter().map(|p| p.1).collect();
+        let ev = model.se3(&mut t, &vars, &xs, &rots);
+        for (i, (x, _, r)) in chunk.iter().enumerate() {
+            let gx: [f32; 3] = std::array::from_fn(|j| t.val(ev.gx[j]).d[i]);
+            let gr: [f32; 3] = std::array::from_fn(|j| t.val(ev.gr[j]).d[i]);
+            let tx: [f32; 3] = std::array::from_fn(|j| x_star[j] - x[j]);
+            let g: Vec<f32> = gx.iter().copied().chain(gr.iter().map(|v| s * v)).collect();
+            let tv: Vec<f32> = tx.iter().copied().chain(r.iter().map(|v| -s * v)).collect();
+            let cosf = |a: &[f32], b: &[f32]| {
+                let d: f32 = a.iter().zip(b).map(|(x, y)| -x * y).sum();
+                let na = a.iter().map(|x| x * x).sum::<f32>().sqrt();
+                let nb = b.iter().map(|x| x * x).sum::<f32>().sqrt();
+                if na * nb > 0.0 {
+                    (d / (na * nb)) as f64
+                } else {
+                    0.0
+                }
+            };
+            sum += cosf(&g, &tv);
+            sum_p += cosf(&gx, &tx);
+        }
+    }
+    ((sum / n as f64) as f32, (sum_p / n as f64) as f32)
+}

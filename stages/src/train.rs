@@ -1,0 +1,176 @@
+//! train: the SE(3) neural potential field from the posed images (colour), the 2D fields (L_g),
+//! the goal masks (L_mv, position-only) and the grasp buffer. Outputs `model.safetensors`
+//! (tensors `density.L.weight|bias`, `colour.L.*`, `psi.L.*`; weights are in × out, f32),
+//! `model.json` (config and grasp buffer, enough to rebuild the model) and `train.json` (loss
+//! curves per term, validation PSNR and gradient alignment). Timings go to the node record.
+
+use anyhow::{bail, Context, Result};
+use field::model::{GraspBuffer, Model, ModelConfig};
+use field::train::{train, Dataset, TrainConfig, View};
+use flow::{InputFiles, StageCtx, TypedStage};
+use serde::{Deserialize, Serialize};
+
+use crate::common::{read_masks, Views};
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainParams {
+    pub model: ModelConfig,
+    pub train: TrainConfig,
+}
+
+#[derive(Serialize, Deserialize)]
+pub struct ModelJson {
+    pub config: ModelConfig,
+    pub grasp: GraspBuffer,
+    pub tensors: Vec<(String, [usize; 2])>,
+}
+
+pub struct Train;
+
+pub fn grasp_buffer(g: &geom::grasp::Grasp) -> GraspBuffer {
+    let r = geom::grasp::quat_from_wxyz(g.quat_wxyz).to_rotation_matrix();
+    GraspBuffer {
+        x: g.position.map(|v| v as f32),
+        rot: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32)),
+        o_l: g.o_l.map(|v| v as f32),
+        o_r: g.o_r.map(|v| v as f32),
+    }
+}
+
+/// The dataset from render (or import), fields2d and masks outputs.
+pub fn dataset(
+    views_in: &InputFiles,
+    fields_in: &InputFiles,
+    masks_in: &InputFiles,
+) -> Result<Dataset> {
+    let v = Views::read(views_in)?;
+    let (near, far) = v
+        .transforms
+        .near_far
+        .context("transforms.json has no near/far: training needs ray bounds")?;
+    let mut views = Vec::new();
+    let goal = v
+        .objects
+        .objects
+        .iter()
+        .find(|o| o.name == v.objects.goal)
+        .cloned()
+        .context("objects.json names no goal object")?;
+    for (i, name) in v.names.iter().enumerate() {
+        let cam = v.transforms.cameras[i].clone();
+        let img = v.rgb(i)?;
+        if img.w != cam.w || img.h != cam.h || img.channels != 3 {
+            bail!(
+                "images/{name}.png is {}x{}x{}, the camera says {}x{}x3",
+                img.w,
+                img.h,
+                img.channels,
+                cam.w,
+                cam.h
+            );
+        }
+        let rgb: Vec<f32> = img.data.iter().map(|&b| b as f32 / 255.0).collect();
+        let rel = format!("fields/{name}.npy");
+        let (shape, f) = geom::io::decode_npy_f32(&fields_in.read(&rel)?, &rel, 3)?;
+        if shape != [cam.h, cam.w, 3] {
+            bail!("{rel}: shape {shape:?}, expected [{}, {}, 3]", cam.h, cam.w);
+        }
+        if let Some(k) = f.iter().position(|x| !x.is_finite()) {
+            bail!("{rel}: non-finite value at flat index {k}");
+        }
+        let grad: Vec<f32> = f.chunks(3).flat_map(|c| [c[1], c[2]]).collect();
+        let masks = read_masks(masks_in, name, std::slice::from_ref(&goal))?;
+        let (w, _, m) = &masks[&goal.name];
+        let (mut su, mut sv, mut n) = (0f64, 0f64, 0usize);
+        for (k, &b) in m.iter().enumerate() {
+            if b {
+                su += (k % w) as f64 + 0.5;
+                sv += (k / w) as f64 + 0.5;
+                n += 1;
+            }
+        }
+        let goal_centroid = (n > 0).then(|| ((su / n as f64) as f32, (sv / n as f64) as f32));
+        views.push(View {
+            cam,
+            rgb,
+            grad,
+            goal_centroid,
+        });
+    }
+    Ok(Dataset {
+        views,
+        near: near as f32,
+        far: far as f32,
+    })
+}
+
+impl TypedStage for Train {
+    type Params = TrainParams;
+    const NAME: &'static str = "train";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["views", "fields", "masks", "grasp"];
+
+    fn run(&self, p: &TrainParams, ctx: &mut StageCtx) -> Result<()> {
+        let data = dataset(
+            ctx.input("views")?,
+            ctx.input("fields")?,
+            ctx.input("masks")?,
+        )?;
+        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let mut cfg = p.model.clone();
+        cfg.centre = grasp.position.map(|v| v as f32);
+        let mut model = Model::new(cfg, grasp_buffer(&grasp), p.train.seed)?;
+        tracing::info!(
+            "model: {} parameters; {} views",
+            model.ps.count(),
+            data.views.len()
+        );
+        let t0 = std::time::Instant::now();
+        let cancel_check = |ctx: &StageCtx, s: usize, n: usize, loss: f32| {
+            ctx.progress(s as u64, n as u64, &format!("loss {loss:.4}"))
+        };
+        let report = {
+            let ctx_ref = &*ctx;
+            train(&mut model, &data, &p.train, &mut |s, n, l| {
+                cancel_check(ctx_ref, s, n, l)
+            })?
+        };
+        let secs = t0.elapsed().as_secs_f64();
+        tracing::info!(
+            "trained {} steps in {secs:.1} s: PSNR val {:.2} dB (train {:.2}), gradient alignment {:.3} (position {:.3})",
+            report.steps, report.psnr_val, report.psnr_train, report.grad_alignment, report.grad_alignment_position
+        );
+        ctx.metric("train_seconds", secs);
+        ctx.metric("ms_per_step", secs * 1e3 / report.steps.max(1) as f64);
+        ctx.write("model.safetensors", &model.to_safetensors()?)?;
+        let tensors = model
+            .ps
+            .names
+            .iter()
+            .zip(&model.ps.mats)
+            .map(|(n, m)| (n.clone(), [m.r, m.c]))
+            .collect();
+        ctx.write_json(
+            "model.json",
+            &ModelJson {
+                config: model.cfg.clone(),
+                grasp: model.grasp.clone(),
+                tensors,
+            },
+        )?;
+        ctx.write_json("train.json", &report)
+    }
+}
+
+/// Rebuilds a trained model from a train (or distill) node's outputs.
+pub fn load_model(input: &InputFiles) -> Result<Model> {
+    let mj: ModelJson =
+        serde_json::from_str(&input.read_string("model.json")?).context("model.json")?;
+    let mut m = Model::new(mj.config, mj.grasp, 0)?;
+    m.load_safetensors(
+        &input.read("model.safetensors")?,
+        &format!("{}: model.safetensors", input.node_name),
+    )?;
+    Ok(m)
+}
