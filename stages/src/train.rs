@@ -138,8 +138,8 @@ impl TypedStage for Train {
         };
         let secs = t0.elapsed().as_secs_f64();
         tracing::info!(
-            "trained {} steps in {secs:.1} s: PSNR val {:.2} dB (train {:.2}), gradient alignment {:.3} (position {:.3})",
-            report.steps, report.psnr_val, report.psnr_train, report.grad_alignment, report.grad_alignment_position
+            "trained {} steps in {secs:.1} s: PSNR val {:.2} dB (train {:.2}; mean-colour floor {:.2}), gradient alignment {:.3} (position {:.3})",
+            report.steps, report.psnr_val, report.psnr_train, report.psnr_val_mean_colour, report.grad_alignment, report.grad_alignment_position
         );
         ctx.metric("train_seconds", secs);
         ctx.metric("ms_per_step", secs * 1e3 / report.steps.max(1) as f64);

@@ -151,6 +151,9 @@ pub struct TrainReport {
     pub val_views: Vec<usize>,
     pub psnr_val: f32,
     pub psnr_train: f32,
+    /// PSNR on the validation views of predicting the training views' mean colour everywhere:
+    /// the floor a colour head that learned nothing would reach.
+    pub psnr_val_mean_colour: f32,
     /// Mean cos(−g, t) in the coupled SE(3) space on validation poses ("Grad. q.").
     pub grad_alignment: f32,
     /// Mean cos(−∇_x φ, x* − x): position part only.
@@ -606,6 +609,29 @@ fn minibatch(
     Ok((total, values))
 }
 
+/// The loss of mini-batch `step` and its gradient for every parameter (for gradient checks).
+pub fn loss_and_grads(
+    model: &Model,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    step: u64,
+) -> Result<(f32, Vec<Mat>)> {
+    let (train_v, _) = split_views(data.views.len(), cfg.holdout_every);
+    let mut rng = Rng::new(step);
+    let mut t = Tape::new();
+    let vars = model.ps.bind(&mut t);
+    let (loss, _) = minibatch(model, &mut t, &vars, data, &train_v, &mut rng, cfg)?;
+    let l = t.val(loss).d[0];
+    let g = t.backward(loss);
+    Ok((
+        l,
+        vars.iter()
+            .zip(&model.ps.mats)
+            .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
+            .collect(),
+    ))
+}
+
 pub fn split_views(n: usize, every: usize) -> (Vec<usize>, Vec<usize>) {
     if every == 0 || n < 2 {
         return ((0..n).collect(), Vec::new());
@@ -694,6 +720,7 @@ pub fn train(
     }
     report.steps = cfg.steps;
     report.psnr_val = psnr(model, data, &val_v, cfg.samples);
+    report.psnr_val_mean_colour = psnr_mean_colour(data, &train_v, &val_v);
     report.psnr_train = psnr(
         model,
         data,
@@ -739,6 +766,30 @@ pub fn psnr(model: &Model, data: &Dataset, views: &[usize], samples: usize) -> f
     }
     let mse = se / count.max(1) as f64;
     (-10.0 * mse.max(1e-12).log10()) as f32
+}
+
+fn psnr_mean_colour(data: &Dataset, train: &[usize], val: &[usize]) -> f32 {
+    let mut mean = [0f64; 3];
+    let mut n = 0usize;
+    for &v in train {
+        for px in data.views[v].rgb.chunks(3) {
+            for j in 0..3 {
+                mean[j] += px[j] as f64;
+            }
+            n += 1;
+        }
+    }
+    let mean = mean.map(|m| m / n.max(1) as f64);
+    let (mut se, mut count) = (0f64, 0usize);
+    for &v in val {
+        for px in data.views[v].rgb.chunks(3) {
+            for j in 0..3 {
+                se += (px[j] as f64 - mean[j]).powi(2);
+            }
+            count += 3;
+        }
+    }
+    (-10.0 * (se / count.max(1) as f64).max(1e-12).log10()) as f32
 }
 
 /// ("Grad. q.") mean cos(−g, t) in the coupled space, and the position-only mean

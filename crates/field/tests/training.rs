@@ -1,0 +1,349 @@
+//! Training on a synthetic two-view dataset: losses are finite and fall, NaN inputs stop with an
+//! error naming the step and the term, weights round-trip through safetensors, and the same
+//! seed gives bit-identical weights with 1 and 2 threads.
+
+use field::model::{GraspBuffer, Model, ModelConfig};
+use field::train::{train, Dataset, TrainConfig, View};
+use geom::camera::Camera;
+use nalgebra::Point3;
+
+fn dataset() -> Dataset {
+    let views = (0..4)
+        .map(|i| {
+            let a = i as f64 * 1.6;
+            let cam = Camera::look_at(
+                Point3::new(0.6 + 0.5 * a.cos(), 0.5 * a.sin(), 0.4),
+                Point3::new(0.6, 0.0, 0.05),
+                12,
+                12,
+                50.0,
+            )
+            .unwrap();
+            let n = 12 * 12;
+            let rgb = (0..n * 3)
+                .map(|k| ((k * 37 + i * 11) % 100) as f32 / 100.0)
+                .collect();
+            let grad = (0..n * 2)
+                .map(|k| (((k * 13) % 7) as f32 - 3.0) * 10.0)
+                .collect();
+            View {
+                cam,
+                rgb,
+                grad,
+                goal_centroid: Some((6.0, 6.0)),
+            }
+        })
+        .collect();
+    Dataset {
+        views,
+        near: 0.2,
+        far: 1.0,
+    }
+}
+
+fn grasp() -> GraspBuffer {
+    GraspBuffer {
+        x: [0.6, 0.0, 0.05],
+        rot: [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+        o_l: [0.0, 0.045, 0.0],
+        o_r: [0.0, -0.045, 0.0],
+    }
+}
+
+fn small() -> (ModelConfig, TrainConfig) {
+    let m = ModelConfig {
+        width: 16,
+        depth: 2,
+        psi_width: 16,
+        psi_depth: 2,
+        features: 4,
+        colour_width: 8,
+        centre: [0.6, 0.0, 0.05],
+        ..Default::default()
+    };
+    let t = TrainConfig {
+        steps: 30,
+        rays: 32,
+        samples: 8,
+        topk: 2,
+        poses: 32,
+        log_every: 10,
+        val_poses: 64,
+        holdout_every: 4,
+        lr: 3e-3,
+        ..Default::default()
+    };
+    (m, t)
+}
+
+#[test]
+fn losses_fall_and_report_is_complete() {
+    let (mc, tc) = small();
+    let mut m = Model::new(mc, grasp(), 1).unwrap();
+    let r = train(&mut m, &dataset(), &tc, &mut |_, _, _| Ok(())).unwrap();
+    let total = &r.total;
+    assert_eq!(total.len(), 3);
+    assert!(total.iter().all(|x| x.is_finite()));
+    assert!(total[2] < total[0], "total loss should fall: {total:?}");
+    for term in ["c", "g", "pot", "mag", "align", "bowl"] {
+        assert_eq!(r.curves[term].len(), 3, "{term}");
+    }
+    assert!(r.psnr_val.is_finite() && r.grad_alignment.is_finite());
+    assert_eq!(r.val_views, vec![3]);
+}
+
+#[test]
+fn nan_input_stops_with_the_step_and_term() {
+    let (mc, tc) = small();
+    let mut m = Model::new(mc, grasp(), 1).unwrap();
+    let mut d = dataset();
+    for v in &mut d.views {
+        v.rgb.iter_mut().for_each(|x| *x = f32::NAN);
+    }
+    let e = train(&mut m, &d, &tc, &mut |_, _, _| Ok(()))
+        .err()
+        .expect("NaN must stop training");
+    let msg = format!("{e:#}");
+    assert!(
+        msg.contains("step 0") && msg.contains("L_c") && msg.contains("NaN"),
+        "{msg}"
+    );
+}
+
+#[test]
+fn safetensors_round_trip() {
+    let (mc, tc) = small();
+    let mut m = Model::new(mc.clone(), grasp(), 1).unwrap();
+    train(
+        &mut m,
+        &dataset(),
+        &TrainConfig { steps: 3, ..tc },
+        &mut |_, _, _| Ok(()),
+    )
+    .unwrap();
+    let bytes = m.to_safetensors().unwrap();
+    let mut m2 = Model::new(mc.clone(), grasp(), 99).unwrap();
+    assert_ne!(m2.ps.mats, m.ps.mats);
+    m2.load_safetensors(&bytes, "model.safetensors").unwrap();
+    assert_eq!(m2.ps.mats, m.ps.mats);
+    // Names and shapes as documented.
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    assert_eq!(
+        st.tensor("psi.0.weight").unwrap().shape(),
+        [autodiff::nn::encoding_dim(6), 16]
+    );
+    assert_eq!(st.tensor("density.2.bias").unwrap().shape(), [1, 5]);
+    // A wrong shape is an error naming the tensor.
+    let other = Model::new(ModelConfig { psi_width: 8, ..mc }, grasp(), 1).unwrap();
+    let mut m3 = Model::new(small().0, grasp(), 1).unwrap();
+    let e = m3
+        .load_safetensors(&other.to_safetensors().unwrap(), "x.safetensors")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("x.safetensors") && e.contains("psi.0.weight"),
+        "{e}"
+    );
+}
+
+#[test]
+fn same_seed_same_weights_with_one_and_two_threads() {
+    let (mc, tc) = small();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut m = Model::new(mc.clone(), grasp(), 1).unwrap();
+            train(
+                &mut m,
+                &dataset(),
+                &TrainConfig {
+                    steps: 5,
+                    ..tc.clone()
+                },
+                &mut |_, _, _| Ok(()),
+            )
+            .unwrap();
+            m.to_safetensors().unwrap()
+        })
+    };
+    assert_eq!(run(1), run(2));
+}
+
+#[test]
+fn se3_gradients_match_finite_differences_of_phi() {
+    // ∇_x φ and ∇_r φ (world rotation vector) of the three-point potential against central
+    // differences of φ itself.
+    use autodiff::Tape;
+    use nalgebra::{Rotation3, Vector3};
+    let (mc, _) = small();
+    let m = Model::new(mc, grasp(), 3).unwrap();
+    let x = [0.55f32, 0.05, 0.2];
+    let r0 = Rotation3::from_euler_angles(0.3, -0.2, 0.5);
+    let rot = |r: &Rotation3<f64>| -> [[f32; 3]; 3] {
+        std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32))
+    };
+    let eval = |x: [f32; 3], r: &Rotation3<f64>| {
+        let mut t = Tape::new();
+        let vars = m.ps.bind(&mut t);
+        let e = m.se3(&mut t, &vars, &[x], &[rot(r)]);
+        let gx: [f32; 3] = std::array::from_fn(|j| t.val(e.gx[j]).d[0]);
+        let gr: [f32; 3] = std::array::from_fn(|j| t.val(e.gr[j]).d[0]);
+        (t.val(e.phi).d[0] as f64, gx, gr)
+    };
+    let (_, gx, gr) = eval(x, &r0);
+    let h = 1e-3;
+    for j in 0..3 {
+        let mut xp = x;
+        xp[j] += h as f32;
+        let mut xm = x;
+        xm[j] -= h as f32;
+        let fd = (eval(xp, &r0).0 - eval(xm, &r0).0) / (2.0 * h);
+        assert!(
+            (fd - gx[j] as f64).abs() < 2e-2 * (1.0 + fd.abs()),
+            "∇x[{j}]: {} vs {fd}",
+            gx[j]
+        );
+        let mut axis = Vector3::zeros();
+        axis[j] = h;
+        let rp = Rotation3::new(axis) * r0;
+        let rm = Rotation3::new(-axis) * r0;
+        let fd = (eval(x, &rp).0 - eval(x, &rm).0) / (2.0 * h);
+        assert!(
+            (fd - gr[j] as f64).abs() < 2e-2 * (1.0 + fd.abs()),
+            "∇r[{j}]: {} vs {fd}",
+            gr[j]
+        );
+    }
+}
+
+#[test]
+fn every_loss_term_matches_finite_differences_in_the_potential_weights() {
+    use field::train::{loss_and_grads, Weights};
+    let (mc, tc) = small();
+    let d = dataset();
+    let zero = Weights {
+        c: 0.0,
+        g: 0.0,
+        pot: 0.0,
+        mag: 0.0,
+        align: 0.0,
+        bowl: 0.0,
+        mv: 0.0,
+    };
+    let cases: Vec<(&str, Weights, bool)> = vec![
+        (
+            "L_c",
+            Weights {
+                c: 1.0,
+                ..zero.clone()
+            },
+            false,
+        ),
+        (
+            "L_g",
+            Weights {
+                g: 1.0,
+                ..zero.clone()
+            },
+            false,
+        ),
+        (
+            "L_pot",
+            Weights {
+                pot: 1.0,
+                ..zero.clone()
+            },
+            false,
+        ),
+        (
+            "L_mag",
+            Weights {
+                mag: 1.0,
+                ..zero.clone()
+            },
+            false,
+        ),
+        (
+            "L_align",
+            Weights {
+                align: 1.0,
+                ..zero.clone()
+            },
+            false,
+        ),
+        (
+            "L_bowl",
+            Weights {
+                bowl: 1.0,
+                ..zero.clone()
+            },
+            false,
+        ),
+        (
+            "L_mv",
+            Weights {
+                mv: 1.0,
+                ..zero.clone()
+            },
+            true,
+        ),
+    ];
+    for (name, w, pos_only) in cases {
+        // L_mag is a hinge below γ_min: raise γ_min so that it is active. w_aniso is a constant
+        // by design (computed from detached gradients), so the check runs with β = 0.
+        let tc = TrainConfig {
+            weights: w,
+            gamma_min: 50.0,
+            beta_aniso: 0.0,
+            ..tc.clone()
+        };
+        let m = Model::new(
+            ModelConfig {
+                position_only: pos_only,
+                ..mc.clone()
+            },
+            grasp(),
+            5,
+        )
+        .unwrap();
+        let (_, an) = loss_and_grads(&m, &d, &tc, 7).unwrap();
+        let mut checked = 0;
+        for (k, pname) in m.ps.names.iter().enumerate() {
+            let want = if name == "L_c" {
+                pname.starts_with("density") || pname.starts_with("colour")
+            } else {
+                pname.starts_with("psi")
+            };
+            if !want {
+                continue;
+            }
+            for i in (0..m.ps.mats[k].d.len()).step_by(17).take(4) {
+                let h = 2e-3f32;
+                let mut mp = Model::new(
+                    ModelConfig {
+                        position_only: pos_only,
+                        ..mc.clone()
+                    },
+                    grasp(),
+                    5,
+                )
+                .unwrap();
+                mp.ps.mats[k].d[i] += h;
+                let lp = loss_and_grads(&mp, &d, &tc, 7).unwrap().0 as f64;
+                mp.ps.mats[k].d[i] -= 2.0 * h;
+                let lm = loss_and_grads(&mp, &d, &tc, 7).unwrap().0 as f64;
+                let fd = (lp - lm) / (2.0 * h as f64);
+                let g = an[k].d[i] as f64;
+                assert!(
+                    (fd - g).abs() < 3e-2 * (1.0 + fd.abs().max(g.abs())),
+                    "{name}: {pname}[{i}]: analytic {g}, finite difference {fd}"
+                );
+                checked += 1;
+            }
+        }
+        assert!(checked >= 8, "{name}: only {checked} parameters checked");
+    }
+}
