@@ -100,9 +100,7 @@ fn nan_input_stops_with_the_step_and_term() {
     for v in &mut d.views {
         v.rgb.iter_mut().for_each(|x| *x = f32::NAN);
     }
-    let e = train(&mut m, &d, &tc, &mut |_, _, _| Ok(()))
-        .err()
-        .expect("NaN must stop training");
+    let e = train(&mut m, &d, &tc, &mut |_, _, _| Ok(())).expect_err("NaN must stop training");
     let msg = format!("{e:#}");
     assert!(
         msg.contains("step 0") && msg.contains("L_c") && msg.contains("NaN"),
