@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// Which benchmark: noop, edt, render, train-step, field-eval.
+    /// Which benchmark: noop, edt, render, train-step, field-eval, navfn.
     pub name: String,
     #[arg(long)]
     pub json: bool,
@@ -53,9 +53,8 @@ pub fn run(b: BenchArgs) -> Result<i32> {
         "render" => render()?,
         "train-step" => train_step(),
         "field-eval" => field_eval(),
-        other => bail!(
-            "unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval)"
-        ),
+        "navfn" => navfn(),
+        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval, navfn)"),
     };
     print(&b.name, &figures, b.json);
     Ok(0)
@@ -394,4 +393,72 @@ fn field_eval() -> Vec<Figure> {
         });
     }
     out
+}
+
+/// Dijkstra (26-neighbourhood) on a 120 × 100 × 80 grid with box obstacles, one thread; and the
+/// exact 3D distance transform used for inflation.
+fn navfn() -> Vec<Figure> {
+    let grid = geom::voxel::Grid {
+        origin: [0.0; 3],
+        voxel: 0.01,
+        dims: [120, 100, 80],
+    };
+    let mut rng = geom::grasp::Rng::new(5);
+    let mut occ = vec![false; grid.len()];
+    for _ in 0..12 {
+        let c = [
+            rng.range(0.0, 120.0) as usize,
+            rng.range(0.0, 100.0) as usize,
+            rng.range(0.0, 40.0) as usize,
+        ];
+        let h = [
+            rng.range(3.0, 12.0) as usize,
+            rng.range(3.0, 12.0) as usize,
+            rng.range(5.0, 30.0) as usize,
+        ];
+        for i in c[0].saturating_sub(h[0])..(c[0] + h[0]).min(120) {
+            for j in c[1].saturating_sub(h[1])..(c[1] + h[1]).min(100) {
+                for k in 0..(c[2] + h[2]).min(80) {
+                    occ[grid.idx(i, j, k)] = true;
+                }
+            }
+        }
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .expect("pool");
+    let (t_edt, t_dij, reach) = pool.install(|| {
+        let t0 = Instant::now();
+        let d2 = geom::voxel::squared_edt_3d(&occ, grid.dims);
+        let t_edt = t0.elapsed().as_secs_f64();
+        let free: Vec<bool> = d2.iter().map(|&d| d > 49.0).collect();
+        let start = (0..grid.len())
+            .find(|&n| free[n] && grid.ijk(n)[2] > 60)
+            .expect("a free voxel");
+        let mut best = f64::INFINITY;
+        let mut reach = 0;
+        for _ in 0..3 {
+            let t1 = Instant::now();
+            let d = geom::voxel::dijkstra(&free, &grid, grid.ijk(start));
+            best = best.min(t1.elapsed().as_secs_f64());
+            reach = d.iter().filter(|x| x.is_finite()).count();
+        }
+        (t_edt, best, reach)
+    });
+    let _ = reach;
+    vec![
+        Figure {
+            case: "grid=120x100x80".into(),
+            metric: "seconds",
+            value: t_dij,
+            unit: "s",
+        },
+        Figure {
+            case: "grid=120x100x80,inflation_edt".into(),
+            metric: "seconds",
+            value: t_edt,
+            unit: "s",
+        },
+    ]
 }

@@ -4,8 +4,10 @@
 pub mod common;
 pub mod fields2d;
 pub mod grasp;
+pub mod hull;
 pub mod import;
 pub mod masks;
+pub mod navfn;
 pub mod preview;
 pub mod render;
 pub mod starts;
@@ -20,6 +22,8 @@ pub fn registry() -> flow::Registry {
         .add(grasp::Grasp)
         .add(starts::Starts)
         .add(preview::Preview)
-        .add(train::Train);
+        .add(train::Train)
+        .add(hull::Hull)
+        .add(navfn::Navfn);
     r
 }

@@ -15,10 +15,14 @@ const PIPELINE: &str = r#"(
         "grasp": (inputs: { "scene": "scene", "meshes": "meshes" }),
         "starts": (inputs: { "scene": "scene", "meshes": "meshes", "grasp": "grasp" }),
         "preview": (inputs: { "views": "render", "masks": "masks", "grasp": "grasp", "starts": "starts" }),
+        "hull": (inputs: { "views": "render", "masks": "masks", "scene": "scene", "meshes": "meshes" }),
+        "navfn": (inputs: { "hull": "hull", "grasp": "grasp", "scene": "scene", "meshes": "meshes" }),
     },
     studies: {
         "rendered": (scenes: ["ci"], targets: ["fields2d", "preview"]),
         "imported": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "imp", inputs: { "masks.views": "import" })]),
+        "nav": (scenes: ["ci"], targets: ["navfn", "starts"]),
+        "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3 })]),
         "noisy": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "n", params: { "masks.morph_px": 2, "masks.drop_goal_pct": 50.0, "masks.seed": 4 })]),
     },
 )"#;
@@ -237,4 +241,70 @@ fn mask_noise_is_exact_and_deterministic() {
             assert!(goal_n.iter().all(|b| !b), "dropped goal mask must be empty");
         }
     }
+}
+
+#[test]
+fn hull_covers_the_obstacles_and_navfn_is_a_geodesic_distance() {
+    let p = Project::new("nav");
+    let (_, r) = p.run("nav", 2);
+    let hull = p.files(&r, "hull[scene=ci]");
+    let meta: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(hull.path("hull.json").unwrap()).unwrap()).unwrap();
+    assert!(meta["coverage"].as_f64().unwrap() >= 0.99, "{meta}");
+    let nav = p.files(&r, "navfn[scene=ci]");
+    let nj: stages::navfn::NavfnJson =
+        serde_json::from_slice(&std::fs::read(nav.path("navfn.json").unwrap()).unwrap()).unwrap();
+    let (shape, d) = geom::io::decode_npy_f32(
+        &std::fs::read(nav.path("navfn.npy").unwrap()).unwrap(),
+        "navfn.npy",
+        3,
+    )
+    .unwrap();
+    assert_eq!(shape, nj.grid.dims);
+    let g = &nj.grid;
+    let [gi, gj, gk] = nj.goal_voxel;
+    assert_eq!(d[g.idx(gi, gj, gk)], 0.0);
+    let x = g.centre(gi, gj, gk);
+    // Never below the Euclidean distance; finite at every start.
+    for (n, &dv) in d.iter().enumerate() {
+        if dv >= 0.0 {
+            let [i, j, k] = g.ijk(n);
+            assert!(dv as f64 >= (g.centre(i, j, k) - x).norm() - 1e-4);
+        }
+    }
+    let starts = stages::starts::read_starts(&p.files(&r, "starts[scene=ci]")).unwrap();
+    for s in &starts {
+        let q = nalgebra::Point3::new(s.position[0], s.position[1], s.position[2]);
+        let v = geom::voxel::trilinear(
+            &d.iter()
+                .map(|&v| if v < 0.0 { f32::INFINITY } else { v })
+                .collect::<Vec<_>>(),
+            g,
+            &q,
+        );
+        assert!(
+            v.is_some() || s.blocked,
+            "start {} has no navigation value",
+            s.id
+        );
+    }
+    // An inflation that swallows x* is an error naming the nearest obstacle.
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let plan = Plan::build(&spec, &stages::registry()).unwrap();
+    let nodes = plan.nodes_of(&["fat".to_string()]).unwrap();
+    let rep = execute(
+        &plan,
+        &nodes,
+        &Store::open(&p.dir.join("artifacts")).unwrap(),
+        &RunOptions::default(),
+    );
+    let err = rep
+        .results
+        .iter()
+        .find_map(|r| r.error.clone())
+        .expect("navfn must fail");
+    assert!(
+        err.contains("x* is not free") && err.contains("`wall`"),
+        "{err}"
+    );
 }

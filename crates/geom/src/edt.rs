@@ -6,7 +6,8 @@
 //! (done row-wise, so memory is walked in order); row pass: Felzenszwalb–Huttenlocher's lower
 //! envelope of parabolas. An empty feature set gives +∞ (no mask: outside everywhere).
 
-const INF: f32 = 1e20;
+/// "Infinite" squared distance (no feature); finite so that the envelope arithmetic stays exact.
+pub const INF: f32 = 1e20;
 
 /// Squared distance to the nearest `feature` pixel, per pixel (row-major `w × h`).
 pub fn squared_edt(feature: &[bool], w: usize, h: usize) -> Vec<f32> {
@@ -72,7 +73,7 @@ fn squared_edt_into(mask: &[bool], w: usize, h: usize, want: bool, g: &mut [f32]
 }
 
 /// 1D squared distance transform of sampled function `f` (Felzenszwalb & Huttenlocher 2012).
-fn envelope_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
+pub fn envelope_1d(f: &[f32], d: &mut [f32], v: &mut [usize], z: &mut [f32]) {
     let n = f.len();
     if n == 0 {
         return;

@@ -16,3 +16,4 @@ pub mod io;
 pub mod render;
 pub mod scene;
 pub mod ur10;
+pub mod voxel;

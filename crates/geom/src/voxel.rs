@@ -1,0 +1,527 @@
+//! Voxel grids: silhouette carving (the visual hull), the exact 3D distance transform for
+//! inflation, the geodesic distance D by Dijkstra on the 26-neighbourhood, and trilinear
+//! queries of D and its central-difference gradient.
+//!
+//! Layout: index (i, j, k) along (x, y, z) is `(i * ny + j) * nz + k`; voxel centres at
+//! `origin + voxel * (i, j, k)`.
+
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+
+use nalgebra::Point3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::camera::Camera;
+use crate::edt::{envelope_1d, INF};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Grid {
+    /// Centre of voxel (0, 0, 0), m.
+    pub origin: [f64; 3],
+    pub voxel: f64,
+    pub dims: [usize; 3],
+}
+
+impl Grid {
+    pub fn len(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    pub fn idx(&self, i: usize, j: usize, k: usize) -> usize {
+        (i * self.dims[1] + j) * self.dims[2] + k
+    }
+    pub fn ijk(&self, n: usize) -> [usize; 3] {
+        let k = n % self.dims[2];
+        let j = (n / self.dims[2]) % self.dims[1];
+        [n / (self.dims[1] * self.dims[2]), j, k]
+    }
+    pub fn centre(&self, i: usize, j: usize, k: usize) -> Point3<f64> {
+        Point3::new(
+            self.origin[0] + self.voxel * i as f64,
+            self.origin[1] + self.voxel * j as f64,
+            self.origin[2] + self.voxel * k as f64,
+        )
+    }
+    /// The voxel containing `p`, if inside the grid.
+    pub fn locate(&self, p: &Point3<f64>) -> Option<[usize; 3]> {
+        let mut out = [0usize; 3];
+        for a in 0..3 {
+            let f = ((p[a] - self.origin[a]) / self.voxel).round();
+            if !(f >= 0.0 && f < self.dims[a] as f64) {
+                return None;
+            }
+            out[a] = f as usize;
+        }
+        Some(out)
+    }
+}
+
+/// Silhouette carving: a voxel is free when some view that sees its centre projects it outside
+/// every obstacle mask; a voxel no view sees stays occupied (conservative). `masks[v]` is the
+/// union of obstacle masks of view v (row-major w × h). Returns 1 = occupied, 0 = free, and
+/// 2 = occupied and seen by no view.
+pub fn carve(grid: &Grid, cams: &[Camera], masks: &[Vec<bool>]) -> Vec<u8> {
+    let [_, ny, nz] = grid.dims;
+    let mut occ = vec![1u8; grid.len()];
+    occ.par_chunks_mut(ny * nz)
+        .enumerate()
+        .for_each(|(i, slab)| {
+            for j in 0..ny {
+                for k in 0..nz {
+                    let p = grid.centre(i, j, k);
+                    let mut seen = false;
+                    let mut free = false;
+                    for (c, m) in cams.iter().zip(masks) {
+                        if let Some((u, v, _)) = c.project(&p) {
+                            if u >= 0.0 && v >= 0.0 && u < c.w as f64 && v < c.h as f64 {
+                                seen = true;
+                                if !m[v as usize * c.w + u as usize] {
+                                    free = true;
+                                    break;
+                                }
+                            }
+                        }
+                    }
+                    slab[j * nz + k] = if free {
+                        0
+                    } else if seen {
+                        1
+                    } else {
+                        2
+                    };
+                }
+            }
+        });
+    occ
+}
+
+/// Occlusion-aware carving for an object that is not an obstacle but hides obstacles behind it
+/// (the goal). `obstacle[v]` is the union of obstacle masks, `goal[v]` the goal mask (empty when
+/// undetected). First the goal's own hull is carved; its depth per pixel (a z-buffer of its
+/// voxels) tells, for a voxel that projects onto the goal, whether it lies in front of the goal
+/// (the view saw through to the goal: free evidence) or behind it (hidden: no evidence). Goal
+/// hull voxels are free. Returns 0 free, 1 occupied, 2 occupied and seen by no view.
+///
+/// The goal's hull is carved from its masks dilated by `goal_dilate_px`: a thin goal's interior
+/// voxels would otherwise be carved by grazing views and, hidden behind its front surface,
+/// reappear as obstacles around x*. Voxels within `goal_shell` (m) of the goal hull are freed
+/// too: views cannot tell them from the goal's silhouette, and a real obstacle that close to
+/// the goal would leave no room for the gripper anyway.
+pub fn carve_with_occluder(
+    grid: &Grid,
+    cams: &[Camera],
+    obstacle: &[Vec<bool>],
+    goal: &[Vec<bool>],
+    goal_dilate_px: i32,
+    goal_shell: f64,
+) -> Vec<u8> {
+    let with_goal: Vec<usize> = (0..cams.len())
+        .filter(|&v| goal[v].iter().any(|b| *b))
+        .collect();
+    let gcams: Vec<Camera> = with_goal.iter().map(|&v| cams[v].clone()).collect();
+    let gmasks: Vec<Vec<bool>> = with_goal
+        .iter()
+        .map(|&v| crate::fields::morph(&goal[v], cams[v].w, cams[v].h, goal_dilate_px))
+        .collect();
+    let goal: Vec<Vec<bool>> = (0..cams.len())
+        .map(|v| crate::fields::morph(&goal[v], cams[v].w, cams[v].h, goal_dilate_px))
+        .collect();
+    let goal_hull = carve(grid, &gcams, &gmasks);
+    // Per view: the nearest goal-hull depth at each pixel (splatted over the voxel's footprint).
+    let depth: Vec<Vec<f32>> = cams
+        .par_iter()
+        .map(|c| {
+            let mut zb = vec![f32::INFINITY; c.w * c.h];
+            for n in 0..grid.len() {
+                if goal_hull[n] != 1 {
+                    continue;
+                }
+                let [i, j, k] = grid.ijk(n);
+                if let Some((u, v, z)) = c.project(&grid.centre(i, j, k)) {
+                    let r = (0.5 * grid.voxel * 1.7321 * c.fx / z).ceil() as i64;
+                    for dv in -r..=r {
+                        for du in -r..=r {
+                            let (x, y) = (u as i64 + du, v as i64 + dv);
+                            if x >= 0 && y >= 0 && (x as usize) < c.w && (y as usize) < c.h {
+                                let p = &mut zb[y as usize * c.w + x as usize];
+                                *p = p.min((z - grid.voxel) as f32);
+                            }
+                        }
+                    }
+                }
+            }
+            zb
+        })
+        .collect();
+    let [_, ny, nz] = grid.dims;
+    let mut occ = vec![1u8; grid.len()];
+    occ.par_chunks_mut(ny * nz)
+        .enumerate()
+        .for_each(|(i, slab)| {
+            for j in 0..ny {
+                for k in 0..nz {
+                    let n = grid.idx(i, j, k);
+                    if goal_hull[n] == 1 {
+                        slab[j * nz + k] = 0;
+                        continue;
+                    }
+                    let p = grid.centre(i, j, k);
+                    let (mut seen, mut free) = (false, false);
+                    for (vi, c) in cams.iter().enumerate() {
+                        let Some((u, v, z)) = c.project(&p) else {
+                            continue;
+                        };
+                        if !(u >= 0.0 && v >= 0.0 && u < c.w as f64 && v < c.h as f64) {
+                            continue;
+                        }
+                        seen = true;
+                        let px = v as usize * c.w + u as usize;
+                        let visible =
+                            !obstacle[vi][px] && (!goal[vi][px] || (z as f32) < depth[vi][px]);
+                        if visible {
+                            free = true;
+                            break;
+                        }
+                    }
+                    slab[j * nz + k] = if free {
+                        0
+                    } else if seen {
+                        1
+                    } else {
+                        2
+                    };
+                }
+            }
+        });
+    let near_goal = squared_edt_3d(
+        &goal_hull.iter().map(|&g| g == 1).collect::<Vec<_>>(),
+        grid.dims,
+    );
+    let shell2 = ((goal_shell / grid.voxel).powi(2)) as f32;
+    for (o, d) in occ.iter_mut().zip(&near_goal) {
+        if *o == 1 && *d <= shell2 {
+            *o = 0;
+        }
+    }
+    occ
+}
+
+/// Exact squared Euclidean distance (in voxels²) from every voxel to the nearest `feature`
+/// voxel: three separable 1D passes of the lower-envelope transform.
+pub fn squared_edt_3d(feature: &[bool], dims: [usize; 3]) -> Vec<f32> {
+    let [nx, ny, nz] = dims;
+    let mut g: Vec<f32> = feature.iter().map(|&f| if f { 0.0 } else { INF }).collect();
+    let n = nx.max(ny).max(nz);
+    let mut f = vec![0f32; n];
+    let mut d = vec![0f32; n];
+    let mut v = vec![0usize; n];
+    let mut z = vec![0f32; n + 1];
+    let mut pass = |g: &mut Vec<f32>, len: usize, stride: usize, starts: Vec<usize>| {
+        for s in starts {
+            for t in 0..len {
+                f[t] = g[s + t * stride];
+            }
+            envelope_1d(&f[..len], &mut d[..len], &mut v, &mut z);
+            for t in 0..len {
+                g[s + t * stride] = d[t].min(INF);
+            }
+        }
+    };
+    pass(&mut g, nz, 1, (0..nx * ny).map(|q| q * nz).collect());
+    pass(
+        &mut g,
+        ny,
+        nz,
+        (0..nx)
+            .flat_map(|i| (0..nz).map(move |k| i * ny * nz + k))
+            .collect(),
+    );
+    pass(&mut g, nx, ny * nz, (0..ny * nz).collect());
+    g
+}
+
+/// Geodesic distance (m) from `start` through `free` voxels, Dijkstra on the 26-neighbourhood
+/// (edge lengths voxel·{1, √2, √3}). Unreachable and blocked voxels get `f32::INFINITY`.
+pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
+    let [nx, ny, nz] = grid.dims;
+    let mut dist = vec![f32::INFINITY; grid.len()];
+    let s = grid.idx(start[0], start[1], start[2]);
+    if !free[s] {
+        return dist;
+    }
+    let mut nbrs: Vec<(isize, isize, isize, f32)> = Vec::with_capacity(26);
+    for di in -1isize..=1 {
+        for dj in -1isize..=1 {
+            for dk in -1isize..=1 {
+                let m = di.abs() + dj.abs() + dk.abs();
+                if m > 0 {
+                    nbrs.push((di, dj, dk, (grid.voxel * (m as f64).sqrt()) as f32));
+                }
+            }
+        }
+    }
+    let mut heap = BinaryHeap::new();
+    dist[s] = 0.0;
+    heap.push(Reverse((0u32, s as u32)));
+    while let Some(Reverse((dbits, u))) = heap.pop() {
+        let u = u as usize;
+        let du = f32::from_bits(dbits);
+        if du > dist[u] {
+            continue;
+        }
+        let k = u % nz;
+        let j = (u / nz) % ny;
+        let i = u / (ny * nz);
+        for &(di, dj, dk, w) in &nbrs {
+            let (a, b, c) = (i as isize + di, j as isize + dj, k as isize + dk);
+            if a < 0 || b < 0 || c < 0 || a >= nx as isize || b >= ny as isize || c >= nz as isize {
+                continue;
+            }
+            let v = (a as usize * ny + b as usize) * nz + c as usize;
+            if !free[v] {
+                continue;
+            }
+            let nd = du + w;
+            if nd < dist[v] {
+                dist[v] = nd;
+                // Non-negative floats order like their bit patterns.
+                heap.push(Reverse((nd.to_bits(), v as u32)));
+            }
+        }
+    }
+    dist
+}
+
+/// Trilinear interpolation of a voxel field at `p` (clamped to the grid); `None` when a corner
+/// is not finite (blocked or unreachable).
+pub fn trilinear(field: &[f32], grid: &Grid, p: &Point3<f64>) -> Option<f64> {
+    let mut base = [0usize; 3];
+    let mut frac = [0f64; 3];
+    for a in 0..3 {
+        let f = ((p[a] - grid.origin[a]) / grid.voxel).clamp(0.0, (grid.dims[a] - 1) as f64);
+        let b = (f.floor() as usize).min(grid.dims[a].saturating_sub(2));
+        base[a] = b;
+        frac[a] = f - b as f64;
+    }
+    let mut acc = 0.0;
+    for c in 0..8 {
+        let o = [c & 1, (c >> 1) & 1, (c >> 2) & 1];
+        let mut w = 1.0;
+        let mut ix = [0usize; 3];
+        for a in 0..3 {
+            ix[a] = (base[a] + o[a]).min(grid.dims[a] - 1);
+            w *= if o[a] == 1 { frac[a] } else { 1.0 - frac[a] };
+        }
+        let v = field[grid.idx(ix[0], ix[1], ix[2])];
+        if w > 0.0 {
+            if !v.is_finite() {
+                return None;
+            }
+            acc += w * v as f64;
+        }
+    }
+    Some(acc)
+}
+
+/// ∇D at `p` by central differences of the trilinear field (one voxel apart).
+pub fn gradient(field: &[f32], grid: &Grid, p: &Point3<f64>) -> Option<[f64; 3]> {
+    let h = grid.voxel;
+    let mut g = [0f64; 3];
+    for a in 0..3 {
+        let mut pp = *p;
+        pp[a] += h;
+        let mut pm = *p;
+        pm[a] -= h;
+        g[a] = (trilinear(field, grid, &pp)? - trilinear(field, grid, &pm)?) / (2.0 * h);
+    }
+    Some(g)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(n: usize) -> Grid {
+        Grid {
+            origin: [0.0; 3],
+            voxel: 0.01,
+            dims: [n, n, n],
+        }
+    }
+
+    #[test]
+    fn edt_3d_matches_brute_force() {
+        let g = grid(9);
+        let mut feat = vec![false; g.len()];
+        for &n in &[5usize, 100, 333, 700] {
+            feat[n] = true;
+        }
+        let d = squared_edt_3d(&feat, g.dims);
+        for n in 0..g.len() {
+            let a = g.ijk(n);
+            let best = (0..g.len())
+                .filter(|&m| feat[m])
+                .map(|m| {
+                    let b = g.ijk(m);
+                    (0..3)
+                        .map(|x| (a[x] as f32 - b[x] as f32).powi(2))
+                        .sum::<f32>()
+                })
+                .fold(f32::INFINITY, f32::min);
+            assert_eq!(d[n], best, "voxel {a:?}");
+        }
+    }
+
+    #[test]
+    fn inflating_a_sphere_by_r_gives_a_sphere_of_radius_plus_r() {
+        let g = grid(41);
+        let c = g.centre(20, 20, 20);
+        let occ: Vec<bool> = (0..g.len())
+            .map(|n| {
+                let [i, j, k] = g.ijk(n);
+                (g.centre(i, j, k) - c).norm() <= 0.06
+            })
+            .collect();
+        let d2 = squared_edt_3d(&occ, g.dims);
+        let r = 0.07;
+        for n in 0..g.len() {
+            let [i, j, k] = g.ijk(n);
+            let dist_c = (g.centre(i, j, k) - c).norm();
+            let blocked = (d2[n] as f64).sqrt() * g.voxel <= r;
+            // Exact up to the voxelisation of the sphere itself (half a voxel diagonal).
+            if dist_c < 0.13 - 0.009 {
+                assert!(blocked, "{dist_c}");
+            }
+            if dist_c > 0.13 + 0.009 {
+                assert!(!blocked, "{dist_c}");
+            }
+        }
+    }
+
+    #[test]
+    fn geodesic_distance_bounds_and_no_spurious_minimum() {
+        let g = grid(30);
+        // A wall with a gap.
+        let free: Vec<bool> = (0..g.len())
+            .map(|n| {
+                let [i, j, _] = g.ijk(n);
+                !(i == 15 && j < 22)
+            })
+            .collect();
+        let start = [5, 5, 15];
+        let d = dijkstra(&free, &g, start);
+        let s = g.centre(5, 5, 15);
+        for n in 0..g.len() {
+            if !free[n] {
+                assert!(d[n].is_infinite());
+                continue;
+            }
+            let [i, j, k] = g.ijk(n);
+            let e = (g.centre(i, j, k) - s).norm() as f32;
+            assert!(
+                d[n] >= e - 1e-5,
+                "D below the Euclidean distance at {:?}",
+                [i, j, k]
+            );
+            if i < 15 {
+                // Same side of the wall: open space, within the 26-neighbourhood metrication bound.
+                assert!(d[n] <= e * 1.13 + 1e-5, "{} vs {e}", d[n]);
+            }
+            // Every free voxel but the start has a neighbour with smaller D.
+            if n != g.idx(start[0], start[1], start[2]) {
+                let mut lower = false;
+                for di in -1i32..=1 {
+                    for dj in -1i32..=1 {
+                        for dk in -1i32..=1 {
+                            let (a, b, c) = (i as i32 + di, j as i32 + dj, k as i32 + dk);
+                            if a >= 0 && b >= 0 && c >= 0 && a < 30 && b < 30 && c < 30 {
+                                let m = g.idx(a as usize, b as usize, c as usize);
+                                if d[m] < d[n] {
+                                    lower = true;
+                                }
+                            }
+                        }
+                    }
+                }
+                assert!(lower, "local minimum at {:?}", [i, j, k]);
+            }
+        }
+        // Behind the wall the path bends through the gap: longer than straight.
+        let behind = g.idx(25, 5, 15);
+        assert!(d[behind] > (g.centre(25, 5, 15) - s).norm() as f32 * 1.3);
+    }
+
+    #[test]
+    fn hull_of_a_box_contains_it_and_shrinks_with_more_views() {
+        use crate::camera::Camera;
+        let g = Grid {
+            origin: [-0.15, -0.15, 0.0],
+            voxel: 0.01,
+            dims: [31, 31, 25],
+        };
+        let inside = |p: &Point3<f64>| p.x.abs() <= 0.05 && p.y.abs() <= 0.03 && p.z <= 0.1;
+        let mut excess = Vec::new();
+        for views in [4usize, 12, 36] {
+            let cams: Vec<Camera> = (0..views)
+                .map(|v| {
+                    let a = v as f64 * 2.0 * std::f64::consts::PI / views as f64;
+                    let el: f64 = if v % 2 == 0 { 0.5 } else { 1.0 };
+                    Camera::look_at(
+                        Point3::new(
+                            0.6 * el.cos() * a.cos(),
+                            0.6 * el.cos() * a.sin(),
+                            0.05 + 0.6 * el.sin(),
+                        ),
+                        Point3::new(0.0, 0.0, 0.05),
+                        64,
+                        64,
+                        60.0,
+                    )
+                    .unwrap()
+                })
+                .collect();
+            // Masks by ray casting the box analytically (sampling along each pixel ray).
+            let masks: Vec<Vec<bool>> = cams
+                .iter()
+                .map(|c| {
+                    (0..c.h)
+                        .flat_map(|v| (0..c.w).map(move |u| (u, v)))
+                        .map(|(u, v)| {
+                            let (o, d) = c.ray(u, v);
+                            (0..400).any(|s| inside(&(o + d * (s as f64 * 0.003))))
+                        })
+                        .collect()
+                })
+                .collect();
+            let occ = carve(&g, &cams, &masks);
+            let mut extra = 0;
+            for n in 0..g.len() {
+                let [i, j, k] = g.ijk(n);
+                let p = g.centre(i, j, k);
+                // Voxel centres on the surface itself project onto mask boundaries, where pixel
+                // sampling decides: check the ones at least half a voxel inside.
+                let deep = p.x.abs() <= 0.045 && p.y.abs() <= 0.025 && p.z <= 0.095;
+                if deep {
+                    assert_ne!(
+                        occ[n],
+                        0,
+                        "true box voxel {:?} carved away with {views} views",
+                        [i, j, k]
+                    );
+                }
+                if inside(&p) {
+                } else if occ[n] != 0 {
+                    extra += 1;
+                }
+            }
+            excess.push(extra);
+        }
+        assert!(
+            excess[0] > excess[1] && excess[1] >= excess[2],
+            "excess should fall with views: {excess:?}"
+        );
+    }
+}

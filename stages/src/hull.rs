@@ -1,0 +1,167 @@
+//! hull: the visual hull of the obstacle masks on a voxel grid over the table (silhouette
+//! carving; the goal is not an obstacle). Where the goal occludes an obstacle its pixels are no
+//! evidence of free space behind it: `geom::voxel::carve_with_occluder` uses the goal's own hull
+//! as a depth buffer (views whose goal mask is empty — a dropped detection — say nothing about
+//! the goal). `hull.npy` (u8 [nx, ny, nz]: 0 free, 1 occupied,
+//! 2 occupied because no view sees it) and `hull.json` (grid, and figures against the ground
+//! truth: the fraction of true obstacle volume covered, the excess volume).
+
+use anyhow::{bail, Context, Result};
+use flow::{StageCtx, TypedStage};
+use geom::scene::Role;
+use geom::voxel::{carve_with_occluder, Grid};
+use serde::{Deserialize, Serialize};
+
+use crate::common::{load_scene, read_masks, Views};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HullParams {
+    /// Voxel size (m).
+    pub voxel: f64,
+    /// Height of the grid above the table (m).
+    pub z_max: f64,
+    /// Dilation of the goal masks (px) when carving the goal's own hull.
+    pub goal_dilate_px: i32,
+    /// Dilation of the obstacle masks (px): a voxel centre within half a pixel of a silhouette
+    /// edge may fall on a background pixel; one pixel keeps the hull conservative.
+    pub obstacle_dilate_px: i32,
+    /// Occupied voxels this close to the goal's hull (m) are freed (see carve_with_occluder).
+    pub goal_shell: f64,
+}
+impl Default for HullParams {
+    fn default() -> Self {
+        HullParams {
+            voxel: 0.01,
+            z_max: 0.45,
+            obstacle_dilate_px: 1,
+            goal_dilate_px: 2,
+            goal_shell: 0.03,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct HullJson {
+    pub grid: Grid,
+    /// Fraction of ground-truth obstacle voxels the hull marks occupied (≈ 1: conservative).
+    pub coverage: f64,
+    /// Occupied-but-not-obstacle volume over true obstacle volume, among voxels some view sees.
+    pub excess_ratio: f64,
+    pub true_obstacle_voxels: usize,
+    pub occupied_seen_voxels: usize,
+    pub unseen_voxels: usize,
+}
+
+pub struct Hull;
+
+impl TypedStage for Hull {
+    type Params = HullParams;
+    const NAME: &'static str = "hull";
+    const VERSION: u32 = 3;
+    const INPUTS: &'static [&'static str] = &["views", "masks", "scene", "meshes"];
+
+    fn run(&self, p: &HullParams, ctx: &mut StageCtx) -> Result<()> {
+        if !(p.voxel >= 0.002 && p.voxel <= 0.2 && p.z_max > p.voxel) {
+            bail!("hull: voxel must be in [0.002, 0.2] m and z_max above it");
+        }
+        let (scene, bodies) = load_scene(ctx)?;
+        let v = Views::read(ctx.input("views")?)?;
+        let masks_in = ctx.input("masks")?;
+        let mut masks = Vec::new();
+        let mut goal_masks = Vec::new();
+        for (vi, name) in v.names.iter().enumerate() {
+            let m = read_masks(masks_in, name, &v.objects.objects)?;
+            let (w, h) = (v.transforms.cameras[vi].w, v.transforms.cameras[vi].h);
+            let mut union = vec![false; w * h];
+            let mut goal = vec![false; w * h];
+            for (oname, (mw, mh, mk)) in m {
+                if mw != w || mh != h {
+                    bail!("masks of view {name} are {mw}x{mh}, the view is {w}x{h}");
+                }
+                if oname == v.objects.goal {
+                    goal = mk;
+                } else {
+                    for (u, b) in union.iter_mut().zip(&mk) {
+                        *u |= b;
+                    }
+                }
+            }
+            masks.push(geom::fields::morph(&union, w, h, p.obstacle_dilate_px));
+            goal_masks.push(goal);
+        }
+        let t = &scene.table;
+        let dims = [
+            ((t.size[0] / p.voxel).floor() as usize).max(1),
+            ((t.size[1] / p.voxel).floor() as usize).max(1),
+            ((p.z_max / p.voxel).floor() as usize).max(1),
+        ];
+        let grid = Grid {
+            origin: [
+                t.center[0] - t.size[0] / 2.0 + p.voxel / 2.0,
+                t.center[1] - t.size[1] / 2.0 + p.voxel / 2.0,
+                p.voxel / 2.0,
+            ],
+            voxel: p.voxel,
+            dims,
+        };
+        let t0 = std::time::Instant::now();
+        let occ = carve_with_occluder(
+            &grid,
+            &v.transforms.cameras,
+            &masks,
+            &goal_masks,
+            p.goal_dilate_px,
+            p.goal_shell,
+        );
+        ctx.metric("carve_seconds", t0.elapsed().as_secs_f64());
+        let obstacles_gt: Vec<_> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
+        let (mut truth, mut covered, mut excess, mut occ_seen, mut unseen) =
+            (0usize, 0usize, 0usize, 0usize, 0usize);
+        for n in 0..grid.len() {
+            let [i, j, k] = grid.ijk(n);
+            let c = grid.centre(i, j, k);
+            let is_obs = obstacles_gt.iter().any(|b| b.contains(&c));
+            if is_obs {
+                truth += 1;
+                covered += usize::from(occ[n] != 0);
+            }
+            match occ[n] {
+                1 => {
+                    occ_seen += 1;
+                    excess += usize::from(!is_obs);
+                }
+                2 => unseen += 1,
+                _ => {}
+            }
+        }
+        let coverage = covered as f64 / truth.max(1) as f64;
+        let excess_ratio = excess as f64 / truth.max(1) as f64;
+        tracing::info!("hull {:?}: coverage {coverage:.4}, excess {excess_ratio:.2}× true volume, {unseen} unseen voxels", grid.dims);
+        ctx.write("hull.npy", &geom::io::encode_npy_u8(&grid.dims, &occ)?)?;
+        ctx.write_json(
+            "hull.json",
+            &HullJson {
+                grid,
+                coverage,
+                excess_ratio,
+                true_obstacle_voxels: truth,
+                occupied_seen_voxels: occ_seen,
+                unseen_voxels: unseen,
+            },
+        )
+    }
+}
+
+pub fn read_hull(input: &flow::InputFiles) -> Result<(HullJson, Vec<u8>)> {
+    let meta: HullJson =
+        serde_json::from_str(&input.read_string("hull.json")?).context("hull.json")?;
+    let (shape, occ) = geom::io::decode_npy_u8(&input.read("hull.npy")?, "hull.npy", 3)?;
+    if shape != meta.grid.dims {
+        bail!(
+            "hull.npy has shape {shape:?}, hull.json says {:?}",
+            meta.grid.dims
+        );
+    }
+    Ok((meta, occ))
+}
