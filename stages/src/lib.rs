@@ -2,6 +2,7 @@
 //! (`geom`, later `autodiff`) and back to output files. [`registry`] is what the binary offers.
 
 pub mod common;
+pub mod distill;
 pub mod fields2d;
 pub mod grasp;
 pub mod hull;
@@ -24,6 +25,7 @@ pub fn registry() -> flow::Registry {
         .add(preview::Preview)
         .add(train::Train)
         .add(hull::Hull)
-        .add(navfn::Navfn);
+        .add(navfn::Navfn)
+        .add(distill::Distill);
     r
 }

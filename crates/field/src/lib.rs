@@ -4,5 +4,6 @@
 // `!(x > 0.0)` rejects NaN along with non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::too_many_arguments)]
 
+pub mod distill;
 pub mod model;
 pub mod train;

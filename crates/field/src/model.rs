@@ -68,6 +68,7 @@ pub struct GraspBuffer {
     pub o_r: [f32; 3],
 }
 
+#[derive(Clone)]
 pub struct Model {
     pub cfg: ModelConfig,
     pub ps: ParamSet,

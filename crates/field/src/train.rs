@@ -371,7 +371,7 @@ pub fn q_star(model: &Model) -> UnitQuaternion<f64> {
 
 /// The SE(3) goal losses on a batch of poses; returns (L_mag, L_align, L_bowl) as tape scalars
 /// (unweighted; None where the weight is 0).
-fn goal_losses(
+pub fn goal_losses(
     model: &Model,
     t: &mut Tape,
     vars: &[Var],

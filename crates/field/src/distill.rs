@@ -1,0 +1,414 @@
+//! Distillation of the navigation function D into the image-trained field (paper Sec. IV-F):
+//! point-sampled losses at poses in the free set, no rendering.
+//!
+//! At random poses (x, q) with x in the free, reachable voxels:
+//! - direction: 1 − cos(∇_x φ, ∇D);
+//! - descent progress: max(0, 1 − ∇_x φ · ∇̂D)², a minimum slope along the navigation direction;
+//!   after each round the hardest poses (smallest slope) are re-sampled preferentially;
+//! - scale: (‖∇_x φ‖ − s₀)², s₀ the image-trained field's mean slope;
+//! - goal-basin anchor: (φ − φ₀)² within `anchor_radius` of x*, φ₀ the image-trained field;
+//! - the SE(3) goal losses of training stay on.
+//! The repulsive clearance head of the paper is not built (it is not used for steering).
+
+use anyhow::{bail, Result};
+use autodiff::optim::{clip_global_norm, Adam};
+use autodiff::{Mat, Tape, Var};
+use geom::grasp::Rng;
+use geom::voxel::{gradient, Grid};
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+
+use crate::model::Model;
+use crate::train::{goal_losses, q_star, sample_pose, TrainConfig};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistillConfig {
+    pub rounds: usize,
+    pub steps_per_round: usize,
+    /// Free-space poses per step.
+    pub poses: usize,
+    /// Fraction of each batch drawn from the previous round's hardest poses.
+    pub hard_fraction: f32,
+    pub lr: f32,
+    pub clip: f32,
+    pub seed: u64,
+    pub w_direction: f32,
+    pub w_progress: f32,
+    pub w_scale: f32,
+    pub w_anchor: f32,
+    pub anchor_radius: f32,
+    /// Weights, sampler and constants of the SE(3) goal losses (as in training).
+    pub goal: TrainConfig,
+    /// Validation points for the agreement figure.
+    pub val_points: usize,
+}
+impl Default for DistillConfig {
+    fn default() -> Self {
+        let mut goal = TrainConfig {
+            poses: 128,
+            ..Default::default()
+        };
+        goal.weights.c = 0.0;
+        goal.weights.g = 0.0;
+        DistillConfig {
+            rounds: 3,
+            steps_per_round: 200,
+            poses: 512,
+            hard_fraction: 0.5,
+            lr: 5e-4,
+            clip: 1.0,
+            seed: 0,
+            w_direction: 1.0,
+            w_progress: 1.0,
+            w_scale: 0.1,
+            w_anchor: 10.0,
+            anchor_radius: 0.1,
+            goal,
+            val_points: 2048,
+        }
+    }
+}
+
+/// D on its grid (−1 or ∞ where blocked/unreachable) and the reachable voxel centres.
+pub struct NavField {
+    pub grid: Grid,
+    pub d: Vec<f32>,
+    pub free: Vec<[f32; 3]>,
+}
+
+impl NavField {
+    pub fn new(grid: Grid, marked: &[f32]) -> Result<NavField> {
+        if marked.len() != grid.len() {
+            bail!("navfn: {} values for a {:?} grid", marked.len(), grid.dims);
+        }
+        let d: Vec<f32> = marked
+            .iter()
+            .map(|&v| if v < 0.0 { f32::INFINITY } else { v })
+            .collect();
+        let free: Vec<[f32; 3]> = (0..grid.len())
+            .filter(|&n| d[n].is_finite())
+            .map(|n| {
+                let [i, j, k] = grid.ijk(n);
+                let c = grid.centre(i, j, k);
+                [c.x as f32, c.y as f32, c.z as f32]
+            })
+            .collect();
+        if free.is_empty() {
+            bail!("navfn has no reachable voxel");
+        }
+        Ok(NavField { grid, d, free })
+    }
+    /// ∇D / ‖∇D‖ at p, if defined (all interpolation corners reachable, non-zero gradient).
+    pub fn direction(&self, p: &[f32; 3]) -> Option<[f32; 3]> {
+        let g = gradient(
+            &self.d,
+            &self.grid,
+            &Point3::new(p[0] as f64, p[1] as f64, p[2] as f64),
+        )?;
+        let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+        (n > 1e-9).then(|| [(g[0] / n) as f32, (g[1] / n) as f32, (g[2] / n) as f32])
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct DistillReport {
+    /// Per term, the mean loss of each round.
+    pub curves: std::collections::BTreeMap<String, Vec<f32>>,
+    /// Fraction of validation free points where −∇_x φ agrees with −∇D (cos > 0): before, after.
+    pub agreement_before: f32,
+    pub agreement_after: f32,
+    /// Mean cos(∇_x φ, ∇D) on the validation points: before, after.
+    pub mean_cos_before: f32,
+    pub mean_cos_after: f32,
+    pub slope_target: f32,
+    /// The same agreement on the validation points where D's path bends (∇̂D more than 30° from
+    /// the straight line away from x*): behind obstacles, where the image field alone stalls.
+    pub bent_points: usize,
+    pub agreement_bent_before: f32,
+    pub agreement_bent_after: f32,
+}
+
+/// Draws a free pose: a reachable voxel centre jittered within its voxel, q from 𝓑's
+/// orientation sampler; keeps those where ∇̂D is defined.
+fn draw(
+    nav: &NavField,
+    pool: &[[f32; 3]],
+    rng: &mut Rng,
+    model: &Model,
+    goal: &TrainConfig,
+) -> Option<([f32; 3], [[f32; 3]; 3], [f32; 3])> {
+    let base = pool[(rng.next_u64() % pool.len() as u64) as usize];
+    let h = nav.grid.voxel as f32 / 2.0;
+    let x = [
+        base[0] + (rng.uniform() as f32 * 2.0 - 1.0) * h,
+        base[1] + (rng.uniform() as f32 * 2.0 - 1.0) * h,
+        base[2] + (rng.uniform() as f32 * 2.0 - 1.0) * h,
+    ];
+    let dir = nav.direction(&x)?;
+    let (_, rot, _) = sample_pose(rng, &model.grasp.x, &q_star(model), goal);
+    Some((x, rot, dir))
+}
+
+fn slopes(
+    model: &Model,
+    xs: &[[f32; 3]],
+    rots: &[[[f32; 3]; 3]],
+    dirs: &[[f32; 3]],
+) -> (Vec<f32>, Vec<f32>) {
+    let mut t = Tape::new();
+    let vars = model.ps.bind(&mut t);
+    let ev = model.se3(&mut t, &vars, xs, rots);
+    let mut slope = Vec::new();
+    let mut cosv = Vec::new();
+    for i in 0..xs.len() {
+        let g: [f32; 3] = std::array::from_fn(|j| t.val(ev.gx[j]).d[i]);
+        let s = g[0] * dirs[i][0] + g[1] * dirs[i][1] + g[2] * dirs[i][2];
+        let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+        slope.push(s);
+        cosv.push(if n > 0.0 { s / n } else { 0.0 });
+    }
+    (slope, cosv)
+}
+
+fn col(t: &mut Tape, v: Vec<f32>) -> Var {
+    let n = v.len();
+    t.leaf(Mat::from_vec(n, 1, v))
+}
+
+pub fn distill(
+    model: &mut Model,
+    nav: &NavField,
+    cfg: &DistillConfig,
+    progress: &mut dyn FnMut(usize, usize) -> Result<()>,
+) -> Result<DistillReport> {
+    let frozen = model.clone();
+    let mut rng = Rng::new(cfg.seed ^ 0xD157);
+    // Validation set and the slope target s₀ from the image-trained field.
+    let mut val = Vec::new();
+    while val.len() < cfg.val_points.max(1) {
+        if let Some(p) = draw(nav, &nav.free, &mut rng, model, &cfg.goal) {
+            val.push(p);
+        }
+    }
+    let vx: Vec<[f32; 3]> = val.iter().map(|p| p.0).collect();
+    let vr: Vec<[[f32; 3]; 3]> = val.iter().map(|p| p.1).collect();
+    let vd: Vec<[f32; 3]> = val.iter().map(|p| p.2).collect();
+    let mean_norm = {
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let ev = model.se3(&mut t, &vars, &vx, &vr);
+        (0..vx.len())
+            .map(|i| {
+                (0..3)
+                    .map(|j| t.val(ev.gx[j]).d[i].powi(2))
+                    .sum::<f32>()
+                    .sqrt()
+            })
+            .sum::<f32>()
+            / vx.len() as f32
+    };
+    let mut report = DistillReport {
+        slope_target: mean_norm,
+        ..Default::default()
+    };
+    let bent: Vec<usize> = (0..vx.len())
+        .filter(|&i| {
+            let r: [f32; 3] = std::array::from_fn(|j| vx[i][j] - model.grasp.x[j]);
+            let n = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt().max(1e-9);
+            (r[0] * vd[i][0] + r[1] * vd[i][1] + r[2] * vd[i][2]) / n < 30f32.to_radians().cos()
+        })
+        .collect();
+    let frac_bent = |c: &[f32]| {
+        if bent.is_empty() {
+            f32::NAN
+        } else {
+            bent.iter().filter(|&&i| c[i] > 0.0).count() as f32 / bent.len() as f32
+        }
+    };
+    report.bent_points = bent.len();
+    let (_, c0) = slopes(model, &vx, &vr, &vd);
+    report.agreement_bent_before = frac_bent(&c0);
+    report.agreement_before = c0.iter().filter(|c| **c > 0.0).count() as f32 / c0.len() as f32;
+    report.mean_cos_before = c0.iter().sum::<f32>() / c0.len() as f32;
+    let mut opt = Adam::new(cfg.lr, &model.ps.mats);
+    let mut hard: Vec<[f32; 3]> = nav.free.clone();
+    let total = cfg.rounds * cfg.steps_per_round;
+    let names = [
+        "direction",
+        "progress",
+        "scale",
+        "anchor",
+        "pot",
+        "mag",
+        "align",
+        "bowl",
+    ];
+    for round in 0..cfg.rounds {
+        let mut sums = [0f64; 8];
+        for step in 0..cfg.steps_per_round {
+            let mut batch = Vec::with_capacity(cfg.poses);
+            let mut guard = 0;
+            while batch.len() < cfg.poses && guard < cfg.poses * 20 {
+                guard += 1;
+                let pool = if (rng.uniform() as f32) < cfg.hard_fraction && round > 0 {
+                    &hard
+                } else {
+                    &nav.free
+                };
+                if let Some(p) = draw(nav, pool, &mut rng, model, &cfg.goal) {
+                    batch.push(p);
+                }
+            }
+            if batch.is_empty() {
+                bail!("distill: no free pose with a defined ∇D");
+            }
+            let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
+            let rots: Vec<[[f32; 3]; 3]> = batch.iter().map(|p| p.1).collect();
+            let mut t = Tape::new();
+            let vars = model.ps.bind(&mut t);
+            let ev = model.se3(&mut t, &vars, &xs, &rots);
+            // g·d̂ and ‖g‖.
+            let mut dot: Option<Var> = None;
+            let mut n2: Option<Var> = None;
+            for j in 0..3 {
+                let dj = col(&mut t, batch.iter().map(|p| p.2[j]).collect());
+                let a = t.mul(ev.gx[j], dj);
+                dot = Some(match dot {
+                    None => a,
+                    Some(s) => t.add(s, a),
+                });
+                let b = t.mul(ev.gx[j], ev.gx[j]);
+                n2 = Some(match n2 {
+                    None => b,
+                    Some(s) => t.add(s, b),
+                });
+            }
+            let dot = dot.expect("3 axes");
+            let n2 = t.add_scalar(n2.expect("3 axes"), 1e-12);
+            let norm = t.sqrt(n2);
+            let mut terms: Vec<(usize, f32, Var)> = Vec::new();
+            if cfg.w_direction != 0.0 {
+                let c = t.div(dot, norm);
+                let neg = t.scale(c, -1.0);
+                let one = t.add_scalar(neg, 1.0);
+                terms.push((0, cfg.w_direction, t.mean(one)));
+            }
+            if cfg.w_progress != 0.0 {
+                let neg = t.scale(dot, -1.0);
+                let h = t.add_scalar(neg, 1.0);
+                let r = t.relu(h);
+                let r2 = t.mul(r, r);
+                terms.push((1, cfg.w_progress, t.mean(r2)));
+            }
+            if cfg.w_scale != 0.0 {
+                let d = t.add_scalar(norm, -mean_norm);
+                let d2 = t.mul(d, d);
+                terms.push((2, cfg.w_scale, t.mean(d2)));
+            }
+            if cfg.w_anchor != 0.0 {
+                // Poses near x*: the frozen field's values are the targets.
+                let mut axs = Vec::new();
+                let mut ars = Vec::new();
+                let qs = q_star(model);
+                let mut tries = 0;
+                while axs.len() < 64 && tries < 10_000 {
+                    tries += 1;
+                    let (x, r, _) = sample_pose(&mut rng, &model.grasp.x, &qs, &cfg.goal);
+                    let d: f32 = (0..3)
+                        .map(|j| (x[j] - model.grasp.x[j]).powi(2))
+                        .sum::<f32>()
+                        .sqrt();
+                    if d <= cfg.anchor_radius {
+                        axs.push(x);
+                        ars.push(r);
+                    }
+                }
+                if !axs.is_empty() {
+                    let target = {
+                        let mut ft = Tape::new();
+                        let fv = frozen.ps.bind(&mut ft);
+                        let e = frozen.se3(&mut ft, &fv, &axs, &ars);
+                        ft.val(e.phi).clone()
+                    };
+                    let e = model.se3(&mut t, &vars, &axs, &ars);
+                    let tv = t.leaf(target);
+                    let d = t.sub(e.phi, tv);
+                    let d2 = t.mul(d, d);
+                    terms.push((3, cfg.w_anchor, t.mean(d2)));
+                }
+            }
+            let w = &cfg.goal.weights;
+            if w.pot != 0.0 {
+                let e = model.se3(&mut t, &vars, &[model.grasp.x], &[model.grasp.rot]);
+                let p2 = t.mul(e.phi, e.phi);
+                terms.push((4, w.pot, t.sum(p2)));
+            }
+            let [mag, align, bowl] = goal_losses(model, &mut t, &vars, &mut rng, &cfg.goal);
+            for (i, v, wt) in [(5, mag, w.mag), (6, align, w.align), (7, bowl, w.bowl)] {
+                if let Some(v) = v {
+                    terms.push((i, wt, v));
+                }
+            }
+            let mut total_v: Option<Var> = None;
+            for (i, wt, v) in terms {
+                let x = t.val(v).d[0];
+                if !x.is_finite() {
+                    bail!(
+                        "distill round {round} step {step}: loss term `{}` is {x}",
+                        names[i]
+                    );
+                }
+                sums[i] += x as f64;
+                let s = t.scale(v, wt);
+                total_v = Some(match total_v {
+                    None => s,
+                    Some(a) => t.add(a, s),
+                });
+            }
+            let Some(loss) = total_v else {
+                bail!("distill: every weight is 0")
+            };
+            let g = t.backward(loss);
+            let mut grads: Vec<Mat> = vars
+                .iter()
+                .zip(&model.ps.mats)
+                .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
+                .collect();
+            if grads.iter().any(|g| g.d.iter().any(|x| !x.is_finite())) {
+                bail!("distill round {round} step {step}: non-finite gradient");
+            }
+            clip_global_norm(&mut grads, cfg.clip);
+            opt.step(&mut model.ps.mats, &grads);
+            progress(round * cfg.steps_per_round + step + 1, total)?;
+        }
+        for (i, n) in names.iter().enumerate() {
+            report
+                .curves
+                .entry(n.to_string())
+                .or_default()
+                .push((sums[i] / cfg.steps_per_round.max(1) as f64) as f32);
+        }
+        // Hard examples for the next round: the candidates with the smallest slope along ∇̂D.
+        let mut cand = Vec::new();
+        while cand.len() < 4096 {
+            if let Some(p) = draw(nav, &nav.free, &mut rng, model, &cfg.goal) {
+                cand.push(p);
+            }
+        }
+        let (s, _) = slopes(
+            model,
+            &cand.iter().map(|p| p.0).collect::<Vec<_>>(),
+            &cand.iter().map(|p| p.1).collect::<Vec<_>>(),
+            &cand.iter().map(|p| p.2).collect::<Vec<_>>(),
+        );
+        let mut idx: Vec<usize> = (0..cand.len()).collect();
+        idx.sort_by(|&a, &b| s[a].total_cmp(&s[b]).then(a.cmp(&b)));
+        hard = idx[..cand.len() / 4].iter().map(|&i| cand[i].0).collect();
+    }
+    let (_, c1) = slopes(model, &vx, &vr, &vd);
+    report.agreement_after = c1.iter().filter(|c| **c > 0.0).count() as f32 / c1.len() as f32;
+    report.agreement_bent_after = frac_bent(&c1);
+    report.mean_cos_after = c1.iter().sum::<f32>() / c1.len() as f32;
+    Ok(report)
+}
