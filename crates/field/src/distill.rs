@@ -8,6 +8,7 @@
 //! - scale: (‖∇_x φ‖ − s₀)², s₀ the image-trained field's mean slope;
 //! - goal-basin anchor: (φ − φ₀)² within `anchor_radius` of x*, φ₀ the image-trained field;
 //! - the SE(3) goal losses of training stay on.
+//!
 //! The repulsive clearance head of the paper is not built (it is not used for steering).
 
 use anyhow::{bail, Result};
@@ -129,6 +130,9 @@ pub struct DistillReport {
     pub agreement_bent_after: f32,
 }
 
+/// A free pose: position, orientation (rotation matrix), ∇̂D at the position.
+type FreePose = ([f32; 3], [[f32; 3]; 3], [f32; 3]);
+
 /// Draws a free pose: a reachable voxel centre jittered within its voxel, q from 𝓑's
 /// orientation sampler; keeps those where ∇̂D is defined.
 fn draw(
@@ -137,7 +141,7 @@ fn draw(
     rng: &mut Rng,
     model: &Model,
     goal: &TrainConfig,
-) -> Option<([f32; 3], [[f32; 3]; 3], [f32; 3])> {
+) -> Option<FreePose> {
     let base = pool[(rng.next_u64() % pool.len() as u64) as usize];
     let h = nav.grid.voxel as f32 / 2.0;
     let x = [
