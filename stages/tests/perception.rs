@@ -17,11 +17,17 @@ const PIPELINE: &str = r#"(
         "preview": (inputs: { "views": "render", "masks": "masks", "grasp": "grasp", "starts": "starts" }),
         "hull": (inputs: { "views": "render", "masks": "masks", "scene": "scene", "meshes": "meshes" }),
         "navfn": (inputs: { "hull": "hull", "grasp": "grasp", "scene": "scene", "meshes": "meshes" }),
+        "train": (inputs: { "views": "render", "fields": "fields2d", "masks": "masks", "grasp": "grasp" }, params: {
+            "model": { "width": 32, "depth": 2, "psi_width": 32, "psi_depth": 3, "features": 8, "colour_width": 16 },
+            "train": { "steps": 60, "rays": 128, "samples": 16, "poses": 128, "log_every": 20, "val_poses": 256 },
+        }),
+        "distill": (inputs: { "model": "train", "navfn": "navfn" }, params: { "distill": { "rounds": 2, "steps_per_round": 20, "poses": 128, "val_points": 256 } }),
     },
     studies: {
         "rendered": (scenes: ["ci"], targets: ["fields2d", "preview"]),
         "imported": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "imp", inputs: { "masks.views": "import" })]),
         "nav": (scenes: ["ci"], targets: ["navfn", "starts"]),
+        "distilled": (scenes: ["ci"], targets: ["distill"]),
         "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3 })]),
         "noisy": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "n", params: { "masks.morph_px": 2, "masks.drop_goal_pct": 50.0, "masks.seed": 4 })]),
     },
@@ -307,4 +313,18 @@ fn hull_covers_the_obstacles_and_navfn_is_a_geodesic_distance() {
         err.contains("x* is not free") && err.contains("`wall`"),
         "{err}"
     );
+}
+
+#[test]
+fn distillation_raises_the_agreement_with_the_navigation_function() {
+    let p = Project::new("distill");
+    let (_, r) = p.run("distilled", 2);
+    let d = p.files(&r, "distill[scene=ci]");
+    let rep: field::distill::DistillReport =
+        serde_json::from_slice(&std::fs::read(d.path("distill.json").unwrap()).unwrap()).unwrap();
+    assert!(rep.agreement_after > rep.agreement_before, "{rep:?}");
+    assert!(rep.mean_cos_after > rep.mean_cos_before + 0.1, "{rep:?}");
+    // The distilled model loads back like the trained one.
+    let m = stages::train::load_model(&d).unwrap();
+    assert!(m.ps.count() > 0);
 }
