@@ -36,6 +36,8 @@ struct GenParams {
     fail: bool,
     /// Write half the output, then sleep (to be killed mid-write).
     hang_mid_write: bool,
+    /// Work in this many 20 ms ticks, reporting progress (so that Ctrl-C can stop it).
+    ticks: u64,
     log: String,
 }
 
@@ -52,6 +54,11 @@ impl TypedStage for Gen {
             bail!("gen was told to fail\nsecond line of the error");
         }
         let seed = ctx.input("seed")?.read_string("seed.txt")?;
+        for i in 0..p.ticks {
+            ctx.write("partial.txt", format!("{i}").as_bytes())?;
+            std::thread::sleep(Duration::from_millis(20));
+            ctx.progress(i + 1, p.ticks, "ticks")?;
+        }
         if p.hang_mid_write {
             ctx.write("value.txt", b"partial")?;
             std::thread::sleep(Duration::from_secs(30));
@@ -715,4 +722,90 @@ fn malformed_pipelines_get_clear_errors() {
         e.contains("nope.txt") && e.contains("does not exist") && e.contains("study `s`"),
         "{e}"
     );
+}
+
+#[test]
+fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
+    let slow = CHAIN.replace("\"value\": 1,", "\"value\": 1, \"ticks\": 500,");
+    let p = Project::new("ctrlc", &slow);
+    let child = p.child(&["run", "s", "-j", "2"]);
+    let t0 = std::time::Instant::now();
+    while !p.take_runs_peek().contains(&"a".to_string()) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "child never started a"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    // SAFETY: sending SIGINT to our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let t1 = std::time::Instant::now();
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        t1.elapsed() < Duration::from_secs(5),
+        "Ctrl-C took {:?}",
+        t1.elapsed()
+    );
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let store = p.store();
+    for k in store.list_records().unwrap() {
+        assert_ne!(
+            store.read_record(&k).unwrap().unwrap().name,
+            "a",
+            "a was published though it was cancelled"
+        );
+    }
+    assert_eq!(
+        std::fs::read_dir(store.root.join("tmp")).unwrap().count(),
+        0,
+        "staging left behind"
+    );
+    assert_eq!(
+        std::fs::read_dir(store.root.join("locks")).unwrap().count(),
+        0,
+        "locks left behind"
+    );
+}
+
+#[test]
+fn gc_removes_only_what_nothing_reaches() {
+    let p = Project::new("gc", CHAIN);
+    assert!(p.run("s").ok());
+    p.set_pipeline(&CHAIN.replace("\"k\": 10", "\"k\": 20"));
+    assert!(p.run("s").ok());
+    let before = p.store().list_records().unwrap().len();
+    let out = p
+        .child(&["gc", "--dry-run", "--json"])
+        .wait_with_output()
+        .unwrap();
+    // The child is this test binary: its harness prints around our output.
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let line = stdout
+        .lines()
+        .find_map(|l| l.find('{').map(|k| &l[k..]))
+        .unwrap_or_else(|| panic!("no JSON line: {stdout}"));
+    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+    assert_eq!(v["records"], 2, "{v}"); // the old b and c
+    assert_eq!(
+        p.store().list_records().unwrap().len(),
+        before,
+        "dry run removed something"
+    );
+    assert!(p
+        .child(&["gc"])
+        .wait_with_output()
+        .unwrap()
+        .status
+        .success());
+    assert_eq!(p.store().list_records().unwrap().len(), before - 2);
+    assert_eq!(flow::cli::verify_store(&p.store().root, true).unwrap(), 0);
+    p.take_runs();
+    let r = p.run("s");
+    assert_eq!(r.count(Status::Ran), 0, "gc removed something still needed");
 }
