@@ -9,6 +9,7 @@ pub mod hull;
 pub mod import;
 pub mod masks;
 pub mod navfn;
+pub mod plan_npf;
 pub mod preview;
 pub mod render;
 pub mod starts;
@@ -26,6 +27,7 @@ pub fn registry() -> flow::Registry {
         .add(train::Train)
         .add(hull::Hull)
         .add(navfn::Navfn)
-        .add(distill::Distill);
+        .add(distill::Distill)
+        .add(plan_npf::PlanNpf);
     r
 }

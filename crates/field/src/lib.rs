@@ -5,5 +5,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::too_many_arguments)]
 
 pub mod distill;
+pub mod eval;
 pub mod model;
+pub mod plan;
 pub mod train;

@@ -345,3 +345,29 @@ fn every_loss_term_matches_finite_differences_in_the_potential_weights() {
         assert!(checked >= 8, "{name}: only {checked} parameters checked");
     }
 }
+
+#[test]
+fn fused_evaluator_matches_the_tape() {
+    use autodiff::Tape;
+    let (mc, _) = small();
+    let m = Model::new(mc, grasp(), 11).unwrap();
+    let ev = field::eval::PsiEval::new(&m);
+    let rot = [[0.8f32, -0.6, 0.0], [0.6, 0.8, 0.0], [0.0, 0.0, 1.0]];
+    for x in [[0.6f32, 0.0, 0.1], [0.3, -0.2, 0.4], [0.9, 0.3, 0.05]] {
+        let mut t = Tape::new();
+        let vars = m.ps.bind(&mut t);
+        let e = m.se3(&mut t, &vars, &[x], &[rot]);
+        let (phi, gx, gr) = ev.se3(&x, &rot);
+        assert!((phi - t.val(e.phi).d[0]).abs() < 1e-4 * (1.0 + phi.abs()));
+        for j in 0..3 {
+            assert!(
+                (gx[j] - t.val(e.gx[j]).d[0]).abs() < 1e-4 * (1.0 + gx[j].abs()),
+                "gx"
+            );
+            assert!(
+                (gr[j] - t.val(e.gr[j]).d[0]).abs() < 1e-4 * (1.0 + gr[j].abs()),
+                "gr"
+            );
+        }
+    }
+}

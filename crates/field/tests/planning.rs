@@ -1,0 +1,100 @@
+//! The descent planner on analytic potentials with known answers.
+
+use field::plan::{decimate, descend, rotation_vector_to, PlanConfig, Status};
+use geom::grasp::Rng;
+use nalgebra::{Unit, UnitQuaternion, Vector3};
+
+fn goal() -> ([f64; 3], [f64; 4]) {
+    ([0.7, 0.0, 0.2], [0.0, 1.0, 0.0, 0.0])
+}
+
+#[test]
+fn converges_on_an_se3_bowl_from_random_starts() {
+    let (xg, qg) = goal();
+    let q_star =
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qg[0], qg[1], qg[2], qg[3]));
+    // φ = ‖x − x*‖ + ½ θ², θ the angle of q q*⁻¹: ∇_x φ = unit(x − x*), ∇_r φ = r.
+    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let d = Vector3::new(x[0] - xg[0], x[1] - xg[1], x[2] - xg[2]);
+        let gx = if d.norm() > 1e-12 { d / d.norm() } else { d };
+        let r = rotation_vector_to(q, &q_star);
+        ([gx.x, gx.y, gx.z], [r.x, r.y, r.z])
+    };
+    let mut rng = Rng::new(4);
+    for _ in 0..20 {
+        let x = [
+            xg[0] + rng.range(-0.4, 0.4),
+            xg[1] + rng.range(-0.4, 0.4),
+            xg[2] + rng.range(-0.1, 0.3),
+        ];
+        let q = UnitQuaternion::from_axis_angle(
+            &Unit::new_normalize(rng.unit_vector()),
+            rng.range(0.0, 2.5),
+        ) * q_star;
+        let r = descend(
+            &grad,
+            &(x, [q.w, q.i, q.j, q.k]),
+            &goal(),
+            &PlanConfig::default(),
+        );
+        assert_eq!(r.status, Status::Reached, "{r:?}");
+        assert!(r.final_distance < 0.02 && r.final_angle_deg < 12.0);
+    }
+}
+
+#[test]
+fn reports_stall_at_a_spurious_minimum() {
+    let (xg, qg) = goal();
+    let trap = [0.4, 0.3, 0.2];
+    // A gradient field with a second stationary point (a local minimum) at `trap`.
+    let grad = |x: &[f64; 3], _: &UnitQuaternion<f64>| {
+        let dt = Vector3::new(x[0] - trap[0], x[1] - trap[1], x[2] - trap[2]);
+        let dg = Vector3::new(x[0] - xg[0], x[1] - xg[1], x[2] - xg[2]);
+        let g = dt * dg.norm_squared() + dg * dt.norm_squared();
+        ([g.x, g.y, g.z], [0.0; 3])
+    };
+    let start = ([0.42, 0.32, 0.21], qg);
+    let r = descend(&grad, &start, &goal(), &PlanConfig::default());
+    assert_eq!(
+        r.status,
+        Status::Stall,
+        "{:?} after {} iterations at {:?}",
+        r.status,
+        r.iterations,
+        r.path.last()
+    );
+}
+
+#[test]
+fn waypoints_stay_within_tolerance_of_the_dense_path() {
+    let path: Vec<([f64; 3], [f64; 4])> = (0..400)
+        .map(|i| {
+            let t = i as f64 / 399.0;
+            let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), t * 1.5);
+            ([t, (t * 6.0).sin() * 0.1, 0.2], [q.w, q.i, q.j, q.k])
+        })
+        .collect();
+    let tol = 0.005;
+    let w = decimate(&path, tol, 2f64.to_radians());
+    assert!(
+        w.len() < path.len() / 4 && w.len() > 5,
+        "{} waypoints",
+        w.len()
+    );
+    assert_eq!(w.first(), path.first());
+    assert_eq!(w.last(), path.last());
+    // Every dense point lies within tol of the polyline through the waypoints.
+    for p in &path {
+        let pv = Vector3::from(p.0);
+        let best = w
+            .windows(2)
+            .map(|s| {
+                let (a, b) = (Vector3::from(s[0].0), Vector3::from(s[1].0));
+                let ab = b - a;
+                let t = ((pv - a).dot(&ab) / ab.norm_squared().max(1e-18)).clamp(0.0, 1.0);
+                (a + ab * t - pv).norm()
+            })
+            .fold(f64::INFINITY, f64::min);
+        assert!(best <= tol + 1e-12, "{best}");
+    }
+}
