@@ -392,6 +392,32 @@ fn field_eval() -> Vec<Figure> {
             unit: "us",
         });
     }
+    // The planner's path: the fused evaluator of the SE(3) potential (3 points per call).
+    let cfg = field::model::ModelConfig {
+        psi_width: 128,
+        ..Default::default()
+    };
+    let grasp = field::model::GraspBuffer {
+        x: [0.7, 0.0, 0.2],
+        rot: [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+        o_l: [0.0, 0.045, 0.0],
+        o_r: [0.0, -0.045, 0.0],
+    };
+    let m = field::model::Model::new(cfg, grasp.clone(), 1).expect("model");
+    let ev = field::eval::PsiEval::new(&m);
+    let reps = 20_000;
+    let t0 = Instant::now();
+    for i in 0..reps {
+        let x = [0.5 + (i % 100) as f32 * 0.002, 0.1, 0.3];
+        std::hint::black_box(ev.se3(&x, &grasp.rot));
+    }
+    let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;
+    out.push(Figure {
+        case: "fused,W=128,B=3".into(),
+        metric: "us_per_call",
+        value: us,
+        unit: "us",
+    });
     out
 }
 

@@ -84,13 +84,11 @@ fn wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
     [q.w, q.i, q.j, q.k]
 }
 
+/// The potential's gradients at a pose: (∇_x φ, ∇_r φ).
+pub type GradFn<'a> = dyn Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a;
+
 /// Descends from `start` to `goal`; `grad(x, R)` returns (∇_x φ, ∇_r φ).
-pub fn descend(
-    grad: &dyn Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]),
-    start: &Pose,
-    goal: &Pose,
-    cfg: &PlanConfig,
-) -> PlanResult {
+pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> PlanResult {
     let xg = Vector3::from(goal.0);
     let qg = q_of(&goal.1);
     let mut x = Vector3::from(start.0);
