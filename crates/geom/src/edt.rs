@@ -13,7 +13,15 @@ pub const INF: f32 = 1e20;
 pub fn squared_edt(feature: &[bool], w: usize, h: usize) -> Vec<f32> {
     assert_eq!(feature.len(), w * h);
     let mut g = vec![0f32; w * h];
-    squared_edt_into(feature, w, h, true, &mut g, &mut Scratch::new(w.max(h)));
+    squared_edt_into(
+        feature,
+        w,
+        h,
+        true,
+        &mut g,
+        &mut Scratch::new(w.max(h)),
+        None,
+    );
     g
 }
 
@@ -35,8 +43,18 @@ impl Scratch {
     }
 }
 
-/// `g` <- squared distance to the nearest pixel where `mask == want`.
-fn squared_edt_into(mask: &[bool], w: usize, h: usize, want: bool, g: &mut [f32], s: &mut Scratch) {
+/// `g` <- squared distance to the nearest pixel where `mask == want`. With `only_where =
+/// Some(v)`, rows with no pixel `mask == v` are left unfinished: the caller reads only those
+/// pixels (the signed transform reads inside distances only inside the mask).
+fn squared_edt_into(
+    mask: &[bool],
+    w: usize,
+    h: usize,
+    want: bool,
+    g: &mut [f32],
+    s: &mut Scratch,
+    only_where: Option<bool>,
+) {
     // Column pass as row sweeps: distance (in rows) to the nearest feature above, then below.
     let big = (w + h) as f32 * 2.0 + 1.0;
     for x in 0..w {
@@ -65,6 +83,11 @@ fn squared_edt_into(mask: &[bool], w: usize, h: usize, want: bool, g: &mut [f32]
         *v = if *v >= big { INF } else { *v * *v };
     }
     for y in 0..h {
+        if let Some(v) = only_where {
+            if !mask[y * w..(y + 1) * w].contains(&v) {
+                continue;
+            }
+        }
         let row = &mut g[y * w..(y + 1) * w];
         s.f[..w].copy_from_slice(row);
         envelope_1d(&s.f[..w], &mut s.d[..w], &mut s.v, &mut s.z);
@@ -142,8 +165,8 @@ pub fn signed_edt_with(
     tmp: &mut [f32],
     s: &mut Scratch,
 ) {
-    squared_edt_into(mask, w, h, true, out, s); // distance to the mask (for outside pixels)
-    squared_edt_into(mask, w, h, false, tmp, s); // distance to the background (inside pixels)
+    squared_edt_into(mask, w, h, true, out, s, Some(false)); // distance to the mask, read outside it
+    squared_edt_into(mask, w, h, false, tmp, s, Some(true)); // distance to the background, read inside
     for i in 0..w * h {
         out[i] = if mask[i] {
             if tmp[i] >= INF {
