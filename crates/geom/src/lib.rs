@@ -7,9 +7,11 @@
 // `!(x > 0.0)` is how the validators reject NaN along with non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::nonminimal_bool)]
 
+pub mod audit;
 pub mod camera;
 pub mod draw;
 pub mod edt;
+pub mod execute;
 pub mod fields;
 pub mod grasp;
 pub mod io;

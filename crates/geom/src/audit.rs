@@ -1,0 +1,119 @@
+//! Ground-truth audit of executed (or planned) trajectories, DESIGN §6: exact distances from the
+//! TCP path to the obstacles (goal and table excluded), the collide / graze / clear band, and
+//! link collisions by FK replay with a capsule per link between consecutive joint origins plus a
+//! gripper capsule along the tool axis.
+
+use nalgebra::{Isometry3, Point3};
+use parry3d_f64::query;
+use parry3d_f64::shape::Capsule;
+use serde::{Deserialize, Serialize};
+
+use crate::scene::{Body, Role, Scene};
+use crate::ur10::{self, Joints};
+
+/// Capsule radii (m) of the links between joint origins 0–1, 1–2, …, 5–6 (shoulder to flange),
+/// and of the gripper from the flange to the TCP. Roughly the UR10's housings.
+pub const LINK_RADII: [f64; 6] = [0.08, 0.06, 0.05, 0.045, 0.045, 0.045];
+pub const GRIPPER_RADIUS: f64 = 0.04;
+
+/// Smallest signed distance from the TCP path (segments sampled at ≤ 5 mm) to an obstacle, and
+/// whether any sample is inside one.
+pub fn path_clearance(bodies: &[Body], path: &[Point3<f64>]) -> (f64, bool) {
+    let obstacles: Vec<&Body> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
+    let mut best = f64::INFINITY;
+    let mut pts: Vec<Point3<f64>> = Vec::new();
+    for w in path.windows(2) {
+        let n = (((w[1] - w[0]).norm() / 0.005).ceil() as usize).max(1);
+        for k in 0..n {
+            pts.push(w[0] + (w[1] - w[0]) * (k as f64 / n as f64));
+        }
+    }
+    if let Some(l) = path.last() {
+        pts.push(*l);
+    }
+    for p in &pts {
+        for b in &obstacles {
+            best = best.min(b.distance_to_point(p));
+        }
+    }
+    (best, best < 0.0)
+}
+
+/// The band of a clearance: collide (< 4.5 cm), graze (4.5–7 cm), clear (≥ 7 cm).
+pub fn band(clearance: f64) -> &'static str {
+    if clearance < 0.045 {
+        "collide"
+    } else if clearance < 0.07 {
+        "graze"
+    } else {
+        "clear"
+    }
+}
+
+fn capsule_hits(a: Point3<f64>, b: Point3<f64>, r: f64, obstacles: &[&Body]) -> bool {
+    let cap = Capsule::new(a, b, r);
+    obstacles.iter().any(|o| query::intersection_test(&Isometry3::identity(), &cap, &o.shape_pose, o.shape.as_ref()).unwrap_or(false))
+}
+
+/// Whether any link capsule or the gripper capsule of configuration `q` intersects an obstacle.
+pub fn config_collides(scene: &Scene, bodies: &[Body], q: &Joints) -> bool {
+    let obstacles: Vec<&Body> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
+    let base = scene.robot_base();
+    let o = ur10::joint_origins(q);
+    let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
+    for i in 0..6 {
+        if (w[i + 1] - w[i]).norm() > 1e-9 && capsule_hits(w[i], w[i + 1], LINK_RADII[i], &obstacles) {
+            return true;
+        }
+    }
+    let tcp = crate::grasp::tcp_of(scene, q);
+    capsule_hits(w[6], Point3::from(tcp.translation.vector), GRIPPER_RADIUS, &obstacles)
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrialAudit {
+    pub start_id: usize,
+    pub blocked: bool,
+    pub executed: bool,
+    pub refused: Option<String>,
+    pub stall: bool,
+    pub success: bool,
+    pub final_distance_m: f64,
+    pub orientation_error_deg: f64,
+    pub cf_gt: bool,
+    pub clearance_m: f64,
+    pub band: String,
+    /// Fraction of joint states with a link in collision (None without joints: planning-only).
+    pub link_collision: Option<f64>,
+    pub trajectory_m: f64,
+    pub execution_s: Option<f64>,
+}
+
+/// Audits one TCP path (and its joint states when executed).
+#[allow(clippy::too_many_arguments)]
+pub fn audit_trial(scene: &Scene, bodies: &[Body], start_id: usize, blocked: bool, stall: bool, tcp: &[([f64; 3], [f64; 4])], joints: Option<&[Joints]>, goal: &Isometry3<f64>, refused: Option<String>, execution_s: Option<f64>) -> TrialAudit {
+    let pts: Vec<Point3<f64>> = tcp.iter().map(|p| Point3::new(p.0[0], p.0[1], p.0[2])).collect();
+    let (clearance, inside) = path_clearance(bodies, &pts);
+    let last = tcp.last().copied().unwrap_or(([f64::NAN; 3], [1.0, 0.0, 0.0, 0.0]));
+    let fp = Point3::new(last.0[0], last.0[1], last.0[2]);
+    let dist = (fp.coords - goal.translation.vector).norm();
+    let oe = crate::grasp::quat_from_wxyz(last.1).angle_to(&goal.rotation).to_degrees();
+    let executed = refused.is_none();
+    let link = joints.map(|js| js.iter().filter(|q| config_collides(scene, bodies, q)).count() as f64 / js.len().max(1) as f64);
+    TrialAudit {
+        start_id,
+        blocked,
+        executed,
+        refused,
+        stall,
+        success: executed && dist <= 0.03 && oe <= 15.0,
+        final_distance_m: dist,
+        orientation_error_deg: oe,
+        cf_gt: !inside,
+        clearance_m: clearance,
+        band: band(clearance).into(),
+        link_collision: link,
+        trajectory_m: pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum(),
+        execution_s,
+    }
+}
