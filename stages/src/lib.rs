@@ -1,8 +1,10 @@
 //! npf's stages, one module per stage: each a thin adapter from input files to the libraries
 //! (`geom`, later `autodiff`) and back to output files. [`registry`] is what the binary offers.
 
+pub mod audit;
 pub mod common;
 pub mod distill;
+pub mod execute;
 pub mod fields2d;
 pub mod grasp;
 pub mod hull;
@@ -28,6 +30,8 @@ pub fn registry() -> flow::Registry {
         .add(hull::Hull)
         .add(navfn::Navfn)
         .add(distill::Distill)
-        .add(plan_npf::PlanNpf);
+        .add(plan_npf::PlanNpf)
+        .add(execute::Execute)
+        .add(audit::Audit);
     r
 }

@@ -52,7 +52,15 @@ pub fn band(clearance: f64) -> &'static str {
 
 fn capsule_hits(a: Point3<f64>, b: Point3<f64>, r: f64, obstacles: &[&Body]) -> bool {
     let cap = Capsule::new(a, b, r);
-    obstacles.iter().any(|o| query::intersection_test(&Isometry3::identity(), &cap, &o.shape_pose, o.shape.as_ref()).unwrap_or(false))
+    obstacles.iter().any(|o| {
+        query::intersection_test(
+            &Isometry3::identity(),
+            &cap,
+            &o.shape_pose,
+            o.shape.as_ref(),
+        )
+        .unwrap_or(false)
+    })
 }
 
 /// Whether any link capsule or the gripper capsule of configuration `q` intersects an obstacle.
@@ -62,12 +70,19 @@ pub fn config_collides(scene: &Scene, bodies: &[Body], q: &Joints) -> bool {
     let o = ur10::joint_origins(q);
     let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
     for i in 0..6 {
-        if (w[i + 1] - w[i]).norm() > 1e-9 && capsule_hits(w[i], w[i + 1], LINK_RADII[i], &obstacles) {
+        if (w[i + 1] - w[i]).norm() > 1e-9
+            && capsule_hits(w[i], w[i + 1], LINK_RADII[i], &obstacles)
+        {
             return true;
         }
     }
     let tcp = crate::grasp::tcp_of(scene, q);
-    capsule_hits(w[6], Point3::from(tcp.translation.vector), GRIPPER_RADIUS, &obstacles)
+    capsule_hits(
+        w[6],
+        Point3::from(tcp.translation.vector),
+        GRIPPER_RADIUS,
+        &obstacles,
+    )
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -91,15 +106,39 @@ pub struct TrialAudit {
 
 /// Audits one TCP path (and its joint states when executed).
 #[allow(clippy::too_many_arguments)]
-pub fn audit_trial(scene: &Scene, bodies: &[Body], start_id: usize, blocked: bool, stall: bool, tcp: &[([f64; 3], [f64; 4])], joints: Option<&[Joints]>, goal: &Isometry3<f64>, refused: Option<String>, execution_s: Option<f64>) -> TrialAudit {
-    let pts: Vec<Point3<f64>> = tcp.iter().map(|p| Point3::new(p.0[0], p.0[1], p.0[2])).collect();
+pub fn audit_trial(
+    scene: &Scene,
+    bodies: &[Body],
+    start_id: usize,
+    blocked: bool,
+    stall: bool,
+    tcp: &[([f64; 3], [f64; 4])],
+    joints: Option<&[Joints]>,
+    goal: &Isometry3<f64>,
+    refused: Option<String>,
+    execution_s: Option<f64>,
+) -> TrialAudit {
+    let pts: Vec<Point3<f64>> = tcp
+        .iter()
+        .map(|p| Point3::new(p.0[0], p.0[1], p.0[2]))
+        .collect();
     let (clearance, inside) = path_clearance(bodies, &pts);
-    let last = tcp.last().copied().unwrap_or(([f64::NAN; 3], [1.0, 0.0, 0.0, 0.0]));
+    let last = tcp
+        .last()
+        .copied()
+        .unwrap_or(([f64::NAN; 3], [1.0, 0.0, 0.0, 0.0]));
     let fp = Point3::new(last.0[0], last.0[1], last.0[2]);
     let dist = (fp.coords - goal.translation.vector).norm();
-    let oe = crate::grasp::quat_from_wxyz(last.1).angle_to(&goal.rotation).to_degrees();
+    let oe = crate::grasp::quat_from_wxyz(last.1)
+        .angle_to(&goal.rotation)
+        .to_degrees();
     let executed = refused.is_none();
-    let link = joints.map(|js| js.iter().filter(|q| config_collides(scene, bodies, q)).count() as f64 / js.len().max(1) as f64);
+    let link = joints.map(|js| {
+        js.iter()
+            .filter(|q| config_collides(scene, bodies, q))
+            .count() as f64
+            / js.len().max(1) as f64
+    });
     TrialAudit {
         start_id,
         blocked,

@@ -23,7 +23,12 @@ pub struct ExecConfig {
 }
 impl Default for ExecConfig {
     fn default() -> Self {
-        ExecConfig { max_step: 0.01, max_rot_step_deg: 2.0, jump_threshold: 0.35, acc_limit: 3.0 }
+        ExecConfig {
+            max_step: 0.01,
+            max_rot_step_deg: 2.0,
+            jump_threshold: 0.35,
+            acc_limit: 3.0,
+        }
     }
 }
 
@@ -40,11 +45,18 @@ pub struct Executed {
 }
 
 fn pose(p: &([f64; 3], [f64; 4])) -> Isometry3<f64> {
-    Isometry3::from_parts(Translation3::new(p.0[0], p.0[1], p.0[2]), quat_from_wxyz(p.1))
+    Isometry3::from_parts(
+        Translation3::new(p.0[0], p.0[1], p.0[2]),
+        quat_from_wxyz(p.1),
+    )
 }
 
 /// Poses along the waypoints, at most `max_step` and `max_rot` apart.
-pub fn interpolate(waypoints: &[([f64; 3], [f64; 4])], max_step: f64, max_rot: f64) -> Vec<Isometry3<f64>> {
+pub fn interpolate(
+    waypoints: &[([f64; 3], [f64; 4])],
+    max_step: f64,
+    max_rot: f64,
+) -> Vec<Isometry3<f64>> {
     let mut out = Vec::new();
     for w in waypoints.windows(2) {
         let (a, b) = (pose(&w[0]), pose(&w[1]));
@@ -54,7 +66,10 @@ pub fn interpolate(waypoints: &[([f64; 3], [f64; 4])], max_step: f64, max_rot: f
         for k in 0..n {
             let t = k as f64 / n as f64;
             let p = a.translation.vector.lerp(&b.translation.vector, t);
-            let q = a.rotation.try_slerp(&b.rotation, t, 1e-9).unwrap_or(a.rotation);
+            let q = a
+                .rotation
+                .try_slerp(&b.rotation, t, 1e-9)
+                .unwrap_or(a.rotation);
             out.push(Isometry3::from_parts(Translation3::from(p), q));
         }
     }
@@ -65,17 +80,38 @@ pub fn interpolate(waypoints: &[([f64; 3], [f64; 4])], max_step: f64, max_rot: f
 }
 
 /// Executes waypoints from the joint state `q0`.
-pub fn execute(scene: &Scene, q0: &Joints, waypoints: &[([f64; 3], [f64; 4])], cfg: &ExecConfig) -> Executed {
+pub fn execute(
+    scene: &Scene,
+    q0: &Joints,
+    waypoints: &[([f64; 3], [f64; 4])],
+    cfg: &ExecConfig,
+) -> Executed {
     let poses = interpolate(waypoints, cfg.max_step, cfg.max_rot_step_deg.to_radians());
     let mut joints = vec![*q0];
-    let refuse = |why: String, joints: Vec<Joints>| Executed { refused: Some(why), joints, times: vec![], tcp: vec![], execution_time: 0.0 };
+    let refuse = |why: String, joints: Vec<Joints>| Executed {
+        refused: Some(why),
+        joints,
+        times: vec![],
+        tcp: vec![],
+        execution_time: 0.0,
+    };
     for (i, p) in poses.iter().enumerate().skip(1) {
         let prev = *joints.last().expect("seeded");
         let Some(q) = ur10::ik_nearest(&flange_in_base(scene, p), &prev) else {
-            return refuse(format!("pose {i} of {} is unreachable", poses.len()), joints);
+            return refuse(
+                format!("pose {i} of {} is unreachable", poses.len()),
+                joints,
+            );
         };
         if let Some(j) = (0..6).find(|&j| q[j].abs() > JOINT_LIMIT) {
-            return refuse(format!("pose {i}: joint {} beyond its limit ({:.3} rad)", j + 1, q[j]), joints);
+            return refuse(
+                format!(
+                    "pose {i}: joint {} beyond its limit ({:.3} rad)",
+                    j + 1,
+                    q[j]
+                ),
+                joints,
+            );
         }
         let jump = (0..6).map(|j| (q[j] - prev[j]).abs()).fold(0.0, f64::max);
         if jump > cfg.jump_threshold {
@@ -93,7 +129,13 @@ pub fn execute(scene: &Scene, q0: &Joints, waypoints: &[([f64; 3], [f64; 4])], c
             ([v.x, v.y, v.z], [r.w, r.i, r.j, r.k])
         })
         .collect();
-    Executed { refused: None, execution_time: *times.last().unwrap_or(&0.0), joints, times, tcp }
+    Executed {
+        refused: None,
+        execution_time: *times.last().unwrap_or(&0.0),
+        joints,
+        times,
+        tcp,
+    }
 }
 
 /// Time stamps for a joint path, starting and ending at rest: each segment's duration is the
@@ -104,16 +146,34 @@ pub fn time_parameterise(joints: &[Joints], vel: &[f64; 6], acc: f64) -> Vec<f64
     if n < 2 {
         return vec![0.0; n];
     }
-    let dq: Vec<[f64; 6]> = joints.windows(2).map(|w| std::array::from_fn(|j| w[1][j] - w[0][j])).collect();
-    let mut dt: Vec<f64> = dq.iter().map(|d| (0..6).map(|j| d[j].abs() / vel[j]).fold(1e-3, f64::max)).collect();
+    let dq: Vec<[f64; 6]> = joints
+        .windows(2)
+        .map(|w| std::array::from_fn(|j| w[1][j] - w[0][j]))
+        .collect();
+    let mut dt: Vec<f64> = dq
+        .iter()
+        .map(|d| (0..6).map(|j| d[j].abs() / vel[j]).fold(1e-3, f64::max))
+        .collect();
     for _ in 0..10_000 {
         let mut changed = false;
         for i in 0..=dt.len() {
             // Velocity before and after boundary i (rest outside the path).
-            let v_before: [f64; 6] = if i == 0 { [0.0; 6] } else { std::array::from_fn(|j| dq[i - 1][j] / dt[i - 1]) };
-            let v_after: [f64; 6] = if i == dt.len() { [0.0; 6] } else { std::array::from_fn(|j| dq[i][j] / dt[i]) };
-            let span = (if i == 0 { 0.0 } else { dt[i - 1] } + if i == dt.len() { 0.0 } else { dt[i] }) / 2.0;
-            let need = (0..6).map(|j| (v_after[j] - v_before[j]).abs()).fold(0.0, f64::max);
+            let v_before: [f64; 6] = if i == 0 {
+                [0.0; 6]
+            } else {
+                std::array::from_fn(|j| dq[i - 1][j] / dt[i - 1])
+            };
+            let v_after: [f64; 6] = if i == dt.len() {
+                [0.0; 6]
+            } else {
+                std::array::from_fn(|j| dq[i][j] / dt[i])
+            };
+            let span = (if i == 0 { 0.0 } else { dt[i - 1] }
+                + if i == dt.len() { 0.0 } else { dt[i] })
+                / 2.0;
+            let need = (0..6)
+                .map(|j| (v_after[j] - v_before[j]).abs())
+                .fold(0.0, f64::max);
             if need > acc * span * (1.0 + 1e-9) {
                 let f = (need / (acc * span)).sqrt().min(2.0) * 1.0001;
                 if i > 0 {
@@ -142,7 +202,11 @@ pub fn peak_rates(joints: &[Joints], times: &[f64]) -> ([f64; 6], f64) {
     let mut vmax = [0f64; 6];
     let mut amax = 0f64;
     let n = joints.len();
-    let v: Vec<[f64; 6]> = (0..n - 1).map(|i| std::array::from_fn(|j| (joints[i + 1][j] - joints[i][j]) / (times[i + 1] - times[i]))).collect();
+    let v: Vec<[f64; 6]> = (0..n - 1)
+        .map(|i| {
+            std::array::from_fn(|j| (joints[i + 1][j] - joints[i][j]) / (times[i + 1] - times[i]))
+        })
+        .collect();
     for vi in &v {
         for j in 0..6 {
             vmax[j] = vmax[j].max(vi[j].abs());
@@ -151,7 +215,13 @@ pub fn peak_rates(joints: &[Joints], times: &[f64]) -> ([f64; 6], f64) {
     for i in 0..=v.len() {
         let before = if i == 0 { [0.0; 6] } else { v[i - 1] };
         let after = if i == v.len() { [0.0; 6] } else { v[i] };
-        let span = (if i == 0 { 0.0 } else { times[i] - times[i - 1] } + if i == v.len() { 0.0 } else { times[i + 1] - times[i] }) / 2.0;
+        let span = (if i == 0 { 0.0 } else { times[i] - times[i - 1] }
+            + if i == v.len() {
+                0.0
+            } else {
+                times[i + 1] - times[i]
+            })
+            / 2.0;
         for j in 0..6 {
             amax = amax.max((after[j] - before[j]).abs() / span);
         }

@@ -12,7 +12,10 @@ fn scene() -> Scene {
 
 fn pose_of(t: &nalgebra::Isometry3<f64>) -> ([f64; 3], [f64; 4]) {
     let v = t.translation.vector;
-    ([v.x, v.y, v.z], [t.rotation.w, t.rotation.i, t.rotation.j, t.rotation.k])
+    (
+        [v.x, v.y, v.z],
+        [t.rotation.w, t.rotation.i, t.rotation.j, t.rotation.k],
+    )
 }
 
 #[test]
@@ -21,16 +24,31 @@ fn a_straight_reach_executes_and_the_tcp_follows_the_plan() {
     let none = |p: &str| -> anyhow::Result<String> { anyhow::bail!("no mesh {p}") };
     let g = grasp_for(&s, &s.bodies(&none).unwrap()).unwrap();
     let goal = g.tcp_pose();
-    let start = nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(goal.translation.x - 0.1, goal.translation.y + 0.15, goal.translation.z + 0.1), goal.rotation);
+    let start = nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::new(
+            goal.translation.x - 0.1,
+            goal.translation.y + 0.15,
+            goal.translation.z + 0.1,
+        ),
+        goal.rotation,
+    );
     let q0 = geom::grasp::reachable(&s, &start).unwrap();
-    let e = execute(&s, &q0, &[pose_of(&start), pose_of(&goal)], &ExecConfig::default());
+    let e = execute(
+        &s,
+        &q0,
+        &[pose_of(&start), pose_of(&goal)],
+        &ExecConfig::default(),
+    );
     assert!(e.refused.is_none(), "{:?}", e.refused);
     let end = tcp_of(&s, e.joints.last().unwrap());
     assert!((end.translation.vector - goal.translation.vector).norm() < 1e-6);
     // Interpolated at ≤ 1 cm: the path of 0.206 m has at least 21 steps.
     assert!(e.joints.len() >= 22, "{}", e.joints.len());
     for w in e.tcp.windows(2) {
-        let d = ((w[1].0[0] - w[0].0[0]).powi(2) + (w[1].0[1] - w[0].0[1]).powi(2) + (w[1].0[2] - w[0].0[2]).powi(2)).sqrt();
+        let d = ((w[1].0[0] - w[0].0[0]).powi(2)
+            + (w[1].0[1] - w[0].0[1]).powi(2)
+            + (w[1].0[2] - w[0].0[2]).powi(2))
+        .sqrt();
         assert!(d <= 0.01 + 1e-9, "{d}");
     }
     assert!(e.execution_time > 0.0);
@@ -42,8 +60,14 @@ fn out_of_reach_is_refused_with_its_reason() {
     let none = |p: &str| -> anyhow::Result<String> { anyhow::bail!("no mesh {p}") };
     let g = grasp_for(&s, &s.bodies(&none).unwrap()).unwrap();
     let goal = g.tcp_pose();
-    let far = nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(2.5, 0.0, 0.3), goal.rotation);
-    let e = execute(&s, &g.joints, &[pose_of(&goal), pose_of(&far)], &ExecConfig::default());
+    let far =
+        nalgebra::Isometry3::from_parts(nalgebra::Translation3::new(2.5, 0.0, 0.3), goal.rotation);
+    let e = execute(
+        &s,
+        &g.joints,
+        &[pose_of(&goal), pose_of(&far)],
+        &ExecConfig::default(),
+    );
     let why = e.refused.expect("refused");
     assert!(why.contains("unreachable"), "{why}");
 }
@@ -56,8 +80,15 @@ fn a_joint_jump_above_the_threshold_is_refused() {
     let goal = g.tcp_pose();
     // A 1.4 rad turn of the tool, interpolated at 2° steps, moves the wrist joints ~0.035 rad per
     // step: with a jump threshold of 0.02 rad the executor must refuse and say why.
-    let turned = nalgebra::Isometry3::from_parts(goal.translation, goal.rotation * nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::x_axis(), 1.4));
-    let cfg = ExecConfig { jump_threshold: 0.02, ..Default::default() };
+    let turned = nalgebra::Isometry3::from_parts(
+        goal.translation,
+        goal.rotation
+            * nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::x_axis(), 1.4),
+    );
+    let cfg = ExecConfig {
+        jump_threshold: 0.02,
+        ..Default::default()
+    };
     let e = execute(&s, &g.joints, &[pose_of(&goal), pose_of(&turned)], &cfg);
     let why = e.refused.expect("refused");
     assert!(why.contains("joint jump"), "{why}");
@@ -65,12 +96,29 @@ fn a_joint_jump_above_the_threshold_is_refused() {
 
 #[test]
 fn time_parameterisation_respects_every_limit() {
-    let path: Vec<[f64; 6]> = (0..60).map(|i| { let t = i as f64 / 59.0; [t * 2.0, (t * 3.0).sin(), -t, 0.5 * t, (t * 5.0).cos(), t * t] }).collect();
+    let path: Vec<[f64; 6]> = (0..60)
+        .map(|i| {
+            let t = i as f64 / 59.0;
+            [
+                t * 2.0,
+                (t * 3.0).sin(),
+                -t,
+                0.5 * t,
+                (t * 5.0).cos(),
+                t * t,
+            ]
+        })
+        .collect();
     for acc in [1.0, 3.0, 10.0] {
         let times = time_parameterise(&path, &VEL_LIMIT, acc);
         let (v, a) = peak_rates(&path, &times);
         for j in 0..6 {
-            assert!(v[j] <= VEL_LIMIT[j] * (1.0 + 1e-6), "joint {j}: {} > {}", v[j], VEL_LIMIT[j]);
+            assert!(
+                v[j] <= VEL_LIMIT[j] * (1.0 + 1e-6),
+                "joint {j}: {} > {}",
+                v[j],
+                VEL_LIMIT[j]
+            );
         }
         assert!(a <= acc * (1.0 + 1e-6), "acceleration {a} > {acc}");
         assert!(times.windows(2).all(|w| w[1] > w[0]));
@@ -86,13 +134,18 @@ fn audit_against_hand_made_paths_with_known_answers() {
     let bodies = s.bodies(&none).unwrap();
     // The wall: box 0.20 × 0.04 × 0.16 centred at (0.70, −0.20, 0.08): its face y = −0.18.
     // A straight path along x at y = −0.13, z = 0.08 passes 5 cm from the face: graze.
-    let path: Vec<Point3<f64>> = (0..=20).map(|i| Point3::new(0.55 + 0.015 * i as f64, -0.13, 0.08)).collect();
+    let path: Vec<Point3<f64>> = (0..=20)
+        .map(|i| Point3::new(0.55 + 0.015 * i as f64, -0.13, 0.08))
+        .collect();
     let (c, inside) = path_clearance(&bodies, &path);
     assert!((c - 0.05).abs() < 1e-9, "{c}");
     assert!(!inside);
     assert_eq!(band(c), "graze");
     // A path through the wall is not collision-free.
-    let through: Vec<Point3<f64>> = vec![Point3::new(0.70, -0.10, 0.08), Point3::new(0.70, -0.30, 0.08)];
+    let through: Vec<Point3<f64>> = vec![
+        Point3::new(0.70, -0.10, 0.08),
+        Point3::new(0.70, -0.30, 0.08),
+    ];
     let (c, inside) = path_clearance(&bodies, &through);
     assert!(inside && c < 0.0 && band(c) == "collide");
     // Link collisions: the grasp configuration is clear of the wall; the same arm swung so that
@@ -116,11 +169,24 @@ fn audit_against_hand_made_paths_with_known_answers() {
         let o = geom::ur10::joint_origins(q);
         let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
         let tcp = geom::grasp::tcp_of(&s, q);
-        let mut segs: Vec<(Point3<f64>, Point3<f64>, f64)> = (0..6).map(|i| (w[i], w[i + 1], geom::audit::LINK_RADII[i])).collect();
-        segs.push((w[6], Point3::from(tcp.translation.vector), geom::audit::GRIPPER_RADIUS));
-        segs.iter().any(|(a, b, r)| (0..=400).any(|t| bodies[1].distance_to_point(&(a + (b - a) * (t as f64 / 400.0))) < *r - 1e-4))
+        let mut segs: Vec<(Point3<f64>, Point3<f64>, f64)> = (0..6)
+            .map(|i| (w[i], w[i + 1], geom::audit::LINK_RADII[i]))
+            .collect();
+        segs.push((
+            w[6],
+            Point3::from(tcp.translation.vector),
+            geom::audit::GRIPPER_RADIUS,
+        ));
+        segs.iter().any(|(a, b, r)| {
+            (0..=400).any(|t| {
+                bodies[1].distance_to_point(&(a + (b - a) * (t as f64 / 400.0))) < *r - 1e-4
+            })
+        })
     };
     let brute_hits = swung.iter().filter(|q| brute(q)).count();
     assert_eq!(hits, brute_hits, "capsule test vs brute force");
-    assert!(hits > 0 && hits < 40, "the swing should pass through the wall part of the time: {hits}");
+    assert!(
+        hits > 0 && hits < 40,
+        "the swing should pass through the wall part of the time: {hits}"
+    );
 }

@@ -1,0 +1,168 @@
+//! audit: every DESIGN §6 metric against the scene's ground truth, per trial and aggregated
+//! (mean ± std over successful trials, as the paper does). It audits `executed.json` (the
+//! executed protocol) or `plans.json` directly (the planning-only protocol: the dense planned
+//! path, no executor, no joint states).
+
+use anyhow::{bail, Context, Result};
+use flow::{StageCtx, TypedStage};
+use geom::audit::{audit_trial, TrialAudit};
+use serde::{Deserialize, Serialize};
+
+use crate::common::load_scene;
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct AuditParams {}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct MeanStd {
+    pub mean: Option<f64>,
+    pub std: Option<f64>,
+}
+
+fn mean_std(xs: &[f64]) -> MeanStd {
+    if xs.is_empty() {
+        return MeanStd::default();
+    }
+    let m = xs.iter().sum::<f64>() / xs.len() as f64;
+    let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64;
+    MeanStd {
+        mean: Some(m),
+        std: Some(v.sqrt()),
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+pub struct Aggregate {
+    pub n: usize,
+    pub n_exec: usize,
+    pub sr: f64,
+    pub cf_gt: f64,
+    pub band_collide: f64,
+    pub band_graze: f64,
+    pub band_clear: f64,
+    pub stall: f64,
+    /// Over successful trials.
+    pub clearance_m: MeanStd,
+    pub link_coll: MeanStd,
+    pub traj_m: MeanStd,
+    pub exec_s: MeanStd,
+    pub oe_deg: MeanStd,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct AuditJson {
+    pub method: String,
+    pub protocol: String,
+    pub trials: Vec<TrialAudit>,
+    pub aggregate: Aggregate,
+}
+
+pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
+    let n = trials.len();
+    let frac = |f: &dyn Fn(&TrialAudit) -> bool| {
+        trials.iter().filter(|t| f(t)).count() as f64 / n.max(1) as f64
+    };
+    let ok: Vec<&TrialAudit> = trials.iter().filter(|t| t.success).collect();
+    let col = |f: &dyn Fn(&TrialAudit) -> Option<f64>| {
+        mean_std(&ok.iter().filter_map(|t| f(t)).collect::<Vec<_>>())
+    };
+    Aggregate {
+        n,
+        n_exec: trials.iter().filter(|t| t.executed).count(),
+        sr: frac(&|t| t.success),
+        cf_gt: frac(&|t| t.cf_gt),
+        band_collide: frac(&|t| t.band == "collide"),
+        band_graze: frac(&|t| t.band == "graze"),
+        band_clear: frac(&|t| t.band == "clear"),
+        stall: frac(&|t| t.stall),
+        clearance_m: col(&|t| Some(t.clearance_m)),
+        link_coll: col(&|t| t.link_collision),
+        traj_m: col(&|t| Some(t.trajectory_m)),
+        exec_s: col(&|t| t.execution_s),
+        oe_deg: col(&|t| Some(t.orientation_error_deg)),
+    }
+}
+
+pub struct Audit;
+
+impl TypedStage for Audit {
+    type Params = AuditParams;
+    const NAME: &'static str = "audit";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["trajectories", "scene", "meshes", "grasp"];
+
+    fn run(&self, _: &AuditParams, ctx: &mut StageCtx) -> Result<()> {
+        let (scene, bodies) = load_scene(ctx)?;
+        let goal = crate::grasp::read_grasp(ctx.input("grasp")?)?.tcp_pose();
+        let input = ctx.input("trajectories")?;
+        let (method, protocol, trials): (String, &str, Vec<TrialAudit>) =
+            if input.files.contains_key("executed.json") {
+                let ex: crate::execute::ExecutedJson =
+                    serde_json::from_str(&input.read_string("executed.json")?)
+                        .context("executed.json")?;
+                let trials = ex
+                    .trials
+                    .iter()
+                    .map(|t| {
+                        let e = &t.executed;
+                        audit_trial(
+                            &scene,
+                            &bodies,
+                            t.start_id,
+                            t.blocked,
+                            t.stall,
+                            &e.tcp,
+                            Some(&e.joints),
+                            &goal,
+                            e.refused.clone(),
+                            e.refused.is_none().then_some(e.execution_time),
+                        )
+                    })
+                    .collect();
+                (ex.method, "executed", trials)
+            } else if input.files.contains_key("plans.json") {
+                let plans: crate::plan_npf::PlansJson =
+                    serde_json::from_str(&input.read_string("plans.json")?)
+                        .context("plans.json")?;
+                let trials = plans
+                    .plans
+                    .iter()
+                    .map(|p| {
+                        audit_trial(
+                            &scene,
+                            &bodies,
+                            p.start_id,
+                            p.blocked,
+                            p.plan.status == field::plan::Status::Stall,
+                            &p.plan.path,
+                            None,
+                            &goal,
+                            None,
+                            None,
+                        )
+                    })
+                    .collect();
+                (plans.method, "planning", trials)
+            } else {
+                bail!(
+                    "audit: input `{}` has neither executed.json nor plans.json",
+                    input.node_name
+                );
+            };
+        let agg = aggregate(&trials);
+        tracing::info!(
+            "audit {method} ({protocol}): SR {:.2}, executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2}",
+            agg.sr, agg.n_exec, agg.n, agg.cf_gt, agg.band_collide, agg.band_graze, agg.band_clear, agg.stall
+        );
+        ctx.write_json(
+            "audit.json",
+            &AuditJson {
+                method,
+                protocol: protocol.into(),
+                trials,
+                aggregate: agg,
+            },
+        )
+    }
+}

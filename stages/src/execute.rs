@@ -1,0 +1,79 @@
+//! execute: the kinematic UR10 runs each plan's waypoints from the start's IK solution nearest
+//! home (`geom::execute`); `executed.json` records per trial the joint trajectory, time stamps,
+//! the TCP path by FK of the recorded joints, or the refusal and its reason.
+
+use anyhow::{Context, Result};
+use flow::{StageCtx, TypedStage};
+use geom::execute::{execute, ExecConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::common::load_scene;
+use crate::plan_npf::PlansJson;
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct ExecuteParams {
+    pub executor: ExecConfig,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Trial {
+    pub start_id: usize,
+    pub blocked: bool,
+    pub stall: bool,
+    #[serde(flatten)]
+    pub executed: geom::execute::Executed,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ExecutedJson {
+    pub method: String,
+    pub trials: Vec<Trial>,
+}
+
+pub struct Execute;
+
+impl TypedStage for Execute {
+    type Params = ExecuteParams;
+    const NAME: &'static str = "execute";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["plans", "starts", "scene", "meshes"];
+
+    fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {
+        let (scene, _) = load_scene(ctx)?;
+        let plans: PlansJson =
+            serde_json::from_str(&ctx.input("plans")?.read_string("plans.json")?)
+                .context("plans.json")?;
+        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
+        let mut trials = Vec::new();
+        for plan in &plans.plans {
+            let start = starts
+                .iter()
+                .find(|s| s.id == plan.start_id)
+                .with_context(|| format!("plan for unknown start {}", plan.start_id))?;
+            let e = execute(&scene, &start.joints, &plan.plan.waypoints, &p.executor);
+            match &e.refused {
+                Some(why) => tracing::info!("start {}: refused: {why}", plan.start_id),
+                None => tracing::info!(
+                    "start {}: executed {} joint states in {:.2} s",
+                    plan.start_id,
+                    e.joints.len(),
+                    e.execution_time
+                ),
+            }
+            trials.push(Trial {
+                start_id: plan.start_id,
+                blocked: plan.blocked,
+                stall: plan.plan.status == field::plan::Status::Stall,
+                executed: e,
+            });
+        }
+        ctx.write_json(
+            "executed.json",
+            &ExecutedJson {
+                method: plans.method,
+                trials,
+            },
+        )
+    }
+}
