@@ -8,7 +8,7 @@ use field::distill::{distill, DistillConfig, NavField};
 use flow::{StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
-use crate::train::{load_model, ModelJson};
+use crate::train::{load_model, write_model};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -44,22 +44,7 @@ impl TypedStage for Distill {
             "distilled in {secs:.1} s: agreement of −∇φ with −∇D {:.3} -> {:.3} (mean cos {:.3} -> {:.3}); where D bends ({} points) {:.3} -> {:.3}",
             report.agreement_before, report.agreement_after, report.mean_cos_before, report.mean_cos_after, report.bent_points, report.agreement_bent_before, report.agreement_bent_after
         );
-        ctx.write("model.safetensors", &model.to_safetensors()?)?;
-        let tensors = model
-            .ps
-            .names
-            .iter()
-            .zip(&model.ps.mats)
-            .map(|(n, m)| (n.clone(), [m.r, m.c]))
-            .collect();
-        ctx.write_json(
-            "model.json",
-            &ModelJson {
-                config: model.cfg.clone(),
-                grasp: model.grasp.clone(),
-                tensors,
-            },
-        )?;
+        write_model(ctx, &model)?;
         ctx.write_json("distill.json", &report)
     }
 }

@@ -14,10 +14,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::train::load_model;
 
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanNpfParams {
     pub planner: PlanConfig,
+    /// The method's name in plans and audits (`npf_nav`, `npf_img`).
+    pub method: String,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -32,6 +34,15 @@ pub struct StartPlan {
 pub struct PlansJson {
     pub method: String,
     pub plans: Vec<StartPlan>,
+}
+
+impl Default for PlanNpfParams {
+    fn default() -> Self {
+        PlanNpfParams {
+            planner: PlanConfig::default(),
+            method: "npf".into(),
+        }
+    }
 }
 
 pub struct PlanNpf;

@@ -143,24 +143,29 @@ impl TypedStage for Train {
         );
         ctx.metric("train_seconds", secs);
         ctx.metric("ms_per_step", secs * 1e3 / report.steps.max(1) as f64);
-        ctx.write("model.safetensors", &model.to_safetensors()?)?;
-        let tensors = model
-            .ps
-            .names
-            .iter()
-            .zip(&model.ps.mats)
-            .map(|(n, m)| (n.clone(), [m.r, m.c]))
-            .collect();
-        ctx.write_json(
-            "model.json",
-            &ModelJson {
-                config: model.cfg.clone(),
-                grasp: model.grasp.clone(),
-                tensors,
-            },
-        )?;
+        write_model(ctx, &model)?;
         ctx.write_json("train.json", &report)
     }
+}
+
+/// Writes `model.safetensors` and `model.json` (the layout train and distill share).
+pub fn write_model(ctx: &StageCtx, model: &Model) -> Result<()> {
+    ctx.write("model.safetensors", &model.to_safetensors()?)?;
+    let tensors = model
+        .ps
+        .names
+        .iter()
+        .zip(&model.ps.mats)
+        .map(|(n, m)| (n.clone(), [m.r, m.c]))
+        .collect();
+    ctx.write_json(
+        "model.json",
+        &ModelJson {
+            config: model.cfg.clone(),
+            grasp: model.grasp.clone(),
+            tensors,
+        },
+    )
 }
 
 /// Rebuilds a trained model from a train (or distill) node's outputs.

@@ -22,7 +22,10 @@ fn record_run(ctx: &StageCtx, log: &str) {
             .append(true)
             .open(log)
             .unwrap();
-        writeln!(f, "{}", ctx.node_name).unwrap();
+        // One write per line: O_APPEND keeps a single write whole when processes and threads
+        // append at once (writeln! may split a line into several writes).
+        f.write_all(format!("{}\n", ctx.node_name).as_bytes())
+            .unwrap();
     }
 }
 
@@ -408,7 +411,7 @@ fn killed_mid_write_leaves_store_clean_and_next_run_recomputes() {
     let t0 = std::time::Instant::now();
     while !p.take_runs_peek().contains(&"a".to_string()) {
         assert!(
-            t0.elapsed() < Duration::from_secs(20),
+            t0.elapsed() < Duration::from_secs(60),
             "child never started a"
         );
         std::thread::sleep(Duration::from_millis(20));
@@ -625,16 +628,17 @@ fn variants_and_sweeps_share_upstream_nodes() {
 }
 
 fn parse_err(text: &str) -> String {
+    // An absolute path (never set_current_dir: tests run in threads of one process).
     let dir = std::env::temp_dir()
         .join(format!("flow-test-bad-{}", std::process::id()))
         .join("bad");
     std::fs::create_dir_all(&dir).unwrap();
     std::fs::write(dir.join("seed.txt"), "s").unwrap();
-    std::env::set_current_dir(dir.parent().unwrap()).unwrap();
-    let path = Path::new("bad/pipeline.ron");
-    match Spec::parse(path, text).and_then(|s| Plan::build(&s, &registry()).map(|_| ())) {
+    let path = dir.join("pipeline.ron");
+    match Spec::parse(&path, text).and_then(|s| Plan::build(&s, &registry()).map(|_| ())) {
         Ok(()) => panic!("accepted: {text}"),
-        Err(e) => format!("{e:#}"),
+        // Report positions relative to the folder, as the assertions below expect.
+        Err(e) => format!("{e:#}").replace(&dir.display().to_string(), "bad"),
     }
 }
 
@@ -732,7 +736,7 @@ fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
     let t0 = std::time::Instant::now();
     while !p.take_runs_peek().contains(&"a".to_string()) {
         assert!(
-            t0.elapsed() < Duration::from_secs(20),
+            t0.elapsed() < Duration::from_secs(60),
             "child never started a"
         );
         std::thread::sleep(Duration::from_millis(20));

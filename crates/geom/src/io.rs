@@ -72,7 +72,8 @@ pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
     })
 }
 
-pub fn encode_npy_f32(shape: &[usize], data: &[f32]) -> Result<Vec<u8>> {
+/// Encodes a C-order `.npy` of little-endian scalars (f32 or u8 here).
+fn encode_npy<T: npyz::AutoSerialize + Copy>(shape: &[usize], data: &[T]) -> Result<Vec<u8>> {
     let n: usize = shape.iter().product();
     if n != data.len() {
         bail!("npy: shape {shape:?} needs {n} values, got {}", data.len());
@@ -89,29 +90,23 @@ pub fn encode_npy_f32(shape: &[usize], data: &[f32]) -> Result<Vec<u8>> {
         w.finish()?;
     }
     Ok(cur.into_inner())
+}
+
+pub fn encode_npy_f32(shape: &[usize], data: &[f32]) -> Result<Vec<u8>> {
+    encode_npy(shape, data)
 }
 
 pub fn encode_npy_u8(shape: &[usize], data: &[u8]) -> Result<Vec<u8>> {
-    let n: usize = shape.iter().product();
-    if n != data.len() {
-        bail!("npy: shape {shape:?} needs {n} values, got {}", data.len());
-    }
-    let mut cur = Cursor::new(Vec::new());
-    {
-        let shape: Vec<u64> = shape.iter().map(|&s| s as u64).collect();
-        let mut w = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&shape)
-            .writer(&mut cur)
-            .begin_nd()?;
-        w.extend(data.iter().copied())?;
-        w.finish()?;
-    }
-    Ok(cur.into_inner())
+    encode_npy(shape, data)
 }
 
-/// Reads an f32 `.npy` (C order) and checks its shape has `ndim` axes.
-pub fn decode_npy_f32(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize>, Vec<f32>)> {
+/// Decodes a C-order `.npy` with `ndim` axes; `what` names the file in errors.
+fn decode_npy<T: npyz::Deserialize>(
+    bytes: &[u8],
+    what: &str,
+    ndim: usize,
+    kind: &str,
+) -> Result<(Vec<usize>, Vec<T>)> {
     let npy = npyz::NpyFile::new(bytes).with_context(|| format!("{what}: not a .npy file"))?;
     let shape: Vec<usize> = npy.shape().iter().map(|&s| s as usize).collect();
     if shape.len() != ndim {
@@ -120,28 +115,22 @@ pub fn decode_npy_f32(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usiz
     if npy.order() != npyz::Order::C {
         bail!("{what}: Fortran-order arrays are not supported");
     }
-    let data: Vec<f32> = npy
+    let data: Vec<T> = npy
         .into_vec()
-        .with_context(|| format!("{what}: expected little-endian f32 data"))?;
+        .with_context(|| format!("{what}: expected {kind} data"))?;
     if data.len() != shape.iter().product::<usize>() {
         bail!("{what}: shape {shape:?} but {} values", data.len());
     }
     Ok((shape, data))
 }
 
+/// Reads an f32 `.npy` (C order) and checks its shape has `ndim` axes.
+pub fn decode_npy_f32(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize>, Vec<f32>)> {
+    decode_npy(bytes, what, ndim, "little-endian f32")
+}
+
 pub fn decode_npy_u8(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize>, Vec<u8>)> {
-    let npy = npyz::NpyFile::new(bytes).with_context(|| format!("{what}: not a .npy file"))?;
-    let shape: Vec<usize> = npy.shape().iter().map(|&s| s as usize).collect();
-    if shape.len() != ndim {
-        bail!("{what}: expected {ndim} axes, file has shape {shape:?}");
-    }
-    let data: Vec<u8> = npy
-        .into_vec()
-        .with_context(|| format!("{what}: expected u8 data"))?;
-    if data.len() != shape.iter().product::<usize>() {
-        bail!("{what}: shape {shape:?} but {} values", data.len());
-    }
-    Ok((shape, data))
+    decode_npy(bytes, what, ndim, "u8")
 }
 
 #[cfg(test)]
