@@ -50,7 +50,7 @@ pub struct PlanNpf;
 impl TypedStage for PlanNpf {
     type Params = PlanNpfParams;
     const NAME: &'static str = "plan_npf";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
 
     fn run(&self, p: &PlanNpfParams, ctx: &mut StageCtx) -> Result<()> {
@@ -100,7 +100,7 @@ impl TypedStage for PlanNpf {
         ctx.write_json(
             "plans.json",
             &PlansJson {
-                method: "npf".into(),
+                method: p.method.clone(),
                 plans: results.into_iter().map(|r| r.0).collect(),
             },
         )
