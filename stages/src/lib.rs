@@ -14,6 +14,7 @@ pub mod navfn;
 pub mod plan_npf;
 pub mod preview;
 pub mod render;
+pub mod rrt;
 pub mod starts;
 pub mod train;
 
@@ -32,6 +33,8 @@ pub fn registry() -> flow::Registry {
         .add(distill::Distill)
         .add(plan_npf::PlanNpf)
         .add(execute::Execute)
-        .add(audit::Audit);
+        .add(audit::Audit)
+        .add(rrt::GtGeometry)
+        .add(rrt::PlanRrt);
     r
 }

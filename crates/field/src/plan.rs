@@ -62,6 +62,8 @@ pub enum Status {
     Reached,
     Stall,
     MaxIterations,
+    /// A sampling planner found no path within its budget.
+    NoPath,
 }
 
 /// A pose: position and quaternion [w, x, y, z].

@@ -1,0 +1,173 @@
+//! gt_geometry and plan_rrt: the RRT* baseline. gt_geometry samples the ground-truth obstacle
+//! surfaces uniformly by area (`surface_points.npy`, N×3 f32: the upper-bound baseline's
+//! geometry); plan_rrt plans TCP positions on any such point set with `geom::rrt` (orientation
+//! slerped start → goal along the path) and writes `plans.json` in plan_npf's schema, with
+//! `no-path` as a status.
+
+use anyhow::{bail, Result};
+use field::plan::{PlanResult, Status};
+use flow::{StageCtx, TypedStage};
+use geom::grasp::quat_from_wxyz;
+use geom::rrt::{rrt_star, sample_surfaces, Checker, RrtConfig};
+use serde::{Deserialize, Serialize};
+
+use crate::common::{load_scene, write_npy_f32};
+use crate::plan_npf::{PlansJson, StartPlan};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GtGeometryParams {
+    /// Samples per m² of obstacle surface.
+    pub density: f64,
+    pub seed: u64,
+}
+impl Default for GtGeometryParams {
+    fn default() -> Self {
+        GtGeometryParams {
+            density: 20_000.0,
+            seed: 0,
+        }
+    }
+}
+
+pub struct GtGeometry;
+
+impl TypedStage for GtGeometry {
+    type Params = GtGeometryParams;
+    const NAME: &'static str = "gt_geometry";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["scene", "meshes"];
+
+    fn run(&self, p: &GtGeometryParams, ctx: &mut StageCtx) -> Result<()> {
+        if !(p.density > 0.0 && p.density <= 1e7) {
+            bail!("gt_geometry: density must be in (0, 1e7] samples/m²");
+        }
+        let (scene, bodies) = load_scene(ctx)?;
+        let pts = sample_surfaces(&scene, &bodies, p.density, p.seed);
+        tracing::info!("{} surface samples", pts.len());
+        let flat: Vec<f32> = pts.iter().flatten().map(|&v| v as f32).collect();
+        write_npy_f32(ctx, "surface_points.npy", &[pts.len(), 3], &flat)
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanRrtParams {
+    pub rrt: RrtConfig,
+    pub seed: u64,
+    pub method: String,
+}
+impl Default for PlanRrtParams {
+    fn default() -> Self {
+        PlanRrtParams {
+            rrt: RrtConfig::default(),
+            seed: 0,
+            method: "rrt".into(),
+        }
+    }
+}
+
+pub struct PlanRrt;
+
+impl TypedStage for PlanRrt {
+    type Params = PlanRrtParams;
+    const NAME: &'static str = "plan_rrt";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp"];
+
+    fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {
+        let (_, flat) = geom::io::decode_npy_f32(
+            &ctx.input("geometry")?.read("surface_points.npy")?,
+            "surface_points.npy",
+            2,
+        )?;
+        let pts: Vec<[f64; 3]> = flat
+            .chunks(3)
+            .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
+            .collect();
+        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
+        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let checker = Checker::new(&pts, p.rrt.margin, p.rrt.floor);
+        let q_goal = quat_from_wxyz(grasp.quat_wxyz);
+        let mut plans = Vec::new();
+        let mut ms = Vec::new();
+        for s in &starts {
+            let t0 = std::time::Instant::now();
+            let r = rrt_star(
+                &checker,
+                s.position,
+                grasp.position,
+                &p.rrt,
+                p.seed.wrapping_mul(1_000_003).wrapping_add(s.id as u64),
+            );
+            ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            let q_start = quat_from_wxyz(s.quat_wxyz);
+            let (status, path) = match &r.path {
+                None => (Status::NoPath, vec![(s.position, s.quat_wxyz)]),
+                Some(path) => {
+                    let total: f64 = path
+                        .windows(2)
+                        .map(|w| {
+                            ((w[1][0] - w[0][0]).powi(2)
+                                + (w[1][1] - w[0][1]).powi(2)
+                                + (w[1][2] - w[0][2]).powi(2))
+                            .sqrt()
+                        })
+                        .sum();
+                    let mut acc = 0.0;
+                    let mut poses = Vec::new();
+                    for (i, pt) in path.iter().enumerate() {
+                        if i > 0 {
+                            let a = path[i - 1];
+                            acc += ((pt[0] - a[0]).powi(2)
+                                + (pt[1] - a[1]).powi(2)
+                                + (pt[2] - a[2]).powi(2))
+                            .sqrt();
+                        }
+                        let t = if total > 0.0 { acc / total } else { 1.0 };
+                        let q = q_start.try_slerp(&q_goal, t, 1e-9).unwrap_or(q_goal);
+                        poses.push((*pt, [q.w, q.i, q.j, q.k]));
+                    }
+                    (Status::Reached, poses)
+                }
+            };
+            let last = path.last().copied().expect("non-empty");
+            let fd = ((last.0[0] - grasp.position[0]).powi(2)
+                + (last.0[1] - grasp.position[1]).powi(2)
+                + (last.0[2] - grasp.position[2]).powi(2))
+            .sqrt();
+            let fa = quat_from_wxyz(last.1).angle_to(&q_goal).to_degrees();
+            tracing::info!(
+                "start {}: {status:?}, {} nodes, cost {:.3}",
+                s.id,
+                r.nodes,
+                r.cost
+            );
+            plans.push(StartPlan {
+                start_id: s.id,
+                blocked: s.blocked,
+                plan: PlanResult {
+                    status,
+                    iterations: p.rrt.iterations,
+                    final_distance: fd,
+                    final_angle_deg: fa,
+                    waypoints: path.clone(),
+                    path,
+                },
+            });
+        }
+        let total_s: f64 = ms.iter().sum::<f64>() / 1e3;
+        ctx.metric("plan_ms", ms);
+        ctx.metric(
+            "iters_per_s",
+            (p.rrt.iterations * starts.len()) as f64 / total_s.max(1e-9),
+        );
+        ctx.write_json(
+            "plans.json",
+            &PlansJson {
+                method: p.method.clone(),
+                plans,
+            },
+        )
+    }
+}
