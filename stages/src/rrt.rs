@@ -72,7 +72,7 @@ pub struct PlanRrt;
 impl TypedStage for PlanRrt {
     type Params = PlanRrtParams;
     const NAME: &'static str = "plan_rrt";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp"];
 
     fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {

@@ -124,10 +124,26 @@ impl Checker {
     pub fn valid(&self, p: &Point3<f64>) -> bool {
         p.z >= self.floor && self.clearance(p) >= self.margin
     }
-    /// Whether the segment is valid at ≤ 5 mm spacing.
+    /// Whether the segment is valid, checked at ≤ 5 mm spacing — and where a check finds
+    /// clearance d, the next d − margin of the segment is valid by the triangle inequality, so
+    /// the walk skips it (the floor is linear along the segment: its ends decide it).
     pub fn edge_valid(&self, a: &Point3<f64>, b: &Point3<f64>) -> bool {
-        let n = (((b - a).norm() / 0.005).ceil() as usize).max(1);
-        (0..=n).all(|k| self.valid(&(a + (b - a) * (k as f64 / n as f64))))
+        if a.z < self.floor || b.z < self.floor {
+            return false;
+        }
+        let len = (b - a).norm();
+        let mut t = 0.0;
+        loop {
+            let p = a + (b - a) * (if len > 0.0 { t / len } else { 0.0 });
+            let d = self.clearance(&p);
+            if d < self.margin {
+                return false;
+            }
+            if t >= len {
+                return true;
+            }
+            t = (t + (d - self.margin).max(0.005)).min(len);
+        }
     }
 }
 
@@ -193,6 +209,7 @@ pub fn rrt_star(
     let g = Point3::from(goal);
     let mut pts = vec![s];
     let mut parent = vec![usize::MAX];
+    let mut children: Vec<Vec<usize>> = vec![Vec::new()];
     let mut cost = vec![0.0f64];
     let mut best_goal: Option<(usize, f64)> = None;
     for _ in 0..cfg.iterations {
@@ -240,23 +257,24 @@ pub fn rrt_star(
         let ni = pts.len();
         pts.push(new);
         parent.push(bp);
+        children.push(Vec::new());
+        children[bp].push(ni);
         cost.push(bc);
         // Rewire.
         for &i in &near {
             let c = bc + edge_cost(checker, &new, &pts[i], cfg);
             if c < cost[i] && checker.edge_valid(&new, &pts[i]) {
                 let delta = cost[i] - c;
+                let old = parent[i];
+                children[old].retain(|&x| x != i);
                 parent[i] = ni;
+                children[ni].push(i);
                 cost[i] = c;
-                // Propagate the cost change to descendants.
-                let mut stack = vec![i];
+                // Propagate the cost change to the descendants.
+                let mut stack = children[i].clone();
                 while let Some(k) = stack.pop() {
-                    for j in 0..pts.len() {
-                        if parent[j] == k {
-                            cost[j] -= delta;
-                            stack.push(j);
-                        }
-                    }
+                    cost[k] -= delta;
+                    stack.extend(children[k].iter().copied());
                 }
             }
         }
