@@ -13,6 +13,7 @@ pub mod masks;
 pub mod navfn;
 pub mod plan_npf;
 pub mod preview;
+pub mod recon;
 pub mod render;
 pub mod rrt;
 pub mod starts;
@@ -35,6 +36,7 @@ pub fn registry() -> flow::Registry {
         .add(execute::Execute)
         .add(audit::Audit)
         .add(rrt::GtGeometry)
-        .add(rrt::PlanRrt);
+        .add(rrt::PlanRrt)
+        .add(recon::Recon);
     r
 }

@@ -1,0 +1,187 @@
+//! recon: the reconstruct-then-plan baseline's geometry. The trained density is evaluated on a
+//! voxel grid over the table, thresholded, and the boundary voxels of the occupied set become
+//! surface samples (`surface_points.npy`, as gt_geometry's). Points that fall on the table top
+//! (z below `table_clearance`) and points the goal masks claim (in at least half the views that
+//! see them) are dropped: the planner must not treat the target as an obstacle. `recon.json`
+//! reports, against the ground truth, the Chamfer distance and the fraction of the true obstacle
+//! surface within 2 cm of a reconstructed sample.
+
+use anyhow::{bail, Result};
+use autodiff::{Mat, Tape};
+use flow::{StageCtx, TypedStage};
+use geom::rrt::{sample_surfaces, Checker};
+use geom::voxel::Grid;
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+
+use crate::common::{load_scene, read_masks, write_npy_f32, Views};
+use crate::train::load_model;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReconParams {
+    pub voxel: f64,
+    pub z_max: f64,
+    /// Density threshold σ (1/m).
+    pub threshold: f32,
+    pub table_clearance: f64,
+}
+impl Default for ReconParams {
+    fn default() -> Self {
+        ReconParams {
+            voxel: 0.01,
+            z_max: 0.45,
+            threshold: 5.0,
+            table_clearance: 0.015,
+        }
+    }
+}
+
+pub struct Recon;
+
+impl TypedStage for Recon {
+    type Params = ReconParams;
+    const NAME: &'static str = "recon";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["model", "views", "masks", "scene", "meshes"];
+
+    fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {
+        if !(p.voxel >= 0.002 && p.voxel <= 0.1 && p.z_max > p.voxel && p.threshold > 0.0) {
+            bail!("recon: voxel in [0.002, 0.1] m, z_max above it, threshold positive");
+        }
+        let model = load_model(ctx.input("model")?)?;
+        let (scene, bodies) = load_scene(ctx)?;
+        let v = Views::read(ctx.input("views")?)?;
+        let t = &scene.table;
+        let dims = [
+            (t.size[0] / p.voxel) as usize,
+            (t.size[1] / p.voxel) as usize,
+            (p.z_max / p.voxel) as usize,
+        ];
+        let grid = Grid {
+            origin: [
+                t.center[0] - t.size[0] / 2.0 + p.voxel / 2.0,
+                t.center[1] - t.size[1] / 2.0 + p.voxel / 2.0,
+                p.voxel / 2.0,
+            ],
+            voxel: p.voxel,
+            dims,
+        };
+        let mut occ = vec![false; grid.len()];
+        let chunk = 16384;
+        for start in (0..grid.len()).step_by(chunk) {
+            let end = (start + chunk).min(grid.len());
+            let pts: Vec<f32> = (start..end)
+                .flat_map(|n| {
+                    let [i, j, k] = grid.ijk(n);
+                    let c = grid.centre(i, j, k);
+                    [c.x as f32, c.y as f32, c.z as f32]
+                })
+                .collect();
+            let m = end - start;
+            let dirs = Mat::from_vec(
+                m,
+                3,
+                std::iter::repeat_n([0.0f32, 0.0, -1.0], m)
+                    .flatten()
+                    .collect(),
+            );
+            let mut tape = Tape::new();
+            let vars = model.ps.bind(&mut tape);
+            let (sigma, _) =
+                model.density_colour(&mut tape, &vars, &Mat::from_vec(m, 3, pts), &dirs);
+            for (o, s) in occ[start..end].iter_mut().zip(&tape.val(sigma).d) {
+                *o = *s > p.threshold;
+            }
+            ctx.progress(end as u64, grid.len() as u64, "density grid")?;
+        }
+        // Goal masks per view, to drop the target's own samples.
+        let goal = v
+            .objects
+            .objects
+            .iter()
+            .find(|o| o.name == v.objects.goal)
+            .cloned()
+            .into_iter()
+            .collect::<Vec<_>>();
+        let mut goal_masks = Vec::new();
+        for name in &v.names {
+            let m = read_masks(ctx.input("masks")?, name, &goal)?;
+            goal_masks.push(m.into_values().next().map(|x| x.2).unwrap_or_default());
+        }
+        let [nx, ny, nz] = grid.dims;
+        let mut surface = Vec::new();
+        for n in 0..grid.len() {
+            if !occ[n] {
+                continue;
+            }
+            let [i, j, k] = grid.ijk(n);
+            let boundary = [
+                (-1i64, 0i64, 0i64),
+                (1, 0, 0),
+                (0, -1, 0),
+                (0, 1, 0),
+                (0, 0, -1),
+                (0, 0, 1),
+            ]
+            .iter()
+            .any(|&(a, b, c)| {
+                let (x, y, z) = (i as i64 + a, j as i64 + b, k as i64 + c);
+                x < 0
+                    || y < 0
+                    || z < 0
+                    || x >= nx as i64
+                    || y >= ny as i64
+                    || z >= nz as i64
+                    || !occ[grid.idx(x as usize, y as usize, z as usize)]
+            });
+            let c = grid.centre(i, j, k);
+            if !boundary || c.z < p.table_clearance {
+                continue;
+            }
+            let (mut seen, mut on_goal) = (0usize, 0usize);
+            for (cam, gm) in v.transforms.cameras.iter().zip(&goal_masks) {
+                if let Some((u, vv, _)) = cam.project(&c) {
+                    if u >= 0.0
+                        && vv >= 0.0
+                        && u < cam.w as f64
+                        && vv < cam.h as f64
+                        && !gm.is_empty()
+                    {
+                        seen += 1;
+                        on_goal += usize::from(gm[vv as usize * cam.w + u as usize]);
+                    }
+                }
+            }
+            if seen > 0 && on_goal * 2 >= seen {
+                continue;
+            }
+            surface.push([c.x, c.y, c.z]);
+        }
+        // Figures against the ground truth.
+        let gt = sample_surfaces(&scene, &bodies, 20_000.0, 0);
+        let recon_tree = Checker::new(&surface, 0.0, f64::NEG_INFINITY);
+        let gt_tree = Checker::new(&gt, 0.0, f64::NEG_INFINITY);
+        let d_gt: Vec<f64> = gt
+            .iter()
+            .map(|q| recon_tree.clearance(&Point3::from(*q)))
+            .collect();
+        let d_rc: Vec<f64> = surface
+            .iter()
+            .map(|q| gt_tree.clearance(&Point3::from(*q)))
+            .collect();
+        let mean = |v: &[f64]| {
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        };
+        let chamfer = (mean(&d_gt) + mean(&d_rc)) / 2.0;
+        let within = d_gt.iter().filter(|d| **d <= 0.02).count() as f64 / d_gt.len().max(1) as f64;
+        tracing::info!("recon: {} surface samples, Chamfer {chamfer:.4} m, {:.3} of the true surface within 2 cm", surface.len(), within);
+        let flat: Vec<f32> = surface.iter().flatten().map(|&x| x as f32).collect();
+        write_npy_f32(ctx, "surface_points.npy", &[surface.len(), 3], &flat)?;
+        ctx.write_json("recon.json", &serde_json::json!({"grid": grid, "threshold": p.threshold, "samples": surface.len(), "chamfer_m": chamfer, "true_surface_within_2cm": within}))
+    }
+}
