@@ -109,34 +109,10 @@ impl TypedStage for Recon {
             let m = read_masks(ctx.input("masks")?, name, &goal)?;
             goal_masks.push(m.into_values().next().map(|x| x.2).unwrap_or_default());
         }
-        let [nx, ny, nz] = grid.dims;
         let mut surface = Vec::new();
-        for n in 0..grid.len() {
-            if !occ[n] {
-                continue;
-            }
-            let [i, j, k] = grid.ijk(n);
-            let boundary = [
-                (-1i64, 0i64, 0i64),
-                (1, 0, 0),
-                (0, -1, 0),
-                (0, 1, 0),
-                (0, 0, -1),
-                (0, 0, 1),
-            ]
-            .iter()
-            .any(|&(a, b, c)| {
-                let (x, y, z) = (i as i64 + a, j as i64 + b, k as i64 + c);
-                x < 0
-                    || y < 0
-                    || z < 0
-                    || x >= nx as i64
-                    || y >= ny as i64
-                    || z >= nz as i64
-                    || !occ[grid.idx(x as usize, y as usize, z as usize)]
-            });
+        for [i, j, k] in geom::voxel::boundary_voxels(&grid, &occ) {
             let c = grid.centre(i, j, k);
-            if !boundary || c.z < p.table_clearance {
+            if c.z < p.table_clearance {
                 continue;
             }
             let (mut seen, mut on_goal) = (0usize, 0usize);

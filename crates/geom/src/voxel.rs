@@ -295,6 +295,42 @@ pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
     dist
 }
 
+/// Centres of the occupied voxels with a free (or out-of-grid) 6-neighbour: the surface of an
+/// occupancy grid, as the reconstruction baseline samples it.
+pub fn boundary_voxels(grid: &Grid, occ: &[bool]) -> Vec<[usize; 3]> {
+    let [nx, ny, nz] = grid.dims;
+    let mut out = Vec::new();
+    for n in 0..grid.len() {
+        if !occ[n] {
+            continue;
+        }
+        let [i, j, k] = grid.ijk(n);
+        let boundary = [
+            (-1i64, 0i64, 0i64),
+            (1, 0, 0),
+            (0, -1, 0),
+            (0, 1, 0),
+            (0, 0, -1),
+            (0, 0, 1),
+        ]
+        .iter()
+        .any(|&(a, b, c)| {
+            let (x, y, z) = (i as i64 + a, j as i64 + b, k as i64 + c);
+            x < 0
+                || y < 0
+                || z < 0
+                || x >= nx as i64
+                || y >= ny as i64
+                || z >= nz as i64
+                || !occ[grid.idx(x as usize, y as usize, z as usize)]
+        });
+        if boundary {
+            out.push([i, j, k]);
+        }
+    }
+    out
+}
+
 /// Trilinear interpolation of a voxel field at `p` (clamped to the grid); `None` when a corner
 /// is not finite (blocked or unreachable).
 pub fn trilinear(field: &[f32], grid: &Grid, p: &Point3<f64>) -> Option<f64> {
@@ -349,6 +385,37 @@ mod tests {
             origin: [0.0; 3],
             voxel: 0.01,
             dims: [n, n, n],
+        }
+    }
+
+    #[test]
+    fn boundary_of_a_thresholded_sphere_density_is_its_surface_within_a_voxel() {
+        let g = grid(40);
+        let c = g.centre(20, 20, 20);
+        let r = 0.12;
+        // A smooth density that is high inside the sphere.
+        let sigma = |p: Point3<f64>| 50.0 / (1.0 + ((p - c).norm() - r).exp().powi(40));
+        let occ: Vec<bool> = (0..g.len())
+            .map(|n| {
+                let [i, j, k] = g.ijk(n);
+                sigma(g.centre(i, j, k)) > 25.0
+            })
+            .collect();
+        let surf = boundary_voxels(&g, &occ);
+        assert!(surf.len() > 100);
+        for s in &surf {
+            let d = ((g.centre(s[0], s[1], s[2]) - c).norm() - r).abs();
+            assert!(d <= g.voxel + 1e-9, "sample {s:?} is {d} m off the surface");
+        }
+        // Every point of the true surface has a sample within a voxel (1.1: diagonal steps).
+        let mut rng = crate::grasp::Rng::new(2);
+        for _ in 0..500 {
+            let q = c + rng.unit_vector() * r;
+            let near = surf
+                .iter()
+                .map(|s| (g.centre(s[0], s[1], s[2]) - q).norm())
+                .fold(f64::INFINITY, f64::min);
+            assert!(near <= 1.1 * g.voxel, "{near}");
         }
     }
 
