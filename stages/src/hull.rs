@@ -90,21 +90,7 @@ impl TypedStage for Hull {
             masks.push(geom::fields::morph(&union, w, h, p.obstacle_dilate_px));
             goal_masks.push(goal);
         }
-        let t = &scene.table;
-        let dims = [
-            ((t.size[0] / p.voxel).floor() as usize).max(1),
-            ((t.size[1] / p.voxel).floor() as usize).max(1),
-            ((p.z_max / p.voxel).floor() as usize).max(1),
-        ];
-        let grid = Grid {
-            origin: [
-                t.center[0] - t.size[0] / 2.0 + p.voxel / 2.0,
-                t.center[1] - t.size[1] / 2.0 + p.voxel / 2.0,
-                p.voxel / 2.0,
-            ],
-            voxel: p.voxel,
-            dims,
-        };
+        let grid = Grid::over_table(&scene.table, p.voxel, p.z_max);
         let t0 = std::time::Instant::now();
         let occ = carve_with_occluder(
             &grid,

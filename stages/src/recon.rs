@@ -52,21 +52,7 @@ impl TypedStage for Recon {
         let model = load_model(ctx.input("model")?)?;
         let (scene, bodies) = load_scene(ctx)?;
         let v = Views::read(ctx.input("views")?)?;
-        let t = &scene.table;
-        let dims = [
-            (t.size[0] / p.voxel) as usize,
-            (t.size[1] / p.voxel) as usize,
-            (p.z_max / p.voxel) as usize,
-        ];
-        let grid = Grid {
-            origin: [
-                t.center[0] - t.size[0] / 2.0 + p.voxel / 2.0,
-                t.center[1] - t.size[1] / 2.0 + p.voxel / 2.0,
-                p.voxel / 2.0,
-            ],
-            voxel: p.voxel,
-            dims,
-        };
+        let grid = Grid::over_table(&scene.table, p.voxel, p.z_max);
         let mut occ = vec![false; grid.len()];
         let chunk = 16384;
         for start in (0..grid.len()).step_by(chunk) {

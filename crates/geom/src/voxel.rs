@@ -24,6 +24,19 @@ pub struct Grid {
 }
 
 impl Grid {
+    /// A grid of `voxel`-sized cells over the scene's table top, from z = 0 up to `z_max`.
+    pub fn over_table(table: &crate::scene::Table, voxel: f64, z_max: f64) -> Grid {
+        let n = |len: f64| ((len / voxel).floor() as usize).max(1);
+        Grid {
+            origin: [
+                table.center[0] - table.size[0] / 2.0 + voxel / 2.0,
+                table.center[1] - table.size[1] / 2.0 + voxel / 2.0,
+                voxel / 2.0,
+            ],
+            voxel,
+            dims: [n(table.size[0]), n(table.size[1]), n(z_max)],
+        }
+    }
     pub fn len(&self) -> usize {
         self.dims[0] * self.dims[1] * self.dims[2]
     }
