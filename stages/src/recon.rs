@@ -103,15 +103,10 @@ impl TypedStage for Recon {
             }
             let (mut seen, mut on_goal) = (0usize, 0usize);
             for (cam, gm) in v.transforms.cameras.iter().zip(&goal_masks) {
-                if let Some((u, vv, _)) = cam.project(&c) {
-                    if u >= 0.0
-                        && vv >= 0.0
-                        && u < cam.w as f64
-                        && vv < cam.h as f64
-                        && !gm.is_empty()
-                    {
+                if let Some((px, _)) = cam.pixel(&c) {
+                    if !gm.is_empty() {
                         seen += 1;
-                        on_goal += usize::from(gm[vv as usize * cam.w + u as usize]);
+                        on_goal += usize::from(gm[px]);
                     }
                 }
             }

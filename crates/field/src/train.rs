@@ -256,6 +256,16 @@ fn soft_normalise(t: &mut Tape, a: Var, b: Var, eps: f32) -> (Var, Var) {
     (t.div(a, n), t.div(b, n))
 }
 
+/// mean((a_u − b_u)² + (a_v − b_v)²) over rows: L_g's comparison of 2D gradients.
+fn mean_sq_diff(t: &mut Tape, a: (Var, Var), b: (Var, Var)) -> Var {
+    let du = t.sub(a.0, b.0);
+    let dv = t.sub(a.1, b.1);
+    let du2 = t.mul(du, du);
+    let dv2 = t.mul(dv, dv);
+    let s = t.add(du2, dv2);
+    t.mean(s)
+}
+
 /// The projected 2D gradient per ray (R × 1 each for u and v), from ∇φ at the top-k samples.
 fn projected_gradient(
     model: &Model,
@@ -535,21 +545,9 @@ fn minibatch(
                 "direction" => {
                     let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
                     let (bu, bv) = soft_normalise(t, tu, tv, cfg.lg_eps_target);
-                    let du = t.sub(au, bu);
-                    let dv = t.sub(av, bv);
-                    let du2 = t.mul(du, du);
-                    let dv2 = t.mul(dv, dv);
-                    let s = t.add(du2, dv2);
-                    t.mean(s)
+                    mean_sq_diff(t, (au, av), (bu, bv))
                 }
-                "raw" => {
-                    let du = t.sub(pu, tu);
-                    let dv = t.sub(pv, tv);
-                    let du2 = t.mul(du, du);
-                    let dv2 = t.mul(dv, dv);
-                    let s = t.add(du2, dv2);
-                    t.mean(s)
-                }
+                "raw" => mean_sq_diff(t, (pu, pv), (tu, tv)),
                 other => bail!("train: unknown lg_mode `{other}` (modes: direction, raw)"),
             };
             terms.push((1, w.g, lg));

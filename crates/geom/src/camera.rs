@@ -83,6 +83,17 @@ impl Camera {
         ))
     }
 
+    /// Row-major index of the pixel containing `p`'s projection and its depth, when `p` is in
+    /// front of the camera and inside the image.
+    pub fn pixel(&self, p: &Point3<f64>) -> Option<(usize, f64)> {
+        match self.project(p) {
+            Some((u, v, z)) if u >= 0.0 && v >= 0.0 && u < self.w as f64 && v < self.h as f64 => {
+                Some((v as usize * self.w + u as usize, z))
+            }
+            _ => None,
+        }
+    }
+
     pub fn sees(&self, p: &Point3<f64>) -> bool {
         matches!(self.project(p), Some((u, v, _)) if u >= 0.0 && v >= 0.0 && u < self.w as f64 && v < self.h as f64)
     }

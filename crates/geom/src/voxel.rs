@@ -88,13 +88,11 @@ pub fn carve(grid: &Grid, cams: &[Camera], masks: &[Vec<bool>]) -> Vec<u8> {
                     let mut seen = false;
                     let mut free = false;
                     for (c, m) in cams.iter().zip(masks) {
-                        if let Some((u, v, _)) = c.project(&p) {
-                            if u >= 0.0 && v >= 0.0 && u < c.w as f64 && v < c.h as f64 {
-                                seen = true;
-                                if !m[v as usize * c.w + u as usize] {
-                                    free = true;
-                                    break;
-                                }
+                        if let Some((px, _)) = c.pixel(&p) {
+                            seen = true;
+                            if !m[px] {
+                                free = true;
+                                break;
                             }
                         }
                     }
@@ -184,14 +182,10 @@ pub fn carve_with_occluder(
                     let p = grid.centre(i, j, k);
                     let (mut seen, mut free) = (false, false);
                     for (vi, c) in cams.iter().enumerate() {
-                        let Some((u, v, z)) = c.project(&p) else {
+                        let Some((px, z)) = c.pixel(&p) else {
                             continue;
                         };
-                        if !(u >= 0.0 && v >= 0.0 && u < c.w as f64 && v < c.h as f64) {
-                            continue;
-                        }
                         seen = true;
-                        let px = v as usize * c.w + u as usize;
                         let visible =
                             !obstacle[vi][px] && (!goal[vi][px] || (z as f32) < depth[vi][px]);
                         if visible {
