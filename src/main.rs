@@ -1,7 +1,8 @@
 //! `npf`: the thin binary. It registers the stages and hands the runner's commands to `flow`;
-//! the few commands of its own (`ur10`, `bench`) are in their own modules.
+//! the few commands of its own (`report`, `ur10`, `bench`) are in their own modules.
 
 mod bench;
+mod report;
 mod ur10;
 
 use clap::{Parser, Subcommand};
@@ -21,6 +22,8 @@ struct Cli {
 enum Cmd {
     #[command(flatten)]
     Flow(flow::cli::Command),
+    /// Tables (Markdown, CSV, JSON lines) and figures of a study, from the store.
+    Report(report::ReportArgs),
     /// Benchmarks: one JSON object per line with --json, a table otherwise.
     Bench(bench::BenchArgs),
     /// UR10 kinematics (JSON out).
@@ -32,7 +35,8 @@ fn main() {
     let cli = Cli::parse();
     let registry = stages::registry();
     let result = match cli.command {
-        Cmd::Flow(c) => flow::cli::dispatch(c, &registry),
+        Cmd::Flow(c) => flow::cli::dispatch_with(c, &registry, &report::ReportHook),
+        Cmd::Report(a) => report::run(a, &registry),
         Cmd::Bench(b) => bench::run(b),
         Cmd::Ur10(c) => ur10::run(c),
     };

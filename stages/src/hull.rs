@@ -8,7 +8,7 @@
 
 use anyhow::{bail, Context, Result};
 use flow::{StageCtx, TypedStage};
-use geom::scene::Role;
+use geom::scene::{Body, Role};
 use geom::voxel::{carve_with_occluder, Grid};
 use serde::{Deserialize, Serialize};
 
@@ -101,41 +101,56 @@ impl TypedStage for Hull {
             p.goal_shell,
         );
         ctx.metric("carve_seconds", t0.elapsed().as_secs_f64());
-        let obstacles_gt: Vec<_> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
-        let (mut truth, mut covered, mut excess, mut occ_seen, mut unseen) =
-            (0usize, 0usize, 0usize, 0usize, 0usize);
-        for n in 0..grid.len() {
-            let [i, j, k] = grid.ijk(n);
-            let c = grid.centre(i, j, k);
-            let is_obs = obstacles_gt.iter().any(|b| b.contains(&c));
-            if is_obs {
-                truth += 1;
-                covered += usize::from(occ[n] != 0);
-            }
-            match occ[n] {
-                1 => {
-                    occ_seen += 1;
-                    excess += usize::from(!is_obs);
-                }
-                2 => unseen += 1,
-                _ => {}
-            }
+        let meta = hull_figures(grid, &occ, &bodies);
+        tracing::info!(
+            "hull {:?}: coverage {:.4}, excess {:.2}× true volume, {} unseen voxels",
+            meta.grid.dims,
+            meta.coverage,
+            meta.excess_ratio,
+            meta.unseen_voxels
+        );
+        write_hull(ctx, &meta, &occ)
+    }
+}
+
+/// Writes `hull.npy` (u8: 0 free, 1 occupied, 2 unseen) and `hull.json`: the occupancy format
+/// navfn reads, written by hull and by recon (the geometry-source ablation).
+pub fn write_hull(ctx: &StageCtx, meta: &HullJson, occ: &[u8]) -> Result<()> {
+    ctx.write("hull.npy", &geom::io::encode_npy_u8(&meta.grid.dims, occ)?)?;
+    ctx.write_json("hull.json", meta)
+}
+
+/// The occupancy's figures against the ground-truth obstacles.
+pub fn hull_figures(grid: Grid, occ: &[u8], bodies: &[Body]) -> HullJson {
+    let obstacles_gt: Vec<_> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
+    let (mut truth, mut covered, mut excess, mut occ_seen, mut unseen) =
+        (0usize, 0usize, 0usize, 0usize, 0usize);
+    for n in 0..grid.len() {
+        let [i, j, k] = grid.ijk(n);
+        let c = grid.centre(i, j, k);
+        let is_obs = obstacles_gt.iter().any(|b| b.contains(&c));
+        if is_obs {
+            truth += 1;
+            covered += usize::from(occ[n] != 0);
         }
-        let coverage = covered as f64 / truth.max(1) as f64;
-        let excess_ratio = excess as f64 / truth.max(1) as f64;
-        tracing::info!("hull {:?}: coverage {coverage:.4}, excess {excess_ratio:.2}× true volume, {unseen} unseen voxels", grid.dims);
-        ctx.write("hull.npy", &geom::io::encode_npy_u8(&grid.dims, &occ)?)?;
-        ctx.write_json(
-            "hull.json",
-            &HullJson {
-                grid,
-                coverage,
-                excess_ratio,
-                true_obstacle_voxels: truth,
-                occupied_seen_voxels: occ_seen,
-                unseen_voxels: unseen,
-            },
-        )
+        match occ[n] {
+            1 => {
+                occ_seen += 1;
+                excess += usize::from(!is_obs);
+            }
+            2 => unseen += 1,
+            _ => {}
+        }
+    }
+    let coverage = covered as f64 / truth.max(1) as f64;
+    let excess_ratio = excess as f64 / truth.max(1) as f64;
+    HullJson {
+        grid,
+        coverage,
+        excess_ratio,
+        true_obstacle_voxels: truth,
+        occupied_seen_voxels: occ_seen,
+        unseen_voxels: unseen,
     }
 }
 

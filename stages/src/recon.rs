@@ -4,7 +4,9 @@
 //! (z below `table_clearance`) and points the goal masks claim (in at least half the views that
 //! see them) are dropped: the planner must not treat the target as an obstacle. `recon.json`
 //! reports, against the ground truth, the Chamfer distance and the fraction of the true obstacle
-//! surface within 2 cm of a reconstructed sample.
+//! surface within 2 cm of a reconstructed sample. `hull.npy`/`hull.json` hold the same occupied
+//! set (goal and table dropped) in hull's format, so navfn can take the reconstruction as its
+//! geometry source.
 
 use anyhow::{bail, Result};
 use autodiff::{Mat, Tape};
@@ -42,7 +44,7 @@ pub struct Recon;
 impl TypedStage for Recon {
     type Params = ReconParams;
     const NAME: &'static str = "recon";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["model", "views", "masks", "scene", "meshes"];
 
     fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {
@@ -95,26 +97,38 @@ impl TypedStage for Recon {
             let m = read_masks(ctx.input("masks")?, name, &goal)?;
             goal_masks.push(m.into_values().next().map(|x| x.2).unwrap_or_default());
         }
-        let mut surface = Vec::new();
-        for [i, j, k] in geom::voxel::boundary_voxels(&grid, &occ) {
-            let c = grid.centre(i, j, k);
-            if c.z < p.table_clearance {
-                continue;
-            }
-            let (mut seen, mut on_goal) = (0usize, 0usize);
+        // A voxel most views see on the goal's mask is the goal's (or hidden behind it).
+        let on_goal = |c: &Point3<f64>| {
+            let (mut seen, mut on) = (0usize, 0usize);
             for (cam, gm) in v.transforms.cameras.iter().zip(&goal_masks) {
-                if let Some((px, _)) = cam.pixel(&c) {
+                if let Some((px, _)) = cam.pixel(c) {
                     if !gm.is_empty() {
                         seen += 1;
-                        on_goal += usize::from(gm[px]);
+                        on += usize::from(gm[px]);
                     }
                 }
             }
-            if seen > 0 && on_goal * 2 >= seen {
+            seen > 0 && on * 2 >= seen
+        };
+        let mut surface = Vec::new();
+        for [i, j, k] in geom::voxel::boundary_voxels(&grid, &occ) {
+            let c = grid.centre(i, j, k);
+            if c.z < p.table_clearance || on_goal(&c) {
                 continue;
             }
             surface.push([c.x, c.y, c.z]);
         }
+        // The same obstacles as an occupancy grid in hull's format: the reconstruction as
+        // navfn's geometry source (the navfn ablation). The table is not an obstacle here either.
+        let occupancy: Vec<u8> = (0..grid.len())
+            .map(|n| {
+                let [i, j, k] = grid.ijk(n);
+                let c = grid.centre(i, j, k);
+                u8::from(occ[n] && c.z >= p.table_clearance && !on_goal(&c))
+            })
+            .collect();
+        let hull_meta = crate::hull::hull_figures(grid.clone(), &occupancy, &bodies);
+        crate::hull::write_hull(ctx, &hull_meta, &occupancy)?;
         // Figures against the ground truth.
         let gt = sample_surfaces(&scene, &bodies, 20_000.0, 0);
         let recon_tree = Checker::new(&surface, 0.0, f64::NEG_INFINITY);

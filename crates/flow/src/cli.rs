@@ -64,6 +64,9 @@ pub enum Command {
         /// Where nodes run.
         #[arg(long, default_value = "local")]
         executor: String,
+        /// Skip the binary's after-run step (npf: writing the study's report).
+        #[arg(long)]
+        no_report: bool,
     },
     /// Cached / stale / missing / pending, per node.
     Status {
@@ -236,7 +239,23 @@ pub fn print_report(report: &RunReport, json: bool) -> i32 {
     }
 }
 
+/// What a binary adds around the runner's commands.
+pub trait Hooks {
+    /// Called after `run` succeeded, for each study it ran (npf writes the study's report).
+    fn after_run(&self, _ctx: &Ctx, _store: &Store, _study: &str) -> Result<()> {
+        Ok(())
+    }
+}
+
+/// No hooks.
+pub struct NoHooks;
+impl Hooks for NoHooks {}
+
 pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
+    dispatch_with(cmd, registry, &NoHooks)
+}
+
+pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Result<i32> {
     match cmd {
         Command::Run {
             studies,
@@ -247,6 +266,7 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             fail_fast,
             locked,
             executor,
+            no_report,
         } => {
             if executor != "local" {
                 bail!("unknown executor `{executor}` (executors: local)");
@@ -287,6 +307,11 @@ pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
             } else {
                 lock.update(&ctx.plan, &report);
                 lock.write(&ctx.lock_path)?;
+            }
+            if code == 0 && !no_report && only.is_none() {
+                for s in &studies {
+                    hooks.after_run(&ctx, &store, s)?;
+                }
             }
             Ok(code)
         }

@@ -16,11 +16,12 @@ pub mod key;
 pub mod lock;
 pub mod nodelock;
 pub mod plan;
+pub mod results;
 pub mod spec;
 pub mod stage;
 pub mod store;
 
-pub use plan::{Plan, Registry};
+pub use plan::{Plan, Registry, Target};
 pub use spec::Spec;
 pub use stage::{InputFiles, Stage, StageCtx, TypedStage};
 pub use store::Store;

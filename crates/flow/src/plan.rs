@@ -70,11 +70,25 @@ pub struct Plan {
     by_name: HashMap<String, NodeIndex>,
     /// Study -> its nodes (targets and everything upstream), topologically sorted.
     pub studies: BTreeMap<String, Vec<NodeIndex>>,
+    /// Study -> its targets, one per (variant, scene, target step), in declaration order.
+    pub targets: BTreeMap<String, Vec<Target>>,
     pub default_study: Option<String>,
+}
+
+/// One target of a study as instantiated: which variant and scene produced which node.
+#[derive(Debug, Clone)]
+pub struct Target {
+    pub variant: Option<String>,
+    /// The table row the variant reports in (its `row`, else its name).
+    pub row: Option<String>,
+    pub scene: Option<String>,
+    pub step: String,
+    pub node: NodeIndex,
 }
 
 struct Variant {
     name: Option<String>,
+    row: Option<String>,
     params: BTreeMap<String, BTreeMap<String, Value>>, // step -> param -> value
     inputs: BTreeMap<String, BTreeMap<String, String>>, // step -> slot -> upstream
     targets: Vec<String>,
@@ -134,10 +148,12 @@ impl Plan {
             by_sid: HashMap::new(),
             by_name: HashMap::new(),
             studies: BTreeMap::new(),
+            targets: BTreeMap::new(),
             default_study: spec.decl.default.clone(),
         };
         for (sname, study) in spec.decl.studies.iter() {
             let mut nodes = Vec::new();
+            let mut targets = Vec::new();
             let scenes: Vec<Option<String>> = if study.scenes.is_empty() {
                 vec![None]
             } else {
@@ -157,6 +173,13 @@ impl Plan {
                             &mut memo,
                         )?;
                         nodes.push(ix);
+                        targets.push(Target {
+                            variant: variant.name.clone(),
+                            row: variant.row.clone().or_else(|| variant.name.clone()),
+                            scene: scene.clone(),
+                            step: t.clone(),
+                            node: ix,
+                        });
                     }
                 }
             }
@@ -174,6 +197,7 @@ impl Plan {
                 .filter(|n| keep.contains(n))
                 .collect();
             plan.studies.insert(sname.to_string(), order);
+            plan.targets.insert(sname.to_string(), targets);
         }
         Ok(plan)
     }
@@ -405,6 +429,7 @@ fn check_stages(spec: &Spec, registry: &Registry) -> Result<()> {
 fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant>> {
     let mut base = Variant {
         name: None,
+        row: None,
         params: BTreeMap::new(),
         inputs: BTreeMap::new(),
         targets: decl.targets.clone(),
@@ -420,6 +445,7 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
     for v in &decl.variants {
         let mut var = Variant {
             name: Some(v.name.clone()),
+            row: v.row.clone(),
             params: base.params.clone(),
             inputs: BTreeMap::new(),
             targets: v.targets.clone().unwrap_or_else(|| decl.targets.clone()),
@@ -445,6 +471,7 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
         for val in &sw.values {
             let mut var = Variant {
                 name: Some(format!("{}={}", sw.param, value_label(val))),
+                row: None,
                 params: base.params.clone(),
                 inputs: BTreeMap::new(),
                 targets: decl.targets.clone(),

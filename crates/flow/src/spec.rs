@@ -103,6 +103,10 @@ pub struct VariantDecl {
     /// Overrides the study's targets for this variant.
     #[serde(default)]
     pub targets: Option<Vec<String>>,
+    /// The row of the study's tables this variant's results join (default: its own name).
+    /// Variants sharing a row are pooled, e.g. RRT* seeds. Not part of any node key.
+    #[serde(default)]
+    pub row: Option<String>,
 }
 
 #[derive(Debug, Clone, Deserialize)]

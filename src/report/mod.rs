@@ -1,0 +1,529 @@
+//! `npf report STUDY` (and the step after every successful `npf run`): the study's audits read
+//! back from the store, pooled per table row (scene × method × protocol × variant row), written
+//! as Markdown and CSV in the paper's layout with the paper's numbers beside ours, JSON lines
+//! with `--json`, and PNG figures (`figures.rs`).
+//!
+//! Why not a cached stage: a report carries planning times, which are run-dependent and live in
+//! the records' `metrics`, outside every hash; and it spans a whole study, whose nodes a stage
+//! cannot see. It is cheap (seconds) and remade from the store each time.
+
+mod figures;
+mod paper;
+
+use std::collections::{BTreeMap, HashSet};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use clap::Args;
+use flow::cli::{Common, Ctx, StoreArg};
+use flow::results::Results;
+use flow::Store;
+use geom::audit::TrialAudit;
+use petgraph::graph::NodeIndex;
+use serde::Serialize;
+use stages::audit::{aggregate, AuditJson, MeanStd};
+
+#[derive(Args, Debug, Clone)]
+pub struct ReportArgs {
+    /// The study (default: the pipeline's default study).
+    study: Option<String>,
+    #[command(flatten)]
+    common: Common,
+    #[command(flatten)]
+    store: StoreArg,
+    /// Where the report goes (default: reports/STUDY beside the pipeline). With --json, nothing
+    /// is written unless --out is given.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// `npf run` writes the report of each study it ran.
+pub struct ReportHook;
+
+impl flow::cli::Hooks for ReportHook {
+    fn after_run(&self, ctx: &Ctx, store: &Store, study: &str) -> Result<()> {
+        let out = ctx.spec.dir().join("reports").join(study);
+        let rows = write_report(ctx, store, study, &out)?;
+        eprintln!(
+            "report: {} ({} rows)",
+            out.join("README.md").display(),
+            rows.len()
+        );
+        Ok(())
+    }
+}
+
+pub fn run(a: ReportArgs, registry: &flow::Registry) -> Result<i32> {
+    let ctx = flow::cli::load(&a.common, registry)?;
+    let study = match a.study.clone().or_else(|| ctx.plan.default_study.clone()) {
+        Some(s) => s,
+        None => anyhow::bail!("name a study"),
+    };
+    let store = Store::open(&flow::cli::store_dir(&a.store.store, &a.common))?;
+    if a.common.json {
+        let rows = match &a.out {
+            Some(out) => write_report(&ctx, &store, &study, out)?,
+            None => collect(&ctx, &store, &study)?.rows,
+        };
+        for r in &rows {
+            println!("{}", serde_json::to_string(r)?);
+        }
+    } else {
+        let out = a
+            .out
+            .clone()
+            .unwrap_or_else(|| ctx.spec.dir().join("reports").join(&study));
+        let rows = write_report(&ctx, &store, &study, &out)?;
+        println!(
+            "{} rows; report in {}",
+            rows.len(),
+            out.join("README.md").display()
+        );
+    }
+    Ok(0)
+}
+
+/// One table row: a (scene, method, protocol, variant row) pool of audited trials.
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub study: String,
+    pub scene: String,
+    pub method: String,
+    pub protocol: String,
+    pub variant: String,
+    pub n: usize,
+    pub sr: f64,
+    pub n_exec: usize,
+    pub cf_gt: f64,
+    /// CF_GT among the obstacle-blocked starts (the loss ablation's "CF_GT blk").
+    pub cf_gt_blocked: Option<f64>,
+    pub clearance_m: Option<f64>,
+    pub clearance_m_std: Option<f64>,
+    pub band_collide: f64,
+    pub band_graze: f64,
+    pub band_clear: f64,
+    pub link_coll: Option<f64>,
+    pub link_coll_std: Option<f64>,
+    pub stall: f64,
+    pub plan_s: Option<f64>,
+    pub plan_s_std: Option<f64>,
+    pub exec_s: Option<f64>,
+    pub exec_s_std: Option<f64>,
+    pub traj_m: Option<f64>,
+    pub traj_m_std: Option<f64>,
+    pub oe_deg: Option<f64>,
+    pub oe_deg_std: Option<f64>,
+    /// Validation gradient alignment of the field that planned (npf rows).
+    pub grad_q: Option<f64>,
+    /// Audit nodes pooled into the row (RRT* seeds).
+    pub nodes: usize,
+}
+
+/// What the figures need besides the rows.
+pub struct Collected {
+    pub rows: Vec<Row>,
+    /// (scene, method, protocol, variant row) -> the audit nodes pooled there.
+    pub nodes: BTreeMap<(String, String, String, String), Vec<NodeIndex>>,
+    pub missing: Vec<String>,
+}
+
+fn split(m: &MeanStd) -> (Option<f64>, Option<f64>) {
+    (m.mean, m.std)
+}
+
+fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
+    if xs.is_empty() {
+        return (None, None);
+    }
+    let m = xs.iter().sum::<f64>() / xs.len() as f64;
+    let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64;
+    (Some(m), Some(v.sqrt()))
+}
+
+pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
+    let lock = flow::lock::LockFile::read(&ctx.lock_path)?;
+    let res = Results::open(&ctx.plan, store, &lock, study)?;
+    type Key = (String, String, String, String);
+    let mut order: Vec<Key> = Vec::new();
+    let mut nodes: BTreeMap<Key, Vec<NodeIndex>> = BTreeMap::new();
+    let mut trials: BTreeMap<Key, Vec<TrialAudit>> = BTreeMap::new();
+    let mut plan_ms: BTreeMap<Key, Vec<f64>> = BTreeMap::new();
+    let mut grad_q: BTreeMap<Key, f64> = BTreeMap::new();
+    let mut seen: HashSet<(Key, NodeIndex)> = HashSet::new();
+    let mut missing = Vec::new();
+    for t in res.targets() {
+        if ctx.plan.node(t.node).stage != "audit" {
+            continue;
+        }
+        let Some(f) = res.get(t.node) else {
+            missing.push(ctx.plan.node(t.node).name.clone());
+            continue;
+        };
+        let audit: AuditJson = serde_json::from_str(&f.files.read_string("audit.json")?)
+            .with_context(|| format!("audit.json of `{}`", f.record.name))?;
+        let key = (
+            t.scene.clone().unwrap_or_default(),
+            audit.method.clone(),
+            audit.protocol.clone(),
+            t.row.clone().unwrap_or_default(),
+        );
+        if !seen.insert((key.clone(), t.node)) {
+            continue;
+        }
+        if !nodes.contains_key(&key) {
+            order.push(key.clone());
+        }
+        nodes.entry(key.clone()).or_default().push(t.node);
+        trials
+            .entry(key.clone())
+            .or_default()
+            .extend(audit.trials.iter().cloned());
+        if let Some(p) = res.upstream(t.node, &["plan_npf", "plan_rrt"]) {
+            if let Some(pf) = res.get(p) {
+                if let Some(v) = pf.record.metrics.get("plan_ms").and_then(|v| v.as_array()) {
+                    plan_ms
+                        .entry(key.clone())
+                        .or_default()
+                        .extend(v.iter().filter_map(|x| x.as_f64()));
+                }
+            }
+            if ctx.plan.node(p).stage == "plan_npf" {
+                if let Some(tf) = res.upstream(p, &["train"]).and_then(|n| res.get(n)) {
+                    let tj: serde_json::Value =
+                        serde_json::from_str(&tf.files.read_string("train.json")?)?;
+                    if let Some(g) = tj.get("grad_alignment").and_then(|g| g.as_f64()) {
+                        grad_q.insert(key.clone(), g);
+                    }
+                }
+            }
+        }
+    }
+    let mut rows = Vec::new();
+    for key in &order {
+        let tr = &trials[key];
+        let a = aggregate(tr);
+        let blocked: Vec<&TrialAudit> = tr.iter().filter(|t| t.blocked).collect();
+        let (clearance_m, clearance_m_std) = split(&a.clearance_m);
+        let (link_coll, link_coll_std) = split(&a.link_coll);
+        let (exec_s, exec_s_std) = split(&a.exec_s);
+        let (traj_m, traj_m_std) = split(&a.traj_m);
+        let (oe_deg, oe_deg_std) = split(&a.oe_deg);
+        let secs: Vec<f64> = plan_ms
+            .get(key)
+            .map(|v| v.iter().map(|m| m / 1e3).collect())
+            .unwrap_or_default();
+        let (plan_s, plan_s_std) = mean_std(&secs);
+        rows.push(Row {
+            study: study.to_string(),
+            scene: key.0.clone(),
+            method: key.1.clone(),
+            protocol: key.2.clone(),
+            variant: key.3.clone(),
+            n: a.n,
+            sr: a.sr,
+            n_exec: a.n_exec,
+            cf_gt: a.cf_gt,
+            cf_gt_blocked: (!blocked.is_empty())
+                .then(|| blocked.iter().filter(|t| t.cf_gt).count() as f64 / blocked.len() as f64),
+            clearance_m,
+            clearance_m_std,
+            band_collide: a.band_collide,
+            band_graze: a.band_graze,
+            band_clear: a.band_clear,
+            link_coll,
+            link_coll_std,
+            stall: a.stall,
+            plan_s,
+            plan_s_std,
+            exec_s,
+            exec_s_std,
+            traj_m,
+            traj_m_std,
+            oe_deg,
+            oe_deg_std,
+            grad_q: grad_q.get(key).copied(),
+            nodes: nodes[key].len(),
+        });
+    }
+    Ok(Collected {
+        rows,
+        nodes,
+        missing,
+    })
+}
+
+const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,nodes";
+
+fn csv(rows: &[Row]) -> String {
+    let o = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
+    let mut s = String::from(CSV_HEADER);
+    s.push('\n');
+    for r in rows {
+        let _ = writeln!(
+            s,
+            "{},{},{},{},\"{}\",{},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{}",
+            r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.n_exec, r.cf_gt,
+            o(r.cf_gt_blocked), o(r.clearance_m), o(r.clearance_m_std), r.band_collide,
+            r.band_graze, r.band_clear, o(r.link_coll), o(r.link_coll_std), r.stall, o(r.plan_s),
+            o(r.plan_s_std), o(r.exec_s), o(r.exec_s_std), o(r.traj_m), o(r.traj_m_std),
+            o(r.oe_deg), o(r.oe_deg_std), o(r.grad_q), r.nodes
+        );
+    }
+    s
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.0}", x * 100.0)
+}
+fn pm(m: Option<f64>, s: Option<f64>, digits: usize) -> String {
+    match (m, s) {
+        (Some(m), Some(s)) => format!("{m:.digits$}±{s:.digits$}"),
+        (Some(m), None) => format!("{m:.digits$}"),
+        _ => "–".into(),
+    }
+}
+/// "ours (paper)" when the paper has the number.
+fn cell(ours: String, paper: Option<String>) -> String {
+    match paper {
+        Some(p) => format!("{ours} ({p})"),
+        None => ours,
+    }
+}
+
+const METHOD_NAMES: [(&str, &str); 4] = [
+    ("rrt_recon", "Recon. + RRT*"),
+    ("rrt_gt", "GT geometry + RRT*"),
+    ("npf_img", "NPF SE(3), image only"),
+    ("npf_nav", "NPF SE(3) + nav. function"),
+];
+fn method_name(m: &str) -> &str {
+    METHOD_NAMES
+        .iter()
+        .find(|(k, _)| *k == m)
+        .map(|(_, v)| *v)
+        .unwrap_or(m)
+}
+fn method_rank(m: &str) -> usize {
+    METHOD_NAMES.iter().position(|(k, _)| *k == m).unwrap_or(99)
+}
+
+fn executed_table(rows: &[&Row]) -> String {
+    let mut s = String::from("| Scene | Method | Variant | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let p = |m: &str| paper::executed(&r.scene, &r.method, m);
+        let link = pm(
+            r.link_coll.map(|x| x * 100.0),
+            r.link_coll_std.map(|x| x * 100.0),
+            1,
+        );
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            r.scene,
+            method_name(&r.method),
+            r.variant,
+            cell(pct(r.sr), p("SR")),
+            cell(
+                format!("{}/{}", r.n_exec, r.n),
+                p("ExecN").map(|e| format!("{e}/{}", p("N").unwrap_or_else(|| "?".into())))
+            ),
+            cell(pct(r.cf_gt), p("CFGT")),
+            cell(pm(r.plan_s, r.plan_s_std, 3), p("Plan")),
+            cell(pm(r.exec_s, r.exec_s_std, 1), p("Exec")),
+            cell(pm(r.traj_m, r.traj_m_std, 2), p("Traj")),
+            cell(link, p("Link")),
+            cell(pm(r.oe_deg, r.oe_deg_std, 1), p("OE")),
+        );
+    }
+    s
+}
+
+fn planning_table(rows: &[&Row]) -> String {
+    let mut s = String::from("| Scene | Method | Variant | N | SR (%) | CF_GT (%) | Stall (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let p = |m: &str| paper::planning(&r.scene, &r.method, m);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} |",
+            r.scene,
+            method_name(&r.method),
+            r.variant,
+            cell(r.n.to_string(), p("N")),
+            cell(pct(r.sr), p("SR")),
+            cell(pct(r.cf_gt), p("CFGT")),
+            cell(pct(r.stall), p("Stall")),
+            cell(pm(r.traj_m, r.traj_m_std, 2), p("Traj")),
+            cell(pm(r.clearance_m, r.clearance_m_std, 3), p("ClearGT")),
+            cell(
+                pm(r.plan_s.map(|x| x * 1e3), r.plan_s_std.map(|x| x * 1e3), 1),
+                p("PlanMs")
+            ),
+            pct(r.band_collide),
+            pct(r.band_graze),
+            pct(r.band_clear),
+        );
+    }
+    s
+}
+
+fn navfn_table(rows: &[&Row]) -> String {
+    let mut s = String::from("Counts out of N planning-only trials of the nav field (paper's counts out of 10 in brackets).\n\n| Variant | Reach | Collide | Graze | Clear | Stall |\n|---|---|---|---|---|---|\n");
+    for r in rows {
+        let n = r.n as f64;
+        let c = |x: f64| format!("{:.0}", x * n);
+        let p = paper::navfn_ablation(&r.variant);
+        let pi = |i: usize| p.map(|v| v[i].to_string());
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} |",
+            r.variant,
+            cell(
+                format!("{}/{}", c(r.sr), r.n),
+                p.map(|v| format!("{}/10", v[0]))
+            ),
+            cell(c(r.band_collide), pi(1)),
+            cell(c(r.band_graze), pi(2)),
+            cell(c(r.band_clear), pi(3)),
+            c(r.stall),
+        );
+    }
+    s
+}
+
+fn loss_table(rows: &[&Row]) -> String {
+    let mut s = String::from("| Variant | SR (%) | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|\n");
+    for r in rows {
+        let p = |m: &str| paper::loss_ablation(&r.variant, m);
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {} |",
+            r.variant,
+            cell(pct(r.sr), p("SR")),
+            cell(pct(r.cf_gt), p("CFGT")),
+            cell(
+                r.cf_gt_blocked.map(pct).unwrap_or_else(|| "–".into()),
+                p("BlkCFGT")
+            ),
+            cell(
+                r.grad_q
+                    .map(|g| format!("{g:.3}"))
+                    .unwrap_or_else(|| "–".into()),
+                p("GQ")
+            ),
+            cell(pct(r.stall), p("Stall")),
+        );
+    }
+    s
+}
+
+fn provenance(dir: &Path, lock: &Path) -> String {
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .args(args)
+            .current_dir(if dir.as_os_str().is_empty() {
+                Path::new(".")
+            } else {
+                dir
+            })
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
+    let commit =
+        git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown (not a git checkout)".into());
+    let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
+        .map(|s| !s.is_empty())
+        .unwrap_or(false);
+    let lock_hash = std::fs::read(lock)
+        .map(|b| blake3::hash(&b).to_hex()[..16].to_string())
+        .unwrap_or_else(|_| "none".into());
+    format!(
+        "Produced by commit `{commit}`{} with `{}` (blake3 {lock_hash}), by `{}`.",
+        if dirty {
+            " (with uncommitted changes)"
+        } else {
+            ""
+        },
+        lock.file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default(),
+        flow::exec::tool_version(),
+    )
+}
+
+/// Writes README.md, results.csv, results.jsonl and the figures into `out`.
+pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Vec<Row>> {
+    let c = collect(ctx, store, study)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut rows: Vec<&Row> = c.rows.iter().collect();
+    rows.sort_by_key(|r| (r.scene.clone(), method_rank(&r.method)));
+    let desc = ctx
+        .spec
+        .decl
+        .studies
+        .get(study)
+        .map(|s| s.description.clone())
+        .unwrap_or_default();
+    let mut md = format!(
+        "# Report: `{study}`\n\n{desc}\n\n{}\n\nNumbers are ours; the paper's reported value, where it has one, follows in brackets. Rates are percentages; means ± std are over successful trials (planning time: over all queries). Regenerate with `npf report {study}` (after `npf run {study}`). Tables as data: [results.csv](results.csv), [results.jsonl](results.jsonl).\n\n",
+        provenance(&ctx.spec.dir(), &ctx.lock_path)
+    );
+    if !c.missing.is_empty() {
+        let _ = writeln!(
+            md,
+            "**Not computed (failed or not run), so absent from the tables:** {}\n",
+            c.missing.join(", ")
+        );
+    }
+    let exec: Vec<&Row> = rows
+        .iter()
+        .copied()
+        .filter(|r| r.protocol == "executed")
+        .collect();
+    let plan: Vec<&Row> = rows
+        .iter()
+        .copied()
+        .filter(|r| r.protocol == "planning")
+        .collect();
+    if study == "navfn_ablation" {
+        md.push_str("## Navigation-function ablation (paper Table: navfn ablation)\n\n");
+        md.push_str(&navfn_table(&plan));
+        md.push('\n');
+    } else if study == "loss_ablation" {
+        md.push_str("## Loss-term ablation (paper Table: loss ablation)\n\nOur field is the SE(3) one (the paper ablates a position-only field); planning-only audit on the scene's starts.\n\n");
+        md.push_str(&loss_table(&plan));
+        md.push('\n');
+    }
+    if !exec.is_empty() {
+        md.push_str("## Executed protocol (paper Table: executed comparison)\n\nKinematic UR10 execution (our stand-in for Gazebo/MoveIt), audited against ground truth.\n\n");
+        md.push_str(&executed_table(&exec));
+        md.push('\n');
+    }
+    if !plan.is_empty() {
+        md.push_str("## Planning-only protocol (paper Table: planning-only comparison)\n\nPlans audited directly (no executor); RRT* rows pool every seed of the row.\n\n");
+        md.push_str(&planning_table(&plan));
+        md.push('\n');
+    }
+    let figs = figures::draw_all(ctx, store, study, &c, out)?;
+    if !figs.is_empty() {
+        md.push_str("## Figures\n\n");
+        for f in &figs {
+            let _ = writeln!(
+                md,
+                "### {}\n\n![{}]({})\n\n{}\n",
+                f.title, f.title, f.file, f.caption
+            );
+        }
+    }
+    std::fs::write(out.join("README.md"), md)?;
+    std::fs::write(out.join("results.csv"), csv(&c.rows))?;
+    let mut jl = String::new();
+    for r in &c.rows {
+        jl.push_str(&serde_json::to_string(r)?);
+        jl.push('\n');
+    }
+    std::fs::write(out.join("results.jsonl"), jl)?;
+    Ok(c.rows)
+}
