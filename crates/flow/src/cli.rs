@@ -67,6 +67,27 @@ pub enum Command {
         /// Skip the binary's after-run step (npf: writing the study's report).
         #[arg(long)]
         no_report: bool,
+        /// Slurm: submit and print the job ids, do not wait.
+        #[arg(long)]
+        no_wait: bool,
+        /// Slurm: print the batch scripts, submit nothing.
+        #[arg(long)]
+        dry_run: bool,
+        /// Slurm: the worker command jobs run (default: this executable), whitespace-separated.
+        #[arg(long, env = "FLOW_SLURM_WORKER", hide = true)]
+        worker: Option<String>,
+        /// Slurm: seconds between squeue polls.
+        #[arg(long, default_value_t = 1.0)]
+        poll: f64,
+    },
+    /// Runs one node whose inputs are in the store (what a Slurm job runs).
+    ExecNode {
+        /// The node's name, as `npf status` prints it.
+        node: String,
+        #[command(flatten)]
+        common: Common,
+        #[command(flatten)]
+        store: StoreArg,
     },
     /// Cached / stale / missing / pending, per node.
     Status {
@@ -267,9 +288,16 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             locked,
             executor,
             no_report,
+            no_wait,
+            dry_run,
+            worker,
+            poll,
         } => {
-            if executor != "local" {
-                bail!("unknown executor `{executor}` (executors: local)");
+            if executor != "local" && executor != "slurm" {
+                bail!("unknown executor `{executor}` (executors: local, slurm)");
+            }
+            if executor == "local" && (no_wait || dry_run) {
+                bail!("--no-wait and --dry-run are for --executor slurm");
             }
             let ctx = load(&common, registry)?;
             let studies = studies_or_default(&ctx, &studies)?;
@@ -283,6 +311,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
                     );
                 }
             }
+            let store_arg = store.store.clone();
             let store = Store::open(&store_dir(&store.store, &common))?;
             let mut opts = RunOptions {
                 cancel: cancel_flag(),
@@ -293,9 +322,47 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             if let Some(j) = jobs {
                 opts.jobs = j;
             }
-            let report = execute(&ctx.plan, &nodes, &store, &opts);
-            let mut code = print_report(&report, common.json);
             let mut lock = LockFile::read(&ctx.lock_path)?;
+            let report = if executor == "slurm" {
+                let store_path = crate::slurm::absolute(&store_dir(&store_arg, &common))?;
+                let so = crate::slurm::SlurmOptions {
+                    worker: match &worker {
+                        Some(w) => w.split_whitespace().map(str::to_string).collect(),
+                        None => vec![std::env::current_exe()?.to_string_lossy().into_owned()],
+                    },
+                    workdir: std::env::current_dir()?,
+                    pipeline: crate::slurm::absolute(&common.pipeline)?,
+                    store: store_path,
+                    wait: !no_wait,
+                    dry_run,
+                    poll: std::time::Duration::from_secs_f64(poll.max(0.05)),
+                    show_progress: opts.show_progress,
+                };
+                let (report, submitted) =
+                    crate::slurm::run(&ctx.plan, &nodes, &store, &lock, &so, &opts.cancel)?;
+                if dry_run {
+                    return Ok(0);
+                }
+                if no_wait {
+                    for s in &submitted {
+                        if common.json {
+                            println!("{}", serde_json::to_string(s)?);
+                        } else {
+                            println!("{} {}", s.job, s.node);
+                        }
+                    }
+                    eprintln!(
+                        "submitted {} jobs ({} cached); `npf status` shows progress",
+                        submitted.len(),
+                        report.count(Status::Cached)
+                    );
+                    return Ok(0);
+                }
+                report
+            } else {
+                execute(&ctx.plan, &nodes, &store, &opts)
+            };
+            let mut code = print_report(&report, common.json);
             if locked {
                 let diffs = lock_diffs(&lock, &report);
                 for d in &diffs {
@@ -314,6 +381,17 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
                 }
             }
             Ok(code)
+        }
+        Command::ExecNode {
+            node,
+            common,
+            store,
+        } => {
+            let ctx = load(&common, registry)?;
+            let store = Store::open(&store_dir(&store.store, &common))?;
+            let lock = LockFile::read(&ctx.lock_path)?;
+            let report = crate::slurm::exec_node(&ctx.plan, &node, &store, &lock)?;
+            Ok(print_report(&report, common.json))
         }
         Command::Status {
             studies,

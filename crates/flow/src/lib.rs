@@ -17,6 +17,7 @@ pub mod lock;
 pub mod nodelock;
 pub mod plan;
 pub mod results;
+pub mod slurm;
 pub mod spec;
 pub mod stage;
 pub mod store;

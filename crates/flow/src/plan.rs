@@ -362,7 +362,11 @@ impl Plan {
                     params,
                     inputs,
                     kind: NodeKind::Stage(stage),
-                    resources: decl.resources.clone().unwrap_or_default(),
+                    resources: decl
+                        .resources
+                        .clone()
+                        .unwrap_or_default()
+                        .over(&spec.decl.resources.clone().unwrap_or_default()),
                     sid: h.finalize().to_hex().to_string(),
                 },
                 affected,

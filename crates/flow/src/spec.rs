@@ -74,6 +74,22 @@ pub struct Resources {
     pub extra: Vec<String>,
 }
 
+impl Resources {
+    /// `self` where set, else `defaults` (extra flags: both, defaults first).
+    pub fn over(&self, defaults: &Resources) -> Resources {
+        Resources {
+            cpus: self.cpus.or(defaults.cpus),
+            mem: self.mem.clone().or_else(|| defaults.mem.clone()),
+            time: self.time.clone().or_else(|| defaults.time.clone()),
+            partition: self
+                .partition
+                .clone()
+                .or_else(|| defaults.partition.clone()),
+            extra: defaults.extra.iter().chain(&self.extra).cloned().collect(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StepDecl {
@@ -148,6 +164,10 @@ pub struct PipelineDecl {
     pub steps: UniqueMap<StepDecl>,
     #[serde(default)]
     pub studies: UniqueMap<StudyDecl>,
+    /// Default cluster resources of every step; a step's own `resources` override them field
+    /// by field.
+    #[serde(default)]
+    pub resources: Option<Resources>,
 }
 
 /// A parsed pipeline with its text, for error positions.

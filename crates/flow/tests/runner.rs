@@ -813,3 +813,127 @@ fn gc_removes_only_what_nothing_reaches() {
     let r = p.run("s");
     assert_eq!(r.count(Status::Ran), 0, "gc removed something still needed");
 }
+
+const FAILING: &str = r#"(
+  default: "s",
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "a": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 1, "log": "LOG" }),
+    "sib": (stage: "add", inputs: { "x": "a" }, params: { "k": 2, "log": "LOG" }),
+    "bad": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 3, "fail": FAIL, "log": "LOG" }),
+    "c": (stage: "add", inputs: { "x": "bad" }, params: { "k": 10, "log": "LOG" }),
+    "d": (stage: "add", inputs: { "x": "c" }, params: { "k": 100, "log": "LOG" }),
+  },
+  studies: { "s": (targets: ["sib", "d"]) },
+)"#;
+
+/// The Slurm executor against a real cluster (`scripts/slurm-local.sh up`): one failing node's
+/// dependents are cancelled (not left pending), its siblings finish, and a re-run after the fix
+/// submits only what is missing. Without `sbatch` on PATH it is skipped, unless
+/// FLOW_REQUIRE_SLURM=1 (as in CI), where that is a failure.
+#[test]
+fn slurm_failure_cancels_dependents_and_rerun_submits_only_missing() {
+    let have = Command::new("sbatch").arg("--version").output().is_ok();
+    if !have {
+        assert!(
+            std::env::var("FLOW_REQUIRE_SLURM").is_err(),
+            "FLOW_REQUIRE_SLURM is set but sbatch is not on PATH"
+        );
+        eprintln!("skipped: no sbatch on PATH");
+        return;
+    }
+    let p = Project::new("slurm", &FAILING.replace("FAIL", "true"));
+    // The worker: this test binary as a runner process (child_entry), arguments passed as JSON.
+    let worker = p.dir.join("worker.sh");
+    std::fs::write(
+        &worker,
+        format!(
+            "#!/bin/sh\nj=\"\"\nfor a in \"$@\"; do j=\"$j,\\\"$a\\\"\"; done\nFLOW_TEST_CHILD=\"[${{j#,}}]\" exec '{}' --exact child_entry --nocapture --test-threads=1\n",
+            std::env::current_exe().unwrap().display()
+        ),
+    )
+    .unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&worker, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let run = || {
+        let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+        let plan = Plan::build(&spec, &registry()).unwrap();
+        let nodes = plan.nodes_of(&["s".to_string()]).unwrap();
+        let lock = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
+        let o = flow::slurm::SlurmOptions {
+            worker: vec![worker.display().to_string()],
+            workdir: p.dir.clone(),
+            pipeline: p.dir.join("pipeline.ron"),
+            store: p.dir.join("artifacts"),
+            wait: true,
+            dry_run: false,
+            poll: Duration::from_millis(200),
+            show_progress: false,
+        };
+        let cancel = std::sync::atomic::AtomicBool::new(false);
+        let (report, submitted) =
+            flow::slurm::run(&plan, &nodes, &p.store(), &lock, &o, &cancel).unwrap();
+        let status = |n: &str| {
+            report
+                .results
+                .iter()
+                .find(|r| r.name == n)
+                .map(|r| r.status.clone())
+                .unwrap()
+        };
+        let names: Vec<String> = submitted.iter().map(|s| s.node.clone()).collect();
+        (
+            report.clone(),
+            names,
+            submitted,
+            status("a"),
+            status("sib"),
+            status("bad"),
+            status("c"),
+            status("d"),
+        )
+    };
+    let (report, names, submitted, a, sib, bad, c, d) = run();
+    let mut sorted = names.clone();
+    sorted.sort();
+    assert_eq!(
+        sorted,
+        ["a", "bad", "c", "d", "sib"],
+        "every uncached node is submitted"
+    );
+    assert_eq!((a, sib), (Status::Ran, Status::Ran), "{}", report.summary());
+    assert_eq!(bad, Status::Failed);
+    assert_eq!((c, d), (Status::Skipped, Status::Skipped));
+    let failed = report.results.iter().find(|r| r.name == "bad").unwrap();
+    assert!(
+        failed.log.as_ref().is_some_and(|l| l.exists()),
+        "{failed:?}"
+    );
+    // Slurm agrees: the failed job FAILED, its dependents were CANCELLED (none left pending).
+    let ids: Vec<String> = submitted.iter().map(|s| s.job.clone()).collect();
+    let q = Command::new("squeue")
+        .args(["-h", "-t", "all", "-o", "%j|%T", "-j", &ids.join(",")])
+        .output()
+        .unwrap();
+    let q = String::from_utf8_lossy(&q.stdout).to_string();
+    for (name, state) in [
+        ("npf:bad", "FAILED"),
+        ("npf:c", "CANCELLED"),
+        ("npf:d", "CANCELLED"),
+        ("npf:sib", "COMPLETED"),
+    ] {
+        assert!(
+            q.lines().any(|l| l == format!("{name}|{state}")),
+            "{name} not {state}:\n{q}"
+        );
+    }
+    let runs = p.take_runs();
+    assert!(!runs.iter().any(|r| r == "c" || r == "d"), "{runs:?}");
+    assert!(runs.iter().any(|r| r == "sib"), "{runs:?}");
+    // Fix the failing node: only it and its dependents are submitted.
+    p.set_pipeline(&FAILING.replace("FAIL", "false"));
+    let (report, mut names, _, _, _, bad, c, d) = run();
+    names.sort();
+    assert_eq!(names, ["bad", "c", "d"], "{}", report.summary());
+    assert_eq!((bad, c, d), (Status::Ran, Status::Ran, Status::Ran));
+}

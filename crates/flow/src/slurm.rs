@@ -1,0 +1,475 @@
+//! The Slurm executor: every node that is not cached becomes one `sbatch` job running
+//! `WORKER exec-node NAME --pipeline P --store S`, with `--dependency=afterok:` on the jobs of
+//! its inputs. The worker ([`exec_node`]) rebuilds the plan, checks that the node's inputs are in
+//! the store and runs the node through the local executor, so publishing is the same atomic
+//! rename as a local run: a killed job leaves nothing half-written.
+//!
+//! Why a name and not a key: a node's key hashes its inputs' *outputs* (early cut-off), so
+//! downstream keys are unknown until the inputs exist; the worker computes the key itself.
+//!
+//! Failure: jobs are submitted with `--kill-on-invalid-dep=yes` (works on clusters without
+//! `kill_invalid_depend`), and the waiting submitter also `scancel`s every descendant of a
+//! failed job itself, so nothing stays PENDING on DependencyNeverSatisfied. Completion is read
+//! from `squeue -t all` (no accounting needed); a job squeue has forgotten is judged by the store.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use petgraph::graph::NodeIndex;
+
+use crate::exec::{execute, NodeResult, RunOptions, RunReport, Status};
+use crate::inspect::{resolve, State};
+use crate::lock::LockFile;
+use crate::plan::{NodeKind, Plan};
+use crate::store::Store;
+
+#[derive(Clone, Debug)]
+pub struct SlurmOptions {
+    /// The worker command before `exec-node ...` (default: this executable).
+    pub worker: Vec<String>,
+    /// Absolute paths: the job's working directory, the pipeline and the store.
+    pub workdir: PathBuf,
+    pub pipeline: PathBuf,
+    pub store: PathBuf,
+    pub wait: bool,
+    pub dry_run: bool,
+    pub poll: Duration,
+    pub show_progress: bool,
+}
+
+/// One submitted node.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Submitted {
+    pub node: String,
+    pub job: String,
+    #[serde(skip)]
+    pub ix: NodeIndex,
+}
+
+fn quote(s: &str) -> String {
+    format!("'{}'", s.replace('\'', r"'\''"))
+}
+
+/// The batch script of one node; `deps` are job ids (or placeholders in a dry run).
+pub fn batch_script(plan: &Plan, ix: NodeIndex, deps: &[String], o: &SlurmOptions) -> String {
+    let node = plan.node(ix);
+    let r = &node.resources;
+    let mut s = String::from("#!/bin/bash\n");
+    let mut opt = |k: &str| s.push_str(&format!("#SBATCH {k}\n"));
+    // Job names carry the node's name (Slurm allows any printable characters but spaces).
+    opt(&format!("--job-name=npf:{}", node.name.replace(' ', "_")));
+    opt(&format!("--chdir={}", o.workdir.display()));
+    opt(&format!(
+        "--output={}",
+        o.store.join("logs/slurm/%j.out").display()
+    ));
+    opt("--kill-on-invalid-dep=yes");
+    if !deps.is_empty() {
+        opt(&format!("--dependency=afterok:{}", deps.join(":")));
+    }
+    if let Some(c) = r.cpus {
+        opt(&format!("--cpus-per-task={c}"));
+    }
+    if let Some(m) = &r.mem {
+        opt(&format!("--mem={m}"));
+    }
+    if let Some(t) = &r.time {
+        opt(&format!("--time={t}"));
+    }
+    if let Some(p) = &r.partition {
+        opt(&format!("--partition={p}"));
+    }
+    for e in &r.extra {
+        opt(e);
+    }
+    if let Some(c) = r.cpus {
+        s.push_str(&format!("export RAYON_NUM_THREADS={c}\n"));
+    }
+    let mut cmd: Vec<String> = o.worker.iter().map(|w| quote(w)).collect();
+    cmd.extend([
+        "exec-node".into(),
+        quote(&node.name),
+        "--pipeline".into(),
+        quote(&o.pipeline.to_string_lossy()),
+        "--store".into(),
+        quote(&o.store.to_string_lossy()),
+    ]);
+    s.push_str(&format!("exec {}\n", cmd.join(" ")));
+    s
+}
+
+fn sbatch(script: &str) -> Result<String> {
+    let mut child = Command::new("sbatch")
+        .arg("--parsable")
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .context("running sbatch (is Slurm installed and on PATH?)")?;
+    child
+        .stdin
+        .take()
+        .expect("piped")
+        .write_all(script.as_bytes())?;
+    let out = child.wait_with_output()?;
+    if !out.status.success() {
+        bail!(
+            "sbatch failed: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    let id = String::from_utf8_lossy(&out.stdout)
+        .trim()
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .to_string();
+    if id.is_empty() || !id.chars().all(|c| c.is_ascii_digit()) {
+        bail!("sbatch printed no job id: {id:?}");
+    }
+    Ok(id)
+}
+
+fn scancel(ids: &[String]) {
+    if !ids.is_empty() {
+        let _ = Command::new("scancel")
+            .args(ids)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
+    }
+}
+
+/// Job id -> (state, reason) for the jobs squeue still knows.
+fn squeue(ids: &[String]) -> Result<HashMap<String, (String, String)>> {
+    let out = Command::new("squeue")
+        .args(["-h", "-t", "all", "-o", "%i|%T|%r", "-j", &ids.join(",")])
+        .output()
+        .context("running squeue")?;
+    if !out.status.success() {
+        bail!(
+            "squeue failed: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    Ok(String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| {
+            let mut f = l.split('|');
+            Some((
+                f.next()?.trim().to_string(),
+                (
+                    f.next()?.trim().to_string(),
+                    f.next().unwrap_or("").trim().to_string(),
+                ),
+            ))
+        })
+        .collect())
+}
+
+const FAILED_STATES: [&str; 7] = [
+    "FAILED",
+    "TIMEOUT",
+    "NODE_FAIL",
+    "OUT_OF_MEMORY",
+    "BOOT_FAIL",
+    "DEADLINE",
+    "PREEMPTED",
+];
+
+/// Submits the uncached nodes of `nodes` (closed under inputs, topologically sorted) and, when
+/// `o.wait`, follows them to the end. Returns the run's report and the submitted jobs.
+pub fn run(
+    plan: &Plan,
+    nodes: &[NodeIndex],
+    store: &Store,
+    lock: &LockFile,
+    o: &SlurmOptions,
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<(RunReport, Vec<Submitted>)> {
+    let states = resolve(plan, nodes, store, lock);
+    let mut report = RunReport::default();
+    let mut jobs: BTreeMap<NodeIndex, String> = BTreeMap::new();
+    let mut submitted = Vec::new();
+    if !o.dry_run {
+        std::fs::create_dir_all(o.store.join("logs/slurm"))?;
+    }
+    for &ix in nodes {
+        let node = plan.node(ix);
+        let st = &states[&ix];
+        if st.state == State::Cached || matches!(node.kind, NodeKind::Source { .. }) {
+            if matches!(node.kind, NodeKind::Source { .. })
+                && st.state != State::Cached
+                && !o.dry_run
+            {
+                // Sources are hashed where the project is: ingest them here, before any job.
+                let r = execute(plan, &[ix], store, &RunOptions::default());
+                report.results.extend(r.results);
+                continue;
+            }
+            report.results.push(NodeResult {
+                ix,
+                name: node.name.clone(),
+                status: Status::Cached,
+                key: st.key.clone(),
+                outputs: st.outputs.clone(),
+                error: None,
+                log: None,
+                elapsed_ms: 0.0,
+            });
+            continue;
+        }
+        let deps: Vec<String> = node
+            .inputs
+            .iter()
+            .filter_map(|(_, up)| jobs.get(up).cloned())
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect();
+        if o.dry_run {
+            let placeholder = format!("<job of {}>", node.name);
+            let deps: Vec<String> = deps;
+            println!("# ---- {}\n{}", node.name, batch_script(plan, ix, &deps, o));
+            jobs.insert(ix, placeholder);
+            continue;
+        }
+        let id = sbatch(&batch_script(plan, ix, &deps, o))
+            .with_context(|| format!("submitting `{}`", node.name))?;
+        jobs.insert(ix, id.clone());
+        submitted.push(Submitted {
+            node: node.name.clone(),
+            job: id,
+            ix,
+        });
+    }
+    if o.dry_run || !o.wait || submitted.is_empty() {
+        return Ok((report, submitted));
+    }
+    let by_job: HashMap<String, NodeIndex> =
+        submitted.iter().map(|s| (s.job.clone(), s.ix)).collect();
+    // Descendants among the submitted nodes, for cancelling after a failure.
+    let mut children: HashMap<NodeIndex, Vec<NodeIndex>> = HashMap::new();
+    for s in &submitted {
+        for (_, up) in &plan.node(s.ix).inputs {
+            children.entry(*up).or_default().push(s.ix);
+        }
+    }
+    let mut final_state: HashMap<NodeIndex, (Status, String)> = HashMap::new();
+    let mut doomed: HashSet<NodeIndex> = HashSet::new();
+    let bar = o.show_progress.then(|| {
+        let b = indicatif::ProgressBar::new(submitted.len() as u64);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("slurm [{bar:30}] {pos}/{len} {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b
+    });
+    let mut last_line = String::new();
+    let started = Instant::now();
+    loop {
+        if cancel.load(Ordering::SeqCst) {
+            let open: Vec<String> = submitted
+                .iter()
+                .filter(|s| !final_state.contains_key(&s.ix))
+                .map(|s| s.job.clone())
+                .collect();
+            scancel(&open);
+            report.cancelled = true;
+            break;
+        }
+        let open: Vec<String> = submitted
+            .iter()
+            .filter(|s| !final_state.contains_key(&s.ix))
+            .map(|s| s.job.clone())
+            .collect();
+        if open.is_empty() {
+            break;
+        }
+        let q = squeue(&open)?;
+        let mut running = 0;
+        for id in &open {
+            let ix = by_job[id];
+            let verdict = match q.get(id) {
+                Some((st, _)) if st == "COMPLETED" => Some((Status::Ran, String::new())),
+                Some((st, reason)) if FAILED_STATES.contains(&st.as_str()) => {
+                    Some((Status::Failed, format!("job {id} ended {st} ({reason})")))
+                }
+                Some((st, reason)) if st == "CANCELLED" => Some(if doomed.contains(&ix) {
+                    (Status::Skipped, "an input failed".to_string())
+                } else {
+                    (Status::Failed, format!("job {id} was cancelled ({reason})"))
+                }),
+                Some((st, reason)) if st == "PENDING" && reason == "DependencyNeverSatisfied" => {
+                    scancel(std::slice::from_ref(id));
+                    Some((Status::Skipped, "an input failed".to_string()))
+                }
+                Some((st, _)) => {
+                    running += usize::from(st == "RUNNING");
+                    None
+                }
+                // squeue forgot it (MinJobAge): the store says whether it finished.
+                None => {
+                    let done = resolve(plan, &[ix], store, lock)
+                        .get(&ix)
+                        .map(|s| s.state == State::Cached)
+                        .unwrap_or(false);
+                    Some(if done {
+                        (Status::Ran, String::new())
+                    } else {
+                        (
+                            Status::Failed,
+                            format!("job {id} is unknown to squeue and published nothing"),
+                        )
+                    })
+                }
+            };
+            if let Some((status, why)) = verdict {
+                if status == Status::Failed {
+                    // Cancel every descendant ourselves: not every cluster kills invalid deps.
+                    let mut stack = vec![ix];
+                    let mut cancel_ids = Vec::new();
+                    while let Some(n) = stack.pop() {
+                        for c in children.get(&n).into_iter().flatten() {
+                            if doomed.insert(*c) {
+                                stack.push(*c);
+                                if let Some(j) = jobs.get(c) {
+                                    cancel_ids.push(j.clone());
+                                }
+                            }
+                        }
+                    }
+                    scancel(&cancel_ids);
+                }
+                final_state.insert(ix, (status, why));
+            }
+        }
+        let line = format!(
+            "{} of {} jobs done, {running} running, {} failed",
+            final_state.len(),
+            submitted.len(),
+            final_state
+                .values()
+                .filter(|(s, _)| *s == Status::Failed)
+                .count()
+        );
+        if let Some(b) = &bar {
+            b.set_position(final_state.len() as u64);
+            b.set_message(line.clone());
+        } else if line != last_line {
+            eprintln!("slurm: {line} ({:.0} s)", started.elapsed().as_secs_f64());
+            last_line = line;
+        }
+        if final_state.len() < submitted.len() {
+            std::thread::sleep(o.poll);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    let after = resolve(plan, nodes, store, lock);
+    for s in &submitted {
+        let st = &after[&s.ix];
+        let (status, why) = final_state
+            .get(&s.ix)
+            .cloned()
+            .unwrap_or((Status::Skipped, "cancelled".into()));
+        let slurm_out = o.store.join(format!("logs/slurm/{}.out", s.job));
+        let (status, error) = match status {
+            Status::Ran if st.state != State::Cached => (
+                Status::Failed,
+                Some(format!(
+                    "job {} completed but the store has no record of the node",
+                    s.job
+                )),
+            ),
+            Status::Failed => {
+                let tail: Vec<String> = std::fs::read_to_string(&slurm_out)
+                    .unwrap_or_default()
+                    .lines()
+                    .rev()
+                    .take(6)
+                    .map(str::to_string)
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .rev()
+                    .collect();
+                (Status::Failed, Some(format!("{why}\n{}", tail.join("\n"))))
+            }
+            Status::Skipped => (Status::Skipped, Some(why)),
+            other => (other, None),
+        };
+        let log = match (&status, &st.key) {
+            (Status::Failed, Some(k)) if store.root.join(store.log_rel(k)).exists() => {
+                Some(store.root.join(store.log_rel(k)))
+            }
+            (Status::Failed, _) => Some(slurm_out),
+            _ => None,
+        };
+        report.results.push(NodeResult {
+            ix: s.ix,
+            name: s.node.clone(),
+            status,
+            key: st.key.clone(),
+            outputs: st.outputs.clone(),
+            error,
+            log,
+            elapsed_ms: 0.0,
+        });
+    }
+    Ok((report, submitted))
+}
+
+/// The worker: runs one node whose inputs are in the store, through the local executor.
+pub fn exec_node(plan: &Plan, name: &str, store: &Store, lock: &LockFile) -> Result<RunReport> {
+    let Some(ix) = plan.find(name) else {
+        bail!("no node `{name}` in this pipeline (was pipeline.ron changed after submission?)")
+    };
+    // The node and everything upstream, in topological order.
+    let mut keep = HashSet::new();
+    let mut stack = vec![ix];
+    while let Some(n) = stack.pop() {
+        if keep.insert(n) {
+            stack.extend(plan.node(n).inputs.iter().map(|(_, i)| *i));
+        }
+    }
+    let nodes: Vec<NodeIndex> = plan
+        .all_nodes()
+        .into_iter()
+        .filter(|n| keep.contains(n))
+        .collect();
+    let states = resolve(plan, &nodes, store, lock);
+    let missing: Vec<&str> = plan
+        .node(ix)
+        .inputs
+        .iter()
+        .filter(|(_, up)| {
+            states[up].state != State::Cached
+                && !matches!(plan.node(*up).kind, NodeKind::Source { .. })
+        })
+        .map(|(_, up)| plan.node(*up).name.as_str())
+        .collect();
+    if !missing.is_empty() {
+        bail!(
+            "`{name}`: inputs not in the store: {} (their jobs did not complete)",
+            missing.join(", ")
+        );
+    }
+    let opts = RunOptions {
+        jobs: 1,
+        ..Default::default()
+    };
+    Ok(execute(plan, &nodes, store, &opts))
+}
+
+/// Absolute form of a path (the jobs run elsewhere).
+pub fn absolute(p: &Path) -> Result<PathBuf> {
+    if p.is_absolute() {
+        return Ok(p.to_path_buf());
+    }
+    Ok(std::env::current_dir()?.join(p))
+}
