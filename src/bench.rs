@@ -11,10 +11,20 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// Which benchmark: noop, edt, render, train-step, field-eval, navfn.
+    /// Which benchmark: noop, edt, render, train-step, field-eval, navfn, plan, crash-soak,
+    /// corruption, concurrency.
     pub name: String,
     #[arg(long)]
     pub json: bool,
+    /// crash-soak: SIGKILLs to deliver.
+    #[arg(long, default_value_t = 100)]
+    pub kills: usize,
+    /// corruption: faults to inject.
+    #[arg(long, default_value_t = 50)]
+    pub faults: usize,
+    /// Seed of the random kill times and victims.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
 }
 
 pub struct Figure {
@@ -54,7 +64,10 @@ pub fn run(b: BenchArgs) -> Result<i32> {
         "train-step" => train_step(),
         "field-eval" => field_eval(),
         "navfn" => navfn(),
-        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval, navfn)"),
+        "crash-soak" => crate::reliability::crash_soak(b.kills, b.seed)?,
+        "corruption" => crate::reliability::corruption(b.faults, b.seed)?,
+        "concurrency" => crate::reliability::concurrency()?,
+        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval, navfn, crash-soak, corruption, concurrency)"),
     };
     print(&b.name, &figures, b.json);
     Ok(0)

@@ -94,6 +94,8 @@ pub struct Row {
     pub variant: String,
     pub n: usize,
     pub sr: f64,
+    /// Success by position alone (within 3 cm): the position-only field's success.
+    pub sr_position: f64,
     pub n_exec: usize,
     pub cf_gt: f64,
     /// CF_GT among the obstacle-blocked starts (the loss ablation's "CF_GT blk").
@@ -116,6 +118,8 @@ pub struct Row {
     pub oe_deg_std: Option<f64>,
     /// Validation gradient alignment of the field that planned (npf rows).
     pub grad_q: Option<f64>,
+    /// The same for the position gradient alone (the position-only field's score).
+    pub grad_q_position: Option<f64>,
     /// Audit nodes pooled into the row (RRT* seeds).
     pub nodes: usize,
 }
@@ -149,7 +153,7 @@ pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
     let mut nodes: BTreeMap<Key, Vec<NodeIndex>> = BTreeMap::new();
     let mut trials: BTreeMap<Key, Vec<TrialAudit>> = BTreeMap::new();
     let mut plan_ms: BTreeMap<Key, Vec<f64>> = BTreeMap::new();
-    let mut grad_q: BTreeMap<Key, f64> = BTreeMap::new();
+    let mut grad_q: BTreeMap<Key, (Option<f64>, Option<f64>)> = BTreeMap::new();
     let mut seen: HashSet<(Key, NodeIndex)> = HashSet::new();
     let mut missing = Vec::new();
     for t in res.targets() {
@@ -192,9 +196,11 @@ pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
                 if let Some(tf) = res.upstream(p, &["train"]).and_then(|n| res.get(n)) {
                     let tj: serde_json::Value =
                         serde_json::from_str(&tf.files.read_string("train.json")?)?;
-                    if let Some(g) = tj.get("grad_alignment").and_then(|g| g.as_f64()) {
-                        grad_q.insert(key.clone(), g);
-                    }
+                    let g = |k: &str| tj.get(k).and_then(|g| g.as_f64());
+                    grad_q.insert(
+                        key.clone(),
+                        (g("grad_alignment"), g("grad_alignment_position")),
+                    );
                 }
             }
         }
@@ -222,6 +228,8 @@ pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
             variant: key.3.clone(),
             n: a.n,
             sr: a.sr,
+            sr_position: tr.iter().filter(|t| t.final_distance_m < 0.03).count() as f64
+                / tr.len().max(1) as f64,
             n_exec: a.n_exec,
             cf_gt: a.cf_gt,
             cf_gt_blocked: (!blocked.is_empty())
@@ -242,7 +250,8 @@ pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
             traj_m_std,
             oe_deg,
             oe_deg_std,
-            grad_q: grad_q.get(key).copied(),
+            grad_q: grad_q.get(key).and_then(|g| g.0),
+            grad_q_position: grad_q.get(key).and_then(|g| g.1),
             nodes: nodes[key].len(),
         });
     }
@@ -253,7 +262,7 @@ pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
     })
 }
 
-const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,nodes";
+const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes";
 
 fn csv(rows: &[Row]) -> String {
     let o = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
@@ -262,12 +271,12 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},\"{}\",{},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{}",
-            r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.n_exec, r.cf_gt,
+            "{},{},{},{},\"{}\",{},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{}",
+            r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.sr_position, r.n_exec, r.cf_gt,
             o(r.cf_gt_blocked), o(r.clearance_m), o(r.clearance_m_std), r.band_collide,
             r.band_graze, r.band_clear, o(r.link_coll), o(r.link_coll_std), r.stall, o(r.plan_s),
             o(r.plan_s_std), o(r.exec_s), o(r.exec_s_std), o(r.traj_m), o(r.traj_m_std),
-            o(r.oe_deg), o(r.oe_deg_std), o(r.grad_q), r.nodes
+            o(r.oe_deg), o(r.oe_deg_std), o(r.grad_q), o(r.grad_q_position), r.nodes
         );
     }
     s
@@ -392,21 +401,21 @@ fn navfn_table(rows: &[&Row]) -> String {
 }
 
 fn loss_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Variant | SR (%) | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|\n");
+    let mut s = String::from("SR here is success by position (within 3 cm of x*): the field is position-only, so it does not plan orientation.\n\n| Variant | SR (%) | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::loss_ablation(&r.variant, m);
         let _ = writeln!(
             s,
             "| {} | {} | {} | {} | {} | {} |",
             r.variant,
-            cell(pct(r.sr), p("SR")),
+            cell(pct(r.sr_position), p("SR")),
             cell(pct(r.cf_gt), p("CFGT")),
             cell(
                 r.cf_gt_blocked.map(pct).unwrap_or_else(|| "–".into()),
                 p("BlkCFGT")
             ),
             cell(
-                r.grad_q
+                r.grad_q_position
                     .map(|g| format!("{g:.3}"))
                     .unwrap_or_else(|| "–".into()),
                 p("GQ")

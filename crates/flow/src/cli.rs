@@ -670,8 +670,16 @@ fn remove_store(dir: &Path) -> std::io::Result<()> {
     std::fs::remove_dir_all(dir)
 }
 
-/// Re-hashes every blob and checks every record's blobs; prints each problem.
-pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
+/// What `verify --store` found.
+pub struct StoreCheck {
+    pub blobs: usize,
+    pub records: usize,
+    /// One line per problem, naming the blob path or the node (name and key) and file.
+    pub problems: Vec<String>,
+}
+
+/// Re-hashes every blob and checks every record and that its blobs exist.
+pub fn check_store(dir: &Path) -> Result<StoreCheck> {
     if !dir.join("objects").is_dir() {
         bail!("{}: not a store (no objects/)", dir.display());
     }
@@ -707,10 +715,24 @@ pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
             }
         }
     }
+    Ok(StoreCheck {
+        blobs: blobs.len(),
+        records: keys.len(),
+        problems,
+    })
+}
+
+/// `verify --store`: prints each problem; exit 1 when there are any.
+pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
+    let StoreCheck {
+        blobs,
+        records,
+        problems,
+    } = check_store(dir)?;
     if json_out {
         println!(
             "{}",
-            json!({"store": dir, "blobs": blobs.len(), "records": keys.len(), "problems": problems, "ok": problems.is_empty()})
+            json!({"store": dir, "blobs": blobs, "records": records, "problems": problems, "ok": problems.is_empty()})
         );
     } else {
         for p in &problems {
@@ -719,8 +741,8 @@ pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
         println!(
             "verify --store {}: {} blobs, {} records, {} problems",
             dir.display(),
-            blobs.len(),
-            keys.len(),
+            blobs,
+            records,
             problems.len()
         );
     }

@@ -480,6 +480,7 @@ fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> 
         elapsed_ms: 0.0,
         log: String::new(),
         metrics: BTreeMap::new(),
+        checksum: String::new(),
     })?;
     Ok(Done {
         key,
@@ -604,6 +605,7 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         elapsed_ms,
         log: log_rel,
         metrics: std::mem::take(&mut ctx.metrics),
+        checksum: String::new(),
     };
     sh.store.write_record(&rec)?;
     Ok(Done {

@@ -55,15 +55,99 @@ pub struct Record {
     /// Run-dependent figures reported by the stage (timings); not part of any hash.
     #[serde(default)]
     pub metrics: BTreeMap<String, Value>,
+    /// blake3 of the record's JSON with this field empty: a record edited or damaged anywhere
+    /// (not only in its hashes) is detected. Set by [`Store::write_record`]; empty in records
+    /// of stores written before it existed (accepted, with the structural checks only).
+    #[serde(default)]
+    pub checksum: String,
 }
 
+const CHECKSUM_FIELD: &[u8] = b"\"checksum\": \"";
+
 impl Record {
+    /// The record's file: pretty JSON whose last field, `checksum`, is the blake3 of every byte
+    /// before it. Hashing bytes, not a re-serialisation, keeps the check exact (serde_json's
+    /// float parsing does not round-trip every value).
+    pub fn to_file_bytes(&self) -> Result<Vec<u8>> {
+        let mut r = self.clone();
+        r.checksum.clear();
+        let text = serde_json::to_string_pretty(&r)?;
+        let at = text
+            .rfind("\"checksum\": \"\"")
+            .ok_or_else(|| anyhow!("record serialisation has no checksum field"))?;
+        let prefix = &text.as_bytes()[..at];
+        let h = blake3::hash(prefix).to_hex();
+        let mut out = prefix.to_vec();
+        out.extend_from_slice(format!("\"checksum\": \"{h}\"\n}}\n").as_bytes());
+        Ok(out)
+    }
     pub fn output_hashes(&self) -> Outputs {
         self.outputs
             .iter()
             .map(|(k, v)| (k.clone(), v.hash.clone()))
             .collect()
     }
+}
+
+fn is_hash(h: &str) -> bool {
+    h.len() == 64
+        && h.bytes()
+            .all(|b| b.is_ascii_hexdigit() && !b.is_ascii_uppercase())
+}
+
+/// A relative output path inside a node's outputs: no `..`, no absolute or empty parts.
+fn is_safe_rel(rel: &str) -> bool {
+    !rel.is_empty()
+        && !rel.starts_with('/')
+        && rel.split('/').all(|c| {
+            !c.is_empty() && c != "." && c != ".." && !c.contains('\\') && !c.contains('\0')
+        })
+}
+
+/// Parses and checks a node record: JSON of the right shape, hashes that are hashes (a blob
+/// path is built from them) and output names that stay inside the node's folder.
+pub fn parse_record(bytes: &[u8], path: &Path) -> std::result::Result<Record, Damage> {
+    let bad = |error: String| Damage::RecordUnreadable {
+        path: path.to_path_buf(),
+        error,
+    };
+    let r: Record = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
+    // Records written before checksums existed carry none; they get the structural checks only.
+    if !r.checksum.is_empty() {
+        let at = bytes
+            .windows(CHECKSUM_FIELD.len())
+            .rposition(|w| w == CHECKSUM_FIELD)
+            .ok_or_else(|| bad("the checksum field is not where it belongs".into()))?;
+        if blake3::hash(&bytes[..at]).to_hex().as_str() != r.checksum {
+            return Err(bad(
+                "the record's checksum does not match its content (edited or damaged)".into(),
+            ));
+        }
+    }
+    if !is_hash(&r.key) {
+        return Err(bad(format!("key {:?} is not a blake3 hash", r.key)));
+    }
+    for (rel, e) in &r.outputs {
+        if !is_safe_rel(rel) {
+            return Err(bad(format!(
+                "output name {rel:?} is not a safe relative path"
+            )));
+        }
+        if !is_hash(&e.hash) {
+            return Err(bad(format!(
+                "output `{rel}`: {:?} is not a blake3 hash",
+                e.hash
+            )));
+        }
+    }
+    for (slot, i) in &r.inputs {
+        for (rel, h) in &i.outputs {
+            if !is_hash(h) || !is_safe_rel(rel) {
+                return Err(bad(format!("input `{slot}`: output `{rel}` is malformed")));
+            }
+        }
+    }
+    Ok(r)
 }
 
 /// Why a cached node cannot be used.
@@ -225,15 +309,11 @@ impl Store {
                 })
             }
         };
-        match serde_json::from_slice::<Record>(&bytes) {
-            Ok(r) if r.key == key => Ok(Some(r)),
-            Ok(r) => Err(Damage::RecordUnreadable {
+        match parse_record(&bytes, &path)? {
+            r if r.key == key => Ok(Some(r)),
+            r => Err(Damage::RecordUnreadable {
                 path,
                 error: format!("names key {} instead", r.key),
-            }),
-            Err(e) => Err(Damage::RecordUnreadable {
-                path,
-                error: e.to_string(),
             }),
         }
     }
@@ -304,6 +384,7 @@ impl Store {
 
     /// Writes a node record atomically (temp file, fsync, rename).
     pub fn write_record(&self, rec: &Record) -> Result<()> {
+        let bytes = rec.to_file_bytes()?;
         let tmp = self.root.join("tmp").join(format!(
             "{}.record.{}.{}",
             rec.key,
@@ -312,8 +393,7 @@ impl Store {
         ));
         {
             let mut f = File::create(&tmp)?;
-            f.write_all(serde_json::to_string_pretty(rec)?.as_bytes())?;
-            f.write_all(b"\n")?;
+            f.write_all(&bytes)?;
             f.sync_all()?;
         }
         fs::rename(&tmp, self.record_path(&rec.key))?;

@@ -400,6 +400,24 @@ fn corrupted_blob_is_detected_and_recomputed() {
     assert!(r.ok());
     assert_eq!(p.take_runs(), ["b", "c"]);
     assert_eq!(r.damaged.len(), 2, "{:?}", r.damaged);
+    // Regression (corruption bench): a record still valid JSON, edited outside its hashes, is
+    // caught by its checksum; one that names a blob outside the store is refused.
+    let rec_path = p.store().record_path(&c_key);
+    flow::store::make_writable(&rec_path).unwrap();
+    let text = std::fs::read_to_string(&rec_path).unwrap();
+    let edited = text.replacen("\"stage\": \"add\"", "\"stage\": \"adx\"", 1);
+    assert_ne!(text, edited);
+    std::fs::write(&rec_path, &edited).unwrap();
+    let r = p.run("s");
+    assert!(r.ok());
+    assert_eq!(p.take_runs(), ["c"]);
+    assert!(r.damaged[0].contains("checksum"), "{:?}", r.damaged);
+    let mut rec: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&rec_path).unwrap()).unwrap();
+    rec["outputs"]["value.txt"]["hash"] = "../../../../etc/passwd".into();
+    rec["checksum"] = "".into(); // as a record of an older store
+    let err = flow::store::parse_record(rec.to_string().as_bytes(), &rec_path).unwrap_err();
+    assert!(err.to_string().contains("not a blake3 hash"), "{err}");
 }
 
 #[test]

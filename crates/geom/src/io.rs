@@ -39,6 +39,9 @@ pub fn encode_png(w: usize, h: usize, channels: usize, data: &[u8]) -> Result<Ve
     Ok(out)
 }
 
+/// The largest image (pixels) the readers accept: 8192 × 8192.
+pub const MAX_PNG_PIXELS: u64 = 1 << 26;
+
 /// Decodes an 8-bit gray, gray+alpha, RGB or RGBA PNG into gray or RGB (alpha dropped).
 pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
     let mut dec = png::Decoder::new(Cursor::new(bytes));
@@ -46,6 +49,12 @@ pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
     let mut reader = dec
         .read_info()
         .map_err(|e| anyhow!("{what}: not a readable PNG: {e}"))?;
+    // The header's size is only a claim: refuse absurd ones before allocating for them (found by
+    // fuzzing: a 60-byte file asked for 190 GB).
+    let (hw, hh) = (reader.info().width as u64, reader.info().height as u64);
+    if hw * hh > MAX_PNG_PIXELS {
+        bail!("{what}: PNG claims {hw}x{hh} pixels, more than the {MAX_PNG_PIXELS} allowed");
+    }
     let mut buf = vec![
         0u8;
         reader
@@ -115,6 +124,17 @@ fn decode_npy<T: npyz::Deserialize>(
     if npy.order() != npyz::Order::C {
         bail!("{what}: Fortran-order arrays are not supported");
     }
+    // The header's shape is a claim: it must fit in the bytes that follow.
+    let claimed = shape
+        .iter()
+        .try_fold(1u64, |a, &s| a.checked_mul(s as u64))
+        .and_then(|n| n.checked_mul(std::mem::size_of::<T>().max(1) as u64));
+    if claimed.is_none_or(|n| n > bytes.len() as u64) {
+        bail!(
+            "{what}: shape {shape:?} does not fit in a {}-byte file",
+            bytes.len()
+        );
+    }
     let data: Vec<T> = npy
         .into_vec()
         .with_context(|| format!("{what}: expected {kind} data"))?;
@@ -136,6 +156,30 @@ pub fn decode_npy_u8(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Regression (fuzzing): a PNG whose header claims 100000 × 100000 pixels is an error, not
+    /// an allocation failure.
+    #[test]
+    fn png_with_absurd_header_size_is_an_error() {
+        let mut png = encode_png(2, 2, 1, &[0, 1, 2, 3]).unwrap();
+        // IHDR starts at byte 8 (length) + 4 (type); width and height follow.
+        png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let err = decode_png(&png, "huge.png").unwrap_err().to_string();
+        assert!(err.contains("huge.png"), "{err}");
+        let crash = include_bytes!(
+            "../../../fuzz/corpus/png/crash-28cabc6d4b2249445c21ba63450cbc83f64db075"
+        );
+        assert!(decode_png(crash, "crash.png").is_err());
+    }
+
+    #[test]
+    fn npy_whose_shape_exceeds_its_bytes_is_an_error() {
+        let mut b = encode_npy_f32(&[2, 3], &[0.0; 6]).unwrap();
+        b.truncate(b.len() - 4);
+        let err = decode_npy_f32(&b, "short.npy", 2).unwrap_err().to_string();
+        assert!(err.contains("short.npy"), "{err}");
+    }
 
     #[test]
     fn png_and_npy_round_trip() {

@@ -1,0 +1,420 @@
+//! The reliability benches (`npf bench crash-soak | corruption | concurrency`): the `ci` study
+//! run by child `npf` processes on a scratch store, with SIGKILLs, injected damage and several
+//! runners at once. Every run after a fault is `--locked`, so "the artifacts equal the lock's"
+//! is checked by the runner itself; the benches count what happened and print figures (see
+//! RELIABILITY.md for what they show). They never touch the project's store or lock.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+
+use crate::bench::Figure;
+
+/// SplitMix64: seeded choices (kill times, victims), the same on every machine.
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    fn below(&mut self, n: u64) -> u64 {
+        self.next() % n.max(1)
+    }
+}
+
+struct Scratch(PathBuf);
+impl Scratch {
+    fn new(tag: &str) -> Result<Scratch> {
+        let d = std::env::temp_dir().join(format!("npf-{tag}-{}", std::process::id()));
+        remove(&d);
+        std::fs::create_dir_all(&d)?;
+        Ok(Scratch(d))
+    }
+}
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        remove(&self.0);
+    }
+}
+fn remove(d: &Path) {
+    for (_, p) in flow::store::walk_files(d).unwrap_or_default() {
+        let _ = flow::store::make_writable(&p);
+    }
+    let _ = std::fs::remove_dir_all(d);
+}
+
+/// `npf run ci --locked --json --no-report --store S` as a child process.
+fn spawn_run(store: &Path, extra: &[&str]) -> Result<Child> {
+    Command::new(std::env::current_exe()?)
+        .args(["run", "ci", "--locked", "--json", "--no-report", "--store"])
+        .arg(store)
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .context("spawning npf run")
+}
+
+/// A finished run: exit code, per-node lines and the summary line.
+struct RunOut {
+    ok: bool,
+    nodes: Vec<serde_json::Value>,
+    summary: serde_json::Value,
+    stderr: String,
+}
+fn finish(child: Child) -> Result<RunOut> {
+    let out = child.wait_with_output()?;
+    let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect();
+    let (summary, nodes): (Vec<_>, Vec<_>) =
+        lines.into_iter().partition(|v| v.get("ran").is_some());
+    Ok(RunOut {
+        ok: out.status.success(),
+        nodes,
+        summary: summary.into_iter().next().unwrap_or_default(),
+        stderr: String::from_utf8_lossy(&out.stderr).into_owned(),
+    })
+}
+fn run_ci(store: &Path) -> Result<RunOut> {
+    finish(spawn_run(store, &[])?)
+}
+
+fn fig(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
+    Figure {
+        case: case.into(),
+        metric,
+        value,
+        unit,
+    }
+}
+
+/// Kills `npf run ci` with SIGKILL at seeded random moments, `kills` times. After each kill:
+/// `verify --store` must pass, the next run must complete and equal the lock. Before each run a
+/// seeded half of the records is deleted, so that there is work to interrupt.
+pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
+    let dir = Scratch::new("crash-soak")?;
+    let store = dir.0.join("store");
+    let t0 = Instant::now();
+    let first = run_ci(&store)?;
+    if !first.ok {
+        bail!("crash-soak: the first ci run failed:\n{}", first.stderr);
+    }
+    let full_ms = t0.elapsed().as_secs_f64() * 1e3;
+    let mut rng = Rng(seed);
+    let (mut done_kills, mut recoveries, mut corrupt_used, mut verify_failures) = (0, 0, 0, 0);
+    let (mut redo_ms, mut attempts) = (0.0, 0);
+    while done_kills < kills {
+        attempts += 1;
+        if attempts > kills * 4 + 10 {
+            bail!("crash-soak: runs keep finishing before their kill; the study is too quick");
+        }
+        let nodes_dir = store.join("nodes");
+        let mut records: Vec<PathBuf> = std::fs::read_dir(&nodes_dir)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .collect();
+        records.sort();
+        for r in records {
+            if rng.below(2) == 0 {
+                let _ = flow::store::make_writable(&r);
+                std::fs::remove_file(&r)?;
+            }
+        }
+        let mut child = spawn_run(&store, &[])?;
+        let wait = Duration::from_millis(rng.below((full_ms * 0.6) as u64 + 1));
+        std::thread::sleep(wait);
+        let killed = child.try_wait()?.is_none();
+        if killed {
+            child.kill()?; // SIGKILL
+        }
+        let _ = child.wait();
+        if !killed {
+            continue;
+        }
+        done_kills += 1;
+        // Nodes in flight when killed: their staging folders are named by key.
+        let in_flight: HashSet<String> = std::fs::read_dir(store.join("tmp"))
+            .map(|rd| {
+                rd.filter_map(|e| e.ok())
+                    .filter_map(|e| e.file_name().to_str()?.split('.').next().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let check = flow::cli::check_store(&store)?;
+        if !check.problems.is_empty() {
+            verify_failures += 1;
+            eprintln!("crash-soak: after kill {done_kills}: {:?}", check.problems);
+        }
+        let rec = run_ci(&store)?;
+        if rec.ok {
+            recoveries += 1;
+        } else {
+            eprintln!(
+                "crash-soak: recovery after kill {done_kills} failed:\n{}",
+                rec.stderr
+            );
+        }
+        if rec.stderr.contains("differs from") {
+            corrupt_used += 1;
+        }
+        for n in &rec.nodes {
+            let ran = n.get("status").and_then(|s| s.as_str()) == Some("ran");
+            let key = n.get("key").and_then(|k| k.as_str()).unwrap_or("");
+            if ran && in_flight.contains(key) {
+                redo_ms += n.get("elapsed_ms").and_then(|e| e.as_f64()).unwrap_or(0.0);
+            }
+        }
+    }
+    let final_check = flow::cli::check_store(&store)?;
+    Ok(vec![
+        fig("ci", "kills", done_kills as f64, "count"),
+        fig("ci", "recoveries", recoveries as f64, "count"),
+        fig("ci", "corrupt_used", corrupt_used as f64, "count"),
+        fig("ci", "verify_failures", verify_failures as f64, "count"),
+        fig(
+            "ci",
+            "redo_ms_per_kill",
+            redo_ms / done_kills.max(1) as f64,
+            "ms",
+        ),
+        fig("ci", "full_run_ms", full_ms, "ms"),
+        fig(
+            "ci",
+            "final_problems",
+            final_check.problems.len() as f64,
+            "count",
+        ),
+    ])
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Fault {
+    FlipByte,
+    Truncate,
+    DeleteBlob,
+    GarbleRecord,
+    TruncateRecord,
+}
+const FAULTS: [Fault; 5] = [
+    Fault::FlipByte,
+    Fault::Truncate,
+    Fault::DeleteBlob,
+    Fault::GarbleRecord,
+    Fault::TruncateRecord,
+];
+
+/// Injects `faults` single faults (one at a time) into a complete `ci` store: bytes flipped in,
+/// truncation and deletion of blobs; garbled and truncated records. Each must be found by
+/// `verify --store` and by the next run (which reports it, recomputes and equals the lock).
+pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
+    let dir = Scratch::new("corruption")?;
+    let store_dir = dir.0.join("store");
+    let first = run_ci(&store_dir)?;
+    if !first.ok {
+        bail!("corruption: the first ci run failed:\n{}", first.stderr);
+    }
+    let store = flow::Store::open(&store_dir)?;
+    let mut rng = Rng(seed);
+    let (mut found_verify, mut found_run, mut recovered, mut corrupt_used) = (0, 0, 0, 0);
+    let mut false_alarms = 0;
+    let mut per_kind = [[0usize; 2]; 5];
+    for i in 0..faults {
+        let kind = FAULTS[i % FAULTS.len()];
+        let mut keys = store.list_records()?;
+        keys.sort();
+        let key = keys[rng.below(keys.len() as u64) as usize].clone();
+        let rec = store
+            .read_record(&key)
+            .ok()
+            .flatten()
+            .context("a record of the complete store is unreadable")?;
+        let outs: Vec<_> = rec.outputs.iter().filter(|(_, e)| e.size > 1).collect();
+        let record_path = store.record_path(&key);
+        let (target, what) = match kind {
+            Fault::GarbleRecord | Fault::TruncateRecord => (record_path.clone(), key.clone()),
+            _ => {
+                if outs.is_empty() {
+                    continue;
+                }
+                let (_, e) = outs[rng.below(outs.len() as u64) as usize];
+                let p = store.blob_path(&e.hash);
+                (p.clone(), p.display().to_string())
+            }
+        };
+        flow::store::make_writable(&target)?;
+        match kind {
+            Fault::FlipByte => {
+                let mut b = std::fs::read(&target)?;
+                let at = rng.below(b.len() as u64) as usize;
+                b[at] ^= 1 << rng.below(8);
+                std::fs::write(&target, b)?;
+            }
+            Fault::Truncate | Fault::TruncateRecord => {
+                let len = std::fs::metadata(&target)?.len();
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .open(&target)?
+                    .set_len(len / 2)?;
+            }
+            Fault::DeleteBlob => std::fs::remove_file(&target)?,
+            Fault::GarbleRecord => {
+                let mut b = std::fs::read(&target)?;
+                let at = rng.below(b.len() as u64) as usize;
+                b[at] = b'#';
+                std::fs::write(&target, b)?;
+            }
+        }
+        let check = flow::cli::check_store(&store_dir)?;
+        let by_verify = check.problems.iter().any(|p| p.contains(&what));
+        let run = run_ci(&store_dir)?;
+        let damaged: Vec<String> = run
+            .summary
+            .get("damaged")
+            .and_then(|d| d.as_array())
+            .map(|d| {
+                d.iter()
+                    .filter_map(|x| x.as_str().map(String::from))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let by_run = damaged
+            .iter()
+            .any(|d| d.contains(&what) || d.contains(&key));
+        false_alarms += damaged
+            .iter()
+            .filter(|d| !(d.contains(&what) || d.contains(&key)))
+            .count();
+        found_verify += usize::from(by_verify);
+        found_run += usize::from(by_run);
+        per_kind[i % FAULTS.len()][0] += 1;
+        per_kind[i % FAULTS.len()][1] += usize::from(by_verify && by_run);
+        recovered += usize::from(run.ok);
+        corrupt_used += usize::from(run.stderr.contains("differs from"));
+        if !(by_verify && by_run && run.ok) {
+            eprintln!("corruption: {kind:?} of {what}: verify {by_verify}, run {by_run} ({damaged:?}), run ok {}", run.ok);
+        }
+    }
+    let mut figs = vec![
+        fig("ci", "injected", faults as f64, "count"),
+        fig("ci", "detected_by_verify", found_verify as f64, "count"),
+        fig("ci", "detected_on_use", found_run as f64, "count"),
+        fig(
+            "ci",
+            "detected_pct",
+            100.0 * found_verify.min(found_run) as f64 / faults.max(1) as f64,
+            "%",
+        ),
+        fig("ci", "recovered", recovered as f64, "count"),
+        fig("ci", "corrupt_used", corrupt_used as f64, "count"),
+        fig("ci", "false_alarms", false_alarms as f64, "count"),
+    ];
+    for (k, [n, ok]) in FAULTS.iter().zip(per_kind) {
+        figs.push(Figure {
+            case: format!("{k:?}"),
+            metric: "detected_of_injected",
+            value: if n == 0 {
+                f64::NAN
+            } else {
+                ok as f64 / n as f64
+            },
+            unit: "fraction",
+        });
+    }
+    Ok(figs)
+}
+
+/// 2 and 4 `npf run` processes at once on one fresh store (ci, and ci limited to a stage, so
+/// they overlap): every node is computed once and every process succeeds. Then a store whose
+/// every node holds a stale lock of a dead process: the run takes them over and completes.
+pub fn concurrency() -> Result<Vec<Figure>> {
+    let mut figs = Vec::new();
+    let dir = Scratch::new("concurrency")?;
+    let reference = run_ci(&dir.0.join("reference"))?;
+    if !reference.ok {
+        bail!(
+            "concurrency: the reference ci run failed:\n{}",
+            reference.stderr
+        );
+    }
+    let computed = |r: &RunOut| r.summary.get("ran").and_then(|v| v.as_u64()).unwrap_or(0);
+    let stage_nodes = computed(&reference);
+    for procs in [2usize, 4] {
+        let store = dir.0.join(format!("store-{procs}"));
+        let t0 = Instant::now();
+        let children: Vec<Child> = (0..procs)
+            .map(|i| {
+                if i % 2 == 1 {
+                    spawn_run(&store, &["--only", "train"])
+                } else {
+                    spawn_run(&store, &[])
+                }
+            })
+            .collect::<Result<_>>()?;
+        let outs: Vec<RunOut> = children.into_iter().map(finish).collect::<Result<_>>()?;
+        let wall = t0.elapsed().as_secs_f64();
+        let total: u64 = outs.iter().map(computed).sum();
+        let all_ok = outs.iter().all(|o| o.ok);
+        for o in outs.iter().filter(|o| !o.ok) {
+            eprintln!("concurrency: a process failed:\n{}", o.stderr);
+        }
+        let case = format!("{procs}_processes");
+        figs.push(fig(&case, "nodes", stage_nodes as f64, "count"));
+        figs.push(fig(&case, "computed", total as f64, "count"));
+        figs.push(fig(
+            &case,
+            "duplicates",
+            total as f64 - stage_nodes as f64,
+            "count",
+        ));
+        figs.push(fig(
+            &case,
+            "all_succeeded",
+            f64::from(u8::from(all_ok)),
+            "bool",
+        ));
+        figs.push(fig(&case, "wall_s", wall, "s"));
+    }
+    // Stale locks: every node of the study locked by a process that is gone.
+    let store = dir.0.join("stale");
+    let st = flow::Store::open(&store)?;
+    let dead = Command::new("true").spawn()?;
+    let pid = dead.id();
+    let mut dead = dead;
+    dead.wait()?;
+    for n in &reference.nodes {
+        if let Some(k) = n.get("key").and_then(|k| k.as_str()) {
+            std::fs::write(
+                st.lock_path(k),
+                format!("{} {pid} stale-test\n", flow::store::hostname()),
+            )?;
+        }
+    }
+    let t0 = Instant::now();
+    let out = finish(spawn_run(&store, &[])?)?;
+    figs.push(fig(
+        "stale_locks",
+        "locks",
+        reference.nodes.len() as f64,
+        "count",
+    ));
+    figs.push(fig(
+        "stale_locks",
+        "run_succeeded",
+        f64::from(u8::from(out.ok)),
+        "bool",
+    ));
+    figs.push(fig(
+        "stale_locks",
+        "wall_s",
+        t0.elapsed().as_secs_f64(),
+        "s",
+    ));
+    Ok(figs)
+}
