@@ -15,7 +15,7 @@ for t in $(cargo fuzz list); do
   echo "fuzz: $t for ${secs}s"
   rc=0
   cargo fuzz run -s none -O "$t" "$scratch/$t" "fuzz/corpus/$t" -- \
-    -max_total_time="$secs" -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 \
+    -max_total_time="$secs" -timeout=10 -rss_limit_mb=2048 -max_len=65536 -print_final_stats=1 \
     >"$scratch/$t.log" 2>&1 || rc=$?
   grep -E "^stat::(number_of_executed_units|new_units_added)" "$scratch/$t.log" || true
   if [ "$rc" -ne 0 ]; then

@@ -503,8 +503,14 @@ fn ablation_bars(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> 
         cv.line((20.0, y), (w as f64 - 10.0, y), [225, 225, 225]);
     }
     type Metric = fn(&super::Row) -> f64;
+    // The loss ablation's field is position-only: its success is by position.
+    let sr: Metric = if study == "loss_ablation" {
+        |r| r.sr_position
+    } else {
+        |r| r.sr
+    };
     let bars: [([u8; 3], Metric); 3] = [
-        (PALETTE[0].0, |r| r.sr),
+        (PALETTE[0].0, sr),
         (PALETTE[2].0, |r| r.cf_gt),
         (PALETTE[3].0, |r| r.stall),
     ];
@@ -527,8 +533,9 @@ fn ablation_bars(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> 
         title: format!("Ablation bars, {study}"),
         file,
         caption: format!(
-            "Per variant, left to right: {}. Bars: blue SR, green CF_GT, red stall (fractions; grid lines at 0.25, 0.5, 0.75, 1).",
-            order.join("; ")
+            "Per variant, left to right: {}. Bars: blue SR{}, green CF_GT, red stall (fractions; grid lines at 0.25, 0.5, 0.75, 1).",
+            order.join("; "),
+            if study == "loss_ablation" { " (by position)" } else { "" }
         ),
     }))
 }

@@ -109,6 +109,32 @@ pub fn encode_npy_u8(shape: &[usize], data: &[u8]) -> Result<Vec<u8>> {
     encode_npy(shape, data)
 }
 
+/// Checks the header is the plain dict numpy writes (one `{`, one shape tuple, no nesting)
+/// before npyz parses it: its parser takes exponential time on nested brackets (found by
+/// fuzzing: a 150-byte header of `{{{{` ran for minutes).
+fn check_npy_header(bytes: &[u8], what: &str) -> Result<()> {
+    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
+        bail!("{what}: not a .npy file (no magic)");
+    }
+    let (len, start): (usize, usize) = match bytes[6] {
+        1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
+        2 | 3 if bytes.len() >= 12 => (
+            u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize,
+            12,
+        ),
+        v => bail!("{what}: .npy version {v} is not supported"),
+    };
+    let header = bytes
+        .get(start..start.saturating_add(len))
+        .ok_or_else(|| anyhow!("{what}: .npy header runs past the end of the file"))?;
+    let count = |c: u8| header.iter().filter(|&&b| b == c).count();
+    if count(b'{') != 1 || count(b'}') != 1 || count(b'(') > 1 || count(b')') > 1 || count(b'[') > 0
+    {
+        bail!("{what}: malformed .npy header (expected a plain dict with one shape tuple)");
+    }
+    Ok(())
+}
+
 /// Decodes a C-order `.npy` with `ndim` axes; `what` names the file in errors.
 fn decode_npy<T: npyz::Deserialize>(
     bytes: &[u8],
@@ -116,6 +142,7 @@ fn decode_npy<T: npyz::Deserialize>(
     ndim: usize,
     kind: &str,
 ) -> Result<(Vec<usize>, Vec<T>)> {
+    check_npy_header(bytes, what)?;
     let npy = npyz::NpyFile::new(bytes).with_context(|| format!("{what}: not a .npy file"))?;
     let shape: Vec<usize> = npy.shape().iter().map(|&s| s as usize).collect();
     if shape.len() != ndim {
@@ -171,6 +198,16 @@ mod tests {
             "../../../fuzz/corpus/png/crash-28cabc6d4b2249445c21ba63450cbc83f64db075"
         );
         assert!(decode_png(crash, "crash.png").is_err());
+    }
+
+    /// Regression (fuzzing): nested brackets in a header are refused at once, not parsed for
+    /// minutes.
+    #[test]
+    fn npy_with_nested_header_is_refused_quickly() {
+        let crash = include_bytes!("../../../fuzz/corpus/npy/timeout-b8b27c0ab3b1fab560eb873a2e45cb0b9350aeb8");
+        let t0 = std::time::Instant::now();
+        assert!(decode_npy_u8(crash, "slow.npy", 3).is_err());
+        assert!(t0.elapsed().as_secs_f64() < 1.0);
     }
 
     #[test]
