@@ -64,10 +64,11 @@ pub fn run(b: BenchArgs) -> Result<i32> {
         "train-step" => train_step(),
         "field-eval" => field_eval(),
         "navfn" => navfn(),
+        "plan" => crate::bench_plan::plan(&stages::registry())?,
         "crash-soak" => crate::reliability::crash_soak(b.kills, b.seed)?,
         "corruption" => crate::reliability::corruption(b.faults, b.seed)?,
         "concurrency" => crate::reliability::concurrency()?,
-        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval, navfn, crash-soak, corruption, concurrency)"),
+        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval, navfn, plan, crash-soak, corruption, concurrency)"),
     };
     print(&b.name, &figures, b.json);
     Ok(0)

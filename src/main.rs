@@ -2,6 +2,7 @@
 //! the few commands of its own (`report`, `ur10`, `bench`) are in their own modules.
 
 mod bench;
+mod bench_plan;
 mod reliability;
 mod report;
 mod ur10;

@@ -47,6 +47,22 @@ impl Default for PlanNpfParams {
 
 pub struct PlanNpf;
 
+/// One query: descent on the field from a start to the goal pose.
+pub fn plan_one(
+    eval: &PsiEval,
+    s: &geom::grasp::Start,
+    goal: &([f64; 3], [f64; 4]),
+    cfg: &PlanConfig,
+) -> PlanResult {
+    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let m = q.to_rotation_matrix();
+        let rot: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
+        let (_, gx, gr) = eval.se3(&[x[0] as f32, x[1] as f32, x[2] as f32], &rot);
+        (gx.map(|v| v as f64), gr.map(|v| v as f64))
+    };
+    descend(&grad, &(s.position, s.quat_wxyz), goal, cfg)
+}
+
 impl TypedStage for PlanNpf {
     type Params = PlanNpfParams;
     const NAME: &'static str = "plan_npf";
@@ -58,19 +74,12 @@ impl TypedStage for PlanNpf {
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let eval = PsiEval::new(&model);
-        let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
-            let m = q.to_rotation_matrix();
-            let rot: [[f32; 3]; 3] =
-                std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
-            let (_, gx, gr) = eval.se3(&[x[0] as f32, x[1] as f32, x[2] as f32], &rot);
-            (gx.map(|v| v as f64), gr.map(|v| v as f64))
-        };
         let goal = (grasp.position, grasp.quat_wxyz);
         let results: Vec<(StartPlan, f64)> = starts
             .par_iter()
             .map(|s| {
                 let t0 = std::time::Instant::now();
-                let plan = descend(&grad, &(s.position, s.quat_wxyz), &goal, &p.planner);
+                let plan = plan_one(&eval, s, &goal, &p.planner);
                 (
                     StartPlan {
                         start_id: s.id,

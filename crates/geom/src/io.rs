@@ -204,7 +204,9 @@ mod tests {
     /// minutes.
     #[test]
     fn npy_with_nested_header_is_refused_quickly() {
-        let crash = include_bytes!("../../../fuzz/corpus/npy/timeout-b8b27c0ab3b1fab560eb873a2e45cb0b9350aeb8");
+        let crash = include_bytes!(
+            "../../../fuzz/corpus/npy/timeout-b8b27c0ab3b1fab560eb873a2e45cb0b9350aeb8"
+        );
         let t0 = std::time::Instant::now();
         assert!(decode_npy_u8(crash, "slow.npy", 3).is_err());
         assert!(t0.elapsed().as_secs_f64() < 1.0);

@@ -1,0 +1,132 @@
+//! `npf bench plan`: per-query planning time of plan_npf (the demo's distilled field) and of
+//! RRT* on the reconstructed and the ground-truth geometry, on `book`'s starts, one core. The
+//! inputs come from the default store (run `npf run demo` first); RRT* also reports iterations
+//! per second and how far its path cost at the default budget is from its cost at 4× the budget.
+
+use anyhow::{Context, Result};
+use flow::results::Results;
+
+use crate::bench::Figure;
+
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(((v.len() as f64 - 1.0) * q).round() as usize)
+        .copied()
+        .unwrap_or(f64::NAN)
+}
+
+fn fig(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
+    Figure {
+        case: case.into(),
+        metric,
+        value,
+        unit,
+    }
+}
+
+pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
+    let common = flow::cli::Common {
+        pipeline: "pipeline.ron".into(),
+        lock: None,
+        json: false,
+    };
+    let ctx = flow::cli::load(&common, registry)?;
+    let store = flow::Store::open(&flow::cli::store_dir(&None, &common))?;
+    let lock = flow::lock::LockFile::read(&ctx.lock_path)?;
+    let res = Results::open(&ctx.plan, &store, &lock, "demo")?;
+    let node = |name: &str| {
+        ctx.plan
+            .find(name)
+            .with_context(|| format!("no node `{name}` in pipeline.ron"))
+    };
+    let files = |n| {
+        res.get_verified(n)
+            .map(|f| f.files)
+            .context("bench plan reads the demo's artifacts: run `npf run demo` first")
+    };
+    let plan_npf = node("plan_npf_nav[scene=book]")?;
+    let model = stages::train::load_model(&files(res.input(plan_npf, "model").context("model")?)?)?;
+    let starts =
+        stages::starts::read_starts(&files(res.input(plan_npf, "starts").context("starts")?)?)?;
+    let grasp = stages::grasp::read_grasp(&files(res.input(plan_npf, "grasp").context("grasp")?)?)?;
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let mut figs = Vec::new();
+    pool.install(|| -> Result<()> {
+        // plan_npf: every start, 5 repetitions.
+        let eval = field::eval::PsiEval::new(&model);
+        let goal = (grasp.position, grasp.quat_wxyz);
+        let cfg = field::plan::PlanConfig::default();
+        let mut ms = Vec::new();
+        for _ in 0..5 {
+            for s in &starts {
+                let t0 = std::time::Instant::now();
+                let r = stages::plan_npf::plan_one(&eval, s, &goal, &cfg);
+                std::hint::black_box(r);
+                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        figs.push(fig("npf", "median_ms", quantile(&mut ms, 0.5), "ms"));
+        figs.push(fig("npf", "p90_ms", quantile(&mut ms, 0.9), "ms"));
+        for (case, step) in [
+            ("rrt_recon", "plan_rrt_recon[scene=book]"),
+            ("rrt_gt", "plan_rrt_gt[scene=book]"),
+        ] {
+            let n = node(step)?;
+            let (_, flat) = geom::io::decode_npy_f32(
+                &files(res.input(n, "geometry").context("geometry")?)?
+                    .read("surface_points.npy")?,
+                "surface_points.npy",
+                2,
+            )?;
+            let pts: Vec<[f64; 3]> = flat
+                .chunks(3)
+                .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
+                .collect();
+            let cfg = geom::rrt::RrtConfig::default();
+            let checker = geom::rrt::Checker::new(&pts, cfg.margin, cfg.floor);
+            let mut ms = Vec::new();
+            let (mut cost1, mut cost4, mut both) = (0.0, 0.0, 0usize);
+            for s in &starts {
+                let t0 = std::time::Instant::now();
+                let r1 =
+                    geom::rrt::rrt_star(&checker, s.position, grasp.position, &cfg, s.id as u64);
+                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+                let big = geom::rrt::RrtConfig {
+                    iterations: cfg.iterations * 4,
+                    ..cfg.clone()
+                };
+                let r4 =
+                    geom::rrt::rrt_star(&checker, s.position, grasp.position, &big, s.id as u64);
+                if r1.path.is_some() && r4.path.is_some() {
+                    cost1 += r1.cost;
+                    cost4 += r4.cost;
+                    both += 1;
+                }
+            }
+            let total_s: f64 = ms.iter().sum::<f64>() / 1e3;
+            figs.push(fig(case, "median_ms", quantile(&mut ms, 0.5), "ms"));
+            figs.push(fig(case, "p90_ms", quantile(&mut ms, 0.9), "ms"));
+            figs.push(fig(
+                case,
+                "iters_per_s",
+                (cfg.iterations * starts.len()) as f64 / total_s.max(1e-9),
+                "1/s",
+            ));
+            figs.push(fig(
+                case,
+                "budget_iterations",
+                cfg.iterations as f64,
+                "count",
+            ));
+            figs.push(fig(
+                case,
+                "cost_gap_to_4x_pct",
+                100.0 * (cost1 - cost4) / cost4.max(1e-12),
+                "%",
+            ));
+            figs.push(fig(case, "starts_solved_both", both as f64, "count"));
+        }
+        Ok(())
+    })?;
+    Ok(figs)
+}
