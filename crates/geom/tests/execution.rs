@@ -190,3 +190,56 @@ fn audit_against_hand_made_paths_with_known_answers() {
         "the swing should pass through the wall part of the time: {hits}"
     );
 }
+
+/// A plan whose tool orientation sweeps past the wrist singularity (θ5 = 0, joints 4 and 6
+/// aligned) at a small miss angle: joints 4 and 6 must swing by about π within a couple of
+/// interpolation steps, so the executor refuses with the jump reason. The same sweep at a large
+/// miss angle is executed: the refusal is the singularity's.
+#[test]
+fn a_plan_through_the_wrist_singularity_is_refused_with_its_reason() {
+    use nalgebra::{Isometry3, Translation3, Unit, UnitQuaternion};
+    let s = scene();
+    let q_s = [
+        std::f64::consts::PI,
+        -std::f64::consts::FRAC_PI_2,
+        std::f64::consts::FRAC_PI_2,
+        -std::f64::consts::FRAC_PI_2,
+        0.0,
+        0.0,
+    ];
+    let frames = geom::ur10::fk_frames(&q_s);
+    let axis = |k: usize| frames[k].fixed_view::<3, 1>(0, 2).into_owned();
+    // Joint 5 turns about z of frame 4, joint 6 about z of frame 5; the miss axis is normal to
+    // both, through joint 5's origin (robot base frame).
+    let n = Unit::new_normalize(axis(4).cross(&axis(5)));
+    let c = frames[4].fixed_view::<3, 1>(0, 3).into_owned();
+    let tool = Isometry3::translation(0.0, 0.0, s.gripper.tcp_offset);
+    let sweep = |miss: f64| {
+        let r = UnitQuaternion::from_axis_angle(&n, miss);
+        let flange = |t5: f64| {
+            let mut q = q_s;
+            q[4] = t5;
+            let f = geom::ur10::fk(&q);
+            Isometry3::from_parts(
+                Translation3::from(c + r * (f.translation.vector - c)),
+                r * f.rotation,
+            )
+        };
+        let (fa, fb) = (flange(0.3), flange(-0.3));
+        let world = |f: &Isometry3<f64>| pose_of(&(s.robot_base() * f * tool));
+        let mut seed = q_s;
+        seed[4] = 0.3;
+        let q0 = geom::ur10::ik_nearest(&fa, &seed).expect("the sweep's start is reachable");
+        execute(&s, &q0, &[world(&fa), world(&fb)], &ExecConfig::default())
+    };
+    let near = sweep(0.003);
+    let why = near
+        .refused
+        .expect("a sweep 0.003 rad past the singularity is refused");
+    assert!(
+        why.contains("joint jump") && why.contains("singularity"),
+        "{why}"
+    );
+    let far = sweep(0.4);
+    assert!(far.refused.is_none(), "{:?}", far.refused);
+}
