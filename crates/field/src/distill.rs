@@ -60,8 +60,12 @@ impl Default for DistillConfig {
             lr: 5e-4,
             clip: 1.0,
             seed: 0,
-            w_direction: 1.0,
-            w_progress: 1.0,
+            // 10, not 1: at weight 1 the SE(3) goal losses (kept on) dominate and the field
+            // stays nearly the image field's straight bowl; at 10 the planning-only CF_GT rose from
+            // 40 to 70 % (book) and 70 to 100 % (orange8), SR fell from 70 to 50 % and 90 to
+            // 80 % (10 starts per scene, a study over these weights).
+            w_direction: 10.0,
+            w_progress: 10.0,
             w_scale: 0.1,
             w_anchor: 10.0,
             anchor_radius: 0.1,
