@@ -34,6 +34,17 @@ pub struct Figure {
     pub unit: &'static str,
 }
 
+impl Figure {
+    pub fn new(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
+        Figure {
+            case: case.into(),
+            metric,
+            value,
+            unit,
+        }
+    }
+}
+
 pub fn print(bench: &str, figures: &[Figure], json: bool) {
     if json {
         for f in figures {

@@ -16,12 +16,7 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
 }
 
 fn fig(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
-    Figure {
-        case: case.into(),
-        metric,
-        value,
-        unit,
-    }
+    Figure::new(case, metric, value, unit)
 }
 
 pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {

@@ -88,12 +88,7 @@ fn run_ci(store: &Path) -> Result<RunOut> {
 }
 
 fn fig(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
-    Figure {
-        case: case.into(),
-        metric,
-        value,
-        unit,
-    }
+    Figure::new(case, metric, value, unit)
 }
 
 /// Kills `npf run ci` with SIGKILL at seeded random moments, `kills` times. After each kill:

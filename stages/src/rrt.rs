@@ -69,6 +69,19 @@ impl Default for PlanRrtParams {
 
 pub struct PlanRrt;
 
+/// The surface samples of a gt_geometry or recon node (`surface_points.npy`, N×3).
+pub fn read_surface_points(input: &flow::InputFiles) -> Result<Vec<[f64; 3]>> {
+    let (_, flat) = geom::io::decode_npy_f32(
+        &input.read("surface_points.npy")?,
+        &format!("{}: surface_points.npy", input.node_name),
+        2,
+    )?;
+    Ok(flat
+        .chunks(3)
+        .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
+        .collect())
+}
+
 impl TypedStage for PlanRrt {
     type Params = PlanRrtParams;
     const NAME: &'static str = "plan_rrt";
@@ -76,15 +89,7 @@ impl TypedStage for PlanRrt {
     const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp"];
 
     fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {
-        let (_, flat) = geom::io::decode_npy_f32(
-            &ctx.input("geometry")?.read("surface_points.npy")?,
-            "surface_points.npy",
-            2,
-        )?;
-        let pts: Vec<[f64; 3]> = flat
-            .chunks(3)
-            .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
-            .collect();
+        let pts = read_surface_points(ctx.input("geometry")?)?;
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let checker = Checker::new(&pts, p.rrt.margin, p.rrt.floor);
