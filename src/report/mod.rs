@@ -501,7 +501,7 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
         md.push_str(&navfn_table(&plan));
         md.push('\n');
     } else if study == "loss_ablation" {
-        md.push_str("## Loss-term ablation (paper Table: loss ablation)\n\nThe position-only field (`train.model.position_only`), as in the paper; each variant retrained; planning-only audit on the scene's starts (book has 10, all obstacle-blocked, so CF_GT and CF_GT blk coincide). Stall counts the planner's status, which for a field without orientation mostly means it stopped short of the orientation goal.\n\n");
+        md.push_str("## Loss-term ablation (paper Table: loss ablation)\n\nThe position-only field (`train.model.position_only`), as in the paper; each variant retrained; planning-only audit on the study's starts (book: 10 obstacle-blocked + 4 unblocked; the paper used 20 + 20). Stall counts the planner's status, which for a field without orientation mostly means it stopped short of the orientation goal.\n\n");
         md.push_str(&loss_table(&plan));
         md.push('\n');
     }
