@@ -128,14 +128,20 @@ impl Checker {
     /// clearance d, the next d − margin of the segment is valid by the triangle inequality, so
     /// the walk skips it (the floor is linear along the segment: its ends decide it).
     pub fn edge_valid(&self, a: &Point3<f64>, b: &Point3<f64>) -> bool {
+        self.edge_valid_from(a, None, b)
+    }
+    /// [`Checker::edge_valid`] with the clearance at `a` already known (RRT* keeps its nodes').
+    pub fn edge_valid_from(&self, a: &Point3<f64>, clear_a: Option<f64>, b: &Point3<f64>) -> bool {
         if a.z < self.floor || b.z < self.floor {
             return false;
         }
         let len = (b - a).norm();
         let mut t = 0.0;
         loop {
-            let p = a + (b - a) * (if len > 0.0 { t / len } else { 0.0 });
-            let d = self.clearance(&p);
+            let d = match (t == 0.0, clear_a) {
+                (true, Some(d)) => d,
+                _ => self.clearance(&(a + (b - a) * (if len > 0.0 { t / len } else { 0.0 }))),
+            };
             if d < self.margin {
                 return false;
             }
@@ -197,6 +203,99 @@ fn edge_cost(c: &Checker, a: &Point3<f64>, b: &Point3<f64>, cfg: &RrtConfig) -> 
 }
 
 /// RRT* from `start` to `goal`; deterministic for a seed.
+/// Tree nodes bucketed in cubic cells, for the nearest-node and radius queries of RRT*. Both
+/// return exactly what a linear scan over the nodes in index order returns (the lowest index
+/// among equally near nodes; the radius set in ascending index order).
+struct NodeGrid {
+    cell: f64,
+    cells: std::collections::HashMap<[i64; 3], Vec<usize>>,
+    lo: [i64; 3],
+    hi: [i64; 3],
+}
+
+impl NodeGrid {
+    fn new(cell: f64) -> NodeGrid {
+        NodeGrid {
+            cell,
+            cells: Default::default(),
+            lo: [i64::MAX; 3],
+            hi: [i64::MIN; 3],
+        }
+    }
+    fn key(&self, p: &Point3<f64>) -> [i64; 3] {
+        [
+            (p.x / self.cell).floor() as i64,
+            (p.y / self.cell).floor() as i64,
+            (p.z / self.cell).floor() as i64,
+        ]
+    }
+    fn insert(&mut self, i: usize, p: &Point3<f64>) {
+        let k = self.key(p);
+        for a in 0..3 {
+            self.lo[a] = self.lo[a].min(k[a]);
+            self.hi[a] = self.hi[a].max(k[a]);
+        }
+        self.cells.entry(k).or_default().push(i);
+    }
+    /// The node nearest `t` (squared distance, lowest index on ties).
+    fn nearest(&self, pts: &[Point3<f64>], t: &Point3<f64>) -> usize {
+        let c = self.key(t);
+        let mut best = (usize::MAX, f64::INFINITY);
+        for r in 0i64.. {
+            // Far from a small tree, ring after ring of empty cells costs more than the scan.
+            if ((2 * r + 1).pow(3) as usize) > 4 * pts.len() {
+                return pts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| (i, (p - t).norm_squared()))
+                    .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
+                    .0;
+            }
+            // Every cell at Chebyshev distance r from c.
+            for dx in -r..=r {
+                for dy in -r..=r {
+                    for dz in -r..=r {
+                        if dx.abs().max(dy.abs()).max(dz.abs()) != r {
+                            continue;
+                        }
+                        if let Some(v) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                            for &i in v {
+                                let d = (pts[i] - t).norm_squared();
+                                if d < best.1 || (d == best.1 && i < best.0) {
+                                    best = (i, d);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            // Nodes in farther rings are at least r cells away: strictly farther than best.
+            let bound = r as f64 * self.cell;
+            let covered = (0..3).all(|a| c[a] - r <= self.lo[a] && c[a] + r >= self.hi[a]);
+            if (best.0 != usize::MAX && best.1 < bound * bound) || covered {
+                return best.0;
+            }
+        }
+        unreachable!("the rings end once they cover every cell")
+    }
+    /// Nodes within `radius` (≤ the cell size) of `p`, in ascending index order.
+    fn within(&self, pts: &[Point3<f64>], p: &Point3<f64>, radius: f64) -> Vec<usize> {
+        let c = self.key(p);
+        let mut out = Vec::new();
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    if let Some(v) = self.cells.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
+                        out.extend(v.iter().copied().filter(|&i| (pts[i] - p).norm() <= radius));
+                    }
+                }
+            }
+        }
+        out.sort_unstable();
+        out
+    }
+}
+
 pub fn rrt_star(
     checker: &Checker,
     start: [f64; 3],
@@ -212,6 +311,11 @@ pub fn rrt_star(
     let mut children: Vec<Vec<usize>> = vec![Vec::new()];
     let mut cost = vec![0.0f64];
     let mut best_goal: Option<(usize, f64)> = None;
+    // Cells as large as the largest rewiring radius (2 steps): radius queries look at 3³ cells.
+    let mut grid = NodeGrid::new(cfg.step * 2.0);
+    grid.insert(0, &s);
+    // Clearance at each node: every edge check from a node starts there.
+    let mut clear = vec![checker.clearance(&s)];
     for _ in 0..cfg.iterations {
         let target = if rng.uniform() < cfg.goal_bias {
             g
@@ -222,11 +326,7 @@ pub fn rrt_star(
                 rng.range(cfg.bounds_min[2], cfg.bounds_max[2]),
             )
         };
-        let (near_i, _) = pts
-            .iter()
-            .enumerate()
-            .map(|(i, p)| (i, (p - target).norm_squared()))
-            .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a });
+        let near_i = grid.nearest(&pts, &target);
         let from = pts[near_i];
         let d = (target - from).norm();
         let new = if d > cfg.step {
@@ -234,36 +334,48 @@ pub fn rrt_star(
         } else {
             target
         };
-        if !checker.valid(&new) || !checker.edge_valid(&from, &new) {
+        let clear_new = checker.clearance(&new);
+        if !(new.z >= checker.floor && clear_new >= checker.margin)
+            || !checker.edge_valid_from(&from, Some(clear[near_i]), &new)
+        {
             continue;
         }
         let n = pts.len() as f64;
         let radius = (cfg.gamma * ((n + 1.0).ln() / (n + 1.0)).cbrt())
             .min(cfg.step * 2.0)
             .max(cfg.step);
-        let near: Vec<usize> = (0..pts.len())
-            .filter(|&i| (pts[i] - new).norm() <= radius)
-            .collect();
+        let near = grid.within(&pts, &new, radius);
         // Best parent among the near set.
         let mut bp = near_i;
         let mut bc = cost[near_i] + edge_cost(checker, &from, &new, cfg);
+        // The edge cost is at least the edge's length, so a candidate whose cost plus length
+        // cannot beat the best is skipped before its clearance queries (same result, exactly:
+        // rounding is monotonic).
         for &i in &near {
+            if cost[i] + (new - pts[i]).norm() >= bc {
+                continue;
+            }
             let c = cost[i] + edge_cost(checker, &pts[i], &new, cfg);
-            if c < bc && checker.edge_valid(&pts[i], &new) {
+            if c < bc && checker.edge_valid_from(&pts[i], Some(clear[i]), &new) {
                 bp = i;
                 bc = c;
             }
         }
         let ni = pts.len();
         pts.push(new);
+        clear.push(clear_new);
+        grid.insert(ni, &new);
         parent.push(bp);
         children.push(Vec::new());
         children[bp].push(ni);
         cost.push(bc);
         // Rewire.
         for &i in &near {
+            if bc + (pts[i] - new).norm() >= cost[i] {
+                continue;
+            }
             let c = bc + edge_cost(checker, &new, &pts[i], cfg);
-            if c < cost[i] && checker.edge_valid(&new, &pts[i]) {
+            if c < cost[i] && checker.edge_valid_from(&new, Some(clear_new), &pts[i]) {
                 let delta = cost[i] - c;
                 let old = parent[i];
                 children[old].retain(|&x| x != i);
@@ -279,7 +391,7 @@ pub fn rrt_star(
             }
         }
         // Goal connection.
-        if (new - g).norm() <= cfg.step && checker.edge_valid(&new, &g) {
+        if (new - g).norm() <= cfg.step && checker.edge_valid_from(&new, Some(clear_new), &g) {
             let c = cost[ni] + edge_cost(checker, &new, &g, cfg);
             if best_goal.map(|(_, b)| c < b).unwrap_or(true) {
                 best_goal = Some((ni, c));
@@ -308,6 +420,53 @@ pub fn rrt_star(
                 path: Some(path),
                 cost: c,
                 nodes: pts.len(),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The grid's queries return exactly the linear scans' answers (RRT*'s results depend on
+    /// them bit for bit), including on ties and far from a small tree.
+    #[test]
+    fn node_grid_queries_equal_linear_scans() {
+        let mut rng = Rng::new(5);
+        let mut grid = NodeGrid::new(0.1);
+        let mut pts = Vec::new();
+        for n in 0..600 {
+            // Every tenth point repeats an earlier one: equal distances, lowest index wins.
+            let p = if n % 10 == 9 {
+                pts[n / 2]
+            } else {
+                Point3::new(
+                    rng.range(0.0, 0.6),
+                    rng.range(-0.3, 0.3),
+                    rng.range(0.0, 0.4),
+                )
+            };
+            grid.insert(pts.len(), &p);
+            pts.push(p);
+            for _ in 0..5 {
+                let t = Point3::new(
+                    rng.range(-1.0, 2.0),
+                    rng.range(-1.0, 1.0),
+                    rng.range(-0.5, 1.0),
+                );
+                let linear = pts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, q)| (i, (q - t).norm_squared()))
+                    .fold((0, f64::INFINITY), |a, b| if b.1 < a.1 { b } else { a })
+                    .0;
+                assert_eq!(grid.nearest(&pts, &t), linear);
+                let r = rng.range(0.02, 0.1);
+                let within: Vec<usize> = (0..pts.len())
+                    .filter(|&i| (pts[i] - p).norm() <= r)
+                    .collect();
+                assert_eq!(grid.within(&pts, &p, r), within);
             }
         }
     }
