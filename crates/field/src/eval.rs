@@ -78,6 +78,19 @@ impl PsiEval {
                 let row = &w[i * out..(i + 1) * out];
                 let hi = h[i];
                 let d = [dh[0][i], dh[1][i], dh[2][i]];
+                if l > 0 && d.iter().all(|&v| v != 0.0) {
+                    // Dense tangents (every layer after the encoding): one pass over the row
+                    // for the value and the three tangents — the same sums in the same order.
+                    let [d0, d1, d2] = &mut dz;
+                    for o in 0..*out {
+                        let r = row[o];
+                        z[o] += hi * r;
+                        d0[o] += d[0] * r;
+                        d1[o] += d[1] * r;
+                        d2[o] += d[2] * r;
+                    }
+                    continue;
+                }
                 for o in 0..*out {
                     z[o] += hi * row[o];
                 }

@@ -174,7 +174,9 @@ pub struct RrtConfig {
 impl Default for RrtConfig {
     fn default() -> Self {
         RrtConfig {
-            iterations: 3000,
+            // The budget: at 4,000 the path cost is within 5 % of the cost at 16,000 on book
+            // (4.6 % recon, 4.5 % ground truth; 5.3 % and 5.4 % at 3,000) — `npf bench plan`.
+            iterations: 4000,
             step: 0.05,
             gamma: 0.6,
             goal_bias: 0.05,
@@ -194,6 +196,23 @@ pub struct RrtResult {
     pub path: Option<Vec<[f64; 3]>>,
     pub cost: f64,
     pub nodes: usize,
+}
+
+/// The edge cost with the clearance at `a` known: clearance is 1-Lipschitz, so when the
+/// midpoint is surely beyond `clearance_ref` (with a 1e-9 m slack for rounding) the penalty is
+/// exactly 0 and the midpoint query is skipped.
+fn edge_cost_from(
+    c: &Checker,
+    a: &Point3<f64>,
+    clear_a: f64,
+    b: &Point3<f64>,
+    cfg: &RrtConfig,
+) -> f64 {
+    let len = (b - a).norm();
+    if clear_a - 0.5 * len >= cfg.clearance_ref + 1e-9 {
+        return len;
+    }
+    edge_cost(c, a, b, cfg)
 }
 
 fn edge_cost(c: &Checker, a: &Point3<f64>, b: &Point3<f64>, cfg: &RrtConfig) -> f64 {
@@ -347,7 +366,7 @@ pub fn rrt_star(
         let near = grid.within(&pts, &new, radius);
         // Best parent among the near set.
         let mut bp = near_i;
-        let mut bc = cost[near_i] + edge_cost(checker, &from, &new, cfg);
+        let mut bc = cost[near_i] + edge_cost_from(checker, &from, clear[near_i], &new, cfg);
         // The edge cost is at least the edge's length, so a candidate whose cost plus length
         // cannot beat the best is skipped before its clearance queries (same result, exactly:
         // rounding is monotonic).
@@ -355,7 +374,7 @@ pub fn rrt_star(
             if cost[i] + (new - pts[i]).norm() >= bc {
                 continue;
             }
-            let c = cost[i] + edge_cost(checker, &pts[i], &new, cfg);
+            let c = cost[i] + edge_cost_from(checker, &pts[i], clear[i], &new, cfg);
             if c < bc && checker.edge_valid_from(&pts[i], Some(clear[i]), &new) {
                 bp = i;
                 bc = c;
@@ -374,7 +393,7 @@ pub fn rrt_star(
             if bc + (pts[i] - new).norm() >= cost[i] {
                 continue;
             }
-            let c = bc + edge_cost(checker, &new, &pts[i], cfg);
+            let c = bc + edge_cost_from(checker, &new, clear_new, &pts[i], cfg);
             if c < cost[i] && checker.edge_valid_from(&new, Some(clear_new), &pts[i]) {
                 let delta = cost[i] - c;
                 let old = parent[i];
