@@ -6,9 +6,7 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use flow::cli::Ctx;
 use flow::results::Results;
-use flow::Store;
 use geom::draw::Canvas;
 use petgraph::graph::NodeIndex;
 
@@ -114,26 +112,18 @@ fn scene_of(
     stages::common::scene_from(&get("scene")?.files, &get("meshes")?.files)
 }
 
-pub fn draw_all(
-    ctx: &Ctx,
-    store: &Store,
-    study: &str,
-    c: &Collected,
-    out: &Path,
-) -> Result<Vec<Fig>> {
-    let lock = flow::lock::LockFile::read(&ctx.lock_path)?;
-    let res = Results::open(&ctx.plan, store, &lock, study)?;
+pub fn draw_all(res: &Results, study: &str, c: &Collected, out: &Path) -> Result<Vec<Fig>> {
     let mut figs = Vec::new();
     let mut scenes: Vec<String> = c.nodes.keys().map(|k| k.0.clone()).collect();
     scenes.dedup();
     for scene in &scenes {
-        if let Some(f) = trajectories(&res, c, scene, out)? {
+        if let Some(f) = trajectories(res, c, scene, out)? {
             figs.push(f);
         }
-        if let Some(f) = potential(&res, c, scene, out)? {
+        if let Some(f) = potential(res, c, scene, out)? {
             figs.push(f);
         }
-        figs.extend(losses(&res, c, scene, out)?);
+        figs.extend(losses(res, c, scene, out)?);
     }
     if let Some(f) = ablation_bars(c, study, out)? {
         figs.push(f);

@@ -64,7 +64,7 @@ pub fn run(a: ReportArgs, registry: &flow::Registry) -> Result<i32> {
     if a.common.json {
         let rows = match &a.out {
             Some(out) => write_report(&ctx, &store, &study, out)?,
-            None => collect(&ctx, &store, &study)?.rows,
+            None => collect(&ctx, &open_results(&ctx, &store, &study)?, &study)?.rows,
         };
         for r in &rows {
             println!("{}", serde_json::to_string(r)?);
@@ -136,18 +136,13 @@ fn split(m: &MeanStd) -> (Option<f64>, Option<f64>) {
     (m.mean, m.std)
 }
 
-fn mean_std(xs: &[f64]) -> (Option<f64>, Option<f64>) {
-    if xs.is_empty() {
-        return (None, None);
-    }
-    let m = xs.iter().sum::<f64>() / xs.len() as f64;
-    let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64;
-    (Some(m), Some(v.sqrt()))
+/// The study's finished nodes, resolved once for the tables and the figures.
+fn open_results<'a>(ctx: &'a Ctx, store: &'a Store, study: &str) -> Result<Results<'a>> {
+    let lock = flow::lock::LockFile::read(&ctx.lock_path)?;
+    Results::open(&ctx.plan, store, &lock, study)
 }
 
-pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
-    let lock = flow::lock::LockFile::read(&ctx.lock_path)?;
-    let res = Results::open(&ctx.plan, store, &lock, study)?;
+pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
     type Key = (String, String, String, String);
     let mut order: Vec<Key> = Vec::new();
     let mut nodes: BTreeMap<Key, Vec<NodeIndex>> = BTreeMap::new();
@@ -219,7 +214,7 @@ pub fn collect(ctx: &Ctx, store: &Store, study: &str) -> Result<Collected> {
             .get(key)
             .map(|v| v.iter().map(|m| m / 1e3).collect())
             .unwrap_or_default();
-        let (plan_s, plan_s_std) = mean_std(&secs);
+        let (plan_s, plan_s_std) = split(&stages::audit::mean_std(&secs));
         rows.push(Row {
             study: study.to_string(),
             scene: key.0.clone(),
@@ -464,7 +459,8 @@ fn provenance(dir: &Path, lock: &Path) -> String {
 
 /// Writes README.md, results.csv, results.jsonl and the figures into `out`.
 pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Vec<Row>> {
-    let c = collect(ctx, store, study)?;
+    let res = open_results(ctx, store, study)?;
+    let c = collect(ctx, &res, study)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut rows: Vec<&Row> = c.rows.iter().collect();
     rows.sort_by_key(|r| (r.scene.clone(), method_rank(&r.method)));
@@ -515,7 +511,7 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
         md.push_str(&planning_table(&plan));
         md.push('\n');
     }
-    let figs = figures::draw_all(ctx, store, study, &c, out)?;
+    let figs = figures::draw_all(&res, study, &c, out)?;
     if !figs.is_empty() {
         md.push_str("## Figures\n\n");
         for f in &figs {

@@ -20,7 +20,8 @@ pub struct MeanStd {
     pub std: Option<f64>,
 }
 
-fn mean_std(xs: &[f64]) -> MeanStd {
+/// Mean and (population) standard deviation; both None for no values.
+pub fn mean_std(xs: &[f64]) -> MeanStd {
     if xs.is_empty() {
         return MeanStd::default();
     }
