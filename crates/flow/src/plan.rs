@@ -125,19 +125,34 @@ impl Plan {
             .filter(|n| want.contains(n))
             .collect())
     }
-    /// Restricts a node set to those of `stage` steps and what they need.
-    pub fn only_stage(&self, nodes: &[NodeIndex], stage: &str) -> Vec<NodeIndex> {
+    /// `roots` and every node upstream of them.
+    fn upstream_set(&self, roots: Vec<NodeIndex>) -> std::collections::HashSet<NodeIndex> {
         let mut keep = std::collections::HashSet::new();
-        let mut stack: Vec<NodeIndex> = nodes
-            .iter()
-            .copied()
-            .filter(|n| self.graph[*n].step == stage || self.graph[*n].stage == stage)
-            .collect();
+        let mut stack = roots;
         while let Some(n) = stack.pop() {
             if keep.insert(n) {
                 stack.extend(self.graph[n].inputs.iter().map(|(_, i)| *i));
             }
         }
+        keep
+    }
+    /// `roots` and everything they need, in topological order.
+    pub fn closure(&self, roots: &[NodeIndex]) -> Vec<NodeIndex> {
+        let keep = self.upstream_set(roots.to_vec());
+        self.all_nodes()
+            .into_iter()
+            .filter(|n| keep.contains(n))
+            .collect()
+    }
+    /// Restricts a node set to those of `stage` steps and what they need.
+    pub fn only_stage(&self, nodes: &[NodeIndex], stage: &str) -> Vec<NodeIndex> {
+        let keep = self.upstream_set(
+            nodes
+                .iter()
+                .copied()
+                .filter(|n| self.graph[*n].step == stage || self.graph[*n].stage == stage)
+                .collect(),
+        );
         nodes.iter().copied().filter(|n| keep.contains(n)).collect()
     }
 
@@ -183,19 +198,7 @@ impl Plan {
                     }
                 }
             }
-            // Close over upstream and sort.
-            let mut keep = std::collections::HashSet::new();
-            let mut stack = nodes;
-            while let Some(n) = stack.pop() {
-                if keep.insert(n) {
-                    stack.extend(plan.graph[n].inputs.iter().map(|(_, i)| *i));
-                }
-            }
-            let order = plan
-                .all_nodes()
-                .into_iter()
-                .filter(|n| keep.contains(n))
-                .collect();
+            let order = plan.closure(&nodes);
             plan.studies.insert(sname.to_string(), order);
             plan.targets.insert(sname.to_string(), targets);
         }

@@ -429,19 +429,7 @@ pub fn exec_node(plan: &Plan, name: &str, store: &Store, lock: &LockFile) -> Res
     let Some(ix) = plan.find(name) else {
         bail!("no node `{name}` in this pipeline (was pipeline.ron changed after submission?)")
     };
-    // The node and everything upstream, in topological order.
-    let mut keep = HashSet::new();
-    let mut stack = vec![ix];
-    while let Some(n) = stack.pop() {
-        if keep.insert(n) {
-            stack.extend(plan.node(n).inputs.iter().map(|(_, i)| *i));
-        }
-    }
-    let nodes: Vec<NodeIndex> = plan
-        .all_nodes()
-        .into_iter()
-        .filter(|n| keep.contains(n))
-        .collect();
+    let nodes = plan.closure(&[ix]);
     let states = resolve(plan, &nodes, store, lock);
     let missing: Vec<&str> = plan
         .node(ix)
