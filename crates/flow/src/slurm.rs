@@ -232,10 +232,8 @@ pub fn run(
             .into_iter()
             .collect();
         if o.dry_run {
-            let placeholder = format!("<job of {}>", node.name);
-            let deps: Vec<String> = deps;
             println!("# ---- {}\n{}", node.name, batch_script(plan, ix, &deps, o));
-            jobs.insert(ix, placeholder);
+            jobs.insert(ix, format!("<job of {}>", node.name));
             continue;
         }
         let id = sbatch(&batch_script(plan, ix, &deps, o))
@@ -272,21 +270,16 @@ pub fn run(
     let mut last_line = String::new();
     let started = Instant::now();
     loop {
-        if cancel.load(Ordering::SeqCst) {
-            let open: Vec<String> = submitted
-                .iter()
-                .filter(|s| !final_state.contains_key(&s.ix))
-                .map(|s| s.job.clone())
-                .collect();
-            scancel(&open);
-            report.cancelled = true;
-            break;
-        }
         let open: Vec<String> = submitted
             .iter()
             .filter(|s| !final_state.contains_key(&s.ix))
             .map(|s| s.job.clone())
             .collect();
+        if cancel.load(Ordering::SeqCst) {
+            scancel(&open);
+            report.cancelled = true;
+            break;
+        }
         if open.is_empty() {
             break;
         }
