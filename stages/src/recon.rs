@@ -110,21 +110,22 @@ impl TypedStage for Recon {
             }
             seen > 0 && on * 2 >= seen
         };
-        let mut surface = Vec::new();
-        for [i, j, k] in geom::voxel::boundary_voxels(&grid, &occ) {
-            let c = grid.centre(i, j, k);
-            if c.z < p.table_clearance || on_goal(&c) {
-                continue;
-            }
-            surface.push([c.x, c.y, c.z]);
-        }
-        // The same obstacles as an occupancy grid in hull's format: the reconstruction as
-        // navfn's geometry source (the navfn ablation). The table is not an obstacle here either.
+        // The obstacles as an occupancy grid in hull's format (goal and table top dropped): the
+        // reconstruction as navfn's geometry source (the navfn ablation). Its boundary voxels
+        // are the surface samples.
         let occupancy: Vec<u8> = (0..grid.len())
             .map(|n| {
                 let [i, j, k] = grid.ijk(n);
                 let c = grid.centre(i, j, k);
                 u8::from(occ[n] && c.z >= p.table_clearance && !on_goal(&c))
+            })
+            .collect();
+        let surface: Vec<[f64; 3]> = geom::voxel::boundary_voxels(&grid, &occ)
+            .into_iter()
+            .filter(|&[i, j, k]| occupancy[grid.idx(i, j, k)] == 1)
+            .map(|[i, j, k]| {
+                let c = grid.centre(i, j, k);
+                [c.x, c.y, c.z]
             })
             .collect();
         let hull_meta = crate::hull::hull_figures(grid.clone(), &occupancy, &bodies);
