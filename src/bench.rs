@@ -35,7 +35,12 @@ pub struct Figure {
 }
 
 impl Figure {
-    pub fn new(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
+    pub fn new(
+        case: impl Into<String>,
+        metric: &'static str,
+        value: f64,
+        unit: &'static str,
+    ) -> Figure {
         Figure {
             case: case.into(),
             metric,
@@ -187,24 +192,9 @@ fn noop() -> Result<Vec<Figure>> {
     let case = format!("nodes={}", layers * width);
     let _ = nodes;
     Ok(vec![
-        Figure {
-            case: case.clone(),
-            metric: "first_run_ms",
-            value: first,
-            unit: "ms",
-        },
-        Figure {
-            case: case.clone(),
-            metric: "cached_rerun_ms",
-            value: cached,
-            unit: "ms",
-        },
-        Figure {
-            case,
-            metric: "status_ms",
-            value: status,
-            unit: "ms",
-        },
+        Figure::new(case.clone(), "first_run_ms", first, "ms"),
+        Figure::new(case.clone(), "cached_rerun_ms", cached, "ms"),
+        Figure::new(case, "status_ms", status, "ms"),
     ])
 }
 
@@ -247,12 +237,12 @@ fn edt() -> Vec<Figure> {
             }
             best = best.min(t0.elapsed().as_secs_f64() / reps as f64);
         }
-        out.push(Figure {
-            case: format!("{w}x{h}"),
-            metric: "mpix_per_s",
-            value: (w * h) as f64 / best / 1e6,
-            unit: "Mpixel/s",
-        });
+        out.push(Figure::new(
+            format!("{w}x{h}"),
+            "mpix_per_s",
+            (w * h) as f64 / best / 1e6,
+            "Mpixel/s",
+        ));
     }
     out
 }
@@ -274,12 +264,12 @@ fn render() -> Result<Vec<Figure>> {
             std::hint::black_box(geom::render::render_view(&scene, &bodies, &table, c));
         }
         let s = t0.elapsed().as_secs_f64();
-        out.push(Figure {
-            case: format!("{name},{}x{}", cams[0].w, cams[0].h),
-            metric: "views_per_s",
-            value: cams.len() as f64 / s,
-            unit: "views/s",
-        });
+        out.push(Figure::new(
+            format!("{name},{}x{}", cams[0].w, cams[0].h),
+            "views_per_s",
+            cams.len() as f64 / s,
+            "views/s",
+        ));
     }
     Ok(out)
 }
@@ -375,18 +365,13 @@ fn train_step() -> Vec<Figure> {
             step(&mut ps);
         }
         let ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
-        out.push(Figure {
-            case: format!("W={w},B={b}"),
-            metric: "ms_per_step",
-            value: ms,
-            unit: "ms",
-        });
-        out.push(Figure {
-            case: format!("W={w},B={b}"),
-            metric: "points_per_s",
-            value: b as f64 / (ms / 1e3),
-            unit: "points/s",
-        });
+        out.push(Figure::new(format!("W={w},B={b}"), "ms_per_step", ms, "ms"));
+        out.push(Figure::new(
+            format!("W={w},B={b}"),
+            "points_per_s",
+            b as f64 / (ms / 1e3),
+            "points/s",
+        ));
     }
     out
 }
@@ -410,12 +395,7 @@ fn field_eval() -> Vec<Figure> {
             std::hint::black_box((t.val(psi).d[0], t.val(g[0]).d[0]));
         }
         let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;
-        out.push(Figure {
-            case: format!("W=128,B={b}"),
-            metric: "us_per_call",
-            value: us,
-            unit: "us",
-        });
+        out.push(Figure::new(format!("W=128,B={b}"), "us_per_call", us, "us"));
     }
     // The planner's path: the fused evaluator of the SE(3) potential (3 points per call).
     let cfg = field::model::ModelConfig {
@@ -437,12 +417,7 @@ fn field_eval() -> Vec<Figure> {
         std::hint::black_box(ev.se3(&x, &grasp.rot));
     }
     let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;
-    out.push(Figure {
-        case: "fused,W=128,B=3".into(),
-        metric: "us_per_call",
-        value: us,
-        unit: "us",
-    });
+    out.push(Figure::new("fused,W=128,B=3", "us_per_call", us, "us"));
     out
 }
 
@@ -499,17 +474,7 @@ fn navfn() -> Vec<Figure> {
     });
     let _ = reach;
     vec![
-        Figure {
-            case: "grid=120x100x80".into(),
-            metric: "seconds",
-            value: t_dij,
-            unit: "s",
-        },
-        Figure {
-            case: "grid=120x100x80,inflation_edt".into(),
-            metric: "seconds",
-            value: t_edt,
-            unit: "s",
-        },
+        Figure::new("grid=120x100x80", "seconds", t_dij, "s"),
+        Figure::new("grid=120x100x80,inflation_edt", "seconds", t_edt, "s"),
     ]
 }

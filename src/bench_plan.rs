@@ -15,10 +15,6 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn fig(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
-    Figure::new(case, metric, value, unit)
-}
-
 pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
     let common = flow::cli::Common {
         pipeline: "pipeline.ron".into(),
@@ -60,8 +56,13 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
                 ms.push(t0.elapsed().as_secs_f64() * 1e3);
             }
         }
-        figs.push(fig("npf", "median_ms", quantile(&mut ms, 0.5), "ms"));
-        figs.push(fig("npf", "p90_ms", quantile(&mut ms, 0.9), "ms"));
+        figs.push(Figure::new(
+            "npf",
+            "median_ms",
+            quantile(&mut ms, 0.5),
+            "ms",
+        ));
+        figs.push(Figure::new("npf", "p90_ms", quantile(&mut ms, 0.9), "ms"));
         for (case, step) in [
             ("rrt_recon", "plan_rrt_recon[scene=book]"),
             ("rrt_gt", "plan_rrt_gt[scene=book]"),
@@ -99,27 +100,32 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
                 }
             }
             let total_s: f64 = ms.iter().sum::<f64>() / 1e3;
-            figs.push(fig(case, "median_ms", quantile(&mut ms, 0.5), "ms"));
-            figs.push(fig(case, "p90_ms", quantile(&mut ms, 0.9), "ms"));
-            figs.push(fig(
+            figs.push(Figure::new(case, "median_ms", quantile(&mut ms, 0.5), "ms"));
+            figs.push(Figure::new(case, "p90_ms", quantile(&mut ms, 0.9), "ms"));
+            figs.push(Figure::new(
                 case,
                 "iters_per_s",
                 (cfg.iterations * starts.len()) as f64 / total_s.max(1e-9),
                 "1/s",
             ));
-            figs.push(fig(
+            figs.push(Figure::new(
                 case,
                 "budget_iterations",
                 cfg.iterations as f64,
                 "count",
             ));
-            figs.push(fig(
+            figs.push(Figure::new(
                 case,
                 "cost_gap_to_4x_pct",
                 100.0 * (cost1 - cost4) / cost4.max(1e-12),
                 "%",
             ));
-            figs.push(fig(case, "starts_solved_both", both as f64, "count"));
+            figs.push(Figure::new(
+                case,
+                "starts_solved_both",
+                both as f64,
+                "count",
+            ));
         }
         Ok(())
     })?;

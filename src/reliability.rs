@@ -87,10 +87,6 @@ fn run_ci(store: &Path) -> Result<RunOut> {
     finish(spawn_run(store, &[])?)
 }
 
-fn fig(case: &str, metric: &'static str, value: f64, unit: &'static str) -> Figure {
-    Figure::new(case, metric, value, unit)
-}
-
 /// Kills `npf run ci` with SIGKILL at seeded random moments, `kills` times. After each kill:
 /// `verify --store` must pass, the next run must complete and equal the lock. Before each run a
 /// seeded half of the records is deleted, so that there is work to interrupt.
@@ -169,18 +165,18 @@ pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
     }
     let final_check = flow::cli::check_store(&store)?;
     Ok(vec![
-        fig("ci", "kills", done_kills as f64, "count"),
-        fig("ci", "recoveries", recoveries as f64, "count"),
-        fig("ci", "corrupt_used", corrupt_used as f64, "count"),
-        fig("ci", "verify_failures", verify_failures as f64, "count"),
-        fig(
+        Figure::new("ci", "kills", done_kills as f64, "count"),
+        Figure::new("ci", "recoveries", recoveries as f64, "count"),
+        Figure::new("ci", "corrupt_used", corrupt_used as f64, "count"),
+        Figure::new("ci", "verify_failures", verify_failures as f64, "count"),
+        Figure::new(
             "ci",
             "redo_ms_per_kill",
             redo_ms / done_kills.max(1) as f64,
             "ms",
         ),
-        fig("ci", "full_run_ms", full_ms, "ms"),
-        fig(
+        Figure::new("ci", "full_run_ms", full_ms, "ms"),
+        Figure::new(
             "ci",
             "final_problems",
             final_check.problems.len() as f64,
@@ -297,30 +293,30 @@ pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
         }
     }
     let mut figs = vec![
-        fig("ci", "injected", faults as f64, "count"),
-        fig("ci", "detected_by_verify", found_verify as f64, "count"),
-        fig("ci", "detected_on_use", found_run as f64, "count"),
-        fig(
+        Figure::new("ci", "injected", faults as f64, "count"),
+        Figure::new("ci", "detected_by_verify", found_verify as f64, "count"),
+        Figure::new("ci", "detected_on_use", found_run as f64, "count"),
+        Figure::new(
             "ci",
             "detected_pct",
             100.0 * found_verify.min(found_run) as f64 / faults.max(1) as f64,
             "%",
         ),
-        fig("ci", "recovered", recovered as f64, "count"),
-        fig("ci", "corrupt_used", corrupt_used as f64, "count"),
-        fig("ci", "false_alarms", false_alarms as f64, "count"),
+        Figure::new("ci", "recovered", recovered as f64, "count"),
+        Figure::new("ci", "corrupt_used", corrupt_used as f64, "count"),
+        Figure::new("ci", "false_alarms", false_alarms as f64, "count"),
     ];
     for (k, [n, ok]) in FAULTS.iter().zip(per_kind) {
-        figs.push(Figure {
-            case: format!("{k:?}"),
-            metric: "detected_of_injected",
-            value: if n == 0 {
+        figs.push(Figure::new(
+            format!("{k:?}"),
+            "detected_of_injected",
+            if n == 0 {
                 f64::NAN
             } else {
                 ok as f64 / n as f64
             },
-            unit: "fraction",
-        });
+            "fraction",
+        ));
     }
     Ok(figs)
 }
@@ -360,21 +356,21 @@ pub fn concurrency() -> Result<Vec<Figure>> {
             eprintln!("concurrency: a process failed:\n{}", o.stderr);
         }
         let case = format!("{procs}_processes");
-        figs.push(fig(&case, "nodes", stage_nodes as f64, "count"));
-        figs.push(fig(&case, "computed", total as f64, "count"));
-        figs.push(fig(
+        figs.push(Figure::new(&case, "nodes", stage_nodes as f64, "count"));
+        figs.push(Figure::new(&case, "computed", total as f64, "count"));
+        figs.push(Figure::new(
             &case,
             "duplicates",
             total as f64 - stage_nodes as f64,
             "count",
         ));
-        figs.push(fig(
+        figs.push(Figure::new(
             &case,
             "all_succeeded",
             f64::from(u8::from(all_ok)),
             "bool",
         ));
-        figs.push(fig(&case, "wall_s", wall, "s"));
+        figs.push(Figure::new(&case, "wall_s", wall, "s"));
     }
     // Stale locks: every node of the study locked by a process that is gone.
     let store = dir.0.join("stale");
@@ -393,19 +389,19 @@ pub fn concurrency() -> Result<Vec<Figure>> {
     }
     let t0 = Instant::now();
     let out = finish(spawn_run(&store, &[])?)?;
-    figs.push(fig(
+    figs.push(Figure::new(
         "stale_locks",
         "locks",
         reference.nodes.len() as f64,
         "count",
     ));
-    figs.push(fig(
+    figs.push(Figure::new(
         "stale_locks",
         "run_succeeded",
         f64::from(u8::from(out.ok)),
         "bool",
     ));
-    figs.push(fig(
+    figs.push(Figure::new(
         "stale_locks",
         "wall_s",
         t0.elapsed().as_secs_f64(),
