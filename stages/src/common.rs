@@ -46,6 +46,13 @@ pub struct ObjectsJson {
     pub objects: Vec<ObjectInfo>,
 }
 
+impl ObjectsJson {
+    /// The goal object's entry, if `objects` lists it.
+    pub fn goal_info(&self) -> Option<&ObjectInfo> {
+        self.objects.iter().find(|o| o.name == self.goal)
+    }
+}
+
 /// Posed views: cameras, view names (`000`…), RGB and instance-image paths, objects.
 pub struct Views<'a> {
     pub transforms: Transforms,

@@ -84,14 +84,7 @@ impl TypedStage for Recon {
             ctx.progress(end as u64, grid.len() as u64, "density grid")?;
         }
         // Goal masks per view, to drop the target's own samples.
-        let goal = v
-            .objects
-            .objects
-            .iter()
-            .find(|o| o.name == v.objects.goal)
-            .cloned()
-            .into_iter()
-            .collect::<Vec<_>>();
+        let goal: Vec<_> = v.objects.goal_info().cloned().into_iter().collect();
         let mut goal_masks = Vec::new();
         for name in &v.names {
             let m = read_masks(ctx.input("masks")?, name, &goal)?;

@@ -52,9 +52,7 @@ pub fn dataset(
     let mut views = Vec::new();
     let goal = v
         .objects
-        .objects
-        .iter()
-        .find(|o| o.name == v.objects.goal)
+        .goal_info()
         .cloned()
         .context("objects.json names no goal object")?;
     for (i, name) in v.names.iter().enumerate() {
