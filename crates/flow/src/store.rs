@@ -64,6 +64,13 @@ pub struct Record {
 
 const CHECKSUM_FIELD: &[u8] = b"\"checksum\": \"";
 
+/// Where the last `"checksum": "` of a record file starts: the checksum covers the bytes before.
+fn checksum_field_at(bytes: &[u8]) -> Option<usize> {
+    bytes
+        .windows(CHECKSUM_FIELD.len())
+        .rposition(|w| w == CHECKSUM_FIELD)
+}
+
 impl Record {
     /// The record's file: pretty JSON whose last field, `checksum`, is the blake3 of every byte
     /// before it. Hashing bytes, not a re-serialisation, keeps the check exact (serde_json's
@@ -72,8 +79,7 @@ impl Record {
         let mut r = self.clone();
         r.checksum.clear();
         let text = serde_json::to_string_pretty(&r)?;
-        let at = text
-            .rfind("\"checksum\": \"\"")
+        let at = checksum_field_at(text.as_bytes())
             .ok_or_else(|| anyhow!("record serialisation has no checksum field"))?;
         let prefix = &text.as_bytes()[..at];
         let h = blake3::hash(prefix).to_hex();
@@ -114,9 +120,7 @@ pub fn parse_record(bytes: &[u8], path: &Path) -> std::result::Result<Record, Da
     let r: Record = serde_json::from_slice(bytes).map_err(|e| bad(e.to_string()))?;
     // Records written before checksums existed carry none; they get the structural checks only.
     if !r.checksum.is_empty() {
-        let at = bytes
-            .windows(CHECKSUM_FIELD.len())
-            .rposition(|w| w == CHECKSUM_FIELD)
+        let at = checksum_field_at(bytes)
             .ok_or_else(|| bad("the checksum field is not where it belongs".into()))?;
         if blake3::hash(&bytes[..at]).to_hex().as_str() != r.checksum {
             return Err(bad(
