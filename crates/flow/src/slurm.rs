@@ -307,7 +307,8 @@ pub fn run(
                 }
                 // squeue forgot it (MinJobAge): the store says whether it finished.
                 None => {
-                    let done = resolve(plan, &[ix], store, lock)
+                    // Resolved with its upstream: a key needs its inputs' outputs.
+                    let done = resolve(plan, &plan.closure(&[ix]), store, lock)
                         .get(&ix)
                         .map(|s| s.state == State::Cached)
                         .unwrap_or(false);
