@@ -25,6 +25,9 @@ pub struct BenchArgs {
     /// Seed of the random kill times and victims.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// train-step: run only the cases whose name starts with this (e.g. `W=256`, `tape,`).
+    #[arg(long)]
+    pub case: Option<String>,
 }
 
 pub struct Figure {
@@ -77,7 +80,7 @@ pub fn run(b: BenchArgs) -> Result<i32> {
         "noop" => noop()?,
         "edt" => edt(),
         "render" => render()?,
-        "train-step" => train_step(),
+        "train-step" => train_step(b.case.as_deref()),
         "field-eval" => field_eval(),
         "navfn" => navfn(),
         "plan" => crate::bench_plan::plan(&stages::registry())?,
@@ -291,12 +294,24 @@ fn random_points(n: usize, seed: u64) -> autodiff::Mat {
 }
 
 /// ψ = enc(L=6) -> 4 × W softplus -> 1; loss mean‖∇ψ − t‖² + mean(1 − cos(∇ψ, t₂)) + mean(ψ²);
-/// one Adam step on a batch of 16,384 points.
-fn train_step() -> Vec<Figure> {
+/// one Adam step on a batch of 16,384 points. Cases `W=…` use the fused op training uses
+/// (`Tape::mlp_grad`); cases `tape,W=…` the generic tangent path, for reference.
+fn train_step(only: Option<&str>) -> Vec<Figure> {
     use autodiff::{Mat, Tape};
     let b = 16384;
     let mut out = Vec::new();
-    for w in [64usize, 128, 256] {
+    for (fused, w) in [
+        (true, 64usize),
+        (true, 128),
+        (true, 256),
+        (false, 64),
+        (false, 128),
+        (false, 256),
+    ] {
+        let case = format!("{}W={w},B={b}", if fused { "" } else { "tape," });
+        if only.is_some_and(|o| !case.starts_with(o)) {
+            continue;
+        }
         let (mut ps, mlp) = psi_mlp(w);
         let p = random_points(b, 3);
         let t1 = random_points(b, 4);
@@ -308,7 +323,11 @@ fn train_step() -> Vec<Figure> {
             let vars = ps.bind(&mut t);
             let x = t.leaf(enc.clone());
             let dx: Vec<_> = denc.iter().map(|d| t.leaf(d.clone())).collect();
-            let (psi, g) = mlp.forward_with_tangents(&mut t, &vars, x, &dx);
+            let (psi, g) = if fused {
+                mlp.value_and_tangents(&mut t, &vars, x, &dx)
+            } else {
+                mlp.forward_with_tangents(&mut t, &vars, x, &dx)
+            };
             let col = |t: &mut Tape, m: &Mat, j: usize| {
                 t.leaf(Mat::from_vec(m.r, 1, m.d.chunks(3).map(|c| c[j]).collect()))
             };
@@ -365,9 +384,9 @@ fn train_step() -> Vec<Figure> {
             step(&mut ps);
         }
         let ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
-        out.push(Figure::new(format!("W={w},B={b}"), "ms_per_step", ms, "ms"));
+        out.push(Figure::new(case.clone(), "ms_per_step", ms, "ms"));
         out.push(Figure::new(
-            format!("W={w},B={b}"),
+            case,
             "points_per_s",
             b as f64 / (ms / 1e3),
             "points/s",
@@ -391,7 +410,7 @@ fn field_eval() -> Vec<Figure> {
             let vars = ps.bind(&mut t);
             let x = t.leaf(enc);
             let dx: Vec<_> = denc.into_iter().map(|d| t.leaf(d)).collect();
-            let (psi, g) = mlp.forward_with_tangents(&mut t, &vars, x, &dx);
+            let (psi, g) = mlp.value_and_tangents(&mut t, &vars, x, &dx);
             std::hint::black_box((t.val(psi).d[0], t.val(g[0]).d[0]));
         }
         let us = t0.elapsed().as_secs_f64() * 1e6 / reps as f64;

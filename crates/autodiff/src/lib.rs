@@ -11,6 +11,8 @@
 //! blocks (never by thread count) and each block uses `Par::Seq`, so results are bit-identical
 //! with 1 or N threads.
 
+pub mod fastmath;
+pub mod fused;
 pub mod nn;
 pub mod optim;
 
@@ -111,9 +113,9 @@ impl Mat {
 const ELEM_CHUNK: usize = 1 << 15;
 
 /// Rows per block for matrix products: fixed, so the summation order never depends on threads.
-const BLOCK: usize = 512;
+pub(crate) const BLOCK: usize = 512;
 
-fn mm_into(
+pub(crate) fn mm_into(
     dst: &mut [f32],
     a: &[f32],
     ar: usize,
@@ -123,9 +125,33 @@ fn mm_into(
     ta: bool,
     tb: bool,
 ) {
-    // dst (m×n) = op(A) · op(B); op(X) = Xᵀ when the flag is set. Row-major views.
+    mm(dst, a, ar, ac, b, bc, ta, tb, false)
+}
+
+/// dst (m×n) = op(A) · op(B), or += when `add`; op(X) = Xᵀ when the flag is set. Row-major
+/// views; one thread (callers parallelise over fixed row blocks).
+pub(crate) fn mm(
+    dst: &mut [f32],
+    a: &[f32],
+    ar: usize,
+    ac: usize,
+    b: &[f32],
+    bc: usize,
+    ta: bool,
+    tb: bool,
+    add: bool,
+) {
     let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
     let n = if tb { b.len() / bc.max(1) } else { bc };
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !add {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
     let av = if ta {
         MatRef::from_row_major_slice(a, ar, ac).transpose()
     } else {
@@ -137,7 +163,8 @@ fn mm_into(
         MatRef::from_row_major_slice(b, k, bc)
     };
     let dv = MatMut::from_row_major_slice_mut(dst, m, n);
-    matmul(dv, Accum::Replace, av, bv, 1.0f32, Par::Seq);
+    let accum = if add { Accum::Add } else { Accum::Replace };
+    matmul(dv, accum, av, bv, 1.0f32, Par::Seq);
     clear_upper_simd_state();
 }
 
@@ -263,6 +290,13 @@ enum Op {
     RepeatRows(Var, usize),
     /// Exclusive cumulative sum down each consecutive group of `n` rows (transmittance).
     SegmentCumsumExcl(Var, usize),
+    /// A softplus MLP's value and directional input derivatives, fused ([`fused`]).
+    MlpGrad {
+        x: Var,
+        dx: Vec<Var>,
+        params: Vec<(Var, Var)>,
+        saved: Box<fused::Saved>,
+    },
 }
 
 struct Node {
@@ -520,6 +554,50 @@ impl Tape {
         self.push(Mat::from_vec(r, c, d), Op::SegmentCumsumExcl(a, n))
     }
 
+    /// ψ(x) and tᵏ = ∂ψ/∂x · dxᵏ of the MLP with layers `params` = [(W (in×out), b (1×out))],
+    /// softplus between layers and one output: rows × (1 + K) values [ψ, t¹..tᴷ]. Exactly what
+    /// [`nn::Mlp::forward_with_tangents`] computes, at about half the work ([`fused`]).
+    pub fn mlp_grad(&mut self, x: Var, dx: &[Var], params: &[(Var, Var)]) -> Var {
+        let xv = self.val(x);
+        let rows = xv.r;
+        let (out, saved) = {
+            let net = self.net(params);
+            assert_eq!(net.sizes[0], xv.c, "mlp_grad: input has {} columns", xv.c);
+            assert_eq!(*net.sizes.last().unwrap(), 1, "mlp_grad needs one output");
+            let dxs: Vec<&[f32]> = dx
+                .iter()
+                .map(|d| {
+                    let m = self.val(*d);
+                    assert!(m.r == rows && m.c == xv.c, "mlp_grad: tangent shape");
+                    m.d.as_slice()
+                })
+                .collect();
+            fused::forward(&net, &xv.d, &dxs, rows)
+        };
+        let op = Op::MlpGrad {
+            x,
+            dx: dx.to_vec(),
+            params: params.to_vec(),
+            saved: Box::new(saved),
+        };
+        self.push(Mat::from_vec(rows, 1 + dx.len(), out), op)
+    }
+    fn net(&self, params: &[(Var, Var)]) -> fused::Net<'_> {
+        assert!(!params.is_empty(), "mlp_grad needs a layer");
+        let mut sizes = vec![self.val(params[0].0).r];
+        for (l, &(w, b)) in params.iter().enumerate() {
+            let (wv, bv) = (self.val(w), self.val(b));
+            assert_eq!(wv.r, sizes[l], "mlp_grad: layer {l} weight rows");
+            assert!(bv.r == 1 && bv.c == wv.c, "mlp_grad: layer {l} bias shape");
+            sizes.push(wv.c);
+        }
+        fused::Net {
+            sizes,
+            w: params.iter().map(|p| self.val(p.0).d.as_slice()).collect(),
+            b: params.iter().map(|p| self.val(p.1).d.as_slice()).collect(),
+        }
+    }
+
     /// Gradients of the scalar `loss` with respect to every node (None where it does not reach).
     pub fn backward(&self, loss: Var) -> Grads {
         let lv = self.val(loss);
@@ -686,6 +764,26 @@ impl Tape {
                         }
                     }
                     acc(*a, Mat::from_vec(m.r, m.c, d), &mut g);
+                }
+                Op::MlpGrad {
+                    x,
+                    dx,
+                    params,
+                    saved,
+                } => {
+                    let net = self.net(params);
+                    let xv = self.val(*x);
+                    let dxs: Vec<&[f32]> = dx.iter().map(|d| self.val(*d).d.as_slice()).collect();
+                    let adj = fused::backward(&net, &xv.d, &dxs, saved, &gi.d);
+                    acc(*x, Mat::from_vec(xv.r, xv.c, adj.x), &mut g);
+                    for (d, m) in dx.iter().zip(adj.dx) {
+                        acc(*d, Mat::from_vec(xv.r, xv.c, m), &mut g);
+                    }
+                    for ((&(w, b), mw), mb) in params.iter().zip(adj.w).zip(adj.b) {
+                        let (wr, wc) = (self.val(w).r, self.val(w).c);
+                        acc(w, Mat::from_vec(wr, wc, mw), &mut g);
+                        acc(b, Mat::from_vec(1, wc, mb), &mut g);
+                    }
                 }
             }
         }

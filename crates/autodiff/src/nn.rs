@@ -122,6 +122,26 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// [`Mlp::forward_with_tangents`] for a one-output MLP through the fused op
+    /// ([`Tape::mlp_grad`]): the same values, about half the work.
+    pub fn value_and_tangents(
+        &self,
+        tape: &mut Tape,
+        vars: &[Var],
+        x: Var,
+        dx: &[Var],
+    ) -> (Var, Vec<Var>) {
+        let params: Vec<(Var, Var)> = self.idx.iter().map(|&(w, b)| (vars[w], vars[b])).collect();
+        let out = tape.mlp_grad(x, dx, &params);
+        let psi = tape.col_slice(out, 0, 1);
+        let t = (0..dx.len())
+            .map(|k| tape.col_slice(out, 1 + k, 1))
+            .collect();
+        (psi, t)
+    }
+}
+
 /// γ(p) = [p, sin(2^k π p), cos(2^k π p)]_{k<L} per row, and ∂γ/∂p_j for j = 0..2 (constants:
 /// the encoding has no parameters). Returns (γ, [∂γ/∂p_0, ∂γ/∂p_1, ∂γ/∂p_2]), each n × (3 + 6L).
 pub fn encode(p: &Mat, levels: usize) -> (Mat, [Mat; 3]) {

@@ -436,3 +436,121 @@ fn encoding_on_tape_matches_the_constant_encoding_and_finite_differences() {
         3e-3,
     );
 }
+
+/// An MLP with the given sizes on a fresh parameter set, and a tape holding everything.
+fn fused_case(sizes: &[usize], rows: usize, seed: u64) -> (ParamSet, Mlp, Mat, [Mat; 2]) {
+    let mut ps = ParamSet::default();
+    let mlp = Mlp::new(&mut ps, "psi", sizes, seed);
+    // Non-zero biases, so every term of the backward is exercised.
+    for k in 0..ps.mats.len() {
+        if ps.names[k].ends_with("bias") {
+            let mut r = Rng::new(seed + k as u64);
+            for v in ps.mats[k].d.iter_mut() {
+                *v = r.uniform() - 0.5;
+            }
+        }
+    }
+    let mut r = Rng::new(seed + 100);
+    let x = rand_mat(&mut r, rows, sizes[0], -1.0, 1.0);
+    let dx = [
+        rand_mat(&mut r, rows, sizes[0], -1.0, 1.0),
+        rand_mat(&mut r, rows, sizes[0], -1.0, 1.0),
+    ];
+    (ps, mlp, x, dx)
+}
+
+/// loss = Σ (t¹ − 0.3)² + Σ t¹ t² + Σ ψ² on either path; returns (ψ, tangents, gradients of
+/// every parameter, of x and of both tangent inputs).
+fn fused_or_generic(
+    fused: bool,
+    ps: &ParamSet,
+    mlp: &Mlp,
+    x: &Mat,
+    dx: &[Mat; 2],
+) -> (Vec<Mat>, Vec<Mat>) {
+    let mut t = Tape::new();
+    let vars = ps.bind(&mut t);
+    let xv = t.leaf(x.clone());
+    let dv: Vec<Var> = dx.iter().map(|d| t.leaf(d.clone())).collect();
+    let (y, ts) = if fused {
+        mlp.value_and_tangents(&mut t, &vars, xv, &dv)
+    } else {
+        mlp.forward_with_tangents(&mut t, &vars, xv, &dv)
+    };
+    let a = t.add_scalar(ts[0], -0.3);
+    let a2 = t.mul(a, a);
+    let b = t.mul(ts[0], ts[1]);
+    let y2 = t.mul(y, y);
+    let s = t.add(a2, b);
+    let s = t.add(s, y2);
+    let loss = t.sum(s);
+    let g = t.backward(loss);
+    let values = vec![t.val(y).clone(), t.val(ts[0]).clone(), t.val(ts[1]).clone()];
+    let mut grads: Vec<Mat> = vars.iter().map(|v| g.get(*v).unwrap().clone()).collect();
+    grads.push(g.get(xv).unwrap().clone());
+    grads.extend(dv.iter().map(|v| g.get(*v).unwrap().clone()));
+    (values, grads)
+}
+
+#[test]
+fn fused_mlp_matches_the_generic_tape() {
+    // One to four layers; 1100 rows span three row blocks.
+    for (sizes, rows) in [
+        (vec![5usize, 1], 7usize),
+        (vec![5, 12, 1], 1100),
+        (vec![15, 32, 32, 32, 1], 1100),
+    ] {
+        let (ps, mlp, x, dx) = fused_case(&sizes, rows, 3);
+        let (va, ga) = fused_or_generic(true, &ps, &mlp, &x, &dx);
+        let (vb, gb) = fused_or_generic(false, &ps, &mlp, &x, &dx);
+        for (what, a, b) in va
+            .iter()
+            .zip(&vb)
+            .map(|(a, b)| ("value", a, b))
+            .chain(ga.iter().zip(&gb).map(|(a, b)| ("gradient", a, b)))
+        {
+            assert_eq!((a.r, a.c), (b.r, b.c));
+            let scale = b.d.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+            for (i, (p, q)) in a.d.iter().zip(&b.d).enumerate() {
+                assert!(
+                    (p - q).abs() <= 2e-5 * scale,
+                    "{sizes:?} {what} element {i}: fused {p}, generic {q}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn fused_mlp_matches_finite_differences_in_every_input() {
+    // Weights, biases, the input and the tangents: first derivatives of the op's outputs,
+    // which for the tangent outputs are the second derivatives ∂²ψ/∂x∂θ.
+    let (ps, mlp, x, dx) = fused_case(&[4, 6, 5, 1], 3, 8);
+    let mut inputs = ps.mats.clone();
+    inputs.push(x);
+    inputs.extend(dx);
+    let nl = mlp.idx.len();
+    check(
+        "mlp_grad",
+        inputs,
+        |t, v| {
+            let params: Vec<(Var, Var)> = (0..nl).map(|l| (v[2 * l], v[2 * l + 1])).collect();
+            t.mlp_grad(v[2 * nl], &v[2 * nl + 1..], &params)
+        },
+        1e-3,
+        3e-3,
+    );
+}
+
+#[test]
+fn fused_mlp_is_bit_identical_with_one_and_two_threads() {
+    let (ps, mlp, x, dx) = fused_case(&[15, 48, 48, 1], 2100, 9);
+    let run = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| fused_or_generic(true, &ps, &mlp, &x, &dx))
+    };
+    assert_eq!(run(1), run(2));
+}

@@ -186,7 +186,7 @@ impl Model {
                 t.leaf(d)
             })
             .collect();
-        let (psi, grads) = self.psi.forward_with_tangents(t, vars, x, &dx);
+        let (psi, grads) = self.psi.value_and_tangents(t, vars, x, &dx);
         (psi, [grads[0], grads[1], grads[2]])
     }
 

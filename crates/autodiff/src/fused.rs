@@ -1,0 +1,329 @@
+//! A fused, hand-derived op for the one network shape whose *input gradient* enters the loss: a
+//! softplus MLP with one output. Forward: ψ(x) and the directional derivatives
+//! tᵏ = ∂ψ/∂x · dxᵏ; backward: the adjoints of x, of every dxᵏ and of every weight, second
+//! derivatives included. The generic path ([`crate::nn::Mlp::forward_with_tangents`]) carries
+//! one tangent per direction through every layer (4 products per layer forward, 8 back); this
+//! op takes ∂ψ/∂x by one reverse sweep inside the forward (2 products) and differentiates that
+//! sweep by hand (4 more) — the work PyTorch's double backward does — with the elementwise
+//! steps fused per row block and vectorised ([`crate::fastmath`]). Tests check it against the
+//! generic tape and finite differences.
+//!
+//! Notation (rows are points, y = x W + b): h₀ = x; z_l = h_l W_l + b_l, h_{l+1} = sp(z_l),
+//! s_l = σ(z_l) for the hidden layers l < L−1; ψ = h_{L−1} W_{L−1} + b_{L−1}. Input gradient:
+//! g_{L−1} = W_{L−1}ᵀ (broadcast), u_l = s_l ⊙ g_{l+1}, g_l = u_l W_lᵀ, so ∂ψ/∂x = g₀.
+//!
+//! Determinism: rows are split into fixed blocks of [`crate::BLOCK`]; each block's products
+//! run on one thread and the weight-gradient partials are summed in block order.
+
+use crate::fastmath::{dispatch, softplus_sigmoid_slice, Kernel};
+use crate::{mm, BLOCK};
+use rayon::prelude::*;
+
+/// What one row block keeps from the forward for the backward.
+#[derive(Debug, Clone)]
+pub(crate) struct BlockSaved {
+    rows: usize,
+    /// h_l for l = 1..L−1 (h₀ is the input).
+    h: Vec<Vec<f32>>,
+    /// s_l = σ(z_l) for the hidden layers.
+    s: Vec<Vec<f32>>,
+    /// g_l for l = 0..L−1 (g₀ = ∂ψ/∂x).
+    g: Vec<Vec<f32>>,
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct Saved {
+    blocks: Vec<BlockSaved>,
+}
+
+/// The network as slices: `w[l]` is sizes[l] × sizes[l+1] row-major, `b[l]` has sizes[l+1].
+pub(crate) struct Net<'a> {
+    pub sizes: Vec<usize>,
+    pub w: Vec<&'a [f32]>,
+    pub b: Vec<&'a [f32]>,
+}
+
+/// Gradients of one call's inputs.
+pub(crate) struct Adjoints {
+    pub x: Vec<f32>,
+    pub dx: Vec<Vec<f32>>,
+    pub w: Vec<Vec<f32>>,
+    pub b: Vec<Vec<f32>>,
+}
+
+fn rows_of(v: &[f32], r0: usize, rows: usize, c: usize) -> &[f32] {
+    &v[r0 * c..(r0 + rows) * c]
+}
+
+struct Forward<'a> {
+    net: &'a Net<'a>,
+    x: &'a [f32],
+    dx: Vec<&'a [f32]>,
+    rows: usize,
+    out: &'a mut [f32],
+}
+
+impl Kernel for Forward<'_> {
+    type Out = BlockSaved;
+    #[inline(always)]
+    fn run(self) -> BlockSaved {
+        let Forward {
+            net,
+            x,
+            dx,
+            rows,
+            out,
+        } = self;
+        let n = net.sizes.len() - 1;
+        let mut h: Vec<Vec<f32>> = Vec::with_capacity(n);
+        let mut s: Vec<Vec<f32>> = Vec::with_capacity(n);
+        for l in 0..n {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let input: &[f32] = if l == 0 { x } else { &h[l - 1] };
+            let mut z = vec![0f32; rows * dout];
+            mm(
+                &mut z, input, rows, din, net.w[l], dout, false, false, false,
+            );
+            for row in z.chunks_mut(dout) {
+                for (a, b) in row.iter_mut().zip(net.b[l]) {
+                    *a += b;
+                }
+            }
+            if l + 1 == n {
+                for (r, o) in out.chunks_mut(1 + dx.len()).enumerate() {
+                    o[0] = z[r];
+                }
+            } else {
+                let (mut sp, mut sg) = (vec![0f32; z.len()], vec![0f32; z.len()]);
+                softplus_sigmoid_slice(&z, &mut sp, &mut sg);
+                h.push(sp);
+                s.push(sg);
+            }
+        }
+        // The input gradient, top down.
+        let top = net.sizes[n - 1];
+        let mut g: Vec<Vec<f32>> = vec![Vec::new(); n];
+        let mut gl = Vec::with_capacity(rows * top);
+        for _ in 0..rows {
+            gl.extend_from_slice(net.w[n - 1]);
+        }
+        g[n - 1] = gl;
+        for l in (0..n - 1).rev() {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let u: Vec<f32> = s[l].iter().zip(&g[l + 1]).map(|(a, b)| a * b).collect();
+            let mut gi = vec![0f32; rows * din];
+            mm(&mut gi, &u, rows, dout, net.w[l], dout, false, true, false);
+            g[l] = gi;
+        }
+        let d0 = net.sizes[0];
+        for (k, d) in dx.iter().enumerate() {
+            for (r, o) in out.chunks_mut(1 + dx.len()).enumerate() {
+                let (gr, dr) = (&g[0][r * d0..(r + 1) * d0], &d[r * d0..(r + 1) * d0]);
+                let mut acc = 0f32;
+                for (a, b) in gr.iter().zip(dr) {
+                    acc += a * b;
+                }
+                o[1 + k] = acc;
+            }
+        }
+        BlockSaved { rows, h, s, g }
+    }
+}
+
+struct Backward<'a> {
+    net: &'a Net<'a>,
+    x: &'a [f32],
+    dx: Vec<&'a [f32]>,
+    saved: &'a BlockSaved,
+    /// rows × (1 + K): the adjoints of ψ and of each tᵏ.
+    adj: &'a [f32],
+}
+
+impl Kernel for Backward<'_> {
+    type Out = Adjoints;
+    #[inline(always)]
+    fn run(self) -> Adjoints {
+        let Backward {
+            net,
+            x,
+            dx,
+            saved,
+            adj,
+        } = self;
+        let (rows, kk) = (saved.rows, dx.len());
+        let n = net.sizes.len() - 1;
+        let d0 = net.sizes[0];
+        let stride = 1 + kk;
+        let mut dw: Vec<Vec<f32>> = (0..n)
+            .map(|l| vec![0f32; net.sizes[l] * net.sizes[l + 1]])
+            .collect();
+        let mut db: Vec<Vec<f32>> = (0..n).map(|l| vec![0f32; net.sizes[l + 1]]).collect();
+        // ḡ₀ = Σ_k t̄ᵏ dxᵏ; the adjoint of dxᵏ is t̄ᵏ g₀.
+        let mut gbar = vec![0f32; rows * d0];
+        let mut ddx = Vec::with_capacity(kk);
+        for (k, d) in dx.iter().enumerate() {
+            let mut dd = vec![0f32; rows * d0];
+            for r in 0..rows {
+                let t = adj[r * stride + 1 + k];
+                let sl = r * d0..(r + 1) * d0;
+                for ((gb, o), (&dv, &gv)) in gbar[sl.clone()]
+                    .iter_mut()
+                    .zip(&mut dd[sl.clone()])
+                    .zip(d[sl.clone()].iter().zip(&saved.g[0][sl]))
+                {
+                    *gb += t * dv;
+                    *o = t * gv;
+                }
+            }
+            ddx.push(dd);
+        }
+        // Through the gradient sweep, bottom up: g_l = u_l W_lᵀ, u_l = s_l ⊙ g_{l+1}.
+        let mut zbar: Vec<Vec<f32>> = Vec::with_capacity(n.saturating_sub(1));
+        for l in 0..n - 1 {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let (s, g_up) = (&saved.s[l], &saved.g[l + 1]);
+            let u: Vec<f32> = s.iter().zip(g_up).map(|(a, b)| a * b).collect();
+            let mut ubar = vec![0f32; rows * dout];
+            mm(
+                &mut ubar, &gbar, rows, din, net.w[l], dout, false, false, false,
+            );
+            mm(&mut dw[l], &gbar, rows, din, &u, dout, true, false, true);
+            // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s).
+            let mut zb = Vec::with_capacity(rows * dout);
+            for ((ub, &sv), &gu) in ubar.iter_mut().zip(s).zip(g_up) {
+                zb.push(gu * *ub * (sv * (1.0 - sv)));
+                *ub *= sv;
+            }
+            gbar = ubar;
+            zbar.push(zb);
+        }
+        // g_{L−1} is W_{L−1}ᵀ on every row.
+        let top = net.sizes[n - 1];
+        for row in gbar.chunks(top) {
+            for (a, b) in dw[n - 1].iter_mut().zip(row) {
+                *a += b;
+            }
+        }
+        // Through the forward, top down.
+        let psibar: Vec<f32> = (0..rows).map(|r| adj[r * stride]).collect();
+        let h_top: &[f32] = if n == 1 { x } else { &saved.h[n - 2] };
+        mm(
+            &mut dw[n - 1],
+            h_top,
+            rows,
+            top,
+            &psibar,
+            1,
+            true,
+            false,
+            true,
+        );
+        db[n - 1][0] = psibar.iter().sum();
+        let mut hbar = Vec::with_capacity(rows * top);
+        for &p in &psibar {
+            hbar.extend(net.w[n - 1].iter().map(|w| p * w));
+        }
+        for l in (0..n - 1).rev() {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let zb = &mut zbar[l];
+            for ((z, hb), sv) in zb.iter_mut().zip(&hbar).zip(&saved.s[l]) {
+                *z += hb * sv;
+            }
+            let input: &[f32] = if l == 0 { x } else { &saved.h[l - 1] };
+            mm(&mut dw[l], input, rows, din, zb, dout, true, false, true);
+            for row in zb.chunks(dout) {
+                for (a, b) in db[l].iter_mut().zip(row) {
+                    *a += b;
+                }
+            }
+            let mut hb = vec![0f32; rows * din];
+            mm(&mut hb, zb, rows, dout, net.w[l], dout, false, true, false);
+            hbar = hb;
+        }
+        Adjoints {
+            x: hbar,
+            dx: ddx,
+            w: dw,
+            b: db,
+        }
+    }
+}
+
+/// Forward over all rows: returns rows × (1 + K) values [ψ, t¹..tᴷ] and what the backward needs.
+pub(crate) fn forward(net: &Net, x: &[f32], dx: &[&[f32]], rows: usize) -> (Vec<f32>, Saved) {
+    let stride = 1 + dx.len();
+    let d0 = net.sizes[0];
+    let mut out = vec![0f32; rows * stride];
+    let blocks: Vec<BlockSaved> = out
+        .par_chunks_mut(BLOCK * stride)
+        .enumerate()
+        .map(|(bi, o)| {
+            let r0 = bi * BLOCK;
+            let nr = o.len() / stride;
+            dispatch(Forward {
+                net,
+                x: rows_of(x, r0, nr, d0),
+                dx: dx.iter().map(|d| rows_of(d, r0, nr, d0)).collect(),
+                rows: nr,
+                out: o,
+            })
+        })
+        .collect();
+    (out, Saved { blocks })
+}
+
+/// Backward over all rows given the adjoint of the forward's output.
+pub(crate) fn backward(
+    net: &Net,
+    x: &[f32],
+    dx: &[&[f32]],
+    saved: &Saved,
+    adj: &[f32],
+) -> Adjoints {
+    let stride = 1 + dx.len();
+    let d0 = net.sizes[0];
+    let parts: Vec<Adjoints> = saved
+        .blocks
+        .par_iter()
+        .enumerate()
+        .map(|(bi, bs)| {
+            let r0 = bi * BLOCK;
+            dispatch(Backward {
+                net,
+                x: rows_of(x, r0, bs.rows, d0),
+                dx: dx.iter().map(|d| rows_of(d, r0, bs.rows, d0)).collect(),
+                saved: bs,
+                adj: rows_of(adj, r0, bs.rows, stride),
+            })
+        })
+        .collect();
+    let mut it = parts.into_iter();
+    let Some(mut total) = it.next() else {
+        let n = net.sizes.len() - 1;
+        return Adjoints {
+            x: Vec::new(),
+            dx: vec![Vec::new(); dx.len()],
+            w: (0..n)
+                .map(|l| vec![0f32; net.sizes[l] * net.sizes[l + 1]])
+                .collect(),
+            b: (0..n).map(|l| vec![0f32; net.sizes[l + 1]]).collect(),
+        };
+    };
+    for p in it {
+        total.x.extend_from_slice(&p.x);
+        for (a, b) in total.dx.iter_mut().zip(&p.dx) {
+            a.extend_from_slice(b);
+        }
+        for (a, b) in total.w.iter_mut().zip(&p.w) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+        for (a, b) in total.b.iter_mut().zip(&p.b) {
+            for (x, y) in a.iter_mut().zip(b) {
+                *x += y;
+            }
+        }
+    }
+    total
+}
