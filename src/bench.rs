@@ -473,7 +473,7 @@ fn navfn() -> Vec<Figure> {
         .num_threads(1)
         .build()
         .expect("pool");
-    let (t_edt, t_dij, reach) = pool.install(|| {
+    let (t_edt, t_dij, t_fmm) = pool.install(|| {
         let t0 = Instant::now();
         let d2 = geom::voxel::squared_edt_3d(&occ, grid.dims);
         let t_edt = t0.elapsed().as_secs_f64();
@@ -481,19 +481,23 @@ fn navfn() -> Vec<Figure> {
         let start = (0..grid.len())
             .find(|&n| free[n] && grid.ijk(n)[2] > 60)
             .expect("a free voxel");
-        let mut best = f64::INFINITY;
-        let mut reach = 0;
-        for _ in 0..3 {
-            let t1 = Instant::now();
-            let d = geom::voxel::dijkstra(&free, &grid, grid.ijk(start));
-            best = best.min(t1.elapsed().as_secs_f64());
-            reach = d.iter().filter(|x| x.is_finite()).count();
-        }
-        (t_edt, best, reach)
+        let best_of_3 = |f: &dyn Fn() -> Vec<f32>| {
+            (0..3)
+                .map(|_| {
+                    let t1 = Instant::now();
+                    std::hint::black_box(f());
+                    t1.elapsed().as_secs_f64()
+                })
+                .fold(f64::INFINITY, f64::min)
+        };
+        let s = grid.ijk(start);
+        let t_dij = best_of_3(&|| geom::voxel::dijkstra(&free, &grid, s));
+        let t_fmm = best_of_3(&|| geom::voxel::fast_marching(&free, &grid, s));
+        (t_edt, t_dij, t_fmm)
     });
-    let _ = reach;
     vec![
         Figure::new("grid=120x100x80", "seconds", t_dij, "s"),
+        Figure::new("grid=120x100x80,fmm", "seconds", t_fmm, "s"),
         Figure::new("grid=120x100x80,inflation_edt", "seconds", t_edt, "s"),
     ]
 }

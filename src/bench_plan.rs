@@ -51,7 +51,7 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
         for _ in 0..5 {
             for s in &starts {
                 let t0 = std::time::Instant::now();
-                let r = stages::plan_npf::plan_one(&eval, s, &goal, &cfg);
+                let r = stages::plan_npf::plan_one(&eval, None, s, &goal, &cfg);
                 std::hint::black_box(r);
                 ms.push(t0.elapsed().as_secs_f64() * 1e3);
             }

@@ -1,9 +1,12 @@
 //! distill: the navigation function D distilled into the image-trained field (point-sampled,
 //! no rendering). Outputs the refined `model.safetensors` and `model.json` (same layout as
 //! train) and `distill.json` (loss curves per round; the fraction of free poses where −∇φ
-//! agrees with −∇D, before and after).
+//! agrees with −∇D, before and after). With `clearance.enabled` (the default) it also trains the
+//! repulsive head ρ̂ on the navfn's blocked voxels: `clearance.safetensors` (`rho.L.weight`,
+//! `rho.L.bias`) and `clearance.json` (config, centre, and how well it predicts clearance).
 
 use anyhow::Result;
+use field::clearance::{ClearanceConfig, ClearanceReport};
 use field::distill::{distill, DistillConfig, NavField};
 use flow::{StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
@@ -14,6 +17,15 @@ use crate::train::{load_model, write_model};
 #[serde(default, deny_unknown_fields)]
 pub struct DistillParams {
     pub distill: DistillConfig,
+    pub clearance: ClearanceConfig,
+}
+
+/// clearance.json: what plan_npf needs to rebuild the head, and its figures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClearanceJson {
+    pub config: ClearanceConfig,
+    pub centre: [f32; 3],
+    pub report: ClearanceReport,
 }
 
 pub struct Distill;
@@ -21,7 +33,7 @@ pub struct Distill;
 impl TypedStage for Distill {
     type Params = DistillParams;
     const NAME: &'static str = "distill";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["model", "navfn"];
 
     fn run(&self, p: &DistillParams, ctx: &mut StageCtx) -> Result<()> {
@@ -30,7 +42,13 @@ impl TypedStage for Distill {
         let meta: crate::navfn::NavfnJson =
             serde_json::from_str(&nav_in.read_string("navfn.json")?)?;
         let (_, d) = geom::io::decode_npy_f32(&nav_in.read("navfn.npy")?, "navfn.npy", 3)?;
-        let nav = NavField::new(meta.grid, &d)?;
+        let nav = NavField::new(meta.grid.clone(), &d)?;
+        let nav_name = nav_in.node_name.clone();
+        let status_bytes = if p.clearance.enabled {
+            Some(nav_in.read("free.npy")?)
+        } else {
+            None
+        };
         let t0 = std::time::Instant::now();
         let report = {
             let c = &*ctx;
@@ -45,6 +63,37 @@ impl TypedStage for Distill {
             report.agreement_before, report.agreement_after, report.mean_cos_before, report.mean_cos_after, report.bent_points, report.agreement_bent_before, report.agreement_bent_after
         );
         write_model(ctx, &model)?;
-        ctx.write_json("distill.json", &report)
+        ctx.write_json("distill.json", &report)?;
+        if let Some(bytes) = status_bytes {
+            let (_, status) = geom::io::decode_npy_u8(&bytes, "free.npy", 3)?;
+            if status.len() != meta.grid.len() {
+                anyhow::bail!(
+                    "{}: free.npy has {} voxels for a {:?} grid",
+                    nav_name,
+                    status.len(),
+                    meta.grid.dims
+                );
+            }
+            let blocked: Vec<bool> = status.iter().map(|&s| s == 0).collect();
+            let centre = model.grasp.x;
+            let (head, rep) = field::clearance::fit(&p.clearance, &meta.grid, &blocked, centre)?;
+            tracing::info!(
+                "clearance head: RMSE {:.3} -> {:.3}; within {:.0} cm: distance error {:.1} cm, near recall {:.3}, far specificity {:.3}",
+                rep.rmse_before, rep.rmse_after, p.clearance.d_max * 100.0, rep.distance_mae_in_band * 100.0, rep.near_recall, rep.far_specificity
+            );
+            ctx.write(
+                "clearance.safetensors",
+                &field::clearance::to_safetensors(&head)?,
+            )?;
+            ctx.write_json(
+                "clearance.json",
+                &ClearanceJson {
+                    config: p.clearance.clone(),
+                    centre,
+                    report: rep,
+                },
+            )?;
+        }
+        Ok(())
     }
 }

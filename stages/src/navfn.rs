@@ -1,13 +1,13 @@
 //! navfn: the navigation function D — the hull inflated by the gripper radius (exact 3D
 //! distance), the table made a floor, and the geodesic distance to x* through the free voxels
-//! (Dijkstra, 26-neighbourhood). `navfn.npy` (f32 [nx, ny, nz], −1 where blocked or
+//! (Dijkstra on the 26-neighbourhood, or fast marching: param `method`). `navfn.npy` (f32 [nx, ny, nz], −1 where blocked or
 //! unreachable), `free.npy` (u8: 0 blocked, 1 free and reachable, 2 free but unreachable) and
 //! `navfn.json` (grid and figures).
 
 use anyhow::{bail, Result};
 use flow::{StageCtx, TypedStage};
 use geom::scene::Role;
-use geom::voxel::{dijkstra, squared_edt_3d};
+use geom::voxel::{dijkstra, fast_marching, squared_edt_3d};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
@@ -21,7 +21,7 @@ pub struct NavfnParams {
     /// Clearance kept above the table top (m). Not the gripper radius: top-down grasps of low
     /// objects (the orange's centre is 4 cm high) must stay reachable.
     pub floor: f64,
-    /// "dijkstra" (fast marching is not built yet).
+    /// "dijkstra" (26-neighbourhood) or "fmm" (first-order fast marching, more isotropic).
     pub method: String,
 }
 impl Default for NavfnParams {
@@ -52,9 +52,9 @@ impl TypedStage for Navfn {
     const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene", "meshes"];
 
     fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
-        if p.method != "dijkstra" {
+        if p.method != "dijkstra" && p.method != "fmm" {
             bail!(
-                "navfn: method `{}` is not available (methods: dijkstra)",
+                "navfn: method `{}` is not available (methods: dijkstra, fmm)",
                 p.method
             );
         }
@@ -95,7 +95,11 @@ impl TypedStage for Navfn {
             let (d, name) = nearest.unwrap_or((f64::NAN, "?".into()));
             bail!("navfn: x* is not free: it lies within {:.3} m of the hull; the nearest obstacle is `{name}` at {d:.3} m (inflation {:.3} m)", (d2[g] as f64).sqrt() * grid.voxel, p.inflation);
         }
-        let dist = dijkstra(&free, &grid, goal);
+        let dist = if p.method == "fmm" {
+            fast_marching(&free, &grid, goal)
+        } else {
+            dijkstra(&free, &grid, goal)
+        };
         ctx.metric("navfn_seconds", t0.elapsed().as_secs_f64());
         let reach = dist.iter().filter(|d| d.is_finite()).count();
         let max = dist

@@ -4,7 +4,8 @@
 //! Per-query planning times are run-dependent, so they go to the node record (`metrics`), not
 //! into the artifact.
 
-use anyhow::Result;
+use anyhow::{bail, Context, Result};
+use field::clearance::ClearanceEval;
 use field::eval::PsiEval;
 use field::plan::{descend, PlanConfig, PlanResult};
 use flow::{StageCtx, TypedStage};
@@ -14,10 +15,29 @@ use serde::{Deserialize, Serialize};
 
 use crate::train::load_model;
 
+/// The clearance head a distill node wrote beside its model.
+pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clearance> {
+    let meta: crate::distill::ClearanceJson = serde_json::from_str(
+        &input
+            .read_string("clearance.json")
+            .with_context(|| format!("plan_npf: `repulsive` needs the clearance head, and the model input `{}` has none (distill writes it when clearance.enabled)", input.node_name))?,
+    )
+    .with_context(|| format!("{}: clearance.json", input.node_name))?;
+    field::clearance::from_safetensors(
+        &meta.config,
+        meta.centre,
+        &input.read("clearance.safetensors")?,
+        &format!("{}: clearance.safetensors", input.node_name),
+    )
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanNpfParams {
     pub planner: PlanConfig,
+    /// Weight w of the repulsive clearance head: descent on φ + w·ρ̂ (0, the default, leaves
+    /// it off for steering, as the paper does). Needs a distill output with the head.
+    pub repulsive: f64,
     /// The method's name in plans and audits (`npf_nav`, `npf_img`).
     pub method: String,
 }
@@ -40,6 +60,7 @@ impl Default for PlanNpfParams {
     fn default() -> Self {
         PlanNpfParams {
             planner: PlanConfig::default(),
+            repulsive: 0.0,
             method: "npf".into(),
         }
     }
@@ -47,9 +68,11 @@ impl Default for PlanNpfParams {
 
 pub struct PlanNpf;
 
-/// One query: descent on the field from a start to the goal pose.
+/// One query: descent on the field (plus `w`·ρ̂ when a clearance head is given) from a start
+/// to the goal pose.
 pub fn plan_one(
     eval: &PsiEval,
+    repulsive: Option<(&ClearanceEval, f64)>,
     s: &geom::grasp::Start,
     goal: &([f64; 3], [f64; 4]),
     cfg: &PlanConfig,
@@ -57,8 +80,16 @@ pub fn plan_one(
     let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let m = q.to_rotation_matrix();
         let rot: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
-        let (_, gx, gr) = eval.se3(&[x[0] as f32, x[1] as f32, x[2] as f32], &rot);
-        (gx.map(|v| v as f64), gr.map(|v| v as f64))
+        let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
+        let (_, gx, gr) = eval.se3(&xf, &rot);
+        let mut gx = gx.map(|v| v as f64);
+        if let Some((head, w)) = repulsive {
+            let (_, g) = head.value_grad(&xf);
+            for j in 0..3 {
+                gx[j] += w * g[j] as f64;
+            }
+        }
+        (gx, gr.map(|v| v as f64))
     };
     descend(&grad, &(s.position, s.quat_wxyz), goal, cfg)
 }
@@ -74,12 +105,21 @@ impl TypedStage for PlanNpf {
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let eval = PsiEval::new(&model);
+        let head = if p.repulsive != 0.0 {
+            if !p.repulsive.is_finite() {
+                bail!("plan_npf: repulsive must be finite, got {}", p.repulsive);
+            }
+            Some(load_clearance(ctx.input("model")?)?.eval())
+        } else {
+            None
+        };
+        let rep = head.as_ref().map(|h| (h, p.repulsive));
         let goal = (grasp.position, grasp.quat_wxyz);
         let results: Vec<(StartPlan, f64)> = starts
             .par_iter()
             .map(|s| {
                 let t0 = std::time::Instant::now();
-                let plan = plan_one(&eval, s, &goal, &p.planner);
+                let plan = plan_one(&eval, rep, s, &goal, &p.planner);
                 (
                     StartPlan {
                         start_id: s.id,

@@ -71,6 +71,18 @@ pub fn softplus_sigmoid(x: f32) -> (f32, f32) {
     }
 }
 
+/// σ(x) = 1 / (1 + e⁻ˣ), from one exponential (NaN stays NaN).
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    let e = exp_nonpos(-x.abs());
+    let num = if x >= 0.0 { 1.0 } else { e };
+    if x.is_nan() {
+        x
+    } else {
+        num / (1.0 + e)
+    }
+}
+
 /// A loop to compile for the widest vector unit available: implement `run` with
 /// `#[inline(always)]` so it is compiled inside the dispatcher's target-feature function.
 pub trait Kernel {
@@ -151,6 +163,7 @@ mod tests {
             let sp_true = xd.max(0.0) + (-xd.abs()).exp().ln_1p();
             let s_true = 1.0 / (1.0 + (-xd).exp());
             worst.1 = worst.1.max(ulps(sp, sp_true));
+            assert_eq!(sigmoid(xf).to_bits(), s.to_bits());
             worst.2 = worst.2.max(ulps(s, s_true));
         }
         assert!(
@@ -166,6 +179,7 @@ mod tests {
             assert!(sp.is_finite() && s.is_finite() && sp >= 0.0 && (0.0..=1.0).contains(&s));
         }
         assert_eq!(softplus_sigmoid(1e30).0, 1e30);
+        assert!(sigmoid(f32::NAN).is_nan());
         let (sp, s) = softplus_sigmoid(f32::NAN);
         assert!(sp.is_nan() && s.is_nan());
     }

@@ -396,11 +396,7 @@ impl Tape {
             .zip(sg.par_chunks_mut(ELEM_CHUNK))
             .zip(m.d.par_chunks(ELEM_CHUNK))
             .for_each(|((p, g), x)| {
-                for ((p, g), &x) in p.iter_mut().zip(g.iter_mut()).zip(x) {
-                    let e = (-x.abs()).exp();
-                    *p = x.max(0.0) + e.ln_1p();
-                    *g = sigmoid_from(x, e);
-                }
+                fastmath::softplus_sigmoid_slice(x, p, g);
             });
         let (r, c) = (m.r, m.c);
         let sig = self.push(Mat::from_vec(r, c, sg), Op::Sigmoid(a));
@@ -791,21 +787,13 @@ impl Tape {
     }
 }
 
-/// softplus(x) = ln(1 + eˣ), computed stably as max(x, 0) + ln(1 + e^−|x|).
+/// softplus(x) = ln(1 + eˣ), computed stably as max(x, 0) + ln(1 + e^−|x|) by the vectorisable
+/// [`fastmath`] routines (the fused op uses the same, so both paths agree to the bit here).
 pub fn softplus(x: f32) -> f32 {
-    x.max(0.0) + (-x.abs()).exp().ln_1p()
+    fastmath::softplus_sigmoid(x).0
 }
 pub fn sigmoid(x: f32) -> f32 {
-    sigmoid_from(x, (-x.abs()).exp())
-}
-/// σ(x) given e = e^−|x| (shared with softplus).
-#[inline]
-fn sigmoid_from(x: f32, e: f32) -> f32 {
-    if x >= 0.0 {
-        1.0 / (1.0 + e)
-    } else {
-        e / (1.0 + e)
-    }
+    fastmath::sigmoid(x)
 }
 
 pub struct Grads(Vec<Option<Mat>>);

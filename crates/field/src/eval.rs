@@ -8,12 +8,18 @@
 use crate::model::{rot_apply, Model};
 
 pub struct PsiEval {
+    pub net: MlpEval,
+    pub position_only: bool,
+    pub grasp: crate::model::GraspBuffer,
+}
+
+/// An encoding → softplus MLP → 1 network read out of a parameter set by its prefix
+/// (`psi`, `rho`): value and gradient in world units at a few points.
+pub struct MlpEval {
     levels: usize,
     centre: [f32; 3],
     inv_scale: f32,
     layers: Vec<Layer>,
-    pub position_only: bool,
-    pub grasp: crate::model::GraspBuffer,
 }
 
 struct Layer {
@@ -26,17 +32,23 @@ struct Layer {
     out: usize,
 }
 
-impl PsiEval {
-    pub fn new(model: &Model) -> PsiEval {
+impl MlpEval {
+    /// The layers `{prefix}.{l}.weight` / `.bias` of `ps`, on points mapped to
+    /// (p − centre) / scale before the encoding with `levels` levels.
+    pub fn from_params(
+        ps: &autodiff::nn::ParamSet,
+        prefix: &str,
+        levels: usize,
+        centre: [f32; 3],
+        scale: f32,
+    ) -> MlpEval {
         let mut layers = Vec::new();
-        let names = &model.ps.names;
         let mut l = 0;
-        while let Some(wi) = names.iter().position(|n| *n == format!("psi.{l}.weight")) {
-            let bi = names
-                .iter()
-                .position(|n| *n == format!("psi.{l}.bias"))
+        while let Some(wi) = ps.index(&format!("{prefix}.{l}.weight")) {
+            let bi = ps
+                .index(&format!("{prefix}.{l}.bias"))
                 .expect("bias beside weight");
-            let w = &model.ps.mats[wi];
+            let w = &ps.mats[wi];
             let mut wt = vec![0f32; w.d.len()];
             for i in 0..w.r {
                 for o in 0..w.c {
@@ -46,17 +58,38 @@ impl PsiEval {
             layers.push(Layer {
                 w: w.d.clone(),
                 wt,
-                b: model.ps.mats[bi].d.clone(),
+                b: ps.mats[bi].d.clone(),
                 inp: w.r,
                 out: w.c,
             });
             l += 1;
         }
-        PsiEval {
-            levels: model.cfg.levels,
-            centre: model.cfg.centre,
-            inv_scale: 1.0 / model.cfg.psi_scale,
+        MlpEval {
+            levels,
+            centre,
+            inv_scale: 1.0 / scale,
             layers,
+        }
+    }
+
+    /// The value and gradient at N points at once (they share every pass over the weights):
+    /// forward through the layers, then ∂/∂γ by one reverse sweep, then through the encoding's
+    /// Jacobian.
+    pub fn value_grad_n<const N: usize>(&self, ps: &[[f32; 3]; N]) -> [(f32, [f32; 3]); N] {
+        autodiff::fastmath::dispatch(Query { ev: self, ps })
+    }
+}
+
+impl PsiEval {
+    pub fn new(model: &Model) -> PsiEval {
+        PsiEval {
+            net: MlpEval::from_params(
+                &model.ps,
+                "psi",
+                model.cfg.levels,
+                model.cfg.centre,
+                model.cfg.psi_scale,
+            ),
             position_only: model.cfg.position_only,
             grasp: model.grasp.clone(),
         }
@@ -64,18 +97,12 @@ impl PsiEval {
 
     /// ψ(p) and ∇ψ(p) (world units).
     pub fn psi_grad(&self, p: &[f32; 3]) -> (f32, [f32; 3]) {
-        self.psi_grad_n(&[*p])[0]
-    }
-
-    /// ψ and ∇ψ at N points at once (they share every pass over the weights): forward through
-    /// the layers, then ∂ψ/∂γ by one reverse sweep, then through the encoding's Jacobian.
-    pub fn psi_grad_n<const N: usize>(&self, ps: &[[f32; 3]; N]) -> [(f32, [f32; 3]); N] {
-        autodiff::fastmath::dispatch(Query { ev: self, ps })
+        self.net.value_grad_n(&[*p])[0]
     }
 }
 
 struct Query<'a, const N: usize> {
-    ev: &'a PsiEval,
+    ev: &'a MlpEval,
     ps: &'a [[f32; 3]; N],
 }
 
@@ -223,7 +250,7 @@ impl PsiEval {
             rot_apply(rot, &self.grasp.o_r),
         ];
         let at = |k: usize| [x[0] + a[k][0], x[1] + a[k][1], x[2] + a[k][2]];
-        let r = self.psi_grad_n(&[*x, at(0), at(1)]);
+        let r = self.net.value_grad_n(&[*x, at(0), at(1)]);
         let mut phi = r[0].0;
         let mut gx = r[0].1;
         let mut gr = [0f32; 3];

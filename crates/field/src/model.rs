@@ -278,59 +278,64 @@ impl Model {
     /// Saves the weights as safetensors (f32, the shapes above) plus the config and grasp in a
     /// JSON sidecar written by the caller.
     pub fn to_safetensors(&self) -> Result<Vec<u8>> {
-        let bytes: Vec<Vec<u8>> = self
-            .ps
-            .mats
-            .iter()
-            .map(|m| m.d.iter().flat_map(|x| x.to_le_bytes()).collect())
-            .collect();
-        let views: Vec<(String, safetensors::tensor::TensorView)> = self
-            .ps
-            .names
-            .iter()
-            .zip(&self.ps.mats)
-            .zip(&bytes)
-            .map(|((n, m), b)| {
-                Ok((
-                    n.clone(),
-                    safetensors::tensor::TensorView::new(
-                        safetensors::Dtype::F32,
-                        vec![m.r, m.c],
-                        b,
-                    )?,
-                ))
-            })
-            .collect::<Result<_, safetensors::SafeTensorError>>()?;
-        Ok(safetensors::tensor::serialize(views, None)?)
+        params_to_safetensors(&self.ps)
     }
 
     /// Loads weights saved by [`Model::to_safetensors`] into a model built with the same config.
     pub fn load_safetensors(&mut self, bytes: &[u8], what: &str) -> Result<()> {
-        let st = safetensors::SafeTensors::deserialize(bytes)
-            .with_context(|| format!("{what}: not a safetensors file"))?;
-        for (name, m) in self.ps.names.iter().zip(self.ps.mats.iter_mut()) {
-            let tv = st
-                .tensor(name)
-                .with_context(|| format!("{what}: tensor `{name}` missing"))?;
-            if tv.dtype() != safetensors::Dtype::F32 || tv.shape() != [m.r, m.c] {
-                bail!(
-                    "{what}: tensor `{name}` is {:?} {:?}, expected F32 [{}, {}]",
-                    tv.dtype(),
-                    tv.shape(),
-                    m.r,
-                    m.c
-                );
-            }
-            let d: Vec<f32> = tv
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            if let Some(i) = d.iter().position(|x| !x.is_finite()) {
-                bail!("{what}: tensor `{name}` has a non-finite value at {i}");
-            }
-            m.d = d;
-        }
-        Ok(())
+        load_params(&mut self.ps, bytes, what)
     }
+}
+
+/// A parameter set as safetensors: one F32 tensor per parameter, [rows, cols], by name.
+pub fn params_to_safetensors(ps: &ParamSet) -> Result<Vec<u8>> {
+    let bytes: Vec<Vec<u8>> = ps
+        .mats
+        .iter()
+        .map(|m| m.d.iter().flat_map(|x| x.to_le_bytes()).collect())
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = ps
+        .names
+        .iter()
+        .zip(&ps.mats)
+        .zip(&bytes)
+        .map(|((n, m), b)| {
+            Ok((
+                n.clone(),
+                safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![m.r, m.c], b)?,
+            ))
+        })
+        .collect::<Result<_, safetensors::SafeTensorError>>()?;
+    Ok(safetensors::tensor::serialize(views, None)?)
+}
+
+/// Fills every parameter of `ps` from safetensors bytes (names and shapes must match; values
+/// must be finite). `what` names the file in errors.
+pub fn load_params(ps: &mut ParamSet, bytes: &[u8], what: &str) -> Result<()> {
+    let st = safetensors::SafeTensors::deserialize(bytes)
+        .with_context(|| format!("{what}: not a safetensors file"))?;
+    for (name, m) in ps.names.iter().zip(ps.mats.iter_mut()) {
+        let tv = st
+            .tensor(name)
+            .with_context(|| format!("{what}: tensor `{name}` missing"))?;
+        if tv.dtype() != safetensors::Dtype::F32 || tv.shape() != [m.r, m.c] {
+            bail!(
+                "{what}: tensor `{name}` is {:?} {:?}, expected F32 [{}, {}]",
+                tv.dtype(),
+                tv.shape(),
+                m.r,
+                m.c
+            );
+        }
+        let d: Vec<f32> = tv
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        if let Some(i) = d.iter().position(|x| !x.is_finite()) {
+            bail!("{what}: tensor `{name}` has a non-finite value at {i}");
+        }
+        m.d = d;
+    }
+    Ok(())
 }

@@ -302,6 +302,121 @@ pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
     dist
 }
 
+/// Geodesic distance (m) from `start` through `free` voxels by first-order fast marching: the
+/// eikonal equation |∇D| = 1 solved upwind on the 6-neighbourhood (Sethian), so D grows at
+/// the same rate in every direction instead of along the 26 lattice directions Dijkstra's
+/// paths take (worst relative error beyond 10 voxels in open space: 13 % for Dijkstra, 6 %
+/// here; tested). The free voxels within 4 voxels of the start that see
+/// it are seeded with their exact distances. Unreachable and blocked voxels get `f32::INFINITY`. Single-threaded and
+/// ordered by (distance bits, index), so deterministic.
+pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
+    let [nx, ny, nz] = grid.dims;
+    let h = grid.voxel;
+    let mut dist = vec![f32::INFINITY; grid.len()];
+    let mut done = vec![false; grid.len()];
+    let s = grid.idx(start[0], start[1], start[2]);
+    if !free[s] {
+        return dist;
+    }
+    let mut heap = BinaryHeap::new();
+    let seed = |di: isize, dj: isize, dk: isize| -> Option<usize> {
+        let (a, b, c) = (
+            start[0] as isize + di,
+            start[1] as isize + dj,
+            start[2] as isize + dk,
+        );
+        if a < 0 || b < 0 || c < 0 || a >= nx as isize || b >= ny as isize || c >= nz as isize {
+            return None;
+        }
+        Some((a as usize * ny + b as usize) * nz + c as usize)
+    };
+    // Seed the ball of SEED_R voxels round the start with exact distances where the straight
+    // segment stays free: first-order marching from a single point is least accurate near
+    // the source, and its error there is carried outwards.
+    const SEED_R: isize = 4;
+    for di in -SEED_R..=SEED_R {
+        for dj in -SEED_R..=SEED_R {
+            for dk in -SEED_R..=SEED_R {
+                let r2 = di * di + dj * dj + dk * dk;
+                if r2 > SEED_R * SEED_R {
+                    continue;
+                }
+                let Some(v) = seed(di, dj, dk) else { continue };
+                let steps = 2 * SEED_R;
+                let visible = (0..=steps).all(|t| {
+                    let f = t as f64 / steps as f64;
+                    let at = |o: isize| (o as f64 * f).round() as isize;
+                    seed(at(di), at(dj), at(dk)).is_some_and(|w| free[w])
+                });
+                if visible {
+                    let d = (h * (r2 as f64).sqrt()) as f32;
+                    dist[v] = d;
+                    heap.push(Reverse((d.to_bits(), v as u32)));
+                }
+            }
+        }
+    }
+    let strides = [ny * nz, nz, 1];
+    let dims = [nx, ny, nz];
+    // The smallest accepted neighbour value along each axis (∞ if none).
+    let upwind = |v: usize, dist: &[f32], done: &[bool]| -> [f64; 3] {
+        let ijk = [v / (ny * nz), (v / nz) % ny, v % nz];
+        let mut m = [f64::INFINITY; 3];
+        for ax in 0..3 {
+            if ijk[ax] > 0 && done[v - strides[ax]] {
+                m[ax] = m[ax].min(dist[v - strides[ax]] as f64);
+            }
+            if ijk[ax] + 1 < dims[ax] && done[v + strides[ax]] {
+                m[ax] = m[ax].min(dist[v + strides[ax]] as f64);
+            }
+        }
+        m
+    };
+    while let Some(Reverse((dbits, u))) = heap.pop() {
+        let u = u as usize;
+        if done[u] || f32::from_bits(dbits) > dist[u] {
+            continue;
+        }
+        done[u] = true;
+        let ijk = [u / (ny * nz), (u / nz) % ny, u % nz];
+        for ax in 0..3 {
+            for dir in [-1isize, 1] {
+                let c = ijk[ax] as isize + dir;
+                if c < 0 || c >= dims[ax] as isize {
+                    continue;
+                }
+                let v = (u as isize + dir * strides[ax] as isize) as usize;
+                if !free[v] || done[v] {
+                    continue;
+                }
+                let t = eikonal_update(upwind(v, &dist, &done), h) as f32;
+                if t < dist[v] {
+                    dist[v] = t;
+                    heap.push(Reverse((t.to_bits(), v as u32)));
+                }
+            }
+        }
+    }
+    dist
+}
+
+/// The upwind solution T of Σ_axes max(0, T − a_ax)² = h², given the smallest accepted
+/// neighbour value a_ax on each axis.
+fn eikonal_update(mut a: [f64; 3], h: f64) -> f64 {
+    a.sort_by(f64::total_cmp);
+    let mut t = a[0] + h;
+    if t > a[1] {
+        let (p, q) = (a[0], a[1]);
+        t = 0.5 * (p + q + (2.0 * h * h - (p - q) * (p - q)).sqrt());
+        if t > a[2] {
+            let sum = a[0] + a[1] + a[2];
+            let sq = a[0] * a[0] + a[1] * a[1] + a[2] * a[2];
+            t = (sum + (sum * sum - 3.0 * (sq - h * h)).max(0.0).sqrt()) / 3.0;
+        }
+    }
+    t
+}
+
 /// Centres of the occupied voxels with a free (or out-of-grid) 6-neighbour: the surface of an
 /// occupancy grid, as the reconstruction baseline samples it.
 pub fn boundary_voxels(grid: &Grid, occ: &[bool]) -> Vec<[usize; 3]> {
@@ -526,6 +641,71 @@ mod tests {
         // Behind the wall the path bends through the gap: longer than straight.
         let behind = g.idx(25, 5, 15);
         assert!(d[behind] > (g.centre(25, 5, 15) - s).norm() as f32 * 1.3);
+    }
+
+    #[test]
+    fn fast_marching_is_close_to_euclidean_in_open_space_and_bends_round_walls() {
+        let g = grid(40);
+        let open = vec![true; g.len()];
+        let start = [20, 20, 20];
+        let s = g.centre(20, 20, 20);
+        let (fm, dj) = (fast_marching(&open, &g, start), dijkstra(&open, &g, start));
+        let (mut worst_fm, mut worst_dj) = (0f64, 0f64);
+        for n in 0..g.len() {
+            let [i, j, k] = g.ijk(n);
+            let e = (g.centre(i, j, k) - s).norm();
+            if e < 0.1 {
+                continue;
+            }
+            worst_fm = worst_fm.max((fm[n] as f64 - e).abs() / e);
+            worst_dj = worst_dj.max((dj[n] as f64 - e).abs() / e);
+            // First-order FMM from a point source overestimates, never by more than ~1.5 voxels
+            // at this range.
+            assert!(fm[n] as f64 >= e - 1e-4, "{} vs {e}", fm[n]);
+        }
+        // More isotropic than the 26-neighbourhood Dijkstra (measured: worst relative error
+        // beyond 10 voxels 5.8 % against 12.8 %).
+        assert!(
+            worst_fm < 0.07 && worst_fm < 0.5 * worst_dj,
+            "fmm {worst_fm}, dijkstra {worst_dj}"
+        );
+        // A wall with a gap: blocked voxels stay infinite, the far side is reached round it,
+        // and every free voxel but the start has a 6-neighbour with smaller D.
+        let g = grid(30);
+        let free: Vec<bool> = (0..g.len())
+            .map(|n| {
+                let [i, j, _] = g.ijk(n);
+                !(i == 15 && j < 22)
+            })
+            .collect();
+        let d = fast_marching(&free, &g, [5, 5, 15]);
+        let behind = g.idx(25, 5, 15);
+        assert!(d[behind] > (g.centre(25, 5, 15) - g.centre(5, 5, 15)).norm() as f32 * 1.3);
+        for n in 0..g.len() {
+            if !free[n] {
+                assert!(d[n].is_infinite());
+                continue;
+            }
+            assert!(d[n].is_finite());
+            if n == g.idx(5, 5, 15) {
+                continue;
+            }
+            let [i, j, k] = g.ijk(n);
+            let mut lower = false;
+            for (a, b, c) in [
+                (i as i32 - 1, j as i32, k as i32),
+                (i as i32 + 1, j as i32, k as i32),
+                (i as i32, j as i32 - 1, k as i32),
+                (i as i32, j as i32 + 1, k as i32),
+                (i as i32, j as i32, k as i32 - 1),
+                (i as i32, j as i32, k as i32 + 1),
+            ] {
+                if a >= 0 && b >= 0 && c >= 0 && a < 30 && b < 30 && c < 30 {
+                    lower |= d[g.idx(a as usize, b as usize, c as usize)] < d[n];
+                }
+            }
+            assert!(lower, "local minimum at {:?}", [i, j, k]);
+        }
     }
 
     #[test]

@@ -1,0 +1,345 @@
+//! The repulsive head (paper Sec. IV-F): a small network ρ̂(x) trained to a bounded distance
+//! potential of the obstacles, ρ(sdf) = clamp(1 − sdf / d_max, 0, 1)² — 1 on and inside an
+//! obstacle, 0 beyond d_max. It is a clearance predictor: the planner can add w·∇ρ̂ to its
+//! descent direction (`plan_npf`'s `repulsive`, 0 by default: off for steering, as in the
+//! paper), and distill.json reports how well it predicts clearance on held-out points.
+//!
+//! The obstacles are the navigation function's blocked voxels (the hull inflated by the
+//! gripper radius, and the floor), so sdf is the distance the gripper's centre keeps from
+//! touching something. ρ̂ is its own network with its own optimiser and random stream:
+//! training it changes no bit of ψ.
+
+use anyhow::{bail, Result};
+use autodiff::nn::{encode, encoding_dim, Mlp, ParamSet};
+use autodiff::optim::{clip_global_norm, Adam};
+use autodiff::{Mat, Tape};
+use geom::grasp::Rng;
+use geom::voxel::{squared_edt_3d, trilinear, Grid};
+use nalgebra::Point3;
+use serde::{Deserialize, Serialize};
+
+use crate::eval::MlpEval;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClearanceConfig {
+    /// Train the head at all.
+    pub enabled: bool,
+    /// ρ falls from 1 at the obstacle surface to 0 at this distance (m).
+    pub d_max: f32,
+    /// `depth` softplus layers of `width`, encoding levels, normalisation scale (m).
+    pub width: usize,
+    pub depth: usize,
+    pub levels: usize,
+    pub scale: f32,
+    pub steps: usize,
+    pub batch: usize,
+    pub lr: f32,
+    /// Fraction of each batch drawn within d_max of the obstacles (the rest uniform).
+    pub band_fraction: f32,
+    pub seed: u64,
+    pub val_points: usize,
+}
+impl Default for ClearanceConfig {
+    fn default() -> Self {
+        ClearanceConfig {
+            enabled: true,
+            d_max: 0.10,
+            width: 64,
+            depth: 3,
+            levels: 6,
+            scale: 1.0,
+            steps: 800,
+            batch: 1024,
+            lr: 1e-3,
+            band_fraction: 0.5,
+            seed: 0,
+            val_points: 4096,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default, PartialEq)]
+pub struct ClearanceReport {
+    pub d_max: f32,
+    /// Mean loss per 100 steps.
+    pub curve: Vec<f32>,
+    /// RMSE of ρ̂ against ρ(sdf) on held-out points (half uniform, half in the band).
+    pub rmse_before: f32,
+    pub rmse_after: f32,
+    /// Mean |sdf̂ − sdf| (m) where sdf < d_max, sdf̂ inverted from ρ̂.
+    pub distance_mae_in_band: f32,
+    /// Held-out points within d_max / 2 of an obstacle that ρ̂ says are (ρ̂ > 0.25), and points
+    /// beyond that ρ̂ says are beyond.
+    pub near_recall: f32,
+    pub far_specificity: f32,
+}
+
+/// The head: encoding → softplus MLP → σ, on points (p − centre) / scale.
+#[derive(Debug, Clone)]
+pub struct Clearance {
+    pub cfg: ClearanceConfig,
+    pub centre: [f32; 3],
+    pub ps: ParamSet,
+    mlp: Mlp,
+}
+
+impl Clearance {
+    pub fn new(cfg: &ClearanceConfig, centre: [f32; 3]) -> Result<Clearance> {
+        if cfg.width == 0 || cfg.depth == 0 || !(cfg.d_max > 0.0) || !(cfg.scale > 0.0) {
+            bail!("clearance: width, depth, d_max and scale must be positive");
+        }
+        let mut sizes = vec![encoding_dim(cfg.levels)];
+        sizes.extend(std::iter::repeat_n(cfg.width, cfg.depth));
+        sizes.push(1);
+        let mut ps = ParamSet::default();
+        let mlp = Mlp::new(&mut ps, "rho", &sizes, cfg.seed ^ 0x0C1E);
+        Ok(Clearance {
+            cfg: cfg.clone(),
+            centre,
+            ps,
+            mlp,
+        })
+    }
+
+    /// ρ(sdf): 1 at and inside the surface, 0 beyond d_max.
+    pub fn target(&self, sdf: f32) -> f32 {
+        let u = (1.0 - sdf / self.cfg.d_max).clamp(0.0, 1.0);
+        u * u
+    }
+
+    fn encoded(&self, pts: &[[f32; 3]]) -> Mat {
+        let mut m = Mat::from_vec(pts.len(), 3, pts.iter().flatten().copied().collect());
+        for row in m.d.chunks_mut(3) {
+            for j in 0..3 {
+                row[j] = (row[j] - self.centre[j]) / self.cfg.scale;
+            }
+        }
+        encode(&m, self.cfg.levels).0
+    }
+
+    /// ρ̂ at world points.
+    pub fn values(&self, pts: &[[f32; 3]]) -> Vec<f32> {
+        let mut t = Tape::new();
+        let vars = self.ps.bind(&mut t);
+        let x = t.leaf(self.encoded(pts));
+        let raw = self.mlp.forward(&mut t, &vars, x);
+        let r = t.sigmoid(raw);
+        t.val(r).d.clone()
+    }
+
+    /// The planner's evaluator: ρ̂ and ∇ρ̂ at one point.
+    pub fn eval(&self) -> ClearanceEval {
+        ClearanceEval(MlpEval::from_params(
+            &self.ps,
+            "rho",
+            self.cfg.levels,
+            self.centre,
+            self.cfg.scale,
+        ))
+    }
+}
+
+pub struct ClearanceEval(MlpEval);
+
+impl ClearanceEval {
+    pub fn value_grad(&self, p: &[f32; 3]) -> (f32, [f32; 3]) {
+        let (r, g) = self.0.value_grad_n(&[*p])[0];
+        let s = autodiff::sigmoid(r);
+        let ds = s * (1.0 - s);
+        (s, g.map(|v| v * ds))
+    }
+}
+
+/// Signed distance (m) to the blocked voxels: from each free voxel centre to the nearest
+/// blocked centre less half a voxel (the blocked voxel's face), negative inside likewise.
+pub fn signed_distance(blocked: &[bool], grid: &Grid) -> Vec<f32> {
+    let out = squared_edt_3d(blocked, grid.dims);
+    let free: Vec<bool> = blocked.iter().map(|b| !b).collect();
+    let inside = squared_edt_3d(&free, grid.dims);
+    let h = grid.voxel as f32;
+    (0..grid.len())
+        .map(|n| {
+            if blocked[n] {
+                -(inside[n].sqrt() * h - 0.5 * h)
+            } else {
+                out[n].sqrt() * h - 0.5 * h
+            }
+        })
+        .collect()
+}
+
+struct Sampler<'a> {
+    grid: &'a Grid,
+    sdf: &'a [f32],
+    band: Vec<usize>,
+    band_fraction: f32,
+}
+
+impl Sampler<'_> {
+    /// A point and its sdf: within the band with probability `band_fraction`, else uniform.
+    fn draw(&self, rng: &mut Rng) -> ([f32; 3], f32) {
+        let g = self.grid;
+        let p = if !self.band.is_empty() && (rng.uniform() as f32) < self.band_fraction {
+            let n = self.band[(rng.next_u64() % self.band.len() as u64) as usize];
+            let [i, j, k] = g.ijk(n);
+            let c = g.centre(i, j, k);
+            let h = g.voxel / 2.0;
+            Point3::new(
+                c.x + rng.range(-h, h),
+                c.y + rng.range(-h, h),
+                c.z + rng.range(-h, h),
+            )
+        } else {
+            let at = |a: usize, rng: &mut Rng| {
+                g.origin[a] + rng.uniform() * g.voxel * (g.dims[a] - 1) as f64
+            };
+            Point3::new(at(0, rng), at(1, rng), at(2, rng))
+        };
+        let s = trilinear(self.sdf, g, &p).unwrap_or(0.0) as f32;
+        ([p.x as f32, p.y as f32, p.z as f32], s)
+    }
+}
+
+/// Trains the head on the blocked voxels of `grid`.
+pub fn fit(
+    cfg: &ClearanceConfig,
+    grid: &Grid,
+    blocked: &[bool],
+    centre: [f32; 3],
+) -> Result<(Clearance, ClearanceReport)> {
+    if blocked.len() != grid.len() {
+        bail!(
+            "clearance: {} blocked flags for a {:?} grid",
+            blocked.len(),
+            grid.dims
+        );
+    }
+    if !blocked.iter().any(|&b| b) {
+        bail!("clearance: the grid has no blocked voxel to keep clear of");
+    }
+    let mut head = Clearance::new(cfg, centre)?;
+    let sdf = signed_distance(blocked, grid);
+    let sampler = Sampler {
+        grid,
+        band: (0..grid.len())
+            .filter(|&n| sdf[n].abs() < cfg.d_max)
+            .collect(),
+        sdf: &sdf,
+        band_fraction: cfg.band_fraction,
+    };
+    let mut rng = Rng::new(cfg.seed ^ 0xC1EA);
+    let val: Vec<([f32; 3], f32)> = (0..cfg.val_points.max(1))
+        .map(|_| sampler.draw(&mut rng))
+        .collect();
+    let vx: Vec<[f32; 3]> = val.iter().map(|v| v.0).collect();
+    let rmse = |h: &Clearance| {
+        let pred = h.values(&vx);
+        let se: f32 = pred
+            .iter()
+            .zip(&val)
+            .map(|(p, v)| (p - h.target(v.1)).powi(2))
+            .sum();
+        (se / val.len() as f32).sqrt()
+    };
+    let mut report = ClearanceReport {
+        d_max: cfg.d_max,
+        rmse_before: rmse(&head),
+        ..Default::default()
+    };
+    let mut opt = Adam::new(cfg.lr, &head.ps.mats);
+    let mut acc = 0f64;
+    for step in 0..cfg.steps {
+        let batch: Vec<([f32; 3], f32)> = (0..cfg.batch.max(1))
+            .map(|_| sampler.draw(&mut rng))
+            .collect();
+        let pts: Vec<[f32; 3]> = batch.iter().map(|b| b.0).collect();
+        let target = Mat::from_vec(
+            batch.len(),
+            1,
+            batch.iter().map(|b| head.target(b.1)).collect(),
+        );
+        let mut t = Tape::new();
+        let vars = head.ps.bind(&mut t);
+        let x = t.leaf(head.encoded(&pts));
+        let raw = head.mlp.forward(&mut t, &vars, x);
+        let r = t.sigmoid(raw);
+        let tv = t.leaf(target);
+        let d = t.sub(r, tv);
+        let d2 = t.mul(d, d);
+        let loss = t.mean(d2);
+        let lv = t.val(loss).d[0];
+        if !lv.is_finite() {
+            bail!("clearance step {step}: loss is {lv}");
+        }
+        acc += lv as f64;
+        if (step + 1) % 100 == 0 || step + 1 == cfg.steps {
+            let n = if (step + 1) % 100 == 0 {
+                100
+            } else {
+                (step + 1) % 100
+            };
+            report.curve.push((acc / n as f64) as f32);
+            acc = 0.0;
+        }
+        let g = t.backward(loss);
+        let mut grads: Vec<Mat> = vars
+            .iter()
+            .zip(&head.ps.mats)
+            .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
+            .collect();
+        clip_global_norm(&mut grads, 1.0);
+        opt.step(&mut head.ps.mats, &grads);
+    }
+    report.rmse_after = rmse(&head);
+    let pred = head.values(&vx);
+    let (mut near, mut near_ok, mut far, mut far_ok) = (0usize, 0usize, 0usize, 0usize);
+    let (mut mae, mut in_band) = (0f64, 0usize);
+    for (p, v) in pred.iter().zip(&val) {
+        if v.1 < 0.5 * cfg.d_max {
+            near += 1;
+            near_ok += (*p > 0.25) as usize;
+        } else {
+            far += 1;
+            far_ok += (*p <= 0.25) as usize;
+        }
+        if v.1 >= 0.0 && v.1 < cfg.d_max {
+            // Invert ρ = (1 − s/d)²: s = d (1 − √ρ).
+            let s_hat = cfg.d_max * (1.0 - p.clamp(0.0, 1.0).sqrt());
+            mae += (s_hat - v.1).abs() as f64;
+            in_band += 1;
+        }
+    }
+    let frac = |a: usize, b: usize| {
+        if b == 0 {
+            f32::NAN
+        } else {
+            a as f32 / b as f32
+        }
+    };
+    report.near_recall = frac(near_ok, near);
+    report.far_specificity = frac(far_ok, far);
+    report.distance_mae_in_band = if in_band == 0 {
+        f32::NAN
+    } else {
+        (mae / in_band as f64) as f32
+    };
+    Ok((head, report))
+}
+
+/// Saves the head's weights (`rho.L.weight` in × out, `rho.L.bias` 1 × out) as safetensors.
+pub fn to_safetensors(head: &Clearance) -> Result<Vec<u8>> {
+    crate::model::params_to_safetensors(&head.ps)
+}
+
+/// Loads a head saved by [`to_safetensors`] with its config and centre.
+pub fn from_safetensors(
+    cfg: &ClearanceConfig,
+    centre: [f32; 3],
+    bytes: &[u8],
+    what: &str,
+) -> Result<Clearance> {
+    let mut head = Clearance::new(cfg, centre)?;
+    crate::model::load_params(&mut head.ps, bytes, what)?;
+    Ok(head)
+}
