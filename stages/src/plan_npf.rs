@@ -97,7 +97,7 @@ pub fn plan_one(
 impl TypedStage for PlanNpf {
     type Params = PlanNpfParams;
     const NAME: &'static str = "plan_npf";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
 
     fn run(&self, p: &PlanNpfParams, ctx: &mut StageCtx) -> Result<()> {

@@ -106,7 +106,7 @@ pub fn dataset(
 impl TypedStage for Train {
     type Params = TrainParams;
     const NAME: &'static str = "train";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["views", "fields", "masks", "grasp"];
 
     fn run(&self, p: &TrainParams, ctx: &mut StageCtx) -> Result<()> {
