@@ -1,7 +1,8 @@
 //! `npf bench plan`: per-query planning time of plan_npf (the demo's distilled field) and of
 //! RRT* on the reconstructed and the ground-truth geometry, on `book`'s starts, one core. The
 //! inputs come from the default store (run `npf run demo` first); RRT* also reports iterations
-//! per second and how far its path cost at the default budget is from its cost at 4× the budget.
+//! per second and how far its path cost at the default budget is from its cost at 4× the budget,
+//! over the five seeds per start the studies plan with.
 
 use anyhow::{Context, Result};
 use flow::results::Results;
@@ -82,17 +83,17 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
             let checker = geom::rrt::Checker::new(&pts, cfg.margin, cfg.floor);
             let mut ms = Vec::new();
             let (mut cost1, mut cost4, mut both) = (0.0, 0.0, 0usize);
-            for s in &starts {
+            // The five seeds per start the studies use (plan_rrt's seed · 1,000,003 + start id).
+            for (seed, s) in (0..5u64).flat_map(|k| starts.iter().map(move |s| (k, s))) {
+                let rng_seed = seed.wrapping_mul(1_000_003).wrapping_add(s.id as u64);
                 let t0 = std::time::Instant::now();
-                let r1 =
-                    geom::rrt::rrt_star(&checker, s.position, grasp.position, &cfg, s.id as u64);
+                let r1 = geom::rrt::rrt_star(&checker, s.position, grasp.position, &cfg, rng_seed);
                 ms.push(t0.elapsed().as_secs_f64() * 1e3);
                 let big = geom::rrt::RrtConfig {
                     iterations: cfg.iterations * 4,
                     ..cfg.clone()
                 };
-                let r4 =
-                    geom::rrt::rrt_star(&checker, s.position, grasp.position, &big, s.id as u64);
+                let r4 = geom::rrt::rrt_star(&checker, s.position, grasp.position, &big, rng_seed);
                 if r1.path.is_some() && r4.path.is_some() {
                     cost1 += r1.cost;
                     cost4 += r4.cost;
@@ -105,7 +106,7 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
             figs.push(Figure::new(
                 case,
                 "iters_per_s",
-                (cfg.iterations * starts.len()) as f64 / total_s.max(1e-9),
+                (cfg.iterations * ms.len()) as f64 / total_s.max(1e-9),
                 "1/s",
             ));
             figs.push(Figure::new(
@@ -122,7 +123,7 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
             ));
             figs.push(Figure::new(
                 case,
-                "starts_solved_both",
+                "queries_solved_both",
                 both as f64,
                 "count",
             ));

@@ -9,7 +9,8 @@
 //! - goal-basin anchor: (φ − φ₀)² within `anchor_radius` of x*, φ₀ the image-trained field;
 //! - the SE(3) goal losses of training stay on.
 //!
-//! The repulsive clearance head of the paper is not built (it is not used for steering).
+//! The paper's repulsive clearance head is trained beside this, by the distill stage, as its own
+//! network ([`crate::clearance`]).
 
 use anyhow::{bail, Result};
 use autodiff::optim::{clip_global_norm, Adam};
