@@ -115,19 +115,6 @@ const ELEM_CHUNK: usize = 1 << 15;
 /// Rows per block for matrix products: fixed, so the summation order never depends on threads.
 pub(crate) const BLOCK: usize = 512;
 
-pub(crate) fn mm_into(
-    dst: &mut [f32],
-    a: &[f32],
-    ar: usize,
-    ac: usize,
-    b: &[f32],
-    bc: usize,
-    ta: bool,
-    tb: bool,
-) {
-    mm(dst, a, ar, ac, b, bc, ta, tb, false)
-}
-
 /// dst (m×n) = op(A) · op(B), or += when `add`; op(X) = Xᵀ when the flag is set. Row-major
 /// views; one thread (callers parallelise over fixed row blocks).
 pub(crate) fn mm(
@@ -202,7 +189,7 @@ pub fn matmul_ab(a: &Mat, b: &Mat) -> Mat {
         .zip(a.d.par_chunks(BLOCK * a.c))
         .for_each(|(o, ab)| {
             let rows = ab.len() / a.c;
-            mm_into(o, ab, rows, a.c, &b.d, b.c, false, false);
+            mm(o, ab, rows, a.c, &b.d, b.c, false, false, false);
         });
     out
 }
@@ -219,7 +206,7 @@ pub fn matmul_abt(a: &Mat, b: &Mat) -> Mat {
         .zip(a.d.par_chunks(BLOCK * a.c))
         .for_each(|(o, ab)| {
             let rows = ab.len() / a.c;
-            mm_into(o, ab, rows, a.c, &b.d, b.c, false, true);
+            mm(o, ab, rows, a.c, &b.d, b.c, false, true, false);
         });
     out
 }
@@ -237,7 +224,7 @@ pub fn matmul_atb(a: &Mat, b: &Mat) -> Mat {
             .map(|(ab, bb)| {
                 let rows = ab.len() / k;
                 let mut o = vec![0f32; k * n];
-                mm_into(&mut o, ab, rows, k, bb, n, true, false);
+                mm(&mut o, ab, rows, k, bb, n, true, false, false);
                 o
             })
             .collect();

@@ -590,16 +590,20 @@ mod tests {
         }
     }
 
-    #[test]
-    fn geodesic_distance_bounds_and_no_spurious_minimum() {
-        let g = grid(30);
-        // A wall with a gap.
-        let free: Vec<bool> = (0..g.len())
+    /// Free space on a 30³ grid but for a wall at i = 15 with a gap at j ≥ 22.
+    fn wall_with_gap(g: &Grid) -> Vec<bool> {
+        (0..g.len())
             .map(|n| {
                 let [i, j, _] = g.ijk(n);
                 !(i == 15 && j < 22)
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn geodesic_distance_bounds_and_no_spurious_minimum() {
+        let g = grid(30);
+        let free = wall_with_gap(&g);
         let start = [5, 5, 15];
         let d = dijkstra(&free, &g, start);
         let s = g.centre(5, 5, 15);
@@ -672,12 +676,7 @@ mod tests {
         // A wall with a gap: blocked voxels stay infinite, the far side is reached round it,
         // and every free voxel but the start has a 6-neighbour with smaller D.
         let g = grid(30);
-        let free: Vec<bool> = (0..g.len())
-            .map(|n| {
-                let [i, j, _] = g.ijk(n);
-                !(i == 15 && j < 22)
-            })
-            .collect();
+        let free = wall_with_gap(&g);
         let d = fast_marching(&free, &g, [5, 5, 15]);
         let behind = g.idx(25, 5, 15);
         assert!(d[behind] > (g.centre(25, 5, 15) - g.centre(5, 5, 15)).norm() as f32 * 1.3);
