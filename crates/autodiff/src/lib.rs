@@ -791,4 +791,16 @@ impl Grads {
     pub fn get(&self, v: Var) -> Option<&Mat> {
         self.0.get(v.0).and_then(|g| g.as_ref())
     }
+    /// The gradients of the leaves `vars` bound from `mats` (as [`nn::ParamSet::bind`] does), in
+    /// order: zeros shaped like the leaf where the loss does not reach it.
+    pub fn of_leaves(&self, vars: &[Var], mats: &[Mat]) -> Vec<Mat> {
+        vars.iter()
+            .zip(mats)
+            .map(|(v, m)| {
+                self.get(*v)
+                    .cloned()
+                    .unwrap_or_else(|| Mat::zeros(m.r, m.c))
+            })
+            .collect()
+    }
 }

@@ -43,13 +43,7 @@ fn check(
             return (l, vec![]);
         }
         let g = t.backward(loss);
-        (
-            l,
-            vars.iter()
-                .zip(ins)
-                .map(|(v, m)| g.get(*v).cloned().unwrap_or(Mat::zeros(m.r, m.c)))
-                .collect(),
-        )
+        (l, g.of_leaves(&vars, ins))
     };
     let (_, grads) = eval(&inputs, true);
     let _ = &mut rng;
@@ -330,13 +324,7 @@ fn second_order_loss_on_input_gradients_matches_finite_differences() {
             return (l, vec![]);
         }
         let g = t.backward(loss);
-        (
-            l,
-            vars.iter()
-                .zip(&ps.mats)
-                .map(|(v, m)| g.get(*v).cloned().unwrap_or(Mat::zeros(m.r, m.c)))
-                .collect(),
-        )
+        (l, g.of_leaves(&vars, &ps.mats))
     };
     let (_, an) = loss_of(&ps, true);
     let eps = 1e-3f32;

@@ -283,11 +283,7 @@ pub fn fit(
             acc = 0.0;
         }
         let g = t.backward(loss);
-        let mut grads: Vec<Mat> = vars
-            .iter()
-            .zip(&head.ps.mats)
-            .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
-            .collect();
+        let mut grads = g.of_leaves(&vars, &head.ps.mats);
         clip_global_norm(&mut grads, 1.0);
         opt.step(&mut head.ps.mats, &grads);
     }

@@ -379,11 +379,7 @@ pub fn distill(
                 bail!("distill: every weight is 0")
             };
             let g = t.backward(loss);
-            let mut grads: Vec<Mat> = vars
-                .iter()
-                .zip(&model.ps.mats)
-                .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
-                .collect();
+            let mut grads = g.of_leaves(&vars, &model.ps.mats);
             if grads.iter().any(|g| g.d.iter().any(|x| !x.is_finite())) {
                 bail!("distill round {round} step {step}: non-finite gradient");
             }

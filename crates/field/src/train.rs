@@ -621,13 +621,7 @@ pub fn loss_and_grads(
     let (loss, _) = minibatch(model, &mut t, &vars, data, &train_v, &mut rng, cfg)?;
     let l = t.val(loss).d[0];
     let g = t.backward(loss);
-    Ok((
-        l,
-        vars.iter()
-            .zip(&model.ps.mats)
-            .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
-            .collect(),
-    ))
+    Ok((l, g.of_leaves(&vars, &model.ps.mats)))
 }
 
 pub fn split_views(n: usize, every: usize) -> (Vec<usize>, Vec<usize>) {
@@ -676,11 +670,7 @@ pub fn train(
             let total = t.val(loss).d[0];
             step_total += total / cfg.accum as f32;
             let g = t.backward(loss);
-            let grads: Vec<Mat> = vars
-                .iter()
-                .zip(&model.ps.mats)
-                .map(|(v, m)| g.get(*v).cloned().unwrap_or_else(|| Mat::zeros(m.r, m.c)))
-                .collect();
+            let grads = g.of_leaves(&vars, &model.ps.mats);
             if let Some((k, _)) = grads
                 .iter()
                 .enumerate()
