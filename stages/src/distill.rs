@@ -5,7 +5,7 @@
 //! repulsive head ρ̂ on the navfn's blocked voxels: `clearance.safetensors` (`rho.L.weight`,
 //! `rho.L.bias`) and `clearance.json` (config, centre, and how well it predicts clearance).
 
-use anyhow::Result;
+use anyhow::{bail, Result};
 use field::clearance::{ClearanceConfig, ClearanceReport};
 use field::distill::{distill, DistillConfig, NavField};
 use flow::{StageCtx, TypedStage};
@@ -43,9 +43,17 @@ impl TypedStage for Distill {
             serde_json::from_str(&nav_in.read_string("navfn.json")?)?;
         let (_, d) = geom::io::decode_npy_f32(&nav_in.read("navfn.npy")?, "navfn.npy", 3)?;
         let nav = NavField::new(meta.grid.clone(), &d)?;
-        let nav_name = nav_in.node_name.clone();
-        let status_bytes = if p.clearance.enabled {
-            Some(nav_in.read("free.npy")?)
+        // The clearance head's obstacles: navfn's blocked voxels (status 0 in free.npy).
+        let blocked = if p.clearance.enabled {
+            let (dims, status) = geom::io::decode_npy_u8(&nav_in.read("free.npy")?, "free.npy", 3)?;
+            if dims != meta.grid.dims {
+                bail!(
+                    "{}: free.npy is {dims:?} for a {:?} grid",
+                    nav_in.node_name,
+                    meta.grid.dims
+                );
+            }
+            Some(status.iter().map(|&s| s == 0).collect::<Vec<bool>>())
         } else {
             None
         };
@@ -64,17 +72,7 @@ impl TypedStage for Distill {
         );
         write_model(ctx, &model)?;
         ctx.write_json("distill.json", &report)?;
-        if let Some(bytes) = status_bytes {
-            let (_, status) = geom::io::decode_npy_u8(&bytes, "free.npy", 3)?;
-            if status.len() != meta.grid.len() {
-                anyhow::bail!(
-                    "{}: free.npy has {} voxels for a {:?} grid",
-                    nav_name,
-                    status.len(),
-                    meta.grid.dims
-                );
-            }
-            let blocked: Vec<bool> = status.iter().map(|&s| s == 0).collect();
+        if let Some(blocked) = blocked {
             let centre = model.grasp.x;
             let (head, rep) = field::clearance::fit(&p.clearance, &meta.grid, &blocked, centre)?;
             tracing::info!(

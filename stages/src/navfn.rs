@@ -1,7 +1,7 @@
 //! navfn: the navigation function D — the hull inflated by the gripper radius (exact 3D
 //! distance), the table made a floor, and the geodesic distance to x* through the free voxels
-//! (Dijkstra on the 26-neighbourhood, or fast marching: param `method`). `navfn.npy` (f32 [nx, ny, nz], −1 where blocked or
-//! unreachable), `free.npy` (u8: 0 blocked, 1 free and reachable, 2 free but unreachable) and
+//! (Dijkstra on the 26-neighbourhood, or fast marching: param `method`). `navfn.npy` (f32
+//! [nx, ny, nz], −1 where blocked or unreachable), `free.npy` (u8: 0 blocked, 1 free and reachable, 2 free but unreachable) and
 //! `navfn.json` (grid and figures).
 
 use anyhow::{bail, Result};
@@ -52,12 +52,12 @@ impl TypedStage for Navfn {
     const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene", "meshes"];
 
     fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
-        if p.method != "dijkstra" && p.method != "fmm" {
-            bail!(
-                "navfn: method `{}` is not available (methods: dijkstra, fmm)",
-                p.method
-            );
-        }
+        let march: fn(&[bool], &geom::voxel::Grid, [usize; 3]) -> Vec<f32> = match p.method.as_str()
+        {
+            "dijkstra" => dijkstra,
+            "fmm" => fast_marching,
+            other => bail!("navfn: method `{other}` is not available (methods: dijkstra, fmm)"),
+        };
         if !(p.inflation >= 0.0 && p.floor >= 0.0) {
             bail!("navfn: inflation and floor must be non-negative");
         }
@@ -95,11 +95,7 @@ impl TypedStage for Navfn {
             let (d, name) = nearest.unwrap_or((f64::NAN, "?".into()));
             bail!("navfn: x* is not free: it lies within {:.3} m of the hull; the nearest obstacle is `{name}` at {d:.3} m (inflation {:.3} m)", (d2[g] as f64).sqrt() * grid.voxel, p.inflation);
         }
-        let dist = if p.method == "fmm" {
-            fast_marching(&free, &grid, goal)
-        } else {
-            dijkstra(&free, &grid, goal)
-        };
+        let dist = march(&free, &grid, goal);
         ctx.metric("navfn_seconds", t0.elapsed().as_secs_f64());
         let reach = dist.iter().filter(|d| d.is_finite()).count();
         let max = dist

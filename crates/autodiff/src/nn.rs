@@ -120,9 +120,7 @@ impl Mlp {
         }
         (h, dh)
     }
-}
 
-impl Mlp {
     /// [`Mlp::forward_with_tangents`] for a one-output MLP through the fused op
     /// ([`Tape::mlp_grad`]): the same values, about half the work.
     pub fn value_and_tangents(

@@ -233,8 +233,7 @@ pub fn fit(
         .map(|_| sampler.draw(&mut rng))
         .collect();
     let vx: Vec<[f32; 3]> = val.iter().map(|v| v.0).collect();
-    let rmse = |h: &Clearance| {
-        let pred = h.values(&vx);
+    let rmse = |h: &Clearance, pred: &[f32]| {
         let se: f32 = pred
             .iter()
             .zip(&val)
@@ -244,7 +243,7 @@ pub fn fit(
     };
     let mut report = ClearanceReport {
         d_max: cfg.d_max,
-        rmse_before: rmse(&head),
+        rmse_before: rmse(&head, &head.values(&vx)),
         ..Default::default()
     };
     let mut opt = Adam::new(cfg.lr, &head.ps.mats);
@@ -287,8 +286,8 @@ pub fn fit(
         clip_global_norm(&mut grads, 1.0);
         opt.step(&mut head.ps.mats, &grads);
     }
-    report.rmse_after = rmse(&head);
     let pred = head.values(&vx);
+    report.rmse_after = rmse(&head, &pred);
     let (mut near, mut near_ok, mut far, mut far_ok) = (0usize, 0usize, 0usize, 0usize);
     let (mut mae, mut in_band) = (0f64, 0usize);
     for (p, v) in pred.iter().zip(&val) {
