@@ -1,6 +1,7 @@
 //! `field`: the SE(3) neural potential field — the model ([`model`]), its image-supervised
 //! training ([`train`]), the navigation-function distillation ([`distill`]), the repulsive
-//! clearance head ([`clearance`]), the planner's evaluator ([`eval`]) and descent ([`plan`]). Built on `autodiff` (which knows nothing of fields) and `geom`.
+//! clearance head ([`clearance`]), the planner's evaluator ([`eval`]) and descent ([`plan`]).
+//! Built on `autodiff` (which knows nothing of fields) and `geom`.
 
 // `!(x > 0.0)` rejects NaN along with non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::too_many_arguments)]

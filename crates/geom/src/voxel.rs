@@ -306,9 +306,9 @@ pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
 /// eikonal equation |∇D| = 1 solved upwind on the 6-neighbourhood (Sethian), so D grows at
 /// the same rate in every direction instead of along the 26 lattice directions Dijkstra's
 /// paths take (worst relative error beyond 10 voxels in open space: 13 % for Dijkstra, 6 %
-/// here; tested). The free voxels within 4 voxels of the start that see
-/// it are seeded with their exact distances. Unreachable and blocked voxels get `f32::INFINITY`. Single-threaded and
-/// ordered by (distance bits, index), so deterministic.
+/// here; tested). The free voxels within 4 voxels of the start that see it are seeded with
+/// their exact distances. Unreachable and blocked voxels get `f32::INFINITY`.
+/// Single-threaded and ordered by (distance bits, index), so deterministic.
 pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
     let [nx, ny, nz] = grid.dims;
     let h = grid.voxel;
@@ -319,7 +319,8 @@ pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> 
         return dist;
     }
     let mut heap = BinaryHeap::new();
-    let seed = |di: isize, dj: isize, dk: isize| -> Option<usize> {
+    // The voxel at start + (di, dj, dk), if it is in the grid.
+    let offset = |di: isize, dj: isize, dk: isize| -> Option<usize> {
         let (a, b, c) = (
             start[0] as isize + di,
             start[1] as isize + dj,
@@ -341,12 +342,14 @@ pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> 
                 if r2 > SEED_R * SEED_R {
                     continue;
                 }
-                let Some(v) = seed(di, dj, dk) else { continue };
+                let Some(v) = offset(di, dj, dk) else {
+                    continue;
+                };
                 let steps = 2 * SEED_R;
                 let visible = (0..=steps).all(|t| {
                     let f = t as f64 / steps as f64;
                     let at = |o: isize| (o as f64 * f).round() as isize;
-                    seed(at(di), at(dj), at(dk)).is_some_and(|w| free[w])
+                    offset(at(di), at(dj), at(dk)).is_some_and(|w| free[w])
                 });
                 if visible {
                     let d = (h * (r2 as f64).sqrt()) as f32;
@@ -360,7 +363,7 @@ pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> 
     let dims = [nx, ny, nz];
     // The smallest accepted neighbour value along each axis (∞ if none).
     let upwind = |v: usize, dist: &[f32], done: &[bool]| -> [f64; 3] {
-        let ijk = [v / (ny * nz), (v / nz) % ny, v % nz];
+        let ijk = grid.ijk(v);
         let mut m = [f64::INFINITY; 3];
         for ax in 0..3 {
             if ijk[ax] > 0 && done[v - strides[ax]] {
@@ -378,7 +381,7 @@ pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> 
             continue;
         }
         done[u] = true;
-        let ijk = [u / (ny * nz), (u / nz) % ny, u % nz];
+        let ijk = grid.ijk(u);
         for ax in 0..3 {
             for dir in [-1isize, 1] {
                 let c = ijk[ax] as isize + dir;
