@@ -53,6 +53,8 @@ pub fn band(clearance: f64) -> &'static str {
 fn capsule_hits(a: Point3<f64>, b: Point3<f64>, r: f64, obstacles: &[&Body]) -> bool {
     let cap = Capsule::new(a, b, r);
     obstacles.iter().any(|o| {
+        // parry tests surfaces against surfaces: a capsule wholly inside a mesh touches none of
+        // its triangles, so a mesh also counts as hit when the capsule's axis ends inside it.
         query::intersection_test(
             &Isometry3::identity(),
             &cap,
@@ -60,29 +62,51 @@ fn capsule_hits(a: Point3<f64>, b: Point3<f64>, r: f64, obstacles: &[&Body]) -> 
             o.shape.as_ref(),
         )
         .unwrap_or(false)
+            || (o.shape.as_trimesh().is_some() && (o.contains(&a) || o.contains(&b)))
     })
+}
+
+/// Names of the capsules [`config_contact`] tests, shoulder to TCP.
+pub const LINK_NAMES: [&str; 7] = [
+    "link 1 (base-shoulder)",
+    "link 2 (shoulder)",
+    "link 3 (upper arm)",
+    "link 4 (forearm)",
+    "link 5 (wrist 1)",
+    "link 6 (wrist 2-flange)",
+    "gripper",
+];
+
+/// The first link capsule (or the gripper capsule) of configuration `q` that intersects an
+/// obstacle, and that obstacle's name.
+pub fn config_contact(
+    scene: &Scene,
+    bodies: &[Body],
+    q: &Joints,
+) -> Option<(&'static str, String)> {
+    let base = scene.robot_base();
+    let o = ur10::joint_origins(q);
+    let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
+    let tcp = Point3::from(crate::grasp::tcp_of(scene, q).translation.vector);
+    let capsules = (0..6)
+        .map(|i| (w[i], w[i + 1], LINK_RADII[i]))
+        .chain(std::iter::once((w[6], tcp, GRIPPER_RADIUS)));
+    for (i, (a, b, r)) in capsules.enumerate() {
+        if (b - a).norm() <= 1e-9 {
+            continue;
+        }
+        for o in bodies.iter().filter(|b| b.role == Role::Obstacle) {
+            if capsule_hits(a, b, r, &[o]) {
+                return Some((LINK_NAMES[i], o.name.clone()));
+            }
+        }
+    }
+    None
 }
 
 /// Whether any link capsule or the gripper capsule of configuration `q` intersects an obstacle.
 pub fn config_collides(scene: &Scene, bodies: &[Body], q: &Joints) -> bool {
-    let obstacles: Vec<&Body> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
-    let base = scene.robot_base();
-    let o = ur10::joint_origins(q);
-    let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
-    for i in 0..6 {
-        if (w[i + 1] - w[i]).norm() > 1e-9
-            && capsule_hits(w[i], w[i + 1], LINK_RADII[i], &obstacles)
-        {
-            return true;
-        }
-    }
-    let tcp = crate::grasp::tcp_of(scene, q);
-    capsule_hits(
-        w[6],
-        Point3::from(tcp.translation.vector),
-        GRIPPER_RADIUS,
-        &obstacles,
-    )
+    config_contact(scene, bodies, q).is_some()
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

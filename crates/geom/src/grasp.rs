@@ -58,6 +58,74 @@ pub fn reachable(scene: &Scene, tcp: &Isometry3<f64>) -> Option<ur10::Joints> {
     ur10::ik_nearest(&flange_in_base(scene, tcp), &ur10::HOME)
 }
 
+/// Why a TCP pose cannot be taken by the arm.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Unreachable {
+    /// No IK solution at all.
+    NoIk,
+    /// Every IK branch puts a link into an obstacle; one branch's contact, for the message.
+    Blocked {
+        branches: usize,
+        link: &'static str,
+        object: String,
+    },
+}
+
+/// The IK solution nearest home among those whose links and gripper are clear of every
+/// obstacle (all eight branches are tried, not just the nearest).
+pub fn reachable_free(
+    scene: &Scene,
+    bodies: &[Body],
+    tcp: &Isometry3<f64>,
+) -> Result<ur10::Joints, Unreachable> {
+    let target = flange_in_base(scene, tcp);
+    let branches = ur10::ik(&target, ur10::HOME[5]);
+    if branches.is_empty() {
+        return Err(Unreachable::NoIk);
+    }
+    let mut contact = None;
+    let mut best: Option<(f64, ur10::Joints)> = None;
+    for b in &branches {
+        let q = ur10::unwrap_near(b, &ur10::HOME);
+        match crate::audit::config_contact(scene, bodies, &q) {
+            Some(c) => contact = contact.or(Some(c)),
+            None => {
+                let cost = ur10::squared_distance(&q, &ur10::HOME);
+                if best.as_ref().is_none_or(|(c, _)| cost < *c) {
+                    best = Some((cost, q));
+                }
+            }
+        }
+    }
+    match (best, contact) {
+        (Some((_, q)), _) => Ok(q),
+        (None, Some((link, object))) => Err(Unreachable::Blocked {
+            branches: branches.len(),
+            link,
+            object,
+        }),
+        (None, None) => Err(Unreachable::NoIk),
+    }
+}
+
+impl Unreachable {
+    /// The refusal for goal `goal` grasped at `p`.
+    pub fn message(&self, scene: &Scene, p: &Point3<f64>) -> String {
+        let goal = &scene.goal().name;
+        match self {
+            Unreachable::NoIk => {
+                let b = scene.robot.position;
+                let dist = ((p.x - b[0]).powi(2) + (p.y - b[1]).powi(2) + (p.z - b[2]).powi(2)).sqrt();
+                format!("goal `{goal}` is out of UR10 reach: no IK solution for the grasp at [{:.3}, {:.3}, {:.3}] ({dist:.3} m from the base)", p.x, p.y, p.z)
+            }
+            Unreachable::Blocked { branches, link, object } => format!(
+                "goal `{goal}` not graspable: {link} hits object `{object}` (in all {branches} IK branches of the grasp at [{:.3}, {:.3}, {:.3}] some link hits an obstacle)",
+                p.x, p.y, p.z
+            ),
+        }
+    }
+}
+
 fn tool_rotation(closing: Vector3<f64>, approach: Vector3<f64>) -> UnitQuaternion<f64> {
     let z = approach.normalize();
     let y = (closing - z * closing.dot(&z)).normalize();
@@ -72,9 +140,9 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
     let goal = scene.goal();
     let w = scene.gripper.width;
     let half = [0.0, w / 2.0, 0.0];
-    let mk = |pos: Point3<f64>, q: UnitQuaternion<f64>| -> Option<Grasp> {
+    let mk = |pos: Point3<f64>, q: UnitQuaternion<f64>| -> Result<Grasp, Unreachable> {
         let tcp = Isometry3::from_parts(Translation3::from(pos.coords), q);
-        reachable(scene, &tcp).map(|j| Grasp {
+        reachable_free(scene, bodies, &tcp).map(|j| Grasp {
             position: [pos.x, pos.y, pos.z],
             quat_wxyz: quat_to_wxyz(&q),
             o_l: half,
@@ -93,8 +161,8 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
                 bail!("explicit grasp needs a finite position and a non-zero quaternion");
             }
             let q = quat_from_wxyz(*quat_wxyz);
-            mk(Point3::new(position[0], position[1], position[2]), q)
-                .ok_or_else(|| anyhow::anyhow!("the explicit grasp has no IK solution"))
+            let p = Point3::new(position[0], position[1], position[2]);
+            mk(p, q).map_err(|why| anyhow::anyhow!("explicit grasp: {}", why.message(scene, &p)))
         }
         crate::scene::GraspSpec::Auto { depth } => {
             let body = bodies
@@ -134,19 +202,21 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
             let down = -Vector3::z();
             let candidates = [tool_rotation(axis, down), tool_rotation(-axis, down)];
             let mut best: Option<(f64, Grasp)> = None;
+            let mut why = Unreachable::NoIk;
             for q in candidates {
-                if let Some(g) = mk(c, q) {
-                    let cost: f64 = (0..6).map(|i| (g.joints[i] - ur10::HOME[i]).powi(2)).sum();
-                    if best.as_ref().map(|(b, _)| cost < *b).unwrap_or(true) {
-                        best = Some((cost, g));
+                match mk(c, q) {
+                    Ok(g) => {
+                        let cost: f64 = (0..6).map(|i| (g.joints[i] - ur10::HOME[i]).powi(2)).sum();
+                        if best.as_ref().map(|(b, _)| cost < *b).unwrap_or(true) {
+                            best = Some((cost, g));
+                        }
                     }
+                    Err(e @ Unreachable::Blocked { .. }) => why = e,
+                    Err(Unreachable::NoIk) => {}
                 }
             }
-            best.map(|(_, g)| g).ok_or_else(|| {
-                let b = scene.robot.position;
-                let dist = ((c.x - b[0]).powi(2) + (c.y - b[1]).powi(2) + (c.z - b[2]).powi(2)).sqrt();
-                anyhow::anyhow!("goal `{}` is out of UR10 reach: no top-down grasp at [{:.3}, {:.3}, {:.3}] ({dist:.3} m from the base) has an IK solution", goal.name, c.x, c.y, c.z)
-            })
+            best.map(|(_, g)| g)
+                .ok_or_else(|| anyhow::anyhow!("{} (top-down)", why.message(scene, &c)))
         }
     }
 }

@@ -9,7 +9,7 @@
 
 use anyhow::{anyhow, bail, Context, Result};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
-use parry3d_f64::query;
+use parry3d_f64::query::{self, PointQuery};
 use parry3d_f64::shape::{Ball, Cuboid, Cylinder, SharedShape, TriMesh, TriMeshFlags};
 use serde::{Deserialize, Serialize};
 
@@ -79,6 +79,9 @@ pub struct Object {
     /// Linear RGB in [0, 1].
     #[serde(deserialize_with = "arr")]
     pub colour: [f64; 3],
+    /// The object it rests on (its lowest point on that object's top); default: the table.
+    #[serde(default)]
+    pub on: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -205,24 +208,74 @@ pub struct Body {
 }
 
 impl Body {
+    /// Signed distance: negative inside. Meshes take their sign from the winding number
+    /// ([`winding_number`]), not from parry: parry's `project_point(.., solid = true)` on a
+    /// `TriMesh` never reports a point as inside, so a closed mesh would read as hollow.
     pub fn distance_to_point(&self, p: &Point3<f64>) -> f64 {
-        // Signed: negative inside.
+        if let Some(mesh) = self.shape.as_trimesh() {
+            let local = self.shape_pose.inverse_transform_point(p);
+            let d = (mesh.project_local_point(&local, false).point - local).norm();
+            return if mesh_contains(mesh, &local) { -d } else { d };
+        }
         let proj = self.shape.project_point(&self.shape_pose, p, true);
-        let d = (proj.point - p).norm();
         if proj.is_inside {
             let proj_b = self.shape.project_point(&self.shape_pose, p, false);
             -(proj_b.point - p).norm()
         } else {
-            d
+            (proj.point - p).norm()
         }
     }
     pub fn contains(&self, p: &Point3<f64>) -> bool {
-        self.shape.contains_point(&self.shape_pose, p)
+        match self.shape.as_trimesh() {
+            Some(mesh) => mesh_contains(mesh, &self.shape_pose.inverse_transform_point(p)),
+            None => self.shape.contains_point(&self.shape_pose, p),
+        }
+    }
+    /// Some point on the body's surface.
+    pub fn surface_point(&self) -> Point3<f64> {
+        match self.shape.as_trimesh() {
+            Some(mesh) => self.shape_pose * mesh.vertices()[0],
+            None => {
+                // A point outside (beyond the bounding box's corner) projected onto the shape.
+                let a = self.shape.compute_local_aabb();
+                let outside = self.shape_pose * (a.maxs + (a.maxs - a.mins));
+                self.shape
+                    .project_point(&self.shape_pose, &outside, false)
+                    .point
+            }
+        }
     }
     pub fn aabb(&self) -> (Point3<f64>, Point3<f64>) {
         let a = self.shape.compute_aabb(&self.shape_pose);
         (a.mins, a.maxs)
     }
+}
+
+/// The generalised winding number of a triangle mesh about `p` (its local frame): the sum of
+/// the triangles' signed solid angles over 4π (Van Oosterom and Strackee's formula). For a closed
+/// mesh it is ±1 inside (the sign is the faces' orientation) and 0 outside; for a mesh with small
+/// holes it degrades gracefully, which a ray-parity test does not.
+pub fn winding_number(mesh: &TriMesh, p: &Point3<f64>) -> f64 {
+    let v = mesh.vertices();
+    let mut total = 0.0;
+    for t in mesh.indices() {
+        let (a, b, c) = (
+            v[t[0] as usize] - p,
+            v[t[1] as usize] - p,
+            v[t[2] as usize] - p,
+        );
+        let (la, lb, lc) = (a.norm(), b.norm(), c.norm());
+        let num = a.dot(&b.cross(&c));
+        let den = la * lb * lc + a.dot(&b) * lc + b.dot(&c) * la + c.dot(&a) * lb;
+        total += 2.0 * num.atan2(den);
+    }
+    total / (4.0 * std::f64::consts::PI)
+}
+
+/// Whether `p` (the mesh's local frame) is inside a closed mesh, whichever way its faces turn.
+pub fn mesh_contains(mesh: &TriMesh, p: &Point3<f64>) -> bool {
+    let a = mesh.local_aabb();
+    (0..3).all(|k| p[k] >= a.mins[k] && p[k] <= a.maxs[k]) && winding_number(mesh, p).abs() > 0.5
 }
 
 /// Parses a Wavefront OBJ (v and f lines; polygons are fanned).
@@ -277,7 +330,8 @@ pub fn parse_obj(text: &str, scale: f64, what: &str) -> Result<TriMesh> {
     TriMesh::with_flags(
         verts,
         faces,
-        TriMeshFlags::ORIENTED | TriMeshFlags::MERGE_DUPLICATE_VERTICES,
+        // No ORIENTED: inside/outside comes from the winding number, whatever the faces' turn.
+        TriMeshFlags::MERGE_DUPLICATE_VERTICES,
     )
     .map_err(|e| anyhow!("{what}: invalid mesh: {e:?}"))
 }
@@ -406,6 +460,112 @@ impl Scene {
         Ok(cams)
     }
 
+    /// Every object rests on the table top, or on the top of the object its `on` names, and
+    /// stays on the table.
+    fn validate_support(&self, what: &str, bodies: &[Body]) -> Result<()> {
+        let (tx, ty) = (self.table.center, self.table.size);
+        for (o, b) in self.objects.iter().zip(bodies) {
+            let field = format!("objects.{}", b.name);
+            let e = |msg: String| anyhow!("{what}: `{field}`: {msg}");
+            let (lo, hi) = b.aabb();
+            match &o.on {
+                None => {
+                    if lo.z < -1e-6 {
+                        return Err(e(format!(
+                            "reaches under the table top (lowest point z = {:.4} m)",
+                            lo.z
+                        )));
+                    }
+                    if lo.z > 1e-3 {
+                        return Err(e(format!(
+                            "floats {:.4} m above the table: its lowest point must rest at z = 0, or name what it rests on with `on`",
+                            lo.z
+                        )));
+                    }
+                }
+                Some(under) => {
+                    let Some(s) = bodies.iter().find(|s| &s.name == under) else {
+                        let names: Vec<&str> = bodies.iter().map(|b| b.name.as_str()).collect();
+                        return Err(e(format!(
+                            "`on: \"{under}\"` names no object (objects: {})",
+                            names.join(", ")
+                        )));
+                    };
+                    if s.name == b.name {
+                        return Err(e("cannot rest on itself".into()));
+                    }
+                    let (slo, shi) = s.aabb();
+                    if (lo.z - shi.z).abs() > 1e-3 {
+                        return Err(e(format!(
+                            "does not rest on `{under}`: its lowest point is at z = {:.4} m, the top of `{under}` at z = {:.4} m",
+                            lo.z, shi.z
+                        )));
+                    }
+                    let (cx, cy) = ((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0);
+                    if cx < slo.x || cx > shi.x || cy < slo.y || cy > shi.y {
+                        return Err(e(format!(
+                            "its centre [{cx:.3}, {cy:.3}] is not over `{under}` (x {:.3}..{:.3}, y {:.3}..{:.3}): it would fall",
+                            slo.x, shi.x, slo.y, shi.y
+                        )));
+                    }
+                }
+            }
+            if lo.x < tx[0] - ty[0] / 2.0
+                || hi.x > tx[0] + ty[0] / 2.0
+                || lo.y < tx[1] - ty[1] / 2.0
+                || hi.y > tx[1] + ty[1] / 2.0
+            {
+                return Err(e("is (partly) off the table".into()));
+            }
+        }
+        Ok(())
+    }
+
+    /// No two objects overlap or touch, except an object and the one it rests on (which touch).
+    fn validate_separation(&self, what: &str, bodies: &[Body]) -> Result<()> {
+        for i in 0..bodies.len() {
+            for j in i + 1..bodies.len() {
+                let (a, b) = (&bodies[i], &bodies[j]);
+                let (oa, ob) = (&self.objects[i], &self.objects[j]);
+                let supported =
+                    oa.on.as_deref() == Some(&b.name) || ob.on.as_deref() == Some(&a.name);
+                let d = query::distance(
+                    &a.shape_pose,
+                    a.shape.as_ref(),
+                    &b.shape_pose,
+                    b.shape.as_ref(),
+                )
+                .map_err(|_| anyhow!("{what}: cannot test `{}` against `{}`", a.name, b.name))?;
+                // Surfaces apart can still mean one inside the other (a mesh is tested by its
+                // triangles): when they do not cross, one is inside the other iff a point of
+                // its surface is.
+                let nested =
+                    d > 0.0 && (b.contains(&a.surface_point()) || a.contains(&b.surface_point()));
+                let overlap = if supported {
+                    // Resting means touching, not sinking in: the upper one's lowest point is
+                    // not below the support's top.
+                    let (upper, lower) = if oa.on.as_deref() == Some(&b.name) {
+                        (a, b)
+                    } else {
+                        (b, a)
+                    };
+                    nested || upper.aabb().0.z < lower.aabb().1.z - 1e-3
+                } else {
+                    nested || d < 1e-4
+                };
+                if overlap {
+                    return Err(anyhow!(
+                        "{what}: `objects`: `{}` and `{}` overlap or touch (distance {:.4} m)",
+                        a.name,
+                        b.name,
+                        d
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
     fn validate(&self, what: &str, mesh: &dyn Fn(&str) -> Result<String>) -> Result<()> {
         let e = |field: &str, msg: String| anyhow!("{what}: `{field}`: {msg}");
         let finite = |field: &str, xs: &[f64]| -> Result<()> {
@@ -482,67 +642,11 @@ impl Scene {
             }
         }
         let bodies = self.bodies(mesh)?;
-        let (tx, ty) = (self.table.center, self.table.size);
-        for b in &bodies {
-            let (lo, hi) = b.aabb();
-            if lo.z < -1e-6 {
-                return Err(e(
-                    &format!("objects.{}", b.name),
-                    format!(
-                        "reaches under the table top (lowest point z = {:.4} m)",
-                        lo.z
-                    ),
-                ));
-            }
-            if lo.z > 1e-3 {
-                return Err(e(
-                    &format!("objects.{}", b.name),
-                    format!(
-                        "floats {:.4} m above the table: its lowest point must rest at z = 0",
-                        lo.z
-                    ),
-                ));
-            }
-            if lo.x < tx[0] - ty[0] / 2.0
-                || hi.x > tx[0] + ty[0] / 2.0
-                || lo.y < tx[1] - ty[1] / 2.0
-                || hi.y > tx[1] + ty[1] / 2.0
-            {
-                return Err(e(
-                    &format!("objects.{}", b.name),
-                    "is (partly) off the table".into(),
-                ));
-            }
-        }
-        for i in 0..bodies.len() {
-            for j in i + 1..bodies.len() {
-                let (a, b) = (&bodies[i], &bodies[j]);
-                let d = query::distance(
-                    &a.shape_pose,
-                    a.shape.as_ref(),
-                    &b.shape_pose,
-                    b.shape.as_ref(),
-                )
-                .map_err(|_| anyhow!("{what}: cannot test `{}` against `{}`", a.name, b.name))?;
-                if d < 1e-4 {
-                    return Err(anyhow!(
-                        "{what}: `objects`: `{}` and `{}` overlap or touch (distance {:.4} m)",
-                        a.name,
-                        b.name,
-                        d
-                    ));
-                }
-            }
-        }
-        // Reach: the grasp must have an IK solution.
-        let grasp = crate::grasp::grasp_for(self, &bodies)
+        self.validate_support(what, &bodies)?;
+        self.validate_separation(what, &bodies)?;
+        // Reach: the grasp must have an IK solution whose arm is clear of every obstacle.
+        crate::grasp::grasp_for(self, &bodies)
             .map_err(|err| anyhow!("{what}: `grasp`: {err:#}"))?;
-        crate::grasp::reachable(self, &grasp.tcp_pose()).ok_or_else(|| {
-            let p = grasp.position;
-            let base = self.robot.position;
-            let dist = ((p[0] - base[0]).powi(2) + (p[1] - base[1]).powi(2) + (p[2] - base[2]).powi(2)).sqrt();
-            anyhow!("{what}: goal `{}` is out of UR10 reach: no IK solution for the grasp at [{:.3}, {:.3}, {:.3}] ({dist:.3} m from the base)", self.goal().name, p[0], p[1], p[2])
-        })?;
         // Cameras.
         let o = &self.cameras;
         if o.count == 0

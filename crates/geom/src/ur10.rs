@@ -189,22 +189,26 @@ pub fn joint_distance(a: &Joints, b: &Joints) -> f64 {
 /// joint limits: what a Cartesian executor follows.
 pub fn ik_nearest(target: &Isometry3<f64>, seed: &Joints) -> Option<Joints> {
     ik(target, seed[5])
-        .into_iter()
-        .map(|s| {
-            let mut q = s;
-            for i in 0..6 {
-                q[i] = seed[i] + wrap(s[i] - seed[i]);
-                if q[i].abs() > JOINT_LIMIT {
-                    q[i] = s[i];
-                }
-            }
-            q
-        })
-        .min_by(|x, y| {
-            let dx: f64 = (0..6).map(|i| (x[i] - seed[i]).powi(2)).sum();
-            let dy: f64 = (0..6).map(|i| (y[i] - seed[i]).powi(2)).sum();
-            dx.total_cmp(&dy)
-        })
+        .iter()
+        .map(|s| unwrap_near(s, seed))
+        .min_by(|x, y| squared_distance(x, seed).total_cmp(&squared_distance(y, seed)))
+}
+
+/// A solution unwrapped (±2π per joint) to lie closest to `seed` within the joint limits.
+pub fn unwrap_near(s: &Joints, seed: &Joints) -> Joints {
+    let mut q = *s;
+    for i in 0..6 {
+        q[i] = seed[i] + wrap(s[i] - seed[i]);
+        if q[i].abs() > JOINT_LIMIT {
+            q[i] = s[i];
+        }
+    }
+    q
+}
+
+/// Sum of squared joint differences: how [`ik_nearest`] ranks solutions.
+pub fn squared_distance(a: &Joints, b: &Joints) -> f64 {
+    (0..6).map(|i| (a[i] - b[i]).powi(2)).sum()
 }
 
 /// The documented home configuration: facing +x of the base (θ1 = π: at θ1 = 0 this DH reaches
