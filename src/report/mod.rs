@@ -44,12 +44,13 @@ pub struct ReportHook;
 impl flow::cli::Hooks for ReportHook {
     fn after_run(&self, ctx: &Ctx, store: &Store, study: &str) -> Result<()> {
         let out = ctx.spec.dir().join("reports").join(study);
-        let rows = write_report(ctx, store, study, &out)?;
+        let c = write_report(ctx, store, study, &out)?;
         eprintln!(
             "report: {} ({} rows)",
             out.join("README.md").display(),
-            rows.len()
+            c.rows.len()
         );
+        warn_missing(study, &c);
         Ok(())
     }
 }
@@ -61,27 +62,31 @@ pub fn run(a: ReportArgs, registry: &flow::Registry) -> Result<i32> {
         None => anyhow::bail!("name a study"),
     };
     let store = Store::open(&flow::cli::store_dir(&a.store.store, &a.common))?;
-    if a.common.json {
-        let rows = match &a.out {
+    let c = if a.common.json {
+        let c = match &a.out {
             Some(out) => write_report(&ctx, &store, &study, out)?,
-            None => collect(&ctx, &open_results(&ctx, &store, &study)?, &study)?.rows,
+            None => collect(&ctx, &open_results(&ctx, &store, &study)?, &study)?,
         };
-        for r in &rows {
+        for r in &c.rows {
             println!("{}", serde_json::to_string(r)?);
         }
+        c
     } else {
         let out = a
             .out
             .clone()
             .unwrap_or_else(|| ctx.spec.dir().join("reports").join(&study));
-        let rows = write_report(&ctx, &store, &study, &out)?;
+        let c = write_report(&ctx, &store, &study, &out)?;
         println!(
             "{} rows; report in {}",
-            rows.len(),
+            c.rows.len(),
             out.join("README.md").display()
         );
-    }
-    Ok(0)
+        c
+    };
+    // Missing rows: the report is written (naming them) but the command fails.
+    warn_missing(&study, &c);
+    Ok(i32::from(!c.missing.is_empty()))
 }
 
 /// One table row: a (scene, method, protocol, variant row) pool of audited trials.
@@ -94,6 +99,9 @@ pub struct Row {
     pub variant: String,
     pub n: usize,
     pub sr: f64,
+    /// Reached and collision-free against ground truth (TCP and, executed, arm links): our
+    /// headline metric; the paper's SR counts reaching alone.
+    pub sr_cf: f64,
     /// Success by position alone (within 3 cm): the position-only field's success.
     pub sr_position: f64,
     pub n_exec: usize,
@@ -122,6 +130,8 @@ pub struct Row {
     pub grad_q_position: Option<f64>,
     /// Audit nodes pooled into the row (RRT* seeds).
     pub nodes: usize,
+    /// Trials without a trajectory (refused, no path), with the reason: failures, counted in N.
+    pub refusals: Vec<String>,
 }
 
 /// What the figures need besides the rows.
@@ -223,12 +233,18 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             variant: key.3.clone(),
             n: a.n,
             sr: a.sr,
-            sr_position: tr.iter().filter(|t| t.final_distance_m < 0.03).count() as f64
+            sr_cf: a.sr_cf,
+            sr_position: tr
+                .iter()
+                .filter(|t| t.final_distance_m.is_some_and(|d| d < geom::audit::REACH_M))
+                .count() as f64
                 / tr.len().max(1) as f64,
             n_exec: a.n_exec,
             cf_gt: a.cf_gt,
-            cf_gt_blocked: (!blocked.is_empty())
-                .then(|| blocked.iter().filter(|t| t.cf_gt).count() as f64 / blocked.len() as f64),
+            cf_gt_blocked: (!blocked.is_empty()).then(|| {
+                blocked.iter().filter(|t| t.cf_gt == Some(true)).count() as f64
+                    / blocked.len() as f64
+            }),
             clearance_m,
             clearance_m_std,
             band_collide: a.band_collide,
@@ -248,6 +264,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             grad_q: grad_q.get(key).and_then(|g| g.0),
             grad_q_position: grad_q.get(key).and_then(|g| g.1),
             nodes: nodes[key].len(),
+            refusals: a.refusals.clone(),
         });
     }
     Ok(Collected {
@@ -257,7 +274,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
     })
 }
 
-const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes";
+const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes";
 
 fn csv(rows: &[Row]) -> String {
     let o = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
@@ -266,8 +283,8 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},\"{}\",{},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{}",
-            r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.sr_position, r.n_exec, r.cf_gt,
+            "{},{},{},{},\"{}\",{},{:.6},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{}",
+            r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.sr_cf, r.sr_position, r.n_exec, r.cf_gt,
             o(r.cf_gt_blocked), o(r.clearance_m), o(r.clearance_m_std), r.band_collide,
             r.band_graze, r.band_clear, o(r.link_coll), o(r.link_coll_std), r.stall, o(r.plan_s),
             o(r.plan_s_std), o(r.exec_s), o(r.exec_s_std), o(r.traj_m), o(r.traj_m_std),
@@ -313,7 +330,7 @@ fn method_rank(m: &str) -> usize {
 }
 
 fn executed_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | **SR_CF (%)** | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::executed(&r.scene, &r.method, m);
         let link = pm(
@@ -323,10 +340,11 @@ fn executed_table(rows: &[&Row]) -> String {
         );
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
+            pct(r.sr_cf),
             cell(pct(r.sr), p("SR")),
             cell(
                 format!("{}/{}", r.n_exec, r.n),
@@ -344,16 +362,17 @@ fn executed_table(rows: &[&Row]) -> String {
 }
 
 fn planning_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | N | SR (%) | CF_GT (%) | Stall (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR (%) | CF_GT (%) | Stall (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::planning(&r.scene, &r.method, m);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} |",
+            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} / {} / {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
             cell(r.n.to_string(), p("N")),
+            pct(r.sr_cf),
             cell(pct(r.sr), p("SR")),
             cell(pct(r.cf_gt), p("CFGT")),
             cell(pct(r.stall), p("Stall")),
@@ -372,23 +391,27 @@ fn planning_table(rows: &[&Row]) -> String {
 }
 
 fn navfn_table(rows: &[&Row]) -> String {
-    let mut s = String::from("Counts out of N planning-only trials of the nav field (paper's counts out of 10 in brackets).\n\n| Variant | Reach | Collide | Graze | Clear | Stall |\n|---|---|---|---|---|---|\n");
+    let mut s = String::from("Counts out of N planning-only trials of the nav field (paper's counts out of 10 in brackets). Reach + CF: reached and collision-free against ground truth (`sr_cf`).\n\n| Variant | **Reach + CF** | Reach | Collide | Graze | Clear | Stall |\n|---|---|---|---|---|---|---|\n");
     for r in rows {
         let n = r.n as f64;
         let c = |x: f64| format!("{:.0}", x * n);
+        // Bands are fractions of the trials with a path.
+        let ce = |x: f64| format!("{:.0}", x * r.n_exec as f64);
         let p = paper::navfn_ablation(&r.variant);
         let pi = |i: usize| p.map(|v| v[i].to_string());
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | **{}/{}** | {} | {} | {} | {} | {} |",
             r.variant,
+            c(r.sr_cf),
+            r.n,
             cell(
                 format!("{}/{}", c(r.sr), r.n),
                 p.map(|v| format!("{}/10", v[0]))
             ),
-            cell(c(r.band_collide), pi(1)),
-            cell(c(r.band_graze), pi(2)),
-            cell(c(r.band_clear), pi(3)),
+            cell(ce(r.band_collide), pi(1)),
+            cell(ce(r.band_graze), pi(2)),
+            cell(ce(r.band_clear), pi(3)),
             c(r.stall),
         );
     }
@@ -396,14 +419,15 @@ fn navfn_table(rows: &[&Row]) -> String {
 }
 
 fn loss_table(rows: &[&Row]) -> String {
-    let mut s = String::from("SR here is success by position (within 3 cm of x*): the field is position-only, so it does not plan orientation.\n\n| Variant | SR (%) | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|\n");
+    let mut s = String::from("SR here is success by position (within 3 cm of x*): the field is position-only, so it does not plan orientation. SR_CF is the full 6-DoF reach and collision-free figure (orientation included, so low for a position-only field).\n\n| Variant | SR (%) | **SR_CF (%)** | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::loss_ablation(&r.variant, m);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | **{}** | {} | {} | {} | {} |",
             r.variant,
             cell(pct(r.sr_position), p("SR")),
+            pct(r.sr_cf),
             cell(pct(r.cf_gt), p("CFGT")),
             cell(
                 r.cf_gt_blocked.map(pct).unwrap_or_else(|| "–".into()),
@@ -437,9 +461,17 @@ fn provenance(dir: &Path, lock: &Path) -> String {
     };
     let commit =
         git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown (not a git checkout)".into());
-    let dirty = git(&["status", "--porcelain", "--untracked-files=no"])
-        .map(|s| !s.is_empty())
-        .unwrap_or(false);
+    // The reports' own previous output does not count as a change to the code.
+    let dirty = git(&[
+        "status",
+        "--porcelain",
+        "--untracked-files=no",
+        "--",
+        ".",
+        ":!reports",
+    ])
+    .map(|s| !s.is_empty())
+    .unwrap_or(false);
     let lock_hash = std::fs::read(lock)
         .map(|b| blake3::hash(&b).to_hex()[..16].to_string())
         .unwrap_or_else(|_| "none".into());
@@ -457,8 +489,11 @@ fn provenance(dir: &Path, lock: &Path) -> String {
     )
 }
 
+/// What the tables' columns mean, printed in every report.
+const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). OE: final orientation error. Link coll.: share of joint states with a link in collision.";
+
 /// Writes README.md, results.csv, results.jsonl and the figures into `out`.
-pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Vec<Row>> {
+pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Collected> {
     let res = open_results(ctx, store, study)?;
     let c = collect(ctx, &res, study)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -472,14 +507,35 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
         .map(|s| s.description.clone())
         .unwrap_or_default();
     let mut md = format!(
-        "# Report: `{study}`\n\n{desc}\n\n{}\n\nNumbers are ours; the paper's reported value, where it has one, follows in brackets. Rates are percentages; means ± std are over successful trials (planning time: over all queries). Regenerate with `npf report {study}` (after `npf run {study}`). Tables as data: [results.csv](results.csv), [results.jsonl](results.jsonl).\n\n",
+        "# Report: `{study}`\n\n{desc}\n\n{}\n\nNumbers are ours; the paper's reported value, where it has one, follows in brackets. Rates are percentages; means ± std are over successful trials (planning time: over all queries). Regenerate with `npf report {study}` (after `npf run {study}`). Tables as data: [results.csv](results.csv), [results.jsonl](results.jsonl).\n\n{METRICS}\n\n",
         provenance(&ctx.spec.dir(), &ctx.lock_path)
     );
+    let refused: Vec<String> = rows
+        .iter()
+        .flat_map(|r| {
+            r.refusals.iter().map(move |why| {
+                format!(
+                    "- {} · {} · {} {}: {why}",
+                    r.scene,
+                    method_name(&r.method),
+                    r.protocol,
+                    r.variant
+                )
+            })
+        })
+        .collect();
     if !c.missing.is_empty() {
         let _ = writeln!(
             md,
             "**Not computed (failed or not run), so absent from the tables:** {}\n",
             c.missing.join(", ")
+        );
+    }
+    if !refused.is_empty() {
+        let _ = writeln!(
+            md,
+            "**Refused** (no trajectory; counted as failures in N): \n{}\n",
+            refused.join("\n")
         );
     }
     let exec: Vec<&Row> = rows
@@ -530,5 +586,16 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
         jl.push('\n');
     }
     std::fs::write(out.join("results.jsonl"), jl)?;
-    Ok(c.rows)
+    Ok(c)
+}
+
+/// One stderr line when audits of the study are missing from its report (failed or not run).
+fn warn_missing(study: &str, c: &Collected) {
+    if !c.missing.is_empty() {
+        eprintln!(
+            "warning: the report of `{study}` lacks {} audit(s) (failed or not run): {}",
+            c.missing.len(),
+            c.missing.join(", ")
+        );
+    }
 }

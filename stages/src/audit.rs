@@ -5,7 +5,7 @@
 
 use anyhow::{bail, Context, Result};
 use flow::{StageCtx, TypedStage};
-use geom::audit::{audit_trial, TrialAudit};
+use geom::audit::{audit_trial, Band, TrialAudit};
 use serde::{Deserialize, Serialize};
 
 use crate::common::load_scene;
@@ -33,11 +33,16 @@ pub fn mean_std(xs: &[f64]) -> MeanStd {
     }
 }
 
+/// A study row's figures. Denominators: SR, `sr_cf` and stall over all N trials (a refused or
+/// no-path trial is a failure); CF_GT and the bands over the N_exec trials with a trajectory;
+/// means ± std over successful trials, as the paper does.
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct Aggregate {
     pub n: usize,
     pub n_exec: usize,
     pub sr: f64,
+    /// Reached and collision-free against ground truth (TCP path and arm links).
+    pub sr_cf: f64,
     pub cf_gt: f64,
     pub band_collide: f64,
     pub band_graze: f64,
@@ -49,6 +54,8 @@ pub struct Aggregate {
     pub traj_m: MeanStd,
     pub exec_s: MeanStd,
     pub oe_deg: MeanStd,
+    /// Trials without a trajectory and why: "start 3: pose 12 of 40 is unreachable".
+    pub refusals: Vec<String>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -61,8 +68,12 @@ pub struct AuditJson {
 
 pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
     let n = trials.len();
-    let frac = |f: &dyn Fn(&TrialAudit) -> bool| {
+    let of_all = |f: &dyn Fn(&TrialAudit) -> bool| {
         trials.iter().filter(|t| f(t)).count() as f64 / n.max(1) as f64
+    };
+    let n_exec = trials.iter().filter(|t| t.executed).count();
+    let of_exec = |f: &dyn Fn(&TrialAudit) -> bool| {
+        trials.iter().filter(|t| t.executed && f(t)).count() as f64 / n_exec.max(1) as f64
     };
     let ok: Vec<&TrialAudit> = trials.iter().filter(|t| t.success).collect();
     let col = |f: &dyn Fn(&TrialAudit) -> Option<f64>| {
@@ -70,18 +81,27 @@ pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
     };
     Aggregate {
         n,
-        n_exec: trials.iter().filter(|t| t.executed).count(),
-        sr: frac(&|t| t.success),
-        cf_gt: frac(&|t| t.cf_gt),
-        band_collide: frac(&|t| t.band == "collide"),
-        band_graze: frac(&|t| t.band == "graze"),
-        band_clear: frac(&|t| t.band == "clear"),
-        stall: frac(&|t| t.stall),
-        clearance_m: col(&|t| Some(t.clearance_m)),
+        n_exec,
+        sr: of_all(&|t| t.success),
+        sr_cf: of_all(&|t| t.success_cf),
+        cf_gt: of_exec(&|t| t.cf_gt == Some(true)),
+        band_collide: of_exec(&|t| t.band == Some(Band::Collide)),
+        band_graze: of_exec(&|t| t.band == Some(Band::Graze)),
+        band_clear: of_exec(&|t| t.band == Some(Band::Clear)),
+        stall: of_all(&|t| t.stall),
+        clearance_m: col(&|t| t.clearance_m),
         link_coll: col(&|t| t.link_collision),
-        traj_m: col(&|t| Some(t.trajectory_m)),
+        traj_m: col(&|t| t.trajectory_m),
         exec_s: col(&|t| t.execution_s),
-        oe_deg: col(&|t| Some(t.orientation_error_deg)),
+        oe_deg: col(&|t| t.orientation_error_deg),
+        refusals: trials
+            .iter()
+            .filter_map(|t| {
+                t.refused
+                    .as_ref()
+                    .map(|why| format!("start {}: {why}", t.start_id))
+            })
+            .collect(),
     }
 }
 
@@ -90,71 +110,73 @@ pub struct Audit;
 impl TypedStage for Audit {
     type Params = AuditParams;
     const NAME: &'static str = "audit";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["trajectories", "scene", "meshes", "grasp"];
 
     fn run(&self, _: &AuditParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;
         let goal = crate::grasp::read_grasp(ctx.input("grasp")?)?.tcp_pose();
         let input = ctx.input("trajectories")?;
-        let (method, protocol, trials): (String, &str, Vec<TrialAudit>) =
-            if input.files.contains_key("executed.json") {
-                let ex: crate::execute::ExecutedJson =
-                    serde_json::from_str(&input.read_string("executed.json")?)
-                        .context("executed.json")?;
-                let trials = ex
-                    .trials
-                    .iter()
-                    .map(|t| {
-                        let e = &t.executed;
-                        audit_trial(
-                            &scene,
-                            &bodies,
-                            t.start_id,
-                            t.blocked,
-                            t.stall,
-                            &e.tcp,
-                            Some(&e.joints),
-                            &goal,
-                            e.refused.clone(),
-                            e.refused.is_none().then_some(e.execution_time),
-                        )
-                    })
-                    .collect();
-                (ex.method, "executed", trials)
-            } else if input.files.contains_key("plans.json") {
-                let plans: crate::plan_npf::PlansJson =
-                    serde_json::from_str(&input.read_string("plans.json")?)
-                        .context("plans.json")?;
-                let trials = plans
-                    .plans
-                    .iter()
-                    .map(|p| {
-                        audit_trial(
-                            &scene,
-                            &bodies,
-                            p.start_id,
-                            p.blocked,
-                            p.plan.status == field::plan::Status::Stall,
-                            &p.plan.path,
-                            None,
-                            &goal,
-                            None,
-                            None,
-                        )
-                    })
-                    .collect();
-                (plans.method, "planning", trials)
-            } else {
-                bail!(
-                    "audit: input `{}` has neither executed.json nor plans.json",
-                    input.node_name
-                );
-            };
+        let (method, protocol, trials): (String, &str, Vec<TrialAudit>) = if input
+            .files
+            .contains_key("executed.json")
+        {
+            let ex: crate::execute::ExecutedJson =
+                serde_json::from_str(&input.read_string("executed.json")?)
+                    .context("executed.json")?;
+            let trials = ex
+                .trials
+                .iter()
+                .map(|t| {
+                    let e = &t.executed;
+                    audit_trial(
+                        &scene,
+                        &bodies,
+                        t.start_id,
+                        t.blocked,
+                        t.stall,
+                        &e.tcp,
+                        Some(&e.joints),
+                        &goal,
+                        e.refused.clone(),
+                        e.refused.is_none().then_some(e.execution_time),
+                    )
+                })
+                .collect();
+            (ex.method, "executed", trials)
+        } else if input.files.contains_key("plans.json") {
+            let plans: crate::plan_npf::PlansJson =
+                serde_json::from_str(&input.read_string("plans.json")?).context("plans.json")?;
+            let trials = plans
+                .plans
+                .iter()
+                .map(|p| {
+                    audit_trial(
+                        &scene,
+                        &bodies,
+                        p.start_id,
+                        p.blocked,
+                        p.plan.status == field::plan::Status::Stall,
+                        &p.plan.path,
+                        None,
+                        &goal,
+                        (p.plan.status == field::plan::Status::NoPath)
+                            .then(|| "no path: the planner found none within its budget".into()),
+                        None,
+                    )
+                })
+                .collect();
+            (plans.method, "planning", trials)
+        } else {
+            bail!(
+                "audit: input `{}` has neither executed.json nor plans.json",
+                input.node_name
+            );
+        };
         let agg = aggregate(&trials);
         tracing::info!(
-            "audit {method} ({protocol}): SR {:.2}, executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2}",
-            agg.sr, agg.n_exec, agg.n, agg.cf_gt, agg.band_collide, agg.band_graze, agg.band_clear, agg.stall
+            "audit {method} ({protocol}): SR {:.2}, SR_CF {:.2}, executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2}",
+            agg.sr, agg.sr_cf, agg.n_exec, agg.n, agg.cf_gt, agg.band_collide, agg.band_graze, agg.band_clear, agg.stall
         );
         ctx.write_json(
             "audit.json",

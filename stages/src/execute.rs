@@ -36,7 +36,7 @@ pub struct Execute;
 impl TypedStage for Execute {
     type Params = ExecuteParams;
     const NAME: &'static str = "execute";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["plans", "starts", "scene", "meshes"];
 
     fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {
@@ -51,7 +51,18 @@ impl TypedStage for Execute {
                 .iter()
                 .find(|s| s.id == plan.start_id)
                 .with_context(|| format!("plan for unknown start {}", plan.start_id))?;
-            let e = execute(&scene, &start.joints, &plan.plan.waypoints, &p.executor);
+            // A planner's no-path is not a motion: nothing runs, and the trial is refused.
+            let e = if plan.plan.status == field::plan::Status::NoPath {
+                geom::execute::Executed {
+                    refused: Some("no path: the planner found none within its budget".into()),
+                    joints: vec![],
+                    times: vec![],
+                    tcp: vec![],
+                    execution_time: 0.0,
+                }
+            } else {
+                execute(&scene, &start.joints, &plan.plan.waypoints, &p.executor)
+            };
             match &e.refused {
                 Some(why) => tracing::info!("start {}: refused: {why}", plan.start_id),
                 None => tracing::info!(

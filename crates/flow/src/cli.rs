@@ -262,7 +262,8 @@ pub fn print_report(report: &RunReport, json: bool) -> i32 {
 
 /// What a binary adds around the runner's commands.
 pub trait Hooks {
-    /// Called after `run` succeeded, for each study it ran (npf writes the study's report).
+    /// Called after `run`, whether or not every node succeeded, for each study it ran (npf
+    /// writes the study's report, naming what is missing).
     fn after_run(&self, _ctx: &Ctx, _store: &Store, _study: &str) -> Result<()> {
         Ok(())
     }
@@ -375,9 +376,13 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
                 lock.update(&ctx.plan, &report);
                 lock.write(&ctx.lock_path)?;
             }
-            if code == 0 && !no_report && only.is_none() {
+            // Reports are written after failures too: what finished is reported, the rest named.
+            if !no_report && only.is_none() {
                 for s in &studies {
-                    hooks.after_run(&ctx, &store, s)?;
+                    if let Err(e) = hooks.after_run(&ctx, &store, s) {
+                        eprintln!("report of `{s}` not written: {e:#}");
+                        code = code.max(1);
+                    }
                 }
             }
             Ok(code)

@@ -40,13 +40,13 @@ pub fn path_clearance(bodies: &[Body], path: &[Point3<f64>]) -> (f64, bool) {
 }
 
 /// The band of a clearance: collide (< 4.5 cm), graze (4.5–7 cm), clear (≥ 7 cm).
-pub fn band(clearance: f64) -> &'static str {
+pub fn band(clearance: f64) -> Band {
     if clearance < 0.045 {
-        "collide"
+        Band::Collide
     } else if clearance < 0.07 {
-        "graze"
+        Band::Graze
     } else {
-        "clear"
+        Band::Clear
     }
 }
 
@@ -109,74 +109,121 @@ pub fn config_collides(scene: &Scene, bodies: &[Body], q: &Joints) -> bool {
     config_contact(scene, bodies, q).is_some()
 }
 
+/// The paper's reach tolerances: within 3 cm of x* and 15° of q*.
+pub const REACH_M: f64 = 0.03;
+pub const REACH_DEG: f64 = 15.0;
+
+/// The clearance band of a trial, [`band`]'s thresholds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Band {
+    Collide,
+    Graze,
+    Clear,
+}
+
+/// One trial against ground truth. Precedence: a trial with no trajectory (refused by the
+/// executor, or a planner's `no-path`) is neither executed nor successful and has no geometry
+/// figures (None); a trial that reached is never a stall, whatever the planner's status said
+/// (stall = the planner stopped short).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct TrialAudit {
     pub start_id: usize,
     pub blocked: bool,
+    /// Whether there is a trajectory to audit (executed, or planned in the planning protocol).
     pub executed: bool,
+    /// Why there is none.
     pub refused: Option<String>,
+    /// The planner stopped short of the goal (and did not reach it).
     pub stall: bool,
+    /// The paper's SR: reached within [`REACH_M`] and [`REACH_DEG`], collisions aside.
     pub success: bool,
-    pub final_distance_m: f64,
-    pub orientation_error_deg: f64,
-    pub cf_gt: bool,
-    pub clearance_m: f64,
-    pub band: String,
+    /// Reached and collision-free against ground truth: the TCP path, and (executed) every link
+    /// at every joint state. Our headline metric.
+    pub success_cf: bool,
+    pub final_distance_m: Option<f64>,
+    pub orientation_error_deg: Option<f64>,
+    /// The TCP path stays outside every obstacle (None without a trajectory).
+    pub cf_gt: Option<bool>,
+    pub clearance_m: Option<f64>,
+    pub band: Option<Band>,
     /// Fraction of joint states with a link in collision (None without joints: planning-only).
     pub link_collision: Option<f64>,
-    pub trajectory_m: f64,
+    pub trajectory_m: Option<f64>,
     pub execution_s: Option<f64>,
 }
 
-/// Audits one TCP path (and its joint states when executed).
+/// Audits one TCP path (and its joint states when executed). `refused` (or an empty path) means
+/// there is no trajectory; `stalled` is the planner's own status.
 #[allow(clippy::too_many_arguments)]
 pub fn audit_trial(
     scene: &Scene,
     bodies: &[Body],
     start_id: usize,
     blocked: bool,
-    stall: bool,
+    stalled: bool,
     tcp: &[([f64; 3], [f64; 4])],
     joints: Option<&[Joints]>,
     goal: &Isometry3<f64>,
     refused: Option<String>,
     execution_s: Option<f64>,
 ) -> TrialAudit {
+    let refused = match (refused, tcp.is_empty()) {
+        (None, true) => Some("empty trajectory".to_string()),
+        (r, _) => r,
+    };
+    let Some(last) = tcp.last().filter(|_| refused.is_none()) else {
+        return TrialAudit {
+            start_id,
+            blocked,
+            executed: false,
+            refused,
+            stall: stalled,
+            success: false,
+            success_cf: false,
+            final_distance_m: None,
+            orientation_error_deg: None,
+            cf_gt: None,
+            clearance_m: None,
+            band: None,
+            link_collision: None,
+            trajectory_m: None,
+            execution_s: None,
+        };
+    };
     let pts: Vec<Point3<f64>> = tcp
         .iter()
         .map(|p| Point3::new(p.0[0], p.0[1], p.0[2]))
         .collect();
     let (clearance, inside) = path_clearance(bodies, &pts);
-    let last = tcp
-        .last()
-        .copied()
-        .unwrap_or(([f64::NAN; 3], [1.0, 0.0, 0.0, 0.0]));
     let fp = Point3::new(last.0[0], last.0[1], last.0[2]);
     let dist = (fp.coords - goal.translation.vector).norm();
     let oe = crate::grasp::quat_from_wxyz(last.1)
         .angle_to(&goal.rotation)
         .to_degrees();
-    let executed = refused.is_none();
     let link = joints.map(|js| {
         js.iter()
             .filter(|q| config_collides(scene, bodies, q))
             .count() as f64
             / js.len().max(1) as f64
     });
+    let reached = dist <= REACH_M && oe <= REACH_DEG;
+    let clearance = clearance.is_finite().then_some(clearance);
     TrialAudit {
         start_id,
         blocked,
-        executed,
-        refused,
-        stall,
-        success: executed && dist <= 0.03 && oe <= 15.0,
-        final_distance_m: dist,
-        orientation_error_deg: oe,
-        cf_gt: !inside,
+        executed: true,
+        refused: None,
+        stall: stalled && !reached,
+        success: reached,
+        success_cf: reached && !inside && link.is_none_or(|l| l == 0.0),
+        final_distance_m: Some(dist),
+        orientation_error_deg: Some(oe),
+        cf_gt: Some(!inside),
         clearance_m: clearance,
-        band: band(clearance).into(),
+        band: clearance.map(band),
         link_collision: link,
-        trajectory_m: pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum(),
+        trajectory_m: Some(pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum()),
         execution_s,
     }
 }

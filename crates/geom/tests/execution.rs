@@ -140,14 +140,14 @@ fn audit_against_hand_made_paths_with_known_answers() {
     let (c, inside) = path_clearance(&bodies, &path);
     assert!((c - 0.05).abs() < 1e-9, "{c}");
     assert!(!inside);
-    assert_eq!(band(c), "graze");
+    assert_eq!(band(c), geom::audit::Band::Graze);
     // A path through the wall is not collision-free.
     let through: Vec<Point3<f64>> = vec![
         Point3::new(0.70, -0.10, 0.08),
         Point3::new(0.70, -0.30, 0.08),
     ];
     let (c, inside) = path_clearance(&bodies, &through);
-    assert!(inside && c < 0.0 && band(c) == "collide");
+    assert!(inside && c < 0.0 && band(c) == geom::audit::Band::Collide);
     // Link collisions: the grasp configuration is clear of the wall; the same arm swung so that
     // the forearm sweeps through the wall collides.
     let g = geom::grasp::grasp_for(&s, &bodies).unwrap();
@@ -242,4 +242,80 @@ fn a_plan_through_the_wrist_singularity_is_refused_with_its_reason() {
     );
     let far = sweep(0.4);
     assert!(far.refused.is_none(), "{:?}", far.refused);
+}
+
+fn audit_of(
+    tcp: &[([f64; 3], [f64; 4])],
+    stalled: bool,
+    refused: Option<&str>,
+) -> geom::audit::TrialAudit {
+    let s = scene();
+    let none = |p: &str| -> anyhow::Result<String> { anyhow::bail!("no mesh {p}") };
+    let bodies = s.bodies(&none).unwrap();
+    let g = grasp_for(&s, &bodies).unwrap();
+    geom::audit::audit_trial(
+        &s,
+        &bodies,
+        0,
+        true,
+        stalled,
+        tcp,
+        None,
+        &g.tcp_pose(),
+        refused.map(String::from),
+        None,
+    )
+}
+
+#[test]
+fn a_path_through_an_obstacle_that_reaches_is_a_success_but_not_a_collision_free_one() {
+    let s = scene();
+    let none = |p: &str| -> anyhow::Result<String> { anyhow::bail!("no mesh {p}") };
+    let g = grasp_for(&s, &s.bodies(&none).unwrap()).unwrap();
+    // From beyond the wall (y = −0.30) straight through it to the grasp.
+    let q = g.quat_wxyz;
+    let through = [
+        ([0.70, -0.30, 0.08], q),
+        ([0.70, -0.10, 0.08], q),
+        (g.position, q),
+    ];
+    let t = audit_of(&through, false, None);
+    assert!(
+        t.success && !t.success_cf && t.cf_gt == Some(false),
+        "{t:?}"
+    );
+    // Over the top of the wall: reached and collision-free.
+    let over = [
+        ([0.70, -0.30, 0.30], q),
+        ([0.70, 0.0, 0.30], q),
+        (g.position, q),
+    ];
+    let t = audit_of(&over, false, None);
+    assert!(t.success && t.success_cf && t.cf_gt == Some(true), "{t:?}");
+    // A plan the planner called stalled that nonetheless ends at the grasp is a success, not
+    // a stall; one that ends short is a stall and not a success.
+    assert!(!audit_of(&over, true, None).stall);
+    let short = [([0.70, -0.30, 0.30], q), ([0.70, 0.0, 0.30], q)];
+    let t = audit_of(&short, true, None);
+    assert!(t.stall && !t.success && !t.success_cf, "{t:?}");
+}
+
+#[test]
+fn a_refused_trial_is_a_failure_without_figures_that_reads_back() {
+    for (tcp, why) in [
+        (vec![], Some("pose 3 of 40 is unreachable")),
+        (
+            vec![([0.6, 0.0, 0.3], [1.0, 0.0, 0.0, 0.0])],
+            Some("no path"),
+        ),
+        (vec![], None),
+    ] {
+        let t = audit_of(&tcp, false, why);
+        assert!(!t.executed && !t.success && !t.success_cf, "{t:?}");
+        assert!(t.refused.is_some() && t.cf_gt.is_none() && t.clearance_m.is_none());
+        assert!(t.final_distance_m.is_none() && t.band.is_none());
+        let back: geom::audit::TrialAudit =
+            serde_json::from_str(&serde_json::to_string(&t).unwrap()).unwrap();
+        assert_eq!(back, t);
+    }
 }
