@@ -58,7 +58,7 @@ pub struct Hull;
 impl TypedStage for Hull {
     type Params = HullParams;
     const NAME: &'static str = "hull";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["views", "masks", "scene", "meshes"];
 
     fn run(&self, p: &HullParams, ctx: &mut StageCtx) -> Result<()> {

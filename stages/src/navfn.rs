@@ -48,7 +48,7 @@ pub struct Navfn;
 impl TypedStage for Navfn {
     type Params = NavfnParams;
     const NAME: &'static str = "navfn";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene", "meshes"];
 
     fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
@@ -87,13 +87,11 @@ impl TypedStage for Navfn {
                     p.floor
                 );
             }
-            let nearest = bodies
-                .iter()
-                .filter(|b| b.role == Role::Obstacle)
-                .map(|b| (b.distance_to_point(&x), b.name.clone()))
-                .min_by(|a, b| a.0.total_cmp(&b.0));
-            let (d, name) = nearest.unwrap_or((f64::NAN, "?".into()));
-            bail!("navfn: x* is not free: it lies within {:.3} m of the hull; the nearest obstacle is `{name}` at {d:.3} m (inflation {:.3} m)", (d2[g] as f64).sqrt() * grid.voxel, p.inflation);
+            bail!(
+                "navfn: x* is not free: {} (inflation {:.3} m)",
+                what_covers(&grid, &occ, &bodies, goal, r_vox),
+                p.inflation
+            );
         }
         let dist = march(&free, &grid, goal);
         ctx.metric("navfn_seconds", t0.elapsed().as_secs_f64());
@@ -135,4 +133,77 @@ impl TypedStage for Navfn {
             },
         )
     }
+}
+
+/// What blocks x*: among the blocked voxels within the inflation of x*, the nearest on each
+/// ground-truth obstacle, in the goal's own volume, and where no object is (an artefact of the
+/// geometry source: hull excess, or voxels no view sees), nearest first.
+fn what_covers(
+    grid: &geom::voxel::Grid,
+    occ: &[u8],
+    bodies: &[geom::scene::Body],
+    goal: [usize; 3],
+    r_vox: f64,
+) -> String {
+    let r = r_vox.ceil() as i64 + 1;
+    // cause -> (distance in voxels, voxel index)
+    let mut nearest: std::collections::BTreeMap<String, (f64, usize)> = Default::default();
+    for di in -r..=r {
+        for dj in -r..=r {
+            for dk in -r..=r {
+                let d = ((di * di + dj * dj + dk * dk) as f64).sqrt();
+                let ijk = [goal[0] as i64 + di, goal[1] as i64 + dj, goal[2] as i64 + dk];
+                if d > r_vox || (0..3).any(|a| ijk[a] < 0 || ijk[a] >= grid.dims[a] as i64) {
+                    continue;
+                }
+                let n = grid.idx(ijk[0] as usize, ijk[1] as usize, ijk[2] as usize);
+                if occ[n] == 0 {
+                    continue;
+                }
+                let [i, j, k] = grid.ijk(n);
+                let c = grid.centre(i, j, k);
+                let (gd, name, role) = bodies
+                    .iter()
+                    .map(|b| (b.distance_to_point(&c), b.name.as_str(), b.role))
+                    .min_by(|a, b| a.0.total_cmp(&b.0))
+                    .unwrap_or((f64::INFINITY, "?", Role::Obstacle));
+                let cause = match role {
+                    _ if gd > grid.voxel => {
+                        if occ[n] == 2 {
+                            "voxels no view sees (no object there)".to_string()
+                        } else {
+                            "hull excess (no object there)".to_string()
+                        }
+                    }
+                    Role::Obstacle => format!("obstacle `{name}`"),
+                    Role::Goal => format!("the goal `{name}`'s own volume (a geometry-source artefact)"),
+                };
+                let e = nearest.entry(cause).or_insert((d, n));
+                if d < e.0 {
+                    *e = (d, n);
+                }
+            }
+        }
+    }
+    if nearest.is_empty() {
+        return "no blocked voxel lies within the inflation (the floor?)".into();
+    }
+    let mut causes: Vec<(f64, usize, String)> =
+        nearest.into_iter().map(|(c, (d, n))| (d, n, c)).collect();
+    causes.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let parts: Vec<String> = causes
+        .iter()
+        .map(|(d, n, cause)| {
+            let [i, j, k] = grid.ijk(*n);
+            let c = grid.centre(i, j, k);
+            format!(
+                "{cause} at {:.3} m (voxel [{:.3}, {:.3}, {:.3}])",
+                d * grid.voxel,
+                c.x,
+                c.y,
+                c.z
+            )
+        })
+        .collect();
+    format!("blocked within the inflation by {}", parts.join("; "))
 }

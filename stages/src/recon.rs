@@ -44,7 +44,7 @@ pub struct Recon;
 impl TypedStage for Recon {
     type Params = ReconParams;
     const NAME: &'static str = "recon";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["model", "views", "masks", "scene", "meshes"];
 
     fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {
@@ -121,6 +121,15 @@ impl TypedStage for Recon {
                 [c.x, c.y, c.z]
             })
             .collect();
+        if surface.is_empty() {
+            let dense = occ.iter().filter(|o| **o).count();
+            let kept = occupancy.iter().filter(|o| **o == 1).count();
+            bail!(
+                "recon: the reconstruction is empty: {dense} of {} voxels have density above {} (1/m), {kept} of them off the table top and the goal; RRT* on empty geometry would plan straight through every obstacle (train longer, or lower recon.threshold)",
+                grid.len(),
+                p.threshold
+            );
+        }
         let hull_meta = crate::hull::hull_figures(grid.clone(), &occupancy, &bodies);
         crate::hull::write_hull(ctx, &hull_meta, &occupancy)?;
         // Figures against the ground truth.
@@ -144,9 +153,16 @@ impl TypedStage for Recon {
         };
         let chamfer = (mean(&d_gt) + mean(&d_rc)) / 2.0;
         let within = d_gt.iter().filter(|d| **d <= 0.02).count() as f64 / d_gt.len().max(1) as f64;
-        tracing::info!("recon: {} surface samples, Chamfer {chamfer:.4} m, {:.3} of the true surface within 2 cm", surface.len(), within);
+        // The acceptance figures (issue: Chamfer ≤ 2 cm, ≥ 80 % of the true surface within
+        // 2 cm); a reconstruction that misses them is used, but loudly.
+        let usable = chamfer <= 0.02 && within >= 0.8;
+        if usable {
+            tracing::info!("recon: {} surface samples, Chamfer {chamfer:.4} m, {:.3} of the true surface within 2 cm", surface.len(), within);
+        } else {
+            tracing::warn!("recon: {} surface samples, Chamfer {chamfer:.4} m, {:.3} of the true surface within 2 cm: below the 2 cm / 80 % mark, RRT* plans on poor geometry", surface.len(), within);
+        }
         let flat: Vec<f32> = surface.iter().flatten().map(|&x| x as f32).collect();
         write_npy_f32(ctx, "surface_points.npy", &[surface.len(), 3], &flat)?;
-        ctx.write_json("recon.json", &serde_json::json!({"grid": grid, "threshold": p.threshold, "samples": surface.len(), "chamfer_m": chamfer, "true_surface_within_2cm": within}))
+        ctx.write_json("recon.json", &serde_json::json!({"grid": grid, "threshold": p.threshold, "samples": surface.len(), "chamfer_m": chamfer, "true_surface_within_2cm": within, "meets_2cm_80pct": usable}))
     }
 }

@@ -15,6 +15,9 @@ pub struct RenderParams {
     /// Overrides the scene's image size.
     pub width: Option<usize>,
     pub height: Option<usize>,
+    /// Fewest views that must see the goal (default 8). A view where obstacles hide it is
+    /// kept: its goal mask is empty, as a detector's would be.
+    pub min_goal_views: Option<usize>,
 }
 
 pub struct Render;
@@ -46,6 +49,7 @@ impl TypedStage for Render {
         let table = scene.table_body();
         let t0 = std::time::Instant::now();
         let mut paths = Vec::new();
+        let mut hidden = Vec::new();
         let goal_id = scene
             .objects
             .iter()
@@ -55,7 +59,7 @@ impl TypedStage for Render {
         for (i, cam) in cams.iter().enumerate() {
             let view = geom::render::render_view(&scene, &bodies, &table, cam);
             if !view.instance.contains(&goal_id) {
-                bail!("view {i:03}: the goal `{}` is not visible (occluded or out of frame): move the cameras or the obstacles", scene.goal().name);
+                hidden.push(format!("{i:03}"));
             }
             let name = format!("{i:03}");
             ctx.write(
@@ -68,6 +72,25 @@ impl TypedStage for Render {
             )?;
             paths.push(format!("images/{name}.png"));
             ctx.progress(i as u64 + 1, cams.len() as u64, "views")?;
+        }
+        let min = p.min_goal_views.unwrap_or(8).min(cams.len());
+        let seen = cams.len() - hidden.len();
+        if seen < min {
+            bail!(
+                "render: the goal `{}` is visible in only {seen} of {} views (at least {min} needed to train; hidden in views {}): move the cameras or the obstacles, or lower render.min_goal_views",
+                scene.goal().name,
+                cams.len(),
+                hidden.join(", ")
+            );
+        }
+        if !hidden.is_empty() {
+            tracing::warn!(
+                "the goal `{}` is hidden in {} of {} views ({}): their goal masks are empty",
+                scene.goal().name,
+                hidden.len(),
+                cams.len(),
+                hidden.join(", ")
+            );
         }
         let secs = t0.elapsed().as_secs_f64();
         tracing::info!(

@@ -90,6 +90,12 @@ impl TypedStage for PlanRrt {
 
     fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {
         let pts = read_surface_points(ctx.input("geometry")?)?;
+        if pts.is_empty() {
+            anyhow::bail!(
+                "plan_rrt: the geometry `{}` has no surface samples: planning on it would pass through everything",
+                ctx.input("geometry")?.node_name
+            );
+        }
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let checker = Checker::new(&pts, p.rrt.margin, p.rrt.floor);

@@ -29,6 +29,8 @@ const PIPELINE: &str = r#"(
         "nav": (scenes: ["ci"], targets: ["navfn", "starts"]),
         "distilled": (scenes: ["ci"], targets: ["distill"]),
         "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3 })]),
+        "near": (scenes: ["near"], targets: ["navfn"]),
+        "hidden": (scenes: ["hidden"], targets: ["masks"]),
         "noisy": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "n", params: { "masks.morph_px": 2, "masks.drop_goal_pct": 50.0, "masks.seed": 4 })]),
     },
 )"#;
@@ -46,6 +48,23 @@ impl Project {
         std::fs::create_dir_all(dir.join("captures/ci")).unwrap();
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         std::fs::copy(root.join("scenes/ci.ron"), dir.join("scenes/ci.ron")).unwrap();
+        let ci = std::fs::read_to_string(root.join("scenes/ci.ron")).unwrap();
+        // The wall 9 cm from x* (the grasp at [0.70, 0, 0.08]): more than the 7 cm inflation.
+        let near = ci
+            .replace("name: \"ci\"", "name: \"near\"")
+            .replace("position: [0.70, -0.20, 0.08]", "position: [0.70, -0.11, 0.08]");
+        std::fs::write(dir.join("scenes/near.ron"), near).unwrap();
+        // A tall post between the goal and the low camera at azimuth 0: hidden in a few views.
+        let wall = ci.lines().find(|l| l.contains("name: \"wall\"")).unwrap();
+        let post = wall
+            .replace("\"wall\"", "\"post\"")
+            .replace("size: [0.20, 0.04, 0.16]", "size: [0.12, 0.14, 0.40]")
+            .replace("position: [0.70, -0.20, 0.08]", "position: [0.93, 0.0, 0.20]");
+        let hidden = ci
+            .replace("name: \"ci\"", "name: \"hidden\"")
+            .replace(wall, &format!("{wall}\n{post}"))
+            .replace("elevations_deg: [30.0, 60.0]", "elevations_deg: [12.0, 60.0]");
+        std::fs::write(dir.join("scenes/hidden.ron"), hidden).unwrap();
         std::fs::write(dir.join("scenes/meshes/README.md"), "meshes\n").unwrap();
         std::fs::write(dir.join("captures/ci/placeholder.txt"), "").unwrap();
         std::fs::write(dir.join("pipeline.ron"), PIPELINE).unwrap();
@@ -327,4 +346,59 @@ fn distillation_raises_the_agreement_with_the_navigation_function() {
     // The distilled model loads back like the trained one.
     let m = stages::train::load_model(&d).unwrap();
     assert!(m.ps.count() > 0);
+}
+
+#[test]
+fn navfn_finds_x_star_free_with_a_wall_9_cm_away_and_7_cm_inflation() {
+    let p = Project::new("near");
+    let (_, r) = p.run("near", 2);
+    let nav = p.files(&r, "navfn[scene=near]");
+    let nj: stages::navfn::NavfnJson =
+        serde_json::from_slice(&std::fs::read(nav.path("navfn.json").unwrap()).unwrap()).unwrap();
+    assert!(nj.reachable_voxels > 1000, "{}", nj.reachable_voxels);
+}
+
+#[test]
+fn a_goal_hidden_in_some_views_gives_empty_goal_masks_there_not_a_refusal() {
+    let p = Project::new("hidden");
+    let (_, r) = p.run("hidden", 2);
+    let masks = p.files(&r, "masks[scene=hidden]");
+    let render = p.files(&r, "render[scene=hidden]");
+    let v = stages::common::Views::read(&render).unwrap();
+    let goal: Vec<_> = v.objects.goal_info().cloned().into_iter().collect();
+    let empty = v
+        .names
+        .iter()
+        .filter(|name| {
+            let m = stages::common::read_masks(&masks, name, &goal).unwrap();
+            !m.values().next().unwrap().2.iter().any(|b| *b)
+        })
+        .count();
+    assert!(empty >= 1 && empty < v.names.len() / 2, "{empty} empty goal masks");
+    // Asking for more views of the goal than there are is refused with the counts.
+    let text = std::fs::read_to_string(p.dir.join("pipeline.ron"))
+        .unwrap()
+        .replace(
+            r#""hidden": (scenes: ["hidden"], targets: ["masks"]),"#,
+            r#""hidden": (scenes: ["hidden"], targets: ["masks"], params: { "render.min_goal_views": 12 }),"#,
+        );
+    std::fs::write(p.dir.join("pipeline.ron"), text).unwrap();
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let plan = Plan::build(&spec, &stages::registry()).unwrap();
+    let nodes = plan.nodes_of(&["hidden".to_string()]).unwrap();
+    let rep = execute(
+        &plan,
+        &nodes,
+        &Store::open(&p.dir.join("artifacts")).unwrap(),
+        &RunOptions::default(),
+    );
+    let err = rep
+        .results
+        .iter()
+        .find_map(|r| r.error.clone())
+        .expect("render must refuse");
+    assert!(
+        err.contains("visible in only") && err.contains("of 12 views") && err.contains("hidden in views"),
+        "{err}"
+    );
 }

@@ -114,7 +114,9 @@ pub fn carve(grid: &Grid, cams: &[Camera], masks: &[Vec<bool>]) -> Vec<u8> {
 /// undetected). First the goal's own hull is carved; its depth per pixel (a z-buffer of its
 /// voxels) tells, for a voxel that projects onto the goal, whether it lies in front of the goal
 /// (the view saw through to the goal: free evidence) or behind it (hidden: no evidence). Goal
-/// hull voxels are free. Returns 0 free, 1 occupied, 2 occupied and seen by no view.
+/// hull voxels are free, and so is a voxel that no view shows on an obstacle's pixels (every
+/// view that sees it sees the goal in front of it). Returns 0 free, 1 occupied, 2 occupied and
+/// seen by no view.
 ///
 /// The goal's hull is carved from its masks dilated by `goal_dilate_px`: a thin goal's interior
 /// voxels would otherwise be carved by grazing views and, hidden behind its front surface,
@@ -133,14 +135,35 @@ pub fn carve_with_occluder(
         .filter(|&v| goal[v].iter().any(|b| *b))
         .collect();
     let gcams: Vec<Camera> = with_goal.iter().map(|&v| cams[v].clone()).collect();
-    let gmasks: Vec<Vec<bool>> = with_goal
-        .iter()
-        .map(|&v| crate::fields::morph(&goal[v], cams[v].w, cams[v].h, goal_dilate_px))
-        .collect();
     let goal: Vec<Vec<bool>> = (0..cams.len())
         .map(|v| crate::fields::morph(&goal[v], cams[v].w, cams[v].h, goal_dilate_px))
         .collect();
-    let goal_hull = carve(grid, &gcams, &gmasks);
+    // The goal's hull: an obstacle in front of the goal hides part of its silhouette, so a view
+    // carves only through pixels that are neither goal nor obstacle; of what remains, a voxel
+    // is the goal's when most views that see it show the goal (an obstacle's voxels show the
+    // obstacle in most views).
+    let gmasks: Vec<Vec<bool>> = with_goal
+        .iter()
+        .map(|&v| goal[v].iter().zip(&obstacle[v]).map(|(g, o)| *g || *o).collect())
+        .collect();
+    let mut goal_hull = carve(grid, &gcams, &gmasks);
+    goal_hull.par_iter_mut().enumerate().for_each(|(n, g)| {
+        if *g != 1 {
+            return;
+        }
+        let [i, j, k] = grid.ijk(n);
+        let p = grid.centre(i, j, k);
+        let (mut seen, mut on) = (0usize, 0usize);
+        for &v in &with_goal {
+            if let Some((px, _)) = cams[v].pixel(&p) {
+                seen += 1;
+                on += usize::from(goal[v][px]);
+            }
+        }
+        if on * 2 < seen {
+            *g = 0;
+        }
+    });
     // Per view: the nearest goal-hull depth at each pixel (splatted over the voxel's footprint).
     let depth: Vec<Vec<f32>> = cams
         .par_iter()
@@ -180,12 +203,13 @@ pub fn carve_with_occluder(
                         continue;
                     }
                     let p = grid.centre(i, j, k);
-                    let (mut seen, mut free) = (false, false);
+                    let (mut seen, mut free, mut evidence) = (false, false, false);
                     for (vi, c) in cams.iter().enumerate() {
                         let Some((px, z)) = c.pixel(&p) else {
                             continue;
                         };
                         seen = true;
+                        evidence |= obstacle[vi][px];
                         let visible =
                             !obstacle[vi][px] && (!goal[vi][px] || (z as f32) < depth[vi][px]);
                         if visible {
@@ -193,7 +217,10 @@ pub fn carve_with_occluder(
                             break;
                         }
                     }
-                    slab[j * nz + k] = if free {
+                    // Seen, never free, and on no view's obstacle pixels: every view that sees
+                    // it sees the goal in front of it — the goal's own hidden volume (its
+                    // underside, its back), not an obstacle.
+                    slab[j * nz + k] = if free || (seen && !evidence) {
                         0
                     } else if seen {
                         1
