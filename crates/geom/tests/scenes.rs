@@ -28,8 +28,16 @@ fn bundled_scenes_validate() {
         ("ci", CI),
         ("book", include_str!("../../../scenes/book.ron")),
         ("orange8", include_str!("../../../scenes/orange8.ron")),
+        ("wall", include_str!("../../../scenes/wall.ron")),
+        ("narrow", include_str!("../../../scenes/narrow.ron")),
+        ("clutter", include_str!("../../../scenes/clutter.ron")),
+        ("bridge", include_str!("../../../scenes/bridge.ron")),
     ] {
-        let s = Scene::parse(text, name, &no_mesh).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        let meshes = |p: &str| -> anyhow::Result<String> {
+            let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/meshes");
+            Ok(std::fs::read_to_string(dir.join(p))?)
+        };
+        let s = Scene::parse(text, name, &meshes).unwrap_or_else(|e| panic!("{name}: {e:#}"));
         assert_eq!(s.name, name);
     }
 }
