@@ -152,7 +152,11 @@ fn what_covers(
         for dj in -r..=r {
             for dk in -r..=r {
                 let d = ((di * di + dj * dj + dk * dk) as f64).sqrt();
-                let ijk = [goal[0] as i64 + di, goal[1] as i64 + dj, goal[2] as i64 + dk];
+                let ijk = [
+                    goal[0] as i64 + di,
+                    goal[1] as i64 + dj,
+                    goal[2] as i64 + dk,
+                ];
                 if d > r_vox || (0..3).any(|a| ijk[a] < 0 || ijk[a] >= grid.dims[a] as i64) {
                     continue;
                 }
@@ -176,7 +180,9 @@ fn what_covers(
                         }
                     }
                     Role::Obstacle => format!("obstacle `{name}`"),
-                    Role::Goal => format!("the goal `{name}`'s own volume (a geometry-source artefact)"),
+                    Role::Goal => {
+                        format!("the goal `{name}`'s own volume (a geometry-source artefact)")
+                    }
                 };
                 let e = nearest.entry(cause).or_insert((d, n));
                 if d < e.0 {

@@ -44,7 +44,7 @@ pub struct Recon;
 impl TypedStage for Recon {
     type Params = ReconParams;
     const NAME: &'static str = "recon";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["model", "views", "masks", "scene", "meshes"];
 
     fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {

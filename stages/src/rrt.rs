@@ -35,7 +35,7 @@ pub struct GtGeometry;
 impl TypedStage for GtGeometry {
     type Params = GtGeometryParams;
     const NAME: &'static str = "gt_geometry";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["scene", "meshes"];
 
     fn run(&self, p: &GtGeometryParams, ctx: &mut StageCtx) -> Result<()> {

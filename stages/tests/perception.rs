@@ -50,20 +50,27 @@ impl Project {
         std::fs::copy(root.join("scenes/ci.ron"), dir.join("scenes/ci.ron")).unwrap();
         let ci = std::fs::read_to_string(root.join("scenes/ci.ron")).unwrap();
         // The wall 9 cm from x* (the grasp at [0.70, 0, 0.08]): more than the 7 cm inflation.
-        let near = ci
-            .replace("name: \"ci\"", "name: \"near\"")
-            .replace("position: [0.70, -0.20, 0.08]", "position: [0.70, -0.11, 0.08]");
+        let near = ci.replace("name: \"ci\"", "name: \"near\"").replace(
+            "position: [0.70, -0.20, 0.08]",
+            "position: [0.70, -0.11, 0.08]",
+        );
         std::fs::write(dir.join("scenes/near.ron"), near).unwrap();
         // A tall post between the goal and the low camera at azimuth 0: hidden in a few views.
         let wall = ci.lines().find(|l| l.contains("name: \"wall\"")).unwrap();
         let post = wall
             .replace("\"wall\"", "\"post\"")
             .replace("size: [0.20, 0.04, 0.16]", "size: [0.12, 0.14, 0.40]")
-            .replace("position: [0.70, -0.20, 0.08]", "position: [0.93, 0.0, 0.20]");
+            .replace(
+                "position: [0.70, -0.20, 0.08]",
+                "position: [0.93, 0.0, 0.20]",
+            );
         let hidden = ci
             .replace("name: \"ci\"", "name: \"hidden\"")
             .replace(wall, &format!("{wall}\n{post}"))
-            .replace("elevations_deg: [30.0, 60.0]", "elevations_deg: [12.0, 60.0]");
+            .replace(
+                "elevations_deg: [30.0, 60.0]",
+                "elevations_deg: [12.0, 60.0]",
+            );
         std::fs::write(dir.join("scenes/hidden.ron"), hidden).unwrap();
         std::fs::write(dir.join("scenes/meshes/README.md"), "meshes\n").unwrap();
         std::fs::write(dir.join("captures/ci/placeholder.txt"), "").unwrap();
@@ -374,7 +381,10 @@ fn a_goal_hidden_in_some_views_gives_empty_goal_masks_there_not_a_refusal() {
             !m.values().next().unwrap().2.iter().any(|b| *b)
         })
         .count();
-    assert!(empty >= 1 && empty < v.names.len() / 2, "{empty} empty goal masks");
+    assert!(
+        empty >= 1 && empty < v.names.len() / 2,
+        "{empty} empty goal masks"
+    );
     // Asking for more views of the goal than there are is refused with the counts.
     let text = std::fs::read_to_string(p.dir.join("pipeline.ron"))
         .unwrap()
@@ -398,7 +408,9 @@ fn a_goal_hidden_in_some_views_gives_empty_goal_masks_there_not_a_refusal() {
         .find_map(|r| r.error.clone())
         .expect("render must refuse");
     assert!(
-        err.contains("visible in only") && err.contains("of 12 views") && err.contains("hidden in views"),
+        err.contains("visible in only")
+            && err.contains("of 12 views")
+            && err.contains("hidden in views"),
         "{err}"
     );
 }

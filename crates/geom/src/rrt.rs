@@ -70,18 +70,22 @@ pub fn sample_surfaces(scene: &Scene, bodies: &[Body], density: f64, seed: u64) 
                 }
             }
             Shape::Mesh { .. } => {
-                // Project random points of the bounding box onto the surface (not uniform by
-                // area; meshes are not in the bundled scenes).
-                let (lo, hi) = b.aabb();
-                let n = (((hi - lo).norm().powi(2)) * density).ceil() as usize;
-                for _ in 0..n {
-                    let q = Point3::new(
-                        rng.range(lo.x, hi.x),
-                        rng.range(lo.y, hi.y),
-                        rng.range(lo.z, hi.z),
-                    );
-                    let pr = b.shape.project_point(&b.shape_pose, &q, false);
-                    out.push([pr.point.x, pr.point.y, pr.point.z]);
+                // Uniform by area: each triangle gets ⌈area · density⌉ points, uniform in it.
+                let Some(mesh) = b.shape.as_trimesh() else {
+                    continue;
+                };
+                let v = mesh.vertices();
+                for t in mesh.indices() {
+                    let (a, bb, c) = (v[t[0] as usize], v[t[1] as usize], v[t[2] as usize]);
+                    let area = (bb - a).cross(&(c - a)).norm() / 2.0;
+                    for _ in 0..(area * density).ceil() as usize {
+                        let (r1, r2) = (rng.uniform().sqrt(), rng.uniform());
+                        let p = a.coords * (1.0 - r1)
+                            + bb.coords * (r1 * (1.0 - r2))
+                            + c.coords * (r1 * r2);
+                        let w = b.shape_pose * Point3::from(p);
+                        out.push([w.x, w.y, w.z]);
+                    }
                 }
             }
         }

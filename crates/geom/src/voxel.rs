@@ -144,7 +144,13 @@ pub fn carve_with_occluder(
     // obstacle in most views).
     let gmasks: Vec<Vec<bool>> = with_goal
         .iter()
-        .map(|&v| goal[v].iter().zip(&obstacle[v]).map(|(g, o)| *g || *o).collect())
+        .map(|&v| {
+            goal[v]
+                .iter()
+                .zip(&obstacle[v])
+                .map(|(g, o)| *g || *o)
+                .collect()
+        })
         .collect();
     let mut goal_hull = carve(grid, &gcams, &gmasks);
     goal_hull.par_iter_mut().enumerate().for_each(|(n, g)| {

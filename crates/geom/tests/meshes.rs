@@ -206,3 +206,34 @@ fn an_object_on_another_validates_and_one_that_floats_is_refused() {
     let e = parse(on(0.15, r#", on: "shelf""#)).unwrap_err();
     assert!(e.contains("names no object") && e.contains("crate"), "{e}");
 }
+
+#[test]
+fn ground_truth_samples_of_a_mesh_lie_on_it_uniformly_by_area() {
+    let text = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/bridge.ron"),
+    )
+    .unwrap();
+    let meshes = |p: &str| -> anyhow::Result<String> {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/meshes");
+        Ok(std::fs::read_to_string(dir.join(p))?)
+    };
+    let s = Scene::parse(&text, "bridge.ron", &meshes).unwrap();
+    let bodies = s.bodies(&meshes).unwrap();
+    let bridge = bodies.iter().find(|b| b.name == "bridge").unwrap();
+    let only: Vec<Body> = vec![bridge.clone()];
+    let mut scene = s.clone();
+    scene.objects.retain(|o| o.name == "bridge");
+    let pts = geom::rrt::sample_surfaces(&scene, &only, 20_000.0, 0);
+    // The plate's area plus the legs' (closed boxes, overlaps counted): about 0.16 m².
+    let area = 2.0 * (0.30 * 0.20 + 0.30 * 0.03 + 0.20 * 0.03)
+        + 4.0 * (2.0 * 0.04 * 0.04 + 4.0 * 0.04 * 0.19);
+    assert!(
+        (pts.len() as f64 / (20_000.0 * area) - 1.0).abs() < 0.05,
+        "{} samples",
+        pts.len()
+    );
+    for p in &pts {
+        let d = bridge.distance_to_point(&Point3::from(*p));
+        assert!(d.abs() < 1e-9 || d < 0.0 && d > -0.021, "{p:?}: {d}");
+    }
+}
