@@ -124,6 +124,8 @@ pub struct Row {
     pub traj_m_std: Option<f64>,
     pub oe_deg: Option<f64>,
     pub oe_deg_std: Option<f64>,
+    /// Mean |orientation error| about tool x, y, z (°), over trials with a trajectory.
+    pub oe_axes_deg: Option<[f64; 3]>,
     /// Validation gradient alignment of the field that planned (npf rows).
     pub grad_q: Option<f64>,
     /// The same for the position gradient alone (the position-only field's score).
@@ -261,6 +263,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             traj_m_std,
             oe_deg,
             oe_deg_std,
+            oe_axes_deg: a.oe_axes_deg,
             grad_q: grad_q.get(key).and_then(|g| g.0),
             grad_q_position: grad_q.get(key).and_then(|g| g.1),
             nodes: nodes[key].len(),
@@ -362,12 +365,12 @@ fn executed_table(rows: &[&Row]) -> String {
 }
 
 fn planning_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR (%) | CF_GT (%) | Stall (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR (%) | CF_GT (%) | Stall (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::planning(&r.scene, &r.method, m);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} / {} / {} |",
+            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
@@ -385,6 +388,9 @@ fn planning_table(rows: &[&Row]) -> String {
             pct(r.band_collide),
             pct(r.band_graze),
             pct(r.band_clear),
+            r.oe_axes_deg
+                .map(|a| format!("{:.1} / {:.1} / {:.1}", a[0], a[1], a[2]))
+                .unwrap_or_else(|| "–".into()),
         );
     }
     s
@@ -490,7 +496,7 @@ fn provenance(dir: &Path, lock: &Path) -> String {
 }
 
 /// What the tables' columns mean, printed in every report.
-const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). OE: final orientation error. Link coll.: share of joint states with a link in collision.";
+const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). OE: final orientation error (mean ± std over successes); OE x / y / z: mean absolute rotation-vector component of the final error about each tool axis, over all trials with a trajectory (y is the finger axis). Link coll.: share of joint states with a link in collision.";
 
 /// Writes README.md, results.csv, results.jsonl and the figures into `out`.
 pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Collected> {

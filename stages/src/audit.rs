@@ -54,6 +54,9 @@ pub struct Aggregate {
     pub traj_m: MeanStd,
     pub exec_s: MeanStd,
     pub oe_deg: MeanStd,
+    /// Mean |orientation error| about tool x, y, z (degrees) over the trials with a trajectory
+    /// (not just the successful ones: a blind axis shows in the failures).
+    pub oe_axes_deg: Option<[f64; 3]>,
     /// Trials without a trajectory and why: "start 3: pose 12 of 40 is unreachable".
     pub refusals: Vec<String>,
 }
@@ -94,6 +97,13 @@ pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
         traj_m: col(&|t| t.trajectory_m),
         exec_s: col(&|t| t.execution_s),
         oe_deg: col(&|t| t.orientation_error_deg),
+        oe_axes_deg: {
+            let axes: Vec<[f64; 3]> =
+                trials.iter().filter_map(|t| t.orientation_error_axes_deg).collect();
+            (!axes.is_empty()).then(|| {
+                [0, 1, 2].map(|k| axes.iter().map(|a| a[k].abs()).sum::<f64>() / axes.len() as f64)
+            })
+        },
         refusals: trials
             .iter()
             .filter_map(|t| {
@@ -110,7 +120,7 @@ pub struct Audit;
 impl TypedStage for Audit {
     type Params = AuditParams;
     const NAME: &'static str = "audit";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["trajectories", "scene", "meshes", "grasp"];
 
     fn run(&self, _: &AuditParams, ctx: &mut StageCtx) -> Result<()> {

@@ -143,6 +143,10 @@ pub struct TrialAudit {
     pub success_cf: bool,
     pub final_distance_m: Option<f64>,
     pub orientation_error_deg: Option<f64>,
+    /// The final orientation error as a rotation vector in the goal's tool frame (degrees about
+    /// tool x, y, z: the axis of R(q*)ᵀR(q) times its angle), so that an axis the field cannot
+    /// see shows as one large component.
+    pub orientation_error_axes_deg: Option<[f64; 3]>,
     /// The TCP path stays outside every obstacle (None without a trajectory).
     pub cf_gt: Option<bool>,
     pub clearance_m: Option<f64>,
@@ -183,6 +187,7 @@ pub fn audit_trial(
             success_cf: false,
             final_distance_m: None,
             orientation_error_deg: None,
+            orientation_error_axes_deg: None,
             cf_gt: None,
             clearance_m: None,
             band: None,
@@ -198,9 +203,9 @@ pub fn audit_trial(
     let (clearance, inside) = path_clearance(bodies, &pts);
     let fp = Point3::new(last.0[0], last.0[1], last.0[2]);
     let dist = (fp.coords - goal.translation.vector).norm();
-    let oe = crate::grasp::quat_from_wxyz(last.1)
-        .angle_to(&goal.rotation)
-        .to_degrees();
+    let q_final = crate::grasp::quat_from_wxyz(last.1);
+    let oe = q_final.angle_to(&goal.rotation).to_degrees();
+    let axes = (goal.rotation.inverse() * q_final).scaled_axis() * (180.0 / std::f64::consts::PI);
     let link = joints.map(|js| {
         js.iter()
             .filter(|q| config_collides(scene, bodies, q))
@@ -219,6 +224,7 @@ pub fn audit_trial(
         success_cf: reached && !inside && link.is_none_or(|l| l == 0.0),
         final_distance_m: Some(dist),
         orientation_error_deg: Some(oe),
+        orientation_error_axes_deg: Some([axes.x, axes.y, axes.z]),
         cf_gt: Some(!inside),
         clearance_m: clearance,
         band: clearance.map(band),
