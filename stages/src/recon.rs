@@ -1,5 +1,9 @@
 //! recon: the reconstruct-then-plan baseline's geometry. The trained density is evaluated on a
-//! voxel grid over the table, thresholded, and the boundary voxels of the occupied set become
+//! voxel grid over the table and thresholded; by default (`crop: hull`, a departure from the
+//! paper's NeRF-only reconstruction) only voxels inside the obstacle masks' visual hull that at
+//! least `min_views` cameras see are kept — our small fields' density alone is too weak and too
+//! noisy to plan on (empty on some scenes, a floating layer on others; `crop: none` is the plain
+//! density, for comparison). The boundary voxels of the occupied set become
 //! surface samples (`surface_points.npy`, as gt_geometry's). Points that fall on the table top
 //! (z below `table_clearance`) and points the goal masks claim (in at least half the views that
 //! see them) are dropped: the planner must not treat the target as an obstacle. `recon.json`
@@ -24,19 +28,40 @@ use crate::train::load_model;
 pub struct ReconParams {
     pub voxel: f64,
     pub z_max: f64,
-    /// Density threshold σ (1/m).
+    /// Density threshold σ (1/m). Low: our small fields' density is weak (on `wall` no voxel
+    /// exceeds 5); the hull crop removes what a low threshold lets through.
     pub threshold: f32,
     pub table_clearance: f64,
+    /// Keep only dense voxels inside the obstacles' visual hull (the `hull` input) that some
+    /// view sees: the instance masks veto density where a view saw background (floaters, a
+    /// spurious layer), and nothing is made of voxels no camera saw.
+    pub crop: Crop,
+    /// With the hull crop: fewest views that must see a voxel for it to be reconstructed. A
+    /// visual hull cannot carve what one or two views see (they see it in front of an obstacle),
+    /// and the density there is unconstrained.
+    pub min_views: usize,
 }
 impl Default for ReconParams {
     fn default() -> Self {
         ReconParams {
             voxel: 0.01,
             z_max: 0.45,
-            threshold: 5.0,
+            threshold: 1.0,
             table_clearance: 0.015,
+            crop: Crop::Hull,
+            min_views: 8,
         }
     }
+}
+
+/// What bounds the density's occupied set.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Crop {
+    /// The density alone (the plain reconstruct-then-plan baseline).
+    None,
+    /// The density within the obstacle masks' visual hull.
+    Hull,
 }
 
 pub struct Recon;
@@ -44,8 +69,8 @@ pub struct Recon;
 impl TypedStage for Recon {
     type Params = ReconParams;
     const NAME: &'static str = "recon";
-    const VERSION: u32 = 5;
-    const INPUTS: &'static [&'static str] = &["model", "views", "masks", "scene", "meshes"];
+    const VERSION: u32 = 7;
+    const INPUTS: &'static [&'static str] = &["model", "views", "masks", "hull", "scene", "meshes"];
 
     fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {
         if !(p.voxel >= 0.002 && p.voxel <= 0.1 && p.z_max > p.voxel && p.threshold > 0.0) {
@@ -82,6 +107,25 @@ impl TypedStage for Recon {
                 *o = *s > p.threshold;
             }
             ctx.progress(end as u64, grid.len() as u64, "density grid")?;
+        }
+        if p.crop == Crop::Hull {
+            let (hull, hocc) = crate::hull::read_hull(ctx.input("hull")?)?;
+            if hull.grid.dims != grid.dims || hull.grid.voxel != grid.voxel {
+                bail!(
+                    "recon: the hull's grid {:?} at {} m differs from recon's {:?} at {} m: give hull and recon the same voxel and z_max",
+                    hull.grid.dims, hull.grid.voxel, grid.dims, grid.voxel
+                );
+            }
+            let cams = &v.transforms.cameras;
+            occ.iter_mut().zip(&hocc).enumerate().for_each(|(n, (o, h))| {
+                if *o && *h == 1 {
+                    let [i, j, k] = grid.ijk(n);
+                    let c = grid.centre(i, j, k);
+                    *o = cams.iter().filter(|cam| cam.pixel(&c).is_some()).count() >= p.min_views;
+                } else {
+                    *o = false;
+                }
+            });
         }
         // Goal masks per view, to drop the target's own samples.
         let goal: Vec<_> = v.objects.goal_info().cloned().into_iter().collect();
