@@ -133,8 +133,11 @@ pub fn ik(target: &Isometry3<f64>, q6_hint: f64) -> Vec<Joints> {
     let phi = (D4 / r).clamp(-1.0, 1.0).asin();
     for t1 in [psi + phi, psi + std::f64::consts::PI - phi] {
         let (s1, c1) = t1.sin_cos();
-        let c5 = (a.x * s1 - a.y * c1).clamp(-1.0, 1.0);
-        let t5a = c5.acos();
+        // θ5 by atan2 of both its sine and cosine: acos(c5) loses half the digits near the
+        // wrist singularity (c5 ≈ 1 at θ5 = 1e-8 is 1 − 5e-17), and the FK check discards it.
+        let c5 = a.x * s1 - a.y * c1;
+        let s5a = ((n.x * s1 - n.y * c1).powi(2) + (o.x * s1 - o.y * c1).powi(2)).sqrt();
+        let t5a = s5a.atan2(c5);
         for t5 in [t5a, -t5a] {
             let s5 = t5.sin();
             let t6 = if s5.abs() < 1e-10 {
@@ -300,5 +303,30 @@ mod tests {
         let q = [0.3, -1.2, 1.4, -1.7, -1.5, 0.4];
         let got = ik_nearest(&fk(&q), &q).unwrap();
         assert!(joint_distance(&got, &q) < 1e-9);
+    }
+
+    #[test]
+    fn ik_keeps_the_generating_configuration_next_to_the_wrist_singularity() {
+        for e in 3..=10 {
+            let q5 = 10f64.powi(-e);
+            let q = [0.4, -1.1, 1.3, -0.9, q5, 0.7];
+            let sols = ik(&fk(&q), q[5]);
+            for s in &sols {
+                let (dp, dr) = pose_error(&fk(s), &fk(&q));
+                assert!(dp < 1e-9 && dr < 1e-9, "q5 = 1e-{e}: FK(IK) off by {dp}, {dr}");
+            }
+            // Beyond 1e-9 the wrist is singular to the check's precision: θ4 and θ6 trade off
+            // and the hint fixes θ6, so the pose, not the joint vector, is what must come back.
+            if e <= 9 {
+                assert!(
+                    sols.iter().any(|s| joint_distance(s, &q) < 1e-6),
+                    "q5 = 1e-{e}: the generating configuration is missing from {} solutions",
+                    sols.len()
+                );
+                assert_eq!(sols.len(), 8, "q5 = 1e-{e}");
+            } else {
+                assert!(!sols.is_empty(), "q5 = 1e-{e}");
+            }
+        }
     }
 }
