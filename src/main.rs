@@ -34,6 +34,12 @@ enum Cmd {
 }
 
 fn main() {
+    // A closed pipe (`npf dag | head -1`) ends the process quietly, as for other Unix tools,
+    // instead of a panic in println!.
+    // SAFETY: resetting a signal's disposition to the default at start-up, before any thread.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = Cli::parse();
     let registry = stages::registry();
     let result = match cli.command {

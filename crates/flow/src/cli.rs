@@ -53,7 +53,7 @@ pub enum Command {
         #[arg(long)]
         only: Option<String>,
         /// Nodes run in parallel (default: cores).
-        #[arg(short = 'j', long)]
+        #[arg(short = 'j', long, value_parser = positive_jobs)]
         jobs: Option<usize>,
         /// Stop everything at the first failure.
         #[arg(long)]
@@ -136,7 +136,7 @@ pub enum Command {
         /// Check a store (this one, or DIR) instead of a study.
         #[arg(long, num_args = 0..=1)]
         store: Option<Option<PathBuf>>,
-        #[arg(short = 'j', long)]
+        #[arg(short = 'j', long, value_parser = positive_jobs)]
         jobs: Option<usize>,
     },
     /// Remove records and blobs that no declared study and no lock entry reaches.
@@ -257,6 +257,15 @@ pub fn print_report(report: &RunReport, json: bool) -> i32 {
         0
     } else {
         1
+    }
+}
+
+/// `-j N`: at least one node at a time (`-j 0` would run nothing and wait for ever).
+fn positive_jobs(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(e.to_string()),
     }
 }
 
