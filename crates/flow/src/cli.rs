@@ -326,6 +326,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             let mut opts = RunOptions {
                 cancel: cancel_flag(),
                 show_progress: !common.json && std::io::stderr().is_terminal(),
+                node_lines: !common.json && !std::io::stderr().is_terminal(),
                 fail_fast,
                 ..Default::default()
             };

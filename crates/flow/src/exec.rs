@@ -29,6 +29,9 @@ pub struct RunOptions {
     pub jobs: usize,
     pub fail_fast: bool,
     pub show_progress: bool,
+    /// One stderr line per node start and finish (for logs that are not a terminal, where the
+    /// progress bars do not draw).
+    pub node_lines: bool,
     pub cancel: Arc<AtomicBool>,
 }
 
@@ -40,6 +43,7 @@ impl Default for RunOptions {
                 .unwrap_or(1),
             fail_fast: false,
             show_progress: false,
+            node_lines: false,
             cancel: Arc::new(AtomicBool::new(false)),
         }
     }
@@ -110,6 +114,7 @@ struct Shared {
     damaged: Mutex<Vec<String>>,
     cancel: Arc<AtomicBool>,
     bars: Option<MultiProgress>,
+    node_lines: bool,
 }
 
 struct Done {
@@ -146,6 +151,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         damaged: Mutex::new(Vec::new()),
         cancel: opts.cancel.clone(),
         bars: bars.clone(),
+        node_lines: opts.node_lines,
     });
     let in_set: HashSet<NodeIndex> = nodes.iter().copied().collect();
     let mut waiting: HashMap<NodeIndex, usize> = HashMap::new();
@@ -557,6 +563,9 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
     );
     let started = now_ms();
     let t0 = Instant::now();
+    if sh.node_lines {
+        eprintln!("     Running {}", node.name);
+    }
     let subscriber = tracing_subscriber::fmt()
         .with_writer(Mutex::new(log_file))
         .with_ansi(false)
@@ -575,6 +584,13 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
     });
     if let Some(b) = bar {
         b.finish_and_clear();
+    }
+    if sh.node_lines {
+        let secs = t0.elapsed().as_secs_f64();
+        match &result {
+            Ok(()) => eprintln!("    Finished {} in {secs:.1} s", node.name),
+            Err(_) => eprintln!("      FAILED {} after {secs:.1} s", node.name),
+        }
     }
     if let Err(e) = result {
         let _ = fs::remove_dir_all(&staging);
