@@ -313,7 +313,10 @@ mod tests {
             let sols = ik(&fk(&q), q[5]);
             for s in &sols {
                 let (dp, dr) = pose_error(&fk(s), &fk(&q));
-                assert!(dp < 1e-9 && dr < 1e-9, "q5 = 1e-{e}: FK(IK) off by {dp}, {dr}");
+                assert!(
+                    dp < 1e-9 && dr < 1e-9,
+                    "q5 = 1e-{e}: FK(IK) off by {dp}, {dr}"
+                );
             }
             // Beyond 1e-9 the wrist is singular to the check's precision: θ4 and θ6 trade off
             // and the hint fixes θ6, so the pose, not the joint vector, is what must come back.
