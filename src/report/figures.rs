@@ -251,7 +251,22 @@ fn trajectories(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result
     let legend: Vec<String> = COLOUR_NAMES
         .iter()
         .filter(|(m, _)| shown.iter().any(|p| p.0 == *m))
-        .map(|(m, col)| format!("{col}: {}", method_name(m)))
+        .map(|(m, col)| {
+            // The headline figure beside each method: its executed SR_CF on this scene.
+            let sr_cf = c
+                .rows
+                .iter()
+                .find(|r| r.scene == scene && r.method == *m && r.protocol == "executed")
+                .map(|r| {
+                    format!(
+                        " (executed SR_CF {:.0} %, SR {:.0} %)",
+                        r.sr_cf * 100.0,
+                        r.sr * 100.0
+                    )
+                })
+                .unwrap_or_default();
+            format!("{col}: {}{sr_cf}", method_name(m))
+        })
         .collect();
     let starts: Vec<String> = pick
         .iter()
@@ -477,7 +492,7 @@ fn losses(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<Vec<F
     Ok(figs)
 }
 
-/// SR, CF_GT and stall per variant row of an ablation (planning-only rows).
+/// SR_CF, SR, CF_GT and stall per variant row of an ablation (planning-only rows).
 fn ablation_bars(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> {
     let rows: Vec<&super::Row> = c.rows.iter().filter(|r| r.protocol == "planning").collect();
     let mut variants: Vec<&str> = rows.iter().map(|r| r.variant.as_str()).collect();
@@ -485,7 +500,7 @@ fn ablation_bars(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> 
     if variants.len() < 2 || !study.contains("ablation") {
         return Ok(None);
     }
-    let (w, h) = (60 * rows.len() + 40, 300usize);
+    let (w, h) = (76 * rows.len() + 40, 300usize);
     let mut cv = Canvas::new(w, h, BG);
     cv.line((20.0, 280.0), (w as f64 - 10.0, 280.0), [0, 0, 0]);
     for q in [0.25, 0.5, 0.75, 1.0] {
@@ -499,14 +514,15 @@ fn ablation_bars(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> 
     } else {
         |r| r.sr
     };
-    let bars: [([u8; 3], Metric); 3] = [
+    let bars: [([u8; 3], Metric); 4] = [
+        (PALETTE[4].0, |r| r.sr_cf),
         (PALETTE[0].0, sr),
         (PALETTE[2].0, |r| r.cf_gt),
         (PALETTE[3].0, |r| r.stall),
     ];
     for (i, r) in rows.iter().enumerate() {
         for (b, (col, f)) in bars.iter().enumerate() {
-            let x0 = 30 + i * 60 + b * 16;
+            let x0 = 30 + i * 76 + b * 16;
             let top = 280.0 - 260.0 * f(r).clamp(0.0, 1.0);
             for x in x0..x0 + 14 {
                 cv.line((x as f64, 280.0), (x as f64, top), *col);
@@ -523,7 +539,7 @@ fn ablation_bars(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> 
         title: format!("Ablation bars, {study}"),
         file,
         caption: format!(
-            "Per variant, left to right: {}. Bars: blue SR{}, green CF_GT, red stall (fractions; grid lines at 0.25, 0.5, 0.75, 1).",
+            "Per variant, left to right: {}. Bars: purple SR_CF (reached and collision-free: the headline), blue SR{}, green CF_GT, red stall (fractions; grid lines at 0.25, 0.5, 0.75, 1).",
             order.join("; "),
             if study == "loss_ablation" { " (by position)" } else { "" }
         ),

@@ -216,8 +216,9 @@ impl Plan {
         step: &str,
         memo: &mut HashMap<String, (NodeIndex, bool)>,
     ) -> Result<NodeIndex> {
+        let mut path = Vec::new();
         Ok(self
-            .instantiate_inner(spec, registry, study, variant, scene, step, memo)?
+            .instantiate_inner(spec, registry, study, variant, scene, step, memo, &mut path)?
             .0)
     }
 
@@ -232,9 +233,23 @@ impl Plan {
         scene: Option<&str>,
         step: &str,
         memo: &mut HashMap<String, (NodeIndex, bool)>,
+        path: &mut Vec<String>,
     ) -> Result<(NodeIndex, bool)> {
         if let Some(r) = memo.get(step) {
             return Ok(*r);
+        }
+        // Steps being instantiated above this one: meeting one again is a cycle, which only a
+        // variant's rewiring can create (Spec::parse rejects cycles between declared steps).
+        if let Some(at) = path.iter().position(|p| p == step) {
+            let cycle = path[at..].join(" -> ");
+            let variant_name = variant.name.as_deref().unwrap_or("(default)");
+            bail!(spec.err(
+                Some(study),
+                step,
+                format!(
+                    "study `{study}`, variant `{variant_name}`: its input rewiring makes a cycle: {cycle} -> {step}"
+                )
+            ));
         }
         let scene_label = scene.map(|s| format!("scene={s}"));
         let (node, affected) = if let Some(tmpl) = spec.decl.sources.get(step) {
@@ -313,12 +328,14 @@ impl Plan {
                 }
             }
             let mut inputs = Vec::new();
+            path.push(step.to_string());
             for (slot, up) in &wiring {
                 let (ix, a) =
-                    self.instantiate_inner(spec, registry, study, variant, scene, up, memo)?;
+                    self.instantiate_inner(spec, registry, study, variant, scene, up, memo, path)?;
                 affected |= a;
                 inputs.push((slot.clone(), ix));
             }
+            path.pop();
             let mut params = decl
                 .params
                 .clone()

@@ -747,6 +747,25 @@ fn malformed_pipelines_get_clear_errors() {
 }
 
 #[test]
+fn a_cycle_made_by_a_variants_rewiring_is_an_error_naming_the_variant() {
+    let text = r#"(
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "a": (stage: "gen", inputs: { "seed": "seed" }),
+    "b": (stage: "add", inputs: { "x": "a" }),
+    "c": (stage: "add", inputs: { "x": "b" }),
+  },
+  studies: { "s": (targets: ["c"], variants: [(name: "loop", inputs: { "b.x": "c" })]) },
+)"#;
+    // Before: the expansion recursed without end and overflowed the stack (exit 134).
+    let e = parse_err(text);
+    assert!(
+        e.contains("study `s`, variant `loop`") && e.contains("cycle: c -> b -> c"),
+        "{e}"
+    );
+}
+
+#[test]
 fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
     let slow = CHAIN.replace("\"value\": 1,", "\"value\": 1, \"ticks\": 500,");
     let p = Project::new("ctrlc", &slow);
