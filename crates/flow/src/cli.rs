@@ -234,7 +234,7 @@ pub fn print_report(report: &RunReport, json: bool) -> i32 {
         println!(
             "{}",
             json!({"ran": report.count(Status::Ran), "cached": report.count(Status::Cached), "failed": report.count(Status::Failed),
-                   "skipped": report.count(Status::Skipped), "cancelled": report.cancelled, "damaged": report.damaged, "failures": failed})
+                   "skipped": report.count(Status::Skipped), "cancelled_nodes": report.count(Status::Cancelled), "cancelled": report.cancelled, "damaged": report.damaged, "failures": failed})
         );
     } else {
         for d in &report.damaged {

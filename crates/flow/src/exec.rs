@@ -57,6 +57,8 @@ pub enum Status {
     Failed,
     /// Not run because an input failed (or the run was stopped).
     Skipped,
+    /// Stopped by a cancellation (Ctrl-C) while running: not a failure of the node.
+    Cancelled,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
@@ -97,6 +99,10 @@ impl RunReport {
         let skipped = self.count(Status::Skipped);
         if skipped > 0 {
             s.push_str(&format!(", skipped {skipped}"));
+        }
+        let cancelled = self.count(Status::Cancelled);
+        if cancelled > 0 {
+            s.push_str(&format!(", cancelled {cancelled}"));
         }
         if self.cancelled {
             s.push_str(" (cancelled)");
@@ -266,13 +272,21 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
             }
             Err(e) => {
                 let log = e.downcast_ref::<StageFailure>().map(|f| f.log.clone());
+                let cancelled = e
+                    .downcast_ref::<StageFailure>()
+                    .map(|f| f.cancelled)
+                    .unwrap_or_else(|| e.chain().any(|c| c.is::<crate::stage::Cancelled>()));
                 let msg = format!("{e:#}");
                 results.insert(
                     n,
                     NodeResult {
                         ix: n,
                         name: name.clone(),
-                        status: Status::Failed,
+                        status: if cancelled {
+                            Status::Cancelled
+                        } else {
+                            Status::Failed
+                        },
                         key: None,
                         outputs: None,
                         error: Some(msg),
@@ -353,6 +367,8 @@ fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
 pub struct StageFailure {
     pub log: PathBuf,
     pub message: String,
+    /// The stage stopped because the run was cancelled.
+    pub cancelled: bool,
 }
 impl std::fmt::Display for StageFailure {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -589,6 +605,9 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         let secs = t0.elapsed().as_secs_f64();
         match &result {
             Ok(()) => eprintln!("    Finished {} in {secs:.1} s", node.name),
+            Err(e) if e.chain().any(|c| c.is::<crate::stage::Cancelled>()) => {
+                eprintln!("   Cancelled {} after {secs:.1} s", node.name)
+            }
             Err(_) => eprintln!("      FAILED {} after {secs:.1} s", node.name),
         }
     }
@@ -597,6 +616,7 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         return Err(StageFailure {
             log: log_path,
             message: format!("{e:#}"),
+            cancelled: e.chain().any(|c| c.is::<crate::stage::Cancelled>()),
         }
         .into());
     }

@@ -149,7 +149,8 @@ pub fn acquire(path: &Path, cancel: &AtomicBool, done: impl Fn() -> bool) -> Res
                     continue;
                 }
                 if cancel.load(Ordering::Relaxed) {
-                    bail!("cancelled while waiting for lock {}", path.display());
+                    return Err(anyhow::Error::new(crate::stage::Cancelled)
+                        .context(format!("while waiting for lock {}", path.display())));
                 }
                 std::thread::sleep(wait);
                 wait = (wait * 2).min(Duration::from_millis(200));

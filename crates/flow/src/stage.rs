@@ -213,8 +213,19 @@ impl StageCtx {
     }
     pub fn check_cancelled(&self) -> Result<()> {
         if self.cancel.load(Ordering::Relaxed) {
-            bail!("cancelled");
+            return Err(Cancelled.into());
         }
         Ok(())
     }
 }
+
+/// The error a stage stops with when the run is cancelled: the runner reports such a node as
+/// cancelled, not failed.
+#[derive(Debug, Clone, Copy)]
+pub struct Cancelled;
+impl std::fmt::Display for Cancelled {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("cancelled")
+    }
+}
+impl std::error::Error for Cancelled {}

@@ -794,6 +794,15 @@ fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    // The interrupted node is reported as cancelled, not as a failure.
+    let (err, summary) = (
+        String::from_utf8_lossy(&out.stderr),
+        String::from_utf8_lossy(&out.stdout),
+    );
+    assert!(
+        !err.contains("FAILED") && summary.contains("failed 0") && summary.contains("cancelled 1"),
+        "{err}\n{summary}"
+    );
     let store = p.store();
     for k in store.list_records().unwrap() {
         assert_ne!(
