@@ -416,7 +416,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             let ctx = load(&common, registry)?;
             let studies = studies_or_default(&ctx, &studies)?;
             let nodes = ctx.plan.nodes_of(&studies)?;
-            let store = Store::open(&store_dir(&store.store, &common))?;
+            let store = Store::read_only(&store_dir(&store.store, &common));
             let lock = LockFile::read(&ctx.lock_path)?;
             let states = resolve(&ctx.plan, &nodes, &store, &lock);
             let mut counts: BTreeMap<String, usize> = BTreeMap::new();
@@ -498,7 +498,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             let ctx = load(&common, registry)?;
             let ix = find_node(&ctx.plan, &node)?;
             let all = ctx.plan.all_nodes();
-            let store = Store::open(&store_dir(&store.store, &common))?;
+            let store = Store::read_only(&store_dir(&store.store, &common));
             let lock = LockFile::read(&ctx.lock_path)?;
             let states = resolve(&ctx.plan, &all, &store, &lock);
             let why = explain(&ctx.plan, ix, &states, &lock);

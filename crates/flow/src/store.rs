@@ -286,6 +286,14 @@ impl Store {
         })
     }
 
+    /// A store opened for reading only (status, explain, show, reports): it creates nothing, so
+    /// a mistyped `--store` leaves no directory behind; a missing store reads as empty.
+    pub fn read_only(root: &Path) -> Store {
+        Store {
+            root: root.to_path_buf(),
+        }
+    }
+
     pub fn blob_path(&self, hash: &str) -> PathBuf {
         let (a, b) = hash.split_at(2.min(hash.len()));
         self.root.join("objects").join(a).join(b)

@@ -766,6 +766,31 @@ fn a_cycle_made_by_a_variants_rewiring_is_an_error_naming_the_variant() {
 }
 
 #[test]
+fn read_only_commands_create_no_store_and_jobs_zero_is_refused() {
+    let p = Project::new("readonly", CHAIN);
+    let typo = p.dir.join("artefacts-typo");
+    let typo_s = typo.display().to_string();
+    for args in [
+        vec!["status", "s", "--store", &typo_s],
+        vec!["explain", "c", "--store", &typo_s],
+    ] {
+        let out = p.child(&args).wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(!typo.exists(), "{args:?} created {}", typo.display());
+    }
+    let out = p
+        .child(&["run", "s", "-j", "0"])
+        .wait_with_output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("at least 1"), "{err}");
+}
+
+#[test]
 fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
     let slow = CHAIN.replace("\"value\": 1,", "\"value\": 1, \"ticks\": 500,");
     let p = Project::new("ctrlc", &slow);
