@@ -87,25 +87,34 @@ pub enum Acquired {
     DoneByOther,
 }
 
+/// The owner a lock file names: "HOST PID NONCE\n", as [`acquire`] writes it.
+fn owner(content: &str) -> Option<(&str, i32)> {
+    let line = content.strip_suffix('\n')?;
+    let mut it = line.split(' ');
+    let (host, pid, nonce) = (it.next()?, it.next()?.parse().ok()?, it.next()?);
+    (it.next().is_none() && !host.is_empty() && !nonce.is_empty()).then_some((host, pid))
+}
+
 fn is_stale(path: &Path, content: &str) -> bool {
-    let mut it = content.split_whitespace();
-    let (host, pid) = (
-        it.next().unwrap_or(""),
-        it.next().and_then(|p| p.parse::<i32>().ok()),
-    );
-    if host == crate::store::hostname() {
-        if let Some(pid) = pid {
-            if !pid_alive(pid) {
-                return true;
-            }
-        }
-    }
     let age = fs::metadata(path)
         .and_then(|m| m.modified())
         .ok()
         .and_then(|m| SystemTime::now().duration_since(m).ok());
+    match owner(content) {
+        Some((host, pid)) if host == crate::store::hostname() && !pid_alive(pid) => return true,
+        Some(_) => {}
+        // Not a lock this runner wrote (garbage, a truncated copy): nobody holds it. A second's
+        // grace covers a lock caught between its creation and its one write.
+        None => return age.map(|a| a > GARBAGE_GRACE).unwrap_or(false),
+    }
     age.map(|a| a > STALE_AFTER).unwrap_or(false)
 }
+
+/// How long an unreadable lock file is left alone before it is taken over.
+const GARBAGE_GRACE: Duration = Duration::from_secs(1);
+
+/// After this long waiting for a lock, say so once, naming its holder.
+const SAY_WAITING_AFTER: Duration = Duration::from_secs(2);
 
 /// Takes the lock at `path`, waiting while a live process holds it, taking over a stale one,
 /// and returning early when `done()` says the work was finished by the holder.
@@ -117,6 +126,8 @@ pub fn acquire(path: &Path, cancel: &AtomicBool, done: impl Fn() -> bool) -> Res
         nonce()
     );
     let mut wait = Duration::from_millis(5);
+    let started = std::time::Instant::now();
+    let mut said = false;
     loop {
         match OpenOptions::new().write(true).create_new(true).open(path) {
             Ok(mut f) => {
@@ -151,6 +162,18 @@ pub fn acquire(path: &Path, cancel: &AtomicBool, done: impl Fn() -> bool) -> Res
                 if cancel.load(Ordering::Relaxed) {
                     return Err(anyhow::Error::new(crate::stage::Cancelled)
                         .context(format!("while waiting for lock {}", path.display())));
+                }
+                if !said && started.elapsed() > SAY_WAITING_AFTER {
+                    said = true;
+                    let holder = match owner(&other) {
+                        Some((host, pid)) => format!("process {pid} on host `{host}`"),
+                        None => format!("an unreadable owner ({:?})", other.trim()),
+                    };
+                    eprintln!(
+                        "waiting for lock {}: held by {holder}; taken over if that process dies (or after {} s without a heartbeat)",
+                        path.display(),
+                        STALE_AFTER.as_secs()
+                    );
                 }
                 std::thread::sleep(wait);
                 wait = (wait * 2).min(Duration::from_millis(200));

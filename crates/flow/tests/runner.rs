@@ -494,6 +494,14 @@ fn stale_lock_of_dead_process_is_taken_over() {
     assert!(r.ok());
     assert!(t0.elapsed() < Duration::from_secs(10));
     assert_eq!(p.take_runs(), ["a"]);
+    // A lock file of garbage (no owner to check) is taken over after a second's grace, not
+    // after the 60 s heartbeat timeout.
+    std::fs::remove_file(store.record_path(&key)).unwrap();
+    std::fs::write(store.lock_path(&key), "\0\0garbage").unwrap();
+    let t0 = std::time::Instant::now();
+    assert!(p.run("s").ok());
+    assert!(t0.elapsed() < Duration::from_secs(10), "{:?}", t0.elapsed());
+    assert_eq!(p.take_runs(), ["a"]);
 }
 
 #[test]
