@@ -14,25 +14,41 @@ use serde::de::{self, Deserializer, MapAccess, Visitor};
 use serde::Deserialize;
 use serde_json::Value;
 
-/// A map that rejects duplicate keys and keeps declaration order.
+/// A map that rejects duplicate keys and keeps declaration order; lookups by name are hashed,
+/// so a pipeline loads in time linear in its size.
 #[derive(Debug, Clone)]
-pub struct UniqueMap<T>(pub Vec<(String, T)>);
+pub struct UniqueMap<T> {
+    items: Vec<(String, T)>,
+    index: std::collections::HashMap<String, usize>,
+}
 
 impl<T> Default for UniqueMap<T> {
     fn default() -> Self {
-        UniqueMap(Vec::new())
+        UniqueMap {
+            items: Vec::new(),
+            index: Default::default(),
+        }
     }
 }
 
 impl<T> UniqueMap<T> {
     pub fn get(&self, k: &str) -> Option<&T> {
-        self.0.iter().find(|(n, _)| n == k).map(|(_, v)| v)
+        self.index.get(k).map(|&i| &self.items[i].1)
     }
     pub fn keys(&self) -> impl Iterator<Item = &str> {
-        self.0.iter().map(|(k, _)| k.as_str())
+        self.items.iter().map(|(k, _)| k.as_str())
     }
     pub fn iter(&self) -> impl Iterator<Item = (&str, &T)> {
-        self.0.iter().map(|(k, v)| (k.as_str(), v))
+        self.items.iter().map(|(k, v)| (k.as_str(), v))
+    }
+    /// Adds an entry; false (and nothing added) when the name is taken.
+    fn insert(&mut self, k: String, v: T) -> bool {
+        if self.index.contains_key(&k) {
+            return false;
+        }
+        self.index.insert(k.clone(), self.items.len());
+        self.items.push((k, v));
+        true
     }
 }
 
@@ -45,15 +61,15 @@ impl<'de, T: Deserialize<'de>> Deserialize<'de> for UniqueMap<T> {
                 f.write_str("a map of unique names")
             }
             fn visit_map<A: MapAccess<'de>>(self, mut m: A) -> Result<Self::Value, A::Error> {
-                let mut out: Vec<(String, T)> = Vec::new();
+                let mut out = UniqueMap::default();
                 while let Some(k) = m.next_key::<String>()? {
-                    if out.iter().any(|(n, _)| *n == k) {
+                    if out.get(&k).is_some() {
                         return Err(de::Error::custom(format!("duplicate name `{k}`")));
                     }
                     let v = m.next_value::<T>()?;
-                    out.push((k, v));
+                    out.insert(k, v);
                 }
-                Ok(UniqueMap(out))
+                Ok(out)
             }
         }
         d.deserialize_map(V(PhantomData))
