@@ -50,6 +50,14 @@ impl flow::cli::Hooks for ReportHook {
             out.join("README.md").display(),
             c.rows.len()
         );
+        for (name, f) in &c.recons {
+            eprintln!(
+                "{name}: Chamfer {:.4} m, {:.1} % of the true surface within 2 cm{}",
+                f.chamfer_m,
+                f.true_surface_within_2cm * 100.0,
+                if f.meets_2cm_80pct { "" } else { " (below the 2 cm / 80 % mark)" }
+            );
+        }
         warn_missing(study, &c);
         Ok(())
     }
@@ -142,6 +150,18 @@ pub struct Collected {
     /// (scene, method, protocol, variant row) -> the audit nodes pooled there.
     pub nodes: BTreeMap<(String, String, String, String), Vec<NodeIndex>>,
     pub missing: Vec<String>,
+    /// The reconstructions the study's RRT*-on-recon rows planned on, by node name.
+    pub recons: BTreeMap<String, ReconFigures>,
+}
+
+/// `recon.json`'s figures against the ground truth.
+#[derive(Debug, Clone, serde::Deserialize)]
+pub struct ReconFigures {
+    pub samples: usize,
+    pub chamfer_m: f64,
+    pub true_surface_within_2cm: f64,
+    #[serde(default)]
+    pub meets_2cm_80pct: bool,
 }
 
 fn split(m: &MeanStd) -> (Option<f64>, Option<f64>) {
@@ -163,6 +183,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
     let mut grad_q: BTreeMap<Key, (Option<f64>, Option<f64>)> = BTreeMap::new();
     let mut seen: HashSet<(Key, NodeIndex)> = HashSet::new();
     let mut missing = Vec::new();
+    let mut recons = BTreeMap::new();
     for t in res.targets() {
         if ctx.plan.node(t.node).stage != "audit" {
             continue;
@@ -190,6 +211,13 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             .entry(key.clone())
             .or_default()
             .extend(audit.trials.iter().cloned());
+        if let Some(r) = res.upstream(t.node, &["recon"]) {
+            if let Some(rf) = res.get(r) {
+                let fig: ReconFigures = serde_json::from_str(&rf.files.read_string("recon.json")?)
+                    .with_context(|| format!("recon.json of `{}`", rf.record.name))?;
+                recons.insert(ctx.plan.node(r).name.clone(), fig);
+            }
+        }
         if let Some(p) = res.upstream(t.node, &["plan_npf", "plan_rrt"]) {
             if let Some(pf) = res.get(p) {
                 if let Some(v) = pf.record.metrics.get("plan_ms").and_then(|v| v.as_array()) {
@@ -274,6 +302,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         rows,
         nodes,
         missing,
+        recons,
     })
 }
 
@@ -571,6 +600,20 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
     if !plan.is_empty() {
         md.push_str("## Planning-only protocol (paper Table: planning-only comparison)\n\nPlans audited directly (no executor); RRT* rows pool every seed of the row.\n\n");
         md.push_str(&planning_table(&plan));
+        md.push('\n');
+    }
+    if !c.recons.is_empty() {
+        md.push_str("## Reconstructions (the geometry RRT* on recon plans on)\n\nAgainst ground-truth surface samples (20,000 per m²): Chamfer (mean of both directed mean distances) and the share of the true obstacle surface within 2 cm of a reconstructed sample. Our mark: Chamfer ≤ 2 cm and ≥ 80 %.\n\n| Node | Samples | Chamfer (m) | True surface within 2 cm (%) | Meets the mark |\n|---|---|---|---|---|\n");
+        for (name, f) in &c.recons {
+            let _ = writeln!(
+                md,
+                "| `{name}` | {} | {:.4} | {:.1} | {} |",
+                f.samples,
+                f.chamfer_m,
+                f.true_surface_within_2cm * 100.0,
+                if f.meets_2cm_80pct { "yes" } else { "**no**" }
+            );
+        }
         md.push('\n');
     }
     let figs = figures::draw_all(&res, study, &c, out)?;
