@@ -55,7 +55,11 @@ impl flow::cli::Hooks for ReportHook {
                 "{name}: Chamfer {:.4} m, {:.1} % of the true surface within 2 cm{}",
                 f.chamfer_m,
                 f.true_surface_within_2cm * 100.0,
-                if f.meets_2cm_80pct { "" } else { " (below the 2 cm / 80 % mark)" }
+                if f.meets_2cm_80pct {
+                    ""
+                } else {
+                    " (below the 2 cm / 80 % mark)"
+                }
             );
         }
         warn_missing(study, &c);

@@ -98,8 +98,10 @@ pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
         exec_s: col(&|t| t.execution_s),
         oe_deg: col(&|t| t.orientation_error_deg),
         oe_axes_deg: {
-            let axes: Vec<[f64; 3]> =
-                trials.iter().filter_map(|t| t.orientation_error_axes_deg).collect();
+            let axes: Vec<[f64; 3]> = trials
+                .iter()
+                .filter_map(|t| t.orientation_error_axes_deg)
+                .collect();
             (!axes.is_empty()).then(|| {
                 [0, 1, 2].map(|k| axes.iter().map(|a| a[k].abs()).sum::<f64>() / axes.len() as f64)
             })

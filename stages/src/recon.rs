@@ -117,15 +117,19 @@ impl TypedStage for Recon {
                 );
             }
             let cams = &v.transforms.cameras;
-            occ.iter_mut().zip(&hocc).enumerate().for_each(|(n, (o, h))| {
-                if *o && *h == 1 {
-                    let [i, j, k] = grid.ijk(n);
-                    let c = grid.centre(i, j, k);
-                    *o = cams.iter().filter(|cam| cam.pixel(&c).is_some()).count() >= p.min_views;
-                } else {
-                    *o = false;
-                }
-            });
+            occ.iter_mut()
+                .zip(&hocc)
+                .enumerate()
+                .for_each(|(n, (o, h))| {
+                    if *o && *h == 1 {
+                        let [i, j, k] = grid.ijk(n);
+                        let c = grid.centre(i, j, k);
+                        *o = cams.iter().filter(|cam| cam.pixel(&c).is_some()).count()
+                            >= p.min_views;
+                    } else {
+                        *o = false;
+                    }
+                });
         }
         // Goal masks per view, to drop the target's own samples.
         let goal: Vec<_> = v.objects.goal_info().cloned().into_iter().collect();

@@ -112,6 +112,15 @@ impl Project {
             .clone()
             .unwrap()
     }
+    /// Runs `study` expecting a failure: the first node error, if any.
+    fn first_error(&self, study: &str) -> Option<String> {
+        let spec = Spec::load(&self.dir.join("pipeline.ron")).unwrap();
+        let plan = Plan::build(&spec, &stages::registry()).unwrap();
+        let nodes = plan.nodes_of(&[study.to_string()]).unwrap();
+        let store = Store::open(&self.dir.join("artifacts")).unwrap();
+        let rep = execute(&plan, &nodes, &store, &RunOptions::default());
+        rep.results.iter().find_map(|r| r.error.clone())
+    }
     fn files(&self, report: &RunReport, name: &str) -> flow::InputFiles {
         let store = Store::open(&self.dir.join("artifacts")).unwrap();
         flow::InputFiles {
@@ -321,20 +330,7 @@ fn hull_covers_the_obstacles_and_navfn_is_a_geodesic_distance() {
         );
     }
     // An inflation that swallows x* is an error naming the nearest obstacle.
-    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
-    let plan = Plan::build(&spec, &stages::registry()).unwrap();
-    let nodes = plan.nodes_of(&["fat".to_string()]).unwrap();
-    let rep = execute(
-        &plan,
-        &nodes,
-        &Store::open(&p.dir.join("artifacts")).unwrap(),
-        &RunOptions::default(),
-    );
-    let err = rep
-        .results
-        .iter()
-        .find_map(|r| r.error.clone())
-        .expect("navfn must fail");
+    let err = p.first_error("fat").expect("navfn must fail");
     assert!(
         err.contains("x* is not free") && err.contains("`wall`"),
         "{err}"
@@ -393,20 +389,7 @@ fn a_goal_hidden_in_some_views_gives_empty_goal_masks_there_not_a_refusal() {
             r#""hidden": (scenes: ["hidden"], targets: ["masks"], params: { "render.min_goal_views": 12 }),"#,
         );
     std::fs::write(p.dir.join("pipeline.ron"), text).unwrap();
-    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
-    let plan = Plan::build(&spec, &stages::registry()).unwrap();
-    let nodes = plan.nodes_of(&["hidden".to_string()]).unwrap();
-    let rep = execute(
-        &plan,
-        &nodes,
-        &Store::open(&p.dir.join("artifacts")).unwrap(),
-        &RunOptions::default(),
-    );
-    let err = rep
-        .results
-        .iter()
-        .find_map(|r| r.error.clone())
-        .expect("render must refuse");
+    let err = p.first_error("hidden").expect("render must refuse");
     assert!(
         err.contains("visible in only")
             && err.contains("of 12 views")
