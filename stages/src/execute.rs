@@ -36,7 +36,7 @@ pub struct Execute;
 impl TypedStage for Execute {
     type Params = ExecuteParams;
     const NAME: &'static str = "execute";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["plans", "starts", "scene", "meshes"];
 
     fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {

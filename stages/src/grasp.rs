@@ -16,7 +16,7 @@ pub struct Grasp;
 impl TypedStage for Grasp {
     type Params = GraspParams;
     const NAME: &'static str = "grasp";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["scene", "meshes"];
 
     fn run(&self, _: &GraspParams, ctx: &mut StageCtx) -> Result<()> {

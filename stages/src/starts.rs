@@ -21,7 +21,7 @@ pub struct Starts;
 impl TypedStage for Starts {
     type Params = StartsParams;
     const NAME: &'static str = "starts";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["scene", "meshes", "grasp"];
 
     fn run(&self, p: &StartsParams, ctx: &mut StageCtx) -> Result<()> {
