@@ -29,7 +29,8 @@ pub struct ReconParams {
     pub voxel: f64,
     pub z_max: f64,
     /// Density threshold σ (1/m). Low: our small fields' density is weak (on `wall` no voxel
-    /// exceeds 5); the hull crop removes what a low threshold lets through.
+    /// exceeds 5, and at 1 the thin legs of `bridge` vanish); the hull crop removes what a low
+    /// threshold lets through. At 0.3 the density prunes almost nothing inside the hull.
     pub threshold: f32,
     pub table_clearance: f64,
     /// Keep only dense voxels inside the obstacles' visual hull (the `hull` input) that some
@@ -46,7 +47,7 @@ impl Default for ReconParams {
         ReconParams {
             voxel: 0.01,
             z_max: 0.45,
-            threshold: 1.0,
+            threshold: 0.3,
             table_clearance: 0.015,
             crop: Crop::Hull,
             min_views: 8,
