@@ -46,13 +46,17 @@ pub fn resolve(
     let mut known: HashMap<NodeIndex, Outputs> = HashMap::new();
     for &n in nodes {
         let node = plan.node(n);
+        // A source's outputs are its files as they are now, whether or not a run recorded them.
+        let mut source_outputs = None;
         let key = match &node.kind {
             NodeKind::Source { path } => walk_files(path).ok().and_then(|files| {
                 let mut o = Outputs::new();
                 for (rel, p) in files {
                     o.insert(rel, hash_file(&p).ok()?);
                 }
-                Some(source_key(&node.step, &o))
+                let k = source_key(&node.step, &o);
+                source_outputs = Some(o);
+                Some(k)
             }),
             NodeKind::Stage(_) => {
                 let mut ins = BTreeMap::new();
@@ -83,7 +87,7 @@ pub fn resolve(
                 }
             }
         };
-        let outputs = rec.map(|r| r.output_hashes());
+        let outputs = source_outputs.or_else(|| rec.map(|r| r.output_hashes()));
         if let Some(o) = &outputs {
             known.insert(n, o.clone());
         }
@@ -151,16 +155,32 @@ pub fn explain(
                 let up_lock = lock.nodes.get(&upn.name);
                 match (&up_state.outputs, up_lock) {
                     (Some(now), Some(l)) if *now != l.outputs => {
-                        let files: Vec<&str> = now
-                            .iter()
-                            .filter(|(k, v)| l.outputs.get(*k) != Some(v))
-                            .map(|(k, _)| k.as_str())
+                        let changed = |name: &str| match (now.get(name), l.outputs.get(name)) {
+                            (Some(_), None) => format!("{name} (new)"),
+                            (None, Some(_)) => format!("{name} (removed)"),
+                            _ => name.to_string(),
+                        };
+                        let files: Vec<String> = now
+                            .keys()
+                            .chain(l.outputs.keys())
+                            .collect::<std::collections::BTreeSet<_>>()
+                            .into_iter()
+                            .filter(|k| now.get(*k) != l.outputs.get(*k))
+                            .map(|k| changed(k))
                             .collect();
-                        why.push(format!(
-                            "input `{slot}` ({}) has different outputs: {}",
-                            upn.name,
-                            files.join(", ")
-                        ));
+                        why.push(match &upn.kind {
+                            NodeKind::Source { path } => format!(
+                                "source `{}` ({}) changed: {}",
+                                upn.name,
+                                path.display(),
+                                files.join(", ")
+                            ),
+                            NodeKind::Stage(_) => format!(
+                                "input `{slot}` ({}) has different outputs: {}",
+                                upn.name,
+                                files.join(", ")
+                            ),
+                        });
                     }
                     (None, _) => why.push(format!(
                         "input `{slot}` ({}) is not computed yet ({:?})",

@@ -603,6 +603,15 @@ fn lock_verify_and_explain() {
         stdout.contains("\"name\":\"b\",\"stage\":\"add\",\"state\":\"stale\""),
         "{stdout}"
     );
+    // An edited source is named as the reason, with the file (it read "stage version changed").
+    p.set_pipeline(CHAIN);
+    std::fs::write(p.dir.join("seed.txt"), "edited").unwrap();
+    let out = p.child(&["explain", "a"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("source `seed`") && stdout.contains("changed: seed.txt"),
+        "{stdout}"
+    );
     // verify --store finds a corrupt blob.
     let blob = p.store().blob_path(&lock.nodes["c"].outputs["value.txt"]);
     flow::store::make_writable(&blob).unwrap();
