@@ -340,18 +340,39 @@ impl Plan {
                 .params
                 .clone()
                 .unwrap_or(Value::Object(Default::default()));
+            let declared = params.clone();
             if let Some(ov) = variant.params.get(step) {
                 let ov = Value::Object(ov.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
                 merge_into(&mut params, &ov);
                 affected = true;
             }
             let params = stage.normalize_params(&params).map_err(|e| {
-                let anchor = if variant.params.contains_key(step) {
-                    study
-                } else {
-                    step
+                let Some(ov) = variant.params.get(step) else {
+                    return spec.err(Some(step), step, format!("step `{step}`: {e:#}"));
                 };
-                spec.err(Some(anchor), step, format!("step `{step}`: {e:#}"))
+                // The override to blame: the first that fails on its own over the declared
+                // params (else the first of the step's overrides).
+                let culprit = ov
+                    .iter()
+                    .find(|(k, v)| {
+                        let mut one = declared.clone();
+                        let single =
+                            Value::Object([((*k).clone(), (*v).clone())].into_iter().collect());
+                        merge_into(&mut one, &single);
+                        stage.normalize_params(&one).is_err()
+                    })
+                    .or_else(|| ov.iter().next())
+                    .map(|(k, _)| k.clone())
+                    .unwrap_or_default();
+                let key = format!("{step}.{culprit}");
+                let within = match &variant.name {
+                    Some(v) => format!(", variant `{v}`"),
+                    None => String::new(),
+                };
+                anyhow::anyhow!(
+                    "{}: study `{study}`{within}: `{key}`: {e:#}",
+                    spec.pos_in_study(study, variant.name.as_deref(), &key)
+                )
             })?;
             let mut h = blake3::Hasher::new();
             h.update(b"step\0");

@@ -240,14 +240,35 @@ impl Spec {
             .map(|i| i + start)
             .or_else(|| self.text.find(needle));
         match at {
-            Some(i) => {
-                let before = &self.text[..i];
-                let line = before.matches('\n').count() + 1;
-                let col = i - before.rfind('\n').map(|j| j + 1).unwrap_or(0) + 1;
-                format!("{}:{line}:{col}", self.path.display())
-            }
+            Some(i) => self.line_col(i),
             None => self.path.display().to_string(),
         }
+    }
+
+    /// `file:line:col` of the key `"key"` as study `study` (and within it, variant `variant`;
+    /// a sweep's variant is found by its key) writes it; else of the study.
+    pub fn pos_in_study(&self, study: &str, variant: Option<&str>, key: &str) -> String {
+        let studies = self.text.find("studies:").unwrap_or(0);
+        let study_at = self.text[studies..]
+            .find(&format!("\"{study}\":"))
+            .map(|i| i + studies)
+            .unwrap_or(studies);
+        let variant_at = variant
+            .and_then(|v| self.text[study_at..].find(&format!("\"{v}\"")))
+            .map(|i| i + study_at);
+        let q = format!("\"{key}\"");
+        let at = variant_at
+            .and_then(|from| self.text[from..].find(&q).map(|i| i + from))
+            .or_else(|| self.text[study_at..].find(&q).map(|i| i + study_at))
+            .unwrap_or(study_at);
+        self.line_col(at)
+    }
+
+    fn line_col(&self, i: usize) -> String {
+        let before = &self.text[..i];
+        let line = before.matches('\n').count() + 1;
+        let col = i - before.rfind('\n').map(|j| j + 1).unwrap_or(0) + 1;
+        format!("{}:{line}:{col}", self.path.display())
     }
 
     pub fn err(&self, anchor: Option<&str>, needle: &str, msg: String) -> anyhow::Error {

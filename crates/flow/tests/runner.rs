@@ -738,6 +738,16 @@ fn malformed_pipelines_get_clear_errors() {
         e.contains("unknown field `kk`") && e.contains("`k`") && e.contains("step `b`"),
         "{e}"
     );
+    // An unknown param in a variant points at the key on its own line and names study and
+    // variant (it pointed at the step's first mention and named neither).
+    let e = parse_err(&ok.replace(
+        "studies: { \"s\": (targets: [\"b\"]) },",
+        "studies: {\n    \"s\": (targets: [\"b\"], variants: [\n      (name: \"fine\", params: { \"b.k\": 2 }),\n      (name: \"typo\", params: { \"b.kk\": 3 }),\n    ]),\n  },",
+    ));
+    assert!(
+        e.contains("bad/pipeline.ron:10:") && e.contains("study `s`, variant `typo`: `b.kk`"),
+        "{e}"
+    );
     // Wrong param type.
     let e = parse_err(&ok.replace(
         "(stage: \"add\",",
