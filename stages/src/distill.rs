@@ -36,6 +36,11 @@ impl TypedStage for Distill {
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["model", "navfn"];
 
+    fn validate(&self, p: &DistillParams) -> Result<()> {
+        p.distill.validate()?;
+        p.clearance.validate()
+    }
+
     fn run(&self, p: &DistillParams, ctx: &mut StageCtx) -> Result<()> {
         let mut model = load_model(ctx.input("model")?)?;
         let nav_in = ctx.input("navfn")?;

@@ -21,15 +21,25 @@ pub struct NavfnParams {
     /// Clearance kept above the table top (m). Not the gripper radius: top-down grasps of low
     /// objects (the orange's centre is 4 cm high) must stay reachable.
     pub floor: f64,
-    /// "dijkstra" (26-neighbourhood) or "fmm" (first-order fast marching, more isotropic).
-    pub method: String,
+    /// How D is marched through the free voxels.
+    pub method: March,
+}
+
+/// The navigation function's solver.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum March {
+    /// Dijkstra on the 26-neighbourhood.
+    Dijkstra,
+    /// First-order fast marching (6-neighbourhood, more isotropic).
+    Fmm,
 }
 impl Default for NavfnParams {
     fn default() -> Self {
         NavfnParams {
             inflation: 0.07,
             floor: 0.03,
-            method: "dijkstra".into(),
+            method: March::Dijkstra,
         }
     }
 }
@@ -51,16 +61,23 @@ impl TypedStage for Navfn {
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene", "meshes"];
 
-    fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
-        let march: fn(&[bool], &geom::voxel::Grid, [usize; 3]) -> Vec<f32> = match p.method.as_str()
+    fn validate(&self, p: &NavfnParams) -> Result<()> {
+        if !(p.inflation >= 0.0 && p.floor >= 0.0 && p.inflation.is_finite() && p.floor.is_finite())
         {
-            "dijkstra" => dijkstra,
-            "fmm" => fast_marching,
-            other => bail!("navfn: method `{other}` is not available (methods: dijkstra, fmm)"),
-        };
-        if !(p.inflation >= 0.0 && p.floor >= 0.0) {
-            bail!("navfn: inflation and floor must be non-negative");
+            bail!(
+                "navfn: inflation and floor must be finite and non-negative (inflation {}, floor {})",
+                p.inflation,
+                p.floor
+            );
         }
+        Ok(())
+    }
+
+    fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
+        let march: fn(&[bool], &geom::voxel::Grid, [usize; 3]) -> Vec<f32> = match p.method {
+            March::Dijkstra => dijkstra,
+            March::Fmm => fast_marching,
+        };
         let (hull, occ) = crate::hull::read_hull(ctx.input("hull")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let (_, bodies) = load_scene(ctx)?;

@@ -73,10 +73,19 @@ impl TypedStage for Recon {
     const VERSION: u32 = 7;
     const INPUTS: &'static [&'static str] = &["model", "views", "masks", "hull", "scene", "meshes"];
 
-    fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {
+    fn validate(&self, p: &ReconParams) -> Result<()> {
         if !(p.voxel >= 0.002 && p.voxel <= 0.1 && p.z_max > p.voxel && p.threshold > 0.0) {
-            bail!("recon: voxel in [0.002, 0.1] m, z_max above it, threshold positive");
+            bail!(
+                "recon: voxel in [0.002, 0.1] m, z_max above it, threshold positive (voxel {}, z_max {}, threshold {})",
+                p.voxel,
+                p.z_max,
+                p.threshold
+            );
         }
+        Ok(())
+    }
+
+    fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {
         let model = load_model(ctx.input("model")?)?;
         let (scene, bodies) = load_scene(ctx)?;
         let v = Views::read(ctx.input("views")?)?;

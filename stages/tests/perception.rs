@@ -397,3 +397,38 @@ fn a_goal_hidden_in_some_views_gives_empty_goal_masks_there_not_a_refusal() {
         "{err}"
     );
 }
+
+#[test]
+fn bad_params_are_refused_when_the_plan_is_built_before_anything_runs() {
+    let p = Project::new("badparams");
+    let nav = r#""nav": (scenes: ["ci"], targets: ["navfn", "starts"]"#;
+    let distilled = r#""distilled": (scenes: ["ci"], targets: ["distill"]"#;
+    for (study, bad, says) in [
+        (
+            nav,
+            r#""navfn.method": "astar""#,
+            "unknown variant `astar`, expected `dijkstra` or `fmm`",
+        ),
+        (
+            nav,
+            r#""navfn.inflation": -0.1"#,
+            "inflation and floor must be finite and non-negative",
+        ),
+        (
+            distilled,
+            r#""distill.clearance": { "lr": -1.0 }"#,
+            "lr, d_max and scale must be finite and positive",
+        ),
+    ] {
+        let text = PIPELINE.replace(study, &format!("{study}, params: {{ {bad} }}"));
+        let path = p.dir.join("pipeline.ron");
+        let err = Spec::parse(&path, &text)
+            .and_then(|s| Plan::build(&s, &stages::registry()).map(|_| ()))
+            .expect_err(bad);
+        let err = format!("{err:#}");
+        assert!(
+            err.contains(says) && err.contains("study `"),
+            "{bad}: {err}"
+        );
+    }
+}

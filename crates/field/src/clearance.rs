@@ -40,6 +40,31 @@ pub struct ClearanceConfig {
     pub seed: u64,
     pub val_points: usize,
 }
+impl ClearanceConfig {
+    /// Ranges serde cannot check: a learning rate or size that would train nothing (or worse).
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let pos = |v: f32| v.is_finite() && v > 0.0;
+        if !(pos(self.lr) && pos(self.d_max) && pos(self.scale)) {
+            anyhow::bail!(
+                "clearance: lr, d_max and scale must be finite and positive (lr {}, d_max {}, scale {})",
+                self.lr,
+                self.d_max,
+                self.scale
+            );
+        }
+        if self.width == 0 || self.depth == 0 || self.batch == 0 || self.val_points == 0 {
+            anyhow::bail!("clearance: width, depth, batch and val_points must be at least 1");
+        }
+        if !(0.0..=1.0).contains(&self.band_fraction) {
+            anyhow::bail!(
+                "clearance: band_fraction must be in [0, 1], got {}",
+                self.band_fraction
+            );
+        }
+        Ok(())
+    }
+}
+
 impl Default for ClearanceConfig {
     fn default() -> Self {
         ClearanceConfig {

@@ -45,6 +45,38 @@ pub struct DistillConfig {
     /// Validation points for the agreement figure.
     pub val_points: usize,
 }
+impl DistillConfig {
+    /// Ranges serde cannot check.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.clip.is_finite() && self.clip > 0.0) {
+            anyhow::bail!(
+                "distill: lr and clip must be finite and positive (lr {}, clip {})",
+                self.lr,
+                self.clip
+            );
+        }
+        if !(0.0..=1.0).contains(&self.hard_fraction) {
+            anyhow::bail!(
+                "distill: hard_fraction must be in [0, 1], got {}",
+                self.hard_fraction
+            );
+        }
+        let weights = [
+            self.w_direction,
+            self.w_progress,
+            self.w_scale,
+            self.w_anchor,
+        ];
+        if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
+            anyhow::bail!("distill: the weights w_* must be finite and non-negative: {weights:?}");
+        }
+        if self.poses == 0 || self.val_points == 0 {
+            anyhow::bail!("distill: poses and val_points must be at least 1");
+        }
+        Ok(())
+    }
+}
+
 impl Default for DistillConfig {
     fn default() -> Self {
         let mut goal = TrainConfig {

@@ -42,6 +42,11 @@ pub trait TypedStage: Send + Sync {
     const VERSION: u32;
     const INPUTS: &'static [&'static str];
     fn run(&self, params: &Self::Params, ctx: &mut StageCtx) -> Result<()>;
+    /// Checks ranges the types cannot express; called when the plan is built (so `npf status`
+    /// and `npf run` refuse a bad value before anything runs) and again before `run`.
+    fn validate(&self, _params: &Self::Params) -> Result<()> {
+        Ok(())
+    }
     fn show(&self, _outputs: &InputFiles, _dir: &Path) -> Result<Vec<PathBuf>> {
         Ok(Vec::new())
     }
@@ -62,10 +67,14 @@ impl<T: TypedStage> Stage for T {
         merge_into(&mut merged, overrides);
         let typed: T::Params = serde_json::from_value(merged)
             .map_err(|e| anyhow::anyhow!("params of stage `{}`: {e}", T::NAME))?;
+        self.validate(&typed)
+            .map_err(|e| anyhow::anyhow!("params of stage `{}`: {e:#}", T::NAME))?;
         Ok(serde_json::to_value(typed)?)
     }
     fn run(&self, ctx: &mut StageCtx) -> Result<()> {
         let params: T::Params = serde_json::from_value(ctx.params.clone())
+            .with_context(|| format!("params of stage `{}`", T::NAME))?;
+        self.validate(&params)
             .with_context(|| format!("params of stage `{}`", T::NAME))?;
         TypedStage::run(self, &params, ctx)
     }
