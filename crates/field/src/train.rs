@@ -52,6 +52,16 @@ impl Default for Weights {
     }
 }
 
+/// How L_g compares the rendered and the target 2D gradients.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LgMode {
+    /// Softly normalised directions (the targets span orders of magnitude).
+    Direction,
+    /// The raw vectors, as the paper writes L_g.
+    Raw,
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
@@ -73,7 +83,7 @@ pub struct TrainConfig {
     pub weights: Weights,
     /// β of w_aniso = exp(β(1 − (d̂·ĝ)²)); 0 switches w_aniso off.
     pub beta_aniso: f32,
-    pub lg_mode: String,
+    pub lg_mode: LgMode,
     pub lg_eps_pred: f32,
     pub lg_eps_target: f32,
     /// γ_min of L_mag.
@@ -106,7 +116,7 @@ impl Default for TrainConfig {
             seed: 0,
             weights: Weights::default(),
             beta_aniso: 1.0,
-            lg_mode: "direction".into(),
+            lg_mode: LgMode::Direction,
             lg_eps_pred: 1e-3,
             lg_eps_target: 1.0,
             gamma_min: 0.1,
@@ -541,14 +551,13 @@ fn minibatch(
                 })
                 .unzip();
             let (tu, tv) = (col(t, tu), col(t, tv));
-            let lg = match cfg.lg_mode.as_str() {
-                "direction" => {
+            let lg = match cfg.lg_mode {
+                LgMode::Direction => {
                     let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
                     let (bu, bv) = soft_normalise(t, tu, tv, cfg.lg_eps_target);
                     mean_sq_diff(t, (au, av), (bu, bv))
                 }
-                "raw" => mean_sq_diff(t, (pu, pv), (tu, tv)),
-                other => bail!("train: unknown lg_mode `{other}` (modes: direction, raw)"),
+                LgMode::Raw => mean_sq_diff(t, (pu, pv), (tu, tv)),
             };
             terms.push((1, w.g, lg));
         }
