@@ -271,11 +271,11 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
                 }
             }
             Err(e) => {
-                let log = e.downcast_ref::<StageFailure>().map(|f| f.log.clone());
-                let cancelled = e
-                    .downcast_ref::<StageFailure>()
+                let failure = e.downcast_ref::<StageFailure>();
+                let log = failure.map(|f| f.log.clone());
+                let cancelled = failure
                     .map(|f| f.cancelled)
-                    .unwrap_or_else(|| e.chain().any(|c| c.is::<crate::stage::Cancelled>()));
+                    .unwrap_or_else(|| crate::stage::is_cancelled(&e));
                 let msg = format!("{e:#}");
                 results.insert(
                     n,
@@ -601,13 +601,15 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
     if let Some(b) = bar {
         b.finish_and_clear();
     }
+    let cancelled = result
+        .as_ref()
+        .err()
+        .is_some_and(crate::stage::is_cancelled);
     if sh.node_lines {
         let secs = t0.elapsed().as_secs_f64();
         match &result {
             Ok(()) => eprintln!("    Finished {} in {secs:.1} s", node.name),
-            Err(e) if e.chain().any(|c| c.is::<crate::stage::Cancelled>()) => {
-                eprintln!("   Cancelled {} after {secs:.1} s", node.name)
-            }
+            Err(_) if cancelled => eprintln!("   Cancelled {} after {secs:.1} s", node.name),
             Err(_) => eprintln!("      FAILED {} after {secs:.1} s", node.name),
         }
     }
@@ -616,7 +618,7 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         return Err(StageFailure {
             log: log_path,
             message: format!("{e:#}"),
-            cancelled: e.chain().any(|c| c.is::<crate::stage::Cancelled>()),
+            cancelled,
         }
         .into());
     }
