@@ -129,62 +129,60 @@ impl TypedStage for Audit {
         let (scene, bodies) = load_scene(ctx)?;
         let goal = crate::grasp::read_grasp(ctx.input("grasp")?)?.tcp_pose();
         let input = ctx.input("trajectories")?;
-        let (method, protocol, trials): (String, &str, Vec<TrialAudit>) = if input
-            .files
-            .contains_key("executed.json")
-        {
-            let ex: crate::execute::ExecutedJson =
-                serde_json::from_str(&input.read_string("executed.json")?)
-                    .context("executed.json")?;
-            let trials = ex
-                .trials
-                .iter()
-                .map(|t| {
-                    let e = &t.executed;
-                    audit_trial(
-                        &scene,
-                        &bodies,
-                        t.start_id,
-                        t.blocked,
-                        t.stall,
-                        &e.tcp,
-                        Some(&e.joints),
-                        &goal,
-                        e.refused.clone(),
-                        e.refused.is_none().then_some(e.execution_time),
-                    )
-                })
-                .collect();
-            (ex.method, "executed", trials)
-        } else if input.files.contains_key("plans.json") {
-            let plans: crate::plan_npf::PlansJson =
-                serde_json::from_str(&input.read_string("plans.json")?).context("plans.json")?;
-            let trials = plans
-                .plans
-                .iter()
-                .map(|p| {
-                    audit_trial(
-                        &scene,
-                        &bodies,
-                        p.start_id,
-                        p.blocked,
-                        p.plan.status == field::plan::Status::Stall,
-                        &p.plan.path,
-                        None,
-                        &goal,
-                        (p.plan.status == field::plan::Status::NoPath)
-                            .then(|| "no path: the planner found none within its budget".into()),
-                        None,
-                    )
-                })
-                .collect();
-            (plans.method, "planning", trials)
-        } else {
-            bail!(
-                "audit: input `{}` has neither executed.json nor plans.json",
-                input.node_name
-            );
-        };
+        let (method, protocol, trials): (String, &str, Vec<TrialAudit>) =
+            if input.files.contains_key("executed.json") {
+                let ex: crate::execute::ExecutedJson =
+                    serde_json::from_str(&input.read_string("executed.json")?)
+                        .context("executed.json")?;
+                let trials = ex
+                    .trials
+                    .iter()
+                    .map(|t| {
+                        let e = &t.executed;
+                        audit_trial(
+                            &scene,
+                            &bodies,
+                            t.start_id,
+                            t.blocked,
+                            t.stall,
+                            &e.tcp,
+                            Some(&e.joints),
+                            &goal,
+                            e.refused.clone(),
+                            e.refused.is_none().then_some(e.execution_time),
+                        )
+                    })
+                    .collect();
+                (ex.method, "executed", trials)
+            } else if input.files.contains_key("plans.json") {
+                let plans: crate::plan_npf::PlansJson =
+                    serde_json::from_str(&input.read_string("plans.json")?)
+                        .context("plans.json")?;
+                let trials = plans
+                    .plans
+                    .iter()
+                    .map(|p| {
+                        audit_trial(
+                            &scene,
+                            &bodies,
+                            p.start_id,
+                            p.blocked,
+                            p.plan.status == field::plan::Status::Stall,
+                            &p.plan.path,
+                            None,
+                            &goal,
+                            p.plan.status.refusal().map(String::from),
+                            None,
+                        )
+                    })
+                    .collect();
+                (plans.method, "planning", trials)
+            } else {
+                bail!(
+                    "audit: input `{}` has neither executed.json nor plans.json",
+                    input.node_name
+                );
+            };
         let agg = aggregate(&trials);
         tracing::info!(
             "audit {method} ({protocol}): SR {:.2}, SR_CF {:.2}, executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2}",

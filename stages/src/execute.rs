@@ -52,9 +52,9 @@ impl TypedStage for Execute {
                 .find(|s| s.id == plan.start_id)
                 .with_context(|| format!("plan for unknown start {}", plan.start_id))?;
             // A planner's no-path is not a motion: nothing runs, and the trial is refused.
-            let e = if plan.plan.status == field::plan::Status::NoPath {
+            let e = if let Some(why) = plan.plan.status.refusal() {
                 geom::execute::Executed {
-                    refused: Some("no path: the planner found none within its budget".into()),
+                    refused: Some(why.into()),
                     joints: vec![],
                     times: vec![],
                     tcp: vec![],

@@ -66,6 +66,13 @@ pub enum Status {
     NoPath,
 }
 
+impl Status {
+    /// Why a plan with this status gives no trajectory to execute or audit (None: it has one).
+    pub fn refusal(self) -> Option<&'static str> {
+        (self == Status::NoPath).then_some("no path: the planner found none within its budget")
+    }
+}
+
 /// A pose: position and quaternion [w, x, y, z].
 pub type Pose = ([f64; 3], [f64; 4]);
 
