@@ -50,20 +50,17 @@ pub fn band(clearance: f64) -> Band {
     }
 }
 
-fn capsule_hits(a: Point3<f64>, b: Point3<f64>, r: f64, obstacles: &[&Body]) -> bool {
-    let cap = Capsule::new(a, b, r);
-    obstacles.iter().any(|o| {
-        // parry tests surfaces against surfaces: a capsule wholly inside a mesh touches none of
-        // its triangles, so a mesh also counts as hit when the capsule's axis ends inside it.
-        query::intersection_test(
-            &Isometry3::identity(),
-            &cap,
-            &o.shape_pose,
-            o.shape.as_ref(),
-        )
-        .unwrap_or(false)
-            || (o.shape.as_trimesh().is_some() && (o.contains(&a) || o.contains(&b)))
-    })
+fn capsule_hits(a: Point3<f64>, b: Point3<f64>, r: f64, o: &Body) -> bool {
+    // parry tests surfaces against surfaces: a capsule wholly inside a mesh touches none of its
+    // triangles, so a mesh also counts as hit when the capsule's axis ends inside it.
+    query::intersection_test(
+        &Isometry3::identity(),
+        &Capsule::new(a, b, r),
+        &o.shape_pose,
+        o.shape.as_ref(),
+    )
+    .unwrap_or(false)
+        || (o.shape.as_trimesh().is_some() && (o.contains(&a) || o.contains(&b)))
 }
 
 /// Names of the capsules [`config_contact`] tests, shoulder to TCP.
@@ -96,7 +93,7 @@ pub fn config_contact(
             continue;
         }
         for o in bodies.iter().filter(|b| b.role == Role::Obstacle) {
-            if capsule_hits(a, b, r, &[o]) {
+            if capsule_hits(a, b, r, o) {
                 return Some((LINK_NAMES[i], o.name.clone()));
             }
         }

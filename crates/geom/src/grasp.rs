@@ -206,8 +206,8 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
             for q in candidates {
                 match mk(c, q) {
                     Ok(g) => {
-                        let cost: f64 = (0..6).map(|i| (g.joints[i] - ur10::HOME[i]).powi(2)).sum();
-                        if best.as_ref().map(|(b, _)| cost < *b).unwrap_or(true) {
+                        let cost = ur10::squared_distance(&g.joints, &ur10::HOME);
+                        if best.as_ref().is_none_or(|(b, _)| cost < *b) {
                             best = Some((cost, g));
                         }
                     }
