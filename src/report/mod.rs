@@ -215,7 +215,11 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             .entry(key.clone())
             .or_default()
             .extend(audit.trials.iter().cloned());
-        if let Some(r) = res.upstream(t.node, &["recon"]) {
+        // Each reconstruction once, however many audits (seeds, protocols) sit below it.
+        if let Some(r) = res
+            .upstream(t.node, &["recon"])
+            .filter(|r| !recons.contains_key(&ctx.plan.node(*r).name))
+        {
             if let Some(rf) = res.get(r) {
                 let fig: ReconFigures = serde_json::from_str(&rf.files.read_string("recon.json")?)
                     .with_context(|| format!("recon.json of `{}`", rf.record.name))?;

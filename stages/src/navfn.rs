@@ -177,11 +177,11 @@ fn what_covers(
                 if d > r_vox || (0..3).any(|a| ijk[a] < 0 || ijk[a] >= grid.dims[a] as i64) {
                     continue;
                 }
-                let n = grid.idx(ijk[0] as usize, ijk[1] as usize, ijk[2] as usize);
+                let [i, j, k] = ijk.map(|x| x as usize);
+                let n = grid.idx(i, j, k);
                 if occ[n] == 0 {
                     continue;
                 }
-                let [i, j, k] = grid.ijk(n);
                 let c = grid.centre(i, j, k);
                 let (gd, name, role) = bodies
                     .iter()

@@ -41,14 +41,10 @@ impl<T> UniqueMap<T> {
     pub fn iter(&self) -> impl Iterator<Item = (&str, &T)> {
         self.items.iter().map(|(k, v)| (k.as_str(), v))
     }
-    /// Adds an entry; false (and nothing added) when the name is taken.
-    fn insert(&mut self, k: String, v: T) -> bool {
-        if self.index.contains_key(&k) {
-            return false;
-        }
+    /// Adds an entry under a name not yet taken (the caller checks, to report the duplicate).
+    fn insert(&mut self, k: String, v: T) {
         self.index.insert(k.clone(), self.items.len());
         self.items.push((k, v));
-        true
     }
 }
 
