@@ -134,6 +134,11 @@ impl Project {
     }
 }
 
+/// A node's JSON output file, parsed.
+fn read_json<T: serde::de::DeserializeOwned>(files: &flow::InputFiles, rel: &str) -> T {
+    serde_json::from_slice(&std::fs::read(files.path(rel).unwrap()).unwrap()).unwrap()
+}
+
 impl Drop for Project {
     fn drop(&mut self) {
         for (_, p) in flow::store::walk_files(&self.dir).unwrap_or_default() {
@@ -246,8 +251,7 @@ fn mask_noise_is_exact_and_deterministic() {
     let (_, noisy) = p.run("noisy", 2);
     let c = p.files(&clean, "masks[scene=ci]");
     let n = p.files(&noisy, "masks[scene=ci,variant=n]");
-    let meta: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(n.path("masks.json").unwrap()).unwrap()).unwrap();
+    let meta: serde_json::Value = read_json(&n, "masks.json");
     let dropped: Vec<String> = meta["goal_dropped"]
         .as_array()
         .unwrap()
@@ -289,12 +293,10 @@ fn hull_covers_the_obstacles_and_navfn_is_a_geodesic_distance() {
     let p = Project::new("nav");
     let (_, r) = p.run("nav", 2);
     let hull = p.files(&r, "hull[scene=ci]");
-    let meta: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(hull.path("hull.json").unwrap()).unwrap()).unwrap();
+    let meta: serde_json::Value = read_json(&hull, "hull.json");
     assert!(meta["coverage"].as_f64().unwrap() >= 0.99, "{meta}");
     let nav = p.files(&r, "navfn[scene=ci]");
-    let nj: stages::navfn::NavfnJson =
-        serde_json::from_slice(&std::fs::read(nav.path("navfn.json").unwrap()).unwrap()).unwrap();
+    let nj: stages::navfn::NavfnJson = read_json(&nav, "navfn.json");
     let (shape, d) = geom::io::decode_npy_f32(
         &std::fs::read(nav.path("navfn.npy").unwrap()).unwrap(),
         "navfn.npy",
@@ -342,8 +344,7 @@ fn distillation_raises_the_agreement_with_the_navigation_function() {
     let p = Project::new("distill");
     let (_, r) = p.run("distilled", 2);
     let d = p.files(&r, "distill[scene=ci]");
-    let rep: field::distill::DistillReport =
-        serde_json::from_slice(&std::fs::read(d.path("distill.json").unwrap()).unwrap()).unwrap();
+    let rep: field::distill::DistillReport = read_json(&d, "distill.json");
     assert!(rep.agreement_after > rep.agreement_before, "{rep:?}");
     assert!(rep.mean_cos_after > rep.mean_cos_before + 0.1, "{rep:?}");
     // The distilled model loads back like the trained one.
@@ -356,8 +357,7 @@ fn navfn_finds_x_star_free_with_a_wall_9_cm_away_and_7_cm_inflation() {
     let p = Project::new("near");
     let (_, r) = p.run("near", 2);
     let nav = p.files(&r, "navfn[scene=near]");
-    let nj: stages::navfn::NavfnJson =
-        serde_json::from_slice(&std::fs::read(nav.path("navfn.json").unwrap()).unwrap()).unwrap();
+    let nj: stages::navfn::NavfnJson = read_json(&nav, "navfn.json");
     assert!(nj.reachable_voxels > 1000, "{}", nj.reachable_voxels);
 }
 
