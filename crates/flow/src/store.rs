@@ -360,12 +360,10 @@ impl Store {
 
     /// A fresh staging directory, named so that its owner can be told (host, pid).
     pub fn staging_dir(&self, key: &str) -> Result<PathBuf> {
-        let nonce = crate::nodelock::nonce();
-        let dir = self.root.join("tmp").join(format!(
-            "{key}.{}.{}.{nonce}",
-            hostname(),
-            std::process::id()
-        ));
+        let dir = self
+            .root
+            .join("tmp")
+            .join(TempName::ours(key, TempKind::Staging).to_string());
         fs::create_dir_all(dir.join("out"))?;
         Ok(dir)
     }
@@ -397,12 +395,7 @@ impl Store {
     /// Writes a node record atomically (temp file, fsync, rename).
     pub fn write_record(&self, rec: &Record) -> Result<()> {
         let bytes = rec.to_file_bytes()?;
-        let tmp = self.root.join("tmp").join(format!(
-            "{}.record.{}.{}",
-            rec.key,
-            std::process::id(),
-            crate::nodelock::nonce()
-        ));
+        let tmp = self.record_temp_path(&rec.key);
         {
             let mut f = File::create(&tmp)?;
             f.write_all(&bytes)?;
@@ -411,6 +404,14 @@ impl Store {
         fs::rename(&tmp, self.record_path(&rec.key))?;
         fsync_dir(&self.root.join("nodes"));
         Ok(())
+    }
+
+    /// Where a record is written before its rename into `nodes/`; the name carries this host and
+    /// pid so that [`Store::clean_stale_staging`] on another host leaves it alone.
+    pub fn record_temp_path(&self, key: &str) -> PathBuf {
+        self.root
+            .join("tmp")
+            .join(TempName::ours(key, TempKind::Record).to_string())
     }
 
     pub fn list_records(&self) -> Result<Vec<String>> {
@@ -459,7 +460,10 @@ impl Store {
         }
     }
 
-    /// Removes staging directories left by dead processes of this host.
+    /// Removes staging directories and record temp files left by dead processes of this host.
+    ///
+    /// A pid means nothing on another host (a shared store sees several), so only names that
+    /// carry this host's name are candidates; names this version did not write are left alone.
     pub fn clean_stale_staging(&self) {
         let host = hostname();
         let Ok(rd) = fs::read_dir(self.root.join("tmp")) else {
@@ -467,15 +471,10 @@ impl Store {
         };
         for e in rd.flatten() {
             let name = e.file_name().to_string_lossy().into_owned();
-            let parts: Vec<&str> = name.split('.').collect();
-            // <key>.<host…>.<pid>.<nonce>  or  <key>.record.<pid>.<nonce>
-            if parts.len() < 4 {
+            let Some(t) = TempName::parse(&name) else {
                 continue;
-            }
-            let pid: i32 = parts[parts.len() - 2].parse().unwrap_or(0);
-            let owner_host = parts[1..parts.len() - 2].join(".");
-            let ours = owner_host == host || owner_host == "record";
-            if ours && pid > 0 && !crate::nodelock::pid_alive(pid) {
+            };
+            if t.host == host && t.pid > 0 && !crate::nodelock::pid_alive(t.pid) {
                 let p = e.path();
                 let _ = make_writable_tree(&p);
                 if p.is_dir() {
@@ -485,6 +484,78 @@ impl Store {
                 }
             }
         }
+    }
+}
+
+/// What a file in `STORE/tmp/` is for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TempKind {
+    /// A node's staging directory (its `out/` is published into `objects/`).
+    Staging,
+    /// A node record before its rename into `nodes/`.
+    Record,
+}
+
+impl TempKind {
+    fn word(self) -> &'static str {
+        match self {
+            TempKind::Staging => "stage",
+            TempKind::Record => "record",
+        }
+    }
+}
+
+/// The name of a temp entry, `<key>.<kind>.<host>.<pid>.<nonce>`: enough to tell its owner.
+/// Keys and nonces are hex and pids decimal, so a host name may hold dots.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TempName {
+    pub key: String,
+    pub kind: TempKind,
+    pub host: String,
+    pub pid: i32,
+    pub nonce: String,
+}
+
+impl TempName {
+    /// A fresh name owned by this process on this host.
+    pub fn ours(key: &str, kind: TempKind) -> TempName {
+        TempName {
+            key: key.to_string(),
+            kind,
+            host: hostname(),
+            pid: std::process::id() as i32,
+            nonce: crate::nodelock::nonce(),
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<TempName> {
+        let (key, rest) = name.split_once('.')?;
+        let (kind, rest) = rest.split_once('.')?;
+        let kind = [TempKind::Staging, TempKind::Record]
+            .into_iter()
+            .find(|k| k.word() == kind)?;
+        let (rest, nonce) = rest.rsplit_once('.')?;
+        let (host, pid) = rest.rsplit_once('.')?;
+        Some(TempName {
+            key: key.to_string(),
+            kind,
+            host: host.to_string(),
+            pid: pid.parse().ok()?,
+            nonce: nonce.to_string(),
+        })
+    }
+}
+
+impl std::fmt::Display for TempName {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let TempName {
+            key,
+            kind,
+            host,
+            pid,
+            nonce,
+        } = self;
+        write!(f, "{key}.{}.{host}.{pid}.{nonce}", kind.word())
     }
 }
 
@@ -508,4 +579,72 @@ fn make_writable_tree(p: &Path) -> std::io::Result<()> {
         }
     }
     make_writable(p)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dead_pid() -> i32 {
+        let mut c = std::process::Command::new("true").spawn().unwrap();
+        c.wait().unwrap();
+        c.id() as i32
+    }
+
+    #[test]
+    fn temp_names_round_trip_with_dots_in_the_host() {
+        let t = TempName {
+            key: "ab12".into(),
+            kind: TempKind::Record,
+            host: "node7.cluster.example".into(),
+            pid: 4242,
+            nonce: "0f0f".into(),
+        };
+        assert_eq!(t.to_string(), "ab12.record.node7.cluster.example.4242.0f0f");
+        assert_eq!(TempName::parse(&t.to_string()), Some(t));
+        assert_eq!(TempName::parse("ab12.unknown.h.1.n"), None);
+        assert_eq!(TempName::parse("ab12.record.1.n"), None, "no host");
+    }
+
+    #[test]
+    fn start_up_cleaning_removes_only_this_hosts_dead_temp_files() {
+        let dir = std::env::temp_dir().join(format!("flow-store-clean-{}", std::process::id()));
+        let store = Store::open(&dir).unwrap();
+        let pid = dead_pid();
+        let name = |host: &str, kind| TempName {
+            key: "k".into(),
+            kind,
+            host: host.into(),
+            pid,
+            nonce: "n".into(),
+        };
+        let here = hostname();
+        let other = format!("{here}-other");
+        let mine_rec = dir
+            .join("tmp")
+            .join(name(&here, TempKind::Record).to_string());
+        let theirs_rec = dir
+            .join("tmp")
+            .join(name(&other, TempKind::Record).to_string());
+        let mine_stage = dir
+            .join("tmp")
+            .join(name(&here, TempKind::Staging).to_string());
+        let theirs_stage = dir
+            .join("tmp")
+            .join(name(&other, TempKind::Staging).to_string());
+        fs::write(&mine_rec, "r").unwrap();
+        fs::write(&theirs_rec, "r").unwrap();
+        fs::create_dir_all(mine_stage.join("out")).unwrap();
+        fs::create_dir_all(theirs_stage.join("out")).unwrap();
+        store.clean_stale_staging();
+        assert!(
+            !mine_rec.exists() && !mine_stage.exists(),
+            "this host's dead pid"
+        );
+        assert!(
+            theirs_rec.exists() && theirs_stage.exists(),
+            "another host's pid says nothing about liveness here"
+        );
+        let _ = fs::remove_dir_all(&dir);
+    }
 }

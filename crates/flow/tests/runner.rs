@@ -504,6 +504,111 @@ fn stale_lock_of_dead_process_is_taken_over() {
     assert_eq!(p.take_runs(), ["a"]);
 }
 
+/// Harness for the shared-store test: when `FLOW_TEST_RECORD_WRITER` names a store, this
+/// "test" writes a record's temp file as `Store::write_record` does, announces it with
+/// `STORE/../ready`, waits for `STORE/../go`, then renames it into `nodes/`.
+#[test]
+fn record_writer_entry() {
+    let Ok(root) = std::env::var("FLOW_TEST_RECORD_WRITER") else {
+        return;
+    };
+    let store = Store::open(Path::new(&root)).unwrap();
+    let tmp = store.record_temp_path("feedface");
+    std::fs::write(&tmp, "{}").unwrap();
+    let dir = store.root.parent().unwrap().to_path_buf();
+    std::fs::write(dir.join("ready"), tmp.display().to_string()).unwrap();
+    let t0 = std::time::Instant::now();
+    while !dir.join("go").exists() && t0.elapsed() < Duration::from_secs(60) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    if let Err(e) = std::fs::rename(&tmp, store.record_path("feedface")) {
+        eprintln!("rename of {} failed: {e}", tmp.display());
+        std::process::exit(1);
+    }
+    std::process::exit(0);
+}
+
+fn namespaces_available() -> bool {
+    Command::new("unshare")
+        .args(["--uts", "--pid", "--fork", "true"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
+}
+
+/// Runs `shell` (with `$EXE` this test binary) as pid 1 of fresh UTS and PID namespaces.
+fn in_namespaces(shell: &str) -> Command {
+    let mut c = Command::new("unshare");
+    c.args(["--uts", "--pid", "--fork", "sh", "-c", shell])
+        .env("EXE", std::env::current_exe().unwrap())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped());
+    c
+}
+
+#[test]
+fn a_record_being_written_on_another_host_survives_this_hosts_start_up() {
+    if !namespaces_available() {
+        eprintln!("skipped: `unshare --uts --pid` is not permitted here (needs root)");
+        return;
+    }
+    let p = Project::new("hosts", CHAIN);
+    let store = p.store();
+    // Host A: the writer is pid 2 of its namespace (its shell is pid 1). In B's namespace pid 2
+    // does not exist, so a cleaner that trusted A's pid would take A for dead.
+    let writer = in_namespaces(
+        "hostname npf-test-host-a && \"$EXE\" --exact record_writer_entry --nocapture & wait",
+    )
+    .env("FLOW_TEST_RECORD_WRITER", &store.root)
+    .spawn()
+    .unwrap();
+    let t0 = std::time::Instant::now();
+    while !p.dir.join("ready").exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "writer never started"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let tmp = PathBuf::from(std::fs::read_to_string(p.dir.join("ready")).unwrap());
+    assert!(
+        tmp.display().to_string().contains(".npf-test-host-a.2."),
+        "{}",
+        tmp.display()
+    );
+    // Host B starts a run on the same store (its start-up cleans stale temp files).
+    let args = serde_json::to_string(&[
+        "run",
+        "--pipeline",
+        &p.dir.join("pipeline.ron").display().to_string(),
+        "s",
+    ])
+    .unwrap();
+    let runner = in_namespaces(
+        "hostname npf-test-host-b && exec \"$EXE\" --exact child_entry --nocapture --test-threads=1",
+    )
+    .env("FLOW_TEST_CHILD", args)
+    .output()
+    .unwrap();
+    assert!(
+        runner.status.success(),
+        "{}",
+        String::from_utf8_lossy(&runner.stderr)
+    );
+    assert!(
+        tmp.exists(),
+        "host B's start-up removed host A's record temp file"
+    );
+    std::fs::write(p.dir.join("go"), "").unwrap();
+    let out = writer.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(store.record_path("feedface").exists());
+}
+
 #[test]
 fn two_concurrent_processes_compute_each_node_once() {
     let slow = CHAIN
