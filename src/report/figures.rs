@@ -107,9 +107,9 @@ fn scene_of(
     let get = |slot: &str| {
         res.input(audit, slot)
             .and_then(|n| res.get(n))
-            .with_context(|| format!("the `{slot}` source of the audit is not in the store"))
+            .with_context(|| format!("the `{slot}` input of the audit is not in the store"))
     };
-    stages::common::scene_from(&get("scene")?.files, &get("meshes")?.files)
+    stages::scene::scene_from(&get("scene")?.files)
 }
 
 pub fn draw_all(res: &Results, study: &str, c: &Collected, out: &Path) -> Result<Vec<Fig>> {

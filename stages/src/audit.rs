@@ -123,7 +123,7 @@ impl TypedStage for Audit {
     type Params = AuditParams;
     const NAME: &'static str = "audit";
     const VERSION: u32 = 3;
-    const INPUTS: &'static [&'static str] = &["trajectories", "scene", "meshes", "grasp"];
+    const INPUTS: &'static [&'static str] = &["trajectories", "scene", "grasp"];
 
     fn run(&self, _: &AuditParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;

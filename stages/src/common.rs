@@ -8,26 +8,9 @@ use geom::camera::{parse_transforms, Transforms};
 use geom::scene::{Body, Scene};
 use serde::{Deserialize, Serialize};
 
-/// The scene from the `scene` input (one .ron file) with meshes from the `meshes` input.
+/// The scene and its bodies from the `scene` input (a `scene` node: the file and its meshes).
 pub fn load_scene(ctx: &StageCtx) -> Result<(Scene, Vec<Body>)> {
-    let scene_in = ctx.input("scene")?;
-    let meshes = ctx.input("meshes")?;
-    scene_from(scene_in, meshes)
-}
-
-pub fn scene_from(scene_in: &InputFiles, meshes: &InputFiles) -> Result<(Scene, Vec<Body>)> {
-    let (name, path) = match scene_in.files.iter().next() {
-        Some(x) if scene_in.files.len() == 1 => x,
-        _ => bail!(
-            "input `{}` must be exactly one scene file",
-            scene_in.node_name
-        ),
-    };
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading scene {name}"))?;
-    let resolve = |p: &str| -> Result<String> { meshes.read_string(p) };
-    let scene = Scene::parse(&text, name, &resolve)?;
-    let bodies = scene.bodies(&resolve)?;
-    Ok((scene, bodies))
+    crate::scene::scene_from(ctx.input("scene")?)
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -37,7 +37,7 @@ impl TypedStage for Execute {
     type Params = ExecuteParams;
     const NAME: &'static str = "execute";
     const VERSION: u32 = 3;
-    const INPUTS: &'static [&'static str] = &["plans", "starts", "scene", "meshes"];
+    const INPUTS: &'static [&'static str] = &["plans", "starts", "scene"];
 
     fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, _) = load_scene(ctx)?;

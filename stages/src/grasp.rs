@@ -17,7 +17,7 @@ impl TypedStage for Grasp {
     type Params = GraspParams;
     const NAME: &'static str = "grasp";
     const VERSION: u32 = 2;
-    const INPUTS: &'static [&'static str] = &["scene", "meshes"];
+    const INPUTS: &'static [&'static str] = &["scene"];
 
     fn run(&self, _: &GraspParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;

@@ -59,7 +59,7 @@ impl TypedStage for Hull {
     type Params = HullParams;
     const NAME: &'static str = "hull";
     const VERSION: u32 = 4;
-    const INPUTS: &'static [&'static str] = &["views", "masks", "scene", "meshes"];
+    const INPUTS: &'static [&'static str] = &["views", "masks", "scene"];
 
     fn run(&self, p: &HullParams, ctx: &mut StageCtx) -> Result<()> {
         if !(p.voxel >= 0.002 && p.voxel <= 0.2 && p.z_max > p.voxel) {

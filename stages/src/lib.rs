@@ -16,12 +16,14 @@ pub mod preview;
 pub mod recon;
 pub mod render;
 pub mod rrt;
+pub mod scene;
 pub mod starts;
 pub mod train;
 
 pub fn registry() -> flow::Registry {
     let mut r = flow::Registry::new();
-    r.add(render::Render)
+    r.add(scene::SceneStage)
+        .add(render::Render)
         .add(import::Import)
         .add(masks::Masks)
         .add(fields2d::Fields2d)

@@ -59,7 +59,7 @@ impl TypedStage for Navfn {
     type Params = NavfnParams;
     const NAME: &'static str = "navfn";
     const VERSION: u32 = 2;
-    const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene", "meshes"];
+    const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene"];
 
     fn validate(&self, p: &NavfnParams) -> Result<()> {
         if !(p.inflation >= 0.0 && p.floor >= 0.0 && p.inflation.is_finite() && p.floor.is_finite())

@@ -71,7 +71,7 @@ impl TypedStage for Recon {
     type Params = ReconParams;
     const NAME: &'static str = "recon";
     const VERSION: u32 = 7;
-    const INPUTS: &'static [&'static str] = &["model", "views", "masks", "hull", "scene", "meshes"];
+    const INPUTS: &'static [&'static str] = &["model", "views", "masks", "hull", "scene"];
 
     fn validate(&self, p: &ReconParams) -> Result<()> {
         if !(p.voxel >= 0.002 && p.voxel <= 0.1 && p.z_max > p.voxel && p.threshold > 0.0) {

@@ -26,7 +26,7 @@ impl TypedStage for Render {
     type Params = RenderParams;
     const NAME: &'static str = "render";
     const VERSION: u32 = 1;
-    const INPUTS: &'static [&'static str] = &["scene", "meshes"];
+    const INPUTS: &'static [&'static str] = &["scene"];
 
     fn run(&self, p: &RenderParams, ctx: &mut StageCtx) -> Result<()> {
         let (mut scene, bodies) = load_scene(ctx)?;

@@ -36,7 +36,7 @@ impl TypedStage for GtGeometry {
     type Params = GtGeometryParams;
     const NAME: &'static str = "gt_geometry";
     const VERSION: u32 = 2;
-    const INPUTS: &'static [&'static str] = &["scene", "meshes"];
+    const INPUTS: &'static [&'static str] = &["scene"];
 
     fn run(&self, p: &GtGeometryParams, ctx: &mut StageCtx) -> Result<()> {
         if !(p.density > 0.0 && p.density <= 1e7) {

@@ -22,7 +22,7 @@ impl TypedStage for Starts {
     type Params = StartsParams;
     const NAME: &'static str = "starts";
     const VERSION: u32 = 2;
-    const INPUTS: &'static [&'static str] = &["scene", "meshes", "grasp"];
+    const INPUTS: &'static [&'static str] = &["scene", "grasp"];
 
     fn run(&self, p: &StartsParams, ctx: &mut StageCtx) -> Result<()> {
         let (mut scene, bodies) = load_scene(ctx)?;

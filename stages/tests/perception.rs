@@ -6,17 +6,18 @@ use flow::exec::{execute, RunOptions, RunReport};
 use flow::{Plan, Spec, Store};
 
 const PIPELINE: &str = r#"(
-    sources: { "scene": "scenes/{scene}.ron", "meshes": "scenes/meshes", "capture": "captures/{scene}" },
+    sources: { "scene_file": "scenes/{scene}.ron", "meshes": "scenes/meshes", "capture": "captures/{scene}" },
     steps: {
-        "render": (inputs: { "scene": "scene", "meshes": "meshes" }),
+        "scene": (inputs: { "file": "scene_file", "meshes": "meshes" }),
+        "render": (inputs: { "scene": "scene" }),
         "import": (inputs: { "capture": "capture" }),
         "masks": (inputs: { "views": "render" }),
         "fields2d": (inputs: { "masks": "masks" }),
-        "grasp": (inputs: { "scene": "scene", "meshes": "meshes" }),
-        "starts": (inputs: { "scene": "scene", "meshes": "meshes", "grasp": "grasp" }),
+        "grasp": (inputs: { "scene": "scene" }),
+        "starts": (inputs: { "scene": "scene", "grasp": "grasp" }),
         "preview": (inputs: { "views": "render", "masks": "masks", "grasp": "grasp", "starts": "starts" }),
-        "hull": (inputs: { "views": "render", "masks": "masks", "scene": "scene", "meshes": "meshes" }),
-        "navfn": (inputs: { "hull": "hull", "grasp": "grasp", "scene": "scene", "meshes": "meshes" }),
+        "hull": (inputs: { "views": "render", "masks": "masks", "scene": "scene" }),
+        "navfn": (inputs: { "hull": "hull", "grasp": "grasp", "scene": "scene" }),
         "train": (inputs: { "views": "render", "fields": "fields2d", "masks": "masks", "grasp": "grasp" }, params: {
             "model": { "width": 32, "depth": 2, "psi_width": 32, "psi_depth": 3, "features": 8, "colour_width": 16 },
             "train": { "steps": 60, "rays": 128, "samples": 16, "poses": 128, "log_every": 20, "val_poses": 256 },
@@ -31,6 +32,7 @@ const PIPELINE: &str = r#"(
         "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3 })]),
         "near": (scenes: ["near"], targets: ["navfn"]),
         "hidden": (scenes: ["hidden"], targets: ["masks"]),
+        "meshy": (scenes: ["meshy"], targets: ["grasp", "starts"]),
         "noisy": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "n", params: { "masks.morph_px": 2, "masks.drop_goal_pct": 50.0, "masks.seed": 4 })]),
     },
 )"#;
@@ -73,6 +75,18 @@ impl Project {
             );
         std::fs::write(dir.join("scenes/hidden.ron"), hidden).unwrap();
         std::fs::write(dir.join("scenes/meshes/README.md"), "meshes\n").unwrap();
+        // The wall as a mesh in a sub-folder: a scene that names a mesh.
+        let meshy = ci.replace("name: \"ci\"", "name: \"meshy\"").replace(
+            "shape: Box(size: [0.20, 0.04, 0.16])",
+            "shape: Mesh(path: \"sub/wall.obj\", scale: 1.0)",
+        );
+        std::fs::write(dir.join("scenes/meshy.ron"), meshy).unwrap();
+        std::fs::create_dir_all(dir.join("scenes/meshes/sub")).unwrap();
+        std::fs::write(
+            dir.join("scenes/meshes/sub/wall.obj"),
+            box_obj([0.10, 0.02, 0.08]),
+        )
+        .unwrap();
         std::fs::write(dir.join("captures/ci/placeholder.txt"), "").unwrap();
         std::fs::write(dir.join("pipeline.ron"), PIPELINE).unwrap();
         Project { dir }
@@ -132,6 +146,29 @@ impl Project {
                 .collect(),
         }
     }
+}
+
+/// A closed box mesh of half sizes `h` centred at the origin, faces turned outwards.
+fn box_obj(h: [f64; 3]) -> String {
+    let mut s = String::new();
+    for i in 0..8 {
+        let c = |k: usize| if i >> k & 1 == 1 { h[k] } else { -h[k] };
+        s += &format!("v {} {} {}\n", c(0), c(1), c(2));
+    }
+    for f in [
+        [1, 3, 4, 2],
+        [5, 6, 8, 7],
+        [1, 2, 6, 5],
+        [3, 7, 8, 4],
+        [1, 5, 7, 3],
+        [2, 4, 8, 6],
+    ] {
+        s += &format!(
+            "f {} {} {}\nf {} {} {}\n",
+            f[0], f[1], f[2], f[0], f[2], f[3]
+        );
+    }
+    s
 }
 
 /// A node's JSON output file, parsed.
@@ -431,4 +468,44 @@ fn bad_params_are_refused_when_the_plan_is_built_before_anything_runs() {
             "{bad}: {err}"
         );
     }
+}
+
+#[test]
+fn a_mesh_no_scene_names_re_runs_only_the_scene_nodes_and_an_edited_one_re_runs_its_users() {
+    let p = Project::new("meshes");
+    let ran = |r: &RunReport| {
+        let mut v: Vec<String> = r
+            .results
+            .iter()
+            .filter(|x| x.status == flow::exec::Status::Ran)
+            .map(|x| x.name.clone())
+            .collect();
+        v.sort();
+        v
+    };
+    let (_, first) = p.run("meshy", 1);
+    let scene = p.files(&first, "scene[scene=meshy]");
+    assert_eq!(
+        scene.files.keys().collect::<Vec<_>>(),
+        ["meshes/sub/wall.obj", "meshy.ron"],
+        "the scene node holds its file and the one mesh it names"
+    );
+    std::fs::write(p.dir.join("scenes/meshes/unused.obj"), box_obj([0.1; 3])).unwrap();
+    let (_, second) = p.run("meshy", 1);
+    assert_eq!(ran(&second), ["scene[scene=meshy]"]);
+    // The wall 1 cm longer: everything that reads the scene runs again.
+    std::fs::write(
+        p.dir.join("scenes/meshes/sub/wall.obj"),
+        box_obj([0.11, 0.02, 0.08]),
+    )
+    .unwrap();
+    let (_, third) = p.run("meshy", 1);
+    assert_eq!(
+        ran(&third),
+        [
+            "grasp[scene=meshy]",
+            "scene[scene=meshy]",
+            "starts[scene=meshy]"
+        ]
+    );
 }

@@ -1,0 +1,81 @@
+//! scene: one scene file and exactly the meshes it names, validated once.
+//!
+//! The meshes folder is a source shared by every scene, so its hash changes whenever any file in
+//! it does. Downstream stages read this node instead: its outputs are the scene file and the
+//! meshes that scene names, so adding or editing a mesh another scene uses re-runs this cheap
+//! node only, and the runner's early cut-off (same output hashes, same downstream keys) stops
+//! there.
+//!
+//! Outputs: `NAME.ron` (the scene file, byte for byte, under its own name so that messages keep
+//! naming it) and `meshes/PATH` for each `Mesh(path: PATH)` of the scene.
+
+use std::cell::RefCell;
+use std::collections::BTreeSet;
+
+use anyhow::{bail, Context, Result};
+use flow::{InputFiles, StageCtx, TypedStage};
+use geom::scene::{Body, Scene};
+use serde::{Deserialize, Serialize};
+
+/// Where the meshes sit in a scene node's outputs.
+const MESHES: &str = "meshes/";
+
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct SceneParams {}
+
+pub struct SceneStage;
+
+impl TypedStage for SceneStage {
+    type Params = SceneParams;
+    const NAME: &'static str = "scene";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["file", "meshes"];
+
+    fn run(&self, _: &SceneParams, ctx: &mut StageCtx) -> Result<()> {
+        let file = ctx.input("file")?;
+        let (name, path) = single_file(file, |_| true)?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading scene {name}"))?;
+        let meshes = ctx.input("meshes")?;
+        let named = RefCell::new(BTreeSet::new());
+        let resolve = |p: &str| -> Result<String> {
+            named.borrow_mut().insert(p.to_string());
+            meshes.read_string(p)
+        };
+        let scene = Scene::parse(&text, name, &resolve)?;
+        scene.bodies(&resolve)?;
+        ctx.write(name, text.as_bytes())?;
+        for p in named.into_inner() {
+            ctx.write(&format!("{MESHES}{p}"), &meshes.read(&p)?)?;
+        }
+        ctx.metric("objects", scene.objects.len());
+        Ok(())
+    }
+}
+
+/// The scene and its bodies from a `scene` node's outputs.
+pub fn scene_from(scene: &InputFiles) -> Result<(Scene, Vec<Body>)> {
+    let (name, path) = single_file(scene, |rel| !rel.starts_with(MESHES))?;
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading scene {name}"))?;
+    let resolve = |p: &str| -> Result<String> { scene.read_string(&format!("{MESHES}{p}")) };
+    let parsed = Scene::parse(&text, name, &resolve)?;
+    let bodies = parsed.bodies(&resolve)?;
+    Ok((parsed, bodies))
+}
+
+/// The one file of `input` that `keep` selects, with an error naming the node otherwise.
+fn single_file(
+    input: &InputFiles,
+    keep: impl Fn(&str) -> bool,
+) -> Result<(&str, &std::path::Path)> {
+    let mut files = input.files.iter().filter(|(rel, _)| keep(rel));
+    match (files.next(), files.next()) {
+        (Some((name, path)), None) => Ok((name.as_str(), path.as_path())),
+        _ => bail!(
+            "input `{}` must hold exactly one scene file (it has: {})",
+            input.node_name,
+            input.files.keys().cloned().collect::<Vec<_>>().join(", ")
+        ),
+    }
+}
