@@ -10,6 +10,7 @@
 //! then the record, each by rename), so a killed run leaves nothing half-written.
 
 pub mod cli;
+pub mod command;
 pub mod exec;
 pub mod inspect;
 pub mod key;

@@ -13,6 +13,7 @@ use anyhow::{bail, Result};
 use petgraph::graph::{DiGraph, NodeIndex};
 use serde_json::Value;
 
+use crate::command::{self, CommandStage};
 use crate::key::{encode_value, Hash};
 use crate::spec::{split_dotted, value_label, Resources, Spec, StudyDecl};
 use crate::stage::{merge_into, Stage};
@@ -299,11 +300,7 @@ impl Plan {
             )
         } else {
             let decl = spec.decl.steps.get(step).expect("checked by Spec::parse");
-            let stage_name = decl.stage.clone().unwrap_or_else(|| step.to_string());
-            let stage = registry
-                .get(&stage_name)
-                .expect("checked by check_stages")
-                .clone();
+            let (stage_name, stage) = stage_of(spec, registry, step)?;
             // Wiring, with the variant's rewiring.
             let mut wiring: BTreeMap<String, String> = decl
                 .inputs
@@ -438,8 +435,55 @@ impl Plan {
     }
 }
 
+/// The stage a step instantiates (its name as keyed, and the stage): a registered stage, or a
+/// [`CommandStage`] built from the step's `cmd`.
+fn stage_of(spec: &Spec, registry: &Registry, step: &str) -> Result<(String, Arc<dyn Stage>)> {
+    let decl = spec.decl.steps.get(step).expect("checked by Spec::parse");
+    match decl.command() {
+        Some(c) => {
+            let inputs = decl.inputs.keys().map(String::from).collect();
+            let stage = CommandStage::new(step, &c, inputs, decl.params.as_ref(), &spec.dir())
+                .map_err(|e| spec.err(Some(step), step, format!("command step `{step}`: {e:#}")))?;
+            Ok((command::STAGE.to_string(), Arc::new(stage)))
+        }
+        None => {
+            let name = decl.stage.clone().unwrap_or_else(|| step.to_string());
+            let stage = registry
+                .get(&name)
+                .expect("checked by check_stages")
+                .clone();
+            Ok((name, stage))
+        }
+    }
+}
+
 fn check_stages(spec: &Spec, registry: &Registry) -> Result<()> {
     for (name, step) in spec.decl.steps.iter() {
+        if step.cmd.is_some() {
+            if let Some(stage) = &step.stage {
+                bail!(spec.err(
+                    Some(name),
+                    name,
+                    format!("step `{name}` has both `stage: \"{stage}\"` and `cmd`: a step runs one or the other")
+                ));
+            }
+            stage_of(spec, registry, name)?;
+            continue;
+        }
+        if let Some(field) = [
+            ("outputs", step.outputs.is_some()),
+            ("code", step.code.is_some()),
+            ("env", step.env.is_some()),
+        ]
+        .iter()
+        .find_map(|(f, set)| set.then_some(*f))
+        {
+            bail!(spec.err(
+                Some(name),
+                name,
+                format!("step `{name}`: `{field}` belongs to command steps (those with `cmd`); a stage declares its own")
+            ));
+        }
         let stage_name = step.stage.clone().unwrap_or_else(|| name.to_string());
         let Some(stage) = registry.get(&stage_name) else {
             bail!(spec.err(

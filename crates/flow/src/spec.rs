@@ -116,6 +116,31 @@ pub struct StepDecl {
     pub params: Option<Value>,
     #[serde(default)]
     pub resources: Option<Resources>,
+    /// A command step: the program and its arguments, with `{in.SLOT}`, `{out}` and
+    /// `{params.NAME}` placeholders (see [`crate::command`]). Excludes `stage`.
+    #[serde(default)]
+    pub cmd: Option<Vec<String>>,
+    /// A command step's output files, relative to `{out}`: exactly what it must write.
+    #[serde(default)]
+    pub outputs: Option<Vec<String>>,
+    /// Files (relative to the pipeline) whose content enters a command step's key.
+    #[serde(default)]
+    pub code: Option<Vec<String>>,
+    /// Environment variables a command step receives besides PATH (values are not keyed).
+    #[serde(default)]
+    pub env: Option<Vec<String>>,
+}
+
+impl StepDecl {
+    /// The command, when this is a command step.
+    pub fn command(&self) -> Option<crate::command::CommandDecl> {
+        self.cmd.as_ref().map(|cmd| crate::command::CommandDecl {
+            cmd: cmd.clone(),
+            outputs: self.outputs.clone().unwrap_or_default(),
+            code: self.code.clone().unwrap_or_default(),
+            env: self.env.clone().unwrap_or_default(),
+        })
+    }
 }
 
 #[derive(Debug, Clone, Deserialize)]

@@ -187,6 +187,17 @@ impl StageCtx {
     pub fn out_dir(&self) -> &Path {
         &self.out_dir
     }
+    /// A private folder for the stage's working files, beside its outputs but never published
+    /// (removed with the staging directory).
+    pub fn scratch_dir(&self) -> Result<PathBuf> {
+        let dir = self
+            .out_dir
+            .parent()
+            .unwrap_or(&self.out_dir)
+            .join("scratch");
+        std::fs::create_dir_all(&dir)?;
+        Ok(dir)
+    }
     /// Path for an output file (parent directories are created).
     pub fn out_path(&self, rel: &str) -> Result<PathBuf> {
         if rel.is_empty()

@@ -1140,3 +1140,160 @@ fn slurm_failure_cancels_dependents_and_rerun_submits_only_missing() {
     assert_eq!(names, ["bad", "c", "d"], "{}", report.summary());
     assert_eq!((bad, c, d), (Status::Ran, Status::Ran, Status::Ran));
 }
+
+const COMMANDS: &str = r#"(
+  default: "s",
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "a": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 4, "log": "LOG" }),
+    "times": (
+      cmd: ["sh", "tool.sh", "{in.x}", "{out}", "{params.k}", "LOG"],
+      inputs: { "x": "a" },
+      outputs: ["value.txt"],
+      params: { "k": 3 },
+    ),
+    "c": (stage: "add", inputs: { "x": "times" }, params: { "k": 100, "log": "LOG" }),
+  },
+  studies: {
+    "s": (targets: ["c"]),
+    "k5": (targets: ["c"], variants: [(name: "five", params: { "times.k": 5 })]),
+  },
+)"#;
+
+/// Multiplies `IN/value.txt` by K into `OUT/value.txt`, appending its name to LOG.
+const TOOL: &str = r#"set -e
+v=$(cut -d' ' -f1 "$1/value.txt")
+echo times >> "$4"
+echo "$((v * $3))" > "$2/value.txt"
+echo "computed $((v * $3))"
+echo "home=${HOME:-unset}" >&2
+"#;
+
+impl Project {
+    fn value_of(&self, r: &RunReport, name: &str) -> String {
+        let res = r.results.iter().find(|x| x.name == name).unwrap();
+        let hash = &res.outputs.as_ref().unwrap()["value.txt"];
+        std::fs::read_to_string(self.store().blob_path(hash)).unwrap()
+    }
+    fn error_of(&self, r: &RunReport, name: &str) -> String {
+        let res = r.results.iter().find(|x| x.name == name).unwrap();
+        res.error.clone().unwrap_or_default()
+    }
+}
+
+#[test]
+fn a_command_step_is_keyed_by_its_params_and_code_and_feeds_built_in_stages() {
+    let p = Project::new("commands", COMMANDS);
+    std::fs::write(p.dir.join("tool.sh"), TOOL).unwrap();
+    let r = p.run("s");
+    assert!(r.ok(), "{}: {}", r.summary(), p.error_of(&r, "times"));
+    assert_eq!(p.take_runs(), ["a", "c", "times"]);
+    assert_eq!(p.value_of(&r, "times").trim(), "12");
+    assert_eq!(p.value_of(&r, "c"), "112");
+    // Its stdout and stderr are in the node log; HOME was not passed (not in `env`).
+    let times = r.results.iter().find(|x| x.name == "times").unwrap();
+    let store = p.store();
+    let log_path = store.root.join(store.log_rel(times.key.as_ref().unwrap()));
+    let log = std::fs::read_to_string(log_path).unwrap();
+    assert!(log.contains("stdout: computed 12"), "{log}");
+    assert!(log.contains("stderr: home=unset"), "{log}");
+
+    assert_eq!(
+        p.run("s").count(Status::Ran),
+        0,
+        "nothing changed, nothing runs"
+    );
+    // A param from a variant: the command and what reads it run again, upstream does not.
+    let r = p.run("k5");
+    assert_eq!(p.take_runs(), ["c[variant=five]", "times"]);
+    assert_eq!(p.value_of(&r, "c[variant=five]"), "120");
+    // An edit of the script that keeps its output: it runs, and early cut-off stops there.
+    std::fs::write(p.dir.join("tool.sh"), format!("# multiplies\n{TOOL}")).unwrap();
+    assert!(p.run("s").ok());
+    assert_eq!(p.take_runs(), ["times"]);
+    assert_eq!(flow::cli::verify_store(&p.store().root, true).unwrap(), 0);
+}
+
+#[test]
+fn a_command_that_fails_or_writes_other_files_than_declared_fails_its_node_only() {
+    let p = Project::new("commands-bad", COMMANDS);
+    let cases = [
+        ("echo boom >&2; exit 3", "exit status: 3"),
+        ("true", "did not write the declared output `value.txt`"),
+        (
+            "echo 1 > \"$2/value.txt\"; echo 2 > \"$2/extra.txt\"",
+            "wrote `extra.txt`, which is not a declared output",
+        ),
+    ];
+    for (script, want) in cases {
+        std::fs::write(p.dir.join("tool.sh"), script).unwrap();
+        let r = p.run("s");
+        let err = p.error_of(&r, "times");
+        assert!(err.contains(want), "{script}: {err}");
+        let c = r.results.iter().find(|x| x.name == "c").unwrap();
+        assert_eq!(c.status, Status::Skipped);
+    }
+    std::fs::write(p.dir.join("tool.sh"), "echo boom >&2; exit 3").unwrap();
+    let r = p.run("s");
+    assert!(
+        p.error_of(&r, "times").ends_with("stderr ends:\nboom"),
+        "{}",
+        p.error_of(&r, "times")
+    );
+    assert_eq!(flow::cli::verify_store(&p.store().root, true).unwrap(), 0);
+}
+
+#[test]
+fn command_steps_with_bad_declarations_are_refused_when_the_plan_is_built() {
+    let step = |body: &str| {
+        format!(
+            r#"( sources: {{ "seed": "seed.txt" }}, steps: {{ "a": (stage: "gen", inputs: {{ "seed": "seed" }}), "t": ({body}) }}, studies: {{ "s": (targets: ["t"]) }} )"#
+        )
+    };
+    let cases = [
+        (
+            step(r#"cmd: ["sh", "{in.y}"], inputs: { "x": "a" }, outputs: ["o"]"#),
+            "command step `t`: `{in.y}` in `{in.y}`: the step has no input `y` (inputs: x)",
+        ),
+        (
+            step(r#"cmd: ["sh", "{params.k}"], inputs: { "x": "a" }, outputs: ["o"]"#),
+            "the step declares no param `k`",
+        ),
+        (
+            step(r#"cmd: ["sh", "{input.x}"], inputs: { "x": "a" }, outputs: ["o"]"#),
+            "is not a placeholder (valid: {out}, {in.SLOT}, {params.NAME}",
+        ),
+        (
+            step(r#"cmd: ["sh"], inputs: { "x": "a" }"#),
+            "must declare its `outputs`",
+        ),
+        (
+            step(r#"cmd: ["sh"], inputs: { "x": "a" }, outputs: ["../o"]"#),
+            "output `../o` must be a relative path inside {out}",
+        ),
+        (
+            step(r#"cmd: ["sh"], inputs: { "x": "a" }, outputs: ["o"], code: ["missing.py"]"#),
+            "code file `missing.py` is not a file under",
+        ),
+        (
+            step(r#"stage: "add", cmd: ["sh"], inputs: { "x": "a" }, outputs: ["o"]"#),
+            "has both `stage: \"add\"` and `cmd`",
+        ),
+        (
+            step(r#"stage: "add", inputs: { "x": "a" }, outputs: ["o"]"#),
+            "`outputs` belongs to command steps",
+        ),
+    ];
+    for (text, want) in cases {
+        let e = parse_err(&text);
+        assert!(e.contains(want), "{text}\n  gave: {e}\n  want: {want}");
+        assert!(e.starts_with("bad/pipeline.ron:1:"), "{e}");
+    }
+    // A variant's override of a param the command does not declare names study and key.
+    let text = COMMANDS.replace("\"times.k\": 5", "\"times.kk\": 5");
+    let e = parse_err(&text);
+    assert!(
+        e.contains("study `k5`, variant `five`: `times.kk`: command step `times` declares no param `kk` (params: k)"),
+        "{e}"
+    );
+}
