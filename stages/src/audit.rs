@@ -1,4 +1,4 @@
-//! audit: every DESIGN §6 metric against the scene's ground truth, per trial and aggregated
+//! audit: every metric of `docs/audit.md` against the scene's ground truth, per trial and aggregated
 //! (mean ± std over successful trials, as the paper does). It audits `executed.json` (the
 //! executed protocol) or `plans.json` directly (the planning-only protocol: the dense planned
 //! path, no executor, no joint states).

@@ -2,7 +2,7 @@
 //! potential ψ(p); each input through the sinusoidal encoding. The SE(3) potential is the
 //! three-point sum φ(x, q) = ψ(x) + ψ(x + R(q) o_l) + ψ(x + R(q) o_r), with
 //! ∇_x φ = Σ_k ∇ψ(p_k) and the world-frame rotation-vector gradient ∇_r φ = Σ_k (R o_k) × ∇ψ(p_k)
-//! (DESIGN §5: no autodiff through quaternions). Position-only mode: φ = ψ(x).
+//! (docs/method.md §2: no autodiff through quaternions). Position-only mode: φ = ψ(x).
 //!
 //! Points are normalised as (p − centre) / scale before encoding; gradients are returned in world
 //! units (the tangents carry the 1/scale).

@@ -1,4 +1,4 @@
-//! Planning by damped gradient descent on an SE(3) potential (paper Sec. IV-G, DESIGN §5):
+//! Planning by damped gradient descent on an SE(3) potential (paper Sec. IV-G, docs/method.md §6):
 //! EMA-smoothed gradient, momentum, a clipped step that shrinks within 0.2 m and 0.1 m of x*,
 //! the quaternion renormalised every step; stops when d_SE3 = ‖x − x*‖ + c·d_q < ε, or reports
 //! a stall (no progress over a window) or the iteration cap. The dense path is decimated into

@@ -1,4 +1,4 @@
-//! Ground-truth audit of executed (or planned) trajectories, DESIGN §6: exact distances from the
+//! Ground-truth audit of executed (or planned) trajectories (docs/audit.md): exact distances from the
 //! TCP path to the obstacles (goal and table excluded), the collide / graze / clear band, and
 //! link collisions by FK replay with a capsule per link between consecutive joint origins plus a
 //! gripper capsule along the tool axis.
