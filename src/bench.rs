@@ -205,7 +205,7 @@ fn noop() -> Result<Vec<Figure>> {
 fn edt() -> Vec<Figure> {
     let mut out = Vec::new();
     for &(w, h) in &[(96usize, 96usize), (512, 512), (1024, 1024)] {
-        let mut rng = geom::grasp::Rng::new(7);
+        let mut rng = geom::rng::Rng::new(7);
         let mut mask = vec![false; w * h];
         for _ in 0..12 {
             let (cx, cy, r) = (
@@ -285,7 +285,7 @@ fn psi_mlp(width: usize) -> (autodiff::nn::ParamSet, autodiff::nn::Mlp) {
 }
 
 fn random_points(n: usize, seed: u64) -> autodiff::Mat {
-    let mut r = geom::grasp::Rng::new(seed);
+    let mut r = geom::rng::Rng::new(seed);
     autodiff::Mat::from_vec(
         n,
         3,
@@ -448,7 +448,7 @@ fn navfn() -> Vec<Figure> {
         voxel: 0.01,
         dims: [120, 100, 80],
     };
-    let mut rng = geom::grasp::Rng::new(5);
+    let mut rng = geom::rng::Rng::new(5);
     let mut occ = vec![false; grid.len()];
     for _ in 0..12 {
         let c = [

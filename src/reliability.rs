@@ -13,21 +13,6 @@ use anyhow::{bail, Context, Result};
 
 use crate::bench::Figure;
 
-/// SplitMix64: seeded choices (kill times, victims), the same on every machine.
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    fn below(&mut self, n: u64) -> u64 {
-        self.next() % n.max(1)
-    }
-}
-
 struct Scratch(PathBuf);
 impl Scratch {
     fn new(tag: &str) -> Result<Scratch> {
@@ -99,7 +84,7 @@ pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
         bail!("crash-soak: the first ci run failed:\n{}", first.stderr);
     }
     let full_ms = t0.elapsed().as_secs_f64() * 1e3;
-    let mut rng = Rng(seed);
+    let mut rng = rng::SplitMix64::from_state(seed);
     let (mut done_kills, mut recoveries, mut corrupt_used, mut verify_failures) = (0, 0, 0, 0);
     let (mut redo_ms, mut attempts) = (0.0, 0);
     while done_kills < kills {
@@ -212,7 +197,7 @@ pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
         bail!("corruption: the first ci run failed:\n{}", first.stderr);
     }
     let store = flow::Store::open(&store_dir)?;
-    let mut rng = Rng(seed);
+    let mut rng = rng::SplitMix64::from_state(seed);
     let (mut found_verify, mut found_run, mut recovered, mut corrupt_used) = (0, 0, 0, 0);
     let mut false_alarms = 0;
     let mut per_kind = [[0usize; 2]; 5];

@@ -33,7 +33,7 @@ pub struct Masks;
 
 /// Whether view `i`'s goal mask is dropped: a hash of (seed, view) against the percentage.
 pub fn drops_goal(seed: u64, view: usize, pct: f64) -> bool {
-    let mut r = geom::grasp::Rng::new(seed.wrapping_mul(1_000_003).wrapping_add(view as u64));
+    let mut r = geom::rng::Rng::new(seed.wrapping_mul(1_000_003).wrapping_add(view as u64));
     r.uniform() * 100.0 < pct
 }
 

@@ -3,21 +3,18 @@
 
 use crate::{Mat, Tape, Var};
 
-/// SplitMix64, for deterministic initialisation.
-pub struct Rng(u64);
+/// The workspace's SplitMix64 ([`rng`]) for deterministic initialisation and sampling; its seed
+/// constant is part of every trained artifact's bits.
+pub struct Rng(rng::SplitMix64);
 impl Rng {
     pub fn new(seed: u64) -> Rng {
-        Rng(seed ^ 0x5851_F42D_4C95_7F2D)
+        Rng(rng::SplitMix64::from_state(seed ^ 0x5851_F42D_4C95_7F2D))
     }
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
     pub fn uniform(&mut self) -> f32 {
-        ((self.next_u64() >> 40) as f32) / ((1u64 << 24) as f32)
+        self.0.uniform_f32()
     }
 }
 

@@ -13,7 +13,7 @@ use anyhow::{bail, Result};
 use autodiff::nn::{encode, encoding_dim, Mlp, ParamSet};
 use autodiff::optim::{clip_global_norm, Adam};
 use autodiff::{Mat, Tape};
-use geom::grasp::Rng;
+use geom::rng::Rng;
 use geom::voxel::{squared_edt_3d, trilinear, Grid};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};

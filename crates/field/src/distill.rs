@@ -15,7 +15,7 @@
 use anyhow::{bail, Result};
 use autodiff::optim::{clip_global_norm, Adam};
 use autodiff::{Mat, Tape, Var};
-use geom::grasp::Rng;
+use geom::rng::Rng;
 use geom::voxel::{gradient, Grid};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};

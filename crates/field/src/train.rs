@@ -21,7 +21,7 @@ use anyhow::{bail, Result};
 use autodiff::optim::{clip_global_norm, Accumulator, Adam};
 use autodiff::{Mat, Tape, Var};
 use geom::camera::Camera;
-use geom::grasp::Rng;
+use geom::rng::Rng;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 

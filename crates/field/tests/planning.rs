@@ -1,7 +1,7 @@
 //! The descent planner on analytic potentials with known answers.
 
 use field::plan::{decimate, descend, rotation_vector_to, PlanConfig, Status};
-use geom::grasp::Rng;
+use geom::rng::Rng;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 
 fn goal() -> ([f64; 3], [f64; 4]) {

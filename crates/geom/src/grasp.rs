@@ -10,6 +10,7 @@ use nalgebra::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::rng::Rng;
 use crate::scene::{Body, Role, Scene, Shape};
 use crate::ur10;
 
@@ -217,43 +218,6 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
             }
             best.map(|(_, g)| g)
                 .ok_or_else(|| anyhow::anyhow!("{} (top-down)", why.message(scene, &c)))
-        }
-    }
-}
-
-/// SplitMix64: small, fast, and the same everywhere.
-pub struct Rng(u64);
-impl Rng {
-    pub fn new(seed: u64) -> Rng {
-        Rng(seed ^ 0x9E37_79B9_7F4A_7C15)
-    }
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-    pub fn range(&mut self, a: f64, b: f64) -> f64 {
-        a + (b - a) * self.uniform()
-    }
-    /// Standard normal (Box–Muller).
-    pub fn normal(&mut self) -> f64 {
-        let u1 = self.uniform().max(1e-300);
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
-    }
-    /// A uniformly distributed unit vector.
-    pub fn unit_vector(&mut self) -> Vector3<f64> {
-        loop {
-            let v = Vector3::new(self.normal(), self.normal(), self.normal());
-            if v.norm() > 1e-9 {
-                return v.normalize();
-            }
         }
     }
 }

@@ -16,6 +16,7 @@ pub mod fields;
 pub mod grasp;
 pub mod io;
 pub mod render;
+pub mod rng;
 pub mod rrt;
 pub mod scene;
 pub mod ur10;

@@ -9,7 +9,7 @@ use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::grasp::Rng;
+use crate::rng::Rng;
 use crate::scene::{Body, Role, Scene, Shape};
 
 /// Surface samples of the obstacles (goal excluded), uniform by area, about `density` per m².

@@ -566,7 +566,7 @@ mod tests {
             assert!(d <= g.voxel + 1e-9, "sample {s:?} is {d} m off the surface");
         }
         // Every point of the true surface has a sample within a voxel (1.1: diagonal steps).
-        let mut rng = crate::grasp::Rng::new(2);
+        let mut rng = crate::rng::Rng::new(2);
         for _ in 0..500 {
             let q = c + rng.unit_vector() * r;
             let near = surf
