@@ -1,4 +1,5 @@
-//! `npf`: the thin binary. It registers the stages and hands the runner's commands to `flow`;
+//! `npf`: the thin binary. It registers the stages, installs the Ctrl-C handler and hands the
+//! runner's commands to `flow` (with its name and environment variables);
 //! the few commands of its own (`report`, `ur10`, `bench`) are in their own modules.
 
 mod bench;
@@ -7,7 +8,17 @@ mod reliability;
 mod report;
 mod ur10;
 
-use clap::{Parser, Subcommand};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
+
+/// The environment variables standing in for `--pipeline`, `--lock` and `--store`.
+const ENV: flow::cli::EnvVars = flow::cli::EnvVars {
+    pipeline: "NPF_PIPELINE",
+    lock: "NPF_LOCK",
+    store: "NPF_STORE",
+};
 
 #[derive(Parser)]
 #[command(
@@ -40,10 +51,18 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    let cli = Cli::parse();
+    let matches = flow::cli::with_env(Cli::command(), ENV).get_matches();
+    let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let registry = stages::registry();
     let result = match cli.command {
-        Cmd::Flow(c) => flow::cli::dispatch_with(c, &registry, &report::ReportHook),
+        Cmd::Flow(c) => {
+            let tool = flow::cli::Tool {
+                name: "npf",
+                env: ENV,
+                cancel: ctrl_c_flag(),
+            };
+            flow::cli::dispatch_with(c, &registry, &report::ReportHook, &tool)
+        }
         Cmd::Report(a) => report::run(a, &registry),
         Cmd::Bench(b) => bench::run(b),
         Cmd::Ur10(c) => ur10::run(c),
@@ -55,4 +74,21 @@ fn main() {
             std::process::exit(2);
         }
     }
+}
+
+/// Ctrl-C: the first press asks the run to stop cleanly (the runner watches the flag), the
+/// second exits at once.
+fn ctrl_c_flag() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let f = flag.clone();
+    let presses = AtomicUsize::new(0);
+    let _ = ctrlc::set_handler(move || {
+        if presses.fetch_add(1, Ordering::SeqCst) == 0 {
+            eprintln!("\nstopping: running stages finish their current step; nothing partial is published (Ctrl-C again to quit now)");
+            f.store(true, Ordering::SeqCst);
+        } else {
+            std::process::exit(130);
+        }
+    });
+    flag
 }

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
 
 use anyhow::{bail, Context, Result};
@@ -23,10 +23,10 @@ use crate::store::Store;
 #[derive(Args, Debug, Clone)]
 pub struct Common {
     /// The pipeline spec.
-    #[arg(long, env = "NPF_PIPELINE", default_value = "pipeline.ron")]
+    #[arg(long, default_value = "pipeline.ron")]
     pub pipeline: PathBuf,
     /// The lock file (default: pipeline.lock beside the pipeline).
-    #[arg(long, env = "NPF_LOCK")]
+    #[arg(long)]
     pub lock: Option<PathBuf>,
     /// Machine-readable output (JSON lines).
     #[arg(long)]
@@ -36,8 +36,17 @@ pub struct Common {
 #[derive(Args, Debug, Clone)]
 pub struct StoreArg {
     /// The artifact store (default: artifacts/ beside the pipeline).
-    #[arg(long, env = "NPF_STORE")]
+    #[arg(long)]
     pub store: Option<PathBuf>,
+}
+
+/// Where `run` executes nodes.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Executor {
+    /// Threads of this process (`-j N` nodes at once).
+    Local,
+    /// One `sbatch` job per uncached node, dependencies as `afterok`.
+    Slurm,
 }
 
 #[derive(Subcommand, Debug, Clone)]
@@ -62,9 +71,9 @@ pub enum Command {
         #[arg(long)]
         locked: bool,
         /// Where nodes run.
-        #[arg(long, default_value = "local")]
-        executor: String,
-        /// Skip the binary's after-run step (npf: writing the study's report).
+        #[arg(long, value_enum, default_value_t = Executor::Local)]
+        executor: Executor,
+        /// Skip the binary's after-run step (e.g. writing the study's report).
         #[arg(long)]
         no_report: bool,
         /// Slurm: submit and print the job ids, do not wait.
@@ -82,7 +91,7 @@ pub enum Command {
     },
     /// Runs one node whose inputs are in the store (what a Slurm job runs).
     ExecNode {
-        /// The node's name, as `npf status` prints it.
+        /// The node's name, as `status` prints it.
         node: String,
         #[command(flatten)]
         common: Common,
@@ -199,24 +208,42 @@ fn studies_or_default(ctx: &Ctx, studies: &[String]) -> Result<Vec<String>> {
     }
 }
 
-/// Sets a Ctrl-C handler once: the first press asks the run to stop cleanly, the second exits.
-pub fn cancel_flag() -> Arc<AtomicBool> {
-    static FLAG: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
-    FLAG.get_or_init(|| {
-        let flag = Arc::new(AtomicBool::new(false));
-        let f = flag.clone();
-        let presses = AtomicUsize::new(0);
-        let _ = ctrlc::set_handler(move || {
-            if presses.fetch_add(1, Ordering::SeqCst) == 0 {
-                eprintln!("\nstopping: running stages finish their current step; nothing partial is published (Ctrl-C again to quit now)");
-                f.store(true, Ordering::SeqCst);
-            } else {
-                std::process::exit(130);
-            }
-        });
-        flag
+/// Names of the environment variables that stand in for `--pipeline`, `--lock` and `--store`.
+#[derive(Debug, Clone, Copy)]
+pub struct EnvVars {
+    pub pipeline: &'static str,
+    pub lock: &'static str,
+    pub store: &'static str,
+}
+
+/// The binary these commands serve: its name (Slurm job names), its environment variables and
+/// the flag its Ctrl-C handler sets (the runner installs no signal handler of its own).
+#[derive(Debug, Clone)]
+pub struct Tool {
+    pub name: &'static str,
+    pub env: EnvVars,
+    /// Set when the user asks the run to stop: running stages finish their current step and
+    /// nothing partial is published.
+    pub cancel: Arc<AtomicBool>,
+}
+
+/// `cmd` (the binary's parser, with [`Command`] flattened in) with `--pipeline`, `--lock` and
+/// `--store` also read from the tool's environment variables.
+pub fn with_env(cmd: clap::Command, env: EnvVars) -> clap::Command {
+    cmd.mut_subcommands(move |sc| {
+        sc.mut_args(move |a| match a.get_id().as_str() {
+            "pipeline" => a.env(env.pipeline),
+            "lock" => a.env(env.lock),
+            "store" => a.env(env.store),
+            _ => a,
+        })
     })
-    .clone()
+}
+
+/// Progress bars when stderr is a terminal and the output is not JSON.
+fn terminal_bars(common: &Common) -> Option<Arc<dyn crate::stage::RunProgress>> {
+    (!common.json && std::io::stderr().is_terminal())
+        .then(|| Arc::new(crate::bars::Bars::stderr()) as Arc<dyn crate::stage::RunProgress>)
 }
 
 /// Prints a run's result; returns the exit code.
@@ -271,8 +298,8 @@ fn positive_jobs(s: &str) -> Result<usize, String> {
 
 /// What a binary adds around the runner's commands.
 pub trait Hooks {
-    /// Called after `run`, whether or not every node succeeded, for each study it ran (npf
-    /// writes the study's report, naming what is missing).
+    /// Called after `run`, whether or not every node succeeded, for each study it ran (e.g. to
+    /// write the study's report, naming what is missing).
     fn after_run(&self, _ctx: &Ctx, _store: &Store, _study: &str) -> Result<()> {
         Ok(())
     }
@@ -282,11 +309,16 @@ pub trait Hooks {
 pub struct NoHooks;
 impl Hooks for NoHooks {}
 
-pub fn dispatch(cmd: Command, registry: &Registry) -> Result<i32> {
-    dispatch_with(cmd, registry, &NoHooks)
+pub fn dispatch(cmd: Command, registry: &Registry, tool: &Tool) -> Result<i32> {
+    dispatch_with(cmd, registry, &NoHooks, tool)
 }
 
-pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Result<i32> {
+pub fn dispatch_with(
+    cmd: Command,
+    registry: &Registry,
+    hooks: &dyn Hooks,
+    tool: &Tool,
+) -> Result<i32> {
     match cmd {
         Command::Run {
             studies,
@@ -303,10 +335,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             worker,
             poll,
         } => {
-            if executor != "local" && executor != "slurm" {
-                bail!("unknown executor `{executor}` (executors: local, slurm)");
-            }
-            if executor == "local" && (no_wait || dry_run) {
+            if executor == Executor::Local && (no_wait || dry_run) {
                 bail!("--no-wait and --dry-run are for --executor slurm");
             }
             let ctx = load(&common, registry)?;
@@ -324,8 +353,8 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             let store_arg = store.store.clone();
             let store = Store::open(&store_dir(&store.store, &common))?;
             let mut opts = RunOptions {
-                cancel: cancel_flag(),
-                show_progress: !common.json && std::io::stderr().is_terminal(),
+                cancel: tool.cancel.clone(),
+                progress: terminal_bars(&common),
                 node_lines: !common.json && !std::io::stderr().is_terminal(),
                 fail_fast,
                 ..Default::default()
@@ -334,7 +363,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
                 opts.jobs = j;
             }
             let mut lock = LockFile::read(&ctx.lock_path)?;
-            let report = if executor == "slurm" {
+            let report = if executor == Executor::Slurm {
                 let store_path = crate::slurm::absolute(&store_dir(&store_arg, &common))?;
                 let so = crate::slurm::SlurmOptions {
                     worker: match &worker {
@@ -347,7 +376,8 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
                     wait: !no_wait,
                     dry_run,
                     poll: std::time::Duration::from_secs_f64(poll.max(0.05)),
-                    show_progress: opts.show_progress,
+                    progress: opts.progress.clone(),
+                    job_prefix: tool.name.to_string(),
                 };
                 let (report, submitted) =
                     crate::slurm::run(&ctx.plan, &nodes, &store, &lock, &so, &opts.cancel)?;
@@ -363,7 +393,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
                         }
                     }
                     eprintln!(
-                        "submitted {} jobs ({} cached); `npf status` shows progress",
+                        "submitted {} jobs ({} cached); the `status` command shows progress",
                         submitted.len(),
                         report.count(Status::Cached)
                     );
@@ -457,7 +487,7 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
             };
             if dot {
                 println!(
-                    "digraph npf {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];"
+                    "digraph flow {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];"
                 );
                 for &n in &nodes {
                     println!("  n{} [label={:?}];", n.index(), ctx.plan.node(n).name);
@@ -537,12 +567,12 @@ pub fn dispatch_with(cmd: Command, registry: &Registry, hooks: &dyn Hooks) -> Re
         } => match (store, study) {
             (Some(dir), None) => verify_store(
                 &store_dir(
-                    &dir.or_else(|| std::env::var_os("NPF_STORE").map(PathBuf::from)),
+                    &dir.or_else(|| std::env::var_os(tool.env.store).map(PathBuf::from)),
                     &common,
                 ),
                 common.json,
             ),
-            (None, Some(study)) => verify_study(&study, &common, registry, jobs),
+            (None, Some(study)) => verify_study(&study, &common, registry, jobs, tool),
             (Some(_), Some(_)) => bail!("give a study or --store, not both"),
             (None, None) => bail!("give a study (verify STUDY) or --store"),
         },
@@ -571,7 +601,7 @@ fn find_node(plan: &Plan, name: &str) -> Result<petgraph::graph::NodeIndex> {
         .collect();
     match hits.len() {
         1 => Ok(hits[0]),
-        0 => bail!("no node named `{name}` (try `npf dag`)"),
+        0 => bail!("no node named `{name}` (the `dag` command lists them)"),
         _ => bail!(
             "`{name}` matches {} nodes: {}",
             hits.len(),
@@ -620,6 +650,7 @@ fn verify_study(
     common: &Common,
     registry: &Registry,
     jobs: Option<usize>,
+    tool: &Tool,
 ) -> Result<i32> {
     let ctx = load(common, registry)?;
     let nodes = ctx.plan.study_nodes(study)?.to_vec();
@@ -627,8 +658,8 @@ fn verify_study(
     let scratch = std::env::temp_dir().join(format!("flow-verify-{}", crate::nodelock::nonce()));
     let store = Store::open(&scratch)?;
     let mut opts = RunOptions {
-        cancel: cancel_flag(),
-        show_progress: !common.json && std::io::stderr().is_terminal(),
+        cancel: tool.cancel.clone(),
+        progress: terminal_bars(common),
         ..Default::default()
     };
     if let Some(j) = jobs {
@@ -842,7 +873,7 @@ fn show(
                 .collect(),
         };
         let dir =
-            out.unwrap_or_else(|| std::env::temp_dir().join(format!("npf-show-{}", &key[..12])));
+            out.unwrap_or_else(|| std::env::temp_dir().join(format!("flow-show-{}", &key[..12])));
         std::fs::create_dir_all(&dir)?;
         pictures = stage.show(&files, &dir)?;
         if pictures.is_empty() {
@@ -868,7 +899,7 @@ fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result
     let store = Store::open(dir)?;
     if crate::nodelock::any_live(&store.root.join("locks")) {
         bail!(
-            "another npf process is running on {} (live locks in locks/): gc later",
+            "another runner is working on {} (live locks in locks/): gc later",
             dir.display()
         );
     }

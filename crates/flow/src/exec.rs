@@ -15,20 +15,20 @@ use std::sync::{mpsc, Arc, Mutex};
 use std::time::Instant;
 
 use anyhow::{anyhow, bail, Context, Result};
-use indicatif::{MultiProgress, ProgressBar, ProgressDrawTarget, ProgressStyle};
 use petgraph::graph::NodeIndex;
 
 use crate::key::{node_key, source_key, Hash, Outputs};
 use crate::nodelock::{self, Acquired};
 use crate::plan::{Node, NodeKind, Plan};
-use crate::stage::{InputFiles, ProgressSink, StageCtx};
+use crate::stage::{InputFiles, RunProgress, StageCtx};
 use crate::store::{hash_file, hostname, now_ms, walk_files, InputRecord, Record, Store};
 
 #[derive(Clone)]
 pub struct RunOptions {
     pub jobs: usize,
     pub fail_fast: bool,
-    pub show_progress: bool,
+    /// Where progress goes (none: nothing is drawn).
+    pub progress: Option<Arc<dyn RunProgress>>,
     /// One stderr line per node start and finish (for logs that are not a terminal, where the
     /// progress bars do not draw).
     pub node_lines: bool,
@@ -42,7 +42,7 @@ impl Default for RunOptions {
                 .map(|n| n.get())
                 .unwrap_or(1),
             fail_fast: false,
-            show_progress: false,
+            progress: None,
             node_lines: false,
             cancel: Arc::new(AtomicBool::new(false)),
         }
@@ -119,7 +119,7 @@ struct Shared {
     verified: Mutex<HashSet<Hash>>,
     damaged: Mutex<Vec<String>>,
     cancel: Arc<AtomicBool>,
-    bars: Option<MultiProgress>,
+    progress: Option<Arc<dyn RunProgress>>,
     node_lines: bool,
 }
 
@@ -139,24 +139,16 @@ struct Job {
 /// Runs `nodes` (which must be closed under inputs and topologically sorted).
 pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOptions) -> RunReport {
     store.clean_stale_staging();
-    let bars = opts
-        .show_progress
-        .then(|| MultiProgress::with_draw_target(ProgressDrawTarget::stderr()));
-    let main_bar = bars.as_ref().map(|m| {
-        let b = m.add(ProgressBar::new(nodes.len() as u64));
-        b.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} nodes {msg}")
-                .expect("template")
-                .progress_chars("=> "),
-        );
-        b
-    });
+    let main_bar = opts
+        .progress
+        .as_ref()
+        .map(|p| p.overall("nodes", nodes.len() as u64));
     let shared = Arc::new(Shared {
         store: store.clone(),
         verified: Mutex::new(HashSet::new()),
         damaged: Mutex::new(Vec::new()),
         cancel: opts.cancel.clone(),
-        bars: bars.clone(),
+        progress: opts.progress.clone(),
         node_lines: opts.node_lines,
     });
     let in_set: HashSet<NodeIndex> = nodes.iter().copied().collect();
@@ -323,7 +315,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
             }
         }
         if let Some(b) = &main_bar {
-            b.set_position(results.len() as u64);
+            b.set(results.len() as u64, nodes.len() as u64, "");
         }
     }
     drop(job_tx);
@@ -331,7 +323,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         let _ = h.join();
     }
     if let Some(b) = main_bar {
-        b.finish_and_clear();
+        b.finish();
     }
     let cancelled = opts.cancel.load(Ordering::Relaxed) && !opts.fail_fast;
     let mut out = Vec::new();
@@ -515,15 +507,6 @@ pub fn tool_version() -> String {
     format!("flow {}", env!("CARGO_PKG_VERSION"))
 }
 
-struct BarSink(ProgressBar);
-impl ProgressSink for BarSink {
-    fn set(&self, done: u64, total: u64, message: &str) {
-        self.0.set_length(total);
-        self.0.set_position(done);
-        self.0.set_message(message.to_string());
-    }
-}
-
 fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -> Result<Done> {
     let node = &job.node;
     // Inputs: verified blob paths, read-only.
@@ -556,25 +539,13 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
     let log_path = sh.store.root.join(&log_rel);
     let log_file =
         File::create(&log_path).with_context(|| format!("creating log {}", log_path.display()))?;
-    let bar = sh.bars.as_ref().map(|m| {
-        let b = m.add(ProgressBar::new(0));
-        b.set_style(
-            ProgressStyle::with_template("  {prefix:40!} [{bar:20}] {pos}/{len} {msg}")
-                .expect("template")
-                .progress_chars("=> "),
-        );
-        b.set_prefix(node.name.clone());
-        b
-    });
-    let sink: Option<Arc<dyn ProgressSink>> = bar
-        .clone()
-        .map(|b| Arc::new(BarSink(b)) as Arc<dyn ProgressSink>);
+    let sink = sh.progress.as_ref().map(|p| p.node(&node.name));
     let mut ctx = StageCtx::new(
         node.name.clone(),
         node.params.clone(),
         inputs,
         staging.join("out"),
-        sink,
+        sink.clone(),
         sh.cancel.clone(),
     );
     let started = now_ms();
@@ -598,8 +569,8 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         }
         r
     });
-    if let Some(b) = bar {
-        b.finish_and_clear();
+    if let Some(b) = sink {
+        b.finish();
     }
     let cancelled = result
         .as_ref()

@@ -9,6 +9,9 @@
 //! hashes) only; artifacts are immutable and named by content; publishing is atomic (blobs first,
 //! then the record, each by rename), so a killed run leaves nothing half-written.
 
+#[cfg(feature = "cli")]
+pub mod bars;
+#[cfg(feature = "cli")]
 pub mod cli;
 pub mod command;
 pub mod exec;

@@ -82,7 +82,7 @@ impl<'a> Results<'a> {
         };
         for (rel, e) in &f.record.outputs {
             if let Err(d) = self.store.verify_blob(rel, &e.hash) {
-                bail!("`{name}`: output `{rel}` is damaged ({d}); `npf run` recomputes it");
+                bail!("`{name}`: output `{rel}` is damaged ({d}); a run recomputes it");
             }
         }
         Ok(f)

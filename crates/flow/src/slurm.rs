@@ -17,6 +17,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::atomic::Ordering;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -26,9 +27,10 @@ use crate::exec::{execute, NodeResult, RunOptions, RunReport, Status};
 use crate::inspect::{resolve, State};
 use crate::lock::LockFile;
 use crate::plan::{NodeKind, Plan};
+use crate::stage::RunProgress;
 use crate::store::Store;
 
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct SlurmOptions {
     /// The worker command before `exec-node ...` (default: this executable).
     pub worker: Vec<String>,
@@ -39,7 +41,10 @@ pub struct SlurmOptions {
     pub wait: bool,
     pub dry_run: bool,
     pub poll: Duration,
-    pub show_progress: bool,
+    /// Where progress goes (none: a line on stderr whenever the counts change).
+    pub progress: Option<Arc<dyn RunProgress>>,
+    /// Job names are `PREFIX:NODE` (the calling tool's name).
+    pub job_prefix: String,
 }
 
 /// One submitted node.
@@ -62,7 +67,11 @@ pub fn batch_script(plan: &Plan, ix: NodeIndex, deps: &[String], o: &SlurmOption
     let mut s = String::from("#!/bin/bash\n");
     let mut opt = |k: &str| s.push_str(&format!("#SBATCH {k}\n"));
     // Job names carry the node's name (Slurm allows any printable characters but spaces).
-    opt(&format!("--job-name=npf:{}", node.name.replace(' ', "_")));
+    opt(&format!(
+        "--job-name={}:{}",
+        o.job_prefix,
+        node.name.replace(' ', "_")
+    ));
     opt(&format!("--chdir={}", o.workdir.display()));
     opt(&format!(
         "--output={}",
@@ -259,14 +268,10 @@ pub fn run(
     }
     let mut final_state: HashMap<NodeIndex, (Status, String)> = HashMap::new();
     let mut doomed: HashSet<NodeIndex> = HashSet::new();
-    let bar = o.show_progress.then(|| {
-        let b = indicatif::ProgressBar::new(submitted.len() as u64);
-        b.set_style(
-            indicatif::ProgressStyle::with_template("slurm [{bar:30}] {pos}/{len} {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        b
-    });
+    let bar = o
+        .progress
+        .as_ref()
+        .map(|p| p.overall("slurm jobs", submitted.len() as u64));
     let mut last_line = String::new();
     let started = Instant::now();
     loop {
@@ -352,8 +357,7 @@ pub fn run(
                 .count()
         );
         if let Some(b) = &bar {
-            b.set_position(final_state.len() as u64);
-            b.set_message(line.clone());
+            b.set(final_state.len() as u64, submitted.len() as u64, &line);
         } else if line != last_line {
             eprintln!("slurm: {line} ({:.0} s)", started.elapsed().as_secs_f64());
             last_line = line;
@@ -363,7 +367,7 @@ pub fn run(
         }
     }
     if let Some(b) = bar {
-        b.finish_and_clear();
+        b.finish();
     }
     let after = resolve(plan, nodes, store, lock);
     for s in &submitted {

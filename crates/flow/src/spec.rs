@@ -192,7 +192,7 @@ pub struct StudyDecl {
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PipelineDecl {
-    /// The study `npf run` runs when none is named.
+    /// The study `run` runs when none is named.
     #[serde(default)]
     pub default: Option<String>,
     /// Source name -> path (file or directory) relative to the pipeline file; may contain `{scene}`.

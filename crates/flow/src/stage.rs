@@ -27,7 +27,7 @@ pub trait Stage: Send + Sync {
     /// returns the canonical params (the typed struct serialised again).
     fn normalize_params(&self, overrides: &Value) -> Result<Value>;
     fn run(&self, ctx: &mut StageCtx) -> Result<()>;
-    /// Optional pictures for people (`npf show`): writes files into `dir`, returns their paths.
+    /// Optional pictures for people (the `show` command): writes files into `dir`, returns their paths.
     fn show(&self, _outputs: &InputFiles, _dir: &Path) -> Result<Vec<PathBuf>> {
         Ok(Vec::new())
     }
@@ -42,8 +42,8 @@ pub trait TypedStage: Send + Sync {
     const VERSION: u32;
     const INPUTS: &'static [&'static str];
     fn run(&self, params: &Self::Params, ctx: &mut StageCtx) -> Result<()>;
-    /// Checks ranges the types cannot express; called when the plan is built (so `npf status`
-    /// and `npf run` refuse a bad value before anything runs) and again before `run`.
+    /// Checks ranges the types cannot express; called when the plan is built (so `status`
+    /// and `run` refuse a bad value before anything runs) and again before `run`.
     fn validate(&self, _params: &Self::Params) -> Result<()> {
         Ok(())
     }
@@ -139,6 +139,17 @@ impl InputFiles {
 /// Progress reports from a stage to whoever displays them.
 pub trait ProgressSink: Send + Sync {
     fn set(&self, done: u64, total: u64, message: &str);
+    /// The work is over (a bar is cleared).
+    fn finish(&self) {}
+}
+
+/// How a run shows its progress. The runner draws nothing itself: a front end (the `cli`
+/// feature's terminal bars, a GUI, a log) implements this and passes it in the run options.
+pub trait RunProgress: Send + Sync {
+    /// The whole run: `total` nodes (or Slurm jobs), labelled `what`.
+    fn overall(&self, what: &str, total: u64) -> Arc<dyn ProgressSink>;
+    /// One node that started running: its stage reports to the returned sink.
+    fn node(&self, name: &str) -> Arc<dyn ProgressSink>;
 }
 
 struct NoProgress;

@@ -226,7 +226,20 @@ fn child_entry() {
     };
     let args: Vec<String> = serde_json::from_str(&args).unwrap();
     let cli = Cli::parse_from(std::iter::once("flow".to_string()).chain(args));
-    let code = match flow::cli::dispatch(cli.cmd, &registry()) {
+    // The runner installs no signal handler: the binary does (here, the test's stand-in).
+    let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let flag = cancel.clone();
+    ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst)).unwrap();
+    let tool = flow::cli::Tool {
+        name: "flowtest",
+        env: flow::cli::EnvVars {
+            pipeline: "FLOWTEST_PIPELINE",
+            lock: "FLOWTEST_LOCK",
+            store: "FLOWTEST_STORE",
+        },
+        cancel,
+    };
+    let code = match flow::cli::dispatch(cli.cmd, &registry(), &tool) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -1071,7 +1084,8 @@ fn slurm_failure_cancels_dependents_and_rerun_submits_only_missing() {
             wait: true,
             dry_run: false,
             poll: Duration::from_millis(200),
-            show_progress: false,
+            progress: None,
+            job_prefix: "flowtest".into(),
         };
         let cancel = std::sync::atomic::AtomicBool::new(false);
         let (report, submitted) =
@@ -1120,10 +1134,10 @@ fn slurm_failure_cancels_dependents_and_rerun_submits_only_missing() {
         .unwrap();
     let q = String::from_utf8_lossy(&q.stdout).to_string();
     for (name, state) in [
-        ("npf:bad", "FAILED"),
-        ("npf:c", "CANCELLED"),
-        ("npf:d", "CANCELLED"),
-        ("npf:sib", "COMPLETED"),
+        ("flowtest:bad", "FAILED"),
+        ("flowtest:c", "CANCELLED"),
+        ("flowtest:d", "CANCELLED"),
+        ("flowtest:sib", "COMPLETED"),
     ] {
         assert!(
             q.lines().any(|l| l == format!("{name}|{state}")),
@@ -1296,4 +1310,14 @@ fn command_steps_with_bad_declarations_are_refused_when_the_plan_is_built() {
         e.contains("study `k5`, variant `five`: `times.kk`: command step `times` declares no param `kk` (params: k)"),
         "{e}"
     );
+}
+
+#[test]
+fn the_runner_names_no_binary_of_its_own() {
+    // Names, environment variables and Slurm job names come from the calling tool (`cli::Tool`).
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    for (rel, path) in flow::store::walk_files(&src).unwrap() {
+        let text = std::fs::read_to_string(path).unwrap().to_lowercase();
+        assert!(!text.contains("npf"), "crates/flow/src/{rel} names npf");
+    }
 }
