@@ -240,17 +240,32 @@ pub fn with_env(cmd: clap::Command, env: EnvVars) -> clap::Command {
     })
 }
 
+/// With `--json`: each node's result printed as one JSON line the moment it is known.
+fn json_lines(common: &Common) -> Option<crate::exec::ResultSink> {
+    common.json.then(|| {
+        Arc::new(|r: &crate::exec::NodeResult| {
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
+            let _ = writeln!(out, "{}", serde_json::to_string(r).unwrap_or_default());
+            let _ = out.flush();
+        }) as crate::exec::ResultSink
+    })
+}
+
 /// Progress bars when stderr is a terminal and the output is not JSON.
 fn terminal_bars(common: &Common) -> Option<Arc<dyn crate::stage::RunProgress>> {
     (!common.json && std::io::stderr().is_terminal())
         .then(|| Arc::new(crate::bars::Bars::stderr()) as Arc<dyn crate::stage::RunProgress>)
 }
 
-/// Prints a run's result; returns the exit code.
-pub fn print_report(report: &RunReport, json: bool) -> i32 {
+/// Prints a run's result; returns the exit code. With `json`, the per-node lines were already
+/// streamed as nodes finished ([`json_lines`]) unless `streamed` is false.
+pub fn print_report(report: &RunReport, json: bool, streamed: bool) -> i32 {
     if json {
-        for r in &report.results {
-            println!("{}", serde_json::to_string(r).unwrap_or_default());
+        if !streamed {
+            for r in &report.results {
+                println!("{}", serde_json::to_string(r).unwrap_or_default());
+            }
         }
         let failed: Vec<_> = report
             .results
@@ -356,6 +371,7 @@ pub fn dispatch_with(
                 cancel: tool.cancel.clone(),
                 progress: terminal_bars(&common),
                 node_lines: !common.json && !std::io::stderr().is_terminal(),
+                on_result: json_lines(&common),
                 fail_fast,
                 ..Default::default()
             };
@@ -403,7 +419,9 @@ pub fn dispatch_with(
             } else {
                 execute(&ctx.plan, &nodes, &store, &opts)
             };
-            let mut code = print_report(&report, common.json);
+            // The local executor streamed each result; Slurm's come together at the end.
+            let streamed = executor == Executor::Local;
+            let mut code = print_report(&report, common.json, streamed);
             if locked {
                 let diffs = lock_diffs(&lock, &report);
                 for d in &diffs {
@@ -436,7 +454,7 @@ pub fn dispatch_with(
             let store = Store::open(&store_dir(&store.store, &common))?;
             let lock = LockFile::read(&ctx.lock_path)?;
             let report = crate::slurm::exec_node(&ctx.plan, &node, &store, &lock)?;
-            Ok(print_report(&report, common.json))
+            Ok(print_report(&report, common.json, false))
         }
         Command::Status {
             studies,

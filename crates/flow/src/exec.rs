@@ -23,6 +23,9 @@ use crate::plan::{Node, NodeKind, Plan};
 use crate::stage::{InputFiles, RunProgress, StageCtx};
 use crate::store::{hash_file, hostname, now_ms, walk_files, InputRecord, Record, Store};
 
+/// Receives each node's result as soon as it is known.
+pub type ResultSink = Arc<dyn Fn(&NodeResult) + Send + Sync>;
+
 #[derive(Clone)]
 pub struct RunOptions {
     pub jobs: usize,
@@ -33,6 +36,9 @@ pub struct RunOptions {
     /// progress bars do not draw).
     pub node_lines: bool,
     pub cancel: Arc<AtomicBool>,
+    /// Called with each node's result as soon as it is known (for streaming `--json`), in the
+    /// order nodes finish.
+    pub on_result: Option<ResultSink>,
 }
 
 impl Default for RunOptions {
@@ -45,6 +51,7 @@ impl Default for RunOptions {
             progress: None,
             node_lines: false,
             cancel: Arc::new(AtomicBool::new(false)),
+            on_result: None,
         }
     }
 }
@@ -201,6 +208,9 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
 
     let mut running = 0usize;
     let mut stopping = false;
+    // Results in the order they became known; `streamed` of them were handed to `on_result`.
+    let mut finished: Vec<NodeIndex> = Vec::new();
+    let mut streamed = 0usize;
     loop {
         if opts.cancel.load(Ordering::Relaxed) {
             stopping = true;
@@ -253,6 +263,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
                         elapsed_ms: ms,
                     },
                 );
+                finished.push(n);
                 done.insert(n, (d.key, d.outputs));
                 for &dep in dependents.get(&n).map(|v| v.as_slice()).unwrap_or(&[]) {
                     let w = waiting.get_mut(&dep).expect("dependent tracked");
@@ -286,6 +297,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
                         elapsed_ms: ms,
                     },
                 );
+                finished.push(n);
                 // Skip everything downstream.
                 let mut stack = dependents.get(&n).cloned().unwrap_or_default();
                 while let Some(d) = stack.pop() {
@@ -305,6 +317,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
                             elapsed_ms: 0.0,
                         },
                     );
+                    finished.push(d);
                     stack.extend(dependents.get(&d).cloned().unwrap_or_default());
                 }
                 ready.retain(|r| !results.contains_key(r));
@@ -313,6 +326,12 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
                     opts.cancel.store(true, Ordering::Relaxed);
                 }
             }
+        }
+        if let Some(f) = &opts.on_result {
+            for n in &finished[streamed..] {
+                f(&results[n]);
+            }
+            streamed = finished.len();
         }
         if let Some(b) = &main_bar {
             b.set(results.len() as u64, nodes.len() as u64, "");
@@ -328,6 +347,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
     let cancelled = opts.cancel.load(Ordering::Relaxed) && !opts.fail_fast;
     let mut out = Vec::new();
     for &n in nodes {
+        let known = results.contains_key(&n);
         out.push(results.remove(&n).unwrap_or_else(|| NodeResult {
             ix: n,
             name: plan.node(n).name.clone(),
@@ -338,6 +358,9 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
             log: None,
             elapsed_ms: 0.0,
         }));
+        if let (false, Some(f)) = (known, &opts.on_result) {
+            f(out.last().expect("just pushed"));
+        }
     }
     let damaged = std::mem::take(&mut *shared.damaged.lock().expect("damaged list"));
     RunReport {

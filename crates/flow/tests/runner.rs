@@ -1321,3 +1321,32 @@ fn the_runner_names_no_binary_of_its_own() {
         assert!(!text.contains("npf"), "crates/flow/src/{rel} names npf");
     }
 }
+
+#[test]
+fn run_json_streams_each_nodes_line_as_it_finishes() {
+    let slow = CHAIN.replace("\"k\": 100,", "\"k\": 100, \"sleep_ms\": 2500,");
+    let p = Project::new("stream", &slow);
+    let t0 = std::time::Instant::now();
+    let mut c = p.child(&["run", "s", "--json", "-j", "1"]);
+    // The test harness prints its own words around the runner's JSON ("running 1 test", and
+    // "test child_entry ... " before the first line).
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(c.stdout.take().unwrap()))
+        .filter_map(|l| {
+            let l = l.unwrap();
+            l.find('{').map(|i| l[i..].to_string())
+        });
+    let first: serde_json::Value = serde_json::from_str(&lines.next().unwrap()).unwrap();
+    assert!(first["name"].is_string(), "{first}");
+    assert!(
+        t0.elapsed() < Duration::from_millis(2000),
+        "the first node's line came after {:?}: not before `c` (2.5 s) finished",
+        t0.elapsed()
+    );
+    let rest: Vec<String> = lines.collect();
+    assert!(c.wait().unwrap().success());
+    // One line per node (5 steps and the source), then the summary.
+    assert_eq!(rest.len(), 6, "first {first}, then {rest:?}");
+    assert_eq!(first["name"], "seed", "in the order they finished");
+    let summary: serde_json::Value = serde_json::from_str(rest.last().unwrap()).unwrap();
+    assert_eq!(summary["ran"], 5);
+}
