@@ -4,6 +4,7 @@
 
 mod bench;
 mod bench_plan;
+mod query;
 mod reliability;
 mod report;
 mod ur10;
@@ -37,6 +38,10 @@ enum Cmd {
     Flow(flow::cli::Command),
     /// Tables (Markdown, CSV, JSON lines) and figures of a study, from the store.
     Report(report::ReportArgs),
+    /// Plan from any start on a computed node (a field, or RRT* on a plan_rrt node's geometry).
+    Plan(query::PlanArgs),
+    /// A field's φ and gradients (and ρ̂) at the points or poses of an .npy, written as .npy.
+    Field(query::FieldArgs),
     /// Benchmarks: one JSON object per line with --json, a table otherwise.
     Bench(bench::BenchArgs),
     /// UR10 kinematics (JSON out).
@@ -64,6 +69,8 @@ fn main() {
             flow::cli::dispatch_with(c, &registry, &report::ReportHook, &tool)
         }
         Cmd::Report(a) => report::run(a, &registry),
+        Cmd::Plan(a) => query::plan(a, &registry),
+        Cmd::Field(a) => query::field(a, &registry),
         Cmd::Bench(b) => bench::run(b),
         Cmd::Ur10(c) => ur10::run(c),
     };

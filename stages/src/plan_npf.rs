@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::train::load_model;
 
 /// The clearance head a distill node wrote beside its model.
-fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clearance> {
+pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clearance> {
     let meta: crate::distill::ClearanceJson = serde_json::from_str(
         &input
             .read_string("clearance.json")

@@ -99,72 +99,16 @@ impl TypedStage for PlanRrt {
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let checker = Checker::new(&pts, p.rrt.margin, p.rrt.floor);
-        let q_goal = quat_from_wxyz(grasp.quat_wxyz);
         let mut plans = Vec::new();
         let mut ms = Vec::new();
         for s in &starts {
             let t0 = std::time::Instant::now();
-            let r = rrt_star(
-                &checker,
-                s.position,
-                grasp.position,
-                &p.rrt,
-                p.seed.wrapping_mul(1_000_003).wrapping_add(s.id as u64),
-            );
+            let plan = plan_one(&checker, s, &grasp, &p.rrt, p.seed);
             ms.push(t0.elapsed().as_secs_f64() * 1e3);
-            let q_start = quat_from_wxyz(s.quat_wxyz);
-            let (status, path) = match &r.path {
-                None => (Status::NoPath, vec![(s.position, s.quat_wxyz)]),
-                Some(path) => {
-                    let total: f64 = path
-                        .windows(2)
-                        .map(|w| {
-                            ((w[1][0] - w[0][0]).powi(2)
-                                + (w[1][1] - w[0][1]).powi(2)
-                                + (w[1][2] - w[0][2]).powi(2))
-                            .sqrt()
-                        })
-                        .sum();
-                    let mut acc = 0.0;
-                    let mut poses = Vec::new();
-                    for (i, pt) in path.iter().enumerate() {
-                        if i > 0 {
-                            let a = path[i - 1];
-                            acc += ((pt[0] - a[0]).powi(2)
-                                + (pt[1] - a[1]).powi(2)
-                                + (pt[2] - a[2]).powi(2))
-                            .sqrt();
-                        }
-                        let t = if total > 0.0 { acc / total } else { 1.0 };
-                        let q = q_start.try_slerp(&q_goal, t, 1e-9).unwrap_or(q_goal);
-                        poses.push((*pt, [q.w, q.i, q.j, q.k]));
-                    }
-                    (Status::Reached, poses)
-                }
-            };
-            let last = path.last().copied().expect("non-empty");
-            let fd = ((last.0[0] - grasp.position[0]).powi(2)
-                + (last.0[1] - grasp.position[1]).powi(2)
-                + (last.0[2] - grasp.position[2]).powi(2))
-            .sqrt();
-            let fa = quat_from_wxyz(last.1).angle_to(&q_goal).to_degrees();
-            tracing::info!(
-                "start {}: {status:?}, {} nodes, cost {:.3}",
-                s.id,
-                r.nodes,
-                r.cost
-            );
             plans.push(StartPlan {
                 start_id: s.id,
                 blocked: s.blocked,
-                plan: PlanResult {
-                    status,
-                    iterations: p.rrt.iterations,
-                    final_distance: fd,
-                    final_angle_deg: fa,
-                    waypoints: path.clone(),
-                    path,
-                },
+                plan,
             });
         }
         let total_s: f64 = ms.iter().sum::<f64>() / 1e3;
@@ -180,5 +124,73 @@ impl TypedStage for PlanRrt {
                 plans,
             },
         )
+    }
+}
+
+/// One RRT* query from a start to the grasp on `checker`'s geometry, orientation slerped from
+/// the start's to q* by arc length; `seed` and the start's id pick the random stream.
+pub fn plan_one(
+    checker: &Checker,
+    s: &geom::grasp::Start,
+    grasp: &geom::grasp::Grasp,
+    cfg: &RrtConfig,
+    seed: u64,
+) -> PlanResult {
+    let q_goal = quat_from_wxyz(grasp.quat_wxyz);
+    let r = rrt_star(
+        checker,
+        s.position,
+        grasp.position,
+        cfg,
+        seed.wrapping_mul(1_000_003).wrapping_add(s.id as u64),
+    );
+    let q_start = quat_from_wxyz(s.quat_wxyz);
+    let (status, path) = match &r.path {
+        None => (Status::NoPath, vec![(s.position, s.quat_wxyz)]),
+        Some(path) => {
+            let total: f64 = path
+                .windows(2)
+                .map(|w| {
+                    ((w[1][0] - w[0][0]).powi(2)
+                        + (w[1][1] - w[0][1]).powi(2)
+                        + (w[1][2] - w[0][2]).powi(2))
+                    .sqrt()
+                })
+                .sum();
+            let mut acc = 0.0;
+            let mut poses = Vec::new();
+            for (i, pt) in path.iter().enumerate() {
+                if i > 0 {
+                    let a = path[i - 1];
+                    acc +=
+                        ((pt[0] - a[0]).powi(2) + (pt[1] - a[1]).powi(2) + (pt[2] - a[2]).powi(2))
+                            .sqrt();
+                }
+                let t = if total > 0.0 { acc / total } else { 1.0 };
+                let q = q_start.try_slerp(&q_goal, t, 1e-9).unwrap_or(q_goal);
+                poses.push((*pt, [q.w, q.i, q.j, q.k]));
+            }
+            (Status::Reached, poses)
+        }
+    };
+    let last = path.last().copied().expect("non-empty");
+    let fd = ((last.0[0] - grasp.position[0]).powi(2)
+        + (last.0[1] - grasp.position[1]).powi(2)
+        + (last.0[2] - grasp.position[2]).powi(2))
+    .sqrt();
+    let fa = quat_from_wxyz(last.1).angle_to(&q_goal).to_degrees();
+    tracing::info!(
+        "start {}: {status:?}, {} nodes, cost {:.3}",
+        s.id,
+        r.nodes,
+        r.cost
+    );
+    PlanResult {
+        status,
+        iterations: cfg.iterations,
+        final_distance: fd,
+        final_angle_deg: fa,
+        waypoints: path.clone(),
+        path,
     }
 }

@@ -607,7 +607,8 @@ pub fn dispatch_with(
     }
 }
 
-fn find_node(plan: &Plan, name: &str) -> Result<petgraph::graph::NodeIndex> {
+/// A node by its name or an unambiguous prefix of it.
+pub fn find_node(plan: &Plan, name: &str) -> Result<petgraph::graph::NodeIndex> {
     if let Some(ix) = plan.find(name) {
         return Ok(ix);
     }

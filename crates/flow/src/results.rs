@@ -29,13 +29,25 @@ pub struct Finished {
 impl<'a> Results<'a> {
     pub fn open(plan: &'a Plan, store: &'a Store, lock: &LockFile, study: &str) -> Result<Self> {
         let nodes = plan.study_nodes(study)?.to_vec();
-        let states = resolve(plan, &nodes, store, lock);
-        Ok(Results {
+        let mut r = Results::of_nodes(plan, store, lock, &nodes);
+        r.study = study.to_string();
+        Ok(r)
+    }
+
+    /// The results of `nodes` and everything they need, outside any study (no targets).
+    pub fn of_nodes(
+        plan: &'a Plan,
+        store: &'a Store,
+        lock: &LockFile,
+        nodes: &[NodeIndex],
+    ) -> Self {
+        let nodes = plan.closure(nodes);
+        Results {
             plan,
             store,
-            study: study.to_string(),
-            states,
-        })
+            study: String::new(),
+            states: resolve(plan, &nodes, store, lock),
+        }
     }
 
     pub fn targets(&self) -> &[Target] {

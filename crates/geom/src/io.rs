@@ -176,6 +176,11 @@ pub fn decode_npy_f32(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usiz
     decode_npy(bytes, what, ndim, "little-endian f32")
 }
 
+/// Reads an f64 `.npy` (numpy's default float) and checks its shape has `ndim` axes.
+pub fn decode_npy_f64(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize>, Vec<f64>)> {
+    decode_npy(bytes, what, ndim, "little-endian f64")
+}
+
 pub fn decode_npy_u8(bytes: &[u8], what: &str, ndim: usize) -> Result<(Vec<usize>, Vec<u8>)> {
     decode_npy(bytes, what, ndim, "u8")
 }

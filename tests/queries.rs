@@ -1,0 +1,286 @@
+//! `npf plan` and `npf field` against independent truths: the pipeline's own plans for the same
+//! start, and finite differences of the potential the command writes.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::OnceLock;
+
+/// A copy of the project with `ci`'s planning nodes computed (once for all tests here).
+fn project() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let dir = std::env::temp_dir().join(format!("npf-queries-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        for f in ["pipeline.ron", "pipeline.lock"] {
+            std::fs::copy(root.join(f), dir.join(f)).unwrap();
+        }
+        for d in ["scenes", "scripts"] {
+            copy_tree(&root.join(d), &dir.join(d));
+        }
+        let out = npf(&dir, &["run", "ci", "--only", "plan_npf", "--no-report"]);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        dir
+    })
+}
+
+fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_dir() {
+            copy_tree(&e.path(), &to.join(e.file_name()));
+        } else {
+            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
+        }
+    }
+}
+
+fn npf(dir: &Path, args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_npf"))
+        .args(args)
+        .current_dir(dir)
+        .output()
+        .unwrap()
+}
+
+fn stdout_of(dir: &Path, args: &[&str]) -> String {
+    let out = npf(dir, args);
+    assert!(
+        out.status.success(),
+        "npf {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8(out.stdout).unwrap()
+}
+
+/// The path of output `rel` of `node` (from `npf show --path`).
+fn output_path(dir: &Path, node: &str, rel: &str) -> PathBuf {
+    let listing = stdout_of(dir, &["show", node, "--path"]);
+    let line = listing
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(rel))
+        .unwrap_or_else(|| panic!("{node} has no {rel}: {listing}"));
+    PathBuf::from(line.split_whitespace().nth(1).unwrap())
+}
+
+fn read_json(p: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap()
+}
+
+/// A float64 `.npy` as numpy writes it (version 1.0, header padded to 64 bytes).
+fn npy_f64(shape: &[usize], data: &[f64]) -> Vec<u8> {
+    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
+    let mut header = format!(
+        "{{'descr': '<f8', 'fortran_order': False, 'shape': ({},), }}",
+        dims.join(", ")
+    );
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut b = b"\x93NUMPY\x01\x00".to_vec();
+    b.extend((header.len() as u16).to_le_bytes());
+    b.extend(header.as_bytes());
+    for v in data {
+        b.extend(v.to_le_bytes());
+    }
+    b
+}
+
+fn read_f32(p: &Path, ndim: usize) -> (Vec<usize>, Vec<f32>) {
+    geom::io::decode_npy_f32(&std::fs::read(p).unwrap(), &p.display().to_string(), ndim).unwrap()
+}
+
+const PLAN_NODE: &str = "plan_npf_nav[scene=ci,variant=clean]";
+const MODEL_NODE: &str = "distill[scene=ci,variant=clean]";
+
+#[test]
+fn npf_plan_from_a_pipeline_start_reproduces_the_pipelines_plan() {
+    let dir = project();
+    let starts = read_json(&output_path(dir, "starts[scene=ci]", "starts.json"));
+    let plans = read_json(&output_path(dir, PLAN_NODE, "plans.json"));
+    for (i, s) in starts.as_array().unwrap().iter().enumerate() {
+        let pose: Vec<String> = s["position"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .chain(s["quat_wxyz"].as_array().unwrap())
+            .map(|v| v.to_string())
+            .collect();
+        let mut args = vec!["plan", PLAN_NODE, "--json", "--start"];
+        args.extend(pose.iter().map(String::as_str));
+        let q: serde_json::Value = serde_json::from_str(&stdout_of(dir, &args)).unwrap();
+        let want = &plans["plans"][i];
+        assert_eq!(q["plan"]["status"], want["status"], "start {i}");
+        assert_eq!(
+            q["plan"]["path"], want["path"],
+            "start {i}: the same descent"
+        );
+    }
+}
+
+#[test]
+fn npf_plan_refuses_a_node_it_cannot_plan_on_and_a_zero_quaternion() {
+    let dir = project();
+    let out = npf(
+        dir,
+        &[
+            "plan",
+            "grasp[scene=ci]",
+            "--start",
+            "0.6",
+            "0",
+            "0.3",
+            "0",
+            "1",
+            "0",
+            "0",
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("is a `grasp` node"),
+        "{err}"
+    );
+    let out = npf(
+        dir,
+        &[
+            "plan", PLAN_NODE, "--start", "0.6", "0", "0.3", "0", "0", "0", "0",
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("quaternion (QW QX QY QZ) is zero"), "{err}");
+}
+
+/// φ at `poses` (N×7) by `npf field`.
+fn phi_at(dir: &Path, tag: &str, poses: &[[f64; 7]]) -> (Vec<f32>, Vec<f32>, PathBuf) {
+    let flat: Vec<f64> = poses.iter().flatten().copied().collect();
+    let file = dir.join(format!("{tag}.npy"));
+    std::fs::write(&file, npy_f64(&[poses.len(), 7], &flat)).unwrap();
+    let out = dir.join(format!("{tag}-out"));
+    stdout_of(
+        dir,
+        &[
+            "field",
+            MODEL_NODE,
+            "--points",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    let (shape, phi) = read_f32(&out.join("phi.npy"), 1);
+    assert_eq!(shape, [poses.len()]);
+    let (gshape, grad) = read_f32(&out.join("grad.npy"), 2);
+    assert_eq!(gshape, [poses.len(), 6]);
+    (phi, grad, out)
+}
+
+#[test]
+fn npf_field_gradients_match_finite_differences_of_the_potential_it_writes() {
+    let dir = project();
+    let q = nalgebra::UnitQuaternion::from_euler_angles(0.3, -2.6, 0.8);
+    let base = [0.62, -0.12, 0.21];
+    let pose =
+        |x: [f64; 3], q: &nalgebra::UnitQuaternion<f64>| [x[0], x[1], x[2], q.w, q.i, q.j, q.k];
+    let h = 2e-3;
+    let mut poses = vec![pose(base, &q)];
+    for k in 0..3 {
+        for s in [1.0, -1.0] {
+            let mut x = base;
+            x[k] += s * h;
+            poses.push(pose(x, &q));
+        }
+    }
+    for k in 0..3 {
+        for s in [1.0, -1.0] {
+            // A world-frame rotation by ±h about axis k, applied on the left.
+            let mut axis = nalgebra::Vector3::zeros();
+            axis[k] = s * h;
+            let dq = nalgebra::UnitQuaternion::from_scaled_axis(axis);
+            poses.push(pose(base, &(dq * q)));
+        }
+    }
+    let (phi, grad, out) = phi_at(dir, "fd", &poses);
+    for k in 0..6 {
+        let fd = (phi[1 + 2 * k] as f64 - phi[2 + 2 * k] as f64) / (2.0 * h);
+        let g = grad[k] as f64;
+        assert!(
+            // f32 rounding of φ over 2h is below 5e-4 here; the rotational components are
+            // small (≈ 0.01), so the floor must be too.
+            (fd - g).abs() <= 0.03 * g.abs() + 5e-4,
+            "component {k}: finite difference {fd}, npf field {g}"
+        );
+    }
+    // ci's distill trains the clearance head: ρ̂ is written too, in [0, 1].
+    let (_, rho) = read_f32(&out.join("rho.npy"), 1);
+    assert_eq!(rho.len(), poses.len());
+    assert!(rho.iter().all(|r| (0.0..=1.0).contains(r)), "{rho:?}");
+}
+
+#[test]
+fn npf_field_refuses_arrays_that_are_neither_points_nor_poses() {
+    let dir = project();
+    let file = dir.join("bad.npy");
+    std::fs::write(&file, npy_f64(&[2, 4], &[0.5; 8])).unwrap();
+    let out = npf(
+        dir,
+        &[
+            "field",
+            MODEL_NODE,
+            "--points",
+            file.to_str().unwrap(),
+            "--out",
+            "x",
+        ],
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("shape 2×4; want N×3 points or N×7 poses"),
+        "{err}"
+    );
+}
+
+#[test]
+fn npf_field_at_points_sums_to_the_pose_potential_over_the_three_gripper_points() {
+    let dir = project();
+    let grasp = read_json(&output_path(dir, "grasp[scene=ci]", "grasp.json"));
+    let off = |k: &str| -> nalgebra::Vector3<f64> {
+        let v: Vec<f64> = serde_json::from_value(grasp[k].clone()).unwrap();
+        nalgebra::Vector3::new(v[0], v[1], v[2])
+    };
+    let q = nalgebra::UnitQuaternion::from_euler_angles(2.9, 0.2, -1.1);
+    let x = nalgebra::Vector3::new(0.7, 0.1, 0.18);
+    let (phi, _, _) = phi_at(dir, "pose", &[[x.x, x.y, x.z, q.w, q.i, q.j, q.k]]);
+    let pts: Vec<nalgebra::Vector3<f64>> = vec![x, x + q * off("o_l"), x + q * off("o_r")];
+    let flat: Vec<f64> = pts.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
+    let file = dir.join("points.npy");
+    std::fs::write(&file, npy_f64(&[3, 3], &flat)).unwrap();
+    let out = dir.join("points-out");
+    stdout_of(
+        dir,
+        &[
+            "field",
+            MODEL_NODE,
+            "--points",
+            file.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+    );
+    let (_, psi) = read_f32(&out.join("phi.npy"), 1);
+    let (gshape, _) = read_f32(&out.join("grad.npy"), 2);
+    assert_eq!(gshape, [3, 3]);
+    let sum: f64 = psi.iter().map(|&v| v as f64).sum();
+    assert!(
+        (sum - phi[0] as f64).abs() < 1e-4 * sum.abs().max(1.0),
+        "Σψ {sum} vs φ {}",
+        phi[0]
+    );
+}
