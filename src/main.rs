@@ -3,9 +3,7 @@
 //! the few commands of its own (`report`, `ur10`, `bench`) are in their own modules.
 
 mod bench;
-mod bench_plan;
 mod query;
-mod reliability;
 mod report;
 mod ur10;
 

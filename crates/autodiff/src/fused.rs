@@ -16,7 +16,7 @@
 //! run on one thread and the weight-gradient partials are summed in block order.
 
 use crate::fastmath::{dispatch, softplus_sigmoid_slice, Kernel};
-use crate::{mm, BLOCK};
+use crate::{mm, Accumulate, Layout, BLOCK};
 use rayon::prelude::*;
 
 /// What one row block keeps from the forward for the backward.
@@ -82,7 +82,15 @@ impl Kernel for Forward<'_> {
             let input: &[f32] = if l == 0 { x } else { &h[l - 1] };
             let mut z = vec![0f32; rows * dout];
             mm(
-                &mut z, input, rows, din, net.w[l], dout, false, false, false,
+                &mut z,
+                input,
+                rows,
+                din,
+                net.w[l],
+                dout,
+                Layout::AsIs,
+                Layout::AsIs,
+                Accumulate::Replace,
             );
             for row in z.chunks_mut(dout) {
                 for (a, b) in row.iter_mut().zip(net.b[l]) {
@@ -112,7 +120,17 @@ impl Kernel for Forward<'_> {
             let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
             let u: Vec<f32> = s[l].iter().zip(&g[l + 1]).map(|(a, b)| a * b).collect();
             let mut gi = vec![0f32; rows * din];
-            mm(&mut gi, &u, rows, dout, net.w[l], dout, false, true, false);
+            mm(
+                &mut gi,
+                &u,
+                rows,
+                dout,
+                net.w[l],
+                dout,
+                Layout::AsIs,
+                Layout::Transposed,
+                Accumulate::Replace,
+            );
             g[l] = gi;
         }
         let d0 = net.sizes[0];
@@ -185,9 +203,27 @@ impl Kernel for Backward<'_> {
             let u: Vec<f32> = s.iter().zip(g_up).map(|(a, b)| a * b).collect();
             let mut ubar = vec![0f32; rows * dout];
             mm(
-                &mut ubar, &gbar, rows, din, net.w[l], dout, false, false, false,
+                &mut ubar,
+                &gbar,
+                rows,
+                din,
+                net.w[l],
+                dout,
+                Layout::AsIs,
+                Layout::AsIs,
+                Accumulate::Replace,
             );
-            mm(&mut dw[l], &gbar, rows, din, &u, dout, true, false, true);
+            mm(
+                &mut dw[l],
+                &gbar,
+                rows,
+                din,
+                &u,
+                dout,
+                Layout::Transposed,
+                Layout::AsIs,
+                Accumulate::Add,
+            );
             // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s).
             let mut zb = Vec::with_capacity(rows * dout);
             for ((ub, &sv), &gu) in ubar.iter_mut().zip(s).zip(g_up) {
@@ -214,9 +250,9 @@ impl Kernel for Backward<'_> {
             top,
             &psibar,
             1,
-            true,
-            false,
-            true,
+            Layout::Transposed,
+            Layout::AsIs,
+            Accumulate::Add,
         );
         db[n - 1][0] = psibar.iter().sum();
         let mut hbar = Vec::with_capacity(rows * top);
@@ -230,14 +266,34 @@ impl Kernel for Backward<'_> {
                 *z += hb * sv;
             }
             let input: &[f32] = if l == 0 { x } else { &saved.h[l - 1] };
-            mm(&mut dw[l], input, rows, din, zb, dout, true, false, true);
+            mm(
+                &mut dw[l],
+                input,
+                rows,
+                din,
+                zb,
+                dout,
+                Layout::Transposed,
+                Layout::AsIs,
+                Accumulate::Add,
+            );
             for row in zb.chunks(dout) {
                 for (a, b) in db[l].iter_mut().zip(row) {
                     *a += b;
                 }
             }
             let mut hb = vec![0f32; rows * din];
-            mm(&mut hb, zb, rows, dout, net.w[l], dout, false, true, false);
+            mm(
+                &mut hb,
+                zb,
+                rows,
+                dout,
+                net.w[l],
+                dout,
+                Layout::AsIs,
+                Layout::Transposed,
+                Accumulate::Replace,
+            );
             hbar = hb;
         }
         Adjoints {

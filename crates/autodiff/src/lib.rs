@@ -115,8 +115,24 @@ const ELEM_CHUNK: usize = 1 << 15;
 /// Rows per block for matrix products: fixed, so the summation order never depends on threads.
 pub(crate) const BLOCK: usize = 512;
 
-/// dst (m×n) = op(A) · op(B), or += when `add`; op(X) = Xᵀ when the flag is set. Row-major
-/// views; one thread (callers parallelise over fixed row blocks).
+/// How [`mm`] reads an operand.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Layout {
+    AsIs,
+    /// The operand's transpose (the row-major slice is read column by column).
+    Transposed,
+}
+
+/// Whether [`mm`] overwrites its destination or adds to it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Accumulate {
+    Replace,
+    Add,
+}
+
+/// dst (m×n) = op(A) · op(B), or dst += op(A) · op(B); op(X) is X or Xᵀ by its [`Layout`].
+/// Row-major views; one thread (callers parallelise over fixed row blocks).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn mm(
     dst: &mut [f32],
     a: &[f32],
@@ -124,10 +140,15 @@ pub(crate) fn mm(
     ac: usize,
     b: &[f32],
     bc: usize,
-    ta: bool,
-    tb: bool,
-    add: bool,
+    op_a: Layout,
+    op_b: Layout,
+    acc: Accumulate,
 ) {
+    let (ta, tb, add) = (
+        op_a == Layout::Transposed,
+        op_b == Layout::Transposed,
+        acc == Accumulate::Add,
+    );
     let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
     let n = if tb { b.len() / bc.max(1) } else { bc };
     if m == 0 || n == 0 {
@@ -189,7 +210,17 @@ pub fn matmul_ab(a: &Mat, b: &Mat) -> Mat {
         .zip(a.d.par_chunks(BLOCK * a.c))
         .for_each(|(o, ab)| {
             let rows = ab.len() / a.c;
-            mm(o, ab, rows, a.c, &b.d, b.c, false, false, false);
+            mm(
+                o,
+                ab,
+                rows,
+                a.c,
+                &b.d,
+                b.c,
+                Layout::AsIs,
+                Layout::AsIs,
+                Accumulate::Replace,
+            );
         });
     out
 }
@@ -206,7 +237,17 @@ pub fn matmul_abt(a: &Mat, b: &Mat) -> Mat {
         .zip(a.d.par_chunks(BLOCK * a.c))
         .for_each(|(o, ab)| {
             let rows = ab.len() / a.c;
-            mm(o, ab, rows, a.c, &b.d, b.c, false, true, false);
+            mm(
+                o,
+                ab,
+                rows,
+                a.c,
+                &b.d,
+                b.c,
+                Layout::AsIs,
+                Layout::Transposed,
+                Accumulate::Replace,
+            );
         });
     out
 }
@@ -224,7 +265,17 @@ pub fn matmul_atb(a: &Mat, b: &Mat) -> Mat {
             .map(|(ab, bb)| {
                 let rows = ab.len() / k;
                 let mut o = vec![0f32; k * n];
-                mm(&mut o, ab, rows, k, bb, n, true, false, false);
+                mm(
+                    &mut o,
+                    ab,
+                    rows,
+                    k,
+                    bb,
+                    n,
+                    Layout::Transposed,
+                    Layout::AsIs,
+                    Accumulate::Replace,
+                );
                 o
             })
             .collect();

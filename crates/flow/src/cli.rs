@@ -674,7 +674,7 @@ fn verify_study(
     let ctx = load(common, registry)?;
     let nodes = ctx.plan.study_nodes(study)?.to_vec();
     let lock = LockFile::read(&ctx.lock_path)?;
-    let scratch = std::env::temp_dir().join(format!("flow-verify-{}", crate::nodelock::nonce()));
+    let scratch = std::env::temp_dir().join(format!("flow-verify-{}", crate::host::nonce()));
     let store = Store::open(&scratch)?;
     let mut opts = RunOptions {
         cancel: tool.cancel.clone(),

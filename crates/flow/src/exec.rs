@@ -17,11 +17,12 @@ use std::time::Instant;
 use anyhow::{anyhow, bail, Context, Result};
 use petgraph::graph::NodeIndex;
 
+use crate::host::hostname;
 use crate::key::{node_key, source_key, Hash, Outputs};
 use crate::nodelock::{self, Acquired};
 use crate::plan::{Node, NodeKind, Plan};
 use crate::stage::{InputFiles, RunProgress, StageCtx};
-use crate::store::{hash_file, hostname, now_ms, walk_files, InputRecord, Record, Store};
+use crate::store::{hash_file, now_ms, walk_files, InputRecord, Record, Store};
 
 /// Receives each node's result as soon as it is known.
 pub type ResultSink = Arc<dyn Fn(&NodeResult) + Send + Sync>;

@@ -15,6 +15,7 @@ pub mod bars;
 pub mod cli;
 pub mod command;
 pub mod exec;
+pub mod host;
 pub mod inspect;
 pub mod key;
 pub mod lock;

@@ -14,31 +14,16 @@ use std::collections::HashSet;
 use std::fs::{self, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Mutex, OnceLock};
 use std::time::{Duration, SystemTime};
 
 use anyhow::{bail, Result};
 
+use crate::host::{hostname, nonce, pid_alive};
+
 pub const HEARTBEAT: Duration = Duration::from_secs(5);
 pub const STALE_AFTER: Duration = Duration::from_secs(60);
-
-pub fn nonce() -> String {
-    static COUNTER: AtomicU64 = AtomicU64::new(0);
-    let t = SystemTime::now()
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    let c = COUNTER.fetch_add(1, Ordering::Relaxed);
-    let h = blake3::hash(format!("{t}-{}-{c}", std::process::id()).as_bytes());
-    h.to_hex()[..12].to_string()
-}
-
-pub fn pid_alive(pid: i32) -> bool {
-    // SAFETY: kill with signal 0 only checks for existence and permission.
-    let rc = unsafe { libc::kill(pid, 0) };
-    rc == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
-}
 
 fn held() -> &'static Mutex<HashSet<PathBuf>> {
     static HELD: OnceLock<Mutex<HashSet<PathBuf>>> = OnceLock::new();
@@ -101,7 +86,7 @@ fn is_stale(path: &Path, content: &str) -> bool {
         .ok()
         .and_then(|m| SystemTime::now().duration_since(m).ok());
     match owner(content) {
-        Some((host, pid)) if host == crate::store::hostname() && !pid_alive(pid) => return true,
+        Some((host, pid)) if host == hostname() && !pid_alive(pid) => return true,
         Some(_) => {}
         // Not a lock this runner wrote (garbage, a truncated copy): nobody holds it. A second's
         // grace covers a lock caught between its creation and its one write.
@@ -119,12 +104,7 @@ const SAY_WAITING_AFTER: Duration = Duration::from_secs(2);
 /// Takes the lock at `path`, waiting while a live process holds it, taking over a stale one,
 /// and returning early when `done()` says the work was finished by the holder.
 pub fn acquire(path: &Path, cancel: &AtomicBool, done: impl Fn() -> bool) -> Result<Acquired> {
-    let content = format!(
-        "{} {} {}\n",
-        crate::store::hostname(),
-        std::process::id(),
-        nonce()
-    );
+    let content = format!("{} {} {}\n", hostname(), std::process::id(), nonce());
     let mut wait = Duration::from_millis(5);
     let started = std::time::Instant::now();
     let mut said = false;

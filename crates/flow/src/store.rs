@@ -21,6 +21,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::host::hostname;
 use crate::key::{Hash, Outputs};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -200,17 +201,6 @@ impl std::fmt::Display for Damage {
 #[derive(Debug, Clone)]
 pub struct Store {
     pub root: PathBuf,
-}
-
-pub fn hostname() -> String {
-    let mut buf = [0u8; 256];
-    // SAFETY: gethostname writes at most buf.len() bytes into buf.
-    let rc = unsafe { libc::gethostname(buf.as_mut_ptr() as *mut libc::c_char, buf.len()) };
-    if rc != 0 {
-        return "unknown".into();
-    }
-    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
-    String::from_utf8_lossy(&buf[..end]).into_owned()
 }
 
 pub fn now_ms() -> u128 {
@@ -474,7 +464,7 @@ impl Store {
             let Some(t) = TempName::parse(&name) else {
                 continue;
             };
-            if t.host == host && t.pid > 0 && !crate::nodelock::pid_alive(t.pid) {
+            if t.host == host && t.pid > 0 && !crate::host::pid_alive(t.pid) {
                 let p = e.path();
                 let _ = make_writable_tree(&p);
                 if p.is_dir() {
@@ -524,7 +514,7 @@ impl TempName {
             kind,
             host: hostname(),
             pid: std::process::id() as i32,
-            nonce: crate::nodelock::nonce(),
+            nonce: crate::host::nonce(),
         }
     }
 

@@ -498,7 +498,7 @@ fn stale_lock_of_dead_process_is_taken_over() {
     dead.wait().unwrap();
     std::fs::write(
         store.lock_path(&key),
-        format!("{} {pid} deadbeef\n", flow::store::hostname()),
+        format!("{} {pid} deadbeef\n", flow::host::hostname()),
     )
     .unwrap();
     p.take_runs();

@@ -3,7 +3,13 @@
 //! With `--json` each figure is one line `{"bench","case","metric","value","unit"}`; without, the
 //! same figures as a table. Run them from a release build.
 
+mod figure;
+mod plan;
+mod reliability;
+
 use std::time::Instant;
+
+pub use figure::{print, Figure};
 
 use anyhow::{bail, Result};
 use clap::Args;
@@ -11,9 +17,10 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Args)]
 pub struct BenchArgs {
-    /// Which benchmark: noop, edt, render, train-step, field-eval, navfn, plan, crash-soak,
-    /// corruption, concurrency.
-    pub name: String,
+    /// Which benchmark.
+    #[arg(value_enum)]
+    pub name: Bench,
+    /// One JSON object per figure and line.
     #[arg(long)]
     pub json: bool,
     /// crash-soak: SIGKILLs to deliver.
@@ -30,66 +37,46 @@ pub struct BenchArgs {
     pub case: Option<String>,
 }
 
-pub struct Figure {
-    pub case: String,
-    pub metric: &'static str,
-    pub value: f64,
-    pub unit: &'static str,
-}
-
-impl Figure {
-    pub fn new(
-        case: impl Into<String>,
-        metric: &'static str,
-        value: f64,
-        unit: &'static str,
-    ) -> Figure {
-        Figure {
-            case: case.into(),
-            metric,
-            value,
-            unit,
-        }
-    }
-}
-
-pub fn print(bench: &str, figures: &[Figure], json: bool) {
-    if json {
-        for f in figures {
-            println!(
-                "{}",
-                serde_json::json!({"bench": bench, "case": f.case, "metric": f.metric, "value": f.value, "unit": f.unit})
-            );
-        }
-    } else {
-        println!(
-            "{:<10} {:<22} {:<18} {:>14} unit",
-            "bench", "case", "metric", "value"
-        );
-        for f in figures {
-            println!(
-                "{:<10} {:<22} {:<18} {:>14.3} {}",
-                bench, f.case, f.metric, f.value, f.unit
-            );
-        }
-    }
+/// The benchmarks `npf bench` runs.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Bench {
+    /// The runner's own overhead: 1,000 no-op nodes in 10 layers.
+    Noop,
+    /// Signed EDT throughput on one thread, random masks of several sizes.
+    Edt,
+    /// Render throughput (views/s) on the bundled scenes.
+    Render,
+    /// One Adam step of ψ's gradient losses on 16,384 points, by width (`--case W=128`).
+    TrainStep,
+    /// ψ and ∇ψ for the planner's small batches.
+    FieldEval,
+    /// Dijkstra on a 120 × 100 × 80 grid and the 3D distance transform.
+    Navfn,
+    /// Planning queries on a computed study's fields (median ms per query).
+    Plan,
+    /// SIGKILLs at random moments of a run; the store must verify after each.
+    CrashSoak,
+    /// Injected blob and record faults: detected, recomputed, never used.
+    Corruption,
+    /// Several runners on one store: each node computed once.
+    Concurrency,
 }
 
 pub fn run(b: BenchArgs) -> Result<i32> {
-    let figures = match b.name.as_str() {
-        "noop" => noop()?,
-        "edt" => edt(),
-        "render" => render()?,
-        "train-step" => train_step(b.case.as_deref()),
-        "field-eval" => field_eval(),
-        "navfn" => navfn(),
-        "plan" => crate::bench_plan::plan(&stages::registry())?,
-        "crash-soak" => crate::reliability::crash_soak(b.kills, b.seed)?,
-        "corruption" => crate::reliability::corruption(b.faults, b.seed)?,
-        "concurrency" => crate::reliability::concurrency()?,
-        other => bail!("unknown benchmark `{other}` (benchmarks: noop, edt, render, train-step, field-eval, navfn, plan, crash-soak, corruption, concurrency)"),
+    let figures = match b.name {
+        Bench::Noop => noop()?,
+        Bench::Edt => edt(),
+        Bench::Render => render()?,
+        Bench::TrainStep => train_step(b.case.as_deref()),
+        Bench::FieldEval => field_eval(),
+        Bench::Navfn => navfn(),
+        Bench::Plan => plan::plan(&stages::registry())?,
+        Bench::CrashSoak => reliability::crash_soak(b.kills, b.seed)?,
+        Bench::Corruption => reliability::corruption(b.faults, b.seed)?,
+        Bench::Concurrency => reliability::concurrency()?,
     };
-    print(&b.name, &figures, b.json);
+    let name = clap::ValueEnum::to_possible_value(&b.name).expect("no skipped variants");
+    print(name.get_name(), &figures, b.json);
     Ok(0)
 }
 

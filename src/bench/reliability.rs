@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 
-use crate::bench::Figure;
+use super::Figure;
 
 struct Scratch(PathBuf);
 impl Scratch {
@@ -368,7 +368,7 @@ pub fn concurrency() -> Result<Vec<Figure>> {
         if let Some(k) = n.get("key").and_then(|k| k.as_str()) {
             std::fs::write(
                 st.lock_path(k),
-                format!("{} {pid} stale-test\n", flow::store::hostname()),
+                format!("{} {pid} stale-test\n", flow::host::hostname()),
             )?;
         }
     }

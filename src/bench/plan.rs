@@ -7,7 +7,7 @@
 use anyhow::{Context, Result};
 use flow::results::Results;
 
-use crate::bench::Figure;
+use super::Figure;
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
     v.sort_by(f64::total_cmp);
