@@ -1,0 +1,277 @@
+use super::*;
+
+fn grid(n: usize) -> Grid {
+    Grid {
+        origin: [0.0; 3],
+        voxel: 0.01,
+        dims: [n, n, n],
+    }
+}
+
+#[test]
+fn boundary_of_a_thresholded_sphere_density_is_its_surface_within_a_voxel() {
+    let g = grid(40);
+    let c = g.centre(20, 20, 20);
+    let r = 0.12;
+    // A smooth density that is high inside the sphere.
+    let sigma = |p: Point3<f64>| 50.0 / (1.0 + ((p - c).norm() - r).exp().powi(40));
+    let occ: Vec<bool> = (0..g.len())
+        .map(|n| {
+            let [i, j, k] = g.ijk(n);
+            sigma(g.centre(i, j, k)) > 25.0
+        })
+        .collect();
+    let surf = boundary_voxels(&g, &occ);
+    assert!(surf.len() > 100);
+    for s in &surf {
+        let d = ((g.centre(s[0], s[1], s[2]) - c).norm() - r).abs();
+        assert!(d <= g.voxel + 1e-9, "sample {s:?} is {d} m off the surface");
+    }
+    // Every point of the true surface has a sample within a voxel (1.1: diagonal steps).
+    let mut rng = crate::rng::Rng::new(2);
+    for _ in 0..500 {
+        let q = c + rng.unit_vector() * r;
+        let near = surf
+            .iter()
+            .map(|s| (g.centre(s[0], s[1], s[2]) - q).norm())
+            .fold(f64::INFINITY, f64::min);
+        assert!(near <= 1.1 * g.voxel, "{near}");
+    }
+}
+
+#[test]
+fn edt_3d_matches_brute_force() {
+    let g = grid(9);
+    let mut feat = vec![false; g.len()];
+    for &n in &[5usize, 100, 333, 700] {
+        feat[n] = true;
+    }
+    let d = squared_edt_3d(&feat, g.dims);
+    for n in 0..g.len() {
+        let a = g.ijk(n);
+        let best = (0..g.len())
+            .filter(|&m| feat[m])
+            .map(|m| {
+                let b = g.ijk(m);
+                (0..3)
+                    .map(|x| (a[x] as f32 - b[x] as f32).powi(2))
+                    .sum::<f32>()
+            })
+            .fold(f32::INFINITY, f32::min);
+        assert_eq!(d[n], best, "voxel {a:?}");
+    }
+}
+
+#[test]
+fn inflating_a_sphere_by_r_gives_a_sphere_of_radius_plus_r() {
+    let g = grid(41);
+    let c = g.centre(20, 20, 20);
+    let occ: Vec<bool> = (0..g.len())
+        .map(|n| {
+            let [i, j, k] = g.ijk(n);
+            (g.centre(i, j, k) - c).norm() <= 0.06
+        })
+        .collect();
+    let d2 = squared_edt_3d(&occ, g.dims);
+    let r = 0.07;
+    for n in 0..g.len() {
+        let [i, j, k] = g.ijk(n);
+        let dist_c = (g.centre(i, j, k) - c).norm();
+        let blocked = (d2[n] as f64).sqrt() * g.voxel <= r;
+        // Exact up to the voxelisation of the sphere itself (half a voxel diagonal).
+        if dist_c < 0.13 - 0.009 {
+            assert!(blocked, "{dist_c}");
+        }
+        if dist_c > 0.13 + 0.009 {
+            assert!(!blocked, "{dist_c}");
+        }
+    }
+}
+
+/// Free space on a 30³ grid but for a wall at i = 15 with a gap at j ≥ 22.
+fn wall_with_gap(g: &Grid) -> Vec<bool> {
+    (0..g.len())
+        .map(|n| {
+            let [i, j, _] = g.ijk(n);
+            !(i == 15 && j < 22)
+        })
+        .collect()
+}
+
+#[test]
+fn geodesic_distance_bounds_and_no_spurious_minimum() {
+    let g = grid(30);
+    let free = wall_with_gap(&g);
+    let start = [5, 5, 15];
+    let d = dijkstra(&free, &g, start);
+    let s = g.centre(5, 5, 15);
+    for n in 0..g.len() {
+        if !free[n] {
+            assert!(d[n].is_infinite());
+            continue;
+        }
+        let [i, j, k] = g.ijk(n);
+        let e = (g.centre(i, j, k) - s).norm() as f32;
+        assert!(
+            d[n] >= e - 1e-5,
+            "D below the Euclidean distance at {:?}",
+            [i, j, k]
+        );
+        if i < 15 {
+            // Same side of the wall: open space, within the 26-neighbourhood metrication bound.
+            assert!(d[n] <= e * 1.13 + 1e-5, "{} vs {e}", d[n]);
+        }
+        // Every free voxel but the start has a neighbour with smaller D.
+        if n != g.idx(start[0], start[1], start[2]) {
+            let mut lower = false;
+            for di in -1i32..=1 {
+                for dj in -1i32..=1 {
+                    for dk in -1i32..=1 {
+                        let (a, b, c) = (i as i32 + di, j as i32 + dj, k as i32 + dk);
+                        if a >= 0 && b >= 0 && c >= 0 && a < 30 && b < 30 && c < 30 {
+                            let m = g.idx(a as usize, b as usize, c as usize);
+                            if d[m] < d[n] {
+                                lower = true;
+                            }
+                        }
+                    }
+                }
+            }
+            assert!(lower, "local minimum at {:?}", [i, j, k]);
+        }
+    }
+    // Behind the wall the path bends through the gap: longer than straight.
+    let behind = g.idx(25, 5, 15);
+    assert!(d[behind] > (g.centre(25, 5, 15) - s).norm() as f32 * 1.3);
+}
+
+#[test]
+fn fast_marching_is_close_to_euclidean_in_open_space_and_bends_round_walls() {
+    let g = grid(40);
+    let open = vec![true; g.len()];
+    let start = [20, 20, 20];
+    let s = g.centre(20, 20, 20);
+    let (fm, dj) = (fast_marching(&open, &g, start), dijkstra(&open, &g, start));
+    let (mut worst_fm, mut worst_dj) = (0f64, 0f64);
+    for n in 0..g.len() {
+        let [i, j, k] = g.ijk(n);
+        let e = (g.centre(i, j, k) - s).norm();
+        if e < 0.1 {
+            continue;
+        }
+        worst_fm = worst_fm.max((fm[n] as f64 - e).abs() / e);
+        worst_dj = worst_dj.max((dj[n] as f64 - e).abs() / e);
+        // First-order FMM from a point source overestimates, never by more than ~1.5 voxels
+        // at this range.
+        assert!(fm[n] as f64 >= e - 1e-4, "{} vs {e}", fm[n]);
+    }
+    // More isotropic than the 26-neighbourhood Dijkstra (measured: worst relative error
+    // beyond 10 voxels 5.8 % against 12.8 %).
+    assert!(
+        worst_fm < 0.07 && worst_fm < 0.5 * worst_dj,
+        "fmm {worst_fm}, dijkstra {worst_dj}"
+    );
+    // A wall with a gap: blocked voxels stay infinite, the far side is reached round it,
+    // and every free voxel but the start has a 6-neighbour with smaller D.
+    let g = grid(30);
+    let free = wall_with_gap(&g);
+    let d = fast_marching(&free, &g, [5, 5, 15]);
+    let behind = g.idx(25, 5, 15);
+    assert!(d[behind] > (g.centre(25, 5, 15) - g.centre(5, 5, 15)).norm() as f32 * 1.3);
+    for n in 0..g.len() {
+        if !free[n] {
+            assert!(d[n].is_infinite());
+            continue;
+        }
+        assert!(d[n].is_finite());
+        if n == g.idx(5, 5, 15) {
+            continue;
+        }
+        let [i, j, k] = g.ijk(n);
+        let mut lower = false;
+        for (a, b, c) in [
+            (i as i32 - 1, j as i32, k as i32),
+            (i as i32 + 1, j as i32, k as i32),
+            (i as i32, j as i32 - 1, k as i32),
+            (i as i32, j as i32 + 1, k as i32),
+            (i as i32, j as i32, k as i32 - 1),
+            (i as i32, j as i32, k as i32 + 1),
+        ] {
+            if a >= 0 && b >= 0 && c >= 0 && a < 30 && b < 30 && c < 30 {
+                lower |= d[g.idx(a as usize, b as usize, c as usize)] < d[n];
+            }
+        }
+        assert!(lower, "local minimum at {:?}", [i, j, k]);
+    }
+}
+
+#[test]
+fn hull_of_a_box_contains_it_and_shrinks_with_more_views() {
+    use crate::camera::Camera;
+    let g = Grid {
+        origin: [-0.15, -0.15, 0.0],
+        voxel: 0.01,
+        dims: [31, 31, 25],
+    };
+    let inside = |p: &Point3<f64>| p.x.abs() <= 0.05 && p.y.abs() <= 0.03 && p.z <= 0.1;
+    let mut excess = Vec::new();
+    for views in [4usize, 12, 36] {
+        let cams: Vec<Camera> = (0..views)
+            .map(|v| {
+                let a = v as f64 * 2.0 * std::f64::consts::PI / views as f64;
+                let el: f64 = if v % 2 == 0 { 0.5 } else { 1.0 };
+                Camera::look_at(
+                    Point3::new(
+                        0.6 * el.cos() * a.cos(),
+                        0.6 * el.cos() * a.sin(),
+                        0.05 + 0.6 * el.sin(),
+                    ),
+                    Point3::new(0.0, 0.0, 0.05),
+                    64,
+                    64,
+                    60.0,
+                )
+                .unwrap()
+            })
+            .collect();
+        // Masks by ray casting the box analytically (sampling along each pixel ray).
+        let masks: Vec<Vec<bool>> = cams
+            .iter()
+            .map(|c| {
+                (0..c.h)
+                    .flat_map(|v| (0..c.w).map(move |u| (u, v)))
+                    .map(|(u, v)| {
+                        let (o, d) = c.ray(u, v);
+                        (0..400).any(|s| inside(&(o + d * (s as f64 * 0.003))))
+                    })
+                    .collect()
+            })
+            .collect();
+        let occ = carve(&g, &cams, &masks);
+        let mut extra = 0;
+        for n in 0..g.len() {
+            let [i, j, k] = g.ijk(n);
+            let p = g.centre(i, j, k);
+            // Voxel centres on the surface itself project onto mask boundaries, where pixel
+            // sampling decides: check the ones at least half a voxel inside.
+            let deep = p.x.abs() <= 0.045 && p.y.abs() <= 0.025 && p.z <= 0.095;
+            if deep {
+                assert_ne!(
+                    occ[n],
+                    0,
+                    "true box voxel {:?} carved away with {views} views",
+                    [i, j, k]
+                );
+            }
+            if inside(&p) {
+            } else if occ[n] != 0 {
+                extra += 1;
+            }
+        }
+        excess.push(extra);
+    }
+    assert!(
+        excess[0] > excess[1] && excess[1] >= excess[2],
+        "excess should fall with views: {excess:?}"
+    );
+}
