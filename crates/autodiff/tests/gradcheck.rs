@@ -223,30 +223,6 @@ fn structural_ops_match_finite_differences() {
     );
 }
 
-#[test]
-fn transmittance_weights_match_finite_differences() {
-    // w_i = exp(-Σ_{j<i} σ_j δ) (1 - exp(-σ_i δ)): the volume-rendering weights.
-    let mut r = Rng::new(3);
-    let sigma = rand_mat(&mut r, 8, 1, 0.1, 3.0);
-    check(
-        "weights",
-        vec![sigma],
-        |t, v| {
-            let sd = t.scale(v[0], 0.3);
-            let cum = t.segment_cumsum_excl(sd, 4);
-            let neg = t.scale(cum, -1.0);
-            let trans = t.exp(neg);
-            let nsd = t.scale(sd, -1.0);
-            let e = t.exp(nsd);
-            let ne = t.scale(e, -1.0);
-            let alpha = t.add_scalar(ne, 1.0);
-            t.mul(trans, alpha)
-        },
-        1e-3,
-        3e-3,
-    );
-}
-
 fn mlp_setup(width: usize, seed: u64) -> (ParamSet, Mlp) {
     let mut ps = ParamSet::default();
     let mlp = Mlp::new(

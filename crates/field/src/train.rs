@@ -225,6 +225,20 @@ fn sample_points(
     )
 }
 
+/// The volume-rendering weights of rays of `n` samples `dt` apart, from their densities σ
+/// (R·N × 1): w_i = T_i α_i with T_i = exp(−Σ_{j<i} σ_j dt) and α_i = 1 − exp(−σ_i dt).
+pub fn rendering_weights(t: &mut Tape, sigma: Var, n: usize, dt: f32) -> Var {
+    let sd = t.scale(sigma, dt);
+    let cum = t.segment_cumsum_excl(sd, n);
+    let neg = t.scale(cum, -1.0);
+    let trans = t.exp(neg);
+    let nsd = t.scale(sd, -1.0);
+    let e = t.exp(nsd);
+    let ne = t.scale(e, -1.0);
+    let alpha = t.add_scalar(ne, 1.0);
+    t.mul(trans, alpha)
+}
+
 /// Rendering weights w = T α (R·N × 1) and composited colour (R × 3).
 fn render(
     model: &Model,
@@ -236,15 +250,7 @@ fn render(
     dt: f32,
 ) -> (Var, Var) {
     let (sigma, rgb) = model.density_colour(t, vars, pts, dirs);
-    let sd = t.scale(sigma, dt);
-    let cum = t.segment_cumsum_excl(sd, n);
-    let neg = t.scale(cum, -1.0);
-    let trans = t.exp(neg);
-    let nsd = t.scale(sd, -1.0);
-    let e = t.exp(nsd);
-    let ne = t.scale(e, -1.0);
-    let alpha = t.add_scalar(ne, 1.0);
-    let w = t.mul(trans, alpha);
+    let w = rendering_weights(t, sigma, n, dt);
     let wb = t.broadcast_cols(w, 3);
     let wc = t.mul(wb, rgb);
     let colour = t.segment_sum(wc, n);

@@ -371,3 +371,49 @@ fn fused_evaluator_matches_the_tape() {
         }
     }
 }
+
+#[test]
+fn rendering_weights_telescope_and_match_finite_differences() {
+    use autodiff::{Mat, Tape};
+    // Two rays of four samples; densities as the field would give them.
+    let sigma: Vec<f32> = vec![0.1, 2.0, 0.5, 3.0, 1.2, 0.0, 4.0, 0.3];
+    let (n, dt) = (4, 0.3f32);
+    let weights = |s: &[f32]| -> Vec<f32> {
+        let mut t = Tape::new();
+        let v = t.leaf(Mat::from_vec(s.len(), 1, s.to_vec()));
+        let w = field::train::rendering_weights(&mut t, v, n, dt);
+        t.val(w).d.clone()
+    };
+    // Independent truth: the weights of a ray sum to 1 − exp(−Σ σ dt) (they telescope).
+    let w = weights(&sigma);
+    for ray in 0..2 {
+        let sum: f32 = w[ray * n..(ray + 1) * n].iter().sum();
+        let total: f32 = sigma[ray * n..(ray + 1) * n].iter().sum::<f32>() * dt;
+        assert!(
+            (sum - (1.0 - (-total).exp())).abs() < 1e-6,
+            "ray {ray}: {sum}"
+        );
+    }
+    // The tape's gradient of Σ c_i w_i against central differences.
+    let c: Vec<f32> = (0..sigma.len()).map(|i| 0.3 + 0.1 * i as f32).collect();
+    let mut t = Tape::new();
+    let v = t.leaf(Mat::from_vec(sigma.len(), 1, sigma.clone()));
+    let w = field::train::rendering_weights(&mut t, v, n, dt);
+    let cv = t.leaf(Mat::from_vec(c.len(), 1, c.clone()));
+    let prod = t.mul(w, cv);
+    let loss = t.sum(prod);
+    let g = t.backward(loss).get(v).unwrap().d.clone();
+    let f = |s: &[f32]| -> f64 { weights(s).iter().zip(&c).map(|(a, b)| (a * b) as f64).sum() };
+    for i in 0..sigma.len() {
+        let h = 1e-3;
+        let (mut p, mut m) = (sigma.clone(), sigma.clone());
+        p[i] += h;
+        m[i] -= h;
+        let fd = (f(&p) - f(&m)) / (2.0 * h as f64);
+        assert!(
+            (fd - g[i] as f64).abs() < 2e-3,
+            "σ[{i}]: tape {}, finite difference {fd}",
+            g[i]
+        );
+    }
+}
