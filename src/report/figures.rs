@@ -146,8 +146,7 @@ fn trajectories(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result
         let Some(exec) = res.input(audit, "trajectories").and_then(|n| res.get(n)) else {
             continue;
         };
-        let ex: stages::execute::ExecutedJson =
-            serde_json::from_str(&exec.files.read_string("executed.json")?)?;
+        let ex = stages::artifacts::read_executed(&exec.files)?;
         for t in &ex.trials {
             paths.push((
                 method.clone(),
@@ -316,7 +315,7 @@ fn potential(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<Op
     };
     let model = stages::train::load_model(&mf.files)?;
     let nav: stages::navfn::NavfnJson = serde_json::from_str(&nf.files.read_string("navfn.json")?)?;
-    let (dims, d) = geom::io::decode_npy_f32(&nf.files.read("navfn.npy")?, "navfn.npy", 3)?;
+    let (dims, d) = stages::artifacts::read_navfn(&nf.files)?;
     let grid = &nav.grid;
     let k = nav.goal_voxel[2];
     let z = grid.centre(0, 0, k).z;
@@ -438,8 +437,7 @@ fn losses(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<Vec<F
     // One figure per scene (the first training run); ablations differ in their bars instead.
     for (row, t) in trains.into_iter().take(1) {
         let Some(tf) = res.get(t) else { continue };
-        let rep: field::train::TrainReport =
-            serde_json::from_str(&tf.files.read_string("train.json")?)?;
+        let rep = stages::artifacts::read_train_report(&tf.files)?;
         let curves: Vec<(&String, &Vec<f32>)> = rep
             .curves
             .iter()

@@ -155,17 +155,7 @@ pub struct Collected {
     pub nodes: BTreeMap<(String, String, String, String), Vec<NodeIndex>>,
     pub missing: Vec<String>,
     /// The reconstructions the study's RRT*-on-recon rows planned on, by node name.
-    pub recons: BTreeMap<String, ReconFigures>,
-}
-
-/// `recon.json`'s figures against the ground truth.
-#[derive(Debug, Clone, serde::Deserialize)]
-pub struct ReconFigures {
-    pub samples: usize,
-    pub chamfer_m: f64,
-    pub true_surface_within_2cm: f64,
-    #[serde(default)]
-    pub meets_2cm_80pct: bool,
+    pub recons: BTreeMap<String, stages::artifacts::ReconJson>,
 }
 
 fn split(m: &MeanStd) -> (Option<f64>, Option<f64>) {
@@ -196,8 +186,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             missing.push(ctx.plan.node(t.node).name.clone());
             continue;
         };
-        let audit: AuditJson = serde_json::from_str(&f.files.read_string("audit.json")?)
-            .with_context(|| format!("audit.json of `{}`", f.record.name))?;
+        let audit: AuditJson = stages::artifacts::read_audit(&f.files)?;
         let key = (
             t.scene.clone().unwrap_or_default(),
             audit.method.clone(),
@@ -221,8 +210,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             .filter(|r| !recons.contains_key(&ctx.plan.node(*r).name))
         {
             if let Some(rf) = res.get(r) {
-                let fig: ReconFigures = serde_json::from_str(&rf.files.read_string("recon.json")?)
-                    .with_context(|| format!("recon.json of `{}`", rf.record.name))?;
+                let fig = stages::artifacts::read_recon(&rf.files)?;
                 recons.insert(ctx.plan.node(r).name.clone(), fig);
             }
         }
@@ -237,12 +225,13 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             }
             if ctx.plan.node(p).stage == "plan_npf" {
                 if let Some(tf) = res.upstream(p, &["train"]).and_then(|n| res.get(n)) {
-                    let tj: serde_json::Value =
-                        serde_json::from_str(&tf.files.read_string("train.json")?)?;
-                    let g = |k: &str| tj.get(k).and_then(|g| g.as_f64());
+                    let tr = stages::artifacts::read_train_report(&tf.files)?;
                     grad_q.insert(
                         key.clone(),
-                        (g("grad_alignment"), g("grad_alignment_position")),
+                        (
+                            Some(stages::artifacts::as_written(tr.grad_alignment)),
+                            Some(stages::artifacts::as_written(tr.grad_alignment_position)),
+                        ),
                     );
                 }
             }

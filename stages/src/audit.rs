@@ -3,11 +3,12 @@
 //! executed protocol) or `plans.json` directly (the planning-only protocol: the dense planned
 //! path, no executor, no joint states).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use flow::{StageCtx, TypedStage};
 use geom::audit::{audit_trial, Band, TrialAudit};
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts;
 use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -130,10 +131,8 @@ impl TypedStage for Audit {
         let goal = crate::grasp::read_grasp(ctx.input("grasp")?)?.tcp_pose();
         let input = ctx.input("trajectories")?;
         let (method, protocol, trials): (String, &str, Vec<TrialAudit>) =
-            if input.files.contains_key("executed.json") {
-                let ex: crate::execute::ExecutedJson =
-                    serde_json::from_str(&input.read_string("executed.json")?)
-                        .context("executed.json")?;
+            if input.files.contains_key(artifacts::EXECUTED) {
+                let ex = artifacts::read_executed(input)?;
                 let trials = ex
                     .trials
                     .iter()
@@ -154,10 +153,8 @@ impl TypedStage for Audit {
                     })
                     .collect();
                 (ex.method, "executed", trials)
-            } else if input.files.contains_key("plans.json") {
-                let plans: crate::plan_npf::PlansJson =
-                    serde_json::from_str(&input.read_string("plans.json")?)
-                        .context("plans.json")?;
+            } else if input.files.contains_key(artifacts::PLANS) {
+                let plans = artifacts::read_plans(input)?;
                 let trials = plans
                     .plans
                     .iter()
@@ -188,8 +185,8 @@ impl TypedStage for Audit {
             "audit {method} ({protocol}): SR {:.2}, SR_CF {:.2}, executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2}",
             agg.sr, agg.sr_cf, agg.n_exec, agg.n, agg.cf_gt, agg.band_collide, agg.band_graze, agg.band_clear, agg.stall
         );
-        ctx.write_json(
-            "audit.json",
+        artifacts::write_audit(
+            ctx,
             &AuditJson {
                 method,
                 protocol: protocol.into(),

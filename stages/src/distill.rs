@@ -46,7 +46,7 @@ impl TypedStage for Distill {
         let nav_in = ctx.input("navfn")?;
         let meta: crate::navfn::NavfnJson =
             serde_json::from_str(&nav_in.read_string("navfn.json")?)?;
-        let (_, d) = geom::io::decode_npy_f32(&nav_in.read("navfn.npy")?, "navfn.npy", 3)?;
+        let (_, d) = crate::artifacts::read_navfn(nav_in)?;
         let nav = NavField::new(meta.grid.clone(), &d)?;
         // The clearance head's obstacles: navfn's blocked voxels (status 0 in free.npy).
         let blocked = if p.clearance.enabled {

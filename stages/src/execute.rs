@@ -8,7 +8,6 @@ use geom::execute::{execute, ExecConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::common::load_scene;
-use crate::plan_npf::PlansJson;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -41,9 +40,7 @@ impl TypedStage for Execute {
 
     fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, _) = load_scene(ctx)?;
-        let plans: PlansJson =
-            serde_json::from_str(&ctx.input("plans")?.read_string("plans.json")?)
-                .context("plans.json")?;
+        let plans = crate::artifacts::read_plans(ctx.input("plans")?)?;
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let mut trials = Vec::new();
         for plan in &plans.plans {
@@ -79,8 +76,8 @@ impl TypedStage for Execute {
                 executed: e,
             });
         }
-        ctx.write_json(
-            "executed.json",
+        crate::artifacts::write_executed(
+            ctx,
             &ExecutedJson {
                 method: plans.method,
                 trials,

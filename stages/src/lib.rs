@@ -1,6 +1,7 @@
 //! npf's stages, one module per stage: each a thin adapter from input files to the libraries
 //! (`geom`, later `autodiff`) and back to output files. [`registry`] is what the binary offers.
 
+pub mod artifacts;
 pub mod audit;
 pub mod common;
 pub mod distill;

@@ -137,7 +137,7 @@ impl TypedStage for Navfn {
             "navfn: {} free voxels, {reach} reachable, max D {max:.3} m",
             free.iter().filter(|f| **f).count()
         );
-        write_npy_f32(ctx, "navfn.npy", &grid.dims, &marked)?;
+        write_npy_f32(ctx, crate::artifacts::NAVFN, &grid.dims, &marked)?;
         ctx.write("free.npy", &geom::io::encode_npy_u8(&grid.dims, &status)?)?;
         ctx.write_json(
             "navfn.json",

@@ -146,8 +146,8 @@ impl TypedStage for PlanNpf {
             "plan_npf: {reached}/{} reached; median {median:.2} ms per query",
             results.len()
         );
-        ctx.write_json(
-            "plans.json",
+        crate::artifacts::write_plans(
+            ctx,
             &PlansJson {
                 method: p.method.clone(),
                 plans: results.into_iter().map(|r| r.0).collect(),

@@ -221,6 +221,20 @@ impl TypedStage for Recon {
         }
         let flat: Vec<f32> = surface.iter().flatten().map(|&x| x as f32).collect();
         write_npy_f32(ctx, "surface_points.npy", &[surface.len(), 3], &flat)?;
-        ctx.write_json("recon.json", &serde_json::json!({"grid": grid, "threshold": p.threshold, "samples": surface.len(), "chamfer_m": chamfer, "true_surface_within_2cm": within, "meets_2cm_80pct": usable}))
+        crate::artifacts::write_recon(
+            ctx,
+            &crate::artifacts::ReconJson {
+                chamfer_m: chamfer,
+                grid: crate::artifacts::ReconGrid {
+                    dims: grid.dims,
+                    origin: grid.origin,
+                    voxel: grid.voxel,
+                },
+                meets_2cm_80pct: usable,
+                samples: surface.len(),
+                threshold: p.threshold as f64,
+                true_surface_within_2cm: within,
+            },
+        )
     }
 }

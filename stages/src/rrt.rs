@@ -117,8 +117,8 @@ impl TypedStage for PlanRrt {
             "iters_per_s",
             (p.rrt.iterations * starts.len()) as f64 / total_s.max(1e-9),
         );
-        ctx.write_json(
-            "plans.json",
+        crate::artifacts::write_plans(
+            ctx,
             &PlansJson {
                 method: p.method.clone(),
                 plans,

@@ -142,7 +142,7 @@ impl TypedStage for Train {
         ctx.metric("train_seconds", secs);
         ctx.metric("ms_per_step", secs * 1e3 / report.steps.max(1) as f64);
         write_model(ctx, &model)?;
-        ctx.write_json("train.json", &report)
+        ctx.write_json(crate::artifacts::TRAIN_REPORT, &report)
     }
 }
 

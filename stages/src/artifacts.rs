@@ -1,0 +1,103 @@
+//! The files stages hand to each other and to the report: their names and typed readers and
+//! writers, in one place, so that a producer and its consumers cannot disagree on a name or a
+//! schema. Each error names the node and the file. (Formats: `docs/formats.md`.)
+
+use anyhow::{Context, Result};
+use flow::{InputFiles, StageCtx};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::audit::AuditJson;
+use crate::execute::ExecutedJson;
+use crate::plan_npf::PlansJson;
+
+/// plan_npf and plan_rrt: per start the status, the dense path and the waypoints.
+pub const PLANS: &str = "plans.json";
+/// execute: per start the joint states and TCP poses, or the refusal.
+pub const EXECUTED: &str = "executed.json";
+/// audit: per trial and aggregated figures.
+pub const AUDIT: &str = "audit.json";
+/// recon: the reconstruction's figures against the ground truth.
+pub const RECON: &str = "recon.json";
+/// navfn: D on the grid (f32, −1 where blocked or unreachable).
+pub const NAVFN: &str = "navfn.npy";
+/// train: loss curves, validation PSNR and gradient alignment.
+pub const TRAIN_REPORT: &str = "train.json";
+
+/// `rel` of `input`, parsed as JSON of type `T`.
+pub fn read_json<T: DeserializeOwned>(input: &InputFiles, rel: &str) -> Result<T> {
+    serde_json::from_str(&input.read_string(rel)?)
+        .with_context(|| format!("{}: {rel}", input.node_name))
+}
+
+pub fn read_plans(input: &InputFiles) -> Result<PlansJson> {
+    read_json(input, PLANS)
+}
+pub fn write_plans(ctx: &StageCtx, plans: &PlansJson) -> Result<()> {
+    ctx.write_json(PLANS, plans)
+}
+
+pub fn read_executed(input: &InputFiles) -> Result<ExecutedJson> {
+    read_json(input, EXECUTED)
+}
+pub fn write_executed(ctx: &StageCtx, executed: &ExecutedJson) -> Result<()> {
+    ctx.write_json(EXECUTED, executed)
+}
+
+pub fn read_audit(input: &InputFiles) -> Result<AuditJson> {
+    read_json(input, AUDIT)
+}
+pub fn write_audit(ctx: &StageCtx, audit: &AuditJson) -> Result<()> {
+    ctx.write_json(AUDIT, audit)
+}
+
+pub fn read_train_report(input: &InputFiles) -> Result<field::train::TrainReport> {
+    read_json(input, TRAIN_REPORT)
+}
+
+/// An f32 of a report as the decimal its file shows (f32s print in their shortest form; the
+/// plain widening would add digits the figure never had: 0.8711047 → 0.8711047172546387).
+pub fn as_written(x: f32) -> f64 {
+    x.to_string().parse().unwrap_or(x as f64)
+}
+
+/// The grid of a reconstruction (fields in the order they have always been written).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ReconGrid {
+    pub dims: [usize; 3],
+    pub origin: [f64; 3],
+    pub voxel: f64,
+}
+
+/// `recon.json`. Fields in alphabetical order: the order the file has always had, so its bytes
+/// (and every key below it) are unchanged.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct ReconJson {
+    /// Mean of the two directed nearest-surface distances (m).
+    pub chamfer_m: f64,
+    pub grid: ReconGrid,
+    /// Chamfer ≤ 2 cm and ≥ 80 % of the true surface within 2 cm.
+    pub meets_2cm_80pct: bool,
+    /// Surface samples of the reconstruction.
+    pub samples: usize,
+    /// The density threshold (1/m): the params' f32, widened (as the file has always held it).
+    pub threshold: f64,
+    /// Share of the ground-truth surface samples within 2 cm of the reconstruction.
+    pub true_surface_within_2cm: f64,
+}
+
+pub fn read_recon(input: &InputFiles) -> Result<ReconJson> {
+    read_json(input, RECON)
+}
+pub fn write_recon(ctx: &StageCtx, recon: &ReconJson) -> Result<()> {
+    ctx.write_json(RECON, recon)
+}
+
+/// D on the navigation function's grid: dims and values.
+pub fn read_navfn(input: &InputFiles) -> Result<(Vec<usize>, Vec<f32>)> {
+    geom::io::decode_npy_f32(
+        &input.read(NAVFN)?,
+        &format!("{}: {NAVFN}", input.node_name),
+        3,
+    )
+}
