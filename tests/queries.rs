@@ -66,7 +66,8 @@ fn output_path(dir: &Path, node: &str, rel: &str) -> PathBuf {
         .lines()
         .find(|l| l.split_whitespace().next() == Some(rel))
         .unwrap_or_else(|| panic!("{node} has no {rel}: {listing}"));
-    PathBuf::from(line.split_whitespace().nth(1).unwrap())
+    // `show` prints paths as the store names them (relative to the project when it is).
+    dir.join(line.split_whitespace().nth(1).unwrap())
 }
 
 fn read_json(p: &Path) -> serde_json::Value {
