@@ -11,12 +11,14 @@ use serde_json::json;
 pub enum Ur10Cmd {
     /// Forward kinematics: J1..J6 (rad) -> flange pose and every joint origin.
     Fk {
-        #[arg(allow_negative_numbers = true, num_args = 6)]
+        /// The six joint angles (rad), base to wrist 3.
+        #[arg(allow_negative_numbers = true, num_args = 6, required = true, value_names = ["J1", "J2", "J3", "J4", "J5", "J6"])]
         joints: Vec<f64>,
     },
     /// Inverse kinematics: X Y Z QW QX QY QZ -> all solutions (up to 8).
     Ik {
-        #[arg(allow_negative_numbers = true, num_args = 7)]
+        /// The flange pose in the base frame: position (m) and unit quaternion.
+        #[arg(allow_negative_numbers = true, num_args = 7, required = true, value_names = ["X", "Y", "Z", "QW", "QX", "QY", "QZ"])]
         pose: Vec<f64>,
     },
 }

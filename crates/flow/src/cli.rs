@@ -53,6 +53,7 @@ pub enum Executor {
 pub enum Command {
     /// Run studies (default: the pipeline's default study), using the cache.
     Run {
+        /// Studies to run (the pipeline's `studies`); none: its `default`.
         studies: Vec<String>,
         #[command(flatten)]
         common: Common,
@@ -98,8 +99,10 @@ pub enum Command {
         #[command(flatten)]
         store: StoreArg,
     },
-    /// Cached / stale / missing / pending, per node.
+    /// Per node: cached (in the store), stale (its key changed since the lock), missing (never
+    /// computed), pending (an input is not computed, so its key is not known yet).
     Status {
+        /// Studies to inspect; none: the default study.
         studies: Vec<String>,
         #[command(flatten)]
         common: Common,
@@ -108,14 +111,17 @@ pub enum Command {
     },
     /// The DAG of a study (or of all studies), as text or Graphviz.
     Dag {
+        /// The study; none: every study.
         study: Option<String>,
         #[command(flatten)]
         common: Common,
+        /// Graphviz instead of text (`npf dag --dot | dot -Tsvg`).
         #[arg(long)]
         dot: bool,
     },
     /// Why a node would re-run, compared with the lock.
     Explain {
+        /// A node name (`step[scene=…,variant=…]`) or an unambiguous prefix of one.
         node: String,
         #[command(flatten)]
         common: Common,
@@ -124,6 +130,7 @@ pub enum Command {
     },
     /// A node's record and outputs (by name or key prefix), or a blob (by hash).
     Show {
+        /// A node name or prefix, a key prefix, or a blob hash.
         what: String,
         #[command(flatten)]
         common: Common,
@@ -139,12 +146,14 @@ pub enum Command {
     /// `verify STUDY`: recompute the study without the cache and compare with the lock.
     /// `verify --store [DIR]`: re-hash every blob of a store and check every record.
     Verify {
+        /// The study to recompute from scratch and compare with the lock.
         study: Option<String>,
         #[command(flatten)]
         common: Common,
         /// Check a store (this one, or DIR) instead of a study.
         #[arg(long, num_args = 0..=1)]
         store: Option<Option<PathBuf>>,
+        /// Nodes run in parallel (default: cores).
         #[arg(short = 'j', long, value_parser = positive_jobs)]
         jobs: Option<usize>,
     },
@@ -154,6 +163,7 @@ pub enum Command {
         common: Common,
         #[command(flatten)]
         store: StoreArg,
+        /// List what would be removed, remove nothing.
         #[arg(long)]
         dry_run: bool,
     },
