@@ -49,47 +49,51 @@ pub enum Executor {
     Slurm,
 }
 
+/// `run`'s arguments.
+#[derive(Args, Debug, Clone)]
+pub struct RunArgs {
+    /// Studies to run (the pipeline's `studies`); none: its `default`.
+    pub studies: Vec<String>,
+    #[command(flatten)]
+    pub common: Common,
+    #[command(flatten)]
+    pub store: StoreArg,
+    /// Only nodes of this step or stage (and what they need).
+    #[arg(long)]
+    pub only: Option<String>,
+    /// Nodes run in parallel (default: cores).
+    #[arg(short = 'j', long, value_parser = positive_jobs)]
+    pub jobs: Option<usize>,
+    /// Stop everything at the first failure.
+    #[arg(long)]
+    pub fail_fast: bool,
+    /// Fail if any result differs from pipeline.lock, and leave the lock as it is.
+    #[arg(long)]
+    pub locked: bool,
+    /// Where nodes run.
+    #[arg(long, value_enum, default_value_t = Executor::Local)]
+    pub executor: Executor,
+    /// Skip the binary's after-run step (e.g. writing the study's report).
+    #[arg(long)]
+    pub no_report: bool,
+    /// Slurm: submit and print the job ids, do not wait.
+    #[arg(long)]
+    pub no_wait: bool,
+    /// Slurm: print the batch scripts, submit nothing.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Slurm: the worker command jobs run (default: this executable), whitespace-separated.
+    #[arg(long, env = "FLOW_SLURM_WORKER", hide = true)]
+    pub worker: Option<String>,
+    /// Slurm: seconds between squeue polls.
+    #[arg(long, default_value_t = 1.0)]
+    pub poll: f64,
+}
+
 #[derive(Subcommand, Debug, Clone)]
 pub enum Command {
     /// Run studies (default: the pipeline's default study), using the cache.
-    Run {
-        /// Studies to run (the pipeline's `studies`); none: its `default`.
-        studies: Vec<String>,
-        #[command(flatten)]
-        common: Common,
-        #[command(flatten)]
-        store: StoreArg,
-        /// Only nodes of this step or stage (and what they need).
-        #[arg(long)]
-        only: Option<String>,
-        /// Nodes run in parallel (default: cores).
-        #[arg(short = 'j', long, value_parser = positive_jobs)]
-        jobs: Option<usize>,
-        /// Stop everything at the first failure.
-        #[arg(long)]
-        fail_fast: bool,
-        /// Fail if any result differs from pipeline.lock, and leave the lock as it is.
-        #[arg(long)]
-        locked: bool,
-        /// Where nodes run.
-        #[arg(long, value_enum, default_value_t = Executor::Local)]
-        executor: Executor,
-        /// Skip the binary's after-run step (e.g. writing the study's report).
-        #[arg(long)]
-        no_report: bool,
-        /// Slurm: submit and print the job ids, do not wait.
-        #[arg(long)]
-        no_wait: bool,
-        /// Slurm: print the batch scripts, submit nothing.
-        #[arg(long)]
-        dry_run: bool,
-        /// Slurm: the worker command jobs run (default: this executable), whitespace-separated.
-        #[arg(long, env = "FLOW_SLURM_WORKER", hide = true)]
-        worker: Option<String>,
-        /// Slurm: seconds between squeue polls.
-        #[arg(long, default_value_t = 1.0)]
-        poll: f64,
-    },
+    Run(RunArgs),
     /// Runs one node whose inputs are in the store (what a Slurm job runs).
     ExecNode {
         /// The node's name, as `status` prints it.
@@ -345,116 +349,7 @@ pub fn dispatch_with(
     tool: &Tool,
 ) -> Result<i32> {
     match cmd {
-        Command::Run {
-            studies,
-            common,
-            store,
-            only,
-            jobs,
-            fail_fast,
-            locked,
-            executor,
-            no_report,
-            no_wait,
-            dry_run,
-            worker,
-            poll,
-        } => {
-            if executor == Executor::Local && (no_wait || dry_run) {
-                bail!("--no-wait and --dry-run are for --executor slurm");
-            }
-            let ctx = load(&common, registry)?;
-            let studies = studies_or_default(&ctx, &studies)?;
-            let mut nodes = ctx.plan.nodes_of(&studies)?;
-            if let Some(stage) = &only {
-                nodes = ctx.plan.only_stage(&nodes, stage);
-                if nodes.is_empty() {
-                    bail!(
-                        "no node of step or stage `{stage}` in {}",
-                        studies.join(", ")
-                    );
-                }
-            }
-            let store_arg = store.store.clone();
-            let store = Store::open(&store_dir(&store.store, &common))?;
-            let mut opts = RunOptions {
-                cancel: tool.cancel.clone(),
-                progress: terminal_bars(&common),
-                node_lines: !common.json && !std::io::stderr().is_terminal(),
-                on_result: json_lines(&common),
-                fail_fast,
-                ..Default::default()
-            };
-            if let Some(j) = jobs {
-                opts.jobs = j;
-            }
-            let mut lock = LockFile::read(&ctx.lock_path)?;
-            let report = if executor == Executor::Slurm {
-                let store_path = crate::slurm::absolute(&store_dir(&store_arg, &common))?;
-                let so = crate::slurm::SlurmOptions {
-                    worker: match &worker {
-                        Some(w) => w.split_whitespace().map(str::to_string).collect(),
-                        None => vec![std::env::current_exe()?.to_string_lossy().into_owned()],
-                    },
-                    workdir: std::env::current_dir()?,
-                    pipeline: crate::slurm::absolute(&common.pipeline)?,
-                    store: store_path,
-                    wait: !no_wait,
-                    dry_run,
-                    poll: std::time::Duration::from_secs_f64(poll.max(0.05)),
-                    progress: opts.progress.clone(),
-                    job_prefix: tool.name.to_string(),
-                };
-                let (report, submitted) =
-                    crate::slurm::run(&ctx.plan, &nodes, &store, &lock, &so, &opts.cancel)?;
-                if dry_run {
-                    return Ok(0);
-                }
-                if no_wait {
-                    for s in &submitted {
-                        if common.json {
-                            println!("{}", serde_json::to_string(s)?);
-                        } else {
-                            println!("{} {}", s.job, s.node);
-                        }
-                    }
-                    eprintln!(
-                        "submitted {} jobs ({} cached); the `status` command shows progress",
-                        submitted.len(),
-                        report.count(Status::Cached)
-                    );
-                    return Ok(0);
-                }
-                report
-            } else {
-                execute(&ctx.plan, &nodes, &store, &opts)
-            };
-            // The local executor streamed each result; Slurm's come together at the end.
-            let streamed = executor == Executor::Local;
-            let mut code = print_report(&report, common.json, streamed);
-            if locked {
-                let diffs = lock_diffs(&lock, &report);
-                for d in &diffs {
-                    eprintln!("differs from {}: {d}", ctx.lock_path.display());
-                }
-                if !diffs.is_empty() && code == 0 {
-                    code = 1;
-                }
-            } else {
-                lock.update(&ctx.plan, &report);
-                lock.write(&ctx.lock_path)?;
-            }
-            // Reports are written after failures too: what finished is reported, the rest named.
-            if !no_report && only.is_none() {
-                for s in &studies {
-                    if let Err(e) = hooks.after_run(&ctx, &store, s) {
-                        eprintln!("report of `{s}` not written: {e:#}");
-                        code = code.max(1);
-                    }
-                }
-            }
-            Ok(code)
-        }
+        Command::Run(args) => run(args, registry, hooks, tool),
         Command::ExecNode {
             node,
             common,
@@ -470,109 +365,13 @@ pub fn dispatch_with(
             studies,
             common,
             store,
-        } => {
-            let ctx = load(&common, registry)?;
-            let studies = studies_or_default(&ctx, &studies)?;
-            let nodes = ctx.plan.nodes_of(&studies)?;
-            let store = Store::read_only(&store_dir(&store.store, &common));
-            let lock = LockFile::read(&ctx.lock_path)?;
-            let states = resolve(&ctx.plan, &nodes, &store, &lock);
-            let mut counts: BTreeMap<String, usize> = BTreeMap::new();
-            for st in states.values() {
-                *counts
-                    .entry(format!("{:?}", st.state).to_lowercase())
-                    .or_default() += 1;
-                if common.json {
-                    println!("{}", serde_json::to_string(st)?);
-                } else {
-                    let k = st.key.as_deref().map(|k| &k[..10]).unwrap_or("----------");
-                    println!(
-                        "{:<8} {k}  {}",
-                        format!("{:?}", st.state).to_lowercase(),
-                        st.name
-                    );
-                }
-            }
-            if common.json {
-                println!("{}", serde_json::to_string(&counts)?);
-            } else {
-                println!(
-                    "{}",
-                    counts
-                        .iter()
-                        .map(|(k, v)| format!("{k} {v}"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                );
-            }
-            Ok(0)
-        }
-        Command::Dag { study, common, dot } => {
-            let ctx = load(&common, registry)?;
-            let nodes = match &study {
-                Some(s) => ctx.plan.study_nodes(s)?.to_vec(),
-                None => ctx.plan.all_nodes(),
-            };
-            if dot {
-                println!(
-                    "digraph flow {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];"
-                );
-                for &n in &nodes {
-                    println!("  n{} [label={:?}];", n.index(), ctx.plan.node(n).name);
-                }
-                for &n in &nodes {
-                    for (slot, up) in &ctx.plan.node(n).inputs {
-                        println!("  n{} -> n{} [label={:?}];", up.index(), n.index(), slot);
-                    }
-                }
-                println!("}}");
-            } else {
-                for &n in &nodes {
-                    let node = ctx.plan.node(n);
-                    let ins: Vec<String> = node
-                        .inputs
-                        .iter()
-                        .map(|(s, u)| format!("{s}={}", ctx.plan.node(*u).name))
-                        .collect();
-                    println!(
-                        "{}  <- {}",
-                        node.name,
-                        if ins.is_empty() {
-                            "(source)".to_string()
-                        } else {
-                            ins.join(", ")
-                        }
-                    );
-                }
-                println!("{} nodes", nodes.len());
-            }
-            Ok(0)
-        }
+        } => status(&studies, &common, &store, registry),
+        Command::Dag { study, common, dot } => dag(study.as_deref(), &common, dot, registry),
         Command::Explain {
             node,
             common,
             store,
-        } => {
-            let ctx = load(&common, registry)?;
-            let ix = find_node(&ctx.plan, &node)?;
-            let all = ctx.plan.all_nodes();
-            let store = Store::read_only(&store_dir(&store.store, &common));
-            let lock = LockFile::read(&ctx.lock_path)?;
-            let states = resolve(&ctx.plan, &all, &store, &lock);
-            let why = explain(&ctx.plan, ix, &states, &lock);
-            if common.json {
-                println!(
-                    "{}",
-                    json!({"node": ctx.plan.node(ix).name, "state": states[&ix].state, "why": why})
-                );
-            } else {
-                println!("{} ({:?})", ctx.plan.node(ix).name, states[&ix].state);
-                for w in why {
-                    println!("  {w}");
-                }
-            }
-            Ok(0)
-        }
+        } => explain_node(&node, &common, &store, registry),
         Command::Show {
             what,
             common,
@@ -615,6 +414,265 @@ pub fn dispatch_with(
             registry,
         ),
     }
+}
+
+/// `run`: the studies' nodes, locally or through Slurm; then the lock (or, `--locked`, the
+/// comparison with it) and the binary's after-run hook.
+fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Result<i32> {
+    let RunArgs {
+        studies,
+        common,
+        store,
+        only,
+        jobs,
+        fail_fast,
+        locked,
+        executor,
+        no_report,
+        no_wait,
+        dry_run,
+        worker,
+        poll,
+    } = args;
+    if executor == Executor::Local && (no_wait || dry_run) {
+        bail!("--no-wait and --dry-run are for --executor slurm");
+    }
+    let ctx = load(&common, registry)?;
+    let studies = studies_or_default(&ctx, &studies)?;
+    let mut nodes = ctx.plan.nodes_of(&studies)?;
+    if let Some(stage) = &only {
+        nodes = ctx.plan.only_stage(&nodes, stage);
+        if nodes.is_empty() {
+            bail!(
+                "no node of step or stage `{stage}` in {}",
+                studies.join(", ")
+            );
+        }
+    }
+    let store_arg = store.store.clone();
+    let store = Store::open(&store_dir(&store.store, &common))?;
+    let mut opts = RunOptions {
+        cancel: tool.cancel.clone(),
+        progress: terminal_bars(&common),
+        node_lines: !common.json && !std::io::stderr().is_terminal(),
+        on_result: json_lines(&common),
+        fail_fast,
+        ..Default::default()
+    };
+    if let Some(j) = jobs {
+        opts.jobs = j;
+    }
+    let mut lock = LockFile::read(&ctx.lock_path)?;
+    let report = if executor == Executor::Slurm {
+        let slurm = SlurmArgs {
+            worker: worker.as_deref(),
+            no_wait,
+            dry_run,
+            poll,
+        };
+        match run_on_slurm(
+            &ctx, &nodes, &store, &store_arg, &lock, &common, &opts, &slurm, tool,
+        )? {
+            Some(report) => report,
+            // Submitted only (or printed): nothing to report yet.
+            None => return Ok(0),
+        }
+    } else {
+        execute(&ctx.plan, &nodes, &store, &opts)
+    };
+    // The local executor streamed each result; Slurm's come together at the end.
+    let streamed = executor == Executor::Local;
+    let mut code = print_report(&report, common.json, streamed);
+    if locked {
+        let diffs = lock_diffs(&lock, &report);
+        for d in &diffs {
+            eprintln!("differs from {}: {d}", ctx.lock_path.display());
+        }
+        if !diffs.is_empty() && code == 0 {
+            code = 1;
+        }
+    } else {
+        lock.update(&ctx.plan, &report);
+        lock.write(&ctx.lock_path)?;
+    }
+    // Reports are written after failures too: what finished is reported, the rest named.
+    if !no_report && only.is_none() {
+        for s in &studies {
+            if let Err(e) = hooks.after_run(&ctx, &store, s) {
+                eprintln!("report of `{s}` not written: {e:#}");
+                code = code.max(1);
+            }
+        }
+    }
+    Ok(code)
+}
+
+/// `run --executor slurm`'s options.
+struct SlurmArgs<'a> {
+    worker: Option<&'a str>,
+    no_wait: bool,
+    dry_run: bool,
+    poll: f64,
+}
+
+/// Submits the uncached nodes as Slurm jobs and, unless told not to wait, follows them to the
+/// end: the run's report, or None when only submitted (`--no-wait`) or printed (`--dry-run`).
+#[allow(clippy::too_many_arguments)]
+fn run_on_slurm(
+    ctx: &Ctx,
+    nodes: &[petgraph::graph::NodeIndex],
+    store: &Store,
+    store_arg: &Option<PathBuf>,
+    lock: &LockFile,
+    common: &Common,
+    opts: &RunOptions,
+    a: &SlurmArgs,
+    tool: &Tool,
+) -> Result<Option<RunReport>> {
+    let (worker, no_wait, dry_run, poll) = (a.worker, a.no_wait, a.dry_run, a.poll);
+    let store_path = crate::slurm::absolute(&store_dir(store_arg, common))?;
+    let so = crate::slurm::SlurmOptions {
+        worker: match &worker {
+            Some(w) => w.split_whitespace().map(str::to_string).collect(),
+            None => vec![std::env::current_exe()?.to_string_lossy().into_owned()],
+        },
+        workdir: std::env::current_dir()?,
+        pipeline: crate::slurm::absolute(&common.pipeline)?,
+        store: store_path,
+        wait: !no_wait,
+        dry_run,
+        poll: std::time::Duration::from_secs_f64(poll.max(0.05)),
+        progress: opts.progress.clone(),
+        job_prefix: tool.name.to_string(),
+    };
+    let (report, submitted) = crate::slurm::run(&ctx.plan, nodes, store, lock, &so, &opts.cancel)?;
+    if dry_run {
+        return Ok(None);
+    }
+    if no_wait {
+        for s in &submitted {
+            if common.json {
+                println!("{}", serde_json::to_string(s)?);
+            } else {
+                println!("{} {}", s.job, s.node);
+            }
+        }
+        eprintln!(
+            "submitted {} jobs ({} cached); the `status` command shows progress",
+            submitted.len(),
+            report.count(Status::Cached)
+        );
+        return Ok(None);
+    }
+    Ok(Some(report))
+}
+
+/// `status`: each node's state (cached, stale, missing, pending) and the counts.
+fn status(
+    studies: &[String],
+    common: &Common,
+    store: &StoreArg,
+    registry: &Registry,
+) -> Result<i32> {
+    let ctx = load(common, registry)?;
+    let studies = studies_or_default(&ctx, studies)?;
+    let nodes = ctx.plan.nodes_of(&studies)?;
+    let store = Store::read_only(&store_dir(&store.store, common));
+    let lock = LockFile::read(&ctx.lock_path)?;
+    let states = resolve(&ctx.plan, &nodes, &store, &lock);
+    let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    for st in states.values() {
+        *counts
+            .entry(format!("{:?}", st.state).to_lowercase())
+            .or_default() += 1;
+        if common.json {
+            println!("{}", serde_json::to_string(st)?);
+        } else {
+            let k = st.key.as_deref().map(|k| &k[..10]).unwrap_or("----------");
+            println!(
+                "{:<8} {k}  {}",
+                format!("{:?}", st.state).to_lowercase(),
+                st.name
+            );
+        }
+    }
+    if common.json {
+        println!("{}", serde_json::to_string(&counts)?);
+    } else {
+        println!(
+            "{}",
+            counts
+                .iter()
+                .map(|(k, v)| format!("{k} {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+    }
+    Ok(0)
+}
+
+/// `dag`: the nodes and their inputs, as text or Graphviz.
+fn dag(study: Option<&str>, common: &Common, dot: bool, registry: &Registry) -> Result<i32> {
+    let ctx = load(common, registry)?;
+    let nodes = match &study {
+        Some(s) => ctx.plan.study_nodes(s)?.to_vec(),
+        None => ctx.plan.all_nodes(),
+    };
+    if dot {
+        println!("digraph flow {{\n  rankdir=LR;\n  node [shape=box, fontname=\"monospace\"];");
+        for &n in &nodes {
+            println!("  n{} [label={:?}];", n.index(), ctx.plan.node(n).name);
+        }
+        for &n in &nodes {
+            for (slot, up) in &ctx.plan.node(n).inputs {
+                println!("  n{} -> n{} [label={:?}];", up.index(), n.index(), slot);
+            }
+        }
+        println!("}}");
+    } else {
+        for &n in &nodes {
+            let node = ctx.plan.node(n);
+            let ins: Vec<String> = node
+                .inputs
+                .iter()
+                .map(|(s, u)| format!("{s}={}", ctx.plan.node(*u).name))
+                .collect();
+            println!(
+                "{}  <- {}",
+                node.name,
+                if ins.is_empty() {
+                    "(source)".to_string()
+                } else {
+                    ins.join(", ")
+                }
+            );
+        }
+        println!("{} nodes", nodes.len());
+    }
+    Ok(0)
+}
+
+/// `explain`: why a node would re-run, compared with the lock.
+fn explain_node(node: &str, common: &Common, store: &StoreArg, registry: &Registry) -> Result<i32> {
+    let ctx = load(common, registry)?;
+    let ix = find_node(&ctx.plan, node)?;
+    let all = ctx.plan.all_nodes();
+    let store = Store::read_only(&store_dir(&store.store, common));
+    let lock = LockFile::read(&ctx.lock_path)?;
+    let states = resolve(&ctx.plan, &all, &store, &lock);
+    let why = explain(&ctx.plan, ix, &states, &lock);
+    if common.json {
+        println!(
+            "{}",
+            json!({"node": ctx.plan.node(ix).name, "state": states[&ix].state, "why": why})
+        );
+    } else {
+        println!("{} ({:?})", ctx.plan.node(ix).name, states[&ix].state);
+        for w in why {
+            println!("  {w}");
+        }
+    }
+    Ok(0)
 }
 
 /// A node by its name or an unambiguous prefix of it.
