@@ -119,7 +119,7 @@ pub enum Command {
         study: Option<String>,
         #[command(flatten)]
         common: Common,
-        /// Graphviz instead of text (`npf dag --dot | dot -Tsvg`).
+        /// Graphviz instead of text (pipe it to `dot -Tsvg`).
         #[arg(long)]
         dot: bool,
     },
