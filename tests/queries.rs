@@ -159,28 +159,28 @@ fn npf_plan_refuses_a_node_it_cannot_plan_on_and_a_zero_quaternion() {
     assert!(err.contains("quaternion (QW QX QY QZ) is zero"), "{err}");
 }
 
+/// `npf field` on the rows of `data` (N×`cols`): φ (N) and its gradients (N×3 or N×6).
+fn field_at(dir: &Path, tag: &str, cols: usize, data: &[f64]) -> (Vec<f32>, Vec<f32>, PathBuf) {
+    let n = data.len() / cols;
+    let file = dir.join(format!("{tag}.npy"));
+    std::fs::write(&file, npy_f64(&[n, cols], data)).unwrap();
+    let out = dir.join(format!("{tag}-out"));
+    let (file, out_s) = (file.to_str().unwrap(), out.to_str().unwrap());
+    stdout_of(
+        dir,
+        &["field", MODEL_NODE, "--points", file, "--out", out_s],
+    );
+    let (shape, phi) = read_f32(&out.join("phi.npy"), 1);
+    assert_eq!(shape, [n]);
+    let (gshape, grad) = read_f32(&out.join("grad.npy"), 2);
+    assert_eq!(gshape, [n, if cols == 3 { 3 } else { 6 }]);
+    (phi, grad, out)
+}
+
 /// φ at `poses` (N×7) by `npf field`.
 fn phi_at(dir: &Path, tag: &str, poses: &[[f64; 7]]) -> (Vec<f32>, Vec<f32>, PathBuf) {
     let flat: Vec<f64> = poses.iter().flatten().copied().collect();
-    let file = dir.join(format!("{tag}.npy"));
-    std::fs::write(&file, npy_f64(&[poses.len(), 7], &flat)).unwrap();
-    let out = dir.join(format!("{tag}-out"));
-    stdout_of(
-        dir,
-        &[
-            "field",
-            MODEL_NODE,
-            "--points",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
-    let (shape, phi) = read_f32(&out.join("phi.npy"), 1);
-    assert_eq!(shape, [poses.len()]);
-    let (gshape, grad) = read_f32(&out.join("grad.npy"), 2);
-    assert_eq!(gshape, [poses.len(), 6]);
-    (phi, grad, out)
+    field_at(dir, tag, 7, &flat)
 }
 
 #[test]
@@ -261,23 +261,7 @@ fn npf_field_at_points_sums_to_the_pose_potential_over_the_three_gripper_points(
     let (phi, _, _) = phi_at(dir, "pose", &[[x.x, x.y, x.z, q.w, q.i, q.j, q.k]]);
     let pts: Vec<nalgebra::Vector3<f64>> = vec![x, x + q * off("o_l"), x + q * off("o_r")];
     let flat: Vec<f64> = pts.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
-    let file = dir.join("points.npy");
-    std::fs::write(&file, npy_f64(&[3, 3], &flat)).unwrap();
-    let out = dir.join("points-out");
-    stdout_of(
-        dir,
-        &[
-            "field",
-            MODEL_NODE,
-            "--points",
-            file.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ],
-    );
-    let (_, psi) = read_f32(&out.join("phi.npy"), 1);
-    let (gshape, _) = read_f32(&out.join("grad.npy"), 2);
-    assert_eq!(gshape, [3, 3]);
+    let (psi, _, _) = field_at(dir, "points", 3, &flat);
     let sum: f64 = psi.iter().map(|&v| v as f64).sum();
     assert!(
         (sum - phi[0] as f64).abs() < 1e-4 * sum.abs().max(1.0),
