@@ -43,8 +43,8 @@ impl TypedStage for SceneStage {
             named.borrow_mut().insert(p.to_string());
             meshes.read_string(p)
         };
+        // Parsing validates, and validation builds every body: each named mesh is read here.
         let scene = Scene::parse(&text, name, &resolve)?;
-        scene.bodies(&resolve)?;
         ctx.write(name, text.as_bytes())?;
         for p in named.into_inner() {
             ctx.write(&format!("{MESHES}{p}"), &meshes.read(&p)?)?;

@@ -255,9 +255,7 @@ fn stage_input(input: &InputFiles, dir: &Path) -> Result<()> {
         let dest = dir.join(rel);
         fs::create_dir_all(dest.parent().expect("under dir"))?;
         fs::copy(blob, &dest).with_context(|| format!("copying input `{rel}`"))?;
-        let mut perm = fs::metadata(&dest)?.permissions();
-        perm.set_readonly(true);
-        fs::set_permissions(&dest, perm)?;
+        crate::store::set_readonly(&dest)?;
     }
     Ok(())
 }

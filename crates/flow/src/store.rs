@@ -549,7 +549,7 @@ impl std::fmt::Display for TempName {
     }
 }
 
-fn set_readonly(p: &Path) -> std::io::Result<()> {
+pub(crate) fn set_readonly(p: &Path) -> std::io::Result<()> {
     let mut perm = fs::metadata(p)?.permissions();
     perm.set_readonly(true);
     fs::set_permissions(p, perm)
