@@ -94,6 +94,7 @@ impl flow::TypedStage for Noop {
     const NAME: &'static str = "noop";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["a", "b"];
+    const OUTPUTS: &'static [flow::Output] = &[flow::file("out.txt")];
     fn run(&self, p: &NoopParams, ctx: &mut flow::StageCtx) -> Result<()> {
         let a = ctx.input("a")?.files.len();
         let b = ctx.input("b")?.files.len();

@@ -4,7 +4,7 @@
 //! path, no executor, no joint states).
 
 use anyhow::{bail, Result};
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use geom::audit::{audit_trial, Band, TrialAudit};
 use serde::{Deserialize, Serialize};
 
@@ -125,6 +125,7 @@ impl TypedStage for Audit {
     const NAME: &'static str = "audit";
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["trajectories", "scene", "grasp"];
+    const OUTPUTS: &'static [Output] = &[file(artifacts::AUDIT)];
 
     fn run(&self, _: &AuditParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;

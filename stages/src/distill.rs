@@ -8,7 +8,7 @@
 use anyhow::{bail, Result};
 use field::clearance::{ClearanceConfig, ClearanceReport};
 use field::distill::{distill, DistillConfig, NavField};
-use flow::{StageCtx, TypedStage};
+use flow::{file, optional, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::train::{load_model, write_model};
@@ -35,6 +35,13 @@ impl TypedStage for Distill {
     const NAME: &'static str = "distill";
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["model", "navfn"];
+    const OUTPUTS: &'static [Output] = &[
+        file("model.safetensors"),
+        file("model.json"),
+        file("distill.json"),
+        optional("clearance.safetensors"),
+        optional("clearance.json"),
+    ];
 
     fn validate(&self, p: &DistillParams) -> Result<()> {
         p.distill.validate()?;

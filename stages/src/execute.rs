@@ -3,7 +3,7 @@
 //! the TCP path by FK of the recorded joints, or the refusal and its reason.
 
 use anyhow::{Context, Result};
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use geom::execute::{execute, ExecConfig};
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +37,7 @@ impl TypedStage for Execute {
     const NAME: &'static str = "execute";
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["plans", "starts", "scene"];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::EXECUTED)];
 
     fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, _) = load_scene(ctx)?;

@@ -3,7 +3,7 @@
 //! `fields/<view>.npy` (H×W×3 f32: φ, ∂φ/∂u, ∂φ/∂v).
 
 use anyhow::{Context, Result};
-use flow::{StageCtx, TypedStage};
+use flow::{file, files, Output, StageCtx, TypedStage};
 use geom::fields::{gradient, potential, PotentialConstants};
 use serde::{Deserialize, Serialize};
 
@@ -29,6 +29,7 @@ impl TypedStage for Fields2d {
     const NAME: &'static str = "fields2d";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["masks"];
+    const OUTPUTS: &'static [Output] = &[file("fields.json"), files("fields/*.npy")];
 
     fn run(&self, p: &Fields2dParams, ctx: &mut StageCtx) -> Result<()> {
         let input = ctx.input("masks")?.clone();

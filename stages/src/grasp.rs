@@ -2,7 +2,7 @@
 //! AnyGrasp: top-down across the goal's narrowest horizontal extent, reachable by the UR10.
 
 use anyhow::Result;
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::common::load_scene;
@@ -18,6 +18,7 @@ impl TypedStage for Grasp {
     const NAME: &'static str = "grasp";
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["scene"];
+    const OUTPUTS: &'static [Output] = &[file("grasp.json")];
 
     fn run(&self, _: &GraspParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;

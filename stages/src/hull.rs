@@ -7,7 +7,7 @@
 //! truth: the fraction of true obstacle volume covered, the excess volume).
 
 use anyhow::{bail, Context, Result};
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use geom::scene::{Body, Role};
 use geom::voxel::{carve_with_occluder, Grid};
 use serde::{Deserialize, Serialize};
@@ -60,6 +60,7 @@ impl TypedStage for Hull {
     const NAME: &'static str = "hull";
     const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["views", "masks", "scene"];
+    const OUTPUTS: &'static [Output] = &[file("hull.npy"), file("hull.json")];
 
     fn run(&self, p: &HullParams, ctx: &mut StageCtx) -> Result<()> {
         if !(p.voxel >= 0.002 && p.voxel <= 0.2 && p.z_max > p.voxel) {

@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use flow::{InputFiles, StageCtx, TypedStage};
+use flow::{file, files, InputFiles, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
@@ -62,6 +62,12 @@ impl TypedStage for Import {
     const NAME: &'static str = "import";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["capture"];
+    const OUTPUTS: &'static [Output] = &[
+        file("transforms.json"),
+        file("objects.json"),
+        files("images/*.png"),
+        files("instances/*.png"),
+    ];
 
     fn run(&self, _: &ImportParams, ctx: &mut StageCtx) -> Result<()> {
         let cap = ctx.input("capture")?.clone();

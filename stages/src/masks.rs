@@ -3,7 +3,7 @@
 //! the goal mask in a given fraction of views, chosen deterministically from the seed.
 
 use anyhow::{bail, Result};
-use flow::{StageCtx, TypedStage};
+use flow::{file, files, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::common::Views;
@@ -42,6 +42,7 @@ impl TypedStage for Masks {
     const NAME: &'static str = "masks";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["views"];
+    const OUTPUTS: &'static [Output] = &[file("masks.json"), files("masks/*.png")];
 
     fn run(&self, p: &MasksParams, ctx: &mut StageCtx) -> Result<()> {
         if !(0.0..=100.0).contains(&p.drop_goal_pct) {

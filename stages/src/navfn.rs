@@ -5,7 +5,7 @@
 //! `navfn.json` (grid and figures).
 
 use anyhow::{bail, Result};
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use geom::scene::Role;
 use geom::voxel::{dijkstra, fast_marching, squared_edt_3d};
 use nalgebra::Point3;
@@ -60,6 +60,11 @@ impl TypedStage for Navfn {
     const NAME: &'static str = "navfn";
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene"];
+    const OUTPUTS: &'static [Output] = &[
+        file(crate::artifacts::NAVFN),
+        file("free.npy"),
+        file("navfn.json"),
+    ];
 
     fn validate(&self, p: &NavfnParams) -> Result<()> {
         if !(p.inflation >= 0.0 && p.floor >= 0.0 && p.inflation.is_finite() && p.floor.is_finite())

@@ -8,7 +8,7 @@ use anyhow::{bail, Context, Result};
 use field::clearance::ClearanceEval;
 use field::eval::PsiEval;
 use field::plan::{descend, PlanConfig, PlanResult};
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use nalgebra::UnitQuaternion;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -99,6 +99,7 @@ impl TypedStage for PlanNpf {
     const NAME: &'static str = "plan_npf";
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn run(&self, p: &PlanNpfParams, ctx: &mut StageCtx) -> Result<()> {
         let model = load_model(ctx.input("model")?)?;

@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Result;
-use flow::{InputFiles, StageCtx, TypedStage};
+use flow::{file, InputFiles, Output, StageCtx, TypedStage};
 use geom::draw::Canvas;
 use geom::grasp::{quat_from_wxyz, Grasp, Start};
 use nalgebra::{Point3, Vector3};
@@ -37,6 +37,7 @@ impl TypedStage for Preview {
     const NAME: &'static str = "preview";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["views", "masks", "grasp", "starts"];
+    const OUTPUTS: &'static [Output] = &[file("contact_sheet.png")];
 
     fn run(&self, p: &PreviewParams, ctx: &mut StageCtx) -> Result<()> {
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;

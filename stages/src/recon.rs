@@ -14,7 +14,7 @@
 
 use anyhow::{bail, Result};
 use autodiff::{Mat, Tape};
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use geom::rrt::{sample_surfaces, Checker};
 use geom::voxel::Grid;
 use nalgebra::Point3;
@@ -72,6 +72,12 @@ impl TypedStage for Recon {
     const NAME: &'static str = "recon";
     const VERSION: u32 = 7;
     const INPUTS: &'static [&'static str] = &["model", "views", "masks", "hull", "scene"];
+    const OUTPUTS: &'static [Output] = &[
+        file("hull.npy"),
+        file("hull.json"),
+        file("surface_points.npy"),
+        file(crate::artifacts::RECON),
+    ];
 
     fn validate(&self, p: &ReconParams) -> Result<()> {
         if !(p.voxel >= 0.002 && p.voxel <= 0.1 && p.z_max > p.voxel && p.threshold > 0.0) {

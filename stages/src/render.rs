@@ -1,7 +1,7 @@
 //! render: the scene's posed views — RGB and instance PNGs and nerfstudio `transforms.json`.
 
 use anyhow::{bail, Result};
-use flow::{StageCtx, TypedStage};
+use flow::{file, files, Output, StageCtx, TypedStage};
 use geom::scene::Role;
 use serde::{Deserialize, Serialize};
 
@@ -27,6 +27,12 @@ impl TypedStage for Render {
     const NAME: &'static str = "render";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["scene"];
+    const OUTPUTS: &'static [Output] = &[
+        file("transforms.json"),
+        file("objects.json"),
+        files("images/*.png"),
+        files("instances/*.png"),
+    ];
 
     fn run(&self, p: &RenderParams, ctx: &mut StageCtx) -> Result<()> {
         let (mut scene, bodies) = load_scene(ctx)?;

@@ -6,7 +6,7 @@
 
 use anyhow::{bail, Result};
 use field::plan::{PlanResult, Status};
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use geom::grasp::quat_from_wxyz;
 use geom::rrt::{rrt_star, sample_surfaces, Checker, RrtConfig};
 use serde::{Deserialize, Serialize};
@@ -37,6 +37,7 @@ impl TypedStage for GtGeometry {
     const NAME: &'static str = "gt_geometry";
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["scene"];
+    const OUTPUTS: &'static [Output] = &[file("surface_points.npy")];
 
     fn run(&self, p: &GtGeometryParams, ctx: &mut StageCtx) -> Result<()> {
         if !(p.density > 0.0 && p.density <= 1e7) {
@@ -87,6 +88,7 @@ impl TypedStage for PlanRrt {
     const NAME: &'static str = "plan_rrt";
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp"];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {
         let pts = read_surface_points(ctx.input("geometry")?)?;

@@ -13,7 +13,7 @@ use std::cell::RefCell;
 use std::collections::BTreeSet;
 
 use anyhow::{bail, Context, Result};
-use flow::{InputFiles, StageCtx, TypedStage};
+use flow::{files, InputFiles, Output, StageCtx, TypedStage};
 use geom::scene::{Body, Scene};
 use serde::{Deserialize, Serialize};
 
@@ -31,6 +31,7 @@ impl TypedStage for SceneStage {
     const NAME: &'static str = "scene";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["file", "meshes"];
+    const OUTPUTS: &'static [Output] = &[files("*"), files("meshes/**")];
 
     fn run(&self, _: &SceneParams, ctx: &mut StageCtx) -> Result<()> {
         let file = ctx.input("file")?;

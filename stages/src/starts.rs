@@ -2,7 +2,7 @@
 //! gripper radius, and tagged blocked/unblocked by the straight segment to x*.
 
 use anyhow::Result;
-use flow::{StageCtx, TypedStage};
+use flow::{file, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::common::load_scene;
@@ -23,6 +23,7 @@ impl TypedStage for Starts {
     const NAME: &'static str = "starts";
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["scene", "grasp"];
+    const OUTPUTS: &'static [Output] = &[file("starts.json")];
 
     fn run(&self, p: &StartsParams, ctx: &mut StageCtx) -> Result<()> {
         let (mut scene, bodies) = load_scene(ctx)?;

@@ -7,7 +7,7 @@
 use anyhow::{bail, Context, Result};
 use field::model::{GraspBuffer, Model, ModelConfig};
 use field::train::{train, Dataset, TrainConfig, View};
-use flow::{InputFiles, StageCtx, TypedStage};
+use flow::{file, InputFiles, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::common::{read_masks, Views};
@@ -108,6 +108,11 @@ impl TypedStage for Train {
     const NAME: &'static str = "train";
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["views", "fields", "masks", "grasp"];
+    const OUTPUTS: &'static [Output] = &[
+        file("model.safetensors"),
+        file("model.json"),
+        file(crate::artifacts::TRAIN_REPORT),
+    ];
 
     fn run(&self, p: &TrainParams, ctx: &mut StageCtx) -> Result<()> {
         let data = dataset(

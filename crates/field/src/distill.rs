@@ -217,6 +217,264 @@ fn col(t: &mut Tape, v: Vec<f32>) -> Var {
     t.leaf(Mat::from_vec(n, 1, v))
 }
 
+/// The loss terms, in the order of the report's curves.
+const TERMS: [&str; 8] = [
+    "direction",
+    "progress",
+    "scale",
+    "anchor",
+    "pot",
+    "mag",
+    "align",
+    "bowl",
+];
+
+/// Held-out free poses on which the agreement of −∇ₓφ with −∇D is measured before and after.
+struct Validation {
+    xs: Vec<[f32; 3]>,
+    rots: Vec<[[f32; 3]; 3]>,
+    dirs: Vec<[f32; 3]>,
+    /// Those where D's path bends: ∇̂D more than 30° from the straight line away from x*.
+    bent: Vec<usize>,
+}
+
+/// Agreement figures on the validation poses.
+struct Agreement {
+    all: f32,
+    bent: f32,
+    mean_cos: f32,
+}
+
+impl Validation {
+    fn draw(nav: &NavField, model: &Model, cfg: &DistillConfig, rng: &mut Rng) -> Validation {
+        let mut val = Vec::new();
+        while val.len() < cfg.val_points.max(1) {
+            if let Some(p) = draw(nav, &nav.free, rng, model, &cfg.goal) {
+                val.push(p);
+            }
+        }
+        let xs: Vec<[f32; 3]> = val.iter().map(|p| p.0).collect();
+        let dirs: Vec<[f32; 3]> = val.iter().map(|p| p.2).collect();
+        let bent = (0..xs.len())
+            .filter(|&i| {
+                let r: [f32; 3] = std::array::from_fn(|j| xs[i][j] - model.grasp.x[j]);
+                let n = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt().max(1e-9);
+                (r[0] * dirs[i][0] + r[1] * dirs[i][1] + r[2] * dirs[i][2]) / n
+                    < 30f32.to_radians().cos()
+            })
+            .collect();
+        Validation {
+            xs,
+            rots: val.iter().map(|p| p.1).collect(),
+            dirs,
+            bent,
+        }
+    }
+
+    /// Mean ‖∇ₓφ‖ of the image-trained field: the slope target s₀.
+    fn mean_norm(&self, model: &Model) -> f32 {
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let ev = model.se3(&mut t, &vars, &self.xs, &self.rots);
+        (0..self.xs.len())
+            .map(|i| {
+                (0..3)
+                    .map(|j| t.val(ev.gx[j]).d[i].powi(2))
+                    .sum::<f32>()
+                    .sqrt()
+            })
+            .sum::<f32>()
+            / self.xs.len() as f32
+    }
+
+    fn agreement(&self, model: &Model) -> Agreement {
+        let (_, c) = slopes(model, &self.xs, &self.rots, &self.dirs);
+        let positive = |ix: &mut dyn Iterator<Item = usize>| ix.filter(|&i| c[i] > 0.0).count();
+        Agreement {
+            all: positive(&mut (0..c.len())) as f32 / c.len() as f32,
+            bent: if self.bent.is_empty() {
+                f32::NAN
+            } else {
+                positive(&mut self.bent.iter().copied()) as f32 / self.bent.len() as f32
+            },
+            mean_cos: c.iter().sum::<f32>() / c.len() as f32,
+        }
+    }
+}
+
+/// One step's free poses: from the hard pool with probability `hard_fraction` after the first
+/// round, otherwise from every free voxel.
+fn draw_batch(
+    nav: &NavField,
+    hard: &[[f32; 3]],
+    round: usize,
+    model: &Model,
+    cfg: &DistillConfig,
+    rng: &mut Rng,
+) -> Result<Vec<FreePose>> {
+    let mut batch = Vec::with_capacity(cfg.poses);
+    let mut guard = 0;
+    while batch.len() < cfg.poses && guard < cfg.poses * 20 {
+        guard += 1;
+        let pool = if (rng.uniform() as f32) < cfg.hard_fraction && round > 0 {
+            hard
+        } else {
+            &nav.free
+        };
+        if let Some(p) = draw(nav, pool, rng, model, &cfg.goal) {
+            batch.push(p);
+        }
+    }
+    if batch.is_empty() {
+        bail!("distill: no free pose with a defined ∇D");
+    }
+    Ok(batch)
+}
+
+/// The terms that make −∇ₓφ follow ∇̂D on the batch: direction (1 − cos), progress (a hinge
+/// on the slope along ∇̂D) and scale (‖∇ₓφ‖ near s₀).
+fn direction_terms(
+    t: &mut Tape,
+    gx: [Var; 3],
+    batch: &[FreePose],
+    mean_norm: f32,
+    cfg: &DistillConfig,
+    terms: &mut Vec<(usize, f32, Var)>,
+) {
+    // g·d̂ and ‖g‖.
+    let mut dot: Option<Var> = None;
+    let mut n2: Option<Var> = None;
+    for (j, &g) in gx.iter().enumerate() {
+        let dj = col(t, batch.iter().map(|p| p.2[j]).collect());
+        let a = t.mul(g, dj);
+        dot = Some(match dot {
+            None => a,
+            Some(s) => t.add(s, a),
+        });
+        let b = t.mul(g, g);
+        n2 = Some(match n2 {
+            None => b,
+            Some(s) => t.add(s, b),
+        });
+    }
+    let dot = dot.expect("3 axes");
+    let n2 = t.add_scalar(n2.expect("3 axes"), 1e-12);
+    let norm = t.sqrt(n2);
+    if cfg.w_direction != 0.0 {
+        let c = t.div(dot, norm);
+        let neg = t.scale(c, -1.0);
+        let one = t.add_scalar(neg, 1.0);
+        terms.push((0, cfg.w_direction, t.mean(one)));
+    }
+    if cfg.w_progress != 0.0 {
+        let neg = t.scale(dot, -1.0);
+        let h = t.add_scalar(neg, 1.0);
+        let r = t.relu(h);
+        let r2 = t.mul(r, r);
+        terms.push((1, cfg.w_progress, t.mean(r2)));
+    }
+    if cfg.w_scale != 0.0 {
+        let d = t.add_scalar(norm, -mean_norm);
+        let d2 = t.mul(d, d);
+        terms.push((2, cfg.w_scale, t.mean(d2)));
+    }
+}
+
+/// Poses within `anchor_radius` of x*, with the frozen image-trained field's φ as targets:
+/// distillation must not move the goal.
+fn anchor_term(
+    t: &mut Tape,
+    vars: &[Var],
+    model: &Model,
+    frozen: &Model,
+    cfg: &DistillConfig,
+    rng: &mut Rng,
+) -> Option<Var> {
+    let mut axs = Vec::new();
+    let mut ars = Vec::new();
+    let qs = q_star(model);
+    let mut tries = 0;
+    while axs.len() < 64 && tries < 10_000 {
+        tries += 1;
+        let (x, r, _) = sample_pose(rng, &model.grasp.x, &qs, &cfg.goal);
+        let d: f32 = (0..3)
+            .map(|j| (x[j] - model.grasp.x[j]).powi(2))
+            .sum::<f32>()
+            .sqrt();
+        if d <= cfg.anchor_radius {
+            axs.push(x);
+            ars.push(r);
+        }
+    }
+    if axs.is_empty() {
+        return None;
+    }
+    let target = {
+        let mut ft = Tape::new();
+        let fv = frozen.ps.bind(&mut ft);
+        let e = frozen.se3(&mut ft, &fv, &axs, &ars);
+        ft.val(e.phi).clone()
+    };
+    let e = model.se3(t, vars, &axs, &ars);
+    let tv = t.leaf(target);
+    let d = t.sub(e.phi, tv);
+    let d2 = t.mul(d, d);
+    Some(t.mean(d2))
+}
+
+/// The weighted sum of `terms`; each term's value is added to `sums`, and a non-finite one
+/// stops the run naming it.
+fn weighted_total(
+    t: &mut Tape,
+    terms: Vec<(usize, f32, Var)>,
+    sums: &mut [f64; 8],
+    round: usize,
+    step: usize,
+) -> Result<Var> {
+    let mut total: Option<Var> = None;
+    for (i, wt, v) in terms {
+        let x = t.val(v).d[0];
+        if !x.is_finite() {
+            bail!(
+                "distill round {round} step {step}: loss term `{}` is {x}",
+                TERMS[i]
+            );
+        }
+        sums[i] += x as f64;
+        let s = t.scale(v, wt);
+        total = Some(match total {
+            None => s,
+            Some(a) => t.add(a, s),
+        });
+    }
+    total.ok_or_else(|| anyhow::anyhow!("distill: every weight is 0"))
+}
+
+/// Hard examples for the next round: of 4,096 fresh free poses, the quarter with the smallest
+/// slope along ∇̂D.
+fn hard_examples(
+    nav: &NavField,
+    model: &Model,
+    cfg: &DistillConfig,
+    rng: &mut Rng,
+) -> Vec<[f32; 3]> {
+    let mut cand = Vec::new();
+    while cand.len() < 4096 {
+        if let Some(p) = draw(nav, &nav.free, rng, model, &cfg.goal) {
+            cand.push(p);
+        }
+    }
+    let (s, _) = slopes(
+        model,
+        &cand.iter().map(|p| p.0).collect::<Vec<_>>(),
+        &cand.iter().map(|p| p.1).collect::<Vec<_>>(),
+        &cand.iter().map(|p| p.2).collect::<Vec<_>>(),
+    );
+    let mut idx: Vec<usize> = (0..cand.len()).collect();
+    idx.sort_by(|&a, &b| s[a].total_cmp(&s[b]).then(a.cmp(&b)));
+    idx[..cand.len() / 4].iter().map(|&i| cand[i].0).collect()
+}
+
 pub fn distill(
     model: &mut Model,
     nav: &NavField,
@@ -225,158 +483,34 @@ pub fn distill(
 ) -> Result<DistillReport> {
     let frozen = model.clone();
     let mut rng = Rng::new(cfg.seed ^ 0xD157);
-    // Validation set and the slope target s₀ from the image-trained field.
-    let mut val = Vec::new();
-    while val.len() < cfg.val_points.max(1) {
-        if let Some(p) = draw(nav, &nav.free, &mut rng, model, &cfg.goal) {
-            val.push(p);
-        }
-    }
-    let vx: Vec<[f32; 3]> = val.iter().map(|p| p.0).collect();
-    let vr: Vec<[[f32; 3]; 3]> = val.iter().map(|p| p.1).collect();
-    let vd: Vec<[f32; 3]> = val.iter().map(|p| p.2).collect();
-    let mean_norm = {
-        let mut t = Tape::new();
-        let vars = model.ps.bind(&mut t);
-        let ev = model.se3(&mut t, &vars, &vx, &vr);
-        (0..vx.len())
-            .map(|i| {
-                (0..3)
-                    .map(|j| t.val(ev.gx[j]).d[i].powi(2))
-                    .sum::<f32>()
-                    .sqrt()
-            })
-            .sum::<f32>()
-            / vx.len() as f32
-    };
+    let val = Validation::draw(nav, model, cfg, &mut rng);
+    let mean_norm = val.mean_norm(model);
+    let before = val.agreement(model);
     let mut report = DistillReport {
         slope_target: mean_norm,
+        bent_points: val.bent.len(),
+        agreement_before: before.all,
+        agreement_bent_before: before.bent,
+        mean_cos_before: before.mean_cos,
         ..Default::default()
     };
-    let bent: Vec<usize> = (0..vx.len())
-        .filter(|&i| {
-            let r: [f32; 3] = std::array::from_fn(|j| vx[i][j] - model.grasp.x[j]);
-            let n = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt().max(1e-9);
-            (r[0] * vd[i][0] + r[1] * vd[i][1] + r[2] * vd[i][2]) / n < 30f32.to_radians().cos()
-        })
-        .collect();
-    let frac_bent = |c: &[f32]| {
-        if bent.is_empty() {
-            f32::NAN
-        } else {
-            bent.iter().filter(|&&i| c[i] > 0.0).count() as f32 / bent.len() as f32
-        }
-    };
-    report.bent_points = bent.len();
-    let (_, c0) = slopes(model, &vx, &vr, &vd);
-    report.agreement_bent_before = frac_bent(&c0);
-    report.agreement_before = c0.iter().filter(|c| **c > 0.0).count() as f32 / c0.len() as f32;
-    report.mean_cos_before = c0.iter().sum::<f32>() / c0.len() as f32;
     let mut opt = Adam::new(cfg.lr, &model.ps.mats);
     let mut hard: Vec<[f32; 3]> = nav.free.clone();
     let total = cfg.rounds * cfg.steps_per_round;
-    let names = [
-        "direction",
-        "progress",
-        "scale",
-        "anchor",
-        "pot",
-        "mag",
-        "align",
-        "bowl",
-    ];
     for round in 0..cfg.rounds {
         let mut sums = [0f64; 8];
         for step in 0..cfg.steps_per_round {
-            let mut batch = Vec::with_capacity(cfg.poses);
-            let mut guard = 0;
-            while batch.len() < cfg.poses && guard < cfg.poses * 20 {
-                guard += 1;
-                let pool = if (rng.uniform() as f32) < cfg.hard_fraction && round > 0 {
-                    &hard
-                } else {
-                    &nav.free
-                };
-                if let Some(p) = draw(nav, pool, &mut rng, model, &cfg.goal) {
-                    batch.push(p);
-                }
-            }
-            if batch.is_empty() {
-                bail!("distill: no free pose with a defined ∇D");
-            }
+            let batch = draw_batch(nav, &hard, round, model, cfg, &mut rng)?;
             let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
             let rots: Vec<[[f32; 3]; 3]> = batch.iter().map(|p| p.1).collect();
             let mut t = Tape::new();
             let vars = model.ps.bind(&mut t);
             let ev = model.se3(&mut t, &vars, &xs, &rots);
-            // g·d̂ and ‖g‖.
-            let mut dot: Option<Var> = None;
-            let mut n2: Option<Var> = None;
-            for j in 0..3 {
-                let dj = col(&mut t, batch.iter().map(|p| p.2[j]).collect());
-                let a = t.mul(ev.gx[j], dj);
-                dot = Some(match dot {
-                    None => a,
-                    Some(s) => t.add(s, a),
-                });
-                let b = t.mul(ev.gx[j], ev.gx[j]);
-                n2 = Some(match n2 {
-                    None => b,
-                    Some(s) => t.add(s, b),
-                });
-            }
-            let dot = dot.expect("3 axes");
-            let n2 = t.add_scalar(n2.expect("3 axes"), 1e-12);
-            let norm = t.sqrt(n2);
             let mut terms: Vec<(usize, f32, Var)> = Vec::new();
-            if cfg.w_direction != 0.0 {
-                let c = t.div(dot, norm);
-                let neg = t.scale(c, -1.0);
-                let one = t.add_scalar(neg, 1.0);
-                terms.push((0, cfg.w_direction, t.mean(one)));
-            }
-            if cfg.w_progress != 0.0 {
-                let neg = t.scale(dot, -1.0);
-                let h = t.add_scalar(neg, 1.0);
-                let r = t.relu(h);
-                let r2 = t.mul(r, r);
-                terms.push((1, cfg.w_progress, t.mean(r2)));
-            }
-            if cfg.w_scale != 0.0 {
-                let d = t.add_scalar(norm, -mean_norm);
-                let d2 = t.mul(d, d);
-                terms.push((2, cfg.w_scale, t.mean(d2)));
-            }
+            direction_terms(&mut t, ev.gx, &batch, mean_norm, cfg, &mut terms);
             if cfg.w_anchor != 0.0 {
-                // Poses near x*: the frozen field's values are the targets.
-                let mut axs = Vec::new();
-                let mut ars = Vec::new();
-                let qs = q_star(model);
-                let mut tries = 0;
-                while axs.len() < 64 && tries < 10_000 {
-                    tries += 1;
-                    let (x, r, _) = sample_pose(&mut rng, &model.grasp.x, &qs, &cfg.goal);
-                    let d: f32 = (0..3)
-                        .map(|j| (x[j] - model.grasp.x[j]).powi(2))
-                        .sum::<f32>()
-                        .sqrt();
-                    if d <= cfg.anchor_radius {
-                        axs.push(x);
-                        ars.push(r);
-                    }
-                }
-                if !axs.is_empty() {
-                    let target = {
-                        let mut ft = Tape::new();
-                        let fv = frozen.ps.bind(&mut ft);
-                        let e = frozen.se3(&mut ft, &fv, &axs, &ars);
-                        ft.val(e.phi).clone()
-                    };
-                    let e = model.se3(&mut t, &vars, &axs, &ars);
-                    let tv = t.leaf(target);
-                    let d = t.sub(e.phi, tv);
-                    let d2 = t.mul(d, d);
-                    terms.push((3, cfg.w_anchor, t.mean(d2)));
+                if let Some(a) = anchor_term(&mut t, &vars, model, &frozen, cfg, &mut rng) {
+                    terms.push((3, cfg.w_anchor, a));
                 }
             }
             let w = &cfg.goal.weights;
@@ -391,25 +525,7 @@ pub fn distill(
                     terms.push((i, wt, v));
                 }
             }
-            let mut total_v: Option<Var> = None;
-            for (i, wt, v) in terms {
-                let x = t.val(v).d[0];
-                if !x.is_finite() {
-                    bail!(
-                        "distill round {round} step {step}: loss term `{}` is {x}",
-                        names[i]
-                    );
-                }
-                sums[i] += x as f64;
-                let s = t.scale(v, wt);
-                total_v = Some(match total_v {
-                    None => s,
-                    Some(a) => t.add(a, s),
-                });
-            }
-            let Some(loss) = total_v else {
-                bail!("distill: every weight is 0")
-            };
+            let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
             let g = t.backward(loss);
             let mut grads = g.of_leaves(&vars, &model.ps.mats);
             if grads.iter().any(|g| g.d.iter().any(|x| !x.is_finite())) {
@@ -419,33 +535,18 @@ pub fn distill(
             opt.step(&mut model.ps.mats, &grads);
             progress(round * cfg.steps_per_round + step + 1, total)?;
         }
-        for (i, n) in names.iter().enumerate() {
+        for (i, n) in TERMS.iter().enumerate() {
             report
                 .curves
                 .entry(n.to_string())
                 .or_default()
                 .push((sums[i] / cfg.steps_per_round.max(1) as f64) as f32);
         }
-        // Hard examples for the next round: the candidates with the smallest slope along ∇̂D.
-        let mut cand = Vec::new();
-        while cand.len() < 4096 {
-            if let Some(p) = draw(nav, &nav.free, &mut rng, model, &cfg.goal) {
-                cand.push(p);
-            }
-        }
-        let (s, _) = slopes(
-            model,
-            &cand.iter().map(|p| p.0).collect::<Vec<_>>(),
-            &cand.iter().map(|p| p.1).collect::<Vec<_>>(),
-            &cand.iter().map(|p| p.2).collect::<Vec<_>>(),
-        );
-        let mut idx: Vec<usize> = (0..cand.len()).collect();
-        idx.sort_by(|&a, &b| s[a].total_cmp(&s[b]).then(a.cmp(&b)));
-        hard = idx[..cand.len() / 4].iter().map(|&i| cand[i].0).collect();
+        hard = hard_examples(nav, model, cfg, &mut rng);
     }
-    let (_, c1) = slopes(model, &vx, &vr, &vd);
-    report.agreement_after = c1.iter().filter(|c| **c > 0.0).count() as f32 / c1.len() as f32;
-    report.agreement_bent_after = frac_bent(&c1);
-    report.mean_cos_after = c1.iter().sum::<f32>() / c1.len() as f32;
+    let after = val.agreement(model);
+    report.agreement_after = after.all;
+    report.agreement_bent_after = after.bent;
+    report.mean_cos_after = after.mean_cos;
     Ok(report)
 }

@@ -28,10 +28,11 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use anyhow::{anyhow, bail, Context, Result};
+use anyhow::{bail, Context, Result};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
+use crate::outputs::Output;
 use crate::stage::{InputFiles, Stage, StageCtx};
 
 /// The stage name every command step has (it enters keys and the lock as `stage`).
@@ -260,14 +261,6 @@ fn stage_input(input: &InputFiles, dir: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Every file under `dir`, as relative paths.
-fn written(dir: &Path) -> Result<BTreeSet<String>> {
-    Ok(crate::store::walk_files(dir)?
-        .into_iter()
-        .map(|(rel, _)| rel)
-        .collect())
-}
-
 impl Stage for CommandStage {
     fn name(&self) -> &'static str {
         STAGE
@@ -278,6 +271,10 @@ impl Stage for CommandStage {
     fn inputs(&self) -> &'static [&'static str] {
         // The step declares its own inputs; the plan checks placeholders against them.
         &[]
+    }
+    fn outputs(&self) -> Vec<Output> {
+        let files = self.decl.outputs.iter();
+        files.map(|o| Output::File(o.clone().into())).collect()
     }
     fn normalize_params(&self, overrides: &Value) -> Result<Value> {
         let Value::Object(given) = overrides else {
@@ -368,22 +365,7 @@ impl Stage for CommandStage {
             let tail = lines[lines.len().saturating_sub(STDERR_TAIL)..].join("\n");
             bail!("`{}` failed ({status}); stderr ends:\n{tail}", argv[0]);
         }
-        let got = written(&out)?;
-        let want: BTreeSet<String> = p.outputs.iter().cloned().collect();
-        if let Some(missing) = want.difference(&got).next() {
-            return Err(anyhow!(
-                "`{}` did not write the declared output `{missing}` (it wrote: {})",
-                argv[0],
-                got.iter().cloned().collect::<Vec<_>>().join(", ")
-            ));
-        }
-        if let Some(extra) = got.difference(&want).next() {
-            bail!(
-                "`{}` wrote `{extra}`, which is not a declared output (declared: {})",
-                argv[0],
-                p.outputs.join(", ")
-            );
-        }
+        // The runner checks that exactly the declared outputs were written.
         Ok(())
     }
 }

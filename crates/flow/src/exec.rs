@@ -9,7 +9,7 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fs::{self, File};
 use std::panic::AssertUnwindSafe;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc, Mutex};
 use std::time::Instant;
@@ -371,6 +371,16 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
     }
 }
 
+/// A node's output folder must hold exactly what its stage declares.
+fn check_written(node: &str, declared: &[crate::outputs::Output], out: &Path) -> Result<()> {
+    let written = if out.exists() {
+        walk_files(out)?.into_iter().map(|(rel, _)| rel).collect()
+    } else {
+        Default::default()
+    };
+    crate::outputs::check(&format!("`{node}`"), declared, &written)
+}
+
 fn panic_message(p: &Box<dyn std::any::Any + Send>) -> String {
     p.downcast_ref::<&str>()
         .map(|s| s.to_string())
@@ -586,7 +596,8 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
     let result = tracing::subscriber::with_default(subscriber, || {
         tracing::info!(node = %node.name, key, "start");
         let r = std::panic::catch_unwind(AssertUnwindSafe(|| stage.run(&mut ctx)))
-            .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
+            .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))))
+            .and_then(|()| check_written(&node.name, &stage.outputs(), ctx.out_dir()));
         match &r {
             Ok(()) => tracing::info!("done in {:.1} ms", t0.elapsed().as_secs_f64() * 1e3),
             Err(e) => tracing::error!("failed: {e:#}"),

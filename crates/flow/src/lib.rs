@@ -20,6 +20,7 @@ pub mod inspect;
 pub mod key;
 pub mod lock;
 pub mod nodelock;
+pub mod outputs;
 pub mod plan;
 pub mod results;
 pub mod slurm;
@@ -27,6 +28,7 @@ pub mod spec;
 pub mod stage;
 pub mod store;
 
+pub use outputs::{file, files, optional, Output};
 pub use plan::{Plan, Registry, Target};
 pub use spec::Spec;
 pub use stage::{InputFiles, Stage, StageCtx, TypedStage};

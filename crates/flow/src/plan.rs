@@ -28,7 +28,12 @@ impl Registry {
     pub fn new() -> Self {
         Self::default()
     }
+    /// Registers a stage. Panics when its output declaration could never be checked: that is a
+    /// fault of the program, not of a pipeline.
     pub fn add<S: Stage + 'static>(&mut self, s: S) -> &mut Self {
+        if let Err(e) = crate::outputs::validate(&s.outputs()) {
+            panic!("stage `{}`: {e:#}", s.name());
+        }
         self.stages.insert(s.name(), Arc::new(s));
         self
     }

@@ -15,6 +15,8 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 use serde_json::Value;
 
+use crate::outputs::Output;
+
 /// What the runner needs to know about a stage. Implement [`TypedStage`] instead: it gives
 /// typed params with unknown fields rejected.
 pub trait Stage: Send + Sync {
@@ -23,6 +25,9 @@ pub trait Stage: Send + Sync {
     fn version(&self) -> u32;
     /// Named input slots, wired to upstream steps in `pipeline.ron`.
     fn inputs(&self) -> &'static [&'static str];
+    /// The files it writes: the runner fails a node whose output folder holds a required one
+    /// less or an undeclared one more.
+    fn outputs(&self) -> Vec<Output>;
     /// Merges `overrides` over the stage's defaults, checks them against the params type and
     /// returns the canonical params (the typed struct serialised again).
     fn normalize_params(&self, overrides: &Value) -> Result<Value>;
@@ -41,6 +46,8 @@ pub trait TypedStage: Send + Sync {
     const NAME: &'static str;
     const VERSION: u32;
     const INPUTS: &'static [&'static str];
+    /// What it writes (see [`crate::outputs`]).
+    const OUTPUTS: &'static [Output];
     fn run(&self, params: &Self::Params, ctx: &mut StageCtx) -> Result<()>;
     /// Checks ranges the types cannot express; called when the plan is built (so `status`
     /// and `run` refuse a bad value before anything runs) and again before `run`.
@@ -61,6 +68,9 @@ impl<T: TypedStage> Stage for T {
     }
     fn inputs(&self) -> &'static [&'static str] {
         T::INPUTS
+    }
+    fn outputs(&self) -> Vec<Output> {
+        T::OUTPUTS.to_vec()
     }
     fn normalize_params(&self, overrides: &Value) -> Result<Value> {
         let mut merged = serde_json::to_value(T::Params::default())?;

@@ -11,7 +11,7 @@ use std::time::Duration;
 use anyhow::{bail, Result};
 use flow::exec::{execute, RunOptions, RunReport, Status};
 use flow::lock::LockFile;
-use flow::{Plan, Registry, Spec, StageCtx, Store, TypedStage};
+use flow::{file, optional, Output, Plan, Registry, Spec, StageCtx, Store, TypedStage};
 use serde::{Deserialize, Serialize};
 
 fn record_run(ctx: &StageCtx, log: &str) {
@@ -37,6 +37,10 @@ struct GenParams {
     note: String,
     sleep_ms: u64,
     fail: bool,
+    /// Also write a file the stage does not declare.
+    stray: bool,
+    /// Return without writing the declared `value.txt`.
+    omit_value: bool,
     /// Write half the output, then sleep (to be killed mid-write).
     hang_mid_write: bool,
     /// Work in this many 20 ms ticks, reporting progress (so that Ctrl-C can stop it).
@@ -50,8 +54,15 @@ impl TypedStage for Gen {
     const NAME: &'static str = "gen";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["seed"];
+    const OUTPUTS: &'static [Output] = &[file("value.txt"), optional("partial.txt")];
     fn run(&self, p: &GenParams, ctx: &mut StageCtx) -> Result<()> {
         record_run(ctx, &p.log);
+        if p.stray {
+            ctx.write("notes/stray.txt", b"not declared")?;
+        }
+        if p.omit_value {
+            return Ok(());
+        }
         std::thread::sleep(Duration::from_millis(p.sleep_ms));
         if p.fail {
             bail!("gen was told to fail\nsecond line of the error");
@@ -87,6 +98,7 @@ impl TypedStage for Add {
     const NAME: &'static str = "add";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["x"];
+    const OUTPUTS: &'static [Output] = &[file("value.txt")];
     fn run(&self, p: &AddParams, ctx: &mut StageCtx) -> Result<()> {
         record_run(ctx, &p.log);
         std::thread::sleep(Duration::from_millis(p.sleep_ms));
@@ -109,6 +121,7 @@ impl TypedStage for ParSum {
     const NAME: &'static str = "parsum";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &[];
+    const OUTPUTS: &'static [Output] = &[file("sum.bin")];
     fn run(&self, p: &SumParams, ctx: &mut StageCtx) -> Result<()> {
         use rayon::prelude::*;
         let chunks: Vec<f32> = (0..64)
@@ -353,6 +366,37 @@ fn failing_stage_stops_dependents_only() {
         .unwrap()
         .nodes
         .contains_key("a"));
+}
+
+#[test]
+fn a_stage_that_writes_other_files_than_it_declares_fails_its_node_and_publishes_nothing() {
+    for (param, want) in [
+        (
+            "\"stray\": true",
+            "`a` wrote `notes/stray.txt`, which is not a declared output \
+             (declared: value.txt, partial.txt (optional))",
+        ),
+        (
+            "\"omit_value\": true",
+            "`a` did not write the declared output `value.txt` (it wrote: nothing)",
+        ),
+    ] {
+        let p = Project::new(
+            "undeclared",
+            &CHAIN.replace("\"value\": 1,", &format!("\"value\": 1, {param},")),
+        );
+        let r = p.run("s");
+        let a = r.results.iter().find(|x| x.name == "a").unwrap();
+        assert_eq!(a.status, Status::Failed, "{param}");
+        assert_eq!(a.error.as_deref(), Some(want), "{param}");
+        assert_eq!(
+            r.summary(),
+            "ran 2, cached 1, failed 1, skipped 2",
+            "{param}"
+        );
+        let lock = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
+        assert!(!lock.nodes.contains_key("a"), "{param}: a was published");
+    }
 }
 
 #[test]
