@@ -144,6 +144,194 @@ struct Job {
     inputs: BTreeMap<String, InputRecord>,
 }
 
+impl NodeResult {
+    /// A node not run: an input failed, or the run stopped first.
+    fn skipped(ix: NodeIndex, name: String, why: String) -> NodeResult {
+        NodeResult {
+            ix,
+            name,
+            status: Status::Skipped,
+            key: None,
+            outputs: None,
+            error: Some(why),
+            log: None,
+            elapsed_ms: 0.0,
+        }
+    }
+}
+
+/// A worker's answer: the node, its outcome and its wall time in ms.
+type Answer = (NodeIndex, Result<Done>, f64);
+
+/// Starts `n` workers that take jobs from one queue and answer on another.
+fn spawn_workers(
+    n: usize,
+    shared: &Arc<Shared>,
+) -> (
+    mpsc::Sender<Job>,
+    mpsc::Receiver<Answer>,
+    Vec<std::thread::JoinHandle<()>>,
+) {
+    let (job_tx, job_rx) = mpsc::channel::<Job>();
+    let job_rx = Arc::new(Mutex::new(job_rx));
+    let (res_tx, res_rx) = mpsc::channel::<Answer>();
+    let handles = (0..n)
+        .map(|_| {
+            let rx = job_rx.clone();
+            let tx = res_tx.clone();
+            let sh = shared.clone();
+            std::thread::spawn(move || loop {
+                let job = match rx.lock().expect("job queue").recv() {
+                    Ok(j) => j,
+                    Err(_) => break,
+                };
+                let t0 = Instant::now();
+                let r = std::panic::catch_unwind(AssertUnwindSafe(|| run_node(&sh, &job)))
+                    .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
+                if tx
+                    .send((job.ix, r, t0.elapsed().as_secs_f64() * 1e3))
+                    .is_err()
+                {
+                    break;
+                }
+            })
+        })
+        .collect();
+    (job_tx, res_rx, handles)
+}
+
+/// The run's bookkeeping: which nodes wait on how many inputs, which are ready, and every
+/// result in the order it became known.
+struct Schedule<'a> {
+    plan: &'a Plan,
+    waiting: HashMap<NodeIndex, usize>,
+    dependents: HashMap<NodeIndex, Vec<NodeIndex>>,
+    done: HashMap<NodeIndex, (Hash, Outputs)>,
+    results: HashMap<NodeIndex, NodeResult>,
+    /// Popped from the end: kept in reverse topological order.
+    ready: Vec<NodeIndex>,
+    finished: Vec<NodeIndex>,
+}
+
+impl<'a> Schedule<'a> {
+    fn new(plan: &'a Plan, nodes: &[NodeIndex]) -> Schedule<'a> {
+        let in_set: HashSet<NodeIndex> = nodes.iter().copied().collect();
+        let mut waiting = HashMap::new();
+        let mut dependents: HashMap<NodeIndex, Vec<NodeIndex>> = HashMap::new();
+        for &n in nodes {
+            let ups: HashSet<NodeIndex> = plan
+                .node(n)
+                .inputs
+                .iter()
+                .map(|(_, i)| *i)
+                .filter(|i| in_set.contains(i))
+                .collect();
+            waiting.insert(n, ups.len());
+            for u in ups {
+                dependents.entry(u).or_default().push(n);
+            }
+        }
+        let mut ready: Vec<NodeIndex> = nodes.iter().copied().filter(|n| waiting[n] == 0).collect();
+        ready.reverse();
+        Schedule {
+            plan,
+            waiting,
+            dependents,
+            done: HashMap::new(),
+            results: HashMap::new(),
+            ready,
+            finished: Vec::new(),
+        }
+    }
+
+    /// The job for ready node `n`: its inputs' keys and outputs, all known by now.
+    fn job(&self, n: NodeIndex) -> Job {
+        let node = self.plan.node(n).clone();
+        let inputs = node
+            .inputs
+            .iter()
+            .map(|(slot, up)| {
+                let (key, outputs) = self.done[up].clone();
+                let name = self.plan.node(*up).name.clone();
+                (slot.clone(), InputRecord { name, key, outputs })
+            })
+            .collect();
+        Job {
+            ix: n,
+            node,
+            inputs,
+        }
+    }
+
+    fn dependents_of(&self, n: NodeIndex) -> Vec<NodeIndex> {
+        self.dependents.get(&n).cloned().unwrap_or_default()
+    }
+
+    /// Records a node that ran or was cached, and readies the dependents it was the last input of.
+    fn succeeded(&mut self, n: NodeIndex, d: Done, ms: f64) {
+        let status = if d.ran { Status::Ran } else { Status::Cached };
+        let result = NodeResult {
+            ix: n,
+            name: self.plan.node(n).name.clone(),
+            status,
+            key: Some(d.key.clone()),
+            outputs: Some(d.outputs.clone()),
+            error: None,
+            log: None,
+            elapsed_ms: ms,
+        };
+        self.results.insert(n, result);
+        self.finished.push(n);
+        self.done.insert(n, (d.key, d.outputs));
+        for dep in self.dependents_of(n) {
+            let w = self.waiting.get_mut(&dep).expect("dependent tracked");
+            *w -= 1;
+            if *w == 0 && !self.results.contains_key(&dep) {
+                self.ready.push(dep);
+            }
+        }
+    }
+
+    /// Records a node that failed (or was cancelled) and skips everything downstream of it.
+    fn failed(&mut self, n: NodeIndex, e: anyhow::Error, ms: f64) {
+        let failure = e.downcast_ref::<StageFailure>();
+        let log = failure.map(|f| f.log.clone());
+        let cancelled = failure
+            .map(|f| f.cancelled)
+            .unwrap_or_else(|| crate::stage::is_cancelled(&e));
+        let name = self.plan.node(n).name.clone();
+        let result = NodeResult {
+            ix: n,
+            name: name.clone(),
+            status: if cancelled {
+                Status::Cancelled
+            } else {
+                Status::Failed
+            },
+            key: None,
+            outputs: None,
+            error: Some(format!("{e:#}")),
+            log,
+            elapsed_ms: ms,
+        };
+        self.results.insert(n, result);
+        self.finished.push(n);
+        let mut stack = self.dependents_of(n);
+        while let Some(d) = stack.pop() {
+            if self.results.contains_key(&d) {
+                continue;
+            }
+            let why = format!("input `{name}` failed");
+            let skipped = NodeResult::skipped(d, self.plan.node(d).name.clone(), why);
+            self.results.insert(d, skipped);
+            self.finished.push(d);
+            stack.extend(self.dependents_of(d));
+        }
+        let results = &self.results;
+        self.ready.retain(|r| !results.contains_key(r));
+    }
+}
+
 /// Runs `nodes` (which must be closed under inputs and topologically sorted).
 pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOptions) -> RunReport {
     store.clean_stale_staging();
@@ -159,87 +347,19 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         progress: opts.progress.clone(),
         node_lines: opts.node_lines,
     });
-    let in_set: HashSet<NodeIndex> = nodes.iter().copied().collect();
-    let mut waiting: HashMap<NodeIndex, usize> = HashMap::new();
-    let mut dependents: HashMap<NodeIndex, Vec<NodeIndex>> = HashMap::new();
-    for &n in nodes {
-        let node = plan.node(n);
-        let ups: HashSet<NodeIndex> = node
-            .inputs
-            .iter()
-            .map(|(_, i)| *i)
-            .filter(|i| in_set.contains(i))
-            .collect();
-        waiting.insert(n, ups.len());
-        for u in ups {
-            dependents.entry(u).or_default().push(n);
-        }
-    }
-    let mut done: HashMap<NodeIndex, (Hash, Outputs)> = HashMap::new();
-    let mut results: HashMap<NodeIndex, NodeResult> = HashMap::new();
-    let mut ready: Vec<NodeIndex> = nodes.iter().copied().filter(|n| waiting[n] == 0).collect();
-    ready.reverse(); // pop() takes them in topological order
-
-    let (job_tx, job_rx) = mpsc::channel::<Job>();
-    let job_rx = Arc::new(Mutex::new(job_rx));
-    let (res_tx, res_rx) = mpsc::channel::<(NodeIndex, Result<Done>, f64)>();
-    let jobs = opts.jobs.max(1).min(nodes.len().max(1));
-    let mut handles = Vec::new();
-    for _ in 0..jobs {
-        let rx = job_rx.clone();
-        let tx = res_tx.clone();
-        let sh = shared.clone();
-        handles.push(std::thread::spawn(move || loop {
-            let job = match rx.lock().expect("job queue").recv() {
-                Ok(j) => j,
-                Err(_) => break,
-            };
-            let t0 = Instant::now();
-            let r = std::panic::catch_unwind(AssertUnwindSafe(|| run_node(&sh, &job)))
-                .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
-            if tx
-                .send((job.ix, r, t0.elapsed().as_secs_f64() * 1e3))
-                .is_err()
-            {
-                break;
-            }
-        }));
-    }
-    drop(res_tx);
-
+    let mut sched = Schedule::new(plan, nodes);
+    let workers = opts.jobs.max(1).min(nodes.len().max(1));
+    let (job_tx, res_rx, handles) = spawn_workers(workers, &shared);
     let mut running = 0usize;
     let mut stopping = false;
-    // Results in the order they became known; `streamed` of them were handed to `on_result`.
-    let mut finished: Vec<NodeIndex> = Vec::new();
+    // `streamed` of the finished results were handed to `on_result`.
     let mut streamed = 0usize;
     loop {
         if opts.cancel.load(Ordering::Relaxed) {
             stopping = true;
         }
-        while let Some(n) = if stopping { None } else { ready.pop() } {
-            let node = plan.node(n).clone();
-            let inputs = node
-                .inputs
-                .iter()
-                .map(|(slot, up)| {
-                    let (key, outputs) = done[up].clone();
-                    (
-                        slot.clone(),
-                        InputRecord {
-                            name: plan.node(*up).name.clone(),
-                            key,
-                            outputs,
-                        },
-                    )
-                })
-                .collect();
-            job_tx
-                .send(Job {
-                    ix: n,
-                    node,
-                    inputs,
-                })
-                .expect("workers alive");
+        while let Some(n) = if stopping { None } else { sched.ready.pop() } {
+            job_tx.send(sched.job(n)).expect("workers alive");
             running += 1;
         }
         if running == 0 {
@@ -247,81 +367,10 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         }
         let Ok((n, r, ms)) = res_rx.recv() else { break };
         running -= 1;
-        let name = plan.node(n).name.clone();
         match r {
-            Ok(d) => {
-                let status = if d.ran { Status::Ran } else { Status::Cached };
-                results.insert(
-                    n,
-                    NodeResult {
-                        ix: n,
-                        name,
-                        status,
-                        key: Some(d.key.clone()),
-                        outputs: Some(d.outputs.clone()),
-                        error: None,
-                        log: None,
-                        elapsed_ms: ms,
-                    },
-                );
-                finished.push(n);
-                done.insert(n, (d.key, d.outputs));
-                for &dep in dependents.get(&n).map(|v| v.as_slice()).unwrap_or(&[]) {
-                    let w = waiting.get_mut(&dep).expect("dependent tracked");
-                    *w -= 1;
-                    if *w == 0 && !results.contains_key(&dep) {
-                        ready.push(dep);
-                    }
-                }
-            }
+            Ok(d) => sched.succeeded(n, d, ms),
             Err(e) => {
-                let failure = e.downcast_ref::<StageFailure>();
-                let log = failure.map(|f| f.log.clone());
-                let cancelled = failure
-                    .map(|f| f.cancelled)
-                    .unwrap_or_else(|| crate::stage::is_cancelled(&e));
-                let msg = format!("{e:#}");
-                results.insert(
-                    n,
-                    NodeResult {
-                        ix: n,
-                        name: name.clone(),
-                        status: if cancelled {
-                            Status::Cancelled
-                        } else {
-                            Status::Failed
-                        },
-                        key: None,
-                        outputs: None,
-                        error: Some(msg),
-                        log,
-                        elapsed_ms: ms,
-                    },
-                );
-                finished.push(n);
-                // Skip everything downstream.
-                let mut stack = dependents.get(&n).cloned().unwrap_or_default();
-                while let Some(d) = stack.pop() {
-                    if results.contains_key(&d) {
-                        continue;
-                    }
-                    results.insert(
-                        d,
-                        NodeResult {
-                            ix: d,
-                            name: plan.node(d).name.clone(),
-                            status: Status::Skipped,
-                            key: None,
-                            outputs: None,
-                            error: Some(format!("input `{name}` failed")),
-                            log: None,
-                            elapsed_ms: 0.0,
-                        },
-                    );
-                    finished.push(d);
-                    stack.extend(dependents.get(&d).cloned().unwrap_or_default());
-                }
-                ready.retain(|r| !results.contains_key(r));
+                sched.failed(n, e, ms);
                 if opts.fail_fast {
                     stopping = true;
                     opts.cancel.store(true, Ordering::Relaxed);
@@ -329,13 +378,13 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
             }
         }
         if let Some(f) = &opts.on_result {
-            for n in &finished[streamed..] {
-                f(&results[n]);
+            for n in &sched.finished[streamed..] {
+                f(&sched.results[n]);
             }
-            streamed = finished.len();
+            streamed = sched.finished.len();
         }
         if let Some(b) = &main_bar {
-            b.set(results.len() as u64, nodes.len() as u64, "");
+            b.set(sched.results.len() as u64, nodes.len() as u64, "");
         }
     }
     drop(job_tx);
@@ -348,16 +397,11 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
     let cancelled = opts.cancel.load(Ordering::Relaxed) && !opts.fail_fast;
     let mut out = Vec::new();
     for &n in nodes {
-        let known = results.contains_key(&n);
-        out.push(results.remove(&n).unwrap_or_else(|| NodeResult {
-            ix: n,
-            name: plan.node(n).name.clone(),
-            status: Status::Skipped,
-            key: None,
-            outputs: None,
-            error: Some("not started: run stopped".into()),
-            log: None,
-            elapsed_ms: 0.0,
+        let result = sched.results.remove(&n);
+        let known = result.is_some();
+        out.push(result.unwrap_or_else(|| {
+            let why = "not started: run stopped".to_string();
+            NodeResult::skipped(n, plan.node(n).name.clone(), why)
         }));
         if let (false, Some(f)) = (known, &opts.on_result) {
             f(out.last().expect("just pushed"));

@@ -206,7 +206,10 @@ mod tests {
             file("a*.json"),
             files("**/x"),
         ] {
-            assert!(validate(&[bad.clone()]).is_err(), "{bad:?} was accepted");
+            assert!(
+                validate(std::slice::from_ref(&bad)).is_err(),
+                "{bad:?} was accepted"
+            );
         }
         validate(&[file("a/b.json"), files("x/**"), files("*.npy")]).unwrap();
     }

@@ -24,7 +24,7 @@ use anyhow::{bail, Context, Result};
 use petgraph::graph::NodeIndex;
 
 use crate::exec::{execute, NodeResult, RunOptions, RunReport, Status};
-use crate::inspect::{resolve, State};
+use crate::inspect::{resolve, NodeState, State};
 use crate::lock::LockFile;
 use crate::plan::{NodeKind, Plan};
 use crate::stage::RunProgress;
@@ -201,8 +201,43 @@ pub fn run(
     o: &SlurmOptions,
     cancel: &std::sync::atomic::AtomicBool,
 ) -> Result<(RunReport, Vec<Submitted>)> {
-    let states = resolve(plan, nodes, store, lock);
     let mut report = RunReport::default();
+    let (jobs, submitted) = submit(plan, nodes, store, lock, o, &mut report)?;
+    if o.dry_run || !o.wait || submitted.is_empty() {
+        return Ok((report, submitted));
+    }
+    let follow = Follow {
+        plan,
+        store,
+        lock,
+        jobs: &jobs,
+        submitted: &submitted,
+    };
+    let final_state = follow.until_done(o, cancel, &mut report)?;
+    let after = resolve(plan, nodes, store, lock);
+    for s in &submitted {
+        report.results.push(job_result(
+            s,
+            &after[&s.ix],
+            final_state.get(&s.ix),
+            store,
+            o,
+        ));
+    }
+    Ok((report, submitted))
+}
+
+/// Ingests the uncached sources here, reports cached nodes, and submits one job per remaining
+/// node with `afterok` dependencies on its inputs' jobs (or prints the scripts, with `dry_run`).
+fn submit(
+    plan: &Plan,
+    nodes: &[NodeIndex],
+    store: &Store,
+    lock: &LockFile,
+    o: &SlurmOptions,
+    report: &mut RunReport,
+) -> Result<(BTreeMap<NodeIndex, String>, Vec<Submitted>)> {
+    let states = resolve(plan, nodes, store, lock);
     let mut jobs: BTreeMap<NodeIndex, String> = BTreeMap::new();
     let mut submitted = Vec::new();
     if !o.dry_run {
@@ -211,16 +246,14 @@ pub fn run(
     for &ix in nodes {
         let node = plan.node(ix);
         let st = &states[&ix];
-        if st.state == State::Cached || matches!(node.kind, NodeKind::Source { .. }) {
-            if matches!(node.kind, NodeKind::Source { .. })
-                && st.state != State::Cached
-                && !o.dry_run
-            {
-                // Sources are hashed where the project is: ingest them here, before any job.
-                let r = execute(plan, &[ix], store, &RunOptions::default());
-                report.results.extend(r.results);
-                continue;
-            }
+        let source = matches!(node.kind, NodeKind::Source { .. });
+        if source && st.state != State::Cached && !o.dry_run {
+            // Sources are hashed where the project is: ingest them here, before any job.
+            let r = execute(plan, &[ix], store, &RunOptions::default());
+            report.results.extend(r.results);
+            continue;
+        }
+        if st.state == State::Cached || source {
             report.results.push(NodeResult {
                 ix,
                 name: node.name.clone(),
@@ -254,172 +287,207 @@ pub fn run(
             ix,
         });
     }
-    if o.dry_run || !o.wait || submitted.is_empty() {
-        return Ok((report, submitted));
-    }
-    let by_job: HashMap<String, NodeIndex> =
-        submitted.iter().map(|s| (s.job.clone(), s.ix)).collect();
-    // Descendants among the submitted nodes, for cancelling after a failure.
-    let mut children: HashMap<NodeIndex, Vec<NodeIndex>> = HashMap::new();
-    for s in &submitted {
-        for (_, up) in &plan.node(s.ix).inputs {
-            children.entry(*up).or_default().push(s.ix);
-        }
-    }
-    let mut final_state: HashMap<NodeIndex, (Status, String)> = HashMap::new();
-    let mut doomed: HashSet<NodeIndex> = HashSet::new();
-    let bar = o
-        .progress
-        .as_ref()
-        .map(|p| p.overall("slurm jobs", submitted.len() as u64));
-    let mut last_line = String::new();
-    let started = Instant::now();
-    loop {
-        let open: Vec<String> = submitted
+    Ok((jobs, submitted))
+}
+
+/// What following the submitted jobs needs.
+struct Follow<'a> {
+    plan: &'a Plan,
+    store: &'a Store,
+    lock: &'a LockFile,
+    jobs: &'a BTreeMap<NodeIndex, String>,
+    submitted: &'a [Submitted],
+}
+
+/// A finished job's status and why.
+type Verdict = (Status, String);
+
+impl Follow<'_> {
+    /// Polls squeue until every job has a verdict (or the run is cancelled: then the open jobs
+    /// are cancelled and have none). A failed job's descendants are cancelled at once.
+    fn until_done(
+        &self,
+        o: &SlurmOptions,
+        cancel: &std::sync::atomic::AtomicBool,
+        report: &mut RunReport,
+    ) -> Result<HashMap<NodeIndex, Verdict>> {
+        let by_job: HashMap<&str, NodeIndex> = self
+            .submitted
             .iter()
-            .filter(|s| !final_state.contains_key(&s.ix))
-            .map(|s| s.job.clone())
+            .map(|s| (s.job.as_str(), s.ix))
             .collect();
-        if cancel.load(Ordering::SeqCst) {
-            scancel(&open);
-            report.cancelled = true;
-            break;
-        }
-        if open.is_empty() {
-            break;
-        }
-        let q = squeue(&open)?;
-        let mut running = 0;
-        for id in &open {
-            let ix = by_job[id];
-            let verdict = match q.get(id) {
-                Some((st, _)) if st == "COMPLETED" => Some((Status::Ran, String::new())),
-                Some((st, reason)) if FAILED_STATES.contains(&st.as_str()) => {
-                    Some((Status::Failed, format!("job {id} ended {st} ({reason})")))
-                }
-                Some((st, reason)) if st == "CANCELLED" => Some(if doomed.contains(&ix) {
-                    (Status::Skipped, "an input failed".to_string())
-                } else {
-                    (Status::Failed, format!("job {id} was cancelled ({reason})"))
-                }),
-                Some((st, reason)) if st == "PENDING" && reason == "DependencyNeverSatisfied" => {
-                    scancel(std::slice::from_ref(id));
-                    Some((Status::Skipped, "an input failed".to_string()))
-                }
-                Some((st, _)) => {
-                    running += usize::from(st == "RUNNING");
-                    None
-                }
-                // squeue forgot it (MinJobAge): the store says whether it finished.
-                None => {
-                    // Resolved with its upstream: a key needs its inputs' outputs.
-                    let done = resolve(plan, &plan.closure(&[ix]), store, lock)
-                        .get(&ix)
-                        .map(|s| s.state == State::Cached)
-                        .unwrap_or(false);
-                    Some(if done {
-                        (Status::Ran, String::new())
-                    } else {
-                        (
-                            Status::Failed,
-                            format!("job {id} is unknown to squeue and published nothing"),
-                        )
-                    })
-                }
-            };
-            if let Some((status, why)) = verdict {
+        let mut final_state: HashMap<NodeIndex, Verdict> = HashMap::new();
+        let mut doomed: HashSet<NodeIndex> = HashSet::new();
+        let total = self.submitted.len();
+        let bar = o
+            .progress
+            .as_ref()
+            .map(|p| p.overall("slurm jobs", total as u64));
+        let mut last_line = String::new();
+        let started = Instant::now();
+        loop {
+            let open: Vec<String> = self
+                .submitted
+                .iter()
+                .filter(|s| !final_state.contains_key(&s.ix))
+                .map(|s| s.job.clone())
+                .collect();
+            if cancel.load(Ordering::SeqCst) {
+                scancel(&open);
+                report.cancelled = true;
+                break;
+            }
+            if open.is_empty() {
+                break;
+            }
+            let q = squeue(&open)?;
+            let mut running = 0;
+            for id in &open {
+                let ix = by_job[id.as_str()];
+                let Some((status, why)) = self.verdict(id, ix, q.get(id), &doomed, &mut running)
+                else {
+                    continue;
+                };
                 if status == Status::Failed {
-                    // Cancel every descendant ourselves: not every cluster kills invalid deps.
-                    let mut stack = vec![ix];
-                    let mut cancel_ids = Vec::new();
-                    while let Some(n) = stack.pop() {
-                        for c in children.get(&n).into_iter().flatten() {
-                            if doomed.insert(*c) {
-                                stack.push(*c);
-                                if let Some(j) = jobs.get(c) {
-                                    cancel_ids.push(j.clone());
-                                }
-                            }
-                        }
-                    }
-                    scancel(&cancel_ids);
+                    self.cancel_descendants(ix, &mut doomed);
                 }
                 final_state.insert(ix, (status, why));
             }
-        }
-        let line = format!(
-            "{} of {} jobs done, {running} running, {} failed",
-            final_state.len(),
-            submitted.len(),
-            final_state
+            let failed = final_state
                 .values()
                 .filter(|(s, _)| *s == Status::Failed)
-                .count()
-        );
-        if let Some(b) = &bar {
-            b.set(final_state.len() as u64, submitted.len() as u64, &line);
-        } else if line != last_line {
-            eprintln!("slurm: {line} ({:.0} s)", started.elapsed().as_secs_f64());
-            last_line = line;
-        }
-        if final_state.len() < submitted.len() {
-            std::thread::sleep(o.poll);
-        }
-    }
-    if let Some(b) = bar {
-        b.finish();
-    }
-    let after = resolve(plan, nodes, store, lock);
-    for s in &submitted {
-        let st = &after[&s.ix];
-        let (status, why) = final_state
-            .get(&s.ix)
-            .cloned()
-            .unwrap_or((Status::Skipped, "cancelled".into()));
-        let slurm_out = o.store.join(format!("logs/slurm/{}.out", s.job));
-        let (status, error) = match status {
-            Status::Ran if st.state != State::Cached => (
-                Status::Failed,
-                Some(format!(
-                    "job {} completed but the store has no record of the node",
-                    s.job
-                )),
-            ),
-            Status::Failed => {
-                let tail: Vec<String> = std::fs::read_to_string(&slurm_out)
-                    .unwrap_or_default()
-                    .lines()
-                    .rev()
-                    .take(6)
-                    .map(str::to_string)
-                    .collect::<Vec<_>>()
-                    .into_iter()
-                    .rev()
-                    .collect();
-                (Status::Failed, Some(format!("{why}\n{}", tail.join("\n"))))
+                .count();
+            let done = final_state.len();
+            let line = format!("{done} of {total} jobs done, {running} running, {failed} failed");
+            if let Some(b) = &bar {
+                b.set(done as u64, total as u64, &line);
+            } else if line != last_line {
+                eprintln!("slurm: {line} ({:.0} s)", started.elapsed().as_secs_f64());
+                last_line = line;
             }
-            Status::Skipped => (Status::Skipped, Some(why)),
-            other => (other, None),
-        };
-        let log = match (&status, &st.key) {
-            (Status::Failed, Some(k)) if store.root.join(store.log_rel(k)).exists() => {
-                Some(store.root.join(store.log_rel(k)))
+            if done < total {
+                std::thread::sleep(o.poll);
             }
-            (Status::Failed, _) => Some(slurm_out),
-            _ => None,
-        };
-        report.results.push(NodeResult {
-            ix: s.ix,
-            name: s.node.clone(),
-            status,
-            key: st.key.clone(),
-            outputs: st.outputs.clone(),
-            error,
-            log,
-            elapsed_ms: 0.0,
-        });
+        }
+        if let Some(b) = bar {
+            b.finish();
+        }
+        Ok(final_state)
     }
-    Ok((report, submitted))
+
+    /// The verdict on job `id` from its squeue line, if it has ended; counts it in `running`
+    /// when it runs.
+    fn verdict(
+        &self,
+        id: &str,
+        ix: NodeIndex,
+        line: Option<&(String, String)>,
+        doomed: &HashSet<NodeIndex>,
+        running: &mut usize,
+    ) -> Option<Verdict> {
+        match line {
+            Some((st, _)) if st == "COMPLETED" => Some((Status::Ran, String::new())),
+            Some((st, reason)) if FAILED_STATES.contains(&st.as_str()) => {
+                Some((Status::Failed, format!("job {id} ended {st} ({reason})")))
+            }
+            Some((st, reason)) if st == "CANCELLED" => Some(if doomed.contains(&ix) {
+                (Status::Skipped, "an input failed".to_string())
+            } else {
+                (Status::Failed, format!("job {id} was cancelled ({reason})"))
+            }),
+            Some((st, reason)) if st == "PENDING" && reason == "DependencyNeverSatisfied" => {
+                scancel(&[id.to_string()]);
+                Some((Status::Skipped, "an input failed".to_string()))
+            }
+            Some((st, _)) => {
+                *running += usize::from(st == "RUNNING");
+                None
+            }
+            // squeue forgot it (MinJobAge): the store says whether it finished.
+            None => {
+                // Resolved with its upstream: a key needs its inputs' outputs.
+                let done = resolve(self.plan, &self.plan.closure(&[ix]), self.store, self.lock)
+                    .get(&ix)
+                    .is_some_and(|s| s.state == State::Cached);
+                Some(if done {
+                    (Status::Ran, String::new())
+                } else {
+                    (
+                        Status::Failed,
+                        format!("job {id} is unknown to squeue and published nothing"),
+                    )
+                })
+            }
+        }
+    }
+
+    /// Cancels every submitted descendant of `ix` ourselves: not every cluster kills jobs whose
+    /// dependencies can never be met.
+    fn cancel_descendants(&self, ix: NodeIndex, doomed: &mut HashSet<NodeIndex>) {
+        let mut stack = vec![ix];
+        let mut cancel_ids = Vec::new();
+        while let Some(n) = stack.pop() {
+            for s in self.submitted {
+                let reads_n = self.plan.node(s.ix).inputs.iter().any(|(_, up)| *up == n);
+                if reads_n && doomed.insert(s.ix) {
+                    stack.push(s.ix);
+                    if let Some(j) = self.jobs.get(&s.ix) {
+                        cancel_ids.push(j.clone());
+                    }
+                }
+            }
+        }
+        scancel(&cancel_ids);
+    }
+}
+
+/// One submitted node's result: its verdict checked against the store (a job that completed
+/// without publishing a record failed), with the end of its Slurm output when it failed.
+fn job_result(
+    s: &Submitted,
+    st: &NodeState,
+    verdict: Option<&Verdict>,
+    store: &Store,
+    o: &SlurmOptions,
+) -> NodeResult {
+    let (status, why) = verdict
+        .cloned()
+        .unwrap_or((Status::Skipped, "cancelled".into()));
+    let slurm_out = o.store.join(format!("logs/slurm/{}.out", s.job));
+    let (status, error) = match status {
+        Status::Ran if st.state != State::Cached => (
+            Status::Failed,
+            Some(format!(
+                "job {} completed but the store has no record of the node",
+                s.job
+            )),
+        ),
+        Status::Failed => {
+            let text = std::fs::read_to_string(&slurm_out).unwrap_or_default();
+            let lines: Vec<&str> = text.lines().collect();
+            let tail = lines[lines.len().saturating_sub(6)..].join("\n");
+            (Status::Failed, Some(format!("{why}\n{tail}")))
+        }
+        Status::Skipped => (Status::Skipped, Some(why)),
+        other => (other, None),
+    };
+    let log = match (&status, &st.key) {
+        (Status::Failed, Some(k)) if store.root.join(store.log_rel(k)).exists() => {
+            Some(store.root.join(store.log_rel(k)))
+        }
+        (Status::Failed, _) => Some(slurm_out),
+        _ => None,
+    };
+    NodeResult {
+        ix: s.ix,
+        name: s.node.clone(),
+        status,
+        key: st.key.clone(),
+        outputs: st.outputs.clone(),
+        error,
+        log,
+        elapsed_ms: 0.0,
+    }
 }
 
 /// The worker: runs one node whose inputs are in the store, through the local executor.
