@@ -183,16 +183,15 @@ impl Plan {
             for variant in variants_of(spec, sname, study)? {
                 for scene in &scenes {
                     let mut memo = HashMap::new();
+                    let at = Within {
+                        spec,
+                        registry,
+                        study: sname,
+                        variant: &variant,
+                        scene: scene.as_deref(),
+                    };
                     for t in &variant.targets {
-                        let ix = plan.instantiate(
-                            spec,
-                            registry,
-                            sname,
-                            &variant,
-                            scene.as_deref(),
-                            t,
-                            &mut memo,
-                        )?;
+                        let ix = plan.instantiate(&at, t, &mut memo)?;
                         nodes.push(ix);
                         targets.push(Target {
                             variant: variant.name.clone(),
@@ -211,32 +210,20 @@ impl Plan {
         Ok(plan)
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn instantiate(
         &mut self,
-        spec: &Spec,
-        registry: &Registry,
-        study: &str,
-        variant: &Variant,
-        scene: Option<&str>,
+        at: &Within,
         step: &str,
         memo: &mut HashMap<String, (NodeIndex, bool)>,
     ) -> Result<NodeIndex> {
         let mut path = Vec::new();
-        Ok(self
-            .instantiate_inner(spec, registry, study, variant, scene, step, memo, &mut path)?
-            .0)
+        Ok(self.instantiate_inner(at, step, memo, &mut path)?.0)
     }
 
     /// Returns the node and whether the variant affected it (for its label).
-    #[allow(clippy::too_many_arguments)]
     fn instantiate_inner(
         &mut self,
-        spec: &Spec,
-        registry: &Registry,
-        study: &str,
-        variant: &Variant,
-        scene: Option<&str>,
+        at: &Within,
         step: &str,
         memo: &mut HashMap<String, (NodeIndex, bool)>,
         path: &mut Vec<String>,
@@ -246,198 +233,283 @@ impl Plan {
         }
         // Steps being instantiated above this one: meeting one again is a cycle, which only a
         // variant's rewiring can create (Spec::parse rejects cycles between declared steps).
-        if let Some(at) = path.iter().position(|p| p == step) {
-            let cycle = path[at..].join(" -> ");
-            let variant_name = variant.name.as_deref().unwrap_or("(default)");
-            bail!(spec.err(
-                Some(study),
+        if let Some(i) = path.iter().position(|p| p == step) {
+            let cycle = path[i..].join(" -> ");
+            let variant_name = at.variant.name.as_deref().unwrap_or("(default)");
+            bail!(at.spec.err(
+                Some(at.study),
                 step,
                 format!(
-                    "study `{study}`, variant `{variant_name}`: its input rewiring makes a cycle: {cycle} -> {step}"
+                    "study `{}`, variant `{variant_name}`: its input rewiring makes a cycle: {cycle} -> {step}",
+                    at.study
                 )
             ));
         }
-        let scene_label = scene.map(|s| format!("scene={s}"));
-        let (node, affected) = if let Some(tmpl) = spec.decl.sources.get(step) {
-            if tmpl.contains("{scene}") && scene.is_none() {
-                bail!(spec.err(
-                    Some(study),
-                    study,
-                    format!("study `{study}` uses source `{step}` ({tmpl}) but names no scenes")
-                ));
-            }
-            let rel = tmpl.replace("{scene}", scene.unwrap_or(""));
-            let path = spec.dir().join(&rel);
-            if !path.exists() {
-                let what = scene.map(|s| format!(", scene `{s}`")).unwrap_or_default();
-                bail!(spec.err(
-                    Some(study),
-                    scene.unwrap_or(study),
-                    format!(
-                        "study `{study}`{what}: source `{step}`: `{}` does not exist",
-                        path.display()
-                    )
-                ));
-            }
-            let mut h = blake3::Hasher::new();
-            h.update(b"source\0");
-            h.update(step.as_bytes());
-            h.update(b"\0");
-            h.update(rel.as_bytes());
-            let name = if tmpl.contains("{scene}") {
-                format!("{step}[{}]", scene_label.clone().unwrap_or_default())
-            } else {
-                step.to_string()
-            };
-            (
-                Node {
-                    name,
-                    step: step.to_string(),
-                    stage: format!("source:{step}"),
-                    version: 1,
-                    params: Value::String(rel),
-                    inputs: Vec::new(),
-                    kind: NodeKind::Source { path },
-                    resources: Resources::default(),
-                    sid: h.finalize().to_hex().to_string(),
-                },
-                false,
-            )
+        let (node, affected) = if let Some(tmpl) = at.spec.decl.sources.get(step) {
+            (at.source_node(step, tmpl)?, false)
         } else {
-            let decl = spec.decl.steps.get(step).expect("checked by Spec::parse");
-            let (stage_name, stage) = stage_of(spec, registry, step)?;
-            // Wiring, with the variant's rewiring.
-            let mut wiring: BTreeMap<String, String> = decl
-                .inputs
-                .iter()
-                .map(|(k, v)| (k.to_string(), v.clone()))
-                .collect();
-            let mut affected = false;
-            if let Some(rw) = variant.inputs.get(step) {
-                for (slot, up) in rw {
-                    if !wiring.contains_key(slot) {
-                        bail!(spec.err(
-                            Some(study),
-                            &format!("{step}.{slot}"),
-                            format!(
-                                "study `{study}`: step `{step}` has no input `{slot}` (inputs: {})",
-                                wiring.keys().cloned().collect::<Vec<_>>().join(", ")
-                            )
-                        ));
-                    }
-                    wiring.insert(slot.clone(), up.clone());
-                    affected = true;
-                }
-            }
+            let (wiring, rewired) = at.wiring(step)?;
+            let mut affected = rewired;
             let mut inputs = Vec::new();
             path.push(step.to_string());
             for (slot, up) in &wiring {
-                let (ix, a) =
-                    self.instantiate_inner(spec, registry, study, variant, scene, up, memo, path)?;
+                let (ix, a) = self.instantiate_inner(at, up, memo, path)?;
                 affected |= a;
                 inputs.push((slot.clone(), ix));
             }
             path.pop();
-            let mut params = decl
-                .params
-                .clone()
-                .unwrap_or(Value::Object(Default::default()));
-            let declared = params.clone();
-            if let Some(ov) = variant.params.get(step) {
-                let ov = Value::Object(ov.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
-                merge_into(&mut params, &ov);
-                affected = true;
-            }
-            let params = stage.normalize_params(&params).map_err(|e| {
-                let Some(ov) = variant.params.get(step) else {
-                    return spec.err(Some(step), step, format!("step `{step}`: {e:#}"));
-                };
-                // The override to blame: the first that fails on its own over the declared
-                // params (else the first of the step's overrides).
-                let culprit = ov
-                    .iter()
-                    .find(|(k, v)| {
-                        let mut one = declared.clone();
-                        let single =
-                            Value::Object([((*k).clone(), (*v).clone())].into_iter().collect());
-                        merge_into(&mut one, &single);
-                        stage.normalize_params(&one).is_err()
-                    })
-                    .or_else(|| ov.iter().next())
-                    .map(|(k, _)| k.clone())
-                    .unwrap_or_default();
-                let key = format!("{step}.{culprit}");
-                let within = match &variant.name {
-                    Some(v) => format!(", variant `{v}`"),
-                    None => String::new(),
-                };
-                anyhow::anyhow!(
-                    "{}: study `{study}`{within}: `{key}`: {e:#}",
-                    spec.pos_in_study(study, variant.name.as_deref(), &key)
-                )
-            })?;
-            let mut h = blake3::Hasher::new();
-            h.update(b"step\0");
-            h.update(stage_name.as_bytes());
-            h.update(&stage.version().to_le_bytes());
-            encode_value(&mut h, &params);
-            for (slot, ix) in &inputs {
-                h.update(slot.as_bytes());
-                h.update(self.graph[*ix].sid.as_bytes());
-            }
-            let mut label: Vec<String> = scene_label.clone().into_iter().collect();
-            if affected {
-                if let Some(v) = &variant.name {
-                    label.push(format!("variant={v}"));
-                }
-            }
-            let name = if label.is_empty() {
-                step.to_string()
-            } else {
-                format!("{step}[{}]", label.join(","))
-            };
+            let (stage_name, stage) = stage_of(at.spec, at.registry, step)?;
+            let (params, overridden) = at.params(step, stage.as_ref())?;
+            affected |= overridden;
+            let sid = step_sid(&stage_name, stage.as_ref(), &params, &inputs, |ix| {
+                &self.graph[ix].sid
+            });
             (
-                Node {
-                    name,
-                    step: step.to_string(),
-                    stage: stage_name,
-                    version: stage.version(),
-                    params,
-                    inputs,
-                    kind: NodeKind::Stage(stage),
-                    resources: decl
-                        .resources
-                        .clone()
-                        .unwrap_or_default()
-                        .over(&spec.decl.resources.clone().unwrap_or_default()),
-                    sid: h.finalize().to_hex().to_string(),
-                },
+                at.step_node(step, stage_name, stage, params, inputs, sid, affected),
                 affected,
             )
         };
-        let ix = if let Some(&ix) = self.by_sid.get(&node.sid) {
-            ix
-        } else {
-            let mut node = node;
-            if self.by_name.contains_key(&node.name) {
-                // Same label, different content (e.g. variants of two studies sharing a name).
-                node.name = format!("{}@{}", node.name, &node.sid[..8]);
-                node.name = node.name.replacen('[', &format!("[study={study},"), 1);
-            }
-            let inputs = node.inputs.clone();
-            let name = node.name.clone();
-            let sid = node.sid.clone();
-            let ix = self.graph.add_node(node);
-            for (slot, up) in inputs {
-                self.graph.add_edge(up, ix, slot);
-            }
-            self.by_sid.insert(sid, ix);
-            self.by_name.insert(name, ix);
-            ix
-        };
+        let ix = self.add(node, at.study);
         memo.insert(step.to_string(), (ix, affected));
         Ok((ix, affected))
     }
+
+    /// The node with `node`'s content, added unless one with the same content exists.
+    fn add(&mut self, node: Node, study: &str) -> NodeIndex {
+        if let Some(&ix) = self.by_sid.get(&node.sid) {
+            return ix;
+        }
+        let mut node = node;
+        if self.by_name.contains_key(&node.name) {
+            // Same label, different content (e.g. variants of two studies sharing a name).
+            node.name = format!("{}@{}", node.name, &node.sid[..8]);
+            node.name = node.name.replacen('[', &format!("[study={study},"), 1);
+        }
+        let inputs = node.inputs.clone();
+        let name = node.name.clone();
+        let sid = node.sid.clone();
+        let ix = self.graph.add_node(node);
+        for (slot, up) in inputs {
+            self.graph.add_edge(up, ix, slot);
+        }
+        self.by_sid.insert(sid, ix);
+        self.by_name.insert(name, ix);
+        ix
+    }
+}
+
+/// Where a step is being instantiated: in which study, variant and scene.
+struct Within<'a> {
+    spec: &'a Spec,
+    registry: &'a Registry,
+    study: &'a str,
+    variant: &'a Variant,
+    scene: Option<&'a str>,
+}
+
+impl Within<'_> {
+    fn scene_label(&self) -> Option<String> {
+        self.scene.map(|s| format!("scene={s}"))
+    }
+
+    /// A source node: the file or folder `tmpl` names, with `{scene}` filled in.
+    fn source_node(&self, step: &str, tmpl: &str) -> Result<Node> {
+        let (spec, study, scene) = (self.spec, self.study, self.scene);
+        if tmpl.contains("{scene}") && scene.is_none() {
+            bail!(spec.err(
+                Some(study),
+                study,
+                format!("study `{study}` uses source `{step}` ({tmpl}) but names no scenes")
+            ));
+        }
+        let rel = tmpl.replace("{scene}", scene.unwrap_or(""));
+        let path = spec.dir().join(&rel);
+        if !path.exists() {
+            let what = scene.map(|s| format!(", scene `{s}`")).unwrap_or_default();
+            bail!(spec.err(
+                Some(study),
+                scene.unwrap_or(study),
+                format!(
+                    "study `{study}`{what}: source `{step}`: `{}` does not exist",
+                    path.display()
+                )
+            ));
+        }
+        let mut h = blake3::Hasher::new();
+        h.update(b"source\0");
+        h.update(step.as_bytes());
+        h.update(b"\0");
+        h.update(rel.as_bytes());
+        let name = if tmpl.contains("{scene}") {
+            format!("{step}[{}]", self.scene_label().unwrap_or_default())
+        } else {
+            step.to_string()
+        };
+        Ok(Node {
+            name,
+            step: step.to_string(),
+            stage: format!("source:{step}"),
+            version: 1,
+            params: Value::String(rel),
+            inputs: Vec::new(),
+            kind: NodeKind::Source { path },
+            resources: Resources::default(),
+            sid: h.finalize().to_hex().to_string(),
+        })
+    }
+
+    /// The step's input wiring with the variant's rewiring, and whether it rewired any.
+    fn wiring(&self, step: &str) -> Result<(BTreeMap<String, String>, bool)> {
+        let decl = self
+            .spec
+            .decl
+            .steps
+            .get(step)
+            .expect("checked by Spec::parse");
+        let mut wiring: BTreeMap<String, String> = decl
+            .inputs
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect();
+        let Some(rw) = self.variant.inputs.get(step) else {
+            return Ok((wiring, false));
+        };
+        for (slot, up) in rw {
+            if !wiring.contains_key(slot) {
+                bail!(self.spec.err(
+                    Some(self.study),
+                    &format!("{step}.{slot}"),
+                    format!(
+                        "study `{}`: step `{step}` has no input `{slot}` (inputs: {})",
+                        self.study,
+                        wiring.keys().cloned().collect::<Vec<_>>().join(", ")
+                    )
+                ));
+            }
+            wiring.insert(slot.clone(), up.clone());
+        }
+        Ok((wiring, !rw.is_empty()))
+    }
+
+    /// The step's canonical params (declared, then the variant's overrides), and whether the
+    /// variant overrode any. An error points at the override to blame.
+    fn params(&self, step: &str, stage: &dyn Stage) -> Result<(Value, bool)> {
+        let decl = self
+            .spec
+            .decl
+            .steps
+            .get(step)
+            .expect("checked by Spec::parse");
+        let declared = decl
+            .params
+            .clone()
+            .unwrap_or(Value::Object(Default::default()));
+        let overrides = self.variant.params.get(step);
+        let mut params = declared.clone();
+        if let Some(ov) = overrides {
+            let ov = Value::Object(ov.iter().map(|(k, v)| (k.clone(), v.clone())).collect());
+            merge_into(&mut params, &ov);
+        }
+        let params = stage.normalize_params(&params).map_err(|e| {
+            let Some(ov) = overrides else {
+                return self
+                    .spec
+                    .err(Some(step), step, format!("step `{step}`: {e:#}"));
+            };
+            // The override to blame: the first that fails on its own over the declared
+            // params (else the first of the step's overrides).
+            let culprit = ov
+                .iter()
+                .find(|(k, v)| {
+                    let mut one = declared.clone();
+                    let single =
+                        Value::Object([((*k).clone(), (*v).clone())].into_iter().collect());
+                    merge_into(&mut one, &single);
+                    stage.normalize_params(&one).is_err()
+                })
+                .or_else(|| ov.iter().next())
+                .map(|(k, _)| k.clone())
+                .unwrap_or_default();
+            let key = format!("{step}.{culprit}");
+            let within = match &self.variant.name {
+                Some(v) => format!(", variant `{v}`"),
+                None => String::new(),
+            };
+            anyhow::anyhow!(
+                "{}: study `{}`{within}: `{key}`: {e:#}",
+                self.spec
+                    .pos_in_study(self.study, self.variant.name.as_deref(), &key),
+                self.study
+            )
+        })?;
+        Ok((params, overrides.is_some()))
+    }
+
+    /// A stage node, labelled by scene and (when it affected the node) variant.
+    #[allow(clippy::too_many_arguments)]
+    fn step_node(
+        &self,
+        step: &str,
+        stage_name: String,
+        stage: Arc<dyn Stage>,
+        params: Value,
+        inputs: Vec<(String, NodeIndex)>,
+        sid: String,
+        affected: bool,
+    ) -> Node {
+        let decl = self
+            .spec
+            .decl
+            .steps
+            .get(step)
+            .expect("checked by Spec::parse");
+        let mut label: Vec<String> = self.scene_label().into_iter().collect();
+        if affected {
+            if let Some(v) = &self.variant.name {
+                label.push(format!("variant={v}"));
+            }
+        }
+        let name = if label.is_empty() {
+            step.to_string()
+        } else {
+            format!("{step}[{}]", label.join(","))
+        };
+        Node {
+            name,
+            step: step.to_string(),
+            stage: stage_name,
+            version: stage.version(),
+            params,
+            inputs,
+            kind: NodeKind::Stage(stage),
+            resources: decl
+                .resources
+                .clone()
+                .unwrap_or_default()
+                .over(&self.spec.decl.resources.clone().unwrap_or_default()),
+            sid,
+        }
+    }
+}
+
+/// A stage node's structural id: its stage, version, params and its inputs' ids by slot.
+fn step_sid<'g>(
+    stage_name: &str,
+    stage: &dyn Stage,
+    params: &Value,
+    inputs: &[(String, NodeIndex)],
+    sid_of: impl Fn(NodeIndex) -> &'g String,
+) -> String {
+    let mut h = blake3::Hasher::new();
+    h.update(b"step\0");
+    h.update(stage_name.as_bytes());
+    h.update(&stage.version().to_le_bytes());
+    encode_value(&mut h, params);
+    for (slot, ix) in inputs {
+        h.update(slot.as_bytes());
+        h.update(sid_of(*ix).as_bytes());
+    }
+    h.finalize().to_hex().to_string()
 }
 
 /// The stage a step instantiates (its name as keyed, and the stage): a registered stage, or a
