@@ -45,7 +45,7 @@ impl TypedStage for SceneStage {
             meshes.read_string(p)
         };
         // Parsing validates, and validation builds every body: each named mesh is read here.
-        let scene = Scene::parse(&text, name, &resolve)?;
+        let scene = geom::grasp::parse_reachable(&text, name, &resolve)?;
         ctx.write(name, text.as_bytes())?;
         for p in named.into_inner() {
             ctx.write(&format!("{MESHES}{p}"), &meshes.read(&p)?)?;

@@ -84,7 +84,7 @@ pub fn config_contact(
     let base = scene.robot_base();
     let o = ur10::joint_origins(q);
     let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
-    let tcp = Point3::from(crate::grasp::tcp_of(scene, q).translation.vector);
+    let tcp = Point3::from(crate::arm::tcp_of(scene, q).translation.vector);
     let capsules = (0..6)
         .map(|i| (w[i], w[i + 1], LINK_RADII[i]))
         .chain(std::iter::once((w[6], tcp, GRIPPER_RADIUS)));
@@ -200,7 +200,7 @@ pub fn audit_trial(
     let (clearance, inside) = path_clearance(bodies, &pts);
     let fp = Point3::new(last.0[0], last.0[1], last.0[2]);
     let dist = (fp.coords - goal.translation.vector).norm();
-    let q_final = crate::grasp::quat_from_wxyz(last.1);
+    let q_final = crate::arm::quat_from_wxyz(last.1);
     let oe = q_final.angle_to(&goal.rotation).to_degrees();
     let axes = (goal.rotation.inverse() * q_final).scaled_axis() * (180.0 / std::f64::consts::PI);
     let link = joints.map(|js| {

@@ -6,7 +6,7 @@
 use nalgebra::{Isometry3, Translation3};
 use serde::{Deserialize, Serialize};
 
-use crate::grasp::{flange_in_base, quat_from_wxyz, tcp_of};
+use crate::arm::{flange_in_base, quat_from_wxyz, tcp_of};
 use crate::scene::Scene;
 use crate::ur10::{self, Joints, JOINT_LIMIT, VEL_LIMIT};
 

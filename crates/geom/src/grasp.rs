@@ -14,6 +14,10 @@ use crate::rng::Rng;
 use crate::scene::{Body, Role, Scene, Shape};
 use crate::ur10;
 
+// The arm's kinematics in the scene live in `arm` (the audit needs them too); re-exported here
+// where the grasp's users have always found them.
+pub use crate::arm::{flange_in_base, quat_from_wxyz, quat_to_wxyz, reachable, tcp_of};
+
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct Grasp {
     /// TCP position x* (m, world).
@@ -28,13 +32,6 @@ pub struct Grasp {
     pub joints: [f64; 6],
 }
 
-pub fn quat_from_wxyz(q: [f64; 4]) -> UnitQuaternion<f64> {
-    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
-}
-pub fn quat_to_wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
-    [q.w, q.i, q.j, q.k]
-}
-
 impl Grasp {
     pub fn tcp_pose(&self) -> Isometry3<f64> {
         Isometry3::from_parts(
@@ -42,21 +39,6 @@ impl Grasp {
             quat_from_wxyz(self.quat_wxyz),
         )
     }
-}
-
-/// The flange pose (in the robot base frame) that puts the TCP at `tcp` (world).
-pub fn flange_in_base(scene: &Scene, tcp: &Isometry3<f64>) -> Isometry3<f64> {
-    scene.robot_base().inverse() * tcp * Isometry3::translation(0.0, 0.0, -scene.gripper.tcp_offset)
-}
-
-/// The TCP pose (world) of a joint configuration.
-pub fn tcp_of(scene: &Scene, q: &ur10::Joints) -> Isometry3<f64> {
-    scene.robot_base() * ur10::fk(q) * Isometry3::translation(0.0, 0.0, scene.gripper.tcp_offset)
-}
-
-/// The IK solution for a TCP pose nearest the home configuration, if any.
-pub fn reachable(scene: &Scene, tcp: &Isometry3<f64>) -> Option<ur10::Joints> {
-    ur10::ik_nearest(&flange_in_base(scene, tcp), &ur10::HOME)
 }
 
 /// Why a TCP pose cannot be taken by the arm.
@@ -137,6 +119,19 @@ fn tool_rotation(closing: Vector3<f64>, approach: Vector3<f64>) -> UnitQuaternio
 }
 
 /// The scene's grasp: explicit, or top-down across the goal's narrowest horizontal extent.
+/// Parses and validates a scene, and checks that its grasp has an IK solution whose arm is clear
+/// of every obstacle (the error names the file and the `grasp` field).
+pub fn parse_reachable(
+    text: &str,
+    what: &str,
+    mesh: &dyn Fn(&str) -> Result<String>,
+) -> Result<Scene> {
+    let scene = Scene::parse(text, what, mesh)?;
+    let bodies = scene.bodies(mesh)?;
+    grasp_for(&scene, &bodies).map_err(|err| anyhow::anyhow!("{what}: `grasp`: {err:#}"))?;
+    Ok(scene)
+}
+
 pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
     let goal = scene.goal();
     let w = scene.gripper.width;

@@ -7,6 +7,7 @@
 // `!(x > 0.0)` is how the validators reject NaN along with non-positive values.
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::nonminimal_bool)]
 
+pub mod arm;
 pub mod audit;
 pub mod camera;
 pub mod draw;

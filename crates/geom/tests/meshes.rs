@@ -3,7 +3,7 @@
 //! link inside a mesh collides, a grasp under a low mesh plate is refused naming the link.
 
 use geom::audit::{config_collides, path_clearance};
-use geom::scene::{parse_obj, Body, Role, Scene};
+use geom::scene::{parse_obj, Body, Role};
 use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d_f64::shape::{Cuboid, SharedShape};
 
@@ -148,7 +148,8 @@ fn a_grasp_under_a_low_mesh_plate_is_refused_naming_the_link_and_the_object() {
     );
     let err = format!(
         "{:#}",
-        Scene::parse(&mesh_scene(&objects, "Auto(depth: 0.02)"), "m.ron", &meshes).unwrap_err()
+        geom::grasp::parse_reachable(&mesh_scene(&objects, "Auto(depth: 0.02)"), "m.ron", &meshes)
+            .unwrap_err()
     );
     assert!(
         err.contains("not graspable")
@@ -157,12 +158,12 @@ fn a_grasp_under_a_low_mesh_plate_is_refused_naming_the_link_and_the_object() {
         "{err}"
     );
     // Without the bridge the same grasp is taken.
-    Scene::parse(&mesh_scene(GOAL, "Auto(depth: 0.02)"), "m.ron", &meshes).unwrap();
+    geom::grasp::parse_reachable(&mesh_scene(GOAL, "Auto(depth: 0.02)"), "m.ron", &meshes).unwrap();
 }
 
 #[test]
 fn an_arm_link_wholly_inside_a_mesh_collides() {
-    let s = Scene::parse(
+    let s = geom::grasp::parse_reachable(
         &mesh_scene(GOAL, "Auto(depth: 0.02)"),
         "m.ron",
         &|_: &str| anyhow::bail!("none"),
@@ -187,7 +188,7 @@ fn an_object_on_another_validates_and_one_that_floats_is_refused() {
         )
     };
     let parse = |objects: String| {
-        Scene::parse(&mesh_scene(&objects, "Auto(depth: 0.02)"), "m.ron", &none)
+        geom::grasp::parse_reachable(&mesh_scene(&objects, "Auto(depth: 0.02)"), "m.ron", &none)
             .map_err(|e| format!("{e:#}"))
     };
     parse(on(0.15, r#", on: "crate""#)).unwrap();
@@ -217,7 +218,7 @@ fn ground_truth_samples_of_a_mesh_lie_on_it_uniformly_by_area() {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/meshes");
         Ok(std::fs::read_to_string(dir.join(p))?)
     };
-    let s = Scene::parse(&text, "bridge.ron", &meshes).unwrap();
+    let s = geom::grasp::parse_reachable(&text, "bridge.ron", &meshes).unwrap();
     let bodies = s.bodies(&meshes).unwrap();
     let bridge = bodies.iter().find(|b| b.name == "bridge").unwrap();
     let only: Vec<Body> = vec![bridge.clone()];

@@ -11,8 +11,9 @@ fn no_mesh(p: &str) -> anyhow::Result<String> {
     anyhow::bail!("no mesh {p}")
 }
 
+/// The scene checks the `scene` stage makes: the file's own, then the grasp's reach.
 fn parse(text: &str) -> anyhow::Result<Scene> {
-    Scene::parse(text, "t.ron", &no_mesh)
+    geom::grasp::parse_reachable(text, "t.ron", &no_mesh)
 }
 
 fn err(text: &str) -> String {
@@ -37,7 +38,8 @@ fn bundled_scenes_validate() {
             let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/meshes");
             Ok(std::fs::read_to_string(dir.join(p))?)
         };
-        let s = Scene::parse(text, name, &meshes).unwrap_or_else(|e| panic!("{name}: {e:#}"));
+        let s = geom::grasp::parse_reachable(text, name, &meshes)
+            .unwrap_or_else(|e| panic!("{name}: {e:#}"));
         assert_eq!(s.name, name);
     }
 }
@@ -83,6 +85,18 @@ fn bad_scenes_get_clear_errors() {
             "position: [2.2, -0.2, 0.08]",
         ));
     assert!(e.contains("out of UR10 reach"), "{e}");
+    // The reach is the arm's business: the scene module alone accepts the file.
+    let far = CI
+        .replace(
+            "size: [1.4, 1.0], center: [0.55, 0.0]",
+            "size: [4.0, 1.0], center: [1.5, 0.0]",
+        )
+        .replace("position: [0.70, 0.0, 0.05]", "position: [2.2, 0.0, 0.05]")
+        .replace(
+            "position: [0.70, -0.20, 0.08]",
+            "position: [2.2, -0.2, 0.08]",
+        );
+    Scene::parse(&far, "t.ron", &no_mesh).unwrap();
     // A camera inside an object: a huge obstacle around the orbit.
     let e = err(&CI
         .replace(

@@ -3,9 +3,11 @@
 //! fields ending `_deg` are degrees. World frame: z up, table top at z = 0. `scenes/README.md`
 //! documents every field.
 //!
-//! [`Scene::load`] validates: names, finite positive sizes, objects resting on (not off or under)
-//! the table, no two objects overlapping, the goal within UR10 reach, every camera outside every
-//! object and seeing the goal.
+//! [`Scene::parse`] validates what the file alone decides: names, finite positive sizes, objects
+//! resting on (not off or under) the table, no two objects overlapping, every camera outside every
+//! object and seeing the goal. Whether the arm can reach the grasp needs the arm:
+//! [`crate::grasp::parse_reachable`] adds that check (the `scene` stage uses it), so this module
+//! depends on no robot code.
 
 use anyhow::{anyhow, Result};
 use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
@@ -204,7 +206,8 @@ pub struct Scene {
 }
 
 impl Scene {
-    /// Parses and validates a scene. `mesh` reads a mesh file named in the scene.
+    /// Parses and validates a scene (not its reach: see [`crate::grasp::parse_reachable`]).
+    /// `mesh` reads a mesh file named in the scene.
     pub fn parse(text: &str, what: &str, mesh: &dyn Fn(&str) -> Result<String>) -> Result<Scene> {
         let scene: Scene = ron::Options::default()
             .with_default_extension(ron::extensions::Extensions::IMPLICIT_SOME)

@@ -192,9 +192,6 @@ impl Scene {
         let bodies = self.bodies(mesh)?;
         self.validate_support(what, &bodies)?;
         self.validate_separation(what, &bodies)?;
-        // Reach: the grasp must have an IK solution whose arm is clear of every obstacle.
-        crate::grasp::grasp_for(self, &bodies)
-            .map_err(|err| anyhow!("{what}: `grasp`: {err:#}"))?;
         // Cameras.
         let o = &self.cameras;
         if o.count == 0
