@@ -150,25 +150,7 @@ impl Project {
 
 /// A closed box mesh of half sizes `h` centred at the origin, faces turned outwards.
 fn box_obj(h: [f64; 3]) -> String {
-    let mut s = String::new();
-    for i in 0..8 {
-        let c = |k: usize| if i >> k & 1 == 1 { h[k] } else { -h[k] };
-        s += &format!("v {} {} {}\n", c(0), c(1), c(2));
-    }
-    for f in [
-        [1, 3, 4, 2],
-        [5, 6, 8, 7],
-        [1, 2, 6, 5],
-        [3, 7, 8, 4],
-        [1, 5, 7, 3],
-        [2, 4, 8, 6],
-    ] {
-        s += &format!(
-            "f {} {} {}\nf {} {} {}\n",
-            f[0], f[1], f[2], f[0], f[2], f[3]
-        );
-    }
-    s
+    geom::scene::box_obj([0.0; 3], h.map(|x| 2.0 * x), 0, false)
 }
 
 /// A node's JSON output file, parsed.

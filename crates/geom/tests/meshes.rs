@@ -3,41 +3,9 @@
 //! link inside a mesh collides, a grasp under a low mesh plate is refused naming the link.
 
 use geom::audit::{config_collides, path_clearance};
-use geom::scene::{parse_obj, Body, Role};
+use geom::scene::{box_obj, parse_obj, Body, Role};
 use nalgebra::{Isometry3, Point3, Vector3};
 use parry3d_f64::shape::{Cuboid, SharedShape};
-
-/// An axis-aligned box as OBJ text (faces turned outward unless `inward`), centred at `c`.
-fn box_obj(c: [f64; 3], size: [f64; 3], first: usize, inward: bool) -> String {
-    let h = size.map(|s| s / 2.0);
-    let mut t = String::new();
-    for k in 0..8 {
-        let s = |b: usize, i: usize| {
-            if k >> b & 1 == 1 {
-                c[i] + h[i]
-            } else {
-                c[i] - h[i]
-            }
-        };
-        t += &format!("v {} {} {}\n", s(0, 0), s(1, 1), s(2, 2));
-    }
-    // Quads of the unit cube's corners (bit 0 = x, 1 = y, 2 = z), counter-clockwise from outside.
-    for f in [
-        [0, 2, 3, 1],
-        [4, 5, 7, 6],
-        [0, 1, 5, 4],
-        [2, 6, 7, 3],
-        [0, 4, 6, 2],
-        [1, 3, 7, 5],
-    ] {
-        let mut f = f.map(|i| i + first + 1);
-        if inward {
-            f.reverse();
-        }
-        t += &format!("f {} {} {} {}\n", f[0], f[1], f[2], f[3]);
-    }
-    t
-}
 
 /// A bridge: a plate of `thick` m on four 4 cm legs, its top at `top`, as one OBJ.
 pub fn bridge_obj(span: [f64; 2], top: f64, thick: f64) -> String {

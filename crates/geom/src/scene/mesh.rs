@@ -89,3 +89,37 @@ pub fn parse_obj(text: &str, scale: f64, what: &str) -> Result<TriMesh> {
     )
     .map_err(|e| anyhow!("{what}: invalid mesh: {e:?}"))
 }
+
+/// An axis-aligned box as OBJ text (faces turned outward unless `inward`), centred at `c`, its
+/// vertices numbered from `first + 1`: for writing test scenes and meshes (it is how
+/// `scenes/meshes/bridge.obj` was made), parsed back by [`parse_obj`].
+pub fn box_obj(c: [f64; 3], size: [f64; 3], first: usize, inward: bool) -> String {
+    let h = size.map(|s| s / 2.0);
+    let mut t = String::new();
+    for k in 0..8 {
+        let s = |b: usize, i: usize| {
+            if k >> b & 1 == 1 {
+                c[i] + h[i]
+            } else {
+                c[i] - h[i]
+            }
+        };
+        t += &format!("v {} {} {}\n", s(0, 0), s(1, 1), s(2, 2));
+    }
+    // Quads of the unit cube's corners (bit 0 = x, 1 = y, 2 = z), counter-clockwise from outside.
+    for f in [
+        [0, 2, 3, 1],
+        [4, 5, 7, 6],
+        [0, 1, 5, 4],
+        [2, 6, 7, 3],
+        [0, 4, 6, 2],
+        [1, 3, 7, 5],
+    ] {
+        let mut f = f.map(|i| i + first + 1);
+        if inward {
+            f.reverse();
+        }
+        t += &format!("f {} {} {} {}\n", f[0], f[1], f[2], f[3]);
+    }
+    t
+}

@@ -22,7 +22,7 @@ mod mesh;
 mod validate;
 
 pub use body::Body;
-pub use mesh::{mesh_contains, parse_obj, winding_number};
+pub use mesh::{box_obj, mesh_contains, parse_obj, winding_number};
 
 /// Fixed-size arrays are tuples to serde (RON would want `(1, 2)`): scene files write lists
 /// `[1, 2]`, read as a Vec and checked for length.
