@@ -308,6 +308,14 @@ struct Within<'a> {
 }
 
 impl Within<'_> {
+    fn decl(&self, step: &str) -> &crate::spec::StepDecl {
+        self.spec
+            .decl
+            .steps
+            .get(step)
+            .expect("checked by Spec::parse")
+    }
+
     fn scene_label(&self) -> Option<String> {
         self.scene.map(|s| format!("scene={s}"))
     }
@@ -360,12 +368,7 @@ impl Within<'_> {
 
     /// The step's input wiring with the variant's rewiring, and whether it rewired any.
     fn wiring(&self, step: &str) -> Result<(BTreeMap<String, String>, bool)> {
-        let decl = self
-            .spec
-            .decl
-            .steps
-            .get(step)
-            .expect("checked by Spec::parse");
+        let decl = self.decl(step);
         let mut wiring: BTreeMap<String, String> = decl
             .inputs
             .iter()
@@ -394,12 +397,7 @@ impl Within<'_> {
     /// The step's canonical params (declared, then the variant's overrides), and whether the
     /// variant overrode any. An error points at the override to blame.
     fn params(&self, step: &str, stage: &dyn Stage) -> Result<(Value, bool)> {
-        let decl = self
-            .spec
-            .decl
-            .steps
-            .get(step)
-            .expect("checked by Spec::parse");
+        let decl = self.decl(step);
         let declared = decl
             .params
             .clone()
@@ -457,12 +455,7 @@ impl Within<'_> {
         sid: String,
         affected: bool,
     ) -> Node {
-        let decl = self
-            .spec
-            .decl
-            .steps
-            .get(step)
-            .expect("checked by Spec::parse");
+        let decl = self.decl(step);
         let mut label: Vec<String> = self.scene_label().into_iter().collect();
         if affected {
             if let Some(v) = &self.variant.name {

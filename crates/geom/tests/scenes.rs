@@ -73,19 +73,8 @@ fn bad_scenes_get_clear_errors() {
         "position: [0.70, -0.55, 0.08]",
     ));
     assert!(e.contains("off the table"), "{e}");
-    // Out of reach.
-    let e = err(&CI
-        .replace(
-            "size: [1.4, 1.0], center: [0.55, 0.0]",
-            "size: [4.0, 1.0], center: [1.5, 0.0]",
-        )
-        .replace("position: [0.70, 0.0, 0.05]", "position: [2.2, 0.0, 0.05]")
-        .replace(
-            "position: [0.70, -0.20, 0.08]",
-            "position: [2.2, -0.2, 0.08]",
-        ));
-    assert!(e.contains("out of UR10 reach"), "{e}");
-    // The reach is the arm's business: the scene module alone accepts the file.
+    // Out of reach: refused by the reach check, while the scene module alone accepts the file
+    // (the reach is the arm's business).
     let far = CI
         .replace(
             "size: [1.4, 1.0], center: [0.55, 0.0]",
@@ -96,6 +85,8 @@ fn bad_scenes_get_clear_errors() {
             "position: [0.70, -0.20, 0.08]",
             "position: [2.2, -0.2, 0.08]",
         );
+    let e = err(&far);
+    assert!(e.contains("out of UR10 reach"), "{e}");
     Scene::parse(&far, "t.ron", &no_mesh).unwrap();
     // A camera inside an object: a huge obstacle around the orbit.
     let e = err(&CI
