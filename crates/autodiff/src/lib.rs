@@ -199,56 +199,29 @@ fn clear_upper_simd_state() {
 /// C = A · B, parallel over fixed row blocks of A.
 pub fn matmul_ab(a: &Mat, b: &Mat) -> Mat {
     assert_eq!(a.c, b.r, "matmul: {}x{} · {}x{}", a.r, a.c, b.r, b.c);
-    let mut out = Mat::zeros(a.r, b.c);
-    if a.r == 0 || b.c == 0 {
-        return out;
-    }
-    if a.c == 0 {
-        return out;
-    }
-    out.d
-        .par_chunks_mut(BLOCK * b.c)
-        .zip(a.d.par_chunks(BLOCK * a.c))
-        .for_each(|(o, ab)| {
-            let rows = ab.len() / a.c;
-            mm(
-                o,
-                ab,
-                rows,
-                a.c,
-                &b.d,
-                b.c,
-                Layout::AsIs,
-                Layout::AsIs,
-                Accumulate::Replace,
-            );
-        });
-    out
+    row_blocked(a, b, b.c, Layout::AsIs)
 }
 
 /// C = A · Bᵀ (B is n×k), parallel over fixed row blocks of A.
 pub fn matmul_abt(a: &Mat, b: &Mat) -> Mat {
     assert_eq!(a.c, b.c, "matmul_abt: {}x{} · ({}x{})ᵀ", a.r, a.c, b.r, b.c);
-    let mut out = Mat::zeros(a.r, b.r);
-    if a.r == 0 || b.r == 0 || a.c == 0 {
+    row_blocked(a, b, b.r, Layout::Transposed)
+}
+
+/// C = A · op(B) with `cols` columns, each fixed block of A's rows on its own thread: every
+/// output element is one dot product, so the thread count cannot change a bit.
+fn row_blocked(a: &Mat, b: &Mat, cols: usize, b_layout: Layout) -> Mat {
+    let mut out = Mat::zeros(a.r, cols);
+    if a.r == 0 || cols == 0 || a.c == 0 {
         return out;
     }
     out.d
-        .par_chunks_mut(BLOCK * b.r)
+        .par_chunks_mut(BLOCK * cols)
         .zip(a.d.par_chunks(BLOCK * a.c))
         .for_each(|(o, ab)| {
             let rows = ab.len() / a.c;
-            mm(
-                o,
-                ab,
-                rows,
-                a.c,
-                &b.d,
-                b.c,
-                Layout::AsIs,
-                Layout::Transposed,
-                Accumulate::Replace,
-            );
+            let (ka, kb) = (Layout::AsIs, b_layout);
+            mm(o, ab, rows, a.c, &b.d, b.c, ka, kb, Accumulate::Replace);
         });
     out
 }

@@ -11,36 +11,40 @@ use crate::camera::Camera;
 /// union of obstacle masks of view v (row-major w × h). Returns 1 = occupied, 0 = free, and
 /// 2 = occupied and seen by no view.
 pub fn carve(grid: &Grid, cams: &[Camera], masks: &[Vec<bool>]) -> Vec<u8> {
+    per_voxel(grid, |i, j, k| {
+        let p = grid.centre(i, j, k);
+        let mut seen = false;
+        for (c, m) in cams.iter().zip(masks) {
+            if let Some((px, _)) = c.pixel(&p) {
+                seen = true;
+                if !m[px] {
+                    return 0;
+                }
+            }
+        }
+        if seen {
+            1
+        } else {
+            2
+        }
+    })
+}
+
+/// `f(i, j, k)` for every voxel, in parallel over x slabs (each voxel's value is its own, so the
+/// thread count changes nothing).
+fn per_voxel(grid: &Grid, f: impl Fn(usize, usize, usize) -> u8 + Sync) -> Vec<u8> {
     let [_, ny, nz] = grid.dims;
-    let mut occ = vec![1u8; grid.len()];
-    occ.par_chunks_mut(ny * nz)
+    let mut out = vec![0u8; grid.len()];
+    out.par_chunks_mut(ny * nz)
         .enumerate()
         .for_each(|(i, slab)| {
             for j in 0..ny {
                 for k in 0..nz {
-                    let p = grid.centre(i, j, k);
-                    let mut seen = false;
-                    let mut free = false;
-                    for (c, m) in cams.iter().zip(masks) {
-                        if let Some((px, _)) = c.pixel(&p) {
-                            seen = true;
-                            if !m[px] {
-                                free = true;
-                                break;
-                            }
-                        }
-                    }
-                    slab[j * nz + k] = if free {
-                        0
-                    } else if seen {
-                        1
-                    } else {
-                        2
-                    };
+                    slab[j * nz + k] = f(i, j, k);
                 }
             }
         });
-    occ
+    out
 }
 
 /// Occlusion-aware carving for an object that is not an obstacle but hides obstacles behind it
@@ -130,46 +134,34 @@ pub fn carve_with_occluder(
             zb
         })
         .collect();
-    let [_, ny, nz] = grid.dims;
-    let mut occ = vec![1u8; grid.len()];
-    occ.par_chunks_mut(ny * nz)
-        .enumerate()
-        .for_each(|(i, slab)| {
-            for j in 0..ny {
-                for k in 0..nz {
-                    let n = grid.idx(i, j, k);
-                    if goal_hull[n] == 1 {
-                        slab[j * nz + k] = 0;
-                        continue;
-                    }
-                    let p = grid.centre(i, j, k);
-                    let (mut seen, mut free, mut evidence) = (false, false, false);
-                    for (vi, c) in cams.iter().enumerate() {
-                        let Some((px, z)) = c.pixel(&p) else {
-                            continue;
-                        };
-                        seen = true;
-                        evidence |= obstacle[vi][px];
-                        let visible =
-                            !obstacle[vi][px] && (!goal[vi][px] || (z as f32) < depth[vi][px]);
-                        if visible {
-                            free = true;
-                            break;
-                        }
-                    }
-                    // Seen, never free, and on no view's obstacle pixels: every view that sees
-                    // it sees the goal in front of it — the goal's own hidden volume (its
-                    // underside, its back), not an obstacle.
-                    slab[j * nz + k] = if free || (seen && !evidence) {
-                        0
-                    } else if seen {
-                        1
-                    } else {
-                        2
-                    };
-                }
+    let mut occ = per_voxel(grid, |i, j, k| {
+        if goal_hull[grid.idx(i, j, k)] == 1 {
+            return 0;
+        }
+        let p = grid.centre(i, j, k);
+        let (mut seen, mut evidence) = (false, false);
+        for (vi, c) in cams.iter().enumerate() {
+            let Some((px, z)) = c.pixel(&p) else {
+                continue;
+            };
+            seen = true;
+            evidence |= obstacle[vi][px];
+            let visible = !obstacle[vi][px] && (!goal[vi][px] || (z as f32) < depth[vi][px]);
+            if visible {
+                return 0;
             }
-        });
+        }
+        // Seen, never free, and on no view's obstacle pixels: every view that sees it sees the
+        // goal in front of it — the goal's own hidden volume (its underside, its back), not an
+        // obstacle.
+        if seen && !evidence {
+            0
+        } else if seen {
+            1
+        } else {
+            2
+        }
+    });
     let near_goal = squared_edt_3d(
         &goal_hull.iter().map(|&g| g == 1).collect::<Vec<_>>(),
         grid.dims,
