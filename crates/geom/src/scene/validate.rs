@@ -1,4 +1,4 @@
-//! Scene validation: support (`on`), separation, reach and graspability, cameras, starts —
+//! Scene validation: fixtures, objects, support (`on`), separation, cameras, starts —
 //! each error naming the file and field.
 
 use anyhow::{anyhow, Result};
@@ -115,30 +115,40 @@ impl Scene {
     }
 
     pub(super) fn validate(&self, what: &str, mesh: &dyn Fn(&str) -> Result<String>) -> Result<()> {
-        let e = |field: &str, msg: String| anyhow!("{what}: `{field}`: {msg}");
-        let finite = |field: &str, xs: &[f64]| -> Result<()> {
-            if xs.iter().any(|x| !x.is_finite()) {
-                return Err(e(field, format!("non-finite value in {xs:?}")));
-            }
-            Ok(())
-        };
-        finite("table.size", &self.table.size)?;
-        finite("table.center", &self.table.center)?;
+        let e = Fields { what };
+        self.validate_fixtures(&e)?;
+        self.validate_objects(&e)?;
+        let bodies = self.bodies(mesh)?;
+        self.validate_support(what, &bodies)?;
+        self.validate_separation(what, &bodies)?;
+        self.validate_cameras(&e, &bodies)?;
+        self.validate_starts(&e)
+    }
+
+    /// The table, the robot base and the gripper: finite, positive sizes.
+    fn validate_fixtures(&self, e: &Fields) -> Result<()> {
+        e.finite("table.size", &self.table.size)?;
+        e.finite("table.center", &self.table.center)?;
         if self.table.size.iter().any(|s| *s <= 0.0) || self.table.thickness <= 0.0 {
-            return Err(e("table.size", "must be positive".into()));
+            return Err(e.err("table.size", "must be positive".into()));
         }
-        finite("robot.position", &self.robot.position)?;
+        e.finite("robot.position", &self.robot.position)?;
         let g = &self.gripper;
         if !(g.width > 0.0 && g.radius > 0.0 && g.tcp_offset >= 0.0)
             || ![g.width, g.radius, g.tcp_offset]
                 .iter()
                 .all(|x| x.is_finite())
         {
-            return Err(e(
+            return Err(e.err(
                 "gripper",
                 format!("width and radius must be positive, tcp_offset non-negative: {g:?}"),
             ));
         }
+        Ok(())
+    }
+
+    /// Exactly one goal; unique, plain names; finite poses and colours; sizes of at least 0.1 mm.
+    fn validate_objects(&self, e: &Fields) -> Result<()> {
         let goals: Vec<&str> = self
             .objects
             .iter()
@@ -146,7 +156,7 @@ impl Scene {
             .map(|o| o.name.as_str())
             .collect();
         if goals.len() != 1 {
-            return Err(e(
+            return Err(e.err(
                 "objects",
                 format!(
                     "exactly one object must have role Goal, found {} ({})",
@@ -163,18 +173,15 @@ impl Scene {
                     .chars()
                     .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
             {
-                return Err(e(
-                    &f,
-                    "name must be non-empty letters, digits, _ or -".into(),
-                ));
+                return Err(e.err(&f, "name must be non-empty letters, digits, _ or -".into()));
             }
             if self.objects[..i].iter().any(|p| p.name == o.name) {
-                return Err(e(&f, format!("duplicate object name `{}`", o.name)));
+                return Err(e.err(&f, format!("duplicate object name `{}`", o.name)));
             }
-            finite(&format!("{f}.position"), &o.position)?;
-            finite(&format!("{f}.colour"), &o.colour)?;
+            e.finite(&format!("{f}.position"), &o.position)?;
+            e.finite(&format!("{f}.colour"), &o.colour)?;
             if !o.yaw_deg.is_finite() {
-                return Err(e(&format!("{f}.yaw_deg"), "not finite".into()));
+                return Err(e.err(&format!("{f}.yaw_deg"), "not finite".into()));
             }
             let dims: Vec<f64> = match &o.shape {
                 Shape::Box { size } => size.to_vec(),
@@ -183,16 +190,17 @@ impl Scene {
                 Shape::Mesh { scale, .. } => vec![*scale],
             };
             if dims.iter().any(|d| !d.is_finite() || *d <= 1e-4) {
-                return Err(e(
+                return Err(e.err(
                     &format!("{f}.shape"),
                     format!("sizes must be finite and at least 0.1 mm: {:?}", o.shape),
                 ));
             }
         }
-        let bodies = self.bodies(mesh)?;
-        self.validate_support(what, &bodies)?;
-        self.validate_separation(what, &bodies)?;
-        // Cameras.
+        Ok(())
+    }
+
+    /// A sane orbit, and every camera above the table, outside every object and seeing the goal.
+    fn validate_cameras(&self, e: &Fields, bodies: &[Body]) -> Result<()> {
         let o = &self.cameras;
         if o.count == 0
             || o.elevations_deg.is_empty()
@@ -201,10 +209,10 @@ impl Scene {
             || !(o.fov_deg > 1.0 && o.fov_deg < 170.0)
             || !(o.radius > 0.0)
         {
-            return Err(e("cameras", "count, elevations, width, height must be non-empty/positive, fov_deg in (1, 170), radius positive".into()));
+            return Err(e.err("cameras", "count, elevations, width, height must be non-empty/positive, fov_deg in (1, 170), radius positive".into()));
         }
         if !(o.near > 0.0 && o.far > o.near && o.far.is_finite()) {
-            return Err(e(
+            return Err(e.err(
                 "cameras",
                 format!("need 0 < near < far (near {}, far {})", o.near, o.far),
             ));
@@ -216,35 +224,57 @@ impl Scene {
         for (i, c) in self.cameras()?.iter().enumerate() {
             let p = c.position();
             if p.z <= 0.0 {
-                return Err(e(
+                return Err(e.err(
                     "cameras",
                     format!("camera {i} is at or below the table top (z = {:.3})", p.z),
                 ));
             }
             if let Some(b) = bodies.iter().find(|b| b.contains(&p)) {
-                return Err(e(
+                return Err(e.err(
                     "cameras",
                     format!("camera {i} is inside object `{}`", b.name),
                 ));
             }
             if !c.sees(&goal_c) {
-                return Err(e(
+                return Err(e.err(
                     "cameras",
                     format!("camera {i} does not see the goal `{}`", self.goal().name),
                 ));
             }
         }
+        Ok(())
+    }
+
+    /// A non-empty start region and at least one start.
+    fn validate_starts(&self, e: &Fields) -> Result<()> {
         let s = &self.starts;
-        finite("starts.region_min", &s.region_min)?;
-        finite("starts.region_max", &s.region_max)?;
+        e.finite("starts.region_min", &s.region_min)?;
+        e.finite("starts.region_max", &s.region_max)?;
         if (0..3).any(|k| s.region_min[k] >= s.region_max[k]) {
-            return Err(e(
+            return Err(e.err(
                 "starts",
                 "region_min must be below region_max on every axis".into(),
             ));
         }
         if s.blocked + s.unblocked == 0 {
-            return Err(e("starts", "ask for at least one start".into()));
+            return Err(e.err("starts", "ask for at least one start".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Errors naming the scene file and the field.
+struct Fields<'a> {
+    what: &'a str,
+}
+
+impl Fields<'_> {
+    fn err(&self, field: &str, msg: String) -> anyhow::Error {
+        anyhow!("{}: `{field}`: {msg}", self.what)
+    }
+    fn finite(&self, field: &str, xs: &[f64]) -> Result<()> {
+        if xs.iter().any(|x| !x.is_finite()) {
+            return Err(self.err(field, format!("non-finite value in {xs:?}")));
         }
         Ok(())
     }
