@@ -83,6 +83,20 @@ impl Tape {
                 *a,
                 gi.zip(self.val(*a), |g, x| if x > 0.0 { g } else { 0.0 }),
             )),
+            Op::MlpGrad {
+                x,
+                dx,
+                params,
+                saved,
+            } => self.mlp_adjoints(*x, dx, params, saved, &gi, &mut out),
+            op => self.layout_adjoints(op, gi, &mut out),
+        }
+        out
+    }
+
+    /// Ops that only move, repeat or sum entries: their adjoints scatter or gather `gi`.
+    fn layout_adjoints(&self, op: &Op, gi: Mat, out: &mut Vec<(Var, Mat)>) {
+        match op {
             Op::Sum(a) => {
                 let m = self.val(*a);
                 out.push((*a, Mat::from_vec(m.r, m.c, vec![gi.d[0]; m.r * m.c])));
@@ -173,27 +187,32 @@ impl Tape {
                 }
                 out.push((*a, Mat::from_vec(m.r, m.c, d)));
             }
-            Op::MlpGrad {
-                x,
-                dx,
-                params,
-                saved,
-            } => {
-                let net = self.net(params);
-                let xv = self.val(*x);
-                let dxs: Vec<&[f32]> = dx.iter().map(|d| self.val(*d).d.as_slice()).collect();
-                let adj = fused::backward(&net, &xv.d, &dxs, saved, &gi.d);
-                out.push((*x, Mat::from_vec(xv.r, xv.c, adj.x)));
-                for (d, m) in dx.iter().zip(adj.dx) {
-                    out.push((*d, Mat::from_vec(xv.r, xv.c, m)));
-                }
-                for ((&(w, b), mw), mb) in params.iter().zip(adj.w).zip(adj.b) {
-                    let (wr, wc) = (self.val(w).r, self.val(w).c);
-                    out.push((w, Mat::from_vec(wr, wc, mw)));
-                    out.push((b, Mat::from_vec(1, wc, mb)));
-                }
-            }
+            _ => unreachable!("an elementwise or fused op reached layout_adjoints"),
         }
-        out
+    }
+
+    /// The fused MLP-gradient op: its hand-derived backward (`fused::backward`).
+    fn mlp_adjoints(
+        &self,
+        x: Var,
+        dx: &[Var],
+        params: &[(Var, Var)],
+        saved: &fused::Saved,
+        gi: &Mat,
+        out: &mut Vec<(Var, Mat)>,
+    ) {
+        let net = self.net(params);
+        let xv = self.val(x);
+        let dxs: Vec<&[f32]> = dx.iter().map(|d| self.val(*d).d.as_slice()).collect();
+        let adj = fused::backward(&net, &xv.d, &dxs, saved, &gi.d);
+        out.push((x, Mat::from_vec(xv.r, xv.c, adj.x)));
+        for (d, m) in dx.iter().zip(adj.dx) {
+            out.push((*d, Mat::from_vec(xv.r, xv.c, m)));
+        }
+        for ((&(w, b), mw), mb) in params.iter().zip(adj.w).zip(adj.b) {
+            let (wr, wc) = (self.val(w).r, self.val(w).c);
+            out.push((w, Mat::from_vec(wr, wc, mw)));
+            out.push((b, Mat::from_vec(1, wc, mb)));
+        }
     }
 }
