@@ -2,61 +2,24 @@
 //! start, and finite differences of the potential the command writes.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::sync::OnceLock;
+
+mod common;
+
+use common::{npf, npf_ok};
 
 /// A copy of the project with `ci`'s planning nodes computed (once for all tests here).
 fn project() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let dir = std::env::temp_dir().join(format!("npf-queries-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        for f in ["pipeline.ron", "pipeline.lock"] {
-            std::fs::copy(root.join(f), dir.join(f)).unwrap();
-        }
-        for d in ["scenes", "scripts"] {
-            copy_tree(&root.join(d), &dir.join(d));
-        }
-        let out = npf(&dir, &["run", "ci", "--only", "plan_npf", "--no-report"]);
-        assert!(
-            out.status.success(),
-            "{}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let dir = common::copy_project("queries");
+        npf_ok(&dir, &["run", "ci", "--only", "plan_npf", "--no-report"]);
         dir
     })
 }
 
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        if e.file_type().unwrap().is_dir() {
-            copy_tree(&e.path(), &to.join(e.file_name()));
-        } else {
-            std::fs::copy(e.path(), to.join(e.file_name())).unwrap();
-        }
-    }
-}
-
-fn npf(dir: &Path, args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_npf"))
-        .args(args)
-        .current_dir(dir)
-        .output()
-        .unwrap()
-}
-
 fn stdout_of(dir: &Path, args: &[&str]) -> String {
-    let out = npf(dir, args);
-    assert!(
-        out.status.success(),
-        "npf {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8(out.stdout).unwrap()
+    String::from_utf8(npf_ok(dir, args).stdout).unwrap()
 }
 
 /// The path of output `rel` of `node` (from `npf show --path`).

@@ -1,7 +1,7 @@
 //! `npf report STUDY` (and the step after every successful `npf run`): the study's audits read
 //! back from the store, pooled per table row (scene × method × protocol × variant row), written
 //! as Markdown and CSV in the paper's layout with the paper's numbers beside ours, JSON lines
-//! with `--json`, and PNG figures (`figures.rs`).
+//! with `--json`, and figures as SVG and PNG (`figures/`).
 //!
 //! Why not a cached stage: a report carries planning times, which are run-dependent and live in
 //! the records' `metrics`, outside every hash; and it spans a whole study, whose nodes a stage
@@ -619,8 +619,12 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
         for f in &figs {
             let _ = writeln!(
                 md,
-                "### {}\n\n![{}]({})\n\n{}\n",
-                f.title, f.title, f.file, f.caption
+                "### {}\n\n![{}]({}) ([SVG]({}))\n\n{}\n",
+                f.title,
+                f.title,
+                f.file,
+                f.svg(),
+                f.caption
             );
         }
     }
