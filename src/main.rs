@@ -1,8 +1,10 @@
 //! `npf`: the thin binary. It registers the stages, installs the Ctrl-C handler and hands the
 //! runner's commands to `flow` (with its name and environment variables);
-//! the few commands of its own (`report`, `ur10`, `bench`) are in their own modules.
+//! the few commands of its own (`report`, `plan`, `field`, `bench`, `ur10`, `capture`) are in
+//! their own modules.
 
 mod bench;
+mod capture;
 mod query;
 mod report;
 mod ur10;
@@ -45,6 +47,9 @@ enum Cmd {
     /// UR10 kinematics (JSON out).
     #[command(subcommand)]
     Ur10(ur10::Ur10Cmd),
+    /// Capture folders (phones, ns-process-data): what one holds and its problems.
+    #[command(subcommand)]
+    Capture(capture::CaptureCmd),
 }
 
 fn main() {
@@ -71,6 +76,7 @@ fn main() {
         Cmd::Field(a) => query::field(a, &registry),
         Cmd::Bench(b) => bench::run(b),
         Cmd::Ur10(c) => ur10::run(c),
+        Cmd::Capture(c) => capture::run(c),
     };
     match result {
         Ok(code) => std::process::exit(code),

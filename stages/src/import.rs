@@ -1,66 +1,63 @@
-//! import: a capture folder in render's format, so that real captures (any segmenter's masks)
-//! replace `render`. The folder holds `transforms.json`, `images/<view>.png`,
-//! `masks/<view>_<object>.png` (one binary mask per object per view) and `objects.json`
-//! (`{"goal": NAME, "objects": [NAME, …]}`, or render's own form with roles and ids).
-//! [`export_capture`] writes such a folder from a render node, so the round trip is testable.
+//! import: a capture folder (a phone's or `ns-process-data`'s: PNG or JPEG, nerfstudio
+//! transforms with PINHOLE or OPENCV intrinsics, per-object mask PNGs or COCO annotations; see
+//! `geom::capture` and docs/capture.md) as render's pinhole views, so that real captures replace
+//! `render`. [`export_capture`] writes a capture from a render node, so the round trip is
+//! testable.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use flow::{file, files, InputFiles, Output, StageCtx, TypedStage};
+use geom::capture::{Capture, Folder};
 use serde::{Deserialize, Serialize};
-use serde_json::Value;
 
 use crate::common::{ObjectInfo, ObjectsJson, Views};
 
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct ImportParams {}
+pub struct ImportParams {
+    /// Read nerfstudio's downscaled copies (`images_N/`, `masks_N/`) with the intrinsics divided
+    /// by N: 1, 2, 4 or 8.
+    pub downscale: u32,
+}
+
+impl Default for ImportParams {
+    fn default() -> Self {
+        ImportParams { downscale: 1 }
+    }
+}
 
 pub struct Import;
 
-fn parse_objects(text: &str) -> Result<ObjectsJson> {
-    if let Ok(o) = serde_json::from_str::<ObjectsJson>(text) {
-        return Ok(o);
+/// The capture node's files as a [`Folder`].
+pub fn folder_of<'a>(cap: &'a InputFiles, read: &'a dyn Fn(&str) -> Result<Vec<u8>>) -> Folder<'a> {
+    Folder {
+        files: cap.files.keys().cloned().collect(),
+        read,
     }
-    #[derive(Deserialize)]
-    #[serde(deny_unknown_fields)]
-    struct Simple {
-        goal: String,
-        objects: Vec<String>,
-    }
-    let s: Simple = serde_json::from_str(text)
-        .context("objects.json: expected {\"goal\": NAME, \"objects\": [NAME, …]}")?;
-    if !s.objects.contains(&s.goal) {
-        bail!("objects.json: the goal `{}` is not among `objects`", s.goal);
-    }
-    if s.objects.len() > 254 {
-        bail!("objects.json: at most 254 objects");
-    }
-    Ok(ObjectsJson {
-        objects: s
+}
+
+pub fn objects_json(c: &Capture) -> ObjectsJson {
+    let o = &c.objects;
+    ObjectsJson {
+        goal: o.goal.clone(),
+        objects: o
             .objects
             .iter()
-            .enumerate()
-            .map(|(i, n)| ObjectInfo {
-                name: n.clone(),
-                role: if *n == s.goal {
-                    "goal".into()
-                } else {
-                    "obstacle".into()
-                },
-                id: i as u8 + 1,
+            .map(|(name, id)| ObjectInfo {
+                name: name.clone(),
+                role: if *name == o.goal { "goal" } else { "obstacle" }.into(),
+                id: *id,
             })
             .collect(),
-        goal: s.goal,
-    })
+    }
 }
 
 impl TypedStage for Import {
     type Params = ImportParams;
     const NAME: &'static str = "import";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["capture"];
     const OUTPUTS: &'static [Output] = &[
         file("transforms.json"),
@@ -69,82 +66,43 @@ impl TypedStage for Import {
         files("instances/*.png"),
     ];
 
-    fn run(&self, _: &ImportParams, ctx: &mut StageCtx) -> Result<()> {
+    fn validate(&self, p: &ImportParams) -> Result<()> {
+        if ![1, 2, 4, 8].contains(&p.downscale) {
+            bail!("`downscale` {}: use 1, 2, 4 or 8", p.downscale);
+        }
+        Ok(())
+    }
+
+    fn run(&self, p: &ImportParams, ctx: &mut StageCtx) -> Result<()> {
         let cap = ctx.input("capture")?.clone();
-        let text = cap.read_string("transforms.json")?;
-        let t = geom::camera::parse_transforms(&text, "capture/transforms.json")?;
-        let objects = parse_objects(&cap.read_string("objects.json")?)?;
-        let mut json: Value = serde_json::from_str(&text)?;
-        let mut rewritten = false;
-        for (i, fp) in t.file_paths.iter().enumerate() {
-            let Some(found) =
-                geom::camera::resolve_frame_path(fp, cap.files.keys().map(String::as_str))
-            else {
-                bail!("capture/transforms.json: frames[{i}]: image `{fp}` not in the capture");
-            };
-            let stem = found.rsplit('/').next().unwrap_or(found);
-            let stem = stem.split('.').next().unwrap_or(stem).to_string();
-            let img = geom::io::decode_png(&cap.read(found)?, found)
-                .with_context(|| format!("frames[{i}] (only PNG images are supported)"))?;
-            let cam = &t.cameras[i];
-            if img.w != cam.w || img.h != cam.h {
-                bail!(
-                    "{found}: image is {}x{}, transforms.json says {}x{}",
-                    img.w,
-                    img.h,
-                    cam.w,
-                    cam.h
-                );
-            }
-            let dest = format!("images/{stem}.png");
-            if img.channels == 3 && found == dest {
-                ctx.write(&dest, &cap.read(found)?)?;
+        let read = |rel: &str| cap.read(rel);
+        let folder = folder_of(&cap, &read);
+        let c = Capture::open(&folder, p.downscale)?;
+        let mut sizes = Vec::new();
+        for (i, f) in c.frames.iter().enumerate() {
+            ctx.progress(i as u64, c.frames.len() as u64, "views")?;
+            let view = c.view(&folder, i)?;
+            let (w, h) = (view.rgb.w, view.rgb.h);
+            let dest = format!("images/{}.png", f.stem);
+            let bytes = cap.read(&f.image)?;
+            if view.unchanged && f.image == dest && bytes.starts_with(b"\x89PNG") {
+                // An RGB pinhole PNG already where the import puts it: passed on byte for byte.
+                ctx.write(&dest, &bytes)?;
             } else {
-                let rgb: Vec<u8> = if img.channels == 3 {
-                    img.data
-                } else {
-                    img.data.iter().flat_map(|&g| [g, g, g]).collect()
-                };
-                ctx.write(&dest, &geom::io::encode_png(img.w, img.h, 3, &rgb)?)?;
-            }
-            if *fp != dest {
-                json["frames"][i]["file_path"] = Value::String(dest);
-                rewritten = true;
-            }
-            // Instance image from the per-object masks; overlapping masks are an error.
-            let mut inst = vec![0u8; cam.w * cam.h];
-            for o in &objects.objects {
-                let rel = format!("masks/{stem}_{}.png", o.name);
-                let m = geom::io::decode_png(&cap.read(&rel)?, &rel)?;
-                if m.w != cam.w || m.h != cam.h {
-                    bail!(
-                        "{rel}: mask is {}x{}, the view is {}x{}",
-                        m.w,
-                        m.h,
-                        cam.w,
-                        cam.h
-                    );
-                }
-                for (k, px) in m.data.chunks(m.channels).enumerate() {
-                    if px[0] > 127 {
-                        if inst[k] != 0 {
-                            bail!("{rel}: pixel {k} is also in the mask of object id {}: masks must not overlap", inst[k]);
-                        }
-                        inst[k] = o.id;
-                    }
-                }
+                ctx.write(&dest, &geom::io::encode_png(w, h, 3, &view.rgb.data)?)?;
             }
             ctx.write(
-                &format!("instances/{stem}.png"),
-                &geom::io::encode_png(cam.w, cam.h, 1, &inst)?,
+                &format!("instances/{}.png", f.stem),
+                &geom::io::encode_png(w, h, 1, &view.instance)?,
             )?;
+            sizes.push((w, h));
         }
-        if rewritten {
-            ctx.write_json("transforms.json", &json)?;
+        if c.verbatim {
+            ctx.write("transforms.json", &cap.read("transforms.json")?)?;
         } else {
-            ctx.write("transforms.json", text.as_bytes())?;
+            ctx.write_json("transforms.json", &c.pinhole_transforms(&sizes))?;
         }
-        ctx.write_json("objects.json", &objects)
+        ctx.write_json("objects.json", &objects_json(&c))
     }
 }
 

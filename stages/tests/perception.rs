@@ -263,6 +263,196 @@ fn render_export_import_gives_the_same_downstream_hashes() {
     );
 }
 
+/// A wide-angle phone lens's barrel distortion: at `ci`'s 32 px views it moves the corners by
+/// about 2 px, so that undistortion is needed to recover the clean masks.
+const LENS: geom::capture::distortion::OpenCv = geom::capture::distortion::OpenCv {
+    k1: -0.3,
+    k2: 0.08,
+    p1: 0.002,
+    p2: -0.002,
+};
+
+/// What a phone and a segmenter would have left for the rendered views: JPEG images in a
+/// sub-folder named without extension in transforms.json, per-frame OPENCV intrinsics with
+/// [`LENS`] (images and masks distorted by it), and COCO masks (compressed RLE on even views,
+/// raw counts on odd ones).
+fn write_phone_capture(render: &flow::InputFiles, dir: &Path) {
+    use geom::capture::{coco, distortion};
+    let v = stages::common::Views::read(render).unwrap();
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    let mut frames = Vec::new();
+    let (mut images, mut annotations) = (Vec::new(), Vec::new());
+    for (i, name) in v.names.iter().enumerate() {
+        let c = &v.transforms.cameras[i];
+        let k = distortion::Intrinsics {
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+        };
+        let rgb = geom::io::decode_png(&render.read(&format!("images/{name}.png")).unwrap(), name)
+            .unwrap();
+        let rgb = distortion::distort_image(&rgb, &k, &LENS, distortion::Sampling::Bilinear);
+        let jpeg = geom::io::encode_jpeg(rgb.w, rgb.h, 3, &rgb.data, 95).unwrap();
+        std::fs::write(dir.join(format!("images/frame_{name}.jpg")), jpeg).unwrap();
+        let inst = distortion::distort_image(
+            &v.instances(i).unwrap(),
+            &k,
+            &LENS,
+            distortion::Sampling::Nearest,
+        );
+        frames.push(serde_json::json!({
+            "file_path": format!("./images/frame_{name}"),
+            "transform_matrix": geom::camera::c2w_matrix(c),
+            "fl_x": c.fx, "fl_y": c.fy, "cx": c.cx, "cy": c.cy, "w": c.w, "h": c.h,
+        }));
+        images.push(serde_json::json!({"id": i + 1, "file_name": format!("images/frame_{name}.jpg"), "width": c.w, "height": c.h}));
+        for o in &v.objects.objects {
+            let m: Vec<bool> = inst.data.iter().map(|&x| x == o.id).collect();
+            if !m.iter().any(|x| *x) {
+                continue;
+            }
+            let runs = coco::mask_to_rle(&m, c.w, c.h);
+            let counts = if i % 2 == 0 {
+                serde_json::json!(coco::encode_counts(&runs))
+            } else {
+                serde_json::json!(runs)
+            };
+            annotations.push(serde_json::json!({
+                "id": annotations.len() + 1, "image_id": i + 1, "category_id": o.id,
+                "segmentation": {"size": [c.h, c.w], "counts": counts}, "iscrowd": 0,
+            }));
+        }
+    }
+    let (near, far) = v.transforms.near_far.unwrap();
+    let transforms = serde_json::json!({
+        "camera_model": "OPENCV", "k1": LENS.k1, "k2": LENS.k2, "p1": LENS.p1, "p2": LENS.p2,
+        "near": near, "far": far, "frames": frames,
+    });
+    let categories: Vec<_> = v
+        .objects
+        .objects
+        .iter()
+        .map(|o| serde_json::json!({"id": o.id, "name": o.name}))
+        .collect();
+    let objects: Vec<&str> = v.objects.objects.iter().map(|o| o.name.as_str()).collect();
+    let write = |f: &str, j: serde_json::Value| {
+        std::fs::write(dir.join(f), serde_json::to_string_pretty(&j).unwrap()).unwrap()
+    };
+    write("transforms.json", transforms);
+    write(
+        "annotations.json",
+        serde_json::json!({"images": images, "categories": categories, "annotations": annotations}),
+    );
+    write(
+        "objects.json",
+        serde_json::json!({"goal": v.objects.goal, "objects": objects}),
+    );
+}
+
+/// The worst IoU of an imported object mask with the clean one, and the worst mean |Δφ| / range
+/// of φ over the views.
+fn compare_with_clean(p: &Project, r: &RunReport, ri: &RunReport) -> (f64, f64, f64) {
+    let clean = p.files(r, "masks[scene=ci]");
+    let phone = p.files(ri, "masks[scene=ci,variant=imp]");
+    let (fc, fp) = (
+        p.files(r, "fields2d[scene=ci]"),
+        p.files(ri, "fields2d[scene=ci,variant=imp]"),
+    );
+    let meta: serde_json::Value = read_json(&clean, "masks.json");
+    let mut worst_iou = 1.0f64;
+    let mut worst_mean = 0.0f64;
+    for view in meta["views"].as_array().unwrap() {
+        let view = view.as_str().unwrap();
+        for (rel, _) in clean.under(&format!("masks/{view}_")) {
+            // The phone's views are named after its files (frame_NNN).
+            let phone_rel = rel.replace("masks/", "masks/frame_");
+            let read = |f: &flow::InputFiles, rel: &str| {
+                let b = std::fs::read(f.path(rel).unwrap()).unwrap();
+                geom::io::decode_png(&b, rel).unwrap().data
+            };
+            let (a, b) = (read(&clean, rel), read(&phone, &phone_rel));
+            let inter = a.iter().zip(&b).filter(|(x, y)| **x > 0 && **y > 0).count();
+            let union = a.iter().zip(&b).filter(|(x, y)| **x > 0 || **y > 0).count();
+            if union > 0 {
+                worst_iou = worst_iou.min(inter as f64 / union as f64);
+            }
+        }
+        // φ, the 2D potential: its median difference relative to its range over the view.
+        let read = |f: &flow::InputFiles, rel: &str| {
+            let b = std::fs::read(f.path(rel).unwrap()).unwrap();
+            geom::io::decode_npy_f32(&b, rel, 3).unwrap().1
+        };
+        let (a, b) = (
+            read(&fc, &format!("fields/{view}.npy")),
+            read(&fp, &format!("fields/frame_{view}.npy")),
+        );
+        let phi = |v: &[f32]| v.chunks(3).map(|c| c[0] as f64).collect::<Vec<_>>();
+        let (a, b) = (phi(&a), phi(&b));
+        let range = a.iter().cloned().fold(f64::NEG_INFINITY, f64::max)
+            - a.iter().cloned().fold(f64::INFINITY, f64::min);
+        let mean = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).sum::<f64>() / a.len() as f64;
+        worst_mean = worst_mean.max(mean / range);
+    }
+    // The images: mean |Δ| per channel over every view (sub-pixel shifts show here).
+    let (vc, vp) = (
+        p.files(r, "render[scene=ci]"),
+        p.files(ri, "import[scene=ci]"),
+    );
+    let (mut diff, mut n) = (0.0f64, 0usize);
+    for (rel, path) in vc.under("images/") {
+        let a = geom::io::decode_png(&std::fs::read(path).unwrap(), rel).unwrap();
+        let prel = rel.replace("images/", "images/frame_");
+        let b =
+            geom::io::decode_png(&std::fs::read(vp.path(&prel).unwrap()).unwrap(), &prel).unwrap();
+        diff += a
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (*x as f64 - *y as f64).abs())
+            .sum::<f64>();
+        n += a.data.len();
+    }
+    (worst_iou, worst_mean, diff / n as f64)
+}
+
+#[test]
+fn a_phone_capture_with_jpeg_opencv_distortion_and_coco_masks_recovers_the_clean_fields() {
+    let p = Project::new("phone");
+    let (_, r) = p.run("rendered", 2);
+    let cap = p.dir.join("captures/ci");
+    std::fs::remove_file(cap.join("placeholder.txt")).unwrap();
+    write_phone_capture(&p.files(&r, "render[scene=ci]"), &cap);
+    let (_, ri) = p.run("imported", 2);
+    let (worst_iou, worst_mean, rgb) = compare_with_clean(&p, &r, &ri);
+    eprintln!("phone capture: worst mask IoU {worst_iou:.4}, worst mean |Δφ|/range {worst_mean:.5}, mean |Δrgb| {rgb:.2}");
+    // The stated tolerance: every object mask's IoU with the clean one ≥ 0.9 and φ within 1 %
+    // of its range on average in every view (measured: IoU 1.0000 and 0.00000 — at ci's 32 px
+    // the lens moves only the outer pixels, where no object is; COCO decoding errors would show
+    // here). The lens shows in the images: see the PINHOLE control below.
+    assert!(
+        worst_iou >= 0.9,
+        "a mask's IoU with the clean one is {worst_iou}"
+    );
+    assert!(worst_mean <= 0.01, "mean |Δφ|/range {worst_mean}");
+    // The same capture read as PINHOLE (the lens ignored) is measurably further from the clean
+    // images (measured: mean |Δrgb| 15.97 undistorted, JPEG and two resamplings; 39.63 with the
+    // lens ignored): the undistortion is what brings the views back.
+    let t = std::fs::read_to_string(cap.join("transforms.json")).unwrap();
+    std::fs::write(
+        cap.join("transforms.json"),
+        t.replace("\"OPENCV\"", "\"PINHOLE\""),
+    )
+    .unwrap();
+    let (_, rp) = p.run("imported", 2);
+    let (iou_pinhole, mean_pinhole, rgb_pinhole) = compare_with_clean(&p, &r, &rp);
+    eprintln!("read as PINHOLE: worst mask IoU {iou_pinhole:.4}, worst mean |Δφ|/range {mean_pinhole:.5}, mean |Δrgb| {rgb_pinhole:.2}");
+    assert!(
+        rgb_pinhole > rgb * 1.5,
+        "ignoring the lens: |Δrgb| {rgb_pinhole} against {rgb}"
+    );
+}
+
 #[test]
 fn mask_noise_is_exact_and_deterministic() {
     let p = Project::new("noise");

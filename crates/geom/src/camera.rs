@@ -229,16 +229,18 @@ pub fn parse_transforms(text: &str, what: &str) -> Result<Transforms> {
     })
 }
 
-/// Resolves a frame's `file_path` (with or without extension) against a set of known files.
+/// Resolves a frame's `file_path` (with or without its extension: PNG or JPEG) against a set of
+/// known files.
 pub fn resolve_frame_path<'a>(
     path: &str,
     known: impl Iterator<Item = &'a str> + Clone,
 ) -> Option<&'a str> {
     let p = path.trim_start_matches("./");
+    const EXTENSIONS: [&str; 6] = [".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG"];
     known.clone().find(|k| *k == p).or_else(|| {
         known
             .clone()
-            .find(|k| k.strip_suffix(".png").or_else(|| k.strip_suffix(".jpg")) == Some(p))
+            .find(|k| EXTENSIONS.iter().any(|e| k.strip_suffix(e) == Some(p)))
     })
 }
 

@@ -81,6 +81,58 @@ pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
     })
 }
 
+/// Decodes a PNG (by our reader) or a JPEG (by the `image` crate) into gray or RGB, by the
+/// file's first bytes, not its name; anything else is refused naming the file.
+pub fn decode_image(bytes: &[u8], what: &str) -> Result<Image> {
+    if bytes.starts_with(b"\x89PNG") {
+        return decode_png(bytes, what);
+    }
+    if !bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+        bail!("{what}: neither a PNG nor a JPEG (the images may be PNG or JPEG)");
+    }
+    let mut reader = image::ImageReader::with_format(Cursor::new(bytes), image::ImageFormat::Jpeg);
+    let mut limits = image::Limits::default();
+    limits.max_image_width = Some(16384);
+    limits.max_image_height = Some(16384);
+    limits.max_alloc = Some(MAX_PNG_PIXELS * 4);
+    reader.limits(limits);
+    let img = reader
+        .decode()
+        .map_err(|e| anyhow!("{what}: corrupt JPEG: {e}"))?;
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let (channels, data) = match img.color() {
+        image::ColorType::L8 | image::ColorType::L16 | image::ColorType::La8 => {
+            (1, img.into_luma8().into_raw())
+        }
+        _ => (3, img.into_rgb8().into_raw()),
+    };
+    Ok(Image {
+        w,
+        h,
+        channels,
+        data,
+    })
+}
+
+/// Encodes RGB or gray as a JPEG at `quality` (1–100): for test captures like a phone's.
+pub fn encode_jpeg(
+    w: usize,
+    h: usize,
+    channels: usize,
+    data: &[u8],
+    quality: u8,
+) -> Result<Vec<u8>> {
+    let colour = match channels {
+        1 => image::ExtendedColorType::L8,
+        3 => image::ExtendedColorType::Rgb8,
+        c => bail!("jpeg: {c} channels (1 or 3 wanted)"),
+    };
+    let mut out = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
+        .encode(data, w as u32, h as u32, colour)?;
+    Ok(out)
+}
+
 /// Encodes a C-order `.npy` of little-endian scalars (f32 or u8 here).
 fn encode_npy<T: npyz::AutoSerialize + Copy>(shape: &[usize], data: &[T]) -> Result<Vec<u8>> {
     let n: usize = shape.iter().product();

@@ -10,6 +10,7 @@
 pub mod arm;
 pub mod audit;
 pub mod camera;
+pub mod capture;
 pub mod draw;
 pub mod edt;
 pub mod execute;

@@ -1,0 +1,125 @@
+//! `npf capture check` on a hand-made capture: what it reports, and each problem named by file.
+
+mod common;
+
+use std::path::Path;
+
+fn png(path: &Path, w: usize, h: usize, channels: usize, f: impl Fn(usize, usize) -> u8) {
+    let data: Vec<u8> = (0..w * h)
+        .flat_map(|i| std::iter::repeat_n(f(i % w, i / w), channels))
+        .collect();
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    std::fs::write(path, geom::io::encode_png(w, h, channels, &data).unwrap()).unwrap();
+}
+
+/// Two 8x6 views, a JPEG and a PNG in `images/`, named without extension; a goal and a box.
+fn capture(dir: &Path) {
+    let frame = |name: &str, x: f64| {
+        serde_json::json!({"file_path": format!("images/{name}"),
+            "transform_matrix": [[1, 0, 0, x], [0, 1, 0, 0], [0, 0, 1, 1], [0, 0, 0, 1]]})
+    };
+    let t = serde_json::json!({"fl_x": 8.0, "fl_y": 8.0, "cx": 4.0, "cy": 3.0, "w": 8, "h": 6,
+        "camera_model": "OPENCV", "k1": -0.01, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "frames": [frame("a", 0.0), frame("b", 0.1)]});
+    std::fs::create_dir_all(dir.join("images")).unwrap();
+    std::fs::write(dir.join("transforms.json"), t.to_string()).unwrap();
+    std::fs::write(
+        dir.join("objects.json"),
+        r#"{"goal": "cup", "objects": ["cup", "box"]}"#,
+    )
+    .unwrap();
+    let rgb = vec![128u8; 8 * 6 * 3];
+    std::fs::write(
+        dir.join("images/a.jpg"),
+        geom::io::encode_jpeg(8, 6, 3, &rgb, 90).unwrap(),
+    )
+    .unwrap();
+    png(&dir.join("images/b.png"), 8, 6, 3, |_, _| 90);
+    for view in ["a", "b"] {
+        png(
+            &dir.join(format!("masks/{view}_cup.png")),
+            8,
+            6,
+            1,
+            |u, v| {
+                if (2..4).contains(&u) && (2..4).contains(&v) {
+                    255
+                } else {
+                    0
+                }
+            },
+        );
+    }
+    png(&dir.join("masks/a_box.png"), 8, 6, 1, |u, _| {
+        if u >= 6 {
+            255
+        } else {
+            0
+        }
+    });
+}
+
+fn check(dir: &Path) -> (i32, String) {
+    let out = common::npf(dir, &["capture", "check", "."]);
+    (
+        out.status.code().unwrap(),
+        String::from_utf8(out.stdout).unwrap(),
+    )
+}
+
+#[test]
+fn capture_check_reports_views_lens_and_objects_and_names_each_problem() {
+    let dir = std::env::temp_dir().join(format!("npf-capture-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    capture(&dir);
+    // b has no mask of the box: one problem, naming the file.
+    let (code, out) = check(&dir);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("views: 2"), "{out}");
+    assert!(out.contains("OPENCV k1 -0.01"), "{out}");
+    assert!(out.contains("masks/b_box.png: missing"), "{out}");
+    assert!(out.contains("1 problem(s)"), "{out}");
+    // With it (empty: the box is not seen in b), no problem; the counts per object.
+    png(&dir.join("masks/b_box.png"), 8, 6, 1, |_, _| 0);
+    let (code, out) = check(&dir);
+    assert_eq!(code, 0, "{out}");
+    assert!(
+        out.contains("cup (id 1): in the masks of 2 of the 2 views read"),
+        "{out}"
+    );
+    assert!(
+        out.contains("box (id 2): in the masks of 1 of the 2 views read"),
+        "{out}"
+    );
+    assert!(out.contains("no problems"), "{out}");
+    // Overlapping masks, a wrong-size mask and an unsupported lens: each named.
+    png(&dir.join("masks/b_box.png"), 8, 6, 1, |u, v| {
+        if u == 2 && v == 2 {
+            255
+        } else {
+            0
+        }
+    });
+    let (code, out) = check(&dir);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("masks must not overlap"), "{out}");
+    png(&dir.join("masks/b_box.png"), 4, 3, 1, |_, _| 0);
+    let (_, out) = check(&dir);
+    assert!(
+        out.contains("masks/b_box.png: mask is 4x3, the view is 8x6"),
+        "{out}"
+    );
+    let t = std::fs::read_to_string(dir.join("transforms.json")).unwrap();
+    std::fs::write(
+        dir.join("transforms.json"),
+        t.replace("\"OPENCV\"", "\"OPENCV_FISHEYE\""),
+    )
+    .unwrap();
+    let (code, out) = check(&dir);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("camera_model `OPENCV_FISHEYE` is not supported (supported: PINHOLE, OPENCV"),
+        "{out}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
