@@ -1,5 +1,7 @@
 //! A copy of the project in a temporary folder, and `npf` run in it: what the binary's
 //! integration tests share.
+// Each test binary compiles this module and uses part of it.
+#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
