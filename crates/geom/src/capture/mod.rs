@@ -240,11 +240,19 @@ impl Capture {
             Masks::PerObject { folder: name }
         };
         let mut frames = Vec::new();
+        // Every missing image is named at once (a folder copied in part misses many).
+        let mut missing = Vec::new();
         let mut verbatim = downscale == 1;
         for (i, (cam, path)) in t.cameras.iter().zip(&t.file_paths).enumerate() {
             let ctx = format!("{TRANSFORMS}: frames[{i}]");
             let lens = lens_of(&v, &v["frames"][i], &ctx)?;
-            let image = image_path(folder, path, downscale, &ctx)?;
+            let image = match image_path(folder, path, downscale, &ctx) {
+                Ok(image) => image,
+                Err(e) => {
+                    missing.push(format!("{e:#}"));
+                    continue;
+                }
+            };
             let stem = coco::file_stem(&image).to_string();
             if let Some(j) = frames.iter().position(|f: &Frame| f.stem == stem) {
                 bail!("{ctx}: image `{image}` has the name `{stem}` of frames[{j}]'s: view names must be unique");
@@ -265,6 +273,14 @@ impl Capture {
                 camera,
                 lens,
             });
+        }
+        if !missing.is_empty() {
+            bail!(
+                "{} of {} images missing:\n  {}",
+                missing.len(),
+                t.cameras.len(),
+                missing.join("\n  ")
+            );
         }
         Ok(Capture {
             frames,
