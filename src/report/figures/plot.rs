@@ -3,7 +3,7 @@
 //! PNG's text (`assets/fonts`, its licence beside it) so a fresh machine needs no system fonts.
 
 use std::path::Path;
-use std::sync::Once;
+use std::sync::OnceLock;
 
 use anyhow::{anyhow, Context, Result};
 use plotters::coord::Shift;
@@ -14,12 +14,11 @@ pub const FONT: &str = "sans-serif";
 static FONT_BYTES: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans-subset.ttf");
 
 fn register_font() -> Result<()> {
-    static ONCE: Once = Once::new();
-    let mut ok = true;
-    ONCE.call_once(|| {
-        ok = plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok();
-    });
-    if ok {
+    // Registered once; the outcome is kept, so a font that failed to load fails every figure.
+    static LOADED: OnceLock<bool> = OnceLock::new();
+    if *LOADED
+        .get_or_init(|| plotters::style::register_font(FONT, FontStyle::Normal, FONT_BYTES).is_ok())
+    {
         Ok(())
     } else {
         Err(anyhow!(
