@@ -84,12 +84,15 @@ impl TypedStage for Import {
             let view = c.view(&folder, i)?;
             let (w, h) = (view.rgb.w, view.rgb.h);
             let dest = format!("images/{}.png", f.stem);
-            let bytes = cap.read(&f.image)?;
-            if view.unchanged && f.image == dest && bytes.starts_with(b"\x89PNG") {
-                // An RGB pinhole PNG already where the import puts it: passed on byte for byte.
-                ctx.write(&dest, &bytes)?;
-            } else {
-                ctx.write(&dest, &geom::io::encode_png(w, h, 3, &view.rgb.data)?)?;
+            // An RGB pinhole PNG already where the import puts it is passed on byte for byte
+            // (read again only then: `view` decoded it).
+            let original = (view.unchanged && f.image == dest)
+                .then(|| cap.read(&f.image))
+                .transpose()?
+                .filter(|b| b.starts_with(b"\x89PNG"));
+            match original {
+                Some(bytes) => ctx.write(&dest, &bytes)?,
+                None => ctx.write(&dest, &geom::io::encode_png(w, h, 3, &view.rgb.data)?)?,
             }
             ctx.write(
                 &format!("instances/{}.png", f.stem),
