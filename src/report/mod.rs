@@ -62,9 +62,32 @@ impl flow::cli::Hooks for ReportHook {
                 }
             );
         }
+        for r in c.rows.iter().filter(|r| r.method.starts_with("npf")) {
+            eprintln!("{}", row_line(r));
+        }
         warn_missing(study, &c);
         Ok(())
     }
+}
+
+/// One field row in a line, for `npf run`'s log: how the field fared as a planner.
+fn row_line(r: &Row) -> String {
+    let cm = |v: Option<f64>| v.map_or("–".to_string(), |m| format!("{:.1} cm", m * 100.0));
+    format!(
+        "{} · {} · {}{}: N {}, SR_CF {} %, SR {} %, stall {} %, CF_GT {} %, clearance to GT mean {} (min {}), OE {}°",
+        r.scene,
+        r.method,
+        r.protocol,
+        if r.variant.is_empty() { String::new() } else { format!(" · {}", r.variant) },
+        r.n,
+        pct(r.sr_cf),
+        pct(r.sr),
+        pct(r.stall),
+        pct(r.cf_gt),
+        cm(r.clearance_m),
+        cm(r.clearance_min_m),
+        r.oe_deg.map_or("–".to_string(), |v| format!("{v:.1}")),
+    )
 }
 
 pub fn run(a: ReportArgs, registry: &flow::Registry) -> Result<i32> {
@@ -122,6 +145,8 @@ pub struct Row {
     pub cf_gt_blocked: Option<f64>,
     pub clearance_m: Option<f64>,
     pub clearance_m_std: Option<f64>,
+    /// The smallest TCP clearance to ground truth over every trial with a trajectory (m).
+    pub clearance_min_m: Option<f64>,
     pub band_collide: f64,
     pub band_graze: f64,
     pub band_clear: f64,
@@ -274,6 +299,10 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             }),
             clearance_m,
             clearance_m_std,
+            clearance_min_m: tr
+                .iter()
+                .filter_map(|t| t.clearance_m)
+                .min_by(f64::total_cmp),
             band_collide: a.band_collide,
             band_graze: a.band_graze,
             band_clear: a.band_clear,
@@ -303,7 +332,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
     })
 }
 
-const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes";
+const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes,clearance_min_m";
 
 fn csv(rows: &[Row]) -> String {
     let o = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
@@ -312,12 +341,13 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},\"{}\",{},{:.6},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},\"{}\",{},{:.6},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.sr_cf, r.sr_position, r.n_exec, r.cf_gt,
             o(r.cf_gt_blocked), o(r.clearance_m), o(r.clearance_m_std), r.band_collide,
             r.band_graze, r.band_clear, o(r.link_coll), o(r.link_coll_std), r.stall, o(r.plan_s),
             o(r.plan_s_std), o(r.exec_s), o(r.exec_s_std), o(r.traj_m), o(r.traj_m_std),
-            o(r.oe_deg), o(r.oe_deg_std), o(r.grad_q), o(r.grad_q_position), r.nodes
+            o(r.oe_deg), o(r.oe_deg_std), o(r.grad_q), o(r.grad_q_position), r.nodes,
+            o(r.clearance_min_m)
         );
     }
     s

@@ -33,7 +33,9 @@ pub struct Distill;
 impl TypedStage for Distill {
     type Params = DistillParams;
     const NAME: &'static str = "distill";
-    const VERSION: u32 = 3;
+    // 4: the goal basin term (train.weights.basin) and the palm-and-tips points; 5: D extended
+    // into the blocked voxels, and a share of each batch drawn from the band there.
+    const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["model", "navfn"];
     const OUTPUTS: &'static [Output] = &[
         file("model.safetensors"),
@@ -54,7 +56,7 @@ impl TypedStage for Distill {
         let meta: crate::navfn::NavfnJson =
             serde_json::from_str(&nav_in.read_string("navfn.json")?)?;
         let (_, d) = crate::artifacts::read_navfn(nav_in)?;
-        let nav = NavField::new(meta.grid.clone(), &d)?;
+        let nav = NavField::new(meta.grid.clone(), &d, p.distill.extension_slope)?;
         // The clearance head's obstacles: navfn's blocked voxels (status 0 in free.npy).
         let blocked = if p.clearance.enabled {
             let (dims, status) = geom::io::decode_npy_u8(&nav_in.read("free.npy")?, "free.npy", 3)?;
@@ -79,8 +81,9 @@ impl TypedStage for Distill {
         let secs = t0.elapsed().as_secs_f64();
         ctx.metric("distill_seconds", secs);
         tracing::info!(
-            "distilled in {secs:.1} s: agreement of −∇φ with −∇D {:.3} -> {:.3} (mean cos {:.3} -> {:.3}); where D bends ({} points) {:.3} -> {:.3}",
-            report.agreement_before, report.agreement_after, report.mean_cos_before, report.mean_cos_after, report.bent_points, report.agreement_bent_before, report.agreement_bent_after
+            "distilled in {secs:.1} s: agreement of −∇φ with −∇D {:.3} -> {:.3} (mean cos {:.3} -> {:.3}); where D bends ({} points) {:.3} -> {:.3}; within 10 cm of the inflated hull ({} points) mean cos {:.3} -> {:.3}, cos > 0.9 {:.3} -> {:.3}",
+            report.agreement_before, report.agreement_after, report.mean_cos_before, report.mean_cos_after, report.bent_points, report.agreement_bent_before, report.agreement_bent_after,
+            report.near_points, report.mean_cos_near_before, report.mean_cos_near_after, report.frac_cos09_near_before, report.frac_cos09_near_after
         );
         write_model(ctx, &model)?;
         ctx.write_json("distill.json", &report)?;

@@ -16,7 +16,10 @@ use crate::common::{load_scene, write_npy_f32};
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NavfnParams {
-    /// Inflation of the hull (m): the gripper radius.
+    /// Inflation of the hull (m): the gripper radius (7 cm) and a 1.5 cm margin. The distilled
+    /// field's paths dip into the inflated band by a centimetre or two where D hugs it; at 7 cm
+    /// they kept 6.0 cm from ground truth on book, at 8.5 cm 6.5 cm (10 cm: 7.0 cm, but it leaves
+    /// `narrow`'s goal, 9 cm from both boxes, unreachable).
     pub inflation: f64,
     /// Clearance kept above the table top (m). Not the gripper radius: top-down grasps of low
     /// objects (the orange's centre is 4 cm high) must stay reachable.
@@ -37,7 +40,7 @@ pub enum March {
 impl Default for NavfnParams {
     fn default() -> Self {
         NavfnParams {
-            inflation: 0.07,
+            inflation: 0.085,
             floor: 0.03,
             method: March::Dijkstra,
         }

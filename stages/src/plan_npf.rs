@@ -97,7 +97,8 @@ pub fn plan_one(
 impl TypedStage for PlanNpf {
     type Params = PlanNpfParams;
     const NAME: &'static str = "plan_npf";
-    const VERSION: u32 = 3;
+    // 4: success needs eps_pos and eps_rot_deg both (was d_SE3 < eps).
+    const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 

@@ -14,6 +14,11 @@ pub struct StartsParams {
     pub blocked: Option<usize>,
     pub unblocked: Option<usize>,
     pub seed: Option<u64>,
+    /// Instead of the counts: this many starts drawn uniformly over the start region and tilt,
+    /// blocked or not (the field probe). Left out of the params when unset, so that adding it
+    /// changed no existing node's key.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub uniform: Option<usize>,
 }
 
 pub struct Starts;
@@ -37,7 +42,10 @@ impl TypedStage for Starts {
         if let Some(s) = p.seed {
             scene.starts.seed = s;
         }
-        let starts = geom::grasp::starts_for(&scene, &bodies, &grasp)?;
+        let starts = match p.uniform {
+            Some(n) => geom::grasp::uniform_starts(&scene, &bodies, &grasp, n)?,
+            None => geom::grasp::starts_for(&scene, &bodies, &grasp)?,
+        };
         let blocked = starts.iter().filter(|s| s.blocked).count();
         tracing::info!("{} starts ({blocked} blocked)", starts.len());
         ctx.write_json("starts.json", &starts)

@@ -5,7 +5,7 @@
 //! curves per term, validation PSNR and gradient alignment). Timings go to the node record.
 
 use anyhow::{bail, Context, Result};
-use field::model::{GraspBuffer, Model, ModelConfig};
+use field::model::{GraspBuffer, GripperPoints, Model, ModelConfig};
 use field::train::{train, Dataset, TrainConfig, View};
 use flow::{file, InputFiles, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
@@ -28,13 +28,16 @@ pub struct ModelJson {
 
 pub struct Train;
 
-pub fn grasp_buffer(g: &geom::grasp::Grasp) -> GraspBuffer {
+/// The model's grasp buffer: x*, q* and the gripper points `points` makes of the grasp's tips.
+pub fn grasp_buffer(g: &geom::grasp::Grasp, points: GripperPoints) -> GraspBuffer {
     let r = geom::grasp::quat_from_wxyz(g.quat_wxyz).to_rotation_matrix();
+    let [o_c, o_l, o_r] = points.offsets(g.o_l.map(|v| v as f32), g.o_r.map(|v| v as f32));
     GraspBuffer {
         x: g.position.map(|v| v as f32),
         rot: std::array::from_fn(|i| std::array::from_fn(|j| r[(i, j)] as f32)),
-        o_l: g.o_l.map(|v| v as f32),
-        o_r: g.o_r.map(|v| v as f32),
+        o_c,
+        o_l,
+        o_r,
     }
 }
 
@@ -106,7 +109,9 @@ pub fn dataset(
 impl TypedStage for Train {
     type Params = TrainParams;
     const NAME: &'static str = "train";
-    const VERSION: u32 = 2;
+    // 3: the centre gripper point at the palm (model.points); 4: the palm 0.6 w back, ψ and the
+    // radiance networks clipped apart.
+    const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["views", "fields", "masks", "grasp"];
     const OUTPUTS: &'static [Output] = &[
         file("model.safetensors"),
@@ -123,7 +128,14 @@ impl TypedStage for Train {
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let mut cfg = p.model.clone();
         cfg.centre = grasp.position.map(|v| v as f32);
-        let mut model = Model::new(cfg, grasp_buffer(&grasp), p.train.seed)?;
+        let buffer = grasp_buffer(&grasp, cfg.points);
+        if let (false, Some(axis)) = (cfg.position_only, buffer.blind_axis()) {
+            tracing::warn!(
+                "model.points = tcp_and_tips (the paper's): {}",
+                field::model::collinear_message(&buffer, axis)
+            );
+        }
+        let mut model = Model::new(cfg, buffer, p.train.seed)?;
         tracing::info!(
             "model: {} parameters; {} views",
             model.ps.count(),

@@ -21,7 +21,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::model::Model;
-use crate::train::{goal_losses, q_star, sample_pose, TrainConfig};
+use crate::train::{basin_loss, goal_losses, q_star, sample_pose, TrainConfig};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -32,6 +32,17 @@ pub struct DistillConfig {
     pub poses: usize,
     /// Fraction of each batch drawn from the previous round's hardest poses.
     pub hard_fraction: f32,
+    /// Fraction of each batch drawn from the band of blocked voxels within `band_m` of the free
+    /// set (the inflated hull's outer layer and the floor), where ∇φ is taught to follow the
+    /// extended D′ that rises into the obstacle, so that descent leads back out (beyond the
+    /// paper: D is undefined there, and a path that strayed in met the image field's straight
+    /// bowl and went on into the obstacle).
+    pub band_fraction: f32,
+    pub band_m: f32,
+    /// How steeply the extended navigation function D′ rises into the blocked voxels (per metre
+    /// of path): steep enough that its gradient there leans outwards, shallow enough that it
+    /// still runs along D beside the obstacle, so descent slides out and on.
+    pub extension_slope: f32,
     pub lr: f32,
     pub clip: f32,
     pub seed: u64,
@@ -55,10 +66,24 @@ impl DistillConfig {
                 self.clip
             );
         }
-        if !(0.0..=1.0).contains(&self.hard_fraction) {
+        for (name, f) in [
+            ("hard_fraction", self.hard_fraction),
+            ("band_fraction", self.band_fraction),
+        ] {
+            if !(0.0..=1.0).contains(&f) {
+                anyhow::bail!("distill: {name} must be in [0, 1], got {f}");
+            }
+        }
+        if !(self.extension_slope.is_finite() && self.extension_slope > 0.0) {
             anyhow::bail!(
-                "distill: hard_fraction must be in [0, 1], got {}",
-                self.hard_fraction
+                "distill: extension_slope must be finite and positive, got {}",
+                self.extension_slope
+            );
+        }
+        if !(self.band_m.is_finite() && self.band_m >= 0.0) {
+            anyhow::bail!(
+                "distill: band_m must be finite and non-negative, got {}",
+                self.band_m
             );
         }
         let weights = [
@@ -90,6 +115,9 @@ impl Default for DistillConfig {
             steps_per_round: 200,
             poses: 512,
             hard_fraction: 0.5,
+            band_fraction: 0.3,
+            band_m: 0.1,
+            extension_slope: 2.0,
             lr: 5e-4,
             clip: 1.0,
             seed: 0,
@@ -113,10 +141,20 @@ pub struct NavField {
     pub grid: Grid,
     pub d: Vec<f32>,
     pub free: Vec<[f32; 3]>,
+    /// Per voxel, the distance (m) to the nearest blocked or unreachable voxel centre: how far
+    /// a point is from the inflated hull.
+    pub to_blocked: Vec<f32>,
+    /// Per voxel, the distance (m) to the nearest reachable voxel centre (0 on them).
+    pub to_free: Vec<f32>,
+    /// D extended into the blocked voxels, rising at `slope` per metre away from the free set
+    /// (`geom::voxel::extend_outward`): the distillation's target direction.
+    pub d_ext: Vec<f32>,
 }
 
 impl NavField {
-    pub fn new(grid: Grid, marked: &[f32]) -> Result<NavField> {
+    /// `marked`: D on the grid, negative where blocked or unreachable; `slope`: how steeply D′
+    /// rises into the blocked voxels (see [`DistillConfig::extension_slope`]).
+    pub fn new(grid: Grid, marked: &[f32], slope: f32) -> Result<NavField> {
         if marked.len() != grid.len() {
             bail!("navfn: {} values for a {:?} grid", marked.len(), grid.dims);
         }
@@ -135,12 +173,51 @@ impl NavField {
         if free.is_empty() {
             bail!("navfn has no reachable voxel");
         }
-        Ok(NavField { grid, d, free })
+        let blocked: Vec<bool> = d.iter().map(|v| !v.is_finite()).collect();
+        let reachable: Vec<bool> = blocked.iter().map(|b| !b).collect();
+        let metres = |sq: Vec<f32>| -> Vec<f32> {
+            sq.into_iter()
+                .map(|v| v.sqrt() * grid.voxel as f32)
+                .collect()
+        };
+        let to_blocked = metres(geom::voxel::squared_edt_3d(&blocked, grid.dims));
+        let to_free = metres(geom::voxel::squared_edt_3d(&reachable, grid.dims));
+        let d_ext = geom::voxel::extend_outward(&d, &grid, slope);
+        Ok(NavField {
+            grid,
+            d,
+            free,
+            to_blocked,
+            to_free,
+            d_ext,
+        })
     }
-    /// ∇D / ‖∇D‖ at p, if defined (all interpolation corners reachable, non-zero gradient).
+
+    /// The centres of the blocked voxels within `band_m` of the free set.
+    pub fn band(&self, band_m: f32) -> Vec<[f32; 3]> {
+        (0..self.grid.len())
+            .filter(|&n| self.to_free[n] > 0.0 && self.to_free[n] <= band_m)
+            .map(|n| {
+                let [i, j, k] = self.grid.ijk(n);
+                let c = self.grid.centre(i, j, k);
+                [c.x as f32, c.y as f32, c.z as f32]
+            })
+            .collect()
+    }
+
+    /// The distance (m) from `p`'s voxel to the inflated hull (∞ when the grid has no blocked
+    /// voxel; None outside the grid).
+    pub fn distance_to_blocked(&self, p: &[f32; 3]) -> Option<f32> {
+        let [i, j, k] = self
+            .grid
+            .locate(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))?;
+        Some(self.to_blocked[self.grid.idx(i, j, k)])
+    }
+    /// ∇D′ / ‖∇D′‖ at p (D′ the extended navigation function), if defined: every interpolation
+    /// corner inside the grid and reached, a non-zero gradient.
     pub fn direction(&self, p: &[f32; 3]) -> Option<[f32; 3]> {
         let g = gradient(
-            &self.d,
+            &self.d_ext,
             &self.grid,
             &Point3::new(p[0] as f64, p[1] as f64, p[2] as f64),
         )?;
@@ -165,13 +242,20 @@ pub struct DistillReport {
     pub bent_points: usize,
     pub agreement_bent_before: f32,
     pub agreement_bent_after: f32,
+    /// The validation points within 10 cm of the inflated hull, where clearance is decided:
+    /// the mean cos(∇ₓφ, ∇D) and the fraction with cos > 0.9 there, before and after.
+    pub near_points: usize,
+    pub mean_cos_near_before: f32,
+    pub mean_cos_near_after: f32,
+    pub frac_cos09_near_before: f32,
+    pub frac_cos09_near_after: f32,
 }
 
 /// A free pose: position, orientation (rotation matrix), ∇̂D at the position.
 type FreePose = ([f32; 3], [[f32; 3]; 3], [f32; 3]);
 
-/// Draws a free pose: a reachable voxel centre jittered within its voxel, q from 𝓑's
-/// orientation sampler; keeps those where ∇̂D is defined.
+/// Draws a pose: a voxel centre of `pool` jittered within its voxel, q from 𝓑's orientation
+/// sampler, with ∇̂D′ there (the extended D, so also in the band's blocked voxels).
 fn draw(
     nav: &NavField,
     pool: &[[f32; 3]],
@@ -218,7 +302,7 @@ fn col(t: &mut Tape, v: Vec<f32>) -> Var {
 }
 
 /// The loss terms, in the order of the report's curves.
-const TERMS: [&str; 8] = [
+const TERMS: [&str; 9] = [
     "direction",
     "progress",
     "scale",
@@ -227,6 +311,7 @@ const TERMS: [&str; 8] = [
     "mag",
     "align",
     "bowl",
+    "basin",
 ];
 
 /// Held-out free poses on which the agreement of −∇ₓφ with −∇D is measured before and after.
@@ -236,13 +321,20 @@ struct Validation {
     dirs: Vec<[f32; 3]>,
     /// Those where D's path bends: ∇̂D more than 30° from the straight line away from x*.
     bent: Vec<usize>,
+    /// Those within [`NEAR_HULL_M`] of the inflated hull.
+    near: Vec<usize>,
 }
+
+/// "Next to the inflated hull", for the agreement figures.
+const NEAR_HULL_M: f32 = 0.10;
 
 /// Agreement figures on the validation poses.
 struct Agreement {
     all: f32,
     bent: f32,
     mean_cos: f32,
+    mean_cos_near: f32,
+    frac_cos09_near: f32,
 }
 
 impl Validation {
@@ -263,11 +355,18 @@ impl Validation {
                     < 30f32.to_radians().cos()
             })
             .collect();
+        let near = (0..xs.len())
+            .filter(|&i| {
+                nav.distance_to_blocked(&xs[i])
+                    .is_some_and(|d| d <= NEAR_HULL_M)
+            })
+            .collect();
         Validation {
             xs,
             rots: val.iter().map(|p| p.1).collect(),
             dirs,
             bent,
+            near,
         }
     }
 
@@ -298,15 +397,19 @@ impl Validation {
                 positive(&mut self.bent.iter().copied()) as f32 / self.bent.len() as f32
             },
             mean_cos: c.iter().sum::<f32>() / c.len() as f32,
+            mean_cos_near: self.near.iter().map(|&i| c[i]).sum::<f32>() / self.near.len() as f32,
+            frac_cos09_near: self.near.iter().filter(|&&i| c[i] > 0.9).count() as f32
+                / self.near.len() as f32,
         }
     }
 }
 
-/// One step's free poses: from the hard pool with probability `hard_fraction` after the first
-/// round, otherwise from every free voxel.
+/// One step's poses: from the band with probability `band_fraction`, else from the hard pool
+/// with probability `hard_fraction` after the first round, otherwise from every free voxel.
 fn draw_batch(
     nav: &NavField,
     hard: &[[f32; 3]],
+    band: &[[f32; 3]],
     round: usize,
     model: &Model,
     cfg: &DistillConfig,
@@ -316,7 +419,9 @@ fn draw_batch(
     let mut guard = 0;
     while batch.len() < cfg.poses && guard < cfg.poses * 20 {
         guard += 1;
-        let pool = if (rng.uniform() as f32) < cfg.hard_fraction && round > 0 {
+        let pool = if (rng.uniform() as f32) < cfg.band_fraction && !band.is_empty() {
+            band
+        } else if (rng.uniform() as f32) < cfg.hard_fraction && round > 0 {
             hard
         } else {
             &nav.free
@@ -427,7 +532,7 @@ fn anchor_term(
 fn weighted_total(
     t: &mut Tape,
     terms: Vec<(usize, f32, Var)>,
-    sums: &mut [f64; 8],
+    sums: &mut [f64; TERMS.len()],
     round: usize,
     step: usize,
 ) -> Result<Var> {
@@ -492,15 +597,19 @@ pub fn distill(
         agreement_before: before.all,
         agreement_bent_before: before.bent,
         mean_cos_before: before.mean_cos,
+        near_points: val.near.len(),
+        mean_cos_near_before: before.mean_cos_near,
+        frac_cos09_near_before: before.frac_cos09_near,
         ..Default::default()
     };
     let mut opt = Adam::new(cfg.lr, &model.ps.mats);
     let mut hard: Vec<[f32; 3]> = nav.free.clone();
+    let band = nav.band(cfg.band_m);
     let total = cfg.rounds * cfg.steps_per_round;
     for round in 0..cfg.rounds {
-        let mut sums = [0f64; 8];
+        let mut sums = [0f64; TERMS.len()];
         for step in 0..cfg.steps_per_round {
-            let batch = draw_batch(nav, &hard, round, model, cfg, &mut rng)?;
+            let batch = draw_batch(nav, &hard, &band, round, model, cfg, &mut rng)?;
             let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
             let rots: Vec<[[f32; 3]; 3]> = batch.iter().map(|p| p.1).collect();
             let mut t = Tape::new();
@@ -525,6 +634,9 @@ pub fn distill(
                     terms.push((i, wt, v));
                 }
             }
+            if let Some(v) = basin_loss(model, &mut t, &vars, &mut rng, &cfg.goal) {
+                terms.push((8, w.basin, v));
+            }
             let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
             let g = t.backward(loss);
             let mut grads = g.of_leaves(&vars, &model.ps.mats);
@@ -548,5 +660,69 @@ pub fn distill(
     report.agreement_after = after.all;
     report.agreement_bent_after = after.bent;
     report.mean_cos_after = after.mean_cos;
+    report.mean_cos_near_after = after.mean_cos_near;
+    report.frac_cos09_near_after = after.frac_cos09_near;
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SLOPE: f32 = 2.0;
+
+    /// A 20³ grid of 1 cm voxels, blocked for x < 10 (a wall face at x = 9.5 voxels), D = the
+    /// distance to the far side.
+    fn half_blocked() -> NavField {
+        let grid = Grid {
+            origin: [0.0; 3],
+            voxel: 0.01,
+            dims: [20, 20, 20],
+        };
+        let marked: Vec<f32> = (0..grid.len())
+            .map(|n| {
+                let [i, _, _] = grid.ijk(n);
+                if i < 10 {
+                    -1.0
+                } else {
+                    (19 - i) as f32 * 0.01
+                }
+            })
+            .collect();
+        NavField::new(grid, &marked, SLOPE).unwrap()
+    }
+
+    #[test]
+    fn the_band_holds_the_blocked_voxels_within_its_width_of_the_free_set() {
+        let nav = half_blocked();
+        let band = nav.band(0.03);
+        // Blocked columns i = 7, 8, 9 lie within 3 cm of the free column i = 10.
+        assert_eq!(band.len(), 3 * 20 * 20);
+        assert!(
+            band.iter().all(|p| (0.065..0.095).contains(&p[0])),
+            "{band:?}"
+        );
+        assert!((nav.to_free[nav.grid.idx(9, 5, 5)] - 0.01).abs() < 1e-6);
+        assert!((nav.to_blocked[nav.grid.idx(12, 5, 5)] - 0.03).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_extended_navigation_function_rises_into_the_obstacle_so_that_descent_leads_out() {
+        let nav = half_blocked();
+        // D′ = D at the free face (i = 10: 0.09) + slope × distance from it.
+        for i in [9, 7, 3] {
+            let want = 0.09 + SLOPE * (10 - i) as f32 * 0.01;
+            let got = nav.d_ext[nav.grid.idx(i, 5, 5)];
+            assert!((got - want).abs() < 1e-5, "i = {i}: {got} vs {want}");
+        }
+        assert_eq!(
+            nav.d_ext[nav.grid.idx(15, 5, 5)],
+            nav.d[nav.grid.idx(15, 5, 5)]
+        );
+        // Ascent points into the wall inside it and away from x* outside: −x in both.
+        for p in [[0.08, 0.1, 0.1], [0.15, 0.1, 0.1], [0.095, 0.1, 0.1]] {
+            let g = nav.direction(&p).expect("defined");
+            assert!(g[0] < -0.99, "{p:?}: {g:?}");
+        }
+    }
 }

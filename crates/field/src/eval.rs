@@ -245,16 +245,11 @@ impl PsiEval {
             let (p0, g0) = self.psi_grad(x);
             return (p0, g0, [0.0; 3]);
         }
-        let a = [
-            rot_apply(rot, &self.grasp.o_l),
-            rot_apply(rot, &self.grasp.o_r),
-        ];
+        let a = self.grasp.offsets().map(|o| rot_apply(rot, &o));
         let at = |k: usize| [x[0] + a[k][0], x[1] + a[k][1], x[2] + a[k][2]];
-        let r = self.net.value_grad_n(&[*x, at(0), at(1)]);
-        let mut phi = r[0].0;
-        let mut gx = r[0].1;
-        let mut gr = [0f32; 3];
-        for (a, (v, g)) in a.iter().zip(&r[1..]) {
+        let r = self.net.value_grad_n(&[at(0), at(1), at(2)]);
+        let (mut phi, mut gx, mut gr) = (0f32, [0f32; 3], [0f32; 3]);
+        for (a, (v, g)) in a.iter().zip(&r) {
             phi += v;
             for j in 0..3 {
                 gx[j] += g[j];

@@ -1,8 +1,12 @@
 //! The network: density σ(x) and view-dependent colour c(x, d) (the NeRF part), and the
 //! potential ψ(p); each input through the sinusoidal encoding. The SE(3) potential is the
-//! three-point sum φ(x, q) = ψ(x) + ψ(x + R(q) o_l) + ψ(x + R(q) o_r), with
+//! three-point sum φ(x, q) = Σ_k ψ(x + R(q) o_k) over the gripper points o_c, o_l, o_r, with
 //! ∇_x φ = Σ_k ∇ψ(p_k) and the world-frame rotation-vector gradient ∇_r φ = Σ_k (R o_k) × ∇ψ(p_k)
 //! (docs/method.md §2: no autodiff through quaternions). Position-only mode: φ = ψ(x).
+//!
+//! The centre point o_c is the palm, behind the TCP (see [`GripperPoints`]): with the paper's
+//! centre at the TCP the three points are collinear and φ is exactly invariant under rotation
+//! about the finger line, which the planner then never corrects (issue 16).
 //!
 //! Points are normalised as (p − centre) / scale before encoding; gradients are returned in world
 //! units (the tangents carry the 1/scale).
@@ -37,6 +41,49 @@ pub struct ModelConfig {
     /// ψ's own normalisation scale (m): larger means a smoother potential — the highest encoding
     /// frequency has wavelength psi_scale / 2^(L−1).
     pub psi_scale: f32,
+    /// Where the centre gripper point sits.
+    pub points: GripperPoints,
+}
+
+/// The three gripper points of the model. The finger tips are the grasp's o_l, o_r; what differs
+/// is the centre point.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GripperPoints {
+    /// The palm, 0.6 w behind the TCP along the approach axis, and the two finger tips: a
+    /// triangle moved along the approach axis so that its centroid is the TCP (the tips 0.2 w
+    /// ahead of it, the palm 0.4 w behind). Every rotation moves some point, so φ sees all three
+    /// rotation axes; and with the centroid at the TCP a potential that slopes the same way under
+    /// all three points exerts no torque (a centroid off the TCP is swung downhill, which turns
+    /// the gripper round far from the goal). At 0.6 w the goal basin ([`GraspBuffer::basin_stiffness`])
+    /// is about as stiff about tool x as about y (1.2 : 1) and 4× stiffer about z; at 0.5 w y was
+    /// a ninth of z, and the trained fields stopped 7.8° off about y.
+    PalmAndTips,
+    /// The paper's centre at the TCP, o_c = 0: on the line of the finger tips, so rotation about
+    /// tool y is invisible to φ. Kept as a named ablation row; the train stage warns.
+    TcpAndTips,
+}
+
+/// How far the palm point sits behind the finger tips' line, in grasp widths.
+pub const PALM_BEHIND_TIPS: f32 = 0.6;
+
+impl GripperPoints {
+    /// The model's points (centre, left, right; tool frame, m) for finger tips `o_l`, `o_r`.
+    pub fn offsets(self, o_l: [f32; 3], o_r: [f32; 3]) -> [[f32; 3]; 3] {
+        match self {
+            GripperPoints::TcpAndTips => [[0.0; 3], o_l, o_r],
+            GripperPoints::PalmAndTips => {
+                let w = (0..3)
+                    .map(|j| (o_l[j] - o_r[j]).powi(2))
+                    .sum::<f32>()
+                    .sqrt();
+                let pts = [[0.0, 0.0, -PALM_BEHIND_TIPS * w], o_l, o_r];
+                let centroid: [f32; 3] =
+                    std::array::from_fn(|j| pts.iter().map(|p| p[j]).sum::<f32>() / 3.0);
+                pts.map(|p| std::array::from_fn(|j| p[j] - centroid[j]))
+            }
+        }
+    }
 }
 
 impl Default for ModelConfig {
@@ -54,6 +101,7 @@ impl Default for ModelConfig {
             centre: [0.0; 3],
             scale: 0.5,
             psi_scale: 1.5,
+            points: GripperPoints::PalmAndTips,
         }
     }
 }
@@ -64,8 +112,82 @@ pub struct GraspBuffer {
     pub x: [f32; 3],
     /// q* as a rotation matrix, row-major.
     pub rot: [[f32; 3]; 3],
+    /// The model's gripper points in the tool frame (m): centre, left, right (see
+    /// [`GripperPoints`]; with `palm_and_tips` these are the grasp's tips moved by w/6 along the
+    /// approach axis, not the grasp file's o_l, o_r).
+    pub o_c: [f32; 3],
     pub o_l: [f32; 3],
     pub o_r: [f32; 3],
+}
+
+/// Why a collinear point set cannot plan orientation.
+pub fn collinear_message(g: &GraspBuffer, axis: [f32; 3]) -> String {
+    format!(
+        "the gripper points o_c {:?}, o_l {:?}, o_r {:?} are collinear: φ cannot see a rotation \
+         about the tool axis {axis:?}, so plans keep any start tilt about it",
+        g.o_c, g.o_l, g.o_r
+    )
+}
+
+impl GraspBuffer {
+    /// The three gripper offsets, centre first.
+    pub fn offsets(&self) -> [[f32; 3]; 3] {
+        [self.o_c, self.o_l, self.o_r]
+    }
+
+    /// The stiffness A of the goal basin ψ(p) ≈ (p − x*)ᵀ A (p − x*) (world frame, largest
+    /// eigenvalue 1) under which Σ_k ψ(x + R o_k) has its minimum at q* and no other local one
+    /// but the point set's symmetries: A = R* (tr(M) I − M + 0.1 tr(M) I) R*ᵀ with M = Σ_k o_k o_kᵀ.
+    /// On the orientations, Σ_k o_kᵀ Rᵀ A R o_k = tr(Rᵀ A R M), a Brockett function whose local
+    /// minima are all global when the eigenvalues are distinct; A's order is M's reversed, so the
+    /// point set's long axis lies along the basin's shallow one (docs/method.md §2).
+    pub fn basin_stiffness(&self) -> [[f32; 3]; 3] {
+        let pts = self.offsets();
+        let m: [[f32; 3]; 3] =
+            std::array::from_fn(|i| std::array::from_fn(|j| pts.iter().map(|p| p[i] * p[j]).sum()));
+        let tr = m[0][0] + m[1][1] + m[2][2];
+        let a_tool: [[f32; 3]; 3] = std::array::from_fn(|i| {
+            std::array::from_fn(|j| if i == j { 1.1 * tr - m[i][j] } else { -m[i][j] })
+        });
+        // R* A_tool R*ᵀ; its largest eigenvalue is at most 1.1 tr (A_tool ⪯ 1.1 tr I).
+        let r = &self.rot;
+        std::array::from_fn(|i| {
+            std::array::from_fn(|j| {
+                let mut v = 0.0;
+                for a in 0..3 {
+                    for b in 0..3 {
+                        v += r[i][a] * a_tool[a][b] * r[j][b];
+                    }
+                }
+                v / (1.1 * tr).max(1e-12)
+            })
+        })
+    }
+
+    /// The tool-frame axis about which φ is blind when the three points lie on one line (within
+    /// 1 mm of it), as a unit vector; None when they span a plane.
+    pub fn blind_axis(&self) -> Option<[f32; 3]> {
+        let [c, l, r] = self.offsets().map(|o| o.map(f64::from));
+        let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+        let (u, v) = (sub(l, c), sub(r, c));
+        let cross = [
+            u[1] * v[2] - u[2] * v[1],
+            u[2] * v[0] - u[0] * v[2],
+            u[0] * v[1] - u[1] * v[0],
+        ];
+        let norm = |a: [f64; 3]| (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
+        let (longest, dir) =
+            [u, v, sub(l, r)]
+                .into_iter()
+                .map(|e| (norm(e), e))
+                .fold(
+                    (0.0, [0.0; 3]),
+                    |best, e| if e.0 > best.0 { e } else { best },
+                );
+        // The distance of the third point from the line through the other two.
+        let off_line = norm(cross) / longest.max(1e-12);
+        (off_line < 1e-3).then(|| dir.map(|x| (x / longest.max(1e-12)) as f32))
+    }
 }
 
 #[derive(Clone)]
@@ -104,6 +226,13 @@ impl Model {
             bail!(
                 "model config: widths and depths must be positive, levels ≤ 12, scale > 0: {cfg:?}"
             );
+        }
+        // The paper's collinear set is allowed only by name (its stage warns); any other
+        // collinear set is a mistake.
+        if let (false, GripperPoints::PalmAndTips, Some(axis)) =
+            (cfg.position_only, cfg.points, grasp.blind_axis())
+        {
+            bail!("model: {}", collinear_message(&grasp, axis));
         }
         let mut ps = ParamSet::default();
         let e = encoding_dim(cfg.levels);
@@ -219,16 +348,17 @@ impl Model {
                 gr: [zero, zero, zero],
             };
         }
-        let offsets = [self.grasp.o_l, self.grasp.o_r];
         let mut d = Vec::with_capacity(9 * n);
-        d.extend(xs.iter().flatten().copied());
-        let mut arms: Vec<Vec<[f32; 3]>> = Vec::new();
-        for o in offsets {
-            let a: Vec<[f32; 3]> = rots.iter().map(|r| rot_apply(r, &o)).collect();
-            for (x, ak) in xs.iter().zip(&a) {
+        let arms: Vec<Vec<[f32; 3]>> = self
+            .grasp
+            .offsets()
+            .iter()
+            .map(|o| rots.iter().map(|r| rot_apply(r, o)).collect())
+            .collect();
+        for a in &arms {
+            for (x, ak) in xs.iter().zip(a) {
                 d.extend([x[0] + ak[0], x[1] + ak[1], x[2] + ak[2]]);
             }
-            arms.push(a);
         }
         let pts = Mat::from_vec(3 * n, 3, d);
         let (psi, g) = self.psi_grad(t, vars, &pts);
@@ -246,9 +376,12 @@ impl Model {
             let s = t.add(gk[0][j], gk[1][j]);
             t.add(s, gk[2][j])
         });
-        // ∇_r φ = Σ_{k=l,r} a_k × g_k (the centre point has a_c = 0).
+        // ∇_r φ = Σ_k a_k × g_k, a_k = R o_k (a point at the TCP contributes nothing).
         let mut gr: Option<[Var; 3]> = None;
-        for (arm, gkk) in arms.iter().zip(&gk[1..]) {
+        for (arm, gkk) in arms.iter().zip(&gk) {
+            if arm.iter().all(|a| *a == [0.0; 3]) {
+                continue;
+            }
             let col = |t: &mut Tape, j: usize| {
                 t.leaf(Mat::from_vec(n, 1, arm.iter().map(|a| a[j]).collect()))
             };
@@ -268,11 +401,11 @@ impl Model {
                 Some(prev) => std::array::from_fn(|j| t.add(prev[j], c[j])),
             });
         }
-        Se3Eval {
-            phi,
-            gx,
-            gr: gr.expect("two arms"),
-        }
+        let gr = gr.unwrap_or_else(|| {
+            let zero = t.leaf(Mat::zeros(n, 1));
+            [zero, zero, zero]
+        });
+        Se3Eval { phi, gx, gr }
     }
 
     /// Saves the weights as safetensors (f32, the shapes above) plus the config and grasp in a

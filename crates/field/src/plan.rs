@@ -1,7 +1,9 @@
 //! Planning by damped gradient descent on an SE(3) potential (paper Sec. IV-G, docs/method.md §6):
 //! EMA-smoothed gradient, momentum, a clipped step that shrinks within 0.2 m and 0.1 m of x*,
-//! the quaternion renormalised every step; stops when d_SE3 = ‖x − x*‖ + c·d_q < ε, or reports
-//! a stall (no progress over a window) or the iteration cap. The dense path is decimated into
+//! the quaternion renormalised every step; stops when ‖x − x*‖ < ε_x and the angle to q* is
+//! below ε_q (both, so that a near position cannot buy a 10° orientation error, as the paper's
+//! d_SE3 < ε did with c = 0.1 m/rad), or reports a stall (d_SE3 = ‖x − x*‖ + c·d_q made no
+//! progress over a window) or the iteration cap. The dense path is decimated into
 //! waypoints whose linear interpolation stays within a tolerance of it.
 
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
@@ -23,11 +25,15 @@ pub struct PlanConfig {
     /// Step multipliers within 0.2 m and within 0.1 m of x*.
     pub shrink_02: f64,
     pub shrink_01: f64,
-    /// Success threshold on d_SE3 (m), with c (m/rad).
-    pub eps: f64,
+    /// Success: within `eps_pos` (m) of x* and `eps_rot_deg` of q*.
+    pub eps_pos: f64,
+    pub eps_rot_deg: f64,
+    /// c (m/rad) of the progress measure d_SE3 = ‖x − x*‖ + c·d_q.
     pub c: f64,
     pub max_iters: usize,
-    /// Stall: best d_SE3 improved by less than `stall_progress` (m) over `stall_window` steps.
+    /// Stall: best d_SE3 improved by less than `stall_progress` (m), or by less than half once it
+    /// is below 2·`stall_progress` (so that the last millimetres and degrees, converging
+    /// geometrically, are not cut off), over `stall_window` steps.
     pub stall_window: usize,
     pub stall_progress: f64,
     /// Waypoint decimation tolerances (m, degrees).
@@ -45,7 +51,8 @@ impl Default for PlanConfig {
             max_rot_step_deg: 2.0,
             shrink_02: 0.6,
             shrink_01: 0.35,
-            eps: 0.02,
+            eps_pos: 0.005,
+            eps_rot_deg: 2.0,
             c: 0.1,
             max_iters: 3000,
             stall_window: 200,
@@ -107,12 +114,15 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
     let mut path = vec![(start.0, wxyz(&q))];
     let dse3 =
         |x: &Vector3<f64>, q: &UnitQuaternion<f64>| (x - xg).norm() + cfg.c * q.angle_to(&qg);
+    let reached = |x: &Vector3<f64>, q: &UnitQuaternion<f64>| {
+        (x - xg).norm() < cfg.eps_pos && q.angle_to(&qg) < cfg.eps_rot_deg.to_radians()
+    };
     let mut best = dse3(&x, &q);
     let mut best_at = 0usize;
     let mut status = Status::MaxIterations;
     let mut it = 0;
     while it < cfg.max_iters {
-        if dse3(&x, &q) < cfg.eps {
+        if reached(&x, &q) {
             status = Status::Reached;
             break;
         }
@@ -150,7 +160,7 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
         path.push(([x.x, x.y, x.z], wxyz(&q)));
         it += 1;
         let d = dse3(&x, &q);
-        if d < best - cfg.stall_progress {
+        if d < best - cfg.stall_progress.min(best / 2.0) {
             best = d;
             best_at = it;
         } else if it - best_at > cfg.stall_window {
@@ -158,7 +168,7 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
             break;
         }
     }
-    if status == Status::MaxIterations && dse3(&x, &q) < cfg.eps {
+    if status == Status::MaxIterations && reached(&x, &q) {
         status = Status::Reached;
     }
     let waypoints = decimate(

@@ -37,6 +37,9 @@ pub struct Weights {
     pub align: f32,
     pub bowl: f32,
     pub mv: f32,
+    /// The goal basin (beyond the paper): near x*, −∇ψ follows −A(p − x*) in direction, the
+    /// anisotropic bowl under which the three-point φ has its orientation minimum at q*.
+    pub basin: f32,
 }
 impl Default for Weights {
     fn default() -> Self {
@@ -48,6 +51,7 @@ impl Default for Weights {
             align: 50.0,
             bowl: 20.0,
             mv: 1.0,
+            basin: 100.0,
         }
     }
 }
@@ -90,11 +94,15 @@ pub struct TrainConfig {
     pub gamma_min: f32,
     /// Position–rotation coupling s (m/rad).
     pub s: f32,
-    /// 𝓑: position std (m), orientation radius (rad), local fraction and radius.
+    /// 𝓑: position std (m), orientation radius (rad); the local fraction of poses is drawn with
+    /// its own position std (m) and orientation radius (rad), around the grasp.
     pub sample_pos_std: f32,
     pub sample_rot_radius: f32,
     pub local_fraction: f32,
+    pub local_pos_std: f32,
     pub local_radius: f32,
+    /// The goal basin's points: x* + N(0, basin_std² I) (m), `poses` of them per mini-batch.
+    pub basin_std: f32,
     /// Every k-th view is held out for validation.
     pub holdout_every: usize,
     /// Loss curves record the mean over each block of this many steps.
@@ -123,8 +131,13 @@ impl Default for TrainConfig {
             s: 0.2,
             sample_pos_std: 0.5,
             sample_rot_radius: std::f32::consts::PI,
-            local_fraction: 0.2,
-            local_radius: 0.2,
+            // The local poses are what teaches φ the grasp's orientation: with every position
+            // drawn at 0.5 m std, fewer than 1 pose in 1,000 came within 5 cm of x*, where the
+            // three points' ψ values differ enough to tell orientations apart (issue 16).
+            local_fraction: 0.3,
+            local_pos_std: 0.05,
+            local_radius: 0.7,
+            basin_std: 0.05,
             holdout_every: 8,
             log_every: 50,
             val_poses: 1024,
@@ -149,7 +162,7 @@ pub struct Dataset {
     pub far: f32,
 }
 
-pub const TERMS: [&str; 7] = ["c", "g", "pot", "mag", "align", "bowl", "mv"];
+pub const TERMS: [&str; 8] = ["c", "g", "pot", "mag", "align", "bowl", "mv", "basin"];
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct TrainReport {
@@ -367,19 +380,21 @@ fn projected_gradient(
 }
 
 /// A pose from 𝓑: position ~ N(x*, std² I), orientation q = exp(r) q* with |r| uniform in
-/// [0, radius] (or [0, local_radius] for the local fraction). Returns (x, R(q), r).
+/// [0, radius] (the local fraction with `local_pos_std` and `local_radius`). Returns (x, R(q), r).
 pub fn sample_pose(
     rng: &mut Rng,
     x_star: &[f32; 3],
     q_star: &UnitQuaternion<f64>,
     cfg: &TrainConfig,
 ) -> ([f32; 3], [[f32; 3]; 3], [f32; 3]) {
-    let x = std::array::from_fn(|j| x_star[j] + cfg.sample_pos_std * rng.normal() as f32);
-    let radius = if rng.uniform() < cfg.local_fraction as f64 {
-        cfg.local_radius
+    let local = rng.uniform() < cfg.local_fraction as f64;
+    let (pos_std, radius) = if local {
+        (cfg.local_pos_std, cfg.local_radius)
     } else {
-        cfg.sample_rot_radius
-    } as f64;
+        (cfg.sample_pos_std, cfg.sample_rot_radius)
+    };
+    let x = std::array::from_fn(|j| x_star[j] + pos_std * rng.normal() as f32);
+    let radius = radius as f64;
     let axis = rng.unit_vector();
     let angle = rng.uniform() * radius;
     let r = axis * angle;
@@ -393,6 +408,52 @@ pub fn q_star(model: &Model) -> UnitQuaternion<f64> {
     let r = model.grasp.rot;
     let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j] as f64);
     UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
+}
+
+/// The goal basin term: mean 1 − cos(∇ψ(p), A(p − x*)) at points around x* (None at weight 0
+/// or in position-only mode, where there is no orientation to fix).
+pub fn basin_loss(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    rng: &mut Rng,
+    cfg: &TrainConfig,
+) -> Option<Var> {
+    if cfg.weights.basin == 0.0 || model.cfg.position_only {
+        return None;
+    }
+    let x_star = model.grasp.x;
+    let a = model.grasp.basin_stiffness();
+    let pts: Vec<[f32; 3]> = (0..cfg.poses)
+        .map(|_| std::array::from_fn(|j| x_star[j] + cfg.basin_std * rng.normal() as f32))
+        .collect();
+    // The target directions A(p − x*), unit length.
+    let dirs: Vec<[f32; 3]> = pts
+        .iter()
+        .map(|p| {
+            let d: [f32; 3] = std::array::from_fn(|j| p[j] - x_star[j]);
+            let v: [f32; 3] = std::array::from_fn(|i| (0..3).map(|j| a[i][j] * d[j]).sum());
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
+            v.map(|x| x / n)
+        })
+        .collect();
+    let m = Mat::from_vec(pts.len(), 3, pts.into_iter().flatten().collect());
+    let (_, g) = model.psi_grad(t, vars, &m);
+    let mut dot: Option<Var> = None;
+    let mut n2: Option<Var> = None;
+    for (j, &gj) in g.iter().enumerate() {
+        let dj = col(t, dirs.iter().map(|d| d[j]).collect());
+        let p = t.mul(gj, dj);
+        let q = t.mul(gj, gj);
+        dot = Some(dot.map_or(p, |s| t.add(s, p)));
+        n2 = Some(n2.map_or(q, |s| t.add(s, q)));
+    }
+    let n2 = t.add_scalar(n2.expect("3 axes"), 1e-12);
+    let norm = t.sqrt(n2);
+    let cos = t.div(dot.expect("3 axes"), norm);
+    let neg = t.scale(cos, -1.0);
+    let one_minus = t.add_scalar(neg, 1.0);
+    Some(t.mean(one_minus))
 }
 
 /// The SE(3) goal losses on a batch of poses; returns (L_mag, L_align, L_bowl) as tape scalars
@@ -513,7 +574,7 @@ fn minibatch(
     train: &[usize],
     rng: &mut Rng,
     cfg: &TrainConfig,
-) -> Result<(Var, [f32; 7])> {
+) -> Result<(Var, [f32; TERMS.len()])> {
     let w = &cfg.weights;
     let n = cfg.samples;
     let dt = (data.far - data.near) / n as f32;
@@ -579,6 +640,9 @@ fn minibatch(
             terms.push((i, [w.mag, w.align, w.bowl][i - 3], v));
         }
     }
+    if let Some(v) = basin_loss(model, t, vars, rng, cfg) {
+        terms.push((7, w.basin, v));
+    }
     if w.mv != 0.0 && model.cfg.position_only {
         let goal_rays: Vec<Ray> = train
             .iter()
@@ -601,7 +665,7 @@ fn minibatch(
             terms.push((6, w.mv, t.mean(s)));
         }
     }
-    let mut values = [0f32; 7];
+    let mut values = [0f32; TERMS.len()];
     let mut total: Option<Var> = None;
     for (i, wgt, v) in terms {
         let x = t.val(v).d[0];
@@ -646,6 +710,28 @@ pub fn split_views(n: usize, every: usize) -> (Vec<usize>, Vec<usize>) {
     (0..n).partition(|i| i % every != every - 1)
 }
 
+/// Clips the gradient of ψ and that of the radiance networks (σ, c) each to a global norm of
+/// `max`: clipped together, every change to a ψ loss rescaled σ's steps too, and the
+/// reconstruction built on σ moved with it.
+fn clip_per_network(names: &[String], grads: &mut [Mat], max: f32) {
+    let (mut psi, mut radiance): (Vec<Mat>, Vec<Mat>) = (Vec::new(), Vec::new());
+    let is_psi: Vec<bool> = names.iter().map(|n| n.starts_with("psi.")).collect();
+    for (g, &p) in grads.iter_mut().zip(&is_psi) {
+        let m = std::mem::replace(g, Mat::zeros(0, 0));
+        if p {
+            psi.push(m)
+        } else {
+            radiance.push(m)
+        }
+    }
+    clip_global_norm(&mut psi, max);
+    clip_global_norm(&mut radiance, max);
+    let (mut psi, mut radiance) = (psi.into_iter(), radiance.into_iter());
+    for (g, &p) in grads.iter_mut().zip(&is_psi) {
+        *g = if p { psi.next() } else { radiance.next() }.expect("as many as taken");
+    }
+}
+
 /// Trains in place. `progress(step, total, loss)` may stop the run by returning an error.
 pub fn train(
     model: &mut Model,
@@ -666,7 +752,7 @@ pub fn train(
         val_views: val_v.clone(),
         ..Default::default()
     };
-    let mut block = [0f64; 7];
+    let mut block = [0f64; TERMS.len()];
     let mut block_total = 0f64;
     let mut block_n = 0usize;
     for step in 0..cfg.steps {
@@ -697,12 +783,12 @@ pub fn train(
                 );
             }
             acc.add(&grads);
-            for i in 0..7 {
+            for i in 0..TERMS.len() {
                 block[i] += values[i] as f64 / cfg.accum as f64;
             }
         }
         let mut grads = acc.mean();
-        clip_global_norm(&mut grads, cfg.clip);
+        clip_per_network(&model.ps.names, &mut grads, cfg.clip);
         opt.step(&mut model.ps.mats, &grads);
         block_total += step_total as f64;
         block_n += 1;
@@ -715,7 +801,7 @@ pub fn train(
                     .push((block[i] / block_n as f64) as f32);
             }
             report.total.push((block_total / block_n as f64) as f32);
-            block = [0.0; 7];
+            block = [0.0; TERMS.len()];
             block_total = 0.0;
             block_n = 0;
         }

@@ -38,7 +38,7 @@ fn converges_on_an_se3_bowl_from_random_starts() {
             &PlanConfig::default(),
         );
         assert_eq!(r.status, Status::Reached, "{r:?}");
-        assert!(r.final_distance < 0.02 && r.final_angle_deg < 12.0);
+        assert!(r.final_distance < 0.005 && r.final_angle_deg < 2.0);
     }
 }
 
@@ -97,4 +97,104 @@ fn waypoints_stay_within_tolerance_of_the_dense_path() {
             .fold(f64::INFINITY, f64::min);
         assert!(best <= tol + 1e-12, "{best}");
     }
+}
+
+/// The three-point potential φ(x, q) = Σ_k ψ(x + R o_k) of the analytic goal basin
+/// ψ(p) = k (p − x*)ᵀ A (p − x*), A = R*(1.1 tr(M) I − M)R*ᵀ / (1.1 tr(M)), M = Σ_k o_k o_kᵀ:
+/// ∇_x φ = Σ_k ∇ψ(p_k), ∇_r φ = Σ_k (R o_k) × ∇ψ(p_k), written here independently of the
+/// model's code.
+fn three_point_gradient(
+    offsets: [[f64; 3]; 3],
+    goal: &([f64; 3], [f64; 4]),
+) -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) {
+    let (xg, qg) = *goal;
+    let q_star =
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qg[0], qg[1], qg[2], qg[3]));
+    let m: nalgebra::Matrix3<f64> = offsets
+        .iter()
+        .map(|o| Vector3::from(*o) * Vector3::from(*o).transpose())
+        .sum();
+    let r = q_star.to_rotation_matrix().into_inner();
+    let a = r * (nalgebra::Matrix3::identity() * 1.1 * m.trace() - m) * r.transpose()
+        / (1.1 * m.trace());
+    let xg = Vector3::from(xg);
+    move |x, q| {
+        let (mut gx, mut gr) = (Vector3::zeros(), Vector3::zeros());
+        for o in &offsets {
+            let arm = q * Vector3::from(*o);
+            let g = a * (Vector3::from(*x) + arm - xg) * (2.0 * STIFFNESS);
+            gx += g;
+            gr += arm.cross(&g);
+        }
+        ([gx.x, gx.y, gx.z], [gr.x, gr.y, gr.z])
+    }
+}
+
+/// The basin's scale: slopes of a few units at 10 cm, where a trained field has them.
+const STIFFNESS: f64 = 100.0;
+
+/// A start 0.35 m from x*, rotated by `deg` about the goal's tool axis `axis` (0 = x, 1 = y, 2 = z).
+fn tilted_start(axis: usize, deg: f64) -> ([f64; 3], [f64; 4]) {
+    let (xg, qg) = goal();
+    let q_star =
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qg[0], qg[1], qg[2], qg[3]));
+    let tool_axis = q_star * Vector3::ith(axis, 1.0);
+    let q =
+        UnitQuaternion::from_axis_angle(&Unit::new_normalize(tool_axis), deg.to_radians()) * q_star;
+    (
+        [xg[0] - 0.2, xg[1] + 0.2, xg[2] + 0.2],
+        [q.w, q.i, q.j, q.k],
+    )
+}
+
+/// The model's `palm_and_tips` set for a 9 cm grasp: the palm 5.4 cm behind the tips, centred
+/// on the TCP.
+const PALM_AND_TIPS: [[f64; 3]; 3] = [
+    [0.0, 0.0, -0.036],
+    [0.0, 0.045, 0.018],
+    [0.0, -0.045, 0.018],
+];
+
+#[test]
+fn starts_tilted_40_degrees_about_each_tool_axis_converge_to_within_one_degree() {
+    let cfg = PlanConfig {
+        eps_pos: 0.002,
+        eps_rot_deg: 1.0,
+        ..PlanConfig::default()
+    };
+    let grad = three_point_gradient(PALM_AND_TIPS, &goal());
+    for axis in 0..3 {
+        for deg in [40.0, -40.0] {
+            let r = descend(&grad, &tilted_start(axis, deg), &goal(), &cfg);
+            assert_eq!(
+                r.status,
+                Status::Reached,
+                "tool axis {axis}, {deg}°: {:?} at {:.4} m, {:.2}°",
+                r.status,
+                r.final_distance,
+                r.final_angle_deg
+            );
+            assert!(r.final_angle_deg <= 1.0 && r.final_distance <= 0.002);
+        }
+    }
+}
+
+#[test]
+fn collinear_gripper_points_leave_a_tilt_about_the_finger_line_uncorrected() {
+    // The paper's set: the centre at the TCP, on the line of the finger tips (tool y).
+    let collinear = [[0.0; 3], [0.0, 0.045, 0.0], [0.0, -0.045, 0.0]];
+    let grad = three_point_gradient(collinear, &goal());
+    let r = descend(
+        &grad,
+        &tilted_start(1, 40.0),
+        &goal(),
+        &PlanConfig::default(),
+    );
+    assert_ne!(r.status, Status::Reached);
+    assert!(r.final_distance < 0.005, "{:.4} m", r.final_distance);
+    assert!(
+        (r.final_angle_deg - 40.0).abs() < 1.0,
+        "{:.2}°",
+        r.final_angle_deg
+    );
 }

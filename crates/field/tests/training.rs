@@ -45,6 +45,7 @@ fn grasp() -> GraspBuffer {
     GraspBuffer {
         x: [0.6, 0.0, 0.05],
         rot: [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+        o_c: [0.0, 0.0, -0.045],
         o_l: [0.0, 0.045, 0.0],
         o_r: [0.0, -0.045, 0.0],
     }
@@ -85,7 +86,7 @@ fn losses_fall_and_report_is_complete() {
     assert_eq!(total.len(), 3);
     assert!(total.iter().all(|x| x.is_finite()));
     assert!(total[2] < total[0], "total loss should fall: {total:?}");
-    for term in ["c", "g", "pot", "mag", "align", "bowl"] {
+    for term in ["c", "g", "pot", "mag", "align", "bowl", "basin"] {
         assert_eq!(r.curves[term].len(), 3, "{term}");
     }
     assert!(r.psnr_val.is_finite() && r.grad_alignment.is_finite());
@@ -230,6 +231,7 @@ fn every_loss_term_matches_finite_differences_in_the_potential_weights() {
         align: 0.0,
         bowl: 0.0,
         mv: 0.0,
+        basin: 0.0,
     };
     let cases: Vec<(&str, Weights, bool)> = vec![
         (
@@ -287,6 +289,14 @@ fn every_loss_term_matches_finite_differences_in_the_potential_weights() {
                 ..zero.clone()
             },
             true,
+        ),
+        (
+            "L_basin",
+            Weights {
+                basin: 1.0,
+                ..zero.clone()
+            },
+            false,
         ),
     ];
     for (name, w, pos_only) in cases {
@@ -416,4 +426,45 @@ fn rendering_weights_telescope_and_match_finite_differences() {
             g[i]
         );
     }
+}
+
+#[test]
+fn a_collinear_gripper_point_set_is_refused_by_name_unless_it_is_the_papers() {
+    use field::model::GripperPoints;
+    let (mc, _) = small();
+    let collinear = GraspBuffer {
+        o_c: [0.0; 3],
+        ..grasp()
+    };
+    assert_eq!(collinear.blind_axis(), Some([0.0, 1.0, 0.0]));
+    assert_eq!(grasp().blind_axis(), None);
+    let err = Model::new(mc.clone(), collinear.clone(), 1)
+        .err()
+        .expect("a collinear set with palm_and_tips is refused");
+    let msg = format!("{err:#}");
+    assert!(
+        msg.contains("collinear") && msg.contains("o_c") && msg.contains("[0.0, 1.0, 0.0]"),
+        "{msg}"
+    );
+    // The paper's set, asked for by name, is built (its stage warns).
+    let paper = ModelConfig {
+        points: GripperPoints::TcpAndTips,
+        ..mc
+    };
+    assert!(Model::new(paper, collinear, 1).is_ok());
+}
+
+#[test]
+fn palm_and_tips_points_are_centred_on_the_tcp_and_span_a_plane() {
+    use field::model::GripperPoints;
+    let pts = GripperPoints::PalmAndTips.offsets([0.0, 0.045, 0.0], [0.0, -0.045, 0.0]);
+    for j in 0..3 {
+        let c: f32 = pts.iter().map(|p| p[j]).sum();
+        assert!(c.abs() < 1e-7, "centroid axis {j}: {c}");
+    }
+    // The tips keep their spacing; the palm sits 0.6 w behind their line.
+    assert!((pts[1][1] - pts[2][1] - 0.09).abs() < 1e-7);
+    assert!((pts[1][2] - pts[0][2] - 0.054).abs() < 1e-6, "{pts:?}");
+    let tcp = GripperPoints::TcpAndTips.offsets([0.0, 0.045, 0.0], [0.0, -0.045, 0.0]);
+    assert_eq!(tcp[0], [0.0; 3]);
 }

@@ -243,73 +243,126 @@ pub fn segment_clearance(bodies: &[Body], a: &Point3<f64>, b: &Point3<f64>) -> f
 
 /// Start poses: reachable, above the table by the gripper radius, at least the gripper radius
 /// from every object, tagged blocked when the straight segment to x* passes within the gripper
-/// radius of an obstacle. Deterministic by the scene's seed.
+/// radius of an obstacle; the scene's counts of each. Deterministic by the scene's seed.
 pub fn starts_for(scene: &Scene, bodies: &[Body], grasp: &Grasp) -> Result<Vec<Start>> {
     let s = &scene.starts;
-    let r = scene.gripper.radius;
-    let mut rng = Rng::new(s.seed);
-    let goal = Point3::new(grasp.position[0], grasp.position[1], grasp.position[2]);
-    let q_star = quat_from_wxyz(grasp.quat_wxyz);
+    let mut sampler = StartSampler::new(scene, bodies, grasp);
     let (mut blocked, mut unblocked) = (Vec::new(), Vec::new());
-    let max_tries = 200_000;
-    for _ in 0..max_tries {
-        if blocked.len() >= s.blocked && unblocked.len() >= s.unblocked {
-            break;
-        }
-        let p = Point3::new(
-            rng.range(s.region_min[0], s.region_max[0]),
-            rng.range(s.region_min[1], s.region_max[1]),
-            rng.range(s.region_min[2], s.region_max[2]),
-        );
-        let axis = Unit::new_normalize(rng.unit_vector());
-        let angle = rng.uniform() * s.max_tilt_deg.to_radians();
-        let q = q_star * UnitQuaternion::from_axis_angle(&axis, angle);
-        if p.z < r {
-            continue;
-        }
-        let clearance = bodies
-            .iter()
-            .map(|b| b.distance_to_point(&p))
-            .fold(f64::INFINITY, f64::min);
-        if clearance < r {
-            continue;
-        }
-        let is_blocked = segment_clearance(bodies, &p, &goal) < r;
-        if (is_blocked && blocked.len() >= s.blocked)
-            || (!is_blocked && unblocked.len() >= s.unblocked)
-        {
-            continue;
-        }
-        let tcp = Isometry3::from_parts(Translation3::from(p.coords), q);
-        let Some(joints) = reachable(scene, &tcp) else {
-            continue;
+    while blocked.len() < s.blocked || unblocked.len() < s.unblocked {
+        let Some(st) = sampler.next() else {
+            bail!(
+                "found {}/{} blocked and {}/{} unblocked starts in {} tries: widen `starts.region_min/max` or ask for fewer",
+                blocked.len(),
+                s.blocked,
+                unblocked.len(),
+                s.unblocked,
+                StartSampler::MAX_TRIES
+            );
         };
-        let st = Start {
-            id: 0,
-            position: [p.x, p.y, p.z],
-            quat_wxyz: quat_to_wxyz(&q),
-            blocked: is_blocked,
-            clearance,
-            joints,
-        };
-        if is_blocked {
-            blocked.push(st);
-        } else {
-            unblocked.push(st);
+        match st.blocked {
+            true if blocked.len() < s.blocked => blocked.push(st),
+            false if unblocked.len() < s.unblocked => unblocked.push(st),
+            _ => {}
         }
     }
-    if blocked.len() < s.blocked || unblocked.len() < s.unblocked {
-        bail!(
-            "found {}/{} blocked and {}/{} unblocked starts in {max_tries} tries: widen `starts.region_min/max` or ask for fewer",
-            blocked.len(),
-            s.blocked,
-            unblocked.len(),
-            s.unblocked
-        );
+    Ok(numbered(blocked.into_iter().chain(unblocked).collect()))
+}
+
+/// `n` start poses drawn uniformly (position over the scene's start region, tilt up to its
+/// `max_tilt_deg`) among those [`starts_for`] accepts, whatever their blocked tag: the field
+/// probe's starts.
+pub fn uniform_starts(
+    scene: &Scene,
+    bodies: &[Body],
+    grasp: &Grasp,
+    n: usize,
+) -> Result<Vec<Start>> {
+    let mut sampler = StartSampler::new(scene, bodies, grasp);
+    let mut all = Vec::with_capacity(n);
+    while all.len() < n {
+        let Some(st) = sampler.next() else {
+            bail!(
+                "found {}/{n} starts in {} tries: widen `starts.region_min/max` or ask for fewer",
+                all.len(),
+                StartSampler::MAX_TRIES
+            );
+        };
+        all.push(st);
     }
-    let mut all: Vec<Start> = blocked.into_iter().chain(unblocked).collect();
+    Ok(numbered(all))
+}
+
+fn numbered(mut all: Vec<Start>) -> Vec<Start> {
     for (i, st) in all.iter_mut().enumerate() {
         st.id = i;
     }
-    Ok(all)
+    all
+}
+
+/// Draws candidate starts from the scene's start region and keeps the valid ones.
+struct StartSampler<'a> {
+    scene: &'a Scene,
+    bodies: &'a [Body],
+    goal: Point3<f64>,
+    q_star: UnitQuaternion<f64>,
+    rng: Rng,
+    tries: usize,
+}
+
+impl<'a> StartSampler<'a> {
+    const MAX_TRIES: usize = 200_000;
+
+    fn new(scene: &'a Scene, bodies: &'a [Body], grasp: &Grasp) -> Self {
+        StartSampler {
+            scene,
+            bodies,
+            goal: Point3::new(grasp.position[0], grasp.position[1], grasp.position[2]),
+            q_star: quat_from_wxyz(grasp.quat_wxyz),
+            rng: Rng::new(scene.starts.seed),
+            tries: 0,
+        }
+    }
+
+    /// The next valid start (id 0), or None once the tries are spent.
+    fn next(&mut self) -> Option<Start> {
+        let s = &self.scene.starts;
+        let r = self.scene.gripper.radius;
+        while self.tries < Self::MAX_TRIES {
+            self.tries += 1;
+            let rng = &mut self.rng;
+            let p = Point3::new(
+                rng.range(s.region_min[0], s.region_max[0]),
+                rng.range(s.region_min[1], s.region_max[1]),
+                rng.range(s.region_min[2], s.region_max[2]),
+            );
+            let axis = Unit::new_normalize(rng.unit_vector());
+            let angle = rng.uniform() * s.max_tilt_deg.to_radians();
+            let q = self.q_star * UnitQuaternion::from_axis_angle(&axis, angle);
+            if p.z < r {
+                continue;
+            }
+            let clearance = self
+                .bodies
+                .iter()
+                .map(|b| b.distance_to_point(&p))
+                .fold(f64::INFINITY, f64::min);
+            if clearance < r {
+                continue;
+            }
+            let blocked = segment_clearance(self.bodies, &p, &self.goal) < r;
+            let tcp = Isometry3::from_parts(Translation3::from(p.coords), q);
+            let Some(joints) = reachable(self.scene, &tcp) else {
+                continue;
+            };
+            return Some(Start {
+                id: 0,
+                position: [p.x, p.y, p.z],
+                quat_wxyz: quat_to_wxyz(&q),
+                blocked,
+                clearance,
+                joints,
+            });
+        }
+        None
+    }
 }

@@ -9,13 +9,21 @@ use super::Grid;
 /// Geodesic distance (m) from `start` through `free` voxels, Dijkstra on the 26-neighbourhood
 /// (edge lengths voxel·{1, √2, √3}). Unreachable and blocked voxels get `f32::INFINITY`.
 pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
-    let [nx, ny, nz] = grid.dims;
     let mut dist = vec![f32::INFINITY; grid.len()];
     let s = grid.idx(start[0], start[1], start[2]);
     if !free[s] {
         return dist;
     }
-    let mut nbrs: Vec<(isize, isize, isize, f32)> = Vec::with_capacity(26);
+    let mut heap = BinaryHeap::new();
+    dist[s] = 0.0;
+    heap.push(Reverse((0u32, s as u32)));
+    relax(&mut dist, &mut heap, grid, 1.0, |v| free[v]);
+    dist
+}
+
+/// The 26 neighbour offsets with their edge lengths (m).
+fn neighbours_26(grid: &Grid) -> Vec<(isize, isize, isize, f32)> {
+    let mut nbrs = Vec::with_capacity(26);
     for di in -1isize..=1 {
         for dj in -1isize..=1 {
             for dk in -1isize..=1 {
@@ -26,9 +34,36 @@ pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
             }
         }
     }
+    nbrs
+}
+
+/// `d` (finite on the reachable voxels, ∞ elsewhere) extended into every other voxel as
+/// min over reachable q of d(q) + `slope`·(path length from q), Dijkstra on the
+/// 26-neighbourhood: a navigation function that keeps rising into the obstacles, so its
+/// gradient leads out of them and, where it can, on along D.
+pub fn extend_outward(d: &[f32], grid: &Grid, slope: f32) -> Vec<f32> {
+    let mut dist = d.to_vec();
     let mut heap = BinaryHeap::new();
-    dist[s] = 0.0;
-    heap.push(Reverse((0u32, s as u32)));
+    for (n, v) in d.iter().enumerate() {
+        if v.is_finite() {
+            heap.push(Reverse((v.max(0.0).to_bits(), n as u32)));
+        }
+    }
+    relax(&mut dist, &mut heap, grid, slope, |v| !d[v].is_finite());
+    dist
+}
+
+/// Dijkstra's main loop: settles the heap's voxels, entering only those `enter` allows, with
+/// edge lengths scaled by `slope`.
+fn relax(
+    dist: &mut [f32],
+    heap: &mut BinaryHeap<Reverse<(u32, u32)>>,
+    grid: &Grid,
+    slope: f32,
+    enter: impl Fn(usize) -> bool,
+) {
+    let [nx, ny, nz] = grid.dims;
+    let nbrs = neighbours_26(grid);
     while let Some(Reverse((dbits, u))) = heap.pop() {
         let u = u as usize;
         let du = f32::from_bits(dbits);
@@ -44,10 +79,10 @@ pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
                 continue;
             }
             let v = (a as usize * ny + b as usize) * nz + c as usize;
-            if !free[v] {
+            if !enter(v) {
                 continue;
             }
-            let nd = du + w;
+            let nd = du + w * slope;
             if nd < dist[v] {
                 dist[v] = nd;
                 // Non-negative floats order like their bit patterns.
@@ -55,7 +90,6 @@ pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
             }
         }
     }
-    dist
 }
 
 /// Geodesic distance (m) from `start` through `free` voxels by first-order fast marching: the
