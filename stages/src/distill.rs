@@ -34,8 +34,10 @@ impl TypedStage for Distill {
     type Params = DistillParams;
     const NAME: &'static str = "distill";
     // 4: the goal basin term (train.weights.basin) and the palm-and-tips points; 5: D extended
-    // into the blocked voxels, and a share of each batch drawn from the band there.
-    const VERSION: u32 = 5;
+    // into the blocked voxels, and a share of each batch drawn from the band there; 6: the
+    // stationarity term. (D′ extended from the nearest free voxel instead, tried as 7, stalled
+    // inside `wall` and lost orange8's clearance: see docs/method.md §5.)
+    const VERSION: u32 = 6;
     const INPUTS: &'static [&'static str] = &["model", "navfn"];
     const OUTPUTS: &'static [Output] = &[
         file("model.safetensors"),

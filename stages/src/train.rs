@@ -110,8 +110,8 @@ impl TypedStage for Train {
     type Params = TrainParams;
     const NAME: &'static str = "train";
     // 3: the centre gripper point at the palm (model.points); 4: the palm 0.6 w back, ψ and the
-    // radiance networks clipped apart.
-    const VERSION: u32 = 4;
+    // radiance networks clipped apart; 5: the stationarity term.
+    const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["views", "fields", "masks", "grasp"];
     const OUTPUTS: &'static [Output] = &[
         file("model.safetensors"),

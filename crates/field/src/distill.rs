@@ -21,7 +21,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::model::Model;
-use crate::train::{basin_loss, goal_losses, q_star, sample_pose, TrainConfig};
+use crate::train::{basin_loss, goal_losses, q_star, sample_pose, stationarity, TrainConfig};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -302,7 +302,7 @@ fn col(t: &mut Tape, v: Vec<f32>) -> Var {
 }
 
 /// The loss terms, in the order of the report's curves.
-const TERMS: [&str; 9] = [
+const TERMS: [&str; 10] = [
     "direction",
     "progress",
     "scale",
@@ -312,6 +312,7 @@ const TERMS: [&str; 9] = [
     "align",
     "bowl",
     "basin",
+    "stat",
 ];
 
 /// Held-out free poses on which the agreement of −∇ₓφ with −∇D is measured before and after.
@@ -636,6 +637,9 @@ pub fn distill(
             }
             if let Some(v) = basin_loss(model, &mut t, &vars, &mut rng, &cfg.goal) {
                 terms.push((8, w.basin, v));
+            }
+            if let Some(v) = stationarity(model, &mut t, &vars, &cfg.goal) {
+                terms.push((9, w.stat, v));
             }
             let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
             let g = t.backward(loss);

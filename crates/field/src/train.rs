@@ -40,6 +40,9 @@ pub struct Weights {
     /// The goal basin (beyond the paper): near x*, −∇ψ follows −A(p − x*) in direction, the
     /// anisotropic bowl under which the three-point φ has its orientation minimum at q*.
     pub basin: f32,
+    /// Stationarity at the grasp (beyond the paper): ‖∇_x φ‖² + ‖∇_r φ‖²/s² at (x*, q*), so that
+    /// φ's minimum sits at q* and not a few degrees off it.
+    pub stat: f32,
 }
 impl Default for Weights {
     fn default() -> Self {
@@ -52,6 +55,7 @@ impl Default for Weights {
             bowl: 20.0,
             mv: 1.0,
             basin: 100.0,
+            stat: 10.0,
         }
     }
 }
@@ -162,7 +166,9 @@ pub struct Dataset {
     pub far: f32,
 }
 
-pub const TERMS: [&str; 8] = ["c", "g", "pot", "mag", "align", "bowl", "mv", "basin"];
+pub const TERMS: [&str; 9] = [
+    "c", "g", "pot", "mag", "align", "bowl", "mv", "basin", "stat",
+];
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct TrainReport {
@@ -410,6 +416,28 @@ pub fn q_star(model: &Model) -> UnitQuaternion<f64> {
     UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
 }
 
+/// The stationarity term at (x*, q*): ‖∇_x φ‖² + ‖∇_r φ‖²/s² (None at weight 0 or in
+/// position-only mode, whose ablation keeps the paper's losses).
+pub fn stationarity(model: &Model, t: &mut Tape, vars: &[Var], cfg: &TrainConfig) -> Option<Var> {
+    if cfg.weights.stat == 0.0 || model.cfg.position_only {
+        return None;
+    }
+    let ev = model.se3(t, vars, &[model.grasp.x], &[model.grasp.rot]);
+    let inv_s2 = 1.0 / (cfg.s * cfg.s);
+    let mut total: Option<Var> = None;
+    for (g, w) in ev
+        .gx
+        .iter()
+        .map(|g| (*g, 1.0))
+        .chain(ev.gr.iter().map(|g| (*g, inv_s2)))
+    {
+        let g2 = t.mul(g, g);
+        let g2 = t.scale(g2, w);
+        total = Some(total.map_or(g2, |s| t.add(s, g2)));
+    }
+    total.map(|v| t.sum(v))
+}
+
 /// The goal basin term: mean 1 − cos(∇ψ(p), A(p − x*)) at points around x* (None at weight 0
 /// or in position-only mode, where there is no orientation to fix).
 pub fn basin_loss(
@@ -642,6 +670,9 @@ fn minibatch(
     }
     if let Some(v) = basin_loss(model, t, vars, rng, cfg) {
         terms.push((7, w.basin, v));
+    }
+    if let Some(v) = stationarity(model, t, vars, cfg) {
+        terms.push((8, w.stat, v));
     }
     if w.mv != 0.0 && model.cfg.position_only {
         let goal_rays: Vec<Ray> = train

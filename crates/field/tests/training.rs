@@ -86,7 +86,7 @@ fn losses_fall_and_report_is_complete() {
     assert_eq!(total.len(), 3);
     assert!(total.iter().all(|x| x.is_finite()));
     assert!(total[2] < total[0], "total loss should fall: {total:?}");
-    for term in ["c", "g", "pot", "mag", "align", "bowl", "basin"] {
+    for term in ["c", "g", "pot", "mag", "align", "bowl", "basin", "stat"] {
         assert_eq!(r.curves[term].len(), 3, "{term}");
     }
     assert!(r.psnr_val.is_finite() && r.grad_alignment.is_finite());
@@ -232,6 +232,7 @@ fn every_loss_term_matches_finite_differences_in_the_potential_weights() {
         bowl: 0.0,
         mv: 0.0,
         basin: 0.0,
+        stat: 0.0,
     };
     let cases: Vec<(&str, Weights, bool)> = vec![
         (
@@ -294,6 +295,14 @@ fn every_loss_term_matches_finite_differences_in_the_potential_weights() {
             "L_basin",
             Weights {
                 basin: 1.0,
+                ..zero.clone()
+            },
+            false,
+        ),
+        (
+            "L_stat",
+            Weights {
+                stat: 1.0,
                 ..zero.clone()
             },
             false,
