@@ -214,15 +214,21 @@ fn npf_field_refuses_arrays_that_are_neither_points_nor_poses() {
 #[test]
 fn npf_field_at_points_sums_to_the_pose_potential_over_the_three_gripper_points() {
     let dir = project();
-    let grasp = read_json(&output_path(dir, "grasp[scene=ci]", "grasp.json"));
+    // The model's points (model.json), not the grasp file's finger tips: the palm-and-tips
+    // triangle is centred on the TCP.
+    let model = read_json(&output_path(dir, MODEL_NODE, "model.json"));
     let off = |k: &str| -> nalgebra::Vector3<f64> {
-        let v: Vec<f64> = serde_json::from_value(grasp[k].clone()).unwrap();
+        let v: Vec<f64> = serde_json::from_value(model["grasp"][k].clone()).unwrap();
         nalgebra::Vector3::new(v[0], v[1], v[2])
     };
+    assert!(off("o_c").norm() > 0.01, "the centre point is off the TCP");
     let q = nalgebra::UnitQuaternion::from_euler_angles(2.9, 0.2, -1.1);
     let x = nalgebra::Vector3::new(0.7, 0.1, 0.18);
     let (phi, _, _) = phi_at(dir, "pose", &[[x.x, x.y, x.z, q.w, q.i, q.j, q.k]]);
-    let pts: Vec<nalgebra::Vector3<f64>> = vec![x, x + q * off("o_l"), x + q * off("o_r")];
+    let pts: Vec<nalgebra::Vector3<f64>> = ["o_c", "o_l", "o_r"]
+        .iter()
+        .map(|k| x + q * off(k))
+        .collect();
     let flat: Vec<f64> = pts.iter().flat_map(|p| [p.x, p.y, p.z]).collect();
     let (psi, _, _) = field_at(dir, "points", 3, &flat);
     let sum: f64 = psi.iter().map(|&v| v as f64).sum();

@@ -111,7 +111,9 @@ impl Default for DistillConfig {
         goal.weights.c = 0.0;
         goal.weights.g = 0.0;
         DistillConfig {
-            rounds: 3,
+            // 8, not 3: on orange8 (navfn ablation) CF_GT 93 → 100 % and clearance to ground
+            // truth 5.7 → 7.0 cm, for 60 s of distillation instead of 23.
+            rounds: 8,
             steps_per_round: 200,
             poses: 512,
             hard_fraction: 0.5,
