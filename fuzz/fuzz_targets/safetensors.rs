@@ -15,10 +15,11 @@ fuzz_target!(|data: &[u8]| {
     let grasp = field::model::GraspBuffer {
         x: [0.7, 0.0, 0.1],
         rot: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        // Not collinear with the tips: a collinear set is refused and nothing would be fuzzed.
+        o_c: [0.0, 0.0, -0.04],
         o_l: [0.0, 0.04, 0.0],
         o_r: [0.0, -0.04, 0.0],
     };
-    if let Ok(mut m) = field::model::Model::new(cfg, grasp, 0) {
-        let _ = m.load_safetensors(data, "fuzz.safetensors");
-    }
+    let mut m = field::model::Model::new(cfg, grasp, 0).expect("a valid model");
+    let _ = m.load_safetensors(data, "fuzz.safetensors");
 });
