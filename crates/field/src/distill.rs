@@ -14,14 +14,17 @@
 
 use anyhow::{bail, Result};
 use autodiff::optim::{clip_global_norm, Adam};
-use autodiff::{Mat, Tape, Var};
+use autodiff::{Tape, Var};
 use geom::rng::Rng;
 use geom::voxel::{gradient, Grid};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::model::Model;
-use crate::train::{basin_loss, goal_losses, q_star, sample_pose, stationarity, TrainConfig};
+use crate::train::{
+    basin_loss, dot_and_norm, goal_losses, mean_one_minus_cos, q_star, sample_pose, stationarity,
+    TrainConfig,
+};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -298,11 +301,6 @@ fn slopes(
     (slope, cosv)
 }
 
-fn col(t: &mut Tape, v: Vec<f32>) -> Var {
-    let n = v.len();
-    t.leaf(Mat::from_vec(n, 1, v))
-}
-
 /// The loss terms, in the order of the report's curves.
 const TERMS: [&str; 10] = [
     "direction",
@@ -449,30 +447,10 @@ fn direction_terms(
     cfg: &DistillConfig,
     terms: &mut Vec<(usize, f32, Var)>,
 ) {
-    // g·d̂ and ‖g‖.
-    let mut dot: Option<Var> = None;
-    let mut n2: Option<Var> = None;
-    for (j, &g) in gx.iter().enumerate() {
-        let dj = col(t, batch.iter().map(|p| p.2[j]).collect());
-        let a = t.mul(g, dj);
-        dot = Some(match dot {
-            None => a,
-            Some(s) => t.add(s, a),
-        });
-        let b = t.mul(g, g);
-        n2 = Some(match n2 {
-            None => b,
-            Some(s) => t.add(s, b),
-        });
-    }
-    let dot = dot.expect("3 axes");
-    let n2 = t.add_scalar(n2.expect("3 axes"), 1e-12);
-    let norm = t.sqrt(n2);
+    let dirs: Vec<[f32; 3]> = batch.iter().map(|p| p.2).collect();
+    let (dot, norm) = dot_and_norm(t, gx, &dirs);
     if cfg.w_direction != 0.0 {
-        let c = t.div(dot, norm);
-        let neg = t.scale(c, -1.0);
-        let one = t.add_scalar(neg, 1.0);
-        terms.push((0, cfg.w_direction, t.mean(one)));
+        terms.push((0, cfg.w_direction, mean_one_minus_cos(t, dot, norm)));
     }
     if cfg.w_progress != 0.0 {
         let neg = t.scale(dot, -1.0);

@@ -113,7 +113,7 @@ pub struct GraspBuffer {
     /// q* as a rotation matrix, row-major.
     pub rot: [[f32; 3]; 3],
     /// The model's gripper points in the tool frame (m): centre, left, right (see
-    /// [`GripperPoints`]; with `palm_and_tips` these are the grasp's tips moved by w/6 along the
+    /// [`GripperPoints`]; with `palm_and_tips` these are the grasp's tips moved by 0.2 w along the
     /// approach axis, not the grasp file's o_l, o_r).
     pub o_c: [f32; 3],
     pub o_l: [f32; 3],
@@ -167,26 +167,17 @@ impl GraspBuffer {
     /// The tool-frame axis about which φ is blind when the three points lie on one line (within
     /// 1 mm of it), as a unit vector; None when they span a plane.
     pub fn blind_axis(&self) -> Option<[f32; 3]> {
-        let [c, l, r] = self.offsets().map(|o| o.map(f64::from));
-        let sub = |a: [f64; 3], b: [f64; 3]| [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-        let (u, v) = (sub(l, c), sub(r, c));
-        let cross = [
-            u[1] * v[2] - u[2] * v[1],
-            u[2] * v[0] - u[0] * v[2],
-            u[0] * v[1] - u[1] * v[0],
-        ];
-        let norm = |a: [f64; 3]| (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt();
-        let (longest, dir) =
-            [u, v, sub(l, r)]
-                .into_iter()
-                .map(|e| (norm(e), e))
-                .fold(
-                    (0.0, [0.0; 3]),
-                    |best, e| if e.0 > best.0 { e } else { best },
-                );
+        let [c, l, r] = self
+            .offsets()
+            .map(|o| nalgebra::Vector3::from(o.map(f64::from)));
+        let longest = [l - c, r - c, l - r]
+            .into_iter()
+            .reduce(|best, e| if e.norm() > best.norm() { e } else { best })
+            .expect("three edges");
         // The distance of the third point from the line through the other two.
-        let off_line = norm(cross) / longest.max(1e-12);
-        (off_line < 1e-3).then(|| dir.map(|x| (x / longest.max(1e-12)) as f32))
+        let off_line = (l - c).cross(&(r - c)).norm() / longest.norm().max(1e-12);
+        let dir = longest / longest.norm().max(1e-12);
+        (off_line < 1e-3).then(|| [dir.x as f32, dir.y as f32, dir.z as f32])
     }
 }
 

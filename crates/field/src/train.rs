@@ -467,21 +467,32 @@ pub fn basin_loss(
         .collect();
     let m = Mat::from_vec(pts.len(), 3, pts.into_iter().flatten().collect());
     let (_, g) = model.psi_grad(t, vars, &m);
+    let (dot, norm) = dot_and_norm(t, g, &dirs);
+    Some(mean_one_minus_cos(t, dot, norm))
+}
+
+/// Per row, g·d̂ and ‖g‖ (softened by 1e-12 under the root) of the n×1 columns `g` against the
+/// unit directions `dirs`.
+pub(crate) fn dot_and_norm(t: &mut Tape, g: [Var; 3], dirs: &[[f32; 3]]) -> (Var, Var) {
     let mut dot: Option<Var> = None;
     let mut n2: Option<Var> = None;
     for (j, &gj) in g.iter().enumerate() {
         let dj = col(t, dirs.iter().map(|d| d[j]).collect());
-        let p = t.mul(gj, dj);
-        let q = t.mul(gj, gj);
-        dot = Some(dot.map_or(p, |s| t.add(s, p)));
-        n2 = Some(n2.map_or(q, |s| t.add(s, q)));
+        let a = t.mul(gj, dj);
+        dot = Some(dot.map_or(a, |s| t.add(s, a)));
+        let b = t.mul(gj, gj);
+        n2 = Some(n2.map_or(b, |s| t.add(s, b)));
     }
     let n2 = t.add_scalar(n2.expect("3 axes"), 1e-12);
-    let norm = t.sqrt(n2);
-    let cos = t.div(dot.expect("3 axes"), norm);
+    (dot.expect("3 axes"), t.sqrt(n2))
+}
+
+/// The mean of 1 − dot/norm: a direction loss from [`dot_and_norm`].
+pub(crate) fn mean_one_minus_cos(t: &mut Tape, dot: Var, norm: Var) -> Var {
+    let cos = t.div(dot, norm);
     let neg = t.scale(cos, -1.0);
     let one_minus = t.add_scalar(neg, 1.0);
-    Some(t.mean(one_minus))
+    t.mean(one_minus)
 }
 
 /// The SE(3) goal losses on a batch of poses; returns (L_mag, L_align, L_bowl) as tape scalars
@@ -745,22 +756,18 @@ pub fn split_views(n: usize, every: usize) -> (Vec<usize>, Vec<usize>) {
 /// `max`: clipped together, every change to a ψ loss rescaled σ's steps too, and the
 /// reconstruction built on σ moved with it.
 fn clip_per_network(names: &[String], grads: &mut [Mat], max: f32) {
-    let (mut psi, mut radiance): (Vec<Mat>, Vec<Mat>) = (Vec::new(), Vec::new());
-    let is_psi: Vec<bool> = names.iter().map(|n| n.starts_with("psi.")).collect();
-    for (g, &p) in grads.iter_mut().zip(&is_psi) {
-        let m = std::mem::replace(g, Mat::zeros(0, 0));
-        if p {
-            psi.push(m)
-        } else {
-            radiance.push(m)
-        }
-    }
-    clip_global_norm(&mut psi, max);
-    clip_global_norm(&mut radiance, max);
-    let (mut psi, mut radiance) = (psi.into_iter(), radiance.into_iter());
-    for (g, &p) in grads.iter_mut().zip(&is_psi) {
-        *g = if p { psi.next() } else { radiance.next() }.expect("as many as taken");
-    }
+    // ψ's parameters are created last (Model::new), so they are the set's tail.
+    let first_psi = names
+        .iter()
+        .position(|n| n.starts_with("psi."))
+        .unwrap_or(names.len());
+    assert!(
+        names[first_psi..].iter().all(|n| n.starts_with("psi.")),
+        "ψ's parameters are not the tail of the set: {names:?}"
+    );
+    let (radiance, psi) = grads.split_at_mut(first_psi);
+    clip_global_norm(psi, max);
+    clip_global_norm(radiance, max);
 }
 
 /// Trains in place. `progress(step, total, loss)` may stop the run by returning an error.
