@@ -249,7 +249,11 @@ pub fn starts_for(scene: &Scene, bodies: &[Body], grasp: &Grasp) -> Result<Vec<S
     let mut sampler = StartSampler::new(scene, bodies, grasp);
     let (mut blocked, mut unblocked) = (Vec::new(), Vec::new());
     while blocked.len() < s.blocked || unblocked.len() < s.unblocked {
-        let Some(st) = sampler.next() else {
+        let wanted = |is_blocked: bool| match is_blocked {
+            true => blocked.len() < s.blocked,
+            false => unblocked.len() < s.unblocked,
+        };
+        let Some(st) = sampler.next(wanted) else {
             bail!(
                 "found {}/{} blocked and {}/{} unblocked starts in {} tries: widen `starts.region_min/max` or ask for fewer",
                 blocked.len(),
@@ -260,9 +264,8 @@ pub fn starts_for(scene: &Scene, bodies: &[Body], grasp: &Grasp) -> Result<Vec<S
             );
         };
         match st.blocked {
-            true if blocked.len() < s.blocked => blocked.push(st),
-            false if unblocked.len() < s.unblocked => unblocked.push(st),
-            _ => {}
+            true => blocked.push(st),
+            false => unblocked.push(st),
         }
     }
     Ok(numbered(blocked.into_iter().chain(unblocked).collect()))
@@ -280,7 +283,7 @@ pub fn uniform_starts(
     let mut sampler = StartSampler::new(scene, bodies, grasp);
     let mut all = Vec::with_capacity(n);
     while all.len() < n {
-        let Some(st) = sampler.next() else {
+        let Some(st) = sampler.next(|_| true) else {
             bail!(
                 "found {}/{n} starts in {} tries: widen `starts.region_min/max` or ask for fewer",
                 all.len(),
@@ -323,8 +326,10 @@ impl<'a> StartSampler<'a> {
         }
     }
 
-    /// The next valid start (id 0), or None once the tries are spent.
-    fn next(&mut self) -> Option<Start> {
+    /// The next valid start (id 0) whose blocked tag is `wanted`, or None once the tries are
+    /// spent. Unwanted candidates skip the IK check but use up their random draws, so the
+    /// stream does not depend on what is wanted.
+    fn next(&mut self, wanted: impl Fn(bool) -> bool) -> Option<Start> {
         let s = &self.scene.starts;
         let r = self.scene.gripper.radius;
         while self.tries < Self::MAX_TRIES {
@@ -350,6 +355,9 @@ impl<'a> StartSampler<'a> {
                 continue;
             }
             let blocked = segment_clearance(self.bodies, &p, &self.goal) < r;
+            if !wanted(blocked) {
+                continue;
+            }
             let tcp = Isometry3::from_parts(Translation3::from(p.coords), q);
             let Some(joints) = reachable(self.scene, &tcp) else {
                 continue;
