@@ -129,7 +129,10 @@ impl TypedStage for Train {
         let mut cfg = p.model.clone();
         cfg.centre = grasp.position.map(|v| v as f32);
         let buffer = grasp_buffer(&grasp, cfg.points);
-        if let (false, Some(axis)) = (cfg.position_only, buffer.blind_axis()) {
+        // The paper's collinear set, asked for by name (any other is refused by Model::new).
+        if let (false, GripperPoints::TcpAndTips, Some(axis)) =
+            (cfg.position_only, cfg.points, buffer.blind_axis())
+        {
             tracing::warn!(
                 "model.points = tcp_and_tips (the paper's): {}",
                 field::model::collinear_message(&buffer, axis)
