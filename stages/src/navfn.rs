@@ -1,5 +1,6 @@
 //! navfn: the navigation function D — the hull inflated by the gripper radius (exact 3D
-//! distance), the table made a floor, and the geodesic distance to x* through the free voxels
+//! distance), the table made a floor, and the least cost to x* through the free voxels (the
+//! geodesic distance with a clearance cost near the inflated hull; param `clearance`)
 //! (Dijkstra on the 26-neighbourhood, or fast marching: param `method`). `navfn.npy` (f32
 //! [nx, ny, nz], −1 where blocked or unreachable), `free.npy` (u8: 0 blocked, 1 free and reachable, 2 free but unreachable) and
 //! `navfn.json` (grid and figures).
@@ -7,7 +8,7 @@
 use anyhow::{bail, Result};
 use flow::{file, Output, StageCtx, TypedStage};
 use geom::scene::Role;
-use geom::voxel::{dijkstra, fast_marching, squared_edt_3d};
+use geom::voxel::{dijkstra, dijkstra_with_cost, fast_marching, squared_edt_3d};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
@@ -26,6 +27,30 @@ pub struct NavfnParams {
     pub floor: f64,
     /// How D is marched through the free voxels.
     pub method: March,
+    /// Beyond the paper: a clearance cost, so that D's least-cost paths keep away from the
+    /// inflated hull where there is room (a cost map's inflation layer). The geodesic D hugs
+    /// the inflated hull, and the distilled field, a smoothed D, cuts into it: planning-only
+    /// clearance to ground truth 5.4 cm (book) and 6.0 cm (orange8) without, 7.2 and 12.8 cm
+    /// with margin 10 cm and weight 5 (10 starts each; weight 3: 6.3 / 11.0 cm, weight 10:
+    /// 8.6 / 12.7 cm but more stalls on `narrow`, `clutter` and `bridge`). `null`: the
+    /// geodesic distance, as in the paper.
+    pub clearance: Option<ClearanceCost>,
+}
+
+/// The cost per metre of a free voxel e metres beyond the inflation:
+/// 1 + weight·(max(0, margin − e)/margin)².
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ClearanceCost {
+    pub margin: f64,
+    pub weight: f64,
+}
+
+impl ClearanceCost {
+    fn at(&self, beyond_inflation: f64) -> f32 {
+        let r = ((self.margin - beyond_inflation) / self.margin).max(0.0);
+        (1.0 + self.weight * r * r) as f32
+    }
 }
 
 /// The navigation function's solver.
@@ -43,6 +68,10 @@ impl Default for NavfnParams {
             inflation: 0.085,
             floor: 0.03,
             method: March::Dijkstra,
+            clearance: Some(ClearanceCost {
+                margin: 0.1,
+                weight: 5.0,
+            }),
         }
     }
 }
@@ -78,14 +107,23 @@ impl TypedStage for Navfn {
                 p.floor
             );
         }
+        if let Some(c) = &p.clearance {
+            if !(c.margin.is_finite() && c.margin > 0.0 && c.weight.is_finite() && c.weight >= 0.0)
+            {
+                bail!(
+                    "navfn: clearance.margin must be finite and positive and clearance.weight finite and non-negative (margin {}, weight {})",
+                    c.margin,
+                    c.weight
+                );
+            }
+            if p.method == March::Fmm {
+                bail!("navfn: clearance applies to method `dijkstra` only (fast marching here solves |∇D| = 1): set `\"navfn.clearance\": null` beside `\"navfn.method\": \"fmm\"`");
+            }
+        }
         Ok(())
     }
 
     fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
-        let march: fn(&[bool], &geom::voxel::Grid, [usize; 3]) -> Vec<f32> = match p.method {
-            March::Dijkstra => dijkstra,
-            March::Fmm => fast_marching,
-        };
         let (hull, occ) = crate::hull::read_hull(ctx.input("hull")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let (_, bodies) = load_scene(ctx)?;
@@ -118,7 +156,17 @@ impl TypedStage for Navfn {
                 p.inflation
             );
         }
-        let dist = march(&free, &grid, goal);
+        let dist = match (p.method, &p.clearance) {
+            (March::Dijkstra, None) => dijkstra(&free, &grid, goal),
+            (March::Fmm, _) => fast_marching(&free, &grid, goal),
+            (March::Dijkstra, Some(c)) => {
+                let cost: Vec<f32> = d2
+                    .iter()
+                    .map(|&v| c.at((v as f64).sqrt() * grid.voxel - p.inflation))
+                    .collect();
+                dijkstra_with_cost(&free, &cost, &grid, goal)
+            }
+        };
         ctx.metric("navfn_seconds", t0.elapsed().as_secs_f64());
         let reach = dist.iter().filter(|d| d.is_finite()).count();
         let max = dist

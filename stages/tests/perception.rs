@@ -624,6 +624,16 @@ fn bad_params_are_refused_when_the_plan_is_built_before_anything_runs() {
             "inflation and floor must be finite and non-negative",
         ),
         (
+            nav,
+            r#""navfn.method": "fmm""#,
+            "clearance applies to method `dijkstra` only",
+        ),
+        (
+            nav,
+            r#""navfn.clearance": { "margin": 0.0, "weight": 5.0 }"#,
+            "clearance.margin must be finite and positive",
+        ),
+        (
             distilled,
             r#""distill.clearance": { "lr": -1.0 }"#,
             "lr, d_max and scale must be finite and positive",

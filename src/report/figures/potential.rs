@@ -227,7 +227,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
             values: dist,
             lo: 0.0,
             hi: dmax,
-            title: format!("D, geodesic distance to x*, z = {z:.3} m"),
+            title: format!("D, navigation function (least cost to x*), z = {z:.3} m"),
             bar: "D (m)".into(),
         },
         arrows,
@@ -239,7 +239,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
         title: format!("Learned potential and navigation function, {scene}"),
         file,
         caption: format!(
-            "Horizontal slice at z = {z:.3} m through x* (red cross), axes in metres. Left: φ(x, q*) of the distilled nav field, coloured from its 2nd to its 98th percentile ({plo:.3} … {phi_hi:.3}) in {LEVELS} steps, with −∇ₓφ as white arrows (tip dot). Right: D, the geodesic distance to x* on the inflated hull (0 … {dmax:.2} m); dark grey: not free or unreachable.",
+            "Horizontal slice at z = {z:.3} m through x* (red cross), axes in metres. Left: φ(x, q*) of the distilled nav field, coloured from its 2nd to its 98th percentile ({plo:.3} … {phi_hi:.3}) in {LEVELS} steps, with −∇ₓφ as white arrows (tip dot). Right: D, the navigation function: the least cost to x* through the inflated hull's free voxels, metres of path weighted by navfn's clearance cost (0 … {dmax:.2}); dark grey: not free or unreachable.",
         ),
     }))
 }

@@ -9,6 +9,24 @@ use super::Grid;
 /// Geodesic distance (m) from `start` through `free` voxels, Dijkstra on the 26-neighbourhood
 /// (edge lengths voxel·{1, √2, √3}). Unreachable and blocked voxels get `f32::INFINITY`.
 pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
+    march_26(free, grid, start, |_, _, len| len)
+}
+
+/// Least cost (m) from `start` through `free` voxels, Dijkstra on the 26-neighbourhood, where
+/// `cost[v]` (≥ 1) is voxel v's cost per metre and an edge costs its length times the mean of
+/// its two ends' costs: where `cost` is 1 this is [`dijkstra`]'s geodesic distance.
+pub fn dijkstra_with_cost(free: &[bool], cost: &[f32], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
+    march_26(free, grid, start, |u, v, len| {
+        len * 0.5 * (cost[u] + cost[v])
+    })
+}
+
+fn march_26(
+    free: &[bool],
+    grid: &Grid,
+    start: [usize; 3],
+    edge: impl Fn(usize, usize, f32) -> f32,
+) -> Vec<f32> {
     let mut dist = vec![f32::INFINITY; grid.len()];
     let s = grid.idx(start[0], start[1], start[2]);
     if !free[s] {
@@ -17,7 +35,7 @@ pub fn dijkstra(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> {
     let mut heap = BinaryHeap::new();
     dist[s] = 0.0;
     heap.push(Reverse((0u32, s as u32)));
-    relax(&mut dist, &mut heap, grid, 1.0, |v| free[v]);
+    relax(&mut dist, &mut heap, grid, edge, |v| free[v]);
     dist
 }
 
@@ -49,17 +67,23 @@ pub fn extend_outward(d: &[f32], grid: &Grid, slope: f32) -> Vec<f32> {
             heap.push(Reverse((v.max(0.0).to_bits(), n as u32)));
         }
     }
-    relax(&mut dist, &mut heap, grid, slope, |v| !d[v].is_finite());
+    relax(
+        &mut dist,
+        &mut heap,
+        grid,
+        |_, _, len| len * slope,
+        |v| !d[v].is_finite(),
+    );
     dist
 }
 
-/// Dijkstra's main loop: settles the heap's voxels, entering only those `enter` allows, with
-/// edge lengths scaled by `slope`.
+/// Dijkstra's main loop: settles the heap's voxels, entering only those `enter` allows; an
+/// edge from u to v of length `len` costs `edge(u, v, len)`.
 fn relax(
     dist: &mut [f32],
     heap: &mut BinaryHeap<Reverse<(u32, u32)>>,
     grid: &Grid,
-    slope: f32,
+    edge: impl Fn(usize, usize, f32) -> f32,
     enter: impl Fn(usize) -> bool,
 ) {
     let [nx, ny, nz] = grid.dims;
@@ -82,7 +106,7 @@ fn relax(
             if !enter(v) {
                 continue;
             }
-            let nd = du + w * slope;
+            let nd = du + edge(u, v, w);
             if nd < dist[v] {
                 dist[v] = nd;
                 // Non-negative floats order like their bit patterns.

@@ -275,3 +275,107 @@ fn hull_of_a_box_contains_it_and_shrinks_with_more_views() {
         "excess should fall with views: {excess:?}"
     );
 }
+
+#[test]
+fn a_cost_of_one_gives_the_geodesic_distance_and_a_uniform_cost_scales_it() {
+    let g = grid(20);
+    let free = wall_with_gap(&g);
+    let start = [3, 4, 10];
+    let d = dijkstra(&free, &g, start);
+    let ones = vec![1.0f32; g.len()];
+    assert_eq!(dijkstra_with_cost(&free, &ones, &g, start), d);
+    // Doubling is exact in binary floating point, so the match is exact too.
+    let twos = vec![2.0f32; g.len()];
+    let d2 = dijkstra_with_cost(&free, &twos, &g, start);
+    for n in 0..g.len() {
+        assert!(d2[n] == 2.0 * d[n] || (d2[n].is_infinite() && d[n].is_infinite()));
+    }
+}
+
+/// Least costs on the 26-neighbourhood graph by Bellman–Ford: relax every edge until nothing
+/// changes (a second method, no priority queue).
+fn bellman_ford(free: &[bool], cost: &[f32], g: &Grid, start: [usize; 3]) -> Vec<f64> {
+    let mut d = vec![f64::INFINITY; g.len()];
+    d[g.idx(start[0], start[1], start[2])] = 0.0;
+    loop {
+        let mut changed = false;
+        for u in 0..g.len() {
+            if !free[u] || !d[u].is_finite() {
+                continue;
+            }
+            let [i, j, k] = g.ijk(u);
+            for di in -1i64..=1 {
+                for dj in -1i64..=1 {
+                    for dk in -1i64..=1 {
+                        let m = di.abs() + dj.abs() + dk.abs();
+                        let (a, b, c) = (i as i64 + di, j as i64 + dj, k as i64 + dk);
+                        if m == 0
+                            || [a, b, c]
+                                .iter()
+                                .zip(g.dims)
+                                .any(|(x, n)| *x < 0 || *x >= n as i64)
+                        {
+                            continue;
+                        }
+                        let v = g.idx(a as usize, b as usize, c as usize);
+                        let len = g.voxel * (m as f64).sqrt();
+                        let nd = d[u] + len * 0.5 * (cost[u] as f64 + cost[v] as f64);
+                        if free[v] && nd < d[v] - 1e-12 {
+                            d[v] = nd;
+                            changed = true;
+                        }
+                    }
+                }
+            }
+        }
+        if !changed {
+            return d;
+        }
+    }
+}
+
+#[test]
+fn least_costs_match_bellman_ford_and_detour_round_an_expensive_band() {
+    let g = Grid {
+        origin: [0.0; 3],
+        voxel: 0.01,
+        dims: [16, 16, 3],
+    };
+    let free: Vec<bool> = (0..g.len()).map(|n| g.ijk(n) != [8, 8, 1]).collect();
+    // An expensive band (cost 20) across x = 6..=9 except a cheap lane at y = 15, and mild
+    // pseudo-random costs elsewhere.
+    let cost: Vec<f32> = (0..g.len())
+        .map(|n| {
+            let [i, j, k] = g.ijk(n);
+            if (6..=9).contains(&i) && j < 15 {
+                20.0
+            } else {
+                1.0 + ((i * 7 + j * 13 + k * 5) % 11) as f32 / 10.0
+            }
+        })
+        .collect();
+    let start = [1, 1, 1];
+    let d = dijkstra_with_cost(&free, &cost, &g, start);
+    let want = bellman_ford(&free, &cost, &g, start);
+    for n in 0..g.len() {
+        if want[n].is_infinite() {
+            assert!(d[n].is_infinite());
+        } else {
+            assert!(
+                (d[n] as f64 - want[n]).abs() <= 1e-5 * want[n].max(1.0),
+                "{:?}",
+                g.ijk(n)
+            );
+        }
+    }
+    // Across the band, the path takes the lane: dearer than the straight line's length (0.13 m),
+    // which a plain geodesic would give, as it climbs 14 voxels to y = 15 and back, but cheaper
+    // than the straight line through the band (4 voxels at cost 20).
+    let far = g.idx(14, 1, 1);
+    let straight = 0.13 * 2.0 + 0.04 * 20.0;
+    assert!(
+        d[far] > 0.28 && d[far] < straight as f32,
+        "{} vs {straight}",
+        d[far]
+    );
+}
