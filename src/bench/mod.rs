@@ -292,11 +292,13 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
         (true, 64usize),
         (true, 128),
         (true, 256),
+        (true, 512),
         (false, 64),
         (false, 128),
         (false, 256),
     ] {
-        let case = format!("{}W={w},B={b}", if fused { "" } else { "tape," });
+        // The precision is named so that a bf16 path's cases sit beside these (issue 17).
+        let case = format!("{}W={w},B={b},f32", if fused { "" } else { "tape," });
         if only.is_some_and(|o| !case.starts_with(o)) {
             continue;
         }
@@ -366,7 +368,11 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
             opt.step(&mut ps.mats, &grads);
         };
         step(&mut ps);
-        let reps = if w >= 256 { 3 } else { 5 };
+        let reps = match w {
+            512.. => 2,
+            256.. => 3,
+            _ => 5,
+        };
         let t0 = Instant::now();
         for _ in 0..reps {
             step(&mut ps);

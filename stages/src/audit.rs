@@ -148,6 +148,7 @@ impl TypedStage for Audit {
                             &e.tcp,
                             Some(&e.joints),
                             &goal,
+                            ex.reach,
                             e.refused.clone(),
                             e.refused.is_none().then_some(e.execution_time),
                         )
@@ -169,6 +170,7 @@ impl TypedStage for Audit {
                             &p.plan.path,
                             None,
                             &goal,
+                            plans.reach,
                             p.plan.status.refusal().map(String::from),
                             None,
                         )

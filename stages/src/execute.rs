@@ -27,6 +27,9 @@ pub struct Trial {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ExecutedJson {
     pub method: String,
+    /// The plans' reach criterion, passed on to the audit (absent: the grasp pose).
+    #[serde(default, skip_serializing_if = "geom::audit::Reach::is_pose")]
+    pub reach: geom::audit::Reach,
     pub trials: Vec<Trial>,
 }
 
@@ -81,6 +84,7 @@ impl TypedStage for Execute {
             ctx,
             &ExecutedJson {
                 method: plans.method,
+                reach: plans.reach,
                 trials,
             },
         )

@@ -9,6 +9,7 @@ use field::clearance::ClearanceEval;
 use field::eval::PsiEval;
 use field::plan::{descend, PlanConfig, PlanResult};
 use flow::{file, Output, StageCtx, TypedStage};
+use geom::audit::Reach;
 use nalgebra::UnitQuaternion;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -53,6 +54,9 @@ pub struct StartPlan {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PlansJson {
     pub method: String,
+    /// What the plans must reach (absent: the grasp pose).
+    #[serde(default, skip_serializing_if = "Reach::is_pose")]
+    pub reach: Reach,
     pub plans: Vec<StartPlan>,
 }
 
@@ -91,6 +95,15 @@ pub fn plan_one(
         }
         (gx, gr.map(|v| v as f64))
     };
+    if eval.position_only {
+        // The field cannot turn the gripper: reach and progress are judged by position alone.
+        let cfg = PlanConfig {
+            eps_rot_deg: f64::INFINITY,
+            c: 0.0,
+            ..cfg.clone()
+        };
+        return descend(&grad, &(s.position, s.quat_wxyz), goal, &cfg);
+    }
     descend(&grad, &(s.position, s.quat_wxyz), goal, cfg)
 }
 
@@ -98,7 +111,8 @@ impl TypedStage for PlanNpf {
     type Params = PlanNpfParams;
     const NAME: &'static str = "plan_npf";
     // 4: success needs eps_pos and eps_rot_deg both (was d_SE3 < eps).
-    const VERSION: u32 = 4;
+    // 5: a position-only field's plans reach by position alone (they stalled on orientation).
+    const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
@@ -152,6 +166,11 @@ impl TypedStage for PlanNpf {
             ctx,
             &PlansJson {
                 method: p.method.clone(),
+                reach: if eval.position_only {
+                    Reach::Position
+                } else {
+                    Reach::Pose
+                },
                 plans: results.into_iter().map(|r| r.0).collect(),
             },
         )

@@ -123,6 +123,7 @@ impl TypedStage for PlanRrt {
             ctx,
             &PlansJson {
                 method: p.method.clone(),
+                reach: geom::audit::Reach::Pose,
                 plans,
             },
         )

@@ -110,6 +110,28 @@ pub fn config_collides(scene: &Scene, bodies: &[Body], q: &Joints) -> bool {
 pub const REACH_M: f64 = 0.03;
 pub const REACH_DEG: f64 = 15.0;
 
+/// What a trial must reach to succeed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Reach {
+    /// The grasp pose: [`REACH_M`] and [`REACH_DEG`].
+    #[default]
+    Pose,
+    /// The grasp position alone ([`REACH_M`]): the plans of a position-only field, which cannot
+    /// turn the gripper (the paper's loss ablation), so the start's tilt is not held against it.
+    Position,
+}
+
+impl Reach {
+    pub fn is_pose(&self) -> bool {
+        *self == Reach::Pose
+    }
+    /// Whether a final distance (m) and orientation error (degrees) meet this.
+    pub fn met(self, dist: f64, oe_deg: f64) -> bool {
+        dist <= REACH_M && (self == Reach::Position || oe_deg <= REACH_DEG)
+    }
+}
+
 /// The clearance band of a trial, [`band`]'s thresholds.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -155,7 +177,7 @@ pub struct TrialAudit {
 }
 
 /// Audits one TCP path (and its joint states when executed). `refused` (or an empty path) means
-/// there is no trajectory; `stalled` is the planner's own status.
+/// there is no trajectory; `stalled` is the planner's own status; `reach` what success needs.
 #[allow(clippy::too_many_arguments)]
 pub fn audit_trial(
     scene: &Scene,
@@ -166,6 +188,7 @@ pub fn audit_trial(
     tcp: &[([f64; 3], [f64; 4])],
     joints: Option<&[Joints]>,
     goal: &Isometry3<f64>,
+    reach: Reach,
     refused: Option<String>,
     execution_s: Option<f64>,
 ) -> TrialAudit {
@@ -209,7 +232,7 @@ pub fn audit_trial(
             .count() as f64
             / js.len().max(1) as f64
     });
-    let reached = dist <= REACH_M && oe <= REACH_DEG;
+    let reached = reach.met(dist, oe);
     let clearance = clearance.is_finite().then_some(clearance);
     TrialAudit {
         start_id,

@@ -249,6 +249,15 @@ fn audit_of(
     stalled: bool,
     refused: Option<&str>,
 ) -> geom::audit::TrialAudit {
+    audit_reaching(tcp, stalled, refused, geom::audit::Reach::Pose)
+}
+
+fn audit_reaching(
+    tcp: &[([f64; 3], [f64; 4])],
+    stalled: bool,
+    refused: Option<&str>,
+    reach: geom::audit::Reach,
+) -> geom::audit::TrialAudit {
     let s = scene();
     let none = |p: &str| -> anyhow::Result<String> { anyhow::bail!("no mesh {p}") };
     let bodies = s.bodies(&none).unwrap();
@@ -262,6 +271,7 @@ fn audit_of(
         tcp,
         None,
         &g.tcp_pose(),
+        reach,
         refused.map(String::from),
         None,
     )
@@ -318,4 +328,44 @@ fn a_refused_trial_is_a_failure_without_figures_that_reads_back() {
             serde_json::from_str(&serde_json::to_string(&t).unwrap()).unwrap();
         assert_eq!(back, t);
     }
+}
+
+#[test]
+fn a_tilted_arrival_reaches_the_position_but_not_the_pose() {
+    use geom::audit::Reach;
+    let s = scene();
+    let none = |p: &str| -> anyhow::Result<String> { anyhow::bail!("no mesh {p}") };
+    let g = grasp_for(&s, &s.bodies(&none).unwrap()).unwrap();
+    // Over the wall to x*, arriving 30° about tool x off q* (a position-only field keeps the
+    // start's tilt), and 1 cm to the side.
+    let q = g.quat_wxyz;
+    let q_goal = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        q[0], q[1], q[2], q[3],
+    ));
+    let tilt = q_goal
+        * nalgebra::UnitQuaternion::from_axis_angle(
+            &nalgebra::Vector3::x_axis(),
+            30f64.to_radians(),
+        );
+    let tilted = [tilt.w, tilt.i, tilt.j, tilt.k];
+    let end = [g.position[0] + 0.01, g.position[1], g.position[2]];
+    let path = [
+        ([0.70, -0.30, 0.30], tilted),
+        ([0.70, 0.0, 0.30], tilted),
+        (end, tilted),
+    ];
+    let pose = audit_reaching(&path, true, None, Reach::Pose);
+    assert!(!pose.success && pose.stall, "{pose:?}");
+    assert!((pose.orientation_error_deg.unwrap() - 30.0).abs() < 1e-6);
+    let position = audit_reaching(&path, true, None, Reach::Position);
+    assert!(
+        position.success && position.success_cf && !position.stall,
+        "{position:?}"
+    );
+    // 4 cm away is not reached, by either rule.
+    let far = [
+        ([0.70, -0.30, 0.30], tilted),
+        ([g.position[0] + 0.04, g.position[1], g.position[2]], tilted),
+    ];
+    assert!(!audit_reaching(&far, true, None, Reach::Position).success);
 }
