@@ -481,7 +481,7 @@ fn navfn_table(rows: &[&Row]) -> String {
 }
 
 fn loss_table(rows: &[&Row]) -> String {
-    let mut s = String::from("SR here is success by position (within 3 cm of x*): the field is position-only, so it does not plan orientation. SR_CF is the full 6-DoF reach and collision-free figure (orientation included, so low for a position-only field).\n\n| Variant | SR (%) | **SR_CF (%)** | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("SR here is success by position (within 3 cm of x*): the field is position-only, so it does not plan orientation, and its plans and audits judge reach by position alone (`reach: position` in their JSON). SR_CF: reached so and collision-free against ground truth.\n\n| Variant | SR (%) | **SR_CF (%)** | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::loss_ablation(&r.variant, m);
         let _ = writeln!(
@@ -615,7 +615,7 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
         md.push_str(&navfn_table(&plan));
         md.push('\n');
     } else if study == "loss_ablation" {
-        md.push_str("## Loss-term ablation (paper Table: loss ablation)\n\nThe position-only field (`train.model.position_only`), as in the paper; each variant retrained; planning-only audit on the study's starts (book: 10 obstacle-blocked + 4 unblocked; the paper used 20 + 20). Stall counts the planner's status, which for a field without orientation mostly means it stopped short of the orientation goal.\n\n");
+        md.push_str("## Loss-term ablation (paper Table: loss ablation)\n\nThe position-only field (`train.model.position_only`), as in the paper; each variant retrained; planning-only audit on the study's starts (book: 10 obstacle-blocked + 4 unblocked; the paper used 20 + 20). Stall: the planner stopped more than 3 cm short of x*.\n\n");
         md.push_str(&loss_table(&plan));
         md.push('\n');
     }
