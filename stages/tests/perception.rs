@@ -498,7 +498,7 @@ fn mask_noise_is_exact_and_deterministic() {
 }
 
 #[test]
-fn hull_covers_the_obstacles_and_navfn_is_a_geodesic_distance() {
+fn hull_covers_the_obstacles_and_navfn_is_a_least_cost_never_below_the_geodesic_distance() {
     let p = Project::new("nav");
     let (_, r) = p.run("nav", 2);
     let hull = p.files(&r, "hull[scene=ci]");
@@ -524,6 +524,24 @@ fn hull_covers_the_obstacles_and_navfn_is_a_geodesic_distance() {
             assert!(dv as f64 >= (g.centre(i, j, k) - x).norm() - 1e-4);
         }
     }
+    // The clearance cost (on by default) is ≥ 1 per metre: D is never below the geodesic
+    // distance through the same free voxels, and above it where paths pass near the hull.
+    let (_, status) = geom::io::decode_npy_u8(
+        &std::fs::read(nav.path("free.npy").unwrap()).unwrap(),
+        "free.npy",
+        3,
+    )
+    .unwrap();
+    let free: Vec<bool> = status.iter().map(|&s| s != 0).collect();
+    let geodesic = geom::voxel::dijkstra(&free, g, nj.goal_voxel);
+    let mut dearer = 0;
+    for (n, &dv) in d.iter().enumerate() {
+        if dv >= 0.0 {
+            assert!(dv >= geodesic[n] - 1e-5, "{dv} < {}", geodesic[n]);
+            dearer += usize::from(dv > geodesic[n] * 1.01);
+        }
+    }
+    assert!(dearer > 0, "the clearance cost changed no voxel's D");
     let starts = stages::starts::read_starts(&p.files(&r, "starts[scene=ci]")).unwrap();
     for s in &starts {
         let q = nalgebra::Point3::new(s.position[0], s.position[1], s.position[2]);
