@@ -95,16 +95,29 @@ pub fn plan_one(
         }
         (gx, gr.map(|v| v as f64))
     };
-    if eval.position_only {
+    let by_position;
+    let cfg = match reach_of(eval) {
+        Reach::Pose => cfg,
         // The field cannot turn the gripper: reach and progress are judged by position alone.
-        let cfg = PlanConfig {
-            eps_rot_deg: f64::INFINITY,
-            c: 0.0,
-            ..cfg.clone()
-        };
-        return descend(&grad, &(s.position, s.quat_wxyz), goal, &cfg);
-    }
+        Reach::Position => {
+            by_position = PlanConfig {
+                eps_rot_deg: f64::INFINITY,
+                c: 0.0,
+                ..cfg.clone()
+            };
+            &by_position
+        }
+    };
     descend(&grad, &(s.position, s.quat_wxyz), goal, cfg)
+}
+
+/// What a field's plans must reach: a position-only field cannot turn the gripper.
+pub fn reach_of(eval: &PsiEval) -> Reach {
+    if eval.position_only {
+        Reach::Position
+    } else {
+        Reach::Pose
+    }
 }
 
 impl TypedStage for PlanNpf {
@@ -166,11 +179,7 @@ impl TypedStage for PlanNpf {
             ctx,
             &PlansJson {
                 method: p.method.clone(),
-                reach: if eval.position_only {
-                    Reach::Position
-                } else {
-                    Reach::Pose
-                },
+                reach: reach_of(&eval),
                 plans: results.into_iter().map(|r| r.0).collect(),
             },
         )
