@@ -481,7 +481,7 @@ fn navfn_table(rows: &[&Row]) -> String {
 }
 
 fn loss_table(rows: &[&Row]) -> String {
-    let mut s = String::from("SR here is success by position (within 3 cm of x*): the field is position-only, so it does not plan orientation, and its plans and audits judge reach by position alone (`reach: position` in their JSON). SR_CF: reached so and collision-free against ground truth.\n\n| Variant | SR (%) | **SR_CF (%)** | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("SR here is success by position (within 3 cm of x*): the field is position-only, so it does not plan orientation, and its plans and audits judge reach by position alone (`reach: position` in their JSON). SR_CF: reached by position and collision-free against ground truth.\n\n| Variant | SR (%) | **SR_CF (%)** | CF_GT (%) | CF_GT blk (%) | Grad. q. | Stall (%) |\n|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::loss_ablation(&r.variant, m);
         let _ = writeln!(
