@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use field::eval::PsiEval;
-use field::plan::{PlanConfig, PlanResult};
+use field::plan::PlanResult;
 use flow::cli::{Common, StoreArg};
 use flow::results::{Finished, Results};
 use flow::{Registry, Store};
@@ -124,22 +124,20 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 let model_in = q.input("model")?;
                 let model = stages::train::load_model(&model_in.files)?;
                 let grasp = stages::grasp::read_grasp(&q.input("grasp")?.files)?;
-                let head = if p.repulsive != 0.0 {
-                    Some(stages::plan_npf::load_clearance(&model_in.files)?.eval())
-                } else {
-                    None
-                };
+                let head = stages::plan_npf::planner_head(&model_in.files, &p)?.map(|h| h.eval());
                 let eval = PsiEval::new(&model);
                 let goal = (grasp.position, grasp.quat_wxyz);
-                let rep = head.as_ref().map(|h| (h, p.repulsive));
-                let r = stages::plan_npf::plan_one(&eval, rep, &start, &goal, &p.planner);
+                let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &p, &start, &goal);
                 Ok((p.method, r))
             }
             "train" | "distill" => {
-                let model = stages::train::load_model(&q.this()?.files)?;
+                let this = q.this()?;
+                let model = stages::train::load_model(&this.files)?;
+                let p = stages::plan_npf::PlanNpfParams::default();
+                let head = stages::plan_npf::planner_head(&this.files, &p)?.map(|h| h.eval());
                 let eval = PsiEval::new(&model);
                 let goal = model_goal(&model);
-                let r = stages::plan_npf::plan_one(&eval, None, &start, &goal, &PlanConfig::default());
+                let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &p, &start, &goal);
                 Ok((format!("descent on {}", q.name()), r))
             }
             "plan_rrt" => {

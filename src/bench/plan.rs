@@ -37,7 +37,10 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
             .context("bench plan reads the demo's artifacts: run `npf run demo` first")
     };
     let plan_npf = node("plan_npf_nav[scene=book]")?;
-    let model = stages::train::load_model(&files(res.input(plan_npf, "model").context("model")?)?)?;
+    let model_files = files(res.input(plan_npf, "model").context("model")?)?;
+    let model = stages::train::load_model(&model_files)?;
+    let params = stages::plan_npf::PlanNpfParams::default();
+    let head = stages::plan_npf::planner_head(&model_files, &params)?.map(|h| h.eval());
     let starts =
         stages::starts::read_starts(&files(res.input(plan_npf, "starts").context("starts")?)?)?;
     let grasp = stages::grasp::read_grasp(&files(res.input(plan_npf, "grasp").context("grasp")?)?)?;
@@ -47,12 +50,11 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
         // plan_npf: every start, 5 repetitions.
         let eval = field::eval::PsiEval::new(&model);
         let goal = (grasp.position, grasp.quat_wxyz);
-        let cfg = field::plan::PlanConfig::default();
         let mut ms = Vec::new();
         for _ in 0..5 {
             for s in &starts {
                 let t0 = std::time::Instant::now();
-                let r = stages::plan_npf::plan_one(&eval, None, s, &goal, &cfg);
+                let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &params, s, &goal);
                 std::hint::black_box(r);
                 ms.push(t0.elapsed().as_secs_f64() * 1e3);
             }

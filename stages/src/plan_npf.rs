@@ -7,7 +7,7 @@
 use anyhow::{bail, Context, Result};
 use field::clearance::ClearanceEval;
 use field::eval::PsiEval;
-use field::plan::{descend, PlanConfig, PlanResult};
+use field::plan::{descend_with_escapes, EscapeConfig, PlanConfig, PlanResult};
 use flow::{file, Output, StageCtx, TypedStage};
 use geom::audit::Reach;
 use nalgebra::UnitQuaternion;
@@ -32,10 +32,26 @@ pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clea
     )
 }
 
+/// The clearance head the planner steers with when `repulsive` ≠ 0 (None at 0).
+pub fn planner_head(
+    input: &flow::InputFiles,
+    p: &PlanNpfParams,
+) -> Result<Option<field::clearance::Clearance>> {
+    if p.repulsive == 0.0 {
+        return Ok(None);
+    }
+    if !p.repulsive.is_finite() {
+        bail!("plan_npf: repulsive must be finite, got {}", p.repulsive);
+    }
+    load_clearance(input).map(Some)
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanNpfParams {
     pub planner: PlanConfig,
+    /// Escapes from stalls (beyond the paper).
+    pub escape: EscapeConfig,
     /// Weight w of the repulsive clearance head: descent on φ + w·ρ̂ (0, the default, leaves
     /// it off for steering, as the paper does). Needs a distill output with the head.
     pub repulsive: f64,
@@ -64,6 +80,7 @@ impl Default for PlanNpfParams {
     fn default() -> Self {
         PlanNpfParams {
             planner: PlanConfig::default(),
+            escape: EscapeConfig::default(),
             repulsive: 0.0,
             method: "npf".into(),
         }
@@ -72,43 +89,61 @@ impl Default for PlanNpfParams {
 
 pub struct PlanNpf;
 
-/// One query: descent on the field (plus `w`·ρ̂ when a clearance head is given) from a start
-/// to the goal pose.
+/// One query: descent on the field (plus `w`·ρ̂ when `p.repulsive` = w ≠ 0, which needs the
+/// head) from a start to the goal pose, with `p.escape`'s escapes from stalls.
 pub fn plan_one(
     eval: &PsiEval,
-    repulsive: Option<(&ClearanceEval, f64)>,
+    head: Option<&ClearanceEval>,
+    p: &PlanNpfParams,
     s: &geom::grasp::Start,
     goal: &([f64; 3], [f64; 4]),
-    cfg: &PlanConfig,
 ) -> PlanResult {
-    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+    let pose_f32 = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let m = q.to_rotation_matrix();
         let rot: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
-        let xf = [x[0] as f32, x[1] as f32, x[2] as f32];
+        ([x[0] as f32, x[1] as f32, x[2] as f32], rot)
+    };
+    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
         let mut gx = gx.map(|v| v as f64);
-        if let Some((head, w)) = repulsive {
-            let (_, g) = head.value_grad(&xf);
+        if let (Some(h), true) = (head, p.repulsive != 0.0) {
+            let (_, g) = h.value_grad(&xf);
             for j in 0..3 {
-                gx[j] += w * g[j] as f64;
+                gx[j] += p.repulsive * g[j] as f64;
             }
         }
         (gx, gr.map(|v| v as f64))
     };
+    let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let (xf, rot) = pose_f32(x, q);
+        let mut v = eval.se3(&xf, &rot).0 as f64;
+        if let (Some(h), true) = (head, p.repulsive != 0.0) {
+            v += p.repulsive * h.value_grad(&xf).0 as f64;
+        }
+        v
+    };
     let by_position;
     let cfg = match reach_of(eval) {
-        Reach::Pose => cfg,
+        Reach::Pose => &p.planner,
         // The field cannot turn the gripper: reach and progress are judged by position alone.
         Reach::Position => {
             by_position = PlanConfig {
                 eps_rot_deg: f64::INFINITY,
                 c: 0.0,
-                ..cfg.clone()
+                ..p.planner.clone()
             };
             &by_position
         }
     };
-    descend(&grad, &(s.position, s.quat_wxyz), goal, cfg)
+    descend_with_escapes(
+        &grad,
+        &value,
+        &(s.position, s.quat_wxyz),
+        goal,
+        cfg,
+        &p.escape,
+    )
 }
 
 /// What a field's plans must reach: a position-only field cannot turn the gripper.
@@ -125,30 +160,27 @@ impl TypedStage for PlanNpf {
     const NAME: &'static str = "plan_npf";
     // 4: success needs eps_pos and eps_rot_deg both (was d_SE3 < eps).
     // 5: a position-only field's plans reach by position alone (they stalled on orientation).
-    const VERSION: u32 = 5;
+    // 6: escapes from stalls (`escape`).
+    const VERSION: u32 = 6;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
+
+    fn validate(&self, p: &PlanNpfParams) -> Result<()> {
+        p.escape.validate()
+    }
 
     fn run(&self, p: &PlanNpfParams, ctx: &mut StageCtx) -> Result<()> {
         let model = load_model(ctx.input("model")?)?;
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
         let eval = PsiEval::new(&model);
-        let head = if p.repulsive != 0.0 {
-            if !p.repulsive.is_finite() {
-                bail!("plan_npf: repulsive must be finite, got {}", p.repulsive);
-            }
-            Some(load_clearance(ctx.input("model")?)?.eval())
-        } else {
-            None
-        };
-        let rep = head.as_ref().map(|h| (h, p.repulsive));
+        let head = planner_head(ctx.input("model")?, p)?.map(|h| h.eval());
         let goal = (grasp.position, grasp.quat_wxyz);
         let results: Vec<(StartPlan, f64)> = starts
             .par_iter()
             .map(|s| {
                 let t0 = std::time::Instant::now();
-                let plan = plan_one(&eval, rep, s, &goal, &p.planner);
+                let plan = plan_one(&eval, head.as_ref(), p, s, &goal);
                 (
                     StartPlan {
                         start_id: s.id,

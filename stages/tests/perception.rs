@@ -23,12 +23,14 @@ const PIPELINE: &str = r#"(
             "train": { "steps": 60, "rays": 128, "samples": 16, "poses": 128, "log_every": 20, "val_poses": 256 },
         }),
         "distill": (inputs: { "model": "train", "navfn": "navfn" }, params: { "distill": { "rounds": 2, "steps_per_round": 20, "poses": 128, "val_points": 256 } }),
+        "plan_npf": (inputs: { "model": "distill", "starts": "starts", "grasp": "grasp" }),
     },
     studies: {
         "rendered": (scenes: ["ci"], targets: ["fields2d", "preview"]),
         "imported": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "imp", inputs: { "masks.views": "import" })]),
         "nav": (scenes: ["ci"], targets: ["navfn", "starts"]),
         "distilled": (scenes: ["ci"], targets: ["distill"]),
+        "planned": (scenes: ["ci"], targets: ["plan_npf"]),
         "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3 })]),
         "near": (scenes: ["near"], targets: ["navfn"]),
         "hidden": (scenes: ["hidden"], targets: ["masks"]),
@@ -630,6 +632,7 @@ fn bad_params_are_refused_when_the_plan_is_built_before_anything_runs() {
     let p = Project::new("badparams");
     let nav = r#""nav": (scenes: ["ci"], targets: ["navfn", "starts"]"#;
     let distilled = r#""distilled": (scenes: ["ci"], targets: ["distill"]"#;
+    let planned = r#""planned": (scenes: ["ci"], targets: ["plan_npf"]"#;
     for (study, bad, says) in [
         (
             nav,
@@ -655,6 +658,16 @@ fn bad_params_are_refused_when_the_plan_is_built_before_anything_runs() {
             distilled,
             r#""distill.clearance": { "lr": -1.0 }"#,
             "lr, d_max and scale must be finite and positive",
+        ),
+        (
+            planned,
+            r#""plan_npf.escape": { "radii": [0.1, -0.05] }"#,
+            "radii and turns_deg must be finite and positive",
+        ),
+        (
+            planned,
+            r#""plan_npf.escape": { "max_rise": -0.01 }"#,
+            "max_rise finite and non-negative",
         ),
     ] {
         let text = PIPELINE.replace(study, &format!("{study}, params: {{ {bad} }}"));

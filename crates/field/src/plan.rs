@@ -186,6 +186,169 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
     }
 }
 
+/// Escapes from a stall (beyond the paper): a field distilled from D is only a fit of it, and
+/// where it has a spurious minimum (above a narrow shaft, behind a thin wall) plain descent
+/// orbits it until the stall rule stops it. On a stall the planner tries, in a fixed order,
+/// straight jumps of each length in `radii` along the 26 lattice directions and turns of each
+/// angle in `turns_deg` about each tool axis, both signs; it takes the candidate with the
+/// lowest φ that is below every φ the plan has stopped at so far (so it cannot cycle) and
+/// along whose jump φ never rises more than `max_rise` above the stall's φ at any
+/// `check_step` (so it crosses no ridge of φ: where D′ rises into an obstacle, the field
+/// does too), then descends again. The field alone decides, as for descent; `tries` 0 is the
+/// paper's plain descent.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct EscapeConfig {
+    pub tries: usize,
+    pub radii: Vec<f64>,
+    pub turns_deg: Vec<f64>,
+    pub max_rise: f64,
+    pub check_step: f64,
+}
+impl Default for EscapeConfig {
+    fn default() -> Self {
+        EscapeConfig {
+            tries: 3,
+            radii: vec![0.05, 0.1, 0.15, 0.2, 0.3],
+            turns_deg: vec![5.0, 10.0, 20.0],
+            max_rise: 0.01,
+            check_step: 0.01,
+        }
+    }
+}
+impl EscapeConfig {
+    /// Ranges serde cannot check.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let positive = |v: &f64| v.is_finite() && *v > 0.0;
+        if !(self.radii.iter().all(positive) && self.turns_deg.iter().all(positive)) {
+            anyhow::bail!(
+                "escape: radii and turns_deg must be finite and positive, got {:?} and {:?}",
+                self.radii,
+                self.turns_deg
+            );
+        }
+        if !(positive(&self.check_step) && self.max_rise.is_finite() && self.max_rise >= 0.0) {
+            anyhow::bail!(
+                "escape: check_step must be finite and positive and max_rise finite and non-negative (check_step {}, max_rise {})",
+                self.check_step,
+                self.max_rise
+            );
+        }
+        Ok(())
+    }
+}
+
+/// φ at a pose.
+pub type ValueFn<'a> = dyn Fn(&[f64; 3], &UnitQuaternion<f64>) -> f64 + 'a;
+
+/// [`descend`], and on each stall an escape ([`EscapeConfig`]) and a new descent from where it
+/// lands, up to `esc.tries` times; the path is every descent and jump in order.
+pub fn descend_with_escapes(
+    grad: &GradFn,
+    value: &ValueFn,
+    start: &Pose,
+    goal: &Pose,
+    cfg: &PlanConfig,
+    esc: &EscapeConfig,
+) -> PlanResult {
+    let mut result = descend(grad, start, goal, cfg);
+    if esc.tries == 0 || result.status != Status::Stall {
+        return result;
+    }
+    let mut lowest = f64::INFINITY;
+    for _ in 0..esc.tries {
+        if result.status != Status::Stall {
+            break;
+        }
+        let end = *result.path.last().expect("a path has its start");
+        let at_end = value(&end.0, &q_of(&end.1));
+        lowest = lowest.min(at_end);
+        let Some(jump) = escape(value, &end, at_end, lowest, esc) else {
+            break;
+        };
+        let next = descend(grad, jump.last().expect("a jump has an end"), goal, cfg);
+        result
+            .path
+            .extend(jump.iter().chain(&next.path[1..]).copied());
+        result.iterations += next.iterations;
+        result.status = next.status;
+        result.final_distance = next.final_distance;
+        result.final_angle_deg = next.final_angle_deg;
+    }
+    result.waypoints = decimate(
+        &result.path,
+        cfg.waypoint_tol,
+        cfg.waypoint_rot_tol_deg.to_radians(),
+    );
+    result
+}
+
+/// The escape from `from` (where φ is `at_from`) to a φ below `below`: the dense poses of the
+/// chosen jump (without `from`), or None.
+fn escape(
+    value: &ValueFn,
+    from: &Pose,
+    at_from: f64,
+    below: f64,
+    esc: &EscapeConfig,
+) -> Option<Vec<Pose>> {
+    let x0 = Vector3::from(from.0);
+    let q0 = q_of(&from.1);
+    let mut candidates: Vec<(Vector3<f64>, UnitQuaternion<f64>)> = Vec::new();
+    for &r in &esc.radii {
+        for d in lattice_directions() {
+            candidates.push((x0 + d * r, q0));
+        }
+    }
+    for &deg in &esc.turns_deg {
+        for axis in [Vector3::x_axis(), Vector3::y_axis(), Vector3::z_axis()] {
+            for sign in [1.0, -1.0] {
+                let turn = UnitQuaternion::from_axis_angle(&axis, sign * deg.to_radians());
+                candidates.push((x0, q0 * turn));
+            }
+        }
+    }
+    let mut scored: Vec<(f64, usize)> = candidates
+        .iter()
+        .enumerate()
+        .map(|(i, (x, q))| (value(&[x.x, x.y, x.z], q), i))
+        .filter(|(v, _)| *v < below)
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    scored.into_iter().find_map(|(_, i)| {
+        let (x1, q1) = candidates[i];
+        let n = (((x1 - x0).norm() / esc.check_step).ceil() as usize)
+            .max((q0.angle_to(&q1) / 2f64.to_radians()).ceil() as usize)
+            .max(1);
+        let jump: Vec<Pose> = (1..=n)
+            .map(|k| {
+                let t = k as f64 / n as f64;
+                let x = x0.lerp(&x1, t);
+                let q = q0.try_slerp(&q1, t, 1e-9).unwrap_or(q1);
+                ([x.x, x.y, x.z], wxyz(&q))
+            })
+            .collect();
+        jump.iter()
+            .all(|p| value(&p.0, &q_of(&p.1)) <= at_from + esc.max_rise)
+            .then_some(jump)
+    })
+}
+
+/// The 26 unit directions to a voxel's neighbours, in a fixed order.
+fn lattice_directions() -> Vec<Vector3<f64>> {
+    let mut out = Vec::with_capacity(26);
+    for i in -1i32..=1 {
+        for j in -1i32..=1 {
+            for k in -1i32..=1 {
+                if (i, j, k) != (0, 0, 0) {
+                    out.push(Vector3::new(i as f64, j as f64, k as f64).normalize());
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Greedy decimation: the kept poses' linear interpolation (slerp for orientation) stays within
 /// `tol` m and `rot_tol` rad of every dropped pose.
 pub fn decimate(path: &[Pose], tol: f64, rot_tol: f64) -> Vec<Pose> {

@@ -1,6 +1,8 @@
 //! The descent planner on analytic potentials with known answers.
 
-use field::plan::{decimate, descend, rotation_vector_to, PlanConfig, Status};
+use field::plan::{
+    decimate, descend, descend_with_escapes, rotation_vector_to, EscapeConfig, PlanConfig, Status,
+};
 use geom::rng::Rng;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 
@@ -196,5 +198,74 @@ fn collinear_gripper_points_leave_a_tilt_about_the_finger_line_uncorrected() {
         (r.final_angle_deg - 40.0).abs() < 1.0,
         "{:.2}°",
         r.final_angle_deg
+    );
+}
+
+/// φ = ‖x − x*‖ + ½θ² − A·exp(−‖x − t‖² / 2σ²): the SE(3) bowl with a dip at `t`, 25 cm
+/// from x*, deep enough (A/σ > e^½) to hold a local minimum, and a rim round it that descent
+/// from inside cannot cross. Returns (φ, ∇ₓφ, ∇ᵣφ).
+fn bowl_with_a_dip(x: &[f64; 3], q: &UnitQuaternion<f64>) -> (f64, [f64; 3], [f64; 3]) {
+    let (xg, qg) = goal();
+    let q_star =
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qg[0], qg[1], qg[2], qg[3]));
+    let t = Vector3::new(xg[0] - 0.25, xg[1], xg[2]);
+    let (a, sigma) = (0.08, 0.03);
+    let p = Vector3::from(*x);
+    let d = p - Vector3::from(xg);
+    let e = p - t;
+    let dip = a * (-e.norm_squared() / (2.0 * sigma * sigma)).exp();
+    let r = rotation_vector_to(q, &q_star);
+    let phi = d.norm() + 0.5 * r.norm_squared() - dip;
+    let gx = d / d.norm().max(1e-12) + e * (dip / (sigma * sigma));
+    (phi, [gx.x, gx.y, gx.z], [r.x, r.y, r.z])
+}
+
+#[test]
+fn a_stall_in_a_dip_escapes_by_a_jump_to_lower_potential_and_then_reaches() {
+    let (xg, qg) = goal();
+    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let (_, gx, gr) = bowl_with_a_dip(x, q);
+        (gx, gr)
+    };
+    let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| bowl_with_a_dip(x, q).0;
+    let start = ([xg[0] - 0.4, xg[1] + 0.01, xg[2]], qg);
+    let cfg = PlanConfig::default();
+    let plain = descend(&grad, &start, &goal(), &cfg);
+    assert_eq!(plain.status, Status::Stall, "{:?}", plain.path.last());
+    assert!(
+        (plain.final_distance - 0.25).abs() < 0.03,
+        "stalls in the dip: {}",
+        plain.final_distance
+    );
+    // Leaving the dip climbs its rim: a jump allowed to rise 0.1 escapes, one allowed none
+    // does not (and the plan is then the plain descent's).
+    let esc = EscapeConfig {
+        max_rise: 0.1,
+        ..Default::default()
+    };
+    let r = descend_with_escapes(&grad, &value, &start, &goal(), &cfg, &esc);
+    assert_eq!(r.status, Status::Reached, "{:?}", r.path.last());
+    assert!(r.final_distance < cfg.eps_pos && r.final_angle_deg < cfg.eps_rot_deg);
+    // The dense path starts as the plain descent did and stays dense through the jump.
+    assert_eq!(r.path[..plain.path.len()], plain.path[..]);
+    let densest = cfg.max_step.max(esc.check_step);
+    for w in r.path.windows(2) {
+        let step = (Vector3::from(w[1].0) - Vector3::from(w[0].0)).norm();
+        assert!(step <= densest + 1e-9, "{step}");
+    }
+    let rimless = EscapeConfig {
+        max_rise: 0.0,
+        ..Default::default()
+    };
+    let held = descend_with_escapes(&grad, &value, &start, &goal(), &cfg, &rimless);
+    assert_eq!(held.status, Status::Stall);
+    assert_eq!(held.path, plain.path);
+    let off = EscapeConfig {
+        tries: 0,
+        ..Default::default()
+    };
+    assert_eq!(
+        descend_with_escapes(&grad, &value, &start, &goal(), &cfg, &off).path,
+        plain.path
     );
 }
