@@ -58,7 +58,12 @@ impl TypedStage for Distill {
         let meta: crate::navfn::NavfnJson =
             serde_json::from_str(&nav_in.read_string("navfn.json")?)?;
         let (_, d) = crate::artifacts::read_navfn(nav_in)?;
-        let nav = NavField::new(meta.grid.clone(), &d, p.distill.extension_slope)?;
+        let nav = NavField::new(
+            meta.grid.clone(),
+            &d,
+            p.distill.extension_slope,
+            p.distill.extension,
+        )?;
         // The clearance head's obstacles: navfn's blocked voxels (status 0 in free.npy).
         let blocked = if p.clearance.enabled {
             let (dims, status) = geom::io::decode_npy_u8(&nav_in.read("free.npy")?, "free.npy", 3)?;

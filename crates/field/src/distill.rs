@@ -46,6 +46,10 @@ pub struct DistillConfig {
     /// of path): steep enough that its gradient there leans outwards, shallow enough that it
     /// still runs along D beside the obstacle, so descent slides out and on.
     pub extension_slope: f32,
+    /// How D′ is extended into the blocked voxels (see [`Extension`]); absent in the params
+    /// when it is the default, so that keys made before it existed still hold.
+    #[serde(skip_serializing_if = "Extension::is_min_cost")]
+    pub extension: Extension,
     pub lr: f32,
     pub clip: f32,
     pub seed: u64,
@@ -59,6 +63,24 @@ pub struct DistillConfig {
     /// Validation points for the agreement figure.
     pub val_points: usize,
 }
+/// How the navigation function is extended into the blocked voxels.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Extension {
+    /// min over reachable q of D(q) + slope·ℓ (`geom::voxel::extend_outward`): inside a wall
+    /// thinner than the detour round it divided by the slope, the low side wins.
+    #[default]
+    MinCost,
+    /// D of the nearest reachable voxel + slope·ℓ (`geom::voxel::extend_from_nearest`): every
+    /// face rises into its obstacle, so a thin wall is a ridge.
+    NearestFace,
+}
+impl Extension {
+    pub fn is_min_cost(&self) -> bool {
+        *self == Extension::MinCost
+    }
+}
+
 impl DistillConfig {
     /// Ranges serde cannot check.
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -123,6 +145,7 @@ impl Default for DistillConfig {
             band_fraction: 0.3,
             band_m: 0.1,
             extension_slope: 2.0,
+            extension: Extension::MinCost,
             lr: 5e-4,
             clip: 1.0,
             seed: 0,
@@ -158,8 +181,8 @@ pub struct NavField {
 
 impl NavField {
     /// `marked`: D on the grid, negative where blocked or unreachable; `slope`: how steeply D′
-    /// rises into the blocked voxels (see [`DistillConfig::extension_slope`]).
-    pub fn new(grid: Grid, marked: &[f32], slope: f32) -> Result<NavField> {
+    /// rises into the blocked voxels (see [`DistillConfig::extension_slope`]), `extension` how.
+    pub fn new(grid: Grid, marked: &[f32], slope: f32, extension: Extension) -> Result<NavField> {
         if marked.len() != grid.len() {
             bail!("navfn: {} values for a {:?} grid", marked.len(), grid.dims);
         }
@@ -187,7 +210,10 @@ impl NavField {
         };
         let to_blocked = metres(geom::voxel::squared_edt_3d(&blocked, grid.dims));
         let to_free = metres(geom::voxel::squared_edt_3d(&reachable, grid.dims));
-        let d_ext = geom::voxel::extend_outward(&d, &grid, slope);
+        let d_ext = match extension {
+            Extension::MinCost => geom::voxel::extend_outward(&d, &grid, slope),
+            Extension::NearestFace => geom::voxel::extend_from_nearest(&d, &grid, slope),
+        };
         Ok(NavField {
             grid,
             d,
@@ -673,7 +699,7 @@ mod tests {
                 }
             })
             .collect();
-        NavField::new(grid, &marked, SLOPE).unwrap()
+        NavField::new(grid, &marked, SLOPE, Extension::MinCost).unwrap()
     }
 
     #[test]

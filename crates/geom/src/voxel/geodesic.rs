@@ -35,7 +35,7 @@ fn march_26(
     let mut heap = BinaryHeap::new();
     dist[s] = 0.0;
     heap.push(Reverse((0u32, s as u32)));
-    relax(&mut dist, &mut heap, grid, edge, |v| free[v]);
+    relax(&mut dist, &mut heap, grid, edge, |v| free[v], |_, _| {});
     dist
 }
 
@@ -73,18 +73,57 @@ pub fn extend_outward(d: &[f32], grid: &Grid, slope: f32) -> Vec<f32> {
         grid,
         |_, _, len| len * slope,
         |v| !d[v].is_finite(),
+        |_, _| {},
     );
     dist
 }
 
+/// `d` extended into every other voxel v as d(q) + `slope`·(path length from q to v), q the
+/// reachable voxel nearest v by path length (Dijkstra on the 26-neighbourhood, ties to the
+/// first settled): D′ rises into an obstacle from each of its faces, so a thin wall between a
+/// high and a low D is a ridge, where [`extend_outward`]'s min lets the low side win inside it.
+pub fn extend_from_nearest(d: &[f32], grid: &Grid, slope: f32) -> Vec<f32> {
+    let mut length: Vec<f32> = d
+        .iter()
+        .map(|v| if v.is_finite() { 0.0 } else { f32::INFINITY })
+        .collect();
+    let mut base = d.to_vec();
+    let mut heap = BinaryHeap::new();
+    for (n, v) in d.iter().enumerate() {
+        if v.is_finite() {
+            heap.push(Reverse((0u32, n as u32)));
+        }
+    }
+    relax(
+        &mut length,
+        &mut heap,
+        grid,
+        |_, _, len| len,
+        |v| !d[v].is_finite(),
+        |u, v| base[v] = base[u],
+    );
+    base.iter()
+        .zip(&length)
+        .map(|(b, l)| {
+            if l.is_finite() {
+                b + slope * l
+            } else {
+                f32::INFINITY
+            }
+        })
+        .collect()
+}
+
 /// Dijkstra's main loop: settles the heap's voxels, entering only those `enter` allows; an
-/// edge from u to v of length `len` costs `edge(u, v, len)`.
+/// edge from u to v of length `len` costs `edge(u, v, len)`; `improved(u, v)` is told each
+/// time v's distance improves through u.
 fn relax(
     dist: &mut [f32],
     heap: &mut BinaryHeap<Reverse<(u32, u32)>>,
     grid: &Grid,
     edge: impl Fn(usize, usize, f32) -> f32,
     enter: impl Fn(usize) -> bool,
+    mut improved: impl FnMut(usize, usize),
 ) {
     let [nx, ny, nz] = grid.dims;
     let nbrs = neighbours_26(grid);
@@ -109,6 +148,7 @@ fn relax(
             let nd = du + edge(u, v, w);
             if nd < dist[v] {
                 dist[v] = nd;
+                improved(u, v);
                 // Non-negative floats order like their bit patterns.
                 heap.push(Reverse((nd.to_bits(), v as u32)));
             }

@@ -12,7 +12,9 @@ mod interp;
 
 pub use carve::{boundary_voxels, carve, carve_with_occluder};
 pub use edt3d::squared_edt_3d;
-pub use geodesic::{dijkstra, dijkstra_with_cost, extend_outward, fast_marching};
+pub use geodesic::{
+    dijkstra, dijkstra_with_cost, extend_from_nearest, extend_outward, fast_marching,
+};
 pub use interp::{gradient, trilinear};
 
 use nalgebra::Point3;

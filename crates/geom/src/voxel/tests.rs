@@ -379,3 +379,45 @@ fn least_costs_match_bellman_ford_and_detour_round_an_expensive_band() {
         d[far]
     );
 }
+
+/// A 5-voxel-thick wall (i = 8..13) across a 20³ grid; D is low in front of it (i ≥ 13) and
+/// high behind it (i < 8), as round a thin wall whose far side the goal is on.
+fn thin_wall_with_unequal_sides() -> (Grid, Vec<f32>) {
+    let g = grid(20);
+    let d: Vec<f32> = (0..g.len())
+        .map(|n| {
+            let [i, _, _] = g.ijk(n);
+            match i {
+                0..=7 => 1.0 + (7 - i) as f32 * 0.01,
+                8..=12 => f32::INFINITY,
+                _ => 0.1 + (i - 13) as f32 * 0.01,
+            }
+        })
+        .collect();
+    (g, d)
+}
+
+#[test]
+fn extending_from_the_nearest_face_makes_a_thin_wall_a_ridge_where_the_min_cuts_through() {
+    let (g, d) = thin_wall_with_unequal_sides();
+    let slope = 2.0;
+    let nearest = extend_from_nearest(&d, &g, slope);
+    let min_cost = extend_outward(&d, &g, slope);
+    for (j, k) in [(3, 4), (10, 10), (17, 15)] {
+        // Brute force: each blocked voxel takes the D of its own face (the plane i = 7 or
+        // i = 13, whichever is nearer; the middle i = 10 settles from the lower index first)
+        // plus slope × the distance to it.
+        for i in 8..=12 {
+            let (face, face_d) = if i - 7 <= 13 - i { (7, 1.0) } else { (13, 0.1) };
+            let want = face_d + slope * (i as f32 - face as f32).abs() * 0.01;
+            let got = nearest[g.idx(i, j, k)];
+            assert!((got - want).abs() < 1e-5, "i = {i}: {got} vs {want}");
+        }
+        // Just inside each face D′ is above the free D beside it: descent leads out on both
+        // sides. The min-cost extension falls below the high side's D there (0.2 < 1.0).
+        assert!(nearest[g.idx(8, j, k)] > d[g.idx(7, j, k)]);
+        assert!(nearest[g.idx(12, j, k)] > d[g.idx(13, j, k)]);
+        assert!(min_cost[g.idx(8, j, k)] < d[g.idx(7, j, k)]);
+        assert_eq!(nearest[g.idx(3, j, k)], d[g.idx(3, j, k)]);
+    }
+}
