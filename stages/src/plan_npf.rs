@@ -103,14 +103,18 @@ pub fn plan_one(
         let rot: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
         ([x[0] as f32, x[1] as f32, x[2] as f32], rot)
     };
+    // The head steers only at a non-zero weight.
+    let repel = head
+        .filter(|_| p.repulsive != 0.0)
+        .map(|h| (h, p.repulsive));
     let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
         let mut gx = gx.map(|v| v as f64);
-        if let (Some(h), true) = (head, p.repulsive != 0.0) {
+        if let Some((h, w)) = repel {
             let (_, g) = h.value_grad(&xf);
             for j in 0..3 {
-                gx[j] += p.repulsive * g[j] as f64;
+                gx[j] += w * g[j] as f64;
             }
         }
         (gx, gr.map(|v| v as f64))
@@ -118,8 +122,8 @@ pub fn plan_one(
     let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let mut v = eval.se3(&xf, &rot).0 as f64;
-        if let (Some(h), true) = (head, p.repulsive != 0.0) {
-            v += p.repulsive * h.value_grad(&xf).0 as f64;
+        if let Some((h, w)) = repel {
+            v += w * h.value_grad(&xf).0 as f64;
         }
         v
     };

@@ -294,9 +294,10 @@ fn escape(
 ) -> Option<Vec<Pose>> {
     let x0 = Vector3::from(from.0);
     let q0 = q_of(&from.1);
+    let directions = lattice_directions();
     let mut candidates: Vec<(Vector3<f64>, UnitQuaternion<f64>)> = Vec::new();
     for &r in &esc.radii {
-        for d in lattice_directions() {
+        for d in &directions {
             candidates.push((x0 + d * r, q0));
         }
     }
