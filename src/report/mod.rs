@@ -10,7 +10,7 @@
 mod figures;
 mod paper;
 
-use std::collections::{BTreeMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -19,10 +19,11 @@ use clap::Args;
 use flow::cli::{Common, Ctx, StoreArg};
 use flow::results::Results;
 use flow::Store;
-use geom::audit::TrialAudit;
+use geom::audit::{Band, TrialAudit};
 use petgraph::graph::NodeIndex;
 use serde::Serialize;
 use stages::audit::{aggregate, AuditJson, MeanStd};
+use stages::fidelity::TrialFidelity;
 
 #[derive(Args, Debug, Clone)]
 pub struct ReportArgs {
@@ -171,6 +172,19 @@ pub struct Row {
     pub nodes: usize,
     /// Trials without a trajectory (refused, no path), with the reason: failures, counted in N.
     pub refusals: Vec<String>,
+    /// How the row's paths run on D (rows whose plans have a fidelity step).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub on_d: Option<OnD>,
+}
+
+/// A row's paths on the navigation function D (`stages::fidelity`), beside the audit.
+#[derive(Debug, Clone, Serialize)]
+pub struct OnD {
+    #[serde(flatten)]
+    pub aggregate: stages::fidelity::FidelityAggregate,
+    /// Of the paths the audit puts in the collide band, the share that entered D's blocked
+    /// voxels: a collision the field's fit made (the rest stayed in D's free set: the hull's).
+    pub collide_entered: Option<f64>,
 }
 
 /// What the figures need besides the rows.
@@ -203,6 +217,8 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
     let mut seen: HashSet<(Key, NodeIndex)> = HashSet::new();
     let mut missing = Vec::new();
     let mut recons = BTreeMap::new();
+    let mut on_d: BTreeMap<Key, Vec<(TrialFidelity, Option<Band>)>> = BTreeMap::new();
+    let fidelity = fidelity_by_plan(ctx, res)?;
     for t in res.targets() {
         if ctx.plan.node(t.node).stage != "audit" {
             continue;
@@ -240,6 +256,16 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             }
         }
         if let Some(p) = res.upstream(t.node, &["plan_npf", "plan_rrt"]) {
+            // The planned paths' figures, so only on the rows that audit those paths.
+            if let Some(f) = fidelity.get(&p).filter(|_| audit.protocol == "planning") {
+                let band: HashMap<usize, Option<Band>> =
+                    audit.trials.iter().map(|t| (t.start_id, t.band)).collect();
+                on_d.entry(key.clone()).or_default().extend(
+                    f.trials
+                        .iter()
+                        .map(|ft| (ft.clone(), band.get(&ft.start_id).copied().flatten())),
+                );
+            }
             if let Some(pf) = res.get(p) {
                 if let Some(v) = pf.record.metrics.get("plan_ms").and_then(|v| v.as_array()) {
                     plan_ms
@@ -322,6 +348,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             grad_q_position: grad_q.get(key).and_then(|g| g.1),
             nodes: nodes[key].len(),
             refusals: a.refusals.clone(),
+            on_d: on_d.get(key).map(|v| on_d_figures(v)),
         });
     }
     Ok(Collected {
@@ -330,6 +357,64 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         missing,
         recons,
     })
+}
+
+/// The fidelity steps among the study's targets, by the plan node they measured.
+fn fidelity_by_plan(
+    ctx: &Ctx,
+    res: &Results,
+) -> Result<HashMap<NodeIndex, stages::fidelity::FidelityJson>> {
+    let mut out = HashMap::new();
+    for t in res.targets() {
+        if ctx.plan.node(t.node).stage != "fidelity" {
+            continue;
+        }
+        let (Some(p), Some(f)) = (
+            res.upstream(t.node, &["plan_npf", "plan_rrt"]),
+            res.get(t.node),
+        ) else {
+            continue;
+        };
+        out.insert(p, stages::artifacts::read_fidelity(&f.files)?);
+    }
+    Ok(out)
+}
+
+fn on_d_figures(v: &[(TrialFidelity, Option<Band>)]) -> OnD {
+    let trials: Vec<TrialFidelity> = v.iter().map(|(t, _)| t.clone()).collect();
+    let collide: Vec<&TrialFidelity> = v
+        .iter()
+        .filter(|(_, b)| *b == Some(Band::Collide))
+        .map(|(t, _)| t)
+        .collect();
+    OnD {
+        aggregate: stages::fidelity::aggregate(&trials),
+        collide_entered: (!collide.is_empty()).then(|| {
+            collide.iter().filter(|t| t.blocked_share > 0.0).count() as f64 / collide.len() as f64
+        }),
+    }
+}
+
+fn on_d_table(rows: &[&Row]) -> String {
+    let mut s = format!("| Scene | Method | Variant | N | Enter D's blocked voxels (%) | Share of a path in them (%) | Climb D > {:.0} cm (%) | Mean climb (cm) | Collide-band paths that entered (%) |\n|---|---|---|---|---|---|---|---|---|\n", stages::fidelity::CLIMB_M * 100.0);
+    for r in rows {
+        let Some(o) = &r.on_d else { continue };
+        let a = &o.aggregate;
+        let _ = writeln!(
+            s,
+            "| {} | {} | {} | {} | {} | {:.1} | {} | {:.1} | {} |",
+            r.scene,
+            method_name(&r.method),
+            r.variant,
+            a.n,
+            pct(a.entered),
+            a.blocked_share * 100.0,
+            pct(a.climbing),
+            a.ascent_m * 100.0,
+            o.collide_entered.map_or("–".to_string(), pct),
+        );
+    }
+    s
 }
 
 const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes,clearance_min_m";
@@ -627,6 +712,12 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
     if !plan.is_empty() {
         md.push_str("## Planning-only protocol (paper Table: planning-only comparison)\n\nPlans audited directly (no executor); RRT* rows pool every seed of the row.\n\n");
         md.push_str(&planning_table(&plan));
+        md.push('\n');
+    }
+    let on_d: Vec<&Row> = plan.iter().copied().filter(|r| r.on_d.is_some()).collect();
+    if !on_d.is_empty() {
+        md.push_str("## The paths on the navigation function\n\nEach planned path against D itself, the training geometry (not the ground truth): a descent that followed D exactly would enter none of D's blocked voxels (the inflated hull, the floor) and never climb D. Sampled every half voxel; a climb is counted on the free stretches only. The last column splits the audit's collide band: a collision on a path that entered the blocked voxels is the distilled field's (its fit left D); one on a path that stayed in D's free set is the hull's (it missed part of the obstacle).\n\n");
+        md.push_str(&on_d_table(&on_d));
         md.push('\n');
     }
     if !c.recons.is_empty() {

@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::audit::AuditJson;
 use crate::execute::ExecutedJson;
+use crate::fidelity::FidelityJson;
 use crate::plan_npf::PlansJson;
 
 /// plan_npf and plan_rrt: per start the status, the dense path and the waypoints.
@@ -17,6 +18,8 @@ pub const PLANS: &str = "plans.json";
 pub const EXECUTED: &str = "executed.json";
 /// audit: per trial and aggregated figures.
 pub const AUDIT: &str = "audit.json";
+/// fidelity: per plan, how its path runs on D.
+pub const FIDELITY: &str = "fidelity.json";
 /// recon: the reconstruction's figures against the ground truth.
 pub const RECON: &str = "recon.json";
 /// navfn: D on the grid (f32, −1 where blocked or unreachable).
@@ -49,6 +52,13 @@ pub fn read_audit(input: &InputFiles) -> Result<AuditJson> {
 }
 pub fn write_audit(ctx: &StageCtx, audit: &AuditJson) -> Result<()> {
     ctx.write_json(AUDIT, audit)
+}
+
+pub fn read_fidelity(input: &InputFiles) -> Result<FidelityJson> {
+    read_json(input, FIDELITY)
+}
+pub fn write_fidelity(ctx: &StageCtx, fidelity: &FidelityJson) -> Result<()> {
+    ctx.write_json(FIDELITY, fidelity)
 }
 
 pub fn read_train_report(input: &InputFiles) -> Result<field::train::TrainReport> {

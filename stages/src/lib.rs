@@ -6,6 +6,7 @@ pub mod audit;
 pub mod common;
 pub mod distill;
 pub mod execute;
+pub mod fidelity;
 pub mod fields2d;
 pub mod grasp;
 pub mod hull;
@@ -38,6 +39,7 @@ pub fn registry() -> flow::Registry {
         .add(plan_npf::PlanNpf)
         .add(execute::Execute)
         .add(audit::Audit)
+        .add(fidelity::Fidelity)
         .add(rrt::GtGeometry)
         .add(rrt::PlanRrt)
         .add(recon::Recon);

@@ -421,3 +421,62 @@ fn extending_from_the_nearest_face_makes_a_thin_wall_a_ridge_where_the_min_cuts_
         assert_eq!(nearest[g.idx(3, j, k)], d[g.idx(3, j, k)]);
     }
 }
+
+/// D = the distance to (0.2, 0.2, 0.2) on a 40³ grid of 1 cm voxels, blocked (−1) in the box
+/// of voxels i in 25..35, j and k in 15..25.
+fn radial_d_with_a_box() -> (Grid, Vec<f32>) {
+    let g = grid(40);
+    let c = Point3::new(0.2, 0.2, 0.2);
+    let d = (0..g.len())
+        .map(|n| {
+            let [i, j, k] = g.ijk(n);
+            if (25..35).contains(&i) && (15..25).contains(&j) && (15..25).contains(&k) {
+                -1.0
+            } else {
+                (g.centre(i, j, k) - c).norm() as f32
+            }
+        })
+        .collect();
+    (g, d)
+}
+
+#[test]
+fn a_path_straight_down_d_climbs_nothing_and_one_straight_up_climbs_its_length() {
+    let (g, d) = radial_d_with_a_box();
+    // Along −y from (0.2, 0.35, 0.2) to 2 cm from the goal: clear of the box (j < 15 is not
+    // crossed; the box spans y 0.145–0.245 only for x ≥ 0.245).
+    let down = [Point3::new(0.2, 0.35, 0.2), Point3::new(0.2, 0.22, 0.2)];
+    let r = path_on_d(&d, &g, &down);
+    assert_eq!(r.blocked_share, 0.0);
+    assert!(r.ascent < 1e-3, "ascent {}", r.ascent);
+    assert!((r.d_first.unwrap() - 0.15).abs() < 2e-3 && (r.d_last.unwrap() - 0.02).abs() < 2e-3);
+    let up: Vec<Point3<f64>> = down.iter().rev().copied().collect();
+    let r = path_on_d(&d, &g, &up);
+    assert!((r.ascent - 0.13).abs() < 2e-3, "ascent {}", r.ascent);
+}
+
+#[test]
+fn a_path_through_the_blocked_box_spends_the_share_of_its_length_inside_it() {
+    let (g, d) = radial_d_with_a_box();
+    // Along +x at the box's middle (y = z = 0.195), from x = 0.05 to 0.38: the box's voxels
+    // cover x in [0.245, 0.345), 10 cm of 33.
+    let path = [
+        Point3::new(0.05, 0.195, 0.195),
+        Point3::new(0.38, 0.195, 0.195),
+    ];
+    let r = path_on_d(&d, &g, &path);
+    let want = 0.10 / 0.33;
+    assert!(
+        (r.blocked_share - want).abs() < 0.02,
+        "{} vs {want}",
+        r.blocked_share
+    );
+    // Climbing D before the box and after it counts, the jump across it does not. Next to the
+    // box D is its free voxel's own value (a trilinear corner is blocked), so the climb ends at
+    // the last free centre before it (x = 0.24, D ≈ 0.040, from D ≈ 0.007 at x = 0.2) and
+    // restarts at the first after it (x = 0.35, D ≈ 0.150, up to 0.180 at x = 0.38): 0.063.
+    assert!((r.ascent - 0.063).abs() < 0.003, "ascent {}", r.ascent);
+    // A point outside the grid is not a sample.
+    let out = [Point3::new(-0.5, 0.2, 0.2), Point3::new(-0.4, 0.2, 0.2)];
+    assert_eq!(path_on_d(&d, &g, &out).samples, 0);
+}
