@@ -42,6 +42,11 @@ pub struct DistillConfig {
     /// bowl and went on into the obstacle).
     pub band_fraction: f32,
     pub band_m: f32,
+    /// Fraction of each batch drawn from the free voxels within `band_m` of the inflated hull,
+    /// the band's free side, where the fit cuts corners into the margin (beyond the paper;
+    /// absent in the params when 0, so keys made before it still hold).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub near_fraction: f32,
     /// How steeply the extended navigation function D′ rises into the blocked voxels (per metre
     /// of path): steep enough that its gradient there leans outwards, shallow enough that it
     /// still runs along D beside the obstacle, so descent slides out and on.
@@ -75,6 +80,10 @@ pub enum Extension {
     /// face rises into its obstacle, so a thin wall is a ridge.
     NearestFace,
 }
+fn is_zero(w: &f32) -> bool {
+    *w == 0.0
+}
+
 impl Extension {
     pub fn is_min_cost(&self) -> bool {
         *self == Extension::MinCost
@@ -94,6 +103,7 @@ impl DistillConfig {
         for (name, f) in [
             ("hard_fraction", self.hard_fraction),
             ("band_fraction", self.band_fraction),
+            ("near_fraction", self.near_fraction),
         ] {
             if !(0.0..=1.0).contains(&f) {
                 anyhow::bail!("distill: {name} must be in [0, 1], got {f}");
@@ -144,6 +154,7 @@ impl Default for DistillConfig {
             hard_fraction: 0.5,
             band_fraction: 0.3,
             band_m: 0.1,
+            near_fraction: 0.0,
             extension_slope: 2.0,
             extension: Extension::MinCost,
             lr: 5e-4,
@@ -226,8 +237,17 @@ impl NavField {
 
     /// The centres of the blocked voxels within `band_m` of the free set.
     pub fn band(&self, band_m: f32) -> Vec<[f32; 3]> {
+        self.centres(|n| self.to_free[n] > 0.0 && self.to_free[n] <= band_m)
+    }
+
+    /// The centres of the reachable voxels within `band_m` of the inflated hull.
+    pub fn near(&self, band_m: f32) -> Vec<[f32; 3]> {
+        self.centres(|n| self.d[n].is_finite() && self.to_blocked[n] <= band_m)
+    }
+
+    fn centres(&self, keep: impl Fn(usize) -> bool) -> Vec<[f32; 3]> {
         (0..self.grid.len())
-            .filter(|&n| self.to_free[n] > 0.0 && self.to_free[n] <= band_m)
+            .filter(|&n| keep(n))
             .map(|n| {
                 let [i, j, k] = self.grid.ijk(n);
                 let c = self.grid.centre(i, j, k);
@@ -431,12 +451,15 @@ impl Validation {
     }
 }
 
-/// One step's poses: from the band with probability `band_fraction`, else from the hard pool
-/// with probability `hard_fraction` after the first round, otherwise from every free voxel.
+/// One step's poses: from the band with probability `band_fraction`, else from the band's free
+/// side with probability `near_fraction`, else from the hard pool with probability
+/// `hard_fraction` after the first round, otherwise from every free voxel.
+#[allow(clippy::too_many_arguments)]
 fn draw_batch(
     nav: &NavField,
     hard: &[[f32; 3]],
     band: &[[f32; 3]],
+    near: &[[f32; 3]],
     round: usize,
     model: &Model,
     cfg: &DistillConfig,
@@ -448,6 +471,12 @@ fn draw_batch(
         guard += 1;
         let pool = if (rng.uniform() as f32) < cfg.band_fraction && !band.is_empty() {
             band
+        // No draw at near_fraction 0, so that the stream (and every earlier result) holds.
+        } else if cfg.near_fraction > 0.0
+            && (rng.uniform() as f32) < cfg.near_fraction
+            && !near.is_empty()
+        {
+            near
         } else if (rng.uniform() as f32) < cfg.hard_fraction && round > 0 {
             hard
         } else {
@@ -612,11 +641,12 @@ pub fn distill(
     let mut opt = Adam::new(cfg.lr, &model.ps.mats);
     let mut hard: Vec<[f32; 3]> = nav.free.clone();
     let band = nav.band(cfg.band_m);
+    let near = nav.near(cfg.band_m);
     let total = cfg.rounds * cfg.steps_per_round;
     for round in 0..cfg.rounds {
         let mut sums = [0f64; TERMS.len()];
         for step in 0..cfg.steps_per_round {
-            let batch = draw_batch(nav, &hard, &band, round, model, cfg, &mut rng)?;
+            let batch = draw_batch(nav, &hard, &band, &near, round, model, cfg, &mut rng)?;
             let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
             let rots: Vec<[[f32; 3]; 3]> = batch.iter().map(|p| p.1).collect();
             let mut t = Tape::new();
@@ -703,7 +733,7 @@ mod tests {
     }
 
     #[test]
-    fn the_band_holds_the_blocked_voxels_within_its_width_of_the_free_set() {
+    fn the_band_and_its_free_side_hold_the_voxels_within_its_width_of_the_wall() {
         let nav = half_blocked();
         let band = nav.band(0.03);
         // Blocked columns i = 7, 8, 9 lie within 3 cm of the free column i = 10.
@@ -714,6 +744,13 @@ mod tests {
         );
         assert!((nav.to_free[nav.grid.idx(9, 5, 5)] - 0.01).abs() < 1e-6);
         assert!((nav.to_blocked[nav.grid.idx(12, 5, 5)] - 0.03).abs() < 1e-6);
+        // Its free side: the reachable columns i = 10, 11, 12, within 3 cm of the wall.
+        let near = nav.near(0.03);
+        assert_eq!(near.len(), 3 * 20 * 20);
+        assert!(
+            near.iter().all(|p| (0.095..0.125).contains(&p[0])),
+            "{near:?}"
+        );
     }
 
     #[test]
