@@ -54,11 +54,13 @@ fn the_ci_reports_figures_have_axes_keys_and_colour_bars_in_svg_and_png() {
     for text in ["x (m)", "y (m)", "D (m)", "φ (2nd–98th percentile)"] {
         assert!(p.contains(text), "potential_ci.svg lacks `{text}`");
     }
-    // The nav field's rows say how their paths ran on D (the ci study has a fidelity step).
+    // The fields' planning rows say how their paths ran on D (the ci study has fidelity steps
+    // on both fields' plans), and the executed rows do not (their paths are not the plans').
     assert!(
         md.contains("## The paths on the navigation function")
-            && md.contains("| ci | NPF SE(3) + nav. function | clean | 3 |"),
-        "README.md lacks the nav field's paths on D"
+            && md.contains("| ci | NPF SE(3) + nav. function | clean | 3 |")
+            && md.contains("| ci | NPF SE(3), image only | clean | 3 |"),
+        "README.md lacks the fields' paths on D"
     );
     let jsonl = std::fs::read_to_string(out.join("results.jsonl")).unwrap();
     let rows: Vec<serde_json::Value> = jsonl
@@ -66,11 +68,11 @@ fn the_ci_reports_figures_have_axes_keys_and_colour_bars_in_svg_and_png() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     for r in &rows {
-        let on_d = r["method"] == "npf_nav" && r["protocol"] == "planning";
+        let on_d = r["method"].as_str().unwrap().starts_with("npf") && r["protocol"] == "planning";
         assert_eq!(
             r.get("on_d").is_some(),
             on_d,
-            "on_d on the nav field's planning rows only: {r}"
+            "on_d on the fields' planning rows only: {r}"
         );
         if on_d {
             let e = r["on_d"]["entered"].as_f64().unwrap();
