@@ -1,6 +1,6 @@
 //! `npf`: the thin binary. It registers the stages, installs the Ctrl-C handler and hands the
 //! runner's commands to `flow` (with its name and environment variables);
-//! the few commands of its own (`report`, `plan`, `field`, `bench`, `ur10`, `capture`) are in
+//! the few commands of its own (`report`, `plan`, `field`, `bench`, `ur10`, `capture`, `view`) are in
 //! their own modules.
 
 mod bench;
@@ -8,6 +8,7 @@ mod capture;
 mod query;
 mod report;
 mod ur10;
+mod view;
 
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
@@ -50,6 +51,9 @@ enum Cmd {
     /// Capture folders (phones, ns-process-data): what one holds and its problems.
     #[command(subcommand)]
     Capture(capture::CaptureCmd),
+    /// A 3D recording (Rerun `.rrd`) of a study or a node: objects, cameras, hull, D and φ,
+    /// paths, the arm over time.
+    View(view::ViewArgs),
 }
 
 fn main() {
@@ -77,6 +81,7 @@ fn main() {
         Cmd::Bench(b) => bench::run(b),
         Cmd::Ur10(c) => ur10::run(c),
         Cmd::Capture(c) => capture::run(c),
+        Cmd::View(a) => view::run(a, &registry),
     };
     match result {
         Ok(code) => std::process::exit(code),

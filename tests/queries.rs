@@ -6,7 +6,7 @@ use std::sync::OnceLock;
 
 mod common;
 
-use common::{npf, npf_ok};
+use common::{npf, npf_ok, output_path};
 
 /// A copy of the project with `ci`'s planning nodes computed (once for all tests here).
 fn project() -> &'static Path {
@@ -20,17 +20,6 @@ fn project() -> &'static Path {
 
 fn stdout_of(dir: &Path, args: &[&str]) -> String {
     String::from_utf8(npf_ok(dir, args).stdout).unwrap()
-}
-
-/// The path of output `rel` of `node` (from `npf show --path`).
-fn output_path(dir: &Path, node: &str, rel: &str) -> PathBuf {
-    let listing = stdout_of(dir, &["show", node, "--path"]);
-    let line = listing
-        .lines()
-        .find(|l| l.split_whitespace().next() == Some(rel))
-        .unwrap_or_else(|| panic!("{node} has no {rel}: {listing}"));
-    // `show` prints paths as the store names them (relative to the project when it is).
-    dir.join(line.split_whitespace().nth(1).unwrap())
 }
 
 fn read_json(p: &Path) -> serde_json::Value {

@@ -7,7 +7,7 @@
 //! the records' `metrics`, outside every hash; and it spans a whole study, whose nodes a stage
 //! cannot see. It is cheap (seconds) and remade from the store each time.
 
-mod figures;
+pub(crate) mod figures;
 mod paper;
 
 use std::collections::{BTreeMap, HashMap, HashSet};

@@ -51,3 +51,14 @@ pub fn npf_ok(dir: &Path, args: &[&str]) -> std::process::Output {
     );
     out
 }
+
+/// The path of output `rel` of `node` (from `npf show --path`).
+pub fn output_path(dir: &Path, node: &str, rel: &str) -> PathBuf {
+    let listing = String::from_utf8(npf_ok(dir, &["show", node, "--path"]).stdout).unwrap();
+    let line = listing
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(rel))
+        .unwrap_or_else(|| panic!("{node} has no {rel}: {listing}"));
+    // `show` prints paths as the store names them (relative to the project when it is).
+    dir.join(line.split_whitespace().nth(1).unwrap())
+}

@@ -7,7 +7,7 @@
 
 mod ablation;
 mod losses;
-mod plot;
+pub(crate) mod plot;
 mod potential;
 mod trajectories;
 

@@ -79,13 +79,18 @@ pub fn rgb(c: [u8; 3]) -> RGBColor {
 
 /// The method colours of the paper's figures: ours green, image-only orange, RRT* blue/purple.
 pub fn method_colour(m: &str) -> RGBColor {
-    rgb(match m {
+    rgb(method_rgb(m))
+}
+
+/// The method's colour as bytes (also the 3D recordings' colour of its paths).
+pub fn method_rgb(m: &str) -> [u8; 3] {
+    match m {
         "npf_nav" => [30, 150, 60],
         "npf_img" => [240, 140, 20],
         "rrt_recon" => [40, 90, 220],
         "rrt_gt" => [150, 60, 180],
         _ => [0, 0, 0],
-    })
+    }
 }
 
 /// Ten distinct colours for curves that have no meaning of their own (loss terms).
