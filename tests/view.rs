@@ -100,6 +100,24 @@ fn the_ci_recording_holds_what_its_artifacts_hold() {
     assert_eq!(cams("Pinhole", None), frames);
     assert_eq!(cams("Image", Some("image")), frames);
     assert_eq!(cams("SegmentationImage", Some("instances")), frames);
+    // Each masks node's masks under the same cameras, one per view.
+    let masks = nodes_of(&lines, "masks");
+    let under: BTreeSet<&str> = lines
+        .iter()
+        .filter(|l| l.parts[2] == render && l.parts.get(5).map(String::as_str) == Some("masks"))
+        .inspect(|l| assert_eq!(l.kind, "SegmentationImage"))
+        .map(|l| l.parts[6].as_str())
+        .collect();
+    assert!(
+        masks.is_empty(),
+        "masks are listed under the cameras, not their own node"
+    );
+    assert!(!under.is_empty(), "the ci study has masks nodes");
+    assert_eq!(
+        cams("SegmentationImage", Some("masks")),
+        frames * under.len(),
+        "one mask image per view and masks node"
+    );
 
     // A point per occupied hull voxel, counted from hull.npy itself.
     for hull in nodes_of(&lines, "hull") {

@@ -64,10 +64,16 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
             "scene" => objects(&mut out, scene, bodies),
             "render" | "import" => views(&mut out, &Views::read(files)?).with_context(what)?,
             "masks" => {
-                let Some(v) = res.input(ix, "views").and_then(|n| res.get(n)) else {
+                let Some(vix) = res.input(ix, "views") else {
                     continue;
                 };
-                masks(&mut out, &Views::read(&v.files)?, files).with_context(what)?
+                let Some(v) = res.get(vix) else {
+                    continue;
+                };
+                // Under the views' cameras, so that the viewer draws them in the frusta.
+                let views = res.plan.node(vix);
+                out.base = vec![scene.name.clone(), views.stage.clone(), views.name.clone()];
+                masks(&mut out, &Views::read(&v.files)?, files, &node.name).with_context(what)?
             }
             "grasp" => {
                 let g = stages::grasp::read_grasp(files)?;
@@ -230,8 +236,9 @@ fn views(out: &mut Out, v: &Views) -> Result<()> {
     Ok(())
 }
 
-/// The masks of each view as one segmentation image: object k (in objects.json order) is k + 1.
-fn masks(out: &mut Out, v: &Views, files: &flow::InputFiles) -> Result<()> {
+/// The masks of each view as one segmentation image at `cameras/VIEW/masks/NODE` (object k of
+/// objects.json is class k + 1).
+fn masks(out: &mut Out, v: &Views, files: &flow::InputFiles, node: &str) -> Result<()> {
     for name in &v.names {
         let m = stages::common::read_masks(files, name, &v.objects.objects)?;
         let Some((w, h, _)) = m.values().next() else {
@@ -249,7 +256,7 @@ fn masks(out: &mut Out, v: &Views, files: &flow::InputFiles) -> Result<()> {
             }
         }
         out.push(
-            &[name],
+            &["cameras", name, "masks", node],
             Item::Segmentation {
                 size: [w as u32, h as u32],
                 data,

@@ -24,7 +24,8 @@ pub struct ViewArgs {
     /// feature: `cargo build --release --features view`).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Print the entities the recording holds (path, kind, size), one per line, and write nothing.
+    /// Print the entities the recording holds (path, kind, size), one per line; nothing is
+    /// written unless `--out` is given too.
     #[arg(long)]
     pub list: bool,
     #[command(flatten)]
@@ -151,7 +152,9 @@ pub fn run(a: ViewArgs, registry: &Registry) -> Result<i32> {
                 e.item.count()
             );
         }
-        return Ok(0);
+        if a.out.is_none() {
+            return Ok(0);
+        }
     }
     let out = a
         .out
