@@ -210,12 +210,19 @@ fn the_ci_recording_holds_what_its_artifacts_hold() {
 }
 
 #[test]
-fn a_recording_without_the_view_feature_is_refused_by_name_and_so_is_an_unknown_target() {
+fn an_unknown_target_an_uncomputed_study_and_a_recording_without_the_view_feature_are_refused_by_name(
+) {
     let dir = common::copy_project("view_refusals");
     let out = npf(&dir, &["view", "no_such_study"]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(err.contains("neither a study nor a node"), "{err}");
+    // Nothing computed yet: refused, not an empty recording.
+    let out = npf(&dir, &["view", "ci", "--list"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(err.contains("nothing of `ci` is computed"), "{err}");
+    npf_ok(&dir, &["run", "ci", "--only", "scene", "--no-report"]);
     if !cfg!(feature = "view") {
         let out = npf(&dir, &["view", "ci", "--out", "ci.rrd"]);
         let err = String::from_utf8_lossy(&out.stderr);

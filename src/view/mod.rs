@@ -132,6 +132,13 @@ pub fn run(a: ViewArgs, registry: &Registry) -> Result<i32> {
     };
     let res = Results::of_nodes(&ctx.plan, &store, &lock, &roots);
     let rec = gather::recording(&res, &ctx.plan.closure(&roots))?;
+    if rec.entities.is_empty() {
+        anyhow::bail!(
+            "nothing of `{}` is computed in this store (run `npf run {}` first, or pass its --store)",
+            a.target,
+            a.target
+        );
+    }
     if !rec.missing.is_empty() {
         eprintln!(
             "warning: {} node(s) of `{}` are not computed and are left out (run it first): {}",
