@@ -8,12 +8,13 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 use flow::results::Results;
 use geom::scene::{Body, Role, Scene};
+use geom::voxel::{boundary_voxels, Grid, Outside};
 use nalgebra::{Point3, UnitQuaternion};
 use petgraph::graph::NodeIndex;
 use stages::common::Views;
 
 use super::{Entity, Instant, Item, Recording, Rgba};
-use crate::report::figures::plot::method_rgb;
+use crate::report::figures::plot::{self, method_rgb, percentile_span};
 
 /// The voxel slices' spacing (m) for φ and ρ̂ (D's slice is on navfn's own grid).
 const SLICE_STEP: f64 = 0.02;
@@ -266,7 +267,7 @@ fn masks(out: &mut Out, v: &Views, files: &flow::InputFiles, node: &str) -> Resu
     Ok(())
 }
 
-fn voxels(grid: &geom::voxel::Grid, v: &[u8], keep: impl Fn(u8) -> bool) -> Vec<[f64; 3]> {
+fn voxels(grid: &Grid, v: &[u8], keep: impl Fn(u8) -> bool) -> Vec<[f64; 3]> {
     (0..grid.len())
         .filter(|&n| keep(v[n]))
         .map(|n| {
@@ -276,41 +277,27 @@ fn voxels(grid: &geom::voxel::Grid, v: &[u8], keep: impl Fn(u8) -> bool) -> Vec<
         .collect()
 }
 
-/// The blocked voxels (status 0) with a free 6-neighbour: the inflated hull's surface, which is
-/// what a viewer can show (the blocked set itself is mostly unseen interior).
-fn blocked_surface(grid: &geom::voxel::Grid, status: &[u8]) -> Vec<[f64; 3]> {
-    let [nx, ny, nz] = grid.dims;
-    let free = |i: usize, j: usize, k: usize| status[grid.idx(i, j, k)] != 0;
-    (0..grid.len())
-        .filter(|&n| status[n] == 0)
-        .filter(|&n| {
-            let [i, j, k] = grid.ijk(n);
-            (i > 0 && free(i - 1, j, k))
-                || (i + 1 < nx && free(i + 1, j, k))
-                || (j > 0 && free(i, j - 1, k))
-                || (j + 1 < ny && free(i, j + 1, k))
-                || (k > 0 && free(i, j, k - 1))
-                || (k + 1 < nz && free(i, j, k + 1))
-        })
-        .map(|n| {
-            let [i, j, k] = grid.ijk(n);
-            grid.centre(i, j, k).coords.into()
-        })
+/// The blocked voxels (status 0) with a free 6-neighbour inside the grid: the inflated hull's
+/// surface, which is what a viewer can show (the blocked set itself is mostly unseen interior).
+fn blocked_surface(grid: &Grid, status: &[u8]) -> Vec<[f64; 3]> {
+    let blocked: Vec<bool> = status.iter().map(|&s| s == 0).collect();
+    boundary_voxels(grid, &blocked, Outside::Occupied)
+        .into_iter()
+        .map(|[i, j, k]| grid.centre(i, j, k).coords.into())
         .collect()
 }
 
-/// A colour ramp (dark blue → yellow) for t in 0..1.
+/// The reports' colour ramp for the field slices (viridis' stops), t in [0, 1].
 fn ramp(t: f64) -> Rgba {
-    let t = t.clamp(0.0, 1.0);
-    let lerp = |a: f64, b: f64| (a + (b - a) * t) as u8;
-    [lerp(40.0, 250.0), lerp(30.0, 230.0), lerp(120.0, 40.0), 255]
+    let c = plot::ramp(t);
+    [c.0, c.1, c.2, 255]
 }
 
 /// navfn's blocked voxels (the inflated hull) and D on the horizontal slice through x*.
 fn navfn(out: &mut Out, files: &flow::InputFiles) -> Result<()> {
-    let nav: stages::navfn::NavfnJson = serde_json::from_str(&files.read_string("navfn.json")?)?;
+    let (nav, d) = stages::artifacts::read_navfn(files)?;
     let grid = &nav.grid;
-    let (_, status) = geom::io::decode_npy_u8(&files.read("free.npy")?, "free.npy", 3)?;
+    let status = stages::artifacts::read_navfn_status(files, grid)?;
     out.push(
         &["blocked_surface"],
         points(
@@ -319,13 +306,13 @@ fn navfn(out: &mut Out, files: &flow::InputFiles) -> Result<()> {
             (grid.voxel / 2.0) as f32,
         ),
     );
-    let (dims, d) = stages::artifacts::read_navfn(files)?;
+    let dims = grid.dims;
     let k = nav.goal_voxel[2];
     let dmax = nav.max_distance.max(1e-6) as f64;
     let (mut pts, mut colours) = (Vec::new(), Vec::new());
     for i in 0..dims[0] {
         for j in 0..dims[1] {
-            let v = d[(i * dims[1] + j) * dims[2] + k];
+            let v = d[grid.idx(i, j, k)];
             if v >= 0.0 {
                 pts.push(f32x3(grid.centre(i, j, k).coords.into()));
                 colours.push(ramp(v as f64 / dmax));
@@ -375,10 +362,8 @@ fn field_slices(out: &mut Out, scene: &Scene, files: &flow::InputFiles) -> Resul
 
 /// Points coloured from the values' 2nd to 98th percentile.
 fn heat(xs: &[[f32; 3]], v: &[f64]) -> Item {
-    let mut sorted: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
-    sorted.sort_by(f64::total_cmp);
-    let at = |q: usize| sorted.get(sorted.len() * q / 100).copied().unwrap_or(0.0);
-    let (lo, hi) = (at(2), at(98).max(at(2) + 1e-9));
+    let (lo, hi) = percentile_span(v.iter().copied()).unwrap_or((0.0, 0.0));
+    let hi = hi.max(lo + 1e-9);
     Item::Points {
         points: xs.to_vec(),
         colours: v.iter().map(|&x| ramp((x - lo) / (hi - lo))).collect(),

@@ -4,12 +4,14 @@
 
 use anyhow::{Context, Result};
 use flow::{InputFiles, StageCtx};
+use geom::voxel::Grid;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 use crate::audit::AuditJson;
 use crate::execute::ExecutedJson;
 use crate::fidelity::FidelityJson;
+use crate::navfn::NavfnJson;
 use crate::plan_npf::PlansJson;
 
 /// plan_npf and plan_rrt: per start the status, the dense path and the waypoints.
@@ -24,6 +26,10 @@ pub const FIDELITY: &str = "fidelity.json";
 pub const RECON: &str = "recon.json";
 /// navfn: D on the grid (f32, −1 where blocked or unreachable).
 pub const NAVFN: &str = "navfn.npy";
+/// navfn: the voxel status (u8: 0 blocked, 1 free and reachable, 2 free but unreachable).
+pub const NAVFN_STATUS: &str = "free.npy";
+/// navfn: the grid, the goal voxel and counts.
+pub const NAVFN_JSON: &str = "navfn.json";
 /// train: loss curves, validation PSNR and gradient alignment.
 pub const TRAIN_REPORT: &str = "train.json";
 
@@ -103,11 +109,38 @@ pub fn write_recon(ctx: &StageCtx, recon: &ReconJson) -> Result<()> {
     ctx.write_json(RECON, recon)
 }
 
-/// D on the navigation function's grid: dims and values.
-pub fn read_navfn(input: &InputFiles) -> Result<(Vec<usize>, Vec<f32>)> {
-    geom::io::decode_npy_f32(
+/// The navigation function: its figures (with the grid) and D on the grid, index
+/// `grid.idx(i, j, k)`; a D of another shape than the grid's is refused by name.
+pub fn read_navfn(input: &InputFiles) -> Result<(NavfnJson, Vec<f32>)> {
+    let meta: NavfnJson = read_json(input, NAVFN_JSON)?;
+    let (dims, d) = geom::io::decode_npy_f32(
         &input.read(NAVFN)?,
         &format!("{}: {NAVFN}", input.node_name),
         3,
-    )
+    )?;
+    check_dims(input, NAVFN, &dims, &meta.grid)?;
+    Ok((meta, d))
+}
+
+/// navfn's voxel status on `grid` (`free.npy`: 0 blocked, 1 free and reachable, 2 free but
+/// unreachable).
+pub fn read_navfn_status(input: &InputFiles, grid: &Grid) -> Result<Vec<u8>> {
+    let (dims, status) = geom::io::decode_npy_u8(
+        &input.read(NAVFN_STATUS)?,
+        &format!("{}: {NAVFN_STATUS}", input.node_name),
+        3,
+    )?;
+    check_dims(input, NAVFN_STATUS, &dims, grid)?;
+    Ok(status)
+}
+
+fn check_dims(input: &InputFiles, rel: &str, dims: &[usize], grid: &Grid) -> Result<()> {
+    if dims != grid.dims {
+        anyhow::bail!(
+            "{}: {rel} is {dims:?} for a {:?} grid",
+            input.node_name,
+            grid.dims
+        );
+    }
+    Ok(())
 }

@@ -5,7 +5,7 @@
 //! repulsive head ρ̂ on the navfn's blocked voxels: `clearance.safetensors` (`rho.L.weight`,
 //! `rho.L.bias`) and `clearance.json` (config, centre, and how well it predicts clearance).
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use field::clearance::{ClearanceConfig, ClearanceReport};
 use field::distill::{distill, DistillConfig, NavField};
 use flow::{file, optional, Output, StageCtx, TypedStage};
@@ -55,9 +55,7 @@ impl TypedStage for Distill {
     fn run(&self, p: &DistillParams, ctx: &mut StageCtx) -> Result<()> {
         let mut model = load_model(ctx.input("model")?)?;
         let nav_in = ctx.input("navfn")?;
-        let meta: crate::navfn::NavfnJson =
-            serde_json::from_str(&nav_in.read_string("navfn.json")?)?;
-        let (_, d) = crate::artifacts::read_navfn(nav_in)?;
+        let (meta, d) = crate::artifacts::read_navfn(nav_in)?;
         let nav = NavField::new(
             meta.grid.clone(),
             &d,
@@ -66,14 +64,7 @@ impl TypedStage for Distill {
         )?;
         // The clearance head's obstacles: navfn's blocked voxels (status 0 in free.npy).
         let blocked = if p.clearance.enabled {
-            let (dims, status) = geom::io::decode_npy_u8(&nav_in.read("free.npy")?, "free.npy", 3)?;
-            if dims != meta.grid.dims {
-                bail!(
-                    "{}: free.npy is {dims:?} for a {:?} grid",
-                    nav_in.node_name,
-                    meta.grid.dims
-                );
-            }
+            let status = crate::artifacts::read_navfn_status(nav_in, &meta.grid)?;
             Some(status.iter().map(|&s| s == 0).collect::<Vec<bool>>())
         } else {
             None

@@ -89,18 +89,8 @@ impl TypedStage for Fidelity {
         }
         let plans = artifacts::read_plans(input)?;
         let nav_in = ctx.input("navfn")?;
-        let meta: crate::navfn::NavfnJson =
-            serde_json::from_str(&nav_in.read_string("navfn.json")?)?;
-        let (dims, d) = artifacts::read_navfn(nav_in)?;
+        let (meta, d) = artifacts::read_navfn(nav_in)?;
         let grid: Grid = meta.grid;
-        if dims != grid.dims {
-            bail!(
-                "{}: {} is {dims:?} for a {:?} grid",
-                nav_in.node_name,
-                artifacts::NAVFN,
-                grid.dims
-            );
-        }
         let trials: Vec<TrialFidelity> = plans
             .plans
             .iter()

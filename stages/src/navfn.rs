@@ -94,8 +94,8 @@ impl TypedStage for Navfn {
     const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene"];
     const OUTPUTS: &'static [Output] = &[
         file(crate::artifacts::NAVFN),
-        file("free.npy"),
-        file("navfn.json"),
+        file(crate::artifacts::NAVFN_STATUS),
+        file(crate::artifacts::NAVFN_JSON),
     ];
 
     fn validate(&self, p: &NavfnParams) -> Result<()> {
@@ -194,9 +194,12 @@ impl TypedStage for Navfn {
             free.iter().filter(|f| **f).count()
         );
         write_npy_f32(ctx, crate::artifacts::NAVFN, &grid.dims, &marked)?;
-        ctx.write("free.npy", &geom::io::encode_npy_u8(&grid.dims, &status)?)?;
+        ctx.write(
+            crate::artifacts::NAVFN_STATUS,
+            &geom::io::encode_npy_u8(&grid.dims, &status)?,
+        )?;
         ctx.write_json(
-            "navfn.json",
+            crate::artifacts::NAVFN_JSON,
             &NavfnJson {
                 free_voxels: free.iter().filter(|f| **f).count(),
                 reachable_voxels: reach,

@@ -177,14 +177,15 @@ impl TypedStage for Recon {
                 u8::from(occ[n] && c.z >= p.table_clearance && !on_goal(&c))
             })
             .collect();
-        let surface: Vec<[f64; 3]> = geom::voxel::boundary_voxels(&grid, &occ)
-            .into_iter()
-            .filter(|&[i, j, k]| occupancy[grid.idx(i, j, k)] == 1)
-            .map(|[i, j, k]| {
-                let c = grid.centre(i, j, k);
-                [c.x, c.y, c.z]
-            })
-            .collect();
+        let surface: Vec<[f64; 3]> =
+            geom::voxel::boundary_voxels(&grid, &occ, geom::voxel::Outside::Free)
+                .into_iter()
+                .filter(|&[i, j, k]| occupancy[grid.idx(i, j, k)] == 1)
+                .map(|[i, j, k]| {
+                    let c = grid.centre(i, j, k);
+                    [c.x, c.y, c.z]
+                })
+                .collect();
         if surface.is_empty() {
             let dense = occ.iter().filter(|o| **o).count();
             let kept = occupancy.iter().filter(|o| **o == 1).count();

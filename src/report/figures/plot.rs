@@ -82,6 +82,15 @@ pub fn method_colour(m: &str) -> RGBColor {
     rgb(method_rgb(m))
 }
 
+/// The 2nd and 98th percentiles of the finite values (None when there are none): the colour
+/// range of a field slice, so that a few extreme values do not wash it out.
+pub fn percentile_span(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
+    let mut sorted: Vec<f64> = values.filter(|v| v.is_finite()).collect();
+    sorted.sort_by(f64::total_cmp);
+    let at = |q: usize| sorted.get(sorted.len() * q / 100).copied();
+    Some((at(2)?, at(98)?))
+}
+
 /// The method's colour as bytes (also the 3D recordings' colour of its paths).
 pub fn method_rgb(m: &str) -> [u8; 3] {
     match m {

@@ -168,9 +168,9 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
         return Ok(None);
     };
     let model = stages::train::load_model(&mf.files)?;
-    let nav: stages::navfn::NavfnJson = serde_json::from_str(&nf.files.read_string("navfn.json")?)?;
-    let (dims, d) = stages::artifacts::read_navfn(&nf.files)?;
+    let (nav, d) = stages::artifacts::read_navfn(&nf.files)?;
     let grid = &nav.grid;
+    let dims = grid.dims;
     let k = nav.goal_voxel[2];
     let z = grid.centre(0, 0, k).z;
     let r = model.grasp.rot;
@@ -185,16 +185,11 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
             let (v, g, _) = eval.se3(&[p.x as f32, p.y as f32, p.z as f32], &r);
             phi[j * nx + i] = v.is_finite().then_some(v as f64);
             grad[j * nx + i] = g;
-            let dv = d[(i * dims[1] + j) * dims[2] + k];
+            let dv = d[grid.idx(i, j, k)];
             dist[j * nx + i] = (dv >= 0.0).then_some(dv as f64);
         }
     }
-    let mut sorted: Vec<f64> = phi.iter().flatten().copied().collect();
-    sorted.sort_by(f64::total_cmp);
-    let (plo, phi_hi) = (
-        sorted.get(sorted.len() / 50).copied().unwrap_or(0.0),
-        sorted.get(sorted.len() * 49 / 50).copied().unwrap_or(1.0),
-    );
+    let (plo, phi_hi) = plot::percentile_span(phi.iter().flatten().copied()).unwrap_or((0.0, 1.0));
     let dmax = nav.max_distance.max(1e-6) as f64;
     let step = (nx.max(ny) / 16).max(1);
     let mut arrows = Vec::new();

@@ -175,9 +175,18 @@ pub fn carve_with_occluder(
     occ
 }
 
-/// Centres of the occupied voxels with a free (or out-of-grid) 6-neighbour: the surface of an
-/// occupancy grid, as the reconstruction baseline samples it.
-pub fn boundary_voxels(grid: &Grid, occ: &[bool]) -> Vec<[usize; 3]> {
+/// What lies beyond the grid's faces, for [`boundary_voxels`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outside {
+    /// Free: an occupied voxel on the grid's face is on the surface (a reconstruction's).
+    Free,
+    /// Occupied: only a free voxel inside the grid makes a surface (the inflated hull as seen
+    /// from the free space a planner moves in).
+    Occupied,
+}
+
+/// Indices of the occupied voxels with a free 6-neighbour: the surface of an occupancy grid.
+pub fn boundary_voxels(grid: &Grid, occ: &[bool], outside: Outside) -> Vec<[usize; 3]> {
     let [nx, ny, nz] = grid.dims;
     let mut out = Vec::new();
     for n in 0..grid.len() {
@@ -196,13 +205,13 @@ pub fn boundary_voxels(grid: &Grid, occ: &[bool]) -> Vec<[usize; 3]> {
         .iter()
         .any(|&(a, b, c)| {
             let (x, y, z) = (i as i64 + a, j as i64 + b, k as i64 + c);
-            x < 0
-                || y < 0
-                || z < 0
-                || x >= nx as i64
-                || y >= ny as i64
-                || z >= nz as i64
-                || !occ[grid.idx(x as usize, y as usize, z as usize)]
+            let beyond =
+                x < 0 || y < 0 || z < 0 || x >= nx as i64 || y >= ny as i64 || z >= nz as i64;
+            if beyond {
+                outside == Outside::Free
+            } else {
+                !occ[grid.idx(x as usize, y as usize, z as usize)]
+            }
         });
         if boundary {
             out.push([i, j, k]);

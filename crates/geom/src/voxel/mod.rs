@@ -13,7 +13,7 @@ mod geodesic;
 mod interp;
 
 pub use along::{path_on_d, PathOnD};
-pub use carve::{boundary_voxels, carve, carve_with_occluder};
+pub use carve::{boundary_voxels, carve, carve_with_occluder, Outside};
 pub use edt3d::squared_edt_3d;
 pub use geodesic::{
     dijkstra, dijkstra_with_cost, extend_from_nearest, extend_outward, fast_marching,

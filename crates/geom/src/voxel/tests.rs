@@ -21,7 +21,7 @@ fn boundary_of_a_thresholded_sphere_density_is_its_surface_within_a_voxel() {
             sigma(g.centre(i, j, k)) > 25.0
         })
         .collect();
-    let surf = boundary_voxels(&g, &occ);
+    let surf = boundary_voxels(&g, &occ, Outside::Free);
     assert!(surf.len() > 100);
     for s in &surf {
         let d = ((g.centre(s[0], s[1], s[2]) - c).norm() - r).abs();
