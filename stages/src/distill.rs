@@ -83,6 +83,12 @@ impl TypedStage for Distill {
             report.agreement_before, report.agreement_after, report.mean_cos_before, report.mean_cos_after, report.bent_points, report.agreement_bent_before, report.agreement_bent_after,
             report.near_points, report.mean_cos_near_before, report.mean_cos_near_after, report.frac_cos09_near_before, report.frac_cos09_near_after
         );
+        if let Some(r) = report.rollouts.last() {
+            tracing::info!(
+                "the field's own descents after the last round ({} from random free poses): reached {:.2}, stalled {:.2}, entered a blocked voxel {:.2}, steps with D′ rising {:.3}",
+                r.starts, r.reached, r.stalled, r.entered_blocked, r.d_rising_steps
+            );
+        }
         write_model(ctx, &model)?;
         ctx.write_json("distill.json", &report)?;
         if let Some(blocked) = blocked {

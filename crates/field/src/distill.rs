@@ -21,6 +21,7 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::model::Model;
+use crate::rollout::{rollouts, RolloutConfig, RolloutFigures, VisitedPose};
 use crate::train::{
     basin_loss, dot_and_norm, goal_losses, mean_one_minus_cos, q_star, sample_pose, stationarity,
     TrainConfig,
@@ -55,6 +56,10 @@ pub struct DistillConfig {
     /// when it is the default, so that keys made before it existed still hold.
     #[serde(skip_serializing_if = "Extension::is_min_cost")]
     pub extension: Extension,
+    /// On-policy examples: the poses the field's own descents visit where they go astray
+    /// ([`crate::rollout`]); absent in the params when off, so keys made before it still hold.
+    #[serde(skip_serializing_if = "RolloutConfig::is_off")]
+    pub rollout: RolloutConfig,
     pub lr: f32,
     pub clip: f32,
     pub seed: u64,
@@ -133,7 +138,7 @@ impl DistillConfig {
         if self.poses == 0 || self.val_points == 0 {
             anyhow::bail!("distill: poses and val_points must be at least 1");
         }
-        Ok(())
+        self.rollout.validate()
     }
 }
 
@@ -157,6 +162,7 @@ impl Default for DistillConfig {
             near_fraction: 0.0,
             extension_slope: 2.0,
             extension: Extension::MinCost,
+            rollout: RolloutConfig::default(),
             lr: 5e-4,
             clip: 1.0,
             seed: 0,
@@ -264,6 +270,23 @@ impl NavField {
             .locate(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))?;
         Some(self.to_blocked[self.grid.idx(i, j, k)])
     }
+    /// Whether `p`'s voxel is blocked or unreachable (false outside the grid).
+    pub fn is_blocked(&self, p: &[f32; 3]) -> bool {
+        self.voxel_of(p).is_some_and(|n| !self.d[n].is_finite())
+    }
+
+    /// D′ at `p`'s voxel (None outside the grid).
+    pub fn extended_value(&self, p: &[f32; 3]) -> Option<f32> {
+        self.voxel_of(p).map(|n| self.d_ext[n])
+    }
+
+    fn voxel_of(&self, p: &[f32; 3]) -> Option<usize> {
+        let [i, j, k] = self
+            .grid
+            .locate(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))?;
+        Some(self.grid.idx(i, j, k))
+    }
+
     /// ∇D′ / ‖∇D′‖ at p (D′ the extended navigation function), if defined: every interpolation
     /// corner inside the grid and reached, a non-zero gradient.
     pub fn direction(&self, p: &[f32; 3]) -> Option<[f32; 3]> {
@@ -300,6 +323,9 @@ pub struct DistillReport {
     pub mean_cos_near_after: f32,
     pub frac_cos09_near_before: f32,
     pub frac_cos09_near_after: f32,
+    /// With on-policy examples: what the field's own descents did after each round.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub rollouts: Vec<RolloutFigures>,
 }
 
 /// A free pose: position, orientation (rotation matrix), ∇̂D at the position.
@@ -315,15 +341,23 @@ fn draw(
     goal: &TrainConfig,
 ) -> Option<FreePose> {
     let base = pool[(rng.next_u64() % pool.len() as u64) as usize];
-    let h = nav.grid.voxel as f32 / 2.0;
-    let x = [
-        base[0] + (rng.uniform() as f32 * 2.0 - 1.0) * h,
-        base[1] + (rng.uniform() as f32 * 2.0 - 1.0) * h,
-        base[2] + (rng.uniform() as f32 * 2.0 - 1.0) * h,
-    ];
+    let x = jitter(nav, base, rng);
     let dir = nav.direction(&x)?;
     let (_, rot, _) = sample_pose(rng, &model.grasp.x, &q_star(model), goal);
     Some((x, rot, dir))
+}
+
+/// Draws a visited pose (its rotation kept), jittered within its voxel, with ∇̂D′ there.
+fn draw_visited(nav: &NavField, pool: &[VisitedPose], rng: &mut Rng) -> Option<FreePose> {
+    let (base, rot) = pool[(rng.next_u64() % pool.len() as u64) as usize];
+    let x = jitter(nav, base, rng);
+    Some((x, rot, nav.direction(&x)?))
+}
+
+/// A uniform point in the voxel centred at `base`.
+fn jitter(nav: &NavField, base: [f32; 3], rng: &mut Rng) -> [f32; 3] {
+    let h = nav.grid.voxel as f32 / 2.0;
+    std::array::from_fn(|j| base[j] + (rng.uniform() as f32 * 2.0 - 1.0) * h)
 }
 
 fn slopes(
@@ -451,15 +485,23 @@ impl Validation {
     }
 }
 
+/// The pools a batch is drawn from besides every free voxel.
+struct Pools {
+    /// The previous round's poses of smallest slope along ∇̂D.
+    hard: Vec<[f32; 3]>,
+    band: Vec<[f32; 3]>,
+    near: Vec<[f32; 3]>,
+    /// The previous round's descents' poses that went astray.
+    visited: Vec<VisitedPose>,
+}
+
 /// One step's poses: from the band with probability `band_fraction`, else from the band's free
-/// side with probability `near_fraction`, else from the hard pool with probability
-/// `hard_fraction` after the first round, otherwise from every free voxel.
-#[allow(clippy::too_many_arguments)]
+/// side with probability `near_fraction`, else from the visited poses with probability
+/// `rollout.fraction`, else from the hard pool with probability `hard_fraction` after the first
+/// round, otherwise from every free voxel.
 fn draw_batch(
     nav: &NavField,
-    hard: &[[f32; 3]],
-    band: &[[f32; 3]],
-    near: &[[f32; 3]],
+    pools: &Pools,
     round: usize,
     model: &Model,
     cfg: &DistillConfig,
@@ -469,16 +511,25 @@ fn draw_batch(
     let mut guard = 0;
     while batch.len() < cfg.poses && guard < cfg.poses * 20 {
         guard += 1;
-        let pool = if (rng.uniform() as f32) < cfg.band_fraction && !band.is_empty() {
-            band
-        // No draw at near_fraction 0, so that the stream (and every earlier result) holds.
+        let pool = if (rng.uniform() as f32) < cfg.band_fraction && !pools.band.is_empty() {
+            &pools.band
+        // No draw at near_fraction 0 (nor at rollout.fraction 0), so that the stream (and
+        // every earlier result) holds.
         } else if cfg.near_fraction > 0.0
             && (rng.uniform() as f32) < cfg.near_fraction
-            && !near.is_empty()
+            && !pools.near.is_empty()
         {
-            near
+            &pools.near
+        } else if cfg.rollout.fraction > 0.0
+            && (rng.uniform() as f32) < cfg.rollout.fraction
+            && !pools.visited.is_empty()
+        {
+            if let Some(p) = draw_visited(nav, &pools.visited, rng) {
+                batch.push(p);
+            }
+            continue;
         } else if (rng.uniform() as f32) < cfg.hard_fraction && round > 0 {
-            hard
+            &pools.hard
         } else {
             &nav.free
         };
@@ -639,14 +690,21 @@ pub fn distill(
         ..Default::default()
     };
     let mut opt = Adam::new(cfg.lr, &model.ps.mats);
-    let mut hard: Vec<[f32; 3]> = nav.free.clone();
-    let band = nav.band(cfg.band_m);
-    let near = nav.near(cfg.band_m);
+    let mut pools = Pools {
+        hard: nav.free.clone(),
+        band: nav.band(cfg.band_m),
+        near: nav.near(cfg.band_m),
+        visited: Vec::new(),
+    };
+    let goal = (model.grasp.x.map(|v| v as f64), {
+        let q = q_star(model);
+        [q.w, q.i, q.j, q.k]
+    });
     let total = cfg.rounds * cfg.steps_per_round;
     for round in 0..cfg.rounds {
         let mut sums = [0f64; TERMS.len()];
         for step in 0..cfg.steps_per_round {
-            let batch = draw_batch(nav, &hard, &band, &near, round, model, cfg, &mut rng)?;
+            let batch = draw_batch(nav, &pools, round, model, cfg, &mut rng)?;
             let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
             let rots: Vec<[[f32; 3]; 3]> = batch.iter().map(|p| p.1).collect();
             let mut t = Tape::new();
@@ -694,7 +752,13 @@ pub fn distill(
                 .or_default()
                 .push((sums[i] / cfg.steps_per_round.max(1) as f64) as f32);
         }
-        hard = hard_examples(nav, model, cfg, &mut rng);
+        pools.hard = hard_examples(nav, model, cfg, &mut rng);
+        if cfg.rollout.fraction > 0.0 {
+            let eval = crate::eval::PsiEval::new(model);
+            let (visited, figures) = rollouts(&eval, nav, &goal, &cfg.rollout, &mut rng);
+            report.rollouts.push(figures);
+            pools.visited = visited;
+        }
     }
     let after = val.agreement(model);
     report.agreement_after = after.all;

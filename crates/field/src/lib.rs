@@ -1,5 +1,5 @@
 //! `field`: the SE(3) neural potential field — the model ([`model`]), its image-supervised
-//! training ([`train`]), the navigation-function distillation ([`distill`]), the repulsive
+//! training ([`train`]), the navigation-function distillation ([`distill`]) with its on-policy examples ([`rollout`]), the repulsive
 //! clearance head ([`clearance`]), the planner's evaluator ([`eval`]) and descent ([`plan`]).
 //! Built on `autodiff` (which knows nothing of fields) and `geom`.
 
@@ -11,4 +11,5 @@ pub mod distill;
 pub mod eval;
 pub mod model;
 pub mod plan;
+pub mod rollout;
 pub mod train;

@@ -1,0 +1,392 @@
+//! On-policy examples for the distillation (beyond the paper; docs/method.md §5): descents on
+//! the field as it is after a round, from random free poses, and the poses they visit where
+//! they leave D — in a blocked voxel, against ∇D′, or circling where they stall. A fit of D is
+//! wrong exactly where its own descents go astray, and random free poses rarely land there
+//! (DAgger's argument: train on the states the learner visits).
+
+use nalgebra::{Unit, UnitQuaternion};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use geom::rng::Rng;
+
+use crate::distill::NavField;
+use crate::eval::PsiEval;
+use crate::plan::{descend, PlanConfig, Pose, Status};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// Fraction of each batch, from the second round on, drawn from the visited poses that
+    /// went astray (0: no descents, the default).
+    pub fraction: f32,
+    /// Descents after each round.
+    pub starts: usize,
+    /// Their starts: free voxels at least this far from x* (m), tilted from q* by up to
+    /// `tilt_deg` about a random axis (the probe's ±40°).
+    pub min_start_m: f32,
+    pub tilt_deg: f32,
+    /// A visited pose goes astray when ∇ₓφ there is more than this angle from ∇D′.
+    pub max_angle_deg: f32,
+    /// Visited poses within this distance of x* (m) are not kept: there the goal-basin
+    /// anchor and the goal losses shape φ, and a descent that stalls there stalls on
+    /// orientation, which ∇D′ (a direction for the position) cannot teach. Kept, they bent
+    /// the basin: narrow's orientation error rose from 2.0 to 11.3° (docs/method.md §5).
+    pub goal_exclusion_m: f32,
+    /// At most this many poses are kept each round (a fixed stride through them).
+    pub max_poses: usize,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        RolloutConfig {
+            fraction: 0.0,
+            starts: 128,
+            min_start_m: 0.2,
+            tilt_deg: 40.0,
+            max_angle_deg: 60.0,
+            goal_exclusion_m: 0.1,
+            max_poses: 16_384,
+        }
+    }
+}
+
+impl RolloutConfig {
+    pub fn is_off(&self) -> bool {
+        *self == RolloutConfig::default()
+    }
+
+    /// Ranges serde cannot check.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if !(0.0..=1.0).contains(&self.fraction) {
+            anyhow::bail!(
+                "distill: rollout.fraction must be in [0, 1], got {}",
+                self.fraction
+            );
+        }
+        let finite_non_negative = |v: f32| v.is_finite() && v >= 0.0;
+        if !(finite_non_negative(self.min_start_m)
+            && finite_non_negative(self.goal_exclusion_m)
+            && finite_non_negative(self.tilt_deg)
+            && (0.0..=180.0).contains(&self.max_angle_deg))
+        {
+            anyhow::bail!(
+                "distill: rollout.min_start_m, goal_exclusion_m and tilt_deg must be finite and non-negative and max_angle_deg in [0, 180] (got {}, {}, {}, {})",
+                self.min_start_m,
+                self.goal_exclusion_m,
+                self.tilt_deg,
+                self.max_angle_deg
+            );
+        }
+        if self.fraction > 0.0 && (self.starts == 0 || self.max_poses == 0) {
+            anyhow::bail!("distill: rollout.starts and max_poses must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// A visited pose: position and rotation matrix.
+pub type VisitedPose = ([f32; 3], [[f32; 3]; 3]);
+
+/// What one round's descents did: the figures the distillation reports per round.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, Default, PartialEq)]
+pub struct RolloutFigures {
+    pub starts: usize,
+    /// Fractions of the descents that reached (x*, q*), stalled, entered a blocked voxel.
+    pub reached: f32,
+    pub stalled: f32,
+    pub entered_blocked: f32,
+    /// Mean over descents of the fraction of steps along which D′ rose.
+    pub d_rising_steps: f32,
+    /// Visited poses kept as examples.
+    pub poses: usize,
+}
+
+/// Descends the field `eval` from `cfg.starts` random free poses towards `goal` and returns the
+/// visited poses that went astray (see the module), with the round's figures.
+pub fn rollouts(
+    eval: &PsiEval,
+    nav: &NavField,
+    goal: &Pose,
+    cfg: &RolloutConfig,
+    rng: &mut Rng,
+) -> (Vec<VisitedPose>, RolloutFigures) {
+    let starts = draw_starts(nav, goal, cfg, rng);
+    let plan = PlanConfig::default();
+    let cos_min = cfg.max_angle_deg.to_radians().cos();
+    let per_start: Vec<(Vec<VisitedPose>, Status, bool, f32)> = starts
+        .par_iter()
+        .map(|s| {
+            let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+                let (_, gx, gr) = eval.se3(&f32_point(x), &f32_rot(q));
+                (gx.map(|v| v as f64), gr.map(|v| v as f64))
+            };
+            let r = descend(&grad, s, goal, &plan);
+            astray(eval, nav, &r.path, r.status, plan.stall_window, cos_min)
+        })
+        .collect();
+    let n = per_start.len().max(1) as f32;
+    let share = |f: &dyn Fn(&(Vec<VisitedPose>, Status, bool, f32)) -> bool| {
+        per_start.iter().filter(|p| f(p)).count() as f32 / n
+    };
+    let mut figures = RolloutFigures {
+        starts: per_start.len(),
+        reached: share(&|p| p.1 == Status::Reached),
+        stalled: share(&|p| p.1 == Status::Stall),
+        entered_blocked: share(&|p| p.2),
+        d_rising_steps: per_start.iter().map(|p| p.3).sum::<f32>() / n,
+        poses: 0,
+    };
+    let near_goal = |x: &[f32; 3]| {
+        let d2: f64 = (0..3).map(|j| (x[j] as f64 - goal.0[j]).powi(2)).sum();
+        d2.sqrt() < cfg.goal_exclusion_m as f64
+    };
+    let all: Vec<VisitedPose> = per_start
+        .into_iter()
+        .flat_map(|p| p.0)
+        .filter(|p| !near_goal(&p.0))
+        .collect();
+    let stride = all.len().div_ceil(cfg.max_poses.max(1)).max(1);
+    let kept: Vec<VisitedPose> = all.into_iter().step_by(stride).collect();
+    figures.poses = kept.len();
+    (kept, figures)
+}
+
+/// Starts: free voxel centres at least `min_start_m` from x*, each tilted from q* by a uniform
+/// angle up to `tilt_deg` about a uniform axis.
+fn draw_starts(nav: &NavField, goal: &Pose, cfg: &RolloutConfig, rng: &mut Rng) -> Vec<Pose> {
+    let far: Vec<&[f32; 3]> = nav
+        .free
+        .iter()
+        .filter(|p| {
+            let d2: f64 = (0..3).map(|j| (p[j] as f64 - goal.0[j]).powi(2)).sum();
+            d2.sqrt() >= cfg.min_start_m as f64
+        })
+        .collect();
+    if far.is_empty() {
+        return Vec::new();
+    }
+    let q_goal = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        goal.1[0], goal.1[1], goal.1[2], goal.1[3],
+    ));
+    (0..cfg.starts)
+        .map(|_| {
+            let p = far[(rng.next_u64() % far.len() as u64) as usize];
+            let axis = Unit::new_normalize(rng.unit_vector());
+            let angle = rng.uniform() * (cfg.tilt_deg as f64).to_radians();
+            let q = UnitQuaternion::from_axis_angle(&axis, angle) * q_goal;
+            (
+                [p[0] as f64, p[1] as f64, p[2] as f64],
+                [q.w, q.i, q.j, q.k],
+            )
+        })
+        .collect()
+}
+
+/// The poses of one descent's `path` that went astray: in a blocked voxel, with ∇ₓφ more than
+/// the angle of `cos_min` from ∇D′, or in the last `stall_window` steps of a descent that did
+/// not reach; and whether it entered a blocked voxel, and the fraction of its steps on which D′
+/// rose.
+fn astray(
+    eval: &PsiEval,
+    nav: &NavField,
+    path: &[Pose],
+    status: Status,
+    stall_window: usize,
+    cos_min: f32,
+) -> (Vec<VisitedPose>, Status, bool, f32) {
+    let tail_from = if status == Status::Reached {
+        usize::MAX
+    } else {
+        path.len().saturating_sub(stall_window)
+    };
+    let mut out = Vec::new();
+    let mut entered = false;
+    let mut rising = 0usize;
+    let mut last_d: Option<f32> = None;
+    for (i, (x, q)) in path.iter().enumerate() {
+        let xf = f32_point(x);
+        let rot = f32_rot(&UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            q[0], q[1], q[2], q[3],
+        )));
+        let blocked = nav.is_blocked(&xf);
+        entered |= blocked;
+        if let Some(d) = nav.extended_value(&xf) {
+            if last_d.is_some_and(|l| d > l) {
+                rising += 1;
+            }
+            last_d = Some(d);
+        }
+        let against = nav.direction(&xf).is_some_and(|dir| {
+            let (_, g, _) = eval.se3(&xf, &rot);
+            let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            n > 0.0 && (g[0] * dir[0] + g[1] * dir[1] + g[2] * dir[2]) / n < cos_min
+        });
+        if blocked || against || i >= tail_from {
+            out.push((xf, rot));
+        }
+    }
+    let steps = path.len().saturating_sub(1).max(1) as f32;
+    (out, status, entered, rising as f32 / steps)
+}
+
+fn f32_point(x: &[f64; 3]) -> [f32; 3] {
+    [x[0] as f32, x[1] as f32, x[2] as f32]
+}
+
+fn f32_rot(q: &UnitQuaternion<f64>) -> [[f32; 3]; 3] {
+    let m = q.to_rotation_matrix();
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::distill::Extension;
+    use crate::model::{GraspBuffer, Model, ModelConfig};
+    use geom::voxel::Grid;
+
+    /// A 20³ grid of 1 cm voxels, blocked for i < 10, D the distance to the face i = 19.
+    fn half_blocked() -> NavField {
+        let grid = Grid {
+            origin: [0.0; 3],
+            voxel: 0.01,
+            dims: [20, 20, 20],
+        };
+        let marked: Vec<f32> = (0..grid.len())
+            .map(|n| {
+                let [i, _, _] = grid.ijk(n);
+                if i < 10 {
+                    -1.0
+                } else {
+                    (19 - i) as f32 * 0.01
+                }
+            })
+            .collect();
+        NavField::new(grid, &marked, 2.0, Extension::MinCost).unwrap()
+    }
+
+    fn eval() -> PsiEval {
+        let cfg = ModelConfig {
+            width: 8,
+            depth: 1,
+            psi_width: 8,
+            psi_depth: 1,
+            features: 2,
+            colour_width: 4,
+            centre: [0.1; 3],
+            ..Default::default()
+        };
+        let grasp = GraspBuffer {
+            x: [0.19, 0.1, 0.1],
+            rot: [[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]],
+            o_c: [0.0, 0.0, -0.045],
+            o_l: [0.0, 0.045, 0.0],
+            o_r: [0.0, -0.045, 0.0],
+        };
+        PsiEval::new(&Model::new(cfg, grasp, 0).unwrap())
+    }
+
+    /// A straight path along x at y = z = 10.5 cm, one pose per centimetre from x = 0.5 cm.
+    fn path_across_the_wall() -> Vec<Pose> {
+        (0..20)
+            .map(|i| {
+                (
+                    [0.005 + 0.01 * i as f64, 0.105, 0.105],
+                    [1.0, 0.0, 0.0, 0.0],
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_reaching_descent_keeps_exactly_its_poses_in_blocked_voxels() {
+        let (nav, ev) = (half_blocked(), eval());
+        // cos_min −1: no pose is "against ∇D′", so only the blocked ones count.
+        let (kept, _, entered, rising) =
+            astray(&ev, &nav, &path_across_the_wall(), Status::Reached, 5, -1.0);
+        assert!(entered);
+        assert_eq!(kept.len(), 10, "the poses at i < 10: {kept:?}");
+        assert!(kept.iter().all(|p| p.0[0] < 0.1));
+        // D′ falls all along the path (it rises into the wall, away from the path's direction).
+        assert_eq!(rising, 0.0);
+    }
+
+    #[test]
+    fn a_stalled_descent_also_keeps_its_last_window_of_poses() {
+        let (nav, ev) = (half_blocked(), eval());
+        let (kept, ..) = astray(&ev, &nav, &path_across_the_wall(), Status::Stall, 5, -1.0);
+        // The 10 blocked ones and the last 5 (i = 15..19), all free.
+        assert_eq!(kept.len(), 15);
+        assert!(kept[10..].iter().all(|p| p.0[0] > 0.15));
+    }
+
+    #[test]
+    fn a_path_against_d_is_kept_when_the_field_points_the_other_way() {
+        let (nav, ev) = (half_blocked(), eval());
+        let path: Vec<Pose> = path_across_the_wall().into_iter().skip(10).collect();
+        // At max angle 0° every free pose where ∇D′ is defined (and ∇ₓφ is not exactly along
+        // it) is kept; at 180° none.
+        let defined = path
+            .iter()
+            .filter(|p| nav.direction(&f32_point(&p.0)).is_some())
+            .count();
+        assert!(defined >= 8, "{defined}");
+        let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0).0.len();
+        let none = astray(&ev, &nav, &path, Status::Reached, 5, -1.0).0.len();
+        assert_eq!((all, none), (defined, 0));
+    }
+
+    #[test]
+    fn starts_keep_their_distance_from_the_goal_and_their_tilt() {
+        let nav = half_blocked();
+        let goal: Pose = ([0.19, 0.1, 0.1], [0.0, 1.0, 0.0, 0.0]);
+        let cfg = RolloutConfig {
+            starts: 200,
+            min_start_m: 0.08,
+            tilt_deg: 30.0,
+            ..Default::default()
+        };
+        let starts = draw_starts(&nav, &goal, &cfg, &mut Rng::new(1));
+        assert_eq!(starts.len(), 200);
+        let qg = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.0, 1.0, 0.0, 0.0));
+        let mut widest = 0f64;
+        for (x, q) in &starts {
+            let d: f64 = (0..3)
+                .map(|j| (x[j] - goal.0[j]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            assert!(d >= 0.08 - 1e-6 && !nav.is_blocked(&f32_point(x)), "{x:?}");
+            let q =
+                UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+            widest = widest.max(q.angle_to(&qg).to_degrees());
+        }
+        assert!(
+            widest <= 30.0 + 1e-9 && widest > 25.0,
+            "widest tilt {widest}°"
+        );
+    }
+
+    #[test]
+    fn the_config_refuses_out_of_range_values_by_name() {
+        let bad = RolloutConfig {
+            fraction: 1.5,
+            ..Default::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("rollout.fraction"));
+        let bad = RolloutConfig {
+            max_angle_deg: 200.0,
+            ..Default::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("max_angle_deg"));
+        assert!(RolloutConfig::default().is_off());
+    }
+}
