@@ -5,19 +5,24 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use rerun::components::ViewCoordinates;
-use rerun::datatypes::{ChannelDatatype, ImageFormat};
-use rerun::{EntityPath, EntityPathPart, RecordingStream};
+// The SDK's two crates, not the `rerun` umbrella crate: that one also brings a catalog client
+// with OAuth and TLS (aws-lc, a C build), 83 crates that writing a file does not use.
+use re_sdk::{AsComponents, EntityPath, EntityPathPart, RecordingStream, RecordingStreamBuilder};
+use re_sdk_types::archetypes::{
+    Image, LineStrips3D, Mesh3D, Pinhole, Points3D, SegmentationImage, Transform3D, ViewCoordinates,
+};
+use re_sdk_types::components::{self, Color};
+use re_sdk_types::datatypes::{ChannelDatatype, ImageFormat, Quaternion};
 
 use super::{Item, Recording, Rgba};
 
 pub fn write(rec: &Recording, name: &str, out: &Path) -> Result<()> {
-    let stream = rerun::RecordingStreamBuilder::new(format!("npf {name}"))
+    let stream = RecordingStreamBuilder::new(format!("npf {name}"))
         .save(out)
         .with_context(|| format!("creating {}", out.display()))?;
     stream.log_static(
         "/",
-        &rerun::ViewCoordinates::new(ViewCoordinates::RIGHT_HAND_Z_UP),
+        &ViewCoordinates::new(components::ViewCoordinates::RIGHT_HAND_Z_UP),
     )?;
     for e in &rec.entities {
         let path = EntityPath::new(
@@ -42,12 +47,12 @@ pub fn write(rec: &Recording, name: &str, out: &Path) -> Result<()> {
     Ok(())
 }
 
-fn colour(c: Rgba) -> rerun::Color {
-    rerun::Color::from_unmultiplied_rgba(c[0], c[1], c[2], c[3])
+fn colour(c: Rgba) -> Color {
+    Color::from_unmultiplied_rgba(c[0], c[1], c[2], c[3])
 }
 
 fn log(s: &RecordingStream, path: &EntityPath, item: &Item, fixed: bool) -> Result<()> {
-    let put = |a: &dyn rerun::AsComponents| -> Result<()> {
+    let put = |a: &dyn AsComponents| -> Result<()> {
         if fixed {
             s.log_static(path.clone(), a)?
         } else {
@@ -60,14 +65,14 @@ fn log(s: &RecordingStream, path: &EntityPath, item: &Item, fixed: bool) -> Resu
             vertices,
             triangles,
             colour: c,
-        } => put(&rerun::Mesh3D::new(vertices.iter().copied())
+        } => put(&Mesh3D::new(vertices.iter().copied())
             .with_triangle_indices(triangles.iter().copied())
             .with_albedo_factor(*colour(*c))),
         Item::Points {
             points,
             colours,
             radius,
-        } => put(&rerun::Points3D::new(points.iter().copied())
+        } => put(&Points3D::new(points.iter().copied())
             .with_colors(colours.iter().map(|c| colour(*c)))
             .with_radii([*radius])),
         Item::Strips {
@@ -76,7 +81,7 @@ fn log(s: &RecordingStream, path: &EntityPath, item: &Item, fixed: bool) -> Resu
             colour: c,
             radius,
         } => {
-            let mut a = rerun::LineStrips3D::new(strips.iter().map(|s| s.iter().copied()))
+            let mut a = LineStrips3D::new(strips.iter().map(|s| s.iter().copied()))
                 .with_colors([colour(*c)])
                 .with_radii([*radius]);
             if !labels.is_empty() {
@@ -91,22 +96,22 @@ fn log(s: &RecordingStream, path: &EntityPath, item: &Item, fixed: bool) -> Resu
             principal,
             size,
         } => {
-            put(&rerun::Transform3D::from_translation_rotation(
+            put(&Transform3D::from_translation_rotation(
                 *translation,
-                rerun::Quaternion::from_xyzw(*rotation_xyzw),
+                Quaternion::from_xyzw(*rotation_xyzw),
             ))?;
             // The intrinsic matrix, column-major.
             let [fx, fy] = *focal;
             let [cx, cy] = *principal;
             put(
-                &rerun::Pinhole::new([[fx, 0.0, 0.0], [0.0, fy, 0.0], [cx, cy, 1.0]])
+                &Pinhole::new([[fx, 0.0, 0.0], [0.0, fy, 0.0], [cx, cy, 1.0]])
                     .with_resolution([size[0] as f32, size[1] as f32])
                     // nerfstudio's (OpenGL) camera axes: x right, y up, looking along −z.
-                    .with_camera_xyz(ViewCoordinates::RUB),
+                    .with_camera_xyz(components::ViewCoordinates::RUB),
             )
         }
-        Item::Rgb { size, data } => put(&rerun::Image::from_rgb24(data.clone(), *size)),
-        Item::Segmentation { size, data } => put(&rerun::SegmentationImage::new(
+        Item::Rgb { size, data } => put(&Image::from_rgb24(data.clone(), *size)),
+        Item::Segmentation { size, data } => put(&SegmentationImage::new(
             data.clone(),
             ImageFormat::segmentation(*size, ChannelDatatype::U8),
         )),
