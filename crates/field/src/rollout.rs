@@ -368,6 +368,40 @@ mod tests {
     }
 
     #[test]
+    fn descents_keep_the_same_poses_in_the_same_order_on_one_and_two_threads() {
+        let (nav, ev) = (half_blocked(), eval());
+        let goal: Pose = ([0.19, 0.1, 0.1], [0.0, 1.0, 0.0, 0.0]);
+        let cfg = RolloutConfig {
+            fraction: 0.2,
+            starts: 24,
+            min_start_m: 0.05,
+            ..Default::default()
+        };
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| rollouts(&ev, &nav, &goal, &cfg, &mut Rng::new(7)))
+        };
+        let (a, fa) = run(1);
+        let (b, fb) = run(2);
+        assert!(!a.is_empty() && fa.starts == 24);
+        assert_eq!(fa, fb);
+        let bits = |v: &[VisitedPose]| -> Vec<u32> {
+            v.iter()
+                .flat_map(|(x, r)| x.iter().chain(r.iter().flatten()).map(|f| f.to_bits()))
+                .collect()
+        };
+        assert_eq!(bits(&a), bits(&b));
+        // None is kept within the goal's exclusion radius.
+        assert!(a.iter().all(|(x, _)| {
+            let d: f32 = (0..3).map(|j| (x[j] - goal.0[j] as f32).powi(2)).sum();
+            d.sqrt() >= cfg.goal_exclusion_m - 1e-6
+        }));
+    }
+
+    #[test]
     fn the_config_refuses_out_of_range_values_by_name() {
         let bad = RolloutConfig {
             fraction: 1.5,
