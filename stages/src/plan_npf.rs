@@ -170,6 +170,13 @@ impl TypedStage for PlanNpf {
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn validate(&self, p: &PlanNpfParams) -> Result<()> {
+        if let Some(r) = p.planner.turn_within_m {
+            if !(r.is_finite() && r > 0.0) {
+                anyhow::bail!(
+                    "plan_npf: planner.turn_within_m must be finite and positive, got {r}"
+                );
+            }
+        }
         p.escape.validate()
     }
 

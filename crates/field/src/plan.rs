@@ -39,6 +39,12 @@ pub struct PlanConfig {
     /// Waypoint decimation tolerances (m, degrees).
     pub waypoint_tol: f64,
     pub waypoint_rot_tol_deg: f64,
+    /// Turn only within this distance (m) of x* (beyond the paper, off when absent): far from
+    /// the goal the gripper's orientation decides nothing (D treats it as a sphere), and there
+    /// ψ's curvature beside obstacles torques it round (wall's stalled plans ended 80–98° from
+    /// q*). Absent from the params when off, so keys made before it still hold.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub turn_within_m: Option<f64>,
 }
 impl Default for PlanConfig {
     fn default() -> Self {
@@ -59,6 +65,7 @@ impl Default for PlanConfig {
             stall_progress: 0.002,
             waypoint_tol: 0.005,
             waypoint_rot_tol_deg: 2.0,
+            turn_within_m: None,
         }
     }
 }
@@ -144,7 +151,11 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
             1.0
         };
         vx = vx * cfg.momentum - gx_s * cfg.lr;
-        vr = vr * cfg.momentum - gr_s * cfg.rot_lr;
+        vr = if cfg.turn_within_m.is_some_and(|r| dist > r) {
+            Vector3::zeros()
+        } else {
+            vr * cfg.momentum - gr_s * cfg.rot_lr
+        };
         let (mx, mr) = (
             cfg.max_step * shrink,
             cfg.max_rot_step_deg.to_radians() * shrink,

@@ -102,6 +102,16 @@ pub struct RolloutFigures {
     pub poses: usize,
 }
 
+/// One descent, as the round's figures need it.
+struct Descent {
+    /// Its poses that went astray (see [`astray`]).
+    astray: Vec<VisitedPose>,
+    status: Status,
+    entered_blocked: bool,
+    /// The fraction of its steps on which D′ rose.
+    d_rising: f32,
+}
+
 /// Descends the field `eval` from `cfg.starts` random free poses towards `goal` and returns the
 /// visited poses that went astray (see the module), with the round's figures.
 pub fn rollouts(
@@ -114,7 +124,7 @@ pub fn rollouts(
     let starts = draw_starts(nav, goal, cfg, rng);
     let plan = PlanConfig::default();
     let cos_min = cfg.max_angle_deg.to_radians().cos();
-    let per_start: Vec<(Vec<VisitedPose>, Status, bool, f32)> = starts
+    let per_start: Vec<Descent> = starts
         .par_iter()
         .map(|s| {
             let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
@@ -126,15 +136,13 @@ pub fn rollouts(
         })
         .collect();
     let n = per_start.len().max(1) as f32;
-    let share = |f: &dyn Fn(&(Vec<VisitedPose>, Status, bool, f32)) -> bool| {
-        per_start.iter().filter(|p| f(p)).count() as f32 / n
-    };
+    let share = |f: &dyn Fn(&Descent) -> bool| per_start.iter().filter(|p| f(p)).count() as f32 / n;
     let mut figures = RolloutFigures {
         starts: per_start.len(),
-        reached: share(&|p| p.1 == Status::Reached),
-        stalled: share(&|p| p.1 == Status::Stall),
-        entered_blocked: share(&|p| p.2),
-        d_rising_steps: per_start.iter().map(|p| p.3).sum::<f32>() / n,
+        reached: share(&|p| p.status == Status::Reached),
+        stalled: share(&|p| p.status == Status::Stall),
+        entered_blocked: share(&|p| p.entered_blocked),
+        d_rising_steps: per_start.iter().map(|p| p.d_rising).sum::<f32>() / n,
         poses: 0,
     };
     let near_goal = |x: &[f32; 3]| {
@@ -143,7 +151,7 @@ pub fn rollouts(
     };
     let all: Vec<VisitedPose> = per_start
         .into_iter()
-        .flat_map(|p| p.0)
+        .flat_map(|p| p.astray)
         .filter(|p| !near_goal(&p.0))
         .collect();
     let stride = all.len().div_ceil(cfg.max_poses.max(1)).max(1);
@@ -185,8 +193,7 @@ fn draw_starts(nav: &NavField, goal: &Pose, cfg: &RolloutConfig, rng: &mut Rng) 
 
 /// The poses of one descent's `path` that went astray: in a blocked voxel, with ∇ₓφ more than
 /// the angle of `cos_min` from ∇D′, or in the last `stall_window` steps of a descent that did
-/// not reach; and whether it entered a blocked voxel, and the fraction of its steps on which D′
-/// rose.
+/// not reach.
 fn astray(
     eval: &PsiEval,
     nav: &NavField,
@@ -194,7 +201,7 @@ fn astray(
     status: Status,
     stall_window: usize,
     cos_min: f32,
-) -> (Vec<VisitedPose>, Status, bool, f32) {
+) -> Descent {
     let tail_from = if status == Status::Reached {
         usize::MAX
     } else {
@@ -227,7 +234,12 @@ fn astray(
         }
     }
     let steps = path.len().saturating_sub(1).max(1) as f32;
-    (out, status, entered, rising as f32 / steps)
+    Descent {
+        astray: out,
+        status,
+        entered_blocked: entered,
+        d_rising: rising as f32 / steps,
+    }
 }
 
 fn f32_point(x: &[f64; 3]) -> [f32; 3] {
@@ -303,19 +315,18 @@ mod tests {
     fn a_reaching_descent_keeps_exactly_its_poses_in_blocked_voxels() {
         let (nav, ev) = (half_blocked(), eval());
         // cos_min −1: no pose is "against ∇D′", so only the blocked ones count.
-        let (kept, _, entered, rising) =
-            astray(&ev, &nav, &path_across_the_wall(), Status::Reached, 5, -1.0);
-        assert!(entered);
-        assert_eq!(kept.len(), 10, "the poses at i < 10: {kept:?}");
-        assert!(kept.iter().all(|p| p.0[0] < 0.1));
+        let d = astray(&ev, &nav, &path_across_the_wall(), Status::Reached, 5, -1.0);
+        assert!(d.entered_blocked);
+        assert_eq!(d.astray.len(), 10, "the poses at i < 10: {:?}", d.astray);
+        assert!(d.astray.iter().all(|p| p.0[0] < 0.1));
         // D′ falls all along the path (it rises into the wall, away from the path's direction).
-        assert_eq!(rising, 0.0);
+        assert_eq!(d.d_rising, 0.0);
     }
 
     #[test]
     fn a_stalled_descent_also_keeps_its_last_window_of_poses() {
         let (nav, ev) = (half_blocked(), eval());
-        let (kept, ..) = astray(&ev, &nav, &path_across_the_wall(), Status::Stall, 5, -1.0);
+        let kept = astray(&ev, &nav, &path_across_the_wall(), Status::Stall, 5, -1.0).astray;
         // The 10 blocked ones and the last 5 (i = 15..19), all free.
         assert_eq!(kept.len(), 15);
         assert!(kept[10..].iter().all(|p| p.0[0] > 0.15));
@@ -332,8 +343,12 @@ mod tests {
             .filter(|p| nav.direction(&f32_point(&p.0)).is_some())
             .count();
         assert!(defined >= 8, "{defined}");
-        let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0).0.len();
-        let none = astray(&ev, &nav, &path, Status::Reached, 5, -1.0).0.len();
+        let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0)
+            .astray
+            .len();
+        let none = astray(&ev, &nav, &path, Status::Reached, 5, -1.0)
+            .astray
+            .len();
         assert_eq!((all, none), (defined, 0));
     }
 

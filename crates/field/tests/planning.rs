@@ -45,6 +45,41 @@ fn converges_on_an_se3_bowl_from_random_starts() {
 }
 
 #[test]
+fn with_turn_within_the_orientation_holds_until_that_distance_and_still_converges() {
+    let (xg, qg) = goal();
+    let q_star =
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qg[0], qg[1], qg[2], qg[3]));
+    // The bowl above: φ = ‖x − x*‖ + ½ θ².
+    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let d = Vector3::new(x[0] - xg[0], x[1] - xg[1], x[2] - xg[2]);
+        let gx = if d.norm() > 1e-12 { d / d.norm() } else { d };
+        let r = rotation_vector_to(q, &q_star);
+        ([gx.x, gx.y, gx.z], [r.x, r.y, r.z])
+    };
+    let cfg = PlanConfig {
+        turn_within_m: Some(0.15),
+        ..PlanConfig::default()
+    };
+    let q0 = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.7) * q_star;
+    let start = ([xg[0] - 0.5, xg[1] + 0.2, xg[2]], [q0.w, q0.i, q0.j, q0.k]);
+    let r = descend(&grad, &start, &goal(), &cfg);
+    assert_eq!(r.status, Status::Reached, "{r:?}");
+    assert!(r.final_distance < 0.005 && r.final_angle_deg < 2.0);
+    // Every pose farther than 15 cm from x* keeps the start's orientation (up to the
+    // quaternion's renormalisation).
+    let far: Vec<_> = r
+        .path
+        .iter()
+        .filter(|p| Vector3::from(p.0).metric_distance(&Vector3::from(xg)) > 0.15)
+        .collect();
+    assert!(far.len() > 20, "{} far poses", far.len());
+    assert!(
+        far.iter().all(|p| p.1 == start.1),
+        "the gripper turned far from x*"
+    );
+}
+
+#[test]
 fn reports_stall_at_a_spurious_minimum() {
     let (xg, qg) = goal();
     let trap = [0.4, 0.3, 0.2];
