@@ -769,15 +769,14 @@ pub fn distill(
     Ok(report)
 }
 
+/// Navigation fields with known answers, for this crate's tests.
 #[cfg(test)]
-mod tests {
+pub(crate) mod fixtures {
     use super::*;
-
-    const SLOPE: f32 = 2.0;
 
     /// A 20³ grid of 1 cm voxels, blocked for x < 10 (a wall face at x = 9.5 voxels), D = the
     /// distance to the far side.
-    fn half_blocked() -> NavField {
+    pub(crate) fn half_blocked(slope: f32) -> NavField {
         let grid = Grid {
             origin: [0.0; 3],
             voxel: 0.01,
@@ -793,7 +792,18 @@ mod tests {
                 }
             })
             .collect();
-        NavField::new(grid, &marked, SLOPE, Extension::MinCost).unwrap()
+        NavField::new(grid, &marked, slope, Extension::MinCost).unwrap()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SLOPE: f32 = 2.0;
+
+    fn half_blocked() -> NavField {
+        fixtures::half_blocked(SLOPE)
     }
 
     #[test]

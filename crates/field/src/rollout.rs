@@ -254,28 +254,11 @@ fn f32_rot(q: &UnitQuaternion<f64>) -> [[f32; 3]; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::distill::Extension;
     use crate::model::{GraspBuffer, Model, ModelConfig};
-    use geom::voxel::Grid;
 
-    /// A 20³ grid of 1 cm voxels, blocked for i < 10, D the distance to the face i = 19.
+    /// Blocked for x < 10 cm, D the distance to the face at x = 19.5 cm (a 20 cm cube).
     fn half_blocked() -> NavField {
-        let grid = Grid {
-            origin: [0.0; 3],
-            voxel: 0.01,
-            dims: [20, 20, 20],
-        };
-        let marked: Vec<f32> = (0..grid.len())
-            .map(|n| {
-                let [i, _, _] = grid.ijk(n);
-                if i < 10 {
-                    -1.0
-                } else {
-                    (19 - i) as f32 * 0.01
-                }
-            })
-            .collect();
-        NavField::new(grid, &marked, 2.0, Extension::MinCost).unwrap()
+        crate::distill::fixtures::half_blocked(2.0)
     }
 
     fn eval() -> PsiEval {

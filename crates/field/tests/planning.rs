@@ -10,18 +10,29 @@ fn goal() -> ([f64; 3], [f64; 4]) {
     ([0.7, 0.0, 0.2], [0.0, 1.0, 0.0, 0.0])
 }
 
-#[test]
-fn converges_on_an_se3_bowl_from_random_starts() {
-    let (xg, qg) = goal();
-    let q_star =
-        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qg[0], qg[1], qg[2], qg[3]));
-    // φ = ‖x − x*‖ + ½ θ², θ the angle of q q*⁻¹: ∇_x φ = unit(x − x*), ∇_r φ = r.
-    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+fn goal_rotation() -> UnitQuaternion<f64> {
+    let q = goal().1;
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]))
+}
+
+/// The gradients of an SE(3) bowl about the goal: φ = ‖x − x*‖ + ½ θ², θ the angle of q q*⁻¹,
+/// so ∇_x φ = unit(x − x*) and ∇_r φ = r.
+fn bowl_gradient() -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) {
+    let (xg, _) = goal();
+    let q_star = goal_rotation();
+    move |x, q| {
         let d = Vector3::new(x[0] - xg[0], x[1] - xg[1], x[2] - xg[2]);
         let gx = if d.norm() > 1e-12 { d / d.norm() } else { d };
         let r = rotation_vector_to(q, &q_star);
         ([gx.x, gx.y, gx.z], [r.x, r.y, r.z])
-    };
+    }
+}
+
+#[test]
+fn converges_on_an_se3_bowl_from_random_starts() {
+    let (xg, _) = goal();
+    let q_star = goal_rotation();
+    let grad = bowl_gradient();
     let mut rng = Rng::new(4);
     for _ in 0..20 {
         let x = [
@@ -46,16 +57,9 @@ fn converges_on_an_se3_bowl_from_random_starts() {
 
 #[test]
 fn with_turn_within_the_orientation_holds_until_that_distance_and_still_converges() {
-    let (xg, qg) = goal();
-    let q_star =
-        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qg[0], qg[1], qg[2], qg[3]));
-    // The bowl above: φ = ‖x − x*‖ + ½ θ².
-    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
-        let d = Vector3::new(x[0] - xg[0], x[1] - xg[1], x[2] - xg[2]);
-        let gx = if d.norm() > 1e-12 { d / d.norm() } else { d };
-        let r = rotation_vector_to(q, &q_star);
-        ([gx.x, gx.y, gx.z], [r.x, r.y, r.z])
-    };
+    let (xg, _) = goal();
+    let q_star = goal_rotation();
+    let grad = bowl_gradient();
     let cfg = PlanConfig {
         turn_within_m: Some(0.15),
         ..PlanConfig::default()
