@@ -228,3 +228,22 @@ impl TypedStage for PlanNpf {
         )
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_turn_radius_that_is_not_positive_is_refused_by_name() {
+        let with = |r: f64| {
+            let mut p = PlanNpfParams::default();
+            p.planner.turn_within_m = Some(r);
+            PlanNpf.validate(&p)
+        };
+        for r in [0.0, -0.1, f64::NAN, f64::INFINITY] {
+            let e = with(r).unwrap_err().to_string();
+            assert!(e.contains("planner.turn_within_m"), "{e}");
+        }
+        with(0.25).unwrap();
+    }
+}
