@@ -6,7 +6,7 @@
 
 use anyhow::{bail, Context, Result};
 use field::clearance::ClearanceEval;
-use field::eval::PsiEval;
+use field::eval::{pose_f32, PsiEval};
 use field::plan::{descend_with_escapes, EscapeConfig, PlanConfig, PlanResult};
 use flow::{file, Output, StageCtx, TypedStage};
 use geom::audit::Reach;
@@ -98,11 +98,6 @@ pub fn plan_one(
     s: &geom::grasp::Start,
     goal: &([f64; 3], [f64; 4]),
 ) -> PlanResult {
-    let pose_f32 = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
-        let m = q.to_rotation_matrix();
-        let rot: [[f32; 3]; 3] = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
-        ([x[0] as f32, x[1] as f32, x[2] as f32], rot)
-    };
     // The head steers only at a non-zero weight.
     let repel = head
         .filter(|_| p.repulsive != 0.0)
@@ -170,13 +165,7 @@ impl TypedStage for PlanNpf {
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn validate(&self, p: &PlanNpfParams) -> Result<()> {
-        if let Some(r) = p.planner.turn_within_m {
-            if !(r.is_finite() && r > 0.0) {
-                anyhow::bail!(
-                    "plan_npf: planner.turn_within_m must be finite and positive, got {r}"
-                );
-            }
-        }
+        p.planner.validate()?;
         p.escape.validate()
     }
 

@@ -696,10 +696,10 @@ pub fn distill(
         near: nav.near(cfg.band_m),
         visited: Vec::new(),
     };
-    let goal = (model.grasp.x.map(|v| v as f64), {
-        let q = q_star(model);
-        [q.w, q.i, q.j, q.k]
-    });
+    let goal = (
+        model.grasp.x.map(|v| v as f64),
+        geom::arm::quat_to_wxyz(&q_star(model)),
+    );
     let total = cfg.rounds * cfg.steps_per_round;
     for round in 0..cfg.rounds {
         let mut sums = [0f64; TERMS.len()];

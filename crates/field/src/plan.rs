@@ -70,6 +70,18 @@ impl Default for PlanConfig {
     }
 }
 
+impl PlanConfig {
+    /// Ranges serde cannot check.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if let Some(r) = self.turn_within_m {
+            if !(r.is_finite() && r > 0.0) {
+                anyhow::bail!("planner.turn_within_m must be finite and positive, got {r}");
+            }
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Status {

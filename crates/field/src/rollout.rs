@@ -8,10 +8,11 @@ use nalgebra::{Unit, UnitQuaternion};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use geom::arm::quat_from_wxyz;
 use geom::rng::Rng;
 
 use crate::distill::NavField;
-use crate::eval::PsiEval;
+use crate::eval::{pose_f32, PsiEval};
 use crate::plan::{descend, PlanConfig, Pose, Status};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -128,7 +129,8 @@ pub fn rollouts(
         .par_iter()
         .map(|s| {
             let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
-                let (_, gx, gr) = eval.se3(&f32_point(x), &f32_rot(q));
+                let (xf, rot) = pose_f32(x, q);
+                let (_, gx, gr) = eval.se3(&xf, &rot);
                 (gx.map(|v| v as f64), gr.map(|v| v as f64))
             };
             let r = descend(&grad, s, goal, &plan);
@@ -174,9 +176,7 @@ fn draw_starts(nav: &NavField, goal: &Pose, cfg: &RolloutConfig, rng: &mut Rng) 
     if far.is_empty() {
         return Vec::new();
     }
-    let q_goal = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-        goal.1[0], goal.1[1], goal.1[2], goal.1[3],
-    ));
+    let q_goal = quat_from_wxyz(goal.1);
     (0..cfg.starts)
         .map(|_| {
             let p = far[(rng.next_u64() % far.len() as u64) as usize];
@@ -212,10 +212,7 @@ fn astray(
     let mut rising = 0usize;
     let mut last_d: Option<f32> = None;
     for (i, (x, q)) in path.iter().enumerate() {
-        let xf = f32_point(x);
-        let rot = f32_rot(&UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
-            q[0], q[1], q[2], q[3],
-        )));
+        let (xf, rot) = pose_f32(x, &quat_from_wxyz(*q));
         let blocked = nav.is_blocked(&xf);
         entered |= blocked;
         if let Some(d) = nav.extended_value(&xf) {
@@ -240,15 +237,6 @@ fn astray(
         entered_blocked: entered,
         d_rising: rising as f32 / steps,
     }
-}
-
-fn f32_point(x: &[f64; 3]) -> [f32; 3] {
-    [x[0] as f32, x[1] as f32, x[2] as f32]
-}
-
-fn f32_rot(q: &UnitQuaternion<f64>) -> [[f32; 3]; 3] {
-    let m = q.to_rotation_matrix();
-    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32))
 }
 
 #[cfg(test)]
@@ -280,6 +268,10 @@ mod tests {
             o_r: [0.0, -0.045, 0.0],
         };
         PsiEval::new(&Model::new(cfg, grasp, 0).unwrap())
+    }
+
+    fn point(x: &[f64; 3]) -> [f32; 3] {
+        pose_f32(x, &UnitQuaternion::identity()).0
     }
 
     /// A straight path along x at y = z = 10.5 cm, one pose per centimetre from x = 0.5 cm.
@@ -323,7 +315,7 @@ mod tests {
         // it) is kept; at 180° none.
         let defined = path
             .iter()
-            .filter(|p| nav.direction(&f32_point(&p.0)).is_some())
+            .filter(|p| nav.direction(&point(&p.0)).is_some())
             .count();
         assert!(defined >= 8, "{defined}");
         let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0)
@@ -347,16 +339,15 @@ mod tests {
         };
         let starts = draw_starts(&nav, &goal, &cfg, &mut Rng::new(1));
         assert_eq!(starts.len(), 200);
-        let qg = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.0, 1.0, 0.0, 0.0));
+        let qg = quat_from_wxyz(goal.1);
         let mut widest = 0f64;
         for (x, q) in &starts {
             let d: f64 = (0..3)
                 .map(|j| (x[j] - goal.0[j]).powi(2))
                 .sum::<f64>()
                 .sqrt();
-            assert!(d >= 0.08 - 1e-6 && !nav.is_blocked(&f32_point(x)), "{x:?}");
-            let q =
-                UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(q[0], q[1], q[2], q[3]));
+            assert!(d >= 0.08 - 1e-6 && !nav.is_blocked(&point(x)), "{x:?}");
+            let q = quat_from_wxyz(*q);
             widest = widest.max(q.angle_to(&qg).to_degrees());
         }
         assert!(
