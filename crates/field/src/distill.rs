@@ -17,7 +17,7 @@ use autodiff::optim::{clip_global_norm, Adam};
 use autodiff::{Tape, Var};
 use geom::rng::Rng;
 use geom::voxel::{gradient, Grid};
-use nalgebra::Point3;
+use nalgebra::{Point3, Unit, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
 use crate::model::Model;
@@ -60,6 +60,10 @@ pub struct DistillConfig {
     /// ([`crate::rollout`]); absent in the params when off, so keys made before it still hold.
     #[serde(skip_serializing_if = "RolloutConfig::is_off")]
     pub rollout: RolloutConfig,
+    /// The orientation basin at the grasp ([`OrientConfig`]); absent in the params when off,
+    /// so keys made before it still hold.
+    #[serde(skip_serializing_if = "OrientConfig::is_off")]
+    pub orient: OrientConfig,
     pub lr: f32,
     pub clip: f32,
     pub seed: u64,
@@ -138,8 +142,97 @@ impl DistillConfig {
         if self.poses == 0 || self.val_points == 0 {
             anyhow::bail!("distill: poses and val_points must be at least 1");
         }
-        self.rollout.validate()
+        self.rollout.validate()?;
+        self.orient.validate()
     }
+}
+
+/// The orientation basin (beyond the paper; docs/method.md §5): at x* itself, poses turned
+/// from q* by up to `radius_rad` about random axes, with 1 − cos(∇_r φ, r̂) as the loss, so that
+/// descent in orientation leads back to q* from every side. The goal losses sample x and q
+/// together (x within 5 cm, q within 0.7 rad), where a few degrees of orientation weigh little
+/// against the position offset in the target direction [x* − x; −s r]: fits left φ's
+/// orientation minimum 4–9° off q* on some scenes (orange8, clutter).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct OrientConfig {
+    /// Weight of the term (0: off, the default).
+    pub weight: f32,
+    /// Largest turn from q* of its poses (rad).
+    pub radius_rad: f32,
+    /// Poses per mini-batch.
+    pub poses: usize,
+}
+
+impl Default for OrientConfig {
+    fn default() -> Self {
+        OrientConfig {
+            weight: 0.0,
+            radius_rad: 0.3,
+            poses: 64,
+        }
+    }
+}
+
+impl OrientConfig {
+    pub fn is_off(&self) -> bool {
+        *self == OrientConfig::default()
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if !(self.weight.is_finite() && self.weight >= 0.0) {
+            anyhow::bail!(
+                "distill: orient.weight must be finite and non-negative, got {}",
+                self.weight
+            );
+        }
+        if !(self.radius_rad.is_finite()
+            && self.radius_rad > 0.0
+            && self.radius_rad <= std::f32::consts::PI)
+        {
+            anyhow::bail!(
+                "distill: orient.radius_rad must be in (0, π], got {}",
+                self.radius_rad
+            );
+        }
+        if self.poses == 0 {
+            anyhow::bail!("distill: orient.poses must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// The orientation-basin term (see [`OrientConfig`]); None when its weight is 0 (no draws, so
+/// the random stream is the one before it existed) or in position-only mode.
+fn orient_term(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    cfg: &OrientConfig,
+    rng: &mut Rng,
+) -> Option<Var> {
+    if cfg.weight == 0.0 || model.cfg.position_only {
+        return None;
+    }
+    let qs = q_star(model);
+    let mut rots = Vec::with_capacity(cfg.poses);
+    let mut axes = Vec::with_capacity(cfg.poses);
+    for _ in 0..cfg.poses {
+        let axis = rng.unit_vector();
+        // Not at q* itself, where ∇_r φ vanishes and has no direction to teach.
+        let angle = (0.05 + 0.95 * rng.uniform()) * cfg.radius_rad as f64;
+        let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), angle) * qs;
+        let m = q.to_rotation_matrix();
+        rots.push(std::array::from_fn(|i| {
+            std::array::from_fn(|j| m[(i, j)] as f32)
+        }));
+        axes.push([axis.x as f32, axis.y as f32, axis.z as f32]);
+    }
+    let xs = vec![model.grasp.x; cfg.poses];
+    let ev = model.se3(t, vars, &xs, &rots);
+    // φ rises along r at a minimum: ∇_r φ leans along +r̂ (the goal losses' sign).
+    let (dot, norm) = dot_and_norm(t, ev.gr, &axes);
+    Some(mean_one_minus_cos(t, dot, norm))
 }
 
 impl Default for DistillConfig {
@@ -163,6 +256,7 @@ impl Default for DistillConfig {
             extension_slope: 2.0,
             extension: Extension::MinCost,
             rollout: RolloutConfig::default(),
+            orient: OrientConfig::default(),
             lr: 5e-4,
             clip: 1.0,
             seed: 0,
@@ -382,7 +476,7 @@ fn slopes(
 }
 
 /// The loss terms, in the order of the report's curves.
-const TERMS: [&str; 10] = [
+const TERMS: [&str; 11] = [
     "direction",
     "progress",
     "scale",
@@ -393,7 +487,11 @@ const TERMS: [&str; 10] = [
     "bowl",
     "basin",
     "stat",
+    "orient",
 ];
+/// The orientation basin's index in [`TERMS`]: its curve is written only when it is on, so that
+/// the reports of distillations made before it are unchanged.
+const ORIENT: usize = 10;
 
 /// Held-out free poses on which the agreement of −∇ₓφ with −∇D is measured before and after.
 struct Validation {
@@ -735,6 +833,9 @@ pub fn distill(
             if let Some(v) = stationarity(model, &mut t, &vars, &cfg.goal) {
                 terms.push((9, w.stat, v));
             }
+            if let Some(v) = orient_term(model, &mut t, &vars, &cfg.orient, &mut rng) {
+                terms.push((ORIENT, cfg.orient.weight, v));
+            }
             let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
             let g = t.backward(loss);
             let mut grads = g.of_leaves(&vars, &model.ps.mats);
@@ -746,6 +847,9 @@ pub fn distill(
             progress(round * cfg.steps_per_round + step + 1, total)?;
         }
         for (i, n) in TERMS.iter().enumerate() {
+            if i == ORIENT && cfg.orient.weight == 0.0 {
+                continue;
+            }
             report
                 .curves
                 .entry(n.to_string())
@@ -844,6 +948,145 @@ mod tests {
         for p in [[0.08, 0.1, 0.1], [0.15, 0.1, 0.1], [0.095, 0.1, 0.1]] {
             let g = nav.direction(&p).expect("defined");
             assert!(g[0] < -0.99, "{p:?}: {g:?}");
+        }
+    }
+
+    /// A small model with a tilted grasp; its ψ is random until trained.
+    fn small_model() -> Model {
+        use crate::model::{GraspBuffer, ModelConfig};
+        let cfg = ModelConfig {
+            width: 8,
+            depth: 1,
+            psi_width: 32,
+            psi_depth: 2,
+            features: 2,
+            colour_width: 4,
+            centre: [0.5, 0.0, 0.2],
+            ..Default::default()
+        };
+        let q = UnitQuaternion::from_euler_angles(2.6, 0.4, -0.7);
+        let m = q.to_rotation_matrix();
+        let grasp = GraspBuffer {
+            x: [0.5, 0.05, 0.2],
+            rot: std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32)),
+            o_c: [0.0, 0.0, -0.045],
+            o_l: [0.0, 0.045, 0.0],
+            o_r: [0.0, -0.045, 0.0],
+        };
+        Model::new(cfg, grasp, 3).unwrap()
+    }
+
+    /// φ at x*, turned from q* by `angle` about each of `axes`.
+    fn phi_turned(model: &Model, axes: &[nalgebra::Vector3<f64>], angle: f64) -> Vec<f32> {
+        let qs = q_star(model);
+        let rots: Vec<[[f32; 3]; 3]> = axes
+            .iter()
+            .map(|a| {
+                let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), angle) * qs;
+                let m = q.to_rotation_matrix();
+                std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32))
+            })
+            .collect();
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let ev = model.se3(&mut t, &vars, &vec![model.grasp.x; axes.len()], &rots);
+        t.val(ev.phi).d.clone()
+    }
+
+    #[test]
+    fn the_orientation_basin_makes_phi_rise_on_every_turn_away_from_the_grasp() {
+        let mut model = small_model();
+        let cfg = OrientConfig {
+            weight: 1.0,
+            ..Default::default()
+        };
+        let mut rng = Rng::new(11);
+        let axes: Vec<_> = (0..32).map(|_| rng.unit_vector()).collect();
+        // Judged on φ's values, not on the gradient the term uses: a turn of 0.25 rad from q*
+        // must cost more than one of 0.1 rad about the same axis.
+        let rising = |m: &Model| {
+            let near = phi_turned(m, &axes, 0.1);
+            let far = phi_turned(m, &axes, 0.25);
+            near.iter().zip(&far).filter(|(a, b)| b > a).count()
+        };
+        let before = rising(&model);
+        let mut opt = Adam::new(3e-3, &model.ps.mats);
+        let mut first = None;
+        let mut last = 0.0;
+        for _ in 0..300 {
+            let mut t = Tape::new();
+            let vars = model.ps.bind(&mut t);
+            let loss = orient_term(&model, &mut t, &vars, &cfg, &mut rng).expect("on");
+            last = t.val(loss).d[0];
+            first.get_or_insert(last);
+            let g = t.backward(loss);
+            let grads = g.of_leaves(&vars, &model.ps.mats);
+            opt.step(&mut model.ps.mats, &grads);
+        }
+        let after = rising(&model);
+        assert!(
+            before < 28,
+            "the random field already rose on {before} of 32 turns"
+        );
+        assert!(after >= 31, "{after} of 32 turns rose (before: {before})");
+        assert!(last < 0.2 * first.unwrap(), "loss {first:?} -> {last}");
+    }
+
+    #[test]
+    fn the_orientation_basin_off_draws_nothing_and_is_refused_out_of_range_by_name() {
+        let model = small_model();
+        let mut rng = Rng::new(5);
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let off = OrientConfig::default();
+        assert!(off.is_off());
+        assert!(orient_term(&model, &mut t, &vars, &off, &mut rng).is_none());
+        assert_eq!(rng.uniform(), Rng::new(5).uniform(), "the stream moved");
+        for (bad, field) in [
+            (
+                OrientConfig {
+                    weight: -1.0,
+                    ..off.clone()
+                },
+                "orient.weight",
+            ),
+            (
+                OrientConfig {
+                    weight: f32::NAN,
+                    ..off.clone()
+                },
+                "orient.weight",
+            ),
+            (
+                OrientConfig {
+                    radius_rad: 0.0,
+                    ..off.clone()
+                },
+                "orient.radius_rad",
+            ),
+            (
+                OrientConfig {
+                    radius_rad: 4.0,
+                    ..off.clone()
+                },
+                "orient.radius_rad",
+            ),
+            (
+                OrientConfig {
+                    poses: 0,
+                    ..off.clone()
+                },
+                "orient.poses",
+            ),
+        ] {
+            let err = DistillConfig {
+                orient: bad,
+                ..Default::default()
+            }
+            .validate()
+            .unwrap_err()
+            .to_string();
+            assert!(err.contains(field), "{err}");
         }
     }
 }
