@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use field::eval::PsiEval;
+use field::eval::{rot_f32, PsiEval};
 use field::plan::PlanResult;
 use flow::cli::{Common, StoreArg};
 use flow::results::{Finished, Results};
@@ -236,8 +236,7 @@ pub fn field(a: FieldArgs, registry: &Registry) -> Result<i32> {
                 if q.norm() < 1e-9 {
                     bail!("{}: a pose has a zero quaternion", a.points.display());
                 }
-                let m = UnitQuaternion::from_quaternion(q).to_rotation_matrix();
-                let rot = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
+                let rot = rot_f32(&UnitQuaternion::from_quaternion(q));
                 let (v, gx, gr) = eval.se3(&x, &rot);
                 phi.push(v);
                 grad.extend(gx);

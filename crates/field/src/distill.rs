@@ -20,6 +20,7 @@ use geom::voxel::{gradient, Grid};
 use nalgebra::{Point3, Unit, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
+use crate::eval::rot_f32;
 use crate::model::Model;
 use crate::rollout::{rollouts, RolloutConfig, RolloutFigures, VisitedPose};
 use crate::train::{
@@ -222,10 +223,7 @@ fn orient_term(
         // Not at q* itself, where ∇_r φ vanishes and has no direction to teach.
         let angle = (0.05 + 0.95 * rng.uniform()) * cfg.radius_rad as f64;
         let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), angle) * qs;
-        let m = q.to_rotation_matrix();
-        rots.push(std::array::from_fn(|i| {
-            std::array::from_fn(|j| m[(i, j)] as f32)
-        }));
+        rots.push(rot_f32(&q));
         axes.push([axis.x as f32, axis.y as f32, axis.z as f32]);
     }
     let xs = vec![model.grasp.x; cfg.poses];
@@ -964,11 +962,9 @@ mod tests {
             centre: [0.5, 0.0, 0.2],
             ..Default::default()
         };
-        let q = UnitQuaternion::from_euler_angles(2.6, 0.4, -0.7);
-        let m = q.to_rotation_matrix();
         let grasp = GraspBuffer {
             x: [0.5, 0.05, 0.2],
-            rot: std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32)),
+            rot: rot_f32(&UnitQuaternion::from_euler_angles(2.6, 0.4, -0.7)),
             o_c: [0.0, 0.0, -0.045],
             o_l: [0.0, 0.045, 0.0],
             o_r: [0.0, -0.045, 0.0],
@@ -982,9 +978,7 @@ mod tests {
         let rots: Vec<[[f32; 3]; 3]> = axes
             .iter()
             .map(|a| {
-                let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), angle) * qs;
-                let m = q.to_rotation_matrix();
-                std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32))
+                rot_f32(&(UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), angle) * qs))
             })
             .collect();
         let mut t = Tape::new();

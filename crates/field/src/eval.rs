@@ -82,9 +82,13 @@ impl MlpEval {
 
 /// A pose in the evaluator's form: f32 position and rotation matrix.
 pub fn pose_f32(x: &[f64; 3], q: &nalgebra::UnitQuaternion<f64>) -> ([f32; 3], [[f32; 3]; 3]) {
+    ([x[0] as f32, x[1] as f32, x[2] as f32], rot_f32(q))
+}
+
+/// A rotation as the f32 row-major matrix the model and the evaluator take.
+pub fn rot_f32(q: &nalgebra::UnitQuaternion<f64>) -> [[f32; 3]; 3] {
     let m = q.to_rotation_matrix();
-    let rot = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
-    ([x[0] as f32, x[1] as f32, x[2] as f32], rot)
+    std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32))
 }
 
 impl PsiEval {

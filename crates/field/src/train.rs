@@ -25,6 +25,7 @@ use geom::rng::Rng;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
+use crate::eval::rot_f32;
 use crate::model::Model;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -405,9 +406,7 @@ pub fn sample_pose(
     let angle = rng.uniform() * radius;
     let r = axis * angle;
     let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), angle) * q_star;
-    let m = q.to_rotation_matrix();
-    let rot = std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)] as f32));
-    (x, rot, [r.x as f32, r.y as f32, r.z as f32])
+    (x, rot_f32(&q), [r.x as f32, r.y as f32, r.z as f32])
 }
 
 pub fn q_star(model: &Model) -> UnitQuaternion<f64> {
