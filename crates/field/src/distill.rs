@@ -89,8 +89,15 @@ pub enum Extension {
     /// D of the nearest reachable voxel + slope·ℓ (`geom::voxel::extend_from_nearest`): every
     /// face rises into its obstacle, so a thin wall is a ridge.
     NearestFace,
+    /// The min-cost values, but inside the blocked voxels the target direction is
+    /// `nearest-face`'s with its component along the obstacle's normal (∇ of the distance to the
+    /// free set) set to `slope` rising inwards: every face rises into its obstacle and the
+    /// sliding along it (D's tangential part at the nearest face) is kept, without the cliff
+    /// where two faces' D meet in `nearest-face` (its jump's gradient points through a thin
+    /// wall).
+    MinCostRising,
 }
-fn is_zero(w: &f32) -> bool {
+pub(crate) fn is_zero(w: &f32) -> bool {
     *w == 0.0
 }
 
@@ -286,6 +293,8 @@ pub struct NavField {
     /// D extended into the blocked voxels, rising at `slope` per metre away from the free set
     /// (`geom::voxel::extend_outward`): the distillation's target direction.
     pub d_ext: Vec<f32>,
+    /// With [`Extension::MinCostRising`]: how directions inside the blocked voxels are made.
+    pub rising: Option<Rising>,
 }
 
 impl NavField {
@@ -320,9 +329,15 @@ impl NavField {
         let to_blocked = metres(geom::voxel::squared_edt_3d(&blocked, grid.dims));
         let to_free = metres(geom::voxel::squared_edt_3d(&reachable, grid.dims));
         let d_ext = match extension {
-            Extension::MinCost => geom::voxel::extend_outward(&d, &grid, slope),
+            Extension::MinCost | Extension::MinCostRising => {
+                geom::voxel::extend_outward(&d, &grid, slope)
+            }
             Extension::NearestFace => geom::voxel::extend_from_nearest(&d, &grid, slope),
         };
+        let rising = (extension == Extension::MinCostRising).then(|| Rising {
+            d_nearest: geom::voxel::extend_from_nearest(&d, &grid, slope),
+            slope,
+        });
         Ok(NavField {
             grid,
             d,
@@ -330,6 +345,7 @@ impl NavField {
             to_blocked,
             to_free,
             d_ext,
+            rising,
         })
     }
 
@@ -382,14 +398,37 @@ impl NavField {
     /// ∇D′ / ‖∇D′‖ at p (D′ the extended navigation function), if defined: every interpolation
     /// corner inside the grid and reached, a non-zero gradient.
     pub fn direction(&self, p: &[f32; 3]) -> Option<[f32; 3]> {
-        let g = gradient(
-            &self.d_ext,
-            &self.grid,
-            &Point3::new(p[0] as f64, p[1] as f64, p[2] as f64),
-        )?;
+        let at = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        let mut g = gradient(&self.d_ext, &self.grid, &at)?;
+        if let Some(r) = self.rising.as_ref().filter(|_| self.is_blocked(p)) {
+            let tangential = gradient(&r.d_nearest, &self.grid, &at)?;
+            let normal = gradient(&self.to_free, &self.grid, &at)?;
+            g = rising_inwards(tangential, normal, r.slope as f64)?;
+        }
         let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
         (n > 1e-9).then(|| [(g[0] / n) as f32, (g[1] / n) as f32, (g[2] / n) as f32])
     }
+}
+
+/// Directions inside the blocked voxels for [`Extension::MinCostRising`].
+#[derive(Debug, Clone)]
+pub struct Rising {
+    /// D′ extended from each blocked voxel's nearest reachable one: its tangential part.
+    pub d_nearest: Vec<f32>,
+    /// The rise along the inward normal (per metre).
+    pub slope: f32,
+}
+
+/// `g` with its component along the inward normal `normal` (unnormalised) replaced by `slope`;
+/// None where the normal vanishes (midway between two faces).
+fn rising_inwards(g: [f64; 3], normal: [f64; 3], slope: f64) -> Option<[f64; 3]> {
+    let len = (normal[0] * normal[0] + normal[1] * normal[1] + normal[2] * normal[2]).sqrt();
+    if len < 1e-6 {
+        return None;
+    }
+    let n = normal.map(|v| v / len);
+    let along = g[0] * n[0] + g[1] * n[1] + g[2] * n[2];
+    Some([0, 1, 2].map(|j| g[j] - along * n[j] + slope * n[j]))
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -896,6 +935,34 @@ pub(crate) mod fixtures {
             .collect();
         NavField::new(grid, &marked, slope, Extension::MinCost).unwrap()
     }
+
+    /// A 30 × 30 × 4 grid of 1 cm voxels with a wall across rows `wall` (for i < 24) and the
+    /// goal voxel behind it at (15, 25, 1): D is the geodesic distance round the wall's end.
+    /// Returns the field (slope 2) and the goal voxel's centre.
+    pub(crate) fn behind_a_wall(
+        wall: std::ops::RangeInclusive<usize>,
+        extension: Extension,
+    ) -> (NavField, [f64; 3]) {
+        let grid = Grid {
+            origin: [0.0; 3],
+            voxel: 0.01,
+            dims: [30, 30, 4],
+        };
+        let free: Vec<bool> = (0..grid.len())
+            .map(|n| {
+                let [i, j, _] = grid.ijk(n);
+                !(wall.contains(&j) && i < 24)
+            })
+            .collect();
+        let d = geom::voxel::dijkstra(&free, &grid, [15, 25, 1]);
+        let marked: Vec<f32> = d
+            .iter()
+            .map(|v| if v.is_finite() { *v } else { -1.0 })
+            .collect();
+        let c = grid.centre(15, 25, 1);
+        let nav = NavField::new(grid, &marked, 2.0, extension).unwrap();
+        (nav, [c.x, c.y, c.z])
+    }
 }
 
 #[cfg(test)]
@@ -906,6 +973,49 @@ mod tests {
 
     fn half_blocked() -> NavField {
         fixtures::half_blocked(SLOPE)
+    }
+
+    #[test]
+    fn inside_a_thin_wall_min_cost_points_through_it_and_min_cost_rising_out_by_the_nearer_face() {
+        // A 5-voxel wall (rows 13..=17) with the goal behind it: round its end is ~30 cm
+        // longer than through it, more than slope 2 × 5 cm, so min-cost's D′ falls through it.
+        let (cost, _) = fixtures::behind_a_wall(13..=17, Extension::MinCost);
+        let (rising, _) = fixtures::behind_a_wall(13..=17, Extension::MinCostRising);
+        let at = |nav: &NavField, i: usize, j: usize| {
+            let c = nav.grid.centre(i, j, 1);
+            nav.direction(&[c.x as f32 + 0.002, c.y as f32, c.z as f32 + 0.002])
+                .expect("defined")
+        };
+        // ∇D′'s y component: + rises towards the goal's side, so descent (−∇) goes back out.
+        let high_face = 13;
+        let low_face = 17;
+        assert!(
+            at(&cost, 10, high_face)[1] < -0.5,
+            "min-cost tunnels: {:?}",
+            at(&cost, 10, high_face)
+        );
+        assert!(
+            at(&rising, 10, high_face)[1] > 0.5,
+            "{:?}",
+            at(&rising, 10, high_face)
+        );
+        assert!(
+            at(&rising, 10, low_face)[1] < -0.5,
+            "{:?}",
+            at(&rising, 10, low_face)
+        );
+        // The sliding along the wall towards its end is kept inside it: D falls by 1 per metre
+        // of +x there, beside the rise of 2 into the wall, so ∇̂D′ ≈ (−1, 2, 0)/√5.
+        assert!(
+            at(&rising, 10, high_face)[0] < -0.35,
+            "{:?}",
+            at(&rising, 10, high_face)
+        );
+        // In free space the two are one field.
+        for (i, j) in [(5, 5), (10, 11), (20, 25), (27, 15)] {
+            assert_eq!(at(&cost, i, j), at(&rising, i, j), "({i}, {j})");
+        }
+        assert_eq!(cost.d_ext, rising.d_ext);
     }
 
     #[test]

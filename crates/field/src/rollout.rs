@@ -27,6 +27,15 @@ pub struct RolloutConfig {
     /// `tilt_deg` about a random axis (the probe's ±40°).
     pub min_start_m: f32,
     pub tilt_deg: f32,
+    /// Fraction of the starts drawn instead from the far free voxels where D's path bends
+    /// round an obstacle (D at least `bent_ratio` times the straight distance to x*): behind a
+    /// wall, where a fit's spurious minima lie, which uniform starts over the whole workspace
+    /// seldom reach (wall's start side is a tenth of its free space). Absent in the params at
+    /// 0, so keys made before it still hold.
+    #[serde(skip_serializing_if = "crate::distill::is_zero")]
+    pub bent_fraction: f32,
+    #[serde(skip_serializing_if = "is_default_bent_ratio")]
+    pub bent_ratio: f32,
     /// A visited pose goes astray when ∇ₓφ there is more than this angle from ∇D′.
     pub max_angle_deg: f32,
     /// Visited poses within this distance of x* (m) are not kept: there the goal-basin
@@ -38,6 +47,12 @@ pub struct RolloutConfig {
     pub max_poses: usize,
 }
 
+const DEFAULT_BENT_RATIO: f32 = 1.25;
+
+fn is_default_bent_ratio(v: &f32) -> bool {
+    *v == DEFAULT_BENT_RATIO
+}
+
 impl Default for RolloutConfig {
     fn default() -> Self {
         RolloutConfig {
@@ -45,6 +60,8 @@ impl Default for RolloutConfig {
             starts: 128,
             min_start_m: 0.2,
             tilt_deg: 40.0,
+            bent_fraction: 0.0,
+            bent_ratio: DEFAULT_BENT_RATIO,
             max_angle_deg: 60.0,
             goal_exclusion_m: 0.1,
             max_poses: 16_384,
@@ -59,6 +76,13 @@ impl RolloutConfig {
 
     /// Ranges serde cannot check.
     pub fn validate(&self) -> anyhow::Result<()> {
+        if !(0.0..=1.0).contains(&self.bent_fraction) || !(self.bent_ratio >= 1.0) {
+            anyhow::bail!(
+                "distill: rollout.bent_fraction must be in [0, 1] and bent_ratio at least 1, got {} and {}",
+                self.bent_fraction,
+                self.bent_ratio
+            );
+        }
         if !(0.0..=1.0).contains(&self.fraction) {
             anyhow::bail!(
                 "distill: rollout.fraction must be in [0, 1], got {}",
@@ -162,33 +186,52 @@ pub fn rollouts(
     (kept, figures)
 }
 
-/// Starts: free voxel centres at least `min_start_m` from x*, each tilted from q* by a uniform
+/// Starts: free voxel centres at least `min_start_m` from x* (a `bent_fraction` of them where
+/// D's path bends, see [`RolloutConfig::bent_fraction`]), each tilted from q* by a uniform
 /// angle up to `tilt_deg` about a uniform axis.
 fn draw_starts(nav: &NavField, goal: &Pose, cfg: &RolloutConfig, rng: &mut Rng) -> Vec<Pose> {
+    let straight = |p: &[f32; 3]| -> f64 {
+        let d2: f64 = (0..3).map(|j| (p[j] as f64 - goal.0[j]).powi(2)).sum();
+        d2.sqrt()
+    };
     let far: Vec<&[f32; 3]> = nav
         .free
         .iter()
-        .filter(|p| {
-            let d2: f64 = (0..3).map(|j| (p[j] as f64 - goal.0[j]).powi(2)).sum();
-            d2.sqrt() >= cfg.min_start_m as f64
-        })
+        .filter(|p| straight(p) >= cfg.min_start_m as f64)
         .collect();
     if far.is_empty() {
         return Vec::new();
     }
-    let q_goal = quat_from_wxyz(goal.1);
-    (0..cfg.starts)
-        .map(|_| {
-            let p = far[(rng.next_u64() % far.len() as u64) as usize];
-            let axis = Unit::new_normalize(rng.unit_vector());
-            let angle = rng.uniform() * (cfg.tilt_deg as f64).to_radians();
-            let q = UnitQuaternion::from_axis_angle(&axis, angle) * q_goal;
-            (
-                [p[0] as f64, p[1] as f64, p[2] as f64],
-                [q.w, q.i, q.j, q.k],
-            )
+    let bent: Vec<&[f32; 3]> = far
+        .iter()
+        .copied()
+        .filter(|p| {
+            nav.extended_value(p)
+                .is_some_and(|d| d as f64 >= cfg.bent_ratio as f64 * straight(p))
         })
-        .collect()
+        .collect();
+    // The uniform starts first, so that at bent_fraction 0 the stream is the one before it.
+    let n_bent = if bent.is_empty() {
+        0
+    } else {
+        (cfg.starts as f32 * cfg.bent_fraction).round() as usize
+    };
+    let q_goal = quat_from_wxyz(goal.1);
+    let mut tilted = |pool: &[&[f32; 3]]| {
+        let p = pool[(rng.next_u64() % pool.len() as u64) as usize];
+        let axis = Unit::new_normalize(rng.unit_vector());
+        let angle = rng.uniform() * (cfg.tilt_deg as f64).to_radians();
+        let q = UnitQuaternion::from_axis_angle(&axis, angle) * q_goal;
+        (
+            [p[0] as f64, p[1] as f64, p[2] as f64],
+            [q.w, q.i, q.j, q.k],
+        )
+    };
+    let mut starts: Vec<Pose> = (0..cfg.starts - n_bent.min(cfg.starts))
+        .map(|_| tilted(&far))
+        .collect();
+    starts.extend((0..n_bent.min(cfg.starts)).map(|_| tilted(&bent)));
+    starts
 }
 
 /// The poses of one descent's `path` that went astray: in a blocked voxel, with ∇ₓφ more than
@@ -356,6 +399,69 @@ mod tests {
         );
     }
 
+    /// A one-voxel wall at j = 15 with the goal behind it (see the fixture).
+    fn behind_a_wall() -> (NavField, Pose) {
+        let (nav, goal) =
+            crate::distill::fixtures::behind_a_wall(15..=15, crate::distill::Extension::MinCost);
+        (nav, (goal, [0.0, 1.0, 0.0, 0.0]))
+    }
+
+    #[test]
+    fn bent_starts_lie_where_d_bends_round_the_wall_and_none_are_drawn_at_fraction_zero() {
+        let (nav, goal) = behind_a_wall();
+        let ratio = |x: &[f64; 3]| {
+            let straight: f64 = (0..3)
+                .map(|j| (x[j] - goal.0[j]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            nav.extended_value(&point(x)).unwrap() as f64 / straight
+        };
+        let cfg = RolloutConfig {
+            starts: 100,
+            min_start_m: 0.05,
+            bent_fraction: 0.4,
+            ..Default::default()
+        };
+        let starts = draw_starts(&nav, &goal, &cfg, &mut Rng::new(3));
+        assert_eq!(starts.len(), 100);
+        // The last 40 are bent, all on the wall's far side from the goal (j < 15).
+        for (x, _) in &starts[60..] {
+            assert!(
+                ratio(x) >= 1.25 - 1e-4 && x[1] < 0.15,
+                "{x:?}: {}",
+                ratio(x)
+            );
+        }
+        // At fraction 0 the starts are exactly the uniform ones drawn before the option existed.
+        let uniform = RolloutConfig {
+            bent_fraction: 0.0,
+            ..cfg.clone()
+        };
+        let a = draw_starts(&nav, &goal, &uniform, &mut Rng::new(3));
+        let mut rng = Rng::new(3);
+        let far: Vec<[f64; 3]> = nav
+            .free
+            .iter()
+            .map(|p| [p[0] as f64, p[1] as f64, p[2] as f64])
+            .filter(|p| {
+                (0..3)
+                    .map(|j| (p[j] - goal.0[j]).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+                    >= 0.05
+            })
+            .collect();
+        for (x, _) in &a {
+            let want = far[(rng.next_u64() % far.len() as u64) as usize];
+            rng.unit_vector();
+            rng.uniform();
+            assert_eq!(*x, want);
+        }
+        // Uniform starts mostly lie where D is straight: the bent ones are a choice, not chance.
+        let bent_by_chance = a.iter().filter(|(x, _)| ratio(x) >= 1.25).count();
+        assert!(bent_by_chance < 40, "{bent_by_chance}");
+    }
+
     #[test]
     fn descents_keep_the_same_poses_in_the_same_order_on_one_and_two_threads() {
         let (nav, ev) = (half_blocked(), eval());
@@ -410,6 +516,15 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("max_angle_deg"));
+        let bad = RolloutConfig {
+            bent_fraction: -0.1,
+            ..Default::default()
+        };
+        assert!(bad
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("rollout.bent_fraction"));
         assert!(RolloutConfig::default().is_off());
     }
 }
