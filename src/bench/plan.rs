@@ -1,4 +1,5 @@
-//! `npf bench plan`: per-query planning time of plan_npf (the demo's distilled field) and of
+//! `npf bench plan`: per-query planning time of plan_npf (the demo's distilled field, with the
+//! demo node's planner params) and of
 //! RRT* on the reconstructed and the ground-truth geometry, on `book`'s starts, one core. The
 //! inputs come from the default store (run `npf run demo` first); RRT* also reports iterations
 //! per second and how far its path cost at the default budget is from its cost at 4× the budget,
@@ -39,7 +40,10 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
     let plan_npf = node("plan_npf_nav[scene=book]")?;
     let model_files = files(res.input(plan_npf, "model").context("model")?)?;
     let model = stages::train::load_model(&model_files)?;
-    let params = stages::plan_npf::PlanNpfParams::default();
+    // The demo node's own params (its turn gate and clearance guard), as the study plans.
+    let params: stages::plan_npf::PlanNpfParams =
+        serde_json::from_value(ctx.plan.node(plan_npf).params.clone())
+            .context("plan_npf_nav[scene=book]: params")?;
     let head = stages::plan_npf::planner_head(&model_files, &params)?.map(|h| h.eval());
     let starts =
         stages::starts::read_starts(&files(res.input(plan_npf, "starts").context("starts")?)?)?;

@@ -7,7 +7,7 @@
 use anyhow::{bail, Context, Result};
 use field::clearance::ClearanceEval;
 use field::eval::{pose_f32, PsiEval};
-use field::plan::{descend_with_escapes, EscapeConfig, PlanConfig, PlanResult};
+use field::plan::{descend_with_escapes, EscapeConfig, GuardConfig, PlanConfig, PlanResult};
 use flow::{file, Output, StageCtx, TypedStage};
 use geom::audit::Reach;
 use nalgebra::UnitQuaternion;
@@ -32,12 +32,13 @@ pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clea
     )
 }
 
-/// The clearance head the planner steers with when `repulsive` ≠ 0 (None at 0).
+/// The clearance head the planner steers with when `repulsive` ≠ 0 or guards with when
+/// `guard` is set (None otherwise).
 pub fn planner_head(
     input: &flow::InputFiles,
     p: &PlanNpfParams,
 ) -> Result<Option<field::clearance::Clearance>> {
-    if p.repulsive == 0.0 {
+    if p.repulsive == 0.0 && p.guard.is_none() {
         return Ok(None);
     }
     if !p.repulsive.is_finite() {
@@ -55,6 +56,11 @@ pub struct PlanNpfParams {
     /// Weight w of the repulsive clearance head: descent on φ + w·ρ̂ (0, the default, leaves
     /// it off for steering, as the paper does). Needs a distill output with the head.
     pub repulsive: f64,
+    /// The clearance guard (beyond the paper; [`GuardConfig`]): descent may not climb ρ̂ in the
+    /// inflation margin. Needs the head. Absent from the params when off, so keys made before
+    /// it still hold.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub guard: Option<GuardConfig>,
     /// The method's name in plans and audits (`npf_nav`, `npf_img`).
     pub method: String,
 }
@@ -82,6 +88,7 @@ impl Default for PlanNpfParams {
             planner: PlanConfig::default(),
             escape: EscapeConfig::default(),
             repulsive: 0.0,
+            guard: None,
             method: "npf".into(),
         }
     }
@@ -89,8 +96,9 @@ impl Default for PlanNpfParams {
 
 pub struct PlanNpf;
 
-/// One query: descent on the field (plus `w`·ρ̂ when `p.repulsive` = w ≠ 0, which needs the
-/// head) from a start to the goal pose, with `p.escape`'s escapes from stalls.
+/// One query: descent on the field (plus `w`·ρ̂ when `p.repulsive` = w ≠ 0, and guarded by ρ̂
+/// when `p.guard` is set, both of which need the head) from a start to the goal pose, with
+/// `p.escape`'s escapes from stalls.
 pub fn plan_one(
     eval: &PsiEval,
     head: Option<&ClearanceEval>,
@@ -102,6 +110,7 @@ pub fn plan_one(
     let repel = head
         .filter(|_| p.repulsive != 0.0)
         .map(|h| (h, p.repulsive));
+    let guard = head.zip(p.guard.as_ref());
     let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
@@ -111,6 +120,14 @@ pub fn plan_one(
             for j in 0..3 {
                 gx[j] += w * g[j] as f64;
             }
+        }
+        if let Some((h, g)) = guard {
+            let (rho, grad_rho) = h.value_grad(&xf);
+            let to_goal = (0..3)
+                .map(|j| (x[j] - goal.0[j]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            gx = g.apply(gx, rho as f64, grad_rho.map(|v| v as f64), to_goal);
         }
         (gx, gr.map(|v| v as f64))
     };
@@ -166,6 +183,9 @@ impl TypedStage for PlanNpf {
 
     fn validate(&self, p: &PlanNpfParams) -> Result<()> {
         p.planner.validate()?;
+        if let Some(g) = &p.guard {
+            g.validate()?;
+        }
         p.escape.validate()
     }
 

@@ -209,6 +209,54 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
     }
 }
 
+/// The clearance guard (beyond the paper; off unless `plan_npf.guard` is set): where the
+/// field's clearance head ρ̂ (a learned function of the TCP position, 1 at the inflated hull)
+/// reads above `above`, and the gripper is at least `outside_m` from x*, the part of ∇ₓφ by
+/// which descent would climb ρ̂ is removed, so that the step slides along the margin instead
+/// of cutting into it. A distilled φ smooths a thin ridge of D′ away and leads through a box
+/// (narrow's starts beyond a box went through it at 7 cm above the table, the same starts for
+/// every distillation seed); ρ̂ is fitted to the blocked voxels alone and keeps the box. Near
+/// x*, which may lie in the margin (narrow's grasp is 1.5 cm from it), the guard is off.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct GuardConfig {
+    pub above: f64,
+    pub outside_m: f64,
+}
+
+impl GuardConfig {
+    /// Ranges serde cannot check.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if !(self.above > 0.0
+            && self.above < 1.0
+            && self.outside_m.is_finite()
+            && self.outside_m >= 0.0)
+        {
+            anyhow::bail!(
+                "guard: above must be in (0, 1) and outside_m finite and non-negative, got {} and {}",
+                self.above,
+                self.outside_m
+            );
+        }
+        Ok(())
+    }
+
+    /// `gx` (∇ₓφ) guarded at a position where ρ̂ is `rho` with gradient `grad_rho`, `to_goal`
+    /// (m) from x*.
+    pub fn apply(&self, gx: [f64; 3], rho: f64, grad_rho: [f64; 3], to_goal: f64) -> [f64; 3] {
+        let n2: f64 = grad_rho.iter().map(|v| v * v).sum();
+        if rho <= self.above || to_goal < self.outside_m || n2 < 1e-12 {
+            return gx;
+        }
+        // Descent moves along −gx: it climbs ρ̂ when gx · ∇ρ̂ < 0.
+        let dot: f64 = (0..3).map(|j| gx[j] * grad_rho[j]).sum();
+        if dot >= 0.0 {
+            return gx;
+        }
+        [0, 1, 2].map(|j| gx[j] - dot / n2 * grad_rho[j])
+    }
+}
+
 /// Escapes from a stall (beyond the paper): a field distilled from D is only a fit of it, and
 /// where it has a spurious minimum (above a narrow shaft, behind a thin wall) plain descent
 /// orbits it until the stall rule stops it. On a stall the planner tries, in a fixed order,

@@ -1,7 +1,8 @@
 //! The descent planner on analytic potentials with known answers.
 
 use field::plan::{
-    decimate, descend, descend_with_escapes, rotation_vector_to, EscapeConfig, PlanConfig, Status,
+    decimate, descend, descend_with_escapes, rotation_vector_to, EscapeConfig, GuardConfig,
+    PlanConfig, Status,
 };
 use geom::rng::Rng;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
@@ -306,5 +307,111 @@ fn a_stall_in_a_dip_escapes_by_a_jump_to_lower_potential_and_then_reaches() {
     assert_eq!(
         descend_with_escapes(&grad, &value, &start, &goal(), &cfg, &off).path,
         plain.path
+    );
+}
+
+/// Signed distance (m) in the x-y plane to a slab x ∈ [0.45, 0.5], y ∈ [−0.15, 0.15] (any z),
+/// with its gradient.
+fn slab_sdf(p: &[f64; 3]) -> (f64, [f64; 3]) {
+    let (c, h) = ([0.475, 0.0], [0.025, 0.15]);
+    let q = [(p[0] - c[0]).abs() - h[0], (p[1] - c[1]).abs() - h[1]];
+    let sign = [(p[0] - c[0]).signum(), (p[1] - c[1]).signum()];
+    let outside = (q[0].max(0.0).powi(2) + q[1].max(0.0).powi(2)).sqrt();
+    if outside > 0.0 {
+        let g = [
+            q[0].max(0.0) / outside * sign[0],
+            q[1].max(0.0) / outside * sign[1],
+            0.0,
+        ];
+        (outside, g)
+    } else if q[0] > q[1] {
+        (q[0], [sign[0], 0.0, 0.0])
+    } else {
+        (q[1], [0.0, sign[1], 0.0])
+    }
+}
+
+/// The clearance head's target shape on the slab: ρ = clamp(1 − sdf / 0.1, 0, 1)², with ∇ρ.
+fn slab_rho(p: &[f64; 3]) -> (f64, [f64; 3]) {
+    let (d, g) = slab_sdf(p);
+    let t = (1.0 - d / 0.1).clamp(0.0, 1.0);
+    let slope = if d > 0.0 && d < 0.1 {
+        -2.0 * t / 0.1
+    } else {
+        0.0
+    };
+    (t * t, g.map(|v| v * slope))
+}
+
+#[test]
+fn the_guard_removes_only_the_climb_into_the_margin_and_only_away_from_the_goal() {
+    let guard = GuardConfig {
+        above: 0.5,
+        outside_m: 0.1,
+    };
+    let into = [-1.0, 0.5, 0.0]; // descent (−gx) moves along +x, up ∇ρ̂ = +x
+    let up_rho = [2.0, 0.0, 0.0];
+    assert_eq!(guard.apply(into, 0.8, up_rho, 0.3), [0.0, 0.5, 0.0]);
+    // Below the threshold, near the goal, or moving away from the hull: untouched.
+    assert_eq!(guard.apply(into, 0.4, up_rho, 0.3), into);
+    assert_eq!(guard.apply(into, 0.8, up_rho, 0.05), into);
+    let away = [1.0, 0.5, 0.0];
+    assert_eq!(guard.apply(away, 0.8, up_rho, 0.3), away);
+    for bad in [(0.0, 0.1), (1.0, 0.1), (0.5, -0.1), (0.5, f64::NAN)] {
+        let e = GuardConfig {
+            above: bad.0,
+            outside_m: bad.1,
+        }
+        .validate()
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("guard: above"), "{e}");
+    }
+}
+
+#[test]
+fn a_guarded_descent_slides_round_a_slab_that_the_bowl_leads_straight_through() {
+    // The goal lies beyond the slab's end in y, the start behind it: the straight line crosses
+    // the slab at y ≈ 0.1.
+    let goal = ([0.7, 0.25, 0.2], goal().1);
+    let start = ([0.2, -0.05, 0.2], goal.1);
+    let bowl = |x: &[f64; 3], _: &UnitQuaternion<f64>| {
+        let d = Vector3::new(x[0] - goal.0[0], x[1] - goal.0[1], x[2] - goal.0[2]);
+        let g = if d.norm() > 1e-12 { d / d.norm() } else { d };
+        ([g.x, g.y, g.z], [0.0; 3])
+    };
+    let guard = GuardConfig {
+        above: 0.5,
+        outside_m: 0.1,
+    };
+    let guarded = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let (gx, gr) = bowl(x, q);
+        let (rho, grad_rho) = slab_rho(x);
+        let to_goal = (0..3)
+            .map(|j| (x[j] - goal.0[j]).powi(2))
+            .sum::<f64>()
+            .sqrt();
+        (guard.apply(gx, rho, grad_rho, to_goal), gr)
+    };
+    let closest = |r: &field::plan::PlanResult| {
+        r.path
+            .iter()
+            .map(|p| slab_sdf(&p.0).0)
+            .fold(f64::INFINITY, f64::min)
+    };
+    let cfg = PlanConfig::default();
+    let plain = descend(&bowl, &start, &goal, &cfg);
+    assert_eq!(plain.status, Status::Reached);
+    assert!(
+        closest(&plain) < -0.02,
+        "the bowl goes through: {}",
+        closest(&plain)
+    );
+    let r = descend(&guarded, &start, &goal, &cfg);
+    assert_eq!(r.status, Status::Reached, "{:?}", r.status);
+    assert!(
+        closest(&r) > 0.0,
+        "the guarded path entered the slab: {}",
+        closest(&r)
     );
 }
