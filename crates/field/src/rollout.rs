@@ -313,6 +313,10 @@ mod tests {
         PsiEval::new(&Model::new(cfg, grasp, 0).unwrap())
     }
 
+    fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+        (0..3).map(|j| (a[j] - b[j]).powi(2)).sum::<f64>().sqrt()
+    }
+
     fn point(x: &[f64; 3]) -> [f32; 3] {
         pose_f32(x, &UnitQuaternion::identity()).0
     }
@@ -385,10 +389,7 @@ mod tests {
         let qg = quat_from_wxyz(goal.1);
         let mut widest = 0f64;
         for (x, q) in &starts {
-            let d: f64 = (0..3)
-                .map(|j| (x[j] - goal.0[j]).powi(2))
-                .sum::<f64>()
-                .sqrt();
+            let d = distance(x, &goal.0);
             assert!(d >= 0.08 - 1e-6 && !nav.is_blocked(&point(x)), "{x:?}");
             let q = quat_from_wxyz(*q);
             widest = widest.max(q.angle_to(&qg).to_degrees());
@@ -409,13 +410,8 @@ mod tests {
     #[test]
     fn bent_starts_lie_where_d_bends_round_the_wall_and_none_are_drawn_at_fraction_zero() {
         let (nav, goal) = behind_a_wall();
-        let ratio = |x: &[f64; 3]| {
-            let straight: f64 = (0..3)
-                .map(|j| (x[j] - goal.0[j]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            nav.extended_value(&point(x)).unwrap() as f64 / straight
-        };
+        let ratio =
+            |x: &[f64; 3]| nav.extended_value(&point(x)).unwrap() as f64 / distance(x, &goal.0);
         let cfg = RolloutConfig {
             starts: 100,
             min_start_m: 0.05,
@@ -443,13 +439,7 @@ mod tests {
             .free
             .iter()
             .map(|p| [p[0] as f64, p[1] as f64, p[2] as f64])
-            .filter(|p| {
-                (0..3)
-                    .map(|j| (p[j] - goal.0[j]).powi(2))
-                    .sum::<f64>()
-                    .sqrt()
-                    >= 0.05
-            })
+            .filter(|p| distance(p, &goal.0) >= 0.05)
             .collect();
         for (x, _) in &a {
             let want = far[(rng.next_u64() % far.len() as u64) as usize];
