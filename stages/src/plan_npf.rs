@@ -21,7 +21,7 @@ pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clea
     let meta: crate::distill::ClearanceJson = serde_json::from_str(
         &input
             .read_string("clearance.json")
-            .with_context(|| format!("plan_npf: `repulsive` needs the clearance head, and the model input `{}` has none (distill writes it when clearance.enabled)", input.node_name))?,
+            .with_context(|| format!("plan_npf: `repulsive` and `guard` need the clearance head, and the model input `{}` has none (distill writes it when clearance.enabled)", input.node_name))?,
     )
     .with_context(|| format!("{}: clearance.json", input.node_name))?;
     field::clearance::from_safetensors(
