@@ -110,24 +110,26 @@ pub fn plan_one(
     let repel = head
         .filter(|_| p.repulsive != 0.0)
         .map(|h| (h, p.repulsive));
-    let guard = head.zip(p.guard.as_ref());
+    // The head is evaluated once a step, for the weight and the guard alike.
+    let steer = head.filter(|_| p.repulsive != 0.0 || p.guard.is_some());
     let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
         let mut gx = gx.map(|v| v as f64);
-        if let Some((h, w)) = repel {
-            let (_, g) = h.value_grad(&xf);
-            for j in 0..3 {
-                gx[j] += w * g[j] as f64;
+        if let Some((rho, grad_rho)) = steer.map(|h| h.value_grad(&xf)) {
+            let grad_rho = grad_rho.map(|v| v as f64);
+            if p.repulsive != 0.0 {
+                for j in 0..3 {
+                    gx[j] += p.repulsive * grad_rho[j];
+                }
             }
-        }
-        if let Some((h, g)) = guard {
-            let (rho, grad_rho) = h.value_grad(&xf);
-            let to_goal = (0..3)
-                .map(|j| (x[j] - goal.0[j]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            gx = g.apply(gx, rho as f64, grad_rho.map(|v| v as f64), to_goal);
+            if let Some(g) = &p.guard {
+                let to_goal = (0..3)
+                    .map(|j| (x[j] - goal.0[j]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                gx = g.apply(gx, rho as f64, grad_rho, to_goal);
+            }
         }
         (gx, gr.map(|v| v as f64))
     };

@@ -171,10 +171,7 @@ pub fn rollouts(
         d_rising_steps: per_start.iter().map(|p| p.d_rising).sum::<f32>() / n,
         poses: 0,
     };
-    let near_goal = |x: &[f32; 3]| {
-        let d2: f64 = (0..3).map(|j| (x[j] as f64 - goal.0[j]).powi(2)).sum();
-        d2.sqrt() < cfg.goal_exclusion_m as f64
-    };
+    let near_goal = |x: &[f32; 3]| to_goal(x, goal) < cfg.goal_exclusion_m as f64;
     let all: Vec<VisitedPose> = per_start
         .into_iter()
         .flat_map(|p| p.astray)
@@ -190,31 +187,29 @@ pub fn rollouts(
 /// D's path bends, see [`RolloutConfig::bent_fraction`]), each tilted from q* by a uniform
 /// angle up to `tilt_deg` about a uniform axis.
 fn draw_starts(nav: &NavField, goal: &Pose, cfg: &RolloutConfig, rng: &mut Rng) -> Vec<Pose> {
-    let straight = |p: &[f32; 3]| -> f64 {
-        let d2: f64 = (0..3).map(|j| (p[j] as f64 - goal.0[j]).powi(2)).sum();
-        d2.sqrt()
-    };
     let far: Vec<&[f32; 3]> = nav
         .free
         .iter()
-        .filter(|p| straight(p) >= cfg.min_start_m as f64)
+        .filter(|p| to_goal(p, goal) >= cfg.min_start_m as f64)
         .collect();
     if far.is_empty() {
         return Vec::new();
     }
-    let bent: Vec<&[f32; 3]> = far
-        .iter()
-        .copied()
-        .filter(|p| {
-            nav.extended_value(p)
-                .is_some_and(|d| d as f64 >= cfg.bent_ratio as f64 * straight(p))
-        })
-        .collect();
-    // The uniform starts first, so that at bent_fraction 0 the stream is the one before it.
+    let bent: Vec<&[f32; 3]> = if cfg.bent_fraction > 0.0 {
+        far.iter()
+            .copied()
+            .filter(|p| {
+                nav.extended_value(p)
+                    .is_some_and(|d| d as f64 >= cfg.bent_ratio as f64 * to_goal(p, goal))
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
     let n_bent = if bent.is_empty() {
         0
     } else {
-        (cfg.starts as f32 * cfg.bent_fraction).round() as usize
+        ((cfg.starts as f32 * cfg.bent_fraction).round() as usize).min(cfg.starts)
     };
     let q_goal = quat_from_wxyz(goal.1);
     let mut tilted = |pool: &[&[f32; 3]]| {
@@ -227,11 +222,16 @@ fn draw_starts(nav: &NavField, goal: &Pose, cfg: &RolloutConfig, rng: &mut Rng) 
             [q.w, q.i, q.j, q.k],
         )
     };
-    let mut starts: Vec<Pose> = (0..cfg.starts - n_bent.min(cfg.starts))
-        .map(|_| tilted(&far))
-        .collect();
-    starts.extend((0..n_bent.min(cfg.starts)).map(|_| tilted(&bent)));
+    // The uniform starts first, so that at bent_fraction 0 the stream is the one before it.
+    let mut starts: Vec<Pose> = (0..cfg.starts - n_bent).map(|_| tilted(&far)).collect();
+    starts.extend((0..n_bent).map(|_| tilted(&bent)));
     starts
+}
+
+/// The straight distance (m) from `p` to x*.
+fn to_goal(p: &[f32; 3], goal: &Pose) -> f64 {
+    let d2: f64 = (0..3).map(|j| (p[j] as f64 - goal.0[j]).powi(2)).sum();
+    d2.sqrt()
 }
 
 /// The poses of one descent's `path` that went astray: in a blocked voxel, with ∇ₓφ more than
