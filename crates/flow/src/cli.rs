@@ -328,7 +328,7 @@ fn positive_jobs(s: &str) -> Result<usize, String> {
 /// What a binary adds around the runner's commands.
 pub trait Hooks {
     /// Called after `run`, whether or not every node succeeded, for each study it ran (e.g. to
-    /// write the study's report, naming what is missing).
+    /// write the study's report, naming what is missing) — but not after a stopped run.
     fn after_run(&self, _ctx: &Ctx, _store: &Store, _study: &str) -> Result<()> {
         Ok(())
     }
@@ -495,8 +495,16 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
         lock.update(&ctx.plan, &report);
         lock.write(&ctx.lock_path)?;
     }
-    // Reports are written after failures too: what finished is reported, the rest named.
-    if !no_report && only.is_none() {
+    // Reports are written after failures too: what finished is reported, the rest named. Not
+    // after a stop: the user asked for nothing more, and the report already there stays whole.
+    if report.cancelled && !no_report && only.is_none() {
+        for s in &studies {
+            eprintln!(
+                "report of `{s}` not written: the run was stopped (`{} report {s}` writes it from what the store holds)",
+                tool.name
+            );
+        }
+    } else if !no_report && only.is_none() {
         for s in &studies {
             if let Err(e) = hooks.after_run(&ctx, &store, s) {
                 eprintln!("report of `{s}` not written: {e:#}");

@@ -358,7 +358,12 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         if opts.cancel.load(Ordering::Relaxed) {
             stopping = true;
         }
-        while let Some(n) = if stopping { None } else { sched.ready.pop() } {
+        // At most one job per worker is handed out, so that a stop (Ctrl-C, fail-fast) starts
+        // nothing more: a queue of ready jobs would each be started, then cancelled.
+        while running < workers {
+            let Some(n) = (if stopping { None } else { sched.ready.pop() }) else {
+                break;
+            };
             job_tx.send(sched.job(n)).expect("workers alive");
             running += 1;
         }

@@ -252,7 +252,7 @@ fn child_entry() {
         },
         cancel,
     };
-    let code = match flow::cli::dispatch(cli.cmd, &registry(), &tool) {
+    let code = match flow::cli::dispatch_with(cli.cmd, &registry(), &MarkReported, &tool) {
         Ok(c) => c,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -260,6 +260,16 @@ fn child_entry() {
         }
     };
     std::process::exit(code);
+}
+
+/// The child's `after_run` hook: leaves `reported-STUDY` beside the pipeline (a binary writes its
+/// report there).
+struct MarkReported;
+impl flow::cli::Hooks for MarkReported {
+    fn after_run(&self, ctx: &flow::cli::Ctx, _: &Store, study: &str) -> Result<()> {
+        std::fs::write(ctx.spec.dir().join(format!("reported-{study}")), "")?;
+        Ok(())
+    }
 }
 
 const CHAIN: &str = r#"(
@@ -1008,6 +1018,10 @@ fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    assert!(
+        !p.dir.join("reported-s").exists(),
+        "a stopped run wrote its study's report"
+    );
     // The interrupted node is reported as cancelled, not as a failure.
     let (err, summary) = (
         String::from_utf8_lossy(&out.stderr),
@@ -1035,6 +1049,63 @@ fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
         0,
         "locks left behind"
     );
+}
+
+const FOUR_SLOW: &str = r#"(
+  default: "s",
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "p": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 1, "ticks": 50, "log": "LOG" }),
+    "q": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 2, "ticks": 50, "log": "LOG" }),
+    "r": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 3, "ticks": 50, "log": "LOG" }),
+    "t": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 4, "ticks": 50, "log": "LOG" }),
+  },
+  studies: { "s": (targets: ["p", "q", "r", "t"]) },
+)"#;
+
+#[test]
+fn after_ctrl_c_no_further_node_starts_and_no_report_is_written() {
+    let p = Project::new("ctrlc-queue", FOUR_SLOW);
+    // One worker, four ready nodes: three wait their turn when the first is interrupted.
+    let child = p.child(&["run", "s", "-j", "1"]);
+    let t0 = std::time::Instant::now();
+    while p.take_runs_peek().is_empty() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "child never started a node"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    // SAFETY: sending SIGINT to our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    let summary = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(130), "{summary}");
+    assert_eq!(
+        p.take_runs().len(),
+        1,
+        "nodes started after the stop: {summary}"
+    );
+    assert!(
+        summary.contains("skipped 3") && summary.contains("cancelled 1"),
+        "{summary}"
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !p.dir.join("reported-s").exists()
+            && err.contains("report of `s` not written: the run was stopped"),
+        "{err}"
+    );
+    // A run to the end writes it.
+    let out = p.child(&["run", "s"]).wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(p.dir.join("reported-s").exists());
+    assert_eq!(p.take_runs().len(), 4);
 }
 
 #[test]
