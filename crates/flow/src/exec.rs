@@ -161,7 +161,9 @@ impl NodeResult {
 }
 
 /// A worker's answer: the node, its outcome and its wall time in ms.
-type Answer = (NodeIndex, Result<Done>, f64);
+/// A job's node, its result (None: not started, the run having stopped while it was queued) and
+/// its time in ms.
+type Answer = (NodeIndex, Option<Result<Done>>, f64);
 
 /// Starts `n` workers that take jobs from one queue and answer on another.
 fn spawn_workers(
@@ -185,11 +187,19 @@ fn spawn_workers(
                     Ok(j) => j,
                     Err(_) => break,
                 };
+                // Every ready node is queued at once (so that no worker waits on the scheduler);
+                // after a stop the queue drains without starting any of them.
+                if sh.cancel.load(Ordering::Relaxed) {
+                    if tx.send((job.ix, None, 0.0)).is_err() {
+                        break;
+                    }
+                    continue;
+                }
                 let t0 = Instant::now();
                 let r = std::panic::catch_unwind(AssertUnwindSafe(|| run_node(&sh, &job)))
                     .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
                 if tx
-                    .send((job.ix, r, t0.elapsed().as_secs_f64() * 1e3))
+                    .send((job.ix, Some(r), t0.elapsed().as_secs_f64() * 1e3))
                     .is_err()
                 {
                     break;
@@ -358,12 +368,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         if opts.cancel.load(Ordering::Relaxed) {
             stopping = true;
         }
-        // At most one job per worker is handed out, so that a stop (Ctrl-C, fail-fast) starts
-        // nothing more: a queue of ready jobs would each be started, then cancelled.
-        while running < workers {
-            let Some(n) = (if stopping { None } else { sched.ready.pop() }) else {
-                break;
-            };
+        while let Some(n) = if stopping { None } else { sched.ready.pop() } {
             job_tx.send(sched.job(n)).expect("workers alive");
             running += 1;
         }
@@ -373,8 +378,10 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         let Ok((n, r, ms)) = res_rx.recv() else { break };
         running -= 1;
         match r {
-            Ok(d) => sched.succeeded(n, d, ms),
-            Err(e) => {
+            // Left out of the results: reported as not started, below.
+            None => {}
+            Some(Ok(d)) => sched.succeeded(n, d, ms),
+            Some(Err(e)) => {
                 sched.failed(n, e, ms);
                 if opts.fail_fast {
                     stopping = true;
