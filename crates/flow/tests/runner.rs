@@ -523,6 +523,20 @@ fn killed_mid_write_leaves_store_clean_and_next_run_recomputes() {
 }
 
 impl Project {
+    /// Sends the child one SIGINT (Ctrl-C) `settle_ms` after `started` holds for what has run.
+    fn interrupt_once(&self, child: &Child, started: impl Fn(&[String]) -> bool, settle_ms: u64) {
+        let t0 = std::time::Instant::now();
+        while !started(&self.take_runs_peek()) {
+            assert!(
+                t0.elapsed() < Duration::from_secs(60),
+                "the child never started what it should have"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        std::thread::sleep(Duration::from_millis(settle_ms));
+        // SAFETY: sending SIGINT to our own child process.
+        unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    }
     fn take_runs_peek(&self) -> Vec<String> {
         std::fs::read_to_string(self.dir.join("runs.txt"))
             .unwrap_or_default()
@@ -994,17 +1008,7 @@ fn ctrl_c_stops_cleanly_and_publishes_nothing_partial() {
     let slow = CHAIN.replace("\"value\": 1,", "\"value\": 1, \"ticks\": 500,");
     let p = Project::new("ctrlc", &slow);
     let child = p.child(&["run", "s", "-j", "2"]);
-    let t0 = std::time::Instant::now();
-    while !p.take_runs_peek().contains(&"a".to_string()) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "child never started a"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    std::thread::sleep(Duration::from_millis(200));
-    // SAFETY: sending SIGINT to our own child process.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    p.interrupt_once(&child, |runs| runs.contains(&"a".to_string()), 200);
     let t1 = std::time::Instant::now();
     let out = child.wait_with_output().unwrap();
     assert!(
@@ -1068,17 +1072,7 @@ fn after_ctrl_c_no_further_node_starts_and_no_report_is_written() {
     let p = Project::new("ctrlc-queue", FOUR_SLOW);
     // One worker, four ready nodes: three wait their turn when the first is interrupted.
     let child = p.child(&["run", "s", "-j", "1"]);
-    let t0 = std::time::Instant::now();
-    while p.take_runs_peek().is_empty() {
-        assert!(
-            t0.elapsed() < Duration::from_secs(60),
-            "child never started a node"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    std::thread::sleep(Duration::from_millis(100));
-    // SAFETY: sending SIGINT to our own child process.
-    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    p.interrupt_once(&child, |runs| !runs.is_empty(), 100);
     let out = child.wait_with_output().unwrap();
     let summary = String::from_utf8_lossy(&out.stdout);
     assert_eq!(out.status.code(), Some(130), "{summary}");
