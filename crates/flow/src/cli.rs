@@ -497,16 +497,14 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     }
     // Reports are written after failures too: what finished is reported, the rest named. Not
     // after a stop: the user asked for nothing more, and the report already there stays whole.
-    if report.cancelled && !no_report && only.is_none() {
+    if !no_report && only.is_none() {
         for s in &studies {
-            eprintln!(
-                "report of `{s}` not written: the run was stopped (`{} report {s}` writes it from what the store holds)",
-                tool.name
-            );
-        }
-    } else if !no_report && only.is_none() {
-        for s in &studies {
-            if let Err(e) = hooks.after_run(&ctx, &store, s) {
+            if report.cancelled {
+                eprintln!(
+                    "report of `{s}` not written: the run was stopped (`{} report {s}` writes it from what the store holds)",
+                    tool.name
+                );
+            } else if let Err(e) = hooks.after_run(&ctx, &store, s) {
                 eprintln!("report of `{s}` not written: {e:#}");
                 code = code.max(1);
             }

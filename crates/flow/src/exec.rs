@@ -160,9 +160,8 @@ impl NodeResult {
     }
 }
 
-/// A worker's answer: the node, its outcome and its wall time in ms.
-/// A job's node, its result (None: not started, the run having stopped while it was queued) and
-/// its time in ms.
+/// A worker's answer: the node, its outcome (None: not started, the run having stopped while it
+/// was queued) and its wall time in ms.
 type Answer = (NodeIndex, Option<Result<Done>>, f64);
 
 /// Starts `n` workers that take jobs from one queue and answer on another.
