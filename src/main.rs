@@ -92,15 +92,15 @@ fn main() {
     }
 }
 
-/// Ctrl-C: the first press asks the run to stop cleanly (the runner watches the flag), the
-/// second exits at once.
+/// Ctrl-C, SIGTERM (what Slurm and supervisors send) or SIGHUP: the first asks the run to stop
+/// cleanly (the runner watches the flag), the second exits at once.
 fn ctrl_c_flag() -> Arc<AtomicBool> {
     let flag = Arc::new(AtomicBool::new(false));
     let f = flag.clone();
     let presses = AtomicUsize::new(0);
     let _ = ctrlc::set_handler(move || {
         if presses.fetch_add(1, Ordering::SeqCst) == 0 {
-            eprintln!("\nstopping: running stages finish their current step; nothing partial is published (Ctrl-C again to quit now)");
+            eprintln!("\nstopping: running stages finish their current step; nothing partial is published (a second Ctrl-C or signal quits now)");
             f.store(true, Ordering::SeqCst);
         } else {
             std::process::exit(130);

@@ -97,7 +97,7 @@ pub fn run(a: ReportArgs, registry: &flow::Registry) -> Result<i32> {
         Some(s) => s,
         None => anyhow::bail!("name a study"),
     };
-    let store = Store::open(&flow::cli::store_dir(&a.store.store, &a.common))?;
+    let store = Store::read_only(&flow::cli::store_dir(&a.store.store, &a.common));
     let c = if a.common.json {
         let c = match &a.out {
             Some(out) => write_report(&ctx, &store, &study, out)?,
@@ -223,7 +223,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         if ctx.plan.node(t.node).stage != "audit" {
             continue;
         }
-        let Some(f) = res.get(t.node) else {
+        let Some(f) = res.get(t.node)? else {
             missing.push(ctx.plan.node(t.node).name.clone());
             continue;
         };
@@ -250,7 +250,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             .upstream(t.node, &["recon"])
             .filter(|r| !recons.contains_key(&ctx.plan.node(*r).name))
         {
-            if let Some(rf) = res.get(r) {
+            if let Some(rf) = res.get(r)? {
                 let fig = stages::artifacts::read_recon(&rf.files)?;
                 recons.insert(ctx.plan.node(r).name.clone(), fig);
             }
@@ -266,7 +266,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
                         .map(|ft| (ft.clone(), band.get(&ft.start_id).copied().flatten())),
                 );
             }
-            if let Some(pf) = res.get(p) {
+            if let Some(pf) = res.get(p)? {
                 if let Some(v) = pf.record.metrics.get("plan_ms").and_then(|v| v.as_array()) {
                     plan_ms
                         .entry(key.clone())
@@ -275,7 +275,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
                 }
             }
             if ctx.plan.node(p).stage == "plan_npf" {
-                if let Some(tf) = res.upstream(p, &["train"]).and_then(|n| res.get(n)) {
+                if let Some(tf) = res.get_opt(res.upstream(p, &["train"]))? {
                     let tr = stages::artifacts::read_train_report(&tf.files)?;
                     grad_q.insert(
                         key.clone(),
@@ -371,7 +371,7 @@ fn fidelity_by_plan(
         }
         let (Some(p), Some(f)) = (
             res.upstream(t.node, &["plan_npf", "plan_rrt"]),
-            res.get(t.node),
+            res.get(t.node)?,
         ) else {
             continue;
         };

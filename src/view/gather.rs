@@ -37,7 +37,7 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
     let mut scenes: BTreeMap<NodeIndex, (Scene, Vec<Body>)> = BTreeMap::new();
     for &ix in nodes {
         let node = res.plan.node(ix);
-        let Some(done) = res.get(ix) else {
+        let Some(done) = res.get(ix)? else {
             rec.missing.push(node.name.clone());
             continue;
         };
@@ -47,7 +47,7 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
         let (scene, bodies) = match scenes.entry(scene_ix) {
             Entry::Occupied(e) => e.into_mut(),
             Entry::Vacant(e) => {
-                let Some(s) = res.get(scene_ix) else {
+                let Some(s) = res.get(scene_ix)? else {
                     continue;
                 };
                 e.insert(stages::scene::scene_from(&s.files)?)
@@ -68,7 +68,7 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
                 let Some(vix) = res.input(ix, "views") else {
                     continue;
                 };
-                let Some(v) = res.get(vix) else {
+                let Some(v) = res.get(vix)? else {
                     continue;
                 };
                 // Under the views' cameras, so that the viewer draws them in the frusta.

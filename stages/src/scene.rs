@@ -1,10 +1,9 @@
 //! scene: one scene file and exactly the meshes it names, validated once.
 //!
-//! The meshes folder is a source shared by every scene, so its hash changes whenever any file in
-//! it does. Downstream stages read this node instead: its outputs are the scene file and the
-//! meshes that scene names, so adding or editing a mesh another scene uses re-runs this cheap
-//! node only, and the runner's early cut-off (same output hashes, same downstream keys) stops
-//! there.
+//! The meshes folder is a source shared by every scene. This stage reads (`reads`) only the
+//! meshes its scene file names, so only those enter its key: a file in the folder that the
+//! scene does not name (another scene's mesh, an unused one) changes nothing. Downstream stages
+//! read this node, whose outputs are the scene file and those meshes.
 //!
 //! Outputs: `NAME.ron` (the scene file, byte for byte, under its own name so that messages keep
 //! naming it) and `meshes/PATH` for each `Mesh(path: PATH)` of the scene.
@@ -32,6 +31,27 @@ impl TypedStage for SceneStage {
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["file", "meshes"];
     const OUTPUTS: &'static [Output] = &[files("*"), files("meshes/**")];
+
+    fn reads(
+        &self,
+        slot: &str,
+        inputs: &std::collections::BTreeMap<String, InputFiles>,
+    ) -> Option<BTreeSet<String>> {
+        if slot != "meshes" {
+            return None;
+        }
+        let (name, path) = single_file(inputs.get("file")?, |_| true).ok()?;
+        let text = std::fs::read_to_string(path).ok()?;
+        let meshes = inputs.get("meshes")?;
+        let named = RefCell::new(BTreeSet::new());
+        let resolve = |p: &str| -> Result<String> {
+            named.borrow_mut().insert(p.to_string());
+            meshes.read_string(p)
+        };
+        // A scene that does not parse reads the whole folder: `run` names what is wrong.
+        Scene::parse(&text, name, &resolve).ok()?;
+        Some(named.into_inner())
+    }
 
     fn run(&self, _: &SceneParams, ctx: &mut StageCtx) -> Result<()> {
         let file = ctx.input("file")?;

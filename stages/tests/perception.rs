@@ -705,7 +705,8 @@ fn a_mesh_no_scene_names_re_runs_only_the_scene_nodes_and_an_edited_one_re_runs_
     );
     std::fs::write(p.dir.join("scenes/meshes/unused.obj"), box_obj([0.1; 3])).unwrap();
     let (_, second) = p.run("meshy", 1);
-    assert_eq!(ran(&second), ["scene[scene=meshy]"]);
+    // The folder is ingested again; the scene node reads only its own mesh, so its key holds.
+    assert_eq!(ran(&second), ["meshes"]);
     // The wall 1 cm longer: everything that reads the scene runs again.
     std::fs::write(
         p.dir.join("scenes/meshes/sub/wall.obj"),
@@ -717,6 +718,7 @@ fn a_mesh_no_scene_names_re_runs_only_the_scene_nodes_and_an_edited_one_re_runs_
         ran(&third),
         [
             "grasp[scene=meshy]",
+            "meshes",
             "scene[scene=meshy]",
             "starts[scene=meshy]"
         ]

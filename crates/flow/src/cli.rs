@@ -154,8 +154,10 @@ pub enum Command {
         study: Option<String>,
         #[command(flatten)]
         common: Common,
-        /// Check a store (this one, or DIR) instead of a study.
-        #[arg(long, num_args = 0..=1)]
+        /// Check a store (this one, or DIR) instead of a study. Not read from the store's
+        /// environment variable (that would make every `verify STUDY` a store check); a bare
+        /// `--store` checks the store that variable names.
+        #[arg(long = "store", id = "check_store", num_args = 0..=1)]
         store: Option<Option<PathBuf>>,
         /// Nodes run in parallel (default: cores).
         #[arg(short = 'j', long, value_parser = positive_jobs)]
@@ -450,7 +452,12 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
         }
     }
     let store_arg = store.store.clone();
-    let store = Store::open(&store_dir(&store.store, &common))?;
+    // A dry run prints what it would submit: it creates nothing, not even the store.
+    let store = if dry_run {
+        Store::read_only(&store_dir(&store.store, &common))
+    } else {
+        Store::open(&store_dir(&store.store, &common))?
+    };
     let mut opts = RunOptions {
         cancel: tool.cancel.clone(),
         progress: terminal_bars(&common),
@@ -484,7 +491,7 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     let streamed = executor == Executor::Local;
     let mut code = print_report(&report, common.json, streamed);
     if locked {
-        let diffs = lock_diffs(&lock, &report);
+        let diffs = lock_diffs(&ctx.plan, &lock, &report);
         for d in &diffs {
             eprintln!("differs from {}: {d}", ctx.lock_path.display());
         }
@@ -587,32 +594,49 @@ fn status(
     let lock = LockFile::read(&ctx.lock_path)?;
     let states = resolve(&ctx.plan, &nodes, &store, &lock);
     let mut counts: BTreeMap<String, usize> = BTreeMap::new();
+    // Cached under a key the lock does not have: usable here, refused by a `--locked` run.
+    let mut cached_off_lock = 0;
     for st in states.values() {
         *counts
             .entry(format!("{:?}", st.state).to_lowercase())
             .or_default() += 1;
+        let off_lock = st.state == State::Cached && st.matches_lock == Some(false);
+        cached_off_lock += usize::from(off_lock);
         if common.json {
             println!("{}", serde_json::to_string(st)?);
         } else {
             let k = st.key.as_deref().map(|k| &k[..10]).unwrap_or("----------");
+            let note = if off_lock {
+                format!(
+                    "  (stale against {}: its key differs; `explain` says why)",
+                    ctx.lock_path.display()
+                )
+            } else {
+                String::new()
+            };
             println!(
-                "{:<8} {k}  {}",
+                "{:<8} {k}  {}{note}",
                 format!("{:?}", st.state).to_lowercase(),
                 st.name
             );
         }
     }
     if common.json {
-        println!("{}", serde_json::to_string(&counts)?);
+        let mut v = serde_json::to_value(&counts)?;
+        v["cached_off_lock"] = json!(cached_off_lock);
+        println!("{v}");
     } else {
-        println!(
-            "{}",
-            counts
-                .iter()
-                .map(|(k, v)| format!("{k} {v}"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
+        let mut line = counts
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", ");
+        if cached_off_lock > 0 {
+            line.push_str(&format!(
+                "; {cached_off_lock} of the cached are stale against the lock (keys differ: a --locked run fails where their outputs differ too)"
+            ));
+        }
+        println!("{line}");
     }
     Ok(0)
 }
@@ -707,10 +731,16 @@ pub fn find_node(plan: &Plan, name: &str) -> Result<petgraph::graph::NodeIndex> 
     }
 }
 
-fn lock_diffs(lock: &LockFile, report: &RunReport) -> Vec<String> {
+/// Where the results of `report` differ from the lock. Sources are the project's inputs, not
+/// results: a file added to a source folder is no difference; a change that matters shows in
+/// the outputs of the nodes that read it.
+fn lock_diffs(plan: &Plan, lock: &LockFile, report: &RunReport) -> Vec<String> {
     let mut out = Vec::new();
     for r in &report.results {
         let Some(outputs) = &r.outputs else { continue };
+        if matches!(plan.node(r.ix).kind, crate::plan::NodeKind::Source { .. }) {
+            continue;
+        }
         match lock.nodes.get(&r.name) {
             None => out.push(format!("{}: not in the lock", r.name)),
             Some(e) => {
@@ -760,7 +790,16 @@ fn verify_study(
     }
     let report = execute(&ctx.plan, &nodes, &store, &opts);
     let _ = remove_store(&scratch);
-    let mut diffs = lock_diffs(&lock, &report);
+    if report.cancelled {
+        // A stop is no verdict: nodes that never ran are neither equal nor different.
+        if common.json {
+            println!("{}", json!({"study": study, "stopped": true}));
+        } else {
+            println!("verify {study}: stopped before the end; no verdict");
+        }
+        return Ok(130);
+    }
+    let mut diffs = lock_diffs(&ctx.plan, &lock, &report);
     for r in report
         .results
         .iter()
@@ -896,7 +935,7 @@ fn show(
     out: Option<PathBuf>,
     registry: &Registry,
 ) -> Result<i32> {
-    let store = Store::open(dir)?;
+    let store = Store::read_only(dir);
     // A blob hash?
     if what.len() >= 8 && what.chars().all(|c| c.is_ascii_hexdigit()) {
         let blobs = store.list_blobs()?;
@@ -989,7 +1028,10 @@ fn show(
 
 fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result<i32> {
     let ctx = load(common, registry)?;
-    let store = Store::open(dir)?;
+    let store = Store::read_only(dir);
+    if !store.exists() {
+        bail!("{}: no store there (nothing to collect)", dir.display());
+    }
     if crate::nodelock::any_live(&store.root.join("locks")) {
         bail!(
             "another runner is working on {} (live locks in locks/): gc later",
@@ -997,52 +1039,81 @@ fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result
         );
     }
     let lock = LockFile::read(&ctx.lock_path)?;
-    let nodes = ctx.plan.all_nodes();
-    let states = resolve(&ctx.plan, &nodes, &store, &lock);
-    let mut keep: std::collections::HashSet<String> =
-        lock.nodes.values().map(|e| e.key.clone()).collect();
-    keep.extend(states.values().filter_map(|s| s.key.clone()));
-    let mut keep_blobs = std::collections::HashSet::new();
-    let mut removed_records = 0;
-    for k in store.list_records()? {
-        if keep.contains(&k) {
-            if let Ok(Some(r)) = store.read_record(&k) {
-                keep_blobs.extend(r.outputs.values().map(|e| e.hash.clone()));
-                continue;
+    let unreached = unreached(&ctx.plan, &store, &lock)?;
+    let bytes: u64 = unreached
+        .blobs
+        .iter()
+        .map(|(_, p)| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
+        .sum();
+    if dry_run {
+        for (k, name) in &unreached.records {
+            if common.json {
+                println!("{}", json!({"record": k, "node": name}));
+            } else {
+                println!("record {k} {}", name.as_deref().unwrap_or("(unreadable)"));
             }
         }
-        removed_records += 1;
-        if !dry_run {
-            let _ = std::fs::remove_file(store.record_path(&k));
-            let _ = std::fs::remove_file(store.root.join(store.log_rel(&k)));
-        }
-    }
-    let mut removed_blobs = 0;
-    let mut bytes = 0u64;
-    for (h, p) in store.list_blobs()? {
-        if !keep_blobs.contains(&h) {
-            removed_blobs += 1;
-            bytes += std::fs::metadata(&p).map(|m| m.len()).unwrap_or(0);
-            if !dry_run {
-                let _ = crate::store::make_writable(&p);
-                let _ = std::fs::remove_file(&p);
+        for (h, p) in &unreached.blobs {
+            if common.json {
+                println!("{}", json!({"blob": h, "path": p}));
+            } else {
+                println!("blob   {h} {}", p.display());
             }
         }
-    }
-    if !dry_run {
+    } else {
+        for (k, _) in &unreached.records {
+            let _ = std::fs::remove_file(store.record_path(k));
+            let _ = std::fs::remove_file(store.root.join(store.log_rel(k)));
+        }
+        for (_, p) in &unreached.blobs {
+            let _ = crate::store::make_writable(p);
+            let _ = std::fs::remove_file(p);
+        }
         store.clean_stale_staging();
     }
+    let (records, blobs) = (unreached.records.len(), unreached.blobs.len());
     let verb = if dry_run { "would remove" } else { "removed" };
     if common.json {
         println!(
             "{}",
-            json!({"dry_run": dry_run, "records": removed_records, "blobs": removed_blobs, "bytes": bytes})
+            json!({"dry_run": dry_run, "records": records, "blobs": blobs, "bytes": bytes})
         );
     } else {
         println!(
-            "gc: {verb} {removed_records} records and {removed_blobs} blobs ({:.1} MiB)",
+            "gc: {verb} {records} records and {blobs} blobs ({:.1} MiB)",
             bytes as f64 / 1048576.0
         );
     }
     Ok(0)
+}
+
+/// What no declared node and no lock entry reaches: records (key, node name when readable)
+/// and blobs (hash, path).
+struct Unreached {
+    records: Vec<(String, Option<String>)>,
+    blobs: Vec<(String, PathBuf)>,
+}
+
+fn unreached(plan: &Plan, store: &Store, lock: &LockFile) -> Result<Unreached> {
+    let states = resolve(plan, &plan.all_nodes(), store, lock);
+    let mut keep: std::collections::HashSet<String> =
+        lock.nodes.values().map(|e| e.key.clone()).collect();
+    keep.extend(states.values().filter_map(|s| s.key.clone()));
+    let mut keep_blobs = std::collections::HashSet::new();
+    let mut records = Vec::new();
+    for k in store.list_records()? {
+        let rec = store.read_record(&k).ok().flatten();
+        match rec {
+            Some(r) if keep.contains(&k) => {
+                keep_blobs.extend(r.outputs.values().map(|e| e.hash.clone()));
+            }
+            r => records.push((k, r.map(|r| r.name))),
+        }
+    }
+    let blobs = store
+        .list_blobs()?
+        .into_iter()
+        .filter(|(h, _)| !keep_blobs.contains(h))
+        .collect();
+    Ok(Unreached { records, blobs })
 }

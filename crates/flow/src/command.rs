@@ -25,6 +25,7 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::path::{Path, PathBuf};
+use std::os::unix::process::CommandExt;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -327,7 +328,10 @@ impl Stage for CommandStage {
             .collect::<Result<Vec<_>>>()?;
         tracing::info!("command: {}", argv.join(" "));
         let (stdout_path, stderr_path) = (scratch.join("stdout"), scratch.join("stderr"));
+        // Its own process group, so that a stop kills every process the command started, not
+        // just the one the runner spawned.
         let mut child = Command::new(&argv[0])
+            .process_group(0)
             .args(&argv[1..])
             .current_dir(&self.dir)
             .env_clear()
@@ -343,10 +347,12 @@ impl Stage for CommandStage {
             .with_context(|| format!("cannot start `{}`", argv[0]))?;
         let status = loop {
             if let Some(s) = child.try_wait()? {
+                // A background process it left behind belongs to the step too.
+                kill_group(&child);
                 break s;
             }
             if let Err(e) = ctx.check_cancelled() {
-                let _ = child.kill();
+                kill_group(&child);
                 let _ = child.wait();
                 return Err(e);
             }
@@ -368,6 +374,12 @@ impl Stage for CommandStage {
         // The runner checks that exactly the declared outputs were written.
         Ok(())
     }
+}
+
+/// Kills the process group `child` leads (the command and everything it started).
+fn kill_group(child: &std::process::Child) {
+    // SAFETY: kill(2) on the group this runner created for the child; ESRCH (gone) is fine.
+    unsafe { libc::kill(-(child.id() as i32), libc::SIGKILL) };
 }
 
 #[cfg(test)]

@@ -138,6 +138,7 @@ struct Done {
 }
 
 /// What a worker needs to run one node.
+#[derive(Clone)]
 struct Job {
     ix: NodeIndex,
     node: Node,
@@ -498,46 +499,69 @@ impl Shared {
 fn run_node(sh: &Shared, job: &Job) -> Result<Done> {
     let node = &job.node;
     match &node.kind {
-        NodeKind::Source { path } => run_source(sh, node, path),
+        NodeKind::Source { path } => {
+            let (files, outputs) = read_source(node, path)?;
+            let key = source_key(&node.step, &outputs);
+            once(sh, &node.name, &key, || {
+                ingest_source(sh, node, &key, &files, &outputs)
+            })
+        }
         NodeKind::Stage(stage) => {
-            let input_outputs: BTreeMap<String, Outputs> = job
+            let mut input_outputs: BTreeMap<String, Outputs> = job
                 .inputs
                 .iter()
                 .map(|(k, v)| (k.clone(), v.outputs.clone()))
                 .collect();
+            let names = job
+                .inputs
+                .iter()
+                .map(|(k, v)| (k.clone(), v.name.clone()))
+                .collect();
+            crate::stage::narrow_inputs(stage.as_ref(), &mut input_outputs, &names, |_, _, h| {
+                sh.store.blob_path(h)
+            });
+            // The stage is handed (and its record names) only the files it reads.
+            let mut job = job.clone();
+            for (slot, rec) in job.inputs.iter_mut() {
+                rec.outputs = input_outputs[slot].clone();
+            }
             let key = node_key(&node.stage, node.version, &node.params, &input_outputs);
-            loop {
-                if let Some(rec) = sh.cached(&node.name, &key) {
-                    return Ok(Done {
-                        key,
-                        outputs: rec.output_hashes(),
-                        ran: false,
-                    });
+            once(sh, &node.name, &key, || compute(sh, &job, stage.as_ref(), &key))
+        }
+    }
+}
+
+/// The cached result of `key`, or `make`'s, run under the node's lock so that however many
+/// runners share the store, one computes it and the others take its record.
+fn once(sh: &Shared, name: &str, key: &str, make: impl FnOnce() -> Result<Done>) -> Result<Done> {
+    let cached = |rec: Record| Done {
+        key: key.to_string(),
+        outputs: rec.output_hashes(),
+        ran: false,
+    };
+    loop {
+        if let Some(rec) = sh.cached(name, key) {
+            return Ok(cached(rec));
+        }
+        let record_path = sh.store.record_path(key);
+        match nodelock::acquire(&sh.store.lock_path(key), &sh.cancel, || {
+            record_path.exists()
+        })? {
+            Acquired::DoneByOther => continue,
+            Acquired::Locked(lock) => {
+                if let Some(rec) = sh.cached(name, key) {
+                    return Ok(cached(rec));
                 }
-                let record_path = sh.store.record_path(&key);
-                match nodelock::acquire(&sh.store.lock_path(&key), &sh.cancel, || {
-                    record_path.exists()
-                })? {
-                    Acquired::DoneByOther => continue,
-                    Acquired::Locked(lock) => {
-                        if let Some(rec) = sh.cached(&node.name, &key) {
-                            return Ok(Done {
-                                key,
-                                outputs: rec.output_hashes(),
-                                ran: false,
-                            });
-                        }
-                        let r = compute(sh, job, stage.as_ref(), &key);
-                        drop(lock);
-                        return r;
-                    }
-                }
+                let r = make();
+                drop(lock);
+                return r;
             }
         }
     }
 }
 
-fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> {
+/// A source's files as they are now, and their hashes.
+fn read_source(node: &Node, path: &std::path::Path) -> Result<(Vec<(String, PathBuf)>, Outputs)> {
     let files = walk_files(path).with_context(|| format!("source `{}`", node.name))?;
     let mut outputs = Outputs::new();
     for (rel, p) in &files {
@@ -546,31 +570,36 @@ fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> 
             hash_file(p).with_context(|| format!("reading {}", p.display()))?,
         );
     }
-    let key = source_key(&node.step, &outputs);
-    if sh.cached(&node.name, &key).is_some() {
-        return Ok(Done {
-            key,
-            outputs,
-            ran: false,
-        });
-    }
-    let staging = sh.store.staging_dir(&key)?;
-    for (rel, p) in &files {
+    Ok((files, outputs))
+}
+
+/// Copies a source's files into the store and records them (counted as run: `status` called
+/// the source missing).
+fn ingest_source(
+    sh: &Shared,
+    node: &Node,
+    key: &str,
+    files: &[(String, PathBuf)],
+    outputs: &Outputs,
+) -> Result<Done> {
+    let staging = sh.store.staging_dir(key)?;
+    for (rel, p) in files {
         let dest = staging.join("out").join(rel);
         fs::create_dir_all(dest.parent().expect("parent"))?;
         fs::copy(p, &dest)?;
     }
-    let published = sh.store.publish_blobs(&staging.join("out"))?;
+    let published = sh.store.publish_blobs(&staging.join("out"));
     let _ = fs::remove_dir_all(&staging);
+    let published = published?;
     let actual: Outputs = published
         .iter()
         .map(|(k, v)| (k.clone(), v.hash.clone()))
         .collect();
-    if actual != outputs {
+    if actual != *outputs {
         bail!("source `{}` changed while it was being read", node.name);
     }
     sh.store.write_record(&Record {
-        key: key.clone(),
+        key: key.to_string(),
         name: node.name.clone(),
         stage: node.stage.clone(),
         version: node.version,
@@ -586,9 +615,9 @@ fn run_source(sh: &Shared, node: &Node, path: &std::path::Path) -> Result<Done> 
         checksum: String::new(),
     })?;
     Ok(Done {
-        key,
-        outputs,
-        ran: false,
+        key: key.to_string(),
+        outputs: outputs.clone(),
+        ran: true,
     })
 }
 

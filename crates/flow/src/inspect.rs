@@ -9,7 +9,9 @@ use serde::Serialize;
 use crate::key::{hash_bytes, node_key, source_key, Hash, Outputs};
 use crate::lock::LockFile;
 use crate::plan::{NodeKind, Plan};
+use crate::stage::narrow_inputs;
 use crate::store::{hash_file, walk_files, Store};
+use std::path::PathBuf;
 
 #[derive(Debug, Clone, Serialize, PartialEq)]
 #[serde(rename_all = "lowercase")]
@@ -31,6 +33,9 @@ pub struct NodeState {
     pub state: State,
     pub key: Option<Hash>,
     pub lock_key: Option<Hash>,
+    /// Whether its key is the lock's: None when either is unknown. A cached node whose key
+    /// differs from the lock's is what a `--locked` run would refuse.
+    pub matches_lock: Option<bool>,
     #[serde(skip)]
     pub outputs: Option<Outputs>,
 }
@@ -58,7 +63,7 @@ pub fn resolve(
                 source_outputs = Some(o);
                 Some(k)
             }),
-            NodeKind::Stage(_) => {
+            NodeKind::Stage(stage) => {
                 let mut ins = BTreeMap::new();
                 let mut all = true;
                 for (slot, up) in &node.inputs {
@@ -69,7 +74,12 @@ pub fn resolve(
                         None => all = false,
                     }
                 }
-                all.then(|| node_key(&node.stage, node.version, &node.params, &ins))
+                all.then(|| {
+                    narrow_inputs(stage.as_ref(), &mut ins, &input_names(plan, n), |slot, rel, h| {
+                        where_now(plan, store, n, slot, rel, h)
+                    });
+                    node_key(&node.stage, node.version, &node.params, &ins)
+                })
             }
         };
         let lock_key = lock.nodes.get(&node.name).map(|e| e.key.clone());
@@ -97,6 +107,7 @@ pub fn resolve(
                 name: node.name.clone(),
                 stage: node.stage.clone(),
                 state,
+                matches_lock: key.as_ref().zip(lock_key.as_ref()).map(|(k, l)| k == l),
                 key,
                 lock_key,
                 outputs,
@@ -106,28 +117,65 @@ pub fn resolve(
     out
 }
 
-/// Why `ix` would (or would not) re-run, compared with the lock: one line per reason.
+/// Slot -> the name of the node feeding it.
+fn input_names(plan: &Plan, n: NodeIndex) -> BTreeMap<String, String> {
+    plan.node(n)
+        .inputs
+        .iter()
+        .map(|(slot, up)| (slot.clone(), plan.node(*up).name.clone()))
+        .collect()
+}
+
+/// Where input file `rel` (of `slot` of node `n`) is now: a source's file where the project
+/// keeps it (a source need not be in the store yet), anything else's blob.
+fn where_now(plan: &Plan, store: &Store, n: NodeIndex, slot: &str, rel: &str, hash: &str) -> PathBuf {
+    let up = plan.node(n).inputs.iter().find(|(s, _)| s == slot);
+    match up.map(|(_, u)| &plan.node(*u).kind) {
+        Some(NodeKind::Source { path }) if path.is_dir() => path.join(rel),
+        Some(NodeKind::Source { path }) => path.clone(),
+        _ => store.blob_path(hash),
+    }
+}
+
+/// Why `ix` would (or would not) re-run, compared with the lock: one line per reason. An
+/// input that is not computed under its new key is explained in turn, down to what changed
+/// (a source's files, a param, a stage's version), however far upstream.
 pub fn explain(
     plan: &Plan,
     ix: NodeIndex,
     states: &BTreeMap<NodeIndex, NodeState>,
     lock: &LockFile,
 ) -> Vec<String> {
+    let mut why = Vec::new();
+    let mut seen = std::collections::HashSet::new();
+    explain_into(plan, ix, states, lock, "", &mut seen, &mut why);
+    why
+}
+
+fn explain_into(
+    plan: &Plan,
+    ix: NodeIndex,
+    states: &BTreeMap<NodeIndex, NodeState>,
+    lock: &LockFile,
+    indent: &str,
+    seen: &mut std::collections::HashSet<NodeIndex>,
+    why: &mut Vec<String>,
+) {
     let node = plan.node(ix);
     let st = &states[&ix];
-    let mut why = Vec::new();
+    let mut say = |line: String| why.push(format!("{indent}{line}"));
     let Some(entry) = lock.nodes.get(&node.name) else {
-        why.push(format!(
+        say(format!(
             "`{}` is not in the lock: it was never run (or its name changed)",
             node.name
         ));
         if st.state == State::Cached {
-            why.push("it is in the store all the same: it would not re-run".into());
+            say("it is in the store all the same: it would not re-run".into());
         }
-        return why;
+        return;
     };
     if st.key.as_deref() == Some(entry.key.as_str()) {
-        why.push(match st.state {
+        say(match st.state {
             State::Cached => format!(
                 "unchanged since the lock (key {}) and cached: would not re-run",
                 &entry.key[..12]
@@ -137,53 +185,63 @@ pub fn explain(
                 &entry.key[..12]
             ),
         });
-        return why;
+        return;
+    }
+    let before = why.len();
+    let mut say = |line: String| why.push(format!("{indent}{line}"));
+    if let NodeKind::Source { path } = &node.kind {
+        if let Some(now) = &st.outputs {
+            say(format!(
+                "source `{}` ({}) changed: {}",
+                node.name,
+                path.display(),
+                changed_files(now, &entry.outputs)
+            ));
+        }
+        return;
     }
     if entry.stage != node.stage {
-        why.push(format!("stage changed: {} -> {}", entry.stage, node.stage));
+        say(format!("stage changed: {} -> {}", entry.stage, node.stage));
     }
-    diff_values("", &entry.params, &node.params, &mut why);
+    let mut params = Vec::new();
+    diff_values("", &entry.params, &node.params, &mut params);
+    params.into_iter().for_each(&mut say);
     for (slot, up) in &node.inputs {
         let upn = plan.node(*up);
         match entry.inputs.get(slot) {
             Some(old) if *old != upn.name => {
-                why.push(format!("input `{slot}` rewired: {old} -> {}", upn.name))
+                why.push(format!("{indent}input `{slot}` rewired: {old} -> {}", upn.name))
             }
-            None => why.push(format!("new input `{slot}` <- {}", upn.name)),
+            None => why.push(format!("{indent}new input `{slot}` <- {}", upn.name)),
             _ => {
                 let up_state = &states[up];
                 let up_lock = lock.nodes.get(&upn.name);
                 match (&up_state.outputs, up_lock) {
                     (Some(now), Some(l)) if *now != l.outputs => {
-                        let changed = |name: &str| match (now.get(name), l.outputs.get(name)) {
-                            (Some(_), None) => format!("{name} (new)"),
-                            (None, Some(_)) => format!("{name} (removed)"),
-                            _ => name.to_string(),
-                        };
-                        let files: Vec<String> = now
-                            .keys()
-                            .chain(l.outputs.keys())
-                            .collect::<std::collections::BTreeSet<_>>()
-                            .into_iter()
-                            .filter(|k| now.get(*k) != l.outputs.get(*k))
-                            .map(|k| changed(k))
-                            .collect();
-                        why.push(match &upn.kind {
+                        let line = match &upn.kind {
                             NodeKind::Source { path } => format!(
                                 "source `{}` ({}) changed: {}",
                                 upn.name,
                                 path.display(),
-                                files.join(", ")
+                                changed_files(now, &l.outputs)
                             ),
                             NodeKind::Stage(_) => format!(
                                 "input `{slot}` ({}) has different outputs: {}",
                                 upn.name,
-                                files.join(", ")
+                                changed_files(now, &l.outputs)
                             ),
-                        });
+                        };
+                        why.push(format!("{indent}{line}"));
+                    }
+                    (None, _) if seen.insert(*up) => {
+                        why.push(format!(
+                            "{indent}input `{slot}` ({}) is not computed yet ({:?}), because:",
+                            upn.name, up_state.state
+                        ));
+                        explain_into(plan, *up, states, lock, &format!("{indent}  "), seen, why);
                     }
                     (None, _) => why.push(format!(
-                        "input `{slot}` ({}) is not computed yet ({:?})",
+                        "{indent}input `{slot}` ({}) is not computed yet ({:?}): as above",
                         upn.name, up_state.state
                     )),
                     _ => {}
@@ -191,13 +249,29 @@ pub fn explain(
             }
         }
     }
-    if why.is_empty() {
+    if why.len() == before {
+        // Params, inputs and the inputs' outputs are the lock's: only the version is left.
         why.push(format!(
-            "stage version changed ({} is at version {})",
+            "{indent}stage version changed ({} is at version {})",
             node.stage, node.version
         ));
     }
-    why
+}
+
+/// The files whose hashes differ between `now` and `then`, marked new or removed.
+fn changed_files(now: &Outputs, then: &Outputs) -> String {
+    now.keys()
+        .chain(then.keys())
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .filter(|k| now.get(*k) != then.get(*k))
+        .map(|k| match (now.get(k), then.get(k)) {
+            (Some(_), None) => format!("{k} (new)"),
+            (None, Some(_)) => format!("{k} (removed)"),
+            _ => k.to_string(),
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 fn diff_values(

@@ -1,8 +1,13 @@
 //! Reading a study's finished results back from the store, for reports: which node each target
 //! became, its record (with run-dependent `metrics`) and its output files, verified by hash as
 //! they are opened. Generic: it knows targets, records and files, not what they mean.
+//!
+//! Every read goes through [`Results::get`], which re-hashes each blob (once per `Results`)
+//! before handing out its path: a report, a figure, a recording or a query never reads a damaged
+//! artifact; it is refused with the node and the file named.
 
 use std::collections::{BTreeMap, HashSet};
+use std::sync::Mutex;
 
 use anyhow::{bail, Result};
 use petgraph::graph::NodeIndex;
@@ -18,6 +23,8 @@ pub struct Results<'a> {
     pub store: &'a Store,
     pub study: String,
     states: BTreeMap<NodeIndex, NodeState>,
+    /// Blobs already re-hashed by this reader.
+    verified: Mutex<HashSet<String>>,
 }
 
 /// A computed node: its record and its files.
@@ -47,6 +54,7 @@ impl<'a> Results<'a> {
             store,
             study: String::new(),
             states: resolve(plan, &nodes, store, lock),
+            verified: Mutex::new(HashSet::new()),
         }
     }
 
@@ -67,37 +75,55 @@ impl<'a> Results<'a> {
             .collect()
     }
 
-    /// The node's record and files, or None when it is not computed.
-    pub fn get(&self, node: NodeIndex) -> Option<Finished> {
-        let st = self.states.get(&node)?;
-        let record = self.store.read_record(st.key.as_ref()?).ok()??;
+    /// The node's record and files, each blob re-hashed first; `Ok(None)` when the node is not
+    /// computed. A damaged record or blob is an error naming the node and the file, never read.
+    pub fn get(&self, node: NodeIndex) -> Result<Option<Finished>> {
+        let name = &self.plan.node(node).name;
+        let Some(key) = self.states.get(&node).and_then(|s| s.key.as_ref()) else {
+            return Ok(None);
+        };
+        let record = match self.store.read_record(key) {
+            Ok(Some(r)) => r,
+            Ok(None) => return Ok(None),
+            Err(d) => bail!("`{name}`: {d}; a run recomputes it"),
+        };
+        for (rel, e) in &record.outputs {
+            if self.verified.lock().expect("verified").contains(&e.hash) {
+                continue;
+            }
+            if let Err(d) = self.store.verify_blob(rel, &e.hash) {
+                bail!("`{name}`: {d}; refusing to read it (a run recomputes it)");
+            }
+            self.verified.lock().expect("verified").insert(e.hash.clone());
+        }
         let files = record
             .outputs
             .iter()
             .map(|(rel, e)| (rel.clone(), self.store.blob_path(&e.hash)))
             .collect();
-        Some(Finished {
+        Ok(Some(Finished {
             files: InputFiles {
                 node_name: record.name.clone(),
                 files,
             },
             record,
-        })
+        }))
     }
 
-    /// Like [`Results::get`], but each file is re-hashed first: a damaged blob is an error
-    /// naming the node and the file, never read.
+    /// [`Results::get`] of a node that may not exist (an optional upstream or input).
+    pub fn get_opt(&self, node: Option<NodeIndex>) -> Result<Option<Finished>> {
+        node.map_or(Ok(None), |n| self.get(n))
+    }
+
+    /// Like [`Results::get`], for a node that must be computed.
     pub fn get_verified(&self, node: NodeIndex) -> Result<Finished> {
-        let name = &self.plan.node(node).name;
-        let Some(f) = self.get(node) else {
-            bail!("`{name}` is not computed: run the study first")
-        };
-        for (rel, e) in &f.record.outputs {
-            if let Err(d) = self.store.verify_blob(rel, &e.hash) {
-                bail!("`{name}`: output `{rel}` is damaged ({d}); a run recomputes it");
-            }
+        match self.get(node)? {
+            Some(f) => Ok(f),
+            None => bail!(
+                "`{}` is not computed: run the study first",
+                self.plan.node(node).name
+            ),
         }
-        Ok(f)
     }
 
     /// The nearest node upstream of `node` (itself included, breadth first) whose stage is one

@@ -5,7 +5,7 @@
 //! hashes) and writes its outputs as files under [`StageCtx::out_dir`], a private staging
 //! directory that the runner publishes atomically when `run` returns `Ok`.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -36,6 +36,14 @@ pub trait Stage: Send + Sync {
     fn show(&self, _outputs: &InputFiles, _dir: &Path) -> Result<Vec<PathBuf>> {
         Ok(Vec::new())
     }
+    /// The files of input `slot` the stage reads, when it reads fewer than all (one scene's
+    /// meshes of a folder every scene shares), chosen from its inputs' files; `None`: all. Only
+    /// these enter the node's key and only these are handed to `run`, so a file it does not
+    /// read changes nothing. Answer `None` when unsure (a file that cannot be parsed): `run`
+    /// then sees everything and reports the problem.
+    fn reads(&self, _slot: &str, _inputs: &BTreeMap<String, InputFiles>) -> Option<BTreeSet<String>> {
+        None
+    }
 }
 
 /// A stage with a typed params struct. Params structs should use
@@ -56,6 +64,10 @@ pub trait TypedStage: Send + Sync {
     }
     fn show(&self, _outputs: &InputFiles, _dir: &Path) -> Result<Vec<PathBuf>> {
         Ok(Vec::new())
+    }
+    /// See [`Stage::reads`].
+    fn reads(&self, _slot: &str, _inputs: &BTreeMap<String, InputFiles>) -> Option<BTreeSet<String>> {
+        None
     }
 }
 
@@ -90,6 +102,35 @@ impl<T: TypedStage> Stage for T {
     }
     fn show(&self, outputs: &InputFiles, dir: &Path) -> Result<Vec<PathBuf>> {
         TypedStage::show(self, outputs, dir)
+    }
+    fn reads(&self, slot: &str, inputs: &BTreeMap<String, InputFiles>) -> Option<BTreeSet<String>> {
+        TypedStage::reads(self, slot, inputs)
+    }
+}
+
+/// Narrows each input's outputs to the files `stage` reads of it ([`Stage::reads`]).
+/// `path_of(slot, rel, hash)` is where that file's bytes are now.
+pub fn narrow_inputs(
+    stage: &dyn Stage,
+    inputs: &mut BTreeMap<String, crate::key::Outputs>,
+    names: &BTreeMap<String, String>,
+    path_of: impl Fn(&str, &str, &str) -> PathBuf,
+) {
+    let files: BTreeMap<String, InputFiles> = inputs
+        .iter()
+        .map(|(slot, outs)| {
+            let files = outs
+                .iter()
+                .map(|(rel, h)| (rel.clone(), path_of(slot, rel, h)))
+                .collect();
+            let node_name = names.get(slot).cloned().unwrap_or_default();
+            (slot.clone(), InputFiles { node_name, files })
+        })
+        .collect();
+    for (slot, outs) in inputs.iter_mut() {
+        if let Some(keep) = stage.reads(slot, &files) {
+            outs.retain(|rel, _| keep.contains(rel));
+        }
     }
 }
 

@@ -404,8 +404,17 @@ impl Store {
             .join(TempName::ours(key, TempKind::Record).to_string())
     }
 
+    /// Whether `root` holds a store (a read-only one may name a folder that does not exist).
+    pub fn exists(&self) -> bool {
+        self.root.join("objects").is_dir() && self.root.join("nodes").is_dir()
+    }
+
+    /// The keys of every record; none when the store does not exist.
     pub fn list_records(&self) -> Result<Vec<String>> {
         let mut keys = Vec::new();
+        if !self.exists() {
+            return Ok(keys);
+        }
         for e in fs::read_dir(self.root.join("nodes"))? {
             let name = e?.file_name().to_string_lossy().into_owned();
             if let Some(k) = name.strip_suffix(".json") {
@@ -416,8 +425,12 @@ impl Store {
         Ok(keys)
     }
 
+    /// Every blob and its path; none when the store does not exist.
     pub fn list_blobs(&self) -> Result<Vec<(Hash, PathBuf)>> {
         let mut out = Vec::new();
+        if !self.exists() {
+            return Ok(out);
+        }
         for d in fs::read_dir(self.root.join("objects"))? {
             let d = d?;
             if !d.file_type()?.is_dir() {

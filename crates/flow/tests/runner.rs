@@ -137,9 +137,47 @@ impl TypedStage for ParSum {
     }
 }
 
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct PickParams {
+    log: String,
+}
+
+/// Copies the one file of `folder` that `which.txt` names: it reads (and so is keyed by) that
+/// file alone, as a scene reads only its own meshes of a shared folder.
+struct Pick;
+impl TypedStage for Pick {
+    type Params = PickParams;
+    const NAME: &'static str = "pick";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["which", "folder"];
+    const OUTPUTS: &'static [Output] = &[file("value.txt")];
+    fn reads(
+        &self,
+        slot: &str,
+        inputs: &std::collections::BTreeMap<String, flow::InputFiles>,
+    ) -> Option<std::collections::BTreeSet<String>> {
+        if slot != "folder" {
+            return None;
+        }
+        let name = inputs.get("which")?.read_string("which.txt").ok()?;
+        Some([name.trim().to_string()].into())
+    }
+    fn run(&self, p: &PickParams, ctx: &mut StageCtx) -> Result<()> {
+        record_run(ctx, &p.log);
+        let name = ctx.input("which")?.read_string("which.txt")?;
+        let folder = ctx.input("folder")?;
+        if folder.files.len() != 1 {
+            bail!("handed {} files of the folder, not the one it reads", folder.files.len());
+        }
+        let v = folder.read(name.trim())?;
+        ctx.write("value.txt", &v)
+    }
+}
+
 fn registry() -> Registry {
     let mut r = Registry::new();
-    r.add(Gen).add(Add).add(ParSum);
+    r.add(Gen).add(Add).add(ParSum).add(Pick);
     r
 }
 
@@ -238,18 +276,23 @@ fn child_entry() {
         return;
     };
     let args: Vec<String> = serde_json::from_str(&args).unwrap();
-    let cli = Cli::parse_from(std::iter::once("flow".to_string()).chain(args));
+    use clap::{CommandFactory, FromArgMatches};
+    let env = flow::cli::EnvVars {
+        pipeline: "FLOWTEST_PIPELINE",
+        lock: "FLOWTEST_LOCK",
+        store: "FLOWTEST_STORE",
+    };
+    let matches = flow::cli::with_env(Cli::command(), env)
+        .get_matches_from(std::iter::once("flow".to_string()).chain(args));
+    let cli = Cli::from_arg_matches(&matches).unwrap();
     // The runner installs no signal handler: the binary does (here, the test's stand-in).
     let cancel = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let flag = cancel.clone();
+    // With ctrlc's `termination` feature (as the binary has it), SIGTERM too.
     ctrlc::set_handler(move || flag.store(true, std::sync::atomic::Ordering::SeqCst)).unwrap();
     let tool = flow::cli::Tool {
         name: "flowtest",
-        env: flow::cli::EnvVars {
-            pipeline: "FLOWTEST_PIPELINE",
-            lock: "FLOWTEST_LOCK",
-            store: "FLOWTEST_STORE",
-        },
+        env,
         cancel,
     };
     let code = match flow::cli::dispatch_with(cli.cmd, &registry(), &MarkReported, &tool) {
@@ -291,7 +334,7 @@ fn param_change_reruns_exactly_downstream_and_back_reruns_nothing() {
     let r = p.run("s");
     assert!(r.ok(), "{}", r.summary());
     assert_eq!(p.take_runs(), ["a", "b", "c", "d", "e"]);
-    assert_eq!(r.count(Status::Ran), 5);
+    assert_eq!(r.count(Status::Ran), 6, "five stages and the source they read, ingested");
 
     let r = p.run("s");
     assert_eq!(r.count(Status::Ran), 0);
@@ -370,7 +413,7 @@ fn failing_stage_stops_dependents_only() {
     assert!(a.error.as_deref().unwrap().contains("gen was told to fail"));
     let log = std::fs::read_to_string(a.log.as_ref().unwrap()).unwrap();
     assert!(log.contains("gen was told to fail"), "log: {log}");
-    assert_eq!(r.summary(), "ran 2, cached 1, failed 1, skipped 2");
+    assert_eq!(r.summary(), "ran 3, cached 0, failed 1, skipped 2");
     // Nothing of `a` was published.
     assert!(!LockFile::read(&p.dir.join("pipeline.lock"))
         .unwrap()
@@ -401,7 +444,7 @@ fn a_stage_that_writes_other_files_than_it_declares_fails_its_node_and_publishes
         assert_eq!(a.error.as_deref(), Some(want), "{param}");
         assert_eq!(
             r.summary(),
-            "ran 2, cached 1, failed 1, skipped 2",
+            "ran 3, cached 0, failed 1, skipped 2",
             "{param}"
         );
         let lock = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
@@ -429,7 +472,12 @@ fn fail_fast_stops_the_rest() {
             + r.count(Status::Cached),
         6
     );
-    assert!(r.count(Status::Ran) < 2, "{}", r.summary());
+    let stages_ran = r
+        .results
+        .iter()
+        .filter(|x| x.status == Status::Ran && x.name != "seed")
+        .count();
+    assert!(stages_ran < 2, "{}", r.summary());
 }
 
 #[test]
@@ -536,6 +584,20 @@ impl Project {
         std::thread::sleep(Duration::from_millis(settle_ms));
         // SAFETY: sending SIGINT to our own child process.
         unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    }
+    /// Like [`Project::child`], with one environment variable set.
+    fn child_env(&self, args: &[&str], var: &str, value: &Path) -> Child {
+        let mut full = vec![args[0].to_string(), "--pipeline".to_string()];
+        full.push(self.dir.join("pipeline.ron").display().to_string());
+        full.extend(args[1..].iter().map(|s| s.to_string()));
+        Command::new(std::env::current_exe().unwrap())
+            .args(["--exact", "child_entry", "--nocapture", "--test-threads=1"])
+            .env("FLOW_TEST_CHILD", serde_json::to_string(&full).unwrap())
+            .env(var, value)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
     }
     fn take_runs_peek(&self) -> Vec<String> {
         std::fs::read_to_string(self.dir.join("runs.txt"))
@@ -986,10 +1048,16 @@ fn read_only_commands_create_no_store_and_jobs_zero_is_refused() {
     for args in [
         vec!["status", "s", "--store", &typo_s],
         vec!["explain", "c", "--store", &typo_s],
+        vec!["show", "c", "--store", &typo_s],
+        vec!["gc", "--dry-run", "--store", &typo_s],
+        vec!["run", "s", "--executor", "slurm", "--dry-run", "--store", &typo_s],
     ] {
         let out = p.child(&args).wait_with_output().unwrap();
-        assert!(
+        // show and gc refuse (nothing there); the others succeed; none creates the store.
+        let refuses = matches!(args[0], "show" | "gc");
+        assert_eq!(
             out.status.success(),
+            !refuses,
             "{args:?}: {}",
             String::from_utf8_lossy(&out.stderr)
         );
@@ -1115,12 +1183,19 @@ fn gc_removes_only_what_nothing_reaches() {
         .unwrap();
     // The child is this test binary: its harness prints around our output.
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let line = stdout
+    let json: Vec<serde_json::Value> = stdout
         .lines()
-        .find_map(|l| l.find('{').map(|k| &l[k..]))
-        .unwrap_or_else(|| panic!("no JSON line: {stdout}"));
-    let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        .filter_map(|l| l.find('{').and_then(|k| serde_json::from_str(&l[k..]).ok()))
+        .collect();
+    let v = json
+        .iter()
+        .find(|v| v.get("dry_run").is_some())
+        .unwrap_or_else(|| panic!("no summary line: {stdout}"));
     assert_eq!(v["records"], 2, "{v}"); // the old b and c
+    // The dry run lists what it would remove, as its help says.
+    let listed: Vec<&str> = json.iter().filter_map(|v| v["node"].as_str()).collect();
+    assert_eq!(listed.len(), 2, "{stdout}");
+    assert!(listed.iter().all(|n| *n == "b" || *n == "c"), "{stdout}");
     assert_eq!(
         p.store().list_records().unwrap().len(),
         before,
@@ -1457,5 +1532,217 @@ fn run_json_streams_each_nodes_line_as_it_finishes() {
     assert_eq!(rest.len(), 6, "first {first}, then {rest:?}");
     assert_eq!(first["name"], "seed", "in the order they finished");
     let summary: serde_json::Value = serde_json::from_str(rest.last().unwrap()).unwrap();
-    assert_eq!(summary["ran"], 5);
+    assert_eq!(summary["ran"], 6, "five steps and the source, ingested");
+}
+
+const PICK: &str = r#"(
+  default: "s",
+  sources: { "which": "which.txt", "folder": "folder" },
+  steps: {
+    "pick": (stage: "pick", inputs: { "which": "which", "folder": "folder" }, params: { "log": "LOG" }),
+    "next": (stage: "add", inputs: { "x": "pick" }, params: { "k": 1, "log": "LOG" }),
+  },
+  studies: { "s": (targets: ["next"]) },
+)"#;
+
+#[test]
+fn a_file_no_stage_reads_in_a_source_folder_changes_no_key_and_a_locked_run_passes() {
+    let p = Project::new("pick", PICK);
+    std::fs::write(p.dir.join("which.txt"), "used.txt\n").unwrap();
+    std::fs::create_dir_all(p.dir.join("folder")).unwrap();
+    std::fs::write(p.dir.join("folder/used.txt"), "41").unwrap();
+    std::fs::write(p.dir.join("folder/other.txt"), "7").unwrap();
+    let r = p.run("s");
+    assert!(r.ok(), "{}", r.summary());
+    assert_eq!(p.take_runs(), ["next", "pick"]);
+    let key_of = |r: &RunReport| {
+        r.results
+            .iter()
+            .find(|x| x.name == "pick")
+            .and_then(|x| x.key.clone())
+            .unwrap()
+    };
+    let first = key_of(&r);
+    // A new file in the folder: the folder is ingested again, no stage runs, the key holds.
+    std::fs::write(p.dir.join("folder/unused.txt"), "x").unwrap();
+    let out = p.child(&["status", "s", "--json"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(!stdout.contains("\"pending\""), "nothing waits on the folder: {stdout}");
+    let out = p.child(&["run", "s", "--locked"]).wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "--locked refused an unused file: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(p.take_runs().is_empty(), "a stage ran for a file it does not read");
+    assert_eq!(key_of(&p.run("s")), first);
+    // The file it reads, edited: it runs again, and so does what reads it.
+    std::fs::write(p.dir.join("folder/used.txt"), "42").unwrap();
+    let r = p.run("s");
+    assert_eq!(p.take_runs(), ["next", "pick"]);
+    assert_ne!(key_of(&r), first);
+    let out = p.child(&["explain", "next"]).wait_with_output().unwrap();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("unchanged since the lock"));
+}
+
+#[test]
+fn explain_names_the_edited_source_and_file_however_far_upstream() {
+    let p = Project::new("explain-deep", CHAIN);
+    assert!(p.run("s").ok());
+    std::fs::write(p.dir.join("seed.txt"), "edited\n").unwrap();
+    // c is two steps below a, which reads the edited source.
+    let out = p.child(&["explain", "c"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("input `x` (b) is not computed yet")
+            && stdout.contains("input `x` (a) is not computed yet")
+            && stdout.contains("source `seed`")
+            && stdout.contains("changed: seed.txt"),
+        "{stdout}"
+    );
+    assert!(!stdout.contains("stage version changed"), "{stdout}");
+    // The source itself.
+    let out = p.child(&["explain", "seed"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("changed: seed.txt") && !stdout.contains("version"), "{stdout}");
+}
+
+#[test]
+fn status_says_when_a_cached_node_is_stale_against_the_lock() {
+    let p = Project::new("status-lock", CHAIN);
+    assert!(p.run("s").ok());
+    let text = std::fs::read_to_string(p.dir.join("pipeline.lock")).unwrap();
+    // k = 20 computed and then the lock put back: b and c are cached under keys the lock lacks.
+    p.set_pipeline(&CHAIN.replace("\"k\": 10", "\"k\": 20"));
+    assert!(p.run("s").ok());
+    std::fs::write(p.dir.join("pipeline.lock"), &text).unwrap();
+    let out = p.child(&["status", "s"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let b = stdout.lines().find(|l| l.ends_with("stale against") || l.contains("  b  ")).unwrap_or("");
+    assert!(b.starts_with("cached") && b.contains("stale against"), "{stdout}");
+    assert!(stdout.contains("2 of the cached are stale against the lock"), "{stdout}");
+    let out = p.child(&["status", "s", "--json"]).wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("\"matches_lock\":false"), "{stdout}");
+    assert!(stdout.contains("\"cached_off_lock\":2"), "{stdout}");
+}
+
+#[test]
+fn verify_of_a_study_with_the_store_variable_set_recomputes_the_study() {
+    let p = Project::new("verify-env", CHAIN);
+    assert!(p.run("s").ok());
+    let out = p
+        .child_env(&["verify", "s"], "FLOWTEST_STORE", &p.dir.join("artifacts"))
+        .wait_with_output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stdout}{stderr}");
+    assert!(stdout.contains("0 differences"), "{stdout}{stderr}");
+    // A bare --store checks the store the variable names.
+    let out = p
+        .child_env(&["verify", "--store"], "FLOWTEST_STORE", &p.dir.join("artifacts"))
+        .wait_with_output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout.contains("0 problems"), "{stdout}");
+}
+
+#[test]
+fn an_interrupted_verify_is_a_stop_without_a_verdict() {
+    let slow = CHAIN.replace("\"value\": 1,", "\"value\": 1, \"ticks\": 500,");
+    let p = Project::new("verify-stop", &slow);
+    assert!(p.run("s").ok());
+    p.take_runs();
+    let child = p.child(&["verify", "s", "-j", "2"]);
+    p.interrupt_once(&child, |runs| runs.contains(&"a".to_string()), 200);
+    let out = child.wait_with_output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(130), "{stdout}");
+    assert!(
+        stdout.contains("stopped") && !stdout.contains("DIFFERS") && !stdout.contains("differences"),
+        "{stdout}"
+    );
+}
+
+const SPAWNER: &str = r#"(
+  default: "s",
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "a": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 4, "log": "LOG" }),
+    "spawn": (
+      cmd: ["sh", "spawn.sh", "{in.x}", "{out}"],
+      inputs: { "x": "a" },
+      outputs: ["value.txt"],
+    ),
+  },
+  studies: { "s": (targets: ["spawn"]) },
+)"#;
+
+#[test]
+fn sigterm_stops_like_ctrl_c_and_kills_a_command_steps_whole_process_group() {
+    let p = Project::new("sigterm", SPAWNER);
+    let pidfile = p.dir.join("grandchild.pid");
+    // A grandchild in the background, then a long wait: a stop must end both.
+    std::fs::write(
+        p.dir.join("spawn.sh"),
+        format!("sleep 300 &\necho $! > {}\nsleep 300\n", pidfile.display()),
+    )
+    .unwrap();
+    let child = p.child(&["run", "s"]);
+    let t0 = std::time::Instant::now();
+    while !pidfile.exists() || std::fs::read_to_string(&pidfile).unwrap().trim().is_empty() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the command never started");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let grandchild: i32 = std::fs::read_to_string(&pidfile).unwrap().trim().parse().unwrap();
+    // SAFETY: signalling our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "SIGTERM was not a graceful stop: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let alive = |pid: i32| {
+        // A zombie is dead too: ask /proc for its state.
+        std::fs::read_to_string(format!("/proc/{pid}/stat"))
+            .map(|s| !s.contains(") Z "))
+            .unwrap_or(false)
+    };
+    let t1 = std::time::Instant::now();
+    while alive(grandchild) && t1.elapsed() < Duration::from_secs(5) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(!alive(grandchild), "the command's background process outlived the stop");
+    let store = p.store();
+    assert_eq!(std::fs::read_dir(store.root.join("tmp")).unwrap().count(), 0, "staging left");
+    assert_eq!(std::fs::read_dir(store.root.join("locks")).unwrap().count(), 0, "locks left");
+}
+
+#[test]
+fn results_refuse_a_damaged_blob_naming_the_node_and_the_file() {
+    let p = Project::new("results-damage", CHAIN);
+    let r = p.run("s");
+    assert!(r.ok());
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let plan = Plan::build(&spec, &registry()).unwrap();
+    let lock = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
+    let store = p.store();
+    let c = plan.find("c").unwrap();
+    let res = flow::results::Results::open(&plan, &store, &lock, "s").unwrap();
+    assert!(res.get(c).unwrap().is_some());
+    // One byte of c's output changed (111 -> 112): a reader that did not re-hash would publish it.
+    let blob = store.blob_path(&lock.nodes["c"].outputs["value.txt"]);
+    flow::store::make_writable(&blob).unwrap();
+    std::fs::write(&blob, "112 seed-1").unwrap();
+    let res = flow::results::Results::open(&plan, &store, &lock, "s").unwrap();
+    let err = res.get(c).err().map(|e| format!("{e:#}")).unwrap_or_default();
+    assert!(err.contains("`c`") && err.contains("value.txt"), "{err}");
+    assert!(res.get_verified(c).is_err());
+    // b is intact and still reads.
+    assert!(res.get(plan.find("b").unwrap()).unwrap().is_some());
 }

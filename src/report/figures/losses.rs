@@ -99,7 +99,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<V
     }
     let mut figs = Vec::new();
     for (row, t) in trains.into_iter().take(1) {
-        let Some(tf) = res.get(t) else { continue };
+        let Some(tf) = res.get(t)? else { continue };
         let rep = stages::artifacts::read_train_report(&tf.files)?;
         let curves: Vec<(String, Vec<f32>)> = rep
             .curves

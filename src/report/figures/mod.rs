@@ -38,8 +38,7 @@ fn scene_of(
     audit: NodeIndex,
 ) -> Result<(geom::scene::Scene, Vec<geom::scene::Body>)> {
     let get = |slot: &str| {
-        res.input(audit, slot)
-            .and_then(|n| res.get(n))
+        res.get_opt(res.input(audit, slot))?
             .with_context(|| format!("the `{slot}` input of the audit is not in the store"))
     };
     stages::scene::scene_from(&get("scene")?.files)

@@ -164,7 +164,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     else {
         return Ok(None);
     };
-    let (Some(mf), Some(nf)) = (res.get(model_n), res.get(nav_n)) else {
+    let (Some(mf), Some(nf)) = (res.get(model_n)?, res.get(nav_n)?) else {
         return Ok(None);
     };
     let model = stages::train::load_model(&mf.files)?;

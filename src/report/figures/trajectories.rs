@@ -153,7 +153,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
             continue;
         };
         audit_any = Some(audit);
-        let Some(exec) = res.input(audit, "trajectories").and_then(|n| res.get(n)) else {
+        let Some(exec) = res.get_opt(res.input(audit, "trajectories"))? else {
             continue;
         };
         let ex = stages::artifacts::read_executed(&exec.files)?;
@@ -185,8 +185,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     // Sparse enough that the SVG stays small; dense enough to show every obstacle's outline.
     let obstacles = geom::rrt::sample_surfaces(&sc, &bodies, 2000.0, 0);
     let goal = res
-        .upstream(audit, &["grasp"])
-        .and_then(|n| res.get(n))
+        .get_opt(res.upstream(audit, &["grasp"]))?
         .map(|g| stages::grasp::read_grasp(&g.files))
         .transpose()?
         .map(|g| g.position);
