@@ -36,7 +36,7 @@ pub fn run(cmd: CaptureCmd) -> Result<i32> {
         files: list(&dir)?,
         read: &read,
     };
-    let c = match Capture::open(&folder, downscale) {
+    let (c, missing) = match Capture::open_partial(&folder, downscale) {
         Ok(c) => c,
         Err(e) => {
             println!("{}: cannot be read as a capture: {e:#}", dir.display());
@@ -91,8 +91,11 @@ pub fn run(cmd: CaptureCmd) -> Result<i32> {
             ),
         }
     );
-    // Each distinct problem once, with the views it occurs in.
-    let mut problems: Vec<(String, Vec<&str>)> = Vec::new();
+    // Each distinct problem once, with the views it occurs in; a missing image is one of them,
+    // and the views that are there are checked all the same.
+    let mut problems: Vec<(String, Vec<&str>)> =
+        missing.into_iter().map(|m| (m, Vec::new())).collect();
+    let missing_images = problems.len();
     let mut seen = vec![0usize; c.objects.objects.len()];
     for (i, f) in c.frames.iter().enumerate() {
         match c.view(&folder, i) {
@@ -111,6 +114,12 @@ pub fn run(cmd: CaptureCmd) -> Result<i32> {
         }
     }
     let read = c.frames.len() - problems.iter().map(|(_, v)| v.len()).sum::<usize>();
+    if missing_images > 0 {
+        println!(
+            "  {missing_images} of the {} views have no image (listed below)",
+            c.frames.len() + missing_images
+        );
+    }
     println!("  objects (goal `{}`):", c.objects.goal);
     for ((name, id), n) in c.objects.objects.iter().zip(&seen) {
         println!("    {name} (id {id}): in the masks of {n} of the {read} views read");

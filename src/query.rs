@@ -117,6 +117,9 @@ fn model_goal(model: &field::model::Model) -> ([f64; 3], [f64; 4]) {
 pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
     let start = start_pose(&a.start)?;
     let (method, result) = with_query(&a.common, &a.store, registry, &a.node, |q| {
+        for w in start_warnings(q, &start)? {
+            eprintln!("warning: {w}");
+        }
         let params = &q.res.plan.node(q.ix).params;
         match q.stage() {
             "plan_npf" => {
@@ -155,7 +158,53 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
         }
     })?;
     print_plan(&a.node, &method, &start, &result, a.common.json);
-    Ok(0)
+    // No plan is no success: a script that asks must be able to tell.
+    Ok(if result.status == field::plan::Status::Reached {
+        0
+    } else {
+        1
+    })
+}
+
+/// What is wrong with a start in the node's scene (ground truth, when the node has one
+/// upstream): inside an object or the table, or beyond the arm's reach. A warning, not a
+/// refusal: the field is defined there and the user may want to see what it does.
+fn start_warnings(q: &Query, start: &Start) -> Result<Vec<String>> {
+    let Some(scene_ix) = q.res.upstream(q.ix, &["scene"]) else {
+        return Ok(Vec::new());
+    };
+    let files = q.res.get_verified(scene_ix)?.files;
+    let (scene, bodies) = stages::scene::scene_from(&files)?;
+    let p = nalgebra::Point3::from(start.position);
+    let mut out = Vec::new();
+    for b in bodies.iter().chain(std::iter::once(&scene.table_body())) {
+        let d = b.distance_to_point(&p);
+        if d < 0.0 {
+            out.push(format!(
+                "the start lies inside `{}` ({:.1} cm deep): it is in collision",
+                b.name,
+                -d * 100.0
+            ));
+        }
+    }
+    if p.z < 0.0 && !out.iter().any(|w| w.contains("`table`")) {
+        out.push(format!(
+            "the start is {:.1} cm below the table top (z = 0)",
+            -p.z * 100.0
+        ));
+    }
+    let tcp = nalgebra::Isometry3::from_parts(
+        p.coords.into(),
+        geom::arm::quat_from_wxyz(start.quat_wxyz),
+    );
+    if geom::arm::reachable(&scene, &tcp).is_none() {
+        let base = scene.robot_base().translation.vector;
+        out.push(format!(
+            "the UR10 cannot reach the start (no IK solution; {:.2} m from its base)",
+            (p.coords - base).norm()
+        ));
+    }
+    Ok(out)
 }
 
 fn print_plan(node: &str, method: &str, start: &Start, r: &PlanResult, json: bool) {

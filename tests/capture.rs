@@ -103,6 +103,10 @@ fn capture_check_reports_views_lens_and_objects_and_names_each_problem() {
     let (code, out) = check(&dir);
     assert_eq!(code, 1, "{out}");
     assert!(out.contains("masks must not overlap"), "{out}");
+    assert!(
+        out.contains("pixel (x 2, y 2)"),
+        "the overlap at x, y: {out}"
+    );
     png(&dir.join("masks/b_box.png"), 4, 3, 1, |_, _| 0);
     let (_, out) = check(&dir);
     assert!(
@@ -121,5 +125,43 @@ fn capture_check_reports_views_lens_and_objects_and_names_each_problem() {
         out.contains("camera_model `OPENCV_FISHEYE` is not supported (supported: PINHOLE, OPENCV"),
         "{out}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn capture_check_goes_on_past_a_missing_image_and_names_a_bad_rle_by_its_annotation() {
+    let dir = std::env::temp_dir().join(format!("npf-capture-partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    capture(&dir);
+    // b's image gone and a's box mask gone: both are listed, not only the first.
+    std::fs::remove_file(dir.join("images/b.png")).unwrap();
+    std::fs::remove_file(dir.join("masks/a_box.png")).unwrap();
+    let (code, out) = check(&dir);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("images/b"), "the missing image: {out}");
+    assert!(
+        out.contains("masks/a_box.png: missing"),
+        "the view that is there: {out}"
+    );
+    assert!(out.contains("2 problem(s)"), "{out}");
+    // COCO annotations with an RLE whose counts are not numbers.
+    capture(&dir);
+    std::fs::remove_dir_all(dir.join("masks")).unwrap();
+    let coco = serde_json::json!({
+    "images": [{"id": 1, "file_name": "a.jpg", "width": 8, "height": 6},
+               {"id": 2, "file_name": "b.png", "width": 8, "height": 6}],
+    "categories": [{"id": 1, "name": "cup"}, {"id": 2, "name": "box"}],
+    "annotations": [
+        {"image_id": 1, "category_id": 1, "segmentation": [[2, 2, 4, 2, 4, 4]]},
+        {"image_id": 2, "category_id": 1, "segmentation": {"size": [6, 8], "counts": [1, "x"]}}
+    ]});
+    std::fs::write(dir.join("annotations.json"), coco.to_string()).unwrap();
+    let (code, out) = check(&dir);
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("annotations[1] (image_id 2, category_id 1)") && out.contains("`counts`"),
+        "{out}"
+    );
+    assert!(!out.contains("untagged"), "{out}");
     let _ = std::fs::remove_dir_all(&dir);
 }

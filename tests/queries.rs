@@ -68,9 +68,16 @@ fn npf_plan_from_a_pipeline_start_reproduces_the_pipelines_plan() {
             .collect();
         let mut args = vec!["plan", PLAN_NODE, "--json", "--start"];
         args.extend(pose.iter().map(String::as_str));
-        let q: serde_json::Value = serde_json::from_str(&stdout_of(dir, &args)).unwrap();
+        let out = npf(dir, &args);
+        let q: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         let want = &plans["plans"][i];
         assert_eq!(q["plan"]["status"], want["status"], "start {i}");
+        // Exit 0 only for a plan that reached.
+        assert_eq!(
+            out.status.success(),
+            want["status"] == "Reached",
+            "start {i}"
+        );
         assert_eq!(
             q["plan"]["path"], want["path"],
             "start {i}: the same descent"
@@ -226,4 +233,36 @@ fn npf_field_at_points_sums_to_the_pose_potential_over_the_three_gripper_points(
         "Σψ {sum} vs φ {}",
         phi[0]
     );
+}
+
+#[test]
+fn npf_plan_exits_non_zero_without_a_plan_and_warns_of_a_start_in_an_object_below_the_table_or_out_of_reach(
+) {
+    let dir = project();
+    let plan = |xyz: [&str; 3]| {
+        let mut args = vec!["plan", PLAN_NODE, "--start"];
+        args.extend(xyz);
+        args.extend(["0", "1", "0", "0"]);
+        let out = npf(dir, &args);
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    // ci's wall is the box 0.60–0.80 × −0.22…−0.18 × 0–0.16 m: its centre is in collision.
+    let (code, err) = plan(["0.70", "-0.20", "0.08"]);
+    assert!(err.contains("inside `wall`"), "{err}");
+    assert_ne!(code, Some(2), "a warning, not an error: {err}");
+    let (_, err) = plan(["0.70", "0.30", "-0.05"]);
+    assert!(
+        err.contains("inside `table`") || err.contains("below the table"),
+        "{err}"
+    );
+    let (code, err) = plan(["15.0", "0.0", "0.30"]);
+    assert!(err.contains("cannot reach the start"), "{err}");
+    // The field does not lead back from 15 m within the iteration budget: no plan, exit 1.
+    assert_eq!(code, Some(1), "{err}");
+    // A free start within reach warns of nothing.
+    let (_, err) = plan(["0.70", "0.30", "0.20"]);
+    assert!(!err.contains("warning"), "{err}");
 }

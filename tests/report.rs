@@ -85,3 +85,31 @@ fn the_ci_reports_figures_have_axes_keys_and_colour_bars_in_svg_and_png() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn a_report_refuses_an_edited_audit_naming_the_node_and_the_file() {
+    let dir = common::copy_project("report-tamper");
+    common::npf_ok(&dir, &["run", "ci"]);
+    let node = "audit_plan_rrt_gt[scene=ci]";
+    let audit = common::output_path(&dir, node, "audit.json");
+    let text = std::fs::read_to_string(&audit).unwrap();
+    let edited = text.replacen("\"cf_gt\": true", "\"cf_gt\": false", 1);
+    assert_ne!(text, edited, "no cf_gt to edit in {}", audit.display());
+    let mut perm = std::fs::metadata(&audit).unwrap().permissions();
+    #[allow(clippy::permissions_set_readonly_false)]
+    perm.set_readonly(false);
+    std::fs::set_permissions(&audit, perm).unwrap();
+    std::fs::write(&audit, edited).unwrap();
+    let out_dir = dir.join("tampered-report");
+    let out = common::npf(&dir, &["report", "ci", "--out", out_dir.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "published an edited audit: {err}");
+    assert!(err.contains(node) && err.contains("audit.json"), "{err}");
+    assert!(
+        !out_dir.join("results.csv").exists(),
+        "a results table was written"
+    );
+    // A run recomputes the damaged node; the report then reads.
+    common::npf_ok(&dir, &["run", "ci", "--locked"]);
+    common::npf_ok(&dir, &["report", "ci", "--out", out_dir.to_str().unwrap()]);
+}

@@ -24,8 +24,8 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
-use std::path::{Path, PathBuf};
 use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -184,9 +184,15 @@ impl CommandStage {
         }
         for c in &decl.code {
             if !safe_relative(c) || !dir.join(c).is_file() {
+                // The pipeline's folder is "" when it sits in the working directory.
+                let folder = if dir.as_os_str().is_empty() {
+                    Path::new(".")
+                } else {
+                    dir
+                };
                 bail!(
-                    "code file `{c}` is not a file under {} (code paths are relative to the pipeline)",
-                    dir.display()
+                    "code file `{c}` is not a file under {} (code paths are relative to the pipeline's folder)",
+                    folder.display()
                 );
             }
         }

@@ -526,7 +526,9 @@ fn run_node(sh: &Shared, job: &Job) -> Result<Done> {
                 rec.outputs = input_outputs[slot].clone();
             }
             let key = node_key(&node.stage, node.version, &node.params, &input_outputs);
-            once(sh, &node.name, &key, || compute(sh, &job, stage.as_ref(), &key))
+            once(sh, &node.name, &key, || {
+                compute(sh, &job, stage.as_ref(), &key)
+            })
         }
     }
 }

@@ -17,7 +17,9 @@ pub fn hostname() -> String {
     String::from_utf8_lossy(&buf[..end]).into_owned()
 }
 
-/// 12 hex digits from the time, the pid and a counter: unique among this host's processes.
+/// 12 hex digits from the host, the time, the pid and a counter: unique among the processes of
+/// every host sharing a store (two hosts' runners may have the same pid, e.g. pid 1 of a
+/// container each).
 pub fn nonce() -> String {
     static COUNTER: AtomicU64 = AtomicU64::new(0);
     let t = SystemTime::now()
@@ -25,7 +27,7 @@ pub fn nonce() -> String {
         .map(|d| d.as_nanos())
         .unwrap_or(0);
     let c = COUNTER.fetch_add(1, Ordering::Relaxed);
-    let h = blake3::hash(format!("{t}-{}-{c}", std::process::id()).as_bytes());
+    let h = blake3::hash(format!("{}-{t}-{}-{c}", hostname(), std::process::id()).as_bytes());
     h.to_hex()[..12].to_string()
 }
 

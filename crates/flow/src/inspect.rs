@@ -75,9 +75,12 @@ pub fn resolve(
                     }
                 }
                 all.then(|| {
-                    narrow_inputs(stage.as_ref(), &mut ins, &input_names(plan, n), |slot, rel, h| {
-                        where_now(plan, store, n, slot, rel, h)
-                    });
+                    narrow_inputs(
+                        stage.as_ref(),
+                        &mut ins,
+                        &input_names(plan, n),
+                        |slot, rel, h| where_now(plan, store, n, slot, rel, h),
+                    );
                     node_key(&node.stage, node.version, &node.params, &ins)
                 })
             }
@@ -128,7 +131,14 @@ fn input_names(plan: &Plan, n: NodeIndex) -> BTreeMap<String, String> {
 
 /// Where input file `rel` (of `slot` of node `n`) is now: a source's file where the project
 /// keeps it (a source need not be in the store yet), anything else's blob.
-fn where_now(plan: &Plan, store: &Store, n: NodeIndex, slot: &str, rel: &str, hash: &str) -> PathBuf {
+fn where_now(
+    plan: &Plan,
+    store: &Store,
+    n: NodeIndex,
+    slot: &str,
+    rel: &str,
+    hash: &str,
+) -> PathBuf {
     let up = plan.node(n).inputs.iter().find(|(s, _)| s == slot);
     match up.map(|(_, u)| &plan.node(*u).kind) {
         Some(NodeKind::Source { path }) if path.is_dir() => path.join(rel),
@@ -209,9 +219,10 @@ fn explain_into(
     for (slot, up) in &node.inputs {
         let upn = plan.node(*up);
         match entry.inputs.get(slot) {
-            Some(old) if *old != upn.name => {
-                why.push(format!("{indent}input `{slot}` rewired: {old} -> {}", upn.name))
-            }
+            Some(old) if *old != upn.name => why.push(format!(
+                "{indent}input `{slot}` rewired: {old} -> {}",
+                upn.name
+            )),
             None => why.push(format!("{indent}new input `{slot}` <- {}", upn.name)),
             _ => {
                 let up_state = &states[up];

@@ -45,7 +45,12 @@ impl LockFile {
     }
 
     pub fn write(&self, path: &Path) -> Result<()> {
-        let tmp = path.with_extension(format!("lock.tmp.{}", std::process::id()));
+        // Host and nonce in the name: runners on two hosts of a shared checkout may share a pid.
+        let tmp = path.with_extension(format!(
+            "lock.tmp.{}.{}",
+            crate::host::hostname(),
+            crate::host::nonce()
+        ));
         let mut s = serde_json::to_string_pretty(self)?;
         s.push('\n');
         std::fs::write(&tmp, s)?;

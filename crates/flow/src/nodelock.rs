@@ -252,8 +252,16 @@ mod tests {
     #[test]
     fn an_empty_or_non_utf8_lock_file_is_taken_over_after_the_grace_instead_of_hanging() {
         assert_eq!(acquire_over(b""), Some(true), "empty lock");
-        assert_eq!(acquire_over(b"\xff\xfe\x00lock"), Some(true), "non-UTF-8 lock");
-        assert_eq!(acquire_over(b"half a li"), Some(true), "truncated owner line");
+        assert_eq!(
+            acquire_over(b"\xff\xfe\x00lock"),
+            Some(true),
+            "non-UTF-8 lock"
+        );
+        assert_eq!(
+            acquire_over(b"half a li"),
+            Some(true),
+            "truncated owner line"
+        );
     }
 
     #[test]

@@ -98,6 +98,9 @@ struct Variant {
     params: BTreeMap<String, BTreeMap<String, Value>>, // step -> param -> value
     inputs: BTreeMap<String, BTreeMap<String, String>>, // step -> slot -> upstream
     targets: Vec<String>,
+    /// The `step.param` overrides that come from the study's own `params` (not the variant's):
+    /// a bad one is the study's to blame.
+    from_study: std::collections::BTreeSet<String>,
 }
 
 impl Plan {
@@ -429,14 +432,19 @@ impl Within<'_> {
                 .map(|(k, _)| k.clone())
                 .unwrap_or_default();
             let key = format!("{step}.{culprit}");
-            let within = match &self.variant.name {
-                Some(v) => format!(", variant `{v}`"),
-                None => String::new(),
+            // The study's own params are the study's to blame, whichever variant met them.
+            let variant = match self.variant.from_study.contains(&key) {
+                true => None,
+                false => self.variant.name.as_deref(),
+            };
+            let within = match (variant, self.variant.from_study.contains(&key)) {
+                (Some(v), _) => format!(", variant `{v}`"),
+                (None, true) => ", its params".to_string(),
+                (None, false) => String::new(),
             };
             anyhow::anyhow!(
                 "{}: study `{}`{within}: `{key}`: {e:#}",
-                self.spec
-                    .pos_in_study(self.study, self.variant.name.as_deref(), &key),
+                self.spec.pos_in_study(self.study, variant, &key),
                 self.study
             )
         })?;
@@ -592,6 +600,7 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
         params: BTreeMap::new(),
         inputs: BTreeMap::new(),
         targets: decl.targets.clone(),
+        from_study: decl.params.iter().map(|(k, _)| k.to_string()).collect(),
     };
     for (k, v) in decl.params.iter() {
         let (s, p) = split_dotted(spec, study, k)?;
@@ -608,6 +617,12 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
             params: base.params.clone(),
             inputs: BTreeMap::new(),
             targets: v.targets.clone().unwrap_or_else(|| decl.targets.clone()),
+            from_study: base
+                .from_study
+                .iter()
+                .filter(|k| v.params.get(k.as_str()).is_none())
+                .cloned()
+                .collect(),
         };
         for (k, val) in v.params.iter() {
             let (s, p) = split_dotted(spec, study, k)?;
@@ -628,12 +643,29 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
     for sw in &decl.sweeps {
         let (s, p) = split_dotted(spec, study, &sw.param)?;
         for val in &sw.values {
+            let name = format!("{}={}", sw.param, value_label(val));
+            if let Err(why) = crate::spec::check_variant_name(&name) {
+                bail!(spec.err(
+                    Some(study),
+                    &sw.param,
+                    format!(
+                        "study `{study}`: sweep of `{}`: variant {name:?}: {why}",
+                        sw.param
+                    )
+                ));
+            }
             let mut var = Variant {
-                name: Some(format!("{}={}", sw.param, value_label(val))),
+                name: Some(name),
                 row: None,
                 params: base.params.clone(),
                 inputs: BTreeMap::new(),
                 targets: decl.targets.clone(),
+                from_study: base
+                    .from_study
+                    .iter()
+                    .filter(|k| **k != sw.param)
+                    .cloned()
+                    .collect(),
             };
             var.params
                 .entry(s.to_string())

@@ -94,7 +94,10 @@ impl<'a> Results<'a> {
             if let Err(d) = self.store.verify_blob(rel, &e.hash) {
                 bail!("`{name}`: {d}; refusing to read it (a run recomputes it)");
             }
-            self.verified.lock().expect("verified").insert(e.hash.clone());
+            self.verified
+                .lock()
+                .expect("verified")
+                .insert(e.hash.clone());
         }
         let files = record
             .outputs

@@ -60,17 +60,31 @@ fn quote(s: &str) -> String {
     format!("'{}'", s.replace('\'', r"'\''"))
 }
 
+/// `PREFIX:NODE` as a Slurm job name: Slurm allows any printable characters but spaces, and a
+/// line break would end the `#SBATCH` line.
+fn job_name(prefix: &str, node: &str) -> String {
+    let printable: String = node
+        .chars()
+        .map(|c| {
+            if c.is_whitespace() || c.is_control() {
+                '_'
+            } else {
+                c
+            }
+        })
+        .collect();
+    format!("{prefix}:{printable}")
+}
+
 /// The batch script of one node; `deps` are job ids (or placeholders in a dry run).
 pub fn batch_script(plan: &Plan, ix: NodeIndex, deps: &[String], o: &SlurmOptions) -> String {
     let node = plan.node(ix);
     let r = &node.resources;
     let mut s = String::from("#!/bin/bash\n");
     let mut opt = |k: &str| s.push_str(&format!("#SBATCH {k}\n"));
-    // Job names carry the node's name (Slurm allows any printable characters but spaces).
     opt(&format!(
-        "--job-name={}:{}",
-        o.job_prefix,
-        node.name.replace(' ', "_")
+        "--job-name={}",
+        job_name(&o.job_prefix, &node.name)
     ));
     opt(&format!("--chdir={}", o.workdir.display()));
     opt(&format!(
@@ -526,4 +540,17 @@ pub fn absolute(p: &Path) -> Result<PathBuf> {
         return Ok(p.to_path_buf());
     }
     Ok(std::env::current_dir()?.join(p))
+}
+
+#[cfg(test)]
+mod job_name_tests {
+    use super::*;
+
+    #[test]
+    fn a_job_name_is_one_printable_token() {
+        assert_eq!(
+            job_name("tool", "a[variant=x y\nz]"),
+            "tool:a[variant=x_y_z]"
+        );
+    }
 }

@@ -14,6 +14,23 @@ use serde::de::{self, Deserializer, MapAccess, Visitor};
 use serde::Deserialize;
 use serde_json::Value;
 
+/// A variant's name labels node names (`step[scene=…,variant=NAME]`), table rows and Slurm
+/// job names, so it must be one readable token there.
+pub fn check_variant_name(name: &str) -> std::result::Result<(), String> {
+    if name.trim().is_empty() {
+        return Err("it is empty".into());
+    }
+    if let Some(c) = name.chars().find(|c| c.is_control() || "[],".contains(*c)) {
+        return Err(format!(
+            "{c:?} is not allowed in a variant name (no `[`, `]`, `,` or control characters: node names are built from it)"
+        ));
+    }
+    if name.trim() != name {
+        return Err("it starts or ends with a space".into());
+    }
+    Ok(())
+}
+
 /// A map that rejects duplicate keys and keeps declaration order; lookups by name are hashed,
 /// so a pipeline loads in time linear in its size.
 #[derive(Debug, Clone)]
@@ -346,6 +363,13 @@ impl Spec {
             }
             let mut seen = Vec::new();
             for v in &study.variants {
+                if let Err(why) = check_variant_name(&v.name) {
+                    bail!(self.err(
+                        Some(sname),
+                        "variants",
+                        format!("study `{sname}`: variant name {:?}: {why}", v.name)
+                    ));
+                }
                 if seen.contains(&v.name) {
                     bail!(self.err(
                         Some(sname),

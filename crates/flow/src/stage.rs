@@ -41,7 +41,11 @@ pub trait Stage: Send + Sync {
     /// these enter the node's key and only these are handed to `run`, so a file it does not
     /// read changes nothing. Answer `None` when unsure (a file that cannot be parsed): `run`
     /// then sees everything and reports the problem.
-    fn reads(&self, _slot: &str, _inputs: &BTreeMap<String, InputFiles>) -> Option<BTreeSet<String>> {
+    fn reads(
+        &self,
+        _slot: &str,
+        _inputs: &BTreeMap<String, InputFiles>,
+    ) -> Option<BTreeSet<String>> {
         None
     }
 }
@@ -66,7 +70,11 @@ pub trait TypedStage: Send + Sync {
         Ok(Vec::new())
     }
     /// See [`Stage::reads`].
-    fn reads(&self, _slot: &str, _inputs: &BTreeMap<String, InputFiles>) -> Option<BTreeSet<String>> {
+    fn reads(
+        &self,
+        _slot: &str,
+        _inputs: &BTreeMap<String, InputFiles>,
+    ) -> Option<BTreeSet<String>> {
         None
     }
 }

@@ -168,7 +168,10 @@ impl TypedStage for Pick {
         let name = ctx.input("which")?.read_string("which.txt")?;
         let folder = ctx.input("folder")?;
         if folder.files.len() != 1 {
-            bail!("handed {} files of the folder, not the one it reads", folder.files.len());
+            bail!(
+                "handed {} files of the folder, not the one it reads",
+                folder.files.len()
+            );
         }
         let v = folder.read(name.trim())?;
         ctx.write("value.txt", &v)
@@ -334,7 +337,11 @@ fn param_change_reruns_exactly_downstream_and_back_reruns_nothing() {
     let r = p.run("s");
     assert!(r.ok(), "{}", r.summary());
     assert_eq!(p.take_runs(), ["a", "b", "c", "d", "e"]);
-    assert_eq!(r.count(Status::Ran), 6, "five stages and the source they read, ingested");
+    assert_eq!(
+        r.count(Status::Ran),
+        6,
+        "five stages and the source they read, ingested"
+    );
 
     let r = p.run("s");
     assert_eq!(r.count(Status::Ran), 0);
@@ -1050,7 +1057,15 @@ fn read_only_commands_create_no_store_and_jobs_zero_is_refused() {
         vec!["explain", "c", "--store", &typo_s],
         vec!["show", "c", "--store", &typo_s],
         vec!["gc", "--dry-run", "--store", &typo_s],
-        vec!["run", "s", "--executor", "slurm", "--dry-run", "--store", &typo_s],
+        vec![
+            "run",
+            "s",
+            "--executor",
+            "slurm",
+            "--dry-run",
+            "--store",
+            &typo_s,
+        ],
     ] {
         let out = p.child(&args).wait_with_output().unwrap();
         // show and gc refuse (nothing there); the others succeed; none creates the store.
@@ -1192,7 +1207,7 @@ fn gc_removes_only_what_nothing_reaches() {
         .find(|v| v.get("dry_run").is_some())
         .unwrap_or_else(|| panic!("no summary line: {stdout}"));
     assert_eq!(v["records"], 2, "{v}"); // the old b and c
-    // The dry run lists what it would remove, as its help says.
+                                        // The dry run lists what it would remove, as its help says.
     let listed: Vec<&str> = json.iter().filter_map(|v| v["node"].as_str()).collect();
     assert_eq!(listed.len(), 2, "{stdout}");
     assert!(listed.iter().all(|n| *n == "b" || *n == "c"), "{stdout}");
@@ -1565,16 +1580,28 @@ fn a_file_no_stage_reads_in_a_source_folder_changes_no_key_and_a_locked_run_pass
     let first = key_of(&r);
     // A new file in the folder: the folder is ingested again, no stage runs, the key holds.
     std::fs::write(p.dir.join("folder/unused.txt"), "x").unwrap();
-    let out = p.child(&["status", "s", "--json"]).wait_with_output().unwrap();
+    let out = p
+        .child(&["status", "s", "--json"])
+        .wait_with_output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(!stdout.contains("\"pending\""), "nothing waits on the folder: {stdout}");
-    let out = p.child(&["run", "s", "--locked"]).wait_with_output().unwrap();
+    assert!(
+        !stdout.contains("\"pending\""),
+        "nothing waits on the folder: {stdout}"
+    );
+    let out = p
+        .child(&["run", "s", "--locked"])
+        .wait_with_output()
+        .unwrap();
     assert!(
         out.status.success(),
         "--locked refused an unused file: {}",
         String::from_utf8_lossy(&out.stderr)
     );
-    assert!(p.take_runs().is_empty(), "a stage ran for a file it does not read");
+    assert!(
+        p.take_runs().is_empty(),
+        "a stage ran for a file it does not read"
+    );
     assert_eq!(key_of(&p.run("s")), first);
     // The file it reads, edited: it runs again, and so does what reads it.
     std::fs::write(p.dir.join("folder/used.txt"), "42").unwrap();
@@ -1604,7 +1631,10 @@ fn explain_names_the_edited_source_and_file_however_far_upstream() {
     // The source itself.
     let out = p.child(&["explain", "seed"]).wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(stdout.contains("changed: seed.txt") && !stdout.contains("version"), "{stdout}");
+    assert!(
+        stdout.contains("changed: seed.txt") && !stdout.contains("version"),
+        "{stdout}"
+    );
 }
 
 #[test]
@@ -1618,10 +1648,22 @@ fn status_says_when_a_cached_node_is_stale_against_the_lock() {
     std::fs::write(p.dir.join("pipeline.lock"), &text).unwrap();
     let out = p.child(&["status", "s"]).wait_with_output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    let b = stdout.lines().find(|l| l.ends_with("stale against") || l.contains("  b  ")).unwrap_or("");
-    assert!(b.starts_with("cached") && b.contains("stale against"), "{stdout}");
-    assert!(stdout.contains("2 of the cached are stale against the lock"), "{stdout}");
-    let out = p.child(&["status", "s", "--json"]).wait_with_output().unwrap();
+    let b = stdout
+        .lines()
+        .find(|l| l.ends_with("stale against") || l.contains("  b  "))
+        .unwrap_or("");
+    assert!(
+        b.starts_with("cached") && b.contains("stale against"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("2 of the cached are stale against the lock"),
+        "{stdout}"
+    );
+    let out = p
+        .child(&["status", "s", "--json"])
+        .wait_with_output()
+        .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("\"matches_lock\":false"), "{stdout}");
     assert!(stdout.contains("\"cached_off_lock\":2"), "{stdout}");
@@ -1643,11 +1685,18 @@ fn verify_of_a_study_with_the_store_variable_set_recomputes_the_study() {
     assert!(stdout.contains("0 differences"), "{stdout}{stderr}");
     // A bare --store checks the store the variable names.
     let out = p
-        .child_env(&["verify", "--store"], "FLOWTEST_STORE", &p.dir.join("artifacts"))
+        .child_env(
+            &["verify", "--store"],
+            "FLOWTEST_STORE",
+            &p.dir.join("artifacts"),
+        )
         .wait_with_output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success() && stdout.contains("0 problems"), "{stdout}");
+    assert!(
+        out.status.success() && stdout.contains("0 problems"),
+        "{stdout}"
+    );
 }
 
 #[test]
@@ -1662,7 +1711,9 @@ fn an_interrupted_verify_is_a_stop_without_a_verdict() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert_eq!(out.status.code(), Some(130), "{stdout}");
     assert!(
-        stdout.contains("stopped") && !stdout.contains("DIFFERS") && !stdout.contains("differences"),
+        stdout.contains("stopped")
+            && !stdout.contains("DIFFERS")
+            && !stdout.contains("differences"),
         "{stdout}"
     );
 }
@@ -1694,10 +1745,17 @@ fn sigterm_stops_like_ctrl_c_and_kills_a_command_steps_whole_process_group() {
     let child = p.child(&["run", "s"]);
     let t0 = std::time::Instant::now();
     while !pidfile.exists() || std::fs::read_to_string(&pidfile).unwrap().trim().is_empty() {
-        assert!(t0.elapsed() < Duration::from_secs(60), "the command never started");
+        assert!(
+            t0.elapsed() < Duration::from_secs(60),
+            "the command never started"
+        );
         std::thread::sleep(Duration::from_millis(20));
     }
-    let grandchild: i32 = std::fs::read_to_string(&pidfile).unwrap().trim().parse().unwrap();
+    let grandchild: i32 = std::fs::read_to_string(&pidfile)
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
     // SAFETY: signalling our own child process.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let out = child.wait_with_output().unwrap();
@@ -1717,10 +1775,21 @@ fn sigterm_stops_like_ctrl_c_and_kills_a_command_steps_whole_process_group() {
     while alive(grandchild) && t1.elapsed() < Duration::from_secs(5) {
         std::thread::sleep(Duration::from_millis(20));
     }
-    assert!(!alive(grandchild), "the command's background process outlived the stop");
+    assert!(
+        !alive(grandchild),
+        "the command's background process outlived the stop"
+    );
     let store = p.store();
-    assert_eq!(std::fs::read_dir(store.root.join("tmp")).unwrap().count(), 0, "staging left");
-    assert_eq!(std::fs::read_dir(store.root.join("locks")).unwrap().count(), 0, "locks left");
+    assert_eq!(
+        std::fs::read_dir(store.root.join("tmp")).unwrap().count(),
+        0,
+        "staging left"
+    );
+    assert_eq!(
+        std::fs::read_dir(store.root.join("locks")).unwrap().count(),
+        0,
+        "locks left"
+    );
 }
 
 #[test]
@@ -1740,9 +1809,114 @@ fn results_refuse_a_damaged_blob_naming_the_node_and_the_file() {
     flow::store::make_writable(&blob).unwrap();
     std::fs::write(&blob, "112 seed-1").unwrap();
     let res = flow::results::Results::open(&plan, &store, &lock, "s").unwrap();
-    let err = res.get(c).err().map(|e| format!("{e:#}")).unwrap_or_default();
+    let err = res
+        .get(c)
+        .err()
+        .map(|e| format!("{e:#}"))
+        .unwrap_or_default();
     assert!(err.contains("`c`") && err.contains("value.txt"), "{err}");
     assert!(res.get_verified(c).is_err());
     // b is intact and still reads.
     assert!(res.get(plan.find("b").unwrap()).unwrap().is_some());
+}
+
+#[test]
+fn a_studys_own_bad_param_is_blamed_on_the_study_and_unusable_variant_names_are_refused() {
+    let text = |params: &str, name: &str| {
+        format!(
+            r#"(
+  sources: {{ "seed": "seed.txt" }},
+  steps: {{ "a": (stage: "gen", inputs: {{ "seed": "seed" }}) }},
+  studies: {{ "s": (targets: ["a"], params: {{ {params} }},
+    variants: [(name: {name:?}), (name: "noisy", params: {{ "a.value": 2 }})]) }},
+)"#
+        )
+    };
+    let e = parse_err(&text(r#""a.vlaue": 1"#, "clean"));
+    assert!(
+        e.contains("study `s`, its params: `a.vlaue`") && !e.contains("variant `clean`"),
+        "{e}"
+    );
+    assert!(
+        e.contains("bad/pipeline.ron:4:"),
+        "points at the study params: {e}"
+    );
+    // The variant's own override is still the variant's.
+    let e = parse_err(&text("", "clean").replace("\"a.value\": 2", "\"a.vlue\": 2"));
+    assert!(e.contains("variant `noisy`: `a.vlue`"), "{e}");
+    for bad in ["", " ", "a]b", "x,y", "a[b", "two\nlines"] {
+        let e = parse_err(&text("", bad));
+        assert!(e.contains("study `s`: variant name"), "{bad:?}: {e}");
+    }
+    // A missing code file of a pipeline in the working directory names the folder as `.`.
+    let spec = Spec::parse(
+        Path::new("pipeline.ron"),
+        r#"(
+  steps: { "t": (cmd: ["sh", "nope.sh"], code: ["nope-npf-test.sh"], outputs: ["x"]) },
+  studies: { "s": (targets: ["t"]) },
+)"#,
+    )
+    .unwrap();
+    let e = format!("{:#}", Plan::build(&spec, &registry()).err().unwrap());
+    assert!(e.contains("is not a file under . ("), "{e}");
+}
+
+#[test]
+fn two_hosts_with_the_same_pid_run_one_study_on_a_shared_store_at_once() {
+    if !namespaces_available() {
+        eprintln!("skipped: `unshare --uts --pid` is not permitted here (needs root)");
+        return;
+    }
+    let slow = CHAIN
+        .replace("\"k\": 10,", "\"k\": 10, \"sleep_ms\": 200,")
+        .replace("\"k\": 1,", "\"k\": 1, \"sleep_ms\": 200,");
+    let p = Project::new("two-hosts", &slow);
+    let args = serde_json::to_string(&[
+        "run",
+        "--pipeline",
+        &p.dir.join("pipeline.ron").display().to_string(),
+        "s",
+    ])
+    .unwrap();
+    // `exec`: each runner is pid 1 of its own namespace, so the two share a pid; only the
+    // host tells their temp files, locks and lock-file writes apart.
+    let hosts: Vec<Child> = ["a", "b"]
+        .iter()
+        .map(|h| {
+            in_namespaces(&format!(
+                "hostname npf-test-shared-{h} && exec \"$EXE\" --exact child_entry --nocapture --test-threads=1"
+            ))
+            .env("FLOW_TEST_CHILD", &args)
+            .spawn()
+            .unwrap()
+        })
+        .collect();
+    for c in hosts {
+        let out = c.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    assert_eq!(
+        p.take_runs(),
+        ["a", "b", "c", "d", "e"],
+        "each node once over both hosts"
+    );
+    let store = p.store();
+    assert_eq!(flow::cli::verify_store(&store.root, true).unwrap(), 0);
+    assert_eq!(
+        std::fs::read_dir(store.root.join("tmp")).unwrap().count(),
+        0,
+        "temp files left"
+    );
+    let lock = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
+    assert_eq!(lock.nodes.len(), 6, "the lock file is whole");
+    let stray: Vec<_> = std::fs::read_dir(&p.dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp."))
+        .collect();
+    assert!(stray.is_empty(), "lock-file temp files left: {stray:?}");
 }

@@ -35,6 +35,56 @@ pub struct Annotation {
     pub segmentation: Segmentation,
 }
 
+/// An annotation as read first: its segmentation checked afterwards, so that a bad one is
+/// named by its index and what it lacks (serde's untagged enums say only that nothing matched).
+#[derive(Deserialize)]
+struct RawAnnotation {
+    image_id: u64,
+    category_id: u64,
+    segmentation: serde_json::Value,
+}
+
+#[derive(Deserialize)]
+struct RawCoco {
+    images: Vec<CocoImage>,
+    categories: Vec<Category>,
+    annotations: Vec<RawAnnotation>,
+}
+
+/// What is wrong with a segmentation that is neither polygons nor an RLE.
+fn segmentation_problem(v: &serde_json::Value) -> String {
+    use serde_json::Value;
+    match v {
+        Value::Array(_) => {
+            "polygons must be a list of lists of numbers ([[x0, y0, x1, y1, …], …])".into()
+        }
+        Value::Object(o) => {
+            let size_ok = o
+                .get("size")
+                .and_then(Value::as_array)
+                .is_some_and(|s| s.len() == 2 && s.iter().all(|x| x.as_u64().is_some()));
+            let counts = o.get("counts");
+            let counts_ok = counts.is_some_and(|c| {
+                c.is_string()
+                    || c.as_array()
+                        .is_some_and(|r| r.iter().all(|x| x.as_u64().is_some()))
+            });
+            let mut what = Vec::new();
+            if !size_ok {
+                what.push("`size` must be [height, width] (two whole numbers)");
+            }
+            if !counts_ok {
+                what.push("`counts` must be a list of run lengths or a compressed RLE string");
+            }
+            if what.is_empty() {
+                what.push("unreadable");
+            }
+            format!("RLE: {}", what.join("; "))
+        }
+        other => format!("a segmentation is polygons or an RLE object, not {other}"),
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(untagged)]
 pub enum Segmentation {
@@ -51,11 +101,32 @@ pub enum Counts {
 
 impl Coco {
     pub fn parse(text: &str, what: &str) -> Result<Coco> {
-        serde_json::from_str(text).map_err(|e| {
+        let raw: RawCoco = serde_json::from_str(text).map_err(|e| {
             anyhow!(
                 "{what}: not COCO instance annotations (images, categories, annotations with \
                  polygon or RLE segmentations): {e}"
             )
+        })?;
+        let mut annotations = Vec::with_capacity(raw.annotations.len());
+        for (i, a) in raw.annotations.into_iter().enumerate() {
+            let segmentation = Segmentation::deserialize(&a.segmentation).map_err(|_| {
+                anyhow!(
+                    "{what}: annotations[{i}] (image_id {}, category_id {}): {}",
+                    a.image_id,
+                    a.category_id,
+                    segmentation_problem(&a.segmentation)
+                )
+            })?;
+            annotations.push(Annotation {
+                image_id: a.image_id,
+                category_id: a.category_id,
+                segmentation,
+            });
+        }
+        Ok(Coco {
+            images: raw.images,
+            categories: raw.categories,
+            annotations,
         })
     }
 

@@ -206,8 +206,24 @@ impl Objects {
 
 impl Capture {
     /// Reads the capture's description (not its pixels): every frame's image resolved, its
-    /// camera and lens, the objects and where their masks are.
+    /// camera and lens, the objects and where their masks are. A missing image is an error
+    /// (all of them named at once).
     pub fn open(folder: &Folder, downscale: u32) -> Result<Capture> {
+        let (c, missing) = Capture::open_partial(folder, downscale)?;
+        if !missing.is_empty() {
+            bail!(
+                "{} of {} images missing:\n  {}",
+                missing.len(),
+                missing.len() + c.frames.len(),
+                missing.join("\n  ")
+            );
+        }
+        Ok(c)
+    }
+
+    /// Like [`Capture::open`], with the frames whose image is missing left out and named
+    /// (one message each), so that a check can go on to the views that are there.
+    pub fn open_partial(folder: &Folder, downscale: u32) -> Result<(Capture, Vec<String>)> {
         if ![1, 2, 4, 8].contains(&downscale) {
             bail!("downscale {downscale}: use 1, 2, 4 or 8 (nerfstudio's images_N folders)");
         }
@@ -274,22 +290,22 @@ impl Capture {
                 lens,
             });
         }
-        if !missing.is_empty() {
+        if frames.is_empty() {
             bail!(
-                "{} of {} images missing:\n  {}",
+                "none of the {} images is there:\n  {}",
                 missing.len(),
-                t.cameras.len(),
                 missing.join("\n  ")
             );
         }
-        Ok(Capture {
+        let c = Capture {
             frames,
             objects,
             masks,
             downscale,
             near_far: t.near_far,
             verbatim,
-        })
+        };
+        Ok((c, missing))
     }
 
     /// Reads frame `i`: its image decoded and undistorted, its masks combined into one instance
@@ -321,7 +337,12 @@ impl Capture {
             for (p, &m) in mask.iter().enumerate() {
                 if m {
                     if instance[p] != 0 {
-                        bail!("{what}: pixel {p} is also in the mask of object id {}: masks must not overlap", instance[p]);
+                        bail!(
+                            "{what}: pixel (x {}, y {}) is also in the mask of object id {}: masks must not overlap",
+                            p % w,
+                            p / w,
+                            instance[p]
+                        );
                     }
                     instance[p] = *id;
                     pixels[k] += 1;
