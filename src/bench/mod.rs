@@ -29,6 +29,9 @@ pub struct BenchArgs {
     /// corruption: faults to inject.
     #[arg(long, default_value_t = 50)]
     pub faults: usize,
+    /// tamper: single-byte edits to make.
+    #[arg(long, default_value_t = 200)]
+    pub edits: usize,
     /// Seed of the random kill times and victims.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -60,6 +63,8 @@ pub enum Bench {
     Corruption,
     /// Several runners on one store: each node computed once.
     Concurrency,
+    /// Single-byte edits of artifacts: report, view, plan refuse them; a run recomputes them.
+    Tamper,
 }
 
 pub fn run(b: BenchArgs) -> Result<i32> {
@@ -74,6 +79,7 @@ pub fn run(b: BenchArgs) -> Result<i32> {
         Bench::CrashSoak => reliability::crash_soak(b.kills, b.seed)?,
         Bench::Corruption => reliability::corruption(b.faults, b.seed)?,
         Bench::Concurrency => reliability::concurrency()?,
+        Bench::Tamper => reliability::tamper(b.edits, b.seed)?,
     };
     let name = clap::ValueEnum::to_possible_value(&b.name).expect("no skipped variants");
     print(name.get_name(), &figures, b.json);

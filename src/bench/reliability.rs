@@ -1,4 +1,4 @@
-//! The reliability benches (`npf bench crash-soak | corruption | concurrency`): the `ci` study
+//! The reliability benches (`npf bench crash-soak | corruption | concurrency | tamper`): the `ci` study
 //! run by child `npf` processes on a scratch store, with SIGKILLs, injected damage and several
 //! runners at once. Every run after a fault is `--locked`, so "the artifacts equal the lock's"
 //! is checked by the runner itself; the benches count what happened and print figures (see
@@ -392,5 +392,137 @@ pub fn concurrency() -> Result<Vec<Figure>> {
         t0.elapsed().as_secs_f64(),
         "s",
     ));
+    Ok(figs)
+}
+
+/// What one reading command did after an edit: refused it (exit ≠ 0), printed what it printed
+/// before (the edited bytes are not among its inputs), or published something else.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Read {
+    Refused,
+    Unchanged,
+    Published,
+}
+
+/// The reading commands of the tamper bench, each as `npf ARGS --store S` (ARGS as given).
+fn reads(out: &Path) -> Vec<(&'static str, Vec<String>)> {
+    let report = out.join("report").display().to_string();
+    let start = ["0.70", "0.30", "0.20", "0", "1", "0", "0"];
+    let mut plan = vec![
+        "plan",
+        "plan_npf_nav[scene=ci,variant=clean]",
+        "--json",
+        "--start",
+    ];
+    plan.extend(start);
+    vec![
+        ("report", vec!["report", "ci", "--json", "--out", &report]),
+        ("view --list", vec!["view", "ci", "--list"]),
+        ("plan", plan),
+    ]
+    .into_iter()
+    .map(|(n, a)| (n, a.into_iter().map(String::from).collect()))
+    .collect()
+}
+
+/// Runs one reading command: its exit code and stdout (`npf plan` exits 1 for a plan that did
+/// not reach: a result; 2 is an error, i.e. a refusal).
+fn read_with(store: &Path, args: &[String]) -> Result<(Option<i32>, Vec<u8>)> {
+    let out = Command::new(std::env::current_exe()?)
+        .args(args)
+        .arg("--store")
+        .arg(store)
+        .stdin(Stdio::null())
+        .output()
+        .context("spawning npf")?;
+    Ok((out.status.code(), out.stdout))
+}
+
+/// `edits` seeded single-byte edits to artifacts (blobs) of a computed `ci` store. After each,
+/// `npf report`, `npf view --list` and `npf plan` must refuse it or print exactly what they
+/// printed before the edit; `npf run ci --locked` must find it, recompute and equal the lock.
+/// The figure that matters: `published`, edits some command printed a different result for.
+pub fn tamper(edits: usize, seed: u64) -> Result<Vec<Figure>> {
+    let dir = Scratch::new("tamper")?;
+    let store_dir = dir.0.join("store");
+    let first = run_ci(&store_dir)?;
+    if !first.ok {
+        bail!("tamper: the first ci run failed:\n{}", first.stderr);
+    }
+    let store = flow::Store::open(&store_dir)?;
+    let commands = reads(&dir.0);
+    let mut baseline = Vec::new();
+    for (name, args) in &commands {
+        let (code, out) = read_with(&store_dir, args)?;
+        if !matches!(code, Some(0 | 1)) {
+            bail!("tamper: `npf {name}` fails on the intact store");
+        }
+        baseline.push((code, out));
+    }
+    let mut rng = rng::SplitMix64::from_state(seed);
+    let mut counts = vec![[0usize; 3]; commands.len()];
+    let (mut published, mut recovered, mut found_by_run) = (0, 0, 0);
+    for _ in 0..edits {
+        let keys = store.list_records()?;
+        let key = &keys[rng.below(keys.len() as u64) as usize];
+        let rec = store
+            .read_record(key)
+            .ok()
+            .flatten()
+            .context("a record of the complete store is unreadable")?;
+        let outs: Vec<_> = rec.outputs.iter().filter(|(_, e)| e.size > 0).collect();
+        let (file, e) = outs[rng.below(outs.len() as u64) as usize];
+        let blob = store.blob_path(&e.hash);
+        flow::store::make_writable(&blob)?;
+        let mut b = std::fs::read(&blob)?;
+        let at = rng.below(b.len() as u64) as usize;
+        b[at] ^= 1 + rng.below(255) as u8;
+        std::fs::write(&blob, &b)?;
+        let mut wrong = false;
+        for (i, (name, args)) in commands.iter().enumerate() {
+            let now = read_with(&store_dir, args)?;
+            let r = if now == baseline[i] {
+                Read::Unchanged
+            } else if now.0 == Some(2) {
+                Read::Refused
+            } else {
+                Read::Published
+            };
+            counts[i][r as usize] += 1;
+            if r == Read::Published {
+                wrong = true;
+                eprintln!(
+                    "tamper: `npf {name}` published an edit of `{file}` of {} (byte {at})",
+                    rec.name
+                );
+            }
+        }
+        published += usize::from(wrong);
+        let run = run_ci(&store_dir)?;
+        let damaged = run
+            .summary
+            .get("damaged")
+            .and_then(|d| d.as_array())
+            .map_or(0, Vec::len);
+        found_by_run += usize::from(damaged > 0);
+        recovered += usize::from(run.ok && !run.stderr.contains("differs from"));
+        if !run.ok {
+            eprintln!(
+                "tamper: the run after an edit of `{file}` of {} failed:\n{}",
+                rec.name, run.stderr
+            );
+        }
+    }
+    let mut figs = vec![
+        Figure::new("ci", "edits", edits as f64, "count"),
+        Figure::new("ci", "published", published as f64, "count"),
+        Figure::new("ci", "found_by_run", found_by_run as f64, "count"),
+        Figure::new("ci", "recovered", recovered as f64, "count"),
+    ];
+    for ((name, _), [refused, unchanged, publ]) in commands.iter().zip(counts) {
+        figs.push(Figure::new(*name, "refused", refused as f64, "count"));
+        figs.push(Figure::new(*name, "unchanged", unchanged as f64, "count"));
+        figs.push(Figure::new(*name, "published", publ as f64, "count"));
+    }
     Ok(figs)
 }

@@ -15,14 +15,17 @@ use serde::Deserialize;
 use serde_json::Value;
 
 /// A variant's name labels node names (`step[scene=…,variant=NAME]`), table rows and Slurm
-/// job names, so it must be one readable token there.
+/// job names, so it must be one readable token there: not empty, no brackets (they close the
+/// label), no control characters (a line break ends a line of a batch script or a table).
+/// Commas are allowed: rows such as `orient=0,rounds=8` name several overrides, and node names
+/// are matched whole, never split.
 pub fn check_variant_name(name: &str) -> std::result::Result<(), String> {
     if name.trim().is_empty() {
         return Err("it is empty".into());
     }
-    if let Some(c) = name.chars().find(|c| c.is_control() || "[],".contains(*c)) {
+    if let Some(c) = name.chars().find(|c| c.is_control() || "[]".contains(*c)) {
         return Err(format!(
-            "{c:?} is not allowed in a variant name (no `[`, `]`, `,` or control characters: node names are built from it)"
+            "{c:?} is not allowed in a variant name (no `[`, `]` or control characters: node names are built from it)"
         ));
     }
     if name.trim() != name {

@@ -1844,7 +1844,7 @@ fn a_studys_own_bad_param_is_blamed_on_the_study_and_unusable_variant_names_are_
     // The variant's own override is still the variant's.
     let e = parse_err(&text("", "clean").replace("\"a.value\": 2", "\"a.vlue\": 2"));
     assert!(e.contains("variant `noisy`: `a.vlue`"), "{e}");
-    for bad in ["", " ", "a]b", "x,y", "a[b", "two\nlines"] {
+    for bad in ["", " ", "a]b", "a[b", "two\nlines", "tab\there"] {
         let e = parse_err(&text("", bad));
         assert!(e.contains("study `s`: variant name"), "{bad:?}: {e}");
     }
