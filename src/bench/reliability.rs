@@ -451,14 +451,20 @@ pub fn tamper(edits: usize, seed: u64) -> Result<Vec<Figure>> {
     }
     let store = flow::Store::open(&store_dir)?;
     let commands = reads(&dir.0);
-    let mut baseline = Vec::new();
-    for (name, args) in &commands {
-        let (code, out) = read_with(&store_dir, args)?;
-        if !matches!(code, Some(0 | 1)) {
-            bail!("tamper: `npf {name}` fails on the intact store");
+    // What each command prints on the intact store; taken again after every recovery, since a
+    // recomputed node's record carries new timings (the report prints planning times).
+    let baseline_of = || -> Result<Vec<(Option<i32>, Vec<u8>)>> {
+        let mut b = Vec::new();
+        for (name, args) in &commands {
+            let (code, out) = read_with(&store_dir, args)?;
+            if !matches!(code, Some(0 | 1)) {
+                bail!("tamper: `npf {name}` fails on the intact store");
+            }
+            b.push((code, out));
         }
-        baseline.push((code, out));
-    }
+        Ok(b)
+    };
+    let mut baseline = baseline_of()?;
     let mut rng = rng::SplitMix64::from_state(seed);
     let mut counts = vec![[0usize; 3]; commands.len()];
     let (mut published, mut recovered, mut found_by_run) = (0, 0, 0);
@@ -512,6 +518,7 @@ pub fn tamper(edits: usize, seed: u64) -> Result<Vec<Figure>> {
                 rec.name, run.stderr
             );
         }
+        baseline = baseline_of()?;
     }
     let mut figs = vec![
         Figure::new("ci", "edits", edits as f64, "count"),
