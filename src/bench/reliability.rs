@@ -72,6 +72,18 @@ fn run_ci(store: &Path) -> Result<RunOut> {
     finish(spawn_run(store, &[])?)
 }
 
+/// A scratch folder holding a complete `ci` store: the folder, the store's path, the store.
+fn computed_ci_store(tag: &str) -> Result<(Scratch, PathBuf, flow::Store)> {
+    let dir = Scratch::new(tag)?;
+    let store_dir = dir.0.join("store");
+    let first = run_ci(&store_dir)?;
+    if !first.ok {
+        bail!("{tag}: the first ci run failed:\n{}", first.stderr);
+    }
+    let store = flow::Store::open(&store_dir)?;
+    Ok((dir, store_dir, store))
+}
+
 /// Kills `npf run ci` with SIGKILL at seeded random moments, `kills` times. After each kill:
 /// `verify --store` must pass, the next run must complete and equal the lock. Before each run a
 /// seeded half of the records is deleted, so that there is work to interrupt.
@@ -190,13 +202,7 @@ const FAULTS: [Fault; 5] = [
 /// truncation and deletion of blobs; garbled and truncated records. Each must be found by
 /// `verify --store` and by the next run (which reports it, recomputes and equals the lock).
 pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
-    let dir = Scratch::new("corruption")?;
-    let store_dir = dir.0.join("store");
-    let first = run_ci(&store_dir)?;
-    if !first.ok {
-        bail!("corruption: the first ci run failed:\n{}", first.stderr);
-    }
-    let store = flow::Store::open(&store_dir)?;
+    let (_dir, store_dir, store) = computed_ci_store("corruption")?;
     let mut rng = rng::SplitMix64::from_state(seed);
     let (mut found_verify, mut found_run, mut recovered, mut corrupt_used) = (0, 0, 0, 0);
     let mut false_alarms = 0;
@@ -443,13 +449,7 @@ fn read_with(store: &Path, args: &[String]) -> Result<(Option<i32>, Vec<u8>)> {
 /// printed before the edit; `npf run ci --locked` must find it, recompute and equal the lock.
 /// The figure that matters: `published`, edits some command printed a different result for.
 pub fn tamper(edits: usize, seed: u64) -> Result<Vec<Figure>> {
-    let dir = Scratch::new("tamper")?;
-    let store_dir = dir.0.join("store");
-    let first = run_ci(&store_dir)?;
-    if !first.ok {
-        bail!("tamper: the first ci run failed:\n{}", first.stderr);
-    }
-    let store = flow::Store::open(&store_dir)?;
+    let (dir, store_dir, store) = computed_ci_store("tamper")?;
     let commands = reads(&dir.0);
     // What each command prints on the intact store; taken again after every recovery, since a
     // recomputed node's record carries new timings (the report prints planning times).
