@@ -303,7 +303,7 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
         (false, 128),
         (false, 256),
     ] {
-        // The precision is named so that a bf16 path's cases sit beside these (issue 17).
+        // The precision is named so that a bf16 path's cases would sit beside these.
         let case = format!("{}W={w},B={b},f32", if fused { "" } else { "tape," });
         if only.is_some_and(|o| !case.starts_with(o)) {
             continue;

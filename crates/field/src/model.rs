@@ -6,7 +6,7 @@
 //!
 //! The centre point o_c is the palm, behind the TCP (see [`GripperPoints`]): with the paper's
 //! centre at the TCP the three points are collinear and φ is exactly invariant under rotation
-//! about the finger line, which the planner then never corrects (issue 16).
+//! about the finger line, which the planner then never corrects (docs/method.md §2).
 //!
 //! Points are normalised as (p − centre) / scale before encoding; gradients are returned in world
 //! units (the tangents carry the 1/scale).

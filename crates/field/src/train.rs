@@ -138,7 +138,7 @@ impl Default for TrainConfig {
             sample_rot_radius: std::f32::consts::PI,
             // The local poses are what teaches φ the grasp's orientation: with every position
             // drawn at 0.5 m std, fewer than 1 pose in 1,000 came within 5 cm of x*, where the
-            // three points' ψ values differ enough to tell orientations apart (issue 16).
+            // three points' ψ values differ enough to tell orientations apart.
             local_fraction: 0.3,
             local_pos_std: 0.05,
             local_radius: 0.7,
