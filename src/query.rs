@@ -176,22 +176,25 @@ fn start_warnings(q: &Query, start: &Start) -> Result<Vec<String>> {
     let files = q.res.get_verified(scene_ix)?.files;
     let (scene, bodies) = stages::scene::scene_from(&files)?;
     let p = nalgebra::Point3::from(start.position);
-    let mut out = Vec::new();
-    for b in bodies.iter().chain(std::iter::once(&scene.table_body())) {
+    let inside = |b: &geom::scene::Body| {
         let d = b.distance_to_point(&p);
-        if d < 0.0 {
-            out.push(format!(
+        (d < 0.0).then(|| {
+            format!(
                 "the start lies inside `{}` ({:.1} cm deep): it is in collision",
                 b.name,
                 -d * 100.0
-            ));
-        }
-    }
-    if p.z < 0.0 && !out.iter().any(|w| w.contains("`table`")) {
-        out.push(format!(
+            )
+        })
+    };
+    let mut out: Vec<String> = bodies.iter().filter_map(inside).collect();
+    match inside(&scene.table_body()) {
+        Some(w) => out.push(w),
+        // Below the table top but beside the table.
+        None if p.z < 0.0 => out.push(format!(
             "the start is {:.1} cm below the table top (z = 0)",
             -p.z * 100.0
-        ));
+        )),
+        None => {}
     }
     let tcp = nalgebra::Isometry3::from_parts(
         p.coords.into(),

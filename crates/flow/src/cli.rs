@@ -594,7 +594,7 @@ fn status(
     let lock = LockFile::read(&ctx.lock_path)?;
     let states = resolve(&ctx.plan, &nodes, &store, &lock);
     let mut counts: BTreeMap<String, usize> = BTreeMap::new();
-    // Cached under a key the lock does not have: usable here, refused by a `--locked` run.
+    // Cached under a key the lock does not have: usable here, stale against the lock.
     let mut cached_off_lock = 0;
     for st in states.values() {
         *counts

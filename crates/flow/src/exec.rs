@@ -475,22 +475,13 @@ impl Shared {
                 return None;
             }
         };
-        for (file, e) in &rec.outputs {
-            if self.verified.lock().expect("verified").contains(&e.hash) {
-                continue;
-            }
-            if let Err(d) = self.store.verify_blob(file, &e.hash) {
-                self.damaged
-                    .lock()
-                    .expect("damaged")
-                    .push(format!("{name}: {d}; recomputing"));
-                self.store.discard(key, &d);
-                return None;
-            }
-            self.verified
+        if let Err(d) = self.store.verify_outputs(&rec.outputs, &self.verified) {
+            self.damaged
                 .lock()
-                .expect("verified")
-                .insert(e.hash.clone());
+                .expect("damaged")
+                .push(format!("{name}: {d}; recomputing"));
+            self.store.discard(key, &d);
+            return None;
         }
         Some(rec)
     }

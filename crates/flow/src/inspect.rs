@@ -34,7 +34,7 @@ pub struct NodeState {
     pub key: Option<Hash>,
     pub lock_key: Option<Hash>,
     /// Whether its key is the lock's: None when either is unknown. A cached node whose key
-    /// differs from the lock's is what a `--locked` run would refuse.
+    /// differs is stale against the lock: a `--locked` run fails where its outputs differ too.
     pub matches_lock: Option<bool>,
     #[serde(skip)]
     pub outputs: Option<Outputs>,
@@ -171,21 +171,27 @@ fn explain_into(
     seen: &mut std::collections::HashSet<NodeIndex>,
     why: &mut Vec<String>,
 ) {
+    let say = |why: &mut Vec<String>, line: String| why.push(format!("{indent}{line}"));
     let node = plan.node(ix);
     let st = &states[&ix];
-    let mut say = |line: String| why.push(format!("{indent}{line}"));
     let Some(entry) = lock.nodes.get(&node.name) else {
-        say(format!(
-            "`{}` is not in the lock: it was never run (or its name changed)",
-            node.name
-        ));
+        say(
+            why,
+            format!(
+                "`{}` is not in the lock: it was never run (or its name changed)",
+                node.name
+            ),
+        );
         if st.state == State::Cached {
-            say("it is in the store all the same: it would not re-run".into());
+            say(
+                why,
+                "it is in the store all the same: it would not re-run".into(),
+            );
         }
         return;
     };
     if st.key.as_deref() == Some(entry.key.as_str()) {
-        say(match st.state {
+        let line = match st.state {
             State::Cached => format!(
                 "unchanged since the lock (key {}) and cached: would not re-run",
                 &entry.key[..12]
@@ -194,67 +200,67 @@ fn explain_into(
                 "unchanged since the lock (key {}) but not in this store: would be computed",
                 &entry.key[..12]
             ),
-        });
+        };
+        say(why, line);
         return;
     }
-    let before = why.len();
-    let mut say = |line: String| why.push(format!("{indent}{line}"));
     if let NodeKind::Source { path } = &node.kind {
         if let Some(now) = &st.outputs {
-            say(format!(
-                "source `{}` ({}) changed: {}",
-                node.name,
-                path.display(),
-                changed_files(now, &entry.outputs)
-            ));
+            say(why, source_changed(&node.name, path, now, &entry.outputs));
         }
         return;
     }
+    let before = why.len();
     if entry.stage != node.stage {
-        say(format!("stage changed: {} -> {}", entry.stage, node.stage));
+        say(
+            why,
+            format!("stage changed: {} -> {}", entry.stage, node.stage),
+        );
     }
     let mut params = Vec::new();
     diff_values("", &entry.params, &node.params, &mut params);
-    params.into_iter().for_each(&mut say);
+    for line in params {
+        say(why, line);
+    }
     for (slot, up) in &node.inputs {
         let upn = plan.node(*up);
         match entry.inputs.get(slot) {
-            Some(old) if *old != upn.name => why.push(format!(
-                "{indent}input `{slot}` rewired: {old} -> {}",
-                upn.name
-            )),
-            None => why.push(format!("{indent}new input `{slot}` <- {}", upn.name)),
+            Some(old) if *old != upn.name => say(
+                why,
+                format!("input `{slot}` rewired: {old} -> {}", upn.name),
+            ),
+            None => say(why, format!("new input `{slot}` <- {}", upn.name)),
             _ => {
                 let up_state = &states[up];
-                let up_lock = lock.nodes.get(&upn.name);
-                match (&up_state.outputs, up_lock) {
+                match (&up_state.outputs, lock.nodes.get(&upn.name)) {
                     (Some(now), Some(l)) if *now != l.outputs => {
                         let line = match &upn.kind {
-                            NodeKind::Source { path } => format!(
-                                "source `{}` ({}) changed: {}",
-                                upn.name,
-                                path.display(),
-                                changed_files(now, &l.outputs)
-                            ),
+                            NodeKind::Source { path } => {
+                                source_changed(&upn.name, path, now, &l.outputs)
+                            }
                             NodeKind::Stage(_) => format!(
                                 "input `{slot}` ({}) has different outputs: {}",
                                 upn.name,
                                 changed_files(now, &l.outputs)
                             ),
                         };
-                        why.push(format!("{indent}{line}"));
+                        say(why, line);
                     }
-                    (None, _) if seen.insert(*up) => {
-                        why.push(format!(
-                            "{indent}input `{slot}` ({}) is not computed yet ({:?}), because:",
-                            upn.name, up_state.state
-                        ));
-                        explain_into(plan, *up, states, lock, &format!("{indent}  "), seen, why);
+                    (None, _) => {
+                        let first = seen.insert(*up);
+                        let end = if first { ", because:" } else { ": as above" };
+                        say(
+                            why,
+                            format!(
+                                "input `{slot}` ({}) is not computed yet ({:?}){end}",
+                                upn.name, up_state.state
+                            ),
+                        );
+                        if first {
+                            let deeper = format!("{indent}  ");
+                            explain_into(plan, *up, states, lock, &deeper, seen, why);
+                        }
                     }
-                    (None, _) => why.push(format!(
-                        "{indent}input `{slot}` ({}) is not computed yet ({:?}): as above",
-                        upn.name, up_state.state
-                    )),
                     _ => {}
                 }
             }
@@ -262,11 +268,23 @@ fn explain_into(
     }
     if why.len() == before {
         // Params, inputs and the inputs' outputs are the lock's: only the version is left.
-        why.push(format!(
-            "{indent}stage version changed ({} is at version {})",
-            node.stage, node.version
-        ));
+        say(
+            why,
+            format!(
+                "stage version changed ({} is at version {})",
+                node.stage, node.version
+            ),
+        );
     }
+}
+
+/// "source `NAME` (PATH) changed: FILES".
+fn source_changed(name: &str, path: &std::path::Path, now: &Outputs, then: &Outputs) -> String {
+    format!(
+        "source `{name}` ({}) changed: {}",
+        path.display(),
+        changed_files(now, then)
+    )
 }
 
 /// The files whose hashes differ between `now` and `then`, marked new or removed.

@@ -87,17 +87,8 @@ impl<'a> Results<'a> {
             Ok(None) => return Ok(None),
             Err(d) => bail!("`{name}`: {d}; a run recomputes it"),
         };
-        for (rel, e) in &record.outputs {
-            if self.verified.lock().expect("verified").contains(&e.hash) {
-                continue;
-            }
-            if let Err(d) = self.store.verify_blob(rel, &e.hash) {
-                bail!("`{name}`: {d}; refusing to read it (a run recomputes it)");
-            }
-            self.verified
-                .lock()
-                .expect("verified")
-                .insert(e.hash.clone());
+        if let Err(d) = self.store.verify_outputs(&record.outputs, &self.verified) {
+            bail!("`{name}`: {d}; refusing to read it (a run recomputes it)");
         }
         let files = record
             .outputs

@@ -339,6 +339,23 @@ impl Store {
         }
     }
 
+    /// Checks every output blob of a record against its name, skipping those in `verified` (the
+    /// caller's record of what it already checked) and adding those that pass.
+    pub fn verify_outputs(
+        &self,
+        outputs: &BTreeMap<String, OutputEntry>,
+        verified: &std::sync::Mutex<std::collections::HashSet<Hash>>,
+    ) -> std::result::Result<(), Damage> {
+        for (file, e) in outputs {
+            if verified.lock().expect("verified").contains(&e.hash) {
+                continue;
+            }
+            self.verify_blob(file, &e.hash)?;
+            verified.lock().expect("verified").insert(e.hash.clone());
+        }
+        Ok(())
+    }
+
     /// Removes a damaged node (record, and the bad blob) so that it is recomputed.
     pub fn discard(&self, key: &str, damage: &Damage) {
         let _ = fs::remove_file(self.record_path(key));
