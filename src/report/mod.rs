@@ -456,11 +456,15 @@ fn cell(ours: String, paper: Option<String>) -> String {
     }
 }
 
-const METHOD_NAMES: [(&str, &str); 4] = [
+const METHOD_NAMES: [(&str, &str); 5] = [
     ("rrt_recon", "Recon. + RRT*"),
     ("rrt_gt", "GT geometry + RRT*"),
     ("npf_img", "NPF SE(3), image only"),
     ("npf_nav", "NPF SE(3) + nav. function"),
+    (
+        "npf_arm",
+        "NPF SE(3) + nav. function, whole arm (beyond the paper)",
+    ),
 ];
 fn method_name(m: &str) -> &str {
     METHOD_NAMES

@@ -1,7 +1,7 @@
 //! audit: every metric of `docs/audit.md` against the scene's ground truth, per trial and aggregated
 //! (mean ± std over successful trials, as the paper does). It audits `executed.json` (the
 //! executed protocol) or `plans.json` directly (the planning-only protocol: the dense planned
-//! path, no executor, no joint states).
+//! path, no executor; joint states only where the plan has them, a whole-arm plan's).
 
 use anyhow::{bail, Result};
 use flow::{file, Output, StageCtx, TypedStage};
@@ -168,7 +168,8 @@ impl TypedStage for Audit {
                             p.blocked,
                             p.plan.status == field::plan::Status::Stall,
                             &p.plan.path,
-                            None,
+                            // A whole-arm plan's links are audited at its planned joints.
+                            p.arm.as_ref().map(|a| &a.joints[..]),
                             &goal,
                             plans.reach,
                             p.plan.status.refusal().map(String::from),

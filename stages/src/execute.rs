@@ -1,10 +1,10 @@
 //! execute: the kinematic UR10 runs each plan's waypoints from the start's IK solution nearest
-//! home (`geom::execute`); `executed.json` records per trial the joint trajectory, time stamps,
+//! home, or a whole-arm plan's own joint path (`geom::execute`); `executed.json` records per trial the joint trajectory, time stamps,
 //! the TCP path by FK of the recorded joints, or the refusal and its reason.
 
 use anyhow::{Context, Result};
 use flow::{file, Output, StageCtx, TypedStage};
-use geom::execute::{execute, ExecConfig};
+use geom::execute::{execute, execute_joints, ExecConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::common::load_scene;
@@ -61,6 +61,9 @@ impl TypedStage for Execute {
                     tcp: vec![],
                     execution_time: 0.0,
                 }
+            } else if let Some(arm) = &plan.arm {
+                // A whole-arm plan: its own joints, from its own start branch.
+                execute_joints(&scene, &arm.joints, &p.executor)
             } else {
                 execute(&scene, &start.joints, &plan.plan.waypoints, &p.executor)
             };

@@ -13,6 +13,7 @@ pub mod hull;
 pub mod import;
 pub mod masks;
 pub mod navfn;
+pub mod plan_arm;
 pub mod plan_npf;
 pub mod preview;
 pub mod recon;
@@ -37,6 +38,7 @@ pub fn registry() -> flow::Registry {
         .add(navfn::Navfn)
         .add(distill::Distill)
         .add(plan_npf::PlanNpf)
+        .add(plan_arm::PlanArm)
         .add(execute::Execute)
         .add(audit::Audit)
         .add(fidelity::Fidelity)

@@ -71,6 +71,23 @@ pub struct StartPlan {
     pub blocked: bool,
     #[serde(flatten)]
     pub plan: PlanResult,
+    /// The joints that carry the TCP path, for a whole-arm plan (absent: the TCP path alone,
+    /// which the executor follows by IK).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub arm: Option<ArmTrace>,
+}
+
+/// What a whole-arm plan adds to its TCP path ([`field::arm_plan::ArmPlan`]).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ArmTrace {
+    /// Every joint state of the plan, one per TCP pose of its `path`.
+    pub joints: Vec<geom::ur10::Joints>,
+    /// The start branch's rank among those clear at the start, nearest home first (0: the
+    /// first choice; more: a retry).
+    pub branch_rank: usize,
+    pub branches_clear: usize,
+    /// The body's smallest clearance along the plan by the plan-time geometry (m).
+    pub min_clearance_m: f64,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -96,23 +113,18 @@ impl Default for PlanNpfParams {
 
 pub struct PlanNpf;
 
-/// One query: descent on the field (plus `w`·ρ̂ when `p.repulsive` = w ≠ 0, and guarded by ρ̂
-/// when `p.guard` is set, both of which need the head) from a start to the goal pose, with
-/// `p.escape`'s escapes from stalls.
-pub fn plan_one(
-    eval: &PsiEval,
-    head: Option<&ClearanceEval>,
-    p: &PlanNpfParams,
-    s: &geom::grasp::Start,
-    goal: &([f64; 3], [f64; 4]),
-) -> PlanResult {
-    // The head steers only at a non-zero weight.
-    let repel = head
-        .filter(|_| p.repulsive != 0.0)
-        .map(|h| (h, p.repulsive));
+/// The gradient the planner descends at a TCP pose: ∇φ of the field (plus `w`·∇ρ̂ when
+/// `p.repulsive` = w ≠ 0, and guarded by ρ̂ when `p.guard` is set, both of which need the head),
+/// as (∇ₓ, ∇_r).
+pub fn planner_gradient<'a>(
+    eval: &'a PsiEval,
+    head: Option<&'a ClearanceEval>,
+    p: &'a PlanNpfParams,
+    goal: &'a ([f64; 3], [f64; 4]),
+) -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a {
     // The head is evaluated once a step, for the weight and the guard alike.
     let steer = head.filter(|_| p.repulsive != 0.0 || p.guard.is_some());
-    let grad = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+    move |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
         let mut gx = gx.map(|v| v as f64);
@@ -132,7 +144,36 @@ pub fn plan_one(
             }
         }
         (gx, gr.map(|v| v as f64))
-    };
+    }
+}
+
+/// The planner's settings for a field: a position-only field cannot turn the gripper, so its
+/// reach and progress are judged by position alone.
+pub fn planner_config(eval: &PsiEval, planner: &PlanConfig) -> PlanConfig {
+    match reach_of(eval) {
+        Reach::Pose => planner.clone(),
+        Reach::Position => PlanConfig {
+            eps_rot_deg: f64::INFINITY,
+            c: 0.0,
+            ..planner.clone()
+        },
+    }
+}
+
+/// One query: descent on the field ([`planner_gradient`]) from a start to the goal pose, with
+/// `p.escape`'s escapes from stalls.
+pub fn plan_one(
+    eval: &PsiEval,
+    head: Option<&ClearanceEval>,
+    p: &PlanNpfParams,
+    s: &geom::grasp::Start,
+    goal: &([f64; 3], [f64; 4]),
+) -> PlanResult {
+    // The head steers only at a non-zero weight.
+    let repel = head
+        .filter(|_| p.repulsive != 0.0)
+        .map(|h| (h, p.repulsive));
+    let grad = planner_gradient(eval, head, p, goal);
     let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let mut v = eval.se3(&xf, &rot).0 as f64;
@@ -141,25 +182,12 @@ pub fn plan_one(
         }
         v
     };
-    let by_position;
-    let cfg = match reach_of(eval) {
-        Reach::Pose => &p.planner,
-        // The field cannot turn the gripper: reach and progress are judged by position alone.
-        Reach::Position => {
-            by_position = PlanConfig {
-                eps_rot_deg: f64::INFINITY,
-                c: 0.0,
-                ..p.planner.clone()
-            };
-            &by_position
-        }
-    };
     descend_with_escapes(
         &grad,
         &value,
         &(s.position, s.quat_wxyz),
         goal,
-        cfg,
+        &planner_config(eval, &p.planner),
         &p.escape,
     )
 }
@@ -208,6 +236,7 @@ impl TypedStage for PlanNpf {
                         start_id: s.id,
                         blocked: s.blocked,
                         plan,
+                        arm: None,
                     },
                     t0.elapsed().as_secs_f64() * 1e3,
                 )

@@ -111,6 +111,7 @@ impl TypedStage for PlanRrt {
                 start_id: s.id,
                 blocked: s.blocked,
                 plan,
+                arm: None,
             });
         }
         let total_s: f64 = ms.iter().sum::<f64>() / 1e3;

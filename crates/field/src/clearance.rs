@@ -14,7 +14,7 @@ use autodiff::nn::{encode, encoding_dim, Mlp, ParamSet};
 use autodiff::optim::{clip_global_norm, Adam};
 use autodiff::{Mat, Tape};
 use geom::rng::Rng;
-use geom::voxel::{squared_edt_3d, trilinear, Grid};
+use geom::voxel::{trilinear, Grid};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
@@ -176,23 +176,7 @@ impl ClearanceEval {
     }
 }
 
-/// Signed distance (m) to the blocked voxels: from each free voxel centre to the nearest
-/// blocked centre less half a voxel (the blocked voxel's face), negative inside likewise.
-pub fn signed_distance(blocked: &[bool], grid: &Grid) -> Vec<f32> {
-    let out = squared_edt_3d(blocked, grid.dims);
-    let free: Vec<bool> = blocked.iter().map(|b| !b).collect();
-    let inside = squared_edt_3d(&free, grid.dims);
-    let h = grid.voxel as f32;
-    (0..grid.len())
-        .map(|n| {
-            if blocked[n] {
-                -(inside[n].sqrt() * h - 0.5 * h)
-            } else {
-                out[n].sqrt() * h - 0.5 * h
-            }
-        })
-        .collect()
-}
+pub use geom::voxel::signed_distance;
 
 struct Sampler<'a> {
     grid: &'a Grid,

@@ -112,7 +112,7 @@ pub struct PlanResult {
     pub waypoints: Vec<Pose>,
 }
 
-fn q_of(p: &[f64; 4]) -> UnitQuaternion<f64> {
+pub(crate) fn q_of(p: &[f64; 4]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(Quaternion::new(p[0], p[1], p[2], p[3]))
 }
 fn wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {

@@ -1,7 +1,9 @@
 //! A kinematic stand-in for MoveIt's Cartesian execution: interpolate the plan's waypoints at
 //! ≤ 1 cm and ≤ 2°, solve each pose by IK seeded with the previous joints (nearest solution),
 //! refuse on an unreachable pose, a joint limit or a joint jump above the threshold, then
-//! time-parameterise the joint path under the UR10's velocity and acceleration limits.
+//! time-parameterise the joint path under the UR10's velocity and acceleration limits. A
+//! whole-arm plan comes with its joints: those are followed as they are ([`execute_joints`]),
+//! under the same limits and refusals.
 
 use nalgebra::{Isometry3, Translation3};
 use serde::{Deserialize, Serialize};
@@ -119,6 +121,64 @@ pub fn execute(
         }
         joints.push(q);
     }
+    finish(scene, joints, cfg)
+}
+
+/// Largest joint change between the states [`execute_joints`] records (rad), so that the
+/// audit sees the links as densely as the TCP.
+pub const JOINT_STATE_STEP: f64 = 0.01;
+
+/// Executes a planned joint path: each segment is cut so that no joint moves more than
+/// [`JOINT_STATE_STEP`] and the TCP no more than `max_step` and `max_rot_step_deg` between
+/// recorded states; refused at a joint beyond its limit or a segment whose joint change
+/// exceeds the jump threshold (a plan that switches branch).
+pub fn execute_joints(scene: &Scene, path: &[Joints], cfg: &ExecConfig) -> Executed {
+    let refuse = |why: String, joints: Vec<Joints>| Executed {
+        refused: Some(why),
+        joints,
+        times: vec![],
+        tcp: vec![],
+        execution_time: 0.0,
+    };
+    let Some(first) = path.first() else {
+        return refuse("the plan has no joint states".into(), vec![]);
+    };
+    let mut joints = vec![*first];
+    for (i, q) in path.iter().enumerate() {
+        if let Some(j) = (0..6).find(|&j| !(q[j].abs() <= JOINT_LIMIT)) {
+            return refuse(
+                format!(
+                    "state {i}: joint {} beyond its limit ({:.3} rad)",
+                    j + 1,
+                    q[j]
+                ),
+                joints,
+            );
+        }
+        if i == 0 {
+            continue;
+        }
+        let prev = path[i - 1];
+        let jump = (0..6).map(|j| (q[j] - prev[j]).abs()).fold(0.0, f64::max);
+        if jump > cfg.jump_threshold {
+            return refuse(format!("state {i}: joint jump of {jump:.3} rad exceeds the threshold {:.3} (a singularity or a branch switch)", cfg.jump_threshold), joints);
+        }
+        let (dp, dr) = ur10::pose_error(&tcp_of(scene, &prev), &tcp_of(scene, q));
+        let n = (jump / JOINT_STATE_STEP)
+            .max(dp / cfg.max_step)
+            .max(dr / cfg.max_rot_step_deg.to_radians())
+            .ceil()
+            .max(1.0) as usize;
+        for k in 1..=n {
+            let t = k as f64 / n as f64;
+            joints.push(std::array::from_fn(|j| prev[j] + (q[j] - prev[j]) * t));
+        }
+    }
+    finish(scene, joints, cfg)
+}
+
+/// The time stamps and TCP poses of an accepted joint path.
+fn finish(scene: &Scene, joints: Vec<Joints>, cfg: &ExecConfig) -> Executed {
     let times = time_parameterise(&joints, &VEL_LIMIT, cfg.acc_limit);
     let tcp = joints
         .iter()

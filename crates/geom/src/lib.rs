@@ -8,6 +8,7 @@
 #![allow(clippy::neg_cmp_op_on_partial_ord, clippy::nonminimal_bool)]
 
 pub mod arm;
+pub mod arm_body;
 pub mod audit;
 pub mod camera;
 pub mod capture;

@@ -369,3 +369,52 @@ fn a_tilted_arrival_reaches_the_position_but_not_the_pose() {
     ];
     assert!(!audit_reaching(&far, true, None, Reach::Position).success);
 }
+
+#[test]
+fn a_planned_joint_path_is_followed_densely_within_the_limits_and_a_branch_switch_is_refused() {
+    use geom::execute::{execute_joints, JOINT_STATE_STEP};
+    let s = scene();
+    let cfg = ExecConfig::default();
+    let a = geom::ur10::HOME;
+    let b = [a[0] + 0.3, a[1] + 0.2, a[2] - 0.25, a[3], a[4] + 0.1, a[5]];
+    // Two coarse planned states 0.03 rad per joint apart at most, as the planner writes them.
+    let path: Vec<[f64; 6]> = (0..=10)
+        .map(|k| std::array::from_fn(|j| a[j] + (b[j] - a[j]) * k as f64 / 10.0))
+        .collect();
+    let e = execute_joints(&s, &path, &cfg);
+    assert!(e.refused.is_none(), "{:?}", e.refused);
+    assert_eq!(e.joints.first(), path.first());
+    assert_eq!(e.joints.last(), path.last());
+    for w in e.joints.windows(2) {
+        let step = (0..6)
+            .map(|j| (w[1][j] - w[0][j]).abs())
+            .fold(0.0, f64::max);
+        assert!(step <= JOINT_STATE_STEP + 1e-12, "{step}");
+    }
+    for w in e.tcp.windows(2) {
+        let d = ((0..3).map(|j| (w[1].0[j] - w[0].0[j]).powi(2)).sum::<f64>()).sqrt();
+        assert!(d <= cfg.max_step + 1e-9, "{d}");
+    }
+    let (vmax, amax) = peak_rates(&e.joints, &e.times);
+    for j in 0..6 {
+        assert!(
+            vmax[j] <= VEL_LIMIT[j] * (1.0 + 1e-6),
+            "joint {j}: {}",
+            vmax[j]
+        );
+    }
+    assert!(amax <= cfg.acc_limit * 1.01, "{amax}");
+    // A jump past the threshold (another IK branch) is no motion.
+    let mut jumped = path.clone();
+    jumped.push(std::array::from_fn(|j| {
+        b[j] + if j == 3 { 1.0 } else { 0.0 }
+    }));
+    let r = execute_joints(&s, &jumped, &cfg);
+    assert!(
+        r.refused
+            .as_deref()
+            .is_some_and(|w| w.contains("joint jump")),
+        "{:?}",
+        r.refused
+    );
+}

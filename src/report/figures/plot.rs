@@ -95,6 +95,7 @@ pub fn percentile_span(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> 
 pub fn method_rgb(m: &str) -> [u8; 3] {
     match m {
         "npf_nav" => [30, 150, 60],
+        "npf_arm" => [0, 150, 160],
         "npf_img" => [240, 140, 20],
         "rrt_recon" => [40, 90, 220],
         "rrt_gt" => [150, 60, 180],

@@ -205,7 +205,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     lo = lo.map(|v| v - pad);
     hi = hi.map(|v| v + pad);
     lo[2] = lo[2].min(-0.02);
-    let methods: Vec<(String, String)> = ["npf_nav", "npf_img", "rrt_recon", "rrt_gt"]
+    let methods: Vec<(String, String)> = ["npf_nav", "npf_arm", "npf_img", "rrt_recon", "rrt_gt"]
         .iter()
         .filter(|m| paths.iter().any(|p| p.0 == **m))
         .map(|m| {

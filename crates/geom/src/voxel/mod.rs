@@ -1,19 +1,21 @@
 //! Voxel grids: silhouette carving (the visual hull), the exact 3D distance transform for
 //! inflation, the geodesic distance D (Dijkstra on the 26-neighbourhood, or fast marching), and
-//! trilinear queries of D and its central-difference gradient, and how a path runs on D — one
-//! file each.
+//! trilinear queries of D and its central-difference gradient, how a path runs on D, and the
+//! signed distance to a voxel set as a field — one file each.
 //!
 //! Layout: index (i, j, k) along (x, y, z) is `(i * ny + j) * nz + k`; voxel centres at
 //! `origin + voxel * (i, j, k)`.
 
 mod along;
 mod carve;
+mod distance;
 mod edt3d;
 mod geodesic;
 mod interp;
 
 pub use along::{path_on_d, PathOnD};
 pub use carve::{boundary_voxels, carve, carve_with_occluder, Outside};
+pub use distance::{signed_distance, DistanceField};
 pub use edt3d::squared_edt_3d;
 pub use geodesic::{
     dijkstra, dijkstra_with_cost, extend_from_nearest, extend_outward, fast_marching,

@@ -1,0 +1,391 @@
+//! The whole-arm planner (beyond the paper, which plans the gripper alone): damped descent of
+//! the field at the TCP, carried out in the UR10's six joints so that every link and the
+//! gripper keep clear of what the images show.
+//!
+//! Each step takes the gripper planner's task step ([`crate::plan::descend`]'s EMA, momentum,
+//! clipping, shrink and turn gate) and maps it to joints by damped least squares through the
+//! TCP Jacobian. Then every body point ([`geom::arm_body`]) whose clearance d (its distance to
+//! the obstacles less its capsule's radius) is below `margin_m` bounds the step: d may fall at
+//! most `approach_m` per step, scaled by (d − `hard_m`)/(`margin_m` − `hard_m`) (a velocity
+//! damper), and below `hard_m` it must rise by `push` × the shortfall. The step is projected
+//! onto those half-spaces in joint space (cyclic projections), so the arm slides round an
+//! obstacle instead of entering it; a 6-joint arm has no null space for a 6-DoF pose, so the
+//! TCP gives way and the field brings it back. The table top (z = 0, the robot's mounting
+//! plane) bounds every point but the moving links' first, the shoulder.
+//!
+//! The start's IK branch is chosen against the same geometry: the branches clear at the start,
+//! nearest home first; when the first does not reach, the next is tried (up to `branches`),
+//! and the plan says which one it took (a retry is a rescue, and recorded).
+
+use geom::arm_body::Posed;
+use geom::scene::Scene;
+use geom::ur10::{self, Joints};
+use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
+use serde::{Deserialize, Serialize};
+
+use crate::plan::{decimate, GradFn, PlanConfig, Pose, Status};
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct ArmConfig {
+    /// Body points at most this far apart along each capsule (m).
+    pub spacing_m: f64,
+    /// Clearance (m) below which a point's approach is damped.
+    pub margin_m: f64,
+    /// Clearance (m) below which a point is pushed out.
+    pub hard_m: f64,
+    /// Largest fall of a point's clearance per step at `margin_m` (m).
+    pub approach_m: f64,
+    /// Rise per step asked of a point below `hard_m`, per metre of shortfall.
+    pub push: f64,
+    /// Damping λ of the least-squares map from the TCP step to joints.
+    pub damping: f64,
+    /// Largest change of any joint per step (rad).
+    pub max_joint_step: f64,
+    /// IK branches of the start tried, at most.
+    pub branches: usize,
+}
+
+impl Default for ArmConfig {
+    fn default() -> Self {
+        ArmConfig {
+            spacing_m: 0.04,
+            margin_m: 0.05,
+            hard_m: 0.01,
+            approach_m: 0.005,
+            push: 0.5,
+            damping: 0.02,
+            max_joint_step: 0.03,
+            branches: 8,
+        }
+    }
+}
+
+impl ArmConfig {
+    /// Ranges serde cannot check.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !(pos(self.spacing_m)
+            && pos(self.margin_m)
+            && self.hard_m.is_finite()
+            && self.hard_m >= 0.0
+            && self.hard_m < self.margin_m)
+        {
+            anyhow::bail!(
+                "arm: spacing_m and margin_m must be positive and 0 ≤ hard_m < margin_m (spacing_m {}, margin_m {}, hard_m {})",
+                self.spacing_m,
+                self.margin_m,
+                self.hard_m
+            );
+        }
+        if !(pos(self.approach_m)
+            && pos(self.push)
+            && pos(self.damping)
+            && pos(self.max_joint_step))
+        {
+            anyhow::bail!(
+                "arm: approach_m, push, damping and max_joint_step must be finite and positive (got {}, {}, {}, {})",
+                self.approach_m,
+                self.push,
+                self.damping,
+                self.max_joint_step
+            );
+        }
+        if self.branches == 0 {
+            anyhow::bail!("arm: branches must be at least 1");
+        }
+        Ok(())
+    }
+}
+
+/// Signed distance (m) from a point to the obstacles and its gradient.
+pub type DistanceFn<'a> = dyn Fn(&Point3<f64>) -> (f64, Vector3<f64>) + 'a;
+
+/// A whole-arm plan: the TCP's path and the joints that carry it.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ArmPlan {
+    pub status: Status,
+    /// Steps of every descent, those from the branches tried before included.
+    pub iterations: usize,
+    pub final_distance: f64,
+    pub final_angle_deg: f64,
+    /// The TCP at every joint state.
+    pub path: Vec<Pose>,
+    /// `path` decimated.
+    pub waypoints: Vec<Pose>,
+    /// Every joint state, the start's branch first.
+    pub joints: Vec<Joints>,
+    /// Which start branch: its rank among the clear ones, nearest home first (0: the first
+    /// choice; more: a retry after the earlier ones failed to reach).
+    pub branch_rank: usize,
+    /// Branches clear at the start (by the plan-time geometry).
+    pub branches_clear: usize,
+    /// The smallest body clearance along the plan by the plan-time geometry (m).
+    pub min_clearance_m: f64,
+}
+
+/// The smallest clearance of the body at `posed` (m), links and gripper against `dist` and
+/// every point but the shoulder's against the table top.
+pub fn body_clearance(posed: &Posed, dist: &DistanceFn, cfg: &ArmConfig) -> f64 {
+    constraints(posed, dist, cfg)
+        .map(|(d, _)| d)
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Each body point's clearances and their gradients in joint space: one against the obstacles,
+/// one against the table (all but the shoulder's first point, which sits on the base).
+fn constraints<'a>(
+    posed: &'a Posed,
+    dist: &'a DistanceFn<'a>,
+    cfg: &ArmConfig,
+) -> impl Iterator<Item = (f64, Vector6<f64>)> + 'a {
+    let points = posed.body_points(cfg.spacing_m);
+    points.into_iter().enumerate().flat_map(move |(k, b)| {
+        let row = |n: &Vector3<f64>| Vector6::from_fn(|j, _| n.dot(&b.jac[j]));
+        let (d, n) = dist(&b.p);
+        let obstacle = (d - b.radius, row(&n));
+        let table = (k > 0).then(|| (b.p.z - b.radius, row(&Vector3::z())));
+        std::iter::once(obstacle).chain(table)
+    })
+}
+
+/// The joint step nearest `dq` under the body's bounds at `posed`.
+fn bounded_step(
+    posed: &Posed,
+    dist: &DistanceFn,
+    cfg: &ArmConfig,
+    dq: Vector6<f64>,
+) -> Vector6<f64> {
+    let rows: Vec<(Vector6<f64>, f64)> = constraints(posed, dist, cfg)
+        .filter(|(d, a)| *d < cfg.margin_m && a.norm_squared() > 1e-12)
+        .map(|(d, a)| {
+            let b = if d < cfg.hard_m {
+                cfg.push * (cfg.hard_m - d)
+            } else {
+                -cfg.approach_m * (d - cfg.hard_m) / (cfg.margin_m - cfg.hard_m)
+            };
+            (a, b)
+        })
+        .collect();
+    let mut dq = dq;
+    for _ in 0..20 {
+        let mut moved = false;
+        for (a, b) in &rows {
+            let s = a.dot(&dq);
+            if s < *b - 1e-12 {
+                dq += a * ((b - s) / a.norm_squared());
+                moved = true;
+            }
+        }
+        if !moved {
+            break;
+        }
+    }
+    let big = dq.amax();
+    if big > cfg.max_joint_step {
+        dq *= cfg.max_joint_step / big;
+    }
+    dq
+}
+
+/// Damped least squares: the joint rates that best give the TCP twist `v`.
+fn dls(jac: &Matrix6<f64>, v: &Vector6<f64>, lambda: f64) -> Vector6<f64> {
+    let jjt = jac * jac.transpose() + Matrix6::identity() * (lambda * lambda);
+    match jjt.cholesky() {
+        Some(c) => jac.transpose() * c.solve(v),
+        None => Vector6::zeros(),
+    }
+}
+
+fn pose_of(posed: &Posed) -> Pose {
+    let t = posed.tcp.translation.vector;
+    let r = posed.tcp.rotation;
+    ([t.x, t.y, t.z], [r.w, r.i, r.j, r.k])
+}
+
+/// One descent from the joint state `q0` to the TCP pose `goal`.
+pub fn descend_arm(
+    scene: &Scene,
+    grad: &GradFn,
+    dist: &DistanceFn,
+    q0: &Joints,
+    goal: &Pose,
+    cfg: &PlanConfig,
+    arm: &ArmConfig,
+) -> ArmPlan {
+    let xg = Vector3::from(goal.0);
+    let qg = crate::plan::q_of(&goal.1);
+    let dse3 =
+        |x: &Vector3<f64>, q: &UnitQuaternion<f64>| (x - xg).norm() + cfg.c * q.angle_to(&qg);
+    let reached = |x: &Vector3<f64>, q: &UnitQuaternion<f64>| {
+        (x - xg).norm() < cfg.eps_pos && q.angle_to(&qg) < cfg.eps_rot_deg.to_radians()
+    };
+    let mut q = *q0;
+    let mut posed = Posed::new(scene, &q);
+    let mut joints = vec![q];
+    let mut path = vec![pose_of(&posed)];
+    let mut min_clearance = body_clearance(&posed, dist, arm);
+    let (mut gx_s, mut gr_s) = (Vector3::zeros(), Vector3::zeros());
+    let (mut vx, mut vr) = (Vector3::zeros(), Vector3::zeros());
+    let mut best = f64::INFINITY;
+    let mut best_at = 0usize;
+    let mut status = Status::MaxIterations;
+    let mut it = 0;
+    while it < cfg.max_iters {
+        let x = posed.tcp.translation.vector;
+        let rot = posed.tcp.rotation;
+        if it == 0 {
+            best = dse3(&x, &rot);
+        }
+        if reached(&x, &rot) {
+            status = Status::Reached;
+            break;
+        }
+        let (gx, gr) = grad(&[x.x, x.y, x.z], &rot);
+        let (gx, gr) = (Vector3::from(gx), Vector3::from(gr));
+        if it == 0 {
+            (gx_s, gr_s) = (gx, gr);
+        } else {
+            gx_s = gx_s * cfg.ema + gx * (1.0 - cfg.ema);
+            gr_s = gr_s * cfg.ema + gr * (1.0 - cfg.ema);
+        }
+        let to_goal = (x - xg).norm();
+        let shrink = if to_goal < 0.1 {
+            cfg.shrink_01
+        } else if to_goal < 0.2 {
+            cfg.shrink_02
+        } else {
+            1.0
+        };
+        vx = vx * cfg.momentum - gx_s * cfg.lr;
+        vr = if cfg.turn_within_m.is_some_and(|r| to_goal > r) {
+            Vector3::zeros()
+        } else {
+            vr * cfg.momentum - gr_s * cfg.rot_lr
+        };
+        let (mx, mr) = (
+            cfg.max_step * shrink,
+            cfg.max_rot_step_deg.to_radians() * shrink,
+        );
+        if vx.norm() > mx {
+            vx *= mx / vx.norm();
+        }
+        if vr.norm() > mr {
+            vr *= mr / vr.norm();
+        }
+        let twist = Vector6::new(vx.x, vx.y, vx.z, vr.x, vr.y, vr.z);
+        let dq = dls(&posed.tcp_jacobian(), &twist, arm.damping);
+        let dq = bounded_step(&posed, dist, arm, dq);
+        for j in 0..6 {
+            q[j] += dq[j];
+        }
+        posed = Posed::new(scene, &q);
+        joints.push(q);
+        path.push(pose_of(&posed));
+        min_clearance = min_clearance.min(body_clearance(&posed, dist, arm));
+        it += 1;
+        let d = dse3(&posed.tcp.translation.vector, &posed.tcp.rotation);
+        if d < best - cfg.stall_progress.min(best / 2.0) {
+            best = d;
+            best_at = it;
+        } else if it - best_at > cfg.stall_window {
+            status = Status::Stall;
+            break;
+        }
+    }
+    let x = posed.tcp.translation.vector;
+    let rot = posed.tcp.rotation;
+    if status == Status::MaxIterations && reached(&x, &rot) {
+        status = Status::Reached;
+    }
+    ArmPlan {
+        status,
+        iterations: it,
+        final_distance: (x - xg).norm(),
+        final_angle_deg: rot.angle_to(&qg).to_degrees(),
+        waypoints: decimate(
+            &path,
+            cfg.waypoint_tol,
+            cfg.waypoint_rot_tol_deg.to_radians(),
+        ),
+        path,
+        joints,
+        branch_rank: 0,
+        branches_clear: 0,
+        min_clearance_m: min_clearance,
+    }
+}
+
+/// The start's IK branches within the joint limits, unwrapped near home, with their body
+/// clearance by `dist`: those clear by `hard_m` nearest home first, then the rest by
+/// clearance, largest first.
+pub fn start_branches(
+    scene: &Scene,
+    dist: &DistanceFn,
+    start: &Pose,
+    arm: &ArmConfig,
+) -> (Vec<Joints>, usize) {
+    let tcp = nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::from(Vector3::from(start.0)),
+        crate::plan::q_of(&start.1),
+    );
+    let flange = geom::arm::flange_in_base(scene, &tcp);
+    let mut scored: Vec<(Joints, f64)> = ur10::ik(&flange, ur10::HOME[5])
+        .iter()
+        .map(|s| ur10::unwrap_near(s, &ur10::HOME))
+        .filter(|q| q.iter().all(|v| v.abs() <= ur10::JOINT_LIMIT))
+        .map(|q| (q, body_clearance(&Posed::new(scene, &q), dist, arm)))
+        .collect();
+    let clear = scored.iter().filter(|(_, c)| *c >= arm.hard_m).count();
+    scored.sort_by(|a, b| {
+        let (ca, cb) = (a.1 >= arm.hard_m, b.1 >= arm.hard_m);
+        cb.cmp(&ca).then_with(|| {
+            if ca && cb {
+                ur10::squared_distance(&a.0, &ur10::HOME)
+                    .total_cmp(&ur10::squared_distance(&b.0, &ur10::HOME))
+            } else {
+                b.1.total_cmp(&a.1)
+            }
+        })
+    });
+    (scored.into_iter().map(|(q, _)| q).collect(), clear)
+}
+
+/// Plans from the start pose: [`descend_arm`] from each start branch in [`start_branches`]'s
+/// order until one reaches (at most `arm.branches`); none reaching, the plan that ended
+/// nearest the goal (by d_SE3). None when the start has no IK solution within the limits.
+pub fn plan_arm(
+    scene: &Scene,
+    grad: &GradFn,
+    dist: &DistanceFn,
+    start: &Pose,
+    goal: &Pose,
+    cfg: &PlanConfig,
+    arm: &ArmConfig,
+) -> Option<ArmPlan> {
+    let (branches, clear) = start_branches(scene, dist, start, arm);
+    let mut best: Option<ArmPlan> = None;
+    let mut total_iterations = 0;
+    for (rank, q0) in branches.iter().take(arm.branches).enumerate() {
+        let mut plan = descend_arm(scene, grad, dist, q0, goal, cfg, arm);
+        plan.branch_rank = rank;
+        plan.branches_clear = clear;
+        total_iterations += plan.iterations;
+        // Reached, and clear all the way by the plan-time geometry.
+        let done = plan.status == Status::Reached && plan.min_clearance_m >= 0.0;
+        let score = |p: &ArmPlan| p.final_distance + cfg.c * p.final_angle_deg.to_radians();
+        if best
+            .as_ref()
+            .is_none_or(|b| done || score(&plan) < score(b))
+        {
+            best = Some(plan);
+        }
+        if done {
+            break;
+        }
+    }
+    best.map(|mut p| {
+        p.iterations = total_iterations;
+        p
+    })
+}

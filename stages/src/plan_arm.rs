@@ -1,0 +1,179 @@
+//! plan_arm: the whole-arm planner (`field::arm_plan`, beyond the paper) from every start, in
+//! parallel: the field steers the TCP as plan_npf's does, and every link and the gripper keep
+//! clear of the visual hull's signed distance (plan-time geometry from the images: a
+//! reconstruction at plan time, where the paper's planner has none) and of the table top.
+//! `plans.json` as plan_npf's, each plan with its joint path (`arm`); the executor follows
+//! those joints.
+
+use anyhow::{Context, Result};
+use field::arm_plan::{plan_arm, ArmConfig};
+use field::eval::PsiEval;
+use field::plan::{PlanResult, Status};
+use flow::{file, Output, StageCtx, TypedStage};
+use geom::voxel::DistanceField;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::common::load_scene;
+use crate::plan_npf::{
+    planner_config, planner_gradient, planner_head, reach_of, ArmTrace, PlanNpfParams, PlansJson,
+    StartPlan,
+};
+use crate::train::load_model;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanArmParams {
+    /// The field's descent at the TCP: plan_npf's planner, head and guard (its escapes are not
+    /// used: a stalled branch gives way to the next).
+    pub field: PlanNpfParams,
+    pub arm: ArmConfig,
+}
+
+impl Default for PlanArmParams {
+    fn default() -> Self {
+        PlanArmParams {
+            field: PlanNpfParams {
+                method: "npf_arm".into(),
+                ..PlanNpfParams::default()
+            },
+            arm: ArmConfig::default(),
+        }
+    }
+}
+
+pub struct PlanArm;
+
+impl TypedStage for PlanArm {
+    type Params = PlanArmParams;
+    const NAME: &'static str = "plan_arm";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["model", "starts", "grasp", "scene", "hull"];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
+
+    fn validate(&self, p: &PlanArmParams) -> Result<()> {
+        p.field.planner.validate()?;
+        if let Some(g) = &p.field.guard {
+            g.validate()?;
+        }
+        p.arm.validate()
+    }
+
+    fn run(&self, p: &PlanArmParams, ctx: &mut StageCtx) -> Result<()> {
+        let (scene, _) = load_scene(ctx)?;
+        let model = load_model(ctx.input("model")?)?;
+        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
+        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let (hull, occ) = crate::hull::read_hull(ctx.input("hull")?)?;
+        let blocked: Vec<bool> = occ.iter().map(|&v| v != 0).collect();
+        let sdf = DistanceField::new(&blocked, &hull.grid);
+        let eval = PsiEval::new(&model);
+        let head = planner_head(ctx.input("model")?, &p.field)?.map(|h| h.eval());
+        let goal = (grasp.position, grasp.quat_wxyz);
+        let cfg = planner_config(&eval, &p.field.planner);
+        let grad = planner_gradient(&eval, head.as_ref(), &p.field, &goal);
+        let dist = |x: &nalgebra::Point3<f64>| sdf.at(x);
+        let results: Vec<(StartPlan, f64)> = starts
+            .par_iter()
+            .map(|s| {
+                let t0 = std::time::Instant::now();
+                let plan = plan_arm(
+                    &scene,
+                    &grad,
+                    &dist,
+                    &(s.position, s.quat_wxyz),
+                    &goal,
+                    &cfg,
+                    &p.arm,
+                );
+                let ms = t0.elapsed().as_secs_f64() * 1e3;
+                let start_plan = match plan {
+                    Some(a) => StartPlan {
+                        start_id: s.id,
+                        blocked: s.blocked,
+                        plan: PlanResult {
+                            status: a.status,
+                            iterations: a.iterations,
+                            final_distance: a.final_distance,
+                            final_angle_deg: a.final_angle_deg,
+                            path: a.path,
+                            waypoints: a.waypoints,
+                        },
+                        arm: Some(ArmTrace {
+                            joints: a.joints,
+                            branch_rank: a.branch_rank,
+                            branches_clear: a.branches_clear,
+                            min_clearance_m: a.min_clearance_m,
+                        }),
+                    },
+                    // No IK solution within the limits at the start: nothing to plan from (a
+                    // path of the start alone, as a sampling planner's no-path).
+                    None => {
+                        let at = (s.position, s.quat_wxyz);
+                        let to_goal = (0..3)
+                            .map(|j| (at.0[j] - goal.0[j]).powi(2))
+                            .sum::<f64>()
+                            .sqrt();
+                        let angle = geom::arm::quat_from_wxyz(at.1)
+                            .angle_to(&geom::arm::quat_from_wxyz(goal.1))
+                            .to_degrees();
+                        StartPlan {
+                            start_id: s.id,
+                            blocked: s.blocked,
+                            plan: PlanResult {
+                                status: Status::NoPath,
+                                iterations: 0,
+                                final_distance: to_goal,
+                                final_angle_deg: angle,
+                                path: vec![at],
+                                waypoints: vec![at],
+                            },
+                            arm: None,
+                        }
+                    }
+                };
+                (start_plan, ms)
+            })
+            .collect();
+        let mut ms: Vec<f64> = results.iter().map(|r| r.1).collect();
+        ctx.metric("plan_ms", ms.clone());
+        ms.sort_by(f64::total_cmp);
+        let median = ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN);
+        ctx.metric("median_ms", median);
+        for (r, t) in &results {
+            let arm = r.arm.as_ref();
+            tracing::info!(
+                "start {}: {:?} after {} iterations, {:.3} m / {:.1}° left, branch rank {} of {} clear, body clearance ≥ {:.3} m, {t:.2} ms",
+                r.start_id,
+                r.plan.status,
+                r.plan.iterations,
+                r.plan.final_distance,
+                r.plan.final_angle_deg,
+                arm.map_or(0, |a| a.branch_rank),
+                arm.map_or(0, |a| a.branches_clear),
+                arm.map_or(f64::NAN, |a| a.min_clearance_m),
+            );
+        }
+        let reached = results
+            .iter()
+            .filter(|r| r.0.plan.status == Status::Reached)
+            .count();
+        let retried = results
+            .iter()
+            .filter(|r| r.0.arm.as_ref().is_some_and(|a| a.branch_rank > 0))
+            .count();
+        tracing::info!(
+            "plan_arm: {reached}/{} reached ({retried} on a branch after the first); median {median:.2} ms per query",
+            results.len()
+        );
+        crate::artifacts::write_plans(
+            ctx,
+            &PlansJson {
+                method: p.field.method.clone(),
+                reach: reach_of(&eval),
+                plans: results.into_iter().map(|r| r.0).collect(),
+            },
+        )
+        .context("plan_arm: plans.json")
+    }
+}
