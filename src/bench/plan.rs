@@ -1,6 +1,6 @@
 //! `npf bench plan`: per-query planning time of plan_npf (the demo's distilled field, with the
-//! demo node's planner params) and of
-//! RRT* on the reconstructed and the ground-truth geometry, on `book`'s starts, one core. The
+//! demo node's planner params), of the whole-arm planner plan_arm (the same field, the demo
+//! node's params, the hull's signed distance) and of RRT* on the reconstructed and the ground-truth geometry, on `book`'s starts, one core. The
 //! inputs come from the default store (run `npf run demo` first); RRT* also reports iterations
 //! per second and how far its path cost at the default budget is from its cost at 4× the budget,
 //! over the five seeds per start the studies plan with.
@@ -70,6 +70,47 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
             "ms",
         ));
         figs.push(Figure::new("npf", "p90_ms", quantile(&mut ms, 0.9), "ms"));
+        // plan_arm: the same starts, 5 repetitions, its signed distance built once (as the
+        // stage builds it once for every start).
+        let arm_node = node("plan_arm_nav[scene=book]")?;
+        let arm_params: stages::plan_arm::PlanArmParams =
+            serde_json::from_value(ctx.plan.node(arm_node).params.clone())
+                .context("plan_arm_nav[scene=book]: params")?;
+        let sdf =
+            stages::plan_arm::hull_distance(&files(res.input(arm_node, "hull").context("hull")?)?)?;
+        let scene_files = files(res.input(arm_node, "scene").context("scene")?)?;
+        let (scene, _) = stages::scene::scene_from(&scene_files)?;
+        let arm_head =
+            stages::plan_npf::planner_head(&model_files, &arm_params.field)?.map(|h| h.eval());
+        let mut ms = Vec::new();
+        for _ in 0..5 {
+            for s in &starts {
+                let t0 = std::time::Instant::now();
+                let r = stages::plan_arm::plan_one(
+                    &scene,
+                    &eval,
+                    arm_head.as_ref(),
+                    &arm_params,
+                    &sdf,
+                    s,
+                    &goal,
+                );
+                std::hint::black_box(r);
+                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+        figs.push(Figure::new(
+            "npf_arm",
+            "median_ms",
+            quantile(&mut ms, 0.5),
+            "ms",
+        ));
+        figs.push(Figure::new(
+            "npf_arm",
+            "p90_ms",
+            quantile(&mut ms, 0.9),
+            "ms",
+        ));
         for (case, step) in [
             ("rrt_recon", "plan_rrt_recon[scene=book]"),
             ("rrt_gt", "plan_rrt_gt[scene=book]"),

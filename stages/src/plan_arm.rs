@@ -44,10 +44,137 @@ impl Default for PlanArmParams {
 
 pub struct PlanArm;
 
+/// One query: [`plan_arm`] from a start to the goal pose with the field's gradient
+/// ([`planner_gradient`]) at the TCP and `sdf` (the plan-time geometry) at the body.
+pub fn plan_one(
+    scene: &geom::scene::Scene,
+    eval: &PsiEval,
+    head: Option<&field::clearance::ClearanceEval>,
+    p: &PlanArmParams,
+    sdf: &DistanceField,
+    s: &geom::grasp::Start,
+    goal: &([f64; 3], [f64; 4]),
+) -> StartPlan {
+    let cfg = planner_config(eval, &p.field.planner);
+    let grad = planner_gradient(eval, head, &p.field, goal);
+    let dist = |x: &nalgebra::Point3<f64>| sdf.at(x);
+    let plan = plan_arm(
+        scene,
+        &grad,
+        &dist,
+        &(s.position, s.quat_wxyz),
+        goal,
+        &cfg,
+        &p.arm,
+        s.id as u64,
+    );
+    match plan {
+        Some(a) => StartPlan {
+            start_id: s.id,
+            blocked: s.blocked,
+            plan: PlanResult {
+                status: a.status,
+                iterations: a.iterations,
+                final_distance: a.final_distance,
+                final_angle_deg: a.final_angle_deg,
+                path: a.path,
+                waypoints: a.waypoints,
+            },
+            arm: Some(ArmTrace {
+                joints: a.joints,
+                branch_rank: a.branch_rank,
+                branches_clear: a.branches_clear,
+                min_clearance_m: a.min_clearance_m,
+                attempts: a.attempts,
+                fallback: a.fallback,
+            }),
+        },
+        // No IK solution within the limits at the start: nothing to plan from (a path of the
+        // start alone, as a sampling planner's no-path).
+        None => {
+            let at = (s.position, s.quat_wxyz);
+            let to_goal = (0..3)
+                .map(|j| (at.0[j] - goal.0[j]).powi(2))
+                .sum::<f64>()
+                .sqrt();
+            let angle = geom::arm::quat_from_wxyz(at.1)
+                .angle_to(&geom::arm::quat_from_wxyz(goal.1))
+                .to_degrees();
+            StartPlan {
+                start_id: s.id,
+                blocked: s.blocked,
+                plan: PlanResult {
+                    status: Status::NoPath,
+                    iterations: 0,
+                    final_distance: to_goal,
+                    final_angle_deg: angle,
+                    path: vec![at],
+                    waypoints: vec![at],
+                },
+                arm: None,
+            }
+        }
+    }
+}
+
+/// The plan-time geometry of a hull input: the signed distance to its blocked voxels
+/// ([`arm_blocked`]).
+pub fn hull_distance(input: &flow::InputFiles) -> Result<DistanceField> {
+    let (hull, occ) = crate::hull::read_hull(input)?;
+    Ok(DistanceField::new(
+        &arm_blocked(&occ, &hull.grid),
+        &hull.grid,
+    ))
+}
+
+/// The hull's voxels the arm must keep off: the occupied ones (seen or not) connected to the
+/// table through occupied voxels. Objects rest on the table, so every part of one connects down
+/// to it (an overhang through what holds it up); a blob that does not is carving's artefact
+/// where few views look — the grid's top layers, seen by the edge of a few views and unseen by
+/// the rest, a ceiling over the whole table that the arm's links pass through and the gripper's
+/// centre, kept lower, does not reach.
+pub fn arm_blocked(occ: &[u8], grid: &geom::voxel::Grid) -> Vec<bool> {
+    let [nx, ny, nz] = grid.dims;
+    let mut blocked = vec![false; occ.len()];
+    let mut queue: Vec<[usize; 3]> = Vec::new();
+    for i in 0..nx {
+        for j in 0..ny {
+            let n = grid.idx(i, j, 0);
+            if occ[n] != 0 {
+                blocked[n] = true;
+                queue.push([i, j, 0]);
+            }
+        }
+    }
+    while let Some([i, j, k]) = queue.pop() {
+        let steps: [(isize, isize, isize); 6] = [
+            (1, 0, 0),
+            (-1, 0, 0),
+            (0, 1, 0),
+            (0, -1, 0),
+            (0, 0, 1),
+            (0, 0, -1),
+        ];
+        for (di, dj, dk) in steps {
+            let (a, b, c) = (i as isize + di, j as isize + dj, k as isize + dk);
+            if a < 0 || b < 0 || c < 0 || a >= nx as isize || b >= ny as isize || c >= nz as isize {
+                continue;
+            }
+            let (a, b, c) = (a as usize, b as usize, c as usize);
+            let n = grid.idx(a, b, c);
+            if occ[n] != 0 && !blocked[n] {
+                blocked[n] = true;
+                queue.push([a, b, c]);
+            }
+        }
+    }
+    blocked
+}
+
 impl TypedStage for PlanArm {
     type Params = PlanArmParams;
     const NAME: &'static str = "plan_arm";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 9;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp", "scene", "hull"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
@@ -64,75 +191,16 @@ impl TypedStage for PlanArm {
         let model = load_model(ctx.input("model")?)?;
         let starts = crate::starts::read_starts(ctx.input("starts")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
-        let (hull, occ) = crate::hull::read_hull(ctx.input("hull")?)?;
-        let blocked: Vec<bool> = occ.iter().map(|&v| v != 0).collect();
-        let sdf = DistanceField::new(&blocked, &hull.grid);
+        let sdf = hull_distance(ctx.input("hull")?)?;
         let eval = PsiEval::new(&model);
         let head = planner_head(ctx.input("model")?, &p.field)?.map(|h| h.eval());
         let goal = (grasp.position, grasp.quat_wxyz);
-        let cfg = planner_config(&eval, &p.field.planner);
-        let grad = planner_gradient(&eval, head.as_ref(), &p.field, &goal);
-        let dist = |x: &nalgebra::Point3<f64>| sdf.at(x);
         let results: Vec<(StartPlan, f64)> = starts
             .par_iter()
             .map(|s| {
                 let t0 = std::time::Instant::now();
-                let plan = plan_arm(
-                    &scene,
-                    &grad,
-                    &dist,
-                    &(s.position, s.quat_wxyz),
-                    &goal,
-                    &cfg,
-                    &p.arm,
-                );
-                let ms = t0.elapsed().as_secs_f64() * 1e3;
-                let start_plan = match plan {
-                    Some(a) => StartPlan {
-                        start_id: s.id,
-                        blocked: s.blocked,
-                        plan: PlanResult {
-                            status: a.status,
-                            iterations: a.iterations,
-                            final_distance: a.final_distance,
-                            final_angle_deg: a.final_angle_deg,
-                            path: a.path,
-                            waypoints: a.waypoints,
-                        },
-                        arm: Some(ArmTrace {
-                            joints: a.joints,
-                            branch_rank: a.branch_rank,
-                            branches_clear: a.branches_clear,
-                            min_clearance_m: a.min_clearance_m,
-                        }),
-                    },
-                    // No IK solution within the limits at the start: nothing to plan from (a
-                    // path of the start alone, as a sampling planner's no-path).
-                    None => {
-                        let at = (s.position, s.quat_wxyz);
-                        let to_goal = (0..3)
-                            .map(|j| (at.0[j] - goal.0[j]).powi(2))
-                            .sum::<f64>()
-                            .sqrt();
-                        let angle = geom::arm::quat_from_wxyz(at.1)
-                            .angle_to(&geom::arm::quat_from_wxyz(goal.1))
-                            .to_degrees();
-                        StartPlan {
-                            start_id: s.id,
-                            blocked: s.blocked,
-                            plan: PlanResult {
-                                status: Status::NoPath,
-                                iterations: 0,
-                                final_distance: to_goal,
-                                final_angle_deg: angle,
-                                path: vec![at],
-                                waypoints: vec![at],
-                            },
-                            arm: None,
-                        }
-                    }
-                };
-                (start_plan, ms)
+                let plan = plan_one(&scene, &eval, head.as_ref(), p, &sdf, s, &goal);
+                (plan, t0.elapsed().as_secs_f64() * 1e3)
             })
             .collect();
         let mut ms: Vec<f64> = results.iter().map(|r| r.1).collect();

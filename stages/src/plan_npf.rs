@@ -85,9 +85,16 @@ pub struct ArmTrace {
     /// The start branch's rank among those clear at the start, nearest home first (0: the
     /// first choice; more: a retry).
     pub branch_rank: usize,
+    /// Branches clear at the start and at the goal by the plan-time geometry.
     pub branches_clear: usize,
     /// The body's smallest clearance along the plan by the plan-time geometry (m).
     pub min_clearance_m: f64,
+    /// Every branch tried, in order, and how its descent ended.
+    pub attempts: Vec<field::arm_plan::Attempt>,
+    /// The joint-space fallback's search, when no descent reached (a rescue: the joints are
+    /// then its path if it found one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fallback: Option<field::arm_plan::Fallback>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize)]

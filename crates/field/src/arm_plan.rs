@@ -18,6 +18,7 @@
 //! and the plan says which one it took (a retry is a rescue, and recorded).
 
 use geom::arm_body::Posed;
+use geom::rrt_joint::{rrt_connect, JointRrtConfig};
 use geom::scene::Scene;
 use geom::ur10::{self, Joints};
 use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
@@ -44,6 +45,10 @@ pub struct ArmConfig {
     pub max_joint_step: f64,
     /// IK branches of the start tried, at most.
     pub branches: usize,
+    /// When no branch's descent reaches: RRT-Connect in joint space on the same geometry from
+    /// the first clear start branch to every clear goal solution (a rescue, recorded in the
+    /// plan; None: no fallback, the field alone).
+    pub fallback: Option<JointRrtConfig>,
 }
 
 impl Default for ArmConfig {
@@ -57,6 +62,7 @@ impl Default for ArmConfig {
             damping: 0.02,
             max_joint_step: 0.03,
             branches: 8,
+            fallback: Some(JointRrtConfig::default()),
         }
     }
 }
@@ -94,7 +100,10 @@ impl ArmConfig {
         if self.branches == 0 {
             anyhow::bail!("arm: branches must be at least 1");
         }
-        Ok(())
+        match &self.fallback {
+            Some(f) => f.validate(),
+            None => Ok(()),
+        }
     }
 }
 
@@ -118,9 +127,33 @@ pub struct ArmPlan {
     /// Which start branch: its rank among the clear ones, nearest home first (0: the first
     /// choice; more: a retry after the earlier ones failed to reach).
     pub branch_rank: usize,
-    /// Branches clear at the start (by the plan-time geometry).
+    /// Branches clear at the start and at the goal (by the plan-time geometry).
     pub branches_clear: usize,
     /// The smallest body clearance along the plan by the plan-time geometry (m).
+    pub min_clearance_m: f64,
+    /// Every branch tried, in order: how its descent ended.
+    pub attempts: Vec<Attempt>,
+    /// Whether the joints are the fallback's (no descent reached), and its search.
+    pub fallback: Option<Fallback>,
+}
+
+/// The fallback's search, when it ran.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Fallback {
+    /// Whether it found a path (the plan's joints are then its path).
+    pub found: bool,
+    pub iterations: usize,
+    pub nodes: usize,
+    pub checks: usize,
+}
+
+/// How one branch's descent ended.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct Attempt {
+    pub status: Status,
+    pub iterations: usize,
+    pub final_distance: f64,
+    pub final_angle_deg: f64,
     pub min_clearance_m: f64,
 }
 
@@ -149,13 +182,24 @@ fn constraints<'a>(
     })
 }
 
-/// The joint step nearest `dq` under the body's bounds at `posed`.
+/// How far inside its limit (rad) every joint stays.
+const LIMIT_MARGIN: f64 = 0.05;
+
+/// The joint step nearest `dq` under the body's bounds at `posed` (joints `q`) and the joint
+/// limits.
 fn bounded_step(
     posed: &Posed,
+    q: &Joints,
     dist: &DistanceFn,
     cfg: &ArmConfig,
     dq: Vector6<f64>,
 ) -> Vector6<f64> {
+    let limit = ur10::JOINT_LIMIT - LIMIT_MARGIN;
+    let limits = (0..6).flat_map(|j| {
+        let e = Vector6::from_fn(|r, _| if r == j { 1.0 } else { 0.0 });
+        // q_j + dq_j ≤ limit and q_j + dq_j ≥ −limit, as a · dq ≥ b.
+        [(-e, q[j] - limit), (e, -limit - q[j])]
+    });
     let rows: Vec<(Vector6<f64>, f64)> = constraints(posed, dist, cfg)
         .filter(|(d, a)| *d < cfg.margin_m && a.norm_squared() > 1e-12)
         .map(|(d, a)| {
@@ -166,6 +210,7 @@ fn bounded_step(
             };
             (a, b)
         })
+        .chain(limits)
         .collect();
     let mut dq = dq;
     for _ in 0..20 {
@@ -275,7 +320,7 @@ pub fn descend_arm(
         }
         let twist = Vector6::new(vx.x, vx.y, vx.z, vr.x, vr.y, vr.z);
         let dq = dls(&posed.tcp_jacobian(), &twist, arm.damping);
-        let dq = bounded_step(&posed, dist, arm, dq);
+        let dq = bounded_step(&posed, &q, dist, arm, dq);
         for j in 0..6 {
             q[j] += dq[j];
         }
@@ -313,47 +358,76 @@ pub fn descend_arm(
         branch_rank: 0,
         branches_clear: 0,
         min_clearance_m: min_clearance,
+        attempts: vec![],
+        fallback: None,
     }
 }
 
-/// The start's IK branches within the joint limits, unwrapped near home, with their body
-/// clearance by `dist`: those clear by `hard_m` nearest home first, then the rest by
-/// clearance, largest first.
+/// The IK solutions of a TCP pose within the joint limits (less [`LIMIT_MARGIN`]), each
+/// unwrapped nearest `seed`.
+fn solutions(scene: &Scene, pose: &Pose, seed: &Joints) -> Vec<Joints> {
+    let tcp = nalgebra::Isometry3::from_parts(
+        nalgebra::Translation3::from(Vector3::from(pose.0)),
+        crate::plan::q_of(&pose.1),
+    );
+    let flange = geom::arm::flange_in_base(scene, &tcp);
+    ur10::ik(&flange, seed[5])
+        .iter()
+        .map(|s| ur10::unwrap_near(s, seed))
+        .filter(|q| {
+            q.iter()
+                .all(|v| v.abs() <= ur10::JOINT_LIMIT - LIMIT_MARGIN)
+        })
+        .collect()
+}
+
+/// The start's IK branches to plan from, best first, and how many are clear at both ends. A
+/// branch is clear at the start when its body clears `hard_m` by `dist`, and at the goal when
+/// the goal's solution on the same branch ([`ur10::branch`]) does: a descent keeps its branch,
+/// so a branch whose arm at the goal would lie on an obstacle cannot end there. Order: clear at
+/// both ends, then at the start alone, each nearest home first; then the rest, clearest first.
 pub fn start_branches(
     scene: &Scene,
     dist: &DistanceFn,
     start: &Pose,
+    goal: &Pose,
     arm: &ArmConfig,
 ) -> (Vec<Joints>, usize) {
-    let tcp = nalgebra::Isometry3::from_parts(
-        nalgebra::Translation3::from(Vector3::from(start.0)),
-        crate::plan::q_of(&start.1),
-    );
-    let flange = geom::arm::flange_in_base(scene, &tcp);
-    let mut scored: Vec<(Joints, f64)> = ur10::ik(&flange, ur10::HOME[5])
-        .iter()
-        .map(|s| ur10::unwrap_near(s, &ur10::HOME))
-        .filter(|q| q.iter().all(|v| v.abs() <= ur10::JOINT_LIMIT))
-        .map(|q| (q, body_clearance(&Posed::new(scene, &q), dist, arm)))
+    let clearance = |q: &Joints| body_clearance(&Posed::new(scene, q), dist, arm);
+    let mut scored: Vec<(Joints, u8, f64)> = solutions(scene, start, &ur10::HOME)
+        .into_iter()
+        .map(|q| {
+            let at_start = clearance(&q);
+            let at_goal = solutions(scene, goal, &q)
+                .into_iter()
+                .find(|g| ur10::branch(g) == ur10::branch(&q))
+                .map_or(f64::NEG_INFINITY, |g| clearance(&g));
+            let class = match (at_start >= arm.hard_m, at_goal >= arm.hard_m) {
+                (true, true) => 0,
+                (true, false) => 1,
+                _ => 2,
+            };
+            (q, class, at_start)
+        })
         .collect();
-    let clear = scored.iter().filter(|(_, c)| *c >= arm.hard_m).count();
+    let clear = scored.iter().filter(|s| s.1 == 0).count();
     scored.sort_by(|a, b| {
-        let (ca, cb) = (a.1 >= arm.hard_m, b.1 >= arm.hard_m);
-        cb.cmp(&ca).then_with(|| {
-            if ca && cb {
+        a.1.cmp(&b.1).then_with(|| {
+            if a.1 < 2 {
                 ur10::squared_distance(&a.0, &ur10::HOME)
                     .total_cmp(&ur10::squared_distance(&b.0, &ur10::HOME))
             } else {
-                b.1.total_cmp(&a.1)
+                b.2.total_cmp(&a.2)
             }
         })
     });
-    (scored.into_iter().map(|(q, _)| q).collect(), clear)
+    (scored.into_iter().map(|s| s.0).collect(), clear)
 }
 
 /// Plans from the start pose: [`descend_arm`] from each start branch in [`start_branches`]'s
-/// order until one reaches (at most `arm.branches`); none reaching, the plan that ended
-/// nearest the goal (by d_SE3). None when the start has no IK solution within the limits.
+/// order until one reaches (at most `arm.branches`); none reaching, the fallback's path when
+/// it finds one (seeded by `seed`), else the plan that ended nearest the goal (by d_SE3). None
+/// when the start has no IK solution within the limits.
 pub fn plan_arm(
     scene: &Scene,
     grad: &GradFn,
@@ -362,15 +436,24 @@ pub fn plan_arm(
     goal: &Pose,
     cfg: &PlanConfig,
     arm: &ArmConfig,
+    seed: u64,
 ) -> Option<ArmPlan> {
-    let (branches, clear) = start_branches(scene, dist, start, arm);
+    let (branches, clear) = start_branches(scene, dist, start, goal, arm);
     let mut best: Option<ArmPlan> = None;
     let mut total_iterations = 0;
+    let mut attempts = Vec::new();
     for (rank, q0) in branches.iter().take(arm.branches).enumerate() {
         let mut plan = descend_arm(scene, grad, dist, q0, goal, cfg, arm);
         plan.branch_rank = rank;
         plan.branches_clear = clear;
         total_iterations += plan.iterations;
+        attempts.push(Attempt {
+            status: plan.status,
+            iterations: plan.iterations,
+            final_distance: plan.final_distance,
+            final_angle_deg: plan.final_angle_deg,
+            min_clearance_m: plan.min_clearance_m,
+        });
         // Reached, and clear all the way by the plan-time geometry.
         let done = plan.status == Status::Reached && plan.min_clearance_m >= 0.0;
         let score = |p: &ArmPlan| p.final_distance + cfg.c * p.final_angle_deg.to_radians();
@@ -384,8 +467,42 @@ pub fn plan_arm(
             break;
         }
     }
-    best.map(|mut p| {
-        p.iterations = total_iterations;
-        p
-    })
+    let mut plan = best?;
+    plan.iterations = total_iterations;
+    plan.attempts = attempts;
+    let reached = plan.status == Status::Reached && plan.min_clearance_m >= 0.0;
+    if let (false, Some(rrt), Some(q0)) = (reached, &arm.fallback, branches.first()) {
+        let free = |q: &Joints| body_clearance(&Posed::new(scene, q), dist, arm) >= arm.hard_m;
+        let goals = solutions(scene, goal, q0);
+        let r = rrt_connect(&free, q0, &goals, rrt, seed);
+        plan.fallback = Some(Fallback {
+            found: r.path.is_some(),
+            iterations: r.iterations,
+            nodes: r.nodes,
+            checks: r.checks,
+        });
+        if let Some(joints) = r.path {
+            let xg = Vector3::from(goal.0);
+            let qg = crate::plan::q_of(&goal.1);
+            let posed: Vec<Posed> = joints.iter().map(|q| Posed::new(scene, q)).collect();
+            let path: Vec<Pose> = posed.iter().map(pose_of).collect();
+            let end = &posed.last().expect("a path has its start").tcp;
+            plan.status = Status::Reached;
+            plan.final_distance = (end.translation.vector - xg).norm();
+            plan.final_angle_deg = end.rotation.angle_to(&qg).to_degrees();
+            plan.min_clearance_m = posed
+                .iter()
+                .map(|p| body_clearance(p, dist, arm))
+                .fold(f64::INFINITY, f64::min);
+            plan.waypoints = decimate(
+                &path,
+                cfg.waypoint_tol,
+                cfg.waypoint_rot_tol_deg.to_radians(),
+            );
+            plan.path = path;
+            plan.joints = joints;
+            plan.branch_rank = 0;
+        }
+    }
+    Some(plan)
 }

@@ -60,7 +60,8 @@ fn in_free_space_the_arm_reaches_and_every_joint_state_carries_the_tcp_of_its_pa
     let start = ([0.6, 0.45, 0.4], DOWN);
     let cfg = PlanConfig::default();
     let arm = ArmConfig::default();
-    let plan = plan_arm(&scene, &bowl(goal), &free, &start, &goal, &cfg, &arm).expect("reachable");
+    let plan =
+        plan_arm(&scene, &bowl(goal), &free, &start, &goal, &cfg, &arm, 0).expect("reachable");
     assert_eq!(
         plan.status,
         Status::Reached,
@@ -102,7 +103,7 @@ fn a_potential_that_pulls_through_a_wall_never_takes_a_link_or_the_gripper_into_
         "the bowl's straight descent should cross the wall"
     );
     let arm = ArmConfig::default();
-    let (branches, clear) = start_branches(&scene, &dist, &start, &arm);
+    let (branches, clear) = start_branches(&scene, &dist, &start, &GOAL, &arm);
     assert!(clear > 0 && !branches.is_empty());
     let plan = descend_arm(&scene, &bowl(GOAL), &dist, &branches[0], &GOAL, &cfg, &arm);
     // Reached or not (sliding up the wall and over it, it may reach), no state is in contact.

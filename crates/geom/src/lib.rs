@@ -21,6 +21,7 @@ pub mod io;
 pub mod render;
 pub mod rng;
 pub mod rrt;
+pub mod rrt_joint;
 pub mod scene;
 pub mod ur10;
 pub mod voxel;

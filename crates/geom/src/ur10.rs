@@ -183,6 +183,22 @@ pub fn ik(target: &Isometry3<f64>, q6_hint: f64) -> Vec<Joints> {
     sols
 }
 
+/// The IK branch a configuration lies on: (shoulder, elbow, wrist) as [`ik`] enumerates them —
+/// which root of θ1 (ψ + φ or ψ + π − φ, from the wrist centre's bearing ψ and φ = asin(d4/r)),
+/// the sign of θ3 and the sign of θ5. Configurations on one branch reach each pose once, so a
+/// start and a goal on the same branch are joined without passing a singularity.
+pub fn branch(q: &Joints) -> [bool; 3] {
+    let m = fk_frames(q)[6];
+    let a = Vector3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]);
+    let p05 = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]) - D6 * a;
+    let r = (p05.x * p05.x + p05.y * p05.y).sqrt().max(D4.abs());
+    let psi = p05.y.atan2(p05.x);
+    let phi = (D4 / r).clamp(-1.0, 1.0).asin();
+    let first =
+        wrap(q[0] - (psi + phi)).abs() <= wrap(q[0] - (psi + std::f64::consts::PI - phi)).abs();
+    [first, wrap(q[2]) >= 0.0, wrap(q[4]) >= 0.0]
+}
+
 /// Largest absolute joint difference, each joint compared modulo 2π.
 pub fn joint_distance(a: &Joints, b: &Joints) -> f64 {
     (0..6).map(|i| wrap(a[i] - b[i]).abs()).fold(0.0, f64::max)
@@ -282,6 +298,33 @@ mod tests {
             with8 > 5000,
             "most generic poses have 8 solutions; got {with8}"
         );
+    }
+
+    #[test]
+    fn the_eight_solutions_of_a_pose_lie_on_eight_branches_and_a_configuration_keeps_its_own() {
+        let mut s = 99u64;
+        let mut checked = 0;
+        while checked < 2000 {
+            let q: Joints =
+                std::array::from_fn(|_| (lcg(&mut s) * 2.0 - 1.0) * std::f64::consts::PI);
+            let sols = ik(&fk(&q), 0.0);
+            if sols.len() != 8 || q[4].sin().abs() < 1e-2 || q[2].sin().abs() < 1e-2 {
+                continue;
+            }
+            let mut seen: Vec<[bool; 3]> = sols.iter().map(branch).collect();
+            seen.sort();
+            seen.dedup();
+            assert_eq!(
+                seen.len(),
+                8,
+                "{q:?}: {:?}",
+                sols.iter().map(branch).collect::<Vec<_>>()
+            );
+            // Moving a little keeps the branch.
+            let near: Joints = std::array::from_fn(|j| q[j] + 1e-4);
+            assert_eq!(branch(&q), branch(&near));
+            checked += 1;
+        }
     }
 
     #[test]
