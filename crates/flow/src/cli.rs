@@ -469,7 +469,7 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     if let Some(j) = jobs {
         opts.jobs = j;
     }
-    let mut lock = LockFile::read(&ctx.lock_path)?;
+    let lock = LockFile::read(&ctx.lock_path)?;
     let report = if executor == Executor::Slurm {
         let slurm = SlurmArgs {
             worker: worker.as_deref(),
@@ -499,6 +499,9 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
             code = 1;
         }
     } else {
+        // Read again: another run of this pipeline may have written the lock since this one
+        // started, and its entries are kept.
+        let mut lock = LockFile::read(&ctx.lock_path)?;
         lock.update(&ctx.plan, &report);
         lock.write(&ctx.lock_path)?;
     }
