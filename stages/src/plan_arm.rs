@@ -245,3 +245,35 @@ impl TypedStage for PlanArm {
         .context("plan_arm: plans.json")
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use geom::voxel::Grid;
+
+    #[test]
+    fn the_arm_keeps_off_what_rests_on_the_table_and_not_off_a_floating_blob() {
+        let grid = Grid {
+            origin: [0.005, 0.005, 0.005],
+            voxel: 0.01,
+            dims: [10, 10, 10],
+        };
+        let mut occ = vec![0u8; grid.len()];
+        // A column on the table, an overhang from its top, unseen voxels above it, and a
+        // floating blob (seen and unseen) that touches neither the table nor the column.
+        for k in 0..5 {
+            occ[grid.idx(2, 2, k)] = 1;
+        }
+        occ[grid.idx(3, 2, 4)] = 1;
+        occ[grid.idx(2, 2, 5)] = 2;
+        occ[grid.idx(7, 7, 8)] = 1;
+        occ[grid.idx(7, 7, 9)] = 2;
+        let blocked = arm_blocked(&occ, &grid);
+        for k in 0..6 {
+            assert!(blocked[grid.idx(2, 2, k)], "column voxel {k}");
+        }
+        assert!(blocked[grid.idx(3, 2, 4)], "the overhang");
+        assert!(!blocked[grid.idx(7, 7, 8)] && !blocked[grid.idx(7, 7, 9)], "the blob");
+        assert_eq!(blocked.iter().filter(|b| **b).count(), 7);
+    }
+}
