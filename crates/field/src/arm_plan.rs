@@ -24,7 +24,7 @@ use geom::ur10::{self, Joints};
 use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
-use crate::plan::{decimate, GradFn, PlanConfig, Pose, Status};
+use crate::plan::{decimate, GradFn, PlanConfig, Pose, StallRule, Status, TaskStep};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -270,54 +270,19 @@ pub fn descend_arm(
     let mut joints = vec![q];
     let mut path = vec![pose_of(&posed)];
     let mut min_clearance = body_clearance(&posed, dist, arm);
-    let (mut gx_s, mut gr_s) = (Vector3::zeros(), Vector3::zeros());
-    let (mut vx, mut vr) = (Vector3::zeros(), Vector3::zeros());
-    let mut best = f64::INFINITY;
-    let mut best_at = 0usize;
+    let mut step = TaskStep::default();
+    let mut stall = StallRule::new(dse3(&posed.tcp.translation.vector, &posed.tcp.rotation));
     let mut status = Status::MaxIterations;
     let mut it = 0;
     while it < cfg.max_iters {
         let x = posed.tcp.translation.vector;
         let rot = posed.tcp.rotation;
-        if it == 0 {
-            best = dse3(&x, &rot);
-        }
         if reached(&x, &rot) {
             status = Status::Reached;
             break;
         }
         let (gx, gr) = grad(&[x.x, x.y, x.z], &rot);
-        let (gx, gr) = (Vector3::from(gx), Vector3::from(gr));
-        if it == 0 {
-            (gx_s, gr_s) = (gx, gr);
-        } else {
-            gx_s = gx_s * cfg.ema + gx * (1.0 - cfg.ema);
-            gr_s = gr_s * cfg.ema + gr * (1.0 - cfg.ema);
-        }
-        let to_goal = (x - xg).norm();
-        let shrink = if to_goal < 0.1 {
-            cfg.shrink_01
-        } else if to_goal < 0.2 {
-            cfg.shrink_02
-        } else {
-            1.0
-        };
-        vx = vx * cfg.momentum - gx_s * cfg.lr;
-        vr = if cfg.turn_within_m.is_some_and(|r| to_goal > r) {
-            Vector3::zeros()
-        } else {
-            vr * cfg.momentum - gr_s * cfg.rot_lr
-        };
-        let (mx, mr) = (
-            cfg.max_step * shrink,
-            cfg.max_rot_step_deg.to_radians() * shrink,
-        );
-        if vx.norm() > mx {
-            vx *= mx / vx.norm();
-        }
-        if vr.norm() > mr {
-            vr *= mr / vr.norm();
-        }
+        let (vx, vr) = step.next(cfg, gx, gr, (x - xg).norm());
         let twist = Vector6::new(vx.x, vx.y, vx.z, vr.x, vr.y, vr.z);
         let dq = dls(&posed.tcp_jacobian(), &twist, arm.damping);
         let dq = bounded_step(&posed, &q, dist, arm, dq);
@@ -329,11 +294,11 @@ pub fn descend_arm(
         path.push(pose_of(&posed));
         min_clearance = min_clearance.min(body_clearance(&posed, dist, arm));
         it += 1;
-        let d = dse3(&posed.tcp.translation.vector, &posed.tcp.rotation);
-        if d < best - cfg.stall_progress.min(best / 2.0) {
-            best = d;
-            best_at = it;
-        } else if it - best_at > cfg.stall_window {
+        if stall.stalled(
+            cfg,
+            dse3(&posed.tcp.translation.vector, &posed.tcp.rotation),
+            it,
+        ) {
             status = Status::Stall;
             break;
         }

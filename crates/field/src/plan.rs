@@ -122,22 +122,105 @@ fn wxyz(q: &UnitQuaternion<f64>) -> [f64; 4] {
 /// The potential's gradients at a pose: (∇_x φ, ∇_r φ).
 pub type GradFn<'a> = dyn Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a;
 
+/// The damped step at the TCP: the EMA of the gradient, momentum, the turn gate, and the
+/// clipped step that shrinks within 0.2 m and 0.1 m of x*; the same for the gripper planner
+/// and the whole-arm one.
+#[derive(Debug, Default)]
+pub(crate) struct TaskStep {
+    steps: usize,
+    gx_s: Vector3<f64>,
+    gr_s: Vector3<f64>,
+    vx: Vector3<f64>,
+    vr: Vector3<f64>,
+}
+
+impl TaskStep {
+    /// The next translation (m) and rotation vector (rad, world frame) for the gradients
+    /// (∇_x φ, ∇_r φ) at a pose `to_goal` metres from x*.
+    pub(crate) fn next(
+        &mut self,
+        cfg: &PlanConfig,
+        gx: [f64; 3],
+        gr: [f64; 3],
+        to_goal: f64,
+    ) -> (Vector3<f64>, Vector3<f64>) {
+        let (gx, gr) = (Vector3::from(gx), Vector3::from(gr));
+        if self.steps == 0 {
+            self.gx_s = gx;
+            self.gr_s = gr;
+        } else {
+            self.gx_s = self.gx_s * cfg.ema + gx * (1.0 - cfg.ema);
+            self.gr_s = self.gr_s * cfg.ema + gr * (1.0 - cfg.ema);
+        }
+        self.steps += 1;
+        let shrink = if to_goal < 0.1 {
+            cfg.shrink_01
+        } else if to_goal < 0.2 {
+            cfg.shrink_02
+        } else {
+            1.0
+        };
+        self.vx = self.vx * cfg.momentum - self.gx_s * cfg.lr;
+        self.vr = if cfg.turn_within_m.is_some_and(|r| to_goal > r) {
+            Vector3::zeros()
+        } else {
+            self.vr * cfg.momentum - self.gr_s * cfg.rot_lr
+        };
+        let (mx, mr) = (
+            cfg.max_step * shrink,
+            cfg.max_rot_step_deg.to_radians() * shrink,
+        );
+        if self.vx.norm() > mx {
+            self.vx *= mx / self.vx.norm();
+        }
+        if self.vr.norm() > mr {
+            self.vr *= mr / self.vr.norm();
+        }
+        (self.vx, self.vr)
+    }
+}
+
+/// The stall rule: the best d_SE3 so far improved by less than `stall_progress` (or half, once
+/// below twice that) over `stall_window` steps.
+pub(crate) struct StallRule {
+    best: f64,
+    best_at: usize,
+}
+
+impl StallRule {
+    pub(crate) fn new(at_start: f64) -> StallRule {
+        StallRule {
+            best: at_start,
+            best_at: 0,
+        }
+    }
+
+    /// Whether d_SE3 `d` after step `it` ends the descent as a stall.
+    pub(crate) fn stalled(&mut self, cfg: &PlanConfig, d: f64, it: usize) -> bool {
+        if d < self.best - cfg.stall_progress.min(self.best / 2.0) {
+            self.best = d;
+            self.best_at = it;
+            false
+        } else {
+            it - self.best_at > cfg.stall_window
+        }
+    }
+}
+
 /// Descends from `start` to `goal`; `grad(x, R)` returns (∇_x φ, ∇_r φ).
 pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> PlanResult {
     let xg = Vector3::from(goal.0);
     let qg = q_of(&goal.1);
     let mut x = Vector3::from(start.0);
     let mut q = q_of(&start.1);
-    let (mut gx_s, mut gr_s) = (Vector3::zeros(), Vector3::zeros());
-    let (mut vx, mut vr) = (Vector3::zeros(), Vector3::zeros());
+    let mut step = TaskStep::default();
     let mut path = vec![(start.0, wxyz(&q))];
     let dse3 =
         |x: &Vector3<f64>, q: &UnitQuaternion<f64>| (x - xg).norm() + cfg.c * q.angle_to(&qg);
     let reached = |x: &Vector3<f64>, q: &UnitQuaternion<f64>| {
         (x - xg).norm() < cfg.eps_pos && q.angle_to(&qg) < cfg.eps_rot_deg.to_radians()
     };
-    let mut best = dse3(&x, &q);
-    let mut best_at = 0usize;
+    let mut stall = StallRule::new(dse3(&x, &q));
     let mut status = Status::MaxIterations;
     let mut it = 0;
     while it < cfg.max_iters {
@@ -146,47 +229,12 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
             break;
         }
         let (gx, gr) = grad(&[x.x, x.y, x.z], &q);
-        let (gx, gr) = (Vector3::from(gx), Vector3::from(gr));
-        if it == 0 {
-            gx_s = gx;
-            gr_s = gr;
-        } else {
-            gx_s = gx_s * cfg.ema + gx * (1.0 - cfg.ema);
-            gr_s = gr_s * cfg.ema + gr * (1.0 - cfg.ema);
-        }
-        let dist = (x - xg).norm();
-        let shrink = if dist < 0.1 {
-            cfg.shrink_01
-        } else if dist < 0.2 {
-            cfg.shrink_02
-        } else {
-            1.0
-        };
-        vx = vx * cfg.momentum - gx_s * cfg.lr;
-        vr = if cfg.turn_within_m.is_some_and(|r| dist > r) {
-            Vector3::zeros()
-        } else {
-            vr * cfg.momentum - gr_s * cfg.rot_lr
-        };
-        let (mx, mr) = (
-            cfg.max_step * shrink,
-            cfg.max_rot_step_deg.to_radians() * shrink,
-        );
-        if vx.norm() > mx {
-            vx *= mx / vx.norm();
-        }
-        if vr.norm() > mr {
-            vr *= mr / vr.norm();
-        }
+        let (vx, vr) = step.next(cfg, gx, gr, (x - xg).norm());
         x += vx;
         q = UnitQuaternion::new_normalize(*(UnitQuaternion::from_scaled_axis(vr) * q).quaternion());
         path.push(([x.x, x.y, x.z], wxyz(&q)));
         it += 1;
-        let d = dse3(&x, &q);
-        if d < best - cfg.stall_progress.min(best / 2.0) {
-            best = d;
-            best_at = it;
-        } else if it - best_at > cfg.stall_window {
+        if stall.stalled(cfg, dse3(&x, &q), it) {
             status = Status::Stall;
             break;
         }
