@@ -54,13 +54,7 @@ impl TypedStage for Execute {
                 .with_context(|| format!("plan for unknown start {}", plan.start_id))?;
             // A planner's no-path is not a motion: nothing runs, and the trial is refused.
             let e = if let Some(why) = plan.plan.status.refusal() {
-                geom::execute::Executed {
-                    refused: Some(why.into()),
-                    joints: vec![],
-                    times: vec![],
-                    tcp: vec![],
-                    execution_time: 0.0,
-                }
+                geom::execute::Executed::refusal(why.into(), vec![])
             } else if let Some(arm) = &plan.arm {
                 // A whole-arm plan: its own joints, from its own start branch.
                 execute_joints(&scene, &arm.joints, &p.executor)

@@ -16,8 +16,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::common::load_scene;
 use crate::plan_npf::{
-    planner_config, planner_gradient, planner_head, reach_of, ArmTrace, PlanNpfParams, PlansJson,
-    StartPlan,
+    planner_config, planner_gradient, planner_head, reach_of, record_plan_times, ArmTrace,
+    PlanNpfParams, PlansJson, StartPlan,
 };
 use crate::train::load_model;
 
@@ -72,14 +72,7 @@ pub fn plan_one(
         Some(a) => StartPlan {
             start_id: s.id,
             blocked: s.blocked,
-            plan: PlanResult {
-                status: a.status,
-                iterations: a.iterations,
-                final_distance: a.final_distance,
-                final_angle_deg: a.final_angle_deg,
-                path: a.path,
-                waypoints: a.waypoints,
-            },
+            plan: a.plan,
             arm: Some(ArmTrace {
                 joints: a.joints,
                 branch_rank: a.branch_rank,
@@ -203,11 +196,7 @@ impl TypedStage for PlanArm {
                 (plan, t0.elapsed().as_secs_f64() * 1e3)
             })
             .collect();
-        let mut ms: Vec<f64> = results.iter().map(|r| r.1).collect();
-        ctx.metric("plan_ms", ms.clone());
-        ms.sort_by(f64::total_cmp);
-        let median = ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN);
-        ctx.metric("median_ms", median);
+        let median = record_plan_times(ctx, results.iter().map(|r| r.1).collect());
         for (r, t) in &results {
             let arm = r.arm.as_ref();
             tracing::info!(
@@ -273,7 +262,10 @@ mod tests {
             assert!(blocked[grid.idx(2, 2, k)], "column voxel {k}");
         }
         assert!(blocked[grid.idx(3, 2, 4)], "the overhang");
-        assert!(!blocked[grid.idx(7, 7, 8)] && !blocked[grid.idx(7, 7, 9)], "the blob");
+        assert!(
+            !blocked[grid.idx(7, 7, 8)] && !blocked[grid.idx(7, 7, 9)],
+            "the blob"
+        );
         assert_eq!(blocked.iter().filter(|b| **b).count(), 7);
     }
 }

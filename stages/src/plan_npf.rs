@@ -199,6 +199,16 @@ pub fn plan_one(
     )
 }
 
+/// Records per-query planning times (ms) in the node's metrics (`plan_ms`, `median_ms`: they
+/// depend on the machine, so they stay out of the artifact) and returns the median.
+pub fn record_plan_times(ctx: &mut StageCtx, mut ms: Vec<f64>) -> f64 {
+    ctx.metric("plan_ms", ms.clone());
+    ms.sort_by(f64::total_cmp);
+    let median = ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN);
+    ctx.metric("median_ms", median);
+    median
+}
+
 /// What a field's plans must reach: a position-only field cannot turn the gripper.
 pub fn reach_of(eval: &PsiEval) -> Reach {
     if eval.position_only {
@@ -249,11 +259,7 @@ impl TypedStage for PlanNpf {
                 )
             })
             .collect();
-        let mut ms: Vec<f64> = results.iter().map(|r| r.1).collect();
-        ctx.metric("plan_ms", ms.clone());
-        ms.sort_by(f64::total_cmp);
-        let median = ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN);
-        ctx.metric("median_ms", median);
+        let median = record_plan_times(ctx, results.iter().map(|r| r.1).collect());
         for (r, t) in &results {
             tracing::info!("start {} ({}): {:?} after {} iterations, {:.3} m / {:.1}° left, {} waypoints, {t:.2} ms", r.start_id, if r.blocked { "blocked" } else { "unblocked" }, r.plan.status, r.plan.iterations, r.plan.final_distance, r.plan.final_angle_deg, r.plan.waypoints.len());
         }

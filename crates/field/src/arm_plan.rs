@@ -24,7 +24,7 @@ use geom::ur10::{self, Joints};
 use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
-use crate::plan::{decimate, GradFn, PlanConfig, Pose, StallRule, Status, TaskStep};
+use crate::plan::{decimate, GradFn, PlanConfig, PlanResult, Pose, StallRule, Status, TaskStep};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -113,15 +113,9 @@ pub type DistanceFn<'a> = dyn Fn(&Point3<f64>) -> (f64, Vector3<f64>) + 'a;
 /// A whole-arm plan: the TCP's path and the joints that carry it.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ArmPlan {
-    pub status: Status,
-    /// Steps of every descent, those from the branches tried before included.
-    pub iterations: usize,
-    pub final_distance: f64,
-    pub final_angle_deg: f64,
-    /// The TCP at every joint state.
-    pub path: Vec<Pose>,
-    /// `path` decimated.
-    pub waypoints: Vec<Pose>,
+    /// The TCP's plan: `path` the TCP at every joint state; `iterations` the steps of every
+    /// descent, those of the branches tried before included.
+    pub plan: PlanResult,
     /// Every joint state, the start's branch first.
     pub joints: Vec<Joints>,
     /// Which start branch: its rank among the clear ones, nearest home first (0: the first
@@ -309,16 +303,18 @@ pub fn descend_arm(
         status = Status::Reached;
     }
     ArmPlan {
-        status,
-        iterations: it,
-        final_distance: (x - xg).norm(),
-        final_angle_deg: rot.angle_to(&qg).to_degrees(),
-        waypoints: decimate(
-            &path,
-            cfg.waypoint_tol,
-            cfg.waypoint_rot_tol_deg.to_radians(),
-        ),
-        path,
+        plan: PlanResult {
+            status,
+            iterations: it,
+            final_distance: (x - xg).norm(),
+            final_angle_deg: rot.angle_to(&qg).to_degrees(),
+            waypoints: decimate(
+                &path,
+                cfg.waypoint_tol,
+                cfg.waypoint_rot_tol_deg.to_radians(),
+            ),
+            path,
+        },
         joints,
         branch_rank: 0,
         branches_clear: 0,
@@ -411,17 +407,18 @@ pub fn plan_arm(
         let mut plan = descend_arm(scene, grad, dist, q0, goal, cfg, arm);
         plan.branch_rank = rank;
         plan.branches_clear = clear;
-        total_iterations += plan.iterations;
+        total_iterations += plan.plan.iterations;
         attempts.push(Attempt {
-            status: plan.status,
-            iterations: plan.iterations,
-            final_distance: plan.final_distance,
-            final_angle_deg: plan.final_angle_deg,
+            status: plan.plan.status,
+            iterations: plan.plan.iterations,
+            final_distance: plan.plan.final_distance,
+            final_angle_deg: plan.plan.final_angle_deg,
             min_clearance_m: plan.min_clearance_m,
         });
         // Reached, and clear all the way by the plan-time geometry.
-        let done = plan.status == Status::Reached && plan.min_clearance_m >= 0.0;
-        let score = |p: &ArmPlan| p.final_distance + cfg.c * p.final_angle_deg.to_radians();
+        let done = plan.plan.status == Status::Reached && plan.min_clearance_m >= 0.0;
+        let score =
+            |p: &ArmPlan| p.plan.final_distance + cfg.c * p.plan.final_angle_deg.to_radians();
         if best
             .as_ref()
             .is_none_or(|b| done || score(&plan) < score(b))
@@ -433,9 +430,9 @@ pub fn plan_arm(
         }
     }
     let mut plan = best?;
-    plan.iterations = total_iterations;
+    plan.plan.iterations = total_iterations;
     plan.attempts = attempts;
-    let reached = plan.status == Status::Reached && plan.min_clearance_m >= 0.0;
+    let reached = plan.plan.status == Status::Reached && plan.min_clearance_m >= 0.0;
     if let (false, Some(rrt), Some(q0)) = (reached, &arm.fallback, branches.first()) {
         let free = |q: &Joints| body_clearance(&Posed::new(scene, q), dist, arm) >= arm.hard_m;
         let goals = solutions(scene, goal, q0);
@@ -452,19 +449,19 @@ pub fn plan_arm(
             let posed: Vec<Posed> = joints.iter().map(|q| Posed::new(scene, q)).collect();
             let path: Vec<Pose> = posed.iter().map(pose_of).collect();
             let end = &posed.last().expect("a path has its start").tcp;
-            plan.status = Status::Reached;
-            plan.final_distance = (end.translation.vector - xg).norm();
-            plan.final_angle_deg = end.rotation.angle_to(&qg).to_degrees();
+            plan.plan.status = Status::Reached;
+            plan.plan.final_distance = (end.translation.vector - xg).norm();
+            plan.plan.final_angle_deg = end.rotation.angle_to(&qg).to_degrees();
             plan.min_clearance_m = posed
                 .iter()
                 .map(|p| body_clearance(p, dist, arm))
                 .fold(f64::INFINITY, f64::min);
-            plan.waypoints = decimate(
+            plan.plan.waypoints = decimate(
                 &path,
                 cfg.waypoint_tol,
                 cfg.waypoint_rot_tol_deg.to_radians(),
             );
-            plan.path = path;
+            plan.plan.path = path;
             plan.joints = joints;
             plan.branch_rank = 0;
         }

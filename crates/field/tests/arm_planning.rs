@@ -63,14 +63,14 @@ fn in_free_space_the_arm_reaches_and_every_joint_state_carries_the_tcp_of_its_pa
     let plan =
         plan_arm(&scene, &bowl(goal), &free, &start, &goal, &cfg, &arm, 0).expect("reachable");
     assert_eq!(
-        plan.status,
+        plan.plan.status,
         Status::Reached,
         "{} m, {}° left",
-        plan.final_distance,
-        plan.final_angle_deg
+        plan.plan.final_distance,
+        plan.plan.final_angle_deg
     );
-    assert_eq!(plan.joints.len(), plan.path.len());
-    for (q, p) in plan.joints.iter().zip(&plan.path) {
+    assert_eq!(plan.joints.len(), plan.plan.path.len());
+    for (q, p) in plan.joints.iter().zip(&plan.plan.path) {
         let t = geom::arm::tcp_of(&scene, q);
         assert!((t.translation.vector - Vector3::from(p.0)).norm() < 1e-9);
     }

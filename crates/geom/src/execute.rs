@@ -46,6 +46,19 @@ pub struct Executed {
     pub execution_time: f64,
 }
 
+impl Executed {
+    /// A refused execution: why, and the joint states reached before it.
+    pub fn refusal(why: String, joints: Vec<Joints>) -> Executed {
+        Executed {
+            refused: Some(why),
+            joints,
+            times: vec![],
+            tcp: vec![],
+            execution_time: 0.0,
+        }
+    }
+}
+
 fn pose(p: &([f64; 3], [f64; 4])) -> Isometry3<f64> {
     Isometry3::from_parts(
         Translation3::new(p.0[0], p.0[1], p.0[2]),
@@ -90,13 +103,7 @@ pub fn execute(
 ) -> Executed {
     let poses = interpolate(waypoints, cfg.max_step, cfg.max_rot_step_deg.to_radians());
     let mut joints = vec![*q0];
-    let refuse = |why: String, joints: Vec<Joints>| Executed {
-        refused: Some(why),
-        joints,
-        times: vec![],
-        tcp: vec![],
-        execution_time: 0.0,
-    };
+    let refuse = Executed::refusal;
     for (i, p) in poses.iter().enumerate().skip(1) {
         let prev = *joints.last().expect("seeded");
         let Some(q) = ur10::ik_nearest(&flange_in_base(scene, p), &prev) else {
@@ -133,13 +140,7 @@ pub const JOINT_STATE_STEP: f64 = 0.01;
 /// recorded states; refused at a joint beyond its limit or a segment whose joint change
 /// exceeds the jump threshold (a plan that switches branch).
 pub fn execute_joints(scene: &Scene, path: &[Joints], cfg: &ExecConfig) -> Executed {
-    let refuse = |why: String, joints: Vec<Joints>| Executed {
-        refused: Some(why),
-        joints,
-        times: vec![],
-        tcp: vec![],
-        execution_time: 0.0,
-    };
+    let refuse = Executed::refusal;
     let Some(first) = path.first() else {
         return refuse("the plan has no joint states".into(), vec![]);
     };
