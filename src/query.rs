@@ -17,7 +17,8 @@ use serde_json::json;
 
 #[derive(Args)]
 pub struct PlanArgs {
-    /// A plan_npf or plan_rrt node (plans as it does: its params, model or geometry, grasp), or
+    /// A plan_npf, plan_arm or plan_rrt node (plans as it does: its params, model or geometry,
+    /// grasp), or
     /// a train or distill node (the default planner, to the grasp the model was trained for).
     pub node: String,
     /// The start pose: X Y Z (m, world) QW QX QY QZ (normalised).
@@ -116,7 +117,7 @@ fn model_goal(model: &field::model::Model) -> ([f64; 3], [f64; 4]) {
 
 pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
     let start = start_pose(&a.start)?;
-    let (method, result) = with_query(&a.common, &a.store, registry, &a.node, |q| {
+    let (method, result, arm) = with_query(&a.common, &a.store, registry, &a.node, |q| {
         for w in start_warnings(q, &start)? {
             eprintln!("warning: {w}");
         }
@@ -131,7 +132,29 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 let eval = PsiEval::new(&model);
                 let goal = (grasp.position, grasp.quat_wxyz);
                 let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &p, &start, &goal);
-                Ok((p.method, r))
+                Ok((p.method, r, None))
+            }
+            "plan_arm" => {
+                let p: stages::plan_arm::PlanArmParams = serde_json::from_value(params.clone())?;
+                let model_in = q.input("model")?;
+                let model = stages::train::load_model(&model_in.files)?;
+                let grasp = stages::grasp::read_grasp(&q.input("grasp")?.files)?;
+                let (scene, _) = stages::scene::scene_from(&q.input("scene")?.files)?;
+                let sdf = stages::plan_arm::hull_distance(&q.input("hull")?.files)?;
+                let head =
+                    stages::plan_npf::planner_head(&model_in.files, &p.field)?.map(|h| h.eval());
+                let eval = PsiEval::new(&model);
+                let goal = (grasp.position, grasp.quat_wxyz);
+                let r = stages::plan_arm::plan_one(
+                    &scene,
+                    &eval,
+                    head.as_ref(),
+                    &p,
+                    &sdf,
+                    &start,
+                    &goal,
+                );
+                Ok((p.field.method, r.plan, r.arm))
             }
             "train" | "distill" => {
                 let this = q.this()?;
@@ -141,7 +164,7 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 let eval = PsiEval::new(&model);
                 let goal = model_goal(&model);
                 let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &p, &start, &goal);
-                Ok((format!("descent on {}", q.name()), r))
+                Ok((format!("descent on {}", q.name()), r, None))
             }
             "plan_rrt" => {
                 let p: stages::rrt::PlanRrtParams = serde_json::from_value(params.clone())?;
@@ -149,15 +172,22 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 let grasp = stages::grasp::read_grasp(&q.input("grasp")?.files)?;
                 let checker = geom::rrt::Checker::new(&pts, p.rrt.margin, p.rrt.floor);
                 let r = stages::rrt::plan_one(&checker, &start, &grasp, &p.rrt, p.seed);
-                Ok((p.method, r))
+                Ok((p.method, r, None))
             }
             other => bail!(
-                "`{}` is a `{other}` node: `npf plan` takes plan_npf, plan_rrt, train or distill nodes",
+                "`{}` is a `{other}` node: `npf plan` takes plan_npf, plan_arm, plan_rrt, train or distill nodes",
                 q.name()
             ),
         }
     })?;
-    print_plan(&a.node, &method, &start, &result, a.common.json);
+    print_plan(
+        &a.node,
+        &method,
+        &start,
+        &result,
+        arm.as_ref(),
+        a.common.json,
+    );
     // No plan is no success: a script that asks must be able to tell.
     Ok(if result.status == field::plan::Status::Reached {
         0
@@ -210,14 +240,24 @@ fn start_warnings(q: &Query, start: &Start) -> Result<Vec<String>> {
     Ok(out)
 }
 
-fn print_plan(node: &str, method: &str, start: &Start, r: &PlanResult, json: bool) {
+fn print_plan(
+    node: &str,
+    method: &str,
+    start: &Start,
+    r: &PlanResult,
+    arm: Option<&stages::plan_npf::ArmTrace>,
+    json: bool,
+) {
     if json {
-        let v = json!({
+        let mut v = json!({
             "node": node,
             "method": method,
             "start": {"position": start.position, "quat_wxyz": start.quat_wxyz},
             "plan": r,
         });
+        if let Some(arm) = arm {
+            v["plan"]["arm"] = json!(arm);
+        }
         println!("{v}");
         return;
     }
@@ -232,6 +272,20 @@ fn print_plan(node: &str, method: &str, start: &Start, r: &PlanResult, json: boo
     );
     if let Some(why) = r.status.refusal() {
         println!("  {why}");
+    }
+    if let Some(arm) = arm {
+        println!(
+            "  whole arm: {} joint states, start branch rank {} of {} clear at both ends, body clearance ≥ {:.3} m by the hull{}",
+            arm.joints.len(),
+            arm.branch_rank,
+            arm.branches_clear,
+            arm.min_clearance_m,
+            match &arm.fallback {
+                Some(f) if f.found => " (the joint-space fallback's path)",
+                Some(_) => " (the joint-space fallback found none)",
+                None => "",
+            }
+        );
     }
     for (p, q) in &r.waypoints {
         println!(

@@ -14,6 +14,7 @@ fn project() -> &'static Path {
     DIR.get_or_init(|| {
         let dir = common::copy_project("queries");
         npf_ok(&dir, &["run", "ci", "--only", "plan_npf", "--no-report"]);
+        npf_ok(&dir, &["run", "ci", "--only", "plan_arm", "--no-report"]);
         dir
     })
 }
@@ -81,6 +82,36 @@ fn npf_plan_from_a_pipeline_start_reproduces_the_pipelines_plan() {
         assert_eq!(
             q["plan"]["path"], want["path"],
             "start {i}: the same descent"
+        );
+    }
+}
+
+#[test]
+fn npf_plan_on_a_whole_arm_node_reproduces_its_plan_joints_included() {
+    let dir = project();
+    let node = "plan_arm_nav[scene=ci,variant=clean]";
+    let starts = read_json(&output_path(dir, "starts[scene=ci]", "starts.json"));
+    let plans = read_json(&output_path(dir, node, "plans.json"));
+    for (i, s) in starts.as_array().unwrap().iter().enumerate() {
+        let pose: Vec<String> = s["position"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .chain(s["quat_wxyz"].as_array().unwrap())
+            .map(|v| v.to_string())
+            .collect();
+        let mut args = vec!["plan", node, "--json", "--start"];
+        args.extend(pose.iter().map(String::as_str));
+        let q: serde_json::Value = serde_json::from_slice(&npf(dir, &args).stdout).unwrap();
+        let want = &plans["plans"][i];
+        assert_eq!(q["plan"]["path"], want["path"], "start {i}");
+        assert_eq!(
+            q["plan"]["arm"]["joints"], want["arm"]["joints"],
+            "start {i}"
+        );
+        assert!(
+            !want["arm"]["joints"].as_array().unwrap().is_empty(),
+            "start {i}"
         );
     }
 }

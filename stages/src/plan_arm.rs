@@ -66,7 +66,7 @@ pub fn plan_one(
         goal,
         &cfg,
         &p.arm,
-        s.id as u64,
+        pose_seed(s),
     );
     match plan {
         Some(a) => StartPlan {
@@ -108,6 +108,17 @@ pub fn plan_one(
             }
         }
     }
+}
+
+/// The fallback's seed: from the start pose's bits, so that a query from the same pose
+/// (`npf plan`) searches as the pipeline did.
+fn pose_seed(s: &geom::grasp::Start) -> u64 {
+    s.position
+        .iter()
+        .chain(&s.quat_wxyz)
+        .fold(0x9E37_79B9_7F4A_7C15u64, |h, v| {
+            (h ^ v.to_bits()).wrapping_mul(0x0000_0100_0000_01B3)
+        })
 }
 
 /// The plan-time geometry of a hull input: the signed distance to its blocked voxels
@@ -167,7 +178,7 @@ pub fn arm_blocked(occ: &[u8], grid: &geom::voxel::Grid) -> Vec<bool> {
 impl TypedStage for PlanArm {
     type Params = PlanArmParams;
     const NAME: &'static str = "plan_arm";
-    const VERSION: u32 = 9;
+    const VERSION: u32 = 10;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp", "scene", "hull"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
