@@ -456,14 +456,22 @@ fn cell(ours: String, paper: Option<String>) -> String {
     }
 }
 
-const METHOD_NAMES: [(&str, &str); 5] = [
+const METHOD_NAMES: [(&str, &str); 7] = [
     ("rrt_recon", "Recon. + RRT*"),
     ("rrt_gt", "GT geometry + RRT*"),
     ("npf_img", "NPF SE(3), image only"),
     ("npf_nav", "NPF SE(3) + nav. function"),
     (
         "npf_arm",
-        "NPF SE(3) + nav. function, whole arm (beyond the paper)",
+        "NPF + nav. function, whole arm (beyond the paper)",
+    ),
+    (
+        "rrt_arm_recon",
+        "Recon. + joint RRT-Connect, whole arm (beyond)",
+    ),
+    (
+        "rrt_arm_gt",
+        "GT geometry + joint RRT-Connect, whole arm (beyond)",
     ),
 ];
 fn method_name(m: &str) -> &str {

@@ -19,6 +19,7 @@ pub mod preview;
 pub mod recon;
 pub mod render;
 pub mod rrt;
+pub mod rrt_arm;
 pub mod scene;
 pub mod starts;
 pub mod train;
@@ -44,6 +45,7 @@ pub fn registry() -> flow::Registry {
         .add(fidelity::Fidelity)
         .add(rrt::GtGeometry)
         .add(rrt::PlanRrt)
+        .add(rrt_arm::PlanRrtArm)
         .add(recon::Recon);
     r
 }

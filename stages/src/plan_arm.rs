@@ -112,7 +112,7 @@ pub fn plan_one(
 
 /// The fallback's seed: from the start pose's bits, so that a query from the same pose
 /// (`npf plan`) searches as the pipeline did.
-fn pose_seed(s: &geom::grasp::Start) -> u64 {
+pub fn pose_seed(s: &geom::grasp::Start) -> u64 {
     s.position
         .iter()
         .chain(&s.quat_wxyz)

@@ -324,9 +324,49 @@ pub fn descend_arm(
     }
 }
 
+/// A reached plan of a joint path that ends at the goal (a sampling planner's): the TCP at
+/// each state, decimated waypoints, the body's clearance along it.
+pub fn plan_of_joints(
+    scene: &Scene,
+    dist: &DistanceFn,
+    joints: Vec<Joints>,
+    goal: &Pose,
+    cfg: &PlanConfig,
+    arm: &ArmConfig,
+) -> ArmPlan {
+    let xg = Vector3::from(goal.0);
+    let qg = crate::plan::q_of(&goal.1);
+    let posed: Vec<Posed> = joints.iter().map(|q| Posed::new(scene, q)).collect();
+    let path: Vec<Pose> = posed.iter().map(pose_of).collect();
+    let end = &posed.last().expect("a path has its start").tcp;
+    ArmPlan {
+        plan: PlanResult {
+            status: Status::Reached,
+            iterations: 0,
+            final_distance: (end.translation.vector - xg).norm(),
+            final_angle_deg: end.rotation.angle_to(&qg).to_degrees(),
+            waypoints: decimate(
+                &path,
+                cfg.waypoint_tol,
+                cfg.waypoint_rot_tol_deg.to_radians(),
+            ),
+            path,
+        },
+        min_clearance_m: posed
+            .iter()
+            .map(|p| body_clearance(p, dist, arm))
+            .fold(f64::INFINITY, f64::min),
+        joints,
+        branch_rank: 0,
+        branches_clear: 0,
+        attempts: vec![],
+        fallback: None,
+    }
+}
+
 /// The IK solutions of a TCP pose within the joint limits (less [`LIMIT_MARGIN`]), each
 /// unwrapped nearest `seed`.
-fn solutions(scene: &Scene, pose: &Pose, seed: &Joints) -> Vec<Joints> {
+pub fn solutions(scene: &Scene, pose: &Pose, seed: &Joints) -> Vec<Joints> {
     let tcp = nalgebra::Isometry3::from_parts(
         nalgebra::Translation3::from(Vector3::from(pose.0)),
         crate::plan::q_of(&pose.1),
@@ -444,25 +484,13 @@ pub fn plan_arm(
             checks: r.checks,
         });
         if let Some(joints) = r.path {
-            let xg = Vector3::from(goal.0);
-            let qg = crate::plan::q_of(&goal.1);
-            let posed: Vec<Posed> = joints.iter().map(|q| Posed::new(scene, q)).collect();
-            let path: Vec<Pose> = posed.iter().map(pose_of).collect();
-            let end = &posed.last().expect("a path has its start").tcp;
-            plan.plan.status = Status::Reached;
-            plan.plan.final_distance = (end.translation.vector - xg).norm();
-            plan.plan.final_angle_deg = end.rotation.angle_to(&qg).to_degrees();
-            plan.min_clearance_m = posed
-                .iter()
-                .map(|p| body_clearance(p, dist, arm))
-                .fold(f64::INFINITY, f64::min);
-            plan.plan.waypoints = decimate(
-                &path,
-                cfg.waypoint_tol,
-                cfg.waypoint_rot_tol_deg.to_radians(),
-            );
-            plan.plan.path = path;
-            plan.joints = joints;
+            let found = plan_of_joints(scene, dist, joints, goal, cfg, arm);
+            plan.plan = PlanResult {
+                iterations: plan.plan.iterations,
+                ..found.plan
+            };
+            plan.joints = found.joints;
+            plan.min_clearance_m = found.min_clearance_m;
             plan.branch_rank = 0;
         }
     }

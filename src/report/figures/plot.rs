@@ -96,6 +96,8 @@ pub fn method_rgb(m: &str) -> [u8; 3] {
     match m {
         "npf_nav" => [30, 150, 60],
         "npf_arm" => [0, 150, 160],
+        "rrt_arm_recon" => [100, 140, 240],
+        "rrt_arm_gt" => [200, 110, 220],
         "npf_img" => [240, 140, 20],
         "rrt_recon" => [40, 90, 220],
         "rrt_gt" => [150, 60, 180],

@@ -1,0 +1,166 @@
+//! plan_rrt_arm: the whole-arm baseline (beyond the paper, whose RRT* plans the TCP alone):
+//! RRT-Connect in the UR10's joint space (`geom::rrt_joint`) with every link and the gripper
+//! checked against a point set's surface samples (ground truth's or the reconstruction's, as
+//! plan_rrt's) and the table, from the start branch the whole-arm planner would take (by the
+//! same rule, on this geometry) to every clear IK solution of the grasp. `plans.json` as
+//! plan_arm's; `no-path` when the budget runs out.
+
+use anyhow::{bail, Result};
+use field::arm_plan::{plan_of_joints, solutions, start_branches, ArmConfig, Fallback};
+use field::plan::{PlanConfig, PlanResult, Status};
+use flow::{file, Output, StageCtx, TypedStage};
+use geom::arm_body::Posed;
+use geom::rrt::Checker;
+use geom::rrt_joint::{rrt_connect, JointRrtConfig};
+use nalgebra::{Point3, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::common::load_scene;
+use crate::plan_arm::pose_seed;
+use crate::plan_npf::{record_plan_times, ArmTrace, PlansJson, StartPlan};
+use crate::rrt::read_surface_points;
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanRrtArmParams {
+    pub rrt: JointRrtConfig,
+    /// The body points, the clearance they keep (`hard_m`) and the start-branch rule: the
+    /// whole-arm planner's (its descent settings are not used).
+    pub arm: ArmConfig,
+    pub seed: u64,
+    pub method: String,
+}
+
+impl Default for PlanRrtArmParams {
+    fn default() -> Self {
+        PlanRrtArmParams {
+            rrt: JointRrtConfig::default(),
+            arm: ArmConfig::default(),
+            seed: 0,
+            method: "rrt_arm".into(),
+        }
+    }
+}
+
+pub struct PlanRrtArm;
+
+/// One query: RRT-Connect from the first start branch to the grasp's clear solutions, on the
+/// surface samples of `checker` (distances to the nearest sample) and the table.
+pub fn plan_one(
+    scene: &geom::scene::Scene,
+    checker: &Checker,
+    p: &PlanRrtArmParams,
+    s: &geom::grasp::Start,
+    goal: &([f64; 3], [f64; 4]),
+) -> StartPlan {
+    let dist = |x: &Point3<f64>| (checker.clearance(x), Vector3::zeros());
+    let start = (s.position, s.quat_wxyz);
+    let (branches, clear) = start_branches(scene, &dist, &start, goal, &p.arm);
+    let free = |q: &geom::ur10::Joints| {
+        field::arm_plan::body_clearance(&Posed::new(scene, q), &dist, &p.arm) >= p.arm.hard_m
+    };
+    let search = branches.first().map(|q0| {
+        let goals = solutions(scene, goal, q0);
+        (
+            q0,
+            rrt_connect(&free, q0, &goals, &p.rrt, p.seed ^ pose_seed(s)),
+        )
+    });
+    let fallback = search.as_ref().map(|(_, r)| Fallback {
+        found: r.path.is_some(),
+        iterations: r.iterations,
+        nodes: r.nodes,
+        checks: r.checks,
+    });
+    let cfg = PlanConfig::default();
+    match search.and_then(|(_, r)| r.path) {
+        Some(joints) => {
+            let a = plan_of_joints(scene, &dist, joints, goal, &cfg, &p.arm);
+            StartPlan {
+                start_id: s.id,
+                blocked: s.blocked,
+                plan: PlanResult {
+                    iterations: fallback.as_ref().map_or(0, |f| f.iterations),
+                    ..a.plan
+                },
+                arm: Some(ArmTrace {
+                    joints: a.joints,
+                    branch_rank: 0,
+                    branches_clear: clear,
+                    min_clearance_m: a.min_clearance_m,
+                    attempts: vec![],
+                    fallback,
+                }),
+            }
+        }
+        None => StartPlan {
+            start_id: s.id,
+            blocked: s.blocked,
+            plan: PlanResult {
+                status: Status::NoPath,
+                iterations: fallback.as_ref().map_or(0, |f| f.iterations),
+                final_distance: (Vector3::from(start.0) - Vector3::from(goal.0)).norm(),
+                final_angle_deg: geom::arm::quat_from_wxyz(start.1)
+                    .angle_to(&geom::arm::quat_from_wxyz(goal.1))
+                    .to_degrees(),
+                path: vec![start],
+                waypoints: vec![start],
+            },
+            arm: None,
+        },
+    }
+}
+
+impl TypedStage for PlanRrtArm {
+    type Params = PlanRrtArmParams;
+    const NAME: &'static str = "plan_rrt_arm";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp", "scene"];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
+
+    fn validate(&self, p: &PlanRrtArmParams) -> Result<()> {
+        p.rrt.validate()?;
+        p.arm.validate()
+    }
+
+    fn run(&self, p: &PlanRrtArmParams, ctx: &mut StageCtx) -> Result<()> {
+        let pts = read_surface_points(ctx.input("geometry")?)?;
+        if pts.is_empty() {
+            bail!(
+                "plan_rrt_arm: the geometry `{}` has no surface samples: planning on it would pass through everything",
+                ctx.input("geometry")?.node_name
+            );
+        }
+        let (scene, _) = load_scene(ctx)?;
+        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
+        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let goal = (grasp.position, grasp.quat_wxyz);
+        let checker = Checker::new(&pts, 0.0, f64::NEG_INFINITY);
+        let results: Vec<(StartPlan, f64)> = starts
+            .par_iter()
+            .map(|s| {
+                let t0 = std::time::Instant::now();
+                let plan = plan_one(&scene, &checker, p, s, &goal);
+                (plan, t0.elapsed().as_secs_f64() * 1e3)
+            })
+            .collect();
+        let median = record_plan_times(ctx, results.iter().map(|r| r.1).collect());
+        let found = results
+            .iter()
+            .filter(|r| r.0.plan.status == Status::Reached)
+            .count();
+        tracing::info!(
+            "plan_rrt_arm: {found}/{} found; median {median:.1} ms per query",
+            results.len()
+        );
+        crate::artifacts::write_plans(
+            ctx,
+            &PlansJson {
+                method: p.method.clone(),
+                reach: geom::audit::Reach::Pose,
+                plans: results.into_iter().map(|r| r.0).collect(),
+            },
+        )
+    }
+}
