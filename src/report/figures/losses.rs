@@ -87,10 +87,22 @@ impl Draw for Losses {
 /// in their bars instead).
 pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<Vec<Fig>> {
     let mut trains: Vec<(String, NodeIndex)> = Vec::new();
-    for ((s, m, _, row), nodes) in &c.nodes {
-        if s != scene || !m.starts_with("npf") {
+    // In the rows' order (the study's variants'), so that a training shared by several rows
+    // is named after the first.
+    for r in &c.rows {
+        if r.scene != scene || !r.method.starts_with("npf") {
             continue;
         }
+        let key = (
+            r.scene.clone(),
+            r.method.clone(),
+            r.protocol.clone(),
+            r.variant.clone(),
+        );
+        let Some(nodes) = c.nodes.get(&key) else {
+            continue;
+        };
+        let row = &r.variant;
         if let Some(t) = nodes.first().and_then(|n| res.upstream(*n, &["train"])) {
             if !trains.iter().any(|(_, n)| *n == t) {
                 trains.push((row.clone(), t));
