@@ -201,6 +201,9 @@ fn split(m: &MeanStd) -> (Option<f64>, Option<f64>) {
     (m.mean, m.std)
 }
 
+/// The stages that write `plans.json`: a row's planner is the nearest of them upstream.
+const PLANNER_STAGES: &[&str] = &["plan_npf", "plan_arm", "plan_rrt", "plan_rrt_arm"];
+
 /// The study's finished nodes, resolved once for the tables and the figures.
 fn open_results<'a>(ctx: &'a Ctx, store: &'a Store, study: &str) -> Result<Results<'a>> {
     let lock = flow::lock::LockFile::read(&ctx.lock_path)?;
@@ -255,7 +258,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
                 recons.insert(ctx.plan.node(r).name.clone(), fig);
             }
         }
-        if let Some(p) = res.upstream(t.node, &["plan_npf", "plan_rrt"]) {
+        if let Some(p) = res.upstream(t.node, PLANNER_STAGES) {
             // The planned paths' figures, so only on the rows that audit those paths.
             if let Some(f) = fidelity.get(&p).filter(|_| audit.protocol == "planning") {
                 let band: HashMap<usize, Option<Band>> =
@@ -274,7 +277,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
                         .extend(v.iter().filter_map(|x| x.as_f64()));
                 }
             }
-            if ctx.plan.node(p).stage == "plan_npf" {
+            if matches!(ctx.plan.node(p).stage.as_str(), "plan_npf" | "plan_arm") {
                 if let Some(tf) = res.get_opt(res.upstream(p, &["train"]))? {
                     let tr = stages::artifacts::read_train_report(&tf.files)?;
                     grad_q.insert(
@@ -369,10 +372,7 @@ fn fidelity_by_plan(
         if ctx.plan.node(t.node).stage != "fidelity" {
             continue;
         }
-        let (Some(p), Some(f)) = (
-            res.upstream(t.node, &["plan_npf", "plan_rrt"]),
-            res.get(t.node)?,
-        ) else {
+        let (Some(p), Some(f)) = (res.upstream(t.node, PLANNER_STAGES), res.get(t.node)?) else {
             continue;
         };
         out.insert(p, stages::artifacts::read_fidelity(&f.files)?);
