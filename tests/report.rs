@@ -68,7 +68,9 @@ fn the_ci_reports_figures_have_axes_keys_and_colour_bars_in_svg_and_png() {
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
     for r in &rows {
-        let on_d = r["method"].as_str().unwrap().starts_with("npf") && r["protocol"] == "planning";
+        // The two fields' plans have fidelity steps in `ci`; the whole-arm plans have none.
+        let on_d = ["npf_nav", "npf_img"].contains(&r["method"].as_str().unwrap())
+            && r["protocol"] == "planning";
         assert_eq!(
             r.get("on_d").is_some(),
             on_d,
