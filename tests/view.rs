@@ -1,6 +1,6 @@
 //! `npf view`'s recording against the artifacts it is drawn from, counted independently: one
 //! mesh per scene object, one camera (with its image and instance ids) per view, a point per
-//! occupied hull voxel and per blocked voxel on navfn's free boundary, and every executed trial's arm on the timeline up to its last state.
+//! occupied hull voxel and per blocked voxel on navfn's free boundary, and every executed trial's (and whole-arm plan's) arm on the timeline up to its last state.
 //! (The `.rrd` itself is read back with the Rerun SDK in CI: `scripts/check_rrd.py`.)
 
 mod common;
@@ -206,6 +206,35 @@ fn the_ci_recording_holds_what_its_artifacts_hold() {
             BTreeSet::from([0]),
             "{ex}: each trial starts at state 0"
         );
+    }
+
+    // Every whole-arm plan: its planned arm on the timeline, up to its last planned state.
+    let arm_plans: Vec<&str> = ["plan_arm", "plan_rrt_arm"]
+        .iter()
+        .flat_map(|st| nodes_of(&lines, st))
+        .collect();
+    assert!(!arm_plans.is_empty(), "the ci study plans the whole arm");
+    for node in arm_plans {
+        let plans = json(&output_path(&dir, node, "plans.json"));
+        let want: BTreeMap<String, usize> = plans["plans"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter_map(|p| {
+                let n = p["arm"]["joints"].as_array()?.len();
+                Some((format!("start_{}", p["start_id"]), n - 1))
+            })
+            .collect();
+        let mut got: BTreeMap<String, usize> = BTreeMap::new();
+        for l in lines
+            .iter()
+            .filter(|l| l.parts[2] == node && l.parts[3] == "arm")
+        {
+            let e = got.entry(l.parts[4].clone()).or_insert(0);
+            *e = (*e).max(l.step.expect("the planned arm is on the timeline"));
+        }
+        assert!(!want.is_empty(), "{node}: no plan with joints");
+        assert_eq!(got, want, "{node}: each plan's arm up to its last state");
     }
 }
 

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use anyhow::{Context, Result};
 use flow::results::Results;
 use geom::scene::{Body, Role, Scene};
+use geom::ur10::Joints;
 use geom::voxel::{boundary_voxels, Grid, Outside};
 use nalgebra::{Point3, UnitQuaternion};
 use petgraph::graph::NodeIndex;
@@ -97,7 +98,7 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
                 out.push(&["surface"], points(pts, SURFACE, 0.003));
             }
             "train" | "distill" => field_slices(&mut out, scene, files).with_context(what)?,
-            "plan_npf" | "plan_rrt" => {
+            "plan_npf" | "plan_rrt" | "plan_arm" | "plan_rrt_arm" => {
                 let p = stages::artifacts::read_plans(files)?;
                 let strips = p
                     .plans
@@ -105,6 +106,13 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
                     .map(|s| s.plan.path.iter().map(|q| q.0).collect());
                 let labels = p.plans.iter().map(|s| start_label(s.start_id, s.blocked));
                 out.push(&["paths"], lines(strips, labels, &p.method, 0.004));
+                // A whole-arm plan's arm, state by state (the timeline `step`).
+                for s in &p.plans {
+                    if let Some(arm) = s.arm.as_ref().filter(|a| !a.joints.is_empty()) {
+                        let name = format!("start_{}", s.start_id);
+                        arm_states(&mut out, scene, &name, &arm.joints, None);
+                    }
+                }
             }
             "execute" => executed(&mut out, scene, files)?,
             _ => {}
@@ -385,39 +393,50 @@ fn executed(out: &mut Out, scene: &Scene, files: &flow::InputFiles) -> Result<()
         .map(|t| t.executed.tcp.iter().map(|p| p.0).collect());
     let labels = run.iter().map(|t| start_label(t.start_id, t.blocked));
     out.push(&["tcp"], lines(strips, labels, &ex.method, 0.004));
-    let base = scene.robot_base();
     for t in run {
-        let e = &t.executed;
-        let n = e.joints.len();
-        let stride = n.div_ceil(ARM_STATES).max(1);
         let name = format!("start_{}", t.start_id);
-        for s in (0..n)
-            .step_by(stride)
-            .chain(((n - 1) % stride != 0).then_some(n - 1))
-        {
-            let q = &e.joints[s];
-            let mut chain: Vec<[f64; 3]> = geom::ur10::joint_origins(q)
-                .iter()
-                .map(|o| (base * Point3::from(*o)).coords.into())
-                .collect();
-            chain.push(geom::arm::tcp_of(scene, q).translation.vector.into());
-            let at = Instant {
-                step: s as i64,
-                secs: e.times.get(s).copied().unwrap_or(0.0),
-            };
-            out.push_at(
-                &["arm", &name],
-                Item::Strips {
-                    strips: vec![chain.into_iter().map(f32x3).collect()],
-                    labels: Vec::new(),
-                    colour: ARM,
-                    radius: 0.03,
-                },
-                Some(at),
-            );
-        }
+        arm_states(
+            out,
+            scene,
+            &name,
+            &t.executed.joints,
+            Some(&t.executed.times),
+        );
     }
     Ok(())
+}
+
+/// The arm at (at most [`ARM_STATES`] of) `joints`: the chain base → joint origins → TCP by
+/// forward kinematics, at its step (and time stamp, when timed).
+fn arm_states(out: &mut Out, scene: &Scene, name: &str, joints: &[Joints], times: Option<&[f64]>) {
+    let base = scene.robot_base();
+    let n = joints.len();
+    let stride = n.div_ceil(ARM_STATES).max(1);
+    for s in (0..n)
+        .step_by(stride)
+        .chain(((n - 1) % stride != 0).then_some(n - 1))
+    {
+        let q = &joints[s];
+        let mut chain: Vec<[f64; 3]> = geom::ur10::joint_origins(q)
+            .iter()
+            .map(|o| (base * Point3::from(*o)).coords.into())
+            .collect();
+        chain.push(geom::arm::tcp_of(scene, q).translation.vector.into());
+        let at = Instant {
+            step: s as i64,
+            secs: times.and_then(|t| t.get(s)).copied().unwrap_or(0.0),
+        };
+        out.push_at(
+            &["arm", name],
+            Item::Strips {
+                strips: vec![chain.into_iter().map(f32x3).collect()],
+                labels: Vec::new(),
+                colour: ARM,
+                radius: 0.03,
+            },
+            Some(at),
+        );
+    }
 }
 
 fn quat_xyzw(q: &UnitQuaternion<f64>) -> [f32; 4] {
