@@ -414,7 +414,7 @@ fn arm_states(out: &mut Out, scene: &Scene, name: &str, joints: &[Joints], times
     let stride = n.div_ceil(ARM_STATES).max(1);
     for s in (0..n)
         .step_by(stride)
-        .chain(((n - 1) % stride != 0).then_some(n - 1))
+        .chain((!(n - 1).is_multiple_of(stride)).then_some(n - 1))
     {
         let q = &joints[s];
         let mut chain: Vec<[f64; 3]> = geom::ur10::joint_origins(q)
