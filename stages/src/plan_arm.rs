@@ -178,7 +178,7 @@ pub fn arm_blocked(occ: &[u8], grid: &geom::voxel::Grid) -> Vec<bool> {
 impl TypedStage for PlanArm {
     type Params = PlanArmParams;
     const NAME: &'static str = "plan_arm";
-    const VERSION: u32 = 10;
+    const VERSION: u32 = 11;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp", "scene", "hull"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 

@@ -36,7 +36,11 @@ impl Default for PlanRrtArmParams {
     fn default() -> Self {
         PlanRrtArmParams {
             rrt: JointRrtConfig::default(),
-            arm: ArmConfig::default(),
+            // 1 cm off the samples: a surface sampled about 7 mm apart has gaps between them.
+            arm: ArmConfig {
+                hard_m: 0.01,
+                ..ArmConfig::default()
+            },
             seed: 0,
             method: "rrt_arm".into(),
         }
@@ -115,7 +119,7 @@ pub fn plan_one(
 impl TypedStage for PlanRrtArm {
     type Params = PlanRrtArmParams;
     const NAME: &'static str = "plan_rrt_arm";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp", "scene"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 

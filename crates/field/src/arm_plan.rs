@@ -11,7 +11,7 @@
 //! onto those half-spaces in joint space (cyclic projections), so the arm slides round an
 //! obstacle instead of entering it; a 6-joint arm has no null space for a 6-DoF pose, so the
 //! TCP gives way and the field brings it back. The table top (z = 0, the robot's mounting
-//! plane) bounds every point but the moving links' first, the shoulder.
+//! plane) bounds every point but those of the shoulder and its housing, which sit on the base.
 //!
 //! The start's IK branch is chosen against the same geometry: the branches clear at the start,
 //! nearest home first; when the first does not reach, the next is tried (up to `branches`),
@@ -56,7 +56,9 @@ impl Default for ArmConfig {
         ArmConfig {
             spacing_m: 0.04,
             margin_m: 0.05,
-            hard_m: 0.01,
+            // The visual hull holds the obstacles (carved with a pixel's dilation) and the
+            // capsules hold the links' meshes: touching the hull is no contact.
+            hard_m: 0.0,
             approach_m: 0.005,
             push: 0.5,
             damping: 0.02,
@@ -152,7 +154,7 @@ pub struct Attempt {
 }
 
 /// The smallest clearance of the body at `posed` (m), links and gripper against `dist` and
-/// every point but the shoulder's against the table top.
+/// (those held off it) the table top.
 pub fn body_clearance(posed: &Posed, dist: &DistanceFn, cfg: &ArmConfig) -> f64 {
     constraints(posed, dist, cfg)
         .map(|(d, _)| d)
@@ -160,19 +162,19 @@ pub fn body_clearance(posed: &Posed, dist: &DistanceFn, cfg: &ArmConfig) -> f64 
 }
 
 /// Each body point's clearances and their gradients in joint space: one against the obstacles,
-/// one against the table (all but the shoulder's first point, which sits on the base).
+/// one against the table top (those [`geom::arm_body::LinkCapsule::table`] holds off it).
 fn constraints<'a>(
     posed: &'a Posed,
     dist: &'a DistanceFn<'a>,
     cfg: &ArmConfig,
 ) -> impl Iterator<Item = (f64, Vector6<f64>)> + 'a {
     let points = posed.body_points(cfg.spacing_m);
-    points.into_iter().enumerate().flat_map(move |(k, b)| {
+    points.into_iter().flat_map(move |b| {
         let row = |n: &Vector3<f64>| Vector6::from_fn(|j, _| n.dot(&b.jac[j]));
         let (d, n) = dist(&b.p);
-        let obstacle = (d - b.radius, row(&n));
-        let table = (k > 0).then(|| (b.p.z - b.radius, row(&Vector3::z())));
-        std::iter::once(obstacle).chain(table)
+        // The shoulder and its housing sit on the base at a fixed height (`table` false).
+        let table = b.table.then(|| (b.p.z - b.radius, row(&Vector3::z())));
+        std::iter::once((d - b.radius, row(&n))).chain(table)
     })
 }
 

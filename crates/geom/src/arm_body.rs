@@ -1,17 +1,121 @@
-//! The UR10's body as a whole-arm planner sees it: points along each moving link's capsule and
-//! along the gripper (CHOMP's body points), each with its capsule's radius, and the Jacobians
-//! that say how they and the TCP move with the joints. Revolute joint j, with axis z_j through
-//! o_j, moves a point p it carries at z_j × (p − o_j); the TCP also turns at z_j.
+//! The UR10's body as a whole-arm planner sees it: points along capsules that hold the links'
+//! collision meshes and along the gripper (CHOMP's body points), each with its capsule's
+//! radius, and the Jacobians that say how they and the TCP move with the joints. Revolute joint
+//! j, with axis z_j through o_j, moves a point p it carries at z_j × (p − o_j); the TCP also
+//! turns at z_j.
 //!
-//! The capsules are the audit's ([`crate::audit::LINK_RADII`], [`crate::audit::GRIPPER_RADIUS`]):
-//! what the plan keeps clear is what the audit checks. The base link (base to shoulder) is left
-//! out: no joint moves it.
+//! The link capsules ([`LINK_CAPSULES`]) are fitted to `ur_description`'s URDF collision meshes
+//! (PyPI `example-robot-data`) by `scripts/fit_arm_capsules.py`: each lies in the DH frame that
+//! carries its link, and every mesh vertex is inside it. They are not the DH chain's segments:
+//! the upper arm runs 17 cm beside the DH axis (the shoulder offset), the forearm 5 cm. The
+//! gripper is the audit's capsule ([`crate::audit::GRIPPER_RADIUS`], flange to TCP).
 
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3};
 
-use crate::audit::{GRIPPER_RADIUS, LINK_RADII};
+use crate::audit::GRIPPER_RADIUS;
 use crate::scene::Scene;
 use crate::ur10::{self, Joints};
+
+/// A capsule of a link's collision mesh, in the DH frame that carries it.
+#[derive(Debug, Clone, Copy)]
+pub struct LinkCapsule {
+    /// 0 shoulder, 1 upper arm, 2 forearm, 3 wrist 1, 4 wrist 2, 5 wrist 3.
+    pub link: usize,
+    /// The DH frame k that carries it (it moves with joints 0..k).
+    pub frame: usize,
+    /// Its axis ends in that frame (m).
+    pub a: [f64; 3],
+    pub b: [f64; 3],
+    pub radius: f64,
+    /// Whether it is held off the table: not the shoulder's, nor the upper arm's housing round
+    /// the shoulder axis (both turn about their own axes on the base, at a fixed height).
+    pub table: bool,
+}
+
+/// The links' capsules, printed by `scripts/fit_arm_capsules.py`: the upper arm and the
+/// forearm as their tube and a housing round each joint, the other links one each.
+pub const LINK_CAPSULES: [LinkCapsule; 10] = [
+    LinkCapsule {
+        link: 0,
+        frame: 1,
+        a: [0.0000, -0.0890, 0.0053],
+        b: [0.0000, 0.0881, 0.0053],
+        radius: 0.113,
+        table: false,
+    },
+    LinkCapsule {
+        link: 1,
+        frame: 2,
+        a: [0.0000, 0.0000, 0.1162],
+        b: [0.0000, 0.0000, 0.2445],
+        radius: 0.105,
+        table: true,
+    },
+    LinkCapsule {
+        link: 1,
+        frame: 2,
+        a: [0.6120, 0.0000, 0.0859],
+        b: [0.6120, 0.0000, 0.2632],
+        radius: 0.119,
+        table: false,
+    },
+    LinkCapsule {
+        link: 1,
+        frame: 2,
+        a: [0.0904, 0.0000, 0.1755],
+        b: [0.5220, 0.0000, 0.1755],
+        radius: 0.078,
+        table: true,
+    },
+    LinkCapsule {
+        link: 2,
+        frame: 3,
+        a: [0.0000, 0.0000, -0.0089],
+        b: [0.0000, 0.0000, 0.1100],
+        radius: 0.099,
+        table: true,
+    },
+    LinkCapsule {
+        link: 2,
+        frame: 3,
+        a: [0.5723, 0.0000, -0.0200],
+        b: [0.5723, 0.0000, 0.1164],
+        radius: 0.099,
+        table: true,
+    },
+    LinkCapsule {
+        link: 2,
+        frame: 3,
+        a: [0.0919, -0.0000, 0.0482],
+        b: [0.4805, -0.0000, 0.0482],
+        radius: 0.046,
+        table: true,
+    },
+    LinkCapsule {
+        link: 3,
+        frame: 4,
+        a: [-0.0002, -0.0040, -0.0568],
+        b: [-0.0002, -0.0040, 0.0620],
+        radius: 0.070,
+        table: true,
+    },
+    LinkCapsule {
+        link: 4,
+        frame: 5,
+        a: [0.0000, 0.0037, -0.0573],
+        b: [0.0000, 0.0037, 0.0616],
+        radius: 0.070,
+        table: true,
+    },
+    LinkCapsule {
+        link: 5,
+        frame: 6,
+        a: [-0.0000, -0.0460, -0.0154],
+        b: [-0.0000, 0.0441, -0.0154],
+        radius: 0.050,
+        table: true,
+    },
+];
 
 /// One body point: where it is (world), its capsule's radius, which capsule (an index into
 /// [`crate::audit::LINK_NAMES`]) and ∂p/∂q_j for each joint (world).
@@ -19,12 +123,15 @@ use crate::ur10::{self, Joints};
 pub struct BodyPoint {
     pub link: usize,
     pub radius: f64,
+    /// Whether the point is held off the table ([`LinkCapsule::table`]).
+    pub table: bool,
     pub p: Point3<f64>,
     pub jac: [Vector3<f64>; 6],
 }
 
-/// The arm placed at `q`: its joint axes and origins (world) and its TCP.
+/// The arm placed at `q`: its DH frames, joint axes and origins (world) and its TCP.
 pub struct Posed {
+    frames: [Isometry3<f64>; 7],
     axes: [Vector3<f64>; 6],
     origins: [Point3<f64>; 7],
     pub tcp: Isometry3<f64>,
@@ -43,7 +150,13 @@ impl Posed {
         let tcp = base
             * ur10::to_iso(&frames[6])
             * Isometry3::translation(0.0, 0.0, scene.gripper.tcp_offset);
-        Posed { axes, origins, tcp }
+        let frames = std::array::from_fn(|k| base * ur10::to_iso(&frames[k]));
+        Posed {
+            frames,
+            axes,
+            origins,
+            tcp,
+        }
     }
 
     /// ∂p/∂q for a point carried by joints 0..`moved_by`.
@@ -72,28 +185,42 @@ impl Posed {
         j
     }
 
-    /// Points along links 1–5 (shoulder to flange) and the gripper (flange to TCP), at most
-    /// `spacing` apart along each capsule's axis, both ends included.
+    /// Points along each link capsule ([`LINK_CAPSULES`]) and the gripper's (flange to TCP),
+    /// at most `spacing` apart along each axis, both ends included; `link` is the link's
+    /// index (6: the gripper).
     pub fn body_points(&self, spacing: f64) -> Vec<BodyPoint> {
         let tcp = Point3::from(self.tcp.translation.vector);
         let mut out = Vec::new();
-        let segments = (1..6)
-            .map(|i| (i, self.origins[i], self.origins[i + 1], LINK_RADII[i]))
-            .chain(std::iter::once((6, self.origins[6], tcp, GRIPPER_RADIUS)));
-        for (link, a, b, radius) in segments {
+        // (link, the capsule's ends in the world, radius, the joints that move it: 0..moved_by,
+        // held off the table).
+        let segments = LINK_CAPSULES
+            .iter()
+            .map(|c| {
+                let f = &self.frames[c.frame];
+                let ends = (f * Point3::from(c.a), f * Point3::from(c.b));
+                (c.link, ends.0, ends.1, c.radius, c.frame, c.table)
+            })
+            .chain(std::iter::once((
+                6,
+                self.origins[6],
+                tcp,
+                GRIPPER_RADIUS,
+                6,
+                true,
+            )));
+        for (link, a, b, radius, moved_by, table) in segments {
             let len = (b - a).norm();
             if len <= 1e-9 {
                 continue;
             }
             // The slack keeps the count fixed as rounding moves a length by an ulp.
             let n = ((len / spacing - 1e-6).ceil() as usize).max(1);
-            // Link i's segment turns with joints 0..=i; the gripper with all six.
-            let moved_by = (link + 1).min(6);
             for k in 0..=n {
                 let p = a + (b - a) * (k as f64 / n as f64);
                 out.push(BodyPoint {
                     link,
                     radius,
+                    table,
                     p,
                     jac: self.point_jacobian(&p, moved_by),
                 });
