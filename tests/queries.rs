@@ -51,6 +51,20 @@ fn read_f32(p: &Path, ndim: usize) -> (Vec<usize>, Vec<f32>) {
     geom::io::decode_npy_f32(&std::fs::read(p).unwrap(), &p.display().to_string(), ndim).unwrap()
 }
 
+/// `npf plan NODE --json --start …` from a start of `starts.json`.
+fn plan_from(dir: &Path, node: &str, start: &serde_json::Value) -> std::process::Output {
+    let pose: Vec<String> = start["position"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .chain(start["quat_wxyz"].as_array().unwrap())
+        .map(|v| v.to_string())
+        .collect();
+    let mut args = vec!["plan", node, "--json", "--start"];
+    args.extend(pose.iter().map(String::as_str));
+    npf(dir, &args)
+}
+
 const PLAN_NODE: &str = "plan_npf_nav[scene=ci,variant=clean]";
 const MODEL_NODE: &str = "distill[scene=ci,variant=clean]";
 
@@ -60,16 +74,7 @@ fn npf_plan_from_a_pipeline_start_reproduces_the_pipelines_plan() {
     let starts = read_json(&output_path(dir, "starts[scene=ci]", "starts.json"));
     let plans = read_json(&output_path(dir, PLAN_NODE, "plans.json"));
     for (i, s) in starts.as_array().unwrap().iter().enumerate() {
-        let pose: Vec<String> = s["position"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .chain(s["quat_wxyz"].as_array().unwrap())
-            .map(|v| v.to_string())
-            .collect();
-        let mut args = vec!["plan", PLAN_NODE, "--json", "--start"];
-        args.extend(pose.iter().map(String::as_str));
-        let out = npf(dir, &args);
+        let out = plan_from(dir, PLAN_NODE, s);
         let q: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
         let want = &plans["plans"][i];
         assert_eq!(q["plan"]["status"], want["status"], "start {i}");
@@ -93,16 +98,7 @@ fn npf_plan_on_a_whole_arm_node_reproduces_its_plan_joints_included() {
     let starts = read_json(&output_path(dir, "starts[scene=ci]", "starts.json"));
     let plans = read_json(&output_path(dir, node, "plans.json"));
     for (i, s) in starts.as_array().unwrap().iter().enumerate() {
-        let pose: Vec<String> = s["position"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .chain(s["quat_wxyz"].as_array().unwrap())
-            .map(|v| v.to_string())
-            .collect();
-        let mut args = vec!["plan", node, "--json", "--start"];
-        args.extend(pose.iter().map(String::as_str));
-        let q: serde_json::Value = serde_json::from_slice(&npf(dir, &args).stdout).unwrap();
+        let q: serde_json::Value = serde_json::from_slice(&plan_from(dir, node, s).stdout).unwrap();
         let want = &plans["plans"][i];
         assert_eq!(q["plan"]["path"], want["path"], "start {i}");
         assert_eq!(
