@@ -1,6 +1,7 @@
 //! `npf bench plan`: per-query planning time of plan_npf (the demo's distilled field, with the
 //! demo node's planner params), of the whole-arm planner plan_arm (the same field, the demo
-//! node's params, the hull's signed distance) and of RRT* on the reconstructed and the ground-truth geometry, on `book`'s starts, one core. The
+//! node's params, the hull's signed distance), of its joint-space RRT-Connect baselines
+//! (plan_rrt_arm on the reconstruction and ground truth), and of RRT* on the reconstructed and the ground-truth geometry, on `book`'s starts, one core. The
 //! inputs come from the default store (run `npf run demo` first); RRT* also reports iterations
 //! per second and how far its path cost at the default budget is from its cost at 4× the budget,
 //! over the five seeds per start the studies plan with.
@@ -111,6 +112,29 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
             quantile(&mut ms, 0.9),
             "ms",
         ));
+        // The joint-space RRT-Connect baselines on the same starts, once each (as the stage).
+        for (case, step) in [
+            ("rrt_arm_recon", "plan_rrt_arm_recon[scene=book]"),
+            ("rrt_arm_gt", "plan_rrt_arm_gt[scene=book]"),
+        ] {
+            let n = node(step)?;
+            let p: stages::rrt_arm::PlanRrtArmParams =
+                serde_json::from_value(ctx.plan.node(n).params.clone())
+                    .with_context(|| format!("{step}: params"))?;
+            let pts = stages::rrt::read_surface_points(&files(
+                res.input(n, "geometry").context("geometry")?,
+            )?)?;
+            let checker = geom::rrt::Checker::new(&pts, 0.0, f64::NEG_INFINITY);
+            let mut ms = Vec::new();
+            for s in &starts {
+                let t0 = std::time::Instant::now();
+                let r = stages::rrt_arm::plan_one(&scene, &checker, &p, s, &goal);
+                std::hint::black_box(r);
+                ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
+            figs.push(Figure::new(case, "median_ms", quantile(&mut ms, 0.5), "ms"));
+            figs.push(Figure::new(case, "p90_ms", quantile(&mut ms, 0.9), "ms"));
+        }
         for (case, step) in [
             ("rrt_recon", "plan_rrt_recon[scene=book]"),
             ("rrt_gt", "plan_rrt_gt[scene=book]"),
