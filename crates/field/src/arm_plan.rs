@@ -156,7 +156,13 @@ pub struct Attempt {
 /// The smallest clearance of the body at `posed` (m), links and gripper against `dist` and
 /// (those held off it) the table top.
 pub fn body_clearance(posed: &Posed, dist: &DistanceFn, cfg: &ArmConfig) -> f64 {
-    constraints(posed, dist, cfg)
+    lowest(constraints(posed, dist, cfg))
+}
+
+/// The smallest of the clearances.
+fn lowest(bounds: impl IntoIterator<Item = (f64, Vector6<f64>)>) -> f64 {
+    bounds
+        .into_iter()
         .map(|(d, _)| d)
         .fold(f64::INFINITY, f64::min)
 }
@@ -181,12 +187,11 @@ fn constraints<'a>(
 /// How far inside its limit (rad) every joint stays.
 const LIMIT_MARGIN: f64 = 0.05;
 
-/// The joint step nearest `dq` under the body's bounds at `posed` (joints `q`) and the joint
-/// limits.
+/// The joint step nearest `dq` under the body's clearances at joints `q` (`bounds`, as
+/// [`constraints`] gives them) and the joint limits.
 fn bounded_step(
-    posed: &Posed,
+    bounds: &[(f64, Vector6<f64>)],
     q: &Joints,
-    dist: &DistanceFn,
     cfg: &ArmConfig,
     dq: Vector6<f64>,
 ) -> Vector6<f64> {
@@ -196,7 +201,9 @@ fn bounded_step(
         // q_j + dq_j ≤ limit and q_j + dq_j ≥ −limit, as a · dq ≥ b.
         [(-e, q[j] - limit), (e, -limit - q[j])]
     });
-    let rows: Vec<(Vector6<f64>, f64)> = constraints(posed, dist, cfg)
+    let rows: Vec<(Vector6<f64>, f64)> = bounds
+        .iter()
+        .copied()
         .filter(|(d, a)| *d < cfg.margin_m && a.norm_squared() > 1e-12)
         .map(|(d, a)| {
             let b = if d < cfg.hard_m {
@@ -265,7 +272,9 @@ pub fn descend_arm(
     let mut posed = Posed::new(scene, &q);
     let mut joints = vec![q];
     let mut path = vec![pose_of(&posed)];
-    let mut min_clearance = body_clearance(&posed, dist, arm);
+    // The body's clearances at the current pose: once a pose, for the step and the record.
+    let mut bounds: Vec<(f64, Vector6<f64>)> = constraints(&posed, dist, arm).collect();
+    let mut min_clearance = lowest(bounds.iter().copied());
     let mut step = TaskStep::default();
     let mut stall = StallRule::new(dse3(&posed.tcp.translation.vector, &posed.tcp.rotation));
     let mut status = Status::MaxIterations;
@@ -281,14 +290,15 @@ pub fn descend_arm(
         let (vx, vr) = step.next(cfg, gx, gr, (x - xg).norm());
         let twist = Vector6::new(vx.x, vx.y, vx.z, vr.x, vr.y, vr.z);
         let dq = dls(&posed.tcp_jacobian(), &twist, arm.damping);
-        let dq = bounded_step(&posed, &q, dist, arm, dq);
+        let dq = bounded_step(&bounds, &q, arm, dq);
         for j in 0..6 {
             q[j] += dq[j];
         }
         posed = Posed::new(scene, &q);
         joints.push(q);
         path.push(pose_of(&posed));
-        min_clearance = min_clearance.min(body_clearance(&posed, dist, arm));
+        bounds = constraints(&posed, dist, arm).collect();
+        min_clearance = min_clearance.min(lowest(bounds.iter().copied()));
         it += 1;
         if stall.stalled(
             cfg,
