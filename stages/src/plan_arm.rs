@@ -84,29 +84,12 @@ pub fn plan_one(
         },
         // No IK solution within the limits at the start: nothing to plan from (a path of the
         // start alone, as a sampling planner's no-path).
-        None => {
-            let at = (s.position, s.quat_wxyz);
-            let to_goal = (0..3)
-                .map(|j| (at.0[j] - goal.0[j]).powi(2))
-                .sum::<f64>()
-                .sqrt();
-            let angle = geom::arm::quat_from_wxyz(at.1)
-                .angle_to(&geom::arm::quat_from_wxyz(goal.1))
-                .to_degrees();
-            StartPlan {
-                start_id: s.id,
-                blocked: s.blocked,
-                plan: PlanResult {
-                    status: Status::NoPath,
-                    iterations: 0,
-                    final_distance: to_goal,
-                    final_angle_deg: angle,
-                    path: vec![at],
-                    waypoints: vec![at],
-                },
-                arm: None,
-            }
-        }
+        None => StartPlan {
+            start_id: s.id,
+            blocked: s.blocked,
+            plan: PlanResult::no_path(&(s.position, s.quat_wxyz), goal, 0),
+            arm: None,
+        },
     }
 }
 

@@ -101,16 +101,7 @@ pub fn plan_one(
         None => StartPlan {
             start_id: s.id,
             blocked: s.blocked,
-            plan: PlanResult {
-                status: Status::NoPath,
-                iterations: fallback.as_ref().map_or(0, |f| f.iterations),
-                final_distance: (Vector3::from(start.0) - Vector3::from(goal.0)).norm(),
-                final_angle_deg: geom::arm::quat_from_wxyz(start.1)
-                    .angle_to(&geom::arm::quat_from_wxyz(goal.1))
-                    .to_degrees(),
-                path: vec![start],
-                waypoints: vec![start],
-            },
+            plan: PlanResult::no_path(&start, goal, fallback.as_ref().map_or(0, |f| f.iterations)),
             arm: None,
         },
     }

@@ -112,6 +112,20 @@ pub struct PlanResult {
     pub waypoints: Vec<Pose>,
 }
 
+impl PlanResult {
+    /// No path from `start` after `iterations`: a path of the start alone, its errors to `goal`.
+    pub fn no_path(start: &Pose, goal: &Pose, iterations: usize) -> PlanResult {
+        PlanResult {
+            status: Status::NoPath,
+            iterations,
+            final_distance: (Vector3::from(start.0) - Vector3::from(goal.0)).norm(),
+            final_angle_deg: q_of(&start.1).angle_to(&q_of(&goal.1)).to_degrees(),
+            path: vec![*start],
+            waypoints: vec![*start],
+        }
+    }
+}
+
 pub(crate) fn q_of(p: &[f64; 4]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(Quaternion::new(p[0], p[1], p[2], p[3]))
 }
