@@ -43,6 +43,14 @@ pub struct ReportArgs {
 pub struct ReportHook;
 
 impl flow::cli::Hooks for ReportHook {
+    /// Beside the study's report; a run of several studies, in `reports/` under their names.
+    fn timings_dir(&self, ctx: &Ctx, studies: &[String]) -> std::path::PathBuf {
+        let reports = ctx.spec.dir().join("reports");
+        match studies {
+            [one] => reports.join(one),
+            many => reports.join(format!("timings-{}", many.join("+"))),
+        }
+    }
     fn after_run(&self, ctx: &Ctx, store: &Store, study: &str) -> Result<()> {
         let out = ctx.spec.dir().join("reports").join(study);
         let c = write_report(ctx, store, study, &out)?;
@@ -75,15 +83,17 @@ impl flow::cli::Hooks for ReportHook {
 fn row_line(r: &Row) -> String {
     let cm = |v: Option<f64>| v.map_or("–".to_string(), |m| format!("{:.1} cm", m * 100.0));
     format!(
-        "{} · {} · {}{}: N {}, SR_CF {} %, SR {} %, stall {} %, CF_GT {} %, clearance to GT mean {} (min {}), OE {}°",
+        "{} · {} · {}{}: N {}, SR_CF {} % (alone {} %), SR {} %, stall {} % (before escapes {} %), CF_GT {} %, clearance to GT mean {} (min {}), OE {}°",
         r.scene,
         r.method,
         r.protocol,
         if r.variant.is_empty() { String::new() } else { format!(" · {}", r.variant) },
         r.n,
         pct(r.sr_cf),
+        pct(r.sr_alone),
         pct(r.sr),
         pct(r.stall),
+        pct(r.stall_first),
         pct(r.cf_gt),
         cm(r.clearance_m),
         cm(r.clearance_min_m),
@@ -154,6 +164,13 @@ pub struct Row {
     pub link_coll: Option<f64>,
     pub link_coll_std: Option<f64>,
     pub stall: f64,
+    /// Reached and collision-free with no rescue (escape, retried branch, fallback): the field
+    /// alone.
+    pub sr_alone: f64,
+    /// The first descent stalled, before any escape.
+    pub stall_first: f64,
+    /// A rescue made the trajectory.
+    pub rescued: f64,
     pub plan_s: Option<f64>,
     pub plan_s_std: Option<f64>,
     pub exec_s: Option<f64>,
@@ -338,6 +355,9 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             link_coll,
             link_coll_std,
             stall: a.stall,
+            sr_alone: a.sr_alone,
+            stall_first: a.stall_first,
+            rescued: a.rescued,
             plan_s,
             plan_s_std,
             exec_s,
@@ -417,7 +437,7 @@ fn on_d_table(rows: &[&Row]) -> String {
     s
 }
 
-const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes,clearance_min_m";
+const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes,clearance_min_m,sr_alone,stall_first,rescued";
 
 fn csv(rows: &[Row]) -> String {
     let o = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
@@ -426,13 +446,13 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},\"{}\",{},{:.6},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},\"{}\",{},{:.6},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6}",
             r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.sr_cf, r.sr_position, r.n_exec, r.cf_gt,
             o(r.cf_gt_blocked), o(r.clearance_m), o(r.clearance_m_std), r.band_collide,
             r.band_graze, r.band_clear, o(r.link_coll), o(r.link_coll_std), r.stall, o(r.plan_s),
             o(r.plan_s_std), o(r.exec_s), o(r.exec_s_std), o(r.traj_m), o(r.traj_m_std),
             o(r.oe_deg), o(r.oe_deg_std), o(r.grad_q), o(r.grad_q_position), r.nodes,
-            o(r.clearance_min_m)
+            o(r.clearance_min_m), r.sr_alone, r.stall_first, r.rescued
         );
     }
     s
@@ -486,7 +506,7 @@ fn method_rank(m: &str) -> usize {
 }
 
 fn executed_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | **SR_CF (%)** | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | **SR_CF (%)** | SR alone (%) | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::executed(&r.scene, &r.method, m);
         let link = pm(
@@ -496,11 +516,12 @@ fn executed_table(rows: &[&Row]) -> String {
         );
         let _ = writeln!(
             s,
-            "| {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
             pct(r.sr_cf),
+            pct(r.sr_alone),
             cell(pct(r.sr), p("SR")),
             cell(
                 format!("{}/{}", r.n_exec, r.n),
@@ -518,20 +539,22 @@ fn executed_table(rows: &[&Row]) -> String {
 }
 
 fn planning_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR (%) | CF_GT (%) | Stall (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR alone (%) | SR (%) | CF_GT (%) | Stall (%) | Stall before escapes (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::planning(&r.scene, &r.method, m);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
+            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
             cell(r.n.to_string(), p("N")),
             pct(r.sr_cf),
+            pct(r.sr_alone),
             cell(pct(r.sr), p("SR")),
             cell(pct(r.cf_gt), p("CFGT")),
             cell(pct(r.stall), p("Stall")),
+            pct(r.stall_first),
             cell(pm(r.traj_m, r.traj_m_std, 2), p("Traj")),
             cell(pm(r.clearance_m, r.clearance_m_std, 3), p("ClearGT")),
             cell(
@@ -649,7 +672,7 @@ fn provenance(dir: &Path, lock: &Path) -> String {
 }
 
 /// What the tables' columns mean, printed in every report.
-const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). OE: final orientation error (mean ± std over successes); OE x / y / z: mean absolute rotation-vector component of the final error about each tool axis, over all trials with a trajectory (y is the finger axis). Link coll.: share of joint states with a link in collision.";
+const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). **SR alone**: SR_CF without the planner's rescues — a trial counts only if no escape from a stall, no retried start branch and no fallback planner made its trajectory (the turn gate and the clearance guard, which shape every step, are settings of the row, not rescues of a trial: rows without them are named). Stall before escapes: the first descent stopped short, whatever an escape did next. OE: final orientation error (mean ± std over successes); OE x / y / z: mean absolute rotation-vector component of the final error about each tool axis, over all trials with a trajectory (y is the finger axis). Link coll.: share of joint states with a link in collision.";
 
 /// Writes README.md, results.csv, results.jsonl and the figures into `out`.
 pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Collected> {

@@ -49,6 +49,16 @@ pub struct Aggregate {
     pub band_graze: f64,
     pub band_clear: f64,
     pub stall: f64,
+    /// Reached and collision-free with no rescue (no escape, retried branch or fallback): what
+    /// the field did alone, over all N.
+    #[serde(default)]
+    pub sr_alone: f64,
+    /// The first descent stalled, before any escape (over all N).
+    #[serde(default)]
+    pub stall_first: f64,
+    /// A rescue made the trajectory (over all N).
+    #[serde(default)]
+    pub rescued: f64,
     /// Over successful trials.
     pub clearance_m: MeanStd,
     pub link_coll: MeanStd,
@@ -93,6 +103,9 @@ pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
         band_graze: of_exec(&|t| t.band == Some(Band::Graze)),
         band_clear: of_exec(&|t| t.band == Some(Band::Clear)),
         stall: of_all(&|t| t.stall),
+        sr_alone: of_all(&|t| t.success_cf && !t.rescued),
+        stall_first: of_all(&|t| t.stalled_first),
+        rescued: of_all(&|t| t.rescued),
         clearance_m: col(&|t| t.clearance_m),
         link_coll: col(&|t| t.link_collision),
         traj_m: col(&|t| t.trajectory_m),
@@ -123,7 +136,8 @@ pub struct Audit;
 impl TypedStage for Audit {
     type Params = AuditParams;
     const NAME: &'static str = "audit";
-    const VERSION: u32 = 3;
+    // 4: trials and aggregate say what rescues did (`sr_alone`, `stall_first`, `rescued`).
+    const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["trajectories", "scene", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(artifacts::AUDIT)];
 
@@ -139,7 +153,7 @@ impl TypedStage for Audit {
                     .iter()
                     .map(|t| {
                         let e = &t.executed;
-                        audit_trial(
+                        let audit = audit_trial(
                             &scene,
                             &bodies,
                             t.start_id,
@@ -151,7 +165,12 @@ impl TypedStage for Audit {
                             ex.reach,
                             e.refused.clone(),
                             e.refused.is_none().then_some(e.execution_time),
-                        )
+                        );
+                        TrialAudit {
+                            rescued: t.rescued,
+                            stalled_first: t.stalled_first,
+                            ..audit
+                        }
                     })
                     .collect();
                 (ex.method, "executed", trials)
@@ -161,7 +180,7 @@ impl TypedStage for Audit {
                     .plans
                     .iter()
                     .map(|p| {
-                        audit_trial(
+                        let audit = audit_trial(
                             &scene,
                             &bodies,
                             p.start_id,
@@ -174,7 +193,12 @@ impl TypedStage for Audit {
                             plans.reach,
                             p.plan.status.refusal().map(String::from),
                             None,
-                        )
+                        );
+                        TrialAudit {
+                            rescued: p.rescued(),
+                            stalled_first: p.stalled_first(),
+                            ..audit
+                        }
                     })
                     .collect();
                 (plans.method, "planning", trials)
@@ -186,8 +210,8 @@ impl TypedStage for Audit {
             };
         let agg = aggregate(&trials);
         tracing::info!(
-            "audit {method} ({protocol}): SR {:.2}, SR_CF {:.2}, executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2}",
-            agg.sr, agg.sr_cf, agg.n_exec, agg.n, agg.cf_gt, agg.band_collide, agg.band_graze, agg.band_clear, agg.stall
+            "audit {method} ({protocol}): SR {:.2}, SR_CF {:.2} (alone {:.2}), executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2} (before escapes {:.2})",
+            agg.sr, agg.sr_cf, agg.sr_alone, agg.n_exec, agg.n, agg.cf_gt, agg.band_collide, agg.band_graze, agg.band_clear, agg.stall, agg.stall_first
         );
         artifacts::write_audit(
             ctx,
@@ -198,5 +222,49 @@ impl TypedStage for Audit {
                 aggregate: agg,
             },
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A trial that reached the goal clear of everything (or, `reached` false, one that stalled).
+    fn trial(reached: bool, rescued: bool, stalled_first: bool) -> TrialAudit {
+        TrialAudit {
+            start_id: 0,
+            blocked: true,
+            executed: true,
+            refused: None,
+            stall: !reached,
+            success: reached,
+            success_cf: reached,
+            final_distance_m: Some(if reached { 0.0 } else { 0.3 }),
+            orientation_error_deg: Some(0.0),
+            orientation_error_axes_deg: Some([0.0; 3]),
+            cf_gt: Some(true),
+            clearance_m: Some(0.1),
+            band: Some(Band::Clear),
+            link_collision: None,
+            trajectory_m: Some(0.5),
+            execution_s: None,
+            rescued,
+            stalled_first,
+        }
+    }
+
+    #[test]
+    fn a_success_a_rescue_made_counts_in_sr_cf_but_not_in_sr_alone() {
+        let trials = [
+            trial(true, false, false),
+            // Stalled, escaped, reached.
+            trial(true, true, true),
+            // Stalled, no escape found.
+            trial(false, false, true),
+            trial(true, false, false),
+        ];
+        let a = aggregate(&trials);
+        assert_eq!((a.sr_cf, a.sr_alone), (0.75, 0.5));
+        assert_eq!((a.stall, a.stall_first, a.rescued), (0.25, 0.5, 0.25));
     }
 }

@@ -20,6 +20,11 @@ pub struct Trial {
     pub start_id: usize,
     pub blocked: bool,
     pub stall: bool,
+    /// The plan's record, passed on to the audit ([`crate::plan_npf::StartPlan::rescued`]).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub rescued: bool,
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub stalled_first: bool,
     #[serde(flatten)]
     pub executed: geom::execute::Executed,
 }
@@ -38,7 +43,8 @@ pub struct Execute;
 impl TypedStage for Execute {
     type Params = ExecuteParams;
     const NAME: &'static str = "execute";
-    const VERSION: u32 = 3;
+    // 4: trials carry the plan's rescue record.
+    const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["plans", "starts", "scene"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::EXECUTED)];
 
@@ -74,6 +80,8 @@ impl TypedStage for Execute {
                 start_id: plan.start_id,
                 blocked: plan.blocked,
                 stall: plan.plan.status == field::plan::Status::Stall,
+                rescued: plan.rescued(),
+                stalled_first: plan.stalled_first(),
                 executed: e,
             });
         }

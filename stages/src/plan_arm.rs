@@ -56,7 +56,8 @@ pub fn plan_one(
     goal: &([f64; 3], [f64; 4]),
 ) -> StartPlan {
     let cfg = planner_config(eval, &p.field.planner);
-    let grad = planner_gradient(eval, head, &p.field, goal);
+    let guarded = std::cell::Cell::new(0);
+    let grad = planner_gradient(eval, head, &p.field, goal, &guarded);
     let dist = |x: &nalgebra::Point3<f64>| sdf.at(x);
     let plan = plan_arm(
         scene,
@@ -69,10 +70,14 @@ pub fn plan_one(
         pose_seed(s),
     );
     match plan {
-        Some(a) => StartPlan {
+        Some(mut a) => StartPlan {
             start_id: s.id,
             blocked: s.blocked,
-            plan: a.plan,
+            plan: {
+                // Over every branch's descent.
+                a.plan.rescues.guarded_steps = guarded.get();
+                a.plan
+            },
             arm: Some(ArmTrace {
                 joints: a.joints,
                 branch_rank: a.branch_rank,
@@ -161,7 +166,8 @@ pub fn arm_blocked(occ: &[u8], grid: &geom::voxel::Grid) -> Vec<bool> {
 impl TypedStage for PlanArm {
     type Params = PlanArmParams;
     const NAME: &'static str = "plan_arm";
-    const VERSION: u32 = 11;
+    // 12: plans record their rescues (gated and guarded steps).
+    const VERSION: u32 = 12;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp", "scene", "hull"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 

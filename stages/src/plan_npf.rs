@@ -4,6 +4,8 @@
 //! Per-query planning times are run-dependent, so they go to the node record (`metrics`), not
 //! into the artifact.
 
+use std::cell::Cell;
+
 use anyhow::{bail, Context, Result};
 use field::clearance::ClearanceEval;
 use field::eval::{pose_f32, PsiEval};
@@ -78,6 +80,29 @@ pub struct StartPlan {
 }
 
 /// What a whole-arm plan adds to its TCP path ([`field::arm_plan::ArmPlan`]).
+impl StartPlan {
+    /// Whether a heuristic beyond descent on the field made this plan: an escape from a stall,
+    /// a start branch other than the first choice, or the joint-space fallback's path.
+    pub fn rescued(&self) -> bool {
+        !self.plan.rescues.escapes.is_empty()
+            || self.arm.as_ref().is_some_and(|a| {
+                // A joint-space search is a fallback after descents; alone (`plan_rrt_arm`) it
+                // is the method.
+                let fell_back =
+                    !a.attempts.is_empty() && a.fallback.as_ref().is_some_and(|f| f.found);
+                a.branch_rank > 0 || fell_back
+            })
+    }
+
+    /// Whether the first descent stalled (before any escape or retry).
+    pub fn stalled_first(&self) -> bool {
+        match self.arm.as_ref().and_then(|a| a.attempts.first()) {
+            Some(first) => first.status == field::plan::Status::Stall,
+            None => self.plan.stalled_before_escapes(),
+        }
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ArmTrace {
     /// Every joint state of the plan, one per TCP pose of its `path`.
@@ -122,12 +147,13 @@ pub struct PlanNpf;
 
 /// The gradient the planner descends at a TCP pose: ∇φ of the field (plus `w`·∇ρ̂ when
 /// `p.repulsive` = w ≠ 0, and guarded by ρ̂ when `p.guard` is set, both of which need the head),
-/// as (∇ₓ, ∇_r).
+/// as (∇ₓ, ∇_r). Each step the guard changes counts one in `guarded`.
 pub fn planner_gradient<'a>(
     eval: &'a PsiEval,
     head: Option<&'a ClearanceEval>,
     p: &'a PlanNpfParams,
     goal: &'a ([f64; 3], [f64; 4]),
+    guarded: &'a Cell<usize>,
 ) -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a {
     // The head is evaluated once a step, for the weight and the guard alike.
     let steer = head.filter(|_| p.repulsive != 0.0 || p.guard.is_some());
@@ -147,7 +173,11 @@ pub fn planner_gradient<'a>(
                     .map(|j| (x[j] - goal.0[j]).powi(2))
                     .sum::<f64>()
                     .sqrt();
-                gx = g.apply(gx, rho as f64, grad_rho, to_goal);
+                let kept = g.apply(gx, rho as f64, grad_rho, to_goal);
+                if kept != gx {
+                    guarded.set(guarded.get() + 1);
+                }
+                gx = kept;
             }
         }
         (gx, gr.map(|v| v as f64))
@@ -180,7 +210,8 @@ pub fn plan_one(
     let repel = head
         .filter(|_| p.repulsive != 0.0)
         .map(|h| (h, p.repulsive));
-    let grad = planner_gradient(eval, head, p, goal);
+    let guarded = Cell::new(0);
+    let grad = planner_gradient(eval, head, p, goal, &guarded);
     let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let mut v = eval.se3(&xf, &rot).0 as f64;
@@ -189,14 +220,16 @@ pub fn plan_one(
         }
         v
     };
-    descend_with_escapes(
+    let mut plan = descend_with_escapes(
         &grad,
         &value,
         &(s.position, s.quat_wxyz),
         goal,
         &planner_config(eval, &p.planner),
         &p.escape,
-    )
+    );
+    plan.rescues.guarded_steps = guarded.get();
+    plan
 }
 
 /// Records per-query planning times (ms) in the node's metrics (`plan_ms`, `median_ms`: they
@@ -224,7 +257,8 @@ impl TypedStage for PlanNpf {
     // 4: success needs eps_pos and eps_rot_deg both (was d_SE3 < eps).
     // 5: a position-only field's plans reach by position alone (they stalled on orientation).
     // 6: escapes from stalls (`escape`).
-    const VERSION: u32 = 6;
+    // 7: each plan records its rescues (escapes taken, gated and guarded steps).
+    const VERSION: u32 = 7;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
@@ -285,6 +319,69 @@ impl TypedStage for PlanNpf {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use field::arm_plan::{Attempt, Fallback};
+    use field::plan::{EscapeKind, EscapeTaken, Status};
+
+    fn plan(arm: Option<ArmTrace>) -> StartPlan {
+        let pose = ([0.5, 0.0, 0.3], [0.0, 1.0, 0.0, 0.0]);
+        let mut plan = PlanResult::no_path(&pose, &pose, 0);
+        plan.status = Status::Reached;
+        StartPlan {
+            start_id: 0,
+            blocked: true,
+            plan,
+            arm,
+        }
+    }
+
+    fn arm(branch_rank: usize, attempts: usize, found: Option<bool>) -> ArmTrace {
+        let attempt = Attempt {
+            status: Status::Stall,
+            iterations: 10,
+            final_distance: 0.2,
+            final_angle_deg: 0.0,
+            min_clearance_m: 0.05,
+        };
+        ArmTrace {
+            joints: vec![],
+            branch_rank,
+            branches_clear: 2,
+            min_clearance_m: 0.05,
+            attempts: vec![attempt; attempts],
+            fallback: found.map(|found| Fallback {
+                found,
+                iterations: 5,
+                nodes: 5,
+                checks: 5,
+            }),
+        }
+    }
+
+    #[test]
+    fn a_plan_is_rescued_by_an_escape_a_retried_branch_or_a_fallback_after_descents() {
+        assert!(!plan(None).rescued());
+        let mut escaped = plan(None);
+        escaped.plan.rescues.escapes.push(EscapeTaken {
+            kind: EscapeKind::Jump { m: 0.1 },
+            after_iterations: 200,
+            phi_from: 0.3,
+            phi_to: 0.2,
+            rise: 0.0,
+        });
+        assert!(escaped.rescued() && escaped.stalled_first());
+        // The turn gate shapes every step of a row that sets it: not a rescue of one plan.
+        let mut gated = plan(None);
+        gated.plan.rescues.gated_steps = 40;
+        assert!(!gated.rescued() && !gated.stalled_first());
+        assert!(!plan(Some(arm(0, 1, None))).rescued());
+        assert!(plan(Some(arm(1, 2, None))).rescued());
+        assert!(plan(Some(arm(0, 8, Some(true)))).rescued());
+        assert!(!plan(Some(arm(0, 8, Some(false)))).rescued());
+        // The joint-space baseline's own search is its method, not a fallback.
+        let rrt = plan(Some(arm(0, 0, Some(true))));
+        assert!(!rrt.rescued() && !rrt.stalled_first());
+        assert!(plan(Some(arm(0, 1, None))).stalled_first());
+    }
 
     #[test]
     fn a_turn_radius_that_is_not_positive_is_refused_by_name() {

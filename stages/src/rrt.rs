@@ -196,5 +196,6 @@ pub fn plan_one(
         final_angle_deg: fa,
         waypoints: path.clone(),
         path,
+        rescues: Default::default(),
     }
 }

@@ -24,7 +24,9 @@ use geom::ur10::{self, Joints};
 use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
 use serde::{Deserialize, Serialize};
 
-use crate::plan::{decimate, GradFn, PlanConfig, PlanResult, Pose, StallRule, Status, TaskStep};
+use crate::plan::{
+    decimate, GradFn, PlanConfig, PlanResult, Pose, Rescues, StallRule, Status, TaskStep,
+};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -326,6 +328,10 @@ pub fn descend_arm(
                 cfg.waypoint_rot_tol_deg.to_radians(),
             ),
             path,
+            rescues: Rescues {
+                gated_steps: step.gated,
+                ..Rescues::default()
+            },
         },
         joints,
         branch_rank: 0,
@@ -363,6 +369,7 @@ pub fn plan_of_joints(
                 cfg.waypoint_rot_tol_deg.to_radians(),
             ),
             path,
+            rescues: Rescues::default(),
         },
         min_clearance_m: posed
             .iter()

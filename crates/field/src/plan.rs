@@ -110,6 +110,56 @@ pub struct PlanResult {
     pub final_angle_deg: f64,
     pub path: Vec<Pose>,
     pub waypoints: Vec<Pose>,
+    /// What the planner's heuristics beyond plain descent did (absent: nothing).
+    #[serde(default, skip_serializing_if = "Rescues::is_empty")]
+    pub rescues: Rescues,
+}
+
+/// What acted on a descent beyond the paper's plain damped descent, so that a result the field
+/// reached alone and one a heuristic saved are told apart.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Rescues {
+    /// Escapes from stalls, in order ([`EscapeConfig`]).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub escapes: Vec<EscapeTaken>,
+    /// Steps whose turn the gate held back (`PlanConfig::turn_within_m`).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub gated_steps: usize,
+    /// Steps whose ∇ₓφ the clearance guard changed ([`GuardConfig`]).
+    #[serde(skip_serializing_if = "is_zero")]
+    pub guarded_steps: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+impl Rescues {
+    pub fn is_empty(&self) -> bool {
+        *self == Rescues::default()
+    }
+}
+
+/// One escape: what it was, where, and the φ it left, crossed and reached.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EscapeTaken {
+    pub kind: EscapeKind,
+    /// Descent steps before it (over every descent so far).
+    pub after_iterations: usize,
+    pub phi_from: f64,
+    pub phi_to: f64,
+    /// The largest φ along the jump less `phi_from` (≤ `EscapeConfig::max_rise`).
+    pub rise: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EscapeKind {
+    /// A straight jump of this length (m).
+    Jump { m: f64 },
+    /// A turn about a tool axis by this angle (degrees).
+    Turn { deg: f64 },
 }
 
 impl PlanResult {
@@ -122,7 +172,13 @@ impl PlanResult {
             final_angle_deg: q_of(&start.1).angle_to(&q_of(&goal.1)).to_degrees(),
             path: vec![*start],
             waypoints: vec![*start],
+            rescues: Rescues::default(),
         }
+    }
+
+    /// The first descent stopped in a stall: by its status, or by an escape having been taken.
+    pub fn stalled_before_escapes(&self) -> bool {
+        self.status == Status::Stall || !self.rescues.escapes.is_empty()
     }
 }
 
@@ -142,6 +198,8 @@ pub type GradFn<'a> = dyn Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64
 #[derive(Debug, Default)]
 pub(crate) struct TaskStep {
     steps: usize,
+    /// Steps whose turn the gate held back.
+    pub(crate) gated: usize,
     gx_s: Vector3<f64>,
     gr_s: Vector3<f64>,
     vx: Vector3<f64>,
@@ -176,6 +234,7 @@ impl TaskStep {
         };
         self.vx = self.vx * cfg.momentum - self.gx_s * cfg.lr;
         self.vr = if cfg.turn_within_m.is_some_and(|r| to_goal > r) {
+            self.gated += 1;
             Vector3::zeros()
         } else {
             self.vr * cfg.momentum - self.gr_s * cfg.rot_lr
@@ -268,6 +327,10 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
         final_angle_deg: q.angle_to(&qg).to_degrees(),
         path,
         waypoints,
+        rescues: Rescues {
+            gated_steps: step.gated,
+            ..Rescues::default()
+        },
     }
 }
 
@@ -396,9 +459,11 @@ pub fn descend_with_escapes(
         let end = *result.path.last().expect("a path has its start");
         let at_end = value(&end.0, &q_of(&end.1));
         lowest = lowest.min(at_end);
-        let Some(jump) = escape(value, &end, at_end, lowest, esc) else {
+        let Some((jump, mut taken)) = escape(value, &end, at_end, lowest, esc) else {
             break;
         };
+        taken.after_iterations = result.iterations;
+        result.rescues.escapes.push(taken);
         let next = descend(grad, jump.last().expect("a jump has an end"), goal, cfg);
         result
             .path
@@ -407,6 +472,7 @@ pub fn descend_with_escapes(
         result.status = next.status;
         result.final_distance = next.final_distance;
         result.final_angle_deg = next.final_angle_deg;
+        result.rescues.gated_steps += next.rescues.gated_steps;
     }
     result.waypoints = decimate(
         &result.path,
@@ -417,40 +483,40 @@ pub fn descend_with_escapes(
 }
 
 /// The escape from `from` (where φ is `at_from`) to a φ below `below`: the dense poses of the
-/// chosen jump (without `from`), or None.
+/// chosen jump (without `from`) and what it was (`after_iterations` left to the caller), or None.
 fn escape(
     value: &ValueFn,
     from: &Pose,
     at_from: f64,
     below: f64,
     esc: &EscapeConfig,
-) -> Option<Vec<Pose>> {
+) -> Option<(Vec<Pose>, EscapeTaken)> {
     let x0 = Vector3::from(from.0);
     let q0 = q_of(&from.1);
     let directions = lattice_directions();
-    let mut candidates: Vec<(Vector3<f64>, UnitQuaternion<f64>)> = Vec::new();
+    let mut candidates: Vec<(Vector3<f64>, UnitQuaternion<f64>, EscapeKind)> = Vec::new();
     for &r in &esc.radii {
         for d in &directions {
-            candidates.push((x0 + d * r, q0));
+            candidates.push((x0 + d * r, q0, EscapeKind::Jump { m: r }));
         }
     }
     for &deg in &esc.turns_deg {
         for axis in [Vector3::x_axis(), Vector3::y_axis(), Vector3::z_axis()] {
             for sign in [1.0, -1.0] {
                 let turn = UnitQuaternion::from_axis_angle(&axis, sign * deg.to_radians());
-                candidates.push((x0, q0 * turn));
+                candidates.push((x0, q0 * turn, EscapeKind::Turn { deg }));
             }
         }
     }
     let mut scored: Vec<(f64, usize)> = candidates
         .iter()
         .enumerate()
-        .map(|(i, (x, q))| (value(&[x.x, x.y, x.z], q), i))
+        .map(|(i, (x, q, _))| (value(&[x.x, x.y, x.z], q), i))
         .filter(|(v, _)| *v < below)
         .collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-    scored.into_iter().find_map(|(_, i)| {
-        let (x1, q1) = candidates[i];
+    scored.into_iter().find_map(|(phi_to, i)| {
+        let (x1, q1, kind) = candidates[i];
         let n = (((x1 - x0).norm() / esc.check_step).ceil() as usize)
             .max((q0.angle_to(&q1) / 2f64.to_radians()).ceil() as usize)
             .max(1);
@@ -462,9 +528,21 @@ fn escape(
                 ([x.x, x.y, x.z], wxyz(&q))
             })
             .collect();
-        jump.iter()
-            .all(|p| value(&p.0, &q_of(&p.1)) <= at_from + esc.max_rise)
-            .then_some(jump)
+        let mut highest = f64::NEG_INFINITY;
+        for p in &jump {
+            highest = highest.max(value(&p.0, &q_of(&p.1)));
+            if highest > at_from + esc.max_rise {
+                return None;
+            }
+        }
+        let taken = EscapeTaken {
+            kind,
+            after_iterations: 0,
+            phi_from: at_from,
+            phi_to,
+            rise: highest - at_from,
+        };
+        Some((jump, taken))
     })
 }
 

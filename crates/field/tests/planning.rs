@@ -1,8 +1,8 @@
 //! The descent planner on analytic potentials with known answers.
 
 use field::plan::{
-    decimate, descend, descend_with_escapes, rotation_vector_to, EscapeConfig, GuardConfig,
-    PlanConfig, Status,
+    decimate, descend, descend_with_escapes, rotation_vector_to, EscapeConfig, EscapeKind,
+    GuardConfig, PlanConfig, Status,
 };
 use geom::rng::Rng;
 use nalgebra::{Unit, UnitQuaternion, Vector3};
@@ -82,6 +82,16 @@ fn with_turn_within_the_orientation_holds_until_that_distance_and_still_converge
         far.iter().all(|p| p.1 == start.1),
         "the gripper turned far from x*"
     );
+    // The plan counts the steps the gate held: one per step taken from a pose farther than
+    // 15 cm (every pose of the path but the last is a step's origin).
+    let held = r.path[..r.path.len() - 1]
+        .iter()
+        .filter(|p| Vector3::from(p.0).metric_distance(&Vector3::from(xg)) > 0.15)
+        .count();
+    assert_eq!(r.rescues.gated_steps, held);
+    assert!(r.rescues.escapes.is_empty() && r.rescues.guarded_steps == 0);
+    let ungated = descend(&grad, &start, &goal(), &PlanConfig::default());
+    assert!(ungated.rescues.is_empty(), "{:?}", ungated.rescues);
 }
 
 #[test]
@@ -293,6 +303,35 @@ fn a_stall_in_a_dip_escapes_by_a_jump_to_lower_potential_and_then_reaches() {
         let step = (Vector3::from(w[1].0) - Vector3::from(w[0].0)).norm();
         assert!(step <= densest + 1e-9, "{step}");
     }
+    // The plan says it was rescued: one jump, taken where the plain descent stalled, from the
+    // dip's φ to a lower one, over a rise within the allowance — each figure against φ itself.
+    assert!(plain.rescues.is_empty() && plain.stalled_before_escapes());
+    assert!(r.stalled_before_escapes() && r.status == Status::Reached);
+    let [taken] = &r.rescues.escapes[..] else {
+        panic!("one escape: {:?}", r.rescues)
+    };
+    assert!(
+        matches!(taken.kind, EscapeKind::Jump { m } if esc.radii.contains(&m)),
+        "{taken:?}"
+    );
+    assert_eq!(taken.after_iterations, plain.iterations);
+    let at = |p: &([f64; 3], [f64; 4])| {
+        let q = nalgebra::Quaternion::new(p.1[0], p.1[1], p.1[2], p.1[3]);
+        value(&p.0, &UnitQuaternion::from_quaternion(q))
+    };
+    assert_eq!(taken.phi_from, at(plain.path.last().unwrap()));
+    let landed = &r.path[plain.path.len() - 1
+        + ((match taken.kind {
+            EscapeKind::Jump { m } => m,
+            EscapeKind::Turn { .. } => unreachable!(),
+        } / esc.check_step)
+            .ceil() as usize)];
+    assert!(
+        (taken.phi_to - at(landed)).abs() < 1e-12,
+        "{taken:?} vs {}",
+        at(landed)
+    );
+    assert!(taken.phi_to < taken.phi_from && taken.rise > 0.0 && taken.rise <= esc.max_rise);
     let rimless = EscapeConfig {
         max_rise: 0.0,
         ..Default::default()
@@ -300,6 +339,7 @@ fn a_stall_in_a_dip_escapes_by_a_jump_to_lower_potential_and_then_reaches() {
     let held = descend_with_escapes(&grad, &value, &start, &goal(), &cfg, &rimless);
     assert_eq!(held.status, Status::Stall);
     assert_eq!(held.path, plain.path);
+    assert!(held.rescues.escapes.is_empty() && held.stalled_before_escapes());
     let off = EscapeConfig {
         tries: 0,
         ..Default::default()

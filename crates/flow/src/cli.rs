@@ -76,6 +76,10 @@ pub struct RunArgs {
     /// Skip the binary's after-run step (e.g. writing the study's report).
     #[arg(long)]
     pub no_report: bool,
+    /// Write the run's Gantt chart and per-node wall and CPU times (`timings.html`,
+    /// `timings.json`; where: the binary's choice, by default `timings/STUDIES/`).
+    #[arg(long)]
+    pub timings: bool,
     /// Slurm: submit and print the job ids, do not wait.
     #[arg(long)]
     pub no_wait: bool,
@@ -334,6 +338,10 @@ pub trait Hooks {
     fn after_run(&self, _ctx: &Ctx, _store: &Store, _study: &str) -> Result<()> {
         Ok(())
     }
+    /// Where `run --timings` writes its chart for a run of `studies`.
+    fn timings_dir(&self, ctx: &Ctx, studies: &[String]) -> PathBuf {
+        ctx.spec.dir().join("timings").join(studies.join("+"))
+    }
 }
 
 /// No hooks.
@@ -431,11 +439,15 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
         locked,
         executor,
         no_report,
+        timings,
         no_wait,
         dry_run,
         worker,
         poll,
     } = args;
+    if timings && executor == Executor::Slurm {
+        bail!("--timings is for the local executor (a Slurm job's times are in sacct)");
+    }
     if executor == Executor::Local && (no_wait || dry_run) {
         bail!("--no-wait and --dry-run are for --executor slurm");
     }
@@ -490,6 +502,18 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     // The local executor streamed each result; Slurm's come together at the end.
     let streamed = executor == Executor::Local;
     let mut code = print_report(&report, common.json, streamed);
+    if executor == Executor::Local {
+        let t = crate::timings::Timings::of(&ctx.plan, &report);
+        let summary = t.summary(5);
+        if !summary.is_empty() && !common.json {
+            eprintln!("{summary}");
+        }
+        if timings {
+            let dir = hooks.timings_dir(&ctx, &studies);
+            t.write(&dir, &studies.join(", "))?;
+            eprintln!("timings: {}", dir.join("timings.html").display());
+        }
+    }
     if locked {
         let diffs = lock_diffs(&ctx.plan, &lock, &report);
         for d in &diffs {

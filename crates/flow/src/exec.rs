@@ -79,6 +79,8 @@ pub struct NodeResult {
     pub outputs: Option<Outputs>,
     pub error: Option<String>,
     pub log: Option<PathBuf>,
+    /// When a worker took it up, since the run started (0 for a node never started).
+    pub started_ms: f64,
     pub elapsed_ms: f64,
 }
 
@@ -88,6 +90,11 @@ pub struct RunReport {
     /// Damaged cache entries found (and recomputed), one line each.
     pub damaged: Vec<String>,
     pub cancelled: bool,
+    /// Nodes run at once.
+    pub jobs: usize,
+    pub wall_ms: f64,
+    /// The process's CPU time over the run (see [`crate::timings`]).
+    pub cpu_samples: Vec<crate::timings::CpuSample>,
 }
 
 impl RunReport {
@@ -156,19 +163,28 @@ impl NodeResult {
             outputs: None,
             error: Some(why),
             log: None,
+            started_ms: 0.0,
             elapsed_ms: 0.0,
         }
     }
 }
 
+/// When a node ran: its start since the run started and its wall time, in ms.
+#[derive(Clone, Copy)]
+struct Span {
+    start_ms: f64,
+    wall_ms: f64,
+}
+
 /// A worker's answer: the node, its outcome (None: not started, the run having stopped while it
-/// was queued) and its wall time in ms.
-type Answer = (NodeIndex, Option<Result<Done>>, f64);
+/// was queued) and when it ran.
+type Answer = (NodeIndex, Option<Result<Done>>, Span);
 
 /// Starts `n` workers that take jobs from one queue and answer on another.
 fn spawn_workers(
     n: usize,
     shared: &Arc<Shared>,
+    run_start: Instant,
 ) -> (
     mpsc::Sender<Job>,
     mpsc::Receiver<Answer>,
@@ -190,7 +206,11 @@ fn spawn_workers(
                 // Every ready node is queued at once (so that no worker waits on the scheduler);
                 // after a stop the queue drains without starting any of them.
                 if sh.cancel.load(Ordering::Relaxed) {
-                    if tx.send((job.ix, None, 0.0)).is_err() {
+                    let none = Span {
+                        start_ms: 0.0,
+                        wall_ms: 0.0,
+                    };
+                    if tx.send((job.ix, None, none)).is_err() {
                         break;
                     }
                     continue;
@@ -198,10 +218,11 @@ fn spawn_workers(
                 let t0 = Instant::now();
                 let r = std::panic::catch_unwind(AssertUnwindSafe(|| run_node(&sh, &job)))
                     .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))));
-                if tx
-                    .send((job.ix, Some(r), t0.elapsed().as_secs_f64() * 1e3))
-                    .is_err()
-                {
+                let span = Span {
+                    start_ms: (t0 - run_start).as_secs_f64() * 1e3,
+                    wall_ms: t0.elapsed().as_secs_f64() * 1e3,
+                };
+                if tx.send((job.ix, Some(r), span)).is_err() {
                     break;
                 }
             })
@@ -278,7 +299,7 @@ impl<'a> Schedule<'a> {
     }
 
     /// Records a node that ran or was cached, and readies the dependents it was the last input of.
-    fn succeeded(&mut self, n: NodeIndex, d: Done, ms: f64) {
+    fn succeeded(&mut self, n: NodeIndex, d: Done, span: Span) {
         let status = if d.ran { Status::Ran } else { Status::Cached };
         let result = NodeResult {
             ix: n,
@@ -288,7 +309,8 @@ impl<'a> Schedule<'a> {
             outputs: Some(d.outputs.clone()),
             error: None,
             log: None,
-            elapsed_ms: ms,
+            started_ms: span.start_ms,
+            elapsed_ms: span.wall_ms,
         };
         self.results.insert(n, result);
         self.finished.push(n);
@@ -303,7 +325,7 @@ impl<'a> Schedule<'a> {
     }
 
     /// Records a node that failed (or was cancelled) and skips everything downstream of it.
-    fn failed(&mut self, n: NodeIndex, e: anyhow::Error, ms: f64) {
+    fn failed(&mut self, n: NodeIndex, e: anyhow::Error, span: Span) {
         let failure = e.downcast_ref::<StageFailure>();
         let log = failure.map(|f| f.log.clone());
         let cancelled = failure
@@ -322,7 +344,8 @@ impl<'a> Schedule<'a> {
             outputs: None,
             error: Some(format!("{e:#}")),
             log,
-            elapsed_ms: ms,
+            started_ms: span.start_ms,
+            elapsed_ms: span.wall_ms,
         };
         self.results.insert(n, result);
         self.finished.push(n);
@@ -344,6 +367,9 @@ impl<'a> Schedule<'a> {
 
 /// Runs `nodes` (which must be closed under inputs and topologically sorted).
 pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOptions) -> RunReport {
+    let run_start = Instant::now();
+    let sampler =
+        crate::timings::CpuSampler::start(run_start, std::time::Duration::from_millis(100));
     store.clean_stale_staging();
     let main_bar = opts
         .progress
@@ -359,7 +385,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
     });
     let mut sched = Schedule::new(plan, nodes);
     let workers = opts.jobs.max(1).min(nodes.len().max(1));
-    let (job_tx, res_rx, handles) = spawn_workers(workers, &shared);
+    let (job_tx, res_rx, handles) = spawn_workers(workers, &shared, run_start);
     let mut running = 0usize;
     let mut stopping = false;
     // `streamed` of the finished results were handed to `on_result`.
@@ -375,14 +401,16 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         if running == 0 {
             break;
         }
-        let Ok((n, r, ms)) = res_rx.recv() else { break };
+        let Ok((n, r, span)) = res_rx.recv() else {
+            break;
+        };
         running -= 1;
         match r {
             // Left out of the results: reported as not started, below.
             None => {}
-            Some(Ok(d)) => sched.succeeded(n, d, ms),
+            Some(Ok(d)) => sched.succeeded(n, d, span),
             Some(Err(e)) => {
-                sched.failed(n, e, ms);
+                sched.failed(n, e, span);
                 if opts.fail_fast {
                     stopping = true;
                     opts.cancel.store(true, Ordering::Relaxed);
@@ -424,6 +452,9 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         results: out,
         damaged,
         cancelled,
+        jobs: workers,
+        wall_ms: run_start.elapsed().as_secs_f64() * 1e3,
+        cpu_samples: sampler.finish(),
     }
 }
 

@@ -27,6 +27,7 @@ pub mod slurm;
 pub mod spec;
 pub mod stage;
 pub mod store;
+pub mod timings;
 
 pub use outputs::{file, files, optional, Output};
 pub use plan::{Plan, Registry, Target};

@@ -276,6 +276,7 @@ fn submit(
                 outputs: st.outputs.clone(),
                 error: None,
                 log: None,
+                started_ms: 0.0,
                 elapsed_ms: 0.0,
             });
             continue;
@@ -500,6 +501,7 @@ fn job_result(
         outputs: st.outputs.clone(),
         error,
         log,
+        started_ms: 0.0,
         elapsed_ms: 0.0,
     }
 }

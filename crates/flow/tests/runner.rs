@@ -1920,3 +1920,61 @@ fn two_hosts_with_the_same_pid_run_one_study_on_a_shared_store_at_once() {
         .collect();
     assert!(stray.is_empty(), "lock-file temp files left: {stray:?}");
 }
+
+/// a (100 ms) feeds b (300 ms) and c (50 ms); d (30 ms) stands alone.
+const TIMED: &str = r#"(
+  default: "s",
+  sources: { "seed": "seed.txt" },
+  steps: {
+    "a": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 1, "sleep_ms": 100 }),
+    "b": (stage: "add", inputs: { "x": "a" }, params: { "k": 10, "sleep_ms": 300 }),
+    "c": (stage: "add", inputs: { "x": "a" }, params: { "k": 20, "sleep_ms": 50 }),
+    "d": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 7, "sleep_ms": 30 }),
+  },
+  studies: { "s": (targets: ["b", "c", "d"]) },
+)"#;
+
+#[test]
+fn timings_name_the_critical_path_and_the_slowest_nodes_of_a_hand_made_dag() {
+    use flow::timings::Timings;
+    let p = Project::new("timings", TIMED);
+    let opts = RunOptions {
+        jobs: 2,
+        ..Default::default()
+    };
+    let r = p.run_with("s", &opts);
+    assert!(r.ok(), "{}", r.summary());
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let plan = Plan::build(&spec, &registry()).unwrap();
+    let t = Timings::of(&plan, &r);
+    assert_eq!(t.critical_path, ["seed", "a", "b"]);
+    assert!(
+        t.critical_ms >= 400.0 && t.critical_ms < t.wall_ms + 1.0,
+        "{t:?}"
+    );
+    let slow: Vec<&str> = t.slowest(5).iter().map(|n| n.name.as_str()).collect();
+    assert_eq!(slow[..3], ["b", "a", "c"], "{slow:?}");
+    let at = |name: &str| t.nodes.iter().find(|n| n.name == name).unwrap();
+    // b and c wait for a and start after it ends; with two workers they run side by side.
+    assert!(at("b").start_ms >= at("a").start_ms + at("a").wall_ms - 1.0);
+    assert!((at("b").start_ms - at("c").start_ms).abs() < 50.0, "{t:?}");
+    assert!(at("b").critical && !at("c").critical && !at("d").critical);
+    // Sleeping nodes use next to no CPU time, and none is made up.
+    assert!(
+        t.nodes.iter().all(|n| n.cpu_ms >= 0.0 && n.threads < 1.0),
+        "{t:?}"
+    );
+    assert!(t.nodes.iter().map(|n| n.cpu_ms).sum::<f64>() <= t.cpu_ms + 1e-6);
+
+    // A second run is all cached: nothing is slow, and the page still draws.
+    let r = p.run_with("s", &opts);
+    let t = Timings::of(&plan, &r);
+    assert!(t.slowest(5).is_empty() && t.summary(5).is_empty());
+    t.write(&p.dir.join("timings"), "s").unwrap();
+    let page = std::fs::read_to_string(p.dir.join("timings/timings.html")).unwrap();
+    assert!(page.contains("<svg") && page.contains("0 nodes ran"));
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(p.dir.join("timings/timings.json")).unwrap())
+            .unwrap();
+    assert_eq!(json["nodes"].as_array().unwrap().len(), 5);
+}

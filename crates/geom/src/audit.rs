@@ -174,6 +174,13 @@ pub struct TrialAudit {
     pub link_collision: Option<f64>,
     pub trajectory_m: Option<f64>,
     pub execution_s: Option<f64>,
+    /// A heuristic beyond the method made this trajectory (an escape from a stall, a retried
+    /// start branch, a fallback planner): set by the caller from the plan's own record.
+    #[serde(default)]
+    pub rescued: bool,
+    /// The planner's first descent stopped short, before any escape: set by the caller.
+    #[serde(default)]
+    pub stalled_first: bool,
 }
 
 /// Audits one TCP path (and its joint states when executed). `refused` (or an empty path) means
@@ -214,6 +221,8 @@ pub fn audit_trial(
             link_collision: None,
             trajectory_m: None,
             execution_s: None,
+            rescued: false,
+            stalled_first: false,
         };
     };
     let pts: Vec<Point3<f64>> = tcp
@@ -251,5 +260,7 @@ pub fn audit_trial(
         link_collision: link,
         trajectory_m: Some(pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum()),
         execution_s,
+        rescued: false,
+        stalled_first: false,
     }
 }
