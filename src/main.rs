@@ -56,6 +56,21 @@ enum Cmd {
     View(view::ViewArgs),
 }
 
+/// Training allocates and frees the same megabyte-sized buffers every step; glibc hands blocks
+/// that large back to the kernel (mmap, heap trim) and the next step faults every page in again
+/// and zeroes it: 5–7 % of a W = 512 step in `perf`, 10–15 % of its time side by side
+/// (`npf bench train-step`). Keeping up to 512 MB of freed memory in the heap avoids that; the
+/// results are unchanged (allocation only).
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt at start-up, before any thread allocates.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 256 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 512 << 20);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 fn main() {
     // A closed pipe (`npf dag | head -1`) ends the process quietly, as for other Unix tools,
     // instead of a panic in println!.
@@ -63,6 +78,7 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    keep_freed_memory();
     let matches = flow::cli::with_env(Cli::command(), ENV).get_matches();
     let cli = Cli::from_arg_matches(&matches).unwrap_or_else(|e| e.exit());
     let registry = stages::registry();

@@ -4,6 +4,7 @@
 //! same figures as a table. Run them from a release build.
 
 mod figure;
+mod peak;
 mod plan;
 mod reliability;
 
@@ -290,10 +291,37 @@ fn random_points(n: usize, seed: u64) -> autodiff::Mat {
 /// ψ = enc(L=6) -> 4 × W softplus -> 1; loss mean‖∇ψ − t‖² + mean(1 − cos(∇ψ, t₂)) + mean(ψ²);
 /// one Adam step on a batch of 16,384 points. Cases `W=…` use the fused op training uses
 /// (`Tape::mlp_grad`); cases `tape,W=…` the generic tangent path, for reference.
+///
+/// Each fused case also gives its rate by the analytic FLOP count ([`peak::fused_step_flops`])
+/// and that rate's share of this CPU's f32 FMA peak ([`peak::Peak`], on the threads the step
+/// runs on), which the first figures name.
 fn train_step(only: Option<&str>) -> Vec<Figure> {
     use autodiff::{Mat, Tape};
     let b = 16384;
     let mut out = Vec::new();
+    let peak = peak::Peak::measure(rayon::current_num_threads());
+    let cpu = format!(
+        "cpu,{},{},{}",
+        peak.model.replace(',', " "),
+        peak.unit,
+        peak.cores
+    );
+    out.push(Figure::new(cpu.clone(), "peak", peak.gflops(), "GFLOP/s"));
+    out.push(Figure::new(
+        cpu.clone(),
+        "fma_loop",
+        peak.fma_loop_gflops,
+        "GFLOP/s",
+    ));
+    out.push(Figure::new(cpu.clone(), "lanes", peak.lanes as f64, "f32"));
+    out.push(Figure::new(
+        cpu.clone(),
+        "fma_units",
+        peak.fma_units as f64,
+        "per core",
+    ));
+    out.push(Figure::new(cpu.clone(), "clock", peak.mhz, "MHz"));
+    out.push(Figure::new(cpu, "clock_reported", peak.reported_mhz, "MHz"));
     for (fused, w) in [
         (true, 64usize),
         (true, 128),
@@ -386,11 +414,22 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
         let ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
         out.push(Figure::new(case.clone(), "ms_per_step", ms, "ms"));
         out.push(Figure::new(
-            case,
+            case.clone(),
             "points_per_s",
             b as f64 / (ms / 1e3),
             "points/s",
         ));
+        if fused {
+            let sizes = [autodiff::nn::encoding_dim(6), w, w, w, w, 1];
+            let gflops = peak::fused_step_flops(&sizes, b) / (ms / 1e3) / 1e9;
+            out.push(Figure::new(case.clone(), "gflop_per_s", gflops, "GFLOP/s"));
+            out.push(Figure::new(
+                case,
+                "of_peak",
+                100.0 * gflops / peak.gflops(),
+                "%",
+            ));
+        }
     }
     out
 }

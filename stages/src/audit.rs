@@ -133,11 +133,17 @@ pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
 
 pub struct Audit;
 
+/// A first descent's stall short of the goal by the audit's own reach (a stall within 3 cm and
+/// 15°, short of the planner's tighter tolerance, is a reach as the audit counts it).
+fn stopped_short(first_stall: Option<(f64, f64)>, reach: geom::audit::Reach) -> bool {
+    first_stall.is_some_and(|(m, deg)| !reach.met(m, deg))
+}
+
 impl TypedStage for Audit {
     type Params = AuditParams;
     const NAME: &'static str = "audit";
-    // 4: trials and aggregate say what rescues did (`sr_alone`, `stall_first`, `rescued`).
-    const VERSION: u32 = 4;
+    // 5: trials and aggregate say what rescues did (`sr_alone`, `stall_first`, `rescued`).
+    const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["trajectories", "scene", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(artifacts::AUDIT)];
 
@@ -168,7 +174,7 @@ impl TypedStage for Audit {
                         );
                         TrialAudit {
                             rescued: t.rescued,
-                            stalled_first: t.stalled_first,
+                            stalled_first: stopped_short(t.first_stall, ex.reach),
                             ..audit
                         }
                     })
@@ -196,7 +202,7 @@ impl TypedStage for Audit {
                         );
                         TrialAudit {
                             rescued: p.rescued(),
-                            stalled_first: p.stalled_first(),
+                            stalled_first: stopped_short(p.first_stall(), plans.reach),
                             ..audit
                         }
                     })
@@ -266,5 +272,16 @@ mod tests {
         let a = aggregate(&trials);
         assert_eq!((a.sr_cf, a.sr_alone), (0.75, 0.5));
         assert_eq!((a.stall, a.stall_first, a.rescued), (0.25, 0.5, 0.25));
+    }
+
+    #[test]
+    fn a_first_stall_within_the_audits_reach_is_not_short_of_the_goal() {
+        use geom::audit::{Reach, REACH_DEG, REACH_M};
+        assert!(!stopped_short(None, Reach::Pose));
+        // The planner's 5 mm / 2° are tighter than the audit's 3 cm / 15°.
+        assert!(!stopped_short(Some((0.01, 4.0)), Reach::Pose));
+        assert!(stopped_short(Some((REACH_M + 0.01, 0.0)), Reach::Pose));
+        assert!(stopped_short(Some((0.0, REACH_DEG + 1.0)), Reach::Pose));
+        assert!(!stopped_short(Some((0.0, 90.0)), Reach::Position));
     }
 }

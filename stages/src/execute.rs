@@ -23,8 +23,9 @@ pub struct Trial {
     /// The plan's record, passed on to the audit ([`crate::plan_npf::StartPlan::rescued`]).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub rescued: bool,
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub stalled_first: bool,
+    /// Where the plan's first descent stalled: (distance m, angle °) to the goal.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_stall: Option<(f64, f64)>,
     #[serde(flatten)]
     pub executed: geom::execute::Executed,
 }
@@ -43,8 +44,8 @@ pub struct Execute;
 impl TypedStage for Execute {
     type Params = ExecuteParams;
     const NAME: &'static str = "execute";
-    // 4: trials carry the plan's rescue record.
-    const VERSION: u32 = 4;
+    // 5: trials carry the plan's rescue record.
+    const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["plans", "starts", "scene"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::EXECUTED)];
 
@@ -81,7 +82,7 @@ impl TypedStage for Execute {
                 blocked: plan.blocked,
                 stall: plan.plan.status == field::plan::Status::Stall,
                 rescued: plan.rescued(),
-                stalled_first: plan.stalled_first(),
+                first_stall: plan.first_stall(),
                 executed: e,
             });
         }

@@ -94,11 +94,13 @@ impl StartPlan {
             })
     }
 
-    /// Whether the first descent stalled (before any escape or retry).
-    pub fn stalled_first(&self) -> bool {
+    /// Where the first descent stalled (before any escape or retry), as (distance m, angle °)
+    /// to the goal; None when it did not stall.
+    pub fn first_stall(&self) -> Option<(f64, f64)> {
         match self.arm.as_ref().and_then(|a| a.attempts.first()) {
-            Some(first) => first.status == field::plan::Status::Stall,
-            None => self.plan.stalled_before_escapes(),
+            Some(first) => (first.status == field::plan::Status::Stall)
+                .then_some((first.final_distance, first.final_angle_deg)),
+            None => self.plan.first_stall(),
         }
     }
 }
@@ -257,8 +259,8 @@ impl TypedStage for PlanNpf {
     // 4: success needs eps_pos and eps_rot_deg both (was d_SE3 < eps).
     // 5: a position-only field's plans reach by position alone (they stalled on orientation).
     // 6: escapes from stalls (`escape`).
-    // 7: each plan records its rescues (escapes taken, gated and guarded steps).
-    const VERSION: u32 = 7;
+    // 8: each plan records its rescues (escapes taken and where, gated and guarded steps).
+    const VERSION: u32 = 8;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
@@ -364,23 +366,26 @@ mod tests {
         escaped.plan.rescues.escapes.push(EscapeTaken {
             kind: EscapeKind::Jump { m: 0.1 },
             after_iterations: 200,
+            at: ([0.4, 0.1, 0.3], [0.0, 1.0, 0.0, 0.0]),
+            to_goal_m: 0.2,
+            to_goal_deg: 10.0,
             phi_from: 0.3,
             phi_to: 0.2,
             rise: 0.0,
         });
-        assert!(escaped.rescued() && escaped.stalled_first());
+        assert!(escaped.rescued() && escaped.first_stall() == Some((0.2, 10.0)));
         // The turn gate shapes every step of a row that sets it: not a rescue of one plan.
         let mut gated = plan(None);
         gated.plan.rescues.gated_steps = 40;
-        assert!(!gated.rescued() && !gated.stalled_first());
+        assert!(!gated.rescued() && gated.first_stall().is_none());
         assert!(!plan(Some(arm(0, 1, None))).rescued());
         assert!(plan(Some(arm(1, 2, None))).rescued());
         assert!(plan(Some(arm(0, 8, Some(true)))).rescued());
         assert!(!plan(Some(arm(0, 8, Some(false)))).rescued());
         // The joint-space baseline's own search is its method, not a fallback.
         let rrt = plan(Some(arm(0, 0, Some(true))));
-        assert!(!rrt.rescued() && !rrt.stalled_first());
-        assert!(plan(Some(arm(0, 1, None))).stalled_first());
+        assert!(!rrt.rescued() && rrt.first_stall().is_none());
+        assert_eq!(plan(Some(arm(0, 1, None))).first_stall(), Some((0.2, 0.0)));
     }
 
     #[test]

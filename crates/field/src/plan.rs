@@ -147,6 +147,10 @@ pub struct EscapeTaken {
     pub kind: EscapeKind,
     /// Descent steps before it (over every descent so far).
     pub after_iterations: usize,
+    /// Where the descent stalled, and its distance (m) and angle (°) to the goal there.
+    pub at: Pose,
+    pub to_goal_m: f64,
+    pub to_goal_deg: f64,
     pub phi_from: f64,
     pub phi_to: f64,
     /// The largest φ along the jump less `phi_from` (≤ `EscapeConfig::max_rise`).
@@ -176,9 +180,14 @@ impl PlanResult {
         }
     }
 
-    /// The first descent stopped in a stall: by its status, or by an escape having been taken.
-    pub fn stalled_before_escapes(&self) -> bool {
-        self.status == Status::Stall || !self.rescues.escapes.is_empty()
+    /// Where the first descent stalled, as (distance m, angle °) to the goal: at the first
+    /// escape, or at the end when none was taken; None when it did not stall.
+    pub fn first_stall(&self) -> Option<(f64, f64)> {
+        match self.rescues.escapes.first() {
+            Some(e) => Some((e.to_goal_m, e.to_goal_deg)),
+            None => (self.status == Status::Stall)
+                .then_some((self.final_distance, self.final_angle_deg)),
+        }
     }
 }
 
@@ -463,6 +472,8 @@ pub fn descend_with_escapes(
             break;
         };
         taken.after_iterations = result.iterations;
+        taken.to_goal_m = result.final_distance;
+        taken.to_goal_deg = result.final_angle_deg;
         result.rescues.escapes.push(taken);
         let next = descend(grad, jump.last().expect("a jump has an end"), goal, cfg);
         result
@@ -483,7 +494,8 @@ pub fn descend_with_escapes(
 }
 
 /// The escape from `from` (where φ is `at_from`) to a φ below `below`: the dense poses of the
-/// chosen jump (without `from`) and what it was (`after_iterations` left to the caller), or None.
+/// chosen jump (without `from`) and what it was (the iterations and the errors to the goal left to
+/// the caller), or None.
 fn escape(
     value: &ValueFn,
     from: &Pose,
@@ -538,6 +550,9 @@ fn escape(
         let taken = EscapeTaken {
             kind,
             after_iterations: 0,
+            at: *from,
+            to_goal_m: f64::NAN,
+            to_goal_deg: f64::NAN,
             phi_from: at_from,
             phi_to,
             rise: highest - at_from,

@@ -305,8 +305,13 @@ fn a_stall_in_a_dip_escapes_by_a_jump_to_lower_potential_and_then_reaches() {
     }
     // The plan says it was rescued: one jump, taken where the plain descent stalled, from the
     // dip's φ to a lower one, over a rise within the allowance — each figure against φ itself.
-    assert!(plain.rescues.is_empty() && plain.stalled_before_escapes());
-    assert!(r.stalled_before_escapes() && r.status == Status::Reached);
+    assert!(plain.rescues.is_empty());
+    assert_eq!(
+        plain.first_stall(),
+        Some((plain.final_distance, plain.final_angle_deg))
+    );
+    assert_eq!(r.first_stall(), plain.first_stall());
+    assert_eq!(r.status, Status::Reached);
     let [taken] = &r.rescues.escapes[..] else {
         panic!("one escape: {:?}", r.rescues)
     };
@@ -315,6 +320,7 @@ fn a_stall_in_a_dip_escapes_by_a_jump_to_lower_potential_and_then_reaches() {
         "{taken:?}"
     );
     assert_eq!(taken.after_iterations, plain.iterations);
+    assert_eq!(&taken.at, plain.path.last().unwrap());
     let at = |p: &([f64; 3], [f64; 4])| {
         let q = nalgebra::Quaternion::new(p.1[0], p.1[1], p.1[2], p.1[3]);
         value(&p.0, &UnitQuaternion::from_quaternion(q))
@@ -339,7 +345,7 @@ fn a_stall_in_a_dip_escapes_by_a_jump_to_lower_potential_and_then_reaches() {
     let held = descend_with_escapes(&grad, &value, &start, &goal(), &cfg, &rimless);
     assert_eq!(held.status, Status::Stall);
     assert_eq!(held.path, plain.path);
-    assert!(held.rescues.escapes.is_empty() && held.stalled_before_escapes());
+    assert!(held.rescues.escapes.is_empty() && held.first_stall().is_some());
     let off = EscapeConfig {
         tries: 0,
         ..Default::default()

@@ -178,7 +178,8 @@ pub struct TrialAudit {
     /// start branch, a fallback planner): set by the caller from the plan's own record.
     #[serde(default)]
     pub rescued: bool,
-    /// The planner's first descent stopped short, before any escape: set by the caller.
+    /// The planner's first descent stalled short of the goal (by this audit's reach), before any
+    /// escape: set by the caller.
     #[serde(default)]
     pub stalled_first: bool,
 }
