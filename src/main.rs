@@ -39,6 +39,8 @@ enum Cmd {
     Flow(flow::cli::Command),
     /// Tables (Markdown, CSV, JSON lines) and figures of a study, from the store.
     Report(report::ReportArgs),
+    /// Rebuild (or, with --check, verify) the tables a Markdown file quotes from the reports.
+    Readme(report::readme::ReadmeArgs),
     /// Plan from any start on a computed node (a field, or RRT* on a plan_rrt node's geometry).
     Plan(query::PlanArgs),
     /// A field's φ and gradients (and ρ̂) at the points or poses of an .npy, written as .npy.
@@ -92,6 +94,7 @@ fn main() {
             flow::cli::dispatch_with(c, &registry, &report::ReportHook, &tool)
         }
         Cmd::Report(a) => report::run(a, &registry),
+        Cmd::Readme(a) => report::readme::run(a),
         Cmd::Plan(a) => query::plan(a, &registry),
         Cmd::Field(a) => query::field(a, &registry),
         Cmd::Bench(b) => bench::run(b),

@@ -9,6 +9,7 @@
 
 pub(crate) mod figures;
 mod paper;
+pub mod readme;
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::fmt::Write as _;

@@ -1,0 +1,377 @@
+//! `npf readme [--check]`: the figures a Markdown file quotes from the reports, generated.
+//!
+//! A file marks each generated table with `<!-- generated: NAME -->` … `<!-- end generated -->`;
+//! the table between is rebuilt from the committed rows (`reports/STUDY/results.jsonl` beside the
+//! pipeline), so that a quoted figure cannot drift from the report it quotes. `--check` changes
+//! nothing and fails, naming the table and the first line that differs, when the file's copy is
+//! not what the rows give (CI runs it).
+
+use std::fmt::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use serde_json::Value;
+
+use super::paper;
+
+#[derive(Args)]
+pub struct ReadmeArgs {
+    /// Change nothing; fail if a generated table differs from what the reports give.
+    #[arg(long)]
+    check: bool,
+    /// The Markdown file (default: README.md beside the pipeline).
+    #[arg(long)]
+    file: Option<PathBuf>,
+    /// Where the reports are (default: reports/ beside the pipeline).
+    #[arg(long)]
+    reports: Option<PathBuf>,
+    #[command(flatten)]
+    common: flow::cli::Common,
+}
+
+/// The tables a file may ask for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Table {
+    /// The paper's two scenes, every method, both protocols, the paper's values in brackets.
+    PaperScenes,
+    /// SR_CF / SR executed per scene of main, generalise and heldout, every method.
+    Executed,
+    /// The navigation field with and without the planner's rescues, planning-only.
+    FieldAlone,
+}
+
+const TABLES: [(&str, Table); 3] = [
+    ("paper-scenes", Table::PaperScenes),
+    ("executed", Table::Executed),
+    ("field-alone", Table::FieldAlone),
+];
+const BEGIN: &str = "<!-- generated: ";
+const END: &str = "<!-- end generated -->";
+
+pub fn run(a: ReadmeArgs) -> Result<i32> {
+    let dir = a
+        .common
+        .pipeline
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_default();
+    let file = a.file.unwrap_or_else(|| dir.join("README.md"));
+    let reports = a.reports.unwrap_or_else(|| dir.join("reports"));
+    let text =
+        std::fs::read_to_string(&file).with_context(|| format!("reading {}", file.display()))?;
+    let rows = Rows::load(&reports)?;
+    let (fresh, diffs) = regenerate(&text, &rows, &file)?;
+    if a.check {
+        for d in &diffs {
+            eprintln!("{d}");
+        }
+        if diffs.is_empty() {
+            println!(
+                "{}: every generated table equals the reports",
+                file.display()
+            );
+            return Ok(0);
+        }
+        eprintln!(
+            "{}: {} generated table(s) differ from the reports (`npf readme` rewrites them)",
+            file.display(),
+            diffs.len()
+        );
+        return Ok(1);
+    }
+    if !diffs.is_empty() {
+        std::fs::write(&file, fresh).with_context(|| format!("writing {}", file.display()))?;
+    }
+    println!(
+        "{}: {} generated table(s) rewritten",
+        file.display(),
+        diffs.len()
+    );
+    Ok(0)
+}
+
+/// The text with every generated table rebuilt, and one line per table that changed.
+fn regenerate(text: &str, rows: &Rows, file: &Path) -> Result<(String, Vec<String>)> {
+    let mut out = String::new();
+    let mut diffs = Vec::new();
+    let mut lines = text.split_inclusive('\n').enumerate();
+    while let Some((i, line)) = lines.next() {
+        out.push_str(line);
+        let Some(rest) = line.trim().strip_prefix(BEGIN) else {
+            continue;
+        };
+        let name = rest.trim_end_matches("-->").trim();
+        let Some(&(_, table)) = TABLES.iter().find(|(n, _)| *n == name) else {
+            let names: Vec<&str> = TABLES.iter().map(|t| t.0).collect();
+            bail!(
+                "{}:{}: no generated table `{name}` (tables: {})",
+                file.display(),
+                i + 1,
+                names.join(", ")
+            );
+        };
+        let mut old = String::new();
+        let mut closed = false;
+        for (_, l) in lines.by_ref() {
+            if l.trim() == END {
+                closed = true;
+                let new = render(table, rows)?;
+                if let Some(d) = first_difference(&old, &new) {
+                    diffs.push(format!(
+                        "{}:{}: table `{name}` differs from the reports: {d}",
+                        file.display(),
+                        i + 1
+                    ));
+                }
+                out.push_str(&new);
+                out.push_str(l);
+                break;
+            }
+            old.push_str(l);
+        }
+        if !closed {
+            bail!(
+                "{}:{}: table `{name}` has no `{END}`",
+                file.display(),
+                i + 1
+            );
+        }
+    }
+    Ok((out, diffs))
+}
+
+fn first_difference(old: &str, new: &str) -> Option<String> {
+    let (o, n): (Vec<&str>, Vec<&str>) = (old.lines().collect(), new.lines().collect());
+    (0..o.len().max(n.len())).find_map(|k| {
+        let (a, b) = (o.get(k).copied(), n.get(k).copied());
+        (a != b).then(|| {
+            format!(
+                "line {} of the table is `{}`, the reports give `{}`",
+                k + 1,
+                a.unwrap_or("(none)"),
+                b.unwrap_or("(none)")
+            )
+        })
+    })
+}
+
+/// Every committed row of the studies the tables draw on.
+struct Rows(Vec<Value>);
+
+impl Rows {
+    fn load(reports: &Path) -> Result<Rows> {
+        let mut rows = Vec::new();
+        for study in ["main", "generalise", "heldout"] {
+            let path = reports.join(study).join("results.jsonl");
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            for (i, l) in text.lines().enumerate() {
+                rows.push(
+                    serde_json::from_str(l)
+                        .with_context(|| format!("{}:{}", path.display(), i + 1))?,
+                );
+            }
+        }
+        Ok(Rows(rows))
+    }
+
+    /// The row of (scene, method, protocol, variant), if the reports have it.
+    fn get(&self, scene: &str, method: &str, protocol: &str, variant: &str) -> Option<&Value> {
+        self.0.iter().find(|r| {
+            r["scene"] == scene
+                && r["method"] == method
+                && r["protocol"] == protocol
+                && r["variant"] == variant
+        })
+    }
+
+    /// The scenes of `study`, in the order its rows have them.
+    fn scenes(&self, study: &str) -> Vec<String> {
+        let mut out: Vec<String> = Vec::new();
+        for r in self.0.iter().filter(|r| r["study"] == study) {
+            if let Some(s) = r["scene"].as_str() {
+                if !out.iter().any(|o| o == s) {
+                    out.push(s.to_string());
+                }
+            }
+        }
+        out
+    }
+}
+
+fn pct(r: &Value, field: &str) -> String {
+    r[field]
+        .as_f64()
+        .map_or("–".into(), |v| format!("{:.0}", v * 100.0))
+}
+
+fn num(r: &Value, field: &str, scale: f64, digits: usize) -> String {
+    r[field]
+        .as_f64()
+        .map_or("–".into(), |v| format!("{:.*}", digits, v * scale))
+}
+
+fn bracket(ours: String, paper: Option<String>) -> String {
+    match paper {
+        Some(p) => format!("{ours} ({p})"),
+        None => ours,
+    }
+}
+
+const METHODS: [(&str, &str); 7] = [
+    ("npf_nav", "NPF + nav. function"),
+    ("npf_arm", "NPF + nav. function, whole arm"),
+    ("npf_img", "NPF, image only"),
+    ("rrt_recon", "RRT* on recon"),
+    ("rrt_gt", "RRT* on GT"),
+    ("rrt_arm_recon", "joint RRT-Connect on recon"),
+    ("rrt_arm_gt", "joint RRT-Connect on GT"),
+];
+
+fn render(table: Table, rows: &Rows) -> Result<String> {
+    let mut s = String::new();
+    match table {
+        Table::PaperScenes => {
+            s.push_str("| scene | method | protocol | **SR_CF** | SR alone | SR | CF_GT | clearance (cm) | OE (°) |\n|---|---|---|---|---|---|---|---|---|\n");
+            for scene in ["book", "orange8"] {
+                for protocol in ["executed", "planning"] {
+                    // The paper's four methods and the whole arm; the joint-space baselines
+                    // are in the executed table.
+                    for (method, name) in METHODS.iter().take(5) {
+                        let Some(r) = rows.get(scene, method, protocol, "main") else {
+                            continue;
+                        };
+                        let p = |m: &str| match protocol {
+                            "executed" => paper::executed(scene, method, m),
+                            _ => paper::planning(scene, method, m),
+                        };
+                        let name = *name;
+                        let _ = writeln!(
+                            s,
+                            "| {scene} | {name} | {protocol} | **{}** | {} | {} | {} | {} | {} |",
+                            pct(r, "sr_cf"),
+                            pct(r, "sr_alone"),
+                            bracket(pct(r, "sr"), p("SR")),
+                            bracket(pct(r, "cf_gt"), p("CFGT")),
+                            num(r, "clearance_m", 100.0, 1),
+                            bracket(num(r, "oe_deg", 1.0, 1), p("OE")),
+                        );
+                    }
+                }
+            }
+        }
+        Table::Executed => {
+            s.push_str("| scene (study) |");
+            for (_, name) in METHODS {
+                let _ = write!(s, " {name} |");
+            }
+            s.push_str("\n|---|");
+            s.push_str(&"---|".repeat(METHODS.len()));
+            s.push('\n');
+            for study in ["main", "generalise", "heldout"] {
+                for scene in rows.scenes(study) {
+                    let _ = write!(s, "| {scene} ({study}) |");
+                    for (method, _) in METHODS {
+                        let cell = rows
+                            .get(&scene, method, "executed", "main")
+                            .map_or("–".into(), |r| {
+                                format!("**{}** / {}", pct(r, "sr_cf"), pct(r, "sr"))
+                            });
+                        let _ = write!(s, " {cell} |");
+                    }
+                    s.push('\n');
+                }
+            }
+        }
+        Table::FieldAlone => {
+            s.push_str("| scene (study) | method | default: **SR_CF** / SR alone / stall / stall before escapes | `field_alone`: **SR_CF** / stall |\n|---|---|---|---|\n");
+            for study in ["main", "generalise", "heldout"] {
+                for scene in rows.scenes(study) {
+                    for method in ["npf_nav", "npf_arm"] {
+                        let (Some(d), Some(a)) = (
+                            rows.get(&scene, method, "planning", "main"),
+                            rows.get(&scene, method, "planning", "field_alone"),
+                        ) else {
+                            continue;
+                        };
+                        let _ = writeln!(
+                            s,
+                            "| {scene} ({study}) | {method} | **{}** / {} / {} / {} | **{}** / {} |",
+                            pct(d, "sr_cf"),
+                            pct(d, "sr_alone"),
+                            pct(d, "stall"),
+                            pct(d, "stall_first"),
+                            pct(a, "sr_cf"),
+                            pct(a, "stall"),
+                        );
+                    }
+                }
+            }
+        }
+    }
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rows() -> Rows {
+        let row = |scene: &str, variant: &str, sr_cf: f64| {
+            serde_json::json!({"study": "main", "scene": scene, "method": "npf_nav",
+                "protocol": "planning", "variant": variant, "sr_cf": sr_cf, "sr": 1.0,
+                "sr_alone": sr_cf, "stall": 0.0, "stall_first": 0.5})
+        };
+        Rows(vec![
+            row("book", "main", 1.0),
+            row("book", "field_alone", 0.5),
+        ])
+    }
+
+    #[test]
+    fn a_table_is_rebuilt_from_the_rows_and_a_planted_wrong_figure_is_named() {
+        let table = render(Table::FieldAlone, &rows()).unwrap();
+        assert!(
+            table.contains("| book (main) | npf_nav | **100** / 100 / 0 / 50 | **50** / 0 |"),
+            "{table}"
+        );
+        let good = format!(
+            "intro\n<!-- generated: field-alone -->\n{table}<!-- end generated -->\nafter\n"
+        );
+        let (same, diffs) = regenerate(&good, &rows(), Path::new("R.md")).unwrap();
+        assert!(diffs.is_empty() && same == good, "{diffs:?}");
+        let planted = good.replace("**50** / 0", "**95** / 0");
+        let (fixed, diffs) = regenerate(&planted, &rows(), Path::new("R.md")).unwrap();
+        assert_eq!(fixed, good);
+        let [d] = &diffs[..] else { panic!("{diffs:?}") };
+        assert!(
+            d.starts_with("R.md:2: table `field-alone`")
+                && d.contains("**95**")
+                && d.contains("**50**"),
+            "{d}"
+        );
+    }
+
+    #[test]
+    fn an_unknown_or_unclosed_table_is_an_error_naming_the_line() {
+        let e = regenerate("a\n<!-- generated: nope -->\n", &rows(), Path::new("R.md"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("R.md:2") && e.contains("`nope`") && e.contains("field-alone"),
+            "{e}"
+        );
+        let e = regenerate(
+            "<!-- generated: executed -->\n| x |\n",
+            &rows(),
+            Path::new("R.md"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("R.md:1") && e.contains("no `<!-- end generated -->`"),
+            "{e}"
+        );
+    }
+}
