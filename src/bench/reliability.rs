@@ -135,7 +135,7 @@ pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
                     .collect()
             })
             .unwrap_or_default();
-        let check = flow::cli::check_store(&store)?;
+        let check = flow::maintain::check_store(&store)?;
         if !check.problems.is_empty() {
             verify_failures += 1;
             eprintln!("crash-soak: after kill {done_kills}: {:?}", check.problems);
@@ -160,7 +160,7 @@ pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
             }
         }
     }
-    let final_check = flow::cli::check_store(&store)?;
+    let final_check = flow::maintain::check_store(&store)?;
     Ok(vec![
         Figure::new("ci", "kills", done_kills as f64, "count"),
         Figure::new("ci", "recoveries", recoveries as f64, "count"),
@@ -253,7 +253,7 @@ pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
                 std::fs::write(&target, b)?;
             }
         }
-        let check = flow::cli::check_store(&store_dir)?;
+        let check = flow::maintain::check_store(&store_dir)?;
         let by_verify = check.problems.iter().any(|p| p.contains(&what));
         let run = run_ci(&store_dir)?;
         let damaged: Vec<String> = run

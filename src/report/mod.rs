@@ -23,7 +23,7 @@ use flow::Store;
 use geom::audit::{Band, TrialAudit};
 use petgraph::graph::NodeIndex;
 use serde::Serialize;
-use stages::audit::{aggregate, AuditJson, MeanStd};
+use stages::audit::{aggregate, AuditJson, MeanStd, Protocol};
 use stages::fidelity::TrialFidelity;
 
 #[derive(Args, Debug, Clone)]
@@ -142,7 +142,7 @@ pub struct Row {
     pub study: String,
     pub scene: String,
     pub method: String,
-    pub protocol: String,
+    pub protocol: Protocol,
     pub variant: String,
     pub n: usize,
     pub sr: f64,
@@ -205,11 +205,14 @@ pub struct OnD {
     pub collide_entered: Option<f64>,
 }
 
+/// A table row's identity: (scene, method, protocol, variant row).
+pub type Key = (String, String, Protocol, String);
+
 /// What the figures need besides the rows.
 pub struct Collected {
     pub rows: Vec<Row>,
     /// (scene, method, protocol, variant row) -> the audit nodes pooled there.
-    pub nodes: BTreeMap<(String, String, String, String), Vec<NodeIndex>>,
+    pub nodes: BTreeMap<Key, Vec<NodeIndex>>,
     pub missing: Vec<String>,
     /// The reconstructions the study's RRT*-on-recon rows planned on, by node name.
     pub recons: BTreeMap<String, stages::artifacts::ReconJson>,
@@ -229,7 +232,6 @@ fn open_results<'a>(ctx: &'a Ctx, store: &'a Store, study: &str) -> Result<Resul
 }
 
 pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
-    type Key = (String, String, String, String);
     let mut order: Vec<Key> = Vec::new();
     let mut nodes: BTreeMap<Key, Vec<NodeIndex>> = BTreeMap::new();
     let mut trials: BTreeMap<Key, Vec<TrialAudit>> = BTreeMap::new();
@@ -252,7 +254,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         let key = (
             t.scene.clone().unwrap_or_default(),
             audit.method.clone(),
-            audit.protocol.clone(),
+            audit.protocol,
             t.row.clone().unwrap_or_default(),
         );
         if !seen.insert((key.clone(), t.node)) {
@@ -278,7 +280,10 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         }
         if let Some(p) = res.upstream(t.node, PLANNER_STAGES) {
             // The planned paths' figures, so only on the rows that audit those paths.
-            if let Some(f) = fidelity.get(&p).filter(|_| audit.protocol == "planning") {
+            if let Some(f) = fidelity
+                .get(&p)
+                .filter(|_| audit.protocol == Protocol::Planning)
+            {
                 let band: HashMap<usize, Option<Band>> =
                     audit.trials.iter().map(|t| (t.start_id, t.band)).collect();
                 on_d.entry(key.clone()).or_default().extend(
@@ -328,7 +333,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             study: study.to_string(),
             scene: key.0.clone(),
             method: key.1.clone(),
-            protocol: key.2.clone(),
+            protocol: key.2,
             variant: key.3.clone(),
             n: a.n,
             sr: a.sr,
@@ -540,12 +545,12 @@ fn executed_table(rows: &[&Row]) -> String {
 }
 
 fn planning_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR alone (%) | SR (%) | CF_GT (%) | Stall (%) | Stall before escapes (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR alone (%) | SR (%) | CF_GT (%) | Stall (%) | Stall before escapes (%) | Rescued (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::planning(&r.scene, &r.method, m);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
+            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
@@ -556,6 +561,7 @@ fn planning_table(rows: &[&Row]) -> String {
             cell(pct(r.cf_gt), p("CFGT")),
             cell(pct(r.stall), p("Stall")),
             pct(r.stall_first),
+            pct(r.rescued),
             cell(pm(r.traj_m, r.traj_m_std, 2), p("Traj")),
             cell(pm(r.clearance_m, r.clearance_m_std, 3), p("ClearGT")),
             cell(
@@ -673,7 +679,7 @@ fn provenance(dir: &Path, lock: &Path) -> String {
 }
 
 /// What the tables' columns mean, printed in every report.
-const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). **SR alone**: SR_CF without the planner's rescues — a trial counts only if no escape from a stall, no retried start branch and no fallback planner made its trajectory (the turn gate and the clearance guard, which shape every step, are settings of the row, not rescues of a trial: rows without them are named). Stall before escapes: the first descent stalled short of the goal (by the audit's 3 cm and 15°), whatever an escape did next. OE: final orientation error (mean ± std over successes); OE x / y / z: mean absolute rotation-vector component of the final error about each tool axis, over all trials with a trajectory (y is the finger axis). Link coll.: share of joint states with a link in collision.";
+const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). **SR alone**: SR_CF without the planner's rescues — a trial counts only if no escape from a stall, no retried start branch and no fallback planner made its trajectory (the turn gate and the clearance guard, which shape every step, are settings of the row, not rescues of a trial: rows without them are named). Stall before escapes: the first descent stalled short of the goal (by the audit's 3 cm and 15°), whatever an escape did next. Rescued: the share of trials a rescue made (each plan's record in `plans.json`: the escapes it took, where and over what rise of φ; the whole arm's start branch and fallback). OE: final orientation error (mean ± std over successes); OE x / y / z: mean absolute rotation-vector component of the final error about each tool axis, over all trials with a trajectory (y is the finger axis). Link coll.: share of joint states with a link in collision.";
 
 /// Writes README.md, results.csv, results.jsonl and the figures into `out`.
 pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Collected> {
@@ -724,12 +730,12 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
     let exec: Vec<&Row> = rows
         .iter()
         .copied()
-        .filter(|r| r.protocol == "executed")
+        .filter(|r| r.protocol == Protocol::Executed)
         .collect();
     let plan: Vec<&Row> = rows
         .iter()
         .copied()
-        .filter(|r| r.protocol == "planning")
+        .filter(|r| r.protocol == Protocol::Planning)
         .collect();
     if study == "navfn_ablation" {
         md.push_str("## Navigation-function ablation (paper Table: navfn ablation)\n\n");

@@ -72,10 +72,29 @@ pub struct Aggregate {
     pub refusals: Vec<String>,
 }
 
+/// How the trials were obtained: the executor's joint trajectories, or the plans themselves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Protocol {
+    /// `executed.json`: the kinematic UR10's joint states, links audited at each.
+    Executed,
+    /// `plans.json`: the dense planned path (joints only where the plan has them).
+    Planning,
+}
+
+impl std::fmt::Display for Protocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Protocol::Executed => "executed",
+            Protocol::Planning => "planning",
+        })
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct AuditJson {
     pub method: String,
-    pub protocol: String,
+    pub protocol: Protocol,
     pub trials: Vec<TrialAudit>,
     pub aggregate: Aggregate,
 }
@@ -151,7 +170,7 @@ impl TypedStage for Audit {
         let (scene, bodies) = load_scene(ctx)?;
         let goal = crate::grasp::read_grasp(ctx.input("grasp")?)?.tcp_pose();
         let input = ctx.input("trajectories")?;
-        let (method, protocol, trials): (String, &str, Vec<TrialAudit>) =
+        let (method, protocol, trials): (String, Protocol, Vec<TrialAudit>) =
             if input.files.contains_key(artifacts::EXECUTED) {
                 let ex = artifacts::read_executed(input)?;
                 let trials = ex
@@ -179,7 +198,7 @@ impl TypedStage for Audit {
                         }
                     })
                     .collect();
-                (ex.method, "executed", trials)
+                (ex.method, Protocol::Executed, trials)
             } else if input.files.contains_key(artifacts::PLANS) {
                 let plans = artifacts::read_plans(input)?;
                 let trials = plans
@@ -207,7 +226,7 @@ impl TypedStage for Audit {
                         }
                     })
                     .collect();
-                (plans.method, "planning", trials)
+                (plans.method, Protocol::Planning, trials)
             } else {
                 bail!(
                     "audit: input `{}` has neither executed.json nor plans.json",
@@ -223,7 +242,7 @@ impl TypedStage for Audit {
             ctx,
             &AuditJson {
                 method,
-                protocol: protocol.into(),
+                protocol,
                 trials,
                 aggregate: agg,
             },

@@ -875,65 +875,13 @@ fn remove_store(dir: &Path) -> std::io::Result<()> {
     std::fs::remove_dir_all(dir)
 }
 
-/// What `verify --store` found.
-pub struct StoreCheck {
-    pub blobs: usize,
-    pub records: usize,
-    /// One line per problem, naming the blob path or the node (name and key) and file.
-    pub problems: Vec<String>,
-}
-
-/// Re-hashes every blob and checks every record and that its blobs exist.
-pub fn check_store(dir: &Path) -> Result<StoreCheck> {
-    if !dir.join("objects").is_dir() {
-        bail!("{}: not a store (no objects/)", dir.display());
-    }
-    let store = Store::open(dir)?;
-    let mut problems = Vec::new();
-    let blobs = store.list_blobs()?;
-    for (hash, path) in &blobs {
-        match crate::store::hash_file(path) {
-            Ok(h) if h == *hash => {}
-            Ok(h) => problems.push(format!(
-                "blob {}: content hashes to {}",
-                path.display(),
-                &h[..12]
-            )),
-            Err(e) => problems.push(format!("blob {}: {e}", path.display())),
-        }
-    }
-    let keys = store.list_records()?;
-    for k in &keys {
-        match store.read_record(k) {
-            Err(d) => problems.push(format!("node {k}: {d}")),
-            Ok(None) => {}
-            Ok(Some(r)) => {
-                for (file, e) in &r.outputs {
-                    if !store.blob_path(&e.hash).exists() {
-                        problems.push(format!(
-                            "node {} ({k}): output `{file}`: blob {} missing",
-                            r.name,
-                            store.blob_path(&e.hash).display()
-                        ));
-                    }
-                }
-            }
-        }
-    }
-    Ok(StoreCheck {
-        blobs: blobs.len(),
-        records: keys.len(),
-        problems,
-    })
-}
-
 /// `verify --store`: prints each problem; exit 1 when there are any.
 pub fn verify_store(dir: &Path, json_out: bool) -> Result<i32> {
-    let StoreCheck {
+    let crate::maintain::StoreCheck {
         blobs,
         records,
         problems,
-    } = check_store(dir)?;
+    } = crate::maintain::check_store(dir)?;
     if json_out {
         println!(
             "{}",
@@ -1066,12 +1014,8 @@ fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result
         );
     }
     let lock = LockFile::read(&ctx.lock_path)?;
-    let unreached = unreached(&ctx.plan, &store, &lock)?;
-    let bytes: u64 = unreached
-        .blobs
-        .iter()
-        .map(|(_, p)| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0))
-        .sum();
+    let unreached = crate::maintain::unreached(&ctx.plan, &store, &lock)?;
+    let bytes = unreached.bytes();
     if dry_run {
         for (k, name) in &unreached.records {
             if common.json {
@@ -1088,15 +1032,7 @@ fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result
             }
         }
     } else {
-        for (k, _) in &unreached.records {
-            let _ = std::fs::remove_file(store.record_path(k));
-            let _ = std::fs::remove_file(store.root.join(store.log_rel(k)));
-        }
-        for (_, p) in &unreached.blobs {
-            let _ = crate::store::make_writable(p);
-            let _ = std::fs::remove_file(p);
-        }
-        store.clean_stale_staging();
+        crate::maintain::remove(&store, &unreached);
     }
     let (records, blobs) = (unreached.records.len(), unreached.blobs.len());
     let verb = if dry_run { "would remove" } else { "removed" };
@@ -1112,35 +1048,4 @@ fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result
         );
     }
     Ok(0)
-}
-
-/// What no declared node and no lock entry reaches: records (key, node name when readable)
-/// and blobs (hash, path).
-struct Unreached {
-    records: Vec<(String, Option<String>)>,
-    blobs: Vec<(String, PathBuf)>,
-}
-
-fn unreached(plan: &Plan, store: &Store, lock: &LockFile) -> Result<Unreached> {
-    let states = resolve(plan, &plan.all_nodes(), store, lock);
-    let mut keep: std::collections::HashSet<String> =
-        lock.nodes.values().map(|e| e.key.clone()).collect();
-    keep.extend(states.values().filter_map(|s| s.key.clone()));
-    let mut keep_blobs = std::collections::HashSet::new();
-    let mut records = Vec::new();
-    for k in store.list_records()? {
-        let rec = store.read_record(&k).ok().flatten();
-        match rec {
-            Some(r) if keep.contains(&k) => {
-                keep_blobs.extend(r.outputs.values().map(|e| e.hash.clone()));
-            }
-            r => records.push((k, r.map(|r| r.name))),
-        }
-    }
-    let blobs = store
-        .list_blobs()?
-        .into_iter()
-        .filter(|(h, _)| !keep_blobs.contains(h))
-        .collect();
-    Ok(Unreached { records, blobs })
 }

@@ -19,6 +19,7 @@ pub mod host;
 pub mod inspect;
 pub mod key;
 pub mod lock;
+pub mod maintain;
 pub mod nodelock;
 pub mod outputs;
 pub mod plan;

@@ -1,6 +1,7 @@
 //! SR_CF, SR, CF_GT and stall per variant row of an ablation (planning-only rows), as grouped
 //! bars labelled by variant and method.
 
+use stages::audit::Protocol;
 use std::path::Path;
 
 use anyhow::Result;
@@ -84,7 +85,11 @@ impl Draw for Ablation {
 }
 
 pub fn figure(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> {
-    let rows: Vec<&Row> = c.rows.iter().filter(|r| r.protocol == "planning").collect();
+    let rows: Vec<&Row> = c
+        .rows
+        .iter()
+        .filter(|r| r.protocol == Protocol::Planning)
+        .collect();
     let mut variants: Vec<&str> = rows.iter().map(|r| r.variant.as_str()).collect();
     variants.dedup();
     if variants.len() < 2 || !study.contains("ablation") {

@@ -96,7 +96,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<V
         let key = (
             r.scene.clone(),
             r.method.clone(),
-            r.protocol.clone(),
+            r.protocol,
             r.variant.clone(),
         );
         let Some(nodes) = c.nodes.get(&key) else {

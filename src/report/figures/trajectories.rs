@@ -1,6 +1,7 @@
 //! Executed TCP paths of every method, for one blocked and one unblocked start, over the
 //! ground-truth obstacle surface: a top view (x, y) and a side view (x, z), in metres.
 
+use stages::audit::Protocol;
 use std::path::Path;
 
 use anyhow::Result;
@@ -146,7 +147,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     let mut paths: Vec<Path3> = Vec::new();
     let mut audit_any = None;
     for ((s, method, protocol, _), nodes) in &c.nodes {
-        if s != scene || protocol != "executed" {
+        if s != scene || *protocol != Protocol::Executed {
             continue;
         }
         let Some(&audit) = nodes.first() else {
@@ -213,7 +214,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
             let figures = c
                 .rows
                 .iter()
-                .find(|r| r.scene == scene && r.method == *m && r.protocol == "executed")
+                .find(|r| r.scene == scene && r.method == *m && r.protocol == Protocol::Executed)
                 .map(|r| format!(" (SR_CF {:.0} %)", r.sr_cf * 100.0))
                 .unwrap_or_default();
             (m.to_string(), format!("{}{figures}", method_name(m)))

@@ -160,7 +160,7 @@ impl Timings {
         std::fs::write(&html, gantt::html(self, title))
             .with_context(|| format!("writing {}", html.display()))?;
         let json = dir.join("timings.json");
-        std::fs::write(&json, serde_json::to_string_pretty(self)?)
+        std::fs::write(&json, serde_json::to_string(self)?)
             .with_context(|| format!("writing {}", json.display()))
     }
 
