@@ -475,14 +475,15 @@ fn pm(m: Option<f64>, s: Option<f64>, digits: usize) -> String {
     }
 }
 /// "ours (paper)" when the paper has the number.
-fn cell(ours: String, paper: Option<String>) -> String {
+pub(crate) fn cell(ours: String, paper: Option<String>) -> String {
     match paper {
         Some(p) => format!("{ours} ({p})"),
         None => ours,
     }
 }
 
-const METHOD_NAMES: [(&str, &str); 7] = [
+/// Every method's name in the tables, in the paper's order (its four, then ours beyond it).
+pub(crate) const METHOD_NAMES: [(&str, &str); 7] = [
     ("rrt_recon", "Recon. + RRT*"),
     ("rrt_gt", "GT geometry + RRT*"),
     ("npf_img", "NPF SE(3), image only"),

@@ -13,7 +13,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::Value;
 
-use super::paper;
+use super::{cell, paper, METHOD_NAMES};
 
 #[derive(Args)]
 pub struct ReadmeArgs {
@@ -212,23 +212,6 @@ fn num(r: &Value, field: &str, scale: f64, digits: usize) -> String {
         .map_or("–".into(), |v| format!("{:.*}", digits, v * scale))
 }
 
-fn bracket(ours: String, paper: Option<String>) -> String {
-    match paper {
-        Some(p) => format!("{ours} ({p})"),
-        None => ours,
-    }
-}
-
-const METHODS: [(&str, &str); 7] = [
-    ("npf_nav", "NPF + nav. function"),
-    ("npf_arm", "NPF + nav. function, whole arm"),
-    ("npf_img", "NPF, image only"),
-    ("rrt_recon", "RRT* on recon"),
-    ("rrt_gt", "RRT* on GT"),
-    ("rrt_arm_recon", "joint RRT-Connect on recon"),
-    ("rrt_arm_gt", "joint RRT-Connect on GT"),
-];
-
 fn render(table: Table, rows: &Rows) -> Result<String> {
     let mut s = String::new();
     match table {
@@ -238,7 +221,8 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
                 for protocol in ["executed", "planning"] {
                     // The paper's four methods and the whole arm; the joint-space baselines
                     // are in the executed table.
-                    for (method, name) in METHODS.iter().take(5) {
+                    let methods = METHOD_NAMES.iter().filter(|m| !m.0.starts_with("rrt_arm"));
+                    for (method, name) in methods {
                         let Some(r) = rows.get(scene, method, protocol, "main") else {
                             continue;
                         };
@@ -252,10 +236,10 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
                             "| {scene} | {name} | {protocol} | **{}** | {} | {} | {} | {} | {} |",
                             pct(r, "sr_cf"),
                             pct(r, "sr_alone"),
-                            bracket(pct(r, "sr"), p("SR")),
-                            bracket(pct(r, "cf_gt"), p("CFGT")),
+                            cell(pct(r, "sr"), p("SR")),
+                            cell(pct(r, "cf_gt"), p("CFGT")),
                             num(r, "clearance_m", 100.0, 1),
-                            bracket(num(r, "oe_deg", 1.0, 1), p("OE")),
+                            cell(num(r, "oe_deg", 1.0, 1), p("OE")),
                         );
                     }
                 }
@@ -263,16 +247,16 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
         }
         Table::Executed => {
             s.push_str("| scene (study) |");
-            for (_, name) in METHODS {
+            for (_, name) in METHOD_NAMES {
                 let _ = write!(s, " {name} |");
             }
             s.push_str("\n|---|");
-            s.push_str(&"---|".repeat(METHODS.len()));
+            s.push_str(&"---|".repeat(METHOD_NAMES.len()));
             s.push('\n');
             for study in ["main", "generalise", "heldout"] {
                 for scene in rows.scenes(study) {
                     let _ = write!(s, "| {scene} ({study}) |");
-                    for (method, _) in METHODS {
+                    for (method, _) in METHOD_NAMES {
                         let cell = rows
                             .get(&scene, method, "executed", "main")
                             .map_or("–".into(), |r| {

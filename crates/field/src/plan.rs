@@ -71,11 +71,87 @@ impl Default for PlanConfig {
 }
 
 impl PlanConfig {
-    /// Ranges serde cannot check.
+    /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
+        const POSITIVE: &str = "finite and positive";
+        let positive = |v: f64| v.is_finite() && v > 0.0;
+        let unit = |v: f64| (0.0..1.0).contains(&v);
+        let shrink = |v: f64| v > 0.0 && v <= 1.0;
+        let checks: [(&str, f64, bool, &str); 16] = [
+            ("lr", self.lr, positive(self.lr), POSITIVE),
+            ("rot_lr", self.rot_lr, positive(self.rot_lr), POSITIVE),
+            ("ema", self.ema, unit(self.ema), "in [0, 1)"),
+            ("momentum", self.momentum, unit(self.momentum), "in [0, 1)"),
+            ("max_step", self.max_step, positive(self.max_step), POSITIVE),
+            (
+                "max_rot_step_deg",
+                self.max_rot_step_deg,
+                positive(self.max_rot_step_deg),
+                POSITIVE,
+            ),
+            (
+                "shrink_02",
+                self.shrink_02,
+                shrink(self.shrink_02),
+                "in (0, 1]",
+            ),
+            (
+                "shrink_01",
+                self.shrink_01,
+                shrink(self.shrink_01),
+                "in (0, 1]",
+            ),
+            ("eps_pos", self.eps_pos, positive(self.eps_pos), POSITIVE),
+            // Infinite is allowed: success by position alone (a position-only field).
+            (
+                "eps_rot_deg",
+                self.eps_rot_deg,
+                self.eps_rot_deg > 0.0,
+                "positive",
+            ),
+            (
+                "c",
+                self.c,
+                self.c.is_finite() && self.c >= 0.0,
+                "finite and non-negative",
+            ),
+            (
+                "max_iters",
+                self.max_iters as f64,
+                self.max_iters > 0,
+                "at least 1",
+            ),
+            (
+                "stall_window",
+                self.stall_window as f64,
+                self.stall_window > 0,
+                "at least 1",
+            ),
+            (
+                "stall_progress",
+                self.stall_progress,
+                self.stall_progress.is_finite() && self.stall_progress >= 0.0,
+                "finite and non-negative",
+            ),
+            (
+                "waypoint_tol",
+                self.waypoint_tol,
+                positive(self.waypoint_tol),
+                POSITIVE,
+            ),
+            (
+                "waypoint_rot_tol_deg",
+                self.waypoint_rot_tol_deg,
+                positive(self.waypoint_rot_tol_deg),
+                POSITIVE,
+            ),
+        ];
+        if let Some((name, value, _, range)) = checks.iter().find(|c| !c.2) {
+            anyhow::bail!("planner.{name} must be {range}, got {value}");
+        }
         if let Some(r) = self.turn_within_m {
-            if !(r.is_finite() && r > 0.0) {
-                anyhow::bail!("planner.turn_within_m must be finite and positive, got {r}");
+            if !positive(r) {
+                anyhow::bail!("planner.turn_within_m must be {POSITIVE}, got {r}");
             }
         }
         Ok(())

@@ -461,3 +461,127 @@ fn a_guarded_descent_slides_round_a_slab_that_the_bowl_leads_straight_through() 
         closest(&r)
     );
 }
+
+#[test]
+fn every_planner_setting_out_of_range_is_refused_by_name_and_the_defaults_are_valid() {
+    PlanConfig::default().validate().unwrap();
+    // What a position-only field plans with: success by position alone.
+    PlanConfig {
+        eps_rot_deg: f64::INFINITY,
+        c: 0.0,
+        ..PlanConfig::default()
+    }
+    .validate()
+    .unwrap();
+    let d = PlanConfig::default;
+    let bad = [
+        ("lr", PlanConfig { lr: 0.0, ..d() }),
+        (
+            "rot_lr",
+            PlanConfig {
+                rot_lr: f64::NAN,
+                ..d()
+            },
+        ),
+        ("ema", PlanConfig { ema: 1.0, ..d() }),
+        (
+            "momentum",
+            PlanConfig {
+                momentum: -0.1,
+                ..d()
+            },
+        ),
+        (
+            "max_step",
+            PlanConfig {
+                max_step: f64::INFINITY,
+                ..d()
+            },
+        ),
+        (
+            "max_rot_step_deg",
+            PlanConfig {
+                max_rot_step_deg: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "shrink_02",
+            PlanConfig {
+                shrink_02: 1.5,
+                ..d()
+            },
+        ),
+        (
+            "shrink_01",
+            PlanConfig {
+                shrink_01: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "eps_pos",
+            PlanConfig {
+                eps_pos: -1.0,
+                ..d()
+            },
+        ),
+        (
+            "eps_rot_deg",
+            PlanConfig {
+                eps_rot_deg: 0.0,
+                ..d()
+            },
+        ),
+        ("c", PlanConfig { c: -0.1, ..d() }),
+        (
+            "max_iters",
+            PlanConfig {
+                max_iters: 0,
+                ..d()
+            },
+        ),
+        (
+            "stall_window",
+            PlanConfig {
+                stall_window: 0,
+                ..d()
+            },
+        ),
+        (
+            "stall_progress",
+            PlanConfig {
+                stall_progress: f64::NAN,
+                ..d()
+            },
+        ),
+        (
+            "waypoint_tol",
+            PlanConfig {
+                waypoint_tol: 0.0,
+                ..d()
+            },
+        ),
+        (
+            "waypoint_rot_tol_deg",
+            PlanConfig {
+                waypoint_rot_tol_deg: -2.0,
+                ..d()
+            },
+        ),
+        (
+            "turn_within_m",
+            PlanConfig {
+                turn_within_m: Some(0.0),
+                ..d()
+            },
+        ),
+    ];
+    for (name, cfg) in bad {
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(
+            e.starts_with(&format!("planner.{name} must be")),
+            "{name}: {e}"
+        );
+    }
+}
