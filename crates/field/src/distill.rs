@@ -512,23 +512,56 @@ fn slopes(
     (slope, cosv)
 }
 
-/// The loss terms, in the order of the report's curves.
-const TERMS: [&str; 11] = [
-    "direction",
-    "progress",
-    "scale",
-    "anchor",
-    "pot",
-    "mag",
-    "align",
-    "bowl",
-    "basin",
-    "stat",
-    "orient",
-];
-/// The orientation basin's index in [`TERMS`]: its curve is written only when it is on, so that
-/// the reports of distillations made before it are unchanged.
-const ORIENT: usize = 10;
+/// The distillation's loss terms, in the order of the report's curves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Term {
+    Direction,
+    Progress,
+    Scale,
+    Anchor,
+    Pot,
+    Mag,
+    Align,
+    Bowl,
+    Basin,
+    Stat,
+    /// The orientation basin: its curve is written only when it is on, so that the reports of
+    /// distillations made before it are unchanged.
+    Orient,
+}
+
+impl Term {
+    const ALL: [Term; 11] = [
+        Term::Direction,
+        Term::Progress,
+        Term::Scale,
+        Term::Anchor,
+        Term::Pot,
+        Term::Mag,
+        Term::Align,
+        Term::Bowl,
+        Term::Basin,
+        Term::Stat,
+        Term::Orient,
+    ];
+
+    /// Its curve's name in the report.
+    fn name(self) -> &'static str {
+        match self {
+            Term::Direction => "direction",
+            Term::Progress => "progress",
+            Term::Scale => "scale",
+            Term::Anchor => "anchor",
+            Term::Pot => "pot",
+            Term::Mag => "mag",
+            Term::Align => "align",
+            Term::Bowl => "bowl",
+            Term::Basin => "basin",
+            Term::Stat => "stat",
+            Term::Orient => "orient",
+        }
+    }
+}
 
 /// Held-out free poses on which the agreement of −∇ₓφ with −∇D is measured before and after.
 struct Validation {
@@ -686,24 +719,28 @@ fn direction_terms(
     batch: &[FreePose],
     mean_norm: f32,
     cfg: &DistillConfig,
-    terms: &mut Vec<(usize, f32, Var)>,
+    terms: &mut Vec<(Term, f32, Var)>,
 ) {
     let dirs: Vec<[f32; 3]> = batch.iter().map(|p| p.2).collect();
     let (dot, norm) = dot_and_norm(t, gx, &dirs);
     if cfg.w_direction != 0.0 {
-        terms.push((0, cfg.w_direction, mean_one_minus_cos(t, dot, norm)));
+        terms.push((
+            Term::Direction,
+            cfg.w_direction,
+            mean_one_minus_cos(t, dot, norm),
+        ));
     }
     if cfg.w_progress != 0.0 {
         let neg = t.scale(dot, -1.0);
         let h = t.add_scalar(neg, 1.0);
         let r = t.relu(h);
         let r2 = t.mul(r, r);
-        terms.push((1, cfg.w_progress, t.mean(r2)));
+        terms.push((Term::Progress, cfg.w_progress, t.mean(r2)));
     }
     if cfg.w_scale != 0.0 {
         let d = t.add_scalar(norm, -mean_norm);
         let d2 = t.mul(d, d);
-        terms.push((2, cfg.w_scale, t.mean(d2)));
+        terms.push((Term::Scale, cfg.w_scale, t.mean(d2)));
     }
 }
 
@@ -753,21 +790,21 @@ fn anchor_term(
 /// stops the run naming it.
 fn weighted_total(
     t: &mut Tape,
-    terms: Vec<(usize, f32, Var)>,
-    sums: &mut [f64; TERMS.len()],
+    terms: Vec<(Term, f32, Var)>,
+    sums: &mut [f64; Term::ALL.len()],
     round: usize,
     step: usize,
 ) -> Result<Var> {
     let mut total: Option<Var> = None;
-    for (i, wt, v) in terms {
+    for (term, wt, v) in terms {
         let x = t.val(v).d[0];
         if !x.is_finite() {
             bail!(
                 "distill round {round} step {step}: loss term `{}` is {x}",
-                TERMS[i]
+                term.name()
             );
         }
-        sums[i] += x as f64;
+        sums[term as usize] += x as f64;
         let s = t.scale(v, wt);
         total = Some(match total {
             None => s,
@@ -837,7 +874,7 @@ pub fn distill(
     );
     let total = cfg.rounds * cfg.steps_per_round;
     for round in 0..cfg.rounds {
-        let mut sums = [0f64; TERMS.len()];
+        let mut sums = [0f64; Term::ALL.len()];
         for step in 0..cfg.steps_per_round {
             let batch = draw_batch(nav, &pools, round, model, cfg, &mut rng)?;
             let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
@@ -845,33 +882,37 @@ pub fn distill(
             let mut t = Tape::new();
             let vars = model.ps.bind(&mut t);
             let ev = model.se3(&mut t, &vars, &xs, &rots);
-            let mut terms: Vec<(usize, f32, Var)> = Vec::new();
+            let mut terms: Vec<(Term, f32, Var)> = Vec::new();
             direction_terms(&mut t, ev.gx, &batch, mean_norm, cfg, &mut terms);
             if cfg.w_anchor != 0.0 {
                 if let Some(a) = anchor_term(&mut t, &vars, model, &frozen, cfg, &mut rng) {
-                    terms.push((3, cfg.w_anchor, a));
+                    terms.push((Term::Anchor, cfg.w_anchor, a));
                 }
             }
             let w = &cfg.goal.weights;
             if w.pot != 0.0 {
                 let e = model.se3(&mut t, &vars, &[model.grasp.x], &[model.grasp.rot]);
                 let p2 = t.mul(e.phi, e.phi);
-                terms.push((4, w.pot, t.sum(p2)));
+                terms.push((Term::Pot, w.pot, t.sum(p2)));
             }
             let [mag, align, bowl] = goal_losses(model, &mut t, &vars, &mut rng, &cfg.goal);
-            for (i, v, wt) in [(5, mag, w.mag), (6, align, w.align), (7, bowl, w.bowl)] {
+            for (term, v, wt) in [
+                (Term::Mag, mag, w.mag),
+                (Term::Align, align, w.align),
+                (Term::Bowl, bowl, w.bowl),
+            ] {
                 if let Some(v) = v {
-                    terms.push((i, wt, v));
+                    terms.push((term, wt, v));
                 }
             }
             if let Some(v) = basin_loss(model, &mut t, &vars, &mut rng, &cfg.goal) {
-                terms.push((8, w.basin, v));
+                terms.push((Term::Basin, w.basin, v));
             }
             if let Some(v) = stationarity(model, &mut t, &vars, &cfg.goal) {
-                terms.push((9, w.stat, v));
+                terms.push((Term::Stat, w.stat, v));
             }
             if let Some(v) = orient_term(model, &mut t, &vars, &cfg.orient, &mut rng) {
-                terms.push((ORIENT, cfg.orient.weight, v));
+                terms.push((Term::Orient, cfg.orient.weight, v));
             }
             let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
             let g = t.backward(loss);
@@ -883,15 +924,15 @@ pub fn distill(
             opt.step(&mut model.ps.mats, &grads);
             progress(round * cfg.steps_per_round + step + 1, total)?;
         }
-        for (i, n) in TERMS.iter().enumerate() {
-            if i == ORIENT && cfg.orient.weight == 0.0 {
+        for term in Term::ALL {
+            if term == Term::Orient && cfg.orient.weight == 0.0 {
                 continue;
             }
             report
                 .curves
-                .entry(n.to_string())
+                .entry(term.name().to_string())
                 .or_default()
-                .push((sums[i] / cfg.steps_per_round.max(1) as f64) as f32);
+                .push((sums[term as usize] / cfg.steps_per_round.max(1) as f64) as f32);
         }
         pools.hard = hard_examples(nav, model, cfg, &mut rng);
         if cfg.rollout.fraction > 0.0 {
@@ -1016,6 +1057,15 @@ mod tests {
             assert_eq!(at(&cost, i, j), at(&rising, i, j), "({i}, {j})");
         }
         assert_eq!(cost.d_ext, rising.d_ext);
+    }
+
+    #[test]
+    fn every_loss_term_is_listed_once_at_its_own_index_with_its_own_name() {
+        for (i, t) in Term::ALL.iter().enumerate() {
+            assert_eq!(*t as usize, i, "{t:?}");
+        }
+        let names: std::collections::HashSet<&str> = Term::ALL.iter().map(|t| t.name()).collect();
+        assert_eq!(names.len(), Term::ALL.len());
     }
 
     #[test]
