@@ -34,7 +34,7 @@ impl Peak {
     pub fn measure(cores: usize) -> Peak {
         let (unit, lanes) = vector_unit();
         let mhz = timed_mhz(cores);
-        let fma_loop_gflops = fma_loop(cores, unit);
+        let fma_loop_gflops = fma_loop(cores, unit, lanes);
         let per_unit = cores as f64 * lanes as f64 * 2.0 * mhz / 1e3;
         let fma_units = if per_unit.is_finite() && per_unit > 0.0 {
             (fma_loop_gflops / per_unit).round().max(1.0) as usize
@@ -149,8 +149,9 @@ fn reported_mhz() -> Option<f64> {
 const CHAINS: usize = 12;
 const ITERS: usize = 20_000_000;
 
-/// GFLOP/s of `CHAINS` independent vector FMA chains per thread, `threads` threads at once.
-fn fma_loop(threads: usize, unit: &'static str) -> f64 {
+/// GFLOP/s of `CHAINS` independent vector FMA chains (of `lanes` f32 each) per thread, `threads`
+/// threads at once.
+fn fma_loop(threads: usize, unit: &'static str, lanes: usize) -> f64 {
     // Warm the cores up (clock ramps) before timing.
     let run = |iters: usize| {
         std::thread::scope(|s| {
@@ -167,7 +168,6 @@ fn fma_loop(threads: usize, unit: &'static str) -> f64 {
     let t0 = Instant::now();
     std::hint::black_box(run(ITERS));
     let secs = t0.elapsed().as_secs_f64();
-    let (_, lanes) = vector_unit();
     (threads * ITERS * CHAINS * lanes * 2) as f64 / secs / 1e9
 }
 

@@ -175,12 +175,13 @@ fn svg(t: &Timings) -> String {
 /// (start, end, cores busy) over consecutive bins of about `bin_ms`, from the CPU samples.
 pub fn busy_bins(t: &Timings, bin_ms: f64) -> Vec<(f64, f64, f64)> {
     let mut out = Vec::new();
-    let mut from = match t.samples.first() {
-        Some(s) => *s,
-        None => return out,
+    let Some((first, rest)) = t.samples.split_first() else {
+        return out;
     };
-    for s in &t.samples[1..] {
-        if s.t_ms - from.t_ms >= bin_ms || std::ptr::eq(s, t.samples.last().expect("non-empty")) {
+    let mut from = *first;
+    for (i, s) in rest.iter().enumerate() {
+        // A bin ends once it is long enough, or at the last sample.
+        if s.t_ms - from.t_ms >= bin_ms || i + 1 == rest.len() {
             let dt = s.t_ms - from.t_ms;
             if dt > 0.0 {
                 out.push((from.t_ms, s.t_ms, (s.cpu_ms - from.cpu_ms) / dt));

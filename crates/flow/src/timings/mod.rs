@@ -243,11 +243,6 @@ pub fn apportion(samples: &[CpuSample], spans: &[(f64, f64)]) -> Vec<f64> {
 /// The chain of nodes (each an input of the next) with the largest total wall time, and that
 /// total. `report.results` is in topological order.
 pub fn critical_path(plan: &Plan, report: &RunReport) -> (Vec<NodeIndex>, f64) {
-    let wall: std::collections::HashMap<NodeIndex, f64> = report
-        .results
-        .iter()
-        .map(|r| (r.ix, r.elapsed_ms))
-        .collect();
     let mut best: std::collections::HashMap<NodeIndex, (f64, Option<NodeIndex>)> =
         Default::default();
     for r in &report.results {
@@ -258,7 +253,7 @@ pub fn critical_path(plan: &Plan, report: &RunReport) -> (Vec<NodeIndex>, f64) {
             .filter_map(|(_, i)| best.get(i).map(|b| (b.0, *i)))
             .max_by(|x, y| x.0.total_cmp(&y.0));
         let (up_ms, up) = from.map_or((0.0, None), |(ms, i)| (ms, Some(i)));
-        best.insert(r.ix, (up_ms + wall[&r.ix], up));
+        best.insert(r.ix, (up_ms + r.elapsed_ms, up));
     }
     let Some((&end, &(total, _))) = best.iter().max_by(|x, y| {
         x.1 .0
