@@ -34,7 +34,11 @@ impl Peak {
     pub fn measure(cores: usize) -> Peak {
         let (unit, lanes) = vector_unit();
         let mhz = timed_mhz(cores);
-        let fma_loop_gflops = fma_loop(cores, unit, lanes);
+        // The best of three: one loop slowed by another process would halve the FMA units
+        // found, and with them the peak, and inflate every share of it.
+        let fma_loop_gflops = (0..3)
+            .map(|_| fma_loop(cores, unit, lanes))
+            .fold(0.0, f64::max);
         let per_unit = cores as f64 * lanes as f64 * 2.0 * mhz / 1e3;
         let fma_units = if per_unit.is_finite() && per_unit > 0.0 {
             (fma_loop_gflops / per_unit).round().max(1.0) as usize
