@@ -3,10 +3,12 @@
 
 For every executed trial of a study (every `execute` node), places the URDF collision meshes of
 `ur_description` (PyPI `example-robot-data`) at each recorded joint state by pinocchio's forward
-kinematics and tests them against the scene's obstacles with coal (FCL's successor); the
-gripper is the audit's capsule (radius 4 cm, flange to TCP), which no URDF holds. It then
-compares with npf's verdicts: a trial npf's audit calls free of link contact (`link_collision`
-0) must have no state in which a mesh touches an obstacle. Exit 1 when one does.
+kinematics and tests them against the scene's obstacles and its table (every link but the base
+and the shoulder, which stand on it) with coal (FCL's successor); the gripper is the audit's
+capsule (radius 4 cm, flange to TCP), which no URDF holds. It then compares with npf's verdicts,
+per trial and per state: a trial npf's audit calls free of contact (`link_collision` and
+`gripper_collision` 0) must have no state in which a mesh touches, and every state in which one
+touches must be among the trial's `contact_states`. Exit 1 when either fails.
 
 Independent of npf's kinematics too: pinocchio's tool0 is checked against the DH forward
 kinematics written out here (the URDF's `base` frame is the DH base; `base_link` is it turned
@@ -82,7 +84,26 @@ def parse_scene(path):
         objects.append(
             dict(name=name, role=role, kind=kind, fields=fields, position=pos, yaw=float(yaw.group(1)) if yaw else 0.0)
         )
-    return dict(robot=(rpos, float(ryaw.group(1)) if ryaw else 0.0), objects=objects)
+    table = re.search(r"table:\s*\(([^)]*)\)", text).group(1)
+    thickness = re.search(r"thickness:\s*(" + num + ")", table)
+    table = dict(
+        size=vec(re.search(r"size:\s*\[([^\]]*)\]", table).group(1)),
+        center=vec(re.search(r"center:\s*\[([^\]]*)\]", table).group(1)),
+        thickness=float(thickness.group(1)) if thickness else 0.05,
+    )
+    return dict(robot=(rpos, float(ryaw.group(1)) if ryaw else 0.0), objects=objects, table=table)
+
+
+def table_shape(scene):
+    """The table as a box whose top face is z = 0."""
+    t = scene["table"]
+    pose = pin.SE3(np.eye(3), np.array([t["center"][0], t["center"][1], -t["thickness"] / 2]))
+    return ("table", coal.Box(t["size"][0], t["size"][1], t["thickness"]), pose)
+
+
+def on_the_table(name):
+    """The base and the shoulder stand on the table: they are not tested against it."""
+    return name.startswith("base_link") or name.startswith("shoulder_link")
 
 
 def yaw_pose(pos, yaw_deg):
@@ -163,6 +184,7 @@ def main():
         scene_name = re.search(r"scene=([^,\]]+)", node).group(1)
         scene = parse_scene(os.path.join(args.scenes, scene_name + ".ron"))
         obstacles = obstacle_shapes(scene, args.scenes)
+        table = table_shape(scene)
         gripper = coal.Capsule(GRIPPER_RADIUS, 0.15)
         rpos, ryaw = scene["robot"]
         world_from_dh = yaw_pose(rpos, ryaw)
@@ -173,9 +195,13 @@ def main():
             if trial.get("refused"):
                 continue
             trials += 1
-            npf_clear = verdict[trial["start_id"]].get("link_collision") == 0.0
-            hit_states = 0
-            for q in trial["joints"]:
+            v = verdict[trial["start_id"]]
+            npf_clear = v.get("link_collision") == 0.0 and v.get("gripper_collision") == 0.0
+            npf_contact = set()
+            for a, b in v.get("contact_states", []):
+                npf_contact.update(range(a, b))
+            hit_states, missed = 0, []
+            for k, q in enumerate(trial["joints"]):
                 q = np.array(q)
                 pin.framesForwardKinematics(model, data, q)
                 pin.updateGeometryPlacements(model, data, geom, gdata, q)
@@ -189,19 +215,24 @@ def main():
                 states += 1
                 hit = False
                 for bname, bshape, bpose in bodies:
-                    for oname, oshape, opose in obstacles:
+                    against = obstacles if on_the_table(bname) else obstacles + [table]
+                    for oname, oshape, opose in against:
                         result = coal.CollisionResult()
                         if coal.collide(bshape, bpose, oshape, opose, request, result) > 0:
                             hit = True
                 if hit:
                     hit_states += 1
+                    if k not in npf_contact:
+                        missed.append(k)
             touching += hit_states
             if npf_clear and hit_states:
-                failures.append(f"{node} start {trial['start_id']}: npf calls it free of link contact, the meshes touch in {hit_states} of {len(trial['joints'])} states")
+                failures.append(f"{node} start {trial['start_id']}: npf calls it free of contact, the meshes touch in {hit_states} of {len(trial['joints'])} states")
+            if missed:
+                failures.append(f"{node} start {trial['start_id']}: the meshes touch in {len(missed)} states npf calls clear (first: state {missed[0]})")
             print(f"{node} start {trial['start_id']}: npf {'clear' if npf_clear else 'contact'}, meshes touch in {hit_states}/{len(trial['joints'])} states")
     for f in failures:
         print("FAIL:", f)
-    print(f"arm_mesh_check {args.study}: {trials} executed trials, {states} joint states, {touching} with a mesh in contact; {len(failures)} trials npf calls clear that are not")
+    print(f"arm_mesh_check {args.study}: {trials} executed trials, {states} joint states, {touching} with a mesh in contact; {len(failures)} failures (trials or states npf calls clear that are not)")
     sys.exit(1 if failures else 0)
 
 

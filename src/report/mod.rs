@@ -164,6 +164,9 @@ pub struct Row {
     pub band_clear: f64,
     pub link_coll: Option<f64>,
     pub link_coll_std: Option<f64>,
+    /// Share of states with the gripper touching an obstacle or the table (mean over
+    /// successful trials).
+    pub gripper_coll: Option<f64>,
     pub stall: f64,
     /// Reached and collision-free with no rescue (escape, retried branch, fallback): the field
     /// alone.
@@ -321,6 +324,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         let blocked: Vec<&TrialAudit> = tr.iter().filter(|t| t.blocked).collect();
         let (clearance_m, clearance_m_std) = split(&a.clearance_m);
         let (link_coll, link_coll_std) = split(&a.link_coll);
+        let (gripper_coll, _) = split(&a.gripper_coll);
         let (exec_s, exec_s_std) = split(&a.exec_s);
         let (traj_m, traj_m_std) = split(&a.traj_m);
         let (oe_deg, oe_deg_std) = split(&a.oe_deg);
@@ -360,6 +364,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             band_clear: a.band_clear,
             link_coll,
             link_coll_std,
+            gripper_coll,
             stall: a.stall,
             sr_alone: a.sr_alone,
             stall_first: a.stall_first,
@@ -443,7 +448,7 @@ fn on_d_table(rows: &[&Row]) -> String {
     s
 }
 
-const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes,clearance_min_m,sr_alone,stall_first,rescued";
+const CSV_HEADER: &str = "study,scene,method,protocol,variant,n,sr,sr_cf,sr_position,n_exec,cf_gt,cf_gt_blocked,clearance_m,clearance_m_std,band_collide,band_graze,band_clear,link_coll,link_coll_std,stall,plan_s,plan_s_std,exec_s,exec_s_std,traj_m,traj_m_std,oe_deg,oe_deg_std,grad_q,grad_q_position,nodes,clearance_min_m,sr_alone,stall_first,rescued,gripper_coll";
 
 fn csv(rows: &[Row]) -> String {
     let o = |v: Option<f64>| v.map(|x| format!("{x:.6}")).unwrap_or_default();
@@ -452,16 +457,21 @@ fn csv(rows: &[Row]) -> String {
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{},\"{}\",{},{:.6},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6}",
+            "{},{},{},{},\"{}\",{},{:.6},{:.6},{:.6},{},{:.6},{},{},{},{:.6},{:.6},{:.6},{},{},{:.6},{},{},{},{},{},{},{},{},{},{},{},{},{:.6},{:.6},{:.6},{}",
             r.study, r.scene, r.method, r.protocol, r.variant, r.n, r.sr, r.sr_cf, r.sr_position, r.n_exec, r.cf_gt,
             o(r.cf_gt_blocked), o(r.clearance_m), o(r.clearance_m_std), r.band_collide,
             r.band_graze, r.band_clear, o(r.link_coll), o(r.link_coll_std), r.stall, o(r.plan_s),
             o(r.plan_s_std), o(r.exec_s), o(r.exec_s_std), o(r.traj_m), o(r.traj_m_std),
             o(r.oe_deg), o(r.oe_deg_std), o(r.grad_q), o(r.grad_q_position), r.nodes,
-            o(r.clearance_min_m), r.sr_alone, r.stall_first, r.rescued
+            o(r.clearance_min_m), r.sr_alone, r.stall_first, r.rescued, o(r.gripper_coll)
         );
     }
     s
+}
+
+/// A share of states in percent to one decimal, "–" where there is none.
+fn share(x: Option<f64>) -> String {
+    x.map_or_else(|| "–".into(), |v| format!("{:.1}", v * 100.0))
 }
 
 fn pct(x: f64) -> String {
@@ -513,7 +523,7 @@ fn method_rank(m: &str) -> usize {
 }
 
 fn executed_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | **SR_CF (%)** | SR alone (%) | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | **SR_CF (%)** | SR alone (%) | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | Gripper coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::executed(&r.scene, &r.method, m);
         let link = pm(
@@ -523,7 +533,7 @@ fn executed_table(rows: &[&Row]) -> String {
         );
         let _ = writeln!(
             s,
-            "| {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            "| {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
@@ -539,6 +549,7 @@ fn executed_table(rows: &[&Row]) -> String {
             cell(pm(r.exec_s, r.exec_s_std, 1), p("Exec")),
             cell(pm(r.traj_m, r.traj_m_std, 2), p("Traj")),
             cell(link, p("Link")),
+            share(r.gripper_coll),
             cell(pm(r.oe_deg, r.oe_deg_std, 1), p("OE")),
         );
     }
@@ -546,12 +557,12 @@ fn executed_table(rows: &[&Row]) -> String {
 }
 
 fn planning_table(rows: &[&Row]) -> String {
-    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR alone (%) | SR (%) | CF_GT (%) | Stall (%) | Stall before escapes (%) | Rescued (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR alone (%) | SR (%) | CF_GT (%) | Gripper coll. (%) | Stall (%) | Stall before escapes (%) | Rescued (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
         let p = |m: &str| paper::planning(&r.scene, &r.method, m);
         let _ = writeln!(
             s,
-            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
+            "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
             r.scene,
             method_name(&r.method),
             r.variant,
@@ -560,6 +571,7 @@ fn planning_table(rows: &[&Row]) -> String {
             pct(r.sr_alone),
             cell(pct(r.sr), p("SR")),
             cell(pct(r.cf_gt), p("CFGT")),
+            share(r.gripper_coll),
             cell(pct(r.stall), p("Stall")),
             pct(r.stall_first),
             pct(r.rescued),
@@ -680,7 +692,7 @@ fn provenance(dir: &Path, lock: &Path) -> String {
 }
 
 /// What the tables' columns mean, printed in every report.
-const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and, executed, no arm link in an obstacle at any joint state. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). **SR alone**: SR_CF without the planner's rescues — a trial counts only if no escape from a stall, no retried start branch and no fallback planner made its trajectory (the turn gate and the clearance guard, which shape every step, are settings of the row, not rescues of a trial: rows without them are named). Stall before escapes: the first descent stalled short of the goal (by the audit's 3 cm and 15°), whatever an escape did next. Rescued: the share of trials a rescue made (each plan's record in `plans.json`: the escapes it took, where and over what rise of φ; the whole arm's start branch and fallback). OE: final orientation error (mean ± std over successes); OE x / y / z: mean absolute rotation-vector component of the final error about each tool axis, over all trials with a trajectory (y is the finger axis). Link coll.: share of joint states with a link in collision.";
+const METRICS: &str = "**Metrics.** N: trials (starts × seeds). **SR_CF** (our headline): reached (within 3 cm of x* and 15° of q*) *and* collision-free against ground truth: the TCP path outside every obstacle and the table, the gripper's capsule (flange to TCP) touching neither at any state, and, where there are joint states (executed, or a whole-arm plan), no link (capsules fitted to the UR10's URDF collision meshes) touching either. The paper's SR_CF checks the TCP alone: ours is stricter. SR: the paper's success, reached, collisions aside. N_exec: trials with a trajectory (the others were refused by the executor or had no path: failures, listed under *Refused*). CF_GT: of the N_exec trajectories, the share whose TCP path stays outside every obstacle and the table. Bands (of N_exec): the TCP path's smallest distance to an obstacle, collide < 4.5 cm ≤ graze < 7 cm ≤ clear. Stall: the planner stopped short of the goal (a trial that reached is never a stall). **SR alone**: SR_CF without the planner's rescues — a trial counts only if no escape from a stall, no retried start branch and no fallback planner made its trajectory (the turn gate and the clearance guard, which shape every step, are settings of the row, not rescues of a trial: rows without them are named). Stall before escapes: the first descent stalled short of the goal (by the audit's 3 cm and 15°), whatever an escape did next. Rescued: the share of trials a rescue made (each plan's record in `plans.json`: the escapes it took, where and over what rise of φ; the whole arm's start branch and fallback). OE: final orientation error (mean ± std over successes); OE x / y / z: mean absolute rotation-vector component of the final error about each tool axis, over all trials with a trajectory (y is the finger axis). Link coll.: share of joint states with a link touching an obstacle or the table; Gripper coll.: share of states (joint states, or a gripper-only plan's poses) with the gripper touching one (both means over successful trials).";
 
 /// Writes README.md, results.csv, results.jsonl and the figures into `out`.
 pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result<Collected> {

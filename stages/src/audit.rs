@@ -5,7 +5,7 @@
 
 use anyhow::{bail, Result};
 use flow::{file, Output, StageCtx, TypedStage};
-use geom::audit::{audit_trial, Band, TrialAudit};
+use geom::audit::{audit_trial, Band, Trial, TrialAudit};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts;
@@ -42,7 +42,8 @@ pub struct Aggregate {
     pub n: usize,
     pub n_exec: usize,
     pub sr: f64,
-    /// Reached and collision-free against ground truth (TCP path and arm links).
+    /// Reached and collision-free against ground truth (the TCP path, the gripper and every link,
+    /// against the obstacles and the table).
     pub sr_cf: f64,
     pub cf_gt: f64,
     pub band_collide: f64,
@@ -62,6 +63,9 @@ pub struct Aggregate {
     /// Over successful trials.
     pub clearance_m: MeanStd,
     pub link_coll: MeanStd,
+    /// Share of states with the gripper in contact (over successful trials).
+    #[serde(default)]
+    pub gripper_coll: MeanStd,
     pub traj_m: MeanStd,
     pub exec_s: MeanStd,
     pub oe_deg: MeanStd,
@@ -127,6 +131,7 @@ pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
         rescued: of_all(&|t| t.rescued),
         clearance_m: col(&|t| t.clearance_m),
         link_coll: col(&|t| t.link_collision),
+        gripper_coll: col(&|t| t.gripper_collision),
         traj_m: col(&|t| t.trajectory_m),
         exec_s: col(&|t| t.execution_s),
         oe_deg: col(&|t| t.orientation_error_deg),
@@ -161,8 +166,9 @@ fn stopped_short(first_stall: Option<(f64, f64)>, reach: geom::audit::Reach) -> 
 impl TypedStage for Audit {
     type Params = AuditParams;
     const NAME: &'static str = "audit";
-    // 5: trials and aggregate say what rescues did (`sr_alone`, `stall_first`, `rescued`).
-    const VERSION: u32 = 5;
+    // 6: the body's links are the capsules fitted to the URDF meshes; the gripper and the
+    // table are counted, links and gripper apart.
+    const VERSION: u32 = 6;
     const INPUTS: &'static [&'static str] = &["trajectories", "scene", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(artifacts::AUDIT)];
 
@@ -181,15 +187,17 @@ impl TypedStage for Audit {
                         let audit = audit_trial(
                             &scene,
                             &bodies,
-                            t.start_id,
-                            t.blocked,
-                            t.stall,
-                            &e.tcp,
-                            Some(&e.joints),
                             &goal,
                             ex.reach,
-                            e.refused.clone(),
-                            e.refused.is_none().then_some(e.execution_time),
+                            &Trial {
+                                start_id: t.start_id,
+                                blocked: t.blocked,
+                                stalled: t.stall,
+                                tcp: &e.tcp,
+                                joints: Some(&e.joints),
+                                refused: e.refused.clone(),
+                                execution_s: e.refused.is_none().then_some(e.execution_time),
+                            },
                         );
                         TrialAudit {
                             rescued: t.rescued,
@@ -208,16 +216,18 @@ impl TypedStage for Audit {
                         let audit = audit_trial(
                             &scene,
                             &bodies,
-                            p.start_id,
-                            p.blocked,
-                            p.plan.status == field::plan::Status::Stall,
-                            &p.plan.path,
-                            // A whole-arm plan's links are audited at its planned joints.
-                            p.arm.as_ref().map(|a| &a.joints[..]),
                             &goal,
                             plans.reach,
-                            p.plan.status.refusal().map(String::from),
-                            None,
+                            &Trial {
+                                start_id: p.start_id,
+                                blocked: p.blocked,
+                                stalled: p.plan.status == field::plan::Status::Stall,
+                                tcp: &p.plan.path,
+                                // A whole-arm plan's body is audited at its planned joints.
+                                joints: p.arm.as_ref().map(|a| &a.joints[..]),
+                                refused: p.plan.status.refusal().map(String::from),
+                                execution_s: None,
+                            },
                         );
                         TrialAudit {
                             rescued: p.rescued(),
@@ -271,6 +281,8 @@ mod tests {
             clearance_m: Some(0.1),
             band: Some(Band::Clear),
             link_collision: None,
+            gripper_collision: Some(0.0),
+            contact_states: Vec::new(),
             trajectory_m: Some(0.5),
             execution_s: None,
             rescued,

@@ -16,7 +16,8 @@ pub struct Grasp;
 impl TypedStage for Grasp {
     type Params = GraspParams;
     const NAME: &'static str = "grasp";
-    const VERSION: u32 = 2;
+    // 3: the grasp's arm check uses the capsules fitted to the URDF meshes and counts the table.
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["scene"];
     const OUTPUTS: &'static [Output] = &[file("grasp.json")];
 

@@ -35,10 +35,24 @@ pub struct NavfnParams {
     /// 8.6 / 12.7 cm but more stalls on `narrow`, `clutter` and `bridge`). `null`: the
     /// geodesic distance, as in the paper.
     pub clearance: Option<ClearanceCost>,
+    /// Beyond the paper: a grasp inside the inflation margin. Where x* itself is closer to the
+    /// hull than `inflation` but not closer than the gripper's own radius (the scene's
+    /// `gripper.radius`, the hard limit), the margin within `within_m` of x* is passable at the
+    /// clearance cost carried on into it, so that a goal between obstacles closer together
+    /// than twice the inflation is planned; elsewhere, and for every goal outside the margin,
+    /// the inflation stays the hard limit. `null`: such a goal is refused.
+    pub goal_margin: Option<GoalMargin>,
+}
+
+/// How far from x* the inflation margin gives way to the gripper's own radius.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GoalMargin {
+    pub within_m: f64,
 }
 
 /// The cost per metre of a free voxel e metres beyond the inflation:
-/// 1 + weight·(max(0, margin − e)/margin)².
+/// 1 + weight·(max(0, margin − e)/margin)² (e < 0 inside the margin near x*, [`GoalMargin`]).
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ClearanceCost {
@@ -72,6 +86,7 @@ impl Default for NavfnParams {
                 margin: 0.1,
                 weight: 5.0,
             }),
+            goal_margin: Some(GoalMargin { within_m: 0.25 }),
         }
     }
 }
@@ -83,6 +98,10 @@ pub struct NavfnJson {
     pub free_voxels: usize,
     pub reachable_voxels: usize,
     pub max_distance: f32,
+    /// Voxels of the inflation margin near x* made passable ([`GoalMargin`]); absent when x*
+    /// is outside the margin.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub margin_voxels_opened: Option<usize>,
 }
 
 pub struct Navfn;
@@ -90,7 +109,8 @@ pub struct Navfn;
 impl TypedStage for Navfn {
     type Params = NavfnParams;
     const NAME: &'static str = "navfn";
-    const VERSION: u32 = 2;
+    // 3: a grasp inside the inflation margin (`goal_margin`).
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["hull", "grasp", "scene"];
     const OUTPUTS: &'static [Output] = &[
         file(crate::artifacts::NAVFN),
@@ -120,28 +140,52 @@ impl TypedStage for Navfn {
                 bail!("navfn: clearance applies to method `dijkstra` only (fast marching here solves |∇D| = 1): set `\"navfn.clearance\": null` beside `\"navfn.method\": \"fmm\"`");
             }
         }
+        if let Some(g) = &p.goal_margin {
+            if !(g.within_m.is_finite() && g.within_m > 0.0) {
+                bail!(
+                    "navfn: goal_margin.within_m must be finite and positive (got {})",
+                    g.within_m
+                );
+            }
+        }
         Ok(())
     }
 
     fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
         let (hull, occ) = crate::hull::read_hull(ctx.input("hull")?)?;
         let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
-        let (_, bodies) = load_scene(ctx)?;
+        let (scene, bodies) = load_scene(ctx)?;
         let grid = hull.grid;
         let t0 = std::time::Instant::now();
         let d2 = squared_edt_3d(&occ.iter().map(|&o| o != 0).collect::<Vec<_>>(), grid.dims);
         let r_vox = p.inflation / grid.voxel;
-        let free: Vec<bool> = (0..grid.len())
-            .map(|n| {
-                let [i, j, k] = grid.ijk(n);
-                (d2[n] as f64).sqrt() > r_vox && grid.centre(i, j, k).z >= p.floor
-            })
+        let above_floor = |n: usize| {
+            let [i, j, k] = grid.ijk(n);
+            grid.centre(i, j, k).z >= p.floor
+        };
+        let mut free: Vec<bool> = (0..grid.len())
+            .map(|n| (d2[n] as f64).sqrt() > r_vox && above_floor(n))
             .collect();
         let x = Point3::new(grasp.position[0], grasp.position[1], grasp.position[2]);
         let Some(goal) = grid.locate(&x) else {
             bail!("navfn: the grasp position {x} is outside the hull grid")
         };
         let g = grid.idx(goal[0], goal[1], goal[2]);
+        let gripper_vox = scene.gripper.radius.min(p.inflation) / grid.voxel;
+        let mut relaxed = None;
+        if !free[g] && above_floor(g) && (d2[g] as f64).sqrt() > gripper_vox {
+            if let Some(m) = &p.goal_margin {
+                relaxed = Some(open_margin_near(
+                    &mut free,
+                    &d2,
+                    &grid,
+                    &x,
+                    m.within_m,
+                    gripper_vox,
+                    &above_floor,
+                ));
+            }
+        }
         if !free[g] {
             if x.z < p.floor {
                 bail!(
@@ -151,9 +195,22 @@ impl TypedStage for Navfn {
                 );
             }
             bail!(
-                "navfn: x* is not free: {} (inflation {:.3} m)",
+                "navfn: x* is not free: {} (inflation {:.3} m{})",
                 what_covers(&grid, &occ, &bodies, goal, r_vox),
-                p.inflation
+                p.inflation,
+                match p.goal_margin {
+                    Some(_) => format!(
+                        "; x* is within the gripper's own radius {:.3} m of the hull, so the margin near it cannot give way",
+                        scene.gripper.radius
+                    ),
+                    None => String::new(),
+                }
+            );
+        }
+        if let Some(n) = relaxed {
+            tracing::info!(
+                "navfn: x* lies in the inflation margin: {n} margin voxels near it made passable down to the gripper's radius {:.3} m",
+                scene.gripper.radius
             );
         }
         let dist = match (p.method, &p.clearance) {
@@ -204,11 +261,37 @@ impl TypedStage for Navfn {
                 free_voxels: free.iter().filter(|f| **f).count(),
                 reachable_voxels: reach,
                 max_distance: max,
+                margin_voxels_opened: relaxed,
                 goal_voxel: goal,
                 grid,
             },
         )
     }
+}
+
+/// Opens the inflation margin within `within_m` of `x`: voxels above the floor farther than
+/// `gripper_vox` from the hull become free. Returns how many were opened.
+fn open_margin_near(
+    free: &mut [bool],
+    d2: &[f32],
+    grid: &geom::voxel::Grid,
+    x: &Point3<f64>,
+    within_m: f64,
+    gripper_vox: f64,
+    above_floor: &dyn Fn(usize) -> bool,
+) -> usize {
+    let mut opened = 0;
+    for n in 0..grid.len() {
+        let [i, j, k] = grid.ijk(n);
+        if free[n] || (grid.centre(i, j, k) - x).norm() > within_m {
+            continue;
+        }
+        if (d2[n] as f64).sqrt() > gripper_vox && above_floor(n) {
+            free[n] = true;
+            opened += 1;
+        }
+    }
+    opened
 }
 
 /// What blocks x*: among the blocked voxels within the inflation of x*, the nearest on each

@@ -28,7 +28,8 @@ pub struct SceneStage;
 impl TypedStage for SceneStage {
     type Params = SceneParams;
     const NAME: &'static str = "scene";
-    const VERSION: u32 = 1;
+    // 2: its grasp check is the arm check of `grasp`.
+    const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["file", "meshes"];
     const OUTPUTS: &'static [Output] = &[files("*"), files("meshes/**")];
 

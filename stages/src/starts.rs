@@ -1,5 +1,7 @@
-//! starts: start poses that are reachable, above the table, clear of every object by the
-//! gripper radius, and tagged blocked/unblocked by the straight segment to x*.
+//! starts: start poses above the table, clear of every object by the gripper radius, held by an
+//! IK branch whose links and gripper are clear of the ground truth and the table (candidates
+//! without one are turned down and counted), and tagged blocked/unblocked by the straight
+//! segment to x*.
 
 use anyhow::Result;
 use flow::{file, Output, StageCtx, TypedStage};
@@ -26,7 +28,8 @@ pub struct Starts;
 impl TypedStage for Starts {
     type Params = StartsParams;
     const NAME: &'static str = "starts";
-    const VERSION: u32 = 2;
+    // 3: a start needs an arm-free IK branch.
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["scene", "grasp"];
     const OUTPUTS: &'static [Output] = &[file("starts.json")];
 
@@ -42,12 +45,18 @@ impl TypedStage for Starts {
         if let Some(s) = p.seed {
             scene.starts.seed = s;
         }
-        let starts = match p.uniform {
+        let drawn = match p.uniform {
             Some(n) => geom::grasp::uniform_starts(&scene, &bodies, &grasp, n)?,
             None => geom::grasp::starts_for(&scene, &bodies, &grasp)?,
         };
+        let starts = drawn.starts;
         let blocked = starts.iter().filter(|s| s.blocked).count();
-        tracing::info!("{} starts ({blocked} blocked)", starts.len());
+        tracing::info!(
+            "{} starts ({blocked} blocked); {} candidates turned down: every IK branch puts the arm into an obstacle or the table",
+            starts.len(),
+            drawn.arm_blocked
+        );
+        ctx.metric("arm_blocked_candidates", drawn.arm_blocked as f64);
         ctx.write_json("starts.json", &starts)
     }
 }

@@ -8,11 +8,10 @@
 //! (PyPI `example-robot-data`) by `scripts/fit_arm_capsules.py`: each lies in the DH frame that
 //! carries its link, and every mesh vertex is inside it. They are not the DH chain's segments:
 //! the upper arm runs 17 cm beside the DH axis (the shoulder offset), the forearm 5 cm. The
-//! gripper is the audit's capsule ([`crate::audit::GRIPPER_RADIUS`], flange to TCP).
+//! gripper is a capsule of [`GRIPPER_RADIUS`] from the flange to the TCP.
 
 use nalgebra::{Isometry3, Matrix6, Point3, Vector3};
 
-use crate::audit::GRIPPER_RADIUS;
 use crate::scene::Scene;
 use crate::ur10::{self, Joints};
 
@@ -117,8 +116,8 @@ pub const LINK_CAPSULES: [LinkCapsule; 10] = [
     },
 ];
 
-/// One body point: where it is (world), its capsule's radius, which capsule (an index into
-/// [`crate::audit::LINK_NAMES`]) and ∂p/∂q_j for each joint (world).
+/// One body point: where it is (world), its capsule's radius, which part (an index into
+/// [`PART_NAMES`]) and ∂p/∂q_j for each joint (world).
 #[derive(Debug, Clone, Copy)]
 pub struct BodyPoint {
     pub link: usize,
@@ -185,49 +184,87 @@ impl Posed {
         j
     }
 
-    /// Points along each link capsule ([`LINK_CAPSULES`]) and the gripper's (flange to TCP),
-    /// at most `spacing` apart along each axis, both ends included; `link` is the link's
-    /// index (6: the gripper).
-    pub fn body_points(&self, spacing: f64) -> Vec<BodyPoint> {
+    /// Every link capsule ([`LINK_CAPSULES`]) and the gripper's (flange to TCP), placed.
+    pub fn capsules(&self) -> impl Iterator<Item = PlacedCapsule> + '_ {
         let tcp = Point3::from(self.tcp.translation.vector);
-        let mut out = Vec::new();
-        // (link, the capsule's ends in the world, radius, the joints that move it: 0..moved_by,
-        // held off the table).
-        let segments = LINK_CAPSULES
+        LINK_CAPSULES
             .iter()
             .map(|c| {
                 let f = &self.frames[c.frame];
-                let ends = (f * Point3::from(c.a), f * Point3::from(c.b));
-                (c.link, ends.0, ends.1, c.radius, c.frame, c.table)
+                PlacedCapsule {
+                    link: c.link,
+                    a: f * Point3::from(c.a),
+                    b: f * Point3::from(c.b),
+                    radius: c.radius,
+                    moved_by: c.frame,
+                    table: c.table,
+                }
             })
-            .chain(std::iter::once((
-                6,
-                self.origins[6],
-                tcp,
-                GRIPPER_RADIUS,
-                6,
-                true,
-            )));
-        for (link, a, b, radius, moved_by, table) in segments {
-            let len = (b - a).norm();
+            .chain(std::iter::once(PlacedCapsule {
+                link: GRIPPER,
+                a: self.origins[6],
+                b: tcp,
+                radius: GRIPPER_RADIUS,
+                moved_by: 6,
+                table: true,
+            }))
+    }
+
+    /// Points along each capsule of [`Posed::capsules`], at most `spacing` apart along each
+    /// axis, both ends included.
+    pub fn body_points(&self, spacing: f64) -> Vec<BodyPoint> {
+        let mut out = Vec::new();
+        for c in self.capsules() {
+            let len = (c.b - c.a).norm();
             if len <= 1e-9 {
                 continue;
             }
             // The slack keeps the count fixed as rounding moves a length by an ulp.
             let n = ((len / spacing - 1e-6).ceil() as usize).max(1);
             for k in 0..=n {
-                let p = a + (b - a) * (k as f64 / n as f64);
+                let p = c.a + (c.b - c.a) * (k as f64 / n as f64);
                 out.push(BodyPoint {
-                    link,
-                    radius,
-                    table,
+                    link: c.link,
+                    radius: c.radius,
+                    table: c.table,
                     p,
-                    jac: self.point_jacobian(&p, moved_by),
+                    jac: self.point_jacobian(&p, c.moved_by),
                 });
             }
         }
         out
     }
+}
+
+/// The gripper's capsule radius (m), flange to TCP: the audit's and the planners' alike.
+pub const GRIPPER_RADIUS: f64 = 0.04;
+
+/// The gripper's index among the body's parts (links are 0–5).
+pub const GRIPPER: usize = 6;
+
+/// Names of the body's parts by index: the six links, then the gripper.
+pub const PART_NAMES: [&str; 7] = [
+    "shoulder",
+    "upper arm",
+    "forearm",
+    "wrist 1",
+    "wrist 2",
+    "wrist 3",
+    "gripper",
+];
+
+/// A capsule of the body placed in the world.
+#[derive(Debug, Clone, Copy)]
+pub struct PlacedCapsule {
+    /// 0–5 a link, [`GRIPPER`] the gripper.
+    pub link: usize,
+    pub a: Point3<f64>,
+    pub b: Point3<f64>,
+    pub radius: f64,
+    /// The joints that move it: 0..moved_by.
+    pub moved_by: usize,
+    /// Whether it is held off the table ([`LinkCapsule::table`]).
+    pub table: bool,
 }
 
 #[cfg(test)]

@@ -1,26 +1,20 @@
 //! Ground-truth audit of executed (or planned) trajectories (docs/audit.md): exact distances from the
-//! TCP path to the obstacles (goal and table excluded), the collide / graze / clear band, and
-//! link collisions by FK replay with a capsule per link between consecutive joint origins plus a
-//! gripper capsule along the tool axis.
+//! TCP path to the obstacles (goal excluded), the collide / graze / clear band, the TCP in the
+//! table, and the body's contacts by FK replay: the link capsules fitted to the UR10's URDF
+//! collision meshes ([`crate::arm_body::LINK_CAPSULES`]) and the gripper's capsule along the tool
+//! axis, each against every obstacle and (those held off it) the table, links and gripper apart.
 
 use nalgebra::{Isometry3, Point3};
 use parry3d_f64::query;
 use parry3d_f64::shape::Capsule;
 use serde::{Deserialize, Serialize};
 
+use crate::arm_body::{PlacedCapsule, Posed, GRIPPER, GRIPPER_RADIUS, PART_NAMES};
 use crate::scene::{Body, Role, Scene};
-use crate::ur10::{self, Joints};
+use crate::ur10::Joints;
 
-/// Capsule radii (m) of the links between joint origins 0–1, 1–2, …, 5–6 (shoulder to flange),
-/// and of the gripper from the flange to the TCP. Roughly the UR10's housings.
-pub const LINK_RADII: [f64; 6] = [0.08, 0.06, 0.05, 0.045, 0.045, 0.045];
-pub const GRIPPER_RADIUS: f64 = 0.04;
-
-/// Smallest signed distance from the TCP path (segments sampled at ≤ 5 mm) to an obstacle, and
-/// whether any sample is inside one.
-pub fn path_clearance(bodies: &[Body], path: &[Point3<f64>]) -> (f64, bool) {
-    let obstacles: Vec<&Body> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
-    let mut best = f64::INFINITY;
+/// The TCP path sampled at ≤ 5 mm, both ends included.
+fn dense(path: &[Point3<f64>]) -> Vec<Point3<f64>> {
     let mut pts: Vec<Point3<f64>> = Vec::new();
     for w in path.windows(2) {
         let n = (((w[1] - w[0]).norm() / 0.005).ceil() as usize).max(1);
@@ -31,12 +25,26 @@ pub fn path_clearance(bodies: &[Body], path: &[Point3<f64>]) -> (f64, bool) {
     if let Some(l) = path.last() {
         pts.push(*l);
     }
-    for p in &pts {
+    pts
+}
+
+/// Smallest signed distance from the TCP path (segments sampled at ≤ 5 mm) to an obstacle, and
+/// whether any sample is inside one.
+pub fn path_clearance(bodies: &[Body], path: &[Point3<f64>]) -> (f64, bool) {
+    let obstacles: Vec<&Body> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
+    let mut best = f64::INFINITY;
+    for p in &dense(path) {
         for b in &obstacles {
             best = best.min(b.distance_to_point(p));
         }
     }
     (best, best < 0.0)
+}
+
+/// Whether the TCP path (sampled at ≤ 5 mm) enters the table.
+pub fn path_enters_table(scene: &Scene, path: &[Point3<f64>]) -> bool {
+    let table = scene.table_body();
+    dense(path).iter().any(|p| table.distance_to_point(p) < 0.0)
 }
 
 /// The band of a clearance: collide (< 4.5 cm), graze (4.5–7 cm), clear (≥ 7 cm).
@@ -63,45 +71,96 @@ fn capsule_hits(a: Point3<f64>, b: Point3<f64>, r: f64, o: &Body) -> bool {
         || (o.shape.as_trimesh().is_some() && (o.contains(&a) || o.contains(&b)))
 }
 
-/// Names of the capsules [`config_contact`] tests, shoulder to TCP.
-pub const LINK_NAMES: [&str; 7] = [
-    "link 1 (base-shoulder)",
-    "link 2 (shoulder)",
-    "link 3 (upper arm)",
-    "link 4 (forearm)",
-    "link 5 (wrist 1)",
-    "link 6 (wrist 2-flange)",
-    "gripper",
-];
+/// What the audit checks a body against: the scene's obstacles and its table.
+pub struct Surroundings<'a> {
+    obstacles: Vec<&'a Body>,
+    table: Body,
+}
 
-/// The first link capsule (or the gripper capsule) of configuration `q` that intersects an
-/// obstacle, and that obstacle's name.
+impl<'a> Surroundings<'a> {
+    pub fn new(scene: &Scene, bodies: &'a [Body]) -> Self {
+        Surroundings {
+            obstacles: bodies.iter().filter(|b| b.role == Role::Obstacle).collect(),
+            table: scene.table_body(),
+        }
+    }
+
+    /// The object a placed capsule touches (an obstacle's name, or "table" for a capsule held
+    /// off the table), if any.
+    pub fn touched_by(&self, c: &PlacedCapsule) -> Option<String> {
+        if (c.b - c.a).norm() <= 1e-9 {
+            return None;
+        }
+        self.obstacles
+            .iter()
+            .find(|o| capsule_hits(c.a, c.b, c.radius, o))
+            .map(|o| o.name.clone())
+            .or_else(|| {
+                (c.table && capsule_hits(c.a, c.b, c.radius, &self.table))
+                    .then(|| self.table.name.clone())
+            })
+    }
+}
+
+/// Which parts of the body touch something at one joint state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StateContact {
+    /// A link (shoulder to wrist 3) touches an obstacle or the table.
+    pub link: bool,
+    /// The gripper touches an obstacle or the table.
+    pub gripper: bool,
+}
+
+impl StateContact {
+    pub fn any(&self) -> bool {
+        self.link || self.gripper
+    }
+}
+
+/// The contacts of configuration `q`: links and gripper apart.
+pub fn state_contact(scene: &Scene, around: &Surroundings, q: &Joints) -> StateContact {
+    let mut out = StateContact::default();
+    for c in Posed::new(scene, q).capsules() {
+        let is_gripper = c.link == GRIPPER;
+        if (is_gripper && out.gripper) || (!is_gripper && out.link) {
+            continue;
+        }
+        if around.touched_by(&c).is_some() {
+            match is_gripper {
+                true => out.gripper = true,
+                false => out.link = true,
+            }
+        }
+    }
+    out
+}
+
+/// The gripper's capsule at TCP pose `tcp` (flange to TCP): a plan without joints.
+pub fn gripper_at(scene: &Scene, tcp: &Isometry3<f64>) -> PlacedCapsule {
+    PlacedCapsule {
+        link: GRIPPER,
+        a: tcp * Point3::new(0.0, 0.0, -scene.gripper.tcp_offset),
+        b: Point3::from(tcp.translation.vector),
+        radius: GRIPPER_RADIUS,
+        moved_by: 6,
+        table: true,
+    }
+}
+
+/// The first part of configuration `q`'s body (links shoulder to wrist 3, then the gripper)
+/// that touches an obstacle or the table, and what it touches.
 pub fn config_contact(
     scene: &Scene,
     bodies: &[Body],
     q: &Joints,
 ) -> Option<(&'static str, String)> {
-    let base = scene.robot_base();
-    let o = ur10::joint_origins(q);
-    let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
-    let tcp = Point3::from(crate::arm::tcp_of(scene, q).translation.vector);
-    let capsules = (0..6)
-        .map(|i| (w[i], w[i + 1], LINK_RADII[i]))
-        .chain(std::iter::once((w[6], tcp, GRIPPER_RADIUS)));
-    for (i, (a, b, r)) in capsules.enumerate() {
-        if (b - a).norm() <= 1e-9 {
-            continue;
-        }
-        for o in bodies.iter().filter(|b| b.role == Role::Obstacle) {
-            if capsule_hits(a, b, r, o) {
-                return Some((LINK_NAMES[i], o.name.clone()));
-            }
-        }
-    }
-    None
+    let around = Surroundings::new(scene, bodies);
+    Posed::new(scene, q)
+        .capsules()
+        .find_map(|c| around.touched_by(&c).map(|o| (PART_NAMES[c.link], o)))
 }
 
-/// Whether any link capsule or the gripper capsule of configuration `q` intersects an obstacle.
+/// Whether any part of configuration `q`'s body touches an obstacle or the table.
 pub fn config_collides(scene: &Scene, bodies: &[Body], q: &Joints) -> bool {
     config_contact(scene, bodies, q).is_some()
 }
@@ -166,12 +225,21 @@ pub struct TrialAudit {
     /// tool x, y, z: the axis of R(q*)ᵀR(q) times its angle), so that an axis the field cannot
     /// see shows as one large component.
     pub orientation_error_axes_deg: Option<[f64; 3]>,
-    /// The TCP path stays outside every obstacle (None without a trajectory).
+    /// The TCP path stays outside every obstacle and the table (None without a trajectory).
     pub cf_gt: Option<bool>,
     pub clearance_m: Option<f64>,
     pub band: Option<Band>,
-    /// Fraction of joint states with a link in collision (None without joints: planning-only).
+    /// Fraction of joint states with a link (shoulder to wrist 3) touching an obstacle or the
+    /// table (None without joints: a gripper-only plan).
     pub link_collision: Option<f64>,
+    /// Fraction of states (joint states, or a plan's poses where it has no joints) with the
+    /// gripper touching an obstacle or the table.
+    #[serde(default)]
+    pub gripper_collision: Option<f64>,
+    /// The states (indices into the joint states, or the plan's poses) where a link or the
+    /// gripper touches, as half-open ranges [from, to).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub contact_states: Vec<[usize; 2]>,
     pub trajectory_m: Option<f64>,
     pub execution_s: Option<f64>,
     /// A heuristic beyond the method made this trajectory (an escape from a stall, a retried
@@ -184,33 +252,90 @@ pub struct TrialAudit {
     pub stalled_first: bool,
 }
 
-/// Audits one TCP path (and its joint states when executed). `refused` (or an empty path) means
-/// there is no trajectory; `stalled` is the planner's own status; `reach` what success needs.
-#[allow(clippy::too_many_arguments)]
+/// One trial as the audit receives it.
+#[derive(Debug, Clone, Default)]
+pub struct Trial<'a> {
+    pub start_id: usize,
+    pub blocked: bool,
+    /// The planner's own status: it stopped short.
+    pub stalled: bool,
+    /// TCP poses (position, quaternion w x y z); empty without a trajectory.
+    pub tcp: &'a [([f64; 3], [f64; 4])],
+    /// The joint states (executed, or a whole-arm plan's); None for a gripper-only plan.
+    pub joints: Option<&'a [Joints]>,
+    /// Why there is no trajectory.
+    pub refused: Option<String>,
+    pub execution_s: Option<f64>,
+}
+
+/// Contact per state, as fractions and ranges.
+struct Contacts {
+    link: Option<f64>,
+    gripper: f64,
+    ranges: Vec<[usize; 2]>,
+}
+
+fn contacts(scene: &Scene, bodies: &[Body], t: &Trial) -> Contacts {
+    let around = Surroundings::new(scene, bodies);
+    let states: Vec<StateContact> = match t.joints {
+        Some(js) => js
+            .iter()
+            .map(|q| state_contact(scene, &around, q))
+            .collect(),
+        None => t
+            .tcp
+            .iter()
+            .map(|(p, q)| {
+                let pose = Isometry3::from_parts(
+                    nalgebra::Translation3::new(p[0], p[1], p[2]),
+                    crate::arm::quat_from_wxyz(*q),
+                );
+                StateContact {
+                    link: false,
+                    gripper: around.touched_by(&gripper_at(scene, &pose)).is_some(),
+                }
+            })
+            .collect(),
+    };
+    let n = states.len().max(1) as f64;
+    let share =
+        |f: &dyn Fn(&StateContact) -> bool| states.iter().filter(|s| f(s)).count() as f64 / n;
+    let mut ranges: Vec<[usize; 2]> = Vec::new();
+    for (i, s) in states.iter().enumerate() {
+        match ranges.last_mut() {
+            Some(r) if s.any() && r[1] == i => r[1] = i + 1,
+            _ if s.any() => ranges.push([i, i + 1]),
+            _ => {}
+        }
+    }
+    Contacts {
+        link: t.joints.map(|_| share(&|s| s.link)),
+        gripper: share(&|s| s.gripper),
+        ranges,
+    }
+}
+
+/// Audits one trial against ground truth: the TCP path, the gripper along it and, with joint
+/// states, every link at every state. `reach` is what success needs.
 pub fn audit_trial(
     scene: &Scene,
     bodies: &[Body],
-    start_id: usize,
-    blocked: bool,
-    stalled: bool,
-    tcp: &[([f64; 3], [f64; 4])],
-    joints: Option<&[Joints]>,
     goal: &Isometry3<f64>,
     reach: Reach,
-    refused: Option<String>,
-    execution_s: Option<f64>,
+    t: &Trial,
 ) -> TrialAudit {
-    let refused = match (refused, tcp.is_empty()) {
+    let refused = match (&t.refused, t.tcp.is_empty()) {
         (None, true) => Some("empty trajectory".to_string()),
-        (r, _) => r,
+        (r, _) => r.clone(),
     };
-    let Some(last) = tcp.last().filter(|_| refused.is_none()) else {
+    let (start_id, blocked) = (t.start_id, t.blocked);
+    let Some(last) = t.tcp.last().filter(|_| refused.is_none()) else {
         return TrialAudit {
             start_id,
             blocked,
             executed: false,
             refused,
-            stall: stalled,
+            stall: t.stalled,
             success: false,
             success_cf: false,
             final_distance_m: None,
@@ -220,28 +345,27 @@ pub fn audit_trial(
             clearance_m: None,
             band: None,
             link_collision: None,
+            gripper_collision: None,
+            contact_states: Vec::new(),
             trajectory_m: None,
             execution_s: None,
             rescued: false,
             stalled_first: false,
         };
     };
-    let pts: Vec<Point3<f64>> = tcp
+    let pts: Vec<Point3<f64>> = t
+        .tcp
         .iter()
         .map(|p| Point3::new(p.0[0], p.0[1], p.0[2]))
         .collect();
     let (clearance, inside) = path_clearance(bodies, &pts);
+    let inside = inside || path_enters_table(scene, &pts);
     let fp = Point3::new(last.0[0], last.0[1], last.0[2]);
     let dist = (fp.coords - goal.translation.vector).norm();
     let q_final = crate::arm::quat_from_wxyz(last.1);
     let oe = q_final.angle_to(&goal.rotation).to_degrees();
     let axes = (goal.rotation.inverse() * q_final).scaled_axis() * (180.0 / std::f64::consts::PI);
-    let link = joints.map(|js| {
-        js.iter()
-            .filter(|q| config_collides(scene, bodies, q))
-            .count() as f64
-            / js.len().max(1) as f64
-    });
+    let touch = contacts(scene, bodies, t);
     let reached = reach.met(dist, oe);
     let clearance = clearance.is_finite().then_some(clearance);
     TrialAudit {
@@ -249,18 +373,20 @@ pub fn audit_trial(
         blocked,
         executed: true,
         refused: None,
-        stall: stalled && !reached,
+        stall: t.stalled && !reached,
         success: reached,
-        success_cf: reached && !inside && link.is_none_or(|l| l == 0.0),
+        success_cf: reached && !inside && touch.ranges.is_empty(),
         final_distance_m: Some(dist),
         orientation_error_deg: Some(oe),
         orientation_error_axes_deg: Some([axes.x, axes.y, axes.z]),
         cf_gt: Some(!inside),
         clearance_m: clearance,
         band: clearance.map(band),
-        link_collision: link,
+        link_collision: touch.link,
+        gripper_collision: Some(touch.gripper),
+        contact_states: touch.ranges,
         trajectory_m: Some(pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum()),
-        execution_s,
+        execution_s: t.execution_s,
         rescued: false,
         stalled_first: false,
     }

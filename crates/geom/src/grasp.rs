@@ -46,7 +46,8 @@ impl Grasp {
 pub enum Unreachable {
     /// No IK solution at all.
     NoIk,
-    /// Every IK branch puts a link into an obstacle; one branch's contact, for the message.
+    /// Every IK branch puts a link or the gripper into an obstacle or the table; one branch's
+    /// contact (an obstacle's where there is one), for the message.
     Blocked {
         branches: usize,
         link: &'static str,
@@ -55,7 +56,7 @@ pub enum Unreachable {
 }
 
 /// The IK solution nearest home among those whose links and gripper are clear of every
-/// obstacle (all eight branches are tried, not just the nearest).
+/// obstacle and the table (all eight branches are tried, not just the nearest).
 pub fn reachable_free(
     scene: &Scene,
     bodies: &[Body],
@@ -71,7 +72,12 @@ pub fn reachable_free(
     for b in &branches {
         let q = ur10::unwrap_near(b, &ur10::HOME);
         match crate::audit::config_contact(scene, bodies, &q) {
-            Some(c) => contact = contact.or(Some(c)),
+            // Name an obstacle rather than the table where some branch touches one: an
+            // obstacle can be moved.
+            Some(c) => match &contact {
+                Some((_, o)) if o != "table" || c.1 == "table" => {}
+                _ => contact = Some(c),
+            },
             None => {
                 let cost = ur10::squared_distance(&q, &ur10::HOME);
                 if best.as_ref().is_none_or(|(c, _)| cost < *c) {
@@ -102,7 +108,7 @@ impl Unreachable {
                 format!("goal `{goal}` is out of UR10 reach: no IK solution for the grasp at [{:.3}, {:.3}, {:.3}] ({dist:.3} m from the base)", p.x, p.y, p.z)
             }
             Unreachable::Blocked { branches, link, object } => format!(
-                "goal `{goal}` not graspable: {link} hits object `{object}` (in all {branches} IK branches of the grasp at [{:.3}, {:.3}, {:.3}] some link hits an obstacle)",
+                "goal `{goal}` not graspable: {link} hits object `{object}` (in all {branches} IK branches of the grasp at [{:.3}, {:.3}, {:.3}] some part of the arm hits an obstacle or the table)",
                 p.x, p.y, p.z
             ),
         }
@@ -241,10 +247,21 @@ pub fn segment_clearance(bodies: &[Body], a: &Point3<f64>, b: &Point3<f64>) -> f
     best
 }
 
-/// Start poses: reachable, above the table by the gripper radius, at least the gripper radius
-/// from every object, tagged blocked when the straight segment to x* passes within the gripper
-/// radius of an obstacle; the scene's counts of each. Deterministic by the scene's seed.
-pub fn starts_for(scene: &Scene, bodies: &[Body], grasp: &Grasp) -> Result<Vec<Start>> {
+/// Starts drawn, and the candidates turned down because the arm could not hold them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Drawn {
+    pub starts: Vec<Start>,
+    /// Candidates clear for the gripper with an IK solution, every branch of which puts a link
+    /// or the gripper into an obstacle or the table.
+    pub arm_blocked: usize,
+}
+
+/// Start poses: above the table by the gripper radius, at least the gripper radius from every
+/// object, held by some IK branch whose links and gripper are clear of every obstacle and the
+/// table (the nearest home among those), tagged blocked when the straight segment to x* passes
+/// within the gripper radius of an obstacle; the scene's counts of each. Deterministic by the
+/// scene's seed.
+pub fn starts_for(scene: &Scene, bodies: &[Body], grasp: &Grasp) -> Result<Drawn> {
     let s = &scene.starts;
     let mut sampler = StartSampler::new(scene, bodies, grasp);
     let (mut blocked, mut unblocked) = (Vec::new(), Vec::new());
@@ -268,18 +285,16 @@ pub fn starts_for(scene: &Scene, bodies: &[Body], grasp: &Grasp) -> Result<Vec<S
             false => unblocked.push(st),
         }
     }
-    Ok(numbered(blocked.into_iter().chain(unblocked).collect()))
+    Ok(Drawn {
+        starts: numbered(blocked.into_iter().chain(unblocked).collect()),
+        arm_blocked: sampler.arm_blocked,
+    })
 }
 
 /// `n` start poses drawn uniformly (position over the scene's start region, tilt up to its
 /// `max_tilt_deg`) among those [`starts_for`] accepts, whatever their blocked tag: the field
 /// probe's starts.
-pub fn uniform_starts(
-    scene: &Scene,
-    bodies: &[Body],
-    grasp: &Grasp,
-    n: usize,
-) -> Result<Vec<Start>> {
+pub fn uniform_starts(scene: &Scene, bodies: &[Body], grasp: &Grasp, n: usize) -> Result<Drawn> {
     let mut sampler = StartSampler::new(scene, bodies, grasp);
     let mut all = Vec::with_capacity(n);
     while all.len() < n {
@@ -292,7 +307,10 @@ pub fn uniform_starts(
         };
         all.push(st);
     }
-    Ok(numbered(all))
+    Ok(Drawn {
+        starts: numbered(all),
+        arm_blocked: sampler.arm_blocked,
+    })
 }
 
 fn numbered(mut all: Vec<Start>) -> Vec<Start> {
@@ -310,6 +328,7 @@ struct StartSampler<'a> {
     q_star: UnitQuaternion<f64>,
     rng: Rng,
     tries: usize,
+    arm_blocked: usize,
 }
 
 impl<'a> StartSampler<'a> {
@@ -323,6 +342,7 @@ impl<'a> StartSampler<'a> {
             q_star: quat_from_wxyz(grasp.quat_wxyz),
             rng: Rng::new(scene.starts.seed),
             tries: 0,
+            arm_blocked: 0,
         }
     }
 
@@ -359,8 +379,13 @@ impl<'a> StartSampler<'a> {
                 continue;
             }
             let tcp = Isometry3::from_parts(Translation3::from(p.coords), q);
-            let Some(joints) = reachable(self.scene, &tcp) else {
-                continue;
+            let joints = match reachable_free(self.scene, self.bodies, &tcp) {
+                Ok(q) => q,
+                Err(Unreachable::NoIk) => continue,
+                Err(Unreachable::Blocked { .. }) => {
+                    self.arm_blocked += 1;
+                    continue;
+                }
             };
             return Some(Start {
                 id: 0,

@@ -163,23 +163,14 @@ fn audit_against_hand_made_paths_with_known_answers() {
         }
     }
     // Count by an independent brute force: sample points along each capsule axis and test
-    // them (inflated by the radius) against the wall with signed distances.
+    // them (inflated by the radius) against the wall and the table with signed distances.
+    let table = s.table_body();
     let brute = |q: &[f64; 6]| {
-        let base = s.robot_base();
-        let o = geom::ur10::joint_origins(q);
-        let w: Vec<Point3<f64>> = o.iter().map(|p| base * Point3::from(*p)).collect();
-        let tcp = geom::grasp::tcp_of(&s, q);
-        let mut segs: Vec<(Point3<f64>, Point3<f64>, f64)> = (0..6)
-            .map(|i| (w[i], w[i + 1], geom::audit::LINK_RADII[i]))
-            .collect();
-        segs.push((
-            w[6],
-            Point3::from(tcp.translation.vector),
-            geom::audit::GRIPPER_RADIUS,
-        ));
-        segs.iter().any(|(a, b, r)| {
+        geom::arm_body::Posed::new(&s, q).capsules().any(|c| {
             (0..=400).any(|t| {
-                bodies[1].distance_to_point(&(a + (b - a) * (t as f64 / 400.0))) < *r - 1e-4
+                let p = c.a + (c.b - c.a) * (t as f64 / 400.0);
+                bodies[1].distance_to_point(&p) < c.radius - 1e-4
+                    || (c.table && table.distance_to_point(&p) < c.radius - 1e-4)
             })
         })
     };
@@ -265,15 +256,17 @@ fn audit_reaching(
     geom::audit::audit_trial(
         &s,
         &bodies,
-        0,
-        true,
-        stalled,
-        tcp,
-        None,
         &g.tcp_pose(),
         reach,
-        refused.map(String::from),
-        None,
+        &geom::audit::Trial {
+            start_id: 0,
+            blocked: true,
+            stalled,
+            tcp,
+            joints: None,
+            refused: refused.map(String::from),
+            execution_s: None,
+        },
     )
 }
 
@@ -416,5 +409,69 @@ fn a_planned_joint_path_is_followed_densely_within_the_limits_and_a_branch_switc
             .is_some_and(|w| w.contains("joint jump")),
         "{:?}",
         r.refused
+    );
+}
+
+/// A tool orientation (w, x, y, z) whose approach axis (tool z) is `z`.
+fn tool_facing(z: nalgebra::Vector3<f64>) -> [f64; 4] {
+    let r = nalgebra::UnitQuaternion::rotation_between(&nalgebra::Vector3::z(), &z)
+        .expect("not opposite to z");
+    [r.w, r.i, r.j, r.k]
+}
+
+#[test]
+fn a_gripper_body_through_the_wall_behind_a_clear_tcp_is_a_collision_and_the_table_counts() {
+    let s = scene();
+    let none = |p: &str| -> anyhow::Result<String> { anyhow::bail!("no mesh {p}") };
+    let bodies = s.bodies(&none).unwrap();
+    let g = grasp_for(&s, &bodies).unwrap();
+    // The wall spans x 0.60–0.80, y −0.22…−0.18, z 0–0.16. The TCP runs along x at y = −0.13
+    // (5 cm off the face) with the tool pointing +y, away from the wall: the flange, 15 cm
+    // behind the TCP, sits at y = −0.28, beyond the wall, so the gripper's capsule crosses it.
+    let q = tool_facing(nalgebra::Vector3::y());
+    let behind: Vec<([f64; 3], [f64; 4])> = (0..=10)
+        .map(|i| ([0.62 + 0.016 * i as f64, -0.13, 0.08], q))
+        .chain(std::iter::once((g.position, g.quat_wxyz)))
+        .collect();
+    let t = audit_of(&behind, false, None);
+    assert_eq!(t.cf_gt, Some(true), "the TCP itself stays 5 cm off: {t:?}");
+    // Brute force: a pose's gripper touches when a point on its axis is within its radius.
+    let touches = |(p, q): &([f64; 3], [f64; 4])| {
+        let pose = nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(p[0], p[1], p[2]),
+            geom::grasp::quat_from_wxyz(*q),
+        );
+        (0..=300).any(|k| {
+            let x = pose * nalgebra::Point3::new(0.0, 0.0, -0.15 * k as f64 / 300.0);
+            bodies[1].distance_to_point(&x) < geom::arm_body::GRIPPER_RADIUS
+        })
+    };
+    let expected = behind.iter().filter(|p| touches(p)).count() as f64 / behind.len() as f64;
+    assert!(expected > 0.5, "{expected}");
+    assert_eq!(t.gripper_collision, Some(expected), "{t:?}");
+    assert!(t.success && !t.success_cf, "{t:?}");
+    assert_eq!(t.contact_states, vec![[0, 11]]);
+    // The same path with the tool pointing −y: flange towards the robot, nothing touched.
+    let q = tool_facing(-nalgebra::Vector3::y());
+    let front: Vec<_> = behind[..11]
+        .iter()
+        .map(|(p, _)| (*p, q))
+        .chain(std::iter::once((g.position, g.quat_wxyz)))
+        .collect();
+    let t = audit_of(&front, false, None);
+    assert_eq!(t.gripper_collision, Some(0.0), "{t:?}");
+    assert!(t.success_cf && t.contact_states.is_empty(), "{t:?}");
+    // A TCP path that dips 1 cm into the table top on its way is no collision-free one.
+    let q = g.quat_wxyz;
+    let dip = [
+        ([0.40, 0.20, 0.20], q),
+        ([0.45, 0.20, -0.01], q),
+        ([0.50, 0.20, 0.20], q),
+        (g.position, q),
+    ];
+    let t = audit_of(&dip, false, None);
+    assert!(
+        t.success && t.cf_gt == Some(false) && !t.success_cf,
+        "{t:?}"
     );
 }

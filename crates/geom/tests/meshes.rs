@@ -105,7 +105,7 @@ fn mesh_scene(objects: &str, grasp: &str) -> String {
 const GOAL: &str = r#"(name: "block", role: Goal, shape: Box(size: [0.05, 0.08, 0.10]), position: [0.70, 0.0, 0.05], colour: [0.8, 0.1, 0.1])"#;
 
 #[test]
-fn a_grasp_under_a_low_mesh_plate_is_refused_naming_the_link_and_the_object() {
+fn a_grasp_under_a_low_mesh_plate_is_refused_naming_the_part_and_the_object() {
     let low = bridge_obj([0.36, 0.36], 0.16, 0.02);
     let meshes = |p: &str| -> anyhow::Result<String> {
         anyhow::ensure!(p == "bridge.obj", "no mesh {p}");
@@ -120,9 +120,7 @@ fn a_grasp_under_a_low_mesh_plate_is_refused_naming_the_link_and_the_object() {
             .unwrap_err()
     );
     assert!(
-        err.contains("not graspable")
-            && err.contains("hits object `bridge`")
-            && err.contains("link"),
+        err.contains("not graspable") && err.contains("gripper hits object `bridge`"),
         "{err}"
     );
     // Without the bridge the same grasp is taken.

@@ -201,7 +201,7 @@ fn grasp_and_starts_meet_their_definitions() {
         // Top-down: tool z points down; the finger points straddle the goal.
         let z = g.tcp_pose().rotation * Vector3::z();
         assert!((z + Vector3::z()).norm() < 1e-9);
-        let starts = starts_for(&s, &bodies, &g).unwrap();
+        let starts = starts_for(&s, &bodies, &g).unwrap().starts;
         assert_eq!(starts.len(), s.starts.blocked + s.starts.unblocked);
         let x = Point3::new(g.position[0], g.position[1], g.position[2]);
         for st in &starts {
@@ -225,13 +225,20 @@ fn grasp_and_starts_meet_their_definitions() {
                 (t.translation.vector - p.coords).norm() < 1e-9,
                 "start joints reach the start"
             );
+            // The arm holds it: no link or the gripper in an obstacle or the table.
+            assert_eq!(
+                geom::audit::config_contact(&s, &bodies, &st.joints),
+                None,
+                "start {}",
+                st.id
+            );
         }
         assert_eq!(
             starts.iter().filter(|s| s.blocked).count(),
             s.starts.blocked
         );
         // Deterministic.
-        assert_eq!(starts, starts_for(&s, &bodies, &g).unwrap());
+        assert_eq!(starts, starts_for(&s, &bodies, &g).unwrap().starts);
     }
 }
 
