@@ -33,6 +33,9 @@ const PIPELINE: &str = r#"(
         "planned": (scenes: ["ci"], targets: ["plan_npf"]),
         "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3 })]),
         "near": (scenes: ["near"], targets: ["navfn"]),
+        "margin": (scenes: ["near"], targets: ["navfn"], params: { "navfn.inflation": 0.12 }),
+        "closed": (scenes: ["near"], targets: ["navfn"], params: { "navfn.inflation": 0.12, "navfn.goal_margin": null }),
+        "wide": (scenes: ["wide"], targets: ["navfn"], params: { "navfn.inflation": 0.12 }),
         "hidden": (scenes: ["hidden"], targets: ["masks"]),
         "meshy": (scenes: ["meshy"], targets: ["grasp", "starts"]),
         "noisy": (scenes: ["ci"], targets: ["fields2d"], variants: [(name: "n", params: { "masks.morph_px": 2, "masks.drop_goal_pct": 50.0, "masks.seed": 4 })]),
@@ -58,6 +61,13 @@ impl Project {
             "position: [0.70, -0.20, 0.08]",
             "position: [0.70, -0.11, 0.08]",
         );
+        // The same with a gripper of radius 11.5 cm: x* is then nearer the hull than the
+        // gripper's own radius.
+        let wide = near.replace("name: \"near\"", "name: \"wide\"").replace(
+            "robot: (position: [0.0, 0.0, 0.0]),",
+            "robot: (position: [0.0, 0.0, 0.0]),\n    gripper: (width: 0.09, radius: 0.115, tcp_offset: 0.15),",
+        );
+        std::fs::write(dir.join("scenes/wide.ron"), wide).unwrap();
         std::fs::write(dir.join("scenes/near.ron"), near).unwrap();
         // A tall post between the goal and the low camera at azimuth 0: hidden in a few views.
         let wall = ci.lines().find(|l| l.contains("name: \"wall\"")).unwrap();
@@ -588,6 +598,86 @@ fn navfn_finds_x_star_free_with_a_wall_9_cm_away_and_7_cm_inflation() {
     let nav = p.files(&r, "navfn[scene=near]");
     let nj: stages::navfn::NavfnJson = read_json(&nav, "navfn.json");
     assert!(nj.reachable_voxels > 1000, "{}", nj.reachable_voxels);
+}
+
+#[test]
+fn a_grasp_inside_the_inflation_opens_the_margin_near_x_star_down_to_the_gripper_radius_only() {
+    // The wall's face 9 cm from x* (the hull's 9–10 cm), the inflation 12 cm, the gripper's
+    // radius 7 cm.
+    let p = Project::new("margin");
+    let err = p
+        .first_error("closed")
+        .expect("without the goal margin navfn must fail");
+    assert!(
+        err.contains("x* is not free") && err.contains("`wall`"),
+        "{err}"
+    );
+    let (_, r) = p.run("margin", 2);
+    let named = |stage: &str| {
+        r.results
+            .iter()
+            .find(|n| n.name.starts_with(stage))
+            .unwrap_or_else(|| panic!("no {stage} node"))
+            .name
+            .clone()
+    };
+    let nav = p.files(&r, &named("navfn["));
+    let nj: stages::navfn::NavfnJson = read_json(&nav, "navfn.json");
+    let opened = nj.margin_voxels_opened.expect("x* lies in the margin");
+    let (_, status) = geom::io::decode_npy_u8(
+        &std::fs::read(nav.path("free.npy").unwrap()).unwrap(),
+        "free.npy",
+        3,
+    )
+    .unwrap();
+    let (_, occ) = geom::io::decode_npy_u8(
+        &std::fs::read(p.files(&r, &named("hull[")).path("hull.npy").unwrap()).unwrap(),
+        "hull.npy",
+        3,
+    )
+    .unwrap();
+    let g = &nj.grid;
+    let x = g.centre(nj.goal_voxel[0], nj.goal_voxel[1], nj.goal_voxel[2]);
+    // Brute force: each voxel's squared distance to the nearest occupied voxel, in voxels.
+    let occupied: Vec<[i64; 3]> = (0..g.len())
+        .filter(|&n| occ[n] != 0)
+        .map(|n| g.ijk(n).map(|v| v as i64))
+        .collect();
+    let (mut in_margin_free, mut far_in_margin_free) = (0, 0);
+    for n in 0..g.len() {
+        if status[n] == 0 {
+            continue;
+        }
+        let v = g.ijk(n).map(|v| v as i64);
+        let d2 = occupied
+            .iter()
+            .map(|o| (0..3).map(|a| (o[a] - v[a]).pow(2)).sum::<i64>())
+            .min()
+            .unwrap();
+        let c = g.centre(v[0] as usize, v[1] as usize, v[2] as usize);
+        // The gripper's 7 cm and the inflation's 12 cm are 7 and 12 voxels.
+        assert!(d2 > 49, "a free voxel at {c} is {d2} voxels² from the hull");
+        if d2 <= 144 {
+            in_margin_free += 1;
+            // x is the goal voxel's centre, within half a voxel's diagonal of x*.
+            far_in_margin_free += usize::from((c - x).norm() > 0.25 + 0.0087);
+        }
+    }
+    assert_eq!(in_margin_free, opened);
+    assert_eq!(
+        far_in_margin_free, 0,
+        "the margin opened beyond 25 cm of x*"
+    );
+    assert_eq!(
+        status[g.idx(nj.goal_voxel[0], nj.goal_voxel[1], nj.goal_voxel[2])],
+        1
+    );
+    // A gripper wider than x*'s distance to the hull: refused, saying why.
+    let err = p.first_error("wide").expect("navfn must fail");
+    assert!(
+        err.contains("x* is not free") && err.contains("gripper's own radius"),
+        "{err}"
+    );
 }
 
 #[test]
