@@ -638,23 +638,33 @@ fn a_grasp_inside_the_inflation_opens_the_margin_near_x_star_down_to_the_gripper
     .unwrap();
     let g = &nj.grid;
     let x = g.centre(nj.goal_voxel[0], nj.goal_voxel[1], nj.goal_voxel[2]);
-    // Brute force: each voxel's squared distance to the nearest occupied voxel, in voxels.
-    let occupied: Vec<[i64; 3]> = (0..g.len())
-        .filter(|&n| occ[n] != 0)
-        .map(|n| g.ijk(n).map(|v| v as i64))
-        .collect();
+    // Brute force: each voxel's squared distance (in voxels) to the nearest occupied voxel
+    // within 12 voxels of it, by walking every occupied voxel's neighbourhood (145: farther).
+    let mut near = vec![145i64; g.len()];
+    let dims = g.dims.map(|d| d as i64);
+    for n in (0..g.len()).filter(|&n| occ[n] != 0) {
+        let o = g.ijk(n).map(|v| v as i64);
+        for di in -12..=12i64 {
+            for dj in -12..=12i64 {
+                for dk in -12..=12i64 {
+                    let v = [o[0] + di, o[1] + dj, o[2] + dk];
+                    if (0..3).any(|a| v[a] < 0 || v[a] >= dims[a]) {
+                        continue;
+                    }
+                    let m = g.idx(v[0] as usize, v[1] as usize, v[2] as usize);
+                    near[m] = near[m].min(di * di + dj * dj + dk * dk);
+                }
+            }
+        }
+    }
     let (mut in_margin_free, mut far_in_margin_free) = (0, 0);
     for n in 0..g.len() {
         if status[n] == 0 {
             continue;
         }
-        let v = g.ijk(n).map(|v| v as i64);
-        let d2 = occupied
-            .iter()
-            .map(|o| (0..3).map(|a| (o[a] - v[a]).pow(2)).sum::<i64>())
-            .min()
-            .unwrap();
-        let c = g.centre(v[0] as usize, v[1] as usize, v[2] as usize);
+        let v = g.ijk(n);
+        let d2 = near[n];
+        let c = g.centre(v[0], v[1], v[2]);
         // The gripper's 7 cm and the inflation's 12 cm are 7 and 12 voxels.
         assert!(d2 > 49, "a free voxel at {c} is {d2} voxels² from the hull");
         if d2 <= 144 {
