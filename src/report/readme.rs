@@ -35,11 +35,14 @@ pub struct ReadmeArgs {
 enum Table {
     /// The paper's two scenes, every method, both protocols, the paper's values in brackets.
     PaperScenes,
-    /// SR_CF / SR executed per scene of main, generalise and heldout, every method.
+    /// SR_CF / SR executed per scene of the [`STUDIES`], every method.
     Executed,
     /// The navigation field with and without the planner's rescues, planning-only.
     FieldAlone,
 }
+
+/// The studies whose scenes the executed and field-alone tables list, in order.
+const STUDIES: [&str; 4] = ["main", "generalise", "heldout", "arm"];
 
 const TABLES: [(&str, Table); 3] = [
     ("paper-scenes", Table::PaperScenes),
@@ -162,7 +165,7 @@ struct Rows(Vec<Value>);
 impl Rows {
     fn load(reports: &Path) -> Result<Rows> {
         let mut rows = Vec::new();
-        for study in ["main", "generalise", "heldout"] {
+        for study in STUDIES {
             let path = reports.join(study).join("results.jsonl");
             let text = std::fs::read_to_string(&path)
                 .with_context(|| format!("reading {}", path.display()))?;
@@ -253,7 +256,7 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
             s.push_str("\n|---|");
             s.push_str(&"---|".repeat(METHOD_NAMES.len()));
             s.push('\n');
-            for study in ["main", "generalise", "heldout"] {
+            for study in STUDIES {
                 for scene in rows.scenes(study) {
                     let _ = write!(s, "| {scene} ({study}) |");
                     for (method, _) in METHOD_NAMES {
@@ -270,7 +273,7 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
         }
         Table::FieldAlone => {
             s.push_str("| scene (study) | method | default: **SR_CF** / SR alone / stall / stall before escapes | `field_alone`: **SR_CF** / stall |\n|---|---|---|---|\n");
-            for study in ["main", "generalise", "heldout"] {
+            for study in STUDIES {
                 for scene in rows.scenes(study) {
                     for method in ["npf_nav", "npf_arm"] {
                         let (Some(d), Some(a)) = (

@@ -7,7 +7,8 @@
 
 use anyhow::Result;
 use field::clearance::{ClearanceConfig, ClearanceReport};
-use field::distill::{distill, DistillConfig, NavField};
+use field::distill::{distill, DistillConfig};
+use field::navfield::NavField;
 use flow::{file, optional, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 

@@ -11,6 +11,7 @@ pub mod clearance;
 pub mod distill;
 pub mod eval;
 pub mod model;
+pub mod navfield;
 pub mod plan;
 pub mod rollout;
 pub mod train;

@@ -11,7 +11,7 @@ use serde::{Deserialize, Serialize};
 use geom::arm::quat_from_wxyz;
 use geom::rng::Rng;
 
-use crate::distill::NavField;
+use crate::navfield::NavField;
 use crate::eval::{pose_f32, PsiEval};
 use crate::plan::{descend, PlanConfig, Pose, Status};
 
@@ -289,7 +289,7 @@ mod tests {
 
     /// Blocked for x < 10 cm, D the distance to the face at x = 19.5 cm (a 20 cm cube).
     fn half_blocked() -> NavField {
-        crate::distill::fixtures::half_blocked(2.0)
+        crate::navfield::fixtures::half_blocked(2.0)
     }
 
     fn eval() -> PsiEval {
@@ -403,7 +403,7 @@ mod tests {
     /// A one-voxel wall at j = 15 with the goal behind it (see the fixture).
     fn behind_a_wall() -> (NavField, Pose) {
         let (nav, goal) =
-            crate::distill::fixtures::behind_a_wall(15..=15, crate::distill::Extension::MinCost);
+            crate::navfield::fixtures::behind_a_wall(15..=15, crate::navfield::Extension::MinCost);
         (nav, (goal, [0.0, 1.0, 0.0, 0.0]))
     }
 
