@@ -124,25 +124,25 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
         let params = &q.res.plan.node(q.ix).params;
         match q.stage() {
             "plan_npf" => {
-                let p: stages::plan_npf::PlanNpfParams = serde_json::from_value(params.clone())?;
+                let p: stages::planning::PlanNpfParams = serde_json::from_value(params.clone())?;
                 let model_in = q.input("model")?;
-                let model = stages::train::load_model(&model_in.files)?;
-                let grasp = stages::grasp::read_grasp(&q.input("grasp")?.files)?;
-                let head = stages::plan_npf::planner_head(&model_in.files, &p)?.map(|h| h.eval());
+                let model = stages::artifacts::load_model(&model_in.files)?;
+                let grasp = stages::artifacts::read_grasp(&q.input("grasp")?.files)?;
+                let head = stages::planning::planner_head(&model_in.files, &p)?.map(|h| h.eval());
                 let eval = PsiEval::new(&model);
                 let goal = (grasp.position, grasp.quat_wxyz);
-                let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &p, &start, &goal);
+                let r = stages::planning::plan_one(&eval, head.as_ref(), &p, &start, &goal);
                 Ok((p.method, r, None))
             }
             "plan_arm" => {
                 let p: stages::plan_arm::PlanArmParams = serde_json::from_value(params.clone())?;
                 let model_in = q.input("model")?;
-                let model = stages::train::load_model(&model_in.files)?;
-                let grasp = stages::grasp::read_grasp(&q.input("grasp")?.files)?;
-                let (scene, _) = stages::scene::scene_from(&q.input("scene")?.files)?;
+                let model = stages::artifacts::load_model(&model_in.files)?;
+                let grasp = stages::artifacts::read_grasp(&q.input("grasp")?.files)?;
+                let (scene, _) = stages::artifacts::scene_from(&q.input("scene")?.files)?;
                 let sdf = stages::plan_arm::hull_distance(&q.input("hull")?.files)?;
                 let head =
-                    stages::plan_npf::planner_head(&model_in.files, &p.field)?.map(|h| h.eval());
+                    stages::planning::planner_head(&model_in.files, &p.field)?.map(|h| h.eval());
                 let eval = PsiEval::new(&model);
                 let goal = (grasp.position, grasp.quat_wxyz);
                 let r = stages::plan_arm::plan_one(
@@ -158,18 +158,18 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
             }
             "train" | "distill" => {
                 let this = q.this()?;
-                let model = stages::train::load_model(&this.files)?;
-                let p = stages::plan_npf::PlanNpfParams::default();
-                let head = stages::plan_npf::planner_head(&this.files, &p)?.map(|h| h.eval());
+                let model = stages::artifacts::load_model(&this.files)?;
+                let p = stages::planning::PlanNpfParams::default();
+                let head = stages::planning::planner_head(&this.files, &p)?.map(|h| h.eval());
                 let eval = PsiEval::new(&model);
                 let goal = model_goal(&model);
-                let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &p, &start, &goal);
+                let r = stages::planning::plan_one(&eval, head.as_ref(), &p, &start, &goal);
                 Ok((format!("descent on {}", q.name()), r, None))
             }
             "plan_rrt" => {
                 let p: stages::rrt::PlanRrtParams = serde_json::from_value(params.clone())?;
-                let pts = stages::rrt::read_surface_points(&q.input("geometry")?.files)?;
-                let grasp = stages::grasp::read_grasp(&q.input("grasp")?.files)?;
+                let pts = stages::artifacts::read_surface_points(&q.input("geometry")?.files)?;
+                let grasp = stages::artifacts::read_grasp(&q.input("grasp")?.files)?;
                 let checker = geom::rrt::Checker::new(&pts, p.rrt.margin, p.rrt.floor);
                 let r = stages::rrt::plan_one(&checker, &start, &grasp, &p.rrt, p.seed);
                 Ok((p.method, r, None))
@@ -204,7 +204,7 @@ fn start_warnings(q: &Query, start: &Start) -> Result<Vec<String>> {
         return Ok(Vec::new());
     };
     let files = q.res.get_verified(scene_ix)?.files;
-    let (scene, bodies) = stages::scene::scene_from(&files)?;
+    let (scene, bodies) = stages::artifacts::scene_from(&files)?;
     let p = nalgebra::Point3::from(start.position);
     let inside = |b: &geom::scene::Body| {
         let d = b.distance_to_point(&p);
@@ -245,7 +245,7 @@ fn print_plan(
     method: &str,
     start: &Start,
     r: &PlanResult,
-    arm: Option<&stages::plan_npf::ArmTrace>,
+    arm: Option<&stages::artifacts::ArmTrace>,
     json: bool,
 ) {
     if json {
@@ -325,7 +325,7 @@ pub fn field(a: FieldArgs, registry: &Registry) -> Result<i32> {
                 q.name()
             ),
         };
-        let model = stages::train::load_model(&files)?;
+        let model = stages::artifacts::load_model(&files)?;
         let eval = PsiEval::new(&model);
         let mut phi = Vec::with_capacity(n);
         let mut grad = Vec::with_capacity(n * if k == 3 { 3 } else { 6 });
@@ -355,7 +355,7 @@ pub fn field(a: FieldArgs, registry: &Registry) -> Result<i32> {
             write_npy(&a.out, "grad.npy", &[n, grad.len() / n.max(1)], &grad)?,
         ];
         if files.files.contains_key("clearance.json") {
-            let head = stages::plan_npf::load_clearance(&files)?;
+            let head = stages::artifacts::load_clearance(&files)?;
             written.push(write_npy(&a.out, "rho.npy", &[n], &head.values(&xs))?);
         }
         Ok(written)

@@ -40,15 +40,16 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
     };
     let plan_npf = node("plan_npf_nav[scene=book]")?;
     let model_files = files(res.input(plan_npf, "model").context("model")?)?;
-    let model = stages::train::load_model(&model_files)?;
+    let model = stages::artifacts::load_model(&model_files)?;
     // The demo node's own params (its turn gate and clearance guard), as the study plans.
-    let params: stages::plan_npf::PlanNpfParams =
+    let params: stages::planning::PlanNpfParams =
         serde_json::from_value(ctx.plan.node(plan_npf).params.clone())
             .context("plan_npf_nav[scene=book]: params")?;
-    let head = stages::plan_npf::planner_head(&model_files, &params)?.map(|h| h.eval());
+    let head = stages::planning::planner_head(&model_files, &params)?.map(|h| h.eval());
     let starts =
-        stages::starts::read_starts(&files(res.input(plan_npf, "starts").context("starts")?)?)?;
-    let grasp = stages::grasp::read_grasp(&files(res.input(plan_npf, "grasp").context("grasp")?)?)?;
+        stages::artifacts::read_starts(&files(res.input(plan_npf, "starts").context("starts")?)?)?;
+    let grasp =
+        stages::artifacts::read_grasp(&files(res.input(plan_npf, "grasp").context("grasp")?)?)?;
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
     let mut figs = Vec::new();
     pool.install(|| -> Result<()> {
@@ -59,7 +60,7 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
         for _ in 0..5 {
             for s in &starts {
                 let t0 = std::time::Instant::now();
-                let r = stages::plan_npf::plan_one(&eval, head.as_ref(), &params, s, &goal);
+                let r = stages::planning::plan_one(&eval, head.as_ref(), &params, s, &goal);
                 std::hint::black_box(r);
                 ms.push(t0.elapsed().as_secs_f64() * 1e3);
             }
@@ -80,9 +81,9 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
         let sdf =
             stages::plan_arm::hull_distance(&files(res.input(arm_node, "hull").context("hull")?)?)?;
         let scene_files = files(res.input(arm_node, "scene").context("scene")?)?;
-        let (scene, _) = stages::scene::scene_from(&scene_files)?;
+        let (scene, _) = stages::artifacts::scene_from(&scene_files)?;
         let arm_head =
-            stages::plan_npf::planner_head(&model_files, &arm_params.field)?.map(|h| h.eval());
+            stages::planning::planner_head(&model_files, &arm_params.field)?.map(|h| h.eval());
         let mut ms = Vec::new();
         for _ in 0..5 {
             for s in &starts {
@@ -121,7 +122,7 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
             let p: stages::rrt_arm::PlanRrtArmParams =
                 serde_json::from_value(ctx.plan.node(n).params.clone())
                     .with_context(|| format!("{step}: params"))?;
-            let pts = stages::rrt::read_surface_points(&files(
+            let pts = stages::artifacts::read_surface_points(&files(
                 res.input(n, "geometry").context("geometry")?,
             )?)?;
             let checker = geom::rrt::Checker::new(&pts, 0.0, f64::NEG_INFINITY);

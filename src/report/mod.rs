@@ -23,8 +23,8 @@ use flow::Store;
 use geom::audit::{Band, TrialAudit};
 use petgraph::graph::NodeIndex;
 use serde::Serialize;
-use stages::audit::{aggregate, AuditJson, MeanStd, Protocol};
-use stages::fidelity::TrialFidelity;
+use stages::artifacts::audit::{aggregate, AuditJson, MeanStd, Protocol};
+use stages::artifacts::fidelity::TrialFidelity;
 
 #[derive(Args, Debug, Clone)]
 pub struct ReportArgs {
@@ -202,7 +202,7 @@ pub struct Row {
 #[derive(Debug, Clone, Serialize)]
 pub struct OnD {
     #[serde(flatten)]
-    pub aggregate: stages::fidelity::FidelityAggregate,
+    pub aggregate: stages::artifacts::fidelity::FidelityAggregate,
     /// Of the paths the audit puts in the collide band, the share that entered D's blocked
     /// voxels: a collision the field's fit made (the rest stayed in D's free set: the hull's).
     pub collide_entered: Option<f64>,
@@ -332,7 +332,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             .get(key)
             .map(|v| v.iter().map(|m| m / 1e3).collect())
             .unwrap_or_default();
-        let (plan_s, plan_s_std) = split(&stages::audit::mean_std(&secs));
+        let (plan_s, plan_s_std) = split(&stages::artifacts::audit::mean_std(&secs));
         rows.push(Row {
             study: study.to_string(),
             scene: key.0.clone(),
@@ -397,7 +397,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
 fn fidelity_by_plan(
     ctx: &Ctx,
     res: &Results,
-) -> Result<HashMap<NodeIndex, stages::fidelity::FidelityJson>> {
+) -> Result<HashMap<NodeIndex, stages::artifacts::fidelity::FidelityJson>> {
     let mut out = HashMap::new();
     for t in res.targets() {
         if ctx.plan.node(t.node).stage != "fidelity" {
@@ -419,7 +419,7 @@ fn on_d_figures(v: &[(TrialFidelity, Option<Band>)]) -> OnD {
         .map(|(t, _)| t)
         .collect();
     OnD {
-        aggregate: stages::fidelity::aggregate(&trials),
+        aggregate: stages::artifacts::fidelity::aggregate(&trials),
         collide_entered: (!collide.is_empty()).then(|| {
             collide.iter().filter(|t| t.blocked_share > 0.0).count() as f64 / collide.len() as f64
         }),
@@ -427,7 +427,7 @@ fn on_d_figures(v: &[(TrialFidelity, Option<Band>)]) -> OnD {
 }
 
 fn on_d_table(rows: &[&Row]) -> String {
-    let mut s = format!("| Scene | Method | Variant | N | Enter D's blocked voxels (%) | Share of a path in them (%) | Climb D > {:.0} cm (%) | Mean climb (cm) | Collide-band paths that entered (%) |\n|---|---|---|---|---|---|---|---|---|\n", stages::fidelity::CLIMB_M * 100.0);
+    let mut s = format!("| Scene | Method | Variant | N | Enter D's blocked voxels (%) | Share of a path in them (%) | Climb D > {:.0} cm (%) | Mean climb (cm) | Collide-band paths that entered (%) |\n|---|---|---|---|---|---|---|---|---|\n", stages::artifacts::fidelity::CLIMB_M * 100.0);
     for r in rows {
         let Some(o) = &r.on_d else { continue };
         let a = &o.aggregate;

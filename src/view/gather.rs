@@ -51,7 +51,7 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
                 let Some(s) = res.get(scene_ix)? else {
                     continue;
                 };
-                e.insert(stages::scene::scene_from(&s.files)?)
+                e.insert(stages::artifacts::scene_from(&s.files)?)
             }
         };
         let (scene, bodies) = (&*scene, &*bodies);
@@ -78,14 +78,14 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
                 masks(&mut out, &Views::read(&v.files)?, files, &node.name).with_context(what)?
             }
             "grasp" => {
-                let g = stages::grasp::read_grasp(files)?;
+                let g = stages::artifacts::read_grasp(files)?;
                 out.push(
                     &["x_star"],
                     points(vec![g.position], [220, 30, 30, 255], 0.015),
                 );
             }
             "hull" => {
-                let (meta, occ) = stages::hull::read_hull(files)?;
+                let (meta, occ) = stages::artifacts::read_hull(files)?;
                 let pts = voxels(&meta.grid, &occ, |v| v == 1);
                 out.push(
                     &["occupied"],
@@ -94,7 +94,7 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
             }
             "navfn" => navfn(&mut out, files).with_context(what)?,
             "recon" | "gt_geometry" => {
-                let pts = stages::rrt::read_surface_points(files)?;
+                let pts = stages::artifacts::read_surface_points(files)?;
                 out.push(&["surface"], points(pts, SURFACE, 0.003));
             }
             "train" | "distill" => field_slices(&mut out, scene, files).with_context(what)?,
@@ -340,7 +340,7 @@ fn navfn(out: &mut Out, files: &flow::InputFiles) -> Result<()> {
 
 /// φ(x, q*) (and, with a clearance head, ρ̂) on a horizontal slice over the table through x*.
 fn field_slices(out: &mut Out, scene: &Scene, files: &flow::InputFiles) -> Result<()> {
-    let model = stages::train::load_model(files)?;
+    let model = stages::artifacts::load_model(files)?;
     let eval = field::eval::PsiEval::new(&model);
     let t = &scene.table;
     let z = model.grasp.x[2] as f64;
@@ -361,7 +361,7 @@ fn field_slices(out: &mut Out, scene: &Scene, files: &flow::InputFiles) -> Resul
         .collect();
     out.push(&["phi_slice"], heat(&xs, &phi));
     if files.files.contains_key("clearance.json") {
-        let head = stages::plan_npf::load_clearance(files)?;
+        let head = stages::artifacts::load_clearance(files)?;
         let rho: Vec<f64> = head.values(&xs).into_iter().map(f64::from).collect();
         out.push(&["rho_slice"], heat(&xs, &rho));
     }

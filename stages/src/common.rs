@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 
 /// The scene and its bodies from the `scene` input (a `scene` node: the file and its meshes).
 pub fn load_scene(ctx: &StageCtx) -> Result<(Scene, Vec<Body>)> {
-    crate::scene::scene_from(ctx.input("scene")?)
+    crate::artifacts::scene_from(ctx.input("scene")?)
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

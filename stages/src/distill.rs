@@ -6,27 +6,19 @@
 //! `rho.L.bias`) and `clearance.json` (config, centre, and how well it predicts clearance).
 
 use anyhow::Result;
-use field::clearance::{ClearanceConfig, ClearanceReport};
+use field::clearance::ClearanceConfig;
 use field::distill::{distill, DistillConfig};
 use field::navfield::NavField;
 use flow::{file, optional, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
-use crate::train::{load_model, write_model};
+use crate::artifacts::{load_model, write_model, ClearanceJson};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct DistillParams {
     pub distill: DistillConfig,
     pub clearance: ClearanceConfig,
-}
-
-/// clearance.json: what plan_npf needs to rebuild the head, and its figures.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ClearanceJson {
-    pub config: ClearanceConfig,
-    pub centre: [f32; 3],
-    pub report: ClearanceReport,
 }
 
 pub struct Distill;

@@ -7,36 +7,13 @@ use flow::{file, Output, StageCtx, TypedStage};
 use geom::execute::{execute, execute_joints, ExecConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::{ExecutedJson, Trial};
 use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExecuteParams {
     pub executor: ExecConfig,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Trial {
-    pub start_id: usize,
-    pub blocked: bool,
-    pub stall: bool,
-    /// The plan's record, passed on to the audit ([`crate::plan_npf::StartPlan::rescued`]).
-    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
-    pub rescued: bool,
-    /// Where the plan's first descent stalled: (distance m, angle °) to the goal.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub first_stall: Option<(f64, f64)>,
-    #[serde(flatten)]
-    pub executed: geom::execute::Executed,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ExecutedJson {
-    pub method: String,
-    /// The plans' reach criterion, passed on to the audit (absent: the grasp pose).
-    #[serde(default, skip_serializing_if = "geom::audit::Reach::is_pose")]
-    pub reach: geom::audit::Reach,
-    pub trials: Vec<Trial>,
 }
 
 pub struct Execute;
@@ -52,7 +29,7 @@ impl TypedStage for Execute {
     fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, _) = load_scene(ctx)?;
         let plans = crate::artifacts::read_plans(ctx.input("plans")?)?;
-        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
+        let starts = crate::artifacts::read_starts(ctx.input("starts")?)?;
         let mut trials = Vec::new();
         for plan in &plans.plans {
             let start = starts

@@ -28,15 +28,3 @@ impl TypedStage for Grasp {
         ctx.write_json("grasp.json", &g)
     }
 }
-
-pub fn read_grasp(input: &flow::InputFiles) -> Result<geom::grasp::Grasp> {
-    let g: geom::grasp::Grasp = serde_json::from_str(&input.read_string("grasp.json")?)?;
-    if g.position
-        .iter()
-        .chain(&g.quat_wxyz)
-        .any(|x| !x.is_finite())
-    {
-        anyhow::bail!("{}: grasp.json has non-finite values", input.node_name);
-    }
-    Ok(g)
-}

@@ -15,12 +15,14 @@ pub mod masks;
 pub mod navfn;
 pub mod plan_arm;
 pub mod plan_npf;
+pub mod planning;
 pub mod preview;
 pub mod recon;
 pub mod render;
 pub mod rrt;
 pub mod rrt_arm;
 pub mod scene;
+pub mod sheets;
 pub mod starts;
 pub mod train;
 

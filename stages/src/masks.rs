@@ -96,6 +96,6 @@ impl TypedStage for Masks {
         outputs: &flow::InputFiles,
         dir: &std::path::Path,
     ) -> Result<Vec<std::path::PathBuf>> {
-        crate::preview::mask_sheet(outputs, dir)
+        crate::sheets::mask_sheet(outputs, dir)
     }
 }

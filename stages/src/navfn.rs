@@ -12,6 +12,7 @@ use geom::voxel::{dijkstra, dijkstra_with_cost, fast_marching, squared_edt_3d};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::NavfnJson;
 use crate::common::{load_scene, write_npy_f32};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -91,19 +92,6 @@ impl Default for NavfnParams {
     }
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct NavfnJson {
-    pub grid: geom::voxel::Grid,
-    pub goal_voxel: [usize; 3],
-    pub free_voxels: usize,
-    pub reachable_voxels: usize,
-    pub max_distance: f32,
-    /// Voxels of the inflation margin near x* made passable ([`GoalMargin`]); absent when x*
-    /// is outside the margin.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub margin_voxels_opened: Option<usize>,
-}
-
 pub struct Navfn;
 
 impl TypedStage for Navfn {
@@ -152,8 +140,8 @@ impl TypedStage for Navfn {
     }
 
     fn run(&self, p: &NavfnParams, ctx: &mut StageCtx) -> Result<()> {
-        let (hull, occ) = crate::hull::read_hull(ctx.input("hull")?)?;
-        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let (hull, occ) = crate::artifacts::read_hull(ctx.input("hull")?)?;
+        let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;
         let (scene, bodies) = load_scene(ctx)?;
         let grid = hull.grid;
         let t0 = std::time::Instant::now();

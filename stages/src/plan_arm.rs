@@ -14,12 +14,12 @@ use geom::voxel::DistanceField;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::{load_model, ArmTrace, PlansJson, StartPlan};
 use crate::common::load_scene;
-use crate::plan_npf::{
-    planner_config, planner_gradient, planner_head, reach_of, record_plan_times, ArmTrace,
-    PlanNpfParams, PlansJson, StartPlan,
+use crate::planning::{
+    planner_config, planner_gradient, planner_head, pose_seed, reach_of, record_plan_times,
+    PlanNpfParams,
 };
-use crate::train::load_model;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -98,21 +98,10 @@ pub fn plan_one(
     }
 }
 
-/// The fallback's seed: from the start pose's bits, so that a query from the same pose
-/// (`npf plan`) searches as the pipeline did.
-pub fn pose_seed(s: &geom::grasp::Start) -> u64 {
-    s.position
-        .iter()
-        .chain(&s.quat_wxyz)
-        .fold(0x9E37_79B9_7F4A_7C15u64, |h, v| {
-            (h ^ v.to_bits()).wrapping_mul(0x0000_0100_0000_01B3)
-        })
-}
-
 /// The plan-time geometry of a hull input: the signed distance to its blocked voxels
 /// ([`arm_blocked`]).
 pub fn hull_distance(input: &flow::InputFiles) -> Result<DistanceField> {
-    let (hull, occ) = crate::hull::read_hull(input)?;
+    let (hull, occ) = crate::artifacts::read_hull(input)?;
     Ok(DistanceField::new(
         &arm_blocked(&occ, &hull.grid),
         &hull.grid,
@@ -182,8 +171,8 @@ impl TypedStage for PlanArm {
     fn run(&self, p: &PlanArmParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, _) = load_scene(ctx)?;
         let model = load_model(ctx.input("model")?)?;
-        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
-        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let starts = crate::artifacts::read_starts(ctx.input("starts")?)?;
+        let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;
         let sdf = hull_distance(ctx.input("hull")?)?;
         let eval = PsiEval::new(&model);
         let head = planner_head(ctx.input("model")?, &p.field)?.map(|h| h.eval());

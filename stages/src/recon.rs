@@ -20,8 +20,8 @@ use geom::voxel::Grid;
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::load_model;
 use crate::common::{load_scene, read_masks, write_npy_f32, Views};
-use crate::train::load_model;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -125,7 +125,7 @@ impl TypedStage for Recon {
             ctx.progress(end as u64, grid.len() as u64, "density grid")?;
         }
         if p.crop == Crop::Hull {
-            let (hull, hocc) = crate::hull::read_hull(ctx.input("hull")?)?;
+            let (hull, hocc) = crate::artifacts::read_hull(ctx.input("hull")?)?;
             if hull.grid.dims != grid.dims || hull.grid.voxel != grid.voxel {
                 bail!(
                     "recon: the hull's grid {:?} at {} m differs from recon's {:?} at {} m: give hull and recon the same voxel and z_max",
@@ -195,8 +195,8 @@ impl TypedStage for Recon {
                 p.threshold
             );
         }
-        let hull_meta = crate::hull::hull_figures(grid.clone(), &occupancy, &bodies);
-        crate::hull::write_hull(ctx, &hull_meta, &occupancy)?;
+        let hull_meta = crate::artifacts::hull_figures(grid.clone(), &occupancy, &bodies);
+        crate::artifacts::write_hull(ctx, &hull_meta, &occupancy)?;
         // Figures against the ground truth.
         let gt = sample_surfaces(&scene, &bodies, 20_000.0, 0);
         let recon_tree = Checker::new(&surface, 0.0, f64::NEG_INFINITY);

@@ -136,6 +136,6 @@ impl TypedStage for Render {
         outputs: &flow::InputFiles,
         dir: &std::path::Path,
     ) -> Result<Vec<std::path::PathBuf>> {
-        crate::preview::contact_sheet_from_views(outputs, None, None, None, dir)
+        crate::sheets::contact_sheet_from_views(outputs, None, None, None, dir)
     }
 }

@@ -11,8 +11,9 @@ use geom::grasp::quat_from_wxyz;
 use geom::rrt::{rrt_star, sample_surfaces, Checker, RrtConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::read_surface_points;
+use crate::artifacts::{PlansJson, StartPlan};
 use crate::common::{load_scene, write_npy_f32};
-use crate::plan_npf::{PlansJson, StartPlan};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -70,19 +71,6 @@ impl Default for PlanRrtParams {
 
 pub struct PlanRrt;
 
-/// The surface samples of a gt_geometry or recon node (`surface_points.npy`, N×3).
-pub fn read_surface_points(input: &flow::InputFiles) -> Result<Vec<[f64; 3]>> {
-    let (_, flat) = geom::io::decode_npy_f32(
-        &input.read("surface_points.npy")?,
-        &format!("{}: surface_points.npy", input.node_name),
-        2,
-    )?;
-    Ok(flat
-        .chunks(3)
-        .map(|c| [c[0] as f64, c[1] as f64, c[2] as f64])
-        .collect())
-}
-
 impl TypedStage for PlanRrt {
     type Params = PlanRrtParams;
     const NAME: &'static str = "plan_rrt";
@@ -98,8 +86,8 @@ impl TypedStage for PlanRrt {
                 ctx.input("geometry")?.node_name
             );
         }
-        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
-        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let starts = crate::artifacts::read_starts(ctx.input("starts")?)?;
+        let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;
         let checker = Checker::new(&pts, p.rrt.margin, p.rrt.floor);
         let mut plans = Vec::new();
         let mut ms = Vec::new();

@@ -16,10 +16,9 @@ use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::{read_surface_points, ArmTrace, PlansJson, StartPlan};
 use crate::common::load_scene;
-use crate::plan_arm::pose_seed;
-use crate::plan_npf::{record_plan_times, ArmTrace, PlansJson, StartPlan};
-use crate::rrt::read_surface_points;
+use crate::planning::{pose_seed, record_plan_times};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -128,8 +127,8 @@ impl TypedStage for PlanRrtArm {
             );
         }
         let (scene, _) = load_scene(ctx)?;
-        let starts = crate::starts::read_starts(ctx.input("starts")?)?;
-        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let starts = crate::artifacts::read_starts(ctx.input("starts")?)?;
+        let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;
         let goal = (grasp.position, grasp.quat_wxyz);
         let checker = Checker::new(&pts, 0.0, f64::NEG_INFINITY);
         let results: Vec<(StartPlan, f64)> = starts

@@ -11,13 +11,12 @@
 use std::cell::RefCell;
 use std::collections::BTreeSet;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use flow::{files, InputFiles, Output, StageCtx, TypedStage};
-use geom::scene::{Body, Scene};
+use geom::scene::Scene;
 use serde::{Deserialize, Serialize};
 
-/// Where the meshes sit in a scene node's outputs.
-const MESHES: &str = "meshes/";
+use crate::artifacts::{single_file, MESHES};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -73,31 +72,5 @@ impl TypedStage for SceneStage {
         }
         ctx.metric("objects", scene.objects.len());
         Ok(())
-    }
-}
-
-/// The scene and its bodies from a `scene` node's outputs.
-pub fn scene_from(scene: &InputFiles) -> Result<(Scene, Vec<Body>)> {
-    let (name, path) = single_file(scene, |rel| !rel.starts_with(MESHES))?;
-    let text = std::fs::read_to_string(path).with_context(|| format!("reading scene {name}"))?;
-    let resolve = |p: &str| -> Result<String> { scene.read_string(&format!("{MESHES}{p}")) };
-    let parsed = Scene::parse(&text, name, &resolve)?;
-    let bodies = parsed.bodies(&resolve)?;
-    Ok((parsed, bodies))
-}
-
-/// The one file of `input` that `keep` selects, with an error naming the node otherwise.
-fn single_file(
-    input: &InputFiles,
-    keep: impl Fn(&str) -> bool,
-) -> Result<(&str, &std::path::Path)> {
-    let mut files = input.files.iter().filter(|(rel, _)| keep(rel));
-    match (files.next(), files.next()) {
-        (Some((name, path)), None) => Ok((name.as_str(), path.as_path())),
-        _ => bail!(
-            "input `{}` must hold exactly one scene file (it has: {})",
-            input.node_name,
-            input.files.keys().cloned().collect::<Vec<_>>().join(", ")
-        ),
     }
 }

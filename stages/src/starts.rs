@@ -35,7 +35,7 @@ impl TypedStage for Starts {
 
     fn run(&self, p: &StartsParams, ctx: &mut StageCtx) -> Result<()> {
         let (mut scene, bodies) = load_scene(ctx)?;
-        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;
         if let Some(b) = p.blocked {
             scene.starts.blocked = b;
         }
@@ -59,8 +59,4 @@ impl TypedStage for Starts {
         ctx.metric("arm_blocked_candidates", drawn.arm_blocked as f64);
         ctx.write_json("starts.json", &starts)
     }
-}
-
-pub fn read_starts(input: &flow::InputFiles) -> Result<Vec<geom::grasp::Start>> {
-    Ok(serde_json::from_str(&input.read_string("starts.json")?)?)
 }

@@ -10,6 +10,7 @@ use field::train::{train, Dataset, TrainConfig, View};
 use flow::{file, InputFiles, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::write_model;
 use crate::common::{read_masks, Views};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -17,13 +18,6 @@ use crate::common::{read_masks, Views};
 pub struct TrainParams {
     pub model: ModelConfig,
     pub train: TrainConfig,
-}
-
-#[derive(Serialize, Deserialize)]
-pub struct ModelJson {
-    pub config: ModelConfig,
-    pub grasp: GraspBuffer,
-    pub tensors: Vec<(String, [usize; 2])>,
 }
 
 pub struct Train;
@@ -125,7 +119,7 @@ impl TypedStage for Train {
             ctx.input("fields")?,
             ctx.input("masks")?,
         )?;
-        let grasp = crate::grasp::read_grasp(ctx.input("grasp")?)?;
+        let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;
         let mut cfg = p.model.clone();
         cfg.centre = grasp.position.map(|v| v as f32);
         let buffer = grasp_buffer(&grasp, cfg.points);
@@ -164,36 +158,4 @@ impl TypedStage for Train {
         write_model(ctx, &model)?;
         ctx.write_json(crate::artifacts::TRAIN_REPORT, &report)
     }
-}
-
-/// Writes `model.safetensors` and `model.json` (the layout train and distill share).
-pub fn write_model(ctx: &StageCtx, model: &Model) -> Result<()> {
-    ctx.write("model.safetensors", &model.to_safetensors()?)?;
-    let tensors = model
-        .ps
-        .names
-        .iter()
-        .zip(&model.ps.mats)
-        .map(|(n, m)| (n.clone(), [m.r, m.c]))
-        .collect();
-    ctx.write_json(
-        "model.json",
-        &ModelJson {
-            config: model.cfg.clone(),
-            grasp: model.grasp.clone(),
-            tensors,
-        },
-    )
-}
-
-/// Rebuilds a trained model from a train (or distill) node's outputs.
-pub fn load_model(input: &InputFiles) -> Result<Model> {
-    let mj: ModelJson =
-        serde_json::from_str(&input.read_string("model.json")?).context("model.json")?;
-    let mut m = Model::new(mj.config, mj.grasp, 0)?;
-    m.load_safetensors(
-        &input.read("model.safetensors")?,
-        &format!("{}: model.safetensors", input.node_name),
-    )?;
-    Ok(m)
 }

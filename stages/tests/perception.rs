@@ -31,7 +31,7 @@ const PIPELINE: &str = r#"(
         "nav": (scenes: ["ci"], targets: ["navfn", "starts"]),
         "distilled": (scenes: ["ci"], targets: ["distill"]),
         "planned": (scenes: ["ci"], targets: ["plan_npf"]),
-        "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3 })]),
+        "fat": (scenes: ["ci"], targets: ["navfn"], variants: [(name: "fat", params: { "navfn.inflation": 0.3, "navfn.goal_margin": null })]),
         "near": (scenes: ["near"], targets: ["navfn"]),
         "margin": (scenes: ["near"], targets: ["navfn"], params: { "navfn.inflation": 0.12 }),
         "closed": (scenes: ["near"], targets: ["navfn"], params: { "navfn.inflation": 0.12, "navfn.goal_margin": null }),
@@ -517,7 +517,7 @@ fn hull_covers_the_obstacles_and_navfn_is_a_least_cost_never_below_the_geodesic_
     let meta: serde_json::Value = read_json(&hull, "hull.json");
     assert!(meta["coverage"].as_f64().unwrap() >= 0.99, "{meta}");
     let nav = p.files(&r, "navfn[scene=ci]");
-    let nj: stages::navfn::NavfnJson = read_json(&nav, "navfn.json");
+    let nj: stages::artifacts::NavfnJson = read_json(&nav, "navfn.json");
     let (shape, d) = geom::io::decode_npy_f32(
         &std::fs::read(nav.path("navfn.npy").unwrap()).unwrap(),
         "navfn.npy",
@@ -554,7 +554,7 @@ fn hull_covers_the_obstacles_and_navfn_is_a_least_cost_never_below_the_geodesic_
         }
     }
     assert!(dearer > 0, "the clearance cost changed no voxel's D");
-    let starts = stages::starts::read_starts(&p.files(&r, "starts[scene=ci]")).unwrap();
+    let starts = stages::artifacts::read_starts(&p.files(&r, "starts[scene=ci]")).unwrap();
     for s in &starts {
         let q = nalgebra::Point3::new(s.position[0], s.position[1], s.position[2]);
         let v = geom::voxel::trilinear(
@@ -570,7 +570,8 @@ fn hull_covers_the_obstacles_and_navfn_is_a_least_cost_never_below_the_geodesic_
             s.id
         );
     }
-    // An inflation that swallows x* is an error naming the nearest obstacle.
+    // An inflation that swallows x* (its margin kept hard near x* too) is an error naming the
+    // nearest obstacle.
     let err = p.first_error("fat").expect("navfn must fail");
     assert!(
         err.contains("x* is not free") && err.contains("`wall`"),
@@ -587,7 +588,7 @@ fn distillation_raises_the_agreement_with_the_navigation_function() {
     assert!(rep.agreement_after > rep.agreement_before, "{rep:?}");
     assert!(rep.mean_cos_after > rep.mean_cos_before + 0.1, "{rep:?}");
     // The distilled model loads back like the trained one.
-    let m = stages::train::load_model(&d).unwrap();
+    let m = stages::artifacts::load_model(&d).unwrap();
     assert!(m.ps.count() > 0);
 }
 
@@ -596,7 +597,7 @@ fn navfn_finds_x_star_free_with_a_wall_9_cm_away_and_7_cm_inflation() {
     let p = Project::new("near");
     let (_, r) = p.run("near", 2);
     let nav = p.files(&r, "navfn[scene=near]");
-    let nj: stages::navfn::NavfnJson = read_json(&nav, "navfn.json");
+    let nj: stages::artifacts::NavfnJson = read_json(&nav, "navfn.json");
     assert!(nj.reachable_voxels > 1000, "{}", nj.reachable_voxels);
 }
 
@@ -622,7 +623,7 @@ fn a_grasp_inside_the_inflation_opens_the_margin_near_x_star_down_to_the_gripper
             .clone()
     };
     let nav = p.files(&r, &named("navfn["));
-    let nj: stages::navfn::NavfnJson = read_json(&nav, "navfn.json");
+    let nj: stages::artifacts::NavfnJson = read_json(&nav, "navfn.json");
     let opened = nj.margin_voxels_opened.expect("x* lies in the margin");
     let (_, status) = geom::io::decode_npy_u8(
         &std::fs::read(nav.path("free.npy").unwrap()).unwrap(),

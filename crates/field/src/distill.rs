@@ -20,9 +20,9 @@ use nalgebra::{Unit, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
 use crate::eval::rot_f32;
-use crate::navfield::NavField;
-pub use crate::navfield::Extension;
 use crate::model::Model;
+pub use crate::navfield::Extension;
+use crate::navfield::NavField;
 use crate::rollout::{rollouts, RolloutConfig, RolloutFigures, VisitedPose};
 use crate::train::{
     basin_loss, dot_and_norm, goal_losses, mean_one_minus_cos, q_star, sample_pose, stationarity,
@@ -79,7 +79,7 @@ pub struct DistillConfig {
     /// Validation points for the agreement figure.
     pub val_points: usize,
 }
-pub(crate) fn is_zero(w: &f32) -> bool {
+fn is_zero(w: &f32) -> bool {
     *w == 0.0
 }
 

@@ -239,4 +239,3 @@ pub(crate) mod fixtures {
         (nav, [c.x, c.y, c.z])
     }
 }
-

@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 use geom::arm::quat_from_wxyz;
 use geom::rng::Rng;
 
-use crate::navfield::NavField;
 use crate::eval::{pose_f32, PsiEval};
+use crate::navfield::NavField;
 use crate::plan::{descend, PlanConfig, Pose, Status};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -32,7 +32,7 @@ pub struct RolloutConfig {
     /// wall, where a fit's spurious minima lie, which uniform starts over the whole workspace
     /// seldom reach (wall's start side is a tenth of its free space). Absent in the params at
     /// 0, so keys made before it still hold.
-    #[serde(skip_serializing_if = "crate::distill::is_zero")]
+    #[serde(skip_serializing_if = "is_zero")]
     pub bent_fraction: f32,
     #[serde(skip_serializing_if = "is_default_bent_ratio")]
     pub bent_ratio: f32,
@@ -51,6 +51,10 @@ const DEFAULT_BENT_RATIO: f32 = 1.25;
 
 fn is_default_bent_ratio(v: &f32) -> bool {
     *v == DEFAULT_BENT_RATIO
+}
+
+fn is_zero(w: &f32) -> bool {
+    *w == 0.0
 }
 
 impl Default for RolloutConfig {

@@ -1,7 +1,7 @@
 //! SR_CF, SR, CF_GT and stall per variant row of an ablation (planning-only rows), as grouped
 //! bars labelled by variant and method.
 
-use stages::audit::Protocol;
+use stages::artifacts::Protocol;
 use std::path::Path;
 
 use anyhow::Result;

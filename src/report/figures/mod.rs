@@ -41,7 +41,7 @@ fn scene_of(
         res.get_opt(res.input(audit, slot))?
             .with_context(|| format!("the `{slot}` input of the audit is not in the store"))
     };
-    stages::scene::scene_from(&get("scene")?.files)
+    stages::artifacts::scene_from(&get("scene")?.files)
 }
 
 pub fn draw_all(res: &Results, study: &str, c: &Collected, out: &Path) -> Result<Vec<Fig>> {

@@ -167,7 +167,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     let (Some(mf), Some(nf)) = (res.get(model_n)?, res.get(nav_n)?) else {
         return Ok(None);
     };
-    let model = stages::train::load_model(&mf.files)?;
+    let model = stages::artifacts::load_model(&mf.files)?;
     let (nav, d) = stages::artifacts::read_navfn(&nf.files)?;
     let grid = &nav.grid;
     let dims = grid.dims;

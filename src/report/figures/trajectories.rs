@@ -1,7 +1,7 @@
 //! Executed TCP paths of every method, for one blocked and one unblocked start, over the
 //! ground-truth obstacle surface: a top view (x, y) and a side view (x, z), in metres.
 
-use stages::audit::Protocol;
+use stages::artifacts::Protocol;
 use std::path::Path;
 
 use anyhow::Result;
@@ -187,7 +187,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     let obstacles = geom::rrt::sample_surfaces(&sc, &bodies, 2000.0, 0);
     let goal = res
         .get_opt(res.upstream(audit, &["grasp"]))?
-        .map(|g| stages::grasp::read_grasp(&g.files))
+        .map(|g| stages::artifacts::read_grasp(&g.files))
         .transpose()?
         .map(|g| g.position);
     paths.retain(|p| pick.contains(&(p.1, p.2)));

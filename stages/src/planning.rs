@@ -1,0 +1,177 @@
+//! What the planning stages share: the field planner's params, its gradient and one query, the
+//! per-query timings, and the seed a start pose gives a search.
+
+use std::cell::Cell;
+
+use anyhow::{bail, Result};
+use field::clearance::ClearanceEval;
+use field::eval::{pose_f32, PsiEval};
+use field::plan::{descend_with_escapes, EscapeConfig, GuardConfig, PlanConfig, PlanResult};
+use flow::StageCtx;
+use geom::audit::Reach;
+use nalgebra::UnitQuaternion;
+use serde::{Deserialize, Serialize};
+
+use crate::artifacts::load_clearance;
+
+/// The clearance head the planner steers with when `repulsive` ≠ 0 or guards with when
+/// `guard` is set (None otherwise).
+pub fn planner_head(
+    input: &flow::InputFiles,
+    p: &PlanNpfParams,
+) -> Result<Option<field::clearance::Clearance>> {
+    if p.repulsive == 0.0 && p.guard.is_none() {
+        return Ok(None);
+    }
+    if !p.repulsive.is_finite() {
+        bail!("plan_npf: repulsive must be finite, got {}", p.repulsive);
+    }
+    load_clearance(input).map(Some)
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PlanNpfParams {
+    pub planner: PlanConfig,
+    /// Escapes from stalls (beyond the paper).
+    pub escape: EscapeConfig,
+    /// Weight w of the repulsive clearance head: descent on φ + w·ρ̂ (0, the default, leaves
+    /// it off for steering, as the paper does). Needs a distill output with the head.
+    pub repulsive: f64,
+    /// The clearance guard (beyond the paper; [`GuardConfig`]): descent may not climb ρ̂ in the
+    /// inflation margin. Needs the head. Absent from the params when off, so keys made before
+    /// it still hold.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub guard: Option<GuardConfig>,
+    /// The method's name in plans and audits (`npf_nav`, `npf_img`).
+    pub method: String,
+}
+
+impl Default for PlanNpfParams {
+    fn default() -> Self {
+        PlanNpfParams {
+            planner: PlanConfig::default(),
+            escape: EscapeConfig::default(),
+            repulsive: 0.0,
+            guard: None,
+            method: "npf".into(),
+        }
+    }
+}
+
+/// The gradient the planner descends at a TCP pose: ∇φ of the field (plus `w`·∇ρ̂ when
+/// `p.repulsive` = w ≠ 0, and guarded by ρ̂ when `p.guard` is set, both of which need the head),
+/// as (∇ₓ, ∇_r). Each step the guard changes counts one in `guarded`.
+pub fn planner_gradient<'a>(
+    eval: &'a PsiEval,
+    head: Option<&'a ClearanceEval>,
+    p: &'a PlanNpfParams,
+    goal: &'a ([f64; 3], [f64; 4]),
+    guarded: &'a Cell<usize>,
+) -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a {
+    // The head is evaluated once a step, for the weight and the guard alike.
+    let steer = head.filter(|_| p.repulsive != 0.0 || p.guard.is_some());
+    move |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let (xf, rot) = pose_f32(x, q);
+        let (_, gx, gr) = eval.se3(&xf, &rot);
+        let mut gx = gx.map(|v| v as f64);
+        if let Some((rho, grad_rho)) = steer.map(|h| h.value_grad(&xf)) {
+            let grad_rho = grad_rho.map(|v| v as f64);
+            if p.repulsive != 0.0 {
+                for j in 0..3 {
+                    gx[j] += p.repulsive * grad_rho[j];
+                }
+            }
+            if let Some(g) = &p.guard {
+                let to_goal = (0..3)
+                    .map(|j| (x[j] - goal.0[j]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                let kept = g.apply(gx, rho as f64, grad_rho, to_goal);
+                if kept != gx {
+                    guarded.set(guarded.get() + 1);
+                }
+                gx = kept;
+            }
+        }
+        (gx, gr.map(|v| v as f64))
+    }
+}
+
+/// The planner's settings for a field: a position-only field cannot turn the gripper, so its
+/// reach and progress are judged by position alone.
+pub fn planner_config(eval: &PsiEval, planner: &PlanConfig) -> PlanConfig {
+    match reach_of(eval) {
+        Reach::Pose => planner.clone(),
+        Reach::Position => PlanConfig {
+            eps_rot_deg: f64::INFINITY,
+            c: 0.0,
+            ..planner.clone()
+        },
+    }
+}
+
+/// One query: descent on the field ([`planner_gradient`]) from a start to the goal pose, with
+/// `p.escape`'s escapes from stalls.
+pub fn plan_one(
+    eval: &PsiEval,
+    head: Option<&ClearanceEval>,
+    p: &PlanNpfParams,
+    s: &geom::grasp::Start,
+    goal: &([f64; 3], [f64; 4]),
+) -> PlanResult {
+    // The head steers only at a non-zero weight.
+    let repel = head
+        .filter(|_| p.repulsive != 0.0)
+        .map(|h| (h, p.repulsive));
+    let guarded = Cell::new(0);
+    let grad = planner_gradient(eval, head, p, goal, &guarded);
+    let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
+        let (xf, rot) = pose_f32(x, q);
+        let mut v = eval.se3(&xf, &rot).0 as f64;
+        if let Some((h, w)) = repel {
+            v += w * h.value_grad(&xf).0 as f64;
+        }
+        v
+    };
+    let mut plan = descend_with_escapes(
+        &grad,
+        &value,
+        &(s.position, s.quat_wxyz),
+        goal,
+        &planner_config(eval, &p.planner),
+        &p.escape,
+    );
+    plan.rescues.guarded_steps = guarded.get();
+    plan
+}
+
+/// Records per-query planning times (ms) in the node's metrics (`plan_ms`, `median_ms`: they
+/// depend on the machine, so they stay out of the artifact) and returns the median.
+pub fn record_plan_times(ctx: &mut StageCtx, mut ms: Vec<f64>) -> f64 {
+    ctx.metric("plan_ms", ms.clone());
+    ms.sort_by(f64::total_cmp);
+    let median = ms.get(ms.len() / 2).copied().unwrap_or(f64::NAN);
+    ctx.metric("median_ms", median);
+    median
+}
+
+/// What a field's plans must reach: a position-only field cannot turn the gripper.
+pub fn reach_of(eval: &PsiEval) -> Reach {
+    if eval.position_only {
+        Reach::Position
+    } else {
+        Reach::Pose
+    }
+}
+
+/// The fallback's seed: from the start pose's bits, so that a query from the same pose
+/// (`npf plan`) searches as the pipeline did.
+pub fn pose_seed(s: &geom::grasp::Start) -> u64 {
+    s.position
+        .iter()
+        .chain(&s.quat_wxyz)
+        .fold(0x9E37_79B9_7F4A_7C15u64, |h, v| {
+            (h ^ v.to_bits()).wrapping_mul(0x0000_0100_0000_01B3)
+        })
+}
