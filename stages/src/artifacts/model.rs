@@ -1,0 +1,70 @@
+//! A field's files: `model.safetensors` and `model.json` (train and distill), and the clearance
+//! head distill writes beside them (`clearance.json`, `clearance.safetensors`).
+
+use anyhow::{Context, Result};
+use field::clearance::{ClearanceConfig, ClearanceReport};
+use field::model::{GraspBuffer, Model, ModelConfig};
+use flow::{InputFiles, StageCtx};
+use serde::{Deserialize, Serialize};
+
+#[derive(Serialize, Deserialize)]
+pub struct ModelJson {
+    pub config: ModelConfig,
+    pub grasp: GraspBuffer,
+    pub tensors: Vec<(String, [usize; 2])>,
+}
+
+/// Writes `model.safetensors` and `model.json` (the layout train and distill share).
+pub fn write_model(ctx: &StageCtx, model: &Model) -> Result<()> {
+    ctx.write("model.safetensors", &model.to_safetensors()?)?;
+    let tensors = model
+        .ps
+        .names
+        .iter()
+        .zip(&model.ps.mats)
+        .map(|(n, m)| (n.clone(), [m.r, m.c]))
+        .collect();
+    ctx.write_json(
+        "model.json",
+        &ModelJson {
+            config: model.cfg.clone(),
+            grasp: model.grasp.clone(),
+            tensors,
+        },
+    )
+}
+
+/// Rebuilds a trained model from a train (or distill) node's outputs.
+pub fn load_model(input: &InputFiles) -> Result<Model> {
+    let mj: ModelJson =
+        serde_json::from_str(&input.read_string("model.json")?).context("model.json")?;
+    let mut m = Model::new(mj.config, mj.grasp, 0)?;
+    m.load_safetensors(
+        &input.read("model.safetensors")?,
+        &format!("{}: model.safetensors", input.node_name),
+    )?;
+    Ok(m)
+}
+/// clearance.json: what plan_npf needs to rebuild the head, and its figures.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ClearanceJson {
+    pub config: ClearanceConfig,
+    pub centre: [f32; 3],
+    pub report: ClearanceReport,
+}
+
+/// The clearance head a distill node wrote beside its model.
+pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clearance> {
+    let meta: ClearanceJson = serde_json::from_str(
+        &input
+            .read_string("clearance.json")
+            .with_context(|| format!("plan_npf: `repulsive` and `guard` need the clearance head, and the model input `{}` has none (distill writes it when clearance.enabled)", input.node_name))?,
+    )
+    .with_context(|| format!("{}: clearance.json", input.node_name))?;
+    field::clearance::from_safetensors(
+        &meta.config,
+        meta.centre,
+        &input.read("clearance.safetensors")?,
+        &format!("{}: clearance.safetensors", input.node_name),
+    )
+}
