@@ -8,7 +8,7 @@ use flow::{file, Output, StageCtx, TypedStage};
 use geom::audit::{audit_trial, Trial, TrialAudit};
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{self, audit::aggregate, AuditJson, Protocol};
+use crate::artifacts::{self, audit::aggregate, AuditJson, ExecutedJson, PlansJson, Protocol};
 use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -21,6 +21,73 @@ pub struct Audit;
 /// 15°, short of the planner's tighter tolerance, is a reach as the audit counts it).
 fn stopped_short(first_stall: Option<(f64, f64)>, reach: geom::audit::Reach) -> bool {
     first_stall.is_some_and(|(m, deg)| !reach.met(m, deg))
+}
+
+/// What the trials are audited against.
+struct Truth<'a> {
+    scene: &'a geom::scene::Scene,
+    bodies: &'a [geom::scene::Body],
+    goal: &'a nalgebra::Isometry3<f64>,
+}
+
+/// The executor's trials: the TCP of its joint states and the links at each.
+fn executed_trials(truth: &Truth, ex: &ExecutedJson) -> Vec<TrialAudit> {
+    ex.trials
+        .iter()
+        .map(|t| {
+            let e = &t.executed;
+            let audit = audit_trial(
+                truth.scene,
+                truth.bodies,
+                truth.goal,
+                ex.reach,
+                &Trial {
+                    start_id: t.start_id,
+                    blocked: t.blocked,
+                    stalled: t.stall,
+                    tcp: &e.tcp,
+                    joints: Some(&e.joints),
+                    refused: e.refused.clone(),
+                    execution_s: e.refused.is_none().then_some(e.execution_time),
+                },
+            );
+            TrialAudit {
+                rescued: t.rescued,
+                stalled_first: stopped_short(t.first_stall, ex.reach),
+                ..audit
+            }
+        })
+        .collect()
+}
+
+/// The plans themselves: the dense planned path, and a whole-arm plan's body at its joints.
+fn planned_trials(truth: &Truth, plans: &PlansJson) -> Vec<TrialAudit> {
+    plans
+        .plans
+        .iter()
+        .map(|p| {
+            let audit = audit_trial(
+                truth.scene,
+                truth.bodies,
+                truth.goal,
+                plans.reach,
+                &Trial {
+                    start_id: p.start_id,
+                    blocked: p.blocked,
+                    stalled: p.plan.status == field::plan::Status::Stall,
+                    tcp: &p.plan.path,
+                    joints: p.arm.as_ref().map(|a| &a.joints[..]),
+                    refused: p.plan.status.refusal().map(String::from),
+                    execution_s: None,
+                },
+            );
+            TrialAudit {
+                rescued: p.rescued(),
+                stalled_first: stopped_short(p.first_stall(), plans.reach),
+                ..audit
+            }
+        })
+        .collect()
 }
 
 impl TypedStage for Audit {
@@ -36,73 +103,25 @@ impl TypedStage for Audit {
         let (scene, bodies) = load_scene(ctx)?;
         let goal = crate::artifacts::read_grasp(ctx.input("grasp")?)?.tcp_pose();
         let input = ctx.input("trajectories")?;
-        let (method, protocol, trials): (String, Protocol, Vec<TrialAudit>) =
-            if input.files.contains_key(artifacts::EXECUTED) {
-                let ex = artifacts::read_executed(input)?;
-                let trials = ex
-                    .trials
-                    .iter()
-                    .map(|t| {
-                        let e = &t.executed;
-                        let audit = audit_trial(
-                            &scene,
-                            &bodies,
-                            &goal,
-                            ex.reach,
-                            &Trial {
-                                start_id: t.start_id,
-                                blocked: t.blocked,
-                                stalled: t.stall,
-                                tcp: &e.tcp,
-                                joints: Some(&e.joints),
-                                refused: e.refused.clone(),
-                                execution_s: e.refused.is_none().then_some(e.execution_time),
-                            },
-                        );
-                        TrialAudit {
-                            rescued: t.rescued,
-                            stalled_first: stopped_short(t.first_stall, ex.reach),
-                            ..audit
-                        }
-                    })
-                    .collect();
-                (ex.method, Protocol::Executed, trials)
-            } else if input.files.contains_key(artifacts::PLANS) {
-                let plans = artifacts::read_plans(input)?;
-                let trials = plans
-                    .plans
-                    .iter()
-                    .map(|p| {
-                        let audit = audit_trial(
-                            &scene,
-                            &bodies,
-                            &goal,
-                            plans.reach,
-                            &Trial {
-                                start_id: p.start_id,
-                                blocked: p.blocked,
-                                stalled: p.plan.status == field::plan::Status::Stall,
-                                tcp: &p.plan.path,
-                                // A whole-arm plan's body is audited at its planned joints.
-                                joints: p.arm.as_ref().map(|a| &a.joints[..]),
-                                refused: p.plan.status.refusal().map(String::from),
-                                execution_s: None,
-                            },
-                        );
-                        TrialAudit {
-                            rescued: p.rescued(),
-                            stalled_first: stopped_short(p.first_stall(), plans.reach),
-                            ..audit
-                        }
-                    })
-                    .collect();
-                (plans.method, Protocol::Planning, trials)
-            } else {
-                bail!(
-                    "audit: input `{}` has neither executed.json nor plans.json",
-                    input.node_name
-                );
-            };
+        let truth = Truth {
+            scene: &scene,
+            bodies: &bodies,
+            goal: &goal,
+        };
+        let (method, protocol, trials) = if input.files.contains_key(artifacts::EXECUTED) {
+            let ex = artifacts::read_executed(input)?;
+            let trials = executed_trials(&truth, &ex);
+            (ex.method, Protocol::Executed, trials)
+        } else if input.files.contains_key(artifacts::PLANS) {
+            let plans = artifacts::read_plans(input)?;
+            let trials = planned_trials(&truth, &plans);
+            (plans.method, Protocol::Planning, trials)
+        } else {
+            bail!(
+                "audit: input `{}` has neither executed.json nor plans.json",
+                input.node_name
+            );
+        };
         let agg = aggregate(&trials);
         tracing::info!(
             "audit {method} ({protocol}): SR {:.2}, SR_CF {:.2} (alone {:.2}), executed {}/{}, CF_GT {:.2}, bands {:.2}/{:.2}/{:.2}, stall {:.2} (before escapes {:.2})",

@@ -175,25 +175,8 @@ impl TypedStage for Navfn {
             }
         }
         if !free[g] {
-            if x.z < p.floor {
-                bail!(
-                    "navfn: x* is {:.3} m above the table, below the floor clearance {:.3} m",
-                    x.z,
-                    p.floor
-                );
-            }
-            bail!(
-                "navfn: x* is not free: {} (inflation {:.3} m{})",
-                what_covers(&grid, &occ, &bodies, goal, r_vox),
-                p.inflation,
-                match p.goal_margin {
-                    Some(_) => format!(
-                        "; x* is within the gripper's own radius {:.3} m of the hull, so the margin near it cannot give way",
-                        scene.gripper.radius
-                    ),
-                    None => String::new(),
-                }
-            );
+            let what = what_covers(&grid, &occ, &bodies, goal, r_vox);
+            return Err(goal_refusal(p, &x, &what, scene.gripper.radius));
         }
         if let Some(n) = relaxed {
             tracing::info!(
@@ -219,21 +202,7 @@ impl TypedStage for Navfn {
             .copied()
             .filter(|d| d.is_finite())
             .fold(0f32, f32::max);
-        let marked: Vec<f32> = dist
-            .iter()
-            .map(|&d| if d.is_finite() { d } else { -1.0 })
-            .collect();
-        let status: Vec<u8> = (0..grid.len())
-            .map(|n| {
-                if !free[n] {
-                    0
-                } else if dist[n].is_finite() {
-                    1
-                } else {
-                    2
-                }
-            })
-            .collect();
+        let (marked, status) = marked_and_status(&free, &dist);
         tracing::info!(
             "navfn: {} free voxels, {reach} reachable, max D {max:.3} m",
             free.iter().filter(|f| **f).count()
@@ -255,6 +224,46 @@ impl TypedStage for Navfn {
             },
         )
     }
+}
+
+/// Why x* is not free: below the floor, or blocked within the inflation by `what`.
+fn goal_refusal(p: &NavfnParams, x: &Point3<f64>, what: &str, gripper_radius: f64) -> anyhow::Error {
+    if x.z < p.floor {
+        return anyhow::anyhow!(
+            "navfn: x* is {:.3} m above the table, below the floor clearance {:.3} m",
+            x.z,
+            p.floor
+        );
+    }
+    let margin = match p.goal_margin {
+        Some(_) => format!(
+            "; x* is within the gripper's own radius {gripper_radius:.3} m of the hull, so the margin near it cannot give way"
+        ),
+        None => String::new(),
+    };
+    anyhow::anyhow!(
+        "navfn: x* is not free: {what} (inflation {:.3} m{margin})",
+        p.inflation
+    )
+}
+
+/// `navfn.npy`'s D (−1 where blocked or unreachable) and `free.npy`'s status of each voxel
+/// (0 blocked, 1 free and reachable, 2 free but unreachable).
+fn marked_and_status(free: &[bool], dist: &[f32]) -> (Vec<f32>, Vec<u8>) {
+    let marked = dist
+        .iter()
+        .map(|&d| if d.is_finite() { d } else { -1.0 })
+        .collect();
+    let status = free
+        .iter()
+        .zip(dist)
+        .map(|(&f, d)| match (f, d.is_finite()) {
+            (false, _) => 0,
+            (true, true) => 1,
+            (true, false) => 2,
+        })
+        .collect();
+    (marked, status)
 }
 
 /// Opens the inflation margin within `within_m` of `x`: voxels above the floor farther than
