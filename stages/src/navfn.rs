@@ -227,7 +227,12 @@ impl TypedStage for Navfn {
 }
 
 /// Why x* is not free: below the floor, or blocked within the inflation by `what`.
-fn goal_refusal(p: &NavfnParams, x: &Point3<f64>, what: &str, gripper_radius: f64) -> anyhow::Error {
+fn goal_refusal(
+    p: &NavfnParams,
+    x: &Point3<f64>,
+    what: &str,
+    gripper_radius: f64,
+) -> anyhow::Error {
     if x.z < p.floor {
         return anyhow::anyhow!(
             "navfn: x* is {:.3} m above the table, below the floor clearance {:.3} m",
