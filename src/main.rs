@@ -1,10 +1,11 @@
 //! `npf`: the thin binary. It registers the stages, installs the Ctrl-C handler and hands the
 //! runner's commands to `flow` (with its name and environment variables);
-//! the few commands of its own (`report`, `plan`, `field`, `bench`, `ur10`, `capture`, `view`) are in
+//! the few commands of its own (`report`, `readme`, `params`, `plan`, `field`, `bench`, `ur10`, `capture`, `view`) are in
 //! their own modules.
 
 mod bench;
 mod capture;
+mod params;
 mod query;
 mod report;
 mod ur10;
@@ -41,6 +42,8 @@ enum Cmd {
     Report(report::ReportArgs),
     /// Rebuild (or, with --check, verify) the tables a Markdown file quotes from the reports.
     Readme(report::readme::ReadmeArgs),
+    /// Rebuild (or, with --check, verify) docs/parameters.md, the table of every stage parameter.
+    Params(params::ParamsArgs),
     /// Plan from any start on a computed node (a field, or RRT* on a plan_rrt node's geometry).
     Plan(query::PlanArgs),
     /// A field's φ and gradients (and ρ̂) at the points or poses of an .npy, written as .npy.
@@ -95,6 +98,7 @@ fn main() {
         }
         Cmd::Report(a) => report::run(a, &registry),
         Cmd::Readme(a) => report::readme::run(a),
+        Cmd::Params(a) => params::run(a, &registry),
         Cmd::Plan(a) => query::plan(a, &registry),
         Cmd::Field(a) => query::field(a, &registry),
         Cmd::Bench(b) => bench::run(b),

@@ -15,6 +15,7 @@ pub struct MasksParams {
     pub morph_px: i32,
     /// Percentage of views whose goal mask is dropped (the detector missed it).
     pub drop_goal_pct: f64,
+    /// Seed of which views' goal masks are dropped.
     pub seed: u64,
 }
 

@@ -49,6 +49,7 @@ pub struct NavfnParams {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GoalMargin {
+    /// The distance (m) from x* within which the margin is passable.
     pub within_m: f64,
 }
 
@@ -57,7 +58,9 @@ pub struct GoalMargin {
 #[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ClearanceCost {
+    /// The margin (m) beyond the inflation over which the cost falls to 1.
     pub margin: f64,
+    /// The extra cost per metre at the inflation's edge.
     pub weight: f64,
 }
 

@@ -26,12 +26,15 @@ use crate::common::{load_scene, read_masks, write_npy_f32, Views};
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ReconParams {
+    /// The grid's voxel edge (m).
     pub voxel: f64,
+    /// The grid's top (m above the table).
     pub z_max: f64,
     /// Density threshold σ (1/m). Low: our small fields' density is weak (on `wall` no voxel
     /// exceeds 5, and at 1 the thin legs of `bridge` vanish); the hull crop removes what a low
     /// threshold lets through. At 0.3 the density prunes almost nothing inside the hull.
     pub threshold: f32,
+    /// Samples lower than this (m above the table top) are the table's, and dropped.
     pub table_clearance: f64,
     /// Keep only dense voxels inside the obstacles' visual hull (the `hull` input) that some
     /// view sees: the instance masks veto density where a view saw background (floaters, a

@@ -12,8 +12,9 @@ use crate::common::{load_scene, ObjectInfo, ObjectsJson};
 pub struct RenderParams {
     /// Overrides the scene's view count (the view-count ablation).
     pub views: Option<usize>,
-    /// Overrides the scene's image size.
+    /// Overrides the scene's image width (px).
     pub width: Option<usize>,
+    /// Overrides the scene's image height (px).
     pub height: Option<usize>,
     /// Fewest views that must see the goal (default 8). A view where obstacles hide it is
     /// kept: its goal mask is empty, as a detector's would be.

@@ -20,6 +20,7 @@ use crate::common::{load_scene, write_npy_f32};
 pub struct GtGeometryParams {
     /// Samples per m² of obstacle surface.
     pub density: f64,
+    /// Seed of the surface samples.
     pub seed: u64,
 }
 impl Default for GtGeometryParams {
@@ -55,8 +56,11 @@ impl TypedStage for GtGeometry {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanRrtParams {
+    /// The search (RRT*).
     pub rrt: RrtConfig,
+    /// Seed of the search's samples.
     pub seed: u64,
+    /// The method's name in plans.json and the reports (`rrt_gt`, `rrt_recon`).
     pub method: String,
 }
 impl Default for PlanRrtParams {

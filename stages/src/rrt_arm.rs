@@ -27,7 +27,9 @@ pub struct PlanRrtArmParams {
     /// The body points, the clearance they keep (`hard_m`) and the start-branch rule: the
     /// whole-arm planner's (its descent settings are not used).
     pub arm: ArmConfig,
+    /// Seed of the search's samples.
     pub seed: u64,
+    /// The method's name in plans.json and the reports (`rrt_arm_gt`, `rrt_arm_recon`).
     pub method: String,
 }
 

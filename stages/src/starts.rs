@@ -12,9 +12,11 @@ use crate::common::load_scene;
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct StartsParams {
-    /// Override the scene's counts and seed (e.g. the position-only protocol's 20 + 20).
+    /// Overrides the scene's count of blocked starts (e.g. the position-only protocol's 20).
     pub blocked: Option<usize>,
+    /// Overrides the scene's count of unblocked starts.
     pub unblocked: Option<usize>,
+    /// Overrides the scene's seed of the starts.
     pub seed: Option<u64>,
     /// Instead of the counts: this many starts drawn uniformly over the start region and tilt,
     /// blocked or not (the field probe). Left out of the params when unset, so that adding it

@@ -27,17 +27,25 @@ pub struct ClearanceConfig {
     pub enabled: bool,
     /// ρ falls from 1 at the obstacle surface to 0 at this distance (m).
     pub d_max: f32,
-    /// `depth` softplus layers of `width`, encoding levels, normalisation scale (m).
+    /// The head's hidden width (softplus layers).
     pub width: usize,
+    /// The head's number of hidden layers.
     pub depth: usize,
+    /// Sinusoidal encoding levels of its input.
     pub levels: usize,
+    /// Normalisation scale (m) of its input positions.
     pub scale: f32,
+    /// Optimiser steps (Adam).
     pub steps: usize,
+    /// Points per mini-batch.
     pub batch: usize,
+    /// Adam's learning rate.
     pub lr: f32,
     /// Fraction of each batch drawn within d_max of the obstacles (the rest uniform).
     pub band_fraction: f32,
+    /// Seed of the initial weights and the draws.
     pub seed: u64,
+    /// Held-out points for its validation error.
     pub val_points: usize,
 }
 impl ClearanceConfig {

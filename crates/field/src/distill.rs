@@ -32,7 +32,10 @@ use crate::train::{
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct DistillConfig {
+    /// Rounds of distillation; after each the hardest poses are drawn again preferentially
+    /// and, with `rollout` on, the field's own descents add their examples.
     pub rounds: usize,
+    /// Optimiser steps (Adam) per round.
     pub steps_per_round: usize,
     /// Free-space poses per step.
     pub poses: usize,
@@ -44,6 +47,7 @@ pub struct DistillConfig {
     /// paper: D is undefined there, and a path that strayed in met the image field's straight
     /// bowl and went on into the obstacle).
     pub band_fraction: f32,
+    /// The band's depth (m) on either side of the free set's boundary.
     pub band_m: f32,
     /// Fraction of each batch drawn from the free voxels within `band_m` of the inflated hull,
     /// the band's free side, where the fit cuts corners into the margin (beyond the paper;
@@ -66,14 +70,28 @@ pub struct DistillConfig {
     /// so keys made before it still hold.
     #[serde(skip_serializing_if = "OrientConfig::is_off")]
     pub orient: OrientConfig,
+    /// Adam's learning rate.
     pub lr: f32,
+    /// Global-norm gradient clipping.
     pub clip: f32,
+    /// Seed of every draw (poses, batches, descents).
     pub seed: u64,
+    /// Weight of the direction term 1 − cos(∇_x φ, ∇D).
     pub w_direction: f32,
+    /// Weight of the descent-progress term max(0, 1 − ∇_x φ · ∇̂D)².
     pub w_progress: f32,
+    /// Weight of the scale term (‖∇_x φ‖ − s₀)², s₀ the image-trained field's mean slope.
     pub w_scale: f32,
+    /// Weight of the goal-basin anchor (φ − φ₀)² within `anchor_radius` of x*.
     pub w_anchor: f32,
+    /// The anchor's radius (m) about x*, where the image-trained field's basin is kept.
     pub anchor_radius: f32,
+    /// Weight of the turn term (beyond the paper; 0: off, absent from the params then): at
+    /// every batch pose, turned from q* by the rotation vector r, 1 − cos(∇_r φ, r), so that
+    /// the field itself turns the gripper back towards q* wherever it is, as the paper's L_align
+    /// asks over 𝓑, instead of wherever ψ's curvature beside the obstacles torques it.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub w_turn: f32,
     /// Weights, sampler and constants of the SE(3) goal losses (as in training).
     pub goal: TrainConfig,
     /// Validation points for the agreement figure.
@@ -119,6 +137,7 @@ impl DistillConfig {
             self.w_progress,
             self.w_scale,
             self.w_anchor,
+            self.w_turn,
         ];
         if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
             anyhow::bail!("distill: the weights w_* must be finite and non-negative: {weights:?}");
@@ -216,6 +235,30 @@ fn orient_term(
     Some(mean_one_minus_cos(t, dot, norm))
 }
 
+/// The turn term (see [`DistillConfig::w_turn`]): mean 1 − cos(∇_r φ, r) over the poses
+/// `rots`, r the world-frame rotation vector from q* (`r_star`) to each. Poses within 0.05 rad
+/// of q* or of a half turn from it, where r has no direction to teach, get a zero target: they
+/// add a constant and no gradient.
+fn turn_term(t: &mut Tape, gr: [Var; 3], rots: &[[[f32; 3]; 3]], r_star: &[[f32; 3]; 3]) -> Var {
+    let star = nalgebra::Matrix3::from_fn(|i, j| r_star[i][j] as f64);
+    let dirs: Vec<[f32; 3]> = rots
+        .iter()
+        .map(|r| {
+            let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j] as f64) * star.transpose();
+            let v = nalgebra::Rotation3::from_matrix_unchecked(m).scaled_axis();
+            let angle = v.norm();
+            if (0.05..std::f64::consts::PI - 0.05).contains(&angle) {
+                let u = v / angle;
+                [u.x as f32, u.y as f32, u.z as f32]
+            } else {
+                [0.0; 3]
+            }
+        })
+        .collect();
+    let (dot, norm) = dot_and_norm(t, gr, &dirs);
+    mean_one_minus_cos(t, dot, norm)
+}
+
 impl Default for DistillConfig {
     fn default() -> Self {
         let mut goal = TrainConfig {
@@ -249,6 +292,7 @@ impl Default for DistillConfig {
             w_progress: 10.0,
             w_scale: 0.1,
             w_anchor: 10.0,
+            w_turn: 0.0,
             anchor_radius: 0.1,
             goal,
             val_points: 2048,
@@ -353,10 +397,12 @@ enum Term {
     /// The orientation basin: its curve is written only when it is on, so that the reports of
     /// distillations made before it are unchanged.
     Orient,
+    /// The turn term: likewise written only when it is on.
+    Turn,
 }
 
 impl Term {
-    const ALL: [Term; 11] = [
+    const ALL: [Term; 12] = [
         Term::Direction,
         Term::Progress,
         Term::Scale,
@@ -368,6 +414,7 @@ impl Term {
         Term::Basin,
         Term::Stat,
         Term::Orient,
+        Term::Turn,
     ];
 
     /// Its curve's name in the report.
@@ -384,6 +431,7 @@ impl Term {
             Term::Basin => "basin",
             Term::Stat => "stat",
             Term::Orient => "orient",
+            Term::Turn => "turn",
         }
     }
 }
@@ -709,6 +757,10 @@ pub fn distill(
             let ev = model.se3(&mut t, &vars, &xs, &rots);
             let mut terms: Vec<(Term, f32, Var)> = Vec::new();
             direction_terms(&mut t, ev.gx, &batch, mean_norm, cfg, &mut terms);
+            if cfg.w_turn != 0.0 && !model.cfg.position_only {
+                let v = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot);
+                terms.push((Term::Turn, cfg.w_turn, v));
+            }
             if cfg.w_anchor != 0.0 {
                 if let Some(a) = anchor_term(&mut t, &vars, model, &frozen, cfg, &mut rng) {
                     terms.push((Term::Anchor, cfg.w_anchor, a));
@@ -750,7 +802,9 @@ pub fn distill(
             progress(round * cfg.steps_per_round + step + 1, total)?;
         }
         for term in Term::ALL {
-            if term == Term::Orient && cfg.orient.weight == 0.0 {
+            if (term == Term::Orient && cfg.orient.weight == 0.0)
+                || (term == Term::Turn && cfg.w_turn == 0.0)
+            {
                 continue;
             }
             report
@@ -955,6 +1009,96 @@ mod tests {
         );
         assert!(after >= 31, "{after} of 32 turns rose (before: {before})");
         assert!(last < 0.2 * first.unwrap(), "loss {first:?} -> {last}");
+    }
+
+    #[test]
+    fn the_turn_term_makes_phi_rise_on_turns_away_from_the_grasp_far_from_it() {
+        let mut model = small_model();
+        let qs = q_star(&model);
+        let mut rng = Rng::new(13);
+        // Poses 20–30 cm from x*, turned from q* by 0.2–1.2 rad about random axes.
+        let pose = |rng: &mut Rng| {
+            let u = rng.unit_vector() * (0.2 + 0.1 * rng.uniform());
+            let x: [f32; 3] = std::array::from_fn(|j| model.grasp.x[j] + u[j] as f32);
+            let axis = rng.unit_vector();
+            (x, axis, 0.2 + rng.uniform())
+        };
+        let held_out: Vec<_> = (0..32).map(|_| pose(&mut rng)).collect();
+        // Judged on φ's values, not on the gradient the term uses: 0.1 rad further from q*
+        // about the same axis, at the same position, must cost more.
+        let rising = |m: &Model| {
+            let turned = |extra: f64| -> Vec<f32> {
+                let xs: Vec<[f32; 3]> = held_out.iter().map(|p| p.0).collect();
+                let rots: Vec<[[f32; 3]; 3]> = held_out
+                    .iter()
+                    .map(|(_, a, angle)| {
+                        let q = UnitQuaternion::from_axis_angle(
+                            &Unit::new_normalize(*a),
+                            angle + extra,
+                        );
+                        rot_f32(&(q * qs))
+                    })
+                    .collect();
+                let mut t = Tape::new();
+                let vars = m.ps.bind(&mut t);
+                let ev = m.se3(&mut t, &vars, &xs, &rots);
+                t.val(ev.phi).d.clone()
+            };
+            let (near, far) = (turned(0.0), turned(0.1));
+            near.iter().zip(&far).filter(|(a, b)| b > a).count()
+        };
+        let before = rising(&model);
+        let mut opt = Adam::new(3e-3, &model.ps.mats);
+        let mut first = None;
+        let mut last = 0.0;
+        for _ in 0..300 {
+            let batch: Vec<_> = (0..64).map(|_| pose(&mut rng)).collect();
+            let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
+            let rots: Vec<[[f32; 3]; 3]> = batch
+                .iter()
+                .map(|(_, a, angle)| {
+                    rot_f32(
+                        &(UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), *angle) * qs),
+                    )
+                })
+                .collect();
+            let mut t = Tape::new();
+            let vars = model.ps.bind(&mut t);
+            let ev = model.se3(&mut t, &vars, &xs, &rots);
+            let loss = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot);
+            last = t.val(loss).d[0];
+            first.get_or_insert(last);
+            let g = t.backward(loss);
+            let grads = g.of_leaves(&vars, &model.ps.mats);
+            opt.step(&mut model.ps.mats, &grads);
+        }
+        let after = rising(&model);
+        assert!(
+            before < 28,
+            "the random field already rose on {before} of 32 turns"
+        );
+        assert!(after >= 30, "{after} of 32 turns rose (before: {before})");
+        assert!(last < 0.5 * first.unwrap(), "loss {first:?} -> {last}");
+    }
+
+    #[test]
+    fn the_turn_term_teaches_nothing_at_q_star_or_a_half_turn_from_it() {
+        let model = small_model();
+        let qs = q_star(&model);
+        let axis = Unit::new_normalize(nalgebra::Vector3::new(0.3, -0.5, 0.8));
+        let rots: Vec<[[f32; 3]; 3]> = [0.0, 0.01, std::f64::consts::PI]
+            .iter()
+            .map(|a| rot_f32(&(UnitQuaternion::from_axis_angle(&axis, *a) * qs)))
+            .collect();
+        let xs = vec![[0.3, 0.2, 0.3]; rots.len()];
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let ev = model.se3(&mut t, &vars, &xs, &rots);
+        let loss = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot);
+        assert_eq!(t.val(loss).d[0], 1.0);
+        let g = t.backward(loss);
+        let grads = g.of_leaves(&vars, &model.ps.mats);
+        assert!(grads.iter().all(|g| g.d.iter().all(|v| *v == 0.0)));
     }
 
     #[test]

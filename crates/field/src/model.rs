@@ -23,27 +23,61 @@ pub struct ModelConfig {
     pub levels: usize,
     /// Encoding levels for view directions.
     pub dir_levels: usize,
-    /// Density trunk: `depth` hidden layers of `width`.
+    /// Density trunk: the width of its hidden layers.
     pub width: usize,
+    /// Density trunk: its number of hidden layers.
     pub depth: usize,
     /// Feature size from the density trunk to the colour head.
     pub features: usize,
+    /// The colour head's hidden width (one layer).
     pub colour_width: usize,
-    /// ψ: `psi_depth` hidden layers of `psi_width`.
+    /// ψ: the width of its hidden layers.
     pub psi_width: usize,
+    /// ψ: its number of hidden layers.
     pub psi_depth: usize,
     /// The paper's earlier formulation: one point, no orientation.
     pub position_only: bool,
     /// Normalisation: points are mapped to (p − centre) / scale for σ and c. The centre is set
     /// from the grasp.
     pub centre: [f32; 3],
+    /// Normalisation: the scale (m) of (p − centre) / scale for σ and c.
     pub scale: f32,
     /// ψ's own normalisation scale (m): larger means a smoother potential — the highest encoding
     /// frequency has wavelength psi_scale / 2^(L−1).
     pub psi_scale: f32,
     /// Where the centre gripper point sits.
     pub points: GripperPoints,
+    /// The shape the goal-basin loss gives ψ near x* ([`BasinShape`]; absent from the params
+    /// when `bowl`, so that keys from before it existed hold).
+    #[serde(skip_serializing_if = "BasinShape::is_bowl")]
+    pub basin: BasinShape,
 }
+
+/// What ψ should look like near x* (the `basin` weight of the train and distill goal losses):
+/// the direction of −∇ψ asked for at points drawn around x*.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BasinShape {
+    /// An anisotropic bowl about x* ([`GraspBuffer::basin_stiffness`]): even about x*, so for
+    /// any point set in a plane through the TCP (all three are) the half turn about the
+    /// plane's normal, which maps each point to its opposite, leaves φ at x* unchanged, and a
+    /// point set that a half turn permutes (`palm_and_tips`) has that second minimum too.
+    #[default]
+    Bowl,
+    /// A well at each gripper point's place at the grasp, x* + R* o_k ([`GraspBuffer::wells`]):
+    /// −∇ψ leads to the nearest well (softly: Gaussian weights of width [`WELL_WIDTH`] w). With
+    /// a scalene point set only q* puts every point in a well.
+    Wells,
+}
+
+impl BasinShape {
+    pub fn is_bowl(&self) -> bool {
+        *self == BasinShape::Bowl
+    }
+}
+
+/// The width σ of each [`BasinShape::Wells`] well, in grasp widths.
+pub const WELL_WIDTH: f32 = 0.25;
 
 /// The three gripper points of the model. The finger tips are the grasp's o_l, o_r; what differs
 /// is the centre point.
@@ -59,6 +93,13 @@ pub enum GripperPoints {
     /// is about as stiff about tool x as about y (1.2 : 1) and 4× stiffer about z; at 0.5 w y was
     /// a ninth of z, and the trained fields stopped 7.8° off about y.
     PalmAndTips,
+    /// A scalene triangle: the palm 0.48 w behind the tips' line and 0.14 w along it towards
+    /// o_l, so that palm, o_l and o_r make a 3-4-5 right triangle (palm–o_l 0.6 w, palm–o_r
+    /// 0.8 w, o_l–o_r w), centred on the TCP as `palm_and_tips` is. `palm_and_tips` is symmetric
+    /// under a half turn about the approach axis (the tips swap, the palm stays), so every field
+    /// has an exact second minimum at q*·R_z(π); no rotation maps a scalene triangle onto
+    /// itself, so no field need have one (docs/method.md §2).
+    Scalene,
     /// The paper's centre at the TCP, o_c = 0: on the line of the finger tips, so rotation about
     /// tool y is invisible to φ. Kept as a named ablation row; the train stage warns.
     TcpAndTips,
@@ -67,23 +108,44 @@ pub enum GripperPoints {
 /// How far the palm point sits behind the finger tips' line, in grasp widths.
 pub const PALM_BEHIND_TIPS: f32 = 0.6;
 
+/// The `scalene` palm: behind the tips' line and along it towards o_l, in grasp widths.
+pub const SCALENE_PALM: (f32, f32) = (0.48, 0.14);
+
 impl GripperPoints {
     /// The model's points (centre, left, right; tool frame, m) for finger tips `o_l`, `o_r`.
     pub fn offsets(self, o_l: [f32; 3], o_r: [f32; 3]) -> [[f32; 3]; 3] {
         match self {
             GripperPoints::TcpAndTips => [[0.0; 3], o_l, o_r],
             GripperPoints::PalmAndTips => {
-                let w = (0..3)
-                    .map(|j| (o_l[j] - o_r[j]).powi(2))
-                    .sum::<f32>()
-                    .sqrt();
-                let pts = [[0.0, 0.0, -PALM_BEHIND_TIPS * w], o_l, o_r];
-                let centroid: [f32; 3] =
-                    std::array::from_fn(|j| pts.iter().map(|p| p[j]).sum::<f32>() / 3.0);
-                pts.map(|p| std::array::from_fn(|j| p[j] - centroid[j]))
+                centred([[0.0, 0.0, -PALM_BEHIND_TIPS * width(o_l, o_r)], o_l, o_r])
+            }
+            GripperPoints::Scalene => {
+                let w = width(o_l, o_r);
+                let (behind, aside) = SCALENE_PALM;
+                // Along the tips' line towards o_l (the tool's y for the grasp files' tips).
+                let along: [f32; 3] = std::array::from_fn(|j| (o_l[j] - o_r[j]) / w.max(1e-12));
+                let mid: [f32; 3] = std::array::from_fn(|j| 0.5 * (o_l[j] + o_r[j]));
+                let palm = std::array::from_fn(|j| {
+                    mid[j] + aside * w * along[j] - if j == 2 { behind * w } else { 0.0 }
+                });
+                centred([palm, o_l, o_r])
             }
         }
     }
+}
+
+/// The distance between the finger tips.
+fn width(o_l: [f32; 3], o_r: [f32; 3]) -> f32 {
+    (0..3)
+        .map(|j| (o_l[j] - o_r[j]).powi(2))
+        .sum::<f32>()
+        .sqrt()
+}
+
+/// The points moved so that their centroid is the TCP.
+fn centred(pts: [[f32; 3]; 3]) -> [[f32; 3]; 3] {
+    let centroid: [f32; 3] = std::array::from_fn(|j| pts.iter().map(|p| p[j]).sum::<f32>() / 3.0);
+    pts.map(|p| std::array::from_fn(|j| p[j] - centroid[j]))
 }
 
 impl Default for ModelConfig {
@@ -102,6 +164,7 @@ impl Default for ModelConfig {
             scale: 0.5,
             psi_scale: 1.5,
             points: GripperPoints::PalmAndTips,
+            basin: BasinShape::Bowl,
         }
     }
 }
@@ -164,6 +227,51 @@ impl GraspBuffer {
         })
     }
 
+    /// The gripper points' places at the grasp, x* + R* o_k (world frame), and the wells' width
+    /// σ ([`WELL_WIDTH`] of the tips' distance).
+    pub fn wells(&self) -> ([[f32; 3]; 3], f32) {
+        let places = self
+            .offsets()
+            .map(|o| std::array::from_fn(|j| self.x[j] + rot_apply(&self.rot, &o)[j]));
+        let w = (0..3)
+            .map(|j| (self.o_l[j] - self.o_r[j]).powi(2))
+            .sum::<f32>()
+            .sqrt();
+        (places, WELL_WIDTH * w)
+    }
+
+    /// The direction −∇ψ should take at `p` under `shape` (unit length; zero where undefined).
+    pub fn basin_direction(&self, shape: BasinShape, p: [f32; 3]) -> [f32; 3] {
+        let v: [f32; 3] = match shape {
+            BasinShape::Bowl => {
+                let a = self.basin_stiffness();
+                let d: [f32; 3] = std::array::from_fn(|j| p[j] - self.x[j]);
+                std::array::from_fn(|i| (0..3).map(|j| a[i][j] * d[j]).sum())
+            }
+            BasinShape::Wells => {
+                // ∇ of −Σ_k exp(−|p − t_k|² / 2σ²), the weights taken relative to the nearest
+                // well's so that far from every well the direction is still the nearest's.
+                let (places, sigma) = self.wells();
+                let d2 = places.map(|t| (0..3).map(|j| (p[j] - t[j]).powi(2)).sum::<f32>());
+                let nearest = d2.iter().copied().fold(f32::INFINITY, f32::min);
+                let mut v = [0.0f32; 3];
+                for (t, d2) in places.iter().zip(d2) {
+                    let wk = (-(d2 - nearest) / (2.0 * sigma * sigma)).exp();
+                    for j in 0..3 {
+                        v[j] += wk * (p[j] - t[j]);
+                    }
+                }
+                v
+            }
+        };
+        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+        if n > 1e-12 {
+            v.map(|x| x / n)
+        } else {
+            [0.0; 3]
+        }
+    }
+
     /// The tool-frame axis about which φ is blind when the three points lie on one line (within
     /// 1 mm of it), as a unit vector; None when they span a plane.
     pub fn blind_axis(&self) -> Option<[f32; 3]> {
@@ -220,7 +328,7 @@ impl Model {
         }
         // The paper's collinear set is allowed only by name (its stage warns); any other
         // collinear set is a mistake.
-        if let (false, GripperPoints::PalmAndTips, Some(axis)) =
+        if let (false, GripperPoints::PalmAndTips | GripperPoints::Scalene, Some(axis)) =
             (cfg.position_only, cfg.points, grasp.blind_axis())
         {
             bail!("model: {}", collinear_message(&grasp, axis));

@@ -18,26 +18,33 @@ pub struct PlanConfig {
     pub rot_lr: f64,
     /// EMA factor of the smoothed gradient.
     pub ema: f64,
+    /// Momentum: the share of the last step carried into the next.
     pub momentum: f64,
-    /// Largest step (m, degrees) before shrinking.
+    /// Largest position step (m) before shrinking.
     pub max_step: f64,
+    /// Largest rotation step (degrees) before shrinking.
     pub max_rot_step_deg: f64,
-    /// Step multipliers within 0.2 m and within 0.1 m of x*.
+    /// Step multiplier within 0.2 m of x*.
     pub shrink_02: f64,
+    /// Step multiplier within 0.1 m of x*.
     pub shrink_01: f64,
     /// Success: within `eps_pos` (m) of x* and `eps_rot_deg` of q*.
     pub eps_pos: f64,
+    /// Success: within this angle (degrees) of q* (and `eps_pos` of x*).
     pub eps_rot_deg: f64,
     /// c (m/rad) of the progress measure d_SE3 = ‖x − x*‖ + c·d_q.
     pub c: f64,
+    /// Steps before a descent ends as `max_iterations`.
     pub max_iters: usize,
     /// Stall: best d_SE3 improved by less than `stall_progress` (m), or by less than half once it
     /// is below 2·`stall_progress` (so that the last millimetres and degrees, converging
     /// geometrically, are not cut off), over `stall_window` steps.
     pub stall_window: usize,
+    /// The least progress of d_SE3 (m) over `stall_window` steps that is not a stall.
     pub stall_progress: f64,
-    /// Waypoint decimation tolerances (m, degrees).
+    /// Waypoint decimation: the largest position deviation (m) a dropped pose may have.
     pub waypoint_tol: f64,
+    /// Waypoint decimation: the largest orientation deviation (degrees) a dropped pose may have.
     pub waypoint_rot_tol_deg: f64,
     /// Turn only within this distance (m) of x* (beyond the paper, off when absent): far from
     /// the goal the gripper's orientation decides nothing (D treats it as a sphere), and there
@@ -430,7 +437,9 @@ pub fn descend(grad: &GradFn, start: &Pose, goal: &Pose, cfg: &PlanConfig) -> Pl
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct GuardConfig {
+    /// ρ̂ above which a step may not climb it.
     pub above: f64,
+    /// The guard is off within this distance (m) of x*.
     pub outside_m: f64,
 }
 
@@ -480,10 +489,15 @@ impl GuardConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct EscapeConfig {
+    /// Escapes a plan may take (0: the paper's plain descent, no escape).
     pub tries: usize,
+    /// Lengths (m) of the straight jumps tried along the 26 lattice directions.
     pub radii: Vec<f64>,
+    /// Angles (degrees) of the turns tried about each tool axis, both signs.
     pub turns_deg: Vec<f64>,
+    /// The most φ may rise above the stall's φ along a jump.
     pub max_rise: f64,
+    /// Spacing (m) at which φ is checked along a jump.
     pub check_step: f64,
 }
 impl Default for EscapeConfig {

@@ -26,6 +26,7 @@ pub struct RolloutConfig {
     /// Their starts: free voxels at least this far from x* (m), tilted from q* by up to
     /// `tilt_deg` about a random axis (the probe's ±40°).
     pub min_start_m: f32,
+    /// The largest tilt (degrees) of their starts from q*.
     pub tilt_deg: f32,
     /// Fraction of the starts drawn instead from the far free voxels where D's path bends
     /// round an obstacle (D at least `bent_ratio` times the straight distance to x*): behind a
@@ -34,6 +35,7 @@ pub struct RolloutConfig {
     /// 0, so keys made before it still hold.
     #[serde(skip_serializing_if = "is_zero")]
     pub bent_fraction: f32,
+    /// A far voxel is one where D bends: D at least this many times the straight distance to x*.
     #[serde(skip_serializing_if = "is_default_bent_ratio")]
     pub bent_ratio: f32,
     /// A visited pose goes astray when ∇ₓφ there is more than this angle from ∇D′.

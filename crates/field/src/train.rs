@@ -31,15 +31,23 @@ use crate::model::Model;
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct Weights {
+    /// L_c: the NeRF colour loss (rendered against the views' pixels).
     pub c: f32,
+    /// L_g: the rendered 3D gradient against the 2D potentials' gradients.
     pub g: f32,
+    /// L_pot (the paper's λ_pot): φ(x*, q*)² pinned to zero.
     pub pot: f32,
+    /// L_mag (λ_mag): the hinge on a weak combined gradient at poses from 𝓑.
     pub mag: f32,
+    /// L_align (λ_align): 1 − cos of the gradient against the way back to the grasp.
     pub align: f32,
+    /// L_bowl: the hinge φ ≥ ‖x − x*‖ + d_q(q, q*) over the full orientation ball.
     pub bowl: f32,
+    /// L_mv: the multi-view projection consistency of the goal centre.
     pub mv: f32,
-    /// The goal basin (beyond the paper): near x*, −∇ψ follows −A(p − x*) in direction, the
-    /// anisotropic bowl under which the three-point φ has its orientation minimum at q*.
+    /// The goal basin (beyond the paper): near x*, −∇ψ follows the direction of the model's
+    /// `basin` shape (the anisotropic bowl about x* by default, under which the three-point φ has
+    /// its orientation minimum at q*).
     pub basin: f32,
     /// Stationarity at the grasp (beyond the paper): ‖∇_x φ‖² + ‖∇_r φ‖²/s² at (x*, q*), so that
     /// φ's minimum sits at q* and not a few degrees off it.
@@ -74,6 +82,7 @@ pub enum LgMode {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
+    /// Optimiser steps (Adam).
     pub steps: usize,
     /// Rays per mini-batch.
     pub rays: usize,
@@ -85,26 +94,35 @@ pub struct TrainConfig {
     pub topk: usize,
     /// Poses from 𝓑 per mini-batch for the SE(3) goal losses.
     pub poses: usize,
+    /// Adam's learning rate.
     pub lr: f32,
     /// Global-norm gradient clipping.
     pub clip: f32,
+    /// Seed of the initial weights and of every draw (rays, poses).
     pub seed: u64,
+    /// The loss weights.
     pub weights: Weights,
     /// β of w_aniso = exp(β(1 − (d̂·ĝ)²)); 0 switches w_aniso off.
     pub beta_aniso: f32,
+    /// How L_g compares the rendered and the target 2D gradients.
     pub lg_mode: LgMode,
+    /// ε of the rendered gradient's soft normalisation v / √(|v|² + ε²) in L_g.
     pub lg_eps_pred: f32,
+    /// ε of the target gradient's soft normalisation (px⁻¹·potential) in L_g.
     pub lg_eps_target: f32,
     /// γ_min of L_mag.
     pub gamma_min: f32,
     /// Position–rotation coupling s (m/rad).
     pub s: f32,
-    /// 𝓑: position std (m), orientation radius (rad); the local fraction of poses is drawn with
-    /// its own position std (m) and orientation radius (rad), around the grasp.
+    /// 𝓑: the position std (m) of its poses about x* (the paper's s_p).
     pub sample_pos_std: f32,
+    /// 𝓑: the radius (rad) of its orientations' geodesic ball about q* (the paper's s_q).
     pub sample_rot_radius: f32,
+    /// The share of 𝓑's poses drawn locally, with `local_pos_std` and `local_radius`.
     pub local_fraction: f32,
+    /// The local poses' position std (m) about x*.
     pub local_pos_std: f32,
+    /// The local poses' orientation radius (rad) about q*.
     pub local_radius: f32,
     /// The goal basin's points: x* + N(0, basin_std² I) (m), `poses` of them per mini-batch.
     pub basin_std: f32,
@@ -437,7 +455,7 @@ pub fn stationarity(model: &Model, t: &mut Tape, vars: &[Var], cfg: &TrainConfig
     total.map(|v| t.sum(v))
 }
 
-/// The goal basin term: mean 1 − cos(∇ψ(p), A(p − x*)) at points around x* (None at weight 0
+/// The goal basin term: mean 1 − cos(∇ψ(p), the basin's direction at p) at points around x* (None at weight 0
 /// or in position-only mode, where there is no orientation to fix).
 pub fn basin_loss(
     model: &Model,
@@ -450,19 +468,12 @@ pub fn basin_loss(
         return None;
     }
     let x_star = model.grasp.x;
-    let a = model.grasp.basin_stiffness();
     let pts: Vec<[f32; 3]> = (0..cfg.poses)
         .map(|_| std::array::from_fn(|j| x_star[j] + cfg.basin_std * rng.normal() as f32))
         .collect();
-    // The target directions A(p − x*), unit length.
     let dirs: Vec<[f32; 3]> = pts
         .iter()
-        .map(|p| {
-            let d: [f32; 3] = std::array::from_fn(|j| p[j] - x_star[j]);
-            let v: [f32; 3] = std::array::from_fn(|i| (0..3).map(|j| a[i][j] * d[j]).sum());
-            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt().max(1e-12);
-            v.map(|x| x / n)
-        })
+        .map(|&p| model.grasp.basin_direction(model.cfg.basin, p))
         .collect();
     let m = Mat::from_vec(pts.len(), 3, pts.into_iter().flatten().collect());
     let (_, g) = model.psi_grad(t, vars, &m);

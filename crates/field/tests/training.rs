@@ -477,3 +477,165 @@ fn palm_and_tips_points_are_centred_on_the_tcp_and_span_a_plane() {
     let tcp = GripperPoints::TcpAndTips.offsets([0.0, 0.045, 0.0], [0.0, -0.045, 0.0]);
     assert_eq!(tcp[0], [0.0; 3]);
 }
+
+/// The largest distance between a point set turned by `r` and the set itself, matched as well
+/// as any relabelling of the points can (0 when the turn maps the set onto itself).
+fn mismatch_under(r: &nalgebra::Rotation3<f64>, pts: &[[f32; 3]; 3]) -> f64 {
+    use nalgebra::Vector3;
+    let v: Vec<Vector3<f64>> = pts
+        .iter()
+        .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+        .collect();
+    let perms = [
+        [0, 1, 2],
+        [0, 2, 1],
+        [1, 0, 2],
+        [1, 2, 0],
+        [2, 0, 1],
+        [2, 1, 0],
+    ];
+    perms
+        .iter()
+        .map(|p| {
+            (0..3)
+                .map(|k| (r * v[k] - v[p[k]]).norm())
+                .fold(0.0, f64::max)
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+#[test]
+fn the_scalene_points_make_a_3_4_5_triangle_on_the_tcp_that_no_half_turn_maps_onto_itself() {
+    use field::model::GripperPoints;
+    use nalgebra::{Rotation3, Vector3};
+    let (o_l, o_r) = ([0.0, 0.045, 0.0], [0.0, -0.045, 0.0]);
+    let pts = GripperPoints::Scalene.offsets(o_l, o_r);
+    for j in 0..3 {
+        let c: f32 = pts.iter().map(|p| p[j]).sum();
+        assert!(c.abs() < 1e-7, "centroid axis {j}: {c}");
+    }
+    let d = |a: usize, b: usize| {
+        (0..3)
+            .map(|j| (pts[a][j] - pts[b][j]).powi(2))
+            .sum::<f32>()
+            .sqrt()
+    };
+    // palm–o_l 0.6 w, palm–o_r 0.8 w, the tips w = 9 cm apart.
+    assert!((d(0, 1) - 0.054).abs() < 1e-6, "{}", d(0, 1));
+    assert!((d(0, 2) - 0.072).abs() < 1e-6, "{}", d(0, 2));
+    assert!((d(1, 2) - 0.09).abs() < 1e-6, "{}", d(1, 2));
+    // The half turn about the approach axis maps palm_and_tips onto itself (the tips swap);
+    // no turn by 180° about any axis — nor by 90° — maps the scalene set onto itself.
+    let half_z = Rotation3::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
+    let symmetric = GripperPoints::PalmAndTips.offsets(o_l, o_r);
+    assert!(mismatch_under(&half_z, &symmetric) < 1e-7);
+    let mut rng = geom::rng::Rng::new(7);
+    for i in 0..500 {
+        let axis = nalgebra::Unit::new_normalize(rng.unit_vector());
+        let angle = if i % 2 == 0 {
+            std::f64::consts::PI
+        } else {
+            std::f64::consts::FRAC_PI_2
+        };
+        let r = Rotation3::from_axis_angle(&axis, angle);
+        assert!(mismatch_under(&r, &pts) > 0.01, "{axis:?} {angle}");
+    }
+}
+
+/// ψ of [`field::model::BasinShape::Wells`], written here from its definition:
+/// −Σ_k exp(−|p − t_k|² / 2σ²) over the points' places t_k at the grasp.
+fn wells_psi(g: &GraspBuffer, p: [f64; 3]) -> f64 {
+    let (places, sigma) = g.wells();
+    places
+        .iter()
+        .map(|t| {
+            let d2: f64 = (0..3).map(|j| (p[j] - t[j] as f64).powi(2)).sum();
+            -(-d2 / (2.0 * (sigma as f64).powi(2))).exp()
+        })
+        .sum()
+}
+
+/// Σ_k ψ(x* + R o_k) for `psi`, at x* turned from q* by `r` (tool frame).
+fn phi_at_goal(
+    g: &GraspBuffer,
+    r: &nalgebra::Rotation3<f64>,
+    psi: impl Fn([f64; 3]) -> f64,
+) -> f64 {
+    let rot = nalgebra::Matrix3::from_fn(|i, j| g.rot[i][j] as f64);
+    g.offsets()
+        .iter()
+        .map(|o| {
+            let o = nalgebra::Vector3::new(o[0] as f64, o[1] as f64, o[2] as f64);
+            let p =
+                nalgebra::Vector3::new(g.x[0] as f64, g.x[1] as f64, g.x[2] as f64) + rot * (r * o);
+            psi([p.x, p.y, p.z])
+        })
+        .sum()
+}
+
+#[test]
+fn the_wells_direction_is_the_descent_of_three_wells_and_only_a_scalene_set_is_lowest_at_q_star_alone(
+) {
+    use field::model::{BasinShape, GripperPoints};
+    use nalgebra::{Rotation3, Vector3};
+    let (o_l, o_r) = ([0.0, 0.045, 0.0], [0.0, -0.045, 0.0]);
+    let buffer = |points: GripperPoints| {
+        let [o_c, o_l, o_r] = points.offsets(o_l, o_r);
+        GraspBuffer {
+            o_c,
+            o_l,
+            o_r,
+            ..grasp()
+        }
+    };
+    let scalene = buffer(GripperPoints::Scalene);
+    // The direction the basin loss asks of ∇ψ is that of the wells' gradient, by central
+    // differences, at points around x*.
+    let mut rng = geom::rng::Rng::new(3);
+    for _ in 0..200 {
+        let p: [f32; 3] = std::array::from_fn(|j| scalene.x[j] + 0.05 * rng.normal() as f32);
+        let dir = scalene.basin_direction(BasinShape::Wells, p);
+        let h = 1e-5;
+        let grad: [f64; 3] = std::array::from_fn(|j| {
+            let mut a = p.map(f64::from);
+            let mut b = a;
+            a[j] += h;
+            b[j] -= h;
+            (wells_psi(&scalene, a) - wells_psi(&scalene, b)) / (2.0 * h)
+        });
+        let n = grad.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if n < 1e-3 {
+            continue; // far out in every well's tail: the direction is the nearest well's
+        }
+        let cos: f64 = (0..3).map(|j| dir[j] as f64 * grad[j] / n).sum();
+        assert!(cos > 0.999, "at {p:?}: cos {cos}");
+    }
+    // At x*, φ of the wells is lower at q* than at every half turn about a tool axis for the
+    // scalene set (a global minimum, not the only local one: descended from a half turn, φ
+    // settles near it with two points in wells); palm_and_tips has the same φ at the half
+    // turn about z as at q*.
+    let id = Rotation3::identity();
+    let half = |axis: Vector3<f64>| {
+        Rotation3::from_axis_angle(&nalgebra::Unit::new_normalize(axis), std::f64::consts::PI)
+    };
+    let at = |g: &GraspBuffer, r: &Rotation3<f64>| phi_at_goal(g, r, |p| wells_psi(g, p));
+    for axis in [Vector3::x(), Vector3::y(), Vector3::z()] {
+        assert!(
+            at(&scalene, &half(axis)) > at(&scalene, &id) + 0.3,
+            "scalene, half turn about {axis:?}"
+        );
+    }
+    let symmetric = buffer(GripperPoints::PalmAndTips);
+    assert!((at(&symmetric, &half(Vector3::z())) - at(&symmetric, &id)).abs() < 1e-9);
+    // The bowl is even about x*: for any planar set through the TCP, the half turn about the
+    // plane's normal (tool x) maps every point to its opposite and leaves φ at x* unchanged.
+    let a = scalene.basin_stiffness();
+    let bowl = |p: [f64; 3]| {
+        let d: [f64; 3] = std::array::from_fn(|j| p[j] - scalene.x[j] as f64);
+        (0..3)
+            .map(|i| (0..3).map(|j| d[i] * a[i][j] as f64 * d[j]).sum::<f64>())
+            .sum::<f64>()
+    };
+    let bowl_at = |r: &Rotation3<f64>| phi_at_goal(&scalene, r, bowl);
+    assert!((bowl_at(&half(Vector3::x())) - bowl_at(&id)).abs() < 1e-9);
+}

@@ -283,6 +283,10 @@ impl Stage for CommandStage {
         let files = self.decl.outputs.iter();
         files.map(|o| Output::File(o.clone().into())).collect()
     }
+    fn params_type(&self) -> &'static str {
+        // The step's own `params` map, declared in the pipeline.
+        "command"
+    }
     fn normalize_params(&self, overrides: &Value) -> Result<Value> {
         let Value::Object(given) = overrides else {
             bail!("params of a command step must be a map");

@@ -31,6 +31,8 @@ pub trait Stage: Send + Sync {
     /// Merges `overrides` over the stage's defaults, checks them against the params type and
     /// returns the canonical params (the typed struct serialised again).
     fn normalize_params(&self, overrides: &Value) -> Result<Value>;
+    /// The Rust path of the params type (for generated documentation of the parameters).
+    fn params_type(&self) -> &'static str;
     fn run(&self, ctx: &mut StageCtx) -> Result<()>;
     /// Optional pictures for people (the `show` command): writes files into `dir`, returns their paths.
     fn show(&self, _outputs: &InputFiles, _dir: &Path) -> Result<Vec<PathBuf>> {
@@ -100,6 +102,9 @@ impl<T: TypedStage> Stage for T {
         self.validate(&typed)
             .map_err(|e| anyhow::anyhow!("params of stage `{}`: {e:#}", T::NAME))?;
         Ok(serde_json::to_value(typed)?)
+    }
+    fn params_type(&self) -> &'static str {
+        std::any::type_name::<T::Params>()
     }
     fn run(&self, ctx: &mut StageCtx) -> Result<()> {
         let params: T::Params = serde_json::from_value(ctx.params.clone())

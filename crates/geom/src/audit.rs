@@ -31,9 +31,13 @@ fn dense(path: &[Point3<f64>]) -> Vec<Point3<f64>> {
 /// Smallest signed distance from the TCP path (segments sampled at ≤ 5 mm) to an obstacle, and
 /// whether any sample is inside one.
 pub fn path_clearance(bodies: &[Body], path: &[Point3<f64>]) -> (f64, bool) {
+    clearance_of_samples(bodies, &dense(path))
+}
+
+fn clearance_of_samples(bodies: &[Body], samples: &[Point3<f64>]) -> (f64, bool) {
     let obstacles: Vec<&Body> = bodies.iter().filter(|b| b.role == Role::Obstacle).collect();
     let mut best = f64::INFINITY;
-    for p in &dense(path) {
+    for p in samples {
         for b in &obstacles {
             best = best.min(b.distance_to_point(p));
         }
@@ -43,8 +47,12 @@ pub fn path_clearance(bodies: &[Body], path: &[Point3<f64>]) -> (f64, bool) {
 
 /// Whether the TCP path (sampled at ≤ 5 mm) enters the table.
 pub fn path_enters_table(scene: &Scene, path: &[Point3<f64>]) -> bool {
+    samples_enter_table(scene, &dense(path))
+}
+
+fn samples_enter_table(scene: &Scene, samples: &[Point3<f64>]) -> bool {
     let table = scene.table_body();
-    dense(path).iter().any(|p| table.distance_to_point(p) < 0.0)
+    samples.iter().any(|p| table.distance_to_point(p) < 0.0)
 }
 
 /// The band of a clearance: collide (< 4.5 cm), graze (4.5–7 cm), clear (≥ 7 cm).
@@ -358,8 +366,10 @@ pub fn audit_trial(
         .iter()
         .map(|p| Point3::new(p.0[0], p.0[1], p.0[2]))
         .collect();
-    let (clearance, inside) = path_clearance(bodies, &pts);
-    let inside = inside || path_enters_table(scene, &pts);
+    // The path sampled once for both checks.
+    let samples = dense(&pts);
+    let (clearance, inside) = clearance_of_samples(bodies, &samples);
+    let inside = inside || samples_enter_table(scene, &samples);
     let fp = Point3::new(last.0[0], last.0[1], last.0[2]);
     let dist = (fp.coords - goal.translation.vector).norm();
     let q_final = crate::arm::quat_from_wxyz(last.1);

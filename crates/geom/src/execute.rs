@@ -15,8 +15,9 @@ use crate::ur10::{self, Joints, JOINT_LIMIT, VEL_LIMIT};
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExecConfig {
-    /// Interpolation step (m, degrees).
+    /// Interpolation step (m) of the TCP between waypoints.
     pub max_step: f64,
+    /// Interpolation step (degrees) of the orientation between waypoints.
     pub max_rot_step_deg: f64,
     /// Largest joint change between consecutive states (rad) — MoveIt's jump threshold.
     pub jump_threshold: f64,

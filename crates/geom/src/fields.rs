@@ -10,8 +10,11 @@ use crate::edt::{signed_edt, squared_edt};
 #[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct PotentialConstants {
+    /// α_r: the obstacles' repulsive peak, φ_o = α_r exp(−β_O d).
     pub alpha_r: f64,
+    /// β_g: the goal's attraction, φ_g = −β_g/(d + ε).
     pub beta_g: f64,
+    /// ε (px) of φ_g = −β_g/(d + ε): its depth inside the goal mask.
     pub epsilon: f64,
     /// Repulsive decay (1/px).
     pub beta_o: f64,

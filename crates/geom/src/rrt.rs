@@ -160,19 +160,25 @@ impl Checker {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct RrtConfig {
+    /// Samples drawn (the search's budget).
     pub iterations: usize,
     /// Steering step η (m).
     pub step: f64,
     /// γ of the rewiring radius (m).
     pub gamma: f64,
+    /// The share of samples that are the goal itself.
     pub goal_bias: f64,
+    /// A point is invalid within this distance (m) of a surface sample.
     pub margin: f64,
+    /// A point is invalid below this height (m) above the table.
     pub floor: f64,
     /// Cost = length + clearance_weight · ∫ max(0, clearance_ref − clearance) ds.
     pub clearance_weight: f64,
+    /// The clearance (m) below which the cost's penalty starts.
     pub clearance_ref: f64,
-    /// Sampling box (m).
+    /// Sampling box (m): its lower corner.
     pub bounds_min: [f64; 3],
+    /// Sampling box (m): its upper corner.
     pub bounds_max: [f64; 3],
 }
 impl Default for RrtConfig {
