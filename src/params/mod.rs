@@ -7,7 +7,7 @@ mod source_docs;
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use serde_json::Value;
@@ -33,12 +33,7 @@ const SOURCE_ROOTS: &[&str] = &["crates", "stages", "src"];
 const ROWS_NAMED: usize = 3;
 
 pub fn run(a: ParamsArgs, registry: &flow::Registry) -> Result<i32> {
-    let dir = a
-        .common
-        .pipeline
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
+    let dir = a.common.pipeline_dir();
     let file = a.file.unwrap_or_else(|| dir.join("docs/parameters.md"));
     let spec = flow::spec::Spec::load(&a.common.pipeline)?;
     let docs = SourceDocs::read(&dir, SOURCE_ROOTS)?;
@@ -152,37 +147,7 @@ fn tables(
                 }
             }
         }
-        for (study, s) in spec.decl.studies.iter() {
-            let mut note = |key: &str, value: &Value, row: &str| {
-                let Some((step, param)) = key.split_once('.') else {
-                    return;
-                };
-                if !steps.iter().any(|s| s.as_str() == step) {
-                    return;
-                }
-                for (path, _) in leaves(value, param) {
-                    if let Some(r) = rows.iter_mut().find(|r| r.path == path) {
-                        let names = r.rows.entry(study.to_string()).or_default();
-                        if !names.iter().any(|n| n == row) {
-                            names.push(row.to_string());
-                        }
-                    }
-                }
-            };
-            for (k, v) in s.params.iter() {
-                note(k, v, "");
-            }
-            for v in &s.variants {
-                for (k, val) in v.params.iter() {
-                    note(k, val, &v.name);
-                }
-            }
-            for sw in &s.sweeps {
-                for val in &sw.values {
-                    note(&sw.param, val, &format!("{}={val}", sw.param));
-                }
-            }
-        }
+        note_rows(spec, steps, &mut rows);
         out.push(Table {
             stage: name.to_string(),
             params_type: ty,
@@ -191,6 +156,41 @@ fn tables(
         });
     }
     Ok(out)
+}
+
+/// Adds to each row the study rows whose params change it (through any of `steps`).
+fn note_rows(spec: &flow::spec::Spec, steps: &[&String], rows: &mut [Row]) {
+    for (study, s) in spec.decl.studies.iter() {
+        let mut note = |key: &str, value: &Value, row: &str| {
+            let Some((step, param)) = key.split_once('.') else {
+                return;
+            };
+            if !steps.iter().any(|s| s.as_str() == step) {
+                return;
+            }
+            for (path, _) in leaves(value, param) {
+                if let Some(r) = rows.iter_mut().find(|r| r.path == path) {
+                    let names = r.rows.entry(study.to_string()).or_default();
+                    if !names.iter().any(|n| n == row) {
+                        names.push(row.to_string());
+                    }
+                }
+            }
+        };
+        for (k, v) in s.params.iter() {
+            note(k, v, "");
+        }
+        for v in &s.variants {
+            for (k, val) in v.params.iter() {
+                note(k, val, &v.name);
+            }
+        }
+        for sw in &s.sweeps {
+            for val in &sw.values {
+                note(&sw.param, val, &format!("{}={val}", sw.param));
+            }
+        }
+    }
 }
 
 /// Step name → stage name, for the pipeline's stage steps (command steps have no struct).
@@ -406,6 +406,7 @@ fn cell(s: &str) -> String {
 mod tests {
     use super::*;
     use serde_json::json;
+    use std::path::Path;
 
     const SOURCE: &str = "pub struct P {
     /// A.

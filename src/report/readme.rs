@@ -53,12 +53,7 @@ const BEGIN: &str = "<!-- generated: ";
 const END: &str = "<!-- end generated -->";
 
 pub fn run(a: ReadmeArgs) -> Result<i32> {
-    let dir = a
-        .common
-        .pipeline
-        .parent()
-        .map(Path::to_path_buf)
-        .unwrap_or_default();
+    let dir = a.common.pipeline_dir();
     let file = a.file.unwrap_or_else(|| dir.join("README.md"));
     let reports = a.reports.unwrap_or_else(|| dir.join("reports"));
     let text =

@@ -187,17 +187,7 @@ impl TypedStage for Navfn {
                 scene.gripper.radius
             );
         }
-        let dist = match (p.method, &p.clearance) {
-            (March::Dijkstra, None) => dijkstra(&free, &grid, goal),
-            (March::Fmm, _) => fast_marching(&free, &grid, goal),
-            (March::Dijkstra, Some(c)) => {
-                let cost: Vec<f32> = d2
-                    .iter()
-                    .map(|&v| c.at((v as f64).sqrt() * grid.voxel - p.inflation))
-                    .collect();
-                dijkstra_with_cost(&free, &cost, &grid, goal)
-            }
-        };
+        let dist = solve(p, &free, &d2, &grid, goal);
         ctx.metric("navfn_seconds", t0.elapsed().as_secs_f64());
         let reach = dist.iter().filter(|d| d.is_finite()).count();
         let max = dist
@@ -226,6 +216,27 @@ impl TypedStage for Navfn {
                 grid,
             },
         )
+    }
+}
+
+/// D from the goal voxel over the free voxels, by the chosen solver and cost.
+fn solve(
+    p: &NavfnParams,
+    free: &[bool],
+    d2: &[f32],
+    grid: &geom::voxel::Grid,
+    goal: [usize; 3],
+) -> Vec<f32> {
+    match (p.method, &p.clearance) {
+        (March::Dijkstra, None) => dijkstra(free, grid, goal),
+        (March::Fmm, _) => fast_marching(free, grid, goal),
+        (March::Dijkstra, Some(c)) => {
+            let cost: Vec<f32> = d2
+                .iter()
+                .map(|&v| c.at((v as f64).sqrt() * grid.voxel - p.inflation))
+                .collect();
+            dijkstra_with_cost(free, &cost, grid, goal)
+        }
     }
 }
 

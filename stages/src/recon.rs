@@ -99,87 +99,19 @@ impl TypedStage for Recon {
         let (scene, bodies) = load_scene(ctx)?;
         let v = Views::read(ctx.input("views")?)?;
         let grid = Grid::over_table(&scene.table, p.voxel, p.z_max);
-        let mut occ = vec![false; grid.len()];
-        let chunk = 16384;
-        for start in (0..grid.len()).step_by(chunk) {
-            let end = (start + chunk).min(grid.len());
-            let pts: Vec<f32> = (start..end)
-                .flat_map(|n| {
-                    let [i, j, k] = grid.ijk(n);
-                    let c = grid.centre(i, j, k);
-                    [c.x as f32, c.y as f32, c.z as f32]
-                })
-                .collect();
-            let m = end - start;
-            let dirs = Mat::from_vec(
-                m,
-                3,
-                std::iter::repeat_n([0.0f32, 0.0, -1.0], m)
-                    .flatten()
-                    .collect(),
-            );
-            let mut tape = Tape::new();
-            let vars = model.ps.bind(&mut tape);
-            let (sigma, _) =
-                model.density_colour(&mut tape, &vars, &Mat::from_vec(m, 3, pts), &dirs);
-            for (o, s) in occ[start..end].iter_mut().zip(&tape.val(sigma).d) {
-                *o = *s > p.threshold;
-            }
-            ctx.progress(end as u64, grid.len() as u64, "density grid")?;
-        }
+        let mut occ = dense_voxels(&model, &grid, p.threshold, ctx)?;
         if p.crop == Crop::Hull {
             let (hull, hocc) = crate::artifacts::read_hull(ctx.input("hull")?)?;
-            if hull.grid.dims != grid.dims || hull.grid.voxel != grid.voxel {
-                bail!(
-                    "recon: the hull's grid {:?} at {} m differs from recon's {:?} at {} m: give hull and recon the same voxel and z_max",
-                    hull.grid.dims, hull.grid.voxel, grid.dims, grid.voxel
-                );
-            }
-            let cams = &v.transforms.cameras;
-            occ.iter_mut()
-                .zip(&hocc)
-                .enumerate()
-                .for_each(|(n, (o, h))| {
-                    if *o && *h == 1 {
-                        let [i, j, k] = grid.ijk(n);
-                        let c = grid.centre(i, j, k);
-                        *o = cams.iter().filter(|cam| cam.pixel(&c).is_some()).count()
-                            >= p.min_views;
-                    } else {
-                        *o = false;
-                    }
-                });
+            crop_to_hull(
+                &mut occ,
+                &grid,
+                &hull.grid,
+                &hocc,
+                &v.transforms.cameras,
+                p.min_views,
+            )?;
         }
-        // Goal masks per view, to drop the target's own samples.
-        let goal: Vec<_> = v.objects.goal_info().cloned().into_iter().collect();
-        let mut goal_masks = Vec::new();
-        for name in &v.names {
-            let m = read_masks(ctx.input("masks")?, name, &goal)?;
-            goal_masks.push(m.into_values().next().map(|x| x.2).unwrap_or_default());
-        }
-        // A voxel most views see on the goal's mask is the goal's (or hidden behind it).
-        let on_goal = |c: &Point3<f64>| {
-            let (mut seen, mut on) = (0usize, 0usize);
-            for (cam, gm) in v.transforms.cameras.iter().zip(&goal_masks) {
-                if let Some((px, _)) = cam.pixel(c) {
-                    if !gm.is_empty() {
-                        seen += 1;
-                        on += usize::from(gm[px]);
-                    }
-                }
-            }
-            seen > 0 && on * 2 >= seen
-        };
-        // The obstacles as an occupancy grid in hull's format (goal and table top dropped): the
-        // reconstruction as navfn's geometry source (the navfn ablation). Its boundary voxels
-        // are the surface samples.
-        let occupancy: Vec<u8> = (0..grid.len())
-            .map(|n| {
-                let [i, j, k] = grid.ijk(n);
-                let c = grid.centre(i, j, k);
-                u8::from(occ[n] && c.z >= p.table_clearance && !on_goal(&c))
-            })
-            .collect();
+        let occupancy = obstacle_occupancy(&occ, &grid, &v, p.table_clearance, ctx)?;
         let surface: Vec<[f64; 3]> =
             geom::voxel::boundary_voxels(&grid, &occ, geom::voxel::Outside::Free)
                 .into_iter()
@@ -200,29 +132,9 @@ impl TypedStage for Recon {
         }
         let hull_meta = crate::artifacts::hull_figures(grid.clone(), &occupancy, &bodies);
         crate::artifacts::write_hull(ctx, &hull_meta, &occupancy)?;
-        // Figures against the ground truth.
-        let gt = sample_surfaces(&scene, &bodies, 20_000.0, 0);
-        let recon_tree = Checker::new(&surface, 0.0, f64::NEG_INFINITY);
-        let gt_tree = Checker::new(&gt, 0.0, f64::NEG_INFINITY);
-        let d_gt: Vec<f64> = gt
-            .iter()
-            .map(|q| recon_tree.clearance(&Point3::from(*q)))
-            .collect();
-        let d_rc: Vec<f64> = surface
-            .iter()
-            .map(|q| gt_tree.clearance(&Point3::from(*q)))
-            .collect();
-        let mean = |v: &[f64]| {
-            if v.is_empty() {
-                f64::NAN
-            } else {
-                v.iter().sum::<f64>() / v.len() as f64
-            }
-        };
-        let chamfer = (mean(&d_gt) + mean(&d_rc)) / 2.0;
-        let within = d_gt.iter().filter(|d| **d <= 0.02).count() as f64 / d_gt.len().max(1) as f64;
-        // The acceptance figures (issue: Chamfer ≤ 2 cm, ≥ 80 % of the true surface within
-        // 2 cm); a reconstruction that misses them is used, but loudly.
+        let (chamfer, within) = figures_against_truth(&scene, &bodies, &surface);
+        // The acceptance figures (Chamfer ≤ 2 cm, ≥ 80 % of the true surface within 2 cm): a
+        // reconstruction that misses them is used, but loudly.
         let usable = chamfer <= 0.02 && within >= 0.8;
         if usable {
             tracing::info!("recon: {} surface samples, Chamfer {chamfer:.4} m, {:.3} of the true surface within 2 cm", surface.len(), within);
@@ -247,4 +159,144 @@ impl TypedStage for Recon {
             },
         )
     }
+}
+
+/// The voxels whose trained density σ exceeds `threshold`, evaluated in chunks.
+fn dense_voxels(
+    model: &field::model::Model,
+    grid: &Grid,
+    threshold: f32,
+    ctx: &StageCtx,
+) -> Result<Vec<bool>> {
+    let mut occ = vec![false; grid.len()];
+    let chunk = 16384;
+    for start in (0..grid.len()).step_by(chunk) {
+        let end = (start + chunk).min(grid.len());
+        let pts: Vec<f32> = (start..end)
+            .flat_map(|n| {
+                let [i, j, k] = grid.ijk(n);
+                let c = grid.centre(i, j, k);
+                [c.x as f32, c.y as f32, c.z as f32]
+            })
+            .collect();
+        let m = end - start;
+        let dirs = Mat::from_vec(
+            m,
+            3,
+            std::iter::repeat_n([0.0f32, 0.0, -1.0], m)
+                .flatten()
+                .collect(),
+        );
+        let mut tape = Tape::new();
+        let vars = model.ps.bind(&mut tape);
+        let (sigma, _) = model.density_colour(&mut tape, &vars, &Mat::from_vec(m, 3, pts), &dirs);
+        for (o, s) in occ[start..end].iter_mut().zip(&tape.val(sigma).d) {
+            *o = *s > threshold;
+        }
+        ctx.progress(end as u64, grid.len() as u64, "density grid")?;
+    }
+    Ok(occ)
+}
+
+/// Keeps only the dense voxels inside the obstacles' hull (`hull_occ` on `hull_grid`, which
+/// must be `grid`) that at least `min_views` of `cams` see.
+fn crop_to_hull(
+    occ: &mut [bool],
+    grid: &Grid,
+    hull_grid: &Grid,
+    hull_occ: &[u8],
+    cams: &[geom::camera::Camera],
+    min_views: usize,
+) -> Result<()> {
+    if hull_grid.dims != grid.dims || hull_grid.voxel != grid.voxel {
+        bail!(
+            "recon: the hull's grid {:?} at {} m differs from recon's {:?} at {} m: give hull and recon the same voxel and z_max",
+            hull_grid.dims, hull_grid.voxel, grid.dims, grid.voxel
+        );
+    }
+    occ.iter_mut()
+        .zip(hull_occ)
+        .enumerate()
+        .for_each(|(n, (o, h))| {
+            if *o && *h == 1 {
+                let [i, j, k] = grid.ijk(n);
+                let c = grid.centre(i, j, k);
+                *o = cams.iter().filter(|cam| cam.pixel(&c).is_some()).count() >= min_views;
+            } else {
+                *o = false;
+            }
+        });
+    Ok(())
+}
+
+/// The reconstruction's surface samples against the ground truth's: the Chamfer distance (m)
+/// and the share of the true surface within 2 cm of a sample.
+fn figures_against_truth(
+    scene: &geom::scene::Scene,
+    bodies: &[geom::scene::Body],
+    surface: &[[f64; 3]],
+) -> (f64, f64) {
+    let gt = sample_surfaces(scene, bodies, 20_000.0, 0);
+    let recon_tree = Checker::new(surface, 0.0, f64::NEG_INFINITY);
+    let gt_tree = Checker::new(&gt, 0.0, f64::NEG_INFINITY);
+    let d_gt: Vec<f64> = gt
+        .iter()
+        .map(|q| recon_tree.clearance(&Point3::from(*q)))
+        .collect();
+    let d_rc: Vec<f64> = surface
+        .iter()
+        .map(|q| gt_tree.clearance(&Point3::from(*q)))
+        .collect();
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let chamfer = (mean(&d_gt) + mean(&d_rc)) / 2.0;
+    let within = d_gt.iter().filter(|d| **d <= 0.02).count() as f64 / d_gt.len().max(1) as f64;
+    (chamfer, within)
+}
+
+/// The obstacles as an occupancy grid in hull's format: the dense voxels `occ` less the table
+/// top (below `table_clearance`) and the voxels most views see on the goal's mask.
+fn obstacle_occupancy(
+    occ: &[bool],
+    grid: &Grid,
+    v: &Views,
+    table_clearance: f64,
+    ctx: &StageCtx,
+) -> Result<Vec<u8>> {
+    // Goal masks per view, to drop the target's own samples.
+    let goal: Vec<_> = v.objects.goal_info().cloned().into_iter().collect();
+    let mut goal_masks = Vec::new();
+    for name in &v.names {
+        let m = read_masks(ctx.input("masks")?, name, &goal)?;
+        goal_masks.push(m.into_values().next().map(|x| x.2).unwrap_or_default());
+    }
+    // A voxel most views see on the goal's mask is the goal's (or hidden behind it).
+    let on_goal = |c: &Point3<f64>| {
+        let (mut seen, mut on) = (0usize, 0usize);
+        for (cam, gm) in v.transforms.cameras.iter().zip(&goal_masks) {
+            if let Some((px, _)) = cam.pixel(c) {
+                if !gm.is_empty() {
+                    seen += 1;
+                    on += usize::from(gm[px]);
+                }
+            }
+        }
+        seen > 0 && on * 2 >= seen
+    };
+    // The obstacles as an occupancy grid in hull's format (goal and table top dropped): the
+    // reconstruction as navfn's geometry source (the navfn ablation). Its boundary voxels
+    // are the surface samples.
+    let occupancy: Vec<u8> = (0..grid.len())
+        .map(|n| {
+            let [i, j, k] = grid.ijk(n);
+            let c = grid.centre(i, j, k);
+            u8::from(occ[n] && c.z >= table_clearance && !on_goal(&c))
+        })
+        .collect();
+    Ok(occupancy)
 }

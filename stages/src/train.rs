@@ -113,6 +113,11 @@ impl TypedStage for Train {
         file(crate::artifacts::TRAIN_REPORT),
     ];
 
+    fn validate(&self, p: &TrainParams) -> Result<()> {
+        p.model.validate().context("model")?;
+        p.train.validate("train")
+    }
+
     fn run(&self, p: &TrainParams, ctx: &mut StageCtx) -> Result<()> {
         let data = dataset(
             ctx.input("views")?,

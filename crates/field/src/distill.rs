@@ -146,7 +146,8 @@ impl DistillConfig {
             anyhow::bail!("distill: poses and val_points must be at least 1");
         }
         self.rollout.validate()?;
-        self.orient.validate()
+        self.orient.validate()?;
+        self.goal.validate("distill: goal")
     }
 }
 
@@ -712,6 +713,60 @@ fn hard_examples(
     idx[..cand.len() / 4].iter().map(|&i| cand[i].0).collect()
 }
 
+/// One batch's loss terms, each with its weight: the direction terms and the turn term on the
+/// batch, then the anchor and the goal terms (the order their weighted sum is taken in).
+#[allow(clippy::too_many_arguments)]
+fn step_terms(
+    t: &mut Tape,
+    vars: &[Var],
+    ev: &crate::model::Se3Eval,
+    batch: &[FreePose],
+    rots: &[[[f32; 3]; 3]],
+    model: &Model,
+    frozen: &Model,
+    mean_norm: f32,
+    cfg: &DistillConfig,
+    rng: &mut Rng,
+) -> Vec<(Term, f32, Var)> {
+    let mut terms: Vec<(Term, f32, Var)> = Vec::new();
+    direction_terms(t, ev.gx, batch, mean_norm, cfg, &mut terms);
+    if cfg.w_turn != 0.0 && !model.cfg.position_only {
+        let v = turn_term(t, ev.gr, rots, &model.grasp.rot);
+        terms.push((Term::Turn, cfg.w_turn, v));
+    }
+    if cfg.w_anchor != 0.0 {
+        if let Some(a) = anchor_term(t, vars, model, frozen, cfg, rng) {
+            terms.push((Term::Anchor, cfg.w_anchor, a));
+        }
+    }
+    let w = &cfg.goal.weights;
+    if w.pot != 0.0 {
+        let e = model.se3(t, vars, &[model.grasp.x], &[model.grasp.rot]);
+        let p2 = t.mul(e.phi, e.phi);
+        terms.push((Term::Pot, w.pot, t.sum(p2)));
+    }
+    let [mag, align, bowl] = goal_losses(model, t, vars, rng, &cfg.goal);
+    for (term, v, wt) in [
+        (Term::Mag, mag, w.mag),
+        (Term::Align, align, w.align),
+        (Term::Bowl, bowl, w.bowl),
+    ] {
+        if let Some(v) = v {
+            terms.push((term, wt, v));
+        }
+    }
+    if let Some(v) = basin_loss(model, t, vars, rng, &cfg.goal) {
+        terms.push((Term::Basin, w.basin, v));
+    }
+    if let Some(v) = stationarity(model, t, vars, &cfg.goal) {
+        terms.push((Term::Stat, w.stat, v));
+    }
+    if let Some(v) = orient_term(model, t, vars, &cfg.orient, rng) {
+        terms.push((Term::Orient, cfg.orient.weight, v));
+    }
+    terms
+}
+
 pub fn distill(
     model: &mut Model,
     nav: &NavField,
@@ -722,18 +777,7 @@ pub fn distill(
     let mut rng = Rng::new(cfg.seed ^ 0xD157);
     let val = Validation::draw(nav, model, cfg, &mut rng);
     let mean_norm = val.mean_norm(model);
-    let before = val.agreement(model);
-    let mut report = DistillReport {
-        slope_target: mean_norm,
-        bent_points: val.bent.len(),
-        agreement_before: before.all,
-        agreement_bent_before: before.bent,
-        mean_cos_before: before.mean_cos,
-        near_points: val.near.len(),
-        mean_cos_near_before: before.mean_cos_near,
-        frac_cos09_near_before: before.frac_cos09_near,
-        ..Default::default()
-    };
+    let mut report = report_before(&val, model, mean_norm);
     let mut opt = Adam::new(cfg.lr, &model.ps.mats);
     let mut pools = Pools {
         hard: nav.free.clone(),
@@ -755,42 +799,9 @@ pub fn distill(
             let mut t = Tape::new();
             let vars = model.ps.bind(&mut t);
             let ev = model.se3(&mut t, &vars, &xs, &rots);
-            let mut terms: Vec<(Term, f32, Var)> = Vec::new();
-            direction_terms(&mut t, ev.gx, &batch, mean_norm, cfg, &mut terms);
-            if cfg.w_turn != 0.0 && !model.cfg.position_only {
-                let v = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot);
-                terms.push((Term::Turn, cfg.w_turn, v));
-            }
-            if cfg.w_anchor != 0.0 {
-                if let Some(a) = anchor_term(&mut t, &vars, model, &frozen, cfg, &mut rng) {
-                    terms.push((Term::Anchor, cfg.w_anchor, a));
-                }
-            }
-            let w = &cfg.goal.weights;
-            if w.pot != 0.0 {
-                let e = model.se3(&mut t, &vars, &[model.grasp.x], &[model.grasp.rot]);
-                let p2 = t.mul(e.phi, e.phi);
-                terms.push((Term::Pot, w.pot, t.sum(p2)));
-            }
-            let [mag, align, bowl] = goal_losses(model, &mut t, &vars, &mut rng, &cfg.goal);
-            for (term, v, wt) in [
-                (Term::Mag, mag, w.mag),
-                (Term::Align, align, w.align),
-                (Term::Bowl, bowl, w.bowl),
-            ] {
-                if let Some(v) = v {
-                    terms.push((term, wt, v));
-                }
-            }
-            if let Some(v) = basin_loss(model, &mut t, &vars, &mut rng, &cfg.goal) {
-                terms.push((Term::Basin, w.basin, v));
-            }
-            if let Some(v) = stationarity(model, &mut t, &vars, &cfg.goal) {
-                terms.push((Term::Stat, w.stat, v));
-            }
-            if let Some(v) = orient_term(model, &mut t, &vars, &cfg.orient, &mut rng) {
-                terms.push((Term::Orient, cfg.orient.weight, v));
-            }
+            let terms = step_terms(
+                &mut t, &vars, &ev, &batch, &rots, model, &frozen, mean_norm, cfg, &mut rng,
+            );
             let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
             let g = t.backward(loss);
             let mut grads = g.of_leaves(&vars, &model.ps.mats);
@@ -828,6 +839,22 @@ pub fn distill(
     report.mean_cos_near_after = after.mean_cos_near;
     report.frac_cos09_near_after = after.frac_cos09_near;
     Ok(report)
+}
+
+/// The report's figures before distillation, on the held-out poses.
+fn report_before(val: &Validation, model: &Model, mean_norm: f32) -> DistillReport {
+    let before = val.agreement(model);
+    DistillReport {
+        slope_target: mean_norm,
+        bent_points: val.bent.len(),
+        agreement_before: before.all,
+        agreement_bent_before: before.bent,
+        mean_cos_before: before.mean_cos,
+        near_points: val.near.len(),
+        mean_cos_near_before: before.mean_cos_near,
+        frac_cos09_near_before: before.frac_cos09_near,
+        ..Default::default()
+    }
 }
 
 #[cfg(test)]
@@ -958,6 +985,27 @@ mod tests {
     }
 
     /// φ at x*, turned from q* by `angle` about each of `axes`.
+    /// 300 Adam steps on `loss` alone; its first and last values.
+    fn fit(
+        model: &mut Model,
+        mut loss: impl FnMut(&Model, &mut Tape, &[Var]) -> Var,
+    ) -> (f32, f32) {
+        let mut opt = Adam::new(3e-3, &model.ps.mats);
+        let mut first = None;
+        let mut last = 0.0;
+        for _ in 0..300 {
+            let mut t = Tape::new();
+            let vars = model.ps.bind(&mut t);
+            let l = loss(model, &mut t, &vars);
+            last = t.val(l).d[0];
+            first.get_or_insert(last);
+            let g = t.backward(l);
+            let grads = g.of_leaves(&vars, &model.ps.mats);
+            opt.step(&mut model.ps.mats, &grads);
+        }
+        (first.expect("300 steps"), last)
+    }
+
     fn phi_turned(model: &Model, axes: &[nalgebra::Vector3<f64>], angle: f64) -> Vec<f32> {
         let qs = q_star(model);
         let rots: Vec<[[f32; 3]; 3]> = axes
@@ -989,26 +1037,16 @@ mod tests {
             near.iter().zip(&far).filter(|(a, b)| b > a).count()
         };
         let before = rising(&model);
-        let mut opt = Adam::new(3e-3, &model.ps.mats);
-        let mut first = None;
-        let mut last = 0.0;
-        for _ in 0..300 {
-            let mut t = Tape::new();
-            let vars = model.ps.bind(&mut t);
-            let loss = orient_term(&model, &mut t, &vars, &cfg, &mut rng).expect("on");
-            last = t.val(loss).d[0];
-            first.get_or_insert(last);
-            let g = t.backward(loss);
-            let grads = g.of_leaves(&vars, &model.ps.mats);
-            opt.step(&mut model.ps.mats, &grads);
-        }
+        let (first, last) = fit(&mut model, |m, t, vars| {
+            orient_term(m, t, vars, &cfg, &mut rng).expect("on")
+        });
         let after = rising(&model);
         assert!(
             before < 28,
             "the random field already rose on {before} of 32 turns"
         );
         assert!(after >= 31, "{after} of 32 turns rose (before: {before})");
-        assert!(last < 0.2 * first.unwrap(), "loss {first:?} -> {last}");
+        assert!(last < 0.2 * first, "loss {first} -> {last}");
     }
 
     #[test]
@@ -1016,10 +1054,11 @@ mod tests {
         let mut model = small_model();
         let qs = q_star(&model);
         let mut rng = Rng::new(13);
+        let x_star = model.grasp.x;
         // Poses 20–30 cm from x*, turned from q* by 0.2–1.2 rad about random axes.
         let pose = |rng: &mut Rng| {
             let u = rng.unit_vector() * (0.2 + 0.1 * rng.uniform());
-            let x: [f32; 3] = std::array::from_fn(|j| model.grasp.x[j] + u[j] as f32);
+            let x: [f32; 3] = std::array::from_fn(|j| x_star[j] + u[j] as f32);
             let axis = rng.unit_vector();
             (x, axis, 0.2 + rng.uniform())
         };
@@ -1048,10 +1087,7 @@ mod tests {
             near.iter().zip(&far).filter(|(a, b)| b > a).count()
         };
         let before = rising(&model);
-        let mut opt = Adam::new(3e-3, &model.ps.mats);
-        let mut first = None;
-        let mut last = 0.0;
-        for _ in 0..300 {
+        let (first, last) = fit(&mut model, |m, t, vars| {
             let batch: Vec<_> = (0..64).map(|_| pose(&mut rng)).collect();
             let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
             let rots: Vec<[[f32; 3]; 3]> = batch
@@ -1062,23 +1098,16 @@ mod tests {
                     )
                 })
                 .collect();
-            let mut t = Tape::new();
-            let vars = model.ps.bind(&mut t);
-            let ev = model.se3(&mut t, &vars, &xs, &rots);
-            let loss = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot);
-            last = t.val(loss).d[0];
-            first.get_or_insert(last);
-            let g = t.backward(loss);
-            let grads = g.of_leaves(&vars, &model.ps.mats);
-            opt.step(&mut model.ps.mats, &grads);
-        }
+            let ev = m.se3(t, vars, &xs, &rots);
+            turn_term(t, ev.gr, &rots, &m.grasp.rot)
+        });
         let after = rising(&model);
         assert!(
             before < 28,
             "the random field already rose on {before} of 32 turns"
         );
         assert!(after >= 30, "{after} of 32 turns rose (before: {before})");
-        assert!(last < 0.5 * first.unwrap(), "loss {first:?} -> {last}");
+        assert!(last < 0.5 * first, "loss {first} -> {last}");
     }
 
     #[test]

@@ -79,6 +79,39 @@ impl BasinShape {
 /// The width σ of each [`BasinShape::Wells`] well, in grasp widths.
 pub const WELL_WIDTH: f32 = 0.25;
 
+impl ModelConfig {
+    /// Ranges serde cannot check: every field, the first one out of range named.
+    pub fn validate(&self) -> Result<()> {
+        for (name, v) in [("levels", self.levels), ("dir_levels", self.dir_levels)] {
+            if v > 12 {
+                bail!("{name} must be at most 12, got {v}");
+            }
+        }
+        let sizes = [
+            ("width", self.width),
+            ("depth", self.depth),
+            ("features", self.features),
+            ("colour_width", self.colour_width),
+            ("psi_width", self.psi_width),
+            ("psi_depth", self.psi_depth),
+        ];
+        for (name, v) in sizes {
+            if v == 0 {
+                bail!("{name} must be at least 1, got 0");
+            }
+        }
+        for (name, v) in [("scale", self.scale), ("psi_scale", self.psi_scale)] {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("{name} must be finite and positive, got {v}");
+            }
+        }
+        if !self.centre.iter().all(|c| c.is_finite()) {
+            bail!("centre must be finite, got {:?}", self.centre);
+        }
+        Ok(())
+    }
+}
+
 /// The three gripper points of the model. The finger tips are the grasp's o_l, o_r; what differs
 /// is the centre point.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -314,18 +347,7 @@ pub struct Se3Eval {
 
 impl Model {
     pub fn new(cfg: ModelConfig, grasp: GraspBuffer, seed: u64) -> Result<Model> {
-        if cfg.levels > 12
-            || cfg.width == 0
-            || cfg.depth == 0
-            || cfg.psi_width == 0
-            || cfg.psi_depth == 0
-            || !(cfg.scale > 0.0)
-            || !(cfg.psi_scale > 0.0)
-        {
-            bail!(
-                "model config: widths and depths must be positive, levels ≤ 12, scale > 0: {cfg:?}"
-            );
-        }
+        cfg.validate().context("model config")?;
         // The paper's collinear set is allowed only by name (its stage warns); any other
         // collinear set is a mistake.
         if let (false, GripperPoints::PalmAndTips | GripperPoints::Scalene, Some(axis)) =

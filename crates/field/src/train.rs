@@ -168,6 +168,86 @@ impl Default for TrainConfig {
     }
 }
 
+impl TrainConfig {
+    /// Ranges serde cannot check: every field, the first one out of range named (`what`: where
+    /// the config sits, e.g. `train` or `distill: goal`).
+    pub fn validate(&self, what: &str) -> anyhow::Result<()> {
+        let check = |ok: bool, name: &str, rule: &str, v: &dyn std::fmt::Display| {
+            if ok {
+                Ok(())
+            } else {
+                Err(anyhow::anyhow!("{what}.{name} must be {rule}, got {v}"))
+            }
+        };
+        let counts = [
+            ("steps", self.steps),
+            ("rays", self.rays),
+            ("accum", self.accum),
+            ("samples", self.samples),
+            ("poses", self.poses),
+            ("log_every", self.log_every),
+            ("val_poses", self.val_poses),
+        ];
+        for (name, v) in counts {
+            check(v >= 1, name, "at least 1", &v)?;
+        }
+        let topk_rule = format!("in 1..=samples ({})", self.samples);
+        check(
+            (1..=self.samples).contains(&self.topk),
+            "topk",
+            &topk_rule,
+            &self.topk,
+        )?;
+        // Every k-th view held out: at 1 every view would be, and nothing trained on.
+        let h = self.holdout_every;
+        check(h >= 2, "holdout_every", "at least 2", &h)?;
+        let positive = [
+            ("lr", self.lr),
+            ("clip", self.clip),
+            ("lg_eps_pred", self.lg_eps_pred),
+            ("lg_eps_target", self.lg_eps_target),
+            ("s", self.s),
+            ("sample_pos_std", self.sample_pos_std),
+            ("local_pos_std", self.local_pos_std),
+            ("basin_std", self.basin_std),
+        ];
+        for (name, v) in positive {
+            check(v.is_finite() && v > 0.0, name, "finite and positive", &v)?;
+        }
+        let w = &self.weights;
+        let non_negative = [
+            ("weights.c", w.c),
+            ("weights.g", w.g),
+            ("weights.pot", w.pot),
+            ("weights.mag", w.mag),
+            ("weights.align", w.align),
+            ("weights.bowl", w.bowl),
+            ("weights.mv", w.mv),
+            ("weights.basin", w.basin),
+            ("weights.stat", w.stat),
+            ("beta_aniso", self.beta_aniso),
+            ("gamma_min", self.gamma_min),
+        ];
+        for (name, v) in non_negative {
+            check(
+                v.is_finite() && v >= 0.0,
+                name,
+                "finite and non-negative",
+                &v,
+            )?;
+        }
+        let pi = std::f32::consts::PI;
+        for (name, v) in [
+            ("sample_rot_radius", self.sample_rot_radius),
+            ("local_radius", self.local_radius),
+        ] {
+            check(v > 0.0 && v <= pi, name, "in (0, π]", &v)?;
+        }
+        let f = self.local_fraction;
+        check((0.0..=1.0).contains(&f), "local_fraction", "in [0, 1]", &f)
+    }
+}
+
 /// One posed view with its supervision.
 pub struct View {
     pub cam: Camera,
@@ -780,6 +860,50 @@ fn clip_per_network(names: &[String], grads: &mut [Mat], max: f32) {
     clip_global_norm(radiance, max);
 }
 
+/// One optimiser step's gradients, the mean over its `accum` mini-batches, and its loss;
+/// each term's value is added to `block` (the loss curves' running sums).
+fn step_gradients(
+    model: &Model,
+    data: &Dataset,
+    train_v: &[usize],
+    cfg: &TrainConfig,
+    step: usize,
+    block: &mut [f64; TERMS.len()],
+) -> Result<(Vec<Mat>, f32)> {
+    let mut acc = Accumulator::new(&model.ps.mats);
+    let mut step_total = 0f32;
+    for mb in 0..cfg.accum {
+        let mut rng = Rng::new(
+            cfg.seed
+                .wrapping_mul(0x9E37_79B9)
+                .wrapping_add((step * cfg.accum + mb) as u64),
+        );
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let (loss, values) = minibatch(model, &mut t, &vars, data, train_v, &mut rng, cfg)
+            .map_err(|e| anyhow::anyhow!("step {step}: {e:#}"))?;
+        let total = t.val(loss).d[0];
+        step_total += total / cfg.accum as f32;
+        let g = t.backward(loss);
+        let grads = g.of_leaves(&vars, &model.ps.mats);
+        if let Some((k, _)) = grads
+            .iter()
+            .enumerate()
+            .find(|(_, g)| g.d.iter().any(|x| !x.is_finite()))
+        {
+            bail!(
+                "step {step}: gradient of `{}` is not finite",
+                model.ps.names[k]
+            );
+        }
+        acc.add(&grads);
+        for i in 0..TERMS.len() {
+            block[i] += values[i] as f64 / cfg.accum as f64;
+        }
+    }
+    Ok((acc.mean(), step_total))
+}
+
 /// Trains in place. `progress(step, total, loss)` may stop the run by returning an error.
 pub fn train(
     model: &mut Model,
@@ -790,9 +914,7 @@ pub fn train(
     if data.views.is_empty() {
         bail!("train: no views");
     }
-    if cfg.rays == 0 || cfg.samples == 0 || cfg.accum == 0 || !(cfg.lr > 0.0) {
-        bail!("train: rays, samples, accum and lr must be positive");
-    }
+    cfg.validate("train")?;
     let (train_v, val_v) = split_views(data.views.len(), cfg.holdout_every);
     let mut opt = Adam::new(cfg.lr, &model.ps.mats);
     let mut report = TrainReport {
@@ -804,38 +926,7 @@ pub fn train(
     let mut block_total = 0f64;
     let mut block_n = 0usize;
     for step in 0..cfg.steps {
-        let mut acc = Accumulator::new(&model.ps.mats);
-        let mut step_total = 0f32;
-        for mb in 0..cfg.accum {
-            let mut rng = Rng::new(
-                cfg.seed
-                    .wrapping_mul(0x9E37_79B9)
-                    .wrapping_add((step * cfg.accum + mb) as u64),
-            );
-            let mut t = Tape::new();
-            let vars = model.ps.bind(&mut t);
-            let (loss, values) = minibatch(model, &mut t, &vars, data, &train_v, &mut rng, cfg)
-                .map_err(|e| anyhow::anyhow!("step {step}: {e:#}"))?;
-            let total = t.val(loss).d[0];
-            step_total += total / cfg.accum as f32;
-            let g = t.backward(loss);
-            let grads = g.of_leaves(&vars, &model.ps.mats);
-            if let Some((k, _)) = grads
-                .iter()
-                .enumerate()
-                .find(|(_, g)| g.d.iter().any(|x| !x.is_finite()))
-            {
-                bail!(
-                    "step {step}: gradient of `{}` is not finite",
-                    model.ps.names[k]
-                );
-            }
-            acc.add(&grads);
-            for i in 0..TERMS.len() {
-                block[i] += values[i] as f64 / cfg.accum as f64;
-            }
-        }
-        let mut grads = acc.mean();
+        let (mut grads, step_total) = step_gradients(model, data, &train_v, cfg, step, &mut block)?;
         clip_per_network(&model.ps.names, &mut grads, cfg.clip);
         opt.step(&mut model.ps.mats, &grads);
         block_total += step_total as f64;

@@ -639,3 +639,81 @@ fn the_wells_direction_is_the_descent_of_three_wells_and_only_a_scalene_set_is_l
     let bowl_at = |r: &Rotation3<f64>| phi_at_goal(&scalene, r, bowl);
     assert!((bowl_at(&half(Vector3::x())) - bowl_at(&id)).abs() < 1e-9);
 }
+
+#[test]
+fn a_train_or_model_config_out_of_range_is_refused_naming_the_field() {
+    use field::train::Weights;
+    assert!(TrainConfig::default().validate("train").is_ok());
+    assert!(ModelConfig::default().validate().is_ok());
+    let d = TrainConfig::default;
+    let cases: Vec<(&str, TrainConfig)> = vec![
+        (
+            "train.steps must be at least 1",
+            TrainConfig { steps: 0, ..d() },
+        ),
+        (
+            "train.topk must be in 1..=samples (32)",
+            TrainConfig { topk: 33, ..d() },
+        ),
+        (
+            "train.holdout_every must be at least 2",
+            TrainConfig {
+                holdout_every: 1,
+                ..d()
+            },
+        ),
+        (
+            "train.lr must be finite and positive",
+            TrainConfig {
+                lr: f32::NAN,
+                ..d()
+            },
+        ),
+        (
+            "train.weights.basin must be finite and non-negative",
+            TrainConfig {
+                weights: Weights {
+                    basin: -1.0,
+                    ..Weights::default()
+                },
+                ..d()
+            },
+        ),
+        (
+            "train.sample_rot_radius must be in (0, π]",
+            TrainConfig {
+                sample_rot_radius: 4.0,
+                ..d()
+            },
+        ),
+        (
+            "train.local_fraction must be in [0, 1]",
+            TrainConfig {
+                local_fraction: 1.5,
+                ..d()
+            },
+        ),
+    ];
+    for (message, cfg) in cases {
+        let e = cfg.validate("train").expect_err(message).to_string();
+        assert!(e.starts_with(message), "{e}");
+    }
+    let m = ModelConfig::default;
+    for (message, cfg) in [
+        ("width must be at least 1", ModelConfig { width: 0, ..m() }),
+        (
+            "levels must be at most 12",
+            ModelConfig { levels: 13, ..m() },
+        ),
+        (
+            "psi_scale must be finite and positive",
+            ModelConfig {
+                psi_scale: 0.0,
+                ..m()
+            },
+        ),
+    ] {
+        let e = cfg.validate().expect_err(message).to_string();
+        assert!(e.starts_with(message), "{e}");
+    }
+}

@@ -33,6 +33,16 @@ pub struct Common {
     pub json: bool,
 }
 
+impl Common {
+    /// The folder the pipeline file is in, where the paths it names are relative to.
+    pub fn pipeline_dir(&self) -> PathBuf {
+        self.pipeline
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default()
+    }
+}
+
 #[derive(Args, Debug, Clone)]
 pub struct StoreArg {
     /// The artifact store (default: artifacts/ beside the pipeline).
