@@ -120,34 +120,39 @@ fn tables(
             .filter(|(_, s)| s.as_str() == name)
             .map(|(step, _)| step)
             .collect();
-        let steps = &steps;
         // A parameter left out of the canonical params at its default (so that keys made
         // before it existed hold) is found in what a step sets, or else in the source alone.
         let mut seen = defaults.clone();
-        for step in steps {
-            let decl = spec.decl.steps.get(step).expect("a declared step");
-            let given = decl
+        let mut step_values = Vec::new();
+        for step in &steps {
+            let given = spec
+                .decl
+                .steps
+                .get(step)
+                .expect("a declared step")
                 .params
-                .clone()
-                .unwrap_or(Value::Object(Default::default()));
+                .clone();
+            let given = given.unwrap_or(Value::Object(Default::default()));
             let v = stage
                 .normalize_params(&given)
                 .with_context(|| format!("the params of step `{step}`"))?;
             merge_missing(&mut seen, &v);
+            step_values.extend(
+                leaves(&given, "")
+                    .into_iter()
+                    .map(|(path, v)| (*step, path, v)),
+            );
         }
         let mut rows = Vec::new();
         let root = find_struct(docs, &ty, &defaults);
         walk(docs, root, &seen, Some(&defaults), "", &mut rows);
         rows.sort_by(|a, b| a.path.cmp(&b.path));
-        for step in steps {
-            let decl = spec.decl.steps.get(step).expect("a declared step");
-            for (path, v) in leaves(decl.params.as_ref().unwrap_or(&Value::Null), "") {
-                if let Some(r) = rows.iter_mut().find(|r| r.path == path) {
-                    r.steps.push((step.to_string(), v));
-                }
+        for (step, path, v) in step_values {
+            if let Some(r) = rows.iter_mut().find(|r| r.path == path) {
+                r.steps.push((step.to_string(), v));
             }
         }
-        note_rows(spec, steps, &mut rows);
+        note_rows(spec, &steps, &mut rows);
         out.push(Table {
             stage: name.to_string(),
             params_type: ty,

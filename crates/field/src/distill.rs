@@ -984,7 +984,6 @@ mod tests {
         Model::new(cfg, grasp, 3).unwrap()
     }
 
-    /// φ at x*, turned from q* by `angle` about each of `axes`.
     /// 300 Adam steps on `loss` alone; its first and last values.
     fn fit(
         model: &mut Model,
@@ -1006,6 +1005,7 @@ mod tests {
         (first.expect("300 steps"), last)
     }
 
+    /// φ at x*, turned from q* by `angle` about each of `axes`.
     fn phi_turned(model: &Model, axes: &[nalgebra::Vector3<f64>], angle: f64) -> Vec<f32> {
         let qs = q_star(model);
         let rots: Vec<[[f32; 3]; 3]> = axes
@@ -1062,22 +1062,25 @@ mod tests {
             let axis = rng.unit_vector();
             (x, axis, 0.2 + rng.uniform())
         };
+        // The poses' positions and rotations, each turned `extra` rad further about its axis.
+        let placed = |poses: &[([f32; 3], nalgebra::Vector3<f64>, f64)], extra: f64| {
+            let xs: Vec<[f32; 3]> = poses.iter().map(|p| p.0).collect();
+            let rots: Vec<[[f32; 3]; 3]> = poses
+                .iter()
+                .map(|(_, a, angle)| {
+                    let q =
+                        UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), angle + extra);
+                    rot_f32(&(q * qs))
+                })
+                .collect();
+            (xs, rots)
+        };
         let held_out: Vec<_> = (0..32).map(|_| pose(&mut rng)).collect();
         // Judged on φ's values, not on the gradient the term uses: 0.1 rad further from q*
         // about the same axis, at the same position, must cost more.
         let rising = |m: &Model| {
             let turned = |extra: f64| -> Vec<f32> {
-                let xs: Vec<[f32; 3]> = held_out.iter().map(|p| p.0).collect();
-                let rots: Vec<[[f32; 3]; 3]> = held_out
-                    .iter()
-                    .map(|(_, a, angle)| {
-                        let q = UnitQuaternion::from_axis_angle(
-                            &Unit::new_normalize(*a),
-                            angle + extra,
-                        );
-                        rot_f32(&(q * qs))
-                    })
-                    .collect();
+                let (xs, rots) = placed(&held_out, extra);
                 let mut t = Tape::new();
                 let vars = m.ps.bind(&mut t);
                 let ev = m.se3(&mut t, &vars, &xs, &rots);
@@ -1089,15 +1092,7 @@ mod tests {
         let before = rising(&model);
         let (first, last) = fit(&mut model, |m, t, vars| {
             let batch: Vec<_> = (0..64).map(|_| pose(&mut rng)).collect();
-            let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
-            let rots: Vec<[[f32; 3]; 3]> = batch
-                .iter()
-                .map(|(_, a, angle)| {
-                    rot_f32(
-                        &(UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), *angle) * qs),
-                    )
-                })
-                .collect();
+            let (xs, rots) = placed(&batch, 0.0);
             let ev = m.se3(t, vars, &xs, &rots);
             turn_term(t, ev.gr, &rots, &m.grasp.rot)
         });

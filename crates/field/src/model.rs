@@ -266,42 +266,51 @@ impl GraspBuffer {
         let places = self
             .offsets()
             .map(|o| std::array::from_fn(|j| self.x[j] + rot_apply(&self.rot, &o)[j]));
-        let w = (0..3)
-            .map(|j| (self.o_l[j] - self.o_r[j]).powi(2))
-            .sum::<f32>()
-            .sqrt();
-        (places, WELL_WIDTH * w)
+        (places, WELL_WIDTH * width(self.o_l, self.o_r))
     }
 
-    /// The direction −∇ψ should take at `p` under `shape` (unit length; zero where undefined).
-    pub fn basin_direction(&self, shape: BasinShape, p: [f32; 3]) -> [f32; 3] {
-        let v: [f32; 3] = match shape {
+    /// The directions −∇ψ should take at the points `ps` under `shape` (unit length; zero
+    /// where undefined). The bowl's stiffness and the wells' places are worked out once.
+    pub fn basin_directions(&self, shape: BasinShape, ps: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        let unit = |v: [f32; 3]| {
+            let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
+            if n > 1e-12 {
+                v.map(|x| x / n)
+            } else {
+                [0.0; 3]
+            }
+        };
+        match shape {
             BasinShape::Bowl => {
                 let a = self.basin_stiffness();
-                let d: [f32; 3] = std::array::from_fn(|j| p[j] - self.x[j]);
-                std::array::from_fn(|i| (0..3).map(|j| a[i][j] * d[j]).sum())
+                ps.iter()
+                    .map(|p| {
+                        let d: [f32; 3] = std::array::from_fn(|j| p[j] - self.x[j]);
+                        unit(std::array::from_fn(|i| {
+                            (0..3).map(|j| a[i][j] * d[j]).sum()
+                        }))
+                    })
+                    .collect()
             }
             BasinShape::Wells => {
                 // ∇ of −Σ_k exp(−|p − t_k|² / 2σ²), the weights taken relative to the nearest
                 // well's so that far from every well the direction is still the nearest's.
                 let (places, sigma) = self.wells();
-                let d2 = places.map(|t| (0..3).map(|j| (p[j] - t[j]).powi(2)).sum::<f32>());
-                let nearest = d2.iter().copied().fold(f32::INFINITY, f32::min);
-                let mut v = [0.0f32; 3];
-                for (t, d2) in places.iter().zip(d2) {
-                    let wk = (-(d2 - nearest) / (2.0 * sigma * sigma)).exp();
-                    for j in 0..3 {
-                        v[j] += wk * (p[j] - t[j]);
-                    }
-                }
-                v
+                ps.iter()
+                    .map(|p| {
+                        let d2 = places.map(|t| (0..3).map(|j| (p[j] - t[j]).powi(2)).sum::<f32>());
+                        let nearest = d2.iter().copied().fold(f32::INFINITY, f32::min);
+                        let mut v = [0.0f32; 3];
+                        for (t, d2) in places.iter().zip(d2) {
+                            let wk = (-(d2 - nearest) / (2.0 * sigma * sigma)).exp();
+                            for j in 0..3 {
+                                v[j] += wk * (p[j] - t[j]);
+                            }
+                        }
+                        unit(v)
+                    })
+                    .collect()
             }
-        };
-        let n = (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt();
-        if n > 1e-12 {
-            v.map(|x| x / n)
-        } else {
-            [0.0; 3]
         }
     }
 

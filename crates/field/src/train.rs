@@ -535,8 +535,8 @@ pub fn stationarity(model: &Model, t: &mut Tape, vars: &[Var], cfg: &TrainConfig
     total.map(|v| t.sum(v))
 }
 
-/// The goal basin term: mean 1 − cos(∇ψ(p), the basin's direction at p) at points around x* (None at weight 0
-/// or in position-only mode, where there is no orientation to fix).
+/// The goal basin term: mean 1 − cos(∇ψ(p), the basin's direction at p) at points around x*
+/// (None at weight 0 or in position-only mode, where there is no orientation to fix).
 pub fn basin_loss(
     model: &Model,
     t: &mut Tape,
@@ -551,10 +551,7 @@ pub fn basin_loss(
     let pts: Vec<[f32; 3]> = (0..cfg.poses)
         .map(|_| std::array::from_fn(|j| x_star[j] + cfg.basin_std * rng.normal() as f32))
         .collect();
-    let dirs: Vec<[f32; 3]> = pts
-        .iter()
-        .map(|&p| model.grasp.basin_direction(model.cfg.basin, p))
-        .collect();
+    let dirs = model.grasp.basin_directions(model.cfg.basin, &pts);
     let m = Mat::from_vec(pts.len(), 3, pts.into_iter().flatten().collect());
     let (_, g) = model.psi_grad(t, vars, &m);
     let (dot, norm) = dot_and_norm(t, g, &dirs);

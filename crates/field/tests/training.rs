@@ -594,7 +594,7 @@ fn the_wells_direction_is_the_descent_of_three_wells_and_only_a_scalene_set_is_l
     let mut rng = geom::rng::Rng::new(3);
     for _ in 0..200 {
         let p: [f32; 3] = std::array::from_fn(|j| scalene.x[j] + 0.05 * rng.normal() as f32);
-        let dir = scalene.basin_direction(BasinShape::Wells, p);
+        let dir = scalene.basin_directions(BasinShape::Wells, &[p])[0];
         let h = 1e-5;
         let grad: [f64; 3] = std::array::from_fn(|j| {
             let mut a = p.map(f64::from);
