@@ -132,7 +132,7 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 let eval = PsiEval::new(&model);
                 let goal = (grasp.position, grasp.quat_wxyz);
                 let r = stages::planning::plan_one(&eval, head.as_ref(), &p, &start, &goal);
-                Ok((p.method, r, None))
+                Ok((p.method.to_string(), r, None))
             }
             "plan_arm" => {
                 let p: stages::plan_arm::PlanArmParams = serde_json::from_value(params.clone())?;
@@ -154,7 +154,7 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                     &start,
                     &goal,
                 );
-                Ok((p.field.method, r.plan, r.arm))
+                Ok((p.field.method.to_string(), r.plan, r.arm))
             }
             "train" | "distill" => {
                 let this = q.this()?;
@@ -172,7 +172,7 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 let grasp = stages::artifacts::read_grasp(&q.input("grasp")?.files)?;
                 let checker = geom::rrt::Checker::new(&pts, p.rrt.margin, p.rrt.floor);
                 let r = stages::rrt::plan_one(&checker, &start, &grasp, &p.rrt, p.seed);
-                Ok((p.method, r, None))
+                Ok((p.method.to_string(), r, None))
             }
             other => bail!(
                 "`{}` is a `{other}` node: `npf plan` takes plan_npf, plan_arm, plan_rrt, train or distill nodes",

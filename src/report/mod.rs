@@ -25,6 +25,7 @@ use petgraph::graph::NodeIndex;
 use serde::Serialize;
 use stages::artifacts::audit::{aggregate, AuditJson, MeanStd, Protocol};
 use stages::artifacts::fidelity::TrialFidelity;
+use stages::artifacts::Method;
 
 #[derive(Args, Debug, Clone)]
 pub struct ReportArgs {
@@ -72,7 +73,7 @@ impl flow::cli::Hooks for ReportHook {
                 }
             );
         }
-        for r in c.rows.iter().filter(|r| r.method.starts_with("npf")) {
+        for r in c.rows.iter().filter(|r| r.method.is_field()) {
             eprintln!("{}", row_line(r));
         }
         warn_missing(study, &c);
@@ -141,7 +142,7 @@ pub fn run(a: ReportArgs, registry: &flow::Registry) -> Result<i32> {
 pub struct Row {
     pub study: String,
     pub scene: String,
-    pub method: String,
+    pub method: Method,
     pub protocol: Protocol,
     pub variant: String,
     pub n: usize,
@@ -209,7 +210,7 @@ pub struct OnD {
 }
 
 /// A table row's identity: (scene, method, protocol, variant row).
-pub type Key = (String, String, Protocol, String);
+pub type Key = (String, Method, Protocol, String);
 
 /// What the figures need besides the rows.
 pub struct Collected {
@@ -256,7 +257,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         let audit: AuditJson = stages::artifacts::read_audit(&f.files)?;
         let key = (
             t.scene.clone().unwrap_or_default(),
-            audit.method.clone(),
+            audit.method,
             audit.protocol,
             t.row.clone().unwrap_or_default(),
         );
@@ -336,7 +337,7 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         rows.push(Row {
             study: study.to_string(),
             scene: key.0.clone(),
-            method: key.1.clone(),
+            method: key.1,
             protocol: key.2,
             variant: key.3.clone(),
             n: a.n,
@@ -435,7 +436,7 @@ fn on_d_table(rows: &[&Row]) -> String {
             s,
             "| {} | {} | {} | {} | {} | {:.1} | {} | {:.1} | {} |",
             r.scene,
-            method_name(&r.method),
+            r.method.title(),
             r.variant,
             a.n,
             pct(a.entered),
@@ -492,40 +493,10 @@ pub(crate) fn cell(ours: String, paper: Option<String>) -> String {
     }
 }
 
-/// Every method's name in the tables, in the paper's order (its four, then ours beyond it).
-pub(crate) const METHOD_NAMES: [(&str, &str); 7] = [
-    ("rrt_recon", "Recon. + RRT*"),
-    ("rrt_gt", "GT geometry + RRT*"),
-    ("npf_img", "NPF SE(3), image only"),
-    ("npf_nav", "NPF SE(3) + nav. function"),
-    (
-        "npf_arm",
-        "NPF + nav. function, whole arm (beyond the paper)",
-    ),
-    (
-        "rrt_arm_recon",
-        "Recon. + joint RRT-Connect, whole arm (beyond)",
-    ),
-    (
-        "rrt_arm_gt",
-        "GT geometry + joint RRT-Connect, whole arm (beyond)",
-    ),
-];
-fn method_name(m: &str) -> &str {
-    METHOD_NAMES
-        .iter()
-        .find(|(k, _)| *k == m)
-        .map(|(_, v)| *v)
-        .unwrap_or(m)
-}
-fn method_rank(m: &str) -> usize {
-    METHOD_NAMES.iter().position(|(k, _)| *k == m).unwrap_or(99)
-}
-
 fn executed_table(rows: &[&Row]) -> String {
     let mut s = String::from("| Scene | Method | Variant | **SR_CF (%)** | SR alone (%) | SR (%) | N_exec | CF_GT (%) | Plan. T. (s) | Exec. T. (s) | Traj. (m) | Link coll. (%) | Gripper coll. (%) | OE (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
-        let p = |m: &str| paper::executed(&r.scene, &r.method, m);
+        let p = |m: &str| paper::executed(&r.scene, r.method, m);
         let link = pm(
             r.link_coll.map(|x| x * 100.0),
             r.link_coll_std.map(|x| x * 100.0),
@@ -535,7 +506,7 @@ fn executed_table(rows: &[&Row]) -> String {
             s,
             "| {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
             r.scene,
-            method_name(&r.method),
+            r.method.title(),
             r.variant,
             pct(r.sr_cf),
             pct(r.sr_alone),
@@ -559,12 +530,12 @@ fn executed_table(rows: &[&Row]) -> String {
 fn planning_table(rows: &[&Row]) -> String {
     let mut s = String::from("| Scene | Method | Variant | N | **SR_CF (%)** | SR alone (%) | SR (%) | CF_GT (%) | Gripper coll. (%) | Stall (%) | Stall before escapes (%) | Rescued (%) | Traj. (m) | Clear._GT (m) | Plan. T. (ms) | Collide / graze / clear | OE x / y / z (°) |\n|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in rows {
-        let p = |m: &str| paper::planning(&r.scene, &r.method, m);
+        let p = |m: &str| paper::planning(&r.scene, r.method, m);
         let _ = writeln!(
             s,
             "| {} | {} | {} | {} | **{}** | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} / {} / {} | {} |",
             r.scene,
-            method_name(&r.method),
+            r.method.title(),
             r.variant,
             cell(r.n.to_string(), p("N")),
             pct(r.sr_cf),
@@ -700,7 +671,7 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
     let c = collect(ctx, &res, study)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut rows: Vec<&Row> = c.rows.iter().collect();
-    rows.sort_by_key(|r| (r.scene.clone(), method_rank(&r.method)));
+    rows.sort_by_key(|r| (r.scene.clone(), r.method));
     let desc = ctx
         .spec
         .decl
@@ -719,7 +690,7 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
                 format!(
                     "- {} · {} · {} {}: {why}",
                     r.scene,
-                    method_name(&r.method),
+                    r.method.title(),
                     r.protocol,
                     r.variant
                 )

@@ -5,6 +5,8 @@
 use std::collections::HashMap;
 use std::sync::OnceLock;
 
+use stages::artifacts::Method;
+
 fn macros() -> &'static HashMap<String, String> {
     static M: OnceLock<HashMap<String, String>> = OnceLock::new();
     M.get_or_init(|| {
@@ -32,31 +34,31 @@ fn scene_prefix(scene: &str) -> Option<&'static str> {
 }
 
 /// Executed table: `metric` in SR, N, ExecN, CFGT, Plan, Exec, Traj, Link, OE.
-pub fn executed(scene: &str, method: &str, metric: &str) -> Option<String> {
+pub fn executed(scene: &str, method: Method, metric: &str) -> Option<String> {
     let s = scene_prefix(scene)?;
     if metric == "N" {
         return get(&format!("{s}NpfN"));
     }
     let m = match method {
-        "npf_nav" => "Npf",
-        "npf_img" => "NpfImg",
-        "rrt_recon" => "Rrt",
-        "rrt_gt" => "Gt",
+        Method::NpfNav => "Npf",
+        Method::NpfImg => "NpfImg",
+        Method::RrtRecon => "Rrt",
+        Method::RrtGt => "Gt",
         _ => return None,
     };
-    if metric == "OE" && method.starts_with("rrt") {
+    if metric == "OE" && !method.is_field() {
         return Some("0.0‡".into());
     }
     get(&format!("{s}{m}{metric}"))
 }
 
 /// Planning-only table: `metric` in N, SR, CFmesh, CFGT, Stall, Traj, ClearGT, PlanMs.
-pub fn planning(scene: &str, method: &str, metric: &str) -> Option<String> {
+pub fn planning(scene: &str, method: Method, metric: &str) -> Option<String> {
     let s = scene_prefix(scene)?;
     let m = match method {
-        "npf_nav" => "NpfOff",
-        "npf_img" => "NpfImgOff",
-        "rrt_recon" => "RrtSw",
+        Method::NpfNav => "NpfOff",
+        Method::NpfImg => "NpfImgOff",
+        Method::RrtRecon => "RrtSw",
         _ => return None,
     };
     get(&format!("{s}{m}{metric}"))

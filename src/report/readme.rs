@@ -13,7 +13,9 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use serde_json::Value;
 
-use super::{cell, paper, METHOD_NAMES};
+use stages::artifacts::{Method, Planner, Protocol};
+
+use super::{cell, paper};
 
 #[derive(Args)]
 pub struct ReadmeArgs {
@@ -175,11 +177,17 @@ impl Rows {
     }
 
     /// The row of (scene, method, protocol, variant), if the reports have it.
-    fn get(&self, scene: &str, method: &str, protocol: &str, variant: &str) -> Option<&Value> {
+    fn get(
+        &self,
+        scene: &str,
+        method: Method,
+        protocol: Protocol,
+        variant: &str,
+    ) -> Option<&Value> {
         self.0.iter().find(|r| {
             r["scene"] == scene
-                && r["method"] == method
-                && r["protocol"] == protocol
+                && r["method"] == method.as_str()
+                && r["protocol"] == protocol.to_string().as_str()
                 && r["variant"] == variant
         })
     }
@@ -216,19 +224,21 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
         Table::PaperScenes => {
             s.push_str("| scene | method | protocol | **SR_CF** | SR alone | SR | CF_GT | clearance (cm) | OE (°) |\n|---|---|---|---|---|---|---|---|---|\n");
             for scene in ["book", "orange8"] {
-                for protocol in ["executed", "planning"] {
+                for protocol in [Protocol::Executed, Protocol::Planning] {
                     // The paper's four methods and the whole arm; the joint-space baselines
                     // are in the executed table.
-                    let methods = METHOD_NAMES.iter().filter(|m| !m.0.starts_with("rrt_arm"));
-                    for (method, name) in methods {
+                    let methods = Method::ALL
+                        .into_iter()
+                        .filter(|m| m.planner() != Planner::RrtArm);
+                    for method in methods {
                         let Some(r) = rows.get(scene, method, protocol, "main") else {
                             continue;
                         };
                         let p = |m: &str| match protocol {
-                            "executed" => paper::executed(scene, method, m),
-                            _ => paper::planning(scene, method, m),
+                            Protocol::Executed => paper::executed(scene, method, m),
+                            Protocol::Planning => paper::planning(scene, method, m),
                         };
-                        let name = *name;
+                        let name = method.title();
                         let _ = writeln!(
                             s,
                             "| {scene} | {name} | {protocol} | **{}** | {} | {} | {} | {} | {} |",
@@ -245,18 +255,18 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
         }
         Table::Executed => {
             s.push_str("| scene (study) |");
-            for (_, name) in METHOD_NAMES {
-                let _ = write!(s, " {name} |");
+            for method in Method::ALL {
+                let _ = write!(s, " {} |", method.title());
             }
             s.push_str("\n|---|");
-            s.push_str(&"---|".repeat(METHOD_NAMES.len()));
+            s.push_str(&"---|".repeat(Method::ALL.len()));
             s.push('\n');
             for study in STUDIES {
                 for scene in rows.scenes(study) {
                     let _ = write!(s, "| {scene} ({study}) |");
-                    for (method, _) in METHOD_NAMES {
+                    for method in Method::ALL {
                         let cell = rows
-                            .get(&scene, method, "executed", "main")
+                            .get(&scene, method, Protocol::Executed, "main")
                             .map_or("–".into(), |r| {
                                 format!("**{}** / {}", pct(r, "sr_cf"), pct(r, "sr"))
                             });
@@ -270,10 +280,10 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
             s.push_str("| scene (study) | method | default: **SR_CF** / SR alone / stall / stall before escapes | `field_alone`: **SR_CF** / stall |\n|---|---|---|---|\n");
             for study in STUDIES {
                 for scene in rows.scenes(study) {
-                    for method in ["npf_nav", "npf_arm"] {
+                    for method in [Method::NpfNav, Method::NpfArm] {
                         let (Some(d), Some(a)) = (
-                            rows.get(&scene, method, "planning", "main"),
-                            rows.get(&scene, method, "planning", "field_alone"),
+                            rows.get(&scene, method, Protocol::Planning, "main"),
+                            rows.get(&scene, method, Protocol::Planning, "field_alone"),
                         ) else {
                             continue;
                         };

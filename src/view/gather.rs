@@ -16,6 +16,7 @@ use stages::common::Views;
 
 use super::{Entity, Instant, Item, Recording, Rgba};
 use crate::report::figures::plot::{self, method_rgb, percentile_span};
+use stages::artifacts::Method;
 
 /// The voxel slices' spacing (m) for φ and ρ̂ (D's slice is on navfn's own grid).
 const SLICE_STEP: f64 = 0.02;
@@ -105,7 +106,7 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
                     .iter()
                     .map(|s| s.plan.path.iter().map(|q| q.0).collect());
                 let labels = p.plans.iter().map(|s| start_label(s.start_id, s.blocked));
-                out.push(&["paths"], lines(strips, labels, &p.method, 0.004));
+                out.push(&["paths"], lines(strips, labels, p.method, 0.004));
                 // A whole-arm plan's arm, state by state (the timeline `step`).
                 for s in &p.plans {
                     if let Some(arm) = s.arm.as_ref().filter(|a| !a.joints.is_empty()) {
@@ -154,7 +155,7 @@ fn points(p: Vec<[f64; 3]>, colour: Rgba, radius: f32) -> Item {
 fn lines(
     strips: impl Iterator<Item = Vec<[f64; 3]>>,
     labels: impl Iterator<Item = String>,
-    method: &str,
+    method: Method,
     radius: f32,
 ) -> Item {
     let [r, g, b] = method_rgb(method);
@@ -392,7 +393,7 @@ fn executed(out: &mut Out, scene: &Scene, files: &flow::InputFiles) -> Result<()
         .iter()
         .map(|t| t.executed.tcp.iter().map(|p| p.0).collect());
     let labels = run.iter().map(|t| start_label(t.start_id, t.blocked));
-    out.push(&["tcp"], lines(strips, labels, &ex.method, 0.004));
+    out.push(&["tcp"], lines(strips, labels, ex.method, 0.004));
     for t in run {
         let name = format!("start_{}", t.start_id);
         arm_states(

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 use anyhow::{bail, Context, Result};
 use flow::{InputFiles, StageCtx};
 use geom::camera::{parse_transforms, Transforms};
-use geom::scene::{Body, Scene};
+use geom::scene::{Body, Role, Scene};
 use serde::{Deserialize, Serialize};
 
 /// The scene and its bodies from the `scene` input (a `scene` node: the file and its meshes).
@@ -16,8 +16,9 @@ pub fn load_scene(ctx: &StageCtx) -> Result<(Scene, Vec<Body>)> {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct ObjectInfo {
     pub name: String,
-    /// "goal" or "obstacle".
-    pub role: String,
+    /// The object's role, written in lower case (`"goal"`, `"obstacle"`).
+    #[serde(with = "lowercase_role")]
+    pub role: Role,
     /// Value in the instance images.
     pub id: u8,
 }
@@ -27,6 +28,29 @@ pub struct ObjectInfo {
 pub struct ObjectsJson {
     pub goal: String,
     pub objects: Vec<ObjectInfo>,
+}
+
+/// `objects.json` writes a [`Role`] in lower case; the scene files spell it as the enum does.
+mod lowercase_role {
+    use geom::scene::Role;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(role: &Role, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(match role {
+            Role::Goal => "goal",
+            Role::Obstacle => "obstacle",
+        })
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Role, D::Error> {
+        match String::deserialize(d)?.as_str() {
+            "goal" => Ok(Role::Goal),
+            "obstacle" => Ok(Role::Obstacle),
+            other => Err(serde::de::Error::custom(format!(
+                "unknown role `{other}` (valid: goal, obstacle)"
+            ))),
+        }
+    }
 }
 
 impl ObjectsJson {

@@ -10,6 +10,7 @@ use std::path::Path;
 use anyhow::{bail, Result};
 use flow::{file, files, InputFiles, Output, StageCtx, TypedStage};
 use geom::capture::{Capture, Folder};
+use geom::scene::Role;
 use serde::{Deserialize, Serialize};
 
 use crate::common::{ObjectInfo, ObjectsJson, Views};
@@ -47,7 +48,11 @@ pub fn objects_json(c: &Capture) -> ObjectsJson {
             .iter()
             .map(|(name, id)| ObjectInfo {
                 name: name.clone(),
-                role: if *name == o.goal { "goal" } else { "obstacle" }.into(),
+                role: if *name == o.goal {
+                    Role::Goal
+                } else {
+                    Role::Obstacle
+                },
                 id: *id,
             })
             .collect(),

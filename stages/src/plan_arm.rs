@@ -14,7 +14,7 @@ use geom::voxel::DistanceField;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{load_model, ArmTrace, PlansJson, StartPlan};
+use crate::artifacts::{load_model, ArmTrace, Method, Planner, PlansJson, StartPlan};
 use crate::common::load_scene;
 use crate::planning::{
     planner_config, planner_gradient, planner_head, pose_seed, reach_of, record_plan_times,
@@ -34,7 +34,7 @@ impl Default for PlanArmParams {
     fn default() -> Self {
         PlanArmParams {
             field: PlanNpfParams {
-                method: "npf_arm".into(),
+                method: Method::NpfArm,
                 ..PlanNpfParams::default()
             },
             arm: ArmConfig::default(),
@@ -161,6 +161,9 @@ impl TypedStage for PlanArm {
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn validate(&self, p: &PlanArmParams) -> Result<()> {
+        p.field
+            .method
+            .check_planner(Planner::FieldArm, Self::NAME)?;
         p.field.planner.validate()?;
         if let Some(g) = &p.field.guard {
             g.validate()?;
@@ -215,7 +218,7 @@ impl TypedStage for PlanArm {
         crate::artifacts::write_plans(
             ctx,
             &PlansJson {
-                method: p.field.method.clone(),
+                method: p.field.method,
                 reach: reach_of(&eval),
                 plans: results.into_iter().map(|r| r.0).collect(),
             },

@@ -10,7 +10,7 @@ use flow::{file, Output, StageCtx, TypedStage};
 use rayon::prelude::*;
 
 use crate::artifacts::load_model;
-use crate::artifacts::{PlansJson, StartPlan};
+use crate::artifacts::{Planner, PlansJson, StartPlan};
 use crate::planning::{plan_one, planner_head, reach_of, record_plan_times, PlanNpfParams};
 
 pub struct PlanNpf;
@@ -27,6 +27,7 @@ impl TypedStage for PlanNpf {
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn validate(&self, p: &PlanNpfParams) -> Result<()> {
+        p.method.check_planner(Planner::Field, Self::NAME)?;
         p.planner.validate()?;
         if let Some(g) = &p.guard {
             g.validate()?;
@@ -72,7 +73,7 @@ impl TypedStage for PlanNpf {
         crate::artifacts::write_plans(
             ctx,
             &PlansJson {
-                method: p.method.clone(),
+                method: p.method,
                 reach: reach_of(&eval),
                 plans: results.into_iter().map(|r| r.0).collect(),
             },

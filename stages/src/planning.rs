@@ -12,7 +12,7 @@ use geom::audit::Reach;
 use nalgebra::UnitQuaternion;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::load_clearance;
+use crate::artifacts::{load_clearance, Method};
 
 /// The clearance head the planner steers with when `repulsive` ≠ 0 or guards with when
 /// `guard` is set (None otherwise).
@@ -43,8 +43,8 @@ pub struct PlanNpfParams {
     /// it still hold.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub guard: Option<GuardConfig>,
-    /// The method's name in plans and audits (`npf_nav`, `npf_img`).
-    pub method: String,
+    /// The method in plans and audits: `npf_nav` or `npf_img` (`npf_arm` in plan_arm).
+    pub method: Method,
 }
 
 impl Default for PlanNpfParams {
@@ -54,7 +54,7 @@ impl Default for PlanNpfParams {
             escape: EscapeConfig::default(),
             repulsive: 0.0,
             guard: None,
-            method: "npf".into(),
+            method: Method::NpfNav,
         }
     }
 }

@@ -120,11 +120,7 @@ impl TypedStage for Render {
                 .enumerate()
                 .map(|(i, o)| ObjectInfo {
                     name: o.name.clone(),
-                    role: if o.role == Role::Goal {
-                        "goal".into()
-                    } else {
-                        "obstacle".into()
-                    },
+                    role: o.role,
                     id: i as u8 + 1,
                 })
                 .collect(),

@@ -12,7 +12,7 @@ use geom::rrt::{rrt_star, sample_surfaces, Checker, RrtConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::read_surface_points;
-use crate::artifacts::{PlansJson, StartPlan};
+use crate::artifacts::{Method, Planner, PlansJson, StartPlan};
 use crate::common::{load_scene, write_npy_f32};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -60,15 +60,15 @@ pub struct PlanRrtParams {
     pub rrt: RrtConfig,
     /// Seed of the search's samples.
     pub seed: u64,
-    /// The method's name in plans.json and the reports (`rrt_gt`, `rrt_recon`).
-    pub method: String,
+    /// The method in plans.json and the reports: `rrt_gt` or `rrt_recon`.
+    pub method: Method,
 }
 impl Default for PlanRrtParams {
     fn default() -> Self {
         PlanRrtParams {
             rrt: RrtConfig::default(),
             seed: 0,
-            method: "rrt".into(),
+            method: Method::RrtGt,
         }
     }
 }
@@ -81,6 +81,10 @@ impl TypedStage for PlanRrt {
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
+
+    fn validate(&self, p: &PlanRrtParams) -> Result<()> {
+        p.method.check_planner(Planner::Rrt, Self::NAME)
+    }
 
     fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {
         let pts = read_surface_points(ctx.input("geometry")?)?;
@@ -115,7 +119,7 @@ impl TypedStage for PlanRrt {
         crate::artifacts::write_plans(
             ctx,
             &PlansJson {
-                method: p.method.clone(),
+                method: p.method,
                 reach: geom::audit::Reach::Pose,
                 plans,
             },

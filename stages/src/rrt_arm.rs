@@ -16,7 +16,7 @@ use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{read_surface_points, ArmTrace, PlansJson, StartPlan};
+use crate::artifacts::{read_surface_points, ArmTrace, Method, Planner, PlansJson, StartPlan};
 use crate::common::load_scene;
 use crate::planning::{pose_seed, record_plan_times};
 
@@ -29,8 +29,8 @@ pub struct PlanRrtArmParams {
     pub arm: ArmConfig,
     /// Seed of the search's samples.
     pub seed: u64,
-    /// The method's name in plans.json and the reports (`rrt_arm_gt`, `rrt_arm_recon`).
-    pub method: String,
+    /// The method in plans.json and the reports: `rrt_arm_gt` or `rrt_arm_recon`.
+    pub method: Method,
 }
 
 impl Default for PlanRrtArmParams {
@@ -43,7 +43,7 @@ impl Default for PlanRrtArmParams {
                 ..ArmConfig::default()
             },
             seed: 0,
-            method: "rrt_arm".into(),
+            method: Method::RrtArmGt,
         }
     }
 }
@@ -116,6 +116,7 @@ impl TypedStage for PlanRrtArm {
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn validate(&self, p: &PlanRrtArmParams) -> Result<()> {
+        p.method.check_planner(Planner::RrtArm, Self::NAME)?;
         p.rrt.validate()?;
         p.arm.validate()
     }
@@ -153,7 +154,7 @@ impl TypedStage for PlanRrtArm {
         crate::artifacts::write_plans(
             ctx,
             &PlansJson {
-                method: p.method.clone(),
+                method: p.method,
                 reach: geom::audit::Reach::Pose,
                 plans: results.into_iter().map(|r| r.0).collect(),
             },

@@ -11,7 +11,7 @@ use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 use super::plot::{self, rgb, Draw, Glyph, FONT, PALETTE};
 use super::Fig;
-use crate::report::{method_name, Collected, Row};
+use crate::report::{Collected, Row};
 
 type Metric = fn(&Row) -> f64;
 
@@ -124,7 +124,7 @@ pub fn figure(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> {
             let label = if one_method {
                 r.variant.clone()
             } else {
-                format!("{} · {}", r.variant, method_name(&r.method))
+                format!("{} · {}", r.variant, r.method.title())
             };
             (
                 label,
@@ -143,7 +143,7 @@ pub fn figure(c: &Collected, study: &str, out: &Path) -> Result<Option<Fig>> {
         file,
         caption: format!(
             "Planning-only rows of the study, one group per variant{} (labels under the axis), in %: SR_CF (reached and collision-free: the headline), SR{}, CF_GT and stall.",
-            if one_method { format!(", all of method {}", method_name(&rows[0].method)) } else { " and method".to_string() },
+            if one_method { format!(", all of method {}", rows[0].method.title()) } else { " and method".to_string() },
             if by_position { " (by position)" } else { "" }
         ),
     }))

@@ -90,15 +90,10 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<V
     // In the rows' order (the study's variants'), so that a training shared by several rows
     // is named after the first.
     for r in &c.rows {
-        if r.scene != scene || !r.method.starts_with("npf") {
+        if r.scene != scene || !r.method.is_field() {
             continue;
         }
-        let key = (
-            r.scene.clone(),
-            r.method.clone(),
-            r.protocol,
-            r.variant.clone(),
-        );
+        let key = (r.scene.clone(), r.method, r.protocol, r.variant.clone());
         let Some(nodes) = c.nodes.get(&key) else {
             continue;
         };

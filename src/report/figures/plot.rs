@@ -8,6 +8,7 @@ use std::sync::OnceLock;
 use anyhow::{anyhow, Context, Result};
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use stages::artifacts::Method;
 
 pub const FONT: &str = "sans-serif";
 
@@ -78,7 +79,7 @@ pub fn rgb(c: [u8; 3]) -> RGBColor {
 }
 
 /// The method colours of the paper's figures: ours green, image-only orange, RRT* blue/purple.
-pub fn method_colour(m: &str) -> RGBColor {
+pub fn method_colour(m: Method) -> RGBColor {
     rgb(method_rgb(m))
 }
 
@@ -92,16 +93,15 @@ pub fn percentile_span(values: impl Iterator<Item = f64>) -> Option<(f64, f64)> 
 }
 
 /// The method's colour as bytes (also the 3D recordings' colour of its paths).
-pub fn method_rgb(m: &str) -> [u8; 3] {
+pub fn method_rgb(m: Method) -> [u8; 3] {
     match m {
-        "npf_nav" => [30, 150, 60],
-        "npf_arm" => [0, 150, 160],
-        "rrt_arm_recon" => [100, 140, 240],
-        "rrt_arm_gt" => [200, 110, 220],
-        "npf_img" => [240, 140, 20],
-        "rrt_recon" => [40, 90, 220],
-        "rrt_gt" => [150, 60, 180],
-        _ => [0, 0, 0],
+        Method::NpfNav => [30, 150, 60],
+        Method::NpfArm => [0, 150, 160],
+        Method::RrtArmRecon => [100, 140, 240],
+        Method::RrtArmGt => [200, 110, 220],
+        Method::NpfImg => [240, 140, 20],
+        Method::RrtRecon => [40, 90, 220],
+        Method::RrtGt => [150, 60, 180],
     }
 }
 

@@ -7,6 +7,7 @@ use anyhow::Result;
 use flow::results::Results;
 use plotters::coord::Shift;
 use plotters::prelude::*;
+use stages::artifacts::Method;
 
 use super::plot::{self, colour_bar, ramp, Draw, FONT};
 use super::Fig;
@@ -152,7 +153,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     let Some(audit) = c
         .nodes
         .iter()
-        .find(|(k, _)| k.0 == scene && k.1 == "npf_nav")
+        .find(|(k, _)| k.0 == scene && k.1 == Method::NpfNav)
         .and_then(|(_, v)| v.first().copied())
     else {
         return Ok(None);

@@ -11,17 +11,18 @@ use plotters::prelude::*;
 
 use super::plot::{self, method_colour, Draw, Glyph, FONT};
 use super::{scene_of, Fig};
-use crate::report::{method_name, Collected};
+use crate::report::Collected;
+use stages::artifacts::Method;
 
 /// One executed trial: method, start id, blocked, TCP positions.
-type Path3 = (String, usize, bool, Vec<[f64; 3]>);
+type Path3 = (Method, usize, bool, Vec<[f64; 3]>);
 
 struct Trajectories {
     scene: String,
     obstacles: Vec<[f64; 3]>,
     paths: Vec<Path3>,
     /// Legend text per method shown, in the paper's order.
-    methods: Vec<(String, String)>,
+    methods: Vec<(Method, String)>,
     goal: Option<[f64; 3]>,
     lo: [f64; 3],
     hi: [f64; 3],
@@ -82,7 +83,7 @@ impl Trajectories {
             ch.draw_series(LineSeries::new([(lo[0], 0.0), (hi[0], 0.0)], BLACK))?;
         }
         for (m, _) in &self.methods {
-            let col = method_colour(m);
+            let col = method_colour(*m);
             for (_, _, _, path) in self.paths.iter().filter(|p| &p.0 == m) {
                 ch.draw_series(LineSeries::new(
                     path.iter().map(|p| (p[a], p[b])),
@@ -113,7 +114,7 @@ impl Trajectories {
         let mut k: Vec<(Glyph, String)> = self
             .methods
             .iter()
-            .map(|(m, label)| (Glyph::Line(method_colour(m)), label.clone()))
+            .map(|(m, label)| (Glyph::Line(method_colour(*m)), label.clone()))
             .collect();
         k.push((Glyph::Dot(GREY, 2), "ground-truth obstacle surface".into()));
         k.push((Glyph::Line(BLACK), "table top (side view)".into()));
@@ -160,7 +161,7 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
         let ex = stages::artifacts::read_executed(&exec.files)?;
         for t in &ex.trials {
             paths.push((
-                method.clone(),
+                *method,
                 t.start_id,
                 t.blocked,
                 t.executed.tcp.iter().map(|p| p.0).collect(),
@@ -206,20 +207,26 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     lo = lo.map(|v| v - pad);
     hi = hi.map(|v| v + pad);
     lo[2] = lo[2].min(-0.02);
-    let methods: Vec<(String, String)> = ["npf_nav", "npf_arm", "npf_img", "rrt_recon", "rrt_gt"]
-        .iter()
-        .filter(|m| paths.iter().any(|p| p.0 == **m))
-        .map(|m| {
-            // The headline figure beside each method: its executed SR_CF on this scene.
-            let figures = c
-                .rows
-                .iter()
-                .find(|r| r.scene == scene && r.method == *m && r.protocol == Protocol::Executed)
-                .map(|r| format!(" (SR_CF {:.0} %)", r.sr_cf * 100.0))
-                .unwrap_or_default();
-            (m.to_string(), format!("{}{figures}", method_name(m)))
-        })
-        .collect();
+    let methods: Vec<(Method, String)> = [
+        Method::NpfNav,
+        Method::NpfArm,
+        Method::NpfImg,
+        Method::RrtRecon,
+        Method::RrtGt,
+    ]
+    .into_iter()
+    .filter(|m| paths.iter().any(|p| p.0 == *m))
+    .map(|m| {
+        // The headline figure beside each method: its executed SR_CF on this scene.
+        let figures = c
+            .rows
+            .iter()
+            .find(|r| r.scene == scene && r.method == m && r.protocol == Protocol::Executed)
+            .map(|r| format!(" (SR_CF {:.0} %)", r.sr_cf * 100.0))
+            .unwrap_or_default();
+        (m, format!("{}{figures}", m.title()))
+    })
+    .collect();
     let starts: Vec<String> = pick
         .iter()
         .map(|(id, b)| format!("start {id} ({})", if *b { "blocked" } else { "unblocked" }))

@@ -86,7 +86,7 @@ impl std::fmt::Display for Protocol {
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct AuditJson {
-    pub method: String,
+    pub method: super::Method,
     pub protocol: Protocol,
     pub trials: Vec<TrialAudit>,
     pub aggregate: Aggregate,

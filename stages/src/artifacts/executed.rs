@@ -19,7 +19,7 @@ pub struct Trial {
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ExecutedJson {
-    pub method: String,
+    pub method: super::Method,
     /// The plans' reach criterion, passed on to the audit (absent: the grasp pose).
     #[serde(default, skip_serializing_if = "geom::audit::Reach::is_pose")]
     pub reach: geom::audit::Reach,

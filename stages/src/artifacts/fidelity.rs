@@ -33,7 +33,7 @@ pub struct FidelityAggregate {
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct FidelityJson {
-    pub method: String,
+    pub method: super::Method,
     pub trials: Vec<TrialFidelity>,
     pub aggregate: FidelityAggregate,
 }

@@ -12,6 +12,7 @@ pub mod audit;
 mod executed;
 pub mod fidelity;
 mod hull;
+mod method;
 mod model;
 mod plans;
 
@@ -19,6 +20,7 @@ pub use audit::{Aggregate, AuditJson, MeanStd, Protocol};
 pub use executed::{ExecutedJson, Trial};
 pub use fidelity::{FidelityAggregate, FidelityJson, TrialFidelity};
 pub use hull::{hull_figures, read_hull, write_hull, HullJson};
+pub use method::{Method, Planner};
 pub use model::{load_clearance, load_model, write_model, ClearanceJson, ModelJson};
 pub use plans::{ArmTrace, PlansJson, StartPlan};
 

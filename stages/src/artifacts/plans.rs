@@ -64,7 +64,7 @@ pub struct ArmTrace {
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PlansJson {
-    pub method: String,
+    pub method: super::Method,
     /// What the plans must reach (absent: the grasp pose).
     #[serde(default, skip_serializing_if = "Reach::is_pose")]
     pub reach: Reach,
