@@ -44,6 +44,44 @@ pub fn run(cmd: CaptureCmd) -> Result<i32> {
         }
     };
     println!("capture {}", dir.display());
+    print_summary(&c, downscale);
+    // Each distinct problem once, with the views it occurs in; a missing image is one of them,
+    // and the views that are there are checked all the same.
+    let mut problems: Vec<(String, Vec<&str>)> =
+        missing.into_iter().map(|m| (m, Vec::new())).collect();
+    let missing_images = problems.len();
+    let seen = objects_seen(&c, &folder, &mut problems);
+    let read = c.frames.len() - problems.iter().map(|(_, v)| v.len()).sum::<usize>();
+    if missing_images > 0 {
+        println!(
+            "  {missing_images} of the {} views have no image (listed below)",
+            c.frames.len() + missing_images
+        );
+    }
+    println!("  objects (goal `{}`):", c.objects.goal);
+    for ((name, id), n) in c.objects.objects.iter().zip(&seen) {
+        println!("    {name} (id {id}): in the masks of {n} of the {read} views read");
+        if *n == 0 && read == c.frames.len() {
+            problems.push((format!("object `{name}` is in no view's masks"), Vec::new()));
+        }
+    }
+    if problems.is_empty() {
+        println!("no problems");
+        Ok(0)
+    } else {
+        println!("{} problem(s):", problems.len());
+        for (p, views) in &problems {
+            match views.len() {
+                0 | 1 => println!("  - {p}"),
+                n => println!("  - {p} (in {n} views: {} …)", views[0]),
+            }
+        }
+        Ok(1)
+    }
+}
+
+/// The capture's views, intrinsics, lens, image names and masks, as read.
+fn print_summary(c: &Capture, downscale: u32) {
     let f0 = &c.frames[0].camera;
     let same = c.frames.iter().all(|f| {
         let k = &f.camera;
@@ -91,14 +129,18 @@ pub fn run(cmd: CaptureCmd) -> Result<i32> {
             ),
         }
     );
-    // Each distinct problem once, with the views it occurs in; a missing image is one of them,
-    // and the views that are there are checked all the same.
-    let mut problems: Vec<(String, Vec<&str>)> =
-        missing.into_iter().map(|m| (m, Vec::new())).collect();
-    let missing_images = problems.len();
+}
+
+/// Per object, the number of views whose masks show it; a view that cannot be read adds its
+/// problem (once per distinct message, with the views it occurs in).
+fn objects_seen<'c>(
+    c: &'c Capture,
+    folder: &Folder,
+    problems: &mut Vec<(String, Vec<&'c str>)>,
+) -> Vec<usize> {
     let mut seen = vec![0usize; c.objects.objects.len()];
     for (i, f) in c.frames.iter().enumerate() {
-        match c.view(&folder, i) {
+        match c.view(folder, i) {
             Ok(v) => {
                 for (k, n) in v.pixels.iter().enumerate() {
                     seen[k] += usize::from(*n > 0);
@@ -113,31 +155,5 @@ pub fn run(cmd: CaptureCmd) -> Result<i32> {
             }
         }
     }
-    let read = c.frames.len() - problems.iter().map(|(_, v)| v.len()).sum::<usize>();
-    if missing_images > 0 {
-        println!(
-            "  {missing_images} of the {} views have no image (listed below)",
-            c.frames.len() + missing_images
-        );
-    }
-    println!("  objects (goal `{}`):", c.objects.goal);
-    for ((name, id), n) in c.objects.objects.iter().zip(&seen) {
-        println!("    {name} (id {id}): in the masks of {n} of the {read} views read");
-        if *n == 0 && read == c.frames.len() {
-            problems.push((format!("object `{name}` is in no view's masks"), Vec::new()));
-        }
-    }
-    if problems.is_empty() {
-        println!("no problems");
-        Ok(0)
-    } else {
-        println!("{} problem(s):", problems.len());
-        for (p, views) in &problems {
-            match views.len() {
-                0 | 1 => println!("  - {p}"),
-                n => println!("  - {p} (in {n} views: {} …)", views[0]),
-            }
-        }
-        Ok(1)
-    }
+    seen
 }

@@ -1,6 +1,7 @@
 //! The code's shape, checked: no import circles among the modules of `stages` and
-//! `crates/field`, and no stage of `stages` uses another stage (they share only the artifact
-//! layer and the helper modules). A module's imports are the `crate::NAME` paths in its files.
+//! `crates/field`, no stage of `stages` uses another stage (they share only the artifact
+//! layer and the helper modules), and no function outside tests over 80 lines. A module's
+//! imports are the `crate::NAME` paths in its files.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -117,5 +118,180 @@ fn no_stage_uses_another_stage() {
         crossings.is_empty(),
         "{}: share it through `artifacts` or a helper module",
         crossings.join("; ")
+    );
+}
+
+/// The longest a function outside tests may be, in lines (signature to closing brace).
+const MAX_FN_LINES: usize = 80;
+
+/// `text` with its comments, string literals and character literals blanked (newlines kept),
+/// so that their braces and semicolons do not count.
+fn code_only(text: &str) -> String {
+    let b = text.as_bytes();
+    let mut out = b.to_vec();
+    let blank = |out: &mut Vec<u8>, from: usize, to: usize| {
+        for c in &mut out[from..to.min(b.len())] {
+            if *c != b'\n' {
+                *c = b' ';
+            }
+        }
+    };
+    let mut i = 0;
+    while i < b.len() {
+        let rest = &text[i..];
+        let ident_before = i > 0 && (b[i - 1].is_ascii_alphanumeric() || b[i - 1] == b'_');
+        if rest.starts_with("//") {
+            let end = rest.find('\n').map_or(b.len(), |e| i + e);
+            blank(&mut out, i, end);
+            i = end;
+        } else if let Some(inner) = rest.strip_prefix("/*") {
+            let end = inner.find("*/").map_or(b.len(), |e| i + 2 + e + 2);
+            blank(&mut out, i, end);
+            i = end;
+        } else if !ident_before
+            && (rest.starts_with("r#") || rest.starts_with("r\"") || rest.starts_with("br"))
+        {
+            // A raw string: r"…", r#"…"#, br"…".
+            let start = rest.find('r').unwrap() + 1;
+            let hashes = rest[start..].bytes().take_while(|&c| c == b'#').count();
+            if rest[start + hashes..].starts_with('"') {
+                let close = format!("\"{}", "#".repeat(hashes));
+                let body = start + hashes + 1;
+                let end = rest[body..]
+                    .find(&close)
+                    .map_or(b.len(), |e| i + body + e + close.len());
+                blank(&mut out, i, end);
+                i = end;
+            } else {
+                i += 1;
+            }
+        } else if b[i] == b'"' {
+            let mut j = i + 1;
+            while j < b.len() && b[j] != b'"' {
+                j += if b[j] == b'\\' { 2 } else { 1 };
+            }
+            blank(&mut out, i, j + 1);
+            i = j + 1;
+        } else if b[i] == b'\'' {
+            // A character literal ('x', '\n', '\u{7f}'); a lifetime ('a) has no closing quote.
+            let len = if rest[1..].starts_with('\\') {
+                // The escaped character may itself be a quote ('\'').
+                rest.get(3..).and_then(|r| r.find('\'')).map(|e| e + 4)
+            } else {
+                rest[1..].chars().next().and_then(|c| {
+                    let after = 1 + c.len_utf8();
+                    rest[after..].starts_with('\'').then_some(after + 1)
+                })
+            };
+            match len {
+                Some(n) if n <= 12 => {
+                    blank(&mut out, i, i + n);
+                    i += n;
+                }
+                _ => i += 1,
+            }
+        } else {
+            i += rest.chars().next().map_or(1, char::len_utf8);
+        }
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// (name, first line, lines) of every function with a body in `text` before its
+/// `#[cfg(test)]` module.
+fn function_lengths(text: &str) -> Vec<(String, usize, usize)> {
+    let code = code_only(text);
+    let lines: Vec<&str> = code.lines().collect();
+    let mut out = Vec::new();
+    let mut i = 0;
+    while i < lines.len() {
+        let l = lines[i].trim_start();
+        if l.starts_with("#[cfg(test)]") {
+            break;
+        }
+        let mut words = l.split_whitespace().skip_while(|w| {
+            w.starts_with("pub") || ["const", "async", "unsafe", "extern"].contains(w)
+        });
+        let (Some("fn"), Some(name)) = (words.next(), words.next()) else {
+            i += 1;
+            continue;
+        };
+        let name: String = name
+            .chars()
+            .take_while(|c| c.is_alphanumeric() || *c == '_')
+            .collect();
+        // To the brace that closes the body; a `;` before the body (outside brackets) ends a
+        // declaration without one.
+        let (mut depth, mut open, mut brackets) = (0i64, false, 0i64);
+        let mut j = i;
+        'scan: while j < lines.len() {
+            for c in lines[j].chars() {
+                match c {
+                    '(' | '[' => brackets += 1,
+                    ')' | ']' => brackets -= 1,
+                    '{' => {
+                        depth += 1;
+                        open = true;
+                    }
+                    '}' => depth -= 1,
+                    ';' if !open && brackets == 0 => break 'scan,
+                    _ => {}
+                }
+                if open && depth == 0 {
+                    break 'scan;
+                }
+            }
+            j += 1;
+        }
+        if open {
+            out.push((name, i + 1, j - i + 1));
+        }
+        i = j + 1;
+    }
+    out
+}
+
+#[test]
+fn the_function_measure_counts_bodies_and_not_braces_in_strings_comments_or_declarations() {
+    let src = "fn a(x: [u8; 3]) -> u8 {\n    let s = \"{ } }\"; // }\n    let c = ['{', '\\'', '\\u{7d}'];\n    x[0]\n}\n\ntrait T {\n    fn b(&self);\n    fn c<'a>(&'a self) -> &'a str {\n        r#\"}\"#\n    }\n}\n#[cfg(test)]\nfn d() {}\n";
+    assert_eq!(
+        function_lengths(src),
+        vec![("a".to_string(), 1, 5), ("c".to_string(), 9, 3)]
+    );
+}
+
+#[test]
+fn no_function_outside_tests_is_over_80_lines() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut files = Vec::new();
+    let mut dirs = vec![root.join("src"), root.join("stages/src")];
+    for c in std::fs::read_dir(root.join("crates")).unwrap() {
+        dirs.push(c.unwrap().path().join("src"));
+    }
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if p.extension().is_some_and(|e| e == "rs") {
+                files.push(p);
+            }
+        }
+    }
+    assert!(files.len() > 50, "{} source files", files.len());
+    let mut long = Vec::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        for (name, line, n) in function_lengths(&text) {
+            if n > MAX_FN_LINES {
+                let rel = f.strip_prefix(root).unwrap().display();
+                long.push(format!("{rel}:{line} `{name}` ({n} lines)"));
+            }
+        }
+    }
+    assert!(
+        long.is_empty(),
+        "functions over {MAX_FN_LINES} lines (split them by what they do): {}",
+        long.join(", ")
     );
 }

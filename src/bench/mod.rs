@@ -109,13 +109,9 @@ impl flow::TypedStage for Noop {
     }
 }
 
-/// 1,000 nodes in 10 layers of 100; each node reads two nodes of the layer before.
-fn noop() -> Result<Vec<Figure>> {
-    let dir = std::env::temp_dir().join(format!("npf-bench-noop-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir)?;
-    std::fs::write(dir.join("seed.txt"), "seed\n")?;
-    let (layers, width) = (10, 100);
+/// A pipeline of `layers` layers of `width` noop nodes, each reading two of the layer before
+/// (the first layer the source `seed`), its study the last layer.
+fn layered_pipeline(layers: usize, width: usize) -> String {
     let mut text = String::from(
         "(\n  default: \"bench\",\n  sources: { \"seed\": \"seed.txt\" },\n  steps: {\n",
     );
@@ -140,8 +136,35 @@ fn noop() -> Result<Vec<Figure>> {
         text.push_str(&format!("\"n{}_{w}\", ", layers - 1));
     }
     text.push_str("]) },\n)\n");
+    text
+}
+
+/// The time (ms) `npf status` takes on the pipeline: load, plan, resolve every node's state.
+fn status_ms(
+    pipeline: &std::path::Path,
+    registry: &flow::Registry,
+    store: &flow::Store,
+) -> Result<f64> {
+    let t = Instant::now();
+    let spec = flow::Spec::load(pipeline)?;
+    let plan = flow::Plan::build(&spec, registry)?;
+    let nodes = plan.nodes_of(&["bench".to_string()])?;
+    let lock_path = pipeline.with_file_name("pipeline.lock");
+    let lock = flow::lock::LockFile::read(&lock_path)?;
+    let states = flow::inspect::resolve(&plan, &nodes, store, &lock);
+    std::hint::black_box(states.len());
+    Ok(t.elapsed().as_secs_f64() * 1e3)
+}
+
+/// 1,000 nodes in 10 layers of 100; each node reads two nodes of the layer before.
+fn noop() -> Result<Vec<Figure>> {
+    let dir = std::env::temp_dir().join(format!("npf-bench-noop-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join("seed.txt"), "seed\n")?;
+    let (layers, width) = (10, 100);
     let pipeline = dir.join("pipeline.ron");
-    std::fs::write(&pipeline, text)?;
+    std::fs::write(&pipeline, layered_pipeline(layers, width))?;
     let mut registry = flow::Registry::new();
     registry.add(Noop);
     let store = flow::Store::open(&dir.join("artifacts"))?;
@@ -174,14 +197,7 @@ fn noop() -> Result<Vec<Figure>> {
     }
     let mut status = f64::INFINITY;
     for _ in 0..5 {
-        let t = Instant::now();
-        let spec = flow::Spec::load(&pipeline)?;
-        let plan = flow::Plan::build(&spec, &registry)?;
-        let nodes = plan.nodes_of(&["bench".to_string()])?;
-        let lock = flow::lock::LockFile::read(&dir.join("pipeline.lock"))?;
-        let states = flow::inspect::resolve(&plan, &nodes, &store, &lock);
-        std::hint::black_box(states.len());
-        status = status.min(t.elapsed().as_secs_f64() * 1e3);
+        status = status.min(status_ms(&pipeline, &registry, &store)?);
     }
     for (_, p) in flow::store::walk_files(&dir).unwrap_or_default() {
         let _ = flow::store::make_writable(&p);
@@ -300,28 +316,7 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
     let b = 16384;
     let mut out = Vec::new();
     let peak = peak::Peak::measure(rayon::current_num_threads());
-    let cpu = format!(
-        "cpu,{},{},{}",
-        peak.model.replace(',', " "),
-        peak.unit,
-        peak.cores
-    );
-    out.push(Figure::new(cpu.clone(), "peak", peak.gflops(), "GFLOP/s"));
-    out.push(Figure::new(
-        cpu.clone(),
-        "fma_loop",
-        peak.fma_loop_gflops,
-        "GFLOP/s",
-    ));
-    out.push(Figure::new(cpu.clone(), "lanes", peak.lanes as f64, "f32"));
-    out.push(Figure::new(
-        cpu.clone(),
-        "fma_units",
-        peak.fma_units as f64,
-        "per core",
-    ));
-    out.push(Figure::new(cpu.clone(), "clock", peak.mhz, "MHz"));
-    out.push(Figure::new(cpu, "clock_reported", peak.reported_mhz, "MHz"));
+    out.extend(cpu_figures(&peak));
     for (fused, w) in [
         (true, 64usize),
         (true, 128),
@@ -352,51 +347,7 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
             } else {
                 mlp.forward_with_tangents(&mut t, &vars, x, &dx)
             };
-            let col = |t: &mut Tape, m: &Mat, j: usize| {
-                t.leaf(Mat::from_vec(m.r, 1, m.d.chunks(3).map(|c| c[j]).collect()))
-            };
-            let mut l2 = None;
-            let mut dot = None;
-            let mut gn = None;
-            let mut tn = None;
-            for j in 0..3 {
-                let a = col(&mut t, &t1, j);
-                let d = t.sub(g[j], a);
-                let d2 = t.mul(d, d);
-                l2 = Some(match l2 {
-                    None => d2,
-                    Some(s) => t.add(s, d2),
-                });
-                let b2 = col(&mut t, &t2, j);
-                let gb = t.mul(g[j], b2);
-                dot = Some(match dot {
-                    None => gb,
-                    Some(s) => t.add(s, gb),
-                });
-                let gg = t.mul(g[j], g[j]);
-                gn = Some(match gn {
-                    None => gg,
-                    Some(s) => t.add(s, gg),
-                });
-                let bb = t.mul(b2, b2);
-                tn = Some(match tn {
-                    None => bb,
-                    Some(s) => t.add(s, bb),
-                });
-            }
-            let l2 = t.mean(l2.unwrap());
-            let gn = t.add_scalar(gn.unwrap(), 1e-12);
-            let gn = t.sqrt(gn);
-            let tn = t.sqrt(tn.unwrap());
-            let den = t.mul(gn, tn);
-            let cosv = t.div(dot.unwrap(), den);
-            let one = t.scale(cosv, -1.0);
-            let one = t.add_scalar(one, 1.0);
-            let lc = t.mean(one);
-            let p2 = t.mul(psi, psi);
-            let lp = t.mean(p2);
-            let s = t.add(l2, lc);
-            let loss = t.add(s, lp);
+            let loss = step_loss(&mut t, psi, &g, &t1, &t2);
             let gr = t.backward(loss);
             let grads: Vec<Mat> = vars.iter().map(|v| gr.get(*v).unwrap().clone()).collect();
             opt.step(&mut ps.mats, &grads);
@@ -432,6 +383,71 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
         }
     }
     out
+}
+
+/// The CPU's figures: its f32 FMA peak and what it is made of, named by model, unit and cores.
+fn cpu_figures(peak: &peak::Peak) -> Vec<Figure> {
+    let cpu = format!(
+        "cpu,{},{},{}",
+        peak.model.replace(',', " "),
+        peak.unit,
+        peak.cores
+    );
+    vec![
+        Figure::new(cpu.clone(), "peak", peak.gflops(), "GFLOP/s"),
+        Figure::new(cpu.clone(), "fma_loop", peak.fma_loop_gflops, "GFLOP/s"),
+        Figure::new(cpu.clone(), "lanes", peak.lanes as f64, "f32"),
+        Figure::new(cpu.clone(), "fma_units", peak.fma_units as f64, "per core"),
+        Figure::new(cpu.clone(), "clock", peak.mhz, "MHz"),
+        Figure::new(cpu, "clock_reported", peak.reported_mhz, "MHz"),
+    ]
+}
+
+/// The step's loss: mean‖∇ψ − t₁‖² + mean(1 − cos(∇ψ, t₂)) + mean(ψ²), for ψ and its gradient
+/// `g` (one column per coordinate) on the tape.
+fn step_loss(
+    t: &mut autodiff::Tape,
+    psi: autodiff::Var,
+    g: &[autodiff::Var],
+    t1: &autodiff::Mat,
+    t2: &autodiff::Mat,
+) -> autodiff::Var {
+    use autodiff::Mat;
+    let col = |t: &mut autodiff::Tape, m: &Mat, j: usize| {
+        t.leaf(Mat::from_vec(m.r, 1, m.d.chunks(3).map(|c| c[j]).collect()))
+    };
+    // Sums over the three coordinates, the first term standing alone.
+    let sum = |t: &mut autodiff::Tape, acc: Option<autodiff::Var>, x| match acc {
+        None => x,
+        Some(s) => t.add(s, x),
+    };
+    let (mut l2, mut dot, mut gn, mut tn) = (None, None, None, None);
+    for j in 0..3 {
+        let a = col(t, t1, j);
+        let d = t.sub(g[j], a);
+        let d2 = t.mul(d, d);
+        l2 = Some(sum(t, l2, d2));
+        let b2 = col(t, t2, j);
+        let gb = t.mul(g[j], b2);
+        dot = Some(sum(t, dot, gb));
+        let gg = t.mul(g[j], g[j]);
+        gn = Some(sum(t, gn, gg));
+        let bb = t.mul(b2, b2);
+        tn = Some(sum(t, tn, bb));
+    }
+    let l2 = t.mean(l2.unwrap());
+    let gn = t.add_scalar(gn.unwrap(), 1e-12);
+    let gn = t.sqrt(gn);
+    let tn = t.sqrt(tn.unwrap());
+    let den = t.mul(gn, tn);
+    let cosv = t.div(dot.unwrap(), den);
+    let one = t.scale(cosv, -1.0);
+    let one = t.add_scalar(one, 1.0);
+    let lc = t.mean(one);
+    let p2 = t.mul(psi, psi);
+    let lp = t.mean(p2);
+    let s = t.add(l2, lc);
+    t.add(s, lp)
 }
 
 /// ψ and ∇ψ for small batches (the planner's queries), W = 128.

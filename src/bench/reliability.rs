@@ -104,17 +104,7 @@ pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
         if attempts > kills * 4 + 10 {
             bail!("crash-soak: runs keep finishing before their kill; the study is too quick");
         }
-        let nodes_dir = store.join("nodes");
-        let mut records: Vec<PathBuf> = std::fs::read_dir(&nodes_dir)?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .collect();
-        records.sort();
-        for r in records {
-            if rng.below(2) == 0 {
-                let _ = flow::store::make_writable(&r);
-                std::fs::remove_file(&r)?;
-            }
-        }
+        delete_half_the_records(&store, &mut rng)?;
         let mut child = spawn_run(&store, &[])?;
         let wait = Duration::from_millis(rng.below((full_ms * 0.6) as u64 + 1));
         std::thread::sleep(wait);
@@ -127,14 +117,7 @@ pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
             continue;
         }
         done_kills += 1;
-        // Nodes in flight when killed: their staging folders are named by key.
-        let in_flight: HashSet<String> = std::fs::read_dir(store.join("tmp"))
-            .map(|rd| {
-                rd.filter_map(|e| e.ok())
-                    .filter_map(|e| e.file_name().to_str()?.split('.').next().map(String::from))
-                    .collect()
-            })
-            .unwrap_or_default();
+        let in_flight = in_flight_keys(&store);
         let check = flow::maintain::check_store(&store)?;
         if !check.problems.is_empty() {
             verify_failures += 1;
@@ -180,6 +163,33 @@ pub fn crash_soak(kills: usize, seed: u64) -> Result<Vec<Figure>> {
             "count",
         ),
     ])
+}
+
+/// A seeded half of the store's node records, deleted (so that the next run has work to do).
+fn delete_half_the_records(store: &Path, rng: &mut rng::SplitMix64) -> Result<()> {
+    let mut records: Vec<PathBuf> = std::fs::read_dir(store.join("nodes"))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    records.sort();
+    for r in records {
+        if rng.below(2) == 0 {
+            let _ = flow::store::make_writable(&r);
+            std::fs::remove_file(&r)?;
+        }
+    }
+    Ok(())
+}
+
+/// The keys of the nodes in flight when a run was killed: their staging folders are named by
+/// key.
+fn in_flight_keys(store: &Path) -> HashSet<String> {
+    std::fs::read_dir(store.join("tmp"))
+        .map(|rd| {
+            rd.filter_map(|e| e.ok())
+                .filter_map(|e| e.file_name().to_str()?.split('.').next().map(String::from))
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -230,29 +240,7 @@ pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
                 (p.clone(), p.display().to_string())
             }
         };
-        flow::store::make_writable(&target)?;
-        match kind {
-            Fault::FlipByte => {
-                let mut b = std::fs::read(&target)?;
-                let at = rng.below(b.len() as u64) as usize;
-                b[at] ^= 1 << rng.below(8);
-                std::fs::write(&target, b)?;
-            }
-            Fault::Truncate | Fault::TruncateRecord => {
-                let len = std::fs::metadata(&target)?.len();
-                std::fs::OpenOptions::new()
-                    .write(true)
-                    .open(&target)?
-                    .set_len(len / 2)?;
-            }
-            Fault::DeleteBlob => std::fs::remove_file(&target)?,
-            Fault::GarbleRecord => {
-                let mut b = std::fs::read(&target)?;
-                let at = rng.below(b.len() as u64) as usize;
-                b[at] = b'#';
-                std::fs::write(&target, b)?;
-            }
-        }
+        inject(kind, &target, &mut rng)?;
         let check = flow::maintain::check_store(&store_dir)?;
         let by_verify = check.problems.iter().any(|p| p.contains(&what));
         let run = run_ci(&store_dir)?;
@@ -283,6 +271,20 @@ pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
             eprintln!("corruption: {kind:?} of {what}: verify {by_verify}, run {by_run} ({damaged:?}), run ok {}", run.ok);
         }
     }
+    let counts = [
+        found_verify,
+        found_run,
+        recovered,
+        corrupt_used,
+        false_alarms,
+    ];
+    Ok(corruption_figures(faults, counts, per_kind))
+}
+
+/// `corruption`'s figures from its counts (found by verify, found on use, recovered, corrupt
+/// results used, false alarms) and, per fault kind, (injected, found by both).
+fn corruption_figures(faults: usize, counts: [usize; 5], per_kind: [[usize; 2]; 5]) -> Vec<Figure> {
+    let [found_verify, found_run, recovered, corrupt_used, false_alarms] = counts;
     let mut figs = vec![
         Figure::new("ci", "injected", faults as f64, "count"),
         Figure::new("ci", "detected_by_verify", found_verify as f64, "count"),
@@ -309,7 +311,35 @@ pub fn corruption(faults: usize, seed: u64) -> Result<Vec<Figure>> {
             "fraction",
         ));
     }
-    Ok(figs)
+    figs
+}
+
+/// Damages `target` (a blob or a record) as `kind` says.
+fn inject(kind: Fault, target: &Path, rng: &mut rng::SplitMix64) -> Result<()> {
+    flow::store::make_writable(target)?;
+    match kind {
+        Fault::FlipByte => {
+            let mut b = std::fs::read(target)?;
+            let at = rng.below(b.len() as u64) as usize;
+            b[at] ^= 1 << rng.below(8);
+            std::fs::write(target, b)?;
+        }
+        Fault::Truncate | Fault::TruncateRecord => {
+            let len = std::fs::metadata(target)?.len();
+            std::fs::OpenOptions::new()
+                .write(true)
+                .open(target)?
+                .set_len(len / 2)?;
+        }
+        Fault::DeleteBlob => std::fs::remove_file(target)?,
+        Fault::GarbleRecord => {
+            let mut b = std::fs::read(target)?;
+            let at = rng.below(b.len() as u64) as usize;
+            b[at] = b'#';
+            std::fs::write(target, b)?;
+        }
+    }
+    Ok(())
 }
 
 /// 2 and 4 `npf run` processes at once on one fresh store (ci, and ci limited to a stage, so
@@ -363,9 +393,15 @@ pub fn concurrency() -> Result<Vec<Figure>> {
         ));
         figs.push(Figure::new(&case, "wall_s", wall, "s"));
     }
-    // Stale locks: every node of the study locked by a process that is gone.
-    let store = dir.0.join("stale");
-    let st = flow::Store::open(&store)?;
+    figs.extend(stale_locks(&dir.0.join("stale"), &reference)?);
+    Ok(figs)
+}
+
+/// A store whose every node of the study is locked by a process that is gone: the run takes
+/// the locks over and completes.
+fn stale_locks(store: &Path, reference: &RunOut) -> Result<Vec<Figure>> {
+    let mut figs = Vec::new();
+    let st = flow::Store::open(store)?;
     let dead = Command::new("true").spawn()?;
     let pid = dead.id();
     let mut dead = dead;
@@ -379,7 +415,7 @@ pub fn concurrency() -> Result<Vec<Figure>> {
         }
     }
     let t0 = Instant::now();
-    let out = finish(spawn_run(&store, &[])?)?;
+    let out = finish(spawn_run(store, &[])?)?;
     figs.push(Figure::new(
         "stale_locks",
         "locks",
@@ -444,6 +480,26 @@ fn read_with(store: &Path, args: &[String]) -> Result<(Option<i32>, Vec<u8>)> {
     Ok((out.status.code(), out.stdout))
 }
 
+/// One seeded byte of a seeded node's output changed: (the file, the node, the byte).
+fn edit_a_blob(store: &flow::Store, rng: &mut rng::SplitMix64) -> Result<(String, String, usize)> {
+    let keys = store.list_records()?;
+    let key = &keys[rng.below(keys.len() as u64) as usize];
+    let rec = store
+        .read_record(key)
+        .ok()
+        .flatten()
+        .context("a record of the complete store is unreadable")?;
+    let outs: Vec<_> = rec.outputs.iter().filter(|(_, e)| e.size > 0).collect();
+    let (file, e) = outs[rng.below(outs.len() as u64) as usize];
+    let blob = store.blob_path(&e.hash);
+    flow::store::make_writable(&blob)?;
+    let mut b = std::fs::read(&blob)?;
+    let at = rng.below(b.len() as u64) as usize;
+    b[at] ^= 1 + rng.below(255) as u8;
+    std::fs::write(&blob, &b)?;
+    Ok((file.clone(), rec.name.clone(), at))
+}
+
 /// `edits` seeded single-byte edits to artifacts (blobs) of a computed `ci` store. After each,
 /// `npf report`, `npf view --list` and `npf plan` must refuse it or print exactly what they
 /// printed before the edit; `npf run ci --locked` must find it, recompute and equal the lock.
@@ -469,21 +525,7 @@ pub fn tamper(edits: usize, seed: u64) -> Result<Vec<Figure>> {
     let mut counts = vec![[0usize; 3]; commands.len()];
     let (mut published, mut recovered, mut found_by_run) = (0, 0, 0);
     for _ in 0..edits {
-        let keys = store.list_records()?;
-        let key = &keys[rng.below(keys.len() as u64) as usize];
-        let rec = store
-            .read_record(key)
-            .ok()
-            .flatten()
-            .context("a record of the complete store is unreadable")?;
-        let outs: Vec<_> = rec.outputs.iter().filter(|(_, e)| e.size > 0).collect();
-        let (file, e) = outs[rng.below(outs.len() as u64) as usize];
-        let blob = store.blob_path(&e.hash);
-        flow::store::make_writable(&blob)?;
-        let mut b = std::fs::read(&blob)?;
-        let at = rng.below(b.len() as u64) as usize;
-        b[at] ^= 1 + rng.below(255) as u8;
-        std::fs::write(&blob, &b)?;
+        let (file, node, at) = edit_a_blob(&store, &mut rng)?;
         let mut wrong = false;
         for (i, (name, args)) in commands.iter().enumerate() {
             let now = read_with(&store_dir, args)?;
@@ -498,8 +540,7 @@ pub fn tamper(edits: usize, seed: u64) -> Result<Vec<Figure>> {
             if r == Read::Published {
                 wrong = true;
                 eprintln!(
-                    "tamper: `npf {name}` published an edit of `{file}` of {} (byte {at})",
-                    rec.name
+                    "tamper: `npf {name}` published an edit of `{file}` of {node} (byte {at})"
                 );
             }
         }
@@ -514,8 +555,8 @@ pub fn tamper(edits: usize, seed: u64) -> Result<Vec<Figure>> {
         recovered += usize::from(run.ok && !run.stderr.contains("differs from"));
         if !run.ok {
             eprintln!(
-                "tamper: the run after an edit of `{file}` of {} failed:\n{}",
-                rec.name, run.stderr
+                "tamper: the run after an edit of `{file}` of {node} failed:\n{}",
+                run.stderr
             );
         }
         baseline = baseline_of()?;

@@ -235,23 +235,30 @@ fn open_results<'a>(ctx: &'a Ctx, store: &'a Store, study: &str) -> Result<Resul
     Results::open(&ctx.plan, store, &lock, study)
 }
 
+/// What [`collect`] pools per row key while it walks the study's audits.
+#[derive(Default)]
+struct Pools {
+    /// The keys in the order of their first audit.
+    order: Vec<Key>,
+    nodes: BTreeMap<Key, Vec<NodeIndex>>,
+    trials: BTreeMap<Key, Vec<TrialAudit>>,
+    plan_ms: BTreeMap<Key, Vec<f64>>,
+    grad_q: BTreeMap<Key, (Option<f64>, Option<f64>)>,
+    on_d: BTreeMap<Key, Vec<(TrialFidelity, Option<Band>)>>,
+    recons: BTreeMap<String, stages::artifacts::ReconJson>,
+    missing: Vec<String>,
+}
+
 pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
-    let mut order: Vec<Key> = Vec::new();
-    let mut nodes: BTreeMap<Key, Vec<NodeIndex>> = BTreeMap::new();
-    let mut trials: BTreeMap<Key, Vec<TrialAudit>> = BTreeMap::new();
-    let mut plan_ms: BTreeMap<Key, Vec<f64>> = BTreeMap::new();
-    let mut grad_q: BTreeMap<Key, (Option<f64>, Option<f64>)> = BTreeMap::new();
+    let mut pools = Pools::default();
     let mut seen: HashSet<(Key, NodeIndex)> = HashSet::new();
-    let mut missing = Vec::new();
-    let mut recons = BTreeMap::new();
-    let mut on_d: BTreeMap<Key, Vec<(TrialFidelity, Option<Band>)>> = BTreeMap::new();
     let fidelity = fidelity_by_plan(ctx, res)?;
     for t in res.targets() {
         if ctx.plan.node(t.node).stage != "audit" {
             continue;
         }
         let Some(f) = res.get(t.node)? else {
-            missing.push(ctx.plan.node(t.node).name.clone());
+            pools.missing.push(ctx.plan.node(t.node).name.clone());
             continue;
         };
         let audit: AuditJson = stages::artifacts::read_audit(&f.files)?;
@@ -264,63 +271,94 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         if !seen.insert((key.clone(), t.node)) {
             continue;
         }
-        if !nodes.contains_key(&key) {
-            order.push(key.clone());
+        pools.add_audit(ctx, res, &fidelity, t.node, &key, &audit)?;
+    }
+    let rows = pools
+        .order
+        .iter()
+        .map(|key| pools.row(study, key))
+        .collect();
+    Ok(Collected {
+        rows,
+        nodes: pools.nodes,
+        missing: pools.missing,
+        recons: pools.recons,
+    })
+}
+
+impl Pools {
+    /// Pools audit node `node` (of row `key`) with what lies upstream of it: its
+    /// reconstruction, its planner's fidelity figures and planning times, its training's
+    /// gradient alignment.
+    fn add_audit(
+        &mut self,
+        ctx: &Ctx,
+        res: &Results,
+        fidelity: &HashMap<NodeIndex, stages::artifacts::FidelityJson>,
+        node: NodeIndex,
+        key: &Key,
+        audit: &AuditJson,
+    ) -> Result<()> {
+        if !self.nodes.contains_key(key) {
+            self.order.push(key.clone());
         }
-        nodes.entry(key.clone()).or_default().push(t.node);
-        trials
+        self.nodes.entry(key.clone()).or_default().push(node);
+        self.trials
             .entry(key.clone())
             .or_default()
             .extend(audit.trials.iter().cloned());
         // Each reconstruction once, however many audits (seeds, protocols) sit below it.
         if let Some(r) = res
-            .upstream(t.node, &["recon"])
-            .filter(|r| !recons.contains_key(&ctx.plan.node(*r).name))
+            .upstream(node, &["recon"])
+            .filter(|r| !self.recons.contains_key(&ctx.plan.node(*r).name))
         {
             if let Some(rf) = res.get(r)? {
                 let fig = stages::artifacts::read_recon(&rf.files)?;
-                recons.insert(ctx.plan.node(r).name.clone(), fig);
+                self.recons.insert(ctx.plan.node(r).name.clone(), fig);
             }
         }
-        if let Some(p) = res.upstream(t.node, PLANNER_STAGES) {
-            // The planned paths' figures, so only on the rows that audit those paths.
-            if let Some(f) = fidelity
-                .get(&p)
-                .filter(|_| audit.protocol == Protocol::Planning)
-            {
-                let band: HashMap<usize, Option<Band>> =
-                    audit.trials.iter().map(|t| (t.start_id, t.band)).collect();
-                on_d.entry(key.clone()).or_default().extend(
-                    f.trials
-                        .iter()
-                        .map(|ft| (ft.clone(), band.get(&ft.start_id).copied().flatten())),
+        let Some(p) = res.upstream(node, PLANNER_STAGES) else {
+            return Ok(());
+        };
+        // The planned paths' figures, so only on the rows that audit those paths.
+        if let Some(f) = fidelity
+            .get(&p)
+            .filter(|_| audit.protocol == Protocol::Planning)
+        {
+            let band: HashMap<usize, Option<Band>> =
+                audit.trials.iter().map(|t| (t.start_id, t.band)).collect();
+            self.on_d.entry(key.clone()).or_default().extend(
+                f.trials
+                    .iter()
+                    .map(|ft| (ft.clone(), band.get(&ft.start_id).copied().flatten())),
+            );
+        }
+        if let Some(pf) = res.get(p)? {
+            if let Some(v) = pf.record.metrics.get("plan_ms").and_then(|v| v.as_array()) {
+                self.plan_ms
+                    .entry(key.clone())
+                    .or_default()
+                    .extend(v.iter().filter_map(|x| x.as_f64()));
+            }
+        }
+        if matches!(ctx.plan.node(p).stage.as_str(), "plan_npf" | "plan_arm") {
+            if let Some(tf) = res.get_opt(res.upstream(p, &["train"]))? {
+                let tr = stages::artifacts::read_train_report(&tf.files)?;
+                self.grad_q.insert(
+                    key.clone(),
+                    (
+                        Some(stages::artifacts::as_written(tr.grad_alignment)),
+                        Some(stages::artifacts::as_written(tr.grad_alignment_position)),
+                    ),
                 );
             }
-            if let Some(pf) = res.get(p)? {
-                if let Some(v) = pf.record.metrics.get("plan_ms").and_then(|v| v.as_array()) {
-                    plan_ms
-                        .entry(key.clone())
-                        .or_default()
-                        .extend(v.iter().filter_map(|x| x.as_f64()));
-                }
-            }
-            if matches!(ctx.plan.node(p).stage.as_str(), "plan_npf" | "plan_arm") {
-                if let Some(tf) = res.get_opt(res.upstream(p, &["train"]))? {
-                    let tr = stages::artifacts::read_train_report(&tf.files)?;
-                    grad_q.insert(
-                        key.clone(),
-                        (
-                            Some(stages::artifacts::as_written(tr.grad_alignment)),
-                            Some(stages::artifacts::as_written(tr.grad_alignment_position)),
-                        ),
-                    );
-                }
-            }
         }
+        Ok(())
     }
-    let mut rows = Vec::new();
-    for key in &order {
-        let tr = &trials[key];
+
+    /// The table row of `key`: its pooled trials aggregated.
+    fn row(&self, study: &str, key: &Key) -> Row {
+        let tr = &self.trials[key];
         let a = aggregate(tr);
         let blocked: Vec<&TrialAudit> = tr.iter().filter(|t| t.blocked).collect();
         let (clearance_m, clearance_m_std) = split(&a.clearance_m);
@@ -329,12 +367,14 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
         let (exec_s, exec_s_std) = split(&a.exec_s);
         let (traj_m, traj_m_std) = split(&a.traj_m);
         let (oe_deg, oe_deg_std) = split(&a.oe_deg);
-        let secs: Vec<f64> = plan_ms
+        let secs: Vec<f64> = self
+            .plan_ms
             .get(key)
             .map(|v| v.iter().map(|m| m / 1e3).collect())
             .unwrap_or_default();
         let (plan_s, plan_s_std) = split(&stages::artifacts::audit::mean_std(&secs));
-        rows.push(Row {
+        let share = |n: usize, of: usize| n as f64 / of.max(1) as f64;
+        Row {
             study: study.to_string(),
             scene: key.0.clone(),
             method: key.1,
@@ -343,16 +383,19 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             n: a.n,
             sr: a.sr,
             sr_cf: a.sr_cf,
-            sr_position: tr
-                .iter()
-                .filter(|t| t.final_distance_m.is_some_and(|d| d < geom::audit::REACH_M))
-                .count() as f64
-                / tr.len().max(1) as f64,
+            sr_position: share(
+                tr.iter()
+                    .filter(|t| t.final_distance_m.is_some_and(|d| d < geom::audit::REACH_M))
+                    .count(),
+                tr.len(),
+            ),
             n_exec: a.n_exec,
             cf_gt: a.cf_gt,
             cf_gt_blocked: (!blocked.is_empty()).then(|| {
-                blocked.iter().filter(|t| t.cf_gt == Some(true)).count() as f64
-                    / blocked.len() as f64
+                share(
+                    blocked.iter().filter(|t| t.cf_gt == Some(true)).count(),
+                    blocked.len(),
+                )
             }),
             clearance_m,
             clearance_m_std,
@@ -379,19 +422,13 @@ pub fn collect(ctx: &Ctx, res: &Results, study: &str) -> Result<Collected> {
             oe_deg,
             oe_deg_std,
             oe_axes_deg: a.oe_axes_deg,
-            grad_q: grad_q.get(key).and_then(|g| g.0),
-            grad_q_position: grad_q.get(key).and_then(|g| g.1),
-            nodes: nodes[key].len(),
+            grad_q: self.grad_q.get(key).and_then(|g| g.0),
+            grad_q_position: self.grad_q.get(key).and_then(|g| g.1),
+            nodes: self.nodes[key].len(),
             refusals: a.refusals.clone(),
-            on_d: on_d.get(key).map(|v| on_d_figures(v)),
-        });
+            on_d: self.on_d.get(key).map(|v| on_d_figures(v)),
+        }
     }
-    Ok(Collected {
-        rows,
-        nodes,
-        missing,
-        recons,
-    })
 }
 
 /// The fidelity steps among the study's targets, by the plan node they measured.
@@ -672,6 +709,37 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut rows: Vec<&Row> = c.rows.iter().collect();
     rows.sort_by_key(|r| (r.scene.clone(), r.method));
+    let mut md = report_header(ctx, study, &rows, &c);
+    md.push_str(&report_tables(study, &rows, &c));
+    let figs = figures::draw_all(&res, study, &c, out)?;
+    if !figs.is_empty() {
+        md.push_str("## Figures\n\n");
+        for f in &figs {
+            let _ = writeln!(
+                md,
+                "### {}\n\n![{}]({}) ([SVG]({}))\n\n{}\n",
+                f.title,
+                f.title,
+                f.file,
+                f.svg(),
+                f.caption
+            );
+        }
+    }
+    std::fs::write(out.join("README.md"), md)?;
+    std::fs::write(out.join("results.csv"), csv(&c.rows))?;
+    let mut jl = String::new();
+    for r in &c.rows {
+        jl.push_str(&serde_json::to_string(r)?);
+        jl.push('\n');
+    }
+    std::fs::write(out.join("results.jsonl"), jl)?;
+    Ok(c)
+}
+
+/// The report's title, the study's description, provenance and metrics, and what is absent
+/// from its tables (nodes not computed, trials refused).
+fn report_header(ctx: &Ctx, study: &str, rows: &[&Row], c: &Collected) -> String {
     let desc = ctx
         .spec
         .decl
@@ -711,16 +779,16 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
             refused.join("\n")
         );
     }
-    let exec: Vec<&Row> = rows
-        .iter()
-        .copied()
-        .filter(|r| r.protocol == Protocol::Executed)
-        .collect();
-    let plan: Vec<&Row> = rows
-        .iter()
-        .copied()
-        .filter(|r| r.protocol == Protocol::Planning)
-        .collect();
+    md
+}
+
+/// The study's tables: its ablation table where it is one, the executed and planning-only
+/// comparisons, the paths on D and the reconstructions.
+fn report_tables(study: &str, rows: &[&Row], c: &Collected) -> String {
+    let mut md = String::new();
+    let of =
+        |p: Protocol| -> Vec<&Row> { rows.iter().copied().filter(|r| r.protocol == p).collect() };
+    let (exec, plan) = (of(Protocol::Executed), of(Protocol::Planning));
     if study == "navfn_ablation" {
         md.push_str("## Navigation-function ablation (paper Table: navfn ablation)\n\n");
         md.push_str(&navfn_table(&plan));
@@ -760,30 +828,7 @@ pub fn write_report(ctx: &Ctx, store: &Store, study: &str, out: &Path) -> Result
         }
         md.push('\n');
     }
-    let figs = figures::draw_all(&res, study, &c, out)?;
-    if !figs.is_empty() {
-        md.push_str("## Figures\n\n");
-        for f in &figs {
-            let _ = writeln!(
-                md,
-                "### {}\n\n![{}]({}) ([SVG]({}))\n\n{}\n",
-                f.title,
-                f.title,
-                f.file,
-                f.svg(),
-                f.caption
-            );
-        }
-    }
-    std::fs::write(out.join("README.md"), md)?;
-    std::fs::write(out.join("results.csv"), csv(&c.rows))?;
-    let mut jl = String::new();
-    for r in &c.rows {
-        jl.push_str(&serde_json::to_string(r)?);
-        jl.push('\n');
-    }
-    std::fs::write(out.join("results.jsonl"), jl)?;
-    Ok(c)
+    md
 }
 
 /// One stderr line when audits of the study are missing from its report (failed or not run).

@@ -219,90 +219,103 @@ fn num(r: &Value, field: &str, scale: f64, digits: usize) -> String {
 }
 
 fn render(table: Table, rows: &Rows) -> Result<String> {
+    Ok(match table {
+        Table::PaperScenes => paper_scenes(rows),
+        Table::Executed => executed(rows),
+        Table::FieldAlone => field_alone(rows),
+    })
+}
+
+/// The paper's two scenes: its four methods and the whole arm, both protocols.
+fn paper_scenes(rows: &Rows) -> String {
     let mut s = String::new();
-    match table {
-        Table::PaperScenes => {
-            s.push_str("| scene | method | protocol | **SR_CF** | SR alone | SR | CF_GT | clearance (cm) | OE (°) |\n|---|---|---|---|---|---|---|---|---|\n");
-            for scene in ["book", "orange8"] {
-                for protocol in [Protocol::Executed, Protocol::Planning] {
-                    // The paper's four methods and the whole arm; the joint-space baselines
-                    // are in the executed table.
-                    let methods = Method::ALL
-                        .into_iter()
-                        .filter(|m| m.planner() != Planner::RrtArm);
-                    for method in methods {
-                        let Some(r) = rows.get(scene, method, protocol, "main") else {
-                            continue;
-                        };
-                        let p = |m: &str| match protocol {
-                            Protocol::Executed => paper::executed(scene, method, m),
-                            Protocol::Planning => paper::planning(scene, method, m),
-                        };
-                        let name = method.title();
-                        let _ = writeln!(
-                            s,
-                            "| {scene} | {name} | {protocol} | **{}** | {} | {} | {} | {} | {} |",
-                            pct(r, "sr_cf"),
-                            pct(r, "sr_alone"),
-                            cell(pct(r, "sr"), p("SR")),
-                            cell(pct(r, "cf_gt"), p("CFGT")),
-                            num(r, "clearance_m", 100.0, 1),
-                            cell(num(r, "oe_deg", 1.0, 1), p("OE")),
-                        );
-                    }
-                }
-            }
-        }
-        Table::Executed => {
-            s.push_str("| scene (study) |");
-            for method in Method::ALL {
-                let _ = write!(s, " {} |", method.title());
-            }
-            s.push_str("\n|---|");
-            s.push_str(&"---|".repeat(Method::ALL.len()));
-            s.push('\n');
-            for study in STUDIES {
-                for scene in rows.scenes(study) {
-                    let _ = write!(s, "| {scene} ({study}) |");
-                    for method in Method::ALL {
-                        let cell = rows
-                            .get(&scene, method, Protocol::Executed, "main")
-                            .map_or("–".into(), |r| {
-                                format!("**{}** / {}", pct(r, "sr_cf"), pct(r, "sr"))
-                            });
-                        let _ = write!(s, " {cell} |");
-                    }
-                    s.push('\n');
-                }
-            }
-        }
-        Table::FieldAlone => {
-            s.push_str("| scene (study) | method | default: **SR_CF** / SR alone / stall / stall before escapes | `field_alone`: **SR_CF** / stall |\n|---|---|---|---|\n");
-            for study in STUDIES {
-                for scene in rows.scenes(study) {
-                    for method in [Method::NpfNav, Method::NpfArm] {
-                        let (Some(d), Some(a)) = (
-                            rows.get(&scene, method, Protocol::Planning, "main"),
-                            rows.get(&scene, method, Protocol::Planning, "field_alone"),
-                        ) else {
-                            continue;
-                        };
-                        let _ = writeln!(
-                            s,
-                            "| {scene} ({study}) | {method} | **{}** / {} / {} / {} | **{}** / {} |",
-                            pct(d, "sr_cf"),
-                            pct(d, "sr_alone"),
-                            pct(d, "stall"),
-                            pct(d, "stall_first"),
-                            pct(a, "sr_cf"),
-                            pct(a, "stall"),
-                        );
-                    }
-                }
+    s.push_str("| scene | method | protocol | **SR_CF** | SR alone | SR | CF_GT | clearance (cm) | OE (°) |\n|---|---|---|---|---|---|---|---|---|\n");
+    for scene in ["book", "orange8"] {
+        for protocol in [Protocol::Executed, Protocol::Planning] {
+            // The paper's four methods and the whole arm; the joint-space baselines
+            // are in the executed table.
+            let methods = Method::ALL
+                .into_iter()
+                .filter(|m| m.planner() != Planner::RrtArm);
+            for method in methods {
+                let Some(r) = rows.get(scene, method, protocol, "main") else {
+                    continue;
+                };
+                let p = |m: &str| match protocol {
+                    Protocol::Executed => paper::executed(scene, method, m),
+                    Protocol::Planning => paper::planning(scene, method, m),
+                };
+                let name = method.title();
+                let _ = writeln!(
+                    s,
+                    "| {scene} | {name} | {protocol} | **{}** | {} | {} | {} | {} | {} |",
+                    pct(r, "sr_cf"),
+                    pct(r, "sr_alone"),
+                    cell(pct(r, "sr"), p("SR")),
+                    cell(pct(r, "cf_gt"), p("CFGT")),
+                    num(r, "clearance_m", 100.0, 1),
+                    cell(num(r, "oe_deg", 1.0, 1), p("OE")),
+                );
             }
         }
     }
-    Ok(s)
+    s
+}
+
+/// SR_CF / SR executed per scene of the [`STUDIES`], every method.
+fn executed(rows: &Rows) -> String {
+    let mut s = String::new();
+    s.push_str("| scene (study) |");
+    for method in Method::ALL {
+        let _ = write!(s, " {} |", method.title());
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(Method::ALL.len()));
+    s.push('\n');
+    for study in STUDIES {
+        for scene in rows.scenes(study) {
+            let _ = write!(s, "| {scene} ({study}) |");
+            for method in Method::ALL {
+                let cell = rows
+                    .get(&scene, method, Protocol::Executed, "main")
+                    .map_or("–".into(), |r| {
+                        format!("**{}** / {}", pct(r, "sr_cf"), pct(r, "sr"))
+                    });
+                let _ = write!(s, " {cell} |");
+            }
+            s.push('\n');
+        }
+    }
+    s
+}
+
+/// The navigation field with its rescues and alone, planning-only, per scene.
+fn field_alone(rows: &Rows) -> String {
+    let mut s = String::new();
+    s.push_str("| scene (study) | method | default: **SR_CF** / SR alone / stall / stall before escapes | `field_alone`: **SR_CF** / stall |\n|---|---|---|---|\n");
+    for study in STUDIES {
+        for scene in rows.scenes(study) {
+            for method in [Method::NpfNav, Method::NpfArm] {
+                let (Some(d), Some(a)) = (
+                    rows.get(&scene, method, Protocol::Planning, "main"),
+                    rows.get(&scene, method, Protocol::Planning, "field_alone"),
+                ) else {
+                    continue;
+                };
+                let _ = writeln!(
+                    s,
+                    "| {scene} ({study}) | {method} | **{}** / {} / {} / {} | **{}** / {} |",
+                    pct(d, "sr_cf"),
+                    pct(d, "sr_alone"),
+                    pct(d, "stall"),
+                    pct(d, "stall_first"),
+                    pct(a, "sr_cf"),
+                    pct(a, "stall"),
+                );
+            }
+        }
+    }
+    s
 }
 
 #[cfg(test)]

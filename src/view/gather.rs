@@ -7,6 +7,7 @@ use std::collections::BTreeMap;
 
 use anyhow::{Context, Result};
 use flow::results::Results;
+use flow::InputFiles;
 use geom::scene::{Body, Role, Scene};
 use geom::ur10::Joints;
 use geom::voxel::{boundary_voxels, Grid, Outside};
@@ -61,65 +62,81 @@ pub fn recording(res: &Results, nodes: &[NodeIndex]) -> Result<Recording> {
             base,
             entities: &mut rec.entities,
         };
-        let files = &done.files;
-        let what = || format!("`{}`", node.name);
-        match node.stage.as_str() {
-            "scene" => objects(&mut out, scene, bodies),
-            "render" | "import" => views(&mut out, &Views::read(files)?).with_context(what)?,
-            "masks" => {
-                let Some(vix) = res.input(ix, "views") else {
-                    continue;
-                };
-                let Some(v) = res.get(vix)? else {
-                    continue;
-                };
-                // Under the views' cameras, so that the viewer draws them in the frusta.
-                let views = res.plan.node(vix);
-                out.base = vec![scene.name.clone(), views.stage.clone(), views.name.clone()];
-                masks(&mut out, &Views::read(&v.files)?, files, &node.name).with_context(what)?
-            }
-            "grasp" => {
-                let g = stages::artifacts::read_grasp(files)?;
-                out.push(
-                    &["x_star"],
-                    points(vec![g.position], [220, 30, 30, 255], 0.015),
-                );
-            }
-            "hull" => {
-                let (meta, occ) = stages::artifacts::read_hull(files)?;
-                let pts = voxels(&meta.grid, &occ, |v| v == 1);
-                out.push(
-                    &["occupied"],
-                    points(pts, HULL, (meta.grid.voxel / 2.0) as f32),
-                );
-            }
-            "navfn" => navfn(&mut out, files).with_context(what)?,
-            "recon" | "gt_geometry" => {
-                let pts = stages::artifacts::read_surface_points(files)?;
-                out.push(&["surface"], points(pts, SURFACE, 0.003));
-            }
-            "train" | "distill" => field_slices(&mut out, scene, files).with_context(what)?,
-            "plan_npf" | "plan_rrt" | "plan_arm" | "plan_rrt_arm" => {
-                let p = stages::artifacts::read_plans(files)?;
-                let strips = p
-                    .plans
-                    .iter()
-                    .map(|s| s.plan.path.iter().map(|q| q.0).collect());
-                let labels = p.plans.iter().map(|s| start_label(s.start_id, s.blocked));
-                out.push(&["paths"], lines(strips, labels, p.method, 0.004));
-                // A whole-arm plan's arm, state by state (the timeline `step`).
-                for s in &p.plans {
-                    if let Some(arm) = s.arm.as_ref().filter(|a| !a.joints.is_empty()) {
-                        let name = format!("start_{}", s.start_id);
-                        arm_states(&mut out, scene, &name, &arm.joints, None);
-                    }
-                }
-            }
-            "execute" => executed(&mut out, scene, files)?,
-            _ => {}
-        }
+        node_entities(res, ix, scene, bodies, &done.files, &mut out)?;
     }
     Ok(rec)
+}
+
+/// The entities of node `ix` of `scene` (its outputs `files`), by its stage.
+fn node_entities(
+    res: &Results,
+    ix: NodeIndex,
+    scene: &Scene,
+    bodies: &[Body],
+    files: &InputFiles,
+    out: &mut Out,
+) -> Result<()> {
+    let node = res.plan.node(ix);
+    let what = || format!("`{}`", node.name);
+    match node.stage.as_str() {
+        "scene" => objects(out, scene, bodies),
+        "render" | "import" => views(out, &Views::read(files)?).with_context(what)?,
+        "masks" => {
+            let Some(vix) = res.input(ix, "views") else {
+                return Ok(());
+            };
+            let Some(v) = res.get(vix)? else {
+                return Ok(());
+            };
+            // Under the views' cameras, so that the viewer draws them in the frusta.
+            let views = res.plan.node(vix);
+            out.base = vec![scene.name.clone(), views.stage.clone(), views.name.clone()];
+            masks(out, &Views::read(&v.files)?, files, &node.name).with_context(what)?
+        }
+        "grasp" => {
+            let g = stages::artifacts::read_grasp(files)?;
+            out.push(
+                &["x_star"],
+                points(vec![g.position], [220, 30, 30, 255], 0.015),
+            );
+        }
+        "hull" => {
+            let (meta, occ) = stages::artifacts::read_hull(files)?;
+            let pts = voxels(&meta.grid, &occ, |v| v == 1);
+            out.push(
+                &["occupied"],
+                points(pts, HULL, (meta.grid.voxel / 2.0) as f32),
+            );
+        }
+        "navfn" => navfn(out, files).with_context(what)?,
+        "recon" | "gt_geometry" => {
+            let pts = stages::artifacts::read_surface_points(files)?;
+            out.push(&["surface"], points(pts, SURFACE, 0.003));
+        }
+        "train" | "distill" => field_slices(out, scene, files).with_context(what)?,
+        "plan_npf" | "plan_rrt" | "plan_arm" | "plan_rrt_arm" => plans(out, scene, files)?,
+        "execute" => executed(out, scene, files)?,
+        _ => {}
+    }
+    Ok(())
+}
+
+/// A plans node's paths, and a whole-arm plan's arm state by state (the timeline `step`).
+fn plans(out: &mut Out, scene: &Scene, files: &InputFiles) -> Result<()> {
+    let p = stages::artifacts::read_plans(files)?;
+    let strips = p
+        .plans
+        .iter()
+        .map(|s| s.plan.path.iter().map(|q| q.0).collect());
+    let labels = p.plans.iter().map(|s| start_label(s.start_id, s.blocked));
+    out.push(&["paths"], lines(strips, labels, p.method, 0.004));
+    for s in &p.plans {
+        if let Some(arm) = s.arm.as_ref().filter(|a| !a.joints.is_empty()) {
+            let name = format!("start_{}", s.start_id);
+            arm_states(out, scene, &name, &arm.joints, None);
+        }
+    }
+    Ok(())
 }
 
 /// Where one node's entities go.

@@ -2,7 +2,7 @@
 
 use anyhow::{bail, Result};
 use flow::{file, files, Output, StageCtx, TypedStage};
-use geom::scene::Role;
+use geom::scene::{Body, Role, Scene};
 use serde::{Deserialize, Serialize};
 
 use crate::common::{load_scene, ObjectInfo, ObjectsJson};
@@ -53,33 +53,8 @@ impl TypedStage for Render {
             bail!("render: at most 254 objects fit the 8-bit instance images");
         }
         let cams = scene.cameras()?;
-        let table = scene.table_body();
         let t0 = std::time::Instant::now();
-        let mut paths = Vec::new();
-        let mut hidden = Vec::new();
-        let goal_id = scene
-            .objects
-            .iter()
-            .position(|o| o.role == Role::Goal)
-            .expect("one goal") as u8
-            + 1;
-        for (i, cam) in cams.iter().enumerate() {
-            let view = geom::render::render_view(&scene, &bodies, &table, cam);
-            if !view.instance.contains(&goal_id) {
-                hidden.push(format!("{i:03}"));
-            }
-            let name = format!("{i:03}");
-            ctx.write(
-                &format!("images/{name}.png"),
-                &geom::io::encode_png(cam.w, cam.h, 3, &view.rgb)?,
-            )?;
-            ctx.write(
-                &format!("instances/{name}.png"),
-                &geom::io::encode_png(cam.w, cam.h, 1, &view.instance)?,
-            )?;
-            paths.push(format!("images/{name}.png"));
-            ctx.progress(i as u64 + 1, cams.len() as u64, "views")?;
-        }
+        let (paths, hidden) = render_views(ctx, &scene, &bodies, &cams)?;
         let min = p.min_goal_views.unwrap_or(8).min(cams.len());
         let seen = cams.len() - hidden.len();
         if seen < min {
@@ -135,4 +110,41 @@ impl TypedStage for Render {
     ) -> Result<Vec<std::path::PathBuf>> {
         crate::sheets::contact_sheet_from_views(outputs, None, None, None, dir)
     }
+}
+
+/// Renders and writes every view's image and instance image: their paths, and the views in
+/// which the goal is hidden.
+fn render_views(
+    ctx: &mut StageCtx,
+    scene: &Scene,
+    bodies: &[Body],
+    cams: &[geom::camera::Camera],
+) -> Result<(Vec<String>, Vec<String>)> {
+    let table = scene.table_body();
+    let mut paths = Vec::new();
+    let mut hidden = Vec::new();
+    let goal_id = scene
+        .objects
+        .iter()
+        .position(|o| o.role == Role::Goal)
+        .expect("one goal") as u8
+        + 1;
+    for (i, cam) in cams.iter().enumerate() {
+        let view = geom::render::render_view(scene, bodies, &table, cam);
+        if !view.instance.contains(&goal_id) {
+            hidden.push(format!("{i:03}"));
+        }
+        let name = format!("{i:03}");
+        ctx.write(
+            &format!("images/{name}.png"),
+            &geom::io::encode_png(cam.w, cam.h, 3, &view.rgb)?,
+        )?;
+        ctx.write(
+            &format!("instances/{name}.png"),
+            &geom::io::encode_png(cam.w, cam.h, 1, &view.instance)?,
+        )?;
+        paths.push(format!("images/{name}.png"));
+        ctx.progress(i as u64 + 1, cams.len() as u64, "views")?;
+    }
+    Ok((paths, hidden))
 }

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Result;
 use flow::InputFiles;
+use geom::camera::Camera;
 use geom::draw::Canvas;
 use geom::grasp::{quat_from_wxyz, Grasp, Start};
 use nalgebra::{Point3, Vector3};
@@ -76,92 +77,125 @@ pub fn sheet(
             }
         }
         canvas.blit(x0, y0, w * s, h * s, &big);
-        // Outlines: from the masks when given, else from the instance image.
-        let labels: Vec<(bool, Vec<bool>)> = match masks {
-            Some(m) => read_masks(m, &v.names[i], &v.objects.objects)?
-                .into_iter()
-                .map(|(name, (_, _, mk))| (name == v.objects.goal, mk))
-                .collect(),
-            None => {
-                let inst = v.instances(i)?;
-                v.objects
-                    .objects
-                    .iter()
-                    .map(|o| {
-                        (
-                            o.name == v.objects.goal,
-                            inst.data.iter().map(|&x| x == o.id).collect(),
-                        )
-                    })
-                    .collect()
-            }
-        };
+        let labels = outline_labels(&v, masks, i)?;
+        let at = Tile { x0, y0, w, h, s };
         for (is_goal, m) in &labels {
             let colour = if *is_goal {
                 [255, 230, 0]
             } else {
                 [255, 255, 255]
             };
-            for y in 0..h {
-                for x in 0..w {
-                    let inside = m[y * w + x];
-                    let edge = inside
-                        && (x == 0
-                            || y == 0
-                            || x == w - 1
-                            || y == h - 1
-                            || !m[y * w + x - 1]
-                            || !m[y * w + x + 1]
-                            || !m[(y - 1) * w + x]
-                            || !m[(y + 1) * w + x]);
-                    if edge {
-                        for dy in 0..s {
-                            for dx in 0..s {
-                                canvas.put(
-                                    (x0 + x * s + dx) as i64,
-                                    (y0 + y * s + dy) as i64,
-                                    colour,
-                                );
-                            }
-                        }
-                    }
-                }
-            }
+            draw_outline(&mut canvas, &at, m, colour);
         }
-        let cam = &v.transforms.cameras[i];
-        let to_px = |q: &Point3<f64>| {
-            cam.project(q)
-                .map(|(u, vv, _)| (x0 as f64 + u * s as f64, y0 as f64 + vv * s as f64))
-        };
         if let Some(g) = grasp {
-            let x = Point3::new(g.position[0], g.position[1], g.position[2]);
-            let r = quat_from_wxyz(g.quat_wxyz);
-            if let Some(st) = starts {
-                for start in st {
-                    let a = Point3::new(start.position[0], start.position[1], start.position[2]);
-                    let c = if start.blocked {
-                        [230, 40, 40]
-                    } else {
-                        [60, 120, 255]
-                    };
-                    if let (Some(pa), Some(pb)) = (to_px(&a), to_px(&x)) {
-                        canvas.line(pa, pb, c);
-                        canvas.disc(pa, 2.5, c);
-                    }
-                }
-            }
-            for (o, c) in [(g.o_l, [0, 220, 0]), (g.o_r, [0, 220, 0])] {
-                let q = x + r * Vector3::new(o[0], o[1], o[2]);
-                if let Some(pp) = to_px(&q) {
-                    canvas.disc(pp, 2.0, c);
-                }
-            }
-            if let Some(pp) = to_px(&x) {
-                canvas.disc(pp, 3.0, [255, 0, 255]);
-            }
+            draw_grasp(&mut canvas, &at, &v.transforms.cameras[i], g, starts);
         }
     }
     geom::io::encode_png(canvas.w, canvas.h, 3, &canvas.rgb)
+}
+
+/// Where a view sits on the sheet: its corner, its size in pixels and the scale it is drawn at.
+struct Tile {
+    x0: usize,
+    y0: usize,
+    w: usize,
+    h: usize,
+    s: usize,
+}
+
+/// Per object, whether it is the goal and its mask in view `i`: from the masks when given, else
+/// from the instance image.
+fn outline_labels(
+    v: &Views,
+    masks: Option<&InputFiles>,
+    i: usize,
+) -> Result<Vec<(bool, Vec<bool>)>> {
+    Ok(match masks {
+        Some(m) => read_masks(m, &v.names[i], &v.objects.objects)?
+            .into_iter()
+            .map(|(name, (_, _, mk))| (name == v.objects.goal, mk))
+            .collect(),
+        None => {
+            let inst = v.instances(i)?;
+            v.objects
+                .objects
+                .iter()
+                .map(|o| {
+                    (
+                        o.name == v.objects.goal,
+                        inst.data.iter().map(|&x| x == o.id).collect(),
+                    )
+                })
+                .collect()
+        }
+    })
+}
+
+/// The mask's edge pixels (inside, with a neighbour outside or on the image's border).
+fn draw_outline(canvas: &mut Canvas, at: &Tile, m: &[bool], colour: [u8; 3]) {
+    let (w, h, s) = (at.w, at.h, at.s);
+    for y in 0..h {
+        for x in 0..w {
+            let inside = m[y * w + x];
+            let edge = inside
+                && (x == 0
+                    || y == 0
+                    || x == w - 1
+                    || y == h - 1
+                    || !m[y * w + x - 1]
+                    || !m[y * w + x + 1]
+                    || !m[(y - 1) * w + x]
+                    || !m[(y + 1) * w + x]);
+            if edge {
+                for dy in 0..s {
+                    for dx in 0..s {
+                        canvas.put(
+                            (at.x0 + x * s + dx) as i64,
+                            (at.y0 + y * s + dy) as i64,
+                            colour,
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// x* (magenta), the fingertips (green) and a line from each start (red blocked, blue not).
+fn draw_grasp(canvas: &mut Canvas, at: &Tile, cam: &Camera, g: &Grasp, starts: Option<&[Start]>) {
+    let to_px = |q: &Point3<f64>| {
+        cam.project(q).map(|(u, vv, _)| {
+            (
+                at.x0 as f64 + u * at.s as f64,
+                at.y0 as f64 + vv * at.s as f64,
+            )
+        })
+    };
+    let x = Point3::new(g.position[0], g.position[1], g.position[2]);
+    let r = quat_from_wxyz(g.quat_wxyz);
+    if let Some(st) = starts {
+        for start in st {
+            let a = Point3::new(start.position[0], start.position[1], start.position[2]);
+            let c = if start.blocked {
+                [230, 40, 40]
+            } else {
+                [60, 120, 255]
+            };
+            if let (Some(pa), Some(pb)) = (to_px(&a), to_px(&x)) {
+                canvas.line(pa, pb, c);
+                canvas.disc(pa, 2.5, c);
+            }
+        }
+    }
+    for (o, c) in [(g.o_l, [0, 220, 0]), (g.o_r, [0, 220, 0])] {
+        let q = x + r * Vector3::new(o[0], o[1], o[2]);
+        if let Some(pp) = to_px(&q) {
+            canvas.disc(pp, 2.0, c);
+        }
+    }
+    if let Some(pp) = to_px(&x) {
+        canvas.disc(pp, 3.0, [255, 0, 255]);
+    }
 }
 
 /// `npf show` on a masks node: every object's mask in a colour of its own, all views.

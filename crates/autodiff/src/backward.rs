@@ -122,6 +122,14 @@ impl Tape {
                 }
                 out.push((*a, Mat::from_vec(1, gi.c, d)));
             }
+            op => self.index_adjoints(op, gi, out),
+        }
+    }
+
+    /// Ops that select, concatenate or repeat rows and columns: their adjoints scatter `gi`
+    /// back.
+    fn index_adjoints(&self, op: &Op, gi: Mat, out: &mut Vec<(Var, Mat)>) {
+        match op {
             Op::ColSlice(a, start, len) => {
                 let m = self.val(*a);
                 let mut d = Mat::zeros(m.r, m.c);

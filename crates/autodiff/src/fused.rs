@@ -170,69 +170,13 @@ impl Kernel for Backward<'_> {
         } = self;
         let (rows, kk) = (saved.rows, dx.len());
         let n = net.sizes.len() - 1;
-        let d0 = net.sizes[0];
         let stride = 1 + kk;
         let mut dw: Vec<Vec<f32>> = (0..n)
             .map(|l| vec![0f32; net.sizes[l] * net.sizes[l + 1]])
             .collect();
         let mut db: Vec<Vec<f32>> = (0..n).map(|l| vec![0f32; net.sizes[l + 1]]).collect();
-        // ḡ₀ = Σ_k t̄ᵏ dxᵏ; the adjoint of dxᵏ is t̄ᵏ g₀.
-        let mut gbar = vec![0f32; rows * d0];
-        let mut ddx = Vec::with_capacity(kk);
-        for (k, d) in dx.iter().enumerate() {
-            let mut dd = vec![0f32; rows * d0];
-            for r in 0..rows {
-                let t = adj[r * stride + 1 + k];
-                let sl = r * d0..(r + 1) * d0;
-                for ((gb, o), (&dv, &gv)) in gbar[sl.clone()]
-                    .iter_mut()
-                    .zip(&mut dd[sl.clone()])
-                    .zip(d[sl.clone()].iter().zip(&saved.g[0][sl]))
-                {
-                    *gb += t * dv;
-                    *o = t * gv;
-                }
-            }
-            ddx.push(dd);
-        }
-        // Through the gradient sweep, bottom up: g_l = u_l W_lᵀ, u_l = s_l ⊙ g_{l+1}.
-        let mut zbar: Vec<Vec<f32>> = Vec::with_capacity(n.saturating_sub(1));
-        for l in 0..n - 1 {
-            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
-            let (s, g_up) = (&saved.s[l], &saved.g[l + 1]);
-            let u: Vec<f32> = s.iter().zip(g_up).map(|(a, b)| a * b).collect();
-            let mut ubar = vec![0f32; rows * dout];
-            mm(
-                &mut ubar,
-                &gbar,
-                rows,
-                din,
-                net.w[l],
-                dout,
-                Layout::AsIs,
-                Layout::AsIs,
-                Accumulate::Replace,
-            );
-            mm(
-                &mut dw[l],
-                &gbar,
-                rows,
-                din,
-                &u,
-                dout,
-                Layout::Transposed,
-                Layout::AsIs,
-                Accumulate::Add,
-            );
-            // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s).
-            let mut zb = Vec::with_capacity(rows * dout);
-            for ((ub, &sv), &gu) in ubar.iter_mut().zip(s).zip(g_up) {
-                zb.push(gu * *ub * (sv * (1.0 - sv)));
-                *ub *= sv;
-            }
-            gbar = ubar;
-            zbar.push(zb);
-        }
+        let (gbar, ddx) = tangent_adjoints(net, &dx, saved, adj);
+        let (gbar, mut zbar) = through_gradient_sweep(net, saved, gbar, &mut dw);
         // g_{L−1} is W_{L−1}ᵀ on every row.
         let top = net.sizes[n - 1];
         for row in gbar.chunks(top) {
@@ -260,41 +204,16 @@ impl Kernel for Backward<'_> {
             hbar.extend(net.w[n - 1].iter().map(|w| p * w));
         }
         for l in (0..n - 1).rev() {
-            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
-            let zb = &mut zbar[l];
-            for ((z, hb), sv) in zb.iter_mut().zip(&hbar).zip(&saved.s[l]) {
-                *z += hb * sv;
-            }
-            let input: &[f32] = if l == 0 { x } else { &saved.h[l - 1] };
-            mm(
+            hbar = through_layer(
+                net,
+                x,
+                saved,
+                l,
+                &mut zbar[l],
+                &hbar,
                 &mut dw[l],
-                input,
-                rows,
-                din,
-                zb,
-                dout,
-                Layout::Transposed,
-                Layout::AsIs,
-                Accumulate::Add,
+                &mut db[l],
             );
-            for row in zb.chunks(dout) {
-                for (a, b) in db[l].iter_mut().zip(row) {
-                    *a += b;
-                }
-            }
-            let mut hb = vec![0f32; rows * din];
-            mm(
-                &mut hb,
-                zb,
-                rows,
-                dout,
-                net.w[l],
-                dout,
-                Layout::AsIs,
-                Layout::Transposed,
-                Accumulate::Replace,
-            );
-            hbar = hb;
         }
         Adjoints {
             x: hbar,
@@ -303,6 +222,140 @@ impl Kernel for Backward<'_> {
             b: db,
         }
     }
+}
+
+/// ḡ₀ = Σ_k t̄ᵏ dxᵏ, and the adjoint of each dxᵏ, t̄ᵏ g₀ (t̄ᵏ: column 1 + k of `adj`).
+#[inline(always)]
+fn tangent_adjoints(
+    net: &Net,
+    dx: &[&[f32]],
+    saved: &BlockSaved,
+    adj: &[f32],
+) -> (Vec<f32>, Vec<Vec<f32>>) {
+    let (rows, kk) = (saved.rows, dx.len());
+    let d0 = net.sizes[0];
+    let stride = 1 + kk;
+    let mut gbar = vec![0f32; rows * d0];
+    let mut ddx = Vec::with_capacity(kk);
+    for (k, d) in dx.iter().enumerate() {
+        let mut dd = vec![0f32; rows * d0];
+        for r in 0..rows {
+            let t = adj[r * stride + 1 + k];
+            let sl = r * d0..(r + 1) * d0;
+            for ((gb, o), (&dv, &gv)) in gbar[sl.clone()]
+                .iter_mut()
+                .zip(&mut dd[sl.clone()])
+                .zip(d[sl.clone()].iter().zip(&saved.g[0][sl]))
+            {
+                *gb += t * dv;
+                *o = t * gv;
+            }
+        }
+        ddx.push(dd);
+    }
+    (gbar, ddx)
+}
+
+/// Through the gradient sweep, bottom up: g_l = u_l W_lᵀ, u_l = s_l ⊙ g_{l+1}. From ḡ₀, adds
+/// each layer's share to `dw` and returns ḡ at the top and every z̄_l so far.
+#[inline(always)]
+fn through_gradient_sweep(
+    net: &Net,
+    saved: &BlockSaved,
+    mut gbar: Vec<f32>,
+    dw: &mut [Vec<f32>],
+) -> (Vec<f32>, Vec<Vec<f32>>) {
+    let rows = saved.rows;
+    let n = net.sizes.len() - 1;
+    let mut zbar: Vec<Vec<f32>> = Vec::with_capacity(n.saturating_sub(1));
+    for l in 0..n - 1 {
+        let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+        let (s, g_up) = (&saved.s[l], &saved.g[l + 1]);
+        let u: Vec<f32> = s.iter().zip(g_up).map(|(a, b)| a * b).collect();
+        let mut ubar = vec![0f32; rows * dout];
+        mm(
+            &mut ubar,
+            &gbar,
+            rows,
+            din,
+            net.w[l],
+            dout,
+            Layout::AsIs,
+            Layout::AsIs,
+            Accumulate::Replace,
+        );
+        mm(
+            &mut dw[l],
+            &gbar,
+            rows,
+            din,
+            &u,
+            dout,
+            Layout::Transposed,
+            Layout::AsIs,
+            Accumulate::Add,
+        );
+        // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s).
+        let mut zb = Vec::with_capacity(rows * dout);
+        for ((ub, &sv), &gu) in ubar.iter_mut().zip(s).zip(g_up) {
+            zb.push(gu * *ub * (sv * (1.0 - sv)));
+            *ub *= sv;
+        }
+        gbar = ubar;
+        zbar.push(zb);
+    }
+    (gbar, zbar)
+}
+
+/// Through forward layer `l`, top down: z̄_l gains h̄ ⊙ s_l; W_l's and b_l's adjoints gain
+/// their share; returns h̄ of the layer's input.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn through_layer(
+    net: &Net,
+    x: &[f32],
+    saved: &BlockSaved,
+    l: usize,
+    zb: &mut [f32],
+    hbar: &[f32],
+    dw: &mut [f32],
+    db: &mut [f32],
+) -> Vec<f32> {
+    let rows = saved.rows;
+    let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+    for ((z, hb), sv) in zb.iter_mut().zip(hbar).zip(&saved.s[l]) {
+        *z += hb * sv;
+    }
+    let input: &[f32] = if l == 0 { x } else { &saved.h[l - 1] };
+    mm(
+        dw,
+        input,
+        rows,
+        din,
+        zb,
+        dout,
+        Layout::Transposed,
+        Layout::AsIs,
+        Accumulate::Add,
+    );
+    for row in zb.chunks(dout) {
+        for (a, b) in db.iter_mut().zip(row) {
+            *a += b;
+        }
+    }
+    let mut hb = vec![0f32; rows * din];
+    mm(
+        &mut hb,
+        zb,
+        rows,
+        dout,
+        net.w[l],
+        dout,
+        Layout::AsIs,
+        Layout::Transposed,
+        Accumulate::Replace,
+    );
+    hb
 }
 
 /// Forward over all rows: returns rows × (1 + K) values [ψ, t¹..tᴷ] and what the backward needs.

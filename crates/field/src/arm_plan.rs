@@ -311,27 +311,55 @@ pub fn descend_arm(
             break;
         }
     }
-    let x = posed.tcp.translation.vector;
-    let rot = posed.tcp.rotation;
-    if status == Status::MaxIterations && reached(&x, &rot) {
+    if status == Status::MaxIterations
+        && reached(&posed.tcp.translation.vector, &posed.tcp.rotation)
+    {
         status = Status::Reached;
     }
+    let outcome = Outcome {
+        status,
+        iterations: it,
+        rescues: Rescues {
+            gated_steps: step.gated,
+            ..Rescues::default()
+        },
+    };
+    arm_plan_of(outcome, joints, path, &posed.tcp, goal, cfg, min_clearance)
+}
+
+/// How a joint path came about: its status, iterations and rescues.
+struct Outcome {
+    status: Status,
+    iterations: usize,
+    rescues: Rescues,
+}
+
+/// The plan of joint path `joints` (TCP poses `path`, the last at `end`) towards `goal`: its
+/// final errors, its decimated waypoints and the body's smallest clearance along it.
+fn arm_plan_of(
+    outcome: Outcome,
+    joints: Vec<Joints>,
+    path: Vec<Pose>,
+    end: &nalgebra::Isometry3<f64>,
+    goal: &Pose,
+    cfg: &PlanConfig,
+    min_clearance: f64,
+) -> ArmPlan {
+    let xg = Vector3::from(goal.0);
+    let qg = crate::plan::q_of(&goal.1);
     ArmPlan {
         plan: PlanResult {
-            status,
-            iterations: it,
-            final_distance: (x - xg).norm(),
-            final_angle_deg: rot.angle_to(&qg).to_degrees(),
+            status: outcome.status,
+            iterations: outcome.iterations,
+            final_distance: (end.translation.vector - xg).norm(),
+            final_angle_deg: end.rotation.angle_to(&qg).to_degrees(),
             waypoints: decimate(
                 &path,
                 cfg.waypoint_tol,
                 cfg.waypoint_rot_tol_deg.to_radians(),
             ),
             path,
-            rescues: Rescues {
-                gated_steps: step.gated,
-                ..Rescues::default()
-            },
+            rescues: outcome.rescues,
         },
         joints,
         branch_rank: 0,
@@ -352,35 +380,19 @@ pub fn plan_of_joints(
     cfg: &PlanConfig,
     arm: &ArmConfig,
 ) -> ArmPlan {
-    let xg = Vector3::from(goal.0);
-    let qg = crate::plan::q_of(&goal.1);
     let posed: Vec<Posed> = joints.iter().map(|q| Posed::new(scene, q)).collect();
     let path: Vec<Pose> = posed.iter().map(pose_of).collect();
     let end = &posed.last().expect("a path has its start").tcp;
-    ArmPlan {
-        plan: PlanResult {
-            status: Status::Reached,
-            iterations: 0,
-            final_distance: (end.translation.vector - xg).norm(),
-            final_angle_deg: end.rotation.angle_to(&qg).to_degrees(),
-            waypoints: decimate(
-                &path,
-                cfg.waypoint_tol,
-                cfg.waypoint_rot_tol_deg.to_radians(),
-            ),
-            path,
-            rescues: Rescues::default(),
-        },
-        min_clearance_m: posed
-            .iter()
-            .map(|p| body_clearance(p, dist, arm))
-            .fold(f64::INFINITY, f64::min),
-        joints,
-        branch_rank: 0,
-        branches_clear: 0,
-        attempts: vec![],
-        fallback: None,
-    }
+    let min_clearance = posed
+        .iter()
+        .map(|p| body_clearance(p, dist, arm))
+        .fold(f64::INFINITY, f64::min);
+    let outcome = Outcome {
+        status: Status::Reached,
+        iterations: 0,
+        rescues: Rescues::default(),
+    };
+    arm_plan_of(outcome, joints, path, end, goal, cfg, min_clearance)
 }
 
 /// The IK solutions of a TCP pose within the joint limits (less [`LIMIT_MARGIN`]), each

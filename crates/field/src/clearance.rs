@@ -12,7 +12,7 @@
 use anyhow::{bail, Result};
 use autodiff::nn::{encode, encoding_dim, Mlp, ParamSet};
 use autodiff::optim::{clip_global_norm, Adam};
-use autodiff::{Mat, Tape};
+use autodiff::{Mat, Tape, Var};
 use geom::rng::Rng;
 use geom::voxel::{trilinear, Grid};
 use nalgebra::Point3;
@@ -269,21 +269,9 @@ pub fn fit(
         let batch: Vec<([f32; 3], f32)> = (0..cfg.batch.max(1))
             .map(|_| sampler.draw(&mut rng))
             .collect();
-        let pts: Vec<[f32; 3]> = batch.iter().map(|b| b.0).collect();
-        let target = Mat::from_vec(
-            batch.len(),
-            1,
-            batch.iter().map(|b| head.target(b.1)).collect(),
-        );
         let mut t = Tape::new();
         let vars = head.ps.bind(&mut t);
-        let x = t.leaf(head.encoded(&pts));
-        let raw = head.mlp.forward(&mut t, &vars, x);
-        let r = t.sigmoid(raw);
-        let tv = t.leaf(target);
-        let d = t.sub(r, tv);
-        let d2 = t.mul(d, d);
-        let loss = t.mean(d2);
+        let loss = head.squared_error(&mut t, &vars, &batch);
         let lv = t.val(loss).d[0];
         if !lv.is_finite() {
             bail!("clearance step {step}: loss is {lv}");
@@ -305,9 +293,21 @@ pub fn fit(
     }
     let pred = head.values(&vx);
     report.rmse_after = rmse(&head, &pred);
+    held_out_figures(&mut report, cfg, &pred, &val);
+    Ok((head, report))
+}
+
+/// The held-out points' recall near the obstacles, specificity far from them and the distance
+/// error in the band, from the head's predictions `pred` at points `val` (point, distance).
+fn held_out_figures(
+    report: &mut ClearanceReport,
+    cfg: &ClearanceConfig,
+    pred: &[f32],
+    val: &[([f32; 3], f32)],
+) {
     let (mut near, mut near_ok, mut far, mut far_ok) = (0usize, 0usize, 0usize, 0usize);
     let (mut mae, mut in_band) = (0f64, 0usize);
-    for (p, v) in pred.iter().zip(&val) {
+    for (p, v) in pred.iter().zip(val) {
         if v.1 < 0.5 * cfg.d_max {
             near += 1;
             near_ok += (*p > 0.25) as usize;
@@ -336,7 +336,26 @@ pub fn fit(
     } else {
         (mae / in_band as f64) as f32
     };
-    Ok((head, report))
+}
+
+impl Clearance {
+    /// mean (ρ̂ − ρ)² over `batch` (point, signed distance) on the tape, the head's weights bound
+    /// as `vars`.
+    fn squared_error(&self, t: &mut Tape, vars: &[Var], batch: &[([f32; 3], f32)]) -> Var {
+        let pts: Vec<[f32; 3]> = batch.iter().map(|b| b.0).collect();
+        let target = Mat::from_vec(
+            batch.len(),
+            1,
+            batch.iter().map(|b| self.target(b.1)).collect(),
+        );
+        let x = t.leaf(self.encoded(&pts));
+        let raw = self.mlp.forward(t, vars, x);
+        let r = t.sigmoid(raw);
+        let tv = t.leaf(target);
+        let d = t.sub(r, tv);
+        let d2 = t.mul(d, d);
+        t.mean(d2)
+    }
 }
 
 /// Saves the head's weights (`rho.L.weight` in × out, `rho.L.bias` 1 × out) as safetensors.

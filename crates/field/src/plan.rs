@@ -81,85 +81,50 @@ impl PlanConfig {
     /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
         const POSITIVE: &str = "finite and positive";
+        let check = |ok: bool, name: &str, rule: &str, v: f64| {
+            if ok {
+                Ok(())
+            } else {
+                Err(anyhow::anyhow!("planner.{name} must be {rule}, got {v}"))
+            }
+        };
         let positive = |v: f64| v.is_finite() && v > 0.0;
-        let unit = |v: f64| (0.0..1.0).contains(&v);
-        let shrink = |v: f64| v > 0.0 && v <= 1.0;
-        let checks: [(&str, f64, bool, &str); 16] = [
-            ("lr", self.lr, positive(self.lr), POSITIVE),
-            ("rot_lr", self.rot_lr, positive(self.rot_lr), POSITIVE),
-            ("ema", self.ema, unit(self.ema), "in [0, 1)"),
-            ("momentum", self.momentum, unit(self.momentum), "in [0, 1)"),
-            ("max_step", self.max_step, positive(self.max_step), POSITIVE),
-            (
-                "max_rot_step_deg",
-                self.max_rot_step_deg,
-                positive(self.max_rot_step_deg),
-                POSITIVE,
-            ),
-            (
-                "shrink_02",
-                self.shrink_02,
-                shrink(self.shrink_02),
-                "in (0, 1]",
-            ),
-            (
-                "shrink_01",
-                self.shrink_01,
-                shrink(self.shrink_01),
-                "in (0, 1]",
-            ),
-            ("eps_pos", self.eps_pos, positive(self.eps_pos), POSITIVE),
-            // Infinite is allowed: success by position alone (a position-only field).
-            (
-                "eps_rot_deg",
-                self.eps_rot_deg,
-                self.eps_rot_deg > 0.0,
-                "positive",
-            ),
-            (
-                "c",
-                self.c,
-                self.c.is_finite() && self.c >= 0.0,
+        for (name, v) in [
+            ("lr", self.lr),
+            ("rot_lr", self.rot_lr),
+            ("max_step", self.max_step),
+            ("max_rot_step_deg", self.max_rot_step_deg),
+            ("eps_pos", self.eps_pos),
+            ("waypoint_tol", self.waypoint_tol),
+            ("waypoint_rot_tol_deg", self.waypoint_rot_tol_deg),
+        ] {
+            check(positive(v), name, POSITIVE, v)?;
+        }
+        for (name, v) in [("ema", self.ema), ("momentum", self.momentum)] {
+            check((0.0..1.0).contains(&v), name, "in [0, 1)", v)?;
+        }
+        for (name, v) in [("shrink_02", self.shrink_02), ("shrink_01", self.shrink_01)] {
+            check(v > 0.0 && v <= 1.0, name, "in (0, 1]", v)?;
+        }
+        // Infinite is allowed: success by position alone (a position-only field).
+        let r = self.eps_rot_deg;
+        check(r > 0.0, "eps_rot_deg", "positive", r)?;
+        for (name, v) in [("c", self.c), ("stall_progress", self.stall_progress)] {
+            check(
+                v.is_finite() && v >= 0.0,
+                name,
                 "finite and non-negative",
-            ),
-            (
-                "max_iters",
-                self.max_iters as f64,
-                self.max_iters > 0,
-                "at least 1",
-            ),
-            (
-                "stall_window",
-                self.stall_window as f64,
-                self.stall_window > 0,
-                "at least 1",
-            ),
-            (
-                "stall_progress",
-                self.stall_progress,
-                self.stall_progress.is_finite() && self.stall_progress >= 0.0,
-                "finite and non-negative",
-            ),
-            (
-                "waypoint_tol",
-                self.waypoint_tol,
-                positive(self.waypoint_tol),
-                POSITIVE,
-            ),
-            (
-                "waypoint_rot_tol_deg",
-                self.waypoint_rot_tol_deg,
-                positive(self.waypoint_rot_tol_deg),
-                POSITIVE,
-            ),
-        ];
-        if let Some((name, value, _, range)) = checks.iter().find(|c| !c.2) {
-            anyhow::bail!("planner.{name} must be {range}, got {value}");
+                v,
+            )?;
+        }
+        for (name, v) in [
+            ("max_iters", self.max_iters),
+            ("stall_window", self.stall_window),
+        ] {
+            check(v > 0, name, "at least 1", v as f64)?;
         }
         if let Some(r) = self.turn_within_m {
-            if !positive(r) {
-                anyhow::bail!("planner.turn_within_m must be {POSITIVE}, got {r}");
-            }
+            check(positive(r), "turn_within_m", POSITIVE, r)?;
         }
         Ok(())
     }

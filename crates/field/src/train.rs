@@ -265,9 +265,51 @@ pub struct Dataset {
     pub far: f32,
 }
 
-pub const TERMS: [&str; 9] = [
-    "c", "g", "pot", "mag", "align", "bowl", "mv", "basin", "stat",
-];
+/// Training's loss terms, in the order of the report's curves.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Term {
+    Colour,
+    Gradient,
+    Pot,
+    Mag,
+    Align,
+    Bowl,
+    Multiview,
+    Basin,
+    Stat,
+}
+
+impl Term {
+    const ALL: [Term; 9] = [
+        Term::Colour,
+        Term::Gradient,
+        Term::Pot,
+        Term::Mag,
+        Term::Align,
+        Term::Bowl,
+        Term::Multiview,
+        Term::Basin,
+        Term::Stat,
+    ];
+
+    /// Its curve's name in the report (L_c, L_g, …).
+    fn name(self) -> &'static str {
+        match self {
+            Term::Colour => "c",
+            Term::Gradient => "g",
+            Term::Pot => "pot",
+            Term::Mag => "mag",
+            Term::Align => "align",
+            Term::Bowl => "bowl",
+            Term::Multiview => "mv",
+            Term::Basin => "basin",
+            Term::Stat => "stat",
+        }
+    }
+}
+
+/// Each term's value of one mini-batch, by [`Term`] (0 where it is off).
+type TermValues = [f32; Term::ALL.len()];
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct TrainReport {
@@ -446,22 +488,7 @@ fn projected_gradient(
     let rot = model.grasp.rot;
     let rots = vec![rot; xs.len()];
     let ev = model.se3(t, vars, &xs, &rots);
-    // w_aniso from the current (detached) gradient direction.
-    let aniso: Vec<f32> = (0..xs.len())
-        .map(|i| {
-            if cfg.beta_aniso == 0.0 {
-                return 1.0;
-            }
-            let g = [
-                t.val(ev.gx[0]).d[i],
-                t.val(ev.gx[1]).d[i],
-                t.val(ev.gx[2]).d[i],
-            ];
-            let gn = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-12);
-            let c = (dirs[i][0] * g[0] + dirs[i][1] * g[1] + dirs[i][2] * g[2]) / gn;
-            (cfg.beta_aniso * (1.0 - c * c)).exp()
-        })
-        .collect();
+    let aniso = anisotropy(t, &ev, &dirs, cfg.beta_aniso);
     let wa = col(t, wsel.iter().zip(&aniso).map(|(a, b)| a * b).collect());
     let mut pu: Option<Var> = None;
     let mut pv: Option<Var> = None;
@@ -482,6 +509,26 @@ fn projected_gradient(
     let pu = t.mul(pu.expect("3 axes"), wa);
     let pv = t.mul(pv.expect("3 axes"), wa);
     (t.segment_sum(pu, k), t.segment_sum(pv, k))
+}
+
+/// w_aniso per sample from the current (detached) gradient direction against the ray's
+/// direction: exp(β (1 − cos²)); 1 everywhere at β = 0.
+fn anisotropy(t: &Tape, ev: &crate::model::Se3Eval, dirs: &[[f32; 3]], beta: f32) -> Vec<f32> {
+    (0..dirs.len())
+        .map(|i| {
+            if beta == 0.0 {
+                return 1.0;
+            }
+            let g = [
+                t.val(ev.gx[0]).d[i],
+                t.val(ev.gx[1]).d[i],
+                t.val(ev.gx[2]).d[i],
+            ];
+            let gn = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-12);
+            let c = (dirs[i][0] * g[0] + dirs[i][1] * g[1] + dirs[i][2] * g[2]) / gn;
+            (beta * (1.0 - c * c)).exp()
+        })
+        .collect()
 }
 
 /// A pose from 𝓑: position ~ N(x*, std² I), orientation q = exp(r) q* with |r| uniform in
@@ -628,44 +675,7 @@ pub fn goal_losses(
         let r = t.relu(h);
         t.mean(r)
     });
-    let align = (w.align != 0.0).then(|| {
-        // cos(−g, t) = −(g·t) / (|g| |t|), t = [x* − x; −s r].
-        let tx: Vec<[f32; 3]> = xs
-            .iter()
-            .map(|x| std::array::from_fn(|j| x_star[j] - x[j]))
-            .collect();
-        let tr: Vec<[f32; 3]> = rv
-            .iter()
-            .map(|r| std::array::from_fn(|j| -s * r[j]))
-            .collect();
-        let tnorm: Vec<f32> = tx
-            .iter()
-            .zip(&tr)
-            .map(|(a, b)| {
-                (a.iter().chain(b).map(|v| v * v).sum::<f32>())
-                    .sqrt()
-                    .max(1e-9)
-            })
-            .collect();
-        let mut dot: Option<Var> = None;
-        for j in 0..3 {
-            let cx = col(t, tx.iter().zip(&tnorm).map(|(v, n)| v[j] / n).collect());
-            let cr = col(
-                t,
-                tr.iter().zip(&tnorm).map(|(v, n)| s * v[j] / n).collect(),
-            );
-            let a = t.mul(ev.gx[j], cx);
-            let b = t.mul(ev.gr[j], cr);
-            let ab = t.add(a, b);
-            dot = Some(match dot {
-                None => ab,
-                Some(d) => t.add(d, ab),
-            });
-        }
-        let cosv = t.div(dot.expect("3 axes"), gnorm); // = g·t̂ / |g| = −cos(−g, t)
-        let one_minus = t.add_scalar(cosv, 1.0); // 1 − cos(−g, t) = 1 + g·t̂/|g|
-        t.mean(one_minus)
-    });
+    let align = (w.align != 0.0).then(|| align_loss(t, &ev, gnorm, &xs, &rv, &x_star, s));
     let bowl = (w.bowl != 0.0).then(|| {
         let floor: Vec<f32> = xs
             .iter()
@@ -691,6 +701,146 @@ pub fn goal_losses(
     [mag, align, bowl]
 }
 
+/// L_align: mean (1 − cos(−g, t)) over poses (xs, rotation vectors rv to q*), g = ∇φ of
+/// norm `gnorm` and t = [x* − x; −s r] the way to the goal.
+fn align_loss(
+    t: &mut Tape,
+    ev: &crate::model::Se3Eval,
+    gnorm: Var,
+    xs: &[[f32; 3]],
+    rv: &[[f32; 3]],
+    x_star: &[f32; 3],
+    s: f32,
+) -> Var {
+    // cos(−g, t) = −(g·t) / (|g| |t|), t = [x* − x; −s r].
+    let tx: Vec<[f32; 3]> = xs
+        .iter()
+        .map(|x| std::array::from_fn(|j| x_star[j] - x[j]))
+        .collect();
+    let tr: Vec<[f32; 3]> = rv
+        .iter()
+        .map(|r| std::array::from_fn(|j| -s * r[j]))
+        .collect();
+    let tnorm: Vec<f32> = tx
+        .iter()
+        .zip(&tr)
+        .map(|(a, b)| {
+            (a.iter().chain(b).map(|v| v * v).sum::<f32>())
+                .sqrt()
+                .max(1e-9)
+        })
+        .collect();
+    let mut dot: Option<Var> = None;
+    for j in 0..3 {
+        let cx = col(t, tx.iter().zip(&tnorm).map(|(v, n)| v[j] / n).collect());
+        let cr = col(
+            t,
+            tr.iter().zip(&tnorm).map(|(v, n)| s * v[j] / n).collect(),
+        );
+        let a = t.mul(ev.gx[j], cx);
+        let b = t.mul(ev.gr[j], cr);
+        let ab = t.add(a, b);
+        dot = Some(match dot {
+            None => ab,
+            Some(d) => t.add(d, ab),
+        });
+    }
+    let cosv = t.div(dot.expect("3 axes"), gnorm); // = g·t̂ / |g| = −cos(−g, t)
+    let one_minus = t.add_scalar(cosv, 1.0); // 1 − cos(−g, t) = 1 + g·t̂/|g|
+    t.mean(one_minus)
+}
+
+/// L_c (colour) and L_g (projected gradient against the images' 2D potentials) on `rays`, each
+/// where its weight is not 0, pushed onto `terms` as (term, weight, value).
+#[allow(clippy::too_many_arguments)]
+fn image_terms(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    data: &Dataset,
+    rays: &[Ray],
+    rng: &mut Rng,
+    cfg: &TrainConfig,
+    terms: &mut Vec<(Term, f32, Var)>,
+) {
+    let w = &cfg.weights;
+    let n = cfg.samples;
+    let dt = (data.far - data.near) / n as f32;
+    let (pts, dirs, ts) = sample_points(rays, n, data.near, data.far, Some(&mut *rng));
+    let (wv, colour) = render(model, t, vars, &pts, &dirs, n, dt);
+    if w.c != 0.0 {
+        let gt: Vec<f32> = rays
+            .iter()
+            .flat_map(|r| {
+                let v = &data.views[r.view];
+                let i = (r.v * v.cam.w + r.u) * 3;
+                [v.rgb[i], v.rgb[i + 1], v.rgb[i + 2]]
+            })
+            .collect();
+        let g = t.leaf(Mat::from_vec(rays.len(), 3, gt));
+        let d = t.sub(colour, g);
+        let d2 = t.mul(d, d);
+        terms.push((Term::Colour, w.c, t.mean(d2)));
+    }
+    if w.g != 0.0 {
+        let wm = t.val(wv).clone();
+        let (pu, pv) = projected_gradient(model, t, vars, data, rays, &wm, &ts, n, cfg);
+        let (tu, tv): (Vec<f32>, Vec<f32>) = rays
+            .iter()
+            .map(|r| {
+                let v = &data.views[r.view];
+                let i = (r.v * v.cam.w + r.u) * 2;
+                (v.grad[i], v.grad[i + 1])
+            })
+            .unzip();
+        let (tu, tv) = (col(t, tu), col(t, tv));
+        let lg = match cfg.lg_mode {
+            LgMode::Direction => {
+                let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
+                let (bu, bv) = soft_normalise(t, tu, tv, cfg.lg_eps_target);
+                mean_sq_diff(t, (au, av), (bu, bv))
+            }
+            LgMode::Raw => mean_sq_diff(t, (pu, pv), (tu, tv)),
+        };
+        terms.push((Term::Gradient, w.g, lg));
+    }
+}
+
+/// L_mv (position-only fields): the projected gradient's soft-normalised magnitude on the rays
+/// through the goal's centroid in up to 16 training views (None when no view has one).
+fn multiview_term(
+    model: &Model,
+    t: &mut Tape,
+    vars: &[Var],
+    data: &Dataset,
+    train: &[usize],
+    cfg: &TrainConfig,
+) -> Option<Var> {
+    let n = cfg.samples;
+    let dt = (data.far - data.near) / n as f32;
+    let goal_rays: Vec<Ray> = train
+        .iter()
+        .filter_map(|&vi| {
+            data.views[vi]
+                .goal_centroid
+                .map(|(u, v)| ray_of(data, vi, u as usize, v as usize))
+        })
+        .take(16)
+        .collect();
+    if goal_rays.is_empty() {
+        return None;
+    }
+    let (pts, dirs, ts) = sample_points(&goal_rays, n, data.near, data.far, None);
+    let (wv, _) = render(model, t, vars, &pts, &dirs, n, dt);
+    let wm = t.val(wv).clone();
+    let (pu, pv) = projected_gradient(model, t, vars, data, &goal_rays, &wm, &ts, n, cfg);
+    let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
+    let a2 = t.mul(au, au);
+    let b2 = t.mul(av, av);
+    let s = t.add(a2, b2);
+    Some(t.mean(s))
+}
+
 /// One mini-batch: the total loss and each term's (unweighted) value.
 fn minibatch(
     model: &Model,
@@ -700,10 +850,8 @@ fn minibatch(
     train: &[usize],
     rng: &mut Rng,
     cfg: &TrainConfig,
-) -> Result<(Var, [f32; TERMS.len()])> {
+) -> Result<(Var, TermValues)> {
     let w = &cfg.weights;
-    let n = cfg.samples;
-    let dt = (data.far - data.near) / n as f32;
     let rays: Vec<Ray> = (0..cfg.rays)
         .map(|_| {
             let view = train[(rng.next_u64() % train.len() as u64) as usize];
@@ -713,95 +861,50 @@ fn minibatch(
             ray_of(data, view, u, v)
         })
         .collect();
-    let mut terms: Vec<(usize, f32, Var)> = Vec::new();
-    let need_render = w.c != 0.0 || w.g != 0.0;
-    if need_render {
-        let (pts, dirs, ts) = sample_points(&rays, n, data.near, data.far, Some(&mut *rng));
-        let (wv, colour) = render(model, t, vars, &pts, &dirs, n, dt);
-        if w.c != 0.0 {
-            let gt: Vec<f32> = rays
-                .iter()
-                .flat_map(|r| {
-                    let v = &data.views[r.view];
-                    let i = (r.v * v.cam.w + r.u) * 3;
-                    [v.rgb[i], v.rgb[i + 1], v.rgb[i + 2]]
-                })
-                .collect();
-            let g = t.leaf(Mat::from_vec(rays.len(), 3, gt));
-            let d = t.sub(colour, g);
-            let d2 = t.mul(d, d);
-            terms.push((0, w.c, t.mean(d2)));
-        }
-        if w.g != 0.0 {
-            let wm = t.val(wv).clone();
-            let (pu, pv) = projected_gradient(model, t, vars, data, &rays, &wm, &ts, n, cfg);
-            let (tu, tv): (Vec<f32>, Vec<f32>) = rays
-                .iter()
-                .map(|r| {
-                    let v = &data.views[r.view];
-                    let i = (r.v * v.cam.w + r.u) * 2;
-                    (v.grad[i], v.grad[i + 1])
-                })
-                .unzip();
-            let (tu, tv) = (col(t, tu), col(t, tv));
-            let lg = match cfg.lg_mode {
-                LgMode::Direction => {
-                    let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
-                    let (bu, bv) = soft_normalise(t, tu, tv, cfg.lg_eps_target);
-                    mean_sq_diff(t, (au, av), (bu, bv))
-                }
-                LgMode::Raw => mean_sq_diff(t, (pu, pv), (tu, tv)),
-            };
-            terms.push((1, w.g, lg));
-        }
+    let mut terms: Vec<(Term, f32, Var)> = Vec::new();
+    if w.c != 0.0 || w.g != 0.0 {
+        image_terms(model, t, vars, data, &rays, rng, cfg, &mut terms);
     }
     if w.pot != 0.0 {
         let ev = model.se3(t, vars, &[model.grasp.x], &[model.grasp.rot]);
         let p2 = t.mul(ev.phi, ev.phi);
-        terms.push((2, w.pot, t.sum(p2)));
+        terms.push((Term::Pot, w.pot, t.sum(p2)));
     }
     let [mag, align, bowl] = goal_losses(model, t, vars, rng, cfg);
-    for (i, v) in [(3, mag), (4, align), (5, bowl)] {
+    for (term, wgt, v) in [
+        (Term::Mag, w.mag, mag),
+        (Term::Align, w.align, align),
+        (Term::Bowl, w.bowl, bowl),
+    ] {
         if let Some(v) = v {
-            terms.push((i, [w.mag, w.align, w.bowl][i - 3], v));
+            terms.push((term, wgt, v));
         }
     }
     if let Some(v) = basin_loss(model, t, vars, rng, cfg) {
-        terms.push((7, w.basin, v));
+        terms.push((Term::Basin, w.basin, v));
     }
     if let Some(v) = stationarity(model, t, vars, cfg) {
-        terms.push((8, w.stat, v));
+        terms.push((Term::Stat, w.stat, v));
     }
     if w.mv != 0.0 && model.cfg.position_only {
-        let goal_rays: Vec<Ray> = train
-            .iter()
-            .filter_map(|&vi| {
-                data.views[vi]
-                    .goal_centroid
-                    .map(|(u, v)| ray_of(data, vi, u as usize, v as usize))
-            })
-            .take(16)
-            .collect();
-        if !goal_rays.is_empty() {
-            let (pts, dirs, ts) = sample_points(&goal_rays, n, data.near, data.far, None);
-            let (wv, _) = render(model, t, vars, &pts, &dirs, n, dt);
-            let wm = t.val(wv).clone();
-            let (pu, pv) = projected_gradient(model, t, vars, data, &goal_rays, &wm, &ts, n, cfg);
-            let (au, av) = soft_normalise(t, pu, pv, cfg.lg_eps_pred);
-            let a2 = t.mul(au, au);
-            let b2 = t.mul(av, av);
-            let s = t.add(a2, b2);
-            terms.push((6, w.mv, t.mean(s)));
+        if let Some(v) = multiview_term(model, t, vars, data, train, cfg) {
+            terms.push((Term::Multiview, w.mv, v));
         }
     }
-    let mut values = [0f32; TERMS.len()];
+    weighted_total(t, terms)
+}
+
+/// Σ weight · term over `terms` (term, weight, value), and each term's value; a term that is
+/// not finite is refused, naming it.
+fn weighted_total(t: &mut Tape, terms: Vec<(Term, f32, Var)>) -> Result<(Var, TermValues)> {
+    let mut values = [0f32; Term::ALL.len()];
     let mut total: Option<Var> = None;
-    for (i, wgt, v) in terms {
+    for (term, wgt, v) in terms {
         let x = t.val(v).d[0];
         if !x.is_finite() {
-            bail!("loss term L_{} is {x}", TERMS[i]);
+            bail!("loss term L_{} is {x}", term.name());
         }
-        values[i] = x;
+        values[term as usize] = x;
         let wv = t.scale(v, wgt);
         total = Some(match total {
             None => wv,
@@ -865,7 +968,7 @@ fn step_gradients(
     train_v: &[usize],
     cfg: &TrainConfig,
     step: usize,
-    block: &mut [f64; TERMS.len()],
+    block: &mut [f64; Term::ALL.len()],
 ) -> Result<(Vec<Mat>, f32)> {
     let mut acc = Accumulator::new(&model.ps.mats);
     let mut step_total = 0f32;
@@ -894,8 +997,8 @@ fn step_gradients(
             );
         }
         acc.add(&grads);
-        for i in 0..TERMS.len() {
-            block[i] += values[i] as f64 / cfg.accum as f64;
+        for (b, v) in block.iter_mut().zip(values) {
+            *b += v as f64 / cfg.accum as f64;
         }
     }
     Ok((acc.mean(), step_total))
@@ -919,7 +1022,7 @@ pub fn train(
         val_views: val_v.clone(),
         ..Default::default()
     };
-    let mut block = [0f64; TERMS.len()];
+    let mut block = [0f64; Term::ALL.len()];
     let mut block_total = 0f64;
     let mut block_n = 0usize;
     for step in 0..cfg.steps {
@@ -929,15 +1032,15 @@ pub fn train(
         block_total += step_total as f64;
         block_n += 1;
         if block_n == cfg.log_every.max(1) || step + 1 == cfg.steps {
-            for (i, name) in TERMS.iter().enumerate() {
+            for (i, term) in Term::ALL.iter().enumerate() {
                 report
                     .curves
-                    .entry(name.to_string())
+                    .entry(term.name().to_string())
                     .or_default()
                     .push((block[i] / block_n as f64) as f32);
             }
             report.total.push((block_total / block_n as f64) as f32);
-            block = [0.0; TERMS.len()];
+            block = [0.0; Term::ALL.len()];
             block_total = 0.0;
             block_n = 0;
         }
@@ -1057,4 +1160,16 @@ pub fn grad_alignment(model: &Model, cfg: &TrainConfig) -> (f32, f32) {
         }
     }
     ((sum / n as f64) as f32, (sum_p / n as f64) as f32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_loss_term_is_stored_at_its_place_in_the_curves_order() {
+        for (i, term) in Term::ALL.iter().enumerate() {
+            assert_eq!(*term as usize, i, "{}", term.name());
+        }
+    }
 }

@@ -463,16 +463,7 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     }
     let ctx = load(&common, registry)?;
     let studies = studies_or_default(&ctx, &studies)?;
-    let mut nodes = ctx.plan.nodes_of(&studies)?;
-    if let Some(stage) = &only {
-        nodes = ctx.plan.only_stage(&nodes, stage);
-        if nodes.is_empty() {
-            bail!(
-                "no node of step or stage `{stage}` in {}",
-                studies.join(", ")
-            );
-        }
-    }
+    let nodes = selected_nodes(&ctx, &studies, only.as_deref())?;
     let store_arg = store.store.clone();
     // A dry run prints what it would submit: it creates nothing, not even the store.
     let store = if dry_run {
@@ -480,17 +471,7 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     } else {
         Store::open(&store_dir(&store.store, &common))?
     };
-    let mut opts = RunOptions {
-        cancel: tool.cancel.clone(),
-        progress: terminal_bars(&common),
-        node_lines: !common.json && !std::io::stderr().is_terminal(),
-        on_result: json_lines(&common),
-        fail_fast,
-        ..Default::default()
-    };
-    if let Some(j) = jobs {
-        opts.jobs = j;
-    }
+    let opts = run_options(&common, tool, jobs, fail_fast);
     let lock = LockFile::read(&ctx.lock_path)?;
     let report = if executor == Executor::Slurm {
         let slurm = SlurmArgs {
@@ -513,23 +494,10 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     let streamed = executor == Executor::Local;
     let mut code = print_report(&report, common.json, streamed);
     if executor == Executor::Local {
-        let t = crate::timings::Timings::of(&ctx.plan, &report);
-        let summary = t.summary(5);
-        if !summary.is_empty() && !common.json {
-            eprintln!("{summary}");
-        }
-        if timings {
-            let dir = hooks.timings_dir(&ctx, &studies);
-            t.write(&dir, &studies.join(", "))?;
-            eprintln!("timings: {}", dir.join("timings.html").display());
-        }
+        print_timings(&ctx, &report, &studies, hooks, timings, common.json)?;
     }
     if locked {
-        let diffs = lock_diffs(&ctx.plan, &lock, &report);
-        for d in &diffs {
-            eprintln!("differs from {}: {d}", ctx.lock_path.display());
-        }
-        if !diffs.is_empty() && code == 0 {
+        if !lock_holds(&ctx, &lock, &report) && code == 0 {
             code = 1;
         }
     } else {
@@ -542,19 +510,100 @@ fn run(args: RunArgs, registry: &Registry, hooks: &dyn Hooks, tool: &Tool) -> Re
     // Reports are written after failures too: what finished is reported, the rest named. Not
     // after a stop: the user asked for nothing more, and the report already there stays whole.
     if !no_report && only.is_none() {
-        for s in &studies {
-            if report.cancelled {
-                eprintln!(
-                    "report of `{s}` not written: the run was stopped (`{} report {s}` writes it from what the store holds)",
-                    tool.name
-                );
-            } else if let Err(e) = hooks.after_run(&ctx, &store, s) {
-                eprintln!("report of `{s}` not written: {e:#}");
-                code = code.max(1);
-            }
-        }
+        code = code.max(write_reports(&ctx, &store, &studies, &report, hooks, tool));
     }
     Ok(code)
+}
+
+/// How a run shows its progress and results, and how many nodes it runs at once.
+fn run_options(common: &Common, tool: &Tool, jobs: Option<usize>, fail_fast: bool) -> RunOptions {
+    let mut opts = RunOptions {
+        cancel: tool.cancel.clone(),
+        progress: terminal_bars(common),
+        node_lines: !common.json && !std::io::stderr().is_terminal(),
+        on_result: json_lines(common),
+        fail_fast,
+        ..Default::default()
+    };
+    if let Some(j) = jobs {
+        opts.jobs = j;
+    }
+    opts
+}
+
+/// Whether every result of the run equals the lock (`--locked`); each difference is printed.
+fn lock_holds(ctx: &Ctx, lock: &LockFile, report: &RunReport) -> bool {
+    let diffs = lock_diffs(&ctx.plan, lock, report);
+    for d in &diffs {
+        eprintln!("differs from {}: {d}", ctx.lock_path.display());
+    }
+    diffs.is_empty()
+}
+
+/// The studies' nodes, or only those of step or stage `only`.
+fn selected_nodes(
+    ctx: &Ctx,
+    studies: &[String],
+    only: Option<&str>,
+) -> Result<Vec<petgraph::graph::NodeIndex>> {
+    let nodes = ctx.plan.nodes_of(studies)?;
+    let Some(stage) = only else {
+        return Ok(nodes);
+    };
+    let nodes = ctx.plan.only_stage(&nodes, stage);
+    if nodes.is_empty() {
+        bail!(
+            "no node of step or stage `{stage}` in {}",
+            studies.join(", ")
+        );
+    }
+    Ok(nodes)
+}
+
+/// The five slowest nodes of a local run, and with `--timings` its chart beside the report.
+fn print_timings(
+    ctx: &Ctx,
+    report: &RunReport,
+    studies: &[String],
+    hooks: &dyn Hooks,
+    timings: bool,
+    json: bool,
+) -> Result<()> {
+    let t = crate::timings::Timings::of(&ctx.plan, report);
+    let summary = t.summary(5);
+    if !summary.is_empty() && !json {
+        eprintln!("{summary}");
+    }
+    if timings {
+        let dir = hooks.timings_dir(ctx, studies);
+        t.write(&dir, &studies.join(", "))?;
+        eprintln!("timings: {}", dir.join("timings.html").display());
+    }
+    Ok(())
+}
+
+/// Each study's report after a run (none after a stop); 1 when one could not be written.
+fn write_reports(
+    ctx: &Ctx,
+    store: &Store,
+    studies: &[String],
+    report: &RunReport,
+    hooks: &dyn Hooks,
+    tool: &Tool,
+) -> i32 {
+    let mut code = 0;
+    for s in studies {
+        if report.cancelled {
+            eprintln!(
+                "report of `{s}` not written: the run was stopped (`{} report {s}` writes it from what the store holds)",
+                tool.name
+            );
+        } else if let Err(e) = hooks.after_run(ctx, store, s) {
+            eprintln!("report of `{s}` not written: {e:#}");
+            code = 1;
+        }
+    }
+    code
 }
 
 /// `run --executor slurm`'s options.
@@ -922,52 +971,15 @@ fn show(
 ) -> Result<i32> {
     let store = Store::read_only(dir);
     // A blob hash?
-    if what.len() >= 8 && what.chars().all(|c| c.is_ascii_hexdigit()) {
-        let blobs = store.list_blobs()?;
-        let hits: Vec<_> = blobs.iter().filter(|(h, _)| h.starts_with(what)).collect();
-        if hits.len() == 1 {
-            let (hash, p) = hits[0];
-            if path {
-                println!("{}", p.display());
-                return Ok(0);
-            }
-            let mut producers = Vec::new();
-            for k in store.list_records()? {
-                if let Ok(Some(r)) = store.read_record(&k) {
-                    for (file, e) in &r.outputs {
-                        if e.hash == *hash {
-                            producers.push(json!({"node": r.name, "key": r.key, "file": file}));
-                        }
-                    }
-                }
-            }
-            println!(
-                "{}",
-                serde_json::to_string_pretty(
-                    &json!({"blob": hash, "path": p, "produced_by": producers})
-                )?
-            );
-            return Ok(0);
-        }
+    if what.len() >= 8
+        && what.chars().all(|c| c.is_ascii_hexdigit())
+        && show_blob(&store, what, path)?
+    {
+        return Ok(0);
     }
     let key = match store.find_key(what) {
         Ok(Some(k)) => k,
-        _ => {
-            let ctx = load(common, registry)?;
-            let ix = find_node(&ctx.plan, what)?;
-            let lock = LockFile::read(&ctx.lock_path)?;
-            let nodes = ctx.plan.all_nodes();
-            let states = resolve(&ctx.plan, &nodes, &store, &lock);
-            let st = &states[&ix];
-            match (&st.key, &st.state) {
-                (Some(k), State::Cached) => k.clone(),
-                _ => bail!(
-                    "`{}` is not in the store ({:?}); run it first",
-                    st.name,
-                    st.state
-                ),
-            }
-        }
+        _ => cached_key(&store, what, common, registry)?,
     };
     let rec = store
         .read_record(&key)
@@ -1009,6 +1021,56 @@ fn show(
         }
     }
     Ok(0)
+}
+
+/// `show` of the one blob whose hash starts with `prefix`: its path, or it and the nodes that
+/// produced it. False when no blob or several match.
+fn show_blob(store: &Store, prefix: &str, path: bool) -> Result<bool> {
+    let blobs = store.list_blobs()?;
+    let hits: Vec<_> = blobs
+        .iter()
+        .filter(|(h, _)| h.starts_with(prefix))
+        .collect();
+    let [(hash, p)] = hits[..] else {
+        return Ok(false);
+    };
+    if path {
+        println!("{}", p.display());
+        return Ok(true);
+    }
+    let mut producers = Vec::new();
+    for k in store.list_records()? {
+        if let Ok(Some(r)) = store.read_record(&k) {
+            for (file, e) in &r.outputs {
+                if e.hash == *hash {
+                    producers.push(json!({"node": r.name, "key": r.key, "file": file}));
+                }
+            }
+        }
+    }
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&json!({"blob": hash, "path": p, "produced_by": producers}))?
+    );
+    Ok(true)
+}
+
+/// The key of node `name` of the pipeline, if the store holds it under its current key.
+fn cached_key(store: &Store, name: &str, common: &Common, registry: &Registry) -> Result<String> {
+    let ctx = load(common, registry)?;
+    let ix = find_node(&ctx.plan, name)?;
+    let lock = LockFile::read(&ctx.lock_path)?;
+    let nodes = ctx.plan.all_nodes();
+    let states = resolve(&ctx.plan, &nodes, store, &lock);
+    let st = &states[&ix];
+    match (&st.key, &st.state) {
+        (Some(k), State::Cached) => Ok(k.clone()),
+        _ => bail!(
+            "`{}` is not in the store ({:?}); run it first",
+            st.name,
+            st.state
+        ),
+    }
 }
 
 fn gc(common: &Common, dir: &Path, dry_run: bool, registry: &Registry) -> Result<i32> {

@@ -435,6 +435,26 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
         b.finish();
     }
     let cancelled = opts.cancel.load(Ordering::Relaxed) && !opts.fail_fast;
+    let out = results_in_order(plan, nodes, &mut sched, opts);
+    let damaged = std::mem::take(&mut *shared.damaged.lock().expect("damaged list"));
+    RunReport {
+        results: out,
+        damaged,
+        cancelled,
+        jobs: workers,
+        wall_ms: run_start.elapsed().as_secs_f64() * 1e3,
+        cpu_samples: sampler.finish(),
+    }
+}
+
+/// Every node's result in the order of `nodes`, those never started (the run was stopped)
+/// as skipped, and handed to `on_result` (which saw the others as they finished).
+fn results_in_order(
+    plan: &Plan,
+    nodes: &[NodeIndex],
+    sched: &mut Schedule<'_>,
+    opts: &RunOptions,
+) -> Vec<NodeResult> {
     let mut out = Vec::new();
     for &n in nodes {
         let result = sched.results.remove(&n);
@@ -447,15 +467,7 @@ pub fn execute(plan: &Plan, nodes: &[NodeIndex], store: &Store, opts: &RunOption
             f(out.last().expect("just pushed"));
         }
     }
-    let damaged = std::mem::take(&mut *shared.damaged.lock().expect("damaged list"));
-    RunReport {
-        results: out,
-        damaged,
-        cancelled,
-        jobs: workers,
-        wall_ms: run_start.elapsed().as_secs_f64() * 1e3,
-        cpu_samples: sampler.finish(),
-    }
+    out
 }
 
 /// A node's output folder must hold exactly what its stage declares.
@@ -651,31 +663,7 @@ pub fn tool_version() -> String {
 
 fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -> Result<Done> {
     let node = &job.node;
-    // Inputs: verified blob paths, read-only.
-    let mut inputs = BTreeMap::new();
-    for (slot, rec) in &job.inputs {
-        let mut files = BTreeMap::new();
-        for (rel, hash) in &rec.outputs {
-            if !sh.verified.lock().expect("verified").contains(hash) {
-                sh.store.verify_blob(rel, hash).map_err(|d| {
-                    anyhow!(
-                        "input `{}` of `{}`: {d}; run again to recompute it",
-                        rec.name,
-                        node.name
-                    )
-                })?;
-                sh.verified.lock().expect("verified").insert(hash.clone());
-            }
-            files.insert(rel.clone(), sh.store.blob_path(hash));
-        }
-        inputs.insert(
-            slot.clone(),
-            InputFiles {
-                node_name: rec.name.clone(),
-                files,
-            },
-        );
-    }
+    let inputs = verified_inputs(sh, job)?;
     let staging = sh.store.staging_dir(key)?;
     let log_rel = sh.store.log_rel(key);
     let log_path = sh.store.root.join(&log_rel);
@@ -695,23 +683,7 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
     if sh.node_lines {
         eprintln!("     Running {}", node.name);
     }
-    let subscriber = tracing_subscriber::fmt()
-        .with_writer(Mutex::new(log_file))
-        .with_ansi(false)
-        .with_target(false)
-        .with_max_level(tracing::Level::DEBUG)
-        .finish();
-    let result = tracing::subscriber::with_default(subscriber, || {
-        tracing::info!(node = %node.name, key, "start");
-        let r = std::panic::catch_unwind(AssertUnwindSafe(|| stage.run(&mut ctx)))
-            .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))))
-            .and_then(|()| check_written(&node.name, &stage.outputs(), ctx.out_dir()));
-        match &r {
-            Ok(()) => tracing::info!("done in {:.1} ms", t0.elapsed().as_secs_f64() * 1e3),
-            Err(e) => tracing::error!("failed: {e:#}"),
-        }
-        r
-    });
+    let result = run_logged(stage, &mut ctx, &node.name, key, log_file);
     if let Some(b) = sink {
         b.finish();
     }
@@ -764,5 +736,63 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         key: key.to_string(),
         outputs: rec.output_hashes(),
         ran: true,
+    })
+}
+
+/// The job's inputs as read-only blob paths, each blob verified against its hash once a run.
+fn verified_inputs(sh: &Shared, job: &Job) -> Result<BTreeMap<String, InputFiles>> {
+    let mut inputs = BTreeMap::new();
+    for (slot, rec) in &job.inputs {
+        let mut files = BTreeMap::new();
+        for (rel, hash) in &rec.outputs {
+            if !sh.verified.lock().expect("verified").contains(hash) {
+                sh.store.verify_blob(rel, hash).map_err(|d| {
+                    anyhow!(
+                        "input `{}` of `{}`: {d}; run again to recompute it",
+                        rec.name,
+                        job.node.name
+                    )
+                })?;
+                sh.verified.lock().expect("verified").insert(hash.clone());
+            }
+            files.insert(rel.clone(), sh.store.blob_path(hash));
+        }
+        inputs.insert(
+            slot.clone(),
+            InputFiles {
+                node_name: rec.name.clone(),
+                files,
+            },
+        );
+    }
+    Ok(inputs)
+}
+
+/// Runs the stage with its tracing going to the node's log, a panic turned into an error, and
+/// its output folder checked against what it declares.
+fn run_logged(
+    stage: &dyn crate::stage::Stage,
+    ctx: &mut StageCtx,
+    name: &str,
+    key: &str,
+    log_file: File,
+) -> Result<()> {
+    let subscriber = tracing_subscriber::fmt()
+        .with_writer(Mutex::new(log_file))
+        .with_ansi(false)
+        .with_target(false)
+        .with_max_level(tracing::Level::DEBUG)
+        .finish();
+    let t0 = Instant::now();
+    tracing::subscriber::with_default(subscriber, || {
+        tracing::info!(node = %name, key, "start");
+        let r = std::panic::catch_unwind(AssertUnwindSafe(|| stage.run(ctx)))
+            .unwrap_or_else(|p| Err(anyhow!("stage panicked: {}", panic_message(&p))))
+            .and_then(|()| check_written(name, &stage.outputs(), ctx.out_dir()));
+        match &r {
+            Ok(()) => tracing::info!("done in {:.1} ms", t0.elapsed().as_secs_f64() * 1e3),
+            Err(e) => tracing::error!("failed: {e:#}"),
+        }
+        r
     })
 }

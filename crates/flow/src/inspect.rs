@@ -156,125 +156,144 @@ pub fn explain(
     states: &BTreeMap<NodeIndex, NodeState>,
     lock: &LockFile,
 ) -> Vec<String> {
-    let mut why = Vec::new();
-    let mut seen = std::collections::HashSet::new();
-    explain_into(plan, ix, states, lock, "", &mut seen, &mut why);
-    why
+    let mut e = Explain {
+        plan,
+        states,
+        lock,
+        seen: std::collections::HashSet::new(),
+        why: Vec::new(),
+    };
+    e.node(ix, "");
+    e.why
 }
 
-fn explain_into(
-    plan: &Plan,
-    ix: NodeIndex,
-    states: &BTreeMap<NodeIndex, NodeState>,
-    lock: &LockFile,
-    indent: &str,
-    seen: &mut std::collections::HashSet<NodeIndex>,
-    why: &mut Vec<String>,
-) {
-    let say = |why: &mut Vec<String>, line: String| why.push(format!("{indent}{line}"));
-    let node = plan.node(ix);
-    let st = &states[&ix];
-    let Some(entry) = lock.nodes.get(&node.name) else {
-        say(
-            why,
-            format!(
-                "`{}` is not in the lock: it was never run (or its name changed)",
-                node.name
-            ),
-        );
-        if st.state == State::Cached {
-            say(
-                why,
-                "it is in the store all the same: it would not re-run".into(),
+/// [`explain`]'s walk upstream: each node explained once, its lines indented by depth.
+struct Explain<'a> {
+    plan: &'a Plan,
+    states: &'a BTreeMap<NodeIndex, NodeState>,
+    lock: &'a LockFile,
+    seen: std::collections::HashSet<NodeIndex>,
+    why: Vec<String>,
+}
+
+impl Explain<'_> {
+    fn say(&mut self, indent: &str, line: String) {
+        self.why.push(format!("{indent}{line}"));
+    }
+
+    fn node(&mut self, ix: NodeIndex, indent: &str) {
+        let node = self.plan.node(ix);
+        let st = &self.states[&ix];
+        let Some(entry) = self.lock.nodes.get(&node.name) else {
+            self.say(
+                indent,
+                format!(
+                    "`{}` is not in the lock: it was never run (or its name changed)",
+                    node.name
+                ),
+            );
+            if st.state == State::Cached {
+                let line = "it is in the store all the same: it would not re-run";
+                self.say(indent, line.into());
+            }
+            return;
+        };
+        if st.key.as_deref() == Some(entry.key.as_str()) {
+            let line = match st.state {
+                State::Cached => format!(
+                    "unchanged since the lock (key {}) and cached: would not re-run",
+                    &entry.key[..12]
+                ),
+                _ => format!(
+                    "unchanged since the lock (key {}) but not in this store: would be computed",
+                    &entry.key[..12]
+                ),
+            };
+            self.say(indent, line);
+            return;
+        }
+        if let NodeKind::Source { path } = &node.kind {
+            if let Some(now) = &st.outputs {
+                self.say(
+                    indent,
+                    source_changed(&node.name, path, now, &entry.outputs),
+                );
+            }
+            return;
+        }
+        let before = self.why.len();
+        if entry.stage != node.stage {
+            self.say(
+                indent,
+                format!("stage changed: {} -> {}", entry.stage, node.stage),
             );
         }
-        return;
-    };
-    if st.key.as_deref() == Some(entry.key.as_str()) {
-        let line = match st.state {
-            State::Cached => format!(
-                "unchanged since the lock (key {}) and cached: would not re-run",
-                &entry.key[..12]
-            ),
-            _ => format!(
-                "unchanged since the lock (key {}) but not in this store: would be computed",
-                &entry.key[..12]
-            ),
-        };
-        say(why, line);
-        return;
-    }
-    if let NodeKind::Source { path } = &node.kind {
-        if let Some(now) = &st.outputs {
-            say(why, source_changed(&node.name, path, now, &entry.outputs));
+        let mut params = Vec::new();
+        diff_values("", &entry.params, &node.params, &mut params);
+        for line in params {
+            self.say(indent, line);
         }
-        return;
-    }
-    let before = why.len();
-    if entry.stage != node.stage {
-        say(
-            why,
-            format!("stage changed: {} -> {}", entry.stage, node.stage),
-        );
-    }
-    let mut params = Vec::new();
-    diff_values("", &entry.params, &node.params, &mut params);
-    for line in params {
-        say(why, line);
-    }
-    for (slot, up) in &node.inputs {
-        let upn = plan.node(*up);
-        match entry.inputs.get(slot) {
-            Some(old) if *old != upn.name => say(
-                why,
-                format!("input `{slot}` rewired: {old} -> {}", upn.name),
-            ),
-            None => say(why, format!("new input `{slot}` <- {}", upn.name)),
-            _ => {
-                let up_state = &states[up];
-                match (&up_state.outputs, lock.nodes.get(&upn.name)) {
-                    (Some(now), Some(l)) if *now != l.outputs => {
-                        let line = match &upn.kind {
-                            NodeKind::Source { path } => {
-                                source_changed(&upn.name, path, now, &l.outputs)
-                            }
-                            NodeKind::Stage(_) => format!(
-                                "input `{slot}` ({}) has different outputs: {}",
-                                upn.name,
-                                changed_files(now, &l.outputs)
-                            ),
-                        };
-                        say(why, line);
-                    }
-                    (None, _) => {
-                        let first = seen.insert(*up);
-                        let end = if first { ", because:" } else { ": as above" };
-                        say(
-                            why,
-                            format!(
-                                "input `{slot}` ({}) is not computed yet ({:?}){end}",
-                                upn.name, up_state.state
-                            ),
-                        );
-                        if first {
-                            let deeper = format!("{indent}  ");
-                            explain_into(plan, *up, states, lock, &deeper, seen, why);
-                        }
-                    }
-                    _ => {}
-                }
+        for (slot, up) in &node.inputs {
+            match entry.inputs.get(slot) {
+                Some(old) if *old != self.plan.node(*up).name => self.say(
+                    indent,
+                    format!(
+                        "input `{slot}` rewired: {old} -> {}",
+                        self.plan.node(*up).name
+                    ),
+                ),
+                None => self.say(
+                    indent,
+                    format!("new input `{slot}` <- {}", self.plan.node(*up).name),
+                ),
+                _ => self.input(slot, *up, indent),
             }
         }
+        if self.why.len() == before {
+            // Params, inputs and the inputs' outputs are the lock's: only the version is left.
+            self.say(
+                indent,
+                format!(
+                    "stage version changed ({} is at version {})",
+                    node.stage, node.version
+                ),
+            );
+        }
     }
-    if why.len() == before {
-        // Params, inputs and the inputs' outputs are the lock's: only the version is left.
-        say(
-            why,
-            format!(
-                "stage version changed ({} is at version {})",
-                node.stage, node.version
-            ),
-        );
+
+    /// Input `slot`, wired as the lock has it, from node `up`: its outputs changed, or it is not
+    /// computed yet (explained in turn, once).
+    fn input(&mut self, slot: &str, up: NodeIndex, indent: &str) {
+        let upn = self.plan.node(up);
+        let up_state = &self.states[&up];
+        match (&up_state.outputs, self.lock.nodes.get(&upn.name)) {
+            (Some(now), Some(l)) if *now != l.outputs => {
+                let line = match &upn.kind {
+                    NodeKind::Source { path } => source_changed(&upn.name, path, now, &l.outputs),
+                    NodeKind::Stage(_) => format!(
+                        "input `{slot}` ({}) has different outputs: {}",
+                        upn.name,
+                        changed_files(now, &l.outputs)
+                    ),
+                };
+                self.say(indent, line);
+            }
+            (None, _) => {
+                let first = self.seen.insert(up);
+                let end = if first { ", because:" } else { ": as above" };
+                self.say(
+                    indent,
+                    format!(
+                        "input `{slot}` ({}) is not computed yet ({:?}){end}",
+                        upn.name, up_state.state
+                    ),
+                );
+                if first {
+                    self.node(up, &format!("{indent}  "));
+                }
+            }
+            _ => {}
+        }
     }
 }
 

@@ -15,7 +15,7 @@ use serde_json::Value;
 
 use crate::command::{self, CommandStage};
 use crate::key::{encode_value, Hash};
-use crate::spec::{split_dotted, value_label, Resources, Spec, StudyDecl};
+use crate::spec::{split_dotted, value_label, Resources, Spec, StudyDecl, SweepDecl};
 use crate::stage::{merge_into, Stage};
 
 /// The stages a binary offers.
@@ -641,41 +641,54 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
         out.push(var);
     }
     for sw in &decl.sweeps {
-        let (s, p) = split_dotted(spec, study, &sw.param)?;
-        for val in &sw.values {
-            let name = format!("{}={}", sw.param, value_label(val));
-            if let Err(why) = crate::spec::check_variant_name(&name) {
-                bail!(spec.err(
-                    Some(study),
-                    &sw.param,
-                    format!(
-                        "study `{study}`: sweep of `{}`: variant {name:?}: {why}",
-                        sw.param
-                    )
-                ));
-            }
-            let mut var = Variant {
-                name: Some(name),
-                row: None,
-                params: base.params.clone(),
-                inputs: BTreeMap::new(),
-                targets: decl.targets.clone(),
-                from_study: base
-                    .from_study
-                    .iter()
-                    .filter(|k| **k != sw.param)
-                    .cloned()
-                    .collect(),
-            };
-            var.params
-                .entry(s.to_string())
-                .or_default()
-                .insert(p.to_string(), val.clone());
-            out.push(var);
-        }
+        out.extend(sweep_variants(spec, study, decl, &base, sw)?);
     }
     if out.is_empty() {
         out.push(base);
+    }
+    Ok(out)
+}
+
+/// One variant per value of sweep `sw`, named `param=value`, over the study's `base`.
+fn sweep_variants(
+    spec: &Spec,
+    study: &str,
+    decl: &StudyDecl,
+    base: &Variant,
+    sw: &SweepDecl,
+) -> Result<Vec<Variant>> {
+    let mut out = Vec::new();
+    let (s, p) = split_dotted(spec, study, &sw.param)?;
+    for val in &sw.values {
+        let name = format!("{}={}", sw.param, value_label(val));
+        if let Err(why) = crate::spec::check_variant_name(&name) {
+            bail!(spec.err(
+                Some(study),
+                &sw.param,
+                format!(
+                    "study `{study}`: sweep of `{}`: variant {name:?}: {why}",
+                    sw.param
+                )
+            ));
+        }
+        let mut var = Variant {
+            name: Some(name),
+            row: None,
+            params: base.params.clone(),
+            inputs: BTreeMap::new(),
+            targets: decl.targets.clone(),
+            from_study: base
+                .from_study
+                .iter()
+                .filter(|k| **k != sw.param)
+                .cloned()
+                .collect(),
+        };
+        var.params
+            .entry(s.to_string())
+            .or_default()
+            .insert(p.to_string(), val.clone());
+        out.push(var);
     }
     Ok(out)
 }

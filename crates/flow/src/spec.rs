@@ -348,62 +348,7 @@ impl Spec {
         }
         self.check_cycles()?;
         for (sname, study) in d.studies.iter() {
-            let check_step = |t: &str| -> Result<()> {
-                if d.steps.get(t).is_none() {
-                    bail!(self.err(
-                        Some(sname),
-                        t,
-                        format!(
-                            "study `{sname}`: unknown step `{t}` (valid: {})",
-                            d.steps.keys().collect::<Vec<_>>().join(", ")
-                        )
-                    ));
-                }
-                Ok(())
-            };
-            for t in &study.targets {
-                check_step(t)?;
-            }
-            let mut seen = Vec::new();
-            for v in &study.variants {
-                if let Err(why) = check_variant_name(&v.name) {
-                    bail!(self.err(
-                        Some(sname),
-                        "variants",
-                        format!("study `{sname}`: variant name {:?}: {why}", v.name)
-                    ));
-                }
-                if seen.contains(&v.name) {
-                    bail!(self.err(
-                        Some(sname),
-                        &v.name,
-                        format!("study `{sname}`: duplicate variant `{}`", v.name)
-                    ));
-                }
-                seen.push(v.name.clone());
-                for t in v.targets.iter().flatten() {
-                    check_step(t)?;
-                }
-                for (k, _) in v.params.iter() {
-                    check_step(split_dotted(self, sname, k)?.0)?;
-                }
-                for (k, up) in v.inputs.iter() {
-                    check_step(split_dotted(self, sname, k)?.0)?;
-                    if d.steps.get(up).is_none() && d.sources.get(up).is_none() {
-                        bail!(self.err(
-                            Some(sname),
-                            up,
-                            format!("study `{sname}`, variant `{}`: unknown step or source `{up}` (valid: {})", v.name, valid_upstream())
-                        ));
-                    }
-                }
-            }
-            for (k, _) in study.params.iter() {
-                check_step(split_dotted(self, sname, k)?.0)?;
-            }
-            for sw in &study.sweeps {
-                check_step(split_dotted(self, sname, &sw.param)?.0)?;
-            }
+            self.check_study_names(sname, study)?;
         }
         if let Some(def) = &d.default {
             if d.studies.get(def).is_none() {
@@ -416,6 +361,74 @@ impl Spec {
                     )
                 ));
             }
+        }
+        Ok(())
+    }
+
+    /// Every step a study names (targets, variants' targets, params, inputs, sweeps) exists,
+    /// and its variants' names are valid and distinct.
+    fn check_study_names(&self, sname: &str, study: &StudyDecl) -> Result<()> {
+        let d = &self.decl;
+        let check_step = |t: &str| -> Result<()> {
+            if d.steps.get(t).is_none() {
+                bail!(self.err(
+                    Some(sname),
+                    t,
+                    format!(
+                        "study `{sname}`: unknown step `{t}` (valid: {})",
+                        d.steps.keys().collect::<Vec<_>>().join(", ")
+                    )
+                ));
+            }
+            Ok(())
+        };
+        for t in &study.targets {
+            check_step(t)?;
+        }
+        let mut seen = Vec::new();
+        for v in &study.variants {
+            if let Err(why) = check_variant_name(&v.name) {
+                bail!(self.err(
+                    Some(sname),
+                    "variants",
+                    format!("study `{sname}`: variant name {:?}: {why}", v.name)
+                ));
+            }
+            if seen.contains(&v.name) {
+                bail!(self.err(
+                    Some(sname),
+                    &v.name,
+                    format!("study `{sname}`: duplicate variant `{}`", v.name)
+                ));
+            }
+            seen.push(v.name.clone());
+            for t in v.targets.iter().flatten() {
+                check_step(t)?;
+            }
+            for (k, _) in v.params.iter() {
+                check_step(split_dotted(self, sname, k)?.0)?;
+            }
+            for (k, up) in v.inputs.iter() {
+                check_step(split_dotted(self, sname, k)?.0)?;
+                if d.steps.get(up).is_none() && d.sources.get(up).is_none() {
+                    let valid = d.steps.keys().chain(d.sources.keys()).collect::<Vec<_>>();
+                    bail!(self.err(
+                        Some(sname),
+                        up,
+                        format!(
+                            "study `{sname}`, variant `{}`: unknown step or source `{up}` (valid: {})",
+                            v.name,
+                            valid.join(", ")
+                        )
+                    ));
+                }
+            }
+        }
+        for (k, _) in study.params.iter() {
+            check_step(split_dotted(self, sname, k)?.0)?;
+        }
+        for sw in &study.sweeps {
+            check_step(split_dotted(self, sname, &sw.param)?.0)?;
         }
         Ok(())
     }

@@ -172,32 +172,7 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
                 .find(|b| b.role == Role::Goal)
                 .expect("one goal");
             let (lo, hi) = body.aabb();
-            let yaw = goal.yaw_deg.to_radians();
-            let (ex, ey) = match &goal.shape {
-                Shape::Box { size } => (size[0], size[1]),
-                Shape::Cylinder { radius, .. } | Shape::Sphere { radius } => {
-                    (2.0 * radius, 2.0 * radius)
-                }
-                Shape::Mesh { .. } => (hi.x - lo.x, hi.y - lo.y),
-            };
-            let narrow = ex.min(ey);
-            if narrow >= w {
-                bail!("goal `{}` is {:.3} m across at its narrowest: too wide for the {:.3} m gripper", goal.name, narrow, w);
-            }
-            let axis = if ex <= ey { Vector3::x() } else { Vector3::y() };
-            let axis = match &goal.shape {
-                Shape::Box { .. } => Rotation3::from_axis_angle(&Vector3::z_axis(), yaw) * axis,
-                // Round goals: close across the line from the robot, so the fingers straddle it.
-                Shape::Cylinder { .. } | Shape::Sphere { .. } => {
-                    let d = Vector3::new(
-                        goal.position[0] - scene.robot.position[0],
-                        goal.position[1] - scene.robot.position[1],
-                        0.0,
-                    );
-                    Vector3::new(-d.y, d.x, 0.0).normalize()
-                }
-                Shape::Mesh { .. } => axis,
-            };
+            let axis = closing_axis(scene, body)?;
             let top = hi.z;
             let d = depth.clamp(0.0, (hi.z - lo.z) / 2.0);
             let c = Point3::new(goal.position[0], goal.position[1], top - d);
@@ -221,6 +196,44 @@ pub fn grasp_for(scene: &Scene, bodies: &[Body]) -> Result<Grasp> {
                 .ok_or_else(|| anyhow::anyhow!("{} (top-down)", why.message(scene, &c)))
         }
     }
+}
+
+/// The horizontal axis the fingers close along on the goal `body`: across its narrowest side
+/// (a round goal: across the line from the robot, so that the fingers straddle it). A goal too
+/// wide for the gripper is refused, naming it.
+fn closing_axis(scene: &Scene, body: &Body) -> Result<Vector3<f64>> {
+    let goal = scene.goal();
+    let w = scene.gripper.width;
+    let (lo, hi) = body.aabb();
+    let (ex, ey) = match &goal.shape {
+        Shape::Box { size } => (size[0], size[1]),
+        Shape::Cylinder { radius, .. } | Shape::Sphere { radius } => (2.0 * radius, 2.0 * radius),
+        Shape::Mesh { .. } => (hi.x - lo.x, hi.y - lo.y),
+    };
+    let narrow = ex.min(ey);
+    if narrow >= w {
+        bail!(
+            "goal `{}` is {:.3} m across at its narrowest: too wide for the {:.3} m gripper",
+            goal.name,
+            narrow,
+            w
+        );
+    }
+    let axis = if ex <= ey { Vector3::x() } else { Vector3::y() };
+    Ok(match &goal.shape {
+        Shape::Box { .. } => {
+            Rotation3::from_axis_angle(&Vector3::z_axis(), goal.yaw_deg.to_radians()) * axis
+        }
+        Shape::Cylinder { .. } | Shape::Sphere { .. } => {
+            let d = Vector3::new(
+                goal.position[0] - scene.robot.position[0],
+                goal.position[1] - scene.robot.position[1],
+                0.0,
+            );
+            Vector3::new(-d.y, d.x, 0.0).normalize()
+        }
+        Shape::Mesh { .. } => axis,
+    })
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

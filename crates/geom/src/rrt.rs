@@ -325,6 +325,125 @@ impl NodeGrid {
     }
 }
 
+/// RRT*'s tree: its nodes, their parents and children, costs from the start and clearances, and
+/// a grid over the nodes for neighbour queries.
+struct Tree {
+    pts: Vec<Point3<f64>>,
+    parent: Vec<usize>,
+    children: Vec<Vec<usize>>,
+    cost: Vec<f64>,
+    /// Clearance at each node: every edge check from a node starts there.
+    clear: Vec<f64>,
+    grid: NodeGrid,
+}
+
+impl Tree {
+    fn new(checker: &Checker, root: Point3<f64>, cfg: &RrtConfig) -> Tree {
+        // Cells as large as the largest rewiring radius (2 steps): radius queries look at 3³ cells.
+        let mut grid = NodeGrid::new(cfg.step * 2.0);
+        grid.insert(0, &root);
+        Tree {
+            pts: vec![root],
+            parent: vec![usize::MAX],
+            children: vec![Vec::new()],
+            cost: vec![0.0f64],
+            clear: vec![checker.clearance(&root)],
+            grid,
+        }
+    }
+
+    /// The cheapest valid parent for `new` among `near` (and the nearest node `near_i`).
+    fn best_parent(
+        &self,
+        checker: &Checker,
+        near: &[usize],
+        near_i: usize,
+        new: &Point3<f64>,
+        cfg: &RrtConfig,
+    ) -> (usize, f64) {
+        let (pts, cost, clear) = (&self.pts, &self.cost, &self.clear);
+        let mut bp = near_i;
+        let mut bc = cost[near_i] + edge_cost_from(checker, &pts[near_i], clear[near_i], new, cfg);
+        // The edge cost is at least the edge's length, so a candidate whose cost plus length
+        // cannot beat the best is skipped before its clearance queries (same result, exactly:
+        // rounding is monotonic).
+        for &i in near {
+            if cost[i] + (new - pts[i]).norm() >= bc {
+                continue;
+            }
+            let c = cost[i] + edge_cost_from(checker, &pts[i], clear[i], new, cfg);
+            if c < bc && checker.edge_valid_from(&pts[i], Some(clear[i]), new) {
+                bp = i;
+                bc = c;
+            }
+        }
+        (bp, bc)
+    }
+
+    /// Adds `new` under `parent` at `cost`: its index.
+    fn add(&mut self, new: Point3<f64>, clear: f64, parent: usize, cost: f64) -> usize {
+        let ni = self.pts.len();
+        self.pts.push(new);
+        self.clear.push(clear);
+        self.grid.insert(ni, &new);
+        self.parent.push(parent);
+        self.children.push(Vec::new());
+        self.children[parent].push(ni);
+        self.cost.push(cost);
+        ni
+    }
+
+    /// Rewires every node of `near` that is reached more cheaply through node `ni`, the change
+    /// of cost carried down to its descendants.
+    fn rewire(&mut self, checker: &Checker, near: &[usize], ni: usize, cfg: &RrtConfig) {
+        let (new, bc, clear_new) = (self.pts[ni], self.cost[ni], self.clear[ni]);
+        for &i in near {
+            if bc + (self.pts[i] - new).norm() >= self.cost[i] {
+                continue;
+            }
+            let c = bc + edge_cost_from(checker, &new, clear_new, &self.pts[i], cfg);
+            if c < self.cost[i] && checker.edge_valid_from(&new, Some(clear_new), &self.pts[i]) {
+                let delta = self.cost[i] - c;
+                let old = self.parent[i];
+                self.children[old].retain(|&x| x != i);
+                self.parent[i] = ni;
+                self.children[ni].push(i);
+                self.cost[i] = c;
+                let mut stack = self.children[i].clone();
+                while let Some(k) = stack.pop() {
+                    self.cost[k] -= delta;
+                    stack.extend(self.children[k].iter().copied());
+                }
+            }
+        }
+    }
+
+    /// The path from the root to node `k`, then to `goal`.
+    fn path_to(&self, k: usize, goal: &Point3<f64>) -> Vec<[f64; 3]> {
+        let mut path = vec![[goal.x, goal.y, goal.z]];
+        let mut i = k;
+        while i != usize::MAX {
+            path.push([self.pts[i].x, self.pts[i].y, self.pts[i].z]);
+            i = self.parent[i];
+        }
+        path.reverse();
+        path
+    }
+}
+
+/// The goal with probability `goal_bias`, else a uniform point of the sampling box.
+fn sample(rng: &mut Rng, cfg: &RrtConfig, goal: Point3<f64>) -> Point3<f64> {
+    if rng.uniform() < cfg.goal_bias {
+        goal
+    } else {
+        Point3::new(
+            rng.range(cfg.bounds_min[0], cfg.bounds_max[0]),
+            rng.range(cfg.bounds_min[1], cfg.bounds_max[1]),
+            rng.range(cfg.bounds_min[2], cfg.bounds_max[2]),
+        )
+    }
+}
+
 pub fn rrt_star(
     checker: &Checker,
     start: [f64; 3],
@@ -333,30 +452,13 @@ pub fn rrt_star(
     seed: u64,
 ) -> RrtResult {
     let mut rng = Rng::new(seed);
-    let s = Point3::from(start);
     let g = Point3::from(goal);
-    let mut pts = vec![s];
-    let mut parent = vec![usize::MAX];
-    let mut children: Vec<Vec<usize>> = vec![Vec::new()];
-    let mut cost = vec![0.0f64];
+    let mut tree = Tree::new(checker, Point3::from(start), cfg);
     let mut best_goal: Option<(usize, f64)> = None;
-    // Cells as large as the largest rewiring radius (2 steps): radius queries look at 3³ cells.
-    let mut grid = NodeGrid::new(cfg.step * 2.0);
-    grid.insert(0, &s);
-    // Clearance at each node: every edge check from a node starts there.
-    let mut clear = vec![checker.clearance(&s)];
     for _ in 0..cfg.iterations {
-        let target = if rng.uniform() < cfg.goal_bias {
-            g
-        } else {
-            Point3::new(
-                rng.range(cfg.bounds_min[0], cfg.bounds_max[0]),
-                rng.range(cfg.bounds_min[1], cfg.bounds_max[1]),
-                rng.range(cfg.bounds_min[2], cfg.bounds_max[2]),
-            )
-        };
-        let near_i = grid.nearest(&pts, &target);
-        let from = pts[near_i];
+        let target = sample(&mut rng, cfg, g);
+        let near_i = tree.grid.nearest(&tree.pts, &target);
+        let from = tree.pts[near_i];
         let d = (target - from).norm();
         let new = if d > cfg.step {
             from + (target - from) * (cfg.step / d)
@@ -365,92 +467,41 @@ pub fn rrt_star(
         };
         let clear_new = checker.clearance(&new);
         if !(new.z >= checker.floor && clear_new >= checker.margin)
-            || !checker.edge_valid_from(&from, Some(clear[near_i]), &new)
+            || !checker.edge_valid_from(&from, Some(tree.clear[near_i]), &new)
         {
             continue;
         }
-        let n = pts.len() as f64;
+        let n = tree.pts.len() as f64;
         let radius = (cfg.gamma * ((n + 1.0).ln() / (n + 1.0)).cbrt())
             .min(cfg.step * 2.0)
             .max(cfg.step);
-        let near = grid.within(&pts, &new, radius);
-        // Best parent among the near set.
-        let mut bp = near_i;
-        let mut bc = cost[near_i] + edge_cost_from(checker, &from, clear[near_i], &new, cfg);
-        // The edge cost is at least the edge's length, so a candidate whose cost plus length
-        // cannot beat the best is skipped before its clearance queries (same result, exactly:
-        // rounding is monotonic).
-        for &i in &near {
-            if cost[i] + (new - pts[i]).norm() >= bc {
-                continue;
-            }
-            let c = cost[i] + edge_cost_from(checker, &pts[i], clear[i], &new, cfg);
-            if c < bc && checker.edge_valid_from(&pts[i], Some(clear[i]), &new) {
-                bp = i;
-                bc = c;
-            }
-        }
-        let ni = pts.len();
-        pts.push(new);
-        clear.push(clear_new);
-        grid.insert(ni, &new);
-        parent.push(bp);
-        children.push(Vec::new());
-        children[bp].push(ni);
-        cost.push(bc);
-        // Rewire.
-        for &i in &near {
-            if bc + (pts[i] - new).norm() >= cost[i] {
-                continue;
-            }
-            let c = bc + edge_cost_from(checker, &new, clear_new, &pts[i], cfg);
-            if c < cost[i] && checker.edge_valid_from(&new, Some(clear_new), &pts[i]) {
-                let delta = cost[i] - c;
-                let old = parent[i];
-                children[old].retain(|&x| x != i);
-                parent[i] = ni;
-                children[ni].push(i);
-                cost[i] = c;
-                // Propagate the cost change to the descendants.
-                let mut stack = children[i].clone();
-                while let Some(k) = stack.pop() {
-                    cost[k] -= delta;
-                    stack.extend(children[k].iter().copied());
-                }
-            }
-        }
+        let near = tree.grid.within(&tree.pts, &new, radius);
+        let (bp, bc) = tree.best_parent(checker, &near, near_i, &new, cfg);
+        let ni = tree.add(new, clear_new, bp, bc);
+        tree.rewire(checker, &near, ni, cfg);
         // Goal connection.
         if (new - g).norm() <= cfg.step && checker.edge_valid_from(&new, Some(clear_new), &g) {
-            let c = cost[ni] + edge_cost(checker, &new, &g, cfg);
+            let c = tree.cost[ni] + edge_cost(checker, &new, &g, cfg);
             if best_goal.map(|(_, b)| c < b).unwrap_or(true) {
                 best_goal = Some((ni, c));
             }
         }
         // Keep the goal candidate's cost current after rewiring.
         if let Some((k, _)) = best_goal {
-            best_goal = Some((k, cost[k] + edge_cost(checker, &pts[k], &g, cfg)));
+            best_goal = Some((k, tree.cost[k] + edge_cost(checker, &tree.pts[k], &g, cfg)));
         }
     }
     match best_goal {
         None => RrtResult {
             path: None,
             cost: f64::INFINITY,
-            nodes: pts.len(),
+            nodes: tree.pts.len(),
         },
-        Some((k, c)) => {
-            let mut path = vec![[g.x, g.y, g.z]];
-            let mut i = k;
-            while i != usize::MAX {
-                path.push([pts[i].x, pts[i].y, pts[i].z]);
-                i = parent[i];
-            }
-            path.reverse();
-            RrtResult {
-                path: Some(path),
-                cost: c,
-                nodes: pts.len(),
-            }
-        }
+        Some((k, c)) => RrtResult {
+            path: Some(tree.path_to(k, &g)),
+            cost: c,
+            nodes: tree.pts.len(),
+        },
     }
 }
 

@@ -71,12 +71,45 @@ impl Potential {
             .label_style((FONT, 13))
             .axis_desc_style((FONT, 14))
             .draw()?;
+        let v = self.voxel;
+        let rects = self.level_rects(heat).into_iter().map(|(i, k, j0, j1, l)| {
+            let colour = match l {
+                Some(l) => ramp(l as f64 / (LEVELS - 1) as f64),
+                None => RGBColor(60, 60, 60),
+            };
+            let a = (x0 + i as f64 * v, y0 + j0 as f64 * v);
+            let b = (x0 + k as f64 * v, y0 + j1 as f64 * v);
+            Rectangle::new([a, b], colour.filled())
+        });
+        ch.draw_series(rects)?;
+        if arrows {
+            let len = self.arrow_len;
+            ch.draw_series(self.arrows.iter().map(|(p, d)| {
+                let tip = (p[0] + d[0] * len, p[1] + d[1] * len);
+                PathElement::new([(p[0], p[1]), tip], WHITE.stroke_width(1))
+            }))?;
+            ch.draw_series(self.arrows.iter().map(|(p, d)| {
+                Circle::new((p[0] + d[0] * len, p[1] + d[1] * len), 2, WHITE.filled())
+            }))?;
+        }
+        if let Some(g) = self.goal {
+            let red = RGBColor(220, 30, 30);
+            ch.draw_series([Cross::new((g[0], g[1]), 7, red.stroke_width(3))])?;
+        }
+        colour_bar(&bar, heat.lo, heat.hi, LEVELS, &heat.bar)
+    }
+}
+
+impl Potential {
+    /// The heat map as rectangles of one colour level, (i0, i1, j0, j1, level) in voxels (level
+    /// `None`: no value): runs of one level along a row, merged with the same run in the rows
+    /// above.
+    fn level_rects(&self, heat: &Heat) -> Vec<(usize, usize, usize, usize, Option<i64>)> {
         // The level whose band of the colour bar holds v.
         let level = |v: f64| {
             let t = (v - heat.lo) / (heat.hi - heat.lo).max(1e-12);
             ((t * LEVELS as f64).floor() as i64).clamp(0, LEVELS as i64 - 1)
         };
-        // Runs of one level along a row, merged with the same run in the rows above.
         let mut rects: Vec<(usize, usize, usize, usize, Option<i64>)> = Vec::new();
         let mut open: Vec<usize> = Vec::new();
         for j in 0..self.ny {
@@ -106,32 +139,7 @@ impl Potential {
             }
             open = now;
         }
-        let v = self.voxel;
-        let rects = rects.into_iter().map(|(i, k, j0, j1, l)| {
-            let colour = match l {
-                Some(l) => ramp(l as f64 / (LEVELS - 1) as f64),
-                None => RGBColor(60, 60, 60),
-            };
-            let a = (x0 + i as f64 * v, y0 + j0 as f64 * v);
-            let b = (x0 + k as f64 * v, y0 + j1 as f64 * v);
-            Rectangle::new([a, b], colour.filled())
-        });
-        ch.draw_series(rects)?;
-        if arrows {
-            let len = self.arrow_len;
-            ch.draw_series(self.arrows.iter().map(|(p, d)| {
-                let tip = (p[0] + d[0] * len, p[1] + d[1] * len);
-                PathElement::new([(p[0], p[1]), tip], WHITE.stroke_width(1))
-            }))?;
-            ch.draw_series(self.arrows.iter().map(|(p, d)| {
-                Circle::new((p[0] + d[0] * len, p[1] + d[1] * len), 2, WHITE.filled())
-            }))?;
-        }
-        if let Some(g) = self.goal {
-            let red = RGBColor(220, 30, 30);
-            ch.draw_series([Cross::new((g[0], g[1]), 7, red.stroke_width(3))])?;
-        }
-        colour_bar(&bar, heat.lo, heat.hi, LEVELS, &heat.bar)
+        rects
     }
 }
 
@@ -177,34 +185,11 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
     let r = model.grasp.rot;
     let eval = field::eval::PsiEval::new(&model);
     let (nx, ny) = (dims[0], dims[1]);
-    let mut phi = vec![None; nx * ny];
-    let mut grad = vec![[0f32; 3]; nx * ny];
-    let mut dist = vec![None; nx * ny];
-    for j in 0..ny {
-        for i in 0..nx {
-            let p = grid.centre(i, j, k);
-            let (v, g, _) = eval.se3(&[p.x as f32, p.y as f32, p.z as f32], &r);
-            phi[j * nx + i] = v.is_finite().then_some(v as f64);
-            grad[j * nx + i] = g;
-            let dv = d[grid.idx(i, j, k)];
-            dist[j * nx + i] = (dv >= 0.0).then_some(dv as f64);
-        }
-    }
+    let (phi, grad, dist) = slice_at(&eval, &r, grid, &d, k);
     let (plo, phi_hi) = plot::percentile_span(phi.iter().flatten().copied()).unwrap_or((0.0, 1.0));
     let dmax = nav.max_distance.max(1e-6) as f64;
     let step = (nx.max(ny) / 16).max(1);
-    let mut arrows = Vec::new();
-    for j in (step / 2..ny).step_by(step) {
-        for i in (step / 2..nx).step_by(step) {
-            let g = grad[j * nx + i];
-            let n = (g[0] * g[0] + g[1] * g[1]).sqrt();
-            if n < 1e-9 {
-                continue;
-            }
-            let p = grid.centre(i, j, k);
-            arrows.push(([p.x, p.y], [-(g[0] / n) as f64, -(g[1] / n) as f64]));
-        }
-    }
+    let arrows = descent_arrows(&grad, grid, k, step);
     let g = model.grasp.x;
     let o = grid.origin;
     let fig = Potential {
@@ -238,4 +223,54 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
             "Horizontal slice at z = {z:.3} m through x* (red cross), axes in metres. Left: φ(x, q*) of the distilled nav field, coloured from its 2nd to its 98th percentile ({plo:.3} … {phi_hi:.3}) in {LEVELS} steps, with −∇ₓφ as white arrows (tip dot). Right: D, the navigation function: the least cost to x* through the inflated hull's free voxels, metres of path weighted by navfn's clearance cost (0 … {dmax:.2}); dark grey: not free or unreachable.",
         ),
     }))
+}
+
+/// φ(x, q*), ∇ₓφ and D on layer `k` of the grid, row by row (`None` where φ is not finite or D
+/// is not free).
+#[allow(clippy::type_complexity)]
+fn slice_at(
+    eval: &field::eval::PsiEval,
+    r: &[[f32; 3]; 3],
+    grid: &geom::voxel::Grid,
+    d: &[f32],
+    k: usize,
+) -> (Vec<Option<f64>>, Vec<[f32; 3]>, Vec<Option<f64>>) {
+    let (nx, ny) = (grid.dims[0], grid.dims[1]);
+    let mut phi = vec![None; nx * ny];
+    let mut grad = vec![[0f32; 3]; nx * ny];
+    let mut dist = vec![None; nx * ny];
+    for j in 0..ny {
+        for i in 0..nx {
+            let p = grid.centre(i, j, k);
+            let (v, g, _) = eval.se3(&[p.x as f32, p.y as f32, p.z as f32], r);
+            phi[j * nx + i] = v.is_finite().then_some(v as f64);
+            grad[j * nx + i] = g;
+            let dv = d[grid.idx(i, j, k)];
+            dist[j * nx + i] = (dv >= 0.0).then_some(dv as f64);
+        }
+    }
+    (phi, grad, dist)
+}
+
+/// −∇ₓφ's direction in the slice's plane every `step` voxels, where the gradient is not zero.
+fn descent_arrows(
+    grad: &[[f32; 3]],
+    grid: &geom::voxel::Grid,
+    k: usize,
+    step: usize,
+) -> Vec<([f64; 2], [f64; 2])> {
+    let (nx, ny) = (grid.dims[0], grid.dims[1]);
+    let mut arrows = Vec::new();
+    for j in (step / 2..ny).step_by(step) {
+        for i in (step / 2..nx).step_by(step) {
+            let g = grad[j * nx + i];
+            let n = (g[0] * g[0] + g[1] * g[1]).sqrt();
+            if n < 1e-9 {
+                continue;
+            }
+            let p = grid.centre(i, j, k);
+            arrows.push(([p.x, p.y], [-(g[0] / n) as f64, -(g[1] / n) as f64]));
+        }
+    }
+    arrows
 }

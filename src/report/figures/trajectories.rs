@@ -144,7 +144,13 @@ impl Draw for Trajectories {
     }
 }
 
-pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<Option<Fig>> {
+/// Every executed trial of the scene's rows, and one of their audit nodes (None: no executed
+/// row).
+fn executed_paths(
+    res: &Results,
+    c: &Collected,
+    scene: &str,
+) -> Result<(Vec<Path3>, Option<petgraph::graph::NodeIndex>)> {
     let mut paths: Vec<Path3> = Vec::new();
     let mut audit_any = None;
     for ((s, method, protocol, _), nodes) in &c.nodes {
@@ -168,7 +174,29 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
             ));
         }
     }
-    let Some(audit) = audit_any else {
+    Ok((paths, audit_any))
+}
+
+/// The box round every point, padded by 5 cm, down to 2 cm below the table at least.
+fn bounds<'a>(points: impl Iterator<Item = &'a [f64; 3]>) -> ([f64; 3], [f64; 3]) {
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for i in 0..3 {
+            lo[i] = lo[i].min(p[i]);
+            hi[i] = hi[i].max(p[i]);
+        }
+    }
+    let pad = 0.05;
+    let mut lo = lo.map(|v| v - pad);
+    let hi = hi.map(|v| v + pad);
+    lo[2] = lo[2].min(-0.02);
+    (lo, hi)
+}
+
+pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<Option<Fig>> {
+    let (mut paths, audit) = executed_paths(res, c, scene)?;
+    let Some(audit) = audit else {
         return Ok(None);
     };
     // The first blocked and the first unblocked start (by id) that any method executed.
@@ -192,21 +220,11 @@ pub fn figure(res: &Results, c: &Collected, scene: &str, out: &Path) -> Result<O
         .transpose()?
         .map(|g| g.position);
     paths.retain(|p| pick.contains(&(p.1, p.2)));
-    let mut lo = [f64::INFINITY; 3];
-    let mut hi = [f64::NEG_INFINITY; 3];
-    for p in obstacles
-        .iter()
-        .chain(paths.iter().flat_map(|p| p.3.iter()))
-    {
-        for i in 0..3 {
-            lo[i] = lo[i].min(p[i]);
-            hi[i] = hi[i].max(p[i]);
-        }
-    }
-    let pad = 0.05;
-    lo = lo.map(|v| v - pad);
-    hi = hi.map(|v| v + pad);
-    lo[2] = lo[2].min(-0.02);
+    let (lo, hi) = bounds(
+        obstacles
+            .iter()
+            .chain(paths.iter().flat_map(|p| p.3.iter())),
+    );
     let methods: Vec<(Method, String)> = [
         Method::NpfNav,
         Method::NpfArm,

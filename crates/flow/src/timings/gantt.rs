@@ -57,23 +57,31 @@ fn drawn(n: &NodeTiming) -> bool {
     matches!(n.status, Status::Ran | Status::Failed | Status::Cancelled)
 }
 
+/// Where the chart's parts sit: the x of a time (ms) and the top of the cores-busy strip.
+struct Layout {
+    span_ms: f64,
+    busy_top: f64,
+}
+
+impl Layout {
+    fn x(&self, ms: f64) -> f64 {
+        LABEL_W + CHART_W * (ms / self.span_ms).clamp(0.0, 1.0)
+    }
+}
+
 fn svg(t: &Timings) -> String {
     let rows: Vec<&NodeTiming> = t.nodes.iter().filter(|n| drawn(n)).collect();
-    let span_ms = t.wall_ms.max(1.0);
-    let x = |ms: f64| LABEL_W + CHART_W * (ms / span_ms).clamp(0.0, 1.0);
-    let bars_h = rows.len() as f64 * ROW_H;
-    let busy_top = AXIS_H + bars_h + 16.0;
-    let height = busy_top + BUSY_H + 40.0;
+    let at = Layout {
+        span_ms: t.wall_ms.max(1.0),
+        busy_top: AXIS_H + rows.len() as f64 * ROW_H + 16.0,
+    };
+    let height = at.busy_top + BUSY_H + 40.0;
     let mut stages: Vec<&str> = Vec::new();
     for n in &rows {
         if !stages.contains(&n.stage.as_str()) {
             stages.push(&n.stage);
         }
     }
-    let colour = |stage: &str| {
-        let i = stages.iter().position(|s| *s == stage).unwrap_or(0);
-        PALETTE[i % PALETTE.len()]
-    };
     let mut s = String::new();
     let _ = writeln!(
         s,
@@ -81,31 +89,50 @@ fn svg(t: &Timings) -> String {
          font-family=\"sans-serif\" font-size=\"11\">",
         LABEL_W + CHART_W + 20.0
     );
-    // The time axis, with a grid line at each tick.
-    let step = tick_step(span_ms / 1e3);
+    svg_axis(&mut s, &at);
+    svg_bars(&mut s, &at, &rows, &stages);
+    svg_busy(&mut s, &at, t);
+    svg_legend(&mut s, &at, &stages);
+    s.push_str("</svg>\n");
+    s
+}
+
+/// The stage's colour, by its place among the stages drawn.
+fn stage_colour(stages: &[&str], stage: &str) -> &'static str {
+    let i = stages.iter().position(|s| *s == stage).unwrap_or(0);
+    PALETTE[i % PALETTE.len()]
+}
+
+/// The time axis, with a grid line at each tick.
+fn svg_axis(s: &mut String, at: &Layout) {
+    let step = tick_step(at.span_ms / 1e3);
     let mut tick = 0.0;
-    while tick * 1e3 <= span_ms + 1e-9 {
-        let px = x(tick * 1e3);
+    while tick * 1e3 <= at.span_ms + 1e-9 {
+        let px = at.x(tick * 1e3);
         let _ = writeln!(
             s,
             "<line x1=\"{px:.1}\" y1=\"{}\" x2=\"{px:.1}\" y2=\"{:.1}\" stroke=\"#ddd\"/>\
              <text x=\"{px:.1}\" y=\"14\" text-anchor=\"middle\">{}</text>",
             AXIS_H - 4.0,
-            busy_top + BUSY_H,
+            at.busy_top + BUSY_H,
             seconds_label(tick)
         );
         tick += step;
     }
+}
+
+/// One bar per node that did work, outlined where it is on the critical path, red if it failed.
+fn svg_bars(s: &mut String, at: &Layout, rows: &[&NodeTiming], stages: &[&str]) {
     for (i, n) in rows.iter().enumerate() {
         let y = AXIS_H + i as f64 * ROW_H;
-        let (x0, x1) = (x(n.start_ms), x(n.start_ms + n.wall_ms));
+        let (x0, x1) = (at.x(n.start_ms), at.x(n.start_ms + n.wall_ms));
         let outline = if n.critical {
             " stroke=\"#000\" stroke-width=\"1.5\""
         } else {
             ""
         };
         let fill = if n.status == Status::Ran {
-            colour(&n.stage)
+            stage_colour(stages, &n.stage)
         } else {
             "#c00"
         };
@@ -127,7 +154,11 @@ fn svg(t: &Timings) -> String {
             n.threads
         );
     }
-    // Cores busy over time, in bins of about 1/200 of the run (at least a sample apart).
+}
+
+/// Cores busy over time, in bins of about 1/200 of the run (at least a sample apart).
+fn svg_busy(s: &mut String, at: &Layout, t: &Timings) {
+    let busy_top = at.busy_top;
     let _ = writeln!(
         s,
         "<text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"end\">cores busy (0–{})</text>\
@@ -143,33 +174,34 @@ fn svg(t: &Timings) -> String {
     );
     let cores = t.cores.max(1) as f64;
     let mut points = format!("{LABEL_W:.1},{:.1}", busy_top + BUSY_H);
-    for (t0, t1, busy) in busy_bins(t, (span_ms / 200.0).max(100.0)) {
+    for (t0, t1, busy) in busy_bins(t, (at.span_ms / 200.0).max(100.0)) {
         let y = busy_top + BUSY_H * (1.0 - (busy / cores).clamp(0.0, 1.0));
-        let _ = write!(points, " {:.1},{y:.1} {:.1},{y:.1}", x(t0), x(t1));
+        let _ = write!(points, " {:.1},{y:.1} {:.1},{y:.1}", at.x(t0), at.x(t1));
     }
-    let _ = write!(points, " {:.1},{:.1}", x(span_ms), busy_top + BUSY_H);
+    let _ = write!(points, " {:.1},{:.1}", at.x(at.span_ms), busy_top + BUSY_H);
     let _ = writeln!(
         s,
         "<polygon points=\"{points}\" fill=\"#4e79a7\" fill-opacity=\"0.5\" stroke=\"#4e79a7\"/>"
     );
-    // The legend: one swatch per stage.
+}
+
+/// The legend: one swatch per stage.
+fn svg_legend(s: &mut String, at: &Layout, stages: &[&str]) {
     let mut lx = LABEL_W;
-    let ly = busy_top + BUSY_H + 22.0;
-    for st in &stages {
+    let ly = at.busy_top + BUSY_H + 22.0;
+    for st in stages {
         let _ = writeln!(
             s,
             "<rect x=\"{lx:.1}\" y=\"{:.1}\" width=\"10\" height=\"10\" fill=\"{}\"/>\
              <text x=\"{:.1}\" y=\"{:.1}\">{}</text>",
             ly - 9.0,
-            colour(st),
+            stage_colour(stages, st),
             lx + 13.0,
             ly,
             esc(st)
         );
         lx += 20.0 + 7.0 * st.len() as f64;
     }
-    s.push_str("</svg>\n");
-    s
 }
 
 /// (start, end, cores busy) over consecutive bins of about `bin_ms`, from the CPU samples.

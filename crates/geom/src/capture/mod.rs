@@ -204,6 +204,32 @@ impl Objects {
     }
 }
 
+impl Masks {
+    /// The capture's masks: COCO annotations where it has them, else per-object PNGs in
+    /// `masks/` (`masks_N/` at downscale N).
+    fn of(folder: &Folder, downscale: u32) -> Result<Masks> {
+        if folder.has(COCO) {
+            return Ok(Masks::Coco(Box::new(Coco::parse(
+                &folder.text(COCO)?,
+                COCO,
+            )?)));
+        }
+        let name = if downscale == 1 {
+            "masks".to_string()
+        } else {
+            format!("masks_{downscale}")
+        };
+        if !folder
+            .files
+            .iter()
+            .any(|f| f.starts_with(&format!("{name}/")))
+        {
+            bail!("the capture has no masks: neither {COCO} (COCO) nor {name}/<view>_<object>.png");
+        }
+        Ok(Masks::PerObject { folder: name })
+    }
+}
+
 impl Capture {
     /// Reads the capture's description (not its pixels): every frame's image resolved, its
     /// camera and lens, the objects and where their masks are. A missing image is an error
@@ -238,23 +264,7 @@ impl Capture {
                 .text(OBJECTS)
                 .context("the capture has no objects.json")?,
         )?;
-        let masks = if folder.has(COCO) {
-            Masks::Coco(Box::new(Coco::parse(&folder.text(COCO)?, COCO)?))
-        } else {
-            let name = if downscale == 1 {
-                "masks".to_string()
-            } else {
-                format!("masks_{downscale}")
-            };
-            if !folder
-                .files
-                .iter()
-                .any(|f| f.starts_with(&format!("{name}/")))
-            {
-                bail!("the capture has no masks: neither {COCO} (COCO) nor {name}/<view>_<object>.png");
-            }
-            Masks::PerObject { folder: name }
-        };
+        let masks = Masks::of(folder, downscale)?;
         let mut frames = Vec::new();
         // Every missing image is named at once (a folder copied in part misses many).
         let mut missing = Vec::new();

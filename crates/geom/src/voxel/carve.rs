@@ -72,68 +72,11 @@ pub fn carve_with_occluder(
     let with_goal: Vec<usize> = (0..cams.len())
         .filter(|&v| goal[v].iter().any(|b| *b))
         .collect();
-    let gcams: Vec<Camera> = with_goal.iter().map(|&v| cams[v].clone()).collect();
     let goal: Vec<Vec<bool>> = (0..cams.len())
         .map(|v| crate::fields::morph(&goal[v], cams[v].w, cams[v].h, goal_dilate_px))
         .collect();
-    // The goal's hull: an obstacle in front of the goal hides part of its silhouette, so a view
-    // carves only through pixels that are neither goal nor obstacle; of what remains, a voxel
-    // is the goal's when most views that see it show the goal (an obstacle's voxels show the
-    // obstacle in most views).
-    let gmasks: Vec<Vec<bool>> = with_goal
-        .iter()
-        .map(|&v| {
-            goal[v]
-                .iter()
-                .zip(&obstacle[v])
-                .map(|(g, o)| *g || *o)
-                .collect()
-        })
-        .collect();
-    let mut goal_hull = carve(grid, &gcams, &gmasks);
-    goal_hull.par_iter_mut().enumerate().for_each(|(n, g)| {
-        if *g != 1 {
-            return;
-        }
-        let [i, j, k] = grid.ijk(n);
-        let p = grid.centre(i, j, k);
-        let (mut seen, mut on) = (0usize, 0usize);
-        for &v in &with_goal {
-            if let Some((px, _)) = cams[v].pixel(&p) {
-                seen += 1;
-                on += usize::from(goal[v][px]);
-            }
-        }
-        if on * 2 < seen {
-            *g = 0;
-        }
-    });
-    // Per view: the nearest goal-hull depth at each pixel (splatted over the voxel's footprint).
-    let depth: Vec<Vec<f32>> = cams
-        .par_iter()
-        .map(|c| {
-            let mut zb = vec![f32::INFINITY; c.w * c.h];
-            for n in 0..grid.len() {
-                if goal_hull[n] != 1 {
-                    continue;
-                }
-                let [i, j, k] = grid.ijk(n);
-                if let Some((u, v, z)) = c.project(&grid.centre(i, j, k)) {
-                    let r = (0.5 * grid.voxel * 1.7321 * c.fx / z).ceil() as i64;
-                    for dv in -r..=r {
-                        for du in -r..=r {
-                            let (x, y) = (u as i64 + du, v as i64 + dv);
-                            if x >= 0 && y >= 0 && (x as usize) < c.w && (y as usize) < c.h {
-                                let p = &mut zb[y as usize * c.w + x as usize];
-                                *p = p.min((z - grid.voxel) as f32);
-                            }
-                        }
-                    }
-                }
-            }
-            zb
-        })
-        .collect();
+    let goal_hull = goal_hull(grid, cams, obstacle, &goal, &with_goal);
+    let depth = goal_depths(grid, cams, &goal_hull);
     let mut occ = per_voxel(grid, |i, j, k| {
         if goal_hull[grid.idx(i, j, k)] == 1 {
             return 0;
@@ -173,6 +116,77 @@ pub fn carve_with_occluder(
         }
     }
     occ
+}
+
+/// The goal's hull: an obstacle in front of the goal hides part of its silhouette, so a view
+/// (of those `with_goal`, which show the goal) carves only through pixels that are neither goal
+/// nor obstacle; of what remains, a voxel is the goal's (1) when most views that see it show
+/// the goal (an obstacle's voxels show the obstacle in most views).
+fn goal_hull(
+    grid: &Grid,
+    cams: &[Camera],
+    obstacle: &[Vec<bool>],
+    goal: &[Vec<bool>],
+    with_goal: &[usize],
+) -> Vec<u8> {
+    let gcams: Vec<Camera> = with_goal.iter().map(|&v| cams[v].clone()).collect();
+    let gmasks: Vec<Vec<bool>> = with_goal
+        .iter()
+        .map(|&v| {
+            goal[v]
+                .iter()
+                .zip(&obstacle[v])
+                .map(|(g, o)| *g || *o)
+                .collect()
+        })
+        .collect();
+    let mut goal_hull = carve(grid, &gcams, &gmasks);
+    goal_hull.par_iter_mut().enumerate().for_each(|(n, g)| {
+        if *g != 1 {
+            return;
+        }
+        let [i, j, k] = grid.ijk(n);
+        let p = grid.centre(i, j, k);
+        let (mut seen, mut on) = (0usize, 0usize);
+        for &v in with_goal {
+            if let Some((px, _)) = cams[v].pixel(&p) {
+                seen += 1;
+                on += usize::from(goal[v][px]);
+            }
+        }
+        if on * 2 < seen {
+            *g = 0;
+        }
+    });
+    goal_hull
+}
+
+/// Per view: the nearest goal-hull depth at each pixel (splatted over the voxel's footprint).
+fn goal_depths(grid: &Grid, cams: &[Camera], goal_hull: &[u8]) -> Vec<Vec<f32>> {
+    cams.par_iter()
+        .map(|c| {
+            let mut zb = vec![f32::INFINITY; c.w * c.h];
+            for n in 0..grid.len() {
+                if goal_hull[n] != 1 {
+                    continue;
+                }
+                let [i, j, k] = grid.ijk(n);
+                if let Some((u, v, z)) = c.project(&grid.centre(i, j, k)) {
+                    let r = (0.5 * grid.voxel * 1.7321 * c.fx / z).ceil() as i64;
+                    for dv in -r..=r {
+                        for du in -r..=r {
+                            let (x, y) = (u as i64 + du, v as i64 + dv);
+                            if x >= 0 && y >= 0 && (x as usize) < c.w && (y as usize) < c.h {
+                                let p = &mut zb[y as usize * c.w + x as usize];
+                                *p = p.min((z - grid.voxel) as f32);
+                            }
+                        }
+                    }
+                }
+            }
+            zb
+        })
+        .collect()
 }
 
 /// What lies beyond the grid's faces, for [`boundary_voxels`].

@@ -173,46 +173,7 @@ pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> 
         return dist;
     }
     let mut heap = BinaryHeap::new();
-    // The voxel at start + (di, dj, dk), if it is in the grid.
-    let offset = |di: isize, dj: isize, dk: isize| -> Option<usize> {
-        let (a, b, c) = (
-            start[0] as isize + di,
-            start[1] as isize + dj,
-            start[2] as isize + dk,
-        );
-        if a < 0 || b < 0 || c < 0 || a >= nx as isize || b >= ny as isize || c >= nz as isize {
-            return None;
-        }
-        Some((a as usize * ny + b as usize) * nz + c as usize)
-    };
-    // Seed the ball of SEED_R voxels round the start with exact distances where the straight
-    // segment stays free: first-order marching from a single point is least accurate near
-    // the source, and its error there is carried outwards.
-    const SEED_R: isize = 4;
-    for di in -SEED_R..=SEED_R {
-        for dj in -SEED_R..=SEED_R {
-            for dk in -SEED_R..=SEED_R {
-                let r2 = di * di + dj * dj + dk * dk;
-                if r2 > SEED_R * SEED_R {
-                    continue;
-                }
-                let Some(v) = offset(di, dj, dk) else {
-                    continue;
-                };
-                let steps = 2 * SEED_R;
-                let visible = (0..=steps).all(|t| {
-                    let f = t as f64 / steps as f64;
-                    let at = |o: isize| (o as f64 * f).round() as isize;
-                    offset(at(di), at(dj), at(dk)).is_some_and(|w| free[w])
-                });
-                if visible {
-                    let d = (h * (r2 as f64).sqrt()) as f32;
-                    dist[v] = d;
-                    heap.push(Reverse((d.to_bits(), v as u32)));
-                }
-            }
-        }
-    }
+    seed_ball(free, grid, start, &mut dist, &mut heap);
     let strides = [ny * nz, nz, 1];
     let dims = [nx, ny, nz];
     // The smallest accepted neighbour value along each axis (∞ if none).
@@ -255,6 +216,57 @@ pub fn fast_marching(free: &[bool], grid: &Grid, start: [usize; 3]) -> Vec<f32> 
         }
     }
     dist
+}
+
+/// Seeds the ball of SEED_R voxels round the start with exact distances where the straight
+/// segment stays free: first-order marching from a single point is least accurate near the
+/// source, and its error there is carried outwards.
+fn seed_ball(
+    free: &[bool],
+    grid: &Grid,
+    start: [usize; 3],
+    dist: &mut [f32],
+    heap: &mut BinaryHeap<Reverse<(u32, u32)>>,
+) {
+    let [nx, ny, nz] = grid.dims;
+    let h = grid.voxel;
+    // The voxel at start + (di, dj, dk), if it is in the grid.
+    let offset = |di: isize, dj: isize, dk: isize| -> Option<usize> {
+        let (a, b, c) = (
+            start[0] as isize + di,
+            start[1] as isize + dj,
+            start[2] as isize + dk,
+        );
+        if a < 0 || b < 0 || c < 0 || a >= nx as isize || b >= ny as isize || c >= nz as isize {
+            return None;
+        }
+        Some((a as usize * ny + b as usize) * nz + c as usize)
+    };
+    const SEED_R: isize = 4;
+    for di in -SEED_R..=SEED_R {
+        for dj in -SEED_R..=SEED_R {
+            for dk in -SEED_R..=SEED_R {
+                let r2 = di * di + dj * dj + dk * dk;
+                if r2 > SEED_R * SEED_R {
+                    continue;
+                }
+                let Some(v) = offset(di, dj, dk) else {
+                    continue;
+                };
+                let steps = 2 * SEED_R;
+                let visible = (0..=steps).all(|t| {
+                    let f = t as f64 / steps as f64;
+                    let at = |o: isize| (o as f64 * f).round() as isize;
+                    offset(at(di), at(dj), at(dk)).is_some_and(|w| free[w])
+                });
+                if visible {
+                    let d = (h * (r2 as f64).sqrt()) as f32;
+                    dist[v] = d;
+                    heap.push(Reverse((d.to_bits(), v as u32)));
+                }
+            }
+        }
+    }
 }
 
 /// The upwind solution T of Σ_axes max(0, T − a_ax)² = h², given the smallest accepted
