@@ -8,6 +8,7 @@ use geom::execute::{execute, execute_joints, ExecConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{ExecutedJson, Trial};
+use crate::checks;
 use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -25,6 +26,14 @@ impl TypedStage for Execute {
     const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["plans", "starts", "scene"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::EXECUTED)];
+
+    fn validate(&self, p: &ExecuteParams) -> Result<()> {
+        let e = &p.executor;
+        checks::positive("executor.max_step", e.max_step)?;
+        checks::positive("executor.max_rot_step_deg", e.max_rot_step_deg)?;
+        checks::positive("executor.jump_threshold", e.jump_threshold)?;
+        checks::positive("executor.acc_limit", e.acc_limit)
+    }
 
     fn run(&self, p: &ExecuteParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, _) = load_scene(ctx)?;

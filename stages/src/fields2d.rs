@@ -7,6 +7,7 @@ use flow::{file, files, Output, StageCtx, TypedStage};
 use geom::fields::{gradient, potential, PotentialConstants};
 use serde::{Deserialize, Serialize};
 
+use crate::checks;
 use crate::common::{read_masks, write_npy_f32, ObjectInfo};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -30,6 +31,15 @@ impl TypedStage for Fields2d {
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["masks"];
     const OUTPUTS: &'static [Output] = &[file("fields.json"), files("fields/*.npy")];
+
+    fn validate(&self, p: &Fields2dParams) -> Result<()> {
+        let c = &p.constants;
+        checks::non_negative("constants.alpha_r", c.alpha_r)?;
+        checks::non_negative("constants.beta_g", c.beta_g)?;
+        checks::non_negative("constants.beta_o", c.beta_o)?;
+        // φ_g = −β_g/(d + ε) at d = 0.
+        checks::positive("constants.epsilon", c.epsilon)
+    }
 
     fn run(&self, p: &Fields2dParams, ctx: &mut StageCtx) -> Result<()> {
         let input = ctx.input("masks")?.clone();

@@ -12,6 +12,7 @@ use geom::voxel::{carve_with_occluder, Grid};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{hull_figures, write_hull};
+use crate::checks;
 use crate::common::{load_scene, read_masks, Views};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -50,10 +51,21 @@ impl TypedStage for Hull {
     const INPUTS: &'static [&'static str] = &["views", "masks", "scene"];
     const OUTPUTS: &'static [Output] = &[file("hull.npy"), file("hull.json")];
 
-    fn run(&self, p: &HullParams, ctx: &mut StageCtx) -> Result<()> {
-        if !(p.voxel >= 0.002 && p.voxel <= 0.2 && p.z_max > p.voxel) {
-            bail!("hull: voxel must be in [0.002, 0.2] m and z_max above it");
+    fn validate(&self, p: &HullParams) -> Result<()> {
+        checks::within("voxel", p.voxel, 0.002, 0.2)?;
+        if !(p.z_max.is_finite() && p.z_max > p.voxel) {
+            bail!(
+                "z_max must be finite and above voxel ({}), got {}",
+                p.voxel,
+                p.z_max
+            );
         }
+        checks::morph_px("goal_dilate_px", p.goal_dilate_px)?;
+        checks::morph_px("obstacle_dilate_px", p.obstacle_dilate_px)?;
+        checks::non_negative("goal_shell", p.goal_shell)
+    }
+
+    fn run(&self, p: &HullParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;
         let v = Views::read(ctx.input("views")?)?;
         let masks_in = ctx.input("masks")?;

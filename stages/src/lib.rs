@@ -3,6 +3,7 @@
 
 pub mod artifacts;
 pub mod audit;
+pub mod checks;
 pub mod common;
 pub mod distill;
 pub mod execute;

@@ -2,10 +2,11 @@
 //! standing in for detector error — dilate (k > 0) or erode (k < 0) by exactly |k| px, and drop
 //! the goal mask in a given fraction of views, chosen deterministically from the seed.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use flow::{file, files, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
+use crate::checks;
 use crate::common::Views;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -45,13 +46,12 @@ impl TypedStage for Masks {
     const INPUTS: &'static [&'static str] = &["views"];
     const OUTPUTS: &'static [Output] = &[file("masks.json"), files("masks/*.png")];
 
+    fn validate(&self, p: &MasksParams) -> Result<()> {
+        checks::within("drop_goal_pct", p.drop_goal_pct, 0.0, 100.0)?;
+        checks::morph_px("morph_px", p.morph_px)
+    }
+
     fn run(&self, p: &MasksParams, ctx: &mut StageCtx) -> Result<()> {
-        if !(0.0..=100.0).contains(&p.drop_goal_pct) {
-            bail!(
-                "masks: drop_goal_pct must be in [0, 100], got {}",
-                p.drop_goal_pct
-            );
-        }
         let input = ctx.input("views")?.clone();
         let v = Views::read(&input)?;
         let mut dropped = Vec::new();

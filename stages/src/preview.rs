@@ -5,6 +5,7 @@
 use anyhow::Result;
 use flow::{file, Output, StageCtx, TypedStage};
 
+use crate::checks;
 use crate::sheets::{sheet, PreviewParams};
 
 pub struct Preview;
@@ -15,6 +16,16 @@ impl TypedStage for Preview {
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["views", "masks", "grasp", "starts"];
     const OUTPUTS: &'static [Output] = &[file("contact_sheet.png")];
+
+    fn validate(&self, p: &PreviewParams) -> Result<()> {
+        checks::at_least("views", p.views, 1)?;
+        checks::at_least("scale", p.scale, 1)?;
+        // A tile of a 160 px view at scale 16 is already 2,560 px wide.
+        if p.scale > 16 {
+            anyhow::bail!("scale must be at most 16, got {}", p.scale);
+        }
+        Ok(())
+    }
 
     fn run(&self, p: &PreviewParams, ctx: &mut StageCtx) -> Result<()> {
         let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;

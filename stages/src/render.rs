@@ -5,6 +5,7 @@ use flow::{file, files, Output, StageCtx, TypedStage};
 use geom::scene::{Body, Role, Scene};
 use serde::{Deserialize, Serialize};
 
+use crate::checks;
 use crate::common::{load_scene, ObjectInfo, ObjectsJson};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -34,6 +35,15 @@ impl TypedStage for Render {
         files("images/*.png"),
         files("instances/*.png"),
     ];
+
+    fn validate(&self, p: &RenderParams) -> Result<()> {
+        for (name, v) in [("views", p.views), ("width", p.width), ("height", p.height)] {
+            if let Some(v) = v {
+                checks::at_least(name, v, 1)?;
+            }
+        }
+        Ok(())
+    }
 
     fn run(&self, p: &RenderParams, ctx: &mut StageCtx) -> Result<()> {
         let (mut scene, bodies) = load_scene(ctx)?;

@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::artifacts::read_surface_points;
 use crate::artifacts::{Method, Planner, PlansJson, StartPlan};
+use crate::checks;
 use crate::common::{load_scene, write_npy_f32};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -41,10 +42,16 @@ impl TypedStage for GtGeometry {
     const INPUTS: &'static [&'static str] = &["scene"];
     const OUTPUTS: &'static [Output] = &[file("surface_points.npy")];
 
-    fn run(&self, p: &GtGeometryParams, ctx: &mut StageCtx) -> Result<()> {
-        if !(p.density > 0.0 && p.density <= 1e7) {
-            bail!("gt_geometry: density must be in (0, 1e7] samples/m²");
+    fn validate(&self, p: &GtGeometryParams) -> Result<()> {
+        checks::positive("density", p.density)?;
+        // Beyond 10⁷ per m² the samples of a table-top scene no longer fit memory.
+        if p.density > 1e7 {
+            bail!("density must be at most 1e7 samples/m², got {}", p.density);
         }
+        Ok(())
+    }
+
+    fn run(&self, p: &GtGeometryParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;
         let pts = sample_surfaces(&scene, &bodies, p.density, p.seed);
         tracing::info!("{} surface samples", pts.len());
@@ -75,6 +82,29 @@ impl Default for PlanRrtParams {
 
 pub struct PlanRrt;
 
+/// Every field of the RRT* search with a range.
+fn validate_rrt(c: &RrtConfig) -> Result<()> {
+    checks::at_least("rrt.iterations", c.iterations, 1)?;
+    checks::positive("rrt.step", c.step)?;
+    checks::positive("rrt.gamma", c.gamma)?;
+    checks::within("rrt.goal_bias", c.goal_bias, 0.0, 1.0)?;
+    checks::non_negative("rrt.margin", c.margin)?;
+    if !c.floor.is_finite() {
+        bail!("rrt.floor must be finite, got {}", c.floor);
+    }
+    checks::non_negative("rrt.clearance_weight", c.clearance_weight)?;
+    checks::non_negative("rrt.clearance_ref", c.clearance_ref)?;
+    for i in 0..3 {
+        let (lo, hi) = (c.bounds_min[i], c.bounds_max[i]);
+        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+            bail!(
+                "rrt.bounds_min[{i}] ({lo}) must be below rrt.bounds_max[{i}] ({hi}), both finite"
+            );
+        }
+    }
+    Ok(())
+}
+
 impl TypedStage for PlanRrt {
     type Params = PlanRrtParams;
     const NAME: &'static str = "plan_rrt";
@@ -83,7 +113,8 @@ impl TypedStage for PlanRrt {
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
     fn validate(&self, p: &PlanRrtParams) -> Result<()> {
-        p.method.check_planner(Planner::Rrt, Self::NAME)
+        p.method.check_planner(Planner::Rrt, Self::NAME)?;
+        validate_rrt(&p.rrt)
     }
 
     fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {

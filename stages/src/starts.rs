@@ -7,6 +7,7 @@ use anyhow::Result;
 use flow::{file, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
+use crate::checks;
 use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
@@ -34,6 +35,13 @@ impl TypedStage for Starts {
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["scene", "grasp"];
     const OUTPUTS: &'static [Output] = &[file("starts.json")];
+
+    fn validate(&self, p: &StartsParams) -> Result<()> {
+        if let Some(n) = p.uniform {
+            checks::at_least("uniform", n, 1)?;
+        }
+        Ok(())
+    }
 
     fn run(&self, p: &StartsParams, ctx: &mut StageCtx) -> Result<()> {
         let (mut scene, bodies) = load_scene(ctx)?;

@@ -78,20 +78,9 @@ impl Kernel for Forward<'_> {
         let mut h: Vec<Vec<f32>> = Vec::with_capacity(n);
         let mut s: Vec<Vec<f32>> = Vec::with_capacity(n);
         for l in 0..n {
-            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let dout = net.sizes[l + 1];
             let input: &[f32] = if l == 0 { x } else { &h[l - 1] };
-            let mut z = vec![0f32; rows * dout];
-            mm(
-                &mut z,
-                input,
-                rows,
-                din,
-                net.w[l],
-                dout,
-                Layout::AsIs,
-                Layout::AsIs,
-                Accumulate::Replace,
-            );
+            let mut z = times_w(net, l, input, rows);
             for row in z.chunks_mut(dout) {
                 for (a, b) in row.iter_mut().zip(net.b[l]) {
                     *a += b;
@@ -224,6 +213,25 @@ impl Kernel for Backward<'_> {
     }
 }
 
+/// `a` (rows × sizes[l]) times layer `l`'s weights W_l (sizes[l] × sizes[l + 1]).
+#[inline(always)]
+fn times_w(net: &Net, l: usize, a: &[f32], rows: usize) -> Vec<f32> {
+    let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+    let mut out = vec![0f32; rows * dout];
+    mm(
+        &mut out,
+        a,
+        rows,
+        din,
+        net.w[l],
+        dout,
+        Layout::AsIs,
+        Layout::AsIs,
+        Accumulate::Replace,
+    );
+    out
+}
+
 /// ḡ₀ = Σ_k t̄ᵏ dxᵏ, and the adjoint of each dxᵏ, t̄ᵏ g₀ (t̄ᵏ: column 1 + k of `adj`).
 #[inline(always)]
 fn tangent_adjoints(
@@ -272,18 +280,7 @@ fn through_gradient_sweep(
         let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
         let (s, g_up) = (&saved.s[l], &saved.g[l + 1]);
         let u: Vec<f32> = s.iter().zip(g_up).map(|(a, b)| a * b).collect();
-        let mut ubar = vec![0f32; rows * dout];
-        mm(
-            &mut ubar,
-            &gbar,
-            rows,
-            din,
-            net.w[l],
-            dout,
-            Layout::AsIs,
-            Layout::AsIs,
-            Accumulate::Replace,
-        );
+        let mut ubar = times_w(net, l, &gbar, rows);
         mm(
             &mut dw[l],
             &gbar,
