@@ -106,21 +106,8 @@ impl Kernel for Forward<'_> {
         }
         g[n - 1] = gl;
         for l in (0..n - 1).rev() {
-            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
             let u: Vec<f32> = s[l].iter().zip(&g[l + 1]).map(|(a, b)| a * b).collect();
-            let mut gi = vec![0f32; rows * din];
-            mm(
-                &mut gi,
-                &u,
-                rows,
-                dout,
-                net.w[l],
-                dout,
-                Layout::AsIs,
-                Layout::Transposed,
-                Accumulate::Replace,
-            );
-            g[l] = gi;
+            g[l] = times_w_t(net, l, &u, rows);
         }
         let d0 = net.sizes[0];
         for (k, d) in dx.iter().enumerate() {
@@ -227,6 +214,25 @@ fn times_w(net: &Net, l: usize, a: &[f32], rows: usize) -> Vec<f32> {
         dout,
         Layout::AsIs,
         Layout::AsIs,
+        Accumulate::Replace,
+    );
+    out
+}
+
+/// `a` (rows × sizes[l + 1]) times layer `l`'s weights transposed, W_lᵀ.
+#[inline(always)]
+fn times_w_t(net: &Net, l: usize, a: &[f32], rows: usize) -> Vec<f32> {
+    let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+    let mut out = vec![0f32; rows * din];
+    mm(
+        &mut out,
+        a,
+        rows,
+        dout,
+        net.w[l],
+        dout,
+        Layout::AsIs,
+        Layout::Transposed,
         Accumulate::Replace,
     );
     out
@@ -340,19 +346,7 @@ fn through_layer(
             *a += b;
         }
     }
-    let mut hb = vec![0f32; rows * din];
-    mm(
-        &mut hb,
-        zb,
-        rows,
-        dout,
-        net.w[l],
-        dout,
-        Layout::AsIs,
-        Layout::Transposed,
-        Accumulate::Replace,
-    );
-    hb
+    times_w_t(net, l, zb, rows)
 }
 
 /// Forward over all rows: returns rows × (1 + K) values [ψ, t¹..tᴷ] and what the backward needs.
