@@ -1,39 +1,8 @@
-//! Range checks of stage params for `TypedStage::validate`: each refusal names the param (its
-//! path in the step's params) and its rule.
+//! Range checks of stage params for `TypedStage::validate`: geom's, and the masks' dilation;
+//! each refusal names the param (its path in the step's params) and its rule.
 
 use anyhow::{bail, Result};
-
-/// Finite and above 0.
-pub fn positive(name: &str, v: f64) -> Result<()> {
-    if !(v.is_finite() && v > 0.0) {
-        bail!("{name} must be finite and positive, got {v}");
-    }
-    Ok(())
-}
-
-/// Finite and not below 0.
-pub fn non_negative(name: &str, v: f64) -> Result<()> {
-    if !(v.is_finite() && v >= 0.0) {
-        bail!("{name} must be finite and non-negative, got {v}");
-    }
-    Ok(())
-}
-
-/// In [lo, hi].
-pub fn within(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
-    if !(lo..=hi).contains(&v) {
-        bail!("{name} must be in [{lo}, {hi}], got {v}");
-    }
-    Ok(())
-}
-
-/// A count of at least `min`.
-pub fn at_least(name: &str, v: usize, min: usize) -> Result<()> {
-    if v < min {
-        bail!("{name} must be at least {min}, got {v}");
-    }
-    Ok(())
-}
+pub use geom::checks::{at_least, non_negative, positive, within};
 
 /// A dilation (positive) or erosion (negative) of masks, in pixels: at most `MAX_MORPH_PX`
 /// either way.
@@ -53,19 +22,9 @@ mod tests {
     use super::*;
 
     #[test]
-    fn each_check_passes_its_range_and_refuses_outside_it_naming_the_param() {
-        assert!(positive("a", 1e-9).is_ok());
-        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
-            let e = positive("p.a", bad).unwrap_err().to_string();
-            assert!(e.starts_with("p.a must be finite and positive"), "{e}");
-        }
-        assert!(non_negative("a", 0.0).is_ok());
-        assert!(non_negative("a", -1e-12).is_err() && non_negative("a", f64::NAN).is_err());
-        assert!(within("a", 1.0, 0.0, 1.0).is_ok() && within("a", 1.01, 0.0, 1.0).is_err());
-        assert!(within("a", f64::NAN, 0.0, 1.0).is_err());
-        assert!(at_least("a", 1, 1).is_ok() && at_least("a", 0, 1).is_err());
-        assert!(morph_px("a", -64).is_ok() && morph_px("a", 65).is_err());
-        assert!(morph_px("a", i32::MIN).is_err());
+    fn the_dilation_check_holds_64_px_either_way() {
+        assert!(morph_px("a", -64).is_ok() && morph_px("a", 64).is_ok());
+        assert!(morph_px("a", 65).is_err() && morph_px("a", i32::MIN).is_err());
     }
 
     /// (stage, overrides, what the refusal must say): one field out of range each.

@@ -82,29 +82,6 @@ impl Default for PlanRrtParams {
 
 pub struct PlanRrt;
 
-/// Every field of the RRT* search with a range.
-fn validate_rrt(c: &RrtConfig) -> Result<()> {
-    checks::at_least("rrt.iterations", c.iterations, 1)?;
-    checks::positive("rrt.step", c.step)?;
-    checks::positive("rrt.gamma", c.gamma)?;
-    checks::within("rrt.goal_bias", c.goal_bias, 0.0, 1.0)?;
-    checks::non_negative("rrt.margin", c.margin)?;
-    if !c.floor.is_finite() {
-        bail!("rrt.floor must be finite, got {}", c.floor);
-    }
-    checks::non_negative("rrt.clearance_weight", c.clearance_weight)?;
-    checks::non_negative("rrt.clearance_ref", c.clearance_ref)?;
-    for i in 0..3 {
-        let (lo, hi) = (c.bounds_min[i], c.bounds_max[i]);
-        if !(lo.is_finite() && hi.is_finite() && lo < hi) {
-            bail!(
-                "rrt.bounds_min[{i}] ({lo}) must be below rrt.bounds_max[{i}] ({hi}), both finite"
-            );
-        }
-    }
-    Ok(())
-}
-
 impl TypedStage for PlanRrt {
     type Params = PlanRrtParams;
     const NAME: &'static str = "plan_rrt";
@@ -114,7 +91,7 @@ impl TypedStage for PlanRrt {
 
     fn validate(&self, p: &PlanRrtParams) -> Result<()> {
         p.method.check_planner(Planner::Rrt, Self::NAME)?;
-        validate_rrt(&p.rrt)
+        p.rrt.validate()
     }
 
     fn run(&self, p: &PlanRrtParams, ctx: &mut StageCtx) -> Result<()> {

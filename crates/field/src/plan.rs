@@ -80,15 +80,10 @@ impl Default for PlanConfig {
 impl PlanConfig {
     /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
-        const POSITIVE: &str = "finite and positive";
+        use geom::checks::{at_least, non_negative, positive, require};
         let check = |ok: bool, name: &str, rule: &str, v: f64| {
-            if ok {
-                Ok(())
-            } else {
-                Err(anyhow::anyhow!("planner.{name} must be {rule}, got {v}"))
-            }
+            require(ok, &format!("planner.{name}"), rule, v)
         };
-        let positive = |v: f64| v.is_finite() && v > 0.0;
         for (name, v) in [
             ("lr", self.lr),
             ("rot_lr", self.rot_lr),
@@ -98,7 +93,7 @@ impl PlanConfig {
             ("waypoint_tol", self.waypoint_tol),
             ("waypoint_rot_tol_deg", self.waypoint_rot_tol_deg),
         ] {
-            check(positive(v), name, POSITIVE, v)?;
+            positive(&format!("planner.{name}"), v)?;
         }
         for (name, v) in [("ema", self.ema), ("momentum", self.momentum)] {
             check((0.0..1.0).contains(&v), name, "in [0, 1)", v)?;
@@ -110,21 +105,16 @@ impl PlanConfig {
         let r = self.eps_rot_deg;
         check(r > 0.0, "eps_rot_deg", "positive", r)?;
         for (name, v) in [("c", self.c), ("stall_progress", self.stall_progress)] {
-            check(
-                v.is_finite() && v >= 0.0,
-                name,
-                "finite and non-negative",
-                v,
-            )?;
+            non_negative(&format!("planner.{name}"), v)?;
         }
         for (name, v) in [
             ("max_iters", self.max_iters),
             ("stall_window", self.stall_window),
         ] {
-            check(v > 0, name, "at least 1", v as f64)?;
+            at_least(&format!("planner.{name}"), v, 1)?;
         }
         if let Some(r) = self.turn_within_m {
-            check(positive(r), "turn_within_m", POSITIVE, r)?;
+            positive("planner.turn_within_m", r)?;
         }
         Ok(())
     }

@@ -173,11 +173,7 @@ impl TrainConfig {
     /// the config sits, e.g. `train` or `distill: goal`).
     pub fn validate(&self, what: &str) -> anyhow::Result<()> {
         let check = |ok: bool, name: &str, rule: &str, v: &dyn std::fmt::Display| {
-            if ok {
-                Ok(())
-            } else {
-                Err(anyhow::anyhow!("{what}.{name} must be {rule}, got {v}"))
-            }
+            geom::checks::require(ok, &format!("{what}.{name}"), rule, v)
         };
         let counts = [
             ("steps", self.steps),

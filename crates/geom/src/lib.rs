@@ -12,6 +12,7 @@ pub mod arm_body;
 pub mod audit;
 pub mod camera;
 pub mod capture;
+pub mod checks;
 pub mod draw;
 pub mod edt;
 pub mod execute;

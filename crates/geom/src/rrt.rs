@@ -181,6 +181,31 @@ pub struct RrtConfig {
     /// Sampling box (m): its upper corner.
     pub bounds_max: [f64; 3],
 }
+impl RrtConfig {
+    /// Every field with a range, the first one out of range named.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        use crate::checks::{at_least, non_negative, positive, require, within};
+        let c = self;
+        at_least("rrt.iterations", c.iterations, 1)?;
+        positive("rrt.step", c.step)?;
+        positive("rrt.gamma", c.gamma)?;
+        within("rrt.goal_bias", c.goal_bias, 0.0, 1.0)?;
+        non_negative("rrt.margin", c.margin)?;
+        require(c.floor.is_finite(), "rrt.floor", "finite", c.floor)?;
+        non_negative("rrt.clearance_weight", c.clearance_weight)?;
+        non_negative("rrt.clearance_ref", c.clearance_ref)?;
+        for i in 0..3 {
+            let (lo, hi) = (c.bounds_min[i], c.bounds_max[i]);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                anyhow::bail!(
+                "rrt.bounds_min[{i}] ({lo}) must be below rrt.bounds_max[{i}] ({hi}), both finite"
+            );
+            }
+        }
+        Ok(())
+    }
+}
+
 impl Default for RrtConfig {
     fn default() -> Self {
         RrtConfig {
