@@ -49,15 +49,16 @@ impl Tape {
                     }
                 }
                 out.push((*b, Mat::from_vec(1, gi.c, db)));
-                out.push((*x, gi.clone()));
+                out.push((*x, gi));
             }
             Op::Add(a, b) => {
                 out.push((*a, gi.clone()));
-                out.push((*b, gi.clone()));
+                out.push((*b, gi));
             }
             Op::Sub(a, b) => {
-                out.push((*a, gi.clone()));
-                out.push((*b, gi.map(|x| -x)));
+                let neg = gi.map(|x| -x);
+                out.push((*a, gi));
+                out.push((*b, neg));
             }
             Op::Mul(a, b) => {
                 out.push((*a, gi.zip(self.val(*b), |g, y| g * y)));

@@ -122,21 +122,54 @@ pub fn dispatch<K: Kernel>(k: K) -> K::Out {
     k.run()
 }
 
-/// Writes softplus(z) and σ(z) for every element.
-pub fn softplus_sigmoid_slice(z: &[f32], sp: &mut [f32], s: &mut [f32]) {
-    struct K<'a>(&'a [f32], &'a mut [f32], &'a mut [f32]);
+/// Writes softplus(z) and σ(z) of every element into `sp` and `s` (each z's length; what was
+/// there need not be initialised).
+pub fn softplus_sigmoid_into(
+    z: &[f32],
+    sp: &mut [std::mem::MaybeUninit<f32>],
+    s: &mut [std::mem::MaybeUninit<f32>],
+) {
+    assert!(
+        sp.len() == z.len() && s.len() == z.len(),
+        "softplus_sigmoid_into: {} inputs, {} and {} outputs",
+        z.len(),
+        sp.len(),
+        s.len()
+    );
+    struct K<'a>(
+        &'a [f32],
+        &'a mut [std::mem::MaybeUninit<f32>],
+        &'a mut [std::mem::MaybeUninit<f32>],
+    );
     impl Kernel for K<'_> {
         type Out = ();
         #[inline(always)]
         fn run(self) {
             for ((&x, p), g) in self.0.iter().zip(self.1.iter_mut()).zip(self.2.iter_mut()) {
                 let (a, b) = softplus_sigmoid(x);
-                *p = a;
-                *g = b;
+                p.write(a);
+                g.write(b);
             }
         }
     }
     dispatch(K(z, sp, s))
+}
+
+/// softplus(z) and σ(z) of every element, as two new vectors (written once, never zeroed).
+pub fn softplus_sigmoid_vecs(z: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let n = z.len();
+    let (mut sp, mut s) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    softplus_sigmoid_into(
+        z,
+        &mut sp.spare_capacity_mut()[..n],
+        &mut s.spare_capacity_mut()[..n],
+    );
+    // SAFETY: `softplus_sigmoid_into` wrote all n elements of both (it checks the lengths).
+    unsafe {
+        sp.set_len(n);
+        s.set_len(n);
+    }
+    (sp, s)
 }
 
 #[cfg(test)]
@@ -187,8 +220,7 @@ mod tests {
     #[test]
     fn the_dispatched_slice_matches_the_scalar_bits() {
         let z: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.037).collect();
-        let (mut sp, mut s) = (vec![0f32; 1000], vec![0f32; 1000]);
-        softplus_sigmoid_slice(&z, &mut sp, &mut s);
+        let (sp, s) = softplus_sigmoid_vecs(&z);
         for i in 0..1000 {
             let (a, b) = softplus_sigmoid(z[i]);
             assert_eq!(

@@ -15,7 +15,7 @@
 //! Determinism: rows are split into fixed blocks of [`crate::BLOCK`]; each block's products
 //! run on one thread and the weight-gradient partials are summed in block order.
 
-use crate::fastmath::{dispatch, softplus_sigmoid_slice, Kernel};
+use crate::fastmath::{dispatch, softplus_sigmoid_vecs, Kernel};
 use crate::{mm, Accumulate, Layout, BLOCK};
 use rayon::prelude::*;
 
@@ -91,8 +91,7 @@ impl Kernel for Forward<'_> {
                     o[0] = z[r];
                 }
             } else {
-                let (mut sp, mut sg) = (vec![0f32; z.len()], vec![0f32; z.len()]);
-                softplus_sigmoid_slice(&z, &mut sp, &mut sg);
+                let (sp, sg) = softplus_sigmoid_vecs(&z);
                 h.push(sp);
                 s.push(sg);
             }
@@ -252,18 +251,14 @@ fn tangent_adjoints(
     let mut gbar = vec![0f32; rows * d0];
     let mut ddx = Vec::with_capacity(kk);
     for (k, d) in dx.iter().enumerate() {
-        let mut dd = vec![0f32; rows * d0];
+        let mut dd = Vec::with_capacity(rows * d0);
         for r in 0..rows {
             let t = adj[r * stride + 1 + k];
             let sl = r * d0..(r + 1) * d0;
-            for ((gb, o), (&dv, &gv)) in gbar[sl.clone()]
-                .iter_mut()
-                .zip(&mut dd[sl.clone()])
-                .zip(d[sl.clone()].iter().zip(&saved.g[0][sl]))
-            {
+            for (gb, &dv) in gbar[sl.clone()].iter_mut().zip(&d[sl.clone()]) {
                 *gb += t * dv;
-                *o = t * gv;
             }
+            dd.extend(saved.g[0][sl].iter().map(|&gv| t * gv));
         }
         ddx.push(dd);
     }
@@ -299,9 +294,13 @@ fn through_gradient_sweep(
             Accumulate::Add,
         );
         // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s).
-        let mut zb = Vec::with_capacity(rows * dout);
-        for ((ub, &sv), &gu) in ubar.iter_mut().zip(s).zip(g_up) {
-            zb.push(gu * *ub * (sv * (1.0 - sv)));
+        let zb: Vec<f32> = ubar
+            .iter()
+            .zip(s)
+            .zip(g_up)
+            .map(|((&ub, &sv), &gu)| gu * ub * (sv * (1.0 - sv)))
+            .collect();
+        for (ub, &sv) in ubar.iter_mut().zip(s) {
             *ub *= sv;
         }
         gbar = ubar;

@@ -67,16 +67,18 @@ impl Mat {
         );
     }
     // Elementwise maps run in parallel over fixed chunks: each element's value does not depend
-    // on the schedule, so this stays bit-identical at any thread count.
+    // on the schedule, so this stays bit-identical at any thread count. Each chunk's loop is
+    // compiled for the CPU's widest vector unit ([`fastmath::dispatch`]: the same bits at any
+    // width) and writes its output once (no zeroing first).
     fn map(&self, f: impl Fn(f32) -> f32 + Sync) -> Mat {
-        let mut d = vec![0f32; self.d.len()];
-        d.par_chunks_mut(ELEM_CHUNK)
-            .zip(self.d.par_chunks(ELEM_CHUNK))
-            .for_each(|(o, a)| {
-                for (o, &x) in o.iter_mut().zip(a) {
-                    *o = f(x);
+        let d = filled(self.d.len(), |start, out| {
+            let a = &self.d[start..start + out.len()];
+            fastmath::dispatch(Elementwise(|| {
+                for (o, &x) in out.iter_mut().zip(a) {
+                    o.write(f(x));
                 }
-            });
+            }))
+        });
         Mat {
             r: self.r,
             c: self.c,
@@ -85,18 +87,17 @@ impl Mat {
     }
     fn zip(&self, o: &Mat, f: impl Fn(f32, f32) -> f32 + Sync) -> Mat {
         self.same_shape(o, "zip");
-        let mut d = vec![0f32; self.d.len()];
-        d.par_chunks_mut(ELEM_CHUNK)
-            .zip(
-                self.d
-                    .par_chunks(ELEM_CHUNK)
-                    .zip(o.d.par_chunks(ELEM_CHUNK)),
-            )
-            .for_each(|(out, (a, b))| {
+        let d = filled(self.d.len(), |start, out| {
+            let (a, b) = (
+                &self.d[start..start + out.len()],
+                &o.d[start..start + out.len()],
+            );
+            fastmath::dispatch(Elementwise(|| {
                 for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
-                    *o = f(x, y);
+                    o.write(f(x, y));
                 }
-            });
+            }))
+        });
         Mat {
             r: self.r,
             c: self.c,
@@ -112,6 +113,32 @@ impl Mat {
 }
 
 const ELEM_CHUNK: usize = 1 << 15;
+
+/// A loop for [`fastmath::dispatch`]: the closure's body is compiled inside the dispatcher's
+/// target-feature function.
+struct Elementwise<F: FnOnce()>(F);
+
+impl<F: FnOnce()> fastmath::Kernel for Elementwise<F> {
+    type Out = ();
+    #[inline(always)]
+    fn run(self) {
+        (self.0)()
+    }
+}
+
+/// A vector of `n` floats, each written exactly once by `fill(start, chunk)` over fixed chunks
+/// of [`ELEM_CHUNK`] in parallel (`chunk` is the output from index `start`).
+fn filled(n: usize, fill: impl Fn(usize, &mut [std::mem::MaybeUninit<f32>]) + Sync) -> Vec<f32> {
+    let mut d: Vec<f32> = Vec::with_capacity(n);
+    d.spare_capacity_mut()[..n]
+        .par_chunks_mut(ELEM_CHUNK)
+        .enumerate()
+        .for_each(|(i, out)| fill(i * ELEM_CHUNK, out));
+    // SAFETY: the chunks cover 0..n and `fill` writes every element of its chunk (both map and
+    // zip write one value per input element, and their inputs have n elements).
+    unsafe { d.set_len(n) };
+    d
+}
 
 /// Rows per block for matrix products: fixed, so the summation order never depends on threads.
 pub(crate) const BLOCK: usize = 512;
@@ -362,12 +389,11 @@ impl Tape {
             xv.r,
             xv.c
         );
-        let mut v = xv.clone();
-        for row in v.d.chunks_mut(v.c.max(1)) {
-            for (a, b) in row.iter_mut().zip(&bv.d) {
-                *a += b;
-            }
+        let mut d = Vec::with_capacity(xv.d.len());
+        for row in xv.d.chunks(xv.c.max(1)) {
+            d.extend(row.iter().zip(&bv.d).map(|(a, b)| a + b));
         }
+        let v = Mat::from_vec(xv.r, xv.c, d);
         self.push(v, Op::AddBias(x, b))
     }
     pub fn add(&mut self, a: Var, b: Var) -> Var {
@@ -403,13 +429,17 @@ impl Tape {
     pub fn softplus_sigmoid(&mut self, a: Var) -> (Var, Var) {
         let m = self.val(a);
         let n = m.d.len();
-        let (mut sp, mut sg) = (vec![0f32; n], vec![0f32; n]);
-        sp.par_chunks_mut(ELEM_CHUNK)
-            .zip(sg.par_chunks_mut(ELEM_CHUNK))
+        let (mut sp, mut sg) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        sp.spare_capacity_mut()[..n]
+            .par_chunks_mut(ELEM_CHUNK)
+            .zip(sg.spare_capacity_mut()[..n].par_chunks_mut(ELEM_CHUNK))
             .zip(m.d.par_chunks(ELEM_CHUNK))
-            .for_each(|((p, g), x)| {
-                fastmath::softplus_sigmoid_slice(x, p, g);
-            });
+            .for_each(|((p, g), x)| fastmath::softplus_sigmoid_into(x, p, g));
+        // SAFETY: the chunks cover 0..n of both, and each call wrote all of its chunk's.
+        unsafe {
+            sp.set_len(n);
+            sg.set_len(n);
+        }
         let (r, c) = (m.r, m.c);
         let sig = self.push(Mat::from_vec(r, c, sg), Op::Sigmoid(a));
         let spv = self.push(Mat::from_vec(r, c, sp), Op::SoftplusWithSig(a, sig));
@@ -609,9 +639,11 @@ impl Tape {
 
 /// softplus(x) = ln(1 + eˣ), computed stably as max(x, 0) + ln(1 + e^−|x|) by the vectorisable
 /// [`fastmath`] routines (the fused op uses the same, so both paths agree to the bit here).
+#[inline]
 pub fn softplus(x: f32) -> f32 {
     fastmath::softplus_sigmoid(x).0
 }
+#[inline]
 pub fn sigmoid(x: f32) -> f32 {
     fastmath::sigmoid(x)
 }
@@ -635,5 +667,60 @@ impl Grads {
                     .unwrap_or_else(|| Mat::zeros(m.r, m.c))
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn elementwise_ops_over_several_chunks_equal_the_scalar_functions_bit_for_bit() {
+        // Two whole chunks and a ragged third: every element written, by the vectorised loop,
+        // with the bits of the scalar function (no fused multiply-add, no reordering).
+        let n = 2 * ELEM_CHUNK + 77;
+        let x: Vec<f32> = (0..n)
+            .map(|i| (i as f32 * 0.618_034).sin() * 40.0)
+            .collect();
+        let y: Vec<f32> = (0..n)
+            .map(|i| 0.5 + (i as f32 * 0.414_214).cos().abs())
+            .collect();
+        let mut t = Tape::new();
+        let a = t.leaf(Mat::from_vec(1, n, x.clone()));
+        let b = t.leaf(Mat::from_vec(1, n, y.clone()));
+        let sp = t.softplus(a);
+        let sg = t.sigmoid(a);
+        let (sp2, sg2) = t.softplus_sigmoid(a);
+        let q = t.div(a, b);
+        let s = t.scale(a, 0.3);
+        for i in 0..n {
+            let (xi, yi) = (x[i], y[i]);
+            assert_eq!(
+                t.val(sp).d[i].to_bits(),
+                softplus(xi).to_bits(),
+                "softplus at {i}"
+            );
+            assert_eq!(
+                t.val(sg).d[i].to_bits(),
+                sigmoid(xi).to_bits(),
+                "sigmoid at {i}"
+            );
+            assert_eq!(
+                t.val(sp2).d[i].to_bits(),
+                softplus(xi).to_bits(),
+                "fused sp at {i}"
+            );
+            assert_eq!(
+                t.val(sg2).d[i].to_bits(),
+                sigmoid(xi).to_bits(),
+                "fused σ at {i}"
+            );
+            assert_eq!(t.val(q).d[i].to_bits(), (xi / yi).to_bits(), "div at {i}");
+            assert_eq!(
+                t.val(s).d[i].to_bits(),
+                (xi * 0.3).to_bits(),
+                "scale at {i}"
+            );
+        }
     }
 }
