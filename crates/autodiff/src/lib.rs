@@ -116,7 +116,7 @@ const ELEM_CHUNK: usize = 1 << 15;
 
 /// A loop for [`fastmath::dispatch`]: the closure's body is compiled inside the dispatcher's
 /// target-feature function.
-struct Elementwise<F: FnOnce()>(F);
+pub(crate) struct Elementwise<F: FnOnce()>(pub(crate) F);
 
 impl<F: FnOnce()> fastmath::Kernel for Elementwise<F> {
     type Out = ();
@@ -389,10 +389,25 @@ impl Tape {
             xv.r,
             xv.c
         );
-        let mut d = Vec::with_capacity(xv.d.len());
-        for row in xv.d.chunks(xv.c.max(1)) {
-            d.extend(row.iter().zip(&bv.d).map(|(a, b)| a + b));
-        }
+        let c = xv.c.max(1);
+        // Whole rows per task, about one elementwise chunk of them.
+        let chunk = (ELEM_CHUNK / c).max(1) * c;
+        let mut d: Vec<f32> = Vec::with_capacity(xv.d.len());
+        d.spare_capacity_mut()[..xv.d.len()]
+            .par_chunks_mut(chunk)
+            .zip(xv.d.par_chunks(chunk))
+            .for_each(|(out, x)| {
+                fastmath::dispatch(Elementwise(|| {
+                    for (orow, xrow) in out.chunks_mut(c).zip(x.chunks(c)) {
+                        for ((o, &a), &b) in orow.iter_mut().zip(xrow).zip(&bv.d) {
+                            o.write(a + b);
+                        }
+                    }
+                }))
+            });
+        // SAFETY: the chunks cover every element and each row of x writes its row of out
+        // (b has c values, checked above).
+        unsafe { d.set_len(xv.d.len()) };
         let v = Mat::from_vec(xv.r, xv.c, d);
         self.push(v, Op::AddBias(x, b))
     }

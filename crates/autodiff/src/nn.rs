@@ -2,6 +2,7 @@
 //! activations and forward-mode tangents, and the sinusoidal encoding with its Jacobian.
 
 use crate::{Mat, Tape, Var};
+use rayon::prelude::*;
 
 /// The workspace's SplitMix64 ([`rng`]) for deterministic initialisation and sampling; its seed
 /// constant is part of every trained artifact's bits.
@@ -148,24 +149,43 @@ pub fn encode(p: &Mat, levels: usize) -> (Mat, [Mat; 3]) {
         Mat::zeros(p.r, dim),
         Mat::zeros(p.r, dim),
     ];
-    for i in 0..p.r {
-        for j in 0..3 {
-            let x = p.d[i * 3 + j];
-            g.d[i * dim + j] = x;
-            dg[j].d[i * dim + j] = 1.0;
-            for k in 0..levels {
-                let f = (1u32 << k) as f32 * std::f32::consts::PI;
-                let (s, c) = (f * x).sin_cos();
-                let si = 3 + 6 * k + j;
-                let ci = 3 + 6 * k + 3 + j;
-                g.d[i * dim + si] = s;
-                g.d[i * dim + ci] = c;
-                dg[j].d[i * dim + si] = f * c;
-                dg[j].d[i * dim + ci] = -f * s;
+    let [d0, d1, d2] = &mut dg;
+    // Rows in parallel, a fixed number at a time: each row's values are its own.
+    let rows = (ENCODE_ROWS * dim).max(1);
+    g.d.par_chunks_mut(rows)
+        .zip(d0.d.par_chunks_mut(rows))
+        .zip(d1.d.par_chunks_mut(rows))
+        .zip(d2.d.par_chunks_mut(rows))
+        .zip(p.d.par_chunks(ENCODE_ROWS * 3))
+        .for_each(|((((g, d0), d1), d2), p)| {
+            let mut dg = [d0, d1, d2];
+            for (i, x3) in p.chunks_exact(3).enumerate() {
+                encode_row(x3, levels, &mut g[i * dim..(i + 1) * dim], &mut dg, i * dim);
             }
+        });
+    (g, dg)
+}
+
+/// Points encoded per parallel task.
+const ENCODE_ROWS: usize = 1024;
+
+/// One point's γ into `g` (its row) and ∂γ/∂p_j into row `at..` of `dg[j]`.
+#[inline]
+fn encode_row(x3: &[f32], levels: usize, g: &mut [f32], dg: &mut [&mut [f32]; 3], at: usize) {
+    for (j, &x) in x3.iter().enumerate() {
+        g[j] = x;
+        dg[j][at + j] = 1.0;
+        for k in 0..levels {
+            let f = (1u32 << k) as f32 * std::f32::consts::PI;
+            let (s, c) = (f * x).sin_cos();
+            let si = 3 + 6 * k + j;
+            let ci = 3 + 6 * k + 3 + j;
+            g[si] = s;
+            g[ci] = c;
+            dg[j][at + si] = f * c;
+            dg[j][at + ci] = -f * s;
         }
     }
-    (g, dg)
 }
 
 pub fn encoding_dim(levels: usize) -> usize {
@@ -213,4 +233,35 @@ pub fn encode_on_tape(tape: &mut Tape, p: Var, levels: usize) -> (Var, [Var; 3])
         tape.concat_cols(&dparts[2]),
     ];
     (g, dg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn encoding_many_points_in_parallel_puts_every_row_where_the_formula_says() {
+        let n = 2 * ENCODE_ROWS + 5;
+        let p = Mat::from_vec(n, 3, (0..n * 3).map(|i| (i as f32 * 0.37).sin()).collect());
+        let (g, dg) = encode(&p, 3);
+        let dim = encoding_dim(3);
+        for i in 0..n {
+            for j in 0..3 {
+                let x = p.d[i * 3 + j];
+                assert_eq!(g.d[i * dim + j], x);
+                for (jj, d) in dg.iter().enumerate() {
+                    assert_eq!(d.d[i * dim + j], if jj == j { 1.0 } else { 0.0 });
+                }
+                for k in 0..3 {
+                    let f = (1u32 << k) as f32 * std::f32::consts::PI;
+                    let (s, c) = (f * x).sin_cos();
+                    let (si, ci) = (3 + 6 * k + j, 3 + 6 * k + 3 + j);
+                    assert_eq!(g.d[i * dim + si].to_bits(), s.to_bits(), "row {i}");
+                    assert_eq!(g.d[i * dim + ci].to_bits(), c.to_bits(), "row {i}");
+                    assert_eq!(dg[j].d[i * dim + si].to_bits(), (f * c).to_bits());
+                    assert_eq!(dg[j].d[i * dim + ci].to_bits(), (-f * s).to_bits());
+                }
+            }
+        }
+    }
 }

@@ -28,15 +28,22 @@ impl Adam {
         self.t += 1;
         let bc1 = 1.0 - self.beta1.powi(self.t as i32);
         let bc2 = 1.0 - self.beta2.powi(self.t as i32);
+        let (b1, b2, lr, eps) = (self.beta1, self.beta2, self.lr, self.eps);
         for (k, (p, g)) in params.iter_mut().zip(grads).enumerate() {
-            for i in 0..p.d.len() {
-                let gi = g.d[i];
-                self.m[k][i] = self.beta1 * self.m[k][i] + (1.0 - self.beta1) * gi;
-                self.v[k][i] = self.beta2 * self.v[k][i] + (1.0 - self.beta2) * gi * gi;
-                let mh = self.m[k][i] / bc1;
-                let vh = self.v[k][i] / bc2;
-                p.d[i] -= self.lr * mh / (vh.sqrt() + self.eps);
-            }
+            let (m, v) = (&mut self.m[k], &mut self.v[k]);
+            // Compiled for the widest vector unit: +, ×, ÷ and √ are exact per element, so
+            // the width never changes a bit.
+            crate::fastmath::dispatch(crate::Elementwise(|| {
+                for (((pi, &gi), mi), vi) in
+                    p.d.iter_mut().zip(&g.d).zip(m.iter_mut()).zip(v.iter_mut())
+                {
+                    *mi = b1 * *mi + (1.0 - b1) * gi;
+                    *vi = b2 * *vi + (1.0 - b2) * gi * gi;
+                    let mh = *mi / bc1;
+                    let vh = *vi / bc2;
+                    *pi -= lr * mh / (vh.sqrt() + eps);
+                }
+            }))
         }
     }
 }
