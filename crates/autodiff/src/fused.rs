@@ -80,7 +80,7 @@ impl Kernel for Forward<'_> {
         for l in 0..n {
             let dout = net.sizes[l + 1];
             let input: &[f32] = if l == 0 { x } else { &h[l - 1] };
-            let mut z = times_w(net, l, input, rows);
+            let mut z = times_w(net, l, input, rows, Layout::AsIs);
             for row in z.chunks_mut(dout) {
                 for (a, b) in row.iter_mut().zip(net.b[l]) {
                     *a += b;
@@ -106,7 +106,7 @@ impl Kernel for Forward<'_> {
         g[n - 1] = gl;
         for l in (0..n - 1).rev() {
             let u: Vec<f32> = s[l].iter().zip(&g[l + 1]).map(|(a, b)| a * b).collect();
-            g[l] = times_w_t(net, l, &u, rows);
+            g[l] = times_w(net, l, &u, rows, Layout::Transposed);
         }
         let d0 = net.sizes[0];
         for (k, d) in dx.iter().enumerate() {
@@ -199,39 +199,25 @@ impl Kernel for Backward<'_> {
     }
 }
 
-/// `a` (rows × sizes[l]) times layer `l`'s weights W_l (sizes[l] × sizes[l + 1]).
+/// `a` times layer `l`'s weights W_l (sizes[l] × sizes[l + 1]) as `op` reads them: `a` is
+/// rows × sizes[l] for W_l itself, rows × sizes[l + 1] for W_lᵀ.
 #[inline(always)]
-fn times_w(net: &Net, l: usize, a: &[f32], rows: usize) -> Vec<f32> {
+fn times_w(net: &Net, l: usize, a: &[f32], rows: usize, op: Layout) -> Vec<f32> {
     let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
-    let mut out = vec![0f32; rows * dout];
+    let (k, n) = match op {
+        Layout::AsIs => (din, dout),
+        Layout::Transposed => (dout, din),
+    };
+    let mut out = vec![0f32; rows * n];
     mm(
         &mut out,
         a,
         rows,
-        din,
+        k,
         net.w[l],
         dout,
         Layout::AsIs,
-        Layout::AsIs,
-        Accumulate::Replace,
-    );
-    out
-}
-
-/// `a` (rows × sizes[l + 1]) times layer `l`'s weights transposed, W_lᵀ.
-#[inline(always)]
-fn times_w_t(net: &Net, l: usize, a: &[f32], rows: usize) -> Vec<f32> {
-    let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
-    let mut out = vec![0f32; rows * din];
-    mm(
-        &mut out,
-        a,
-        rows,
-        dout,
-        net.w[l],
-        dout,
-        Layout::AsIs,
-        Layout::Transposed,
+        op,
         Accumulate::Replace,
     );
     out
@@ -281,7 +267,7 @@ fn through_gradient_sweep(
         let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
         let (s, g_up) = (&saved.s[l], &saved.g[l + 1]);
         let u: Vec<f32> = s.iter().zip(g_up).map(|(a, b)| a * b).collect();
-        let mut ubar = times_w(net, l, &gbar, rows);
+        let mut ubar = times_w(net, l, &gbar, rows, Layout::AsIs);
         mm(
             &mut dw[l],
             &gbar,
@@ -345,7 +331,7 @@ fn through_layer(
             *a += b;
         }
     }
-    times_w_t(net, l, zb, rows)
+    times_w(net, l, zb, rows, Layout::Transposed)
 }
 
 /// Forward over all rows: returns rows × (1 + K) values [ψ, t¹..tᴷ] and what the backward needs.

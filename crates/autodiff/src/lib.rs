@@ -71,7 +71,7 @@ impl Mat {
     // compiled for the CPU's widest vector unit ([`fastmath::dispatch`]: the same bits at any
     // width) and writes its output once (no zeroing first).
     fn map(&self, f: impl Fn(f32) -> f32 + Sync) -> Mat {
-        let d = filled(self.d.len(), |start, out| {
+        let d = filled(self.d.len(), ELEM_CHUNK, |start, out| {
             let a = &self.d[start..start + out.len()];
             fastmath::dispatch(Elementwise(|| {
                 for (o, &x) in out.iter_mut().zip(a) {
@@ -87,7 +87,7 @@ impl Mat {
     }
     fn zip(&self, o: &Mat, f: impl Fn(f32, f32) -> f32 + Sync) -> Mat {
         self.same_shape(o, "zip");
-        let d = filled(self.d.len(), |start, out| {
+        let d = filled(self.d.len(), ELEM_CHUNK, |start, out| {
             let (a, b) = (
                 &self.d[start..start + out.len()],
                 &o.d[start..start + out.len()],
@@ -126,16 +126,20 @@ impl<F: FnOnce()> fastmath::Kernel for Elementwise<F> {
     }
 }
 
-/// A vector of `n` floats, each written exactly once by `fill(start, chunk)` over fixed chunks
-/// of [`ELEM_CHUNK`] in parallel (`chunk` is the output from index `start`).
-fn filled(n: usize, fill: impl Fn(usize, &mut [std::mem::MaybeUninit<f32>]) + Sync) -> Vec<f32> {
+/// A vector of `n` floats, each written exactly once by `fill(start, out)` over fixed chunks
+/// of `chunk` floats in parallel (`out` is the output from index `start`).
+fn filled(
+    n: usize,
+    chunk: usize,
+    fill: impl Fn(usize, &mut [std::mem::MaybeUninit<f32>]) + Sync,
+) -> Vec<f32> {
     let mut d: Vec<f32> = Vec::with_capacity(n);
     d.spare_capacity_mut()[..n]
-        .par_chunks_mut(ELEM_CHUNK)
+        .par_chunks_mut(chunk)
         .enumerate()
-        .for_each(|(i, out)| fill(i * ELEM_CHUNK, out));
-    // SAFETY: the chunks cover 0..n and `fill` writes every element of its chunk (both map and
-    // zip write one value per input element, and their inputs have n elements).
+        .for_each(|(i, out)| fill(i * chunk, out));
+    // SAFETY: the chunks cover 0..n and `fill` writes every element of its chunk (map, zip and
+    // add_bias write one value per input element, and their inputs have n elements).
     unsafe { d.set_len(n) };
     d
 }
@@ -391,23 +395,16 @@ impl Tape {
         );
         let c = xv.c.max(1);
         // Whole rows per task, about one elementwise chunk of them.
-        let chunk = (ELEM_CHUNK / c).max(1) * c;
-        let mut d: Vec<f32> = Vec::with_capacity(xv.d.len());
-        d.spare_capacity_mut()[..xv.d.len()]
-            .par_chunks_mut(chunk)
-            .zip(xv.d.par_chunks(chunk))
-            .for_each(|(out, x)| {
-                fastmath::dispatch(Elementwise(|| {
-                    for (orow, xrow) in out.chunks_mut(c).zip(x.chunks(c)) {
-                        for ((o, &a), &b) in orow.iter_mut().zip(xrow).zip(&bv.d) {
-                            o.write(a + b);
-                        }
+        let d = filled(xv.d.len(), (ELEM_CHUNK / c).max(1) * c, |start, out| {
+            let x = &xv.d[start..start + out.len()];
+            fastmath::dispatch(Elementwise(|| {
+                for (orow, xrow) in out.chunks_mut(c).zip(x.chunks(c)) {
+                    for ((o, &a), &b) in orow.iter_mut().zip(xrow).zip(&bv.d) {
+                        o.write(a + b);
                     }
-                }))
-            });
-        // SAFETY: the chunks cover every element and each row of x writes its row of out
-        // (b has c values, checked above).
-        unsafe { d.set_len(xv.d.len()) };
+                }
+            }))
+        });
         let v = Mat::from_vec(xv.r, xv.c, d);
         self.push(v, Op::AddBias(x, b))
     }

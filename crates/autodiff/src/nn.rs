@@ -151,11 +151,11 @@ pub fn encode(p: &Mat, levels: usize) -> (Mat, [Mat; 3]) {
     ];
     let [d0, d1, d2] = &mut dg;
     // Rows in parallel, a fixed number at a time: each row's values are its own.
-    let rows = (ENCODE_ROWS * dim).max(1);
-    g.d.par_chunks_mut(rows)
-        .zip(d0.d.par_chunks_mut(rows))
-        .zip(d1.d.par_chunks_mut(rows))
-        .zip(d2.d.par_chunks_mut(rows))
+    let chunk = ENCODE_ROWS * dim;
+    g.d.par_chunks_mut(chunk)
+        .zip(d0.d.par_chunks_mut(chunk))
+        .zip(d1.d.par_chunks_mut(chunk))
+        .zip(d2.d.par_chunks_mut(chunk))
         .zip(p.d.par_chunks(ENCODE_ROWS * 3))
         .for_each(|((((g, d0), d1), d2), p)| {
             let mut dg = [d0, d1, d2];

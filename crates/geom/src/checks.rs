@@ -13,34 +13,27 @@ pub fn require(ok: bool, name: &str, rule: &str, v: impl std::fmt::Display) -> R
 
 /// Finite and above 0.
 pub fn positive(name: &str, v: f64) -> Result<()> {
-    if !(v.is_finite() && v > 0.0) {
-        bail!("{name} must be finite and positive, got {v}");
-    }
-    Ok(())
+    require(v.is_finite() && v > 0.0, name, "finite and positive", v)
 }
 
 /// Finite and not below 0.
 pub fn non_negative(name: &str, v: f64) -> Result<()> {
-    if !(v.is_finite() && v >= 0.0) {
-        bail!("{name} must be finite and non-negative, got {v}");
-    }
-    Ok(())
+    require(
+        v.is_finite() && v >= 0.0,
+        name,
+        "finite and non-negative",
+        v,
+    )
 }
 
 /// In [lo, hi].
 pub fn within(name: &str, v: f64, lo: f64, hi: f64) -> Result<()> {
-    if !(lo..=hi).contains(&v) {
-        bail!("{name} must be in [{lo}, {hi}], got {v}");
-    }
-    Ok(())
+    require((lo..=hi).contains(&v), name, &format!("in [{lo}, {hi}]"), v)
 }
 
 /// A count of at least `min`.
 pub fn at_least(name: &str, v: usize, min: usize) -> Result<()> {
-    if v < min {
-        bail!("{name} must be at least {min}, got {v}");
-    }
-    Ok(())
+    require(v >= min, name, &format!("at least {min}"), v)
 }
 
 #[cfg(test)]
