@@ -705,34 +705,21 @@ mod tests {
         let (sp2, sg2) = t.softplus_sigmoid(a);
         let q = t.div(a, b);
         let s = t.scale(a, 0.3);
-        for i in 0..n {
-            let (xi, yi) = (x[i], y[i]);
-            assert_eq!(
-                t.val(sp).d[i].to_bits(),
-                softplus(xi).to_bits(),
-                "softplus at {i}"
-            );
-            assert_eq!(
-                t.val(sg).d[i].to_bits(),
-                sigmoid(xi).to_bits(),
-                "sigmoid at {i}"
-            );
-            assert_eq!(
-                t.val(sp2).d[i].to_bits(),
-                softplus(xi).to_bits(),
-                "fused sp at {i}"
-            );
-            assert_eq!(
-                t.val(sg2).d[i].to_bits(),
-                sigmoid(xi).to_bits(),
-                "fused σ at {i}"
-            );
-            assert_eq!(t.val(q).d[i].to_bits(), (xi / yi).to_bits(), "div at {i}");
-            assert_eq!(
-                t.val(s).d[i].to_bits(),
-                (xi * 0.3).to_bits(),
-                "scale at {i}"
-            );
+        // (op, its node, the scalar function of (x, y) it must equal).
+        type Scalar<'a> = &'a dyn Fn(f32, f32) -> f32;
+        let expected: [(&str, Var, Scalar); 6] = [
+            ("softplus", sp, &|x, _| softplus(x)),
+            ("sigmoid", sg, &|x, _| sigmoid(x)),
+            ("fused softplus", sp2, &|x, _| softplus(x)),
+            ("fused sigmoid", sg2, &|x, _| sigmoid(x)),
+            ("div", q, &|x, y| x / y),
+            ("scale", s, &|x, _| x * 0.3),
+        ];
+        for (name, v, f) in expected {
+            for i in 0..n {
+                let want = f(x[i], y[i]);
+                assert_eq!(t.val(v).d[i].to_bits(), want.to_bits(), "{name} at {i}");
+            }
         }
     }
 }
