@@ -29,11 +29,11 @@ fn capture(dir: &Path) {
     )
     .unwrap();
     let rgb = vec![128u8; 8 * 6 * 3];
-    std::fs::write(
-        dir.join("images/a.jpg"),
-        geom::io::encode_jpeg(8, 6, 3, &rgb, 90).unwrap(),
-    )
-    .unwrap();
+    let mut jpeg = Vec::new();
+    jpeg_encoder::Encoder::new(&mut jpeg, 90)
+        .encode(&rgb, 8, 6, jpeg_encoder::ColorType::Rgb)
+        .unwrap();
+    std::fs::write(dir.join("images/a.jpg"), jpeg).unwrap();
     png(&dir.join("images/b.png"), 8, 6, 3, |_, _| 90);
     for view in ["a", "b"] {
         png(

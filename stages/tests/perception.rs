@@ -305,7 +305,11 @@ fn write_phone_capture(render: &flow::InputFiles, dir: &Path) {
         let rgb = geom::io::decode_png(&render.read(&format!("images/{name}.png")).unwrap(), name)
             .unwrap();
         let rgb = distortion::distort_image(&rgb, &k, &LENS, distortion::Sampling::Bilinear);
-        let jpeg = geom::io::encode_jpeg(rgb.w, rgb.h, 3, &rgb.data, 95).unwrap();
+        let mut jpeg = Vec::new();
+        let (w, h) = (rgb.w as u16, rgb.h as u16);
+        jpeg_encoder::Encoder::new(&mut jpeg, 95)
+            .encode(&rgb.data, w, h, jpeg_encoder::ColorType::Rgb)
+            .unwrap();
         std::fs::write(dir.join(format!("images/frame_{name}.jpg")), jpeg).unwrap();
         let inst = distortion::distort_image(
             &v.instances(i).unwrap(),

@@ -1,10 +1,13 @@
-//! File formats: PNG (RGB8, gray8) and `.npy` (little-endian f32 / u8, C order), readable by
-//! numpy and every image tool. Readers give errors that name what is wrong.
+//! File formats: PNG (RGB8, gray8), JPEG (read only) and `.npy` (little-endian f32 / u8, C
+//! order), readable by numpy and every image tool. Readers give errors that name what is wrong.
 
 use std::io::Cursor;
 
 use anyhow::{anyhow, bail, Context, Result};
 use npyz::WriterBuilder;
+use zune_jpeg::zune_core::bytestream::ZCursor;
+use zune_jpeg::zune_core::colorspace::ColorSpace;
+use zune_jpeg::zune_core::options::DecoderOptions;
 
 #[derive(Debug)]
 pub struct Image {
@@ -40,7 +43,10 @@ pub fn encode_png(w: usize, h: usize, channels: usize, data: &[u8]) -> Result<Ve
 }
 
 /// The largest image (pixels) the readers accept: 8192 × 8192.
-pub const MAX_PNG_PIXELS: u64 = 1 << 26;
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 26;
+
+/// The longest side of a JPEG the reader accepts (within the pixel bound above).
+const MAX_JPEG_SIDE: usize = 16384;
 
 /// Decodes an 8-bit gray, gray+alpha, RGB or RGBA PNG into gray or RGB (alpha dropped).
 pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
@@ -52,8 +58,8 @@ pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
     // The header's size is only a claim: refuse absurd ones before allocating for them (found by
     // fuzzing: a 60-byte file asked for 190 GB).
     let (hw, hh) = (reader.info().width as u64, reader.info().height as u64);
-    if hw * hh > MAX_PNG_PIXELS {
-        bail!("{what}: PNG claims {hw}x{hh} pixels, more than the {MAX_PNG_PIXELS} allowed");
+    if hw * hh > MAX_IMAGE_PIXELS {
+        bail!("{what}: PNG claims {hw}x{hh} pixels, more than the {MAX_IMAGE_PIXELS} allowed");
     }
     let mut buf = vec![
         0u8;
@@ -81,8 +87,8 @@ pub fn decode_png(bytes: &[u8], what: &str) -> Result<Image> {
     })
 }
 
-/// Decodes a PNG (by our reader) or a JPEG (by the `image` crate) into gray or RGB, by the
-/// file's first bytes, not its name; anything else is refused naming the file.
+/// Decodes a PNG or a JPEG into gray or RGB, by the file's first bytes, not its name; anything
+/// else is refused naming the file.
 pub fn decode_image(bytes: &[u8], what: &str) -> Result<Image> {
     if bytes.starts_with(b"\x89PNG") {
         return decode_png(bytes, what);
@@ -90,47 +96,51 @@ pub fn decode_image(bytes: &[u8], what: &str) -> Result<Image> {
     if !bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
         bail!("{what}: neither a PNG nor a JPEG (the images may be PNG or JPEG)");
     }
-    let mut reader = image::ImageReader::with_format(Cursor::new(bytes), image::ImageFormat::Jpeg);
-    let mut limits = image::Limits::default();
-    limits.max_image_width = Some(16384);
-    limits.max_image_height = Some(16384);
-    limits.max_alloc = Some(MAX_PNG_PIXELS * 4);
-    reader.limits(limits);
-    let img = reader
+    decode_jpeg(bytes, what)
+}
+
+/// Decodes a baseline or progressive JPEG (`zune-jpeg`, the decoder the `image` crate uses, with
+/// its options): gray stays gray (alpha dropped), every other colour space becomes RGB.
+fn decode_jpeg(bytes: &[u8], what: &str) -> Result<Image> {
+    let options = DecoderOptions::default()
+        .set_strict_mode(false)
+        .set_max_width(MAX_JPEG_SIDE)
+        .set_max_height(MAX_JPEG_SIDE);
+    let mut dec = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    dec.decode_headers()
+        .map_err(|e| anyhow!("{what}: corrupt JPEG: {e}"))?;
+    let (w, h) = dec
+        .dimensions()
+        .ok_or_else(|| anyhow!("{what}: JPEG without a frame header"))?;
+    if w as u64 * h as u64 > MAX_IMAGE_PIXELS {
+        bail!("{what}: JPEG claims {w}x{h} pixels, more than the {MAX_IMAGE_PIXELS} allowed");
+    }
+    let gray = matches!(
+        dec.input_colorspace(),
+        Some(ColorSpace::Luma | ColorSpace::LumaA)
+    );
+    let (channels, out) = if gray {
+        (1, ColorSpace::Luma)
+    } else {
+        (3, ColorSpace::RGB)
+    };
+    dec.set_options(dec.options().jpeg_set_out_colorspace(out));
+    let data = dec
         .decode()
         .map_err(|e| anyhow!("{what}: corrupt JPEG: {e}"))?;
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let (channels, data) = match img.color() {
-        image::ColorType::L8 | image::ColorType::L16 | image::ColorType::La8 => {
-            (1, img.into_luma8().into_raw())
-        }
-        _ => (3, img.into_rgb8().into_raw()),
-    };
+    if data.len() != w * h * channels {
+        bail!(
+            "{what}: JPEG decoded to {} bytes, {w}x{h}x{channels} needs {}",
+            data.len(),
+            w * h * channels
+        );
+    }
     Ok(Image {
         w,
         h,
         channels,
         data,
     })
-}
-
-/// Encodes RGB or gray as a JPEG at `quality` (1–100): for test captures like a phone's.
-pub fn encode_jpeg(
-    w: usize,
-    h: usize,
-    channels: usize,
-    data: &[u8],
-    quality: u8,
-) -> Result<Vec<u8>> {
-    let colour = match channels {
-        1 => image::ExtendedColorType::L8,
-        3 => image::ExtendedColorType::Rgb8,
-        c => bail!("jpeg: {c} channels (1 or 3 wanted)"),
-    };
-    let mut out = Vec::new();
-    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, quality)
-        .encode(data, w as u32, h as u32, colour)?;
-    Ok(out)
 }
 
 /// Encodes a C-order `.npy` of little-endian scalars (f32 or u8 here).
