@@ -1,6 +1,28 @@
 //! The tape's reverse pass: each op's adjoints from its output's gradient.
 
-use crate::{fused, matmul_abt, matmul_atb, sigmoid, Grads, Mat, Op, Tape, Var};
+use rayon::prelude::*;
+
+use crate::{
+    fused, matmul_abt, matmul_atb, rows_filled, segment_scan, sigmoid, zeros_par, Grads, Mat, Op,
+    Scan, Tape, Var,
+};
+
+/// Σ over rows of `m`, per column (1 × c), each column's sum in row order: groups of columns in
+/// parallel.
+fn column_sums(m: &Mat) -> Mat {
+    const COLS: usize = 16;
+    let c = m.c.max(1);
+    let mut d = vec![0f32; m.c];
+    d.par_chunks_mut(COLS).enumerate().for_each(|(k, out)| {
+        let j0 = k * COLS;
+        for row in m.d.chunks(c) {
+            for (a, r) in out.iter_mut().zip(&row[j0..]) {
+                *a += r;
+            }
+        }
+    });
+    Mat::from_vec(1, m.c, d)
+}
 
 impl Tape {
     /// Gradients of the scalar `loss` with respect to every node (None where it does not reach).
@@ -42,13 +64,7 @@ impl Tape {
                 out.push((*b, matmul_atb(self.val(*a), &gi)));
             }
             Op::AddBias(x, b) => {
-                let mut db = vec![0f32; gi.c];
-                for row in gi.d.chunks(gi.c.max(1)) {
-                    for (a, r) in db.iter_mut().zip(row) {
-                        *a += r;
-                    }
-                }
-                out.push((*b, Mat::from_vec(1, gi.c, db)));
+                out.push((*b, column_sums(&gi)));
                 out.push((*x, gi));
             }
             Op::Add(a, b) => {
@@ -100,29 +116,18 @@ impl Tape {
         match op {
             Op::Sum(a) => {
                 let m = self.val(*a);
-                out.push((*a, Mat::from_vec(m.r, m.c, vec![gi.d[0]; m.r * m.c])));
+                out.push((*a, rows_filled(m.r, m.c, |_, o| o.fill(gi.d[0]))));
             }
             Op::SumCols(a) => {
                 let m = self.val(*a);
-                let d: Vec<f32> =
-                    gi.d.iter()
-                        .flat_map(|&x| std::iter::repeat_n(x, m.c))
-                        .collect();
-                out.push((*a, Mat::from_vec(m.r, m.c, d)));
+                out.push((*a, rows_filled(m.r, m.c, |i, o| o.fill(gi.d[i]))));
             }
             Op::BroadcastCols(a) => {
-                let d: Vec<f32> = gi.d.chunks(gi.c.max(1)).map(|r| r.iter().sum()).collect();
-                out.push((*a, Mat::from_vec(gi.r, 1, d)));
+                let c = gi.c.max(1);
+                let sums = rows_filled(gi.r, 1, |i, o| o[0] = gi.d[i * c..(i + 1) * c].iter().sum());
+                out.push((*a, sums));
             }
-            Op::BroadcastRows(a) => {
-                let mut d = vec![0f32; gi.c];
-                for row in gi.d.chunks(gi.c.max(1)) {
-                    for (x, r) in d.iter_mut().zip(row) {
-                        *x += r;
-                    }
-                }
-                out.push((*a, Mat::from_vec(1, gi.c, d)));
-            }
+            Op::BroadcastRows(a) => out.push((*a, column_sums(&gi))),
             op => self.index_adjoints(op, gi, out),
         }
     }
@@ -132,29 +137,28 @@ impl Tape {
     fn index_adjoints(&self, op: &Op, gi: Mat, out: &mut Vec<(Var, Mat)>) {
         match op {
             Op::ColSlice(a, start, len) => {
-                let m = self.val(*a);
-                let mut d = Mat::zeros(m.r, m.c);
-                for i in 0..m.r {
-                    d.d[i * m.c + start..i * m.c + start + len]
-                        .copy_from_slice(&gi.d[i * len..(i + 1) * len]);
-                }
+                let (m, (s, l)) = (self.val(*a), (*start, *len));
+                let d = rows_filled(m.r, m.c, |i, o| {
+                    o[s..s + l].copy_from_slice(&gi.d[i * l..(i + 1) * l])
+                });
                 out.push((*a, d));
             }
             Op::ConcatCols(parts) => {
                 let mut off = 0;
                 for p in parts {
                     let c = self.val(*p).c;
-                    let mut d = Vec::with_capacity(gi.r * c);
-                    for i in 0..gi.r {
-                        d.extend_from_slice(&gi.d[i * gi.c + off..i * gi.c + off + c]);
-                    }
-                    out.push((*p, Mat::from_vec(gi.r, c, d)));
+                    let at = off;
+                    let d = rows_filled(gi.r, c, |i, o| {
+                        o.copy_from_slice(&gi.d[i * gi.c + at..i * gi.c + at + c])
+                    });
+                    out.push((*p, d));
                     off += c;
                 }
             }
             Op::GatherRows(a, idx) => {
+                // A row gathered twice gets both adjoints, in gather order: one loop.
                 let m = self.val(*a);
-                let mut d = Mat::zeros(m.r, m.c);
+                let mut d = Mat::from_vec(m.r, m.c, zeros_par(m.r * m.c));
                 for (k, &i) in idx.iter().enumerate() {
                     for j in 0..m.c {
                         d.d[i * m.c + j] += gi.d[k * m.c + j];
@@ -164,37 +168,26 @@ impl Tape {
             }
             Op::SegmentSum(a, n) => {
                 let m = self.val(*a);
-                let mut d = Vec::with_capacity(m.r * m.c);
-                for i in 0..m.r {
-                    d.extend_from_slice(&gi.d[(i / n) * m.c..(i / n + 1) * m.c]);
-                }
-                out.push((*a, Mat::from_vec(m.r, m.c, d)));
+                let d = rows_filled(m.r, m.c, |i, o| {
+                    o.copy_from_slice(&gi.d[(i / n) * m.c..(i / n + 1) * m.c])
+                });
+                out.push((*a, d));
             }
             Op::RepeatRows(a, n) => {
                 let m = self.val(*a);
-                let mut d = vec![0f32; m.r * m.c];
-                for i in 0..gi.r {
-                    for j in 0..m.c {
-                        d[(i / n) * m.c + j] += gi.d[i * m.c + j];
+                let d = rows_filled(m.r, m.c, |g, o| {
+                    for i in g * n..(g + 1) * n {
+                        for (x, y) in o.iter_mut().zip(&gi.d[i * m.c..(i + 1) * m.c]) {
+                            *x += y;
+                        }
                     }
-                }
-                out.push((*a, Mat::from_vec(m.r, m.c, d)));
+                });
+                out.push((*a, d));
             }
             Op::SegmentCumsumExcl(a, n) => {
                 // out_k = Σ_{j<k} x_j  =>  dx_j = Σ_{k>j} dout_k (reverse exclusive cumsum).
                 let m = self.val(*a);
-                let mut d = vec![0f32; m.r * m.c];
-                for grp in 0..m.r / n {
-                    for j in 0..m.c {
-                        let mut accum = 0f32;
-                        for k in (0..*n).rev() {
-                            let i = (grp * n + k) * m.c + j;
-                            d[i] = accum;
-                            accum += gi.d[i];
-                        }
-                    }
-                }
-                out.push((*a, Mat::from_vec(m.r, m.c, d)));
+                out.push((*a, segment_scan(&gi.d, m.r, m.c, *n, Scan::Reverse)));
             }
             _ => unreachable!("an elementwise or fused op reached layout_adjoints"),
         }

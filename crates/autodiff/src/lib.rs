@@ -106,9 +106,14 @@ impl Mat {
     }
     fn add_assign(&mut self, o: &Mat) {
         self.same_shape(o, "add_assign");
-        for (a, b) in self.d.iter_mut().zip(&o.d) {
-            *a += b;
-        }
+        self.d
+            .par_chunks_mut(ELEM_CHUNK)
+            .zip(o.d.par_chunks(ELEM_CHUNK))
+            .for_each(|(a, b)| {
+                for (a, b) in a.iter_mut().zip(b) {
+                    *a += b;
+                }
+            });
     }
 }
 
@@ -142,6 +147,39 @@ fn filled(
     // add_bias write one value per input element, and their inputs have n elements).
     unsafe { d.set_len(n) };
     d
+}
+
+/// `out` with every element set to 0.0, as initialised floats.
+pub(crate) fn zeroed(out: &mut [std::mem::MaybeUninit<f32>]) -> &mut [f32] {
+    for o in out.iter_mut() {
+        o.write(0.0);
+    }
+    // SAFETY: every element was just written; MaybeUninit<f32> has f32's layout.
+    unsafe { &mut *(out as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) }
+}
+
+/// `n` zeros, written in parallel over fixed chunks (a large `vec![0.0; n]` is one thread's
+/// memset, while the other core waits).
+pub(crate) fn zeros_par(n: usize) -> Vec<f32> {
+    filled(n, ELEM_CHUNK, |_, out| {
+        zeroed(out);
+    })
+}
+
+/// An `r`×`c` matrix whose row `i` is `row(i, out)`'s writing of all of `out` (c floats), rows in
+/// parallel over fixed blocks of about one elementwise chunk: each row's values its own.
+fn rows_filled(r: usize, c: usize, row: impl Fn(usize, &mut [f32]) + Sync) -> Mat {
+    if c == 0 {
+        return Mat::zeros(r, c);
+    }
+    let per = (ELEM_CHUNK / c).max(1);
+    let d = filled(r * c, per * c, |start, out| {
+        let out = zeroed(out);
+        for (k, o) in out.chunks_mut(c).enumerate() {
+            row(start / c + k, o);
+        }
+    });
+    Mat::from_vec(r, c, d)
 }
 
 /// Rows per block for matrix products: fixed, so the summation order never depends on threads.
@@ -242,19 +280,18 @@ pub fn matmul_abt(a: &Mat, b: &Mat) -> Mat {
 /// C = A · op(B) with `cols` columns, each fixed block of A's rows on its own thread: every
 /// output element is one dot product, so the thread count cannot change a bit.
 fn row_blocked(a: &Mat, b: &Mat, cols: usize, b_layout: Layout) -> Mat {
-    let mut out = Mat::zeros(a.r, cols);
     if a.r == 0 || cols == 0 || a.c == 0 {
-        return out;
+        return Mat::zeros(a.r, cols);
     }
-    out.d
-        .par_chunks_mut(BLOCK * cols)
-        .zip(a.d.par_chunks(BLOCK * a.c))
-        .for_each(|(o, ab)| {
-            let rows = ab.len() / a.c;
-            let (ka, kb) = (Layout::AsIs, b_layout);
-            mm(o, ab, rows, a.c, &b.d, b.c, ka, kb, Accumulate::Replace);
-        });
-    out
+    // Each block zeroes its own output (faer's kernels may read it) just before the product
+    // writes it: in parallel, and in cache.
+    let d = filled(a.r * cols, BLOCK * cols, |start, out| {
+        let (r0, rows) = (start / cols, out.len() / cols);
+        let ab = &a.d[r0 * a.c..(r0 + rows) * a.c];
+        let (ka, kb) = (Layout::AsIs, b_layout);
+        mm(zeroed(out), ab, rows, a.c, &b.d, b.c, ka, kb, Accumulate::Replace);
+    });
+    Mat::from_vec(a.r, cols, d)
 }
 
 /// C = Aᵀ · B (A is m×k, B is m×n): per-block partial products summed in block order.
@@ -291,6 +328,42 @@ pub fn matmul_atb(a: &Mat, b: &Mat) -> Mat {
         }
     }
     out
+}
+
+/// Which way [`segment_scan`] runs down a group.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Scan {
+    /// out_k = Σ_{j<k} x_j.
+    Forward,
+    /// out_k = Σ_{j>k} x_j (the forward scan's adjoint).
+    Reverse,
+}
+
+/// The exclusive cumulative sum of `x` (r×c) down each consecutive group of `n` rows, column by
+/// column, groups in parallel (each group's sums its own, in the same order as one loop).
+pub(crate) fn segment_scan(x: &[f32], r: usize, c: usize, n: usize, dir: Scan) -> Mat {
+    if c == 0 || r == 0 {
+        return Mat::zeros(r, c);
+    }
+    let per = (ELEM_CHUNK / (n * c)).max(1);
+    let d = filled(r * c, per * n * c, |start, out| {
+        let out = zeroed(out);
+        let x = &x[start..start + out.len()];
+        for (o, xg) in out.chunks_mut(n * c).zip(x.chunks(n * c)) {
+            for j in 0..c {
+                let mut acc = 0f32;
+                let mut step = |k: usize| {
+                    o[k * c + j] = acc;
+                    acc += xg[k * c + j];
+                };
+                match dir {
+                    Scan::Forward => (0..n).for_each(&mut step),
+                    Scan::Reverse => (0..n).rev().for_each(&mut step),
+                }
+            }
+        }
+    });
+    Mat::from_vec(r, c, d)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -501,57 +574,51 @@ impl Tape {
         let r = m.r;
         self.push(Mat::from_vec(r, 1, d), Op::SumCols(a))
     }
+    // The layout ops below write each output row from its own inputs, rows in parallel
+    // ([`rows_filled`]); a sum over rows runs in row order inside its output row.
     pub fn broadcast_cols(&mut self, a: Var, c: usize) -> Var {
         let m = self.val(a);
         assert_eq!(m.c, 1, "broadcast_cols needs a column");
-        let d: Vec<f32> =
-            m.d.iter()
-                .flat_map(|&x| std::iter::repeat_n(x, c))
-                .collect();
-        let r = m.r;
-        self.push(Mat::from_vec(r, c, d), Op::BroadcastCols(a))
+        let v = rows_filled(m.r, c, |i, o| o.fill(m.d[i]));
+        self.push(v, Op::BroadcastCols(a))
     }
     pub fn broadcast_rows(&mut self, a: Var, r: usize) -> Var {
         let m = self.val(a);
         assert_eq!(m.r, 1, "broadcast_rows needs a row");
-        let d: Vec<f32> = (0..r).flat_map(|_| m.d.iter().copied()).collect();
-        let c = m.c;
-        self.push(Mat::from_vec(r, c, d), Op::BroadcastRows(a))
+        let v = rows_filled(r, m.c, |_, o| o.copy_from_slice(&m.d));
+        self.push(v, Op::BroadcastRows(a))
     }
     pub fn col_slice(&mut self, a: Var, start: usize, len: usize) -> Var {
         let m = self.val(a);
         assert!(start + len <= m.c, "col_slice out of range");
-        let d: Vec<f32> =
-            m.d.chunks(m.c)
-                .flat_map(|r| r[start..start + len].iter().copied())
-                .collect();
-        let r = m.r;
-        self.push(Mat::from_vec(r, len, d), Op::ColSlice(a, start, len))
+        let v = rows_filled(m.r, len, |i, o| {
+            o.copy_from_slice(&m.d[i * m.c + start..i * m.c + start + len])
+        });
+        self.push(v, Op::ColSlice(a, start, len))
     }
     pub fn concat_cols(&mut self, parts: &[Var]) -> Var {
         let r = self.val(parts[0]).r;
-        let c: usize = parts.iter().map(|p| self.val(*p).c).sum();
-        let mut d = Vec::with_capacity(r * c);
-        for i in 0..r {
-            for p in parts {
-                let m = self.val(*p);
-                assert_eq!(m.r, r, "concat_cols: row counts differ");
-                d.extend_from_slice(&m.d[i * m.c..(i + 1) * m.c]);
-            }
+        let ms: Vec<&Mat> = parts.iter().map(|p| self.val(*p)).collect();
+        for m in &ms {
+            assert_eq!(m.r, r, "concat_cols: row counts differ");
         }
-        self.push(Mat::from_vec(r, c, d), Op::ConcatCols(parts.to_vec()))
+        let c: usize = ms.iter().map(|m| m.c).sum();
+        let v = rows_filled(r, c, |i, o| {
+            let mut off = 0;
+            for m in &ms {
+                o[off..off + m.c].copy_from_slice(&m.d[i * m.c..(i + 1) * m.c]);
+                off += m.c;
+            }
+        });
+        self.push(v, Op::ConcatCols(parts.to_vec()))
     }
     pub fn gather_rows(&mut self, a: Var, idx: &[usize]) -> Var {
         let m = self.val(a);
-        let mut d = Vec::with_capacity(idx.len() * m.c);
-        for &i in idx {
-            d.extend_from_slice(&m.d[i * m.c..(i + 1) * m.c]);
-        }
-        let c = m.c;
-        self.push(
-            Mat::from_vec(idx.len(), c, d),
-            Op::GatherRows(a, idx.to_vec()),
-        )
+        let v = rows_filled(idx.len(), m.c, |k, o| {
+            let i = idx[k];
+            o.copy_from_slice(&m.d[i * m.c..(i + 1) * m.c])
+        });
+        self.push(v, Op::GatherRows(a, idx.to_vec()))
     }
     pub fn segment_sum(&mut self, a: Var, n: usize) -> Var {
         let m = self.val(a);
@@ -560,27 +627,21 @@ impl Tape {
             "segment_sum: {} rows in groups of {n}",
             m.r
         );
-        let g = m.r / n;
-        let mut d = vec![0f32; g * m.c];
-        for i in 0..m.r {
-            let gi = i / n;
-            for j in 0..m.c {
-                d[gi * m.c + j] += m.d[i * m.c + j];
+        let v = rows_filled(m.r / n, m.c, |g, o| {
+            for i in g * n..(g + 1) * n {
+                for (x, y) in o.iter_mut().zip(&m.d[i * m.c..(i + 1) * m.c]) {
+                    *x += y;
+                }
             }
-        }
-        let c = m.c;
-        self.push(Mat::from_vec(g, c, d), Op::SegmentSum(a, n))
+        });
+        self.push(v, Op::SegmentSum(a, n))
     }
     pub fn repeat_rows(&mut self, a: Var, n: usize) -> Var {
         let m = self.val(a);
-        let mut d = Vec::with_capacity(m.r * n * m.c);
-        for i in 0..m.r {
-            for _ in 0..n {
-                d.extend_from_slice(&m.d[i * m.c..(i + 1) * m.c]);
-            }
-        }
-        let (r, c) = (m.r * n, m.c);
-        self.push(Mat::from_vec(r, c, d), Op::RepeatRows(a, n))
+        let v = rows_filled(m.r * n, m.c, |i, o| {
+            o.copy_from_slice(&m.d[(i / n) * m.c..(i / n + 1) * m.c])
+        });
+        self.push(v, Op::RepeatRows(a, n))
     }
     pub fn segment_cumsum_excl(&mut self, a: Var, n: usize) -> Var {
         let m = self.val(a);
@@ -589,19 +650,8 @@ impl Tape {
             "segment_cumsum_excl: {} rows in groups of {n}",
             m.r
         );
-        let mut d = vec![0f32; m.r * m.c];
-        for g in 0..m.r / n {
-            for j in 0..m.c {
-                let mut acc = 0f32;
-                for k in 0..n {
-                    let i = (g * n + k) * m.c + j;
-                    d[i] = acc;
-                    acc += m.d[i];
-                }
-            }
-        }
-        let (r, c) = (m.r, m.c);
-        self.push(Mat::from_vec(r, c, d), Op::SegmentCumsumExcl(a, n))
+        let v = segment_scan(&m.d, m.r, m.c, n, Scan::Forward);
+        self.push(v, Op::SegmentCumsumExcl(a, n))
     }
 
     /// ψ(x) and tᵏ = ∂ψ/∂x · dxᵏ of the MLP with layers `params` = [(W (in×out), b (1×out))],

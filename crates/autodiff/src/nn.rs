@@ -143,27 +143,31 @@ impl Mlp {
 pub fn encode(p: &Mat, levels: usize) -> (Mat, [Mat; 3]) {
     assert_eq!(p.c, 3, "encode needs n×3 points");
     let dim = 3 + 6 * levels;
-    let mut g = Mat::zeros(p.r, dim);
-    let mut dg = [
-        Mat::zeros(p.r, dim),
-        Mat::zeros(p.r, dim),
-        Mat::zeros(p.r, dim),
-    ];
-    let [d0, d1, d2] = &mut dg;
-    // Rows in parallel, a fixed number at a time: each row's values are its own.
+    let n = p.r * dim;
+    let mut out: [Vec<f32>; 4] = std::array::from_fn(|_| Vec::with_capacity(n));
+    let [g, d0, d1, d2] = &mut out;
+    // Rows in parallel, a fixed number at a time: each row's values are its own. Each task
+    // zeroes its own rows first (most of ∂γ/∂p_j is zero).
     let chunk = ENCODE_ROWS * dim;
-    g.d.par_chunks_mut(chunk)
-        .zip(d0.d.par_chunks_mut(chunk))
-        .zip(d1.d.par_chunks_mut(chunk))
-        .zip(d2.d.par_chunks_mut(chunk))
+    g.spare_capacity_mut()[..n]
+        .par_chunks_mut(chunk)
+        .zip(d0.spare_capacity_mut()[..n].par_chunks_mut(chunk))
+        .zip(d1.spare_capacity_mut()[..n].par_chunks_mut(chunk))
+        .zip(d2.spare_capacity_mut()[..n].par_chunks_mut(chunk))
         .zip(p.d.par_chunks(ENCODE_ROWS * 3))
         .for_each(|((((g, d0), d1), d2), p)| {
-            let mut dg = [d0, d1, d2];
+            let g = crate::zeroed(g);
+            let mut dg = [crate::zeroed(d0), crate::zeroed(d1), crate::zeroed(d2)];
             for (i, x3) in p.chunks_exact(3).enumerate() {
                 encode_row(x3, levels, &mut g[i * dim..(i + 1) * dim], &mut dg, i * dim);
             }
         });
-    (g, dg)
+    // SAFETY: the chunks cover 0..n of each, and `zeroed` wrote every element of its chunk.
+    for v in &mut out {
+        unsafe { v.set_len(n) };
+    }
+    let [g, d0, d1, d2] = out.map(|d| Mat::from_vec(p.r, dim, d));
+    (g, [d0, d1, d2])
 }
 
 /// Points encoded per parallel task.
