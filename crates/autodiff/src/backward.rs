@@ -124,7 +124,8 @@ impl Tape {
             }
             Op::BroadcastCols(a) => {
                 let c = gi.c.max(1);
-                let sums = rows_filled(gi.r, 1, |i, o| o[0] = gi.d[i * c..(i + 1) * c].iter().sum());
+                let sums =
+                    rows_filled(gi.r, 1, |i, o| o[0] = gi.d[i * c..(i + 1) * c].iter().sum());
                 out.push((*a, sums));
             }
             Op::BroadcastRows(a) => out.push((*a, column_sums(&gi))),

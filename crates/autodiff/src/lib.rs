@@ -289,7 +289,17 @@ fn row_blocked(a: &Mat, b: &Mat, cols: usize, b_layout: Layout) -> Mat {
         let (r0, rows) = (start / cols, out.len() / cols);
         let ab = &a.d[r0 * a.c..(r0 + rows) * a.c];
         let (ka, kb) = (Layout::AsIs, b_layout);
-        mm(zeroed(out), ab, rows, a.c, &b.d, b.c, ka, kb, Accumulate::Replace);
+        mm(
+            zeroed(out),
+            ab,
+            rows,
+            a.c,
+            &b.d,
+            b.c,
+            ka,
+            kb,
+            Accumulate::Replace,
+        );
     });
     Mat::from_vec(a.r, cols, d)
 }
