@@ -143,8 +143,8 @@ fn filled(
         .par_chunks_mut(chunk)
         .enumerate()
         .for_each(|(i, out)| fill(i * chunk, out));
-    // SAFETY: the chunks cover 0..n and `fill` writes every element of its chunk (map, zip and
-    // add_bias write one value per input element, and their inputs have n elements).
+    // SAFETY: the chunks cover 0..n and every caller's `fill` writes every element of its chunk
+    // (map, zip and add_bias one value per input element; the others through `zeroed` first).
     unsafe { d.set_len(n) };
     d
 }
@@ -352,28 +352,22 @@ pub(crate) enum Scan {
 /// The exclusive cumulative sum of `x` (r×c) down each consecutive group of `n` rows, column by
 /// column, groups in parallel (each group's sums its own, in the same order as one loop).
 pub(crate) fn segment_scan(x: &[f32], r: usize, c: usize, n: usize, dir: Scan) -> Mat {
-    if c == 0 || r == 0 {
-        return Mat::zeros(r, c);
-    }
-    let per = (ELEM_CHUNK / (n * c)).max(1);
-    let d = filled(r * c, per * n * c, |start, out| {
-        let out = zeroed(out);
-        let x = &x[start..start + out.len()];
-        for (o, xg) in out.chunks_mut(n * c).zip(x.chunks(n * c)) {
-            for j in 0..c {
-                let mut acc = 0f32;
-                let mut step = |k: usize| {
-                    o[k * c + j] = acc;
-                    acc += xg[k * c + j];
-                };
-                match dir {
-                    Scan::Forward => (0..n).for_each(&mut step),
-                    Scan::Reverse => (0..n).rev().for_each(&mut step),
-                }
+    // One group of n rows is one row of n·c values for `rows_filled`.
+    let groups = rows_filled(r / n, n * c, |g, o| {
+        let xg = &x[g * n * c..(g + 1) * n * c];
+        for j in 0..c {
+            let mut acc = 0f32;
+            let mut step = |k: usize| {
+                o[k * c + j] = acc;
+                acc += xg[k * c + j];
+            };
+            match dir {
+                Scan::Forward => (0..n).for_each(&mut step),
+                Scan::Reverse => (0..n).rev().for_each(&mut step),
             }
         }
     });
-    Mat::from_vec(r, c, d)
+    Mat::from_vec(r, c, groups.d)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
