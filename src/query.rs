@@ -115,6 +115,34 @@ fn model_goal(model: &field::model::Model) -> ([f64; 3], [f64; 4]) {
     (g.x.map(|v| v as f64), [q.w, q.i, q.j, q.k])
 }
 
+/// Descent from `start` on a train or distill node's own field: a distill node's with the
+/// deployed planner, a train node's (no clearance head) with the paper's descent and
+/// plan_npf_img's escapes.
+fn descent_on_field(
+    q: &Query,
+    image_field: bool,
+    start: &geom::grasp::Start,
+) -> Result<field::plan::PlanResult> {
+    let this = q.this()?;
+    let model = stages::artifacts::load_model(&this.files)?;
+    let mut p = stages::planning::PlanNpfParams::default();
+    if image_field {
+        p.planner.turn_within_m = None;
+        p.guard = None;
+        p.escape = field::plan::EscapeConfig::default();
+    }
+    let head = stages::planning::planner_head(&this.files, &p)?.map(|h| h.eval());
+    let eval = PsiEval::new(&model);
+    let goal = model_goal(&model);
+    Ok(stages::planning::plan_one(
+        &eval,
+        head.as_ref(),
+        &p,
+        start,
+        &goal,
+    ))
+}
+
 pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
     let start = start_pose(&a.start)?;
     let (method, result, arm) = with_query(&a.common, &a.store, registry, &a.node, |q| {
@@ -156,14 +184,8 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 );
                 Ok((p.field.method.to_string(), r.plan, r.arm))
             }
-            "train" | "distill" => {
-                let this = q.this()?;
-                let model = stages::artifacts::load_model(&this.files)?;
-                let p = stages::planning::PlanNpfParams::default();
-                let head = stages::planning::planner_head(&this.files, &p)?.map(|h| h.eval());
-                let eval = PsiEval::new(&model);
-                let goal = model_goal(&model);
-                let r = stages::planning::plan_one(&eval, head.as_ref(), &p, &start, &goal);
+            stage @ ("train" | "distill") => {
+                let r = descent_on_field(q, stage == "train", &start)?;
                 Ok((format!("descent on {}", q.name()), r, None))
             }
             "plan_rrt" => {

@@ -7,12 +7,14 @@
 
 use anyhow::Result;
 use field::clearance::ClearanceConfig;
-use field::distill::{distill, DistillConfig};
-use field::navfield::NavField;
+use field::distill::{distill, DistillConfig, OrientConfig};
+use field::navfield::{Extension, NavField};
+use field::rollout::RolloutConfig;
 use flow::{file, optional, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{load_model, write_model, ClearanceJson};
+use crate::common::omit_at;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -39,6 +41,18 @@ impl TypedStage for Distill {
         optional("clearance.safetensors"),
         optional("clearance.json"),
     ];
+
+    fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![
+            omit_at("distill.near_fraction", 0.0f32),
+            omit_at("distill.extension", Extension::MinCost),
+            omit_at("distill.rollout", RolloutConfig::off()),
+            omit_at("distill.rollout.bent_fraction", 0.0f32),
+            omit_at("distill.rollout.bent_ratio", 1.25f32),
+            omit_at("distill.orient", OrientConfig::off()),
+            omit_at("distill.w_turn", 0.0f32),
+        ]
+    }
 
     fn validate(&self, p: &DistillParams) -> Result<()> {
         p.distill.validate()?;

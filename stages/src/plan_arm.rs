@@ -8,14 +8,14 @@
 use anyhow::{Context, Result};
 use field::arm_plan::{plan_arm, ArmConfig};
 use field::eval::PsiEval;
-use field::plan::{PlanResult, Status};
+use field::plan::{EscapeConfig, GuardConfig, PlanResult, Status};
 use flow::{file, Output, StageCtx, TypedStage};
 use geom::voxel::DistanceField;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{load_model, ArmTrace, Method, Planner, PlansJson, StartPlan};
-use crate::common::load_scene;
+use crate::common::{load_scene, omit_at};
 use crate::planning::{
     planner_config, planner_gradient, planner_head, pose_seed, reach_of, record_plan_times,
     PlanNpfParams,
@@ -35,6 +35,9 @@ impl Default for PlanArmParams {
         PlanArmParams {
             field: PlanNpfParams {
                 method: Method::NpfArm,
+                // Not used here (a stalled branch gives way to the next): left at the
+                // library's settings, so that every key made before the deployed ones holds.
+                escape: EscapeConfig::default(),
                 ..PlanNpfParams::default()
             },
             arm: ArmConfig::default(),
@@ -159,6 +162,13 @@ impl TypedStage for PlanArm {
     const VERSION: u32 = 12;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp", "scene", "hull"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
+
+    fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![
+            omit_at("field.planner.turn_within_m", None::<f64>),
+            omit_at("field.guard", None::<GuardConfig>),
+        ]
+    }
 
     fn validate(&self, p: &PlanArmParams) -> Result<()> {
         p.field

@@ -11,7 +11,9 @@ use rayon::prelude::*;
 
 use crate::artifacts::load_model;
 use crate::artifacts::{Planner, PlansJson, StartPlan};
+use crate::common::omit_at;
 use crate::planning::{plan_one, planner_head, reach_of, record_plan_times, PlanNpfParams};
+use field::plan::GuardConfig;
 
 pub struct PlanNpf;
 
@@ -25,6 +27,13 @@ impl TypedStage for PlanNpf {
     const VERSION: u32 = 8;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
+
+    fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![
+            omit_at("planner.turn_within_m", None::<f64>),
+            omit_at("guard", None::<GuardConfig>),
+        ]
+    }
 
     fn validate(&self, p: &PlanNpfParams) -> Result<()> {
         p.method.check_planner(Planner::Field, Self::NAME)?;

@@ -39,21 +39,32 @@ pub struct PlanNpfParams {
     /// it off for steering, as the paper does). Needs a distill output with the head.
     pub repulsive: f64,
     /// The clearance guard (beyond the paper; [`GuardConfig`]): descent may not climb ρ̂ in the
-    /// inflation margin. Needs the head. Absent from the params when off, so keys made before
-    /// it still hold.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    /// inflation margin. Needs the head.
     pub guard: Option<GuardConfig>,
     /// The method in plans and audits: `npf_nav` or `npf_img` (`npf_arm` in plan_arm).
     pub method: Method,
 }
 
+/// The navigation field's planner as deployed (beyond the paper, docs/method.md §6): it turns
+/// the gripper only within 20 cm of x*, may not climb ρ̂ in the inflation margin farther than
+/// 20 cm from x*, and escapes a stall across a rise of φ of at most 0.02. The paper's plain
+/// damped descent is `PlanConfig::default()` with no escapes and no guard (rows `field_alone`).
 impl Default for PlanNpfParams {
     fn default() -> Self {
         PlanNpfParams {
-            planner: PlanConfig::default(),
-            escape: EscapeConfig::default(),
+            planner: PlanConfig {
+                turn_within_m: Some(0.2),
+                ..PlanConfig::default()
+            },
+            escape: EscapeConfig {
+                max_rise: 0.02,
+                ..EscapeConfig::default()
+            },
             repulsive: 0.0,
-            guard: None,
+            guard: Some(GuardConfig {
+                above: 0.5,
+                outside_m: 0.2,
+            }),
             method: Method::NpfNav,
         }
     }

@@ -8,7 +8,7 @@ use flow::{file, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::checks;
-use crate::common::load_scene;
+use crate::common::{load_scene, omit_at};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -20,9 +20,7 @@ pub struct StartsParams {
     /// Overrides the scene's seed of the starts.
     pub seed: Option<u64>,
     /// Instead of the counts: this many starts drawn uniformly over the start region and tilt,
-    /// blocked or not (the field probe). Left out of the params when unset, so that adding it
-    /// changed no existing node's key.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    /// blocked or not (the field probe).
     pub uniform: Option<usize>,
 }
 
@@ -35,6 +33,10 @@ impl TypedStage for Starts {
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["scene", "grasp"];
     const OUTPUTS: &'static [Output] = &[file("starts.json")];
+
+    fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![omit_at("uniform", None::<usize>)]
+    }
 
     fn validate(&self, p: &StartsParams) -> Result<()> {
         if let Some(n) = p.uniform {

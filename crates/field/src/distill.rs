@@ -50,25 +50,18 @@ pub struct DistillConfig {
     /// The band's depth (m) on either side of the free set's boundary.
     pub band_m: f32,
     /// Fraction of each batch drawn from the free voxels within `band_m` of the inflated hull,
-    /// the band's free side, where the fit cuts corners into the margin (beyond the paper;
-    /// absent in the params when 0, so keys made before it still hold).
-    #[serde(skip_serializing_if = "is_zero")]
+    /// the band's free side, where the fit cuts corners into the margin (beyond the paper).
     pub near_fraction: f32,
     /// How steeply the extended navigation function D′ rises into the blocked voxels (per metre
     /// of path): steep enough that its gradient there leans outwards, shallow enough that it
     /// still runs along D beside the obstacle, so descent slides out and on.
     pub extension_slope: f32,
-    /// How D′ is extended into the blocked voxels (see [`Extension`]); absent in the params
-    /// when it is the default, so that keys made before it existed still hold.
-    #[serde(skip_serializing_if = "Extension::is_min_cost")]
+    /// How D′ is extended into the blocked voxels (see [`Extension`]).
     pub extension: Extension,
     /// On-policy examples: the poses the field's own descents visit where they go astray
-    /// ([`crate::rollout`]); absent in the params when off, so keys made before it still hold.
-    #[serde(skip_serializing_if = "RolloutConfig::is_off")]
+    /// ([`crate::rollout`]).
     pub rollout: RolloutConfig,
-    /// The orientation basin at the grasp ([`OrientConfig`]); absent in the params when off,
-    /// so keys made before it still hold.
-    #[serde(skip_serializing_if = "OrientConfig::is_off")]
+    /// The orientation basin at the grasp ([`OrientConfig`]).
     pub orient: OrientConfig,
     /// Adam's learning rate.
     pub lr: f32,
@@ -86,21 +79,16 @@ pub struct DistillConfig {
     pub w_anchor: f32,
     /// The anchor's radius (m) about x*, where the image-trained field's basin is kept.
     pub anchor_radius: f32,
-    /// Weight of the turn term (beyond the paper; 0: off, absent from the params then): at
+    /// Weight of the turn term (beyond the paper; 0: off): at
     /// every batch pose, turned from q* by the rotation vector r, 1 − cos(∇_r φ, r), so that
     /// the field itself turns the gripper back towards q* wherever it is, as the paper's L_align
     /// asks over 𝓑, instead of wherever ψ's curvature beside the obstacles torques it.
-    #[serde(skip_serializing_if = "is_zero")]
     pub w_turn: f32,
     /// Weights, sampler and constants of the SE(3) goal losses (as in training).
     pub goal: TrainConfig,
     /// Validation points for the agreement figure.
     pub val_points: usize,
 }
-fn is_zero(w: &f32) -> bool {
-    *w == 0.0
-}
-
 impl DistillConfig {
     /// Ranges serde cannot check.
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -160,7 +148,7 @@ impl DistillConfig {
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
 pub struct OrientConfig {
-    /// Weight of the term (0: off, the default).
+    /// Weight of the term (0: off).
     pub weight: f32,
     /// Largest turn from q* of its poses (rad).
     pub radius_rad: f32,
@@ -171,16 +159,20 @@ pub struct OrientConfig {
 impl Default for OrientConfig {
     fn default() -> Self {
         OrientConfig {
-            weight: 0.0,
-            radius_rad: 0.3,
-            poses: 64,
+            weight: 50.0,
+            ..OrientConfig::off()
         }
     }
 }
 
 impl OrientConfig {
-    pub fn is_off(&self) -> bool {
-        *self == OrientConfig::default()
+    /// The term off (weight 0: no draws), as distillation was before it.
+    pub fn off() -> Self {
+        OrientConfig {
+            weight: 0.0,
+            radius_rad: 0.3,
+            poses: 64,
+        }
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -268,29 +260,31 @@ impl Default for DistillConfig {
         };
         goal.weights.c = 0.0;
         goal.weights.g = 0.0;
+        // The defaults beyond the paper (docs/method.md §5), each measured against the one
+        // before it by a row of `main`, `generalise` and `probe` that pins the older value.
         DistillConfig {
-            // 8, not 3: on orange8 (navfn ablation) CF_GT 93 → 100 % and clearance to ground
-            // truth 5.7 → 7.0 cm, for 60 s of distillation instead of 23.
-            rounds: 8,
+            // 16: on-policy examples need rounds to act on (`orient=0,rounds=8`); 8 instead of
+            // 3 already took orange8's CF_GT from 93 to 100 % (`navfn_ablation`, rounds=K).
+            rounds: 16,
             steps_per_round: 200,
             poses: 512,
             hard_fraction: 0.5,
             band_fraction: 0.3,
             band_m: 0.1,
             near_fraction: 0.0,
-            extension_slope: 2.0,
+            // 4, not 2: the gradient inside leans outwards more (row `slope=2`).
+            extension_slope: 4.0,
             extension: Extension::MinCost,
             rollout: RolloutConfig::default(),
             orient: OrientConfig::default(),
             lr: 5e-4,
             clip: 1.0,
             seed: 0,
-            // 10, not 1: at weight 1 the SE(3) goal losses (kept on) dominate and the field
-            // stays nearly the image field's straight bowl; at 10 the planning-only CF_GT rose from
-            // 40 to 70 % (book) and 70 to 100 % (orange8), SR fell from 70 to 50 % and 90 to
-            // 80 % (10 starts per scene, a study over these weights).
-            w_direction: 10.0,
-            w_progress: 10.0,
+            // 20, not 10: at 10 the SE(3) goal losses bent the fit in front of `wall` towards
+            // the straight bowl (row `dir=10`); at 1 they dominated and the field stayed nearly
+            // the image field's bowl.
+            w_direction: 20.0,
+            w_progress: 20.0,
             w_scale: 0.1,
             w_anchor: 10.0,
             w_turn: 0.0,
@@ -1131,8 +1125,7 @@ mod tests {
         let mut rng = Rng::new(5);
         let mut t = Tape::new();
         let vars = model.ps.bind(&mut t);
-        let off = OrientConfig::default();
-        assert!(off.is_off());
+        let off = OrientConfig::off();
         assert!(orient_term(&model, &mut t, &vars, &off, &mut rng).is_none());
         assert_eq!(rng.uniform(), Rng::new(5).uniform(), "the stream moved");
         for (bad, field) in [

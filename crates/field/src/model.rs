@@ -47,8 +47,9 @@ pub struct ModelConfig {
     pub psi_scale: f32,
     /// Where the centre gripper point sits.
     pub points: GripperPoints,
-    /// The shape the goal-basin loss gives ψ near x* ([`BasinShape`]; absent from the params
-    /// when `bowl`, so that keys from before it existed hold).
+    /// The shape the goal-basin loss gives ψ near x* ([`BasinShape`]). Left out of
+    /// `model.json` when `bowl` (a reader takes that as the default), so that every model file
+    /// written before the field existed reads and hashes as it did.
     #[serde(skip_serializing_if = "BasinShape::is_bowl")]
     pub basin: BasinShape,
 }

@@ -27,12 +27,6 @@ pub enum Extension {
     MinCostRising,
 }
 
-impl Extension {
-    pub fn is_min_cost(&self) -> bool {
-        *self == Extension::MinCost
-    }
-}
-
 /// D on its grid (−1 or ∞ where blocked/unreachable) and the reachable voxel centres.
 pub struct NavField {
     pub grid: Grid,

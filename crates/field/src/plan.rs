@@ -49,8 +49,7 @@ pub struct PlanConfig {
     /// Turn only within this distance (m) of x* (beyond the paper, off when absent): far from
     /// the goal the gripper's orientation decides nothing (D treats it as a sphere), and there
     /// ψ's curvature beside obstacles torques it round (wall's stalled plans ended 80–98° from
-    /// q*). Absent from the params when off, so keys made before it still hold.
-    #[serde(skip_serializing_if = "Option::is_none")]
+    /// q*).
     pub turn_within_m: Option<f64>,
 }
 impl Default for PlanConfig {

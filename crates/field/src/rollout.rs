@@ -19,7 +19,7 @@ use crate::plan::{descend, PlanConfig, Pose, Status};
 #[serde(default, deny_unknown_fields)]
 pub struct RolloutConfig {
     /// Fraction of each batch, from the second round on, drawn from the visited poses that
-    /// went astray (0: no descents, the default).
+    /// went astray (0: no descents, as distillation was before them).
     pub fraction: f32,
     /// Descents after each round.
     pub starts: usize,
@@ -31,12 +31,9 @@ pub struct RolloutConfig {
     /// Fraction of the starts drawn instead from the far free voxels where D's path bends
     /// round an obstacle (D at least `bent_ratio` times the straight distance to x*): behind a
     /// wall, where a fit's spurious minima lie, which uniform starts over the whole workspace
-    /// seldom reach (wall's start side is a tenth of its free space). Absent in the params at
-    /// 0, so keys made before it still hold.
-    #[serde(skip_serializing_if = "is_zero")]
+    /// seldom reach (wall's start side is a tenth of its free space).
     pub bent_fraction: f32,
     /// A far voxel is one where D bends: D at least this many times the straight distance to x*.
-    #[serde(skip_serializing_if = "is_default_bent_ratio")]
     pub bent_ratio: f32,
     /// A visited pose goes astray when ∇ₓφ there is more than this angle from ∇D′.
     pub max_angle_deg: f32,
@@ -49,35 +46,30 @@ pub struct RolloutConfig {
     pub max_poses: usize,
 }
 
-const DEFAULT_BENT_RATIO: f32 = 1.25;
-
-fn is_default_bent_ratio(v: &f32) -> bool {
-    *v == DEFAULT_BENT_RATIO
-}
-
-fn is_zero(w: &f32) -> bool {
-    *w == 0.0
-}
-
 impl Default for RolloutConfig {
     fn default() -> Self {
+        RolloutConfig {
+            fraction: 0.15,
+            ..RolloutConfig::off()
+        }
+    }
+}
+
+impl RolloutConfig {
+    /// No on-policy examples (fraction 0: no descents, no draws), as distillation was before
+    /// them.
+    pub fn off() -> Self {
         RolloutConfig {
             fraction: 0.0,
             starts: 128,
             min_start_m: 0.2,
             tilt_deg: 40.0,
             bent_fraction: 0.0,
-            bent_ratio: DEFAULT_BENT_RATIO,
+            bent_ratio: 1.25,
             max_angle_deg: 60.0,
             goal_exclusion_m: 0.1,
             max_poses: 16_384,
         }
-    }
-}
-
-impl RolloutConfig {
-    pub fn is_off(&self) -> bool {
-        *self == RolloutConfig::default()
     }
 
     /// Ranges serde cannot check.
@@ -521,6 +513,5 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("rollout.bent_fraction"));
-        assert!(RolloutConfig::default().is_off());
     }
 }

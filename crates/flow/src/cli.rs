@@ -13,7 +13,7 @@ use clap::{Args, Subcommand};
 use serde_json::json;
 
 use crate::exec::{execute, RunOptions, RunReport, Status};
-use crate::inspect::{explain, resolve, State};
+use crate::inspect::{explain, resolve, resolve_through_lock, State};
 use crate::lock::LockFile;
 use crate::plan::{Plan, Registry};
 use crate::spec::Spec;
@@ -117,11 +117,21 @@ pub enum Command {
         #[command(flatten)]
         store: StoreArg,
     },
-    /// Per node: cached (in the store), stale (its key changed since the lock), missing (never
-    /// computed), pending (an input is not computed, so its key is not known yet).
+    /// Per node: cached (in the store), stale (its key changed since the lock), missing (not in
+    /// the store; its key is the lock's or new), pending (an input's outputs are in neither the
+    /// store nor the lock, so its key is not known yet). Inputs the store lacks are keyed by the
+    /// lock's outputs where their key is the lock's: what a change would re-run shows without a
+    /// store.
     Status {
         /// Studies to inspect; none: the default study.
         studies: Vec<String>,
+        /// Every study of the pipeline.
+        #[arg(long, conflicts_with = "studies")]
+        all: bool,
+        /// Exit 1 unless every node's key is the lock's (none stale, pending or new): the lock
+        /// is current for this code and pipeline.
+        #[arg(long)]
+        locked: bool,
         #[command(flatten)]
         common: Common,
         #[command(flatten)]
@@ -383,9 +393,11 @@ pub fn dispatch_with(
         }
         Command::Status {
             studies,
+            all,
+            locked,
             common,
             store,
-        } => status(&studies, &common, &store, registry),
+        } => status(&studies, all, locked, &common, &store, registry),
         Command::Dag { study, common, dot } => dag(study.as_deref(), &common, dot, registry),
         Command::Explain {
             node,
@@ -669,16 +681,21 @@ fn run_on_slurm(
 /// `status`: each node's state (cached, stale, missing, pending) and the counts.
 fn status(
     studies: &[String],
+    all: bool,
+    locked: bool,
     common: &Common,
     store: &StoreArg,
     registry: &Registry,
 ) -> Result<i32> {
     let ctx = load(common, registry)?;
-    let studies = studies_or_default(&ctx, studies)?;
+    let studies = match all {
+        true => ctx.plan.studies.keys().cloned().collect(),
+        false => studies_or_default(&ctx, studies)?,
+    };
     let nodes = ctx.plan.nodes_of(&studies)?;
     let store = Store::read_only(&store_dir(&store.store, common));
     let lock = LockFile::read(&ctx.lock_path)?;
-    let states = resolve(&ctx.plan, &nodes, &store, &lock);
+    let states = resolve_through_lock(&ctx.plan, &nodes, &store, &lock);
     let mut counts: BTreeMap<String, usize> = BTreeMap::new();
     // Cached under a key the lock does not have: usable here, stale against the lock.
     let mut cached_off_lock = 0;
@@ -723,6 +740,18 @@ fn status(
             ));
         }
         println!("{line}");
+    }
+    let off_lock = states
+        .values()
+        .filter(|st| st.matches_lock != Some(true))
+        .count();
+    if locked && off_lock > 0 {
+        eprintln!(
+            "{off_lock} of {} nodes are not keyed as {} has them (stale, pending or new): run their studies and commit the lock",
+            states.len(),
+            ctx.lock_path.display()
+        );
+        return Ok(1);
     }
     Ok(0)
 }
@@ -775,7 +804,7 @@ fn explain_node(node: &str, common: &Common, store: &StoreArg, registry: &Regist
     let all = ctx.plan.all_nodes();
     let store = Store::read_only(&store_dir(&store.store, common));
     let lock = LockFile::read(&ctx.lock_path)?;
-    let states = resolve(&ctx.plan, &all, &store, &lock);
+    let states = resolve_through_lock(&ctx.plan, &all, &store, &lock);
     let why = explain(&ctx.plan, ix, &states, &lock);
     if common.json {
         println!(

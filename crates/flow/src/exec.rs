@@ -559,7 +559,7 @@ fn run_node(sh: &Shared, job: &Job) -> Result<Done> {
             for (slot, rec) in job.inputs.iter_mut() {
                 rec.outputs = input_outputs[slot].clone();
             }
-            let key = node_key(&node.stage, node.version, &node.params, &input_outputs);
+            let key = node_key(&node.stage, node.version, &node.key_params, &input_outputs);
             once(sh, &node.name, &key, || {
                 compute(sh, &job, stage.as_ref(), &key)
             })
@@ -639,7 +639,7 @@ fn ingest_source(
         name: node.name.clone(),
         stage: node.stage.clone(),
         version: node.version,
-        params: node.params.clone(),
+        params: node.key_params.clone(),
         inputs: BTreeMap::new(),
         outputs: published,
         host: hostname(),
@@ -720,7 +720,7 @@ fn compute(sh: &Shared, job: &Job, stage: &dyn crate::stage::Stage, key: &str) -
         name: node.name.clone(),
         stage: node.stage.clone(),
         version: node.version,
-        params: node.params.clone(),
+        params: node.key_params.clone(),
         inputs: job.inputs.clone(),
         outputs: published,
         host: hostname(),

@@ -40,51 +40,48 @@ pub struct NodeState {
     pub outputs: Option<Outputs>,
 }
 
-/// Computes each node's key where its inputs are known, and its cache state.
+/// Computes each node's key where its inputs are known (in the store), and its cache state.
 pub fn resolve(
     plan: &Plan,
     nodes: &[NodeIndex],
     store: &Store,
     lock: &LockFile,
 ) -> BTreeMap<NodeIndex, NodeState> {
+    resolve_with(plan, nodes, store, lock, Through::Store)
+}
+
+/// As [`resolve`], and a node the store lacks whose key is the lock's has the lock's outputs
+/// (a key determines its outputs): every node is keyed without a store, so `status` says
+/// what a change to the code or the pipeline would re-run before anything is computed.
+pub fn resolve_through_lock(
+    plan: &Plan,
+    nodes: &[NodeIndex],
+    store: &Store,
+    lock: &LockFile,
+) -> BTreeMap<NodeIndex, NodeState> {
+    resolve_with(plan, nodes, store, lock, Through::Lock)
+}
+
+/// Where [`resolve_with`] finds a node's outputs.
+#[derive(Clone, Copy, PartialEq)]
+enum Through {
+    Store,
+    /// The store, else the lock where the node's key is the lock's.
+    Lock,
+}
+
+fn resolve_with(
+    plan: &Plan,
+    nodes: &[NodeIndex],
+    store: &Store,
+    lock: &LockFile,
+    through: Through,
+) -> BTreeMap<NodeIndex, NodeState> {
     let mut out: BTreeMap<NodeIndex, NodeState> = BTreeMap::new();
     let mut known: HashMap<NodeIndex, Outputs> = HashMap::new();
     for &n in nodes {
         let node = plan.node(n);
-        // A source's outputs are its files as they are now, whether or not a run recorded them.
-        let mut source_outputs = None;
-        let key = match &node.kind {
-            NodeKind::Source { path } => walk_files(path).ok().and_then(|files| {
-                let mut o = Outputs::new();
-                for (rel, p) in files {
-                    o.insert(rel, hash_file(&p).ok()?);
-                }
-                let k = source_key(&node.step, &o);
-                source_outputs = Some(o);
-                Some(k)
-            }),
-            NodeKind::Stage(stage) => {
-                let mut ins = BTreeMap::new();
-                let mut all = true;
-                for (slot, up) in &node.inputs {
-                    match known.get(up) {
-                        Some(o) => {
-                            ins.insert(slot.clone(), o.clone());
-                        }
-                        None => all = false,
-                    }
-                }
-                all.then(|| {
-                    narrow_inputs(
-                        stage.as_ref(),
-                        &mut ins,
-                        &input_names(plan, n),
-                        |slot, rel, h| where_now(plan, store, n, slot, rel, h),
-                    );
-                    node_key(&node.stage, node.version, &node.params, &ins)
-                })
-            }
-        };
+        let (key, source_outputs) = key_now(plan, store, n, &known);
         let lock_key = lock.nodes.get(&node.name).map(|e| e.key.clone());
         let rec = key
             .as_ref()
@@ -100,7 +97,14 @@ pub fn resolve(
                 }
             }
         };
-        let outputs = source_outputs.or_else(|| rec.map(|r| r.output_hashes()));
+        let locked = || {
+            let entry = lock.nodes.get(&node.name)?;
+            (through == Through::Lock && key.as_ref() == Some(&entry.key))
+                .then(|| entry.outputs.clone())
+        };
+        let outputs = source_outputs
+            .or_else(|| rec.map(|r| r.output_hashes()))
+            .or_else(locked);
         if let Some(o) = &outputs {
             known.insert(n, o.clone());
         }
@@ -118,6 +122,49 @@ pub fn resolve(
         );
     }
     out
+}
+
+/// A node's key where its inputs' outputs are `known` (None otherwise) and, for a source, its
+/// outputs: its files as they are now, whether or not a run recorded them.
+fn key_now(
+    plan: &Plan,
+    store: &Store,
+    n: NodeIndex,
+    known: &HashMap<NodeIndex, Outputs>,
+) -> (Option<Hash>, Option<Outputs>) {
+    let node = plan.node(n);
+    match &node.kind {
+        NodeKind::Source { path } => {
+            let Ok(files) = walk_files(path) else {
+                return (None, None);
+            };
+            let mut o = Outputs::new();
+            for (rel, p) in files {
+                let Ok(h) = hash_file(&p) else {
+                    return (None, None);
+                };
+                o.insert(rel, h);
+            }
+            (Some(source_key(&node.step, &o)), Some(o))
+        }
+        NodeKind::Stage(stage) => {
+            let mut ins = BTreeMap::new();
+            for (slot, up) in &node.inputs {
+                match known.get(up) {
+                    Some(o) => ins.insert(slot.clone(), o.clone()),
+                    None => return (None, None),
+                };
+            }
+            narrow_inputs(
+                stage.as_ref(),
+                &mut ins,
+                &input_names(plan, n),
+                |slot, rel, h| where_now(plan, store, n, slot, rel, h),
+            );
+            let key = node_key(&node.stage, node.version, &node.key_params, &ins);
+            (Some(key), None)
+        }
+    }
 }
 
 /// Slot -> the name of the node feeding it.
@@ -229,7 +276,7 @@ impl Explain<'_> {
             );
         }
         let mut params = Vec::new();
-        diff_values("", &entry.params, &node.params, &mut params);
+        diff_values("", &entry.params, &node.key_params, &mut params);
         for line in params {
             self.say(indent, line);
         }

@@ -5,6 +5,11 @@
 //! map is a BTreeMap) and floats are written by their bit pattern, so `0.1` and `0.1000001` differ
 //! and `1` (an integer) and `1.0` (a float) differ. Params are normalised through the stage's typed
 //! params struct before they get here, so both spellings of one value reach the same key.
+//!
+//! A field added to a params struct after keys were made would change every key. A stage names
+//! such fields with the value that computes what was computed before they existed
+//! ([`crate::TypedStage::key_omits`]); [`omit`] leaves a field out of the key while it holds that
+//! value, so every older key holds and the stage's defaults can be whatever the pipeline uses.
 
 use std::collections::BTreeMap;
 
@@ -53,6 +58,38 @@ pub fn encode_value(h: &mut blake3::Hasher, v: &Value) {
     }
 }
 
+/// `params` without the fields `omits` names while they hold the values given: each is a dotted
+/// path from the params' root (`distill.rollout`) and a value; a field equal to it is removed.
+/// Shorter paths first, so a whole struct at its old value goes before its fields are looked at.
+pub fn omit(params: &Value, omits: &[(&str, Value)]) -> Value {
+    let mut out = params.clone();
+    let mut omits: Vec<&(&str, Value)> = omits.iter().collect();
+    omits.sort_by_key(|(path, _)| path.split('.').count());
+    for (path, value) in omits {
+        let parts: Vec<&str> = path.split('.').collect();
+        remove_if_equal(&mut out, &parts, value);
+    }
+    out
+}
+
+/// Removes the field at `path` below `v` if it equals `value`; nothing where the path is not.
+fn remove_if_equal(v: &mut Value, path: &[&str], value: &Value) {
+    let Value::Object(o) = v else { return };
+    match path {
+        [] => {}
+        [field] => {
+            if o.get(*field) == Some(value) {
+                o.remove(*field);
+            }
+        }
+        [first, rest @ ..] => {
+            if let Some(inner) = o.get_mut(*first) {
+                remove_if_equal(inner, rest, value);
+            }
+        }
+    }
+}
+
 /// The output files of one node: relative path -> content hash.
 pub type Outputs = BTreeMap<String, Hash>;
 
@@ -93,6 +130,26 @@ pub fn source_key(name: &str, outputs: &Outputs) -> Hash {
 mod tests {
     use super::*;
     use serde_json::json;
+
+    #[test]
+    fn omit_removes_a_field_only_at_its_given_value() {
+        let p = json!({"a": {"x": 0.0, "y": 1}, "b": 2});
+        let omits = [("a.x", json!(0.0)), ("b", json!(3))];
+        assert_eq!(omit(&p, &omits), json!({"a": {"y": 1}, "b": 2}));
+        // A path that is not there, or runs through a non-object, removes nothing.
+        let none = [("c.b", json!(2)), ("b.x", json!(2))];
+        assert_eq!(omit(&p, &none), p);
+    }
+
+    #[test]
+    fn omit_looks_at_a_whole_struct_before_its_fields() {
+        let off = json!({"fraction": 0.0, "ratio": 1.25});
+        let omits = [("r.ratio", json!(1.25)), ("r", off.clone())];
+        // At its old value the struct goes whole; on, only its own field at the old value.
+        assert_eq!(omit(&json!({"r": off, "k": 1}), &omits), json!({"k": 1}));
+        let on = json!({"r": {"fraction": 0.15, "ratio": 1.25}});
+        assert_eq!(omit(&on, &omits), json!({"r": {"fraction": 0.15}}));
+    }
 
     #[test]
     fn key_ignores_map_order_but_not_values_or_types() {

@@ -23,6 +23,7 @@ pub mod maintain;
 pub mod nodelock;
 pub mod outputs;
 pub mod plan;
+pub mod presets;
 pub mod results;
 pub mod slurm;
 pub mod spec;

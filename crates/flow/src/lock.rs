@@ -84,7 +84,7 @@ pub fn entry(plan: &Plan, ix: NodeIndex, key: Hash, outputs: Outputs) -> LockEnt
     LockEntry {
         key,
         stage: node.stage.clone(),
-        params: node.params.clone(),
+        params: node.key_params.clone(),
         inputs: node
             .inputs
             .iter()

@@ -15,6 +15,7 @@ use serde_json::Value;
 
 use crate::command::{self, CommandStage};
 use crate::key::{encode_value, Hash};
+use crate::presets;
 use crate::spec::{split_dotted, value_label, Resources, Spec, StudyDecl, SweepDecl};
 use crate::stage::{merge_into, Stage};
 
@@ -62,7 +63,10 @@ pub struct Node {
     /// The code stage (or `source:NAME`); enters the key.
     pub stage: String,
     pub version: u32,
+    /// The canonical params the stage runs with.
     pub params: Value,
+    /// What of them enters the key, the lock and the store's record ([`Stage::key_params`]).
+    pub key_params: Value,
     /// Slot -> upstream node, sorted by slot.
     pub inputs: Vec<(String, NodeIndex)>,
     pub kind: NodeKind,
@@ -264,7 +268,8 @@ impl Plan {
             let (stage_name, stage) = stage_of(at.spec, at.registry, step)?;
             let (params, overridden) = at.params(step, stage.as_ref())?;
             affected |= overridden;
-            let sid = step_sid(&stage_name, stage.as_ref(), &params, &inputs, |ix| {
+            let key_params = stage.key_params(&params);
+            let sid = step_sid(&stage_name, stage.as_ref(), &key_params, &inputs, |ix| {
                 &self.graph[ix].sid
             });
             (
@@ -361,6 +366,7 @@ impl Within<'_> {
             step: step.to_string(),
             stage: format!("source:{step}"),
             version: 1,
+            key_params: Value::String(rel.clone()),
             params: Value::String(rel),
             inputs: Vec::new(),
             kind: NodeKind::Source { path },
@@ -480,6 +486,7 @@ impl Within<'_> {
             step: step.to_string(),
             stage: stage_name,
             version: stage.version(),
+            key_params: stage.key_params(&params),
             params,
             inputs,
             kind: NodeKind::Stage(stage),
@@ -602,13 +609,10 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
         targets: decl.targets.clone(),
         from_study: decl.params.iter().map(|(k, _)| k.to_string()).collect(),
     };
-    for (k, v) in decl.params.iter() {
-        let (s, p) = split_dotted(spec, study, k)?;
-        base.params
-            .entry(s.to_string())
-            .or_default()
-            .insert(p.to_string(), v.clone());
-    }
+    // The study's presets, then its own params; a variant's presets and params over those.
+    let mut study_params = presets::expand(spec, &decl.presets, &format!("study `{study}`"))?;
+    presets::merge_layer(&mut study_params, &own_params(&decl.params));
+    add_params(spec, study, &mut base, &study_params)?;
     let mut out = Vec::new();
     for v in &decl.variants {
         let mut var = Variant {
@@ -624,13 +628,10 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
                 .cloned()
                 .collect(),
         };
-        for (k, val) in v.params.iter() {
-            let (s, p) = split_dotted(spec, study, k)?;
-            var.params
-                .entry(s.to_string())
-                .or_default()
-                .insert(p.to_string(), val.clone());
-        }
+        let within = format!("study `{study}`, variant `{}`", v.name);
+        let mut layer = presets::expand(spec, &v.presets, &within)?;
+        presets::merge_layer(&mut layer, &own_params(&v.params));
+        add_params(spec, study, &mut var, &layer)?;
         for (k, up) in v.inputs.iter() {
             let (s, slot) = split_dotted(spec, study, k)?;
             var.inputs
@@ -647,6 +648,26 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
         out.push(base);
     }
     Ok(out)
+}
+
+/// A declaration's `"step.param"` map as [`presets::Params`].
+fn own_params(p: &crate::spec::UniqueMap<Value>) -> presets::Params {
+    p.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
+}
+
+/// Merges `layer` (`"step.param"` -> value) into `var`'s params, each value field by field.
+fn add_params(spec: &Spec, study: &str, var: &mut Variant, layer: &presets::Params) -> Result<()> {
+    for (k, val) in layer {
+        let (s, p) = split_dotted(spec, study, k)?;
+        let step = var.params.entry(s.to_string()).or_default();
+        match step.get_mut(p) {
+            Some(old) => merge_into(old, val),
+            None => {
+                step.insert(p.to_string(), val.clone());
+            }
+        }
+    }
+    Ok(())
 }
 
 /// One variant per value of sweep `sw`, named `param=value`, over the study's `base`.

@@ -167,7 +167,10 @@ impl StepDecl {
 #[serde(deny_unknown_fields)]
 pub struct VariantDecl {
     pub name: String,
-    /// `"step.param"` -> value.
+    /// Presets applied before its own params ([`crate::presets`]).
+    #[serde(default)]
+    pub presets: Vec<String>,
+    /// `"step.param"` -> value, merged over the study's.
     #[serde(default)]
     pub params: UniqueMap<Value>,
     /// `"step.slot"` -> upstream step or source: rewires an input for this variant.
@@ -180,6 +183,17 @@ pub struct VariantDecl {
     /// Variants sharing a row are pooled, e.g. RRT* seeds. Not part of any node key.
     #[serde(default)]
     pub row: Option<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PresetDecl {
+    /// Presets applied before its own params.
+    #[serde(default)]
+    pub presets: Vec<String>,
+    /// `"step.param"` -> value.
+    #[serde(default)]
+    pub params: UniqueMap<Value>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -200,6 +214,9 @@ pub struct StudyDecl {
     pub scenes: Vec<String>,
     /// Steps to build (with everything upstream of them).
     pub targets: Vec<String>,
+    /// Presets applied to every variant of the study, before its params.
+    #[serde(default)]
+    pub presets: Vec<String>,
     /// `"step.param"` -> value, applied to every variant of the study.
     #[serde(default)]
     pub params: UniqueMap<Value>,
@@ -219,6 +236,10 @@ pub struct PipelineDecl {
     #[serde(default)]
     pub sources: UniqueMap<String>,
     pub steps: UniqueMap<StepDecl>,
+    /// Named sets of `"step.param"` values that studies and variants apply
+    /// ([`crate::presets`]).
+    #[serde(default)]
+    pub presets: UniqueMap<PresetDecl>,
     #[serde(default)]
     pub studies: UniqueMap<StudyDecl>,
     /// Default cluster resources of every step; a step's own `resources` override them field
@@ -347,6 +368,7 @@ impl Spec {
             }
         }
         self.check_cycles()?;
+        crate::presets::check(self)?;
         for (sname, study) in d.studies.iter() {
             self.check_study_names(sname, study)?;
         }
@@ -426,6 +448,11 @@ impl Spec {
         }
         for (k, _) in study.params.iter() {
             check_step(split_dotted(self, sname, k)?.0)?;
+        }
+        crate::presets::expand(self, &study.presets, &format!("study `{sname}`"))?;
+        for v in &study.variants {
+            let within = format!("study `{sname}`, variant `{}`", v.name);
+            crate::presets::expand(self, &v.presets, &within)?;
         }
         for sw in &study.sweeps {
             check_step(split_dotted(self, sname, &sw.param)?.0)?;

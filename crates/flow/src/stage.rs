@@ -31,6 +31,15 @@ pub trait Stage: Send + Sync {
     /// Merges `overrides` over the stage's defaults, checks them against the params type and
     /// returns the canonical params (the typed struct serialised again).
     fn normalize_params(&self, overrides: &Value) -> Result<Value>;
+    /// See [`TypedStage::key_omits`].
+    fn key_omits(&self) -> Vec<(&'static str, Value)> {
+        Vec::new()
+    }
+    /// The canonical params as they enter the node's key (and the lock and the store's record):
+    /// `params` less the fields [`Stage::key_omits`] names, at their old values.
+    fn key_params(&self, params: &Value) -> Value {
+        crate::key::omit(params, &self.key_omits())
+    }
     /// The Rust path of the params type (for generated documentation of the parameters).
     fn params_type(&self) -> &'static str;
     fn run(&self, ctx: &mut StageCtx) -> Result<()>;
@@ -63,6 +72,13 @@ pub trait TypedStage: Send + Sync {
     /// What it writes (see [`crate::outputs`]).
     const OUTPUTS: &'static [Output];
     fn run(&self, params: &Self::Params, ctx: &mut StageCtx) -> Result<()>;
+    /// Fields added to the params after keys were made, each with the value that computes what
+    /// was computed before it existed (dotted paths from the params' root, as
+    /// [`crate::key::omit`] takes them): the key leaves a field out while it holds that value,
+    /// so older keys hold whatever the defaults are. None by default.
+    fn key_omits(&self) -> Vec<(&'static str, Value)> {
+        Vec::new()
+    }
     /// Checks ranges the types cannot express; called when the plan is built (so `status`
     /// and `run` refuse a bad value before anything runs) and again before `run`.
     fn validate(&self, _params: &Self::Params) -> Result<()> {
@@ -102,6 +118,9 @@ impl<T: TypedStage> Stage for T {
         self.validate(&typed)
             .map_err(|e| anyhow::anyhow!("params of stage `{}`: {e:#}", T::NAME))?;
         Ok(serde_json::to_value(typed)?)
+    }
+    fn key_omits(&self) -> Vec<(&'static str, Value)> {
+        TypedStage::key_omits(self)
     }
     fn params_type(&self) -> &'static str {
         std::any::type_name::<T::Params>()

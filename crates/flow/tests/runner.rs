@@ -1978,3 +1978,130 @@ fn timings_name_the_critical_path_and_the_slowest_nodes_of_a_hand_made_dag() {
             .unwrap();
     assert_eq!(json["nodes"].as_array().unwrap().len(), 5);
 }
+
+/// `add` as it would be with a field added after keys were made: `scale` multiplies the sum,
+/// 2 by default, and at 1 (what `add` computed before it) the key leaves it out.
+#[derive(Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+struct ScaledAddParams {
+    k: i64,
+    log: String,
+    sleep_ms: u64,
+    scale: i64,
+}
+impl Default for ScaledAddParams {
+    fn default() -> Self {
+        ScaledAddParams {
+            k: 0,
+            log: String::new(),
+            sleep_ms: 0,
+            scale: 2,
+        }
+    }
+}
+
+struct ScaledAdd;
+impl TypedStage for ScaledAdd {
+    type Params = ScaledAddParams;
+    const NAME: &'static str = "add";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["x"];
+    const OUTPUTS: &'static [Output] = &[file("value.txt")];
+    fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![("scale", serde_json::json!(1))]
+    }
+    fn run(&self, p: &ScaledAddParams, ctx: &mut StageCtx) -> Result<()> {
+        record_run(ctx, &p.log);
+        let s = ctx.input("x")?.read_string("value.txt")?;
+        let v: i64 = s.split_whitespace().next().unwrap_or("0").parse()?;
+        ctx.write("value.txt", format!("{}", (v + p.k) * p.scale).as_bytes())
+    }
+}
+
+#[test]
+fn a_field_added_at_its_old_value_keeps_every_key_and_the_stage_gets_it_whole() {
+    let p = Project::new("key-omits", CHAIN);
+    assert!(p.run("s").ok());
+    let old = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
+    let mut scaled = Registry::new();
+    scaled.add(Gen).add(ScaledAdd).add(ParSum).add(Pick);
+    let plan_of = |text: &str| {
+        p.set_pipeline(text);
+        let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+        Plan::build(&spec, &scaled).unwrap()
+    };
+    // At its old value, in a fresh store: every key is the lock's, and the stage ran with
+    // scale 1 (its default is 2), so every output is the lock's too.
+    let at_old = ["10", "100", "1"].iter().fold(CHAIN.to_string(), |t, k| {
+        t.replace(
+            &format!("\"k\": {k}, \"log\": \"LOG\" }}"),
+            &format!("\"k\": {k}, \"log\": \"LOG\", \"scale\": 1 }}"),
+        )
+    });
+    assert_eq!(at_old.matches("\"scale\": 1").count(), 3);
+    let plan = plan_of(&at_old);
+    let fresh = Store::open(&p.dir.join("fresh")).unwrap();
+    let report = execute(
+        &plan,
+        &plan.nodes_of(&["s".into()]).unwrap(),
+        &fresh,
+        &RunOptions::default(),
+    );
+    assert!(report.ok(), "{}", report.summary());
+    for r in &report.results {
+        let e = &old.nodes[&r.name];
+        assert_eq!(r.key.as_ref(), Some(&e.key), "{}: key", r.name);
+        assert_eq!(r.outputs.as_ref(), Some(&e.outputs), "{}: outputs", r.name);
+    }
+    // At the new default the key is new and so are the bytes.
+    let plan = plan_of(CHAIN);
+    let report = execute(
+        &plan,
+        &plan.nodes_of(&["s".into()]).unwrap(),
+        &fresh,
+        &RunOptions::default(),
+    );
+    let b = report.results.iter().find(|r| r.name == "b").unwrap();
+    assert_ne!(b.key.as_ref(), Some(&old.nodes["b"].key));
+    assert_ne!(b.outputs.as_ref(), Some(&old.nodes["b"].outputs));
+}
+
+#[test]
+fn status_keys_what_the_store_lacks_by_the_lock_and_locked_fails_on_a_change() {
+    let p = Project::new("status-through-lock", CHAIN);
+    assert!(p.run("s").ok());
+    remove_tree(&p.dir.join("artifacts"));
+    let status = |args: &[&str]| {
+        let out = p.child(args).wait_with_output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+        (out.status.code(), stdout)
+    };
+    // No store: every node is keyed (by the lock's outputs upstream) and matches the lock.
+    let (code, out) = status(&["status", "--all", "--locked", "--json"]);
+    assert_eq!(code, Some(0), "{out}");
+    let nodes: Vec<serde_json::Value> = out
+        .lines()
+        // The harness's own words may precede the first line.
+        .filter_map(|l| l.find('{').map(|i| &l[i..]))
+        .map(|l| serde_json::from_str(l).unwrap())
+        .filter(|v: &serde_json::Value| v.get("name").is_some())
+        .collect();
+    assert_eq!(nodes.len(), 6, "{out}");
+    assert!(nodes.iter().all(|n| n["matches_lock"] == true), "{out}");
+    // b's param changed: b is stale, c (below it) cannot be keyed, and --locked fails.
+    p.set_pipeline(&CHAIN.replace("\"k\": 10", "\"k\": 20"));
+    let (code, out) = status(&["status", "--all", "--locked"]);
+    assert_eq!(code, Some(1), "{out}");
+    let state = |name: &str| {
+        let line = out
+            .lines()
+            .find(|l| l.ends_with(&format!("  {name}")))
+            .unwrap_or("");
+        line.split_whitespace().next().unwrap_or("").to_string()
+    };
+    assert_eq!(
+        (state("b"), state("c"), state("e")),
+        ("stale".into(), "pending".into(), "missing".into()),
+        "{out}"
+    );
+}
