@@ -51,6 +51,9 @@ impl TypedStage for Distill {
             omit_at("distill.rollout.bent_ratio", 1.25f32),
             omit_at("distill.orient", OrientConfig::off()),
             omit_at("distill.w_turn", 0.0f32),
+            omit_at("distill.w_still", 0.0f32),
+            omit_at("distill.still_beyond_m", 0.2f32),
+            omit_at("distill.still_poses", 128usize),
         ]
     }
 

@@ -84,6 +84,17 @@ pub struct DistillConfig {
     /// the field itself turns the gripper back towards q* wherever it is, as the paper's L_align
     /// asks over 𝓑, instead of wherever ψ's curvature beside the obstacles torques it.
     pub w_turn: f32,
+    /// Weight of the stillness term (beyond the paper; 0: off): at `still_poses` of the batch's
+    /// positions farther than `still_beyond_m` from x*, each in an orientation drawn uniformly
+    /// (a descent that has turned once must not go on turning), (‖∇_r φ‖ / s₀)² with s₀ the
+    /// image-trained field's mean slope: far from the goal the field itself leaves the
+    /// gripper's orientation alone, as the planner's turn gate does, and the goal basin alone
+    /// turns it to q*.
+    pub w_still: f32,
+    /// The stillness term's poses lie farther than this from x* (m).
+    pub still_beyond_m: f32,
+    /// Poses of the stillness term per step.
+    pub still_poses: usize,
     /// Weights, sampler and constants of the SE(3) goal losses (as in training).
     pub goal: TrainConfig,
     /// Validation points for the agreement figure.
@@ -114,6 +125,12 @@ impl DistillConfig {
                 self.extension_slope
             );
         }
+        if !(self.still_beyond_m.is_finite() && self.still_beyond_m >= 0.0) {
+            anyhow::bail!(
+                "distill: still_beyond_m must be finite and non-negative, got {}",
+                self.still_beyond_m
+            );
+        }
         if !(self.band_m.is_finite() && self.band_m >= 0.0) {
             anyhow::bail!(
                 "distill: band_m must be finite and non-negative, got {}",
@@ -126,6 +143,7 @@ impl DistillConfig {
             self.w_scale,
             self.w_anchor,
             self.w_turn,
+            self.w_still,
         ];
         if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
             anyhow::bail!("distill: the weights w_* must be finite and non-negative: {weights:?}");
@@ -252,6 +270,49 @@ fn turn_term(t: &mut Tape, gr: [Var; 3], rots: &[[[f32; 3]; 3]], r_star: &[[f32;
     mean_one_minus_cos(t, dot, norm)
 }
 
+/// The stillness term (see [`DistillConfig::w_still`]): the mean of (‖∇_r φ‖ / s₀)² over up to
+/// `still_poses` of the batch's positions farther than `still_beyond_m` from x*, each in a
+/// uniformly drawn orientation; None when no position is that far.
+#[allow(clippy::too_many_arguments)]
+fn still_term(
+    t: &mut Tape,
+    vars: &[Var],
+    model: &Model,
+    batch: &[FreePose],
+    mean_norm: f32,
+    cfg: &DistillConfig,
+    rng: &mut Rng,
+) -> Option<Var> {
+    let x_star = model.grasp.x;
+    let xs: Vec<[f32; 3]> = batch
+        .iter()
+        .map(|p| p.0)
+        .filter(|x| {
+            let d2: f32 = (0..3).map(|j| (x[j] - x_star[j]).powi(2)).sum();
+            d2.sqrt() > cfg.still_beyond_m
+        })
+        .take(cfg.still_poses)
+        .collect();
+    if xs.is_empty() {
+        return None;
+    }
+    let rots: Vec<[[f32; 3]; 3]> = xs.iter().map(|_| rot_f32(&uniform_rotation(rng))).collect();
+    let ev = model.se3(t, vars, &xs, &rots);
+    let mut n2: Option<Var> = None;
+    for g in ev.gr {
+        let b = t.mul(g, g);
+        n2 = Some(n2.map_or(b, |s| t.add(s, b)));
+    }
+    let total = t.sum(n2.expect("3 axes"));
+    Some(t.scale(total, 1.0 / (xs.len() as f32 * mean_norm * mean_norm)))
+}
+
+/// A rotation drawn uniformly (Haar): a unit quaternion of four normal draws.
+fn uniform_rotation(rng: &mut Rng) -> UnitQuaternion<f64> {
+    let q = nalgebra::Quaternion::new(rng.normal(), rng.normal(), rng.normal(), rng.normal());
+    UnitQuaternion::from_quaternion(q)
+}
+
 impl Default for DistillConfig {
     fn default() -> Self {
         let mut goal = TrainConfig {
@@ -288,6 +349,9 @@ impl Default for DistillConfig {
             w_scale: 0.1,
             w_anchor: 10.0,
             w_turn: 0.0,
+            w_still: 0.0,
+            still_beyond_m: 0.2,
+            still_poses: 128,
             anchor_radius: 0.1,
             goal,
             val_points: 2048,
@@ -394,10 +458,12 @@ enum Term {
     Orient,
     /// The turn term: likewise written only when it is on.
     Turn,
+    /// The stillness term: likewise.
+    Still,
 }
 
 impl Term {
-    const ALL: [Term; 12] = [
+    const ALL: [Term; 13] = [
         Term::Direction,
         Term::Progress,
         Term::Scale,
@@ -410,6 +476,7 @@ impl Term {
         Term::Stat,
         Term::Orient,
         Term::Turn,
+        Term::Still,
     ];
 
     /// Its curve's name in the report.
@@ -427,6 +494,7 @@ impl Term {
             Term::Stat => "stat",
             Term::Orient => "orient",
             Term::Turn => "turn",
+            Term::Still => "still",
         }
     }
 }
@@ -728,6 +796,11 @@ fn step_terms(
         let v = turn_term(t, ev.gr, rots, &model.grasp.rot);
         terms.push((Term::Turn, cfg.w_turn, v));
     }
+    if cfg.w_still != 0.0 && !model.cfg.position_only {
+        if let Some(v) = still_term(t, vars, model, batch, mean_norm, cfg, rng) {
+            terms.push((Term::Still, cfg.w_still, v));
+        }
+    }
     if cfg.w_anchor != 0.0 {
         if let Some(a) = anchor_term(t, vars, model, frozen, cfg, rng) {
             terms.push((Term::Anchor, cfg.w_anchor, a));
@@ -809,6 +882,7 @@ pub fn distill(
         for term in Term::ALL {
             if (term == Term::Orient && cfg.orient.weight == 0.0)
                 || (term == Term::Turn && cfg.w_turn == 0.0)
+                || (term == Term::Still && cfg.w_still == 0.0)
             {
                 continue;
             }
@@ -1117,6 +1191,40 @@ mod tests {
         let g = t.backward(loss);
         let grads = g.of_leaves(&vars, &model.ps.mats);
         assert!(grads.iter().all(|g| g.d.iter().all(|v| *v == 0.0)));
+    }
+
+    #[test]
+    fn the_stillness_term_is_the_far_poses_mean_squared_torque_over_the_slope_squared() {
+        let model = small_model();
+        let x = model.grasp.x;
+        // Two positions within 20 cm of x*, three beyond.
+        let batch: Vec<FreePose> = [0.05f32, 0.15, 0.25, 0.3, 0.4]
+            .iter()
+            .map(|&d| ([x[0] + d, x[1], x[2]], model.grasp.rot, [1.0, 0.0, 0.0]))
+            .collect();
+        let cfg = DistillConfig::default();
+        let s0 = 0.7f32;
+        let mut t = Tape::new();
+        let vars = model.ps.bind(&mut t);
+        let v = still_term(&mut t, &vars, &model, &batch, s0, &cfg, &mut Rng::new(3)).unwrap();
+        // By hand: the same three far positions in the same draws of orientation.
+        let mut rng = Rng::new(3);
+        let xs: Vec<_> = batch[2..].iter().map(|p| p.0).collect();
+        let rots: Vec<_> = xs
+            .iter()
+            .map(|_| rot_f32(&uniform_rotation(&mut rng)))
+            .collect();
+        let ev = model.se3(&mut t, &vars, &xs, &rots);
+        let torque2 = |i: usize| (0..3).map(|j| t.val(ev.gr[j]).d[i].powi(2)).sum::<f32>();
+        let want = (0..3).map(torque2).sum::<f32>() / (3.0 * s0 * s0);
+        let got = t.val(v).d[0];
+        assert!(
+            (got - want).abs() <= 1e-5 * want.abs().max(1e-6),
+            "{got} vs {want}"
+        );
+        // No position that far: no term.
+        let near = &batch[..2];
+        assert!(still_term(&mut t, &vars, &model, near, s0, &cfg, &mut rng).is_none());
     }
 
     #[test]
