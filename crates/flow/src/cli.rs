@@ -741,19 +741,37 @@ fn status(
         }
         println!("{line}");
     }
-    let off_lock = states
+    Ok(if locked {
+        lock_check(&states, &ctx.lock_path)
+    } else {
+        0
+    })
+}
+
+/// `status --locked`: 1, naming the first nodes, unless every node's key is the lock's.
+fn lock_check(
+    states: &BTreeMap<petgraph::graph::NodeIndex, crate::inspect::NodeState>,
+    lock_path: &Path,
+) -> i32 {
+    let off_lock: Vec<&str> = states
         .values()
         .filter(|st| st.matches_lock != Some(true))
-        .count();
-    if locked && off_lock > 0 {
-        eprintln!(
-            "{off_lock} of {} nodes are not keyed as {} has them (stale, pending or new): run their studies and commit the lock",
-            states.len(),
-            ctx.lock_path.display()
-        );
-        return Ok(1);
+        .map(|st| st.name.as_str())
+        .collect();
+    if off_lock.is_empty() {
+        return 0;
     }
-    Ok(0)
+    const NAMED: usize = 10;
+    let more = off_lock.len().saturating_sub(NAMED);
+    eprintln!(
+        "{} of {} nodes are not keyed as {} has them (stale, pending or new): {}{}; run their studies and commit the lock",
+        off_lock.len(),
+        states.len(),
+        lock_path.display(),
+        off_lock[..off_lock.len().min(NAMED)].join(", "),
+        if more > 0 { format!(" and {more} more") } else { String::new() }
+    );
+    1
 }
 
 /// `dag`: the nodes and their inputs, as text or Graphviz.

@@ -2090,8 +2090,19 @@ fn status_keys_what_the_store_lacks_by_the_lock_and_locked_fails_on_a_change() {
     assert!(nodes.iter().all(|n| n["matches_lock"] == true), "{out}");
     // b's param changed: b is stale, c (below it) cannot be keyed, and --locked fails.
     p.set_pipeline(&CHAIN.replace("\"k\": 10", "\"k\": 20"));
-    let (code, out) = status(&["status", "--all", "--locked"]);
-    assert_eq!(code, Some(1), "{out}");
+    let out = p
+        .child(&["status", "--all", "--locked"])
+        .wait_with_output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    // The failure names the nodes off the lock.
+    assert!(stderr.contains("2 of 6 nodes are not keyed as"), "{stderr}");
+    assert!(
+        stderr.contains(": b, c;") || stderr.contains(": c, b;"),
+        "{stderr}"
+    );
+    let out = String::from_utf8_lossy(&out.stdout).to_string();
     let state = |name: &str| {
         let line = out
             .lines()
