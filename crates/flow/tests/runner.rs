@@ -2116,3 +2116,66 @@ fn status_keys_what_the_store_lacks_by_the_lock_and_locked_fails_on_a_change() {
         "{out}"
     );
 }
+
+/// A stage with a nested param, for how studies, presets and rows merge a `step.param` value.
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct NestParams {
+    inner: Inner,
+}
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct Inner {
+    a: i64,
+    b: i64,
+    c: i64,
+}
+struct Nest;
+impl TypedStage for Nest {
+    type Params = NestParams;
+    const NAME: &'static str = "nest";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &[];
+    const OUTPUTS: &'static [Output] = &[file("value.txt")];
+    fn run(&self, p: &NestParams, ctx: &mut StageCtx) -> Result<()> {
+        let i = &p.inner;
+        ctx.write("value.txt", format!("{} {} {}", i.a, i.b, i.c).as_bytes())
+    }
+}
+
+#[test]
+fn a_rows_params_merge_field_by_field_over_its_presets_and_its_studys() {
+    let text = r#"(
+      steps: { "n": (stage: "nest", params: { "inner": { "c": 3 } }) },
+      presets: { "old": (params: { "n.inner": { "b": 20, "c": 30 } }) },
+      studies: {
+        "s": (targets: ["n"], params: { "n.inner": { "a": 1 } }, variants: [
+          (name: "plain"),
+          (name: "row", params: { "n.inner": { "b": 2 } }),
+          (name: "preset", presets: ["old"], params: { "n.inner": { "c": 300 } }),
+        ]),
+      },
+    )"#;
+    let p = Project::new("merge", text);
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let mut reg = Registry::new();
+    reg.add(Nest);
+    let plan = Plan::build(&spec, &reg).unwrap();
+    let inner = |name: &str| {
+        let ix = plan.find(name).unwrap_or_else(|| panic!("no node {name}"));
+        plan.node(ix).params["inner"].clone()
+    };
+    // The step's own, the study's, the preset's, the row's: each over the one before, field by field.
+    assert_eq!(
+        inner("n[variant=plain]"),
+        serde_json::json!({"a": 1, "b": 0, "c": 3})
+    );
+    assert_eq!(
+        inner("n[variant=row]"),
+        serde_json::json!({"a": 1, "b": 2, "c": 3})
+    );
+    assert_eq!(
+        inner("n[variant=preset]"),
+        serde_json::json!({"a": 1, "b": 20, "c": 300})
+    );
+}
