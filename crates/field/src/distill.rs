@@ -151,6 +151,9 @@ impl DistillConfig {
         if self.poses == 0 || self.val_points == 0 {
             anyhow::bail!("distill: poses and val_points must be at least 1");
         }
+        if self.w_still != 0.0 && self.still_poses == 0 {
+            anyhow::bail!("distill: still_poses must be at least 1 with w_still on");
+        }
         self.rollout.validate()?;
         self.orient.validate()?;
         self.goal.validate("distill: goal")
