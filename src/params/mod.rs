@@ -198,13 +198,7 @@ fn note_rows(
         };
         // What a study or row sets through its presets counts as its own.
         let with_presets = |presets: &[String], own: &flow::spec::UniqueMap<Value>| {
-            let mut p = flow::presets::expand(spec, presets, study).unwrap_or_default();
-            let own = own
-                .iter()
-                .map(|(k, v)| (k.to_string(), v.clone()))
-                .collect();
-            flow::presets::merge_layer(&mut p, &own);
-            p
+            flow::presets::layered(spec, presets, own, study).unwrap_or_default()
         };
         for (k, v) in &with_presets(&s.presets, &s.params) {
             note(k, v, "");

@@ -276,7 +276,6 @@ fn turn_term(t: &mut Tape, gr: [Var; 3], rots: &[[[f32; 3]; 3]], r_star: &[[f32;
 /// The stillness term (see [`DistillConfig::w_still`]): the mean of (‖∇_r φ‖ / s₀)² over up to
 /// `still_poses` of the batch's positions farther than `still_beyond_m` from x*, each in a
 /// uniformly drawn orientation; None when no position is that far.
-#[allow(clippy::too_many_arguments)]
 fn still_term(
     t: &mut Tape,
     vars: &[Var],

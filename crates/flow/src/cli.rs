@@ -688,9 +688,10 @@ fn status(
     registry: &Registry,
 ) -> Result<i32> {
     let ctx = load(common, registry)?;
-    let studies = match all {
-        true => ctx.plan.studies.keys().cloned().collect(),
-        false => studies_or_default(&ctx, studies)?,
+    let studies = if all {
+        ctx.plan.studies.keys().cloned().collect()
+    } else {
+        studies_or_default(&ctx, studies)?
     };
     let nodes = ctx.plan.nodes_of(&studies)?;
     let store = Store::read_only(&store_dir(&store.store, common));

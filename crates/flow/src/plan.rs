@@ -273,7 +273,15 @@ impl Plan {
                 &self.graph[ix].sid
             });
             (
-                at.step_node(step, stage_name, stage, params, inputs, sid, affected),
+                at.step_node(
+                    step,
+                    stage_name,
+                    stage,
+                    (params, key_params),
+                    inputs,
+                    sid,
+                    affected,
+                ),
                 affected,
             )
         };
@@ -464,7 +472,7 @@ impl Within<'_> {
         step: &str,
         stage_name: String,
         stage: Arc<dyn Stage>,
-        params: Value,
+        (params, key_params): (Value, Value),
         inputs: Vec<(String, NodeIndex)>,
         sid: String,
         affected: bool,
@@ -486,8 +494,8 @@ impl Within<'_> {
             step: step.to_string(),
             stage: stage_name,
             version: stage.version(),
-            key_params: stage.key_params(&params),
             params,
+            key_params,
             inputs,
             kind: NodeKind::Stage(stage),
             resources: decl
@@ -610,8 +618,12 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
         from_study: decl.params.iter().map(|(k, _)| k.to_string()).collect(),
     };
     // The study's presets, then its own params; a variant's presets and params over those.
-    let mut study_params = presets::expand(spec, &decl.presets, &format!("study `{study}`"))?;
-    presets::merge_layer(&mut study_params, &own_params(&decl.params));
+    let study_params = presets::layered(
+        spec,
+        &decl.presets,
+        &decl.params,
+        &format!("study `{study}`"),
+    )?;
     add_params(spec, study, &mut base, &study_params)?;
     let mut out = Vec::new();
     for v in &decl.variants {
@@ -629,8 +641,7 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
                 .collect(),
         };
         let within = format!("study `{study}`, variant `{}`", v.name);
-        let mut layer = presets::expand(spec, &v.presets, &within)?;
-        presets::merge_layer(&mut layer, &own_params(&v.params));
+        let layer = presets::layered(spec, &v.presets, &v.params, &within)?;
         add_params(spec, study, &mut var, &layer)?;
         for (k, up) in v.inputs.iter() {
             let (s, slot) = split_dotted(spec, study, k)?;
@@ -650,22 +661,11 @@ fn variants_of(spec: &Spec, study: &str, decl: &StudyDecl) -> Result<Vec<Variant
     Ok(out)
 }
 
-/// A declaration's `"step.param"` map as [`presets::Params`].
-fn own_params(p: &crate::spec::UniqueMap<Value>) -> presets::Params {
-    p.iter().map(|(k, v)| (k.to_string(), v.clone())).collect()
-}
-
 /// Merges `layer` (`"step.param"` -> value) into `var`'s params, each value field by field.
 fn add_params(spec: &Spec, study: &str, var: &mut Variant, layer: &presets::Params) -> Result<()> {
     for (k, val) in layer {
         let (s, p) = split_dotted(spec, study, k)?;
-        let step = var.params.entry(s.to_string()).or_default();
-        match step.get_mut(p) {
-            Some(old) => merge_into(old, val),
-            None => {
-                step.insert(p.to_string(), val.clone());
-            }
-        }
+        presets::merge_entry(var.params.entry(s.to_string()).or_default(), p, val);
     }
     Ok(())
 }

@@ -12,7 +12,7 @@ use std::collections::BTreeMap;
 use anyhow::{bail, Result};
 use serde_json::Value;
 
-use crate::spec::{split_dotted, Spec};
+use crate::spec::{split_dotted, Spec, UniqueMap};
 use crate::stage::merge_into;
 
 /// `"step.param"` -> value, as a study, a variant or a preset gives them.
@@ -21,13 +21,37 @@ pub type Params = BTreeMap<String, Value>;
 /// Merges `layer` over `base`, `"step.param"` by `"step.param"`, each value field by field.
 pub fn merge_layer(base: &mut Params, layer: &Params) {
     for (k, v) in layer {
-        match base.get_mut(k) {
-            Some(b) => merge_into(b, v),
-            None => {
-                base.insert(k.clone(), v.clone());
-            }
+        merge_entry(base, k, v);
+    }
+}
+
+/// Merges `v` into `map[k]` field by field, or sets it where `map` has no `k`.
+pub fn merge_entry(map: &mut BTreeMap<String, Value>, k: &str, v: &Value) {
+    match map.get_mut(k) {
+        Some(b) => merge_into(b, v),
+        None => {
+            map.insert(k.to_string(), v.clone());
         }
     }
+}
+
+/// Presets `names` applied in order, then `own` over them: the params a study, a variant or a
+/// preset declares (`within` names it in errors).
+pub fn layered(
+    spec: &Spec,
+    names: &[String],
+    own: &UniqueMap<Value>,
+    within: &str,
+) -> Result<Params> {
+    let mut out = expand(spec, names, within)?;
+    merge_layer(&mut out, &to_params(own));
+    Ok(out)
+}
+
+fn to_params(own: &UniqueMap<Value>) -> Params {
+    own.iter()
+        .map(|(k, v)| (k.to_string(), v.clone()))
+        .collect()
 }
 
 /// The params of presets `names` applied in order (each after the presets it applies), for a
@@ -67,12 +91,7 @@ fn expand_one(spec: &Spec, name: &str, within: &str, stack: &mut Vec<String>) ->
         merge_layer(&mut out, &expand_one(spec, inner, within, stack)?);
     }
     stack.pop();
-    let own: Params = p
-        .params
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.clone()))
-        .collect();
-    merge_layer(&mut out, &own);
+    merge_layer(&mut out, &to_params(&p.params));
     Ok(out)
 }
 
