@@ -42,6 +42,8 @@ impl TypedStage for Distill {
         optional("clearance.json"),
     ];
 
+    // Each value is what the stage computed before the field existed, fixed for good: tied
+    // to a default, a changed default would give new computations the old nodes' keys.
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
             omit_at("distill.near_fraction", 0.0f32),

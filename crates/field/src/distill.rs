@@ -187,7 +187,8 @@ impl Default for OrientConfig {
 }
 
 impl OrientConfig {
-    /// The term off (weight 0: no draws), as distillation was before it.
+    /// The term off (weight 0: no draws), as distillation was before it. The distill stage's
+    /// key leaves `orient` out at exactly this value, so its fields stay as they are.
     pub fn off() -> Self {
         OrientConfig {
             weight: 0.0,

@@ -57,7 +57,8 @@ impl Default for RolloutConfig {
 
 impl RolloutConfig {
     /// No on-policy examples (fraction 0: no descents, no draws), as distillation was before
-    /// them.
+    /// them. The distill stage's key leaves `rollout` out at exactly this value, so its fields
+    /// stay as they are.
     pub fn off() -> Self {
         RolloutConfig {
             fraction: 0.0,
