@@ -90,6 +90,8 @@ struct Table {
     rows: Vec<Row>,
     /// What the node key leaves out, at which value (`Stage::key_omits`).
     key_omits: Vec<(&'static str, Value)>,
+    /// What the node key keeps of fields removed, at which value (`Stage::key_retired`).
+    key_retired: Vec<(&'static str, Value)>,
 }
 
 struct Row {
@@ -162,6 +164,7 @@ fn tables(
             file: root.map(|s| s.file.clone()),
             rows,
             key_omits: stage.key_omits(),
+            key_retired: stage.key_retired(),
         });
     }
     Ok(out)
@@ -346,18 +349,16 @@ fn render(tables: &[Table]) -> String {
             s.push_str("No parameters.\n");
             continue;
         }
-        if !t.key_omits.is_empty() {
-            let omits: Vec<String> = t
-                .key_omits
-                .iter()
-                .map(|(path, v)| format!("`{path}` at `{}`", compact(v)))
-                .collect();
-            let _ = writeln!(
-                s,
-                "The node key leaves out (so that keys made before these existed hold): {}.\n",
-                omits.join(", ")
-            );
-        }
+        key_note(
+            &mut s,
+            "The node key leaves out (so that keys made before these existed hold)",
+            &t.key_omits,
+        );
+        key_note(
+            &mut s,
+            "The node key keeps, so that older keys hold, fields the stage no longer has (it never read them)",
+            &t.key_retired,
+        );
         s.push_str("| parameter | default | in the pipeline's steps | what it does | rows that change it |\n|---|---|---|---|---|\n");
         for r in &t.rows {
             let steps: Vec<String> = r
@@ -404,6 +405,19 @@ fn rows_cell(rows: &BTreeMap<String, Vec<String>>) -> String {
 }
 
 /// JSON, with an f32 written as the shortest decimal that reads back to it (`0.1`, not the
+/// The sentence `lead: `path` at `value`, …` of a key's omitted or kept fields; nothing where
+/// there are none.
+fn key_note(s: &mut String, lead: &str, fields: &[(&'static str, Value)]) {
+    if fields.is_empty() {
+        return;
+    }
+    let listed: Vec<String> = fields
+        .iter()
+        .map(|(path, v)| format!("`{path}` at `{}`", compact(v)))
+        .collect();
+    let _ = writeln!(s, "{lead}: {}.\n", listed.join(", "));
+}
+
 /// f64 `0.10000000149011612` serde_json gives).
 fn compact(v: &Value) -> String {
     match v {

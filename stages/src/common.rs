@@ -138,9 +138,10 @@ pub fn write_npy_f32(ctx: &StageCtx, rel: &str, shape: &[usize], data: &[f32]) -
     ctx.write(rel, &geom::io::encode_npy_f32(shape, data)?)
 }
 
-/// A field the key leaves out while it holds `value` ([`flow::TypedStage::key_omits`]): the
-/// value as the params serialise it (an `f32` 0.2 is not the JSON literal 0.2).
-pub fn omit_at<T: Serialize>(path: &'static str, value: T) -> (&'static str, serde_json::Value) {
+/// A params field at `value`, for what the key leaves out or puts back
+/// ([`flow::TypedStage::key_omits`], [`flow::TypedStage::key_retired`]): the value as the
+/// params serialise it (an `f32` 0.2 is not the JSON literal 0.2).
+pub fn field_at<T: Serialize>(path: &'static str, value: T) -> (&'static str, serde_json::Value) {
     let v = serde_json::to_value(value).expect("a params value serialises");
     (path, v)
 }

@@ -7,14 +7,16 @@
 
 use anyhow::Result;
 use field::clearance::ClearanceConfig;
-use field::distill::{distill, DistillConfig, OrientConfig};
+use field::distill::{distill, DistillConfig};
 use field::navfield::{Extension, NavField};
+use field::orient::OrientConfig;
 use field::rollout::RolloutConfig;
+use field::train::LgMode;
 use flow::{file, optional, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{load_model, write_model, ClearanceJson};
-use crate::common::omit_at;
+use crate::common::field_at;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -46,16 +48,42 @@ impl TypedStage for Distill {
     // to a default, a changed default would give new computations the old nodes' keys.
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
-            omit_at("distill.near_fraction", 0.0f32),
-            omit_at("distill.extension", Extension::MinCost),
-            omit_at("distill.rollout", RolloutConfig::off()),
-            omit_at("distill.rollout.bent_fraction", 0.0f32),
-            omit_at("distill.rollout.bent_ratio", 1.25f32),
-            omit_at("distill.orient", OrientConfig::off()),
-            omit_at("distill.w_turn", 0.0f32),
-            omit_at("distill.w_still", 0.0f32),
-            omit_at("distill.still_beyond_m", 0.2f32),
-            omit_at("distill.still_poses", 128usize),
+            field_at("distill.near_fraction", 0.0f32),
+            field_at("distill.extension", Extension::MinCost),
+            field_at("distill.rollout", RolloutConfig::off()),
+            field_at("distill.rollout.bent_fraction", 0.0f32),
+            field_at("distill.rollout.bent_ratio", 1.25f32),
+            field_at("distill.orient", OrientConfig::off()),
+            field_at("distill.w_turn", 0.0f32),
+            field_at("distill.w_still", 0.0f32),
+            field_at("distill.still_beyond_m", 0.2f32),
+            field_at("distill.still_poses", 128usize),
+        ]
+    }
+
+    // Training's settings that distillation's `goal` carried whole until it held only the
+    // goal losses' own; the stage never read these, and every older key has them at these
+    // values (training's defaults, the colour and gradient weights off).
+    fn key_retired(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![
+            field_at("distill.goal.steps", 1500usize),
+            field_at("distill.goal.rays", 256usize),
+            field_at("distill.goal.accum", 1usize),
+            field_at("distill.goal.samples", 32usize),
+            field_at("distill.goal.topk", 4usize),
+            field_at("distill.goal.lr", 5e-4f32),
+            field_at("distill.goal.clip", 1.0f32),
+            field_at("distill.goal.seed", 0u64),
+            field_at("distill.goal.beta_aniso", 1.0f32),
+            field_at("distill.goal.lg_mode", LgMode::Direction),
+            field_at("distill.goal.lg_eps_pred", 1e-3f32),
+            field_at("distill.goal.lg_eps_target", 1.0f32),
+            field_at("distill.goal.holdout_every", 8usize),
+            field_at("distill.goal.log_every", 50usize),
+            field_at("distill.goal.val_poses", 1024usize),
+            field_at("distill.goal.weights.c", 0.0f32),
+            field_at("distill.goal.weights.g", 0.0f32),
+            field_at("distill.goal.weights.mv", 1.0f32),
         ]
     }
 

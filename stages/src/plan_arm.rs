@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{load_model, ArmTrace, Method, Planner, PlansJson, StartPlan};
-use crate::common::{load_scene, omit_at};
+use crate::common::{field_at, load_scene};
 use crate::planning::{
     planner_config, planner_gradient, planner_head, pose_seed, reach_of, record_plan_times,
     PlanNpfParams,
@@ -165,19 +165,13 @@ impl TypedStage for PlanArm {
 
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
-            omit_at("field.planner.turn_within_m", None::<f64>),
-            omit_at("field.guard", None::<GuardConfig>),
+            field_at("field.planner.turn_within_m", None::<f64>),
+            field_at("field.guard", None::<GuardConfig>),
         ]
     }
 
     fn validate(&self, p: &PlanArmParams) -> Result<()> {
-        p.field
-            .method
-            .check_planner(Planner::FieldArm, Self::NAME)?;
-        p.field.planner.validate()?;
-        if let Some(g) = &p.field.guard {
-            g.validate()?;
-        }
+        p.field.validate(Planner::FieldArm, Self::NAME)?;
         p.arm.validate()
     }
 

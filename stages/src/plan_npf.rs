@@ -11,7 +11,7 @@ use rayon::prelude::*;
 
 use crate::artifacts::load_model;
 use crate::artifacts::{Planner, PlansJson, StartPlan};
-use crate::common::omit_at;
+use crate::common::field_at;
 use crate::planning::{plan_one, planner_head, reach_of, record_plan_times, PlanNpfParams};
 use field::plan::GuardConfig;
 
@@ -30,18 +30,13 @@ impl TypedStage for PlanNpf {
 
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
-            omit_at("planner.turn_within_m", None::<f64>),
-            omit_at("guard", None::<GuardConfig>),
+            field_at("planner.turn_within_m", None::<f64>),
+            field_at("guard", None::<GuardConfig>),
         ]
     }
 
     fn validate(&self, p: &PlanNpfParams) -> Result<()> {
-        p.method.check_planner(Planner::Field, Self::NAME)?;
-        p.planner.validate()?;
-        if let Some(g) = &p.guard {
-            g.validate()?;
-        }
-        p.escape.validate()
+        p.validate(Planner::Field, Self::NAME)
     }
 
     fn run(&self, p: &PlanNpfParams, ctx: &mut StageCtx) -> Result<()> {

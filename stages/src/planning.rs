@@ -12,7 +12,7 @@ use geom::audit::Reach;
 use nalgebra::UnitQuaternion;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{load_clearance, Method};
+use crate::artifacts::{load_clearance, Method, Planner};
 
 /// The clearance head the planner steers with when `repulsive` ≠ 0 or guards with when
 /// `guard` is set (None otherwise).
@@ -67,6 +67,20 @@ impl Default for PlanNpfParams {
             }),
             method: Method::NpfNav,
         }
+    }
+}
+
+impl PlanNpfParams {
+    /// Every field with a range, the first one out of range named; `stage` names the stage
+    /// and `planner` the planner its method must use.
+    pub fn validate(&self, planner: Planner, stage: &str) -> Result<()> {
+        self.method.check_planner(planner, stage)?;
+        self.planner.validate()?;
+        if let Some(g) = &self.guard {
+            g.validate()?;
+        }
+        self.escape.validate()?;
+        geom::checks::non_negative("repulsive", self.repulsive)
     }
 }
 

@@ -83,15 +83,12 @@ impl TypedStage for Recon {
     ];
 
     fn validate(&self, p: &ReconParams) -> Result<()> {
-        if !(p.voxel >= 0.002 && p.voxel <= 0.1 && p.z_max > p.voxel && p.threshold > 0.0) {
-            bail!(
-                "recon: voxel in [0.002, 0.1] m, z_max above it, threshold positive (voxel {}, z_max {}, threshold {})",
-                p.voxel,
-                p.z_max,
-                p.threshold
-            );
-        }
-        Ok(())
+        use geom::checks::{at_least, non_negative, positive, require, within};
+        within("recon.voxel", p.voxel, 0.002, 0.1)?;
+        require(p.z_max > p.voxel, "recon.z_max", "above voxel", p.z_max)?;
+        positive("recon.threshold", p.threshold as f64)?;
+        non_negative("recon.table_clearance", p.table_clearance)?;
+        at_least("recon.min_views", p.min_views, 1)
     }
 
     fn run(&self, p: &ReconParams, ctx: &mut StageCtx) -> Result<()> {

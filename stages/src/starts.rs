@@ -8,7 +8,7 @@ use flow::{file, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::checks;
-use crate::common::{load_scene, omit_at};
+use crate::common::{field_at, load_scene};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -35,7 +35,7 @@ impl TypedStage for Starts {
     const OUTPUTS: &'static [Output] = &[file("starts.json")];
 
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
-        vec![omit_at("uniform", None::<usize>)]
+        vec![field_at("uniform", None::<usize>)]
     }
 
     fn validate(&self, p: &StartsParams) -> Result<()> {

@@ -762,7 +762,7 @@ fn bad_params_are_refused_when_the_plan_is_built_before_anything_runs() {
         (
             distilled,
             r#""distill.clearance": { "lr": -1.0 }"#,
-            "lr, d_max and scale must be finite and positive",
+            "clearance.lr must be finite and positive",
         ),
         (
             planned,

@@ -49,27 +49,33 @@ pub struct ClearanceConfig {
     pub val_points: usize,
 }
 impl ClearanceConfig {
-    /// Ranges serde cannot check: a learning rate or size that would train nothing (or worse).
+    /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
-        let pos = |v: f32| v.is_finite() && v > 0.0;
-        if !(pos(self.lr) && pos(self.d_max) && pos(self.scale)) {
-            anyhow::bail!(
-                "clearance: lr, d_max and scale must be finite and positive (lr {}, d_max {}, scale {})",
-                self.lr,
-                self.d_max,
-                self.scale
-            );
+        use geom::checks::{at_least, positive, within};
+        let name = |field: &str| format!("clearance.{field}");
+        for (field, v) in [
+            ("lr", self.lr),
+            ("d_max", self.d_max),
+            ("scale", self.scale),
+        ] {
+            positive(&name(field), v as f64)?;
         }
-        if self.width == 0 || self.depth == 0 || self.batch == 0 || self.val_points == 0 {
-            anyhow::bail!("clearance: width, depth, batch and val_points must be at least 1");
+        for (field, v) in [
+            ("width", self.width),
+            ("depth", self.depth),
+            ("steps", self.steps),
+            ("batch", self.batch),
+            ("val_points", self.val_points),
+        ] {
+            at_least(&name(field), v, 1)?;
         }
-        if !(0.0..=1.0).contains(&self.band_fraction) {
-            anyhow::bail!(
-                "clearance: band_fraction must be in [0, 1], got {}",
-                self.band_fraction
-            );
-        }
-        Ok(())
+        geom::checks::require(
+            self.levels <= 12,
+            &name("levels"),
+            "at most 12",
+            self.levels,
+        )?;
+        within(&name("band_fraction"), self.band_fraction as f64, 0.0, 1.0)
     }
 }
 

@@ -15,19 +15,19 @@
 use anyhow::{bail, Result};
 use autodiff::optim::{clip_global_norm, Adam};
 use autodiff::{Tape, Var};
+use geom::checks::{at_least, non_negative, positive, within};
 use geom::rng::Rng;
-use nalgebra::{Unit, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 
-use crate::eval::rot_f32;
+use crate::goal::{
+    dot_and_norm, goal_terms, mean_one_minus_cos, q_star, sample_pose, GoalConfig, GoalTerm,
+};
 use crate::model::Model;
 pub use crate::navfield::Extension;
 use crate::navfield::NavField;
+use crate::orient::OrientConfig;
+use crate::orient::{orient_term, still_term, turn_term};
 use crate::rollout::{rollouts, RolloutConfig, RolloutFigures, VisitedPose};
-use crate::train::{
-    basin_loss, dot_and_norm, goal_losses, mean_one_minus_cos, q_star, sample_pose, stationarity,
-    TrainConfig,
-};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -96,234 +96,64 @@ pub struct DistillConfig {
     /// Poses of the stillness term per step.
     pub still_poses: usize,
     /// Weights, sampler and constants of the SE(3) goal losses (as in training).
-    pub goal: TrainConfig,
+    pub goal: GoalConfig,
     /// Validation points for the agreement figure.
     pub val_points: usize,
 }
 impl DistillConfig {
-    /// Ranges serde cannot check.
+    /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
-        if !(self.lr.is_finite() && self.lr > 0.0 && self.clip.is_finite() && self.clip > 0.0) {
-            anyhow::bail!(
-                "distill: lr and clip must be finite and positive (lr {}, clip {})",
-                self.lr,
-                self.clip
-            );
+        let name = |field: &str| format!("distill.{field}");
+        for (field, v) in [
+            ("rounds", self.rounds),
+            ("steps_per_round", self.steps_per_round),
+            ("poses", self.poses),
+            ("val_points", self.val_points),
+        ] {
+            at_least(&name(field), v, 1)?;
         }
-        for (name, f) in [
+        if self.w_still != 0.0 {
+            at_least(&name("still_poses"), self.still_poses, 1)?;
+        }
+        for (field, v) in [
             ("hard_fraction", self.hard_fraction),
             ("band_fraction", self.band_fraction),
             ("near_fraction", self.near_fraction),
         ] {
-            if !(0.0..=1.0).contains(&f) {
-                anyhow::bail!("distill: {name} must be in [0, 1], got {f}");
-            }
+            within(&name(field), v as f64, 0.0, 1.0)?;
         }
-        if !(self.extension_slope.is_finite() && self.extension_slope > 0.0) {
-            anyhow::bail!(
-                "distill: extension_slope must be finite and positive, got {}",
-                self.extension_slope
-            );
+        for (field, v) in [
+            ("lr", self.lr),
+            ("clip", self.clip),
+            ("extension_slope", self.extension_slope),
+        ] {
+            positive(&name(field), v as f64)?;
         }
-        if !(self.still_beyond_m.is_finite() && self.still_beyond_m >= 0.0) {
-            anyhow::bail!(
-                "distill: still_beyond_m must be finite and non-negative, got {}",
-                self.still_beyond_m
-            );
-        }
-        if !(self.band_m.is_finite() && self.band_m >= 0.0) {
-            anyhow::bail!(
-                "distill: band_m must be finite and non-negative, got {}",
-                self.band_m
-            );
-        }
-        let weights = [
-            self.w_direction,
-            self.w_progress,
-            self.w_scale,
-            self.w_anchor,
-            self.w_turn,
-            self.w_still,
-        ];
-        if weights.iter().any(|w| !(w.is_finite() && *w >= 0.0)) {
-            anyhow::bail!("distill: the weights w_* must be finite and non-negative: {weights:?}");
-        }
-        if self.poses == 0 || self.val_points == 0 {
-            anyhow::bail!("distill: poses and val_points must be at least 1");
-        }
-        if self.w_still != 0.0 && self.still_poses == 0 {
-            anyhow::bail!("distill: still_poses must be at least 1 with w_still on");
+        for (field, v) in [
+            ("band_m", self.band_m),
+            ("anchor_radius", self.anchor_radius),
+            ("still_beyond_m", self.still_beyond_m),
+            ("w_direction", self.w_direction),
+            ("w_progress", self.w_progress),
+            ("w_scale", self.w_scale),
+            ("w_anchor", self.w_anchor),
+            ("w_turn", self.w_turn),
+            ("w_still", self.w_still),
+        ] {
+            non_negative(&name(field), v as f64)?;
         }
         self.rollout.validate()?;
         self.orient.validate()?;
-        self.goal.validate("distill: goal")
+        self.goal.validate("distill.goal")
     }
-}
-
-/// The orientation basin (beyond the paper; docs/method.md §5): at x* itself, poses turned
-/// from q* by up to `radius_rad` about random axes, with 1 − cos(∇_r φ, r̂) as the loss, so that
-/// descent in orientation leads back to q* from every side. The goal losses sample x and q
-/// together (x within 5 cm, q within 0.7 rad), where a few degrees of orientation weigh little
-/// against the position offset in the target direction [x* − x; −s r]: fits left φ's
-/// orientation minimum 4–9° off q* on some scenes (orange8, clutter).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(default, deny_unknown_fields)]
-pub struct OrientConfig {
-    /// Weight of the term (0: off).
-    pub weight: f32,
-    /// Largest turn from q* of its poses (rad).
-    pub radius_rad: f32,
-    /// Poses per mini-batch.
-    pub poses: usize,
-}
-
-impl Default for OrientConfig {
-    fn default() -> Self {
-        OrientConfig {
-            weight: 50.0,
-            ..OrientConfig::off()
-        }
-    }
-}
-
-impl OrientConfig {
-    /// The term off (weight 0: no draws), as distillation was before it. The distill stage's
-    /// key leaves `orient` out at exactly this value, so its fields stay as they are.
-    pub fn off() -> Self {
-        OrientConfig {
-            weight: 0.0,
-            radius_rad: 0.3,
-            poses: 64,
-        }
-    }
-
-    pub fn validate(&self) -> anyhow::Result<()> {
-        if !(self.weight.is_finite() && self.weight >= 0.0) {
-            anyhow::bail!(
-                "distill: orient.weight must be finite and non-negative, got {}",
-                self.weight
-            );
-        }
-        if !(self.radius_rad.is_finite()
-            && self.radius_rad > 0.0
-            && self.radius_rad <= std::f32::consts::PI)
-        {
-            anyhow::bail!(
-                "distill: orient.radius_rad must be in (0, π], got {}",
-                self.radius_rad
-            );
-        }
-        if self.poses == 0 {
-            anyhow::bail!("distill: orient.poses must be at least 1");
-        }
-        Ok(())
-    }
-}
-
-/// The orientation-basin term (see [`OrientConfig`]); None when its weight is 0 (no draws, so
-/// the random stream is the one before it existed) or in position-only mode.
-fn orient_term(
-    model: &Model,
-    t: &mut Tape,
-    vars: &[Var],
-    cfg: &OrientConfig,
-    rng: &mut Rng,
-) -> Option<Var> {
-    if cfg.weight == 0.0 || model.cfg.position_only {
-        return None;
-    }
-    let qs = q_star(model);
-    let mut rots = Vec::with_capacity(cfg.poses);
-    let mut axes = Vec::with_capacity(cfg.poses);
-    for _ in 0..cfg.poses {
-        let axis = rng.unit_vector();
-        // Not at q* itself, where ∇_r φ vanishes and has no direction to teach.
-        let angle = (0.05 + 0.95 * rng.uniform()) * cfg.radius_rad as f64;
-        let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), angle) * qs;
-        rots.push(rot_f32(&q));
-        axes.push([axis.x as f32, axis.y as f32, axis.z as f32]);
-    }
-    let xs = vec![model.grasp.x; cfg.poses];
-    let ev = model.se3(t, vars, &xs, &rots);
-    // φ rises along r at a minimum: ∇_r φ leans along +r̂ (the goal losses' sign).
-    let (dot, norm) = dot_and_norm(t, ev.gr, &axes);
-    Some(mean_one_minus_cos(t, dot, norm))
-}
-
-/// The turn term (see [`DistillConfig::w_turn`]): mean 1 − cos(∇_r φ, r) over the poses
-/// `rots`, r the world-frame rotation vector from q* (`r_star`) to each. Poses within 0.05 rad
-/// of q* or of a half turn from it, where r has no direction to teach, get a zero target: they
-/// add a constant and no gradient.
-fn turn_term(t: &mut Tape, gr: [Var; 3], rots: &[[[f32; 3]; 3]], r_star: &[[f32; 3]; 3]) -> Var {
-    let star = nalgebra::Matrix3::from_fn(|i, j| r_star[i][j] as f64);
-    let dirs: Vec<[f32; 3]> = rots
-        .iter()
-        .map(|r| {
-            let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j] as f64) * star.transpose();
-            let v = nalgebra::Rotation3::from_matrix_unchecked(m).scaled_axis();
-            let angle = v.norm();
-            if (0.05..std::f64::consts::PI - 0.05).contains(&angle) {
-                let u = v / angle;
-                [u.x as f32, u.y as f32, u.z as f32]
-            } else {
-                [0.0; 3]
-            }
-        })
-        .collect();
-    let (dot, norm) = dot_and_norm(t, gr, &dirs);
-    mean_one_minus_cos(t, dot, norm)
-}
-
-/// The stillness term (see [`DistillConfig::w_still`]): the mean of (‖∇_r φ‖ / s₀)² over up to
-/// `still_poses` of the batch's positions farther than `still_beyond_m` from x*, each in a
-/// uniformly drawn orientation; None when no position is that far.
-fn still_term(
-    t: &mut Tape,
-    vars: &[Var],
-    model: &Model,
-    batch: &[FreePose],
-    mean_norm: f32,
-    cfg: &DistillConfig,
-    rng: &mut Rng,
-) -> Option<Var> {
-    let x_star = model.grasp.x;
-    let xs: Vec<[f32; 3]> = batch
-        .iter()
-        .map(|p| p.0)
-        .filter(|x| {
-            let d2: f32 = (0..3).map(|j| (x[j] - x_star[j]).powi(2)).sum();
-            d2.sqrt() > cfg.still_beyond_m
-        })
-        .take(cfg.still_poses)
-        .collect();
-    if xs.is_empty() {
-        return None;
-    }
-    let rots: Vec<[[f32; 3]; 3]> = xs.iter().map(|_| rot_f32(&uniform_rotation(rng))).collect();
-    let ev = model.se3(t, vars, &xs, &rots);
-    let mut n2: Option<Var> = None;
-    for g in ev.gr {
-        let b = t.mul(g, g);
-        n2 = Some(n2.map_or(b, |s| t.add(s, b)));
-    }
-    let total = t.sum(n2.expect("3 axes"));
-    Some(t.scale(total, 1.0 / (xs.len() as f32 * mean_norm * mean_norm)))
-}
-
-/// A rotation drawn uniformly (Haar): a unit quaternion of four normal draws.
-fn uniform_rotation(rng: &mut Rng) -> UnitQuaternion<f64> {
-    let q = nalgebra::Quaternion::new(rng.normal(), rng.normal(), rng.normal(), rng.normal());
-    UnitQuaternion::from_quaternion(q)
 }
 
 impl Default for DistillConfig {
     fn default() -> Self {
-        let mut goal = TrainConfig {
+        let goal = GoalConfig {
             poses: 128,
             ..Default::default()
         };
-        goal.weights.c = 0.0;
-        goal.weights.g = 0.0;
         // The defaults beyond the paper (docs/method.md §5), each measured against the one
         // before it by a row of `main`, `generalise` and `probe` that pins the older value.
         DistillConfig {
@@ -400,7 +230,7 @@ fn draw(
     pool: &[[f32; 3]],
     rng: &mut Rng,
     model: &Model,
-    goal: &TrainConfig,
+    goal: &GoalConfig,
 ) -> Option<FreePose> {
     let base = pool[(rng.next_u64() % pool.len() as u64) as usize];
     let x = jitter(nav, base, rng);
@@ -463,6 +293,19 @@ enum Term {
     Turn,
     /// The stillness term: likewise.
     Still,
+}
+
+impl From<GoalTerm> for Term {
+    fn from(t: GoalTerm) -> Term {
+        match t {
+            GoalTerm::Pot => Term::Pot,
+            GoalTerm::Mag => Term::Mag,
+            GoalTerm::Align => Term::Align,
+            GoalTerm::Bowl => Term::Bowl,
+            GoalTerm::Basin => Term::Basin,
+            GoalTerm::Stat => Term::Stat,
+        }
+    }
 }
 
 impl Term {
@@ -800,7 +643,15 @@ fn step_terms(
         terms.push((Term::Turn, cfg.w_turn, v));
     }
     if cfg.w_still != 0.0 && !model.cfg.position_only {
-        if let Some(v) = still_term(t, vars, model, batch, mean_norm, cfg, rng) {
+        if let Some(v) = still_term(
+            t,
+            vars,
+            model,
+            batch.iter().map(|p| p.0),
+            mean_norm,
+            (cfg.still_beyond_m, cfg.still_poses),
+            rng,
+        ) {
             terms.push((Term::Still, cfg.w_still, v));
         }
     }
@@ -809,27 +660,8 @@ fn step_terms(
             terms.push((Term::Anchor, cfg.w_anchor, a));
         }
     }
-    let w = &cfg.goal.weights;
-    if w.pot != 0.0 {
-        let e = model.se3(t, vars, &[model.grasp.x], &[model.grasp.rot]);
-        let p2 = t.mul(e.phi, e.phi);
-        terms.push((Term::Pot, w.pot, t.sum(p2)));
-    }
-    let [mag, align, bowl] = goal_losses(model, t, vars, rng, &cfg.goal);
-    for (term, v, wt) in [
-        (Term::Mag, mag, w.mag),
-        (Term::Align, align, w.align),
-        (Term::Bowl, bowl, w.bowl),
-    ] {
-        if let Some(v) = v {
-            terms.push((term, wt, v));
-        }
-    }
-    if let Some(v) = basin_loss(model, t, vars, rng, &cfg.goal) {
-        terms.push((Term::Basin, w.basin, v));
-    }
-    if let Some(v) = stationarity(model, t, vars, &cfg.goal) {
-        terms.push((Term::Stat, w.stat, v));
+    for (term, wt, v) in goal_terms(model, t, vars, rng, &cfg.goal) {
+        terms.push((Term::from(term), wt, v));
     }
     if let Some(v) = orient_term(model, t, vars, &cfg.orient, rng) {
         terms.push((Term::Orient, cfg.orient.weight, v));
@@ -1029,261 +861,6 @@ mod tests {
         for p in [[0.08, 0.1, 0.1], [0.15, 0.1, 0.1], [0.095, 0.1, 0.1]] {
             let g = nav.direction(&p).expect("defined");
             assert!(g[0] < -0.99, "{p:?}: {g:?}");
-        }
-    }
-
-    /// A small model with a tilted grasp; its ψ is random until trained.
-    fn small_model() -> Model {
-        use crate::model::{GraspBuffer, ModelConfig};
-        let cfg = ModelConfig {
-            width: 8,
-            depth: 1,
-            psi_width: 32,
-            psi_depth: 2,
-            features: 2,
-            colour_width: 4,
-            centre: [0.5, 0.0, 0.2],
-            ..Default::default()
-        };
-        let grasp = GraspBuffer {
-            x: [0.5, 0.05, 0.2],
-            rot: rot_f32(&UnitQuaternion::from_euler_angles(2.6, 0.4, -0.7)),
-            o_c: [0.0, 0.0, -0.045],
-            o_l: [0.0, 0.045, 0.0],
-            o_r: [0.0, -0.045, 0.0],
-        };
-        Model::new(cfg, grasp, 3).unwrap()
-    }
-
-    /// 300 Adam steps on `loss` alone; its first and last values.
-    fn fit(
-        model: &mut Model,
-        mut loss: impl FnMut(&Model, &mut Tape, &[Var]) -> Var,
-    ) -> (f32, f32) {
-        let mut opt = Adam::new(3e-3, &model.ps.mats);
-        let mut first = None;
-        let mut last = 0.0;
-        for _ in 0..300 {
-            let mut t = Tape::new();
-            let vars = model.ps.bind(&mut t);
-            let l = loss(model, &mut t, &vars);
-            last = t.val(l).d[0];
-            first.get_or_insert(last);
-            let g = t.backward(l);
-            let grads = g.of_leaves(&vars, &model.ps.mats);
-            opt.step(&mut model.ps.mats, &grads);
-        }
-        (first.expect("300 steps"), last)
-    }
-
-    /// φ at x*, turned from q* by `angle` about each of `axes`.
-    fn phi_turned(model: &Model, axes: &[nalgebra::Vector3<f64>], angle: f64) -> Vec<f32> {
-        let qs = q_star(model);
-        let rots: Vec<[[f32; 3]; 3]> = axes
-            .iter()
-            .map(|a| {
-                rot_f32(&(UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), angle) * qs))
-            })
-            .collect();
-        let mut t = Tape::new();
-        let vars = model.ps.bind(&mut t);
-        let ev = model.se3(&mut t, &vars, &vec![model.grasp.x; axes.len()], &rots);
-        t.val(ev.phi).d.clone()
-    }
-
-    #[test]
-    fn the_orientation_basin_makes_phi_rise_on_every_turn_away_from_the_grasp() {
-        let mut model = small_model();
-        let cfg = OrientConfig {
-            weight: 1.0,
-            ..Default::default()
-        };
-        let mut rng = Rng::new(11);
-        let axes: Vec<_> = (0..32).map(|_| rng.unit_vector()).collect();
-        // Judged on φ's values, not on the gradient the term uses: a turn of 0.25 rad from q*
-        // must cost more than one of 0.1 rad about the same axis.
-        let rising = |m: &Model| {
-            let near = phi_turned(m, &axes, 0.1);
-            let far = phi_turned(m, &axes, 0.25);
-            near.iter().zip(&far).filter(|(a, b)| b > a).count()
-        };
-        let before = rising(&model);
-        let (first, last) = fit(&mut model, |m, t, vars| {
-            orient_term(m, t, vars, &cfg, &mut rng).expect("on")
-        });
-        let after = rising(&model);
-        assert!(
-            before < 28,
-            "the random field already rose on {before} of 32 turns"
-        );
-        assert!(after >= 31, "{after} of 32 turns rose (before: {before})");
-        assert!(last < 0.2 * first, "loss {first} -> {last}");
-    }
-
-    #[test]
-    fn the_turn_term_makes_phi_rise_on_turns_away_from_the_grasp_far_from_it() {
-        let mut model = small_model();
-        let qs = q_star(&model);
-        let mut rng = Rng::new(13);
-        let x_star = model.grasp.x;
-        // Poses 20–30 cm from x*, turned from q* by 0.2–1.2 rad about random axes.
-        let pose = |rng: &mut Rng| {
-            let u = rng.unit_vector() * (0.2 + 0.1 * rng.uniform());
-            let x: [f32; 3] = std::array::from_fn(|j| x_star[j] + u[j] as f32);
-            let axis = rng.unit_vector();
-            (x, axis, 0.2 + rng.uniform())
-        };
-        // The poses' positions and rotations, each turned `extra` rad further about its axis.
-        let placed = |poses: &[([f32; 3], nalgebra::Vector3<f64>, f64)], extra: f64| {
-            let xs: Vec<[f32; 3]> = poses.iter().map(|p| p.0).collect();
-            let rots: Vec<[[f32; 3]; 3]> = poses
-                .iter()
-                .map(|(_, a, angle)| {
-                    let q =
-                        UnitQuaternion::from_axis_angle(&Unit::new_normalize(*a), angle + extra);
-                    rot_f32(&(q * qs))
-                })
-                .collect();
-            (xs, rots)
-        };
-        let held_out: Vec<_> = (0..32).map(|_| pose(&mut rng)).collect();
-        // Judged on φ's values, not on the gradient the term uses: 0.1 rad further from q*
-        // about the same axis, at the same position, must cost more.
-        let rising = |m: &Model| {
-            let turned = |extra: f64| -> Vec<f32> {
-                let (xs, rots) = placed(&held_out, extra);
-                let mut t = Tape::new();
-                let vars = m.ps.bind(&mut t);
-                let ev = m.se3(&mut t, &vars, &xs, &rots);
-                t.val(ev.phi).d.clone()
-            };
-            let (near, far) = (turned(0.0), turned(0.1));
-            near.iter().zip(&far).filter(|(a, b)| b > a).count()
-        };
-        let before = rising(&model);
-        let (first, last) = fit(&mut model, |m, t, vars| {
-            let batch: Vec<_> = (0..64).map(|_| pose(&mut rng)).collect();
-            let (xs, rots) = placed(&batch, 0.0);
-            let ev = m.se3(t, vars, &xs, &rots);
-            turn_term(t, ev.gr, &rots, &m.grasp.rot)
-        });
-        let after = rising(&model);
-        assert!(
-            before < 28,
-            "the random field already rose on {before} of 32 turns"
-        );
-        assert!(after >= 30, "{after} of 32 turns rose (before: {before})");
-        assert!(last < 0.5 * first, "loss {first} -> {last}");
-    }
-
-    #[test]
-    fn the_turn_term_teaches_nothing_at_q_star_or_a_half_turn_from_it() {
-        let model = small_model();
-        let qs = q_star(&model);
-        let axis = Unit::new_normalize(nalgebra::Vector3::new(0.3, -0.5, 0.8));
-        let rots: Vec<[[f32; 3]; 3]> = [0.0, 0.01, std::f64::consts::PI]
-            .iter()
-            .map(|a| rot_f32(&(UnitQuaternion::from_axis_angle(&axis, *a) * qs)))
-            .collect();
-        let xs = vec![[0.3, 0.2, 0.3]; rots.len()];
-        let mut t = Tape::new();
-        let vars = model.ps.bind(&mut t);
-        let ev = model.se3(&mut t, &vars, &xs, &rots);
-        let loss = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot);
-        assert_eq!(t.val(loss).d[0], 1.0);
-        let g = t.backward(loss);
-        let grads = g.of_leaves(&vars, &model.ps.mats);
-        assert!(grads.iter().all(|g| g.d.iter().all(|v| *v == 0.0)));
-    }
-
-    #[test]
-    fn the_stillness_term_is_the_far_poses_mean_squared_torque_over_the_slope_squared() {
-        let model = small_model();
-        let x = model.grasp.x;
-        // Two positions within 20 cm of x*, three beyond.
-        let batch: Vec<FreePose> = [0.05f32, 0.15, 0.25, 0.3, 0.4]
-            .iter()
-            .map(|&d| ([x[0] + d, x[1], x[2]], model.grasp.rot, [1.0, 0.0, 0.0]))
-            .collect();
-        let cfg = DistillConfig::default();
-        let s0 = 0.7f32;
-        let mut t = Tape::new();
-        let vars = model.ps.bind(&mut t);
-        let v = still_term(&mut t, &vars, &model, &batch, s0, &cfg, &mut Rng::new(3)).unwrap();
-        // By hand: the same three far positions in the same draws of orientation.
-        let mut rng = Rng::new(3);
-        let xs: Vec<_> = batch[2..].iter().map(|p| p.0).collect();
-        let rots: Vec<_> = xs
-            .iter()
-            .map(|_| rot_f32(&uniform_rotation(&mut rng)))
-            .collect();
-        let ev = model.se3(&mut t, &vars, &xs, &rots);
-        let torque2 = |i: usize| (0..3).map(|j| t.val(ev.gr[j]).d[i].powi(2)).sum::<f32>();
-        let want = (0..3).map(torque2).sum::<f32>() / (3.0 * s0 * s0);
-        let got = t.val(v).d[0];
-        assert!(
-            (got - want).abs() <= 1e-5 * want.abs().max(1e-6),
-            "{got} vs {want}"
-        );
-        // No position that far: no term.
-        let near = &batch[..2];
-        assert!(still_term(&mut t, &vars, &model, near, s0, &cfg, &mut rng).is_none());
-    }
-
-    #[test]
-    fn the_orientation_basin_off_draws_nothing_and_is_refused_out_of_range_by_name() {
-        let model = small_model();
-        let mut rng = Rng::new(5);
-        let mut t = Tape::new();
-        let vars = model.ps.bind(&mut t);
-        let off = OrientConfig::off();
-        assert!(orient_term(&model, &mut t, &vars, &off, &mut rng).is_none());
-        assert_eq!(rng.uniform(), Rng::new(5).uniform(), "the stream moved");
-        for (bad, field) in [
-            (
-                OrientConfig {
-                    weight: -1.0,
-                    ..off.clone()
-                },
-                "orient.weight",
-            ),
-            (
-                OrientConfig {
-                    weight: f32::NAN,
-                    ..off.clone()
-                },
-                "orient.weight",
-            ),
-            (
-                OrientConfig {
-                    radius_rad: 0.0,
-                    ..off.clone()
-                },
-                "orient.radius_rad",
-            ),
-            (
-                OrientConfig {
-                    radius_rad: 4.0,
-                    ..off.clone()
-                },
-                "orient.radius_rad",
-            ),
-            (
-                OrientConfig {
-                    poses: 0,
-                    ..off.clone()
-                },
-                "orient.poses",
-            ),
-        ] {
-            let err = DistillConfig {
-                orient: bad,
-                ..Default::default()
-            }
-            .validate()
-            .unwrap_err()
-            .to_string();
-            assert!(err.contains(field), "{err}");
         }
     }
 }

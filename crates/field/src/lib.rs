@@ -1,5 +1,6 @@
 //! `field`: the SE(3) neural potential field — the model ([`model`]), its image-supervised
-//! training ([`train`]), the navigation-function distillation ([`distill`]) with its on-policy examples ([`rollout`]), the repulsive
+//! training ([`train`]), the SE(3) goal losses both share ([`goal`]), the navigation-function
+//! distillation ([`distill`]) with its orientation terms ([`orient`]) and on-policy examples ([`rollout`]), the repulsive
 //! clearance head ([`clearance`]), the planner's evaluator ([`eval`]), descent ([`plan`]) and its whole-arm form ([`arm_plan`]).
 //! Built on `autodiff` (which knows nothing of fields) and `geom`.
 
@@ -10,8 +11,10 @@ pub mod arm_plan;
 pub mod clearance;
 pub mod distill;
 pub mod eval;
+pub mod goal;
 pub mod model;
 pub mod navfield;
+pub mod orient;
 pub mod plan;
 pub mod rollout;
 pub mod train;

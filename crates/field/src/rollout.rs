@@ -9,6 +9,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use geom::arm::quat_from_wxyz;
+use geom::checks::{at_least, non_negative, require, within};
 use geom::rng::Rng;
 
 use crate::eval::{pose_f32, PsiEval};
@@ -73,37 +74,34 @@ impl RolloutConfig {
         }
     }
 
-    /// Ranges serde cannot check.
+    /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
-        if !(0.0..=1.0).contains(&self.bent_fraction) || !(self.bent_ratio >= 1.0) {
-            anyhow::bail!(
-                "distill: rollout.bent_fraction must be in [0, 1] and bent_ratio at least 1, got {} and {}",
-                self.bent_fraction,
-                self.bent_ratio
-            );
+        let name = |field: &str| format!("distill.rollout.{field}");
+        within(&name("fraction"), self.fraction as f64, 0.0, 1.0)?;
+        within(&name("bent_fraction"), self.bent_fraction as f64, 0.0, 1.0)?;
+        let ratio_ok = self.bent_ratio.is_finite() && self.bent_ratio >= 1.0;
+        require(
+            ratio_ok,
+            &name("bent_ratio"),
+            "finite and at least 1",
+            self.bent_ratio,
+        )?;
+        for (field, v) in [
+            ("min_start_m", self.min_start_m),
+            ("goal_exclusion_m", self.goal_exclusion_m),
+            ("tilt_deg", self.tilt_deg),
+        ] {
+            non_negative(&name(field), v as f64)?;
         }
-        if !(0.0..=1.0).contains(&self.fraction) {
-            anyhow::bail!(
-                "distill: rollout.fraction must be in [0, 1], got {}",
-                self.fraction
-            );
-        }
-        let finite_non_negative = |v: f32| v.is_finite() && v >= 0.0;
-        if !(finite_non_negative(self.min_start_m)
-            && finite_non_negative(self.goal_exclusion_m)
-            && finite_non_negative(self.tilt_deg)
-            && (0.0..=180.0).contains(&self.max_angle_deg))
-        {
-            anyhow::bail!(
-                "distill: rollout.min_start_m, goal_exclusion_m and tilt_deg must be finite and non-negative and max_angle_deg in [0, 180] (got {}, {}, {}, {})",
-                self.min_start_m,
-                self.goal_exclusion_m,
-                self.tilt_deg,
-                self.max_angle_deg
-            );
-        }
-        if self.fraction > 0.0 && (self.starts == 0 || self.max_poses == 0) {
-            anyhow::bail!("distill: rollout.starts and max_poses must be at least 1");
+        within(
+            &name("max_angle_deg"),
+            self.max_angle_deg as f64,
+            0.0,
+            180.0,
+        )?;
+        if self.fraction > 0.0 {
+            at_least(&name("starts"), self.starts, 1)?;
+            at_least(&name("max_poses"), self.max_poses, 1)?;
         }
         Ok(())
     }

@@ -13,7 +13,6 @@
 //!   softly normalised vectors v / sqrt(|v|² + ε²) (ε = `lg_eps_pred` for the prediction,
 //!   `lg_eps_target` px⁻¹·potential for the target) — the direction of descent in the image is
 //!   what the projection can observe; the magnitude is set by L_mag.
-//! - L_align uses the corrected sign: 1 − cos(−g, t), g = [∇_x φ; s ∇_r φ], t = [x* − x; −s r].
 //! - L_mv (position-only): the rendered 2D gradient must vanish on the rays through the goal
 //!   mask's centroid in every view, where the observed 2D field is flat.
 
@@ -21,11 +20,12 @@ use anyhow::{bail, Result};
 use autodiff::optim::{clip_global_norm, Accumulator, Adam};
 use autodiff::{Mat, Tape, Var};
 use geom::camera::Camera;
+use geom::checks::{at_least, non_negative, positive, require};
 use geom::rng::Rng;
-use nalgebra::{Unit, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::rot_f32;
+use crate::goal::{col, goal_terms, q_star, sample_pose, GoalConfig, GoalTerm, GoalWeights};
 use crate::model::Model;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -55,16 +55,17 @@ pub struct Weights {
 }
 impl Default for Weights {
     fn default() -> Self {
+        let g = GoalWeights::default();
         Weights {
             c: 1.0,
             g: 2.0,
-            pot: 50.0,
-            mag: 10.0,
-            align: 50.0,
-            bowl: 20.0,
+            pot: g.pot,
+            mag: g.mag,
+            align: g.align,
+            bowl: g.bowl,
             mv: 1.0,
-            basin: 100.0,
-            stat: 10.0,
+            basin: g.basin,
+            stat: g.stat,
         }
     }
 }
@@ -135,13 +136,14 @@ pub struct TrainConfig {
 }
 impl Default for TrainConfig {
     fn default() -> Self {
+        let g = GoalConfig::default();
         TrainConfig {
             steps: 1500,
             rays: 256,
             accum: 1,
             samples: 32,
             topk: 4,
-            poses: 256,
+            poses: g.poses,
             lr: 5e-4,
             clip: 1.0,
             seed: 0,
@@ -150,17 +152,14 @@ impl Default for TrainConfig {
             lg_mode: LgMode::Direction,
             lg_eps_pred: 1e-3,
             lg_eps_target: 1.0,
-            gamma_min: 0.1,
-            s: 0.2,
-            sample_pos_std: 0.5,
-            sample_rot_radius: std::f32::consts::PI,
-            // The local poses are what teaches φ the grasp's orientation: with every position
-            // drawn at 0.5 m std, fewer than 1 pose in 1,000 came within 5 cm of x*, where the
-            // three points' ψ values differ enough to tell orientations apart.
-            local_fraction: 0.3,
-            local_pos_std: 0.05,
-            local_radius: 0.7,
-            basin_std: 0.05,
+            gamma_min: g.gamma_min,
+            s: g.s,
+            sample_pos_std: g.sample_pos_std,
+            sample_rot_radius: g.sample_rot_radius,
+            local_fraction: g.local_fraction,
+            local_pos_std: g.local_pos_std,
+            local_radius: g.local_radius,
+            basin_std: g.basin_std,
             holdout_every: 8,
             log_every: 50,
             val_poses: 1024,
@@ -169,78 +168,68 @@ impl Default for TrainConfig {
 }
 
 impl TrainConfig {
+    /// The goal losses' settings among these (training keeps them flat, as its params were
+    /// first written).
+    pub fn goal(&self) -> GoalConfig {
+        let w = &self.weights;
+        GoalConfig {
+            poses: self.poses,
+            gamma_min: self.gamma_min,
+            s: self.s,
+            sample_pos_std: self.sample_pos_std,
+            sample_rot_radius: self.sample_rot_radius,
+            local_fraction: self.local_fraction,
+            local_pos_std: self.local_pos_std,
+            local_radius: self.local_radius,
+            basin_std: self.basin_std,
+            weights: GoalWeights {
+                pot: w.pot,
+                mag: w.mag,
+                align: w.align,
+                bowl: w.bowl,
+                basin: w.basin,
+                stat: w.stat,
+            },
+        }
+    }
+
     /// Ranges serde cannot check: every field, the first one out of range named (`what`: where
-    /// the config sits, e.g. `train` or `distill: goal`).
+    /// the config sits, e.g. `train`).
     pub fn validate(&self, what: &str) -> anyhow::Result<()> {
-        let check = |ok: bool, name: &str, rule: &str, v: &dyn std::fmt::Display| {
-            geom::checks::require(ok, &format!("{what}.{name}"), rule, v)
-        };
-        let counts = [
+        let name = |field: &str| format!("{what}.{field}");
+        for (field, v) in [
             ("steps", self.steps),
             ("rays", self.rays),
             ("accum", self.accum),
             ("samples", self.samples),
-            ("poses", self.poses),
             ("log_every", self.log_every),
             ("val_poses", self.val_poses),
-        ];
-        for (name, v) in counts {
-            check(v >= 1, name, "at least 1", &v)?;
+        ] {
+            at_least(&name(field), v, 1)?;
         }
         let topk_rule = format!("in 1..=samples ({})", self.samples);
-        check(
-            (1..=self.samples).contains(&self.topk),
-            "topk",
-            &topk_rule,
-            &self.topk,
-        )?;
+        let topk_ok = (1..=self.samples).contains(&self.topk);
+        require(topk_ok, &name("topk"), &topk_rule, self.topk)?;
         // Every k-th view held out: at 1 every view would be, and nothing trained on.
-        let h = self.holdout_every;
-        check(h >= 2, "holdout_every", "at least 2", &h)?;
-        let positive = [
+        at_least(&name("holdout_every"), self.holdout_every, 2)?;
+        for (field, v) in [
             ("lr", self.lr),
             ("clip", self.clip),
             ("lg_eps_pred", self.lg_eps_pred),
             ("lg_eps_target", self.lg_eps_target),
-            ("s", self.s),
-            ("sample_pos_std", self.sample_pos_std),
-            ("local_pos_std", self.local_pos_std),
-            ("basin_std", self.basin_std),
-        ];
-        for (name, v) in positive {
-            check(v.is_finite() && v > 0.0, name, "finite and positive", &v)?;
+        ] {
+            positive(&name(field), v as f64)?;
         }
         let w = &self.weights;
-        let non_negative = [
+        for (field, v) in [
             ("weights.c", w.c),
             ("weights.g", w.g),
-            ("weights.pot", w.pot),
-            ("weights.mag", w.mag),
-            ("weights.align", w.align),
-            ("weights.bowl", w.bowl),
             ("weights.mv", w.mv),
-            ("weights.basin", w.basin),
-            ("weights.stat", w.stat),
             ("beta_aniso", self.beta_aniso),
-            ("gamma_min", self.gamma_min),
-        ];
-        for (name, v) in non_negative {
-            check(
-                v.is_finite() && v >= 0.0,
-                name,
-                "finite and non-negative",
-                &v,
-            )?;
-        }
-        let pi = std::f32::consts::PI;
-        for (name, v) in [
-            ("sample_rot_radius", self.sample_rot_radius),
-            ("local_radius", self.local_radius),
         ] {
-            check(v > 0.0 && v <= pi, name, "in (0, π]", &v)?;
+            non_negative(&name(field), v as f64)?;
         }
-        let f = self.local_fraction;
-        check((0.0..=1.0).contains(&f), "local_fraction", "in [0, 1]", &f)
+        self.goal().validate(what)
     }
 }
 
@@ -273,6 +262,19 @@ enum Term {
     Multiview,
     Basin,
     Stat,
+}
+
+impl From<GoalTerm> for Term {
+    fn from(t: GoalTerm) -> Term {
+        match t {
+            GoalTerm::Pot => Term::Pot,
+            GoalTerm::Mag => Term::Mag,
+            GoalTerm::Align => Term::Align,
+            GoalTerm::Bowl => Term::Bowl,
+            GoalTerm::Basin => Term::Basin,
+            GoalTerm::Stat => Term::Stat,
+        }
+    }
 }
 
 impl Term {
@@ -413,11 +415,6 @@ fn render(
     (w, colour)
 }
 
-fn col(t: &mut Tape, v: Vec<f32>) -> Var {
-    let n = v.len();
-    t.leaf(Mat::from_vec(n, 1, v))
-}
-
 /// Soft-normalised 2-vectors: (a, b) / sqrt(a² + b² + ε²).
 fn soft_normalise(t: &mut Tape, a: Var, b: Var, eps: f32) -> (Var, Var) {
     let a2 = t.mul(a, a);
@@ -525,225 +522,6 @@ fn anisotropy(t: &Tape, ev: &crate::model::Se3Eval, dirs: &[[f32; 3]], beta: f32
             (beta * (1.0 - c * c)).exp()
         })
         .collect()
-}
-
-/// A pose from 𝓑: position ~ N(x*, std² I), orientation q = exp(r) q* with |r| uniform in
-/// [0, radius] (the local fraction with `local_pos_std` and `local_radius`). Returns (x, R(q), r).
-pub fn sample_pose(
-    rng: &mut Rng,
-    x_star: &[f32; 3],
-    q_star: &UnitQuaternion<f64>,
-    cfg: &TrainConfig,
-) -> ([f32; 3], [[f32; 3]; 3], [f32; 3]) {
-    let local = rng.uniform() < cfg.local_fraction as f64;
-    let (pos_std, radius) = if local {
-        (cfg.local_pos_std, cfg.local_radius)
-    } else {
-        (cfg.sample_pos_std, cfg.sample_rot_radius)
-    };
-    let x = std::array::from_fn(|j| x_star[j] + pos_std * rng.normal() as f32);
-    let radius = radius as f64;
-    let axis = rng.unit_vector();
-    let angle = rng.uniform() * radius;
-    let r = axis * angle;
-    let q = UnitQuaternion::from_axis_angle(&Unit::new_normalize(axis), angle) * q_star;
-    (x, rot_f32(&q), [r.x as f32, r.y as f32, r.z as f32])
-}
-
-pub fn q_star(model: &Model) -> UnitQuaternion<f64> {
-    let r = model.grasp.rot;
-    let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j] as f64);
-    UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m))
-}
-
-/// The stationarity term at (x*, q*): ‖∇_x φ‖² + ‖∇_r φ‖²/s² (None at weight 0 or in
-/// position-only mode, whose ablation keeps the paper's losses).
-pub fn stationarity(model: &Model, t: &mut Tape, vars: &[Var], cfg: &TrainConfig) -> Option<Var> {
-    if cfg.weights.stat == 0.0 || model.cfg.position_only {
-        return None;
-    }
-    let ev = model.se3(t, vars, &[model.grasp.x], &[model.grasp.rot]);
-    let inv_s2 = 1.0 / (cfg.s * cfg.s);
-    let mut total: Option<Var> = None;
-    for (g, w) in ev
-        .gx
-        .iter()
-        .map(|g| (*g, 1.0))
-        .chain(ev.gr.iter().map(|g| (*g, inv_s2)))
-    {
-        let g2 = t.mul(g, g);
-        let g2 = t.scale(g2, w);
-        total = Some(total.map_or(g2, |s| t.add(s, g2)));
-    }
-    total.map(|v| t.sum(v))
-}
-
-/// The goal basin term: mean 1 − cos(∇ψ(p), the basin's direction at p) at points around x*
-/// (None at weight 0 or in position-only mode, where there is no orientation to fix).
-pub fn basin_loss(
-    model: &Model,
-    t: &mut Tape,
-    vars: &[Var],
-    rng: &mut Rng,
-    cfg: &TrainConfig,
-) -> Option<Var> {
-    if cfg.weights.basin == 0.0 || model.cfg.position_only {
-        return None;
-    }
-    let x_star = model.grasp.x;
-    let pts: Vec<[f32; 3]> = (0..cfg.poses)
-        .map(|_| std::array::from_fn(|j| x_star[j] + cfg.basin_std * rng.normal() as f32))
-        .collect();
-    let dirs = model.grasp.basin_directions(model.cfg.basin, &pts);
-    let m = Mat::from_vec(pts.len(), 3, pts.into_iter().flatten().collect());
-    let (_, g) = model.psi_grad(t, vars, &m);
-    let (dot, norm) = dot_and_norm(t, g, &dirs);
-    Some(mean_one_minus_cos(t, dot, norm))
-}
-
-/// Per row, g·d̂ and ‖g‖ (softened by 1e-12 under the root) of the n×1 columns `g` against the
-/// unit directions `dirs`.
-pub(crate) fn dot_and_norm(t: &mut Tape, g: [Var; 3], dirs: &[[f32; 3]]) -> (Var, Var) {
-    let mut dot: Option<Var> = None;
-    let mut n2: Option<Var> = None;
-    for (j, &gj) in g.iter().enumerate() {
-        let dj = col(t, dirs.iter().map(|d| d[j]).collect());
-        let a = t.mul(gj, dj);
-        dot = Some(dot.map_or(a, |s| t.add(s, a)));
-        let b = t.mul(gj, gj);
-        n2 = Some(n2.map_or(b, |s| t.add(s, b)));
-    }
-    let n2 = t.add_scalar(n2.expect("3 axes"), 1e-12);
-    (dot.expect("3 axes"), t.sqrt(n2))
-}
-
-/// The mean of 1 − dot/norm: a direction loss from [`dot_and_norm`].
-pub(crate) fn mean_one_minus_cos(t: &mut Tape, dot: Var, norm: Var) -> Var {
-    let cos = t.div(dot, norm);
-    let neg = t.scale(cos, -1.0);
-    let one_minus = t.add_scalar(neg, 1.0);
-    t.mean(one_minus)
-}
-
-/// The SE(3) goal losses on a batch of poses; returns (L_mag, L_align, L_bowl) as tape scalars
-/// (unweighted; None where the weight is 0).
-pub fn goal_losses(
-    model: &Model,
-    t: &mut Tape,
-    vars: &[Var],
-    rng: &mut Rng,
-    cfg: &TrainConfig,
-) -> [Option<Var>; 3] {
-    let w = &cfg.weights;
-    if w.mag == 0.0 && w.align == 0.0 && w.bowl == 0.0 {
-        return [None, None, None];
-    }
-    let qs = q_star(model);
-    let x_star = model.grasp.x;
-    let mut xs = Vec::new();
-    let mut rots = Vec::new();
-    let mut rv = Vec::new();
-    for _ in 0..cfg.poses {
-        let (x, r, v) = sample_pose(rng, &x_star, &qs, cfg);
-        xs.push(x);
-        rots.push(r);
-        rv.push(v);
-    }
-    let pos_only = model.cfg.position_only;
-    let ev = model.se3(t, vars, &xs, &rots);
-    let s = if pos_only { 0.0 } else { cfg.s };
-    let sq = |t: &mut Tape, v: [Var; 3]| {
-        let a = t.mul(v[0], v[0]);
-        let b = t.mul(v[1], v[1]);
-        let c = t.mul(v[2], v[2]);
-        let ab = t.add(a, b);
-        t.add(ab, c)
-    };
-    let gx2 = sq(t, ev.gx);
-    let gr2 = sq(t, ev.gr);
-    let gr2s = t.scale(gr2, s * s);
-    let g2 = t.add(gx2, gr2s);
-    let g2e = t.add_scalar(g2, 1e-12);
-    let gnorm = t.sqrt(g2e);
-    let mag = (w.mag != 0.0).then(|| {
-        let neg = t.scale(gnorm, -1.0);
-        let h = t.add_scalar(neg, cfg.gamma_min);
-        let r = t.relu(h);
-        t.mean(r)
-    });
-    let align = (w.align != 0.0).then(|| align_loss(t, &ev, gnorm, &xs, &rv, &x_star, s));
-    let bowl = (w.bowl != 0.0).then(|| {
-        let floor: Vec<f32> = xs
-            .iter()
-            .zip(&rv)
-            .map(|(x, r)| {
-                let dx = (0..3)
-                    .map(|j| (x[j] - x_star[j]).powi(2))
-                    .sum::<f32>()
-                    .sqrt();
-                let dq = if pos_only {
-                    0.0
-                } else {
-                    (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt()
-                };
-                dx + dq
-            })
-            .collect();
-        let f = col(t, floor);
-        let d = t.sub(f, ev.phi);
-        let r = t.relu(d);
-        t.mean(r)
-    });
-    [mag, align, bowl]
-}
-
-/// L_align: mean (1 − cos(−g, t)) over poses (xs, rotation vectors rv to q*), g = ∇φ of
-/// norm `gnorm` and t = [x* − x; −s r] the way to the goal.
-fn align_loss(
-    t: &mut Tape,
-    ev: &crate::model::Se3Eval,
-    gnorm: Var,
-    xs: &[[f32; 3]],
-    rv: &[[f32; 3]],
-    x_star: &[f32; 3],
-    s: f32,
-) -> Var {
-    // cos(−g, t) = −(g·t) / (|g| |t|), t = [x* − x; −s r].
-    let tx: Vec<[f32; 3]> = xs
-        .iter()
-        .map(|x| std::array::from_fn(|j| x_star[j] - x[j]))
-        .collect();
-    let tr: Vec<[f32; 3]> = rv
-        .iter()
-        .map(|r| std::array::from_fn(|j| -s * r[j]))
-        .collect();
-    let tnorm: Vec<f32> = tx
-        .iter()
-        .zip(&tr)
-        .map(|(a, b)| {
-            (a.iter().chain(b).map(|v| v * v).sum::<f32>())
-                .sqrt()
-                .max(1e-9)
-        })
-        .collect();
-    let mut dot: Option<Var> = None;
-    for j in 0..3 {
-        let cx = col(t, tx.iter().zip(&tnorm).map(|(v, n)| v[j] / n).collect());
-        let cr = col(
-            t,
-            tr.iter().zip(&tnorm).map(|(v, n)| s * v[j] / n).collect(),
-        );
-        let a = t.mul(ev.gx[j], cx);
-        let b = t.mul(ev.gr[j], cr);
-        let ab = t.add(a, b);
-        dot = Some(match dot {
-            None => ab,
-            Some(d) => t.add(d, ab),
-        });
-    }
-    let cosv = t.div(dot.expect("3 axes"), gnorm); // = g·t̂ / |g| = −cos(−g, t)
-    let one_minus = t.add_scalar(cosv, 1.0); // 1 − cos(−g, t) = 1 + g·t̂/|g|
-    t.mean(one_minus)
 }
 
 /// L_c (colour) and L_g (projected gradient against the images' 2D potentials) on `rays`, each
@@ -861,26 +639,8 @@ fn minibatch(
     if w.c != 0.0 || w.g != 0.0 {
         image_terms(model, t, vars, data, &rays, rng, cfg, &mut terms);
     }
-    if w.pot != 0.0 {
-        let ev = model.se3(t, vars, &[model.grasp.x], &[model.grasp.rot]);
-        let p2 = t.mul(ev.phi, ev.phi);
-        terms.push((Term::Pot, w.pot, t.sum(p2)));
-    }
-    let [mag, align, bowl] = goal_losses(model, t, vars, rng, cfg);
-    for (term, wgt, v) in [
-        (Term::Mag, w.mag, mag),
-        (Term::Align, w.align, align),
-        (Term::Bowl, w.bowl, bowl),
-    ] {
-        if let Some(v) = v {
-            terms.push((term, wgt, v));
-        }
-    }
-    if let Some(v) = basin_loss(model, t, vars, rng, cfg) {
-        terms.push((Term::Basin, w.basin, v));
-    }
-    if let Some(v) = stationarity(model, t, vars, cfg) {
-        terms.push((Term::Stat, w.stat, v));
+    for (term, wgt, v) in goal_terms(model, t, vars, rng, &cfg.goal()) {
+        terms.push((Term::from(term), wgt, v));
     }
     if w.mv != 0.0 && model.cfg.position_only {
         if let Some(v) = multiview_term(model, t, vars, data, train, cfg) {
@@ -1120,6 +880,7 @@ fn psnr_mean_colour(data: &Dataset, train: &[usize], val: &[usize]) -> f32 {
 /// cos(−∇_x φ, x* − x), on validation poses from 𝓑 (a fixed seed).
 pub fn grad_alignment(model: &Model, cfg: &TrainConfig) -> (f32, f32) {
     let mut rng = Rng::new(0xA11CE ^ cfg.seed);
+    let goal = cfg.goal();
     let qs = q_star(model);
     let x_star = model.grasp.x;
     let s = if model.cfg.position_only { 0.0 } else { cfg.s };
@@ -1127,7 +888,7 @@ pub fn grad_alignment(model: &Model, cfg: &TrainConfig) -> (f32, f32) {
     let mut sum_p = 0f64;
     let n = cfg.val_poses.max(1);
     let poses: Vec<_> = (0..n)
-        .map(|_| sample_pose(&mut rng, &x_star, &qs, cfg))
+        .map(|_| sample_pose(&mut rng, &x_star, &qs, &goal))
         .collect();
     for chunk in poses.chunks(512) {
         let mut t = Tape::new();

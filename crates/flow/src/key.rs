@@ -10,6 +10,9 @@
 //! such fields with the value that computes what was computed before they existed
 //! ([`crate::TypedStage::key_omits`]); [`omit`] leaves a field out of the key while it holds that
 //! value, so every older key holds and the stage's defaults can be whatever the pipeline uses.
+//! A field removed from a params struct (one the stage never read) likewise: the stage names it
+//! with the value every older key holds ([`crate::TypedStage::key_retired`]) and [`restore`]
+//! puts it back into the key at that value.
 
 use std::collections::BTreeMap;
 
@@ -70,6 +73,34 @@ pub fn omit(params: &Value, omits: &[(&str, Value)]) -> Value {
         remove_if_equal(&mut out, &parts, value);
     }
     out
+}
+
+/// `params` with the fields `retired` names put back where they are missing: each a dotted
+/// path from the params' root (`distill.goal.steps`) and the value it had; a field whose parent
+/// is missing stays out.
+pub fn restore(params: &Value, retired: &[(&str, Value)]) -> Value {
+    let mut out = params.clone();
+    for (path, value) in retired {
+        let parts: Vec<&str> = path.split('.').collect();
+        insert_if_missing(&mut out, &parts, value);
+    }
+    out
+}
+
+/// Inserts `value` at `path` below `v` where that field is missing and its parent is an object.
+fn insert_if_missing(v: &mut Value, path: &[&str], value: &Value) {
+    let Value::Object(o) = v else { return };
+    match path {
+        [] => {}
+        [field] => {
+            o.entry(field.to_string()).or_insert_with(|| value.clone());
+        }
+        [first, rest @ ..] => {
+            if let Some(inner) = o.get_mut(*first) {
+                insert_if_missing(inner, rest, value);
+            }
+        }
+    }
 }
 
 /// Removes the field at `path` below `v` if it equals `value`; nothing where the path is not.
@@ -139,6 +170,36 @@ mod tests {
         // A path that is not there, or runs through a non-object, removes nothing.
         let none = [("c.b", json!(2)), ("b.x", json!(2))];
         assert_eq!(omit(&p, &none), p);
+    }
+
+    #[test]
+    fn restore_puts_a_retired_field_back_only_where_it_is_missing() {
+        let retired = [
+            ("g.steps", json!(1500)),
+            ("g.w.c", json!(0.0)),
+            ("h.x", json!(1)),
+        ];
+        let p = json!({"g": {"poses": 128, "w": {"pot": 50.0}}, "k": 2});
+        let want =
+            json!({"g": {"poses": 128, "steps": 1500, "w": {"pot": 50.0, "c": 0.0}}, "k": 2});
+        assert_eq!(restore(&p, &retired), want);
+        // A value present is kept, and no parent is made up.
+        let set = json!({"g": {"steps": 7, "w": {"c": 1.0}}});
+        assert_eq!(
+            restore(&set, &retired),
+            json!({"g": {"steps": 7, "w": {"c": 1.0}}})
+        );
+    }
+
+    #[test]
+    fn a_struct_narrowed_to_what_it_reads_keys_as_the_whole_one_with_the_rest_restored() {
+        // Sorted object keys make the restored key equal the old one whatever the order.
+        let old = json!({"goal": {"a": 1, "lr": 0.5, "w": {"c": 0.0, "pot": 50.0}}});
+        let narrow = json!({"goal": {"a": 1, "w": {"pot": 50.0}}});
+        let retired = [("goal.lr", json!(0.5)), ("goal.w.c", json!(0.0))];
+        let key = |p: &Value| node_key("s", 1, p, &BTreeMap::new());
+        assert_eq!(key(&restore(&narrow, &retired)), key(&old));
+        assert_ne!(key(&narrow), key(&old));
     }
 
     #[test]

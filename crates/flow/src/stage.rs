@@ -35,10 +35,16 @@ pub trait Stage: Send + Sync {
     fn key_omits(&self) -> Vec<(&'static str, Value)> {
         Vec::new()
     }
+    /// See [`TypedStage::key_retired`].
+    fn key_retired(&self) -> Vec<(&'static str, Value)> {
+        Vec::new()
+    }
     /// The canonical params as they enter the node's key (and the lock and the store's record):
-    /// `params` less the fields [`Stage::key_omits`] names, at their old values.
+    /// `params` less the fields [`Stage::key_omits`] names at their old values, with those
+    /// [`Stage::key_retired`] names put back at theirs.
     fn key_params(&self, params: &Value) -> Value {
-        crate::key::omit(params, &self.key_omits())
+        let kept = crate::key::omit(params, &self.key_omits());
+        crate::key::restore(&kept, &self.key_retired())
     }
     /// The Rust path of the params type (for generated documentation of the parameters).
     fn params_type(&self) -> &'static str;
@@ -77,6 +83,12 @@ pub trait TypedStage: Send + Sync {
     /// [`crate::key::omit`] takes them): the key leaves a field out while it holds that value,
     /// so older keys hold whatever the defaults are. None by default.
     fn key_omits(&self) -> Vec<(&'static str, Value)> {
+        Vec::new()
+    }
+    /// Fields removed from the params after keys were made, fields the stage never read, each
+    /// with the value every older key holds (dotted paths, as [`crate::key::restore`] takes
+    /// them): the key puts them back at that value, so older keys hold. None by default.
+    fn key_retired(&self) -> Vec<(&'static str, Value)> {
         Vec::new()
     }
     /// Checks ranges the types cannot express; called when the plan is built (so `status`
@@ -121,6 +133,9 @@ impl<T: TypedStage> Stage for T {
     }
     fn key_omits(&self) -> Vec<(&'static str, Value)> {
         TypedStage::key_omits(self)
+    }
+    fn key_retired(&self) -> Vec<(&'static str, Value)> {
+        TypedStage::key_retired(self)
     }
     fn params_type(&self) -> &'static str {
         std::any::type_name::<T::Params>()

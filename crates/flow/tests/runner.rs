@@ -2066,6 +2066,66 @@ fn a_field_added_at_its_old_value_keeps_every_key_and_the_stage_gets_it_whole() 
     assert_ne!(b.outputs.as_ref(), Some(&old.nodes["b"].outputs));
 }
 
+/// `add` as it would be with `sleep_ms`, which changes no output, removed from its params.
+#[derive(Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+struct NarrowAddParams {
+    k: i64,
+    log: String,
+}
+
+struct NarrowAdd;
+impl TypedStage for NarrowAdd {
+    type Params = NarrowAddParams;
+    const NAME: &'static str = "add";
+    const VERSION: u32 = 1;
+    const INPUTS: &'static [&'static str] = &["x"];
+    const OUTPUTS: &'static [Output] = &[file("value.txt")];
+    fn key_retired(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![("sleep_ms", serde_json::json!(0))]
+    }
+    fn run(&self, p: &NarrowAddParams, ctx: &mut StageCtx) -> Result<()> {
+        record_run(ctx, &p.log);
+        let s = ctx.input("x")?.read_string("value.txt")?;
+        let v: i64 = s.split_whitespace().next().unwrap_or("0").parse()?;
+        ctx.write("value.txt", format!("{}", v + p.k).as_bytes())
+    }
+}
+
+#[test]
+fn a_field_removed_that_the_stage_never_read_keeps_every_key_and_is_refused_if_set() {
+    let p = Project::new("key-retired", CHAIN);
+    assert!(p.run("s").ok());
+    let old = LockFile::read(&p.dir.join("pipeline.lock")).unwrap();
+    let mut narrow = Registry::new();
+    narrow.add(Gen).add(NarrowAdd).add(ParSum).add(Pick);
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let plan = Plan::build(&spec, &narrow).unwrap();
+    // A fresh store: every key and every output is the lock's.
+    let fresh = Store::open(&p.dir.join("fresh")).unwrap();
+    let report = execute(
+        &plan,
+        &plan.nodes_of(&["s".into()]).unwrap(),
+        &fresh,
+        &RunOptions::default(),
+    );
+    assert!(report.ok(), "{}", report.summary());
+    assert_eq!(report.results.len(), old.nodes.len());
+    for r in &report.results {
+        let e = &old.nodes[&r.name];
+        assert_eq!(r.key.as_ref(), Some(&e.key), "{}: key", r.name);
+        assert_eq!(r.outputs.as_ref(), Some(&e.outputs), "{}: outputs", r.name);
+    }
+    // The field is gone from the params: setting it is an error naming it.
+    p.set_pipeline(&CHAIN.replace("\"k\": 10,", "\"k\": 10, \"sleep_ms\": 5,"));
+    let spec = Spec::load(&p.dir.join("pipeline.ron")).unwrap();
+    let err = match Plan::build(&spec, &narrow) {
+        Ok(_) => panic!("a removed field set in the pipeline was accepted"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("sleep_ms"), "{err}");
+}
+
 #[test]
 fn status_keys_what_the_store_lacks_by_the_lock_and_locked_fails_on_a_change() {
     let p = Project::new("status-through-lock", CHAIN);
