@@ -376,7 +376,7 @@ pub fn field(a: FieldArgs, registry: &Registry) -> Result<i32> {
             write_npy(&a.out, "phi.npy", &[n], &phi)?,
             write_npy(&a.out, "grad.npy", &[n, grad.len() / n.max(1)], &grad)?,
         ];
-        if files.files.contains_key("clearance.json") {
+        if files.files.contains_key(stages::artifacts::CLEARANCE_JSON) {
             let head = stages::artifacts::load_clearance(&files)?;
             written.push(write_npy(&a.out, "rho.npy", &[n], &head.values(&xs))?);
         }

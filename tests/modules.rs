@@ -1,7 +1,8 @@
 //! The code's shape, checked: no import circles among the modules of `stages` and
 //! `crates/field`, no stage of `stages` uses another stage (they share only the artifact
-//! layer and the helper modules), and no function outside tests over 80 lines. A module's
-//! imports are the `crate::NAME` paths in its files.
+//! layer and the helper modules), no function outside tests over 80 lines, and no artifact's
+//! file name spelled outside the artifact layer. A module's imports are the `crate::NAME`
+//! paths in its files.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -263,21 +264,11 @@ fn the_function_measure_counts_bodies_and_not_braces_in_strings_comments_or_decl
 #[test]
 fn no_function_outside_tests_is_over_80_lines() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let mut files = Vec::new();
     let mut dirs = vec![root.join("src"), root.join("stages/src")];
     for c in std::fs::read_dir(root.join("crates")).unwrap() {
         dirs.push(c.unwrap().path().join("src"));
     }
-    while let Some(d) = dirs.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                dirs.push(p);
-            } else if p.extension().is_some_and(|e| e == "rs") {
-                files.push(p);
-            }
-        }
-    }
+    let files = rust_files(dirs);
     assert!(files.len() > 50, "{} source files", files.len());
     let mut long = Vec::new();
     for f in &files {
@@ -293,5 +284,58 @@ fn no_function_outside_tests_is_over_80_lines() {
         long.is_empty(),
         "functions over {MAX_FN_LINES} lines (split them by what they do): {}",
         long.join(", ")
+    );
+}
+
+/// Every `.rs` file below `dirs`.
+fn rust_files(mut dirs: Vec<std::path::PathBuf>) -> Vec<std::path::PathBuf> {
+    let mut files = Vec::new();
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else if p.extension().is_some_and(|e| e == "rs") {
+                files.push(p);
+            }
+        }
+    }
+    files
+}
+
+/// The artifact file names `stages/src/artifacts/mod.rs` declares (`pub const X: &str = "…";`).
+fn artifact_names(root: &Path) -> Vec<String> {
+    let text = std::fs::read_to_string(root.join("stages/src/artifacts/mod.rs")).unwrap();
+    text.lines()
+        .filter_map(|l| l.trim().strip_prefix("pub const "))
+        .filter(|l| l.contains(": &str = \""))
+        .filter_map(|l| l.split('"').nth(1).map(str::to_string))
+        .collect()
+}
+
+#[test]
+fn every_artifact_file_name_is_written_in_the_artifact_layer_alone() {
+    // A stage, the report, the view or a query that spelled a name itself could drift from the
+    // file its producer writes; outside `artifacts` only its constants name them.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let names = artifact_names(root);
+    assert!(names.len() > 25, "{names:?}");
+    let artifacts = root.join("stages/src/artifacts");
+    let files = rust_files(vec![root.join("src"), root.join("stages/src")]);
+    let mut spelled = Vec::new();
+    for f in files.iter().filter(|f| !f.starts_with(&artifacts)) {
+        let text = std::fs::read_to_string(f).unwrap();
+        let code = text.split("#[cfg(test)]").next().unwrap_or("");
+        for n in &names {
+            if code.contains(&format!("\"{n}\"")) {
+                let rel = f.strip_prefix(root).unwrap().display();
+                spelled.push(format!("{rel}: \"{n}\""));
+            }
+        }
+    }
+    assert!(
+        spelled.is_empty(),
+        "name them by `stages::artifacts`' constants: {}",
+        spelled.join(", ")
     );
 }

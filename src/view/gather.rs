@@ -378,7 +378,7 @@ fn field_slices(out: &mut Out, scene: &Scene, files: &flow::InputFiles) -> Resul
         .map(|x| eval.se3(x, &model.grasp.rot).0 as f64)
         .collect();
     out.push(&["phi_slice"], heat(&xs, &phi));
-    if files.files.contains_key("clearance.json") {
+    if files.files.contains_key(stages::artifacts::CLEARANCE_JSON) {
         let head = stages::artifacts::load_clearance(files)?;
         let rho: Vec<f64> = head.values(&xs).into_iter().map(f64::from).collect();
         out.push(&["rho_slice"], heat(&xs, &rho));

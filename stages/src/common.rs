@@ -71,11 +71,12 @@ pub struct Views<'a> {
 impl<'a> Views<'a> {
     pub fn read(input: &'a InputFiles) -> Result<Views<'a>> {
         let transforms = parse_transforms(
-            &input.read_string("transforms.json")?,
+            &input.read_string(crate::artifacts::TRANSFORMS)?,
             &format!("{}: transforms.json", input.node_name),
         )?;
-        let objects: ObjectsJson = serde_json::from_str(&input.read_string("objects.json")?)
-            .with_context(|| format!("{}: objects.json", input.node_name))?;
+        let objects: ObjectsJson =
+            serde_json::from_str(&input.read_string(crate::artifacts::OBJECTS)?)
+                .with_context(|| format!("{}: objects.json", input.node_name))?;
         let names = transforms
             .file_paths
             .iter()

@@ -37,11 +37,11 @@ impl TypedStage for Distill {
     const VERSION: u32 = 6;
     const INPUTS: &'static [&'static str] = &["model", "navfn"];
     const OUTPUTS: &'static [Output] = &[
-        file("model.safetensors"),
-        file("model.json"),
-        file("distill.json"),
-        optional("clearance.safetensors"),
-        optional("clearance.json"),
+        file(crate::artifacts::MODEL_WEIGHTS),
+        file(crate::artifacts::MODEL_JSON),
+        file(crate::artifacts::DISTILL_REPORT),
+        optional(crate::artifacts::CLEARANCE_WEIGHTS),
+        optional(crate::artifacts::CLEARANCE_JSON),
     ];
 
     // Each value is what the stage computed before the field existed, fixed for good: tied
@@ -130,7 +130,7 @@ impl TypedStage for Distill {
             );
         }
         write_model(ctx, &model)?;
-        ctx.write_json("distill.json", &report)?;
+        ctx.write_json(crate::artifacts::DISTILL_REPORT, &report)?;
         if let Some(blocked) = blocked {
             let centre = model.grasp.x;
             let (head, rep) = field::clearance::fit(&p.clearance, &meta.grid, &blocked, centre)?;
@@ -139,11 +139,11 @@ impl TypedStage for Distill {
                 rep.rmse_before, rep.rmse_after, p.clearance.d_max * 100.0, rep.distance_mae_in_band * 100.0, rep.near_recall, rep.far_specificity
             );
             ctx.write(
-                "clearance.safetensors",
+                crate::artifacts::CLEARANCE_WEIGHTS,
                 &field::clearance::to_safetensors(&head)?,
             )?;
             ctx.write_json(
-                "clearance.json",
+                crate::artifacts::CLEARANCE_JSON,
                 &ClearanceJson {
                     config: p.clearance.clone(),
                     centre,

@@ -30,7 +30,10 @@ impl TypedStage for Fields2d {
     const NAME: &'static str = "fields2d";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["masks"];
-    const OUTPUTS: &'static [Output] = &[file("fields.json"), files("fields/*.npy")];
+    const OUTPUTS: &'static [Output] = &[
+        file(crate::artifacts::FIELDS_JSON),
+        files(crate::artifacts::FIELDS),
+    ];
 
     fn validate(&self, p: &Fields2dParams) -> Result<()> {
         let c = &p.constants;
@@ -44,7 +47,8 @@ impl TypedStage for Fields2d {
     fn run(&self, p: &Fields2dParams, ctx: &mut StageCtx) -> Result<()> {
         let input = ctx.input("masks")?.clone();
         let meta: MasksMeta =
-            serde_json::from_str(&input.read_string("masks.json")?).context("masks.json")?;
+            serde_json::from_str(&input.read_string(crate::artifacts::MASKS_JSON)?)
+                .context(crate::artifacts::MASKS_JSON)?;
         let mut stats = Vec::new();
         for (i, view) in meta.views.iter().enumerate() {
             let masks = read_masks(&input, view, &meta.objects)?;
@@ -74,7 +78,7 @@ impl TypedStage for Fields2d {
             ctx.progress(i as u64 + 1, meta.views.len() as u64, "views")?;
         }
         ctx.write_json(
-            "fields.json",
+            crate::artifacts::FIELDS_JSON,
             &serde_json::json!({"constants": p.constants, "views": stats}),
         )
     }

@@ -19,12 +19,12 @@ impl TypedStage for Grasp {
     // 3: the grasp's arm check uses the capsules fitted to the URDF meshes and counts the table.
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["scene"];
-    const OUTPUTS: &'static [Output] = &[file("grasp.json")];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::GRASP)];
 
     fn run(&self, _: &GraspParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;
         let g = geom::grasp::grasp_for(&scene, &bodies)?;
         tracing::info!("grasp at {:?}, q {:?}", g.position, g.quat_wxyz);
-        ctx.write_json("grasp.json", &g)
+        ctx.write_json(crate::artifacts::GRASP, &g)
     }
 }

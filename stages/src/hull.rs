@@ -49,7 +49,10 @@ impl TypedStage for Hull {
     const NAME: &'static str = "hull";
     const VERSION: u32 = 4;
     const INPUTS: &'static [&'static str] = &["views", "masks", "scene"];
-    const OUTPUTS: &'static [Output] = &[file("hull.npy"), file("hull.json")];
+    const OUTPUTS: &'static [Output] = &[
+        file(crate::artifacts::HULL),
+        file(crate::artifacts::HULL_JSON),
+    ];
 
     fn validate(&self, p: &HullParams) -> Result<()> {
         checks::within("voxel", p.voxel, 0.002, 0.2)?;

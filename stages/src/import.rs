@@ -65,10 +65,10 @@ impl TypedStage for Import {
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["capture"];
     const OUTPUTS: &'static [Output] = &[
-        file("transforms.json"),
-        file("objects.json"),
-        files("images/*.png"),
-        files("instances/*.png"),
+        file(crate::artifacts::TRANSFORMS),
+        file(crate::artifacts::OBJECTS),
+        files(crate::artifacts::IMAGES),
+        files(crate::artifacts::INSTANCES),
     ];
 
     fn validate(&self, p: &ImportParams) -> Result<()> {
@@ -106,11 +106,14 @@ impl TypedStage for Import {
             sizes.push((w, h));
         }
         if c.verbatim {
-            ctx.write("transforms.json", &cap.read("transforms.json")?)?;
+            ctx.write(
+                crate::artifacts::TRANSFORMS,
+                &cap.read(crate::artifacts::TRANSFORMS)?,
+            )?;
         } else {
-            ctx.write_json("transforms.json", &c.pinhole_transforms(&sizes))?;
+            ctx.write_json(crate::artifacts::TRANSFORMS, &c.pinhole_transforms(&sizes))?;
         }
-        ctx.write_json("objects.json", &objects_json(&c))
+        ctx.write_json(crate::artifacts::OBJECTS, &objects_json(&c))
     }
 }
 
@@ -119,10 +122,13 @@ pub fn export_capture(views: &InputFiles, dir: &Path) -> Result<()> {
     let v = Views::read(views)?;
     std::fs::create_dir_all(dir.join("images"))?;
     std::fs::create_dir_all(dir.join("masks"))?;
-    std::fs::copy(views.path("transforms.json")?, dir.join("transforms.json"))?;
+    std::fs::copy(
+        views.path(crate::artifacts::TRANSFORMS)?,
+        dir.join(crate::artifacts::TRANSFORMS),
+    )?;
     let simple = serde_json::json!({"goal": v.objects.goal, "objects": v.objects.objects.iter().map(|o| &o.name).collect::<Vec<_>>()});
     std::fs::write(
-        dir.join("objects.json"),
+        dir.join(crate::artifacts::OBJECTS),
         serde_json::to_string_pretty(&simple)?,
     )?;
     let mut by_id = BTreeMap::new();

@@ -44,7 +44,10 @@ impl TypedStage for Masks {
     const NAME: &'static str = "masks";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["views"];
-    const OUTPUTS: &'static [Output] = &[file("masks.json"), files("masks/*.png")];
+    const OUTPUTS: &'static [Output] = &[
+        file(crate::artifacts::MASKS_JSON),
+        files(crate::artifacts::MASKS),
+    ];
 
     fn validate(&self, p: &MasksParams) -> Result<()> {
         checks::within("drop_goal_pct", p.drop_goal_pct, 0.0, 100.0)?;
@@ -79,7 +82,7 @@ impl TypedStage for Masks {
             ctx.progress(i as u64 + 1, v.names.len() as u64, "views")?;
         }
         ctx.write_json(
-            "masks.json",
+            crate::artifacts::MASKS_JSON,
             &MasksJson {
                 views: &v.names,
                 objects: &v.objects.objects,

@@ -15,7 +15,7 @@ impl TypedStage for Preview {
     const NAME: &'static str = "preview";
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["views", "masks", "grasp", "starts"];
-    const OUTPUTS: &'static [Output] = &[file("contact_sheet.png")];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::CONTACT_SHEET)];
 
     fn validate(&self, p: &PreviewParams) -> Result<()> {
         checks::at_least("views", p.views, 1)?;
@@ -37,6 +37,6 @@ impl TypedStage for Preview {
             Some(&starts),
             p,
         )?;
-        ctx.write("contact_sheet.png", &png)
+        ctx.write(crate::artifacts::CONTACT_SHEET, &png)
     }
 }

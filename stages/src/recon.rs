@@ -76,9 +76,9 @@ impl TypedStage for Recon {
     const VERSION: u32 = 7;
     const INPUTS: &'static [&'static str] = &["model", "views", "masks", "hull", "scene"];
     const OUTPUTS: &'static [Output] = &[
-        file("hull.npy"),
-        file("hull.json"),
-        file("surface_points.npy"),
+        file(crate::artifacts::HULL),
+        file(crate::artifacts::HULL_JSON),
+        file(crate::artifacts::SURFACE_POINTS),
         file(crate::artifacts::RECON),
     ];
 
@@ -139,7 +139,12 @@ impl TypedStage for Recon {
             tracing::warn!("recon: {} surface samples, Chamfer {chamfer:.4} m, {:.3} of the true surface within 2 cm: below the 2 cm / 80 % mark, RRT* plans on poor geometry", surface.len(), within);
         }
         let flat: Vec<f32> = surface.iter().flatten().map(|&x| x as f32).collect();
-        write_npy_f32(ctx, "surface_points.npy", &[surface.len(), 3], &flat)?;
+        write_npy_f32(
+            ctx,
+            crate::artifacts::SURFACE_POINTS,
+            &[surface.len(), 3],
+            &flat,
+        )?;
         crate::artifacts::write_recon(
             ctx,
             &crate::artifacts::ReconJson {

@@ -30,10 +30,10 @@ impl TypedStage for Render {
     const VERSION: u32 = 1;
     const INPUTS: &'static [&'static str] = &["scene"];
     const OUTPUTS: &'static [Output] = &[
-        file("transforms.json"),
-        file("objects.json"),
-        files("images/*.png"),
-        files("instances/*.png"),
+        file(crate::artifacts::TRANSFORMS),
+        file(crate::artifacts::OBJECTS),
+        files(crate::artifacts::IMAGES),
+        files(crate::artifacts::INSTANCES),
     ];
 
     fn validate(&self, p: &RenderParams) -> Result<()> {
@@ -94,7 +94,7 @@ impl TypedStage for Render {
             cams.len() as f64 / secs
         );
         ctx.write_json(
-            "transforms.json",
+            crate::artifacts::TRANSFORMS,
             &geom::camera::transforms_json(&cams, &paths, scene.cameras.near, scene.cameras.far),
         )?;
         let objects = ObjectsJson {
@@ -110,7 +110,7 @@ impl TypedStage for Render {
                 })
                 .collect(),
         };
-        ctx.write_json("objects.json", &objects)
+        ctx.write_json(crate::artifacts::OBJECTS, &objects)
     }
 
     fn show(

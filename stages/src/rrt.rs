@@ -40,7 +40,7 @@ impl TypedStage for GtGeometry {
     const NAME: &'static str = "gt_geometry";
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["scene"];
-    const OUTPUTS: &'static [Output] = &[file("surface_points.npy")];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::SURFACE_POINTS)];
 
     fn validate(&self, p: &GtGeometryParams) -> Result<()> {
         checks::positive("density", p.density)?;
@@ -56,7 +56,12 @@ impl TypedStage for GtGeometry {
         let pts = sample_surfaces(&scene, &bodies, p.density, p.seed);
         tracing::info!("{} surface samples", pts.len());
         let flat: Vec<f32> = pts.iter().flatten().map(|&v| v as f32).collect();
-        write_npy_f32(ctx, "surface_points.npy", &[pts.len(), 3], &flat)
+        write_npy_f32(
+            ctx,
+            crate::artifacts::SURFACE_POINTS,
+            &[pts.len(), 3],
+            &flat,
+        )
     }
 }
 

@@ -44,7 +44,7 @@ pub fn contact_sheet_from_views(
         starts.map(|s| s.to_vec()).as_deref(),
         &PreviewParams::default(),
     )?;
-    let out = dir.join("contact_sheet.png");
+    let out = dir.join(crate::artifacts::CONTACT_SHEET);
     std::fs::write(&out, png)?;
     Ok(vec![out])
 }
@@ -208,7 +208,7 @@ pub fn mask_sheet(outputs: &InputFiles, dir: &Path) -> Result<Vec<PathBuf>> {
         w: usize,
         h: usize,
     }
-    let meta: Meta = serde_json::from_str(&outputs.read_string("masks.json")?)?;
+    let meta: Meta = serde_json::from_str(&outputs.read_string(crate::artifacts::MASKS_JSON)?)?;
     let (w, h, s) = (meta.w, meta.h, 2usize);
     let cols = 8.min(meta.views.len().max(1));
     let rows = meta.views.len().div_ceil(cols);

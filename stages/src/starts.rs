@@ -32,7 +32,7 @@ impl TypedStage for Starts {
     // 3: a start needs an arm-free IK branch.
     const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["scene", "grasp"];
-    const OUTPUTS: &'static [Output] = &[file("starts.json")];
+    const OUTPUTS: &'static [Output] = &[file(crate::artifacts::STARTS)];
 
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![field_at("uniform", None::<usize>)]
@@ -69,6 +69,6 @@ impl TypedStage for Starts {
             drawn.arm_blocked
         );
         ctx.metric("arm_blocked_candidates", drawn.arm_blocked as f64);
-        ctx.write_json("starts.json", &starts)
+        ctx.write_json(crate::artifacts::STARTS, &starts)
     }
 }

@@ -108,8 +108,8 @@ impl TypedStage for Train {
     const VERSION: u32 = 5;
     const INPUTS: &'static [&'static str] = &["views", "fields", "masks", "grasp"];
     const OUTPUTS: &'static [Output] = &[
-        file("model.safetensors"),
-        file("model.json"),
+        file(crate::artifacts::MODEL_WEIGHTS),
+        file(crate::artifacts::MODEL_JSON),
         file(crate::artifacts::TRAIN_REPORT),
     ];
 

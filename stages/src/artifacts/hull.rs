@@ -22,8 +22,8 @@ pub struct HullJson {
 /// Writes `hull.npy` (u8: 0 free, 1 occupied, 2 unseen) and `hull.json`: the occupancy format
 /// navfn reads, written by hull and by recon (the geometry-source ablation).
 pub fn write_hull(ctx: &StageCtx, meta: &HullJson, occ: &[u8]) -> Result<()> {
-    ctx.write("hull.npy", &geom::io::encode_npy_u8(&meta.grid.dims, occ)?)?;
-    ctx.write_json("hull.json", meta)
+    ctx.write(super::HULL, &geom::io::encode_npy_u8(&meta.grid.dims, occ)?)?;
+    ctx.write_json(super::HULL_JSON, meta)
 }
 
 /// The occupancy's figures against the ground-truth obstacles.
@@ -62,8 +62,8 @@ pub fn hull_figures(grid: Grid, occ: &[u8], bodies: &[Body]) -> HullJson {
 
 pub fn read_hull(input: &flow::InputFiles) -> Result<(HullJson, Vec<u8>)> {
     let meta: HullJson =
-        serde_json::from_str(&input.read_string("hull.json")?).context("hull.json")?;
-    let (shape, occ) = geom::io::decode_npy_u8(&input.read("hull.npy")?, "hull.npy", 3)?;
+        serde_json::from_str(&input.read_string(super::HULL_JSON)?).context(super::HULL_JSON)?;
+    let (shape, occ) = geom::io::decode_npy_u8(&input.read(super::HULL)?, super::HULL, 3)?;
     if shape != meta.grid.dims {
         bail!(
             "hull.npy has shape {shape:?}, hull.json says {:?}",

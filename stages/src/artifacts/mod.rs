@@ -43,6 +43,45 @@ pub const NAVFN_JSON: &str = "navfn.json";
 /// train: loss curves, validation PSNR and gradient alignment.
 pub const TRAIN_REPORT: &str = "train.json";
 
+/// import and render: the cameras (nerfstudio's `transforms.json`).
+pub const TRANSFORMS: &str = "transforms.json";
+/// import and render: the objects, their roles and instance ids.
+pub const OBJECTS: &str = "objects.json";
+/// import and render: the RGB views.
+pub const IMAGES: &str = "images/*.png";
+/// import and render: the instance masks, one id per pixel.
+pub const INSTANCES: &str = "instances/*.png";
+/// masks: the views' goal and obstacle mask files.
+pub const MASKS_JSON: &str = "masks.json";
+/// masks: the goal and obstacle masks per view.
+pub const MASKS: &str = "masks/*.png";
+/// fields2d: the 2D potentials' files and constants.
+pub const FIELDS_JSON: &str = "fields.json";
+/// fields2d: the 2D potentials per view.
+pub const FIELDS: &str = "fields/*.npy";
+/// grasp: the grasp pose x*, q*.
+pub const GRASP: &str = "grasp.json";
+/// starts: the start poses and joints.
+pub const STARTS: &str = "starts.json";
+/// gt_geometry and recon: surface samples (n × 3, f32).
+pub const SURFACE_POINTS: &str = "surface_points.npy";
+/// hull and recon: the occupancy grid (u8).
+pub const HULL: &str = "hull.npy";
+/// hull and recon: the grid and its figures.
+pub const HULL_JSON: &str = "hull.json";
+/// train and distill: the field's weights.
+pub const MODEL_WEIGHTS: &str = "model.safetensors";
+/// train and distill: the field's config and grasp.
+pub const MODEL_JSON: &str = "model.json";
+/// distill: loss curves per round and the agreement figures.
+pub const DISTILL_REPORT: &str = "distill.json";
+/// distill: the clearance head's weights.
+pub const CLEARANCE_WEIGHTS: &str = "clearance.safetensors";
+/// distill: the clearance head's config and figures.
+pub const CLEARANCE_JSON: &str = "clearance.json";
+/// preview: the views and masks on one sheet.
+pub const CONTACT_SHEET: &str = "contact_sheet.png";
+
 /// Where the meshes sit in a scene node's outputs.
 pub const MESHES: &str = "meshes/";
 
@@ -162,7 +201,7 @@ pub struct NavfnJson {
 }
 
 pub fn read_grasp(input: &flow::InputFiles) -> Result<geom::grasp::Grasp> {
-    let g: geom::grasp::Grasp = serde_json::from_str(&input.read_string("grasp.json")?)?;
+    let g: geom::grasp::Grasp = serde_json::from_str(&input.read_string(GRASP)?)?;
     if g.position
         .iter()
         .chain(&g.quat_wxyz)
@@ -174,13 +213,13 @@ pub fn read_grasp(input: &flow::InputFiles) -> Result<geom::grasp::Grasp> {
 }
 
 pub fn read_starts(input: &flow::InputFiles) -> Result<Vec<geom::grasp::Start>> {
-    Ok(serde_json::from_str(&input.read_string("starts.json")?)?)
+    Ok(serde_json::from_str(&input.read_string(STARTS)?)?)
 }
 
 /// The surface samples of a gt_geometry or recon node (`surface_points.npy`, N×3).
 pub fn read_surface_points(input: &flow::InputFiles) -> Result<Vec<[f64; 3]>> {
     let (_, flat) = geom::io::decode_npy_f32(
-        &input.read("surface_points.npy")?,
+        &input.read(SURFACE_POINTS)?,
         &format!("{}: surface_points.npy", input.node_name),
         2,
     )?;

@@ -16,7 +16,7 @@ pub struct ModelJson {
 
 /// Writes `model.safetensors` and `model.json` (the layout train and distill share).
 pub fn write_model(ctx: &StageCtx, model: &Model) -> Result<()> {
-    ctx.write("model.safetensors", &model.to_safetensors()?)?;
+    ctx.write(super::MODEL_WEIGHTS, &model.to_safetensors()?)?;
     let tensors = model
         .ps
         .names
@@ -25,7 +25,7 @@ pub fn write_model(ctx: &StageCtx, model: &Model) -> Result<()> {
         .map(|(n, m)| (n.clone(), [m.r, m.c]))
         .collect();
     ctx.write_json(
-        "model.json",
+        super::MODEL_JSON,
         &ModelJson {
             config: model.cfg.clone(),
             grasp: model.grasp.clone(),
@@ -37,10 +37,10 @@ pub fn write_model(ctx: &StageCtx, model: &Model) -> Result<()> {
 /// Rebuilds a trained model from a train (or distill) node's outputs.
 pub fn load_model(input: &InputFiles) -> Result<Model> {
     let mj: ModelJson =
-        serde_json::from_str(&input.read_string("model.json")?).context("model.json")?;
+        serde_json::from_str(&input.read_string(super::MODEL_JSON)?).context(super::MODEL_JSON)?;
     let mut m = Model::new(mj.config, mj.grasp, 0)?;
     m.load_safetensors(
-        &input.read("model.safetensors")?,
+        &input.read(super::MODEL_WEIGHTS)?,
         &format!("{}: model.safetensors", input.node_name),
     )?;
     Ok(m)
@@ -57,14 +57,14 @@ pub struct ClearanceJson {
 pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clearance> {
     let meta: ClearanceJson = serde_json::from_str(
         &input
-            .read_string("clearance.json")
+            .read_string(super::CLEARANCE_JSON)
             .with_context(|| format!("plan_npf: `repulsive` and `guard` need the clearance head, and the model input `{}` has none (distill writes it when clearance.enabled)", input.node_name))?,
     )
     .with_context(|| format!("{}: clearance.json", input.node_name))?;
     field::clearance::from_safetensors(
         &meta.config,
         meta.centre,
-        &input.read("clearance.safetensors")?,
+        &input.read(super::CLEARANCE_WEIGHTS)?,
         &format!("{}: clearance.safetensors", input.node_name),
     )
 }
