@@ -13,7 +13,7 @@ use geom::ur10::Joints;
 use geom::voxel::{boundary_voxels, Grid, Outside};
 use nalgebra::{Point3, UnitQuaternion};
 use petgraph::graph::NodeIndex;
-use stages::common::Views;
+use stages::artifacts::Views;
 
 use super::{Entity, Instant, Item, Recording, Rgba};
 use crate::report::figures::plot::{self, method_rgb, percentile_span};
@@ -267,7 +267,7 @@ fn views(out: &mut Out, v: &Views) -> Result<()> {
 /// objects.json is class k + 1).
 fn masks(out: &mut Out, v: &Views, files: &flow::InputFiles, node: &str) -> Result<()> {
     for name in &v.names {
-        let m = stages::common::read_masks(files, name, &v.objects.objects)?;
+        let m = stages::artifacts::read_masks(files, name, &v.objects.objects)?;
         let Some((w, h, _)) = m.values().next() else {
             continue;
         };

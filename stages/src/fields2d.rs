@@ -7,20 +7,14 @@ use flow::{file, files, Output, StageCtx, TypedStage};
 use geom::fields::{gradient, potential, PotentialConstants};
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::read_masks;
 use crate::checks;
-use crate::common::{read_masks, write_npy_f32, ObjectInfo};
+use crate::common::write_npy_f32;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct Fields2dParams {
     pub constants: PotentialConstants,
-}
-
-#[derive(Deserialize)]
-struct MasksMeta {
-    views: Vec<String>,
-    objects: Vec<ObjectInfo>,
-    goal: String,
 }
 
 pub struct Fields2d;
@@ -46,9 +40,7 @@ impl TypedStage for Fields2d {
 
     fn run(&self, p: &Fields2dParams, ctx: &mut StageCtx) -> Result<()> {
         let input = ctx.input("masks")?.clone();
-        let meta: MasksMeta =
-            serde_json::from_str(&input.read_string(crate::artifacts::MASKS_JSON)?)
-                .context(crate::artifacts::MASKS_JSON)?;
+        let meta = crate::artifacts::read_masks_json(&input)?;
         let mut stats = Vec::new();
         for (i, view) in meta.views.iter().enumerate() {
             let masks = read_masks(&input, view, &meta.objects)?;

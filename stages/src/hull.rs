@@ -12,8 +12,9 @@ use geom::voxel::{carve_with_occluder, Grid};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::{hull_figures, write_hull};
+use crate::artifacts::{read_masks, Views};
 use crate::checks;
-use crate::common::{load_scene, read_masks, Views};
+use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -13,7 +13,7 @@ use geom::capture::{Capture, Folder};
 use geom::scene::Role;
 use serde::{Deserialize, Serialize};
 
-use crate::common::{ObjectInfo, ObjectsJson, Views};
+use crate::artifacts::{ObjectInfo, ObjectsJson, Views};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -88,7 +88,7 @@ impl TypedStage for Import {
             ctx.progress(i as u64, c.frames.len() as u64, "views")?;
             let view = c.view(&folder, i)?;
             let (w, h) = (view.rgb.w, view.rgb.h);
-            let dest = format!("images/{}.png", f.stem);
+            let dest = crate::artifacts::image_file(&f.stem);
             // An RGB pinhole PNG already where the import puts it is passed on byte for byte
             // (read again only then: `view` decoded it).
             let original = (view.unchanged && f.image == dest)
@@ -100,7 +100,7 @@ impl TypedStage for Import {
                 None => ctx.write(&dest, &geom::io::encode_png(w, h, 3, &view.rgb.data)?)?,
             }
             ctx.write(
-                &format!("instances/{}.png", f.stem),
+                &crate::artifacts::instance_file(&f.stem),
                 &geom::io::encode_png(w, h, 1, &view.instance)?,
             )?;
             sizes.push((w, h));
@@ -137,8 +137,8 @@ pub fn export_capture(views: &InputFiles, dir: &Path) -> Result<()> {
     }
     for (i, name) in v.names.iter().enumerate() {
         std::fs::copy(
-            views.path(&format!("images/{name}.png"))?,
-            dir.join(format!("images/{name}.png")),
+            views.path(&crate::artifacts::image_file(name))?,
+            dir.join(crate::artifacts::image_file(name)),
         )?;
         let inst = v.instances(i)?;
         for (id, oname) in &by_id {
@@ -148,7 +148,7 @@ pub fn export_capture(views: &InputFiles, dir: &Path) -> Result<()> {
                 .map(|&x| if x == *id { 255 } else { 0 })
                 .collect();
             std::fs::write(
-                dir.join(format!("masks/{name}_{oname}.png")),
+                dir.join(crate::artifacts::mask_file(name, oname)),
                 geom::io::encode_png(inst.w, inst.h, 1, &m)?,
             )?;
         }

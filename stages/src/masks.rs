@@ -6,8 +6,9 @@ use anyhow::Result;
 use flow::{file, files, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::MasksJson;
+use crate::artifacts::Views;
 use crate::checks;
-use crate::common::Views;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -18,17 +19,6 @@ pub struct MasksParams {
     pub drop_goal_pct: f64,
     /// Seed of which views' goal masks are dropped.
     pub seed: u64,
-}
-
-#[derive(Serialize)]
-struct MasksJson<'a> {
-    views: &'a [String],
-    objects: &'a [crate::common::ObjectInfo],
-    goal: &'a str,
-    goal_dropped: Vec<String>,
-    morph_px: i32,
-    w: usize,
-    h: usize,
 }
 
 pub struct Masks;
@@ -75,7 +65,7 @@ impl TypedStage for Masks {
                 };
                 let bytes: Vec<u8> = m.iter().map(|&b| if b { 255 } else { 0 }).collect();
                 ctx.write(
-                    &format!("masks/{name}_{}.png", o.name),
+                    &crate::artifacts::mask_file(name, &o.name),
                     &geom::io::encode_png(inst.w, inst.h, 1, &bytes)?,
                 )?;
             }
@@ -84,9 +74,9 @@ impl TypedStage for Masks {
         ctx.write_json(
             crate::artifacts::MASKS_JSON,
             &MasksJson {
-                views: &v.names,
-                objects: &v.objects.objects,
-                goal: &v.objects.goal,
+                views: v.names.clone(),
+                objects: v.objects.objects.clone(),
+                goal: v.objects.goal.clone(),
                 goal_dropped: dropped,
                 morph_px: p.morph_px,
                 w: w0,

@@ -21,7 +21,8 @@ use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::load_model;
-use crate::common::{load_scene, read_masks, write_npy_f32, Views};
+use crate::artifacts::{read_masks, Views};
+use crate::common::{load_scene, write_npy_f32};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

@@ -5,8 +5,9 @@ use flow::{file, files, Output, StageCtx, TypedStage};
 use geom::scene::{Body, Role, Scene};
 use serde::{Deserialize, Serialize};
 
+use crate::artifacts::{ObjectInfo, ObjectsJson};
 use crate::checks;
-use crate::common::{load_scene, ObjectInfo, ObjectsJson};
+use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
@@ -146,14 +147,14 @@ fn render_views(
         }
         let name = format!("{i:03}");
         ctx.write(
-            &format!("images/{name}.png"),
+            &crate::artifacts::image_file(&name),
             &geom::io::encode_png(cam.w, cam.h, 3, &view.rgb)?,
         )?;
         ctx.write(
-            &format!("instances/{name}.png"),
+            &crate::artifacts::instance_file(&name),
             &geom::io::encode_png(cam.w, cam.h, 1, &view.instance)?,
         )?;
-        paths.push(format!("images/{name}.png"));
+        paths.push(crate::artifacts::image_file(&name));
         ctx.progress(i as u64 + 1, cams.len() as u64, "views")?;
     }
     Ok((paths, hidden))

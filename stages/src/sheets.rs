@@ -11,7 +11,7 @@ use geom::grasp::{quat_from_wxyz, Grasp, Start};
 use nalgebra::{Point3, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::common::{read_masks, Views};
+use crate::artifacts::{read_masks, Views};
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -200,15 +200,7 @@ fn draw_grasp(canvas: &mut Canvas, at: &Tile, cam: &Camera, g: &Grasp, starts: O
 
 /// `npf show` on a masks node: every object's mask in a colour of its own, all views.
 pub fn mask_sheet(outputs: &InputFiles, dir: &Path) -> Result<Vec<PathBuf>> {
-    #[derive(Deserialize)]
-    struct Meta {
-        views: Vec<String>,
-        objects: Vec<crate::common::ObjectInfo>,
-        goal: String,
-        w: usize,
-        h: usize,
-    }
-    let meta: Meta = serde_json::from_str(&outputs.read_string(crate::artifacts::MASKS_JSON)?)?;
+    let meta = crate::artifacts::read_masks_json(outputs)?;
     let (w, h, s) = (meta.w, meta.h, 2usize);
     let cols = 8.min(meta.views.len().max(1));
     let rows = meta.views.len().div_ceil(cols);

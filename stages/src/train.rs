@@ -11,7 +11,7 @@ use flow::{file, InputFiles, Output, StageCtx, TypedStage};
 use serde::{Deserialize, Serialize};
 
 use crate::artifacts::write_model;
-use crate::common::{read_masks, Views};
+use crate::artifacts::{read_masks, Views};
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]

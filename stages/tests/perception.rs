@@ -290,7 +290,7 @@ const LENS: geom::capture::distortion::OpenCv = geom::capture::distortion::OpenC
 /// raw counts on odd ones).
 fn write_phone_capture(render: &flow::InputFiles, dir: &Path) {
     use geom::capture::{coco, distortion};
-    let v = stages::common::Views::read(render).unwrap();
+    let v = stages::artifacts::Views::read(render).unwrap();
     std::fs::create_dir_all(dir.join("images")).unwrap();
     let mut frames = Vec::new();
     let (mut images, mut annotations) = (Vec::new(), Vec::new());
@@ -701,13 +701,13 @@ fn a_goal_hidden_in_some_views_gives_empty_goal_masks_there_not_a_refusal() {
     let (_, r) = p.run("hidden", 2);
     let masks = p.files(&r, "masks[scene=hidden]");
     let render = p.files(&r, "render[scene=hidden]");
-    let v = stages::common::Views::read(&render).unwrap();
+    let v = stages::artifacts::Views::read(&render).unwrap();
     let goal: Vec<_> = v.objects.goal_info().cloned().into_iter().collect();
     let empty = v
         .names
         .iter()
         .filter(|name| {
-            let m = stages::common::read_masks(&masks, name, &goal).unwrap();
+            let m = stages::artifacts::read_masks(&masks, name, &goal).unwrap();
             !m.values().next().unwrap().2.iter().any(|b| *b)
         })
         .count();

@@ -19,9 +19,7 @@ use geom::checks::{at_least, non_negative, positive, within};
 use geom::rng::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::goal::{
-    dot_and_norm, goal_terms, mean_one_minus_cos, q_star, sample_pose, GoalConfig, GoalTerm,
-};
+use crate::goal::{dot_and_norm, goal_terms, mean_one_minus_cos, q_star, sample_pose, GoalConfig};
 use crate::model::Model;
 pub use crate::navfield::Extension;
 use crate::navfield::NavField;
@@ -295,18 +293,7 @@ enum Term {
     Still,
 }
 
-impl From<GoalTerm> for Term {
-    fn from(t: GoalTerm) -> Term {
-        match t {
-            GoalTerm::Pot => Term::Pot,
-            GoalTerm::Mag => Term::Mag,
-            GoalTerm::Align => Term::Align,
-            GoalTerm::Bowl => Term::Bowl,
-            GoalTerm::Basin => Term::Basin,
-            GoalTerm::Stat => Term::Stat,
-        }
-    }
-}
+crate::goal::from_goal_term!(Term);
 
 impl Term {
     const ALL: [Term; 13] = [

@@ -135,6 +135,26 @@ impl GoalConfig {
     }
 }
 
+/// `From<GoalTerm>` for a loss-term enum that has a variant of each goal term's name.
+macro_rules! from_goal_term {
+    ($term:ident) => {
+        impl From<$crate::goal::GoalTerm> for $term {
+            fn from(t: $crate::goal::GoalTerm) -> $term {
+                use $crate::goal::GoalTerm as G;
+                match t {
+                    G::Pot => $term::Pot,
+                    G::Mag => $term::Mag,
+                    G::Align => $term::Align,
+                    G::Bowl => $term::Bowl,
+                    G::Basin => $term::Basin,
+                    G::Stat => $term::Stat,
+                }
+            }
+        }
+    };
+}
+pub(crate) use from_goal_term;
+
 /// The goal losses, each where its weight is not 0.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum GoalTerm {

@@ -25,7 +25,7 @@ use geom::rng::Rng;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::goal::{col, goal_terms, q_star, sample_pose, GoalConfig, GoalTerm, GoalWeights};
+use crate::goal::{col, goal_terms, q_star, sample_pose, GoalConfig, GoalWeights};
 use crate::model::Model;
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -264,18 +264,7 @@ enum Term {
     Stat,
 }
 
-impl From<GoalTerm> for Term {
-    fn from(t: GoalTerm) -> Term {
-        match t {
-            GoalTerm::Pot => Term::Pot,
-            GoalTerm::Mag => Term::Mag,
-            GoalTerm::Align => Term::Align,
-            GoalTerm::Bowl => Term::Bowl,
-            GoalTerm::Basin => Term::Basin,
-            GoalTerm::Stat => Term::Stat,
-        }
-    }
-}
+crate::goal::from_goal_term!(Term);
 
 impl Term {
     const ALL: [Term; 9] = [

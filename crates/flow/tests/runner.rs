@@ -100,12 +100,17 @@ impl TypedStage for Add {
     const INPUTS: &'static [&'static str] = &["x"];
     const OUTPUTS: &'static [Output] = &[file("value.txt")];
     fn run(&self, p: &AddParams, ctx: &mut StageCtx) -> Result<()> {
-        record_run(ctx, &p.log);
         std::thread::sleep(Duration::from_millis(p.sleep_ms));
-        let s = ctx.input("x")?.read_string("value.txt")?;
-        let v: i64 = s.split_whitespace().next().unwrap_or("0").parse()?;
-        ctx.write("value.txt", format!("{}", v + p.k).as_bytes())
+        add_run(ctx, &p.log, p.k, 1)
     }
+}
+
+/// `add`'s work: (x + k) · scale into `value.txt`, the run logged to `log`.
+fn add_run(ctx: &mut StageCtx, log: &str, k: i64, scale: i64) -> Result<()> {
+    record_run(ctx, log);
+    let s = ctx.input("x")?.read_string("value.txt")?;
+    let v: i64 = s.split_whitespace().next().unwrap_or("0").parse()?;
+    ctx.write("value.txt", format!("{}", (v + k) * scale).as_bytes())
 }
 
 #[derive(Serialize, Deserialize, Default)]
@@ -2011,10 +2016,7 @@ impl TypedStage for ScaledAdd {
         vec![("scale", serde_json::json!(1))]
     }
     fn run(&self, p: &ScaledAddParams, ctx: &mut StageCtx) -> Result<()> {
-        record_run(ctx, &p.log);
-        let s = ctx.input("x")?.read_string("value.txt")?;
-        let v: i64 = s.split_whitespace().next().unwrap_or("0").parse()?;
-        ctx.write("value.txt", format!("{}", (v + p.k) * p.scale).as_bytes())
+        add_run(ctx, &p.log, p.k, p.scale)
     }
 }
 
@@ -2085,10 +2087,7 @@ impl TypedStage for NarrowAdd {
         vec![("sleep_ms", serde_json::json!(0))]
     }
     fn run(&self, p: &NarrowAddParams, ctx: &mut StageCtx) -> Result<()> {
-        record_run(ctx, &p.log);
-        let s = ctx.input("x")?.read_string("value.txt")?;
-        let v: i64 = s.split_whitespace().next().unwrap_or("0").parse()?;
-        ctx.write("value.txt", format!("{}", v + p.k).as_bytes())
+        add_run(ctx, &p.log, p.k, 1)
     }
 }
 

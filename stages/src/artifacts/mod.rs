@@ -12,17 +12,21 @@ pub mod audit;
 mod executed;
 pub mod fidelity;
 mod hull;
+mod masks;
 mod method;
 mod model;
 mod plans;
+mod views;
 
 pub use audit::{Aggregate, AuditJson, MeanStd, Protocol};
 pub use executed::{ExecutedJson, Trial};
 pub use fidelity::{FidelityAggregate, FidelityJson, TrialFidelity};
 pub use hull::{hull_figures, read_hull, write_hull, HullJson};
+pub use masks::{mask_file, read_masks, read_masks_json, Mask, MasksJson};
 pub use method::{Method, Planner};
 pub use model::{load_clearance, load_model, write_model, ClearanceJson, ModelJson};
 pub use plans::{ArmTrace, PlansJson, StartPlan};
+pub use views::{image_file, instance_file, ObjectInfo, ObjectsJson, Views};
 
 /// plan_npf and plan_rrt: per start the status, the dense path and the waypoints.
 pub const PLANS: &str = "plans.json";
