@@ -327,9 +327,14 @@ fn every_artifact_file_name_is_written_in_the_artifact_layer_alone() {
         let text = std::fs::read_to_string(f).unwrap();
         let code = text.split("#[cfg(test)]").next().unwrap_or("");
         for n in &names {
-            if code.contains(&format!("\"{n}\"")) {
+            // A folder's files (`images/*.png`) by their folder, however the rest is spelled.
+            let spelling = match n.rfind('/') {
+                Some(i) => format!("\"{}", &n[..=i]),
+                None => format!("\"{n}\""),
+            };
+            if code.contains(&spelling) {
                 let rel = f.strip_prefix(root).unwrap().display();
-                spelled.push(format!("{rel}: \"{n}\""));
+                spelled.push(format!("{rel}: {spelling}"));
             }
         }
     }

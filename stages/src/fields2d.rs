@@ -59,7 +59,7 @@ impl TypedStage for Fields2d {
             for k in 0..w * h {
                 data.extend([phi[k] as f32, gu[k] as f32, gv[k] as f32]);
             }
-            write_npy_f32(ctx, &format!("fields/{view}.npy"), &[h, w, 3], &data)?;
+            write_npy_f32(ctx, &crate::artifacts::field_file(view), &[h, w, 3], &data)?;
             let gmax = gu
                 .iter()
                 .zip(&gv)

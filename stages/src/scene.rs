@@ -30,7 +30,7 @@ impl TypedStage for SceneStage {
     // 2: its grasp check is the arm check of `grasp`.
     const VERSION: u32 = 2;
     const INPUTS: &'static [&'static str] = &["file", "meshes"];
-    const OUTPUTS: &'static [Output] = &[files("*"), files("meshes/**")];
+    const OUTPUTS: &'static [Output] = &[files("*"), files(crate::artifacts::MESH_FILES)];
 
     fn reads(
         &self,

@@ -57,7 +57,8 @@ pub fn dataset(
         let img = v.rgb(i)?;
         if img.w != cam.w || img.h != cam.h || img.channels != 3 {
             bail!(
-                "images/{name}.png is {}x{}x{}, the camera says {}x{}x3",
+                "{} is {}x{}x{}, the camera says {}x{}x3",
+                crate::artifacts::image_file(name),
                 img.w,
                 img.h,
                 img.channels,
@@ -66,7 +67,7 @@ pub fn dataset(
             );
         }
         let rgb: Vec<f32> = img.data.iter().map(|&b| b as f32 / 255.0).collect();
-        let rel = format!("fields/{name}.npy");
+        let rel = crate::artifacts::field_file(name);
         let (shape, f) = geom::io::decode_npy_f32(&fields_in.read(&rel)?, &rel, 3)?;
         if shape != [cam.h, cam.w, 3] {
             bail!("{rel}: shape {shape:?}, expected [{}, {}, 3]", cam.h, cam.w);

@@ -13,6 +13,11 @@ pub fn mask_file(view: &str, object: &str) -> String {
     format!("masks/{view}_{object}.png")
 }
 
+/// View `view`'s 2D potential and its gradient (fields2d's h × w × 3 `.npy`).
+pub fn field_file(view: &str) -> String {
+    format!("fields/{view}.npy")
+}
+
 /// `masks.json`: the views, the objects (the goal among them), the views whose goal mask was
 /// dropped and the morphology applied, and the images' size.
 #[derive(Debug, Clone, Serialize, Deserialize)]
