@@ -44,7 +44,7 @@ enum Table {
 }
 
 /// The studies whose scenes the executed and field-alone tables list, in order.
-const STUDIES: [&str; 4] = ["main", "generalise", "heldout", "arm"];
+const STUDIES: [&str; 5] = ["main", "generalise", "heldout", "unseen", "arm"];
 
 const TABLES: [(&str, Table); 3] = [
     ("paper-scenes", Table::PaperScenes),
