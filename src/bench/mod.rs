@@ -315,8 +315,9 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
     use autodiff::{Mat, Tape};
     let b = 16384;
     let mut out = Vec::new();
-    let peak = peak::Peak::measure(rayon::current_num_threads());
-    out.extend(cpu_figures(&peak));
+    let threads = rayon::current_num_threads();
+    let before = peak::Peak::measure(threads);
+    let mut rates = Vec::new();
     for (fused, w) in [
         (true, 64usize),
         (true, 128),
@@ -374,25 +375,50 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
             let sizes = [autodiff::nn::encoding_dim(6), w, w, w, w, 1];
             let gflops = peak::fused_step_flops(&sizes, b) / (ms / 1e3) / 1e9;
             out.push(Figure::new(case.clone(), "gflop_per_s", gflops, "GFLOP/s"));
-            out.push(Figure::new(
-                case,
-                "of_peak",
-                100.0 * gflops / peak.gflops(),
-                "%",
-            ));
+            rates.push((case, gflops));
         }
     }
-    out
+    // The peak measured before the cases and again after them, the larger kept: another
+    // process on a core while the FMA loop runs makes it look slower (once, on this shared
+    // machine, half as fast, and every share twice what it was).
+    let after = peak::Peak::measure(threads);
+    let peak = if after.gflops() > before.gflops() {
+        after.clone()
+    } else {
+        before.clone()
+    };
+    let mut figures = cpu_figures(&peak);
+    figures.push(Figure::new(
+        cpu_case(&peak),
+        "peak_before_after_ratio",
+        before.gflops() / after.gflops(),
+        "×",
+    ));
+    for (case, gflops) in rates {
+        figures.push(Figure::new(
+            case,
+            "of_peak",
+            100.0 * gflops / peak.gflops(),
+            "%",
+        ));
+    }
+    figures.extend(out);
+    figures
 }
 
-/// The CPU's figures: its f32 FMA peak and what it is made of, named by model, unit and cores.
-fn cpu_figures(peak: &peak::Peak) -> Vec<Figure> {
-    let cpu = format!(
+/// The CPU's case name: its model, vector unit and cores.
+fn cpu_case(peak: &peak::Peak) -> String {
+    format!(
         "cpu,{},{},{}",
         peak.model.replace(',', " "),
         peak.unit,
         peak.cores
-    );
+    )
+}
+
+/// The CPU's figures: its f32 FMA peak and what it is made of, named by model, unit and cores.
+fn cpu_figures(peak: &peak::Peak) -> Vec<Figure> {
+    let cpu = cpu_case(peak);
     vec![
         Figure::new(cpu.clone(), "peak", peak.gflops(), "GFLOP/s"),
         Figure::new(cpu.clone(), "fma_loop", peak.fma_loop_gflops, "GFLOP/s"),
