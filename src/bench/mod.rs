@@ -312,7 +312,6 @@ fn random_points(n: usize, seed: u64) -> autodiff::Mat {
 /// and that rate's share of this CPU's f32 FMA peak ([`peak::Peak`], on the threads the step
 /// runs on), which the first figures name.
 fn train_step(only: Option<&str>) -> Vec<Figure> {
-    use autodiff::{Mat, Tape};
     let b = 16384;
     let mut out = Vec::new();
     let threads = rayon::current_num_threads();
@@ -332,38 +331,7 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
         if only.is_some_and(|o| !case.starts_with(o)) {
             continue;
         }
-        let (mut ps, mlp) = psi_mlp(w);
-        let p = random_points(b, 3);
-        let t1 = random_points(b, 4);
-        let t2 = random_points(b, 5);
-        let (enc, denc) = autodiff::nn::encode(&p, 6);
-        let mut opt = autodiff::optim::Adam::new(5e-4, &ps.mats);
-        let mut step = |ps: &mut autodiff::nn::ParamSet| {
-            let mut t = Tape::new();
-            let vars = ps.bind(&mut t);
-            let x = t.leaf(enc.clone());
-            let dx: Vec<_> = denc.iter().map(|d| t.leaf(d.clone())).collect();
-            let (psi, g) = if fused {
-                mlp.value_and_tangents(&mut t, &vars, x, &dx)
-            } else {
-                mlp.forward_with_tangents(&mut t, &vars, x, &dx)
-            };
-            let loss = step_loss(&mut t, psi, &g, &t1, &t2);
-            let gr = t.backward(loss);
-            let grads: Vec<Mat> = vars.iter().map(|v| gr.get(*v).unwrap().clone()).collect();
-            opt.step(&mut ps.mats, &grads);
-        };
-        step(&mut ps);
-        let reps = match w {
-            512.. => 2,
-            256.. => 3,
-            _ => 5,
-        };
-        let t0 = Instant::now();
-        for _ in 0..reps {
-            step(&mut ps);
-        }
-        let ms = t0.elapsed().as_secs_f64() * 1e3 / reps as f64;
+        let ms = step_ms(fused, w, b);
         out.push(Figure::new(case.clone(), "ms_per_step", ms, "ms"));
         out.push(Figure::new(
             case.clone(),
@@ -378,31 +346,75 @@ fn train_step(only: Option<&str>) -> Vec<Figure> {
             rates.push((case, gflops));
         }
     }
-    // The peak measured before the cases and again after them, the larger kept: another
-    // process on a core while the FMA loop runs makes it look slower (once, on this shared
-    // machine, half as fast, and every share twice what it was).
     let after = peak::Peak::measure(threads);
-    let peak = if after.gflops() > before.gflops() {
-        after.clone()
-    } else {
-        before.clone()
+    let mut figures = peak_figures(&before, &after, &rates);
+    figures.extend(out);
+    figures
+}
+
+/// The mean time (ms) of one Adam step at width `w` on `b` points, after one step untimed;
+/// `fused`: the fused op training uses, else the generic tangent path.
+fn step_ms(fused: bool, w: usize, b: usize) -> f64 {
+    use autodiff::{Mat, Tape};
+    let (mut ps, mlp) = psi_mlp(w);
+    let p = random_points(b, 3);
+    let t1 = random_points(b, 4);
+    let t2 = random_points(b, 5);
+    let (enc, denc) = autodiff::nn::encode(&p, 6);
+    let mut opt = autodiff::optim::Adam::new(5e-4, &ps.mats);
+    let mut step = |ps: &mut autodiff::nn::ParamSet| {
+        let mut t = Tape::new();
+        let vars = ps.bind(&mut t);
+        let x = t.leaf(enc.clone());
+        let dx: Vec<_> = denc.iter().map(|d| t.leaf(d.clone())).collect();
+        let (psi, g) = if fused {
+            mlp.value_and_tangents(&mut t, &vars, x, &dx)
+        } else {
+            mlp.forward_with_tangents(&mut t, &vars, x, &dx)
+        };
+        let loss = step_loss(&mut t, psi, &g, &t1, &t2);
+        let gr = t.backward(loss);
+        let grads: Vec<Mat> = vars.iter().map(|v| gr.get(*v).unwrap().clone()).collect();
+        opt.step(&mut ps.mats, &grads);
     };
-    let mut figures = cpu_figures(&peak);
+    step(&mut ps);
+    let reps = match w {
+        512.. => 2,
+        256.. => 3,
+        _ => 5,
+    };
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        step(&mut ps);
+    }
+    t0.elapsed().as_secs_f64() * 1e3 / reps as f64
+}
+
+/// The CPU's figures and each case's share of its peak (`rates`: case, GFLOP/s). The peak is
+/// timed before the cases and again after them and the larger kept: another process on a core
+/// while the FMA loop runs makes it look slower (once, on a shared machine, half as fast, and
+/// every share twice what it was).
+fn peak_figures(before: &peak::Peak, after: &peak::Peak, rates: &[(String, f64)]) -> Vec<Figure> {
+    let peak = if after.gflops() > before.gflops() {
+        after
+    } else {
+        before
+    };
+    let mut figures = cpu_figures(peak);
     figures.push(Figure::new(
-        cpu_case(&peak),
+        cpu_case(peak),
         "peak_before_after_ratio",
         before.gflops() / after.gflops(),
         "×",
     ));
     for (case, gflops) in rates {
         figures.push(Figure::new(
-            case,
+            case.clone(),
             "of_peak",
             100.0 * gflops / peak.gflops(),
             "%",
         ));
     }
-    figures.extend(out);
     figures
 }
 
