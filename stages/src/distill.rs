@@ -61,9 +61,9 @@ impl TypedStage for Distill {
         ]
     }
 
-    // Training's settings that distillation's `goal` carried whole until it held only the
-    // goal losses' own; the stage never read these, and every older key has them at these
-    // values (training's defaults, the colour and gradient weights off).
+    // Training's settings the stage never reads, which keys made with a whole `TrainConfig` as
+    // `goal` hold at these values (training's defaults, the colour and gradient weights off):
+    // fixed for good, as the omitted values above are.
     fn key_retired(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
             field_at("distill.goal.steps", 1500usize),
