@@ -76,18 +76,6 @@ fn numeric_fields() -> Vec<(&'static str, String, Value)> {
     out
 }
 
-/// `a` with `b` merged over it, object by object.
-fn merged(mut a: Value, b: &Value) -> Value {
-    if let (Value::Object(ao), Value::Object(bo)) = (&mut a, b) {
-        for (k, v) in bo {
-            let inner = ao.remove(k).unwrap_or(Value::Null);
-            ao.insert(k.clone(), merged(inner, v));
-        }
-        return a;
-    }
-    b.clone()
-}
-
 #[test]
 fn every_stage_refuses_each_numeric_field_out_of_its_range_by_name() {
     // A float at -1 and a count at 0 lie outside every range but those listed in NO_RANGE.
@@ -104,8 +92,9 @@ fn every_stage_refuses_each_numeric_field_out_of_its_range_by_name() {
         };
         let full = format!("{name}.{path}");
         let switch = CHECKED_WHEN.iter().find(|(p, _)| *p == full);
-        let on: Value = switch.map_or(Value::Null, |(_, v)| serde_json::from_str(v).unwrap());
-        let overrides = merged(on, &override_at(path, bad.clone()));
+        let mut overrides: Value =
+            switch.map_or(Value::Null, |(_, v)| serde_json::from_str(v).unwrap());
+        flow::stage::merge_into(&mut overrides, &override_at(path, bad.clone()));
         match reg.get(name).unwrap().normalize_params(&overrides) {
             Ok(_) => wrong.push(format!("{full} = {bad}: accepted")),
             Err(e) => {

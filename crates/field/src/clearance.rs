@@ -51,7 +51,7 @@ pub struct ClearanceConfig {
 impl ClearanceConfig {
     /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
-        use geom::checks::{at_least, positive, within};
+        use geom::checks::{at_least, positive, require, within};
         let name = |field: &str| format!("clearance.{field}");
         for (field, v) in [
             ("lr", self.lr),
@@ -69,7 +69,7 @@ impl ClearanceConfig {
         ] {
             at_least(&name(field), v, 1)?;
         }
-        geom::checks::require(
+        require(
             self.levels <= 12,
             &name("levels"),
             "at most 12",

@@ -23,8 +23,7 @@ use crate::goal::{dot_and_norm, goal_terms, mean_one_minus_cos, q_star, sample_p
 use crate::model::Model;
 pub use crate::navfield::Extension;
 use crate::navfield::NavField;
-use crate::orient::OrientConfig;
-use crate::orient::{orient_term, still_term, turn_term};
+use crate::orient::{orient_term, still_term, turn_term, OrientConfig};
 use crate::rollout::{rollouts, RolloutConfig, RolloutFigures, VisitedPose};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

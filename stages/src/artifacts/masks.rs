@@ -2,7 +2,7 @@
 
 use std::collections::BTreeMap;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use flow::InputFiles;
 use serde::{Deserialize, Serialize};
 
@@ -11,11 +11,6 @@ use super::views::ObjectInfo;
 /// View `view`'s mask of `object`.
 pub fn mask_file(view: &str, object: &str) -> String {
     format!("masks/{view}_{object}.png")
-}
-
-/// View `view`'s 2D potential and its gradient (fields2d's h × w × 3 `.npy`).
-pub fn field_file(view: &str) -> String {
-    format!("fields/{view}.npy")
 }
 
 /// `masks.json`: the views, the objects (the goal among them), the views whose goal mask was
@@ -33,8 +28,7 @@ pub struct MasksJson {
 
 /// `masks.json` of a masks node.
 pub fn read_masks_json(input: &InputFiles) -> Result<MasksJson> {
-    serde_json::from_str(&input.read_string(super::MASKS_JSON)?)
-        .with_context(|| format!("{}: {}", input.node_name, super::MASKS_JSON))
+    super::read_json(input, super::MASKS_JSON)
 }
 
 /// A binary mask: width, height, row-major pixels.

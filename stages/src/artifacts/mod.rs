@@ -22,7 +22,7 @@ pub use audit::{Aggregate, AuditJson, MeanStd, Protocol};
 pub use executed::{ExecutedJson, Trial};
 pub use fidelity::{FidelityAggregate, FidelityJson, TrialFidelity};
 pub use hull::{hull_figures, read_hull, write_hull, HullJson};
-pub use masks::{field_file, mask_file, read_masks, read_masks_json, Mask, MasksJson};
+pub use masks::{mask_file, read_masks, read_masks_json, Mask, MasksJson};
 pub use method::{Method, Planner};
 pub use model::{load_clearance, load_model, write_model, ClearanceJson, ModelJson};
 pub use plans::{ArmTrace, PlansJson, StartPlan};
@@ -90,6 +90,11 @@ pub const CONTACT_SHEET: &str = "contact_sheet.png";
 pub const MESHES: &str = "meshes/";
 /// A scene node's meshes, as its outputs declare them.
 pub const MESH_FILES: &str = "meshes/**";
+
+/// View `view`'s 2D potential and its gradient (fields2d's h × w × 3 `.npy`, one of [`FIELDS`]).
+pub fn field_file(view: &str) -> String {
+    format!("fields/{view}.npy")
+}
 
 /// The scene and its bodies from a `scene` node's outputs.
 pub fn scene_from(scene: &InputFiles) -> Result<(geom::scene::Scene, Vec<geom::scene::Body>)> {

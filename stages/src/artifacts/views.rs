@@ -1,7 +1,7 @@
 //! The posed views `render` and `import` write: the cameras (`transforms.json`), the objects
 //! (`objects.json`), an RGB image and an instance image per view.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use flow::InputFiles;
 use geom::camera::{parse_transforms, Transforms};
 use geom::scene::Role;
@@ -78,8 +78,7 @@ impl<'a> Views<'a> {
             &input.read_string(super::TRANSFORMS)?,
             &format!("{}: transforms.json", input.node_name),
         )?;
-        let objects: ObjectsJson = serde_json::from_str(&input.read_string(super::OBJECTS)?)
-            .with_context(|| format!("{}: objects.json", input.node_name))?;
+        let objects: ObjectsJson = super::read_json(input, super::OBJECTS)?;
         let names = transforms
             .file_paths
             .iter()
