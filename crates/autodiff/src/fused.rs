@@ -15,7 +15,7 @@
 //! Determinism: rows are split into fixed blocks of [`crate::BLOCK`]; each block's products
 //! run on one thread and the weight-gradient partials are summed in block order.
 
-use crate::fastmath::{dispatch, softplus_sigmoid_vecs, Kernel};
+use crate::fastmath::{dispatch, softplus_sigmoid, Kernel};
 use crate::{mm, Accumulate, Layout, BLOCK};
 use rayon::prelude::*;
 
@@ -78,20 +78,14 @@ impl Kernel for Forward<'_> {
         let mut h: Vec<Vec<f32>> = Vec::with_capacity(n);
         let mut s: Vec<Vec<f32>> = Vec::with_capacity(n);
         for l in 0..n {
-            let dout = net.sizes[l + 1];
             let input: &[f32] = if l == 0 { x } else { &h[l - 1] };
-            let mut z = times_w(net, l, input, rows, Layout::AsIs);
-            for row in z.chunks_mut(dout) {
-                for (a, b) in row.iter_mut().zip(net.b[l]) {
-                    *a += b;
-                }
-            }
+            let z = times_w(net, l, input, rows, Layout::AsIs);
             if l + 1 == n {
                 for (r, o) in out.chunks_mut(1 + dx.len()).enumerate() {
-                    o[0] = z[r];
+                    o[0] = z[r] + net.b[l][0];
                 }
             } else {
-                let (sp, sg) = softplus_sigmoid_vecs(&z);
+                let (sp, sg) = biased_softplus_sigmoid(&z, net.b[l]);
                 h.push(sp);
                 s.push(sg);
             }
@@ -199,6 +193,31 @@ impl Kernel for Backward<'_> {
     }
 }
 
+/// h = softplus(z + b) and s = σ(z + b) of each row of `z` (b broadcast down the rows), in one
+/// pass written once each.
+#[inline(always)]
+fn biased_softplus_sigmoid(z: &[f32], b: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    let n = z.len();
+    let (mut h, mut s) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    let rows = z
+        .chunks(b.len())
+        .zip(h.spare_capacity_mut()[..n].chunks_mut(b.len()))
+        .zip(s.spare_capacity_mut()[..n].chunks_mut(b.len()));
+    for ((zr, hr), sr) in rows {
+        for (((&zv, &bv), hv), sv) in zr.iter().zip(b).zip(hr).zip(sr) {
+            let (sp, sg) = softplus_sigmoid(zv + bv);
+            hv.write(sp);
+            sv.write(sg);
+        }
+    }
+    // SAFETY: the rows cover all n elements of both, each written once above.
+    unsafe {
+        h.set_len(n);
+        s.set_len(n);
+    }
+    (h, s)
+}
+
 /// `a` times layer `l`'s weights W_l (sizes[l] × sizes[l + 1]) as `op` reads them: `a` is
 /// rows × sizes[l] for W_l itself, rows × sizes[l + 1] for W_lᵀ.
 #[inline(always)]
@@ -279,16 +298,16 @@ fn through_gradient_sweep(
             Layout::AsIs,
             Accumulate::Add,
         );
-        // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s).
-        let zb: Vec<f32> = ubar
-            .iter()
-            .zip(s)
-            .zip(g_up)
-            .map(|((&ub, &sv), &gu)| gu * ub * (sv * (1.0 - sv)))
-            .collect();
-        for (ub, &sv) in ubar.iter_mut().zip(s) {
+        // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s); one pass.
+        assert!(s.len() == ubar.len() && g_up.len() == ubar.len());
+        let mut zb = Vec::with_capacity(ubar.len());
+        let spare = &mut zb.spare_capacity_mut()[..ubar.len()];
+        for (((ub, &sv), &gu), z) in ubar.iter_mut().zip(s).zip(g_up).zip(spare) {
+            z.write(gu * *ub * (sv * (1.0 - sv)));
             *ub *= sv;
         }
+        // SAFETY: s and g_up have ubar's length (asserted), so every element was written.
+        unsafe { zb.set_len(ubar.len()) };
         gbar = ubar;
         zbar.push(zb);
     }
@@ -311,8 +330,16 @@ fn through_layer(
 ) -> Vec<f32> {
     let rows = saved.rows;
     let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
-    for ((z, hb), sv) in zb.iter_mut().zip(hbar).zip(&saved.s[l]) {
-        *z += hb * sv;
+    // z̄_l += h̄ ⊙ s_l, and b_l's adjoint gains each row of it in row order; one pass.
+    for ((zr, hr), sr) in zb
+        .chunks_mut(dout)
+        .zip(hbar.chunks(dout))
+        .zip(saved.s[l].chunks(dout))
+    {
+        for (((z, hb), sv), d) in zr.iter_mut().zip(hr).zip(sr).zip(db.iter_mut()) {
+            *z += hb * sv;
+            *d += *z;
+        }
     }
     let input: &[f32] = if l == 0 { x } else { &saved.h[l - 1] };
     mm(
@@ -326,11 +353,6 @@ fn through_layer(
         Layout::AsIs,
         Accumulate::Add,
     );
-    for row in zb.chunks(dout) {
-        for (a, b) in db.iter_mut().zip(row) {
-            *a += b;
-        }
-    }
     times_w(net, l, zb, rows, Layout::Transposed)
 }
 

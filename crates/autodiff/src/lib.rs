@@ -16,9 +16,9 @@ pub mod fastmath;
 pub mod fused;
 pub mod nn;
 pub mod optim;
+mod product;
 
-use faer::linalg::matmul::matmul;
-use faer::{Accum, MatMut, MatRef, Par};
+pub(crate) use product::{mm, Accumulate, Layout, BLOCK};
 use rayon::prelude::*;
 
 /// A dense row-major f32 matrix.
@@ -180,89 +180,6 @@ fn rows_filled(r: usize, c: usize, row: impl Fn(usize, &mut [f32]) + Sync) -> Ma
         }
     });
     Mat::from_vec(r, c, d)
-}
-
-/// Rows per block for matrix products: fixed, so the summation order never depends on threads.
-pub(crate) const BLOCK: usize = 512;
-
-/// How [`mm`] reads an operand.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Layout {
-    AsIs,
-    /// The operand's transpose (the row-major slice is read column by column).
-    Transposed,
-}
-
-/// Whether [`mm`] overwrites its destination or adds to it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Accumulate {
-    Replace,
-    Add,
-}
-
-/// dst (m×n) = op(A) · op(B), or dst += op(A) · op(B); op(X) is X or Xᵀ by its [`Layout`].
-/// Row-major views; one thread (callers parallelise over fixed row blocks).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn mm(
-    dst: &mut [f32],
-    a: &[f32],
-    ar: usize,
-    ac: usize,
-    b: &[f32],
-    bc: usize,
-    op_a: Layout,
-    op_b: Layout,
-    acc: Accumulate,
-) {
-    let (ta, tb, add) = (
-        op_a == Layout::Transposed,
-        op_b == Layout::Transposed,
-        acc == Accumulate::Add,
-    );
-    let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
-    let n = if tb { b.len() / bc.max(1) } else { bc };
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !add {
-            dst[..m * n].fill(0.0);
-        }
-        return;
-    }
-    let av = if ta {
-        MatRef::from_row_major_slice(a, ar, ac).transpose()
-    } else {
-        MatRef::from_row_major_slice(a, ar, ac)
-    };
-    let bv = if tb {
-        MatRef::from_row_major_slice(b, b.len() / bc.max(1), bc).transpose()
-    } else {
-        MatRef::from_row_major_slice(b, k, bc)
-    };
-    let dv = MatMut::from_row_major_slice_mut(dst, m, n);
-    let accum = if add { Accum::Add } else { Accum::Replace };
-    matmul(dv, accum, av, bv, 1.0f32, Par::Seq);
-    clear_upper_simd_state();
-}
-
-/// faer's AVX kernels can leave the upper halves of the vector registers dirty; legacy-SSE code
-/// that runs next on the thread (libm's expf/log1pf, our elementwise loops) then pays a
-/// false-dependency penalty on every instruction — measured here as a 15× slowdown of
-/// softplus after a matmul. `vzeroupper` resets that state.
-#[inline]
-fn clear_upper_simd_state() {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx")]
-        unsafe fn zeroupper() {
-            std::arch::x86_64::_mm256_zeroupper();
-        }
-        if std::arch::is_x86_feature_detected!("avx") {
-            // SAFETY: the CPU supports AVX (checked above); vzeroupper only clears upper halves.
-            unsafe { zeroupper() }
-        }
-    }
 }
 
 /// C = A · B, parallel over fixed row blocks of A.

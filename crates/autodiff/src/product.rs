@@ -1,0 +1,378 @@
+//! The one entry point for matrix products: row-major slices in, faer's kernels underneath.
+//!
+//! faer's kernels run near this CPU's FMA peak when the left operand is read as it is stored
+//! (512³ on one AMD EPYC core: 93–96 GFLOP/s of 101), but at about 70 when it is read
+//! transposed — the weight gradients Xᵀ·Ȳ, two of the fused op's six products per layer. Such
+//! an operand is copied into its transpose first (a cache-blocked copy of m·k floats against
+//! m·k·n multiply-adds) and multiplied as it is stored. Every element of a faer product is
+//! dst (+)= one chain of fused multiply-adds from zero over k in order, whichever way an
+//! operand is read, so the copy changes the speed and not a bit (tested below against that
+//! chain written out).
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, MatMut, MatRef, Par};
+use std::cell::RefCell;
+
+/// Rows per block for matrix products: fixed, so the summation order never depends on threads.
+pub(crate) const BLOCK: usize = 512;
+
+/// How [`mm`] reads an operand.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Layout {
+    AsIs,
+    /// The operand's transpose (the row-major slice is read column by column).
+    Transposed,
+}
+
+/// Whether [`mm`] overwrites its destination or adds to it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Accumulate {
+    Replace,
+    Add,
+}
+
+/// Below this many output columns a transposed left operand is read in place: the copy would
+/// not pay for itself, and a one-column product is faer's matrix–vector path, whose reduction
+/// order is its own.
+const COPY_MIN_COLS: usize = 16;
+
+thread_local! {
+    /// The transposed copy of a left operand, kept per thread between products.
+    static SCRATCH: RefCell<Vec<f32>> = const { RefCell::new(Vec::new()) };
+}
+
+/// dst (m×n) = op(A) · op(B), or dst += op(A) · op(B); op(X) is X or Xᵀ by its [`Layout`].
+/// Row-major views; one thread (callers parallelise over fixed row blocks).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn mm(
+    dst: &mut [f32],
+    a: &[f32],
+    ar: usize,
+    ac: usize,
+    b: &[f32],
+    bc: usize,
+    op_a: Layout,
+    op_b: Layout,
+    acc: Accumulate,
+) {
+    let ta = op_a == Layout::Transposed;
+    let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
+    let n = if op_b == Layout::Transposed {
+        b.len() / bc.max(1)
+    } else {
+        bc
+    };
+    if ta && n >= COPY_MIN_COLS && m > 1 && k > 1 {
+        SCRATCH.with_borrow_mut(|at| {
+            transpose_into(a, ar, ac, at);
+            faer_mm(dst, at, m, k, b, bc, Layout::AsIs, op_b, acc);
+        });
+    } else {
+        faer_mm(dst, a, ar, ac, b, bc, op_a, op_b, acc);
+    }
+}
+
+/// [`mm`] by faer, each operand read as its layout says.
+#[allow(clippy::too_many_arguments)]
+fn faer_mm(
+    dst: &mut [f32],
+    a: &[f32],
+    ar: usize,
+    ac: usize,
+    b: &[f32],
+    bc: usize,
+    op_a: Layout,
+    op_b: Layout,
+    acc: Accumulate,
+) {
+    let (ta, tb, add) = (
+        op_a == Layout::Transposed,
+        op_b == Layout::Transposed,
+        acc == Accumulate::Add,
+    );
+    let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
+    let n = if tb { b.len() / bc.max(1) } else { bc };
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !add {
+            dst[..m * n].fill(0.0);
+        }
+        return;
+    }
+    let av = if ta {
+        MatRef::from_row_major_slice(a, ar, ac).transpose()
+    } else {
+        MatRef::from_row_major_slice(a, ar, ac)
+    };
+    let bv = if tb {
+        MatRef::from_row_major_slice(b, b.len() / bc.max(1), bc).transpose()
+    } else {
+        MatRef::from_row_major_slice(b, k, bc)
+    };
+    let dv = MatMut::from_row_major_slice_mut(dst, m, n);
+    let accum = if add { Accum::Add } else { Accum::Replace };
+    matmul(dv, accum, av, bv, 1.0f32, Par::Seq);
+    clear_upper_simd_state();
+}
+
+/// `out` becomes the transpose of `a` (r×c row-major), c×r row-major: by 8×8 tiles transposed
+/// in AVX registers where the CPU has them (a copy moves bits, so the path never changes one).
+fn transpose_into(a: &[f32], r: usize, c: usize, out: &mut Vec<f32>) {
+    assert_eq!(
+        a.len(),
+        r * c,
+        "transpose_into: {r}×{c} needs {} values",
+        r * c
+    );
+    out.clear();
+    out.reserve(r * c);
+    let dst = &mut out.spare_capacity_mut()[..r * c];
+    // SAFETY: MaybeUninit<f32> has f32's layout; every element is written below before `out`'s
+    // length covers it (the tiles cover [0, r8) × [0, c8), the edges the rest).
+    let dst = unsafe { &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
+    let (r8, c8) = (r / 8 * 8, c / 8 * 8);
+    #[cfg(target_arch = "x86_64")]
+    let tiled = std::arch::is_x86_feature_detected!("avx");
+    #[cfg(not(target_arch = "x86_64"))]
+    let tiled = false;
+    if tiled {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX was detected above; the tiles lie within [0, r8) × [0, c8).
+        unsafe {
+            transpose_tiles_avx(a, r, c, r8, c8, dst)
+        };
+    } else {
+        transpose_scalar(a, r, c, 0..r8, 0..c8, dst);
+    }
+    transpose_scalar(a, r, c, r8..r, 0..c, dst);
+    transpose_scalar(a, r, c, 0..r8, c8..c, dst);
+    // SAFETY: all r·c elements were written.
+    unsafe { out.set_len(r * c) };
+}
+
+/// dst[j·r + i] = a[i·c + j] for i in `rows`, j in `cols`.
+fn transpose_scalar(
+    a: &[f32],
+    r: usize,
+    c: usize,
+    rows: std::ops::Range<usize>,
+    cols: std::ops::Range<usize>,
+    dst: &mut [f32],
+) {
+    for i in rows {
+        for j in cols.clone() {
+            dst[j * r + i] = a[i * c + j];
+        }
+    }
+}
+
+/// The [0, r8) × [0, c8) part of [`transpose_into`] by 8×8 tiles, each transposed in eight
+/// AVX registers (unpack, shuffle, lane permute), down each column of tiles in turn.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx")]
+unsafe fn transpose_tiles_avx(
+    a: &[f32],
+    r: usize,
+    c: usize,
+    r8: usize,
+    c8: usize,
+    dst: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    assert!(r8 <= r && c8 <= c && a.len() >= r * c && dst.len() >= r * c);
+    let (src, out) = (a.as_ptr(), dst.as_mut_ptr());
+    for j0 in (0..c8).step_by(8) {
+        for i0 in (0..r8).step_by(8) {
+            // SAFETY: rows i0..i0+8 and columns j0..j0+8 lie within a (r×c) and, transposed,
+            // within dst (c×r), as asserted above.
+            unsafe {
+                let p = src.add(i0 * c + j0);
+                let l = |k: usize| _mm256_loadu_ps(p.add(k * c));
+                let (r0, r1, r2, r3) = (l(0), l(1), l(2), l(3));
+                let (r4, r5, r6, r7) = (l(4), l(5), l(6), l(7));
+                let (t0, t1) = (_mm256_unpacklo_ps(r0, r1), _mm256_unpackhi_ps(r0, r1));
+                let (t2, t3) = (_mm256_unpacklo_ps(r2, r3), _mm256_unpackhi_ps(r2, r3));
+                let (t4, t5) = (_mm256_unpacklo_ps(r4, r5), _mm256_unpackhi_ps(r4, r5));
+                let (t6, t7) = (_mm256_unpacklo_ps(r6, r7), _mm256_unpackhi_ps(r6, r7));
+                let u0 = _mm256_shuffle_ps::<0x44>(t0, t2);
+                let u1 = _mm256_shuffle_ps::<0xEE>(t0, t2);
+                let u2 = _mm256_shuffle_ps::<0x44>(t1, t3);
+                let u3 = _mm256_shuffle_ps::<0xEE>(t1, t3);
+                let u4 = _mm256_shuffle_ps::<0x44>(t4, t6);
+                let u5 = _mm256_shuffle_ps::<0xEE>(t4, t6);
+                let u6 = _mm256_shuffle_ps::<0x44>(t5, t7);
+                let u7 = _mm256_shuffle_ps::<0xEE>(t5, t7);
+                let q = out.add(j0 * r + i0);
+                let s = |k: usize, v: __m256| _mm256_storeu_ps(q.add(k * r), v);
+                s(0, _mm256_permute2f128_ps::<0x20>(u0, u4));
+                s(1, _mm256_permute2f128_ps::<0x20>(u1, u5));
+                s(2, _mm256_permute2f128_ps::<0x20>(u2, u6));
+                s(3, _mm256_permute2f128_ps::<0x20>(u3, u7));
+                s(4, _mm256_permute2f128_ps::<0x31>(u0, u4));
+                s(5, _mm256_permute2f128_ps::<0x31>(u1, u5));
+                s(6, _mm256_permute2f128_ps::<0x31>(u2, u6));
+                s(7, _mm256_permute2f128_ps::<0x31>(u3, u7));
+            }
+        }
+    }
+    _mm256_zeroupper();
+}
+
+/// faer's AVX kernels can leave the upper halves of the vector registers dirty; legacy-SSE code
+/// that runs next on the thread (libm's expf/log1pf, our elementwise loops) then pays a
+/// false-dependency penalty on every instruction — measured here as a 15× slowdown of
+/// softplus after a matmul. `vzeroupper` resets that state.
+#[inline]
+fn clear_upper_simd_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx")]
+        unsafe fn zeroupper() {
+            std::arch::x86_64::_mm256_zeroupper();
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX (checked above); vzeroupper only clears upper halves.
+            unsafe { zeroupper() }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn values(n: usize, seed: u64) -> Vec<f32> {
+        let mut s = seed;
+        (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                (s >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+            })
+            .collect()
+    }
+
+    /// dst (+)= one fused multiply-add chain from zero over k, written out element by element.
+    #[allow(clippy::too_many_arguments)]
+    fn chain(
+        dst: &mut [f32],
+        a: &[f32],
+        b: &[f32],
+        m: usize,
+        k: usize,
+        n: usize,
+        ta: bool,
+        tb: bool,
+        add: bool,
+    ) {
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0f32;
+                for q in 0..k {
+                    let x = if ta { a[q * m + i] } else { a[i * k + q] };
+                    let y = if tb { b[j * k + q] } else { b[q * n + j] };
+                    s = x.mul_add(y, s);
+                }
+                let d = &mut dst[i * n + j];
+                *d = if add { *d + s } else { s };
+            }
+        }
+    }
+
+    /// Every layout, replacing and adding, of the `m`×`k`×`n` product: `mm`'s result and
+    /// `want`'s for the same operands and starting destination.
+    fn each_layout(
+        m: usize,
+        k: usize,
+        n: usize,
+        want: impl Fn(&mut [f32], &[f32], &[f32], Layout, Layout, Accumulate),
+    ) {
+        for (la, lb) in [
+            (Layout::AsIs, Layout::AsIs),
+            (Layout::AsIs, Layout::Transposed),
+            (Layout::Transposed, Layout::AsIs),
+            (Layout::Transposed, Layout::Transposed),
+        ] {
+            for acc in [Accumulate::Replace, Accumulate::Add] {
+                let (a, b) = (values(m * k, 1), values(k * n, 2));
+                let start = values(m * n, 3);
+                let (ar, ac) = if la == Layout::Transposed {
+                    (k, m)
+                } else {
+                    (m, k)
+                };
+                let bc = if lb == Layout::Transposed { k } else { n };
+                let mut got = start.clone();
+                mm(&mut got, &a, ar, ac, &b, bc, la, lb, acc);
+                let mut expected = start;
+                want(&mut expected, &a, &b, la, lb, acc);
+                let differ = got
+                    .iter()
+                    .zip(&expected)
+                    .filter(|(x, y)| x.to_bits() != y.to_bits())
+                    .count();
+                assert_eq!(
+                    differ, 0,
+                    "{m}×{k}×{n}, A {la:?}, B {lb:?}, {acc:?}: {differ} elements differ"
+                );
+            }
+        }
+    }
+
+    /// The fused op's shapes (a 512-row block, the 39-wide encoding, widths 64 and 512) and
+    /// ragged ones, one-column products included.
+    const SHAPES: [(usize, usize, usize); 9] = [
+        (512, 512, 512),
+        (39, 512, 64),
+        (512, 39, 64),
+        (64, 512, 39),
+        (17, 33, 16),
+        (16, 5, 40),
+        (5, 7, 3),
+        (70, 3, 1),
+        (1, 9, 20),
+    ];
+
+    #[test]
+    fn a_product_through_the_transposed_copy_has_the_bits_of_faer_reading_in_place() {
+        for &(m, k, n) in &SHAPES {
+            each_layout(m, k, n, |dst, a, b, la, lb, acc| {
+                let (ar, ac) = if la == Layout::Transposed {
+                    (k, m)
+                } else {
+                    (m, k)
+                };
+                let bc = if lb == Layout::Transposed { k } else { n };
+                faer_mm(dst, a, ar, ac, b, bc, la, lb, acc)
+            });
+        }
+    }
+
+    #[test]
+    fn every_element_of_a_product_of_several_rows_and_columns_is_one_fma_chain_from_zero() {
+        for &(m, k, n) in SHAPES.iter().filter(|s| s.0 > 1 && s.2 > 1) {
+            each_layout(m, k, n, |dst, a, b, la, lb, acc| {
+                let (ta, tb) = (la == Layout::Transposed, lb == Layout::Transposed);
+                chain(dst, a, b, m, k, n, ta, tb, acc == Accumulate::Add)
+            });
+        }
+    }
+
+    #[test]
+    fn the_transposed_copy_is_the_transpose_on_whole_tiles_and_ragged_edges() {
+        for (r, c) in [(37, 21), (512, 64), (16, 39), (3, 5), (8, 8)] {
+            let a = values(r * c, 4);
+            let mut t = vec![1.0; 7];
+            transpose_into(&a, r, c, &mut t);
+            assert_eq!(t.len(), r * c);
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(t[j * r + i], a[i * c + j], "{r}×{c} at ({i}, {j})");
+                }
+            }
+        }
+    }
+}
