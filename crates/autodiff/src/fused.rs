@@ -29,6 +29,8 @@ pub(crate) struct BlockSaved {
     s: Vec<Vec<f32>>,
     /// g_l for l = 0..L−1 (g₀ = ∂ψ/∂x).
     g: Vec<Vec<f32>>,
+    /// u_l = s_l ⊙ g_{l+1} for the hidden layers (kept: the backward multiplies by it again).
+    u: Vec<Vec<f32>>,
 }
 
 #[derive(Debug, Clone)]
@@ -98,9 +100,10 @@ impl Kernel for Forward<'_> {
             gl.extend_from_slice(net.w[n - 1]);
         }
         g[n - 1] = gl;
+        let mut u: Vec<Vec<f32>> = vec![Vec::new(); n - 1];
         for l in (0..n - 1).rev() {
-            let u: Vec<f32> = s[l].iter().zip(&g[l + 1]).map(|(a, b)| a * b).collect();
-            g[l] = times_w(net, l, &u, rows, Layout::Transposed);
+            u[l] = s[l].iter().zip(&g[l + 1]).map(|(a, b)| a * b).collect();
+            g[l] = times_w(net, l, &u[l], rows, Layout::Transposed);
         }
         let d0 = net.sizes[0];
         for (k, d) in dx.iter().enumerate() {
@@ -113,7 +116,7 @@ impl Kernel for Forward<'_> {
                 o[1 + k] = acc;
             }
         }
-        BlockSaved { rows, h, s, g }
+        BlockSaved { rows, h, s, g, u }
     }
 }
 
@@ -284,15 +287,14 @@ fn through_gradient_sweep(
     let mut zbar: Vec<Vec<f32>> = Vec::with_capacity(n.saturating_sub(1));
     for l in 0..n - 1 {
         let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
-        let (s, g_up) = (&saved.s[l], &saved.g[l + 1]);
-        let u: Vec<f32> = s.iter().zip(g_up).map(|(a, b)| a * b).collect();
+        let (s, g_up, u) = (&saved.s[l], &saved.g[l + 1], &saved.u[l]);
         let mut ubar = times_w(net, l, &gbar, rows, Layout::AsIs);
         mm(
             &mut dw[l],
             &gbar,
             rows,
             din,
-            &u,
+            u,
             dout,
             Layout::Transposed,
             Layout::AsIs,
@@ -404,33 +406,41 @@ pub(crate) fn backward(
             })
         })
         .collect();
-    let mut it = parts.into_iter();
-    let Some(mut total) = it.next() else {
-        let n = net.sizes.len() - 1;
-        return Adjoints {
-            x: Vec::new(),
-            dx: vec![Vec::new(); dx.len()],
-            w: (0..n)
-                .map(|l| vec![0f32; net.sizes[l] * net.sizes[l + 1]])
-                .collect(),
-            b: (0..n).map(|l| vec![0f32; net.sizes[l + 1]]).collect(),
-        };
-    };
-    for p in it {
-        total.x.extend_from_slice(&p.x);
-        for (a, b) in total.dx.iter_mut().zip(&p.dx) {
-            a.extend_from_slice(b);
-        }
-        for (a, b) in total.w.iter_mut().zip(&p.w) {
-            for (x, y) in a.iter_mut().zip(b) {
-                *x += y;
-            }
-        }
-        for (a, b) in total.b.iter_mut().zip(&p.b) {
-            for (x, y) in a.iter_mut().zip(b) {
-                *x += y;
-            }
-        }
+    let n = net.sizes.len() - 1;
+    Adjoints {
+        x: parts.iter().flat_map(|p| p.x.iter().copied()).collect(),
+        dx: (0..dx.len())
+            .map(|k| parts.iter().flat_map(|p| p.dx[k].iter().copied()).collect())
+            .collect(),
+        w: (0..n)
+            .map(|l| sum_in_block_order(&parts, net.sizes[l] * net.sizes[l + 1], |p| &p.w[l]))
+            .collect(),
+        b: (0..n)
+            .map(|l| sum_in_block_order(&parts, net.sizes[l + 1], |p| &p.b[l]))
+            .collect(),
     }
-    total
+}
+
+/// Σ over the blocks' `part`s (each `len` floats), every element summed from the first block to
+/// the last whatever the thread count: elements in parallel, blocks in order within each.
+fn sum_in_block_order(
+    parts: &[Adjoints],
+    len: usize,
+    part: impl Fn(&Adjoints) -> &Vec<f32> + Sync,
+) -> Vec<f32> {
+    const CHUNK: usize = 1 << 14;
+    let mut out = vec![0f32; len];
+    out.par_chunks_mut(CHUNK).enumerate().for_each(|(c, o)| {
+        let (at, n) = (c * CHUNK, o.len());
+        let mut blocks = parts.iter().map(&part);
+        if let Some(first) = blocks.next() {
+            o.copy_from_slice(&first[at..at + n]);
+        }
+        for p in blocks {
+            for (a, b) in o.iter_mut().zip(&p[at..at + n]) {
+                *a += b;
+            }
+        }
+    });
+    out
 }
