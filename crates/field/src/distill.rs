@@ -24,7 +24,7 @@ use crate::model::Model;
 pub use crate::navfield::Extension;
 use crate::navfield::NavField;
 use crate::orient::{orient_term, still_term, turn_term, OrientConfig};
-use crate::rollout::{rollouts, RolloutConfig, RolloutFigures, VisitedPose};
+use crate::rollout::{rollouts, KeptRounds, RolloutConfig, RolloutFigures, VisitedPose};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -678,6 +678,7 @@ pub fn distill(
         geom::arm::quat_to_wxyz(&q_star(model)),
     );
     let total = cfg.rounds * cfg.steps_per_round;
+    let mut kept = KeptRounds::default();
     for round in 0..cfg.rounds {
         let mut sums = [0f64; Term::ALL.len()];
         for step in 0..cfg.steps_per_round {
@@ -718,7 +719,7 @@ pub fn distill(
             let eval = crate::eval::PsiEval::new(model);
             let (visited, figures) = rollouts(&eval, nav, &goal, &cfg.rollout, &mut rng);
             report.rollouts.push(figures);
-            pools.visited = visited;
+            pools.visited = kept.push(visited, cfg.rollout.keep_rounds);
         }
     }
     let after = val.agreement(model);

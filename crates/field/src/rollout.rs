@@ -45,6 +45,10 @@ pub struct RolloutConfig {
     pub goal_exclusion_m: f32,
     /// At most this many poses are kept each round (a fixed stride through them).
     pub max_poses: usize,
+    /// The examples are the astray poses of this many latest rounds' descents together (1:
+    /// the last round's alone). A round's fit mends the minima the last descents found and
+    /// may open those mended before: kept longer, the older examples hold them shut.
+    pub keep_rounds: usize,
 }
 
 impl Default for RolloutConfig {
@@ -71,6 +75,7 @@ impl RolloutConfig {
             max_angle_deg: 60.0,
             goal_exclusion_m: 0.1,
             max_poses: 16_384,
+            keep_rounds: 1,
         }
     }
 
@@ -102,6 +107,7 @@ impl RolloutConfig {
         if self.fraction > 0.0 {
             at_least(&name("starts"), self.starts, 1)?;
             at_least(&name("max_poses"), self.max_poses, 1)?;
+            at_least(&name("keep_rounds"), self.keep_rounds, 1)?;
         }
         Ok(())
     }
@@ -132,6 +138,23 @@ struct Descent {
     entered_blocked: bool,
     /// The fraction of its steps on which D′ rose.
     d_rising: f32,
+}
+
+/// The astray poses of the latest `keep` rounds, oldest first: the examples a round draws from.
+#[derive(Debug, Clone, Default)]
+pub struct KeptRounds {
+    rounds: std::collections::VecDeque<Vec<VisitedPose>>,
+}
+
+impl KeptRounds {
+    /// Adds a round's poses, drops the rounds beyond the latest `keep`, and returns the pool.
+    pub fn push(&mut self, poses: Vec<VisitedPose>, keep: usize) -> Vec<VisitedPose> {
+        self.rounds.push_back(poses);
+        while self.rounds.len() > keep.max(1) {
+            self.rounds.pop_front();
+        }
+        self.rounds.iter().flatten().copied().collect()
+    }
 }
 
 /// Descends the field `eval` from `cfg.starts` random free poses towards `goal` and returns the
@@ -282,6 +305,29 @@ fn astray(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_pool_holds_the_latest_rounds_poses_oldest_first_and_one_round_at_keep_one() {
+        let pose = |x: f32| {
+            (
+                [x, 0.0, 0.0],
+                [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            )
+        };
+        let firsts = |pool: &[VisitedPose]| pool.iter().map(|p| p.0[0]).collect::<Vec<_>>();
+        let mut two = KeptRounds::default();
+        let mut one = KeptRounds::default();
+        for round in 0..4 {
+            let poses = vec![pose(round as f32), pose(round as f32 + 0.5)];
+            let pool = two.push(poses.clone(), 2);
+            let last = one.push(poses, 1);
+            let want: Vec<f32> = (round.max(1) - 1..=round)
+                .flat_map(|r| [r as f32, r as f32 + 0.5])
+                .collect();
+            assert_eq!(firsts(&pool), want, "round {round}");
+            assert_eq!(firsts(&last), [round as f32, round as f32 + 0.5]);
+        }
+    }
     use crate::model::{GraspBuffer, Model, ModelConfig};
 
     /// Blocked for x < 10 cm, D the distance to the face at x = 19.5 cm (a 20 cm cube).
