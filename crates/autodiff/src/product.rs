@@ -55,64 +55,52 @@ pub(crate) fn mm(
     op_b: Layout,
     acc: Accumulate,
 ) {
-    let ta = op_a == Layout::Transposed;
-    let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
-    let n = if op_b == Layout::Transposed {
-        b.len() / bc.max(1)
+    let (m, k) = if op_a == Layout::Transposed {
+        (ac, ar)
     } else {
-        bc
+        (ar, ac)
     };
-    if ta && n >= COPY_MIN_COLS && m > 1 && k > 1 {
-        SCRATCH.with_borrow_mut(|at| {
-            transpose_into(a, ar, ac, at);
-            faer_mm(dst, at, m, k, b, bc, Layout::AsIs, op_b, acc);
-        });
-    } else {
-        faer_mm(dst, a, ar, ac, b, bc, op_a, op_b, acc);
-    }
-}
-
-/// [`mm`] by faer, each operand read as its layout says.
-#[allow(clippy::too_many_arguments)]
-fn faer_mm(
-    dst: &mut [f32],
-    a: &[f32],
-    ar: usize,
-    ac: usize,
-    b: &[f32],
-    bc: usize,
-    op_a: Layout,
-    op_b: Layout,
-    acc: Accumulate,
-) {
-    let (ta, tb, add) = (
-        op_a == Layout::Transposed,
-        op_b == Layout::Transposed,
-        acc == Accumulate::Add,
-    );
-    let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
-    let n = if tb { b.len() / bc.max(1) } else { bc };
+    // B is k×bc as it is stored, or n×bc read transposed (then n is its row count).
+    let (br, n) = match op_b {
+        Layout::AsIs => (k, bc),
+        Layout::Transposed => (b.len() / bc.max(1), b.len() / bc.max(1)),
+    };
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
-        if !add {
+        if acc == Accumulate::Replace {
             dst[..m * n].fill(0.0);
         }
         return;
     }
-    let av = if ta {
-        MatRef::from_row_major_slice(a, ar, ac).transpose()
+    let bv = view(b, br, bc, op_b);
+    if op_a == Layout::Transposed && n >= COPY_MIN_COLS && m > 1 && k > 1 {
+        SCRATCH.with_borrow_mut(|at| {
+            transpose_into(a, ar, ac, at);
+            faer_product(dst, view(at, m, k, Layout::AsIs), bv, acc);
+        });
     } else {
-        MatRef::from_row_major_slice(a, ar, ac)
+        faer_product(dst, view(a, ar, ac, op_a), bv, acc);
+    }
+}
+
+/// The r×c row-major slice `x` as faer reads it: itself, or its transpose.
+fn view(x: &[f32], r: usize, c: usize, op: Layout) -> MatRef<'_, f32> {
+    let v = MatRef::from_row_major_slice(x, r, c);
+    match op {
+        Layout::AsIs => v,
+        Layout::Transposed => v.transpose(),
+    }
+}
+
+/// dst (row-major, av's rows × bv's columns) = av · bv, or += it, by faer on this thread.
+fn faer_product(dst: &mut [f32], av: MatRef<'_, f32>, bv: MatRef<'_, f32>, acc: Accumulate) {
+    let dv = MatMut::from_row_major_slice_mut(dst, av.nrows(), bv.ncols());
+    let accum = match acc {
+        Accumulate::Replace => Accum::Replace,
+        Accumulate::Add => Accum::Add,
     };
-    let bv = if tb {
-        MatRef::from_row_major_slice(b, b.len() / bc.max(1), bc).transpose()
-    } else {
-        MatRef::from_row_major_slice(b, k, bc)
-    };
-    let dv = MatMut::from_row_major_slice_mut(dst, m, n);
-    let accum = if add { Accum::Add } else { Accum::Replace };
     matmul(dv, accum, av, bv, 1.0f32, Par::Seq);
     clear_upper_simd_state();
 }
@@ -345,8 +333,12 @@ mod tests {
                 } else {
                     (m, k)
                 };
-                let bc = if lb == Layout::Transposed { k } else { n };
-                faer_mm(dst, a, ar, ac, b, bc, la, lb, acc)
+                let (br, bc) = if lb == Layout::Transposed {
+                    (n, k)
+                } else {
+                    (k, n)
+                };
+                faer_product(dst, view(a, ar, ac, la), view(b, br, bc, lb), acc)
             });
         }
     }
