@@ -301,15 +301,16 @@ fn through_gradient_sweep(
             Accumulate::Add,
         );
         // ḡ_{l+1} = s_l ⊙ ū_l; z̄_l = g_{l+1} ⊙ ū_l ⊙ σ'(z_l), σ' = s(1 − s); one pass.
-        assert!(s.len() == ubar.len() && g_up.len() == ubar.len());
-        let mut zb = Vec::with_capacity(ubar.len());
-        let spare = &mut zb.spare_capacity_mut()[..ubar.len()];
-        for (((ub, &sv), &gu), z) in ubar.iter_mut().zip(s).zip(g_up).zip(spare) {
-            z.write(gu * *ub * (sv * (1.0 - sv)));
-            *ub *= sv;
-        }
-        // SAFETY: s and g_up have ubar's length (asserted), so every element was written.
-        unsafe { zb.set_len(ubar.len()) };
+        let zb: Vec<f32> = ubar
+            .iter_mut()
+            .zip(s)
+            .zip(g_up)
+            .map(|((ub, &sv), &gu)| {
+                let z = gu * *ub * (sv * (1.0 - sv));
+                *ub *= sv;
+                z
+            })
+            .collect();
         gbar = ubar;
         zbar.push(zb);
     }

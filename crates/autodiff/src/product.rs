@@ -61,10 +61,11 @@ pub(crate) fn mm(
         (ar, ac)
     };
     // B is k×bc as it is stored, or n×bc read transposed (then n is its row count).
-    let (br, n) = match op_b {
-        Layout::AsIs => (k, bc),
-        Layout::Transposed => (b.len() / bc.max(1), b.len() / bc.max(1)),
+    let br = match op_b {
+        Layout::AsIs => k,
+        Layout::Transposed => b.len() / bc.max(1),
     };
+    let n = if op_b == Layout::Transposed { br } else { bc };
     if m == 0 || n == 0 {
         return;
     }
@@ -76,7 +77,12 @@ pub(crate) fn mm(
     }
     let bv = view(b, br, bc, op_b);
     if op_a == Layout::Transposed && n >= COPY_MIN_COLS && m > 1 && k > 1 {
-        SCRATCH.with_borrow_mut(|at| {
+        SCRATCH.with_borrow_mut(|scratch| {
+            // Grown, never shrunk or cleared: every element of the part used is written below.
+            if scratch.len() < m * k {
+                scratch.resize(m * k, 0.0);
+            }
+            let at = &mut scratch[..m * k];
             transpose_into(a, ar, ac, at);
             faer_product(dst, view(at, m, k, Layout::AsIs), bv, acc);
         });
@@ -105,21 +111,17 @@ fn faer_product(dst: &mut [f32], av: MatRef<'_, f32>, bv: MatRef<'_, f32>, acc: 
     clear_upper_simd_state();
 }
 
-/// `out` becomes the transpose of `a` (r×c row-major), c×r row-major: by 8×8 tiles transposed
-/// in AVX registers where the CPU has them (a copy moves bits, so the path never changes one).
-fn transpose_into(a: &[f32], r: usize, c: usize, out: &mut Vec<f32>) {
-    assert_eq!(
-        a.len(),
+/// `out` (r·c floats) becomes the transpose of `a` (r×c row-major), c×r row-major: by 8×8 tiles
+/// transposed in AVX registers where the CPU has them (a copy moves bits, so the path never
+/// changes one).
+fn transpose_into(a: &[f32], r: usize, c: usize, out: &mut [f32]) {
+    assert!(
+        a.len() == r * c && out.len() == r * c,
+        "transpose_into: {r}×{c} needs {} values, got {} in and {} out",
         r * c,
-        "transpose_into: {r}×{c} needs {} values",
-        r * c
+        a.len(),
+        out.len()
     );
-    out.clear();
-    out.reserve(r * c);
-    let dst = &mut out.spare_capacity_mut()[..r * c];
-    // SAFETY: MaybeUninit<f32> has f32's layout; every element is written below before `out`'s
-    // length covers it (the tiles cover [0, r8) × [0, c8), the edges the rest).
-    let dst = unsafe { &mut *(dst as *mut [std::mem::MaybeUninit<f32>] as *mut [f32]) };
     let (r8, c8) = (r / 8 * 8, c / 8 * 8);
     #[cfg(target_arch = "x86_64")]
     let tiled = std::arch::is_x86_feature_detected!("avx");
@@ -129,15 +131,13 @@ fn transpose_into(a: &[f32], r: usize, c: usize, out: &mut Vec<f32>) {
         #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX was detected above; the tiles lie within [0, r8) × [0, c8).
         unsafe {
-            transpose_tiles_avx(a, r, c, r8, c8, dst)
+            transpose_tiles_avx(a, r, c, r8, c8, out)
         };
     } else {
-        transpose_scalar(a, r, c, 0..r8, 0..c8, dst);
+        transpose_scalar(a, r, c, 0..r8, 0..c8, out);
     }
-    transpose_scalar(a, r, c, r8..r, 0..c, dst);
-    transpose_scalar(a, r, c, 0..r8, c8..c, dst);
-    // SAFETY: all r·c elements were written.
-    unsafe { out.set_len(r * c) };
+    transpose_scalar(a, r, c, r8..r, 0..c, out);
+    transpose_scalar(a, r, c, 0..r8, c8..c, out);
 }
 
 /// dst[j·r + i] = a[i·c + j] for i in `rows`, j in `cols`.
@@ -357,9 +357,9 @@ mod tests {
     fn the_transposed_copy_is_the_transpose_on_whole_tiles_and_ragged_edges() {
         for (r, c) in [(37, 21), (512, 64), (16, 39), (3, 5), (8, 8)] {
             let a = values(r * c, 4);
-            let mut t = vec![1.0; 7];
+            // Filled with a value no element has, so an element left unwritten shows.
+            let mut t = vec![7.0; r * c];
             transpose_into(&a, r, c, &mut t);
-            assert_eq!(t.len(), r * c);
             for i in 0..r {
                 for j in 0..c {
                     assert_eq!(t[j * r + i], a[i * c + j], "{r}×{c} at ({i}, {j})");
