@@ -3,7 +3,8 @@
 //! checked against a point set's surface samples (ground truth's or the reconstruction's, as
 //! plan_rrt's) and the table, from the start branch the whole-arm planner would take (by the
 //! same rule, on this geometry) to every clear IK solution of the grasp. `plans.json` as
-//! plan_arm's; `no-path` when the budget runs out.
+//! plan_arm's; `no-path` when the budget runs out, and, where nothing could be searched, why:
+//! `no-start-configuration` (no IK branch at the start), `start-not-clear`, `no-clear-goal`.
 
 use anyhow::{bail, Result};
 use field::arm_plan::{plan_of_joints, solutions, start_branches, ArmConfig, Fallback};
@@ -11,7 +12,7 @@ use field::plan::{PlanConfig, PlanResult, Status};
 use flow::{file, Output, StageCtx, TypedStage};
 use geom::arm_body::Posed;
 use geom::rrt::Checker;
-use geom::rrt_joint::{rrt_connect, JointRrtConfig};
+use geom::rrt_joint::{rrt_connect, JointRrtConfig, Unsearched};
 use nalgebra::{Point3, Vector3};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -65,7 +66,7 @@ pub fn plan_one(
     let free = |q: &geom::ur10::Joints| {
         field::arm_plan::body_clearance(&Posed::new(scene, q), &dist, &p.arm) >= p.arm.hard_m
     };
-    let search = branches.first().map(|q0| {
+    let mut search = branches.first().map(|q0| {
         let goals = solutions(scene, goal, q0);
         (
             q0,
@@ -79,7 +80,7 @@ pub fn plan_one(
         checks: r.checks,
     });
     let cfg = PlanConfig::default();
-    match search.and_then(|(_, r)| r.path) {
+    match search.as_mut().and_then(|(_, r)| r.path.take()) {
         Some(joints) => {
             let a = plan_of_joints(scene, &dist, joints, goal, &cfg, &p.arm);
             StartPlan {
@@ -99,19 +100,30 @@ pub fn plan_one(
                 }),
             }
         }
-        None => StartPlan {
-            start_id: s.id,
-            blocked: s.blocked,
-            plan: PlanResult::no_path(&start, goal, fallback.as_ref().map_or(0, |f| f.iterations)),
-            arm: None,
-        },
+        None => {
+            let status = match &search {
+                None => Status::NoStartConfiguration,
+                Some((_, r)) => match r.unsearched {
+                    None => Status::NoPath,
+                    Some(Unsearched::StartNotFree) => Status::StartNotClear,
+                    Some(Unsearched::NoGoalFree) => Status::NoClearGoal,
+                },
+            };
+            let iterations = fallback.as_ref().map_or(0, |f| f.iterations);
+            StartPlan {
+                start_id: s.id,
+                blocked: s.blocked,
+                plan: PlanResult::without_path(status, &start, goal, iterations),
+                arm: None,
+            }
+        }
     }
 }
 
 impl TypedStage for PlanRrtArm {
     type Params = PlanRrtArmParams;
     const NAME: &'static str = "plan_rrt_arm";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const INPUTS: &'static [&'static str] = &["geometry", "starts", "grasp", "scene"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 
@@ -159,5 +171,75 @@ impl TypedStage for PlanRrtArm {
                 plans: results.into_iter().map(|r| r.0).collect(),
             },
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DOWN: [f64; 4] = [0.0, 1.0, 0.0, 0.0];
+
+    fn wall() -> geom::scene::Scene {
+        let none = |p: &str| -> Result<String> { bail!("no mesh {p}") };
+        geom::scene::Scene::parse(include_str!("../../scenes/wall.ron"), "wall", &none).unwrap()
+    }
+
+    fn start_at(position: [f64; 3]) -> geom::grasp::Start {
+        geom::grasp::Start {
+            id: 0,
+            position,
+            quat_wxyz: DOWN,
+            blocked: false,
+            clearance: 1.0,
+            joints: [0.0; 6],
+        }
+    }
+
+    /// One query in free space but for one surface sample at `sample`.
+    fn plan_beside(sample: [f64; 3], start: [f64; 3], goal: [f64; 3]) -> StartPlan {
+        let checker = Checker::new(&[sample], 0.0, f64::NEG_INFINITY);
+        plan_one(
+            &wall(),
+            &checker,
+            &PlanRrtArmParams::default(),
+            &start_at(start),
+            &(goal, DOWN),
+        )
+    }
+
+    #[test]
+    fn a_query_with_its_goal_or_start_on_the_geometry_says_which_and_is_refused_for_that() {
+        let (start, goal) = ([0.6, 0.45, 0.4], [0.7, 0.2, 0.25]);
+        let reached = plan_beside([0.0, -0.8, 1.5], start, goal);
+        assert_eq!(reached.plan.status, Status::Reached, "{:?}", reached.plan);
+        let far = [0.0, 0.0, -1.0];
+        let cases = [
+            (goal, start, Status::NoClearGoal, "no goal configuration"),
+            (
+                start,
+                start,
+                Status::StartNotClear,
+                "the start is not clear",
+            ),
+            // Beyond the UR10's reach: no configuration to start from.
+            (
+                far,
+                [2.5, 0.0, 0.4],
+                Status::NoStartConfiguration,
+                "joint limits",
+            ),
+        ];
+        for (sample, start, status, why) in cases {
+            let p = plan_beside(sample, start, goal);
+            assert_eq!(p.plan.status, status);
+            assert_eq!(p.plan.iterations, 0, "nothing searched");
+            assert!(p.arm.is_none() && p.plan.path.len() == 1);
+            assert!(status.refusal().unwrap().contains(why), "{status:?}");
+        }
+        assert!(Status::NoPath
+            .refusal()
+            .unwrap()
+            .contains("within its budget"));
     }
 }

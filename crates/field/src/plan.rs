@@ -127,12 +127,30 @@ pub enum Status {
     MaxIterations,
     /// A sampling planner found no path within its budget.
     NoPath,
+    /// A sampling planner did not search: its start is not clear of the geometry.
+    StartNotClear,
+    /// A sampling planner did not search: no goal configuration is clear of the geometry.
+    NoClearGoal,
+    /// The start pose has no configuration within the joint limits to plan from.
+    NoStartConfiguration,
 }
 
 impl Status {
     /// Why a plan with this status gives no trajectory to execute or audit (None: it has one).
     pub fn refusal(self) -> Option<&'static str> {
-        (self == Status::NoPath).then_some("no path: the planner found none within its budget")
+        match self {
+            Status::Reached | Status::Stall | Status::MaxIterations => None,
+            Status::NoPath => Some("no path: the planner found none within its budget"),
+            Status::StartNotClear => {
+                Some("no path: the start is not clear of the planner's geometry (nothing searched)")
+            }
+            Status::NoClearGoal => Some(
+                "no path: no goal configuration is clear of the planner's geometry (nothing searched)",
+            ),
+            Status::NoStartConfiguration => {
+                Some("no path: the start pose has no configuration within the joint limits")
+            }
+        }
     }
 }
 
@@ -206,8 +224,20 @@ pub enum EscapeKind {
 impl PlanResult {
     /// No path from `start` after `iterations`: a path of the start alone, its errors to `goal`.
     pub fn no_path(start: &Pose, goal: &Pose, iterations: usize) -> PlanResult {
+        PlanResult::without_path(Status::NoPath, start, goal, iterations)
+    }
+
+    /// A plan without a path, for why (`status`, one with a refusal): the start alone, its errors
+    /// to `goal`.
+    pub fn without_path(
+        status: Status,
+        start: &Pose,
+        goal: &Pose,
+        iterations: usize,
+    ) -> PlanResult {
+        debug_assert!(status.refusal().is_some(), "{status:?} has a trajectory");
         PlanResult {
-            status: Status::NoPath,
+            status,
             iterations,
             final_distance: (Vector3::from(start.0) - Vector3::from(goal.0)).norm(),
             final_angle_deg: q_of(&start.1).angle_to(&q_of(&goal.1)).to_degrees(),

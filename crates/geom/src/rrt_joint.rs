@@ -72,13 +72,27 @@ impl JointRrtConfig {
 /// What a search did, beside its path.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 pub struct JointRrtResult {
-    /// Start to a goal, `max_step` apart at most; None when the budget ran out.
+    /// Start to a goal, `max_step` apart at most; None when the budget ran out or the search
+    /// could not begin.
     pub path: Option<Vec<Joints>>,
     pub iterations: usize,
     /// Nodes of both trees.
     pub nodes: usize,
     /// Configurations checked.
     pub checks: usize,
+    /// Why no sample was drawn (None: the search ran).
+    pub unsearched: Option<Unsearched>,
+}
+
+/// Why a search could not begin: one of its trees has no root. Told apart from a budget spent,
+/// because no budget would find a path then.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Unsearched {
+    /// No goal configuration is free.
+    NoGoalFree,
+    /// The start configuration is not free.
+    StartNotFree,
 }
 
 fn dist(a: &Joints, b: &Joints) -> f64 {
@@ -157,6 +171,23 @@ fn extend(tree: &mut Tree, space: &mut Space, target: &Joints, step: f64) -> Opt
         .then(|| (tree.push(to, near), arrived))
 }
 
+/// The box samples are drawn from: the start's and goals' joints, widened by `widen` and clipped
+/// to the limits.
+fn sampling_box(start: &Joints, goals: &[Joints], widen: f64) -> (Joints, Joints) {
+    let (mut lo, mut hi) = (*start, *start);
+    for g in goals {
+        for j in 0..6 {
+            lo[j] = lo[j].min(g[j]);
+            hi[j] = hi[j].max(g[j]);
+        }
+    }
+    for j in 0..6 {
+        lo[j] = (lo[j] - widen).max(-JOINT_LIMIT);
+        hi[j] = (hi[j] + widen).min(JOINT_LIMIT);
+    }
+    (lo, hi)
+}
+
 /// Searches from `start` to any of `goals` through the configurations `free` accepts.
 pub fn rrt_connect(
     free: &dyn Fn(&Joints) -> bool,
@@ -176,21 +207,21 @@ pub fn rrt_connect(
         iterations,
         nodes,
         checks,
+        unsearched: None,
     };
-    if goals.is_empty() || !space.free(start) {
-        return done(None, 0, 0, space.checks);
+    // The goals first, and the start only when some goal is free (`checks` counts the tests).
+    let unsearched = if goals.is_empty() {
+        Some(Unsearched::NoGoalFree)
+    } else {
+        (!space.free(start)).then_some(Unsearched::StartNotFree)
+    };
+    if unsearched.is_some() {
+        return JointRrtResult {
+            unsearched,
+            ..done(None, 0, 0, space.checks)
+        };
     }
-    let (mut lo, mut hi) = (*start, *start);
-    for g in &goals {
-        for j in 0..6 {
-            lo[j] = lo[j].min(g[j]);
-            hi[j] = hi[j].max(g[j]);
-        }
-    }
-    for j in 0..6 {
-        lo[j] = (lo[j] - cfg.widen).max(-JOINT_LIMIT);
-        hi[j] = (hi[j] + cfg.widen).min(JOINT_LIMIT);
-    }
+    let (lo, hi) = sampling_box(start, &goals, cfg.widen);
     let mut a = Tree {
         nodes: vec![*start],
         parent: vec![0],
@@ -311,11 +342,37 @@ mod tests {
         let r = rrt_connect(&closed, &start, &[goal], &cfg, 9);
         assert!(r.path.is_none());
         assert_eq!(r.iterations, 500);
+        assert_eq!(r.unsearched, None, "it searched and spent its budget");
         assert_eq!(r, rrt_connect(&closed, &start, &[goal], &cfg, 9));
         let open = rrt_connect(&slab, &start, &[goal], &JointRrtConfig::default(), 9);
         assert_eq!(
             open,
             rrt_connect(&slab, &start, &[goal], &JointRrtConfig::default(), 9)
+        );
+    }
+
+    #[test]
+    fn a_search_without_a_free_goal_or_start_says_which_and_draws_no_sample() {
+        let start = [-1.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+        let (free_goal, walled_goal) = (
+            [1.0, -1.0, 0.3, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
+        );
+        let cfg = JointRrtConfig::default();
+        let no_goal = rrt_connect(&slab, &start, &[walled_goal], &cfg, 1);
+        assert_eq!(no_goal.unsearched, Some(Unsearched::NoGoalFree));
+        let walled_start = [0.0, 0.5, 0.0, 0.0, 0.0, 0.0];
+        assert!(!slab(&walled_start) && slab(&free_goal));
+        let no_start = rrt_connect(&slab, &walled_start, &[walled_goal, free_goal], &cfg, 1);
+        assert_eq!(no_start.unsearched, Some(Unsearched::StartNotFree));
+        for r in [&no_goal, &no_start] {
+            assert_eq!((r.path.as_ref(), r.iterations, r.nodes), (None, 0, 0));
+        }
+        // The goals, then the start: three tests, no sample.
+        assert_eq!(no_start.checks, 3);
+        assert_eq!(
+            rrt_connect(&slab, &start, &[free_goal], &cfg, 1).unsearched,
+            None
         );
     }
 }
