@@ -409,9 +409,9 @@ pub(crate) fn backward(
         .collect();
     let n = net.sizes.len() - 1;
     Adjoints {
-        x: parts.iter().flat_map(|p| p.x.iter().copied()).collect(),
+        x: in_block_order(&parts, x.len(), d0, |p| &p.x),
         dx: (0..dx.len())
-            .map(|k| parts.iter().flat_map(|p| p.dx[k].iter().copied()).collect())
+            .map(|k| in_block_order(&parts, x.len(), d0, |p| &p.dx[k]))
             .collect(),
         w: (0..n)
             .map(|l| sum_in_block_order(&parts, net.sizes[l] * net.sizes[l + 1], |p| &p.w[l]))
@@ -420,6 +420,22 @@ pub(crate) fn backward(
             .map(|l| sum_in_block_order(&parts, net.sizes[l + 1], |p| &p.b[l]))
             .collect(),
     }
+}
+
+/// The blocks' `part`s (each its block's rows × `width` floats) one after the other, `len`
+/// floats in all: copied in parallel, one block to a task (on the calling thread alone this
+/// was 2–3 % of a step's time with the workers idle).
+fn in_block_order(
+    parts: &[Adjoints],
+    len: usize,
+    width: usize,
+    part: impl Fn(&Adjoints) -> &Vec<f32> + Sync,
+) -> Vec<f32> {
+    let mut out = vec![0f32; len];
+    out.par_chunks_mut(BLOCK * width)
+        .zip(parts.par_iter())
+        .for_each(|(o, p)| o.copy_from_slice(part(p)));
+    out
 }
 
 /// Σ over the blocks' `part`s (each `len` floats), every element summed from the first block to

@@ -7,7 +7,8 @@
 //! m·k·n multiply-adds) and multiplied as it is stored. Every element of a faer product is
 //! dst (+)= one chain of fused multiply-adds from zero over k in order, whichever way an
 //! operand is read, so the copy changes the speed and not a bit (tested below against that
-//! chain written out).
+//! chain written out); so do the column pieces a wide product is cut into on AVX2
+//! ([`column_piece`]).
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -100,15 +101,49 @@ fn view(x: &[f32], r: usize, c: usize, op: Layout) -> MatRef<'_, f32> {
     }
 }
 
-/// dst (row-major, av's rows × bv's columns) = av · bv, or += it, by faer on this thread.
+/// dst (row-major, av's rows × bv's columns) = av · bv, or += it, by faer on this thread, in
+/// column pieces of [`column_piece`] while more than [`WHOLE_UP_TO`] columns are left.
 fn faer_product(dst: &mut [f32], av: MatRef<'_, f32>, bv: MatRef<'_, f32>, acc: Accumulate) {
-    let dv = MatMut::from_row_major_slice_mut(dst, av.nrows(), bv.ncols());
+    let (m, n) = (av.nrows(), bv.ncols());
+    let mut dv = MatMut::from_row_major_slice_mut(dst, m, n);
     let accum = match acc {
         Accumulate::Replace => Accum::Replace,
         Accumulate::Add => Accum::Add,
     };
-    matmul(dv, accum, av, bv, 1.0f32, Par::Seq);
+    let piece = match column_piece() {
+        Some(p) if m > 1 && av.ncols() > 1 => p,
+        _ => n,
+    };
+    let mut c0 = 0;
+    while c0 < n {
+        let w = if n - c0 > WHOLE_UP_TO { piece } else { n - c0 };
+        let d = dv.as_mut().subcols_mut(c0, w);
+        matmul(d, accum, av, bv.subcols(c0, w), 1.0f32, Par::Seq);
+        c0 += w;
+    }
     clear_upper_simd_state();
+}
+
+/// Up to this many destination columns go to faer in one call.
+const WHOLE_UP_TO: usize = 64;
+
+/// How many destination columns one faer call gets, where that is fewer than all of them.
+/// faer's AVX2 kernel computes 24 of its rows at a time — our destination's columns, as it
+/// reads a row-major destination — and its cache blocking cuts them every 64 or 128 (at
+/// k = 512 and 256 on these AMD EPYC cores), so 256 columns ran as 2 × (5 × 24 + 8), the
+/// 8-wide rest at a third of the kernel's width: 90 GFLOP/s at 512 × 256 × 256 on one core,
+/// 95 in pieces of 48 (2 × 24, within either cut). Each element is still the one FMA chain
+/// over k (tested below), so the pieces change the speed and not a bit. Not where faer runs
+/// its AVX-512 kernel (96 rows at a time).
+fn column_piece() -> Option<usize> {
+    #[cfg(target_arch = "x86_64")]
+    if !std::arch::is_x86_feature_detected!("avx512f")
+        && std::arch::is_x86_feature_detected!("avx2")
+        && std::arch::is_x86_feature_detected!("fma")
+    {
+        return Some(48);
+    }
+    None
 }
 
 /// `out` (r·c floats) becomes the transpose of `a` (r×c row-major), c×r row-major: by 8×8 tiles
@@ -310,10 +345,11 @@ mod tests {
         }
     }
 
-    /// The fused op's shapes (a 512-row block, the 39-wide encoding, widths 64 and 512) and
+    /// The fused op's shapes (a 512-row block, the 39-wide encoding, widths 64, 256 and 512) and
     /// ragged ones, one-column products included.
-    const SHAPES: [(usize, usize, usize); 9] = [
+    const SHAPES: [(usize, usize, usize); 10] = [
         (512, 512, 512),
+        (512, 256, 256),
         (39, 512, 64),
         (512, 39, 64),
         (64, 512, 39),
