@@ -54,6 +54,7 @@ impl TypedStage for Distill {
             field_at("distill.rollout.bent_fraction", 0.0f32),
             field_at("distill.rollout.bent_ratio", 1.25f32),
             field_at("distill.rollout.keep_rounds", 1usize),
+            field_at("distill.rollout.keep_best", false),
             field_at("distill.orient", OrientConfig::off()),
             field_at("distill.w_turn", 0.0f32),
             field_at("distill.w_still", 0.0f32),

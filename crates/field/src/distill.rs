@@ -14,7 +14,7 @@
 
 use anyhow::{bail, Result};
 use autodiff::optim::{clip_global_norm, Adam};
-use autodiff::{Tape, Var};
+use autodiff::{Mat, Tape, Var};
 use geom::checks::{at_least, non_negative, positive, within};
 use geom::rng::Rng;
 use serde::{Deserialize, Serialize};
@@ -215,6 +215,9 @@ pub struct DistillReport {
     /// With on-policy examples: what the field's own descents did after each round.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub rollouts: Vec<RolloutFigures>,
+    /// With `rollout.keep_best`: the round (from 0) whose weights the distillation kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub kept_round: Option<usize>,
 }
 
 /// A free pose: position, orientation (rotation matrix), ∇̂D at the position.
@@ -679,6 +682,7 @@ pub fn distill(
     );
     let total = cfg.rounds * cfg.steps_per_round;
     let mut kept = KeptRounds::default();
+    let mut best = BestRound::default();
     for round in 0..cfg.rounds {
         let mut sums = [0f64; Term::ALL.len()];
         for step in 0..cfg.steps_per_round {
@@ -718,9 +722,16 @@ pub fn distill(
         if cfg.rollout.fraction > 0.0 {
             let eval = crate::eval::PsiEval::new(model);
             let (visited, figures) = rollouts(&eval, nav, &goal, &cfg.rollout, &mut rng);
+            if let Some(score) = figures.reached_clear {
+                best.offer(round, score, &model.ps.mats);
+            }
             report.rollouts.push(figures);
             pools.visited = kept.push(visited, cfg.rollout.keep_rounds);
         }
+    }
+    if let Some((round, mats)) = best.take() {
+        model.ps.mats = mats;
+        report.kept_round = Some(round);
     }
     let after = val.agreement(model);
     report.agreement_after = after.all;
@@ -729,6 +740,23 @@ pub fn distill(
     report.mean_cos_near_after = after.mean_cos_near;
     report.frac_cos09_near_after = after.frac_cos09_near;
     Ok(report)
+}
+
+/// The weights of the round with the highest score so far (the first of equals).
+#[derive(Default)]
+struct BestRound {
+    best: Option<(usize, f32, Vec<Mat>)>,
+}
+
+impl BestRound {
+    fn offer(&mut self, round: usize, score: f32, mats: &[Mat]) {
+        if self.best.as_ref().is_none_or(|b| score > b.1) {
+            self.best = Some((round, score, mats.to_vec()));
+        }
+    }
+    fn take(self) -> Option<(usize, Vec<Mat>)> {
+        self.best.map(|(round, _, mats)| (round, mats))
+    }
 }
 
 /// The report's figures before distillation, on the held-out poses.
@@ -799,6 +827,99 @@ mod tests {
             assert_eq!(at(&cost, i, j), at(&rising, i, j), "({i}, {j})");
         }
         assert_eq!(cost.d_ext, rising.d_ext);
+    }
+
+    /// A small model whose grasp lies in `half_blocked`'s free half.
+    fn small_model() -> Model {
+        use crate::model::{GraspBuffer, ModelConfig};
+        let cfg = ModelConfig {
+            width: 8,
+            depth: 1,
+            psi_width: 16,
+            psi_depth: 2,
+            features: 2,
+            colour_width: 4,
+            centre: [0.1, 0.1, 0.1],
+            scale: 0.2,
+            ..Default::default()
+        };
+        let grasp = GraspBuffer {
+            x: [0.15, 0.1, 0.1],
+            rot: [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+            o_c: [0.0, 0.0, -0.02],
+            o_l: [0.0, 0.02, 0.0],
+            o_r: [0.0, -0.02, 0.0],
+        };
+        Model::new(cfg, grasp, 5).unwrap()
+    }
+
+    /// A few short rounds with descents after each (with seed 1 the descents' share reached
+    /// swings as the real ones do: 0, 0, 0, 6, 69, 69 % of 16).
+    fn short(rounds: usize, keep_best: bool) -> DistillConfig {
+        DistillConfig {
+            rounds,
+            seed: 1,
+            steps_per_round: 40,
+            poses: 64,
+            val_points: 64,
+            goal: GoalConfig {
+                poses: 16,
+                ..Default::default()
+            },
+            rollout: RolloutConfig {
+                starts: 16,
+                min_start_m: 0.02,
+                tilt_deg: 10.0,
+                keep_best,
+                ..Default::default()
+            },
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn keeping_the_best_round_ends_with_the_weights_of_a_distillation_stopped_after_it() {
+        let nav = half_blocked();
+        let mut kept = small_model();
+        let report = distill(&mut kept, &nav, &short(6, true), &mut |_, _| Ok(())).unwrap();
+        let scores: Vec<f32> = report
+            .rollouts
+            .iter()
+            .map(|r| r.reached_clear.expect("recorded with keep_best"))
+            .collect();
+        let round = report.kept_round.expect("a round kept");
+        let first_best = scores
+            .iter()
+            .position(|s| *s == scores.iter().copied().fold(f32::MIN, f32::max))
+            .unwrap();
+        assert_eq!(round, first_best, "{scores:?}");
+        // Not the last: its descents reached as often as that round's, and the first is kept.
+        assert!(round + 1 < scores.len(), "{scores:?}");
+        // The same distillation stopped after that round: every draw before it is the same.
+        let mut stopped = small_model();
+        let plain = distill(&mut stopped, &nav, &short(round + 1, false), &mut |_, _| {
+            Ok(())
+        });
+        assert!(plain.unwrap().kept_round.is_none());
+        for (a, b) in kept.ps.mats.iter().zip(&stopped.ps.mats) {
+            assert!(a
+                .d
+                .iter()
+                .zip(&b.d)
+                .all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
+    }
+
+    #[test]
+    fn the_best_round_is_the_first_of_the_highest_scores() {
+        let mats = |v: f32| vec![Mat::from_vec(1, 1, vec![v])];
+        let mut best = BestRound::default();
+        for (round, score) in [(0, 0.2), (1, 0.5), (2, 0.5), (3, 0.1)] {
+            best.offer(round, score, &mats(round as f32));
+        }
+        let (round, m) = best.take().unwrap();
+        assert_eq!((round, m[0].d[0]), (1, 1.0));
+        assert!(BestRound::default().take().is_none());
     }
 
     #[test]

@@ -49,6 +49,12 @@ pub struct RolloutConfig {
     /// the last round's alone). A round's fit mends the minima the last descents found and
     /// may open those mended before: kept longer, the older examples hold them shut.
     pub keep_rounds: usize,
+    /// The distillation ends with the weights of the round whose descents most often reached
+    /// without entering a blocked voxel (the first such round), instead of the last round's:
+    /// the descents' share swings from round to round (on dense 9–71 % over 16 rounds), and
+    /// the last round is one draw of that swing. Chosen on the distillation's own descents
+    /// from its own starts, so the figures of the probe, whose starts are drawn apart, judge it.
+    pub keep_best: bool,
 }
 
 impl Default for RolloutConfig {
@@ -76,6 +82,7 @@ impl RolloutConfig {
             goal_exclusion_m: 0.1,
             max_poses: 16_384,
             keep_rounds: 1,
+            keep_best: false,
         }
     }
 
@@ -128,6 +135,10 @@ pub struct RolloutFigures {
     pub d_rising_steps: f32,
     /// Visited poses kept as examples.
     pub poses: usize,
+    /// With `keep_best`: the fraction that reached without entering a blocked voxel, by which
+    /// the round is chosen (absent otherwise, as in the reports made before it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reached_clear: Option<f32>,
 }
 
 /// One descent, as the round's figures need it.
@@ -190,6 +201,9 @@ pub fn rollouts(
         entered_blocked: share(&|p| p.entered_blocked),
         d_rising_steps: per_start.iter().map(|p| p.d_rising).sum::<f32>() / n,
         poses: 0,
+        reached_clear: cfg
+            .keep_best
+            .then(|| share(&|p| p.status == Status::Reached && !p.entered_blocked)),
     };
     let near_goal = |x: &[f32; 3]| to_goal(x, goal) < cfg.goal_exclusion_m as f64;
     let all: Vec<VisitedPose> = per_start
