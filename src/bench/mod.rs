@@ -373,7 +373,7 @@ fn step_ms(fused: bool, w: usize, b: usize) -> f64 {
             mlp.forward_with_tangents(&mut t, &vars, x, &dx)
         };
         let loss = step_loss(&mut t, psi, &g, &t1, &t2);
-        let gr = t.backward(loss);
+        let gr = t.backward_to(loss, &vars);
         let grads: Vec<Mat> = vars.iter().map(|v| gr.get(*v).unwrap().clone()).collect();
         opt.step(&mut ps.mats, &grads);
     };

@@ -241,14 +241,19 @@ fn chains_avx512(iters: usize, seed: f32) -> f32 {
 /// multiply-add. Per hidden layer (din × dout) 6 products of rows × din × dout — the forward
 /// z = hW and the input-gradient sweep g = (s ⊙ g′)Wᵀ, then in the backward the sweep's
 /// adjoint ū = ḡW, its weight gradient ḡᵀu, the forward's weight gradient hᵀz̄ and the input
-/// adjoint z̄Wᵀ; for the output layer (din × 1) the forward and its weight gradient. The
-/// elementwise work (softplus, σ, the losses, Adam) is not counted.
+/// adjoint z̄Wᵀ — but for the first layer, whose input (the encoded points) wants no adjoint
+/// (`Tape::backward_to` the parameters): 5; for the output layer (din × 1) the forward and its
+/// weight gradient. The elementwise work (softplus, σ, the losses, Adam) is not counted.
 pub fn fused_step_flops(sizes: &[usize], rows: usize) -> f64 {
     let n = sizes.len() - 1;
     let mut per_row = 0.0;
     for l in 0..n {
         let (din, dout) = (sizes[l] as f64, sizes[l + 1] as f64);
-        let products = if l + 1 == n { 2.0 } else { 6.0 };
+        let products = match l {
+            _ if l + 1 == n => 2.0,
+            0 => 5.0,
+            _ => 6.0,
+        };
         per_row += products * 2.0 * din * dout;
     }
     per_row * rows as f64
@@ -260,8 +265,9 @@ mod tests {
 
     #[test]
     fn the_flop_count_of_a_small_net_is_the_sum_of_its_products_by_hand() {
-        // 3 → 4 → 1: the hidden layer 6 × 2 × 3 × 4 = 144, the output 2 × 2 × 4 = 16, per row.
-        assert_eq!(fused_step_flops(&[3, 4, 1], 10), 1600.0);
+        // 3 → 4 → 1: the first (hidden) layer 5 × 2 × 3 × 4 = 120 (no adjoint of its input),
+        // the output 2 × 2 × 4 = 16, per row.
+        assert_eq!(fused_step_flops(&[3, 4, 1], 10), 1360.0);
     }
 
     #[test]

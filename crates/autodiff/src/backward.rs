@@ -27,6 +27,30 @@ fn column_sums(m: &Mat) -> Mat {
 impl Tape {
     /// Gradients of the scalar `loss` with respect to every node (None where it does not reach).
     pub fn backward(&self, loss: Var) -> Grads {
+        self.sweep(loss, &vec![true; self.nodes.len()])
+    }
+
+    /// Gradients of the scalar `loss` with respect to the leaves `wanted` (a training step's
+    /// parameters) and the nodes between them and the loss; no other node's. An op's adjoint
+    /// towards an operand that depends on none of `wanted` (the input points, their encoding,
+    /// the targets) is not computed, or dropped where it comes with one that is: each wanted
+    /// gradient gains the same terms in the same order as in [`Tape::backward`], so its bits
+    /// are those.
+    pub fn backward_to(&self, loss: Var, wanted: &[Var]) -> Grads {
+        let mut needed = vec![false; self.nodes.len()];
+        for v in wanted {
+            needed[v.0] = true;
+        }
+        for i in 0..self.nodes.len() {
+            if !needed[i] {
+                needed[i] = self.operands(i).iter().any(|o| needed[o.0]);
+            }
+        }
+        self.sweep(loss, &needed)
+    }
+
+    /// The reverse sweep from `loss`, into the nodes marked `needed` alone.
+    fn sweep(&self, loss: Var, needed: &[bool]) -> Grads {
         let lv = self.val(loss);
         assert!(
             lv.r == 1 && lv.c == 1,
@@ -42,7 +66,10 @@ impl Tape {
             }
             let Some(gi) = g[i].take() else { continue };
             // Accumulated in the order the op lists its operands: the sum's order is fixed.
-            for (v, m) in self.adjoints(i, gi) {
+            for (v, m) in self.adjoints(i, gi, needed) {
+                if !needed[v.0] {
+                    continue;
+                }
                 match &mut g[v.0] {
                     Some(x) => x.add_assign(&m),
                     slot => *slot = Some(m),
@@ -52,16 +79,22 @@ impl Tape {
         Grads(g)
     }
 
-    /// What node `i` contributes to its operands' gradients, given its own gradient `gi`.
-    fn adjoints(&self, i: usize, gi: Mat) -> Vec<(Var, Mat)> {
+    /// What node `i` contributes to its operands' gradients, given its own gradient `gi`; the
+    /// products and the fused op skip the adjoints of operands not `needed` (the others may
+    /// come back and are dropped).
+    fn adjoints(&self, i: usize, gi: Mat, needed: &[bool]) -> Vec<(Var, Mat)> {
         let node = &self.nodes[i];
         let mut out = Vec::with_capacity(2);
         match &node.op {
             Op::Leaf => {}
             Op::MatMul(a, b) => {
                 // C = A B: dA = dC Bᵀ, dB = Aᵀ dC.
-                out.push((*a, matmul_abt(&gi, self.val(*b))));
-                out.push((*b, matmul_atb(self.val(*a), &gi)));
+                if needed[a.0] {
+                    out.push((*a, matmul_abt(&gi, self.val(*b))));
+                }
+                if needed[b.0] {
+                    out.push((*b, matmul_atb(self.val(*a), &gi)));
+                }
             }
             Op::AddBias(x, b) => {
                 out.push((*b, column_sums(&gi)));
@@ -105,7 +138,10 @@ impl Tape {
                 dx,
                 params,
                 saved,
-            } => self.mlp_adjoints(*x, dx, params, saved, &gi, &mut out),
+            } => {
+                let inputs = needed[x.0] || dx.iter().any(|d| needed[d.0]);
+                self.mlp_adjoints(*x, dx, params, saved, &gi, inputs, &mut out)
+            }
             op => self.layout_adjoints(op, gi, &mut out),
         }
         out
@@ -202,15 +238,18 @@ impl Tape {
         params: &[(Var, Var)],
         saved: &fused::Saved,
         gi: &Mat,
+        inputs: bool,
         out: &mut Vec<(Var, Mat)>,
     ) {
         let net = self.net(params);
         let xv = self.val(x);
         let dxs: Vec<&[f32]> = dx.iter().map(|d| self.val(*d).d.as_slice()).collect();
-        let adj = fused::backward(&net, &xv.d, &dxs, saved, &gi.d);
-        out.push((x, Mat::from_vec(xv.r, xv.c, adj.x)));
-        for (d, m) in dx.iter().zip(adj.dx) {
-            out.push((*d, Mat::from_vec(xv.r, xv.c, m)));
+        let adj = fused::backward(&net, &xv.d, &dxs, saved, &gi.d, inputs);
+        if inputs {
+            out.push((x, Mat::from_vec(xv.r, xv.c, adj.x)));
+            for (d, m) in dx.iter().zip(adj.dx) {
+                out.push((*d, Mat::from_vec(xv.r, xv.c, m)));
+            }
         }
         for ((&(w, b), mw), mb) in params.iter().zip(adj.w).zip(adj.b) {
             let (wr, wc) = (self.val(w).r, self.val(w).c);

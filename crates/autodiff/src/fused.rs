@@ -127,6 +127,8 @@ struct Backward<'a> {
     saved: &'a BlockSaved,
     /// rows × (1 + K): the adjoints of ψ and of each tᵏ.
     adj: &'a [f32],
+    /// Whether the adjoints of x and of every dxᵏ are wanted (else only the weights').
+    inputs: bool,
 }
 
 impl Kernel for Backward<'_> {
@@ -139,6 +141,7 @@ impl Kernel for Backward<'_> {
             dx,
             saved,
             adj,
+            inputs,
         } = self;
         let (rows, kk) = (saved.rows, dx.len());
         let n = net.sizes.len() - 1;
@@ -147,7 +150,7 @@ impl Kernel for Backward<'_> {
             .map(|l| vec![0f32; net.sizes[l] * net.sizes[l + 1]])
             .collect();
         let mut db: Vec<Vec<f32>> = (0..n).map(|l| vec![0f32; net.sizes[l + 1]]).collect();
-        let (gbar, ddx) = tangent_adjoints(net, &dx, saved, adj);
+        let (gbar, ddx) = tangent_adjoints(net, &dx, saved, adj, inputs);
         let (gbar, mut zbar) = through_gradient_sweep(net, saved, gbar, &mut dw);
         // g_{L−1} is W_{L−1}ᵀ on every row.
         let top = net.sizes[n - 1];
@@ -185,6 +188,7 @@ impl Kernel for Backward<'_> {
                 &hbar,
                 &mut dw[l],
                 &mut db[l],
+                l > 0 || inputs,
             );
         }
         Adjoints {
@@ -245,13 +249,15 @@ fn times_w(net: &Net, l: usize, a: &[f32], rows: usize, op: Layout) -> Vec<f32> 
     out
 }
 
-/// ḡ₀ = Σ_k t̄ᵏ dxᵏ, and the adjoint of each dxᵏ, t̄ᵏ g₀ (t̄ᵏ: column 1 + k of `adj`).
+/// ḡ₀ = Σ_k t̄ᵏ dxᵏ, and with `inputs` the adjoint of each dxᵏ, t̄ᵏ g₀ (t̄ᵏ: column 1 + k of
+/// `adj`).
 #[inline(always)]
 fn tangent_adjoints(
     net: &Net,
     dx: &[&[f32]],
     saved: &BlockSaved,
     adj: &[f32],
+    inputs: bool,
 ) -> (Vec<f32>, Vec<Vec<f32>>) {
     let (rows, kk) = (saved.rows, dx.len());
     let d0 = net.sizes[0];
@@ -266,9 +272,13 @@ fn tangent_adjoints(
             for (gb, &dv) in gbar[sl.clone()].iter_mut().zip(&d[sl.clone()]) {
                 *gb += t * dv;
             }
-            dd.extend(saved.g[0][sl].iter().map(|&gv| t * gv));
+            if inputs {
+                dd.extend(saved.g[0][sl].iter().map(|&gv| t * gv));
+            }
         }
-        ddx.push(dd);
+        if inputs {
+            ddx.push(dd);
+        }
     }
     (gbar, ddx)
 }
@@ -318,7 +328,7 @@ fn through_gradient_sweep(
 }
 
 /// Through forward layer `l`, top down: z̄_l gains h̄ ⊙ s_l; W_l's and b_l's adjoints gain
-/// their share; returns h̄ of the layer's input.
+/// their share; returns h̄ of the layer's input if `input` is wanted (else nothing).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn through_layer(
@@ -330,6 +340,7 @@ fn through_layer(
     hbar: &[f32],
     dw: &mut [f32],
     db: &mut [f32],
+    input_wanted: bool,
 ) -> Vec<f32> {
     let rows = saved.rows;
     let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
@@ -356,6 +367,9 @@ fn through_layer(
         Layout::AsIs,
         Accumulate::Add,
     );
+    if !input_wanted {
+        return Vec::new();
+    }
     times_w(net, l, zb, rows, Layout::Transposed)
 }
 
@@ -382,13 +396,15 @@ pub(crate) fn forward(net: &Net, x: &[f32], dx: &[&[f32]], rows: usize) -> (Vec<
     (out, Saved { blocks })
 }
 
-/// Backward over all rows given the adjoint of the forward's output.
+/// Backward over all rows given the adjoint of the forward's output; the adjoints of x and dx
+/// only with `inputs` (else empty).
 pub(crate) fn backward(
     net: &Net,
     x: &[f32],
     dx: &[&[f32]],
     saved: &Saved,
     adj: &[f32],
+    inputs: bool,
 ) -> Adjoints {
     let stride = 1 + dx.len();
     let d0 = net.sizes[0];
@@ -404,13 +420,18 @@ pub(crate) fn backward(
                 dx: dx.iter().map(|d| rows_of(d, r0, bs.rows, d0)).collect(),
                 saved: bs,
                 adj: rows_of(adj, r0, bs.rows, stride),
+                inputs,
             })
         })
         .collect();
     let n = net.sizes.len() - 1;
     Adjoints {
-        x: in_block_order(&parts, x.len(), d0, |p| &p.x),
-        dx: (0..dx.len())
+        x: if inputs {
+            in_block_order(&parts, x.len(), d0, |p| &p.x)
+        } else {
+            Vec::new()
+        },
+        dx: (0..if inputs { dx.len() } else { 0 })
             .map(|k| in_block_order(&parts, x.len(), d0, |p| &p.dx[k]))
             .collect(),
         w: (0..n)

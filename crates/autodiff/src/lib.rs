@@ -603,6 +603,43 @@ impl Tape {
         };
         self.push(Mat::from_vec(rows, 1 + dx.len(), out), op)
     }
+    /// The nodes node `i`'s value is computed from.
+    fn operands(&self, i: usize) -> Vec<Var> {
+        match &self.nodes[i].op {
+            Op::Leaf => Vec::new(),
+            Op::MatMul(a, b)
+            | Op::AddBias(a, b)
+            | Op::Add(a, b)
+            | Op::Sub(a, b)
+            | Op::Mul(a, b)
+            | Op::Div(a, b)
+            | Op::SoftplusWithSig(a, b) => vec![*a, *b],
+            Op::Scale(a, _)
+            | Op::AddScalar(a)
+            | Op::Softplus(a)
+            | Op::Sigmoid(a)
+            | Op::Sin(a)
+            | Op::Cos(a)
+            | Op::Exp(a)
+            | Op::Log(a)
+            | Op::Sqrt(a)
+            | Op::Relu(a)
+            | Op::Sum(a)
+            | Op::SumCols(a)
+            | Op::BroadcastCols(a)
+            | Op::BroadcastRows(a)
+            | Op::ColSlice(a, _, _)
+            | Op::GatherRows(a, _)
+            | Op::SegmentSum(a, _)
+            | Op::RepeatRows(a, _)
+            | Op::SegmentCumsumExcl(a, _) => vec![*a],
+            Op::ConcatCols(parts) => parts.clone(),
+            Op::MlpGrad { x, dx, params, .. } => std::iter::once(*x)
+                .chain(dx.iter().copied())
+                .chain(params.iter().flat_map(|&(w, b)| [w, b]))
+                .collect(),
+        }
+    }
     fn net(&self, params: &[(Var, Var)]) -> fused::Net<'_> {
         assert!(!params.is_empty(), "mlp_grad needs a layer");
         let mut sizes = vec![self.val(params[0].0).r];

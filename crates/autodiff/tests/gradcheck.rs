@@ -518,3 +518,43 @@ fn fused_mlp_is_bit_identical_with_one_and_two_threads() {
     };
     assert_eq!(run(1), run(2));
 }
+
+#[test]
+fn a_backward_to_the_parameters_gives_their_bits_and_no_gradient_to_the_inputs() {
+    // The fused op and the generic tangent path on the same encoded points (both with
+    // constant inputs), over more rows than one block, and a product with a constant factor.
+    let (ps, mlp) = mlp_setup(8, 3);
+    let mut r = Rng::new(9);
+    let p = rand_mat(&mut r, 700, 3, -0.5, 0.5);
+    let target = rand_mat(&mut r, 700, 1, -1.0, 1.0);
+    let mut t = Tape::new();
+    let vars = ps.bind(&mut t);
+    let (g, dg) = encode(&p, 2);
+    let x = t.leaf(g);
+    let dx: Vec<Var> = dg.iter().map(|d| t.leaf(d.clone())).collect();
+    let (y, dy) = mlp.value_and_tangents(&mut t, &vars, x, &dx);
+    let (y2, dy2) = mlp.forward_with_tangents(&mut t, &vars, x, &dx);
+    let tv = t.leaf(target);
+    let e = t.sub(y, tv);
+    let e2 = t.mul(e, e);
+    let w = t.mul(dy[0], dy2[1]);
+    let s = t.add(e2, w);
+    let s = t.add(s, y2);
+    let s = t.add(s, dy[2]);
+    let loss = t.sum(s);
+    let full = t.backward(loss);
+    let pruned = t.backward_to(loss, &vars);
+    for (v, name) in vars.iter().zip(&ps.names) {
+        let (a, b) = (full.get(*v).unwrap(), pruned.get(*v).unwrap());
+        assert!(
+            a.d.iter()
+                .zip(&b.d)
+                .all(|(u, w)| u.to_bits() == w.to_bits()),
+            "{name} differs"
+        );
+    }
+    for input in std::iter::once(x).chain(dx.iter().copied()).chain([tv]) {
+        assert!(full.get(input).is_some());
+        assert!(pruned.get(input).is_none());
+    }
+}

@@ -292,7 +292,7 @@ pub fn fit(
             report.curve.push((acc / n as f64) as f32);
             acc = 0.0;
         }
-        let g = t.backward(loss);
+        let g = t.backward_to(loss, &vars);
         let mut grads = g.of_leaves(&vars, &head.ps.mats);
         clip_global_norm(&mut grads, 1.0);
         opt.step(&mut head.ps.mats, &grads);

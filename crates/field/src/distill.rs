@@ -696,7 +696,7 @@ pub fn distill(
                 &mut t, &vars, &ev, &batch, &rots, model, &frozen, mean_norm, cfg, &mut rng,
             );
             let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
-            let g = t.backward(loss);
+            let g = t.backward_to(loss, &vars);
             let mut grads = g.of_leaves(&vars, &model.ps.mats);
             if grads.iter().any(|g| g.d.iter().any(|x| !x.is_finite())) {
                 bail!("distill round {round} step {step}: non-finite gradient");
@@ -705,19 +705,7 @@ pub fn distill(
             opt.step(&mut model.ps.mats, &grads);
             progress(round * cfg.steps_per_round + step + 1, total)?;
         }
-        for term in Term::ALL {
-            if (term == Term::Orient && cfg.orient.weight == 0.0)
-                || (term == Term::Turn && cfg.w_turn == 0.0)
-                || (term == Term::Still && cfg.w_still == 0.0)
-            {
-                continue;
-            }
-            report
-                .curves
-                .entry(term.name().to_string())
-                .or_default()
-                .push((sums[term as usize] / cfg.steps_per_round.max(1) as f64) as f32);
-        }
+        push_curves(&mut report, &sums, cfg);
         pools.hard = hard_examples(nav, model, cfg, &mut rng);
         if cfg.rollout.fraction > 0.0 {
             let eval = crate::eval::PsiEval::new(model);
@@ -740,6 +728,24 @@ pub fn distill(
     report.mean_cos_near_after = after.mean_cos_near;
     report.frac_cos09_near_after = after.frac_cos09_near;
     Ok(report)
+}
+
+/// Each term's mean loss over the round (`sums` over its steps) onto the report's curves; the
+/// terms that are off have none.
+fn push_curves(report: &mut DistillReport, sums: &[f64], cfg: &DistillConfig) {
+    for term in Term::ALL {
+        if (term == Term::Orient && cfg.orient.weight == 0.0)
+            || (term == Term::Turn && cfg.w_turn == 0.0)
+            || (term == Term::Still && cfg.w_still == 0.0)
+        {
+            continue;
+        }
+        report
+            .curves
+            .entry(term.name().to_string())
+            .or_default()
+            .push((sums[term as usize] / cfg.steps_per_round.max(1) as f64) as f32);
+    }
 }
 
 /// The weights of the round with the highest score so far (the first of equals).

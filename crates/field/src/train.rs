@@ -676,7 +676,7 @@ pub fn loss_and_grads(
     let vars = model.ps.bind(&mut t);
     let (loss, _) = minibatch(model, &mut t, &vars, data, &train_v, &mut rng, cfg)?;
     let l = t.val(loss).d[0];
-    let g = t.backward(loss);
+    let g = t.backward_to(loss, &vars);
     Ok((l, g.of_leaves(&vars, &model.ps.mats)))
 }
 
@@ -729,7 +729,7 @@ fn step_gradients(
             .map_err(|e| anyhow::anyhow!("step {step}: {e:#}"))?;
         let total = t.val(loss).d[0];
         step_total += total / cfg.accum as f32;
-        let g = t.backward(loss);
+        let g = t.backward_to(loss, &vars);
         let grads = g.of_leaves(&vars, &model.ps.mats);
         if let Some((k, _)) = grads
             .iter()
