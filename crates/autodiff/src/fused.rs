@@ -328,7 +328,7 @@ fn through_gradient_sweep(
 }
 
 /// Through forward layer `l`, top down: z̄_l gains h̄ ⊙ s_l; W_l's and b_l's adjoints gain
-/// their share; returns h̄ of the layer's input if `input` is wanted (else nothing).
+/// their share; returns h̄ of the layer's input if `input_wanted` (else nothing).
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 fn through_layer(
