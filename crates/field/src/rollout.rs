@@ -116,6 +116,12 @@ impl RolloutConfig {
             at_least(&name("max_poses"), self.max_poses, 1)?;
             at_least(&name("keep_rounds"), self.keep_rounds, 1)?;
         }
+        require(
+            !self.keep_best || self.fraction > 0.0,
+            &name("keep_best"),
+            "false while distill.rollout.fraction is 0 (the rounds are scored by their descents)",
+            self.keep_best,
+        )?;
         Ok(())
     }
 }
@@ -572,5 +578,14 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("rollout.bent_fraction"));
+        let unscored = RolloutConfig {
+            keep_best: true,
+            ..RolloutConfig::off()
+        };
+        assert!(unscored
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("rollout.keep_best"));
     }
 }
