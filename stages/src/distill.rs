@@ -57,6 +57,8 @@ impl TypedStage for Distill {
             field_at("distill.rollout.keep_best", false),
             field_at("distill.orient", OrientConfig::off()),
             field_at("distill.w_turn", 0.0f32),
+            field_at("distill.lr_final", None::<f32>),
+            field_at("distill.average", None::<f32>),
             field_at("distill.w_still", 0.0f32),
             field_at("distill.still_beyond_m", 0.2f32),
             field_at("distill.still_poses", 128usize),

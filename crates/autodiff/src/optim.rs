@@ -103,3 +103,75 @@ impl Accumulator {
         self.sum
     }
 }
+
+/// An exponential moving average of a parameter set's iterates (Polyak averaging): after each
+/// optimiser step, avg ← d·avg + (1 − d)·params, with d = min(`decay`, (1 + n)/(10 + n)) at
+/// update n (from 0), so the first iterates are not held back by the starting weights. The
+/// average of the iterates lies where a noisy constant-rate descent jitters about, not at one
+/// draw of the jitter.
+pub struct WeightAverage {
+    decay: f32,
+    updates: u32,
+    avg: Vec<Mat>,
+}
+
+impl WeightAverage {
+    pub fn new(decay: f32, params: &[Mat]) -> WeightAverage {
+        WeightAverage {
+            decay,
+            updates: 0,
+            avg: params.to_vec(),
+        }
+    }
+
+    /// The decay update `n` (from 0) uses.
+    pub fn decay_at(&self, n: u32) -> f32 {
+        self.decay.min((1.0 + n as f32) / (10.0 + n as f32))
+    }
+
+    pub fn update(&mut self, params: &[Mat]) {
+        let d = self.decay_at(self.updates);
+        for (a, p) in self.avg.iter_mut().zip(params) {
+            for (x, &y) in a.d.iter_mut().zip(&p.d) {
+                *x = d * *x + (1.0 - d) * y;
+            }
+        }
+        self.updates += 1;
+    }
+
+    pub fn into_mats(self) -> Vec<Mat> {
+        self.avg
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_weight_average_follows_its_recurrence_from_the_starting_weights() {
+        let start = vec![Mat::from_vec(1, 2, vec![1.0, -2.0])];
+        let mut avg = WeightAverage::new(0.5, &start);
+        let iterates = [[3.0f32, 0.0], [-1.0, 4.0], [2.0, 2.0]];
+        let mut want = [1.0f32, -2.0];
+        for (n, it) in iterates.iter().enumerate() {
+            avg.update(&[Mat::from_vec(1, 2, it.to_vec())]);
+            // (1 + n)/(10 + n) is below 0.5 for the first ones, then the decay itself.
+            let d = ((1.0 + n as f32) / (10.0 + n as f32)).min(0.5);
+            for (w, &x) in want.iter_mut().zip(it) {
+                *w = d * *w + (1.0 - d) * x;
+            }
+        }
+        assert_eq!(avg.decay_at(0), 0.1);
+        assert_eq!(avg.decay_at(100), 0.5);
+        assert_eq!(avg.into_mats()[0].d, want.to_vec());
+    }
+
+    #[test]
+    fn a_weight_average_with_decay_zero_is_the_last_iterate() {
+        let mut avg = WeightAverage::new(0.0, &[Mat::from_vec(1, 1, vec![5.0])]);
+        avg.update(&[Mat::from_vec(1, 1, vec![0.25])]);
+        avg.update(&[Mat::from_vec(1, 1, vec![-7.5])]);
+        assert_eq!(avg.into_mats()[0].d, vec![-7.5]);
+    }
+}

@@ -13,7 +13,7 @@
 //! network ([`crate::clearance`]).
 
 use anyhow::{bail, Result};
-use autodiff::optim::{clip_global_norm, Adam};
+use autodiff::optim::{clip_global_norm, Adam, WeightAverage};
 use autodiff::{Mat, Tape, Var};
 use geom::checks::{at_least, non_negative, positive, within};
 use geom::rng::Rng;
@@ -60,8 +60,20 @@ pub struct DistillConfig {
     pub rollout: RolloutConfig,
     /// The orientation basin at the grasp ([`OrientConfig`]).
     pub orient: OrientConfig,
-    /// Adam's learning rate.
+    /// Adam's learning rate (at the first step, with `lr_final`).
     pub lr: f32,
+    /// The learning rate at the last step (beyond the paper; none: `lr` throughout): it falls
+    /// linearly from `lr` at the first step to this at the last, so that the fit ends settled
+    /// instead of at one draw of a constant rate's jitter (the rounds' own descents swing:
+    /// on dense 9–71 % of them reached from one round to the next).
+    pub lr_final: Option<f32>,
+    /// The distillation ends with an average of its iterates (beyond the paper; none: the last
+    /// iterate): after every step avg ← d·avg + (1 − d)·weights, d = min(this, (1 + n)/(10 + n))
+    /// at step n ([`autodiff::optim::WeightAverage`]). Over 16 rounds of 200 steps the second
+    /// bound stays below 0.997, so from 0.997 up the value does not bind and the average weighs
+    /// step k of N about as (k/N)⁸: the steps' mean age in it is a tenth of the run. The on-policy descents after
+    /// each round use the iterate itself.
+    pub average: Option<f32>,
     /// Global-norm gradient clipping.
     pub clip: f32,
     /// Seed of every draw (poses, batches, descents).
@@ -139,9 +151,33 @@ impl DistillConfig {
         ] {
             non_negative(&name(field), v as f64)?;
         }
+        if let Some(v) = self.lr_final {
+            positive(&name("lr_final"), v as f64)?;
+        }
+        if let Some(v) = self.average {
+            let ok = (0.0..1.0).contains(&v);
+            geom::checks::require(ok, &name("average"), "in [0, 1)", v)?;
+            let alone = !self.rollout.keep_best;
+            let why = "false while distill.average is set (both choose the final weights)";
+            geom::checks::require(alone, &name("rollout.keep_best"), why, true)?;
+        }
         self.rollout.validate()?;
         self.orient.validate()?;
         self.goal.validate("distill.goal")
+    }
+}
+
+impl DistillConfig {
+    /// Adam's learning rate at step `i` of `total` (from 0): `lr`, or with `lr_final` the line
+    /// from `lr` at the first step to `lr_final` at the last.
+    pub fn lr_at(&self, i: usize, total: usize) -> f32 {
+        match self.lr_final {
+            None => self.lr,
+            Some(last) => {
+                let t = i as f32 / (total.max(2) - 1) as f32;
+                self.lr + (last - self.lr) * t
+            }
+        }
     }
 }
 
@@ -169,6 +205,8 @@ impl Default for DistillConfig {
             rollout: RolloutConfig::default(),
             orient: OrientConfig::default(),
             lr: 5e-4,
+            lr_final: None,
+            average: None,
             clip: 1.0,
             seed: 0,
             // 20, not 10: at 10 the SE(3) goal losses bent the fit in front of `wall` towards
@@ -683,6 +721,7 @@ pub fn distill(
     let total = cfg.rounds * cfg.steps_per_round;
     let mut kept = KeptRounds::default();
     let mut best = BestRound::default();
+    let mut average = cfg.average.map(|d| WeightAverage::new(d, &model.ps.mats));
     for round in 0..cfg.rounds {
         let mut sums = [0f64; Term::ALL.len()];
         for step in 0..cfg.steps_per_round {
@@ -702,7 +741,11 @@ pub fn distill(
                 bail!("distill round {round} step {step}: non-finite gradient");
             }
             clip_global_norm(&mut grads, cfg.clip);
+            opt.lr = cfg.lr_at(round * cfg.steps_per_round + step, total);
             opt.step(&mut model.ps.mats, &grads);
+            if let Some(a) = average.as_mut() {
+                a.update(&model.ps.mats);
+            }
             progress(round * cfg.steps_per_round + step + 1, total)?;
         }
         push_curves(&mut report, &sums, cfg);
@@ -720,6 +763,9 @@ pub fn distill(
     if let Some((round, mats)) = best.take() {
         model.ps.mats = mats;
         report.kept_round = Some(round);
+    }
+    if let Some(a) = average {
+        model.ps.mats = a.into_mats();
     }
     let after = val.agreement(model);
     report.agreement_after = after.all;
@@ -926,6 +972,68 @@ mod tests {
         let (round, m) = best.take().unwrap();
         assert_eq!((round, m[0].d[0]), (1, 1.0));
         assert!(BestRound::default().take().is_none());
+    }
+
+    #[test]
+    fn the_learning_rate_falls_on_a_line_from_lr_at_the_first_step_to_lr_final_at_the_last() {
+        let cfg = DistillConfig {
+            lr: 1e-3,
+            lr_final: Some(1e-4),
+            ..Default::default()
+        };
+        let total = 11;
+        assert_eq!(cfg.lr_at(0, total), 1e-3);
+        assert!((cfg.lr_at(10, total) - 1e-4).abs() < 1e-9);
+        assert!((cfg.lr_at(5, total) - 5.5e-4).abs() < 1e-9);
+        assert!((1..total).all(|i| cfg.lr_at(i, total) < cfg.lr_at(i - 1, total)));
+        let constant = DistillConfig::default();
+        assert!((0..total).all(|i| constant.lr_at(i, total) == constant.lr));
+    }
+
+    #[test]
+    fn an_average_at_decay_zero_is_the_last_iterate_and_a_longer_one_is_not() {
+        let nav = half_blocked();
+        let run = |average: Option<f32>| {
+            let mut model = small_model();
+            let cfg = DistillConfig {
+                average,
+                ..short(2, false)
+            };
+            distill(&mut model, &nav, &cfg, &mut |_, _| Ok(())).unwrap();
+            model.ps.mats
+        };
+        let bits = |m: &[Mat]| -> Vec<u32> {
+            m.iter()
+                .flat_map(|x| x.d.iter().map(|v| v.to_bits()))
+                .collect()
+        };
+        let (plain, last, averaged) = (run(None), run(Some(0.0)), run(Some(0.99)));
+        assert_eq!(bits(&plain), bits(&last));
+        assert_ne!(bits(&plain), bits(&averaged));
+        assert!(averaged
+            .iter()
+            .flat_map(|m| m.d.iter())
+            .all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn the_config_refuses_an_average_beside_keep_best_and_a_decay_out_of_range() {
+        let err = |cfg: DistillConfig| cfg.validate().unwrap_err().to_string();
+        let mut both = short(2, true);
+        both.average = Some(0.9);
+        assert!(err(both).contains("distill.rollout.keep_best"));
+        for bad in [1.0, -0.1, f32::NAN] {
+            let cfg = DistillConfig {
+                average: Some(bad),
+                ..Default::default()
+            };
+            assert!(err(cfg).contains("distill.average"));
+        }
+        let cfg = DistillConfig {
+            lr_final: Some(0.0),
+            ..Default::default()
+        };
+        assert!(err(cfg).contains("distill.lr_final"));
     }
 
     #[test]
