@@ -12,6 +12,7 @@ use flow::cli::{Common, StoreArg};
 use flow::results::{Finished, Results};
 use flow::{Registry, Store};
 use geom::grasp::Start;
+use geom::rrt_joint::Unsearched;
 use nalgebra::{Quaternion, UnitQuaternion};
 use serde_json::json;
 
@@ -304,7 +305,15 @@ fn print_plan(
             arm.min_clearance_m,
             match &arm.fallback {
                 Some(f) if f.found => " (the joint-space fallback's path)",
-                Some(_) => " (the joint-space fallback found none)",
+                Some(f) => match f.unsearched {
+                    Some(Unsearched::NoGoalFree) => {
+                        " (the joint-space fallback could not search: no goal configuration is free)"
+                    }
+                    Some(Unsearched::StartNotFree) => {
+                        " (the joint-space fallback could not search: the start configuration is not free)"
+                    }
+                    None => " (the joint-space fallback found none)",
+                },
                 None => "",
             }
         );

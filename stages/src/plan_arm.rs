@@ -158,8 +158,9 @@ pub fn arm_blocked(occ: &[u8], grid: &geom::voxel::Grid) -> Vec<bool> {
 impl TypedStage for PlanArm {
     type Params = PlanArmParams;
     const NAME: &'static str = "plan_arm";
-    // 12: plans record their rescues (gated and guarded steps).
-    const VERSION: u32 = 12;
+    // 12: plans record their rescues (gated and guarded steps); 13: a fallback that could not
+    // search says why.
+    const VERSION: u32 = 13;
     const INPUTS: &'static [&'static str] = &["model", "starts", "grasp", "scene", "hull"];
     const OUTPUTS: &'static [Output] = &[file(crate::artifacts::PLANS)];
 

@@ -75,6 +75,7 @@ pub fn plan_one(
     });
     let fallback = search.as_ref().map(|(_, r)| Fallback {
         found: r.path.is_some(),
+        unsearched: r.unsearched,
         iterations: r.iterations,
         nodes: r.nodes,
         checks: r.checks,

@@ -140,6 +140,10 @@ pub struct ArmPlan {
 pub struct Fallback {
     /// Whether it found a path (the plan's joints are then its path).
     pub found: bool,
+    /// Why it drew no sample, when it did not (no goal configuration free, or the start's not
+    /// free): no budget would have found a path then.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub unsearched: Option<geom::rrt_joint::Unsearched>,
     pub iterations: usize,
     pub nodes: usize,
     pub checks: usize,
@@ -510,6 +514,7 @@ pub fn plan_arm(
         let r = rrt_connect(&free, q0, &goals, rrt, seed);
         plan.fallback = Some(Fallback {
             found: r.path.is_some(),
+            unsearched: r.unsearched,
             iterations: r.iterations,
             nodes: r.nodes,
             checks: r.checks,

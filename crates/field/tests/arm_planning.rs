@@ -4,6 +4,7 @@
 use field::arm_plan::{descend_arm, plan_arm, start_branches, ArmConfig};
 use field::plan::{descend, rotation_vector_to, PlanConfig, Status};
 use geom::audit::{config_collides, path_clearance};
+use geom::rrt_joint::Unsearched;
 use geom::scene::{Body, Role, Scene};
 use nalgebra::{Point3, UnitQuaternion, Vector3};
 
@@ -116,4 +117,24 @@ fn a_potential_that_pulls_through_a_wall_never_takes_a_link_or_the_gripper_into_
         );
     }
     assert!(plan.min_clearance_m > 0.0, "{}", plan.min_clearance_m);
+}
+
+#[test]
+fn a_fallback_that_cannot_search_says_why_instead_of_a_bare_zero() {
+    let (scene, bodies) = wall();
+    let dist = exact_distance(&bodies);
+    // The goal inside the wall: no descent reaches it clear, and no goal configuration is free.
+    let goal = ([0.75, -0.12, 0.15], DOWN);
+    let start = ([0.75, -0.4, 0.2], DOWN);
+    let arm = ArmConfig::default();
+    assert!(arm.fallback.is_some());
+    let cfg = PlanConfig::default();
+    let plan = plan_arm(&scene, &bowl(goal), &dist, &start, &goal, &cfg, &arm, 0)
+        .expect("the start has joint solutions");
+    let f = plan
+        .fallback
+        .expect("no descent reached, so the fallback ran");
+    assert!(!f.found);
+    assert_eq!(f.unsearched, Some(Unsearched::NoGoalFree));
+    assert_eq!((f.iterations, f.nodes), (0, 0));
 }

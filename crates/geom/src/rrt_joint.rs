@@ -89,7 +89,7 @@ pub struct JointRrtResult {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Unsearched {
-    /// No goal configuration is free.
+    /// No goal configuration is free (none of the goal's IK solutions, or it has none).
     NoGoalFree,
     /// The start configuration is not free.
     StartNotFree,

@@ -105,6 +105,7 @@ mod tests {
             attempts: vec![attempt; attempts],
             fallback: found.map(|found| Fallback {
                 found,
+                unsearched: None,
                 iterations: 5,
                 nodes: 5,
                 checks: 5,
