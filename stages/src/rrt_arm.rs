@@ -73,13 +73,7 @@ pub fn plan_one(
             rrt_connect(&free, q0, &goals, &p.rrt, p.seed ^ pose_seed(s)),
         )
     });
-    let fallback = search.as_ref().map(|(_, r)| Fallback {
-        found: r.path.is_some(),
-        unsearched: r.unsearched,
-        iterations: r.iterations,
-        nodes: r.nodes,
-        checks: r.checks,
-    });
+    let fallback = search.as_ref().map(|(_, r)| Fallback::of(r));
     let cfg = PlanConfig::default();
     match search.as_mut().and_then(|(_, r)| r.path.take()) {
         Some(joints) => {

@@ -18,7 +18,7 @@
 //! and the plan says which one it took (a retry is a rescue, and recorded).
 
 use geom::arm_body::Posed;
-use geom::rrt_joint::{rrt_connect, JointRrtConfig};
+use geom::rrt_joint::{rrt_connect, JointRrtConfig, JointRrtResult};
 use geom::scene::Scene;
 use geom::ur10::{self, Joints};
 use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3, Vector6};
@@ -147,6 +147,19 @@ pub struct Fallback {
     pub iterations: usize,
     pub nodes: usize,
     pub checks: usize,
+}
+
+impl Fallback {
+    /// The record of a joint-space search (its path, if any, goes elsewhere).
+    pub fn of(r: &JointRrtResult) -> Fallback {
+        Fallback {
+            found: r.path.is_some(),
+            unsearched: r.unsearched,
+            iterations: r.iterations,
+            nodes: r.nodes,
+            checks: r.checks,
+        }
+    }
 }
 
 /// How one branch's descent ended.
@@ -512,13 +525,7 @@ pub fn plan_arm(
         let free = |q: &Joints| body_clearance(&Posed::new(scene, q), dist, arm) >= arm.hard_m;
         let goals = solutions(scene, goal, q0);
         let r = rrt_connect(&free, q0, &goals, rrt, seed);
-        plan.fallback = Some(Fallback {
-            found: r.path.is_some(),
-            unsearched: r.unsearched,
-            iterations: r.iterations,
-            nodes: r.nodes,
-            checks: r.checks,
-        });
+        plan.fallback = Some(Fallback::of(&r));
         if let Some(joints) = r.path {
             let found = plan_of_joints(scene, dist, joints, goal, cfg, arm);
             plan.plan = PlanResult {
