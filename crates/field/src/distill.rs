@@ -71,8 +71,8 @@ pub struct DistillConfig {
     /// iterate): after every step avg ← d·avg + (1 − d)·weights, d = min(this, (1 + n)/(10 + n))
     /// at step n ([`autodiff::optim::WeightAverage`]). Over 16 rounds of 200 steps the second
     /// bound stays below 0.997, so from 0.997 up the value does not bind and the average weighs
-    /// step k of N about as (k/N)⁸: the steps' mean age in it is a tenth of the run. The on-policy descents after
-    /// each round use the iterate itself.
+    /// step k of N about as (k/N)⁸: the steps' mean age in it is a tenth of the run. The
+    /// on-policy descents after each round use the iterate itself.
     pub average: Option<f32>,
     /// Global-norm gradient clipping.
     pub clip: f32,
@@ -165,9 +165,7 @@ impl DistillConfig {
         self.orient.validate()?;
         self.goal.validate("distill.goal")
     }
-}
 
-impl DistillConfig {
     /// Adam's learning rate at step `i` of `total` (from 0): `lr`, or with `lr_final` the line
     /// from `lr` at the first step to `lr_final` at the last.
     pub fn lr_at(&self, i: usize, total: usize) -> f32 {
@@ -741,12 +739,13 @@ pub fn distill(
                 bail!("distill round {round} step {step}: non-finite gradient");
             }
             clip_global_norm(&mut grads, cfg.clip);
-            opt.lr = cfg.lr_at(round * cfg.steps_per_round + step, total);
+            let done = round * cfg.steps_per_round + step;
+            opt.lr = cfg.lr_at(done, total);
             opt.step(&mut model.ps.mats, &grads);
             if let Some(a) = average.as_mut() {
                 a.update(&model.ps.mats);
             }
-            progress(round * cfg.steps_per_round + step + 1, total)?;
+            progress(done + 1, total)?;
         }
         push_curves(&mut report, &sums, cfg);
         pools.hard = hard_examples(nav, model, cfg, &mut rng);
