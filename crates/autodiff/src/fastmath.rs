@@ -60,8 +60,14 @@ pub fn ln_1p_unit(e: f32) -> f32 {
 #[inline(always)]
 pub fn softplus_sigmoid(x: f32) -> (f32, f32) {
     let e = exp_nonpos(-x.abs());
+    softplus_sigmoid_given(x, e, ln_1p_unit(e))
+}
+
+/// [`softplus_sigmoid`] of x given e = e^−|x| and ln(1 + e).
+#[inline(always)]
+fn softplus_sigmoid_given(x: f32, e: f32, ln_1p_e: f32) -> (f32, f32) {
     let pos = if x > 0.0 { x } else { 0.0 };
-    let sp = pos + ln_1p_unit(e);
+    let sp = pos + ln_1p_e;
     let num = if x >= 0.0 { 1.0 } else { e };
     let s = num / (1.0 + e);
     if x.is_nan() {
@@ -145,15 +151,78 @@ pub fn softplus_sigmoid_into(
         type Out = ();
         #[inline(always)]
         fn run(self) {
-            for ((&x, p), g) in self.0.iter().zip(self.1.iter_mut()).zip(self.2.iter_mut()) {
-                let (a, b) = softplus_sigmoid(x);
-                p.write(a);
-                g.write(b);
-            }
+            softplus_sigmoid_slices(self.0, self.1, self.2);
         }
     }
     dispatch(K(z, sp, s))
 }
+
+/// softplus(x) and σ(x) of every element of `x` into `sp` and `s` (each x's length), in two
+/// passes over pieces of [`PIECE`] elements: the exponentials, then the rest. Why: one pass
+/// per element is a chain of about 120 cycles (two divisions on it), and the out-of-order
+/// window holds only about three such iterations, so the loop waited on its own latency (54
+/// cycles per 8 lanes on an AMD EPYC core, 34 in two passes); shorter chains let more overlap.
+/// The same operations on the same values: every bit as [`softplus_sigmoid`]'s.
+#[inline(always)]
+pub(crate) fn softplus_sigmoid_slices(
+    x: &[f32],
+    sp: &mut [std::mem::MaybeUninit<f32>],
+    s: &mut [std::mem::MaybeUninit<f32>],
+) {
+    for ((xp, spp), sg) in x
+        .chunks(PIECE)
+        .zip(sp.chunks_mut(PIECE))
+        .zip(s.chunks_mut(PIECE))
+    {
+        softplus_sigmoid_piece(xp, spp, sg);
+    }
+}
+
+/// [`softplus_sigmoid_slices`] of z + b, b added to each row of `z` (rows of b's length).
+#[inline(always)]
+pub(crate) fn biased_softplus_sigmoid_slices(
+    z: &[f32],
+    b: &[f32],
+    sp: &mut [std::mem::MaybeUninit<f32>],
+    s: &mut [std::mem::MaybeUninit<f32>],
+) {
+    let mut x = [0f32; PIECE];
+    let rows = z
+        .chunks(b.len())
+        .zip(sp.chunks_mut(b.len()))
+        .zip(s.chunks_mut(b.len()));
+    for ((zr, spr), sr) in rows {
+        let pieces = zr.chunks(PIECE).zip(b.chunks(PIECE));
+        for ((zp, bp), (spp, sg)) in pieces.zip(spr.chunks_mut(PIECE).zip(sr.chunks_mut(PIECE))) {
+            for ((xv, &zv), &bv) in x.iter_mut().zip(zp).zip(bp) {
+                *xv = zv + bv;
+            }
+            softplus_sigmoid_piece(&x[..zp.len()], spp, sg);
+        }
+    }
+}
+
+/// The two passes of [`softplus_sigmoid_slices`] over at most [`PIECE`] elements.
+#[inline(always)]
+fn softplus_sigmoid_piece(
+    x: &[f32],
+    sp: &mut [std::mem::MaybeUninit<f32>],
+    s: &mut [std::mem::MaybeUninit<f32>],
+) {
+    let mut e = [0f32; PIECE];
+    for (ev, &xv) in e.iter_mut().zip(x) {
+        *ev = exp_nonpos(-xv.abs());
+    }
+    for (((&xv, &ev), p), g) in x.iter().zip(&e).zip(sp).zip(s) {
+        let (a, b) = softplus_sigmoid_given(xv, ev, ln_1p_unit(ev));
+        p.write(a);
+        g.write(b);
+    }
+}
+
+/// Elements per piece of [`softplus_sigmoid_slices`]: their exponentials stay in L1 (128: 4.3
+/// cycles an element on that core; 32: 4.8; 256: as 128).
+const PIECE: usize = 128;
 
 /// softplus(z) and σ(z) of every element, as two new vectors (written once, never zeroed).
 pub fn softplus_sigmoid_vecs(z: &[f32]) -> (Vec<f32>, Vec<f32>) {
@@ -215,6 +284,35 @@ mod tests {
         assert!(sigmoid(f32::NAN).is_nan());
         let (sp, s) = softplus_sigmoid(f32::NAN);
         assert!(sp.is_nan() && s.is_nan());
+    }
+
+    #[test]
+    fn the_biased_rows_match_the_scalar_bits_of_each_sum() {
+        // Rows narrower than a piece, and wider with a ragged last piece.
+        for width in [39, 300] {
+            let b: Vec<f32> = (0..width).map(|j| (j as f32 - 20.0) * 0.11).collect();
+            let z: Vec<f32> = (0..7 * width).map(|i| (i as f32 - 900.0) * 0.013).collect();
+            let n = z.len();
+            let (mut sp, mut s) = (Vec::with_capacity(n), Vec::with_capacity(n));
+            biased_softplus_sigmoid_slices(
+                &z,
+                &b,
+                &mut sp.spare_capacity_mut()[..n],
+                &mut s.spare_capacity_mut()[..n],
+            );
+            // SAFETY: the call wrote all n elements of both.
+            unsafe {
+                sp.set_len(n);
+                s.set_len(n);
+            }
+            for i in 0..n {
+                let (a, g) = softplus_sigmoid(z[i] + b[i % width]);
+                assert_eq!(
+                    (sp[i].to_bits(), s[i].to_bits()),
+                    (a.to_bits(), g.to_bits())
+                );
+            }
+        }
     }
 
     #[test]

@@ -15,8 +15,8 @@
 //! Determinism: rows are split into fixed blocks of [`crate::BLOCK`]; each block's products
 //! run on one thread and the weight-gradient partials are summed in block order.
 
-use crate::fastmath::{dispatch, softplus_sigmoid, Kernel};
-use crate::{mm, Accumulate, Layout, BLOCK};
+use crate::fastmath::{biased_softplus_sigmoid_slices, dispatch, Kernel};
+use crate::{mm, mm_new, Accumulate, Layout, BLOCK};
 use rayon::prelude::*;
 
 /// What one row block keeps from the forward for the backward.
@@ -200,23 +200,18 @@ impl Kernel for Backward<'_> {
     }
 }
 
-/// h = softplus(z + b) and s = σ(z + b) of each row of `z` (b broadcast down the rows), in one
-/// pass written once each.
+/// h = softplus(z + b) and s = σ(z + b) of each row of `z` (b broadcast down the rows), each
+/// written once.
 #[inline(always)]
 fn biased_softplus_sigmoid(z: &[f32], b: &[f32]) -> (Vec<f32>, Vec<f32>) {
     let n = z.len();
     let (mut h, mut s) = (Vec::with_capacity(n), Vec::with_capacity(n));
-    let rows = z
-        .chunks(b.len())
-        .zip(h.spare_capacity_mut()[..n].chunks_mut(b.len()))
-        .zip(s.spare_capacity_mut()[..n].chunks_mut(b.len()));
-    for ((zr, hr), sr) in rows {
-        for (((&zv, &bv), hv), sv) in zr.iter().zip(b).zip(hr).zip(sr) {
-            let (sp, sg) = softplus_sigmoid(zv + bv);
-            hv.write(sp);
-            sv.write(sg);
-        }
-    }
+    biased_softplus_sigmoid_slices(
+        z,
+        b,
+        &mut h.spare_capacity_mut()[..n],
+        &mut s.spare_capacity_mut()[..n],
+    );
     // SAFETY: the rows cover all n elements of both, each written once above.
     unsafe {
         h.set_len(n);
@@ -230,23 +225,11 @@ fn biased_softplus_sigmoid(z: &[f32], b: &[f32]) -> (Vec<f32>, Vec<f32>) {
 #[inline(always)]
 fn times_w(net: &Net, l: usize, a: &[f32], rows: usize, op: Layout) -> Vec<f32> {
     let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
-    let (k, n) = match op {
-        Layout::AsIs => (din, dout),
-        Layout::Transposed => (dout, din),
+    let k = match op {
+        Layout::AsIs => din,
+        Layout::Transposed => dout,
     };
-    let mut out = vec![0f32; rows * n];
-    mm(
-        &mut out,
-        a,
-        rows,
-        k,
-        net.w[l],
-        dout,
-        Layout::AsIs,
-        op,
-        Accumulate::Replace,
-    );
-    out
+    mm_new(a, rows, k, net.w[l], dout, Layout::AsIs, op)
 }
 
 /// ḡ₀ = Σ_k t̄ᵏ dxᵏ, and with `inputs` the adjoint of each dxᵏ, t̄ᵏ g₀ (t̄ᵏ: column 1 + k of

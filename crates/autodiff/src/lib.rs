@@ -18,7 +18,7 @@ pub mod nn;
 pub mod optim;
 mod product;
 
-pub(crate) use product::{mm, Accumulate, Layout, BLOCK};
+pub(crate) use product::{mm, mm_new, Accumulate, Layout, BLOCK};
 use rayon::prelude::*;
 
 /// A dense row-major f32 matrix.

@@ -56,23 +56,114 @@ pub(crate) fn mm(
     op_b: Layout,
     acc: Accumulate,
 ) {
-    let (m, k) = if op_a == Layout::Transposed {
-        (ac, ar)
-    } else {
-        (ar, ac)
-    };
-    // B is k×bc as it is stored, or n×bc read transposed (then n is its row count).
-    let br = match op_b {
-        Layout::AsIs => k,
-        Layout::Transposed => b.len() / bc.max(1),
-    };
-    let n = if op_b == Layout::Transposed { br } else { bc };
+    let shape = Shape::of(ar, ac, b, bc, op_a, op_b);
+    let len = shape.m * shape.n;
+    // Exactly m·n where faer multiplies (its slice views asserted that), at least m·n else.
+    if len > 0 && shape.k > 0 {
+        assert_eq!(dst.len(), len, "mm: destination of another size");
+    }
+    assert!(dst.len() >= len, "mm: destination too short");
+    // SAFETY: dst holds m·n initialised floats, row-major.
+    let dv = unsafe { row_major_mut(dst.as_mut_ptr(), shape.m, shape.n) };
+    product(dv, a, ar, ac, b, bc, &shape, op_a, op_b, acc);
+}
+
+/// A new row-major m×n destination holding op(A) · op(B), written once: faer's `Replace` does
+/// not read what it overwrites (its documented contract), so the buffer is never zeroed first
+/// (zeroing it was about 2 % of a training step at ψ width 256).
+pub(crate) fn mm_new(
+    a: &[f32],
+    ar: usize,
+    ac: usize,
+    b: &[f32],
+    bc: usize,
+    op_a: Layout,
+    op_b: Layout,
+) -> Vec<f32> {
+    let shape = Shape::of(ar, ac, b, bc, op_a, op_b);
+    let len = shape.m * shape.n;
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    if len > 0 {
+        // SAFETY: the view covers the m·n floats of out's capacity, row-major; faer's Replace
+        // and the k = 0 fill write every one of them and read none (faer's views may address
+        // memory not yet initialised so long as nothing reads it before it is written).
+        let dv = unsafe { row_major_mut(out.as_mut_ptr(), shape.m, shape.n) };
+        product(
+            dv,
+            a,
+            ar,
+            ac,
+            b,
+            bc,
+            &shape,
+            op_a,
+            op_b,
+            Accumulate::Replace,
+        );
+    }
+    // SAFETY: all len elements were written above.
+    unsafe { out.set_len(len) };
+    out
+}
+
+/// The sizes of op(A) · op(B): m × k times k × n.
+#[derive(Clone, Copy)]
+struct Shape {
+    m: usize,
+    k: usize,
+    n: usize,
+    /// B's row count as it is stored.
+    br: usize,
+}
+
+impl Shape {
+    fn of(ar: usize, ac: usize, b: &[f32], bc: usize, op_a: Layout, op_b: Layout) -> Shape {
+        let (m, k) = if op_a == Layout::Transposed {
+            (ac, ar)
+        } else {
+            (ar, ac)
+        };
+        // B is k×bc as it is stored, or n×bc read transposed (then n is its row count).
+        let br = match op_b {
+            Layout::AsIs => k,
+            Layout::Transposed => b.len() / bc.max(1),
+        };
+        let n = if op_b == Layout::Transposed { br } else { bc };
+        Shape { m, k, n, br }
+    }
+}
+
+/// A row-major m×n view of `ptr` for faer.
+///
+/// # Safety
+/// `ptr` must address m·n floats of one allocation, valid for writes, and not aliased for the
+/// view's life; faer reads them only where the caller's `Accumulate::Add` asks it to.
+unsafe fn row_major_mut<'a>(ptr: *mut f32, m: usize, n: usize) -> MatMut<'a, f32> {
+    // SAFETY: as the caller promises.
+    unsafe { MatMut::from_raw_parts_mut(ptr, m, n, n as isize, 1) }
+}
+
+/// dv (+)= op(A) · op(B), dv m×n as `shape` says.
+#[allow(clippy::too_many_arguments)]
+fn product(
+    mut dv: MatMut<'_, f32>,
+    a: &[f32],
+    ar: usize,
+    ac: usize,
+    b: &[f32],
+    bc: usize,
+    shape: &Shape,
+    op_a: Layout,
+    op_b: Layout,
+    acc: Accumulate,
+) {
+    let Shape { m, k, n, br } = *shape;
     if m == 0 || n == 0 {
         return;
     }
     if k == 0 {
         if acc == Accumulate::Replace {
-            dst[..m * n].fill(0.0);
+            dv.fill(0.0);
         }
         return;
     }
@@ -85,10 +176,10 @@ pub(crate) fn mm(
             }
             let at = &mut scratch[..m * k];
             transpose_into(a, ar, ac, at);
-            faer_product(dst, view(at, m, k, Layout::AsIs), bv, acc);
+            faer_product(dv, view(at, m, k, Layout::AsIs), bv, acc);
         });
     } else {
-        faer_product(dst, view(a, ar, ac, op_a), bv, acc);
+        faer_product(dv, view(a, ar, ac, op_a), bv, acc);
     }
 }
 
@@ -101,11 +192,15 @@ fn view(x: &[f32], r: usize, c: usize, op: Layout) -> MatRef<'_, f32> {
     }
 }
 
-/// dst (row-major, av's rows × bv's columns) = av · bv, or += it, by faer on this thread, in
-/// column pieces of [`column_piece`] while more than [`WHOLE_UP_TO`] columns are left.
-fn faer_product(dst: &mut [f32], av: MatRef<'_, f32>, bv: MatRef<'_, f32>, acc: Accumulate) {
+/// dv (av's rows × bv's columns) = av · bv, or += it, by faer on this thread, in column pieces
+/// of [`column_piece`] while more than [`WHOLE_UP_TO`] columns are left.
+fn faer_product(
+    mut dv: MatMut<'_, f32>,
+    av: MatRef<'_, f32>,
+    bv: MatRef<'_, f32>,
+    acc: Accumulate,
+) {
     let (m, n) = (av.nrows(), bv.ncols());
-    let mut dv = MatMut::from_row_major_slice_mut(dst, m, n);
     let accum = match acc {
         Accumulate::Replace => Accum::Replace,
         Accumulate::Add => Accum::Add,
@@ -374,7 +469,8 @@ mod tests {
                 } else {
                     (k, n)
                 };
-                faer_product(dst, view(a, ar, ac, la), view(b, br, bc, lb), acc)
+                let dv = MatMut::from_row_major_slice_mut(dst, m, n);
+                faer_product(dv, view(a, ar, ac, la), view(b, br, bc, lb), acc)
             });
         }
     }
@@ -386,6 +482,38 @@ mod tests {
                 let (ta, tb) = (la == Layout::Transposed, lb == Layout::Transposed);
                 chain(dst, a, b, m, k, n, ta, tb, acc == Accumulate::Add)
             });
+        }
+    }
+
+    /// `mm_new` writes into memory it never zeroed, on faer's word that `Replace` reads
+    /// nothing there: a destination full of NaN must come out as the product into zeros, bit
+    /// for bit (a kernel that scaled the old values by 0 would leave NaN), and so must
+    /// `mm_new`'s.
+    #[test]
+    fn a_replacing_product_never_reads_its_destination() {
+        for &(m, k, n) in &SHAPES {
+            for (la, lb) in [
+                (Layout::AsIs, Layout::AsIs),
+                (Layout::AsIs, Layout::Transposed),
+                (Layout::Transposed, Layout::AsIs),
+                (Layout::Transposed, Layout::Transposed),
+            ] {
+                let (a, b) = (values(m * k, 1), values(k * n, 2));
+                let (ar, ac) = if la == Layout::Transposed {
+                    (k, m)
+                } else {
+                    (m, k)
+                };
+                let bc = if lb == Layout::Transposed { k } else { n };
+                let mut zeros = vec![0f32; m * n];
+                mm(&mut zeros, &a, ar, ac, &b, bc, la, lb, Accumulate::Add);
+                let mut nans = vec![f32::NAN; m * n];
+                mm(&mut nans, &a, ar, ac, &b, bc, la, lb, Accumulate::Replace);
+                let new = mm_new(&a, ar, ac, &b, bc, la, lb);
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&nans), bits(&zeros), "{m}×{k}×{n}, A {la:?}, B {lb:?}");
+                assert_eq!(bits(&new), bits(&zeros), "{m}×{k}×{n}, A {la:?}, B {lb:?}");
+            }
         }
     }
 
