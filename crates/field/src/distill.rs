@@ -93,6 +93,14 @@ pub struct DistillConfig {
     /// the field itself turns the gripper back towards q* wherever it is, as the paper's L_align
     /// asks over 𝓑, instead of wherever ψ's curvature beside the obstacles torques it.
     pub w_turn: f32,
+    /// The orientation terms' targets (the turn term's and the orientation basin's) are the
+    /// nearest of q* and its twins (beyond the paper; false: q* alone): the orientations q*·H
+    /// for each half turn H about a tool axis that maps the model's points onto themselves
+    /// (about tool z for `palm_and_tips`). φ cannot tell a twin from q* anywhere, so a pose
+    /// nearer a twin asked to turn towards q* asks the opposite of its twin pose's request for
+    /// the same ∇_r φ: over 𝓑's orientations, or an orientation basin wider than a quarter
+    /// turn, the two cancel.
+    pub twin_targets: bool,
     /// Weight of the stillness term (beyond the paper; 0: off): at `still_poses` of the batch's
     /// positions farther than `still_beyond_m` from x*, each in an orientation drawn uniformly
     /// (a descent that has turned once must not go on turning), (‖∇_r φ‖ / s₀)² with s₀ the
@@ -215,6 +223,7 @@ impl Default for DistillConfig {
             w_scale: 0.1,
             w_anchor: 10.0,
             w_turn: 0.0,
+            twin_targets: false,
             w_still: 0.0,
             still_beyond_m: 0.2,
             still_poses: 128,
@@ -646,6 +655,15 @@ fn hard_examples(
     idx[..cand.len() / 4].iter().map(|&i| cand[i].0).collect()
 }
 
+/// The twins the orientation terms aim at beside q* (none unless `twin_targets`).
+fn twins(model: &Model, cfg: &DistillConfig) -> Vec<nalgebra::Matrix3<f64>> {
+    if cfg.twin_targets {
+        model.grasp.half_turn_twins()
+    } else {
+        Vec::new()
+    }
+}
+
 /// One batch's loss terms, each with its weight: the direction terms and the turn term on the
 /// batch, then the anchor and the goal terms (the order their weighted sum is taken in).
 #[allow(clippy::too_many_arguments)]
@@ -664,7 +682,7 @@ fn step_terms(
     let mut terms: Vec<(Term, f32, Var)> = Vec::new();
     direction_terms(t, ev.gx, batch, mean_norm, cfg, &mut terms);
     if cfg.w_turn != 0.0 && !model.cfg.position_only {
-        let v = turn_term(t, ev.gr, rots, &model.grasp.rot);
+        let v = turn_term(t, ev.gr, rots, &model.grasp.rot, &twins(model, cfg));
         terms.push((Term::Turn, cfg.w_turn, v));
     }
     if cfg.w_still != 0.0 && !model.cfg.position_only {
@@ -688,7 +706,7 @@ fn step_terms(
     for (term, wt, v) in goal_terms(model, t, vars, rng, &cfg.goal) {
         terms.push((Term::from(term), wt, v));
     }
-    if let Some(v) = orient_term(model, t, vars, &cfg.orient, rng) {
+    if let Some(v) = orient_term(model, t, vars, &cfg.orient, &twins(model, cfg), rng) {
         terms.push((Term::Orient, cfg.orient.weight, v));
     }
     terms

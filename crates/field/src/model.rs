@@ -232,6 +232,37 @@ impl GraspBuffer {
         [self.o_c, self.o_l, self.o_r]
     }
 
+    /// The half turns about a tool axis (tool-frame matrices, x then y then z) that map the
+    /// offsets onto themselves as a set: under each, φ is the same at q* and q*·H everywhere.
+    /// `palm_and_tips`: the half turn about z; `scalene`: none.
+    pub fn half_turn_twins(&self) -> Vec<nalgebra::Matrix3<f64>> {
+        let pts = self.offsets();
+        let scale = pts
+            .iter()
+            .flatten()
+            .fold(0f32, |m, v| m.max(v.abs()))
+            .max(1e-6);
+        (0..3)
+            .filter(|&axis| {
+                let turned = |p: &[f32; 3]| -> [f32; 3] {
+                    std::array::from_fn(|j| if j == axis { p[j] } else { -p[j] })
+                };
+                pts.iter().all(|p| {
+                    let q = turned(p);
+                    pts.iter()
+                        .any(|o| (0..3).all(|j| (o[j] - q[j]).abs() <= 1e-5 * scale))
+                })
+            })
+            .map(|axis| {
+                nalgebra::Matrix3::from_fn(|i, j| match (i == j, i == axis) {
+                    (false, _) => 0.0,
+                    (true, true) => 1.0,
+                    (true, false) => -1.0,
+                })
+            })
+            .collect()
+    }
+
     /// The stiffness A of the goal basin ψ(p) ≈ (p − x*)ᵀ A (p − x*) (world frame, largest
     /// eigenvalue 1) under which Σ_k ψ(x + R o_k) has its minimum at q* and no other local one
     /// but the point set's symmetries: A = R* (tr(M) I − M + 0.1 tr(M) I) R*ᵀ with M = Σ_k o_k o_kᵀ.

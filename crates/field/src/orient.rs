@@ -67,6 +67,7 @@ pub(crate) fn orient_term(
     t: &mut Tape,
     vars: &[Var],
     cfg: &OrientConfig,
+    twins: &[nalgebra::Matrix3<f64>],
     rng: &mut Rng,
 ) -> Option<Var> {
     if cfg.weight == 0.0 || model.cfg.position_only {
@@ -83,6 +84,10 @@ pub(crate) fn orient_term(
         rots.push(rot_f32(&q));
         axes.push([axis.x as f32, axis.y as f32, axis.z as f32]);
     }
+    // With twins, each pose leads back to the nearest of q* and its twins.
+    if !twins.is_empty() {
+        axes = turn_directions(&rots, &model.grasp.rot, twins);
+    }
     let xs = vec![model.grasp.x; cfg.poses];
     let ev = model.se3(t, vars, &xs, &rots);
     // φ rises along r at a minimum: ∇_r φ leans along +r̂ (the goal losses' sign).
@@ -91,21 +96,42 @@ pub(crate) fn orient_term(
 }
 
 /// The turn term (see the distillation's `w_turn`): mean 1 − cos(∇_r φ, r) over the poses
-/// `rots`, r the world-frame rotation vector from q* (`r_star`) to each. Poses within 0.05 rad
-/// of q* or of a half turn from it, where r has no direction to teach, get a zero target: they
-/// add a constant and no gradient.
+/// `rots`, r as [`turn_directions`] gives it.
 pub(crate) fn turn_term(
     t: &mut Tape,
     gr: [Var; 3],
     rots: &[[[f32; 3]; 3]],
     r_star: &[[f32; 3]; 3],
+    twins: &[nalgebra::Matrix3<f64>],
 ) -> Var {
+    let dirs = turn_directions(rots, r_star, twins);
+    let (dot, norm) = dot_and_norm(t, gr, &dirs);
+    mean_one_minus_cos(t, dot, norm)
+}
+
+/// Per pose of `rots`, the unit world-frame rotation vector r to it from the nearest of q*
+/// (`r_star`) and its `twins` (tool-frame half turns H: the orientations R*·H). Poses within
+/// 0.05 rad of that orientation or a half turn from it, where r has no direction to teach, get
+/// zero: they add a constant and no gradient.
+pub(crate) fn turn_directions(
+    rots: &[[[f32; 3]; 3]],
+    r_star: &[[f32; 3]; 3],
+    twins: &[nalgebra::Matrix3<f64>],
+) -> Vec<[f32; 3]> {
     let star = nalgebra::Matrix3::from_fn(|i, j| r_star[i][j] as f64);
-    let dirs: Vec<[f32; 3]> = rots
-        .iter()
+    let goals: Vec<nalgebra::Matrix3<f64>> = std::iter::once(star)
+        .chain(twins.iter().map(|h| star * h))
+        .collect();
+    rots.iter()
         .map(|r| {
-            let m = nalgebra::Matrix3::from_fn(|i, j| r[i][j] as f64) * star.transpose();
-            let v = nalgebra::Rotation3::from_matrix_unchecked(m).scaled_axis();
+            let r = nalgebra::Matrix3::from_fn(|i, j| r[i][j] as f64);
+            let v = goals
+                .iter()
+                .map(|g| {
+                    nalgebra::Rotation3::from_matrix_unchecked(r * g.transpose()).scaled_axis()
+                })
+                .min_by(|a, b| a.norm().total_cmp(&b.norm()))
+                .expect("q* is always a goal");
             let angle = v.norm();
             if (0.05..std::f64::consts::PI - 0.05).contains(&angle) {
                 let u = v / angle;
@@ -114,9 +140,7 @@ pub(crate) fn turn_term(
                 [0.0; 3]
             }
         })
-        .collect();
-    let (dot, norm) = dot_and_norm(t, gr, &dirs);
-    mean_one_minus_cos(t, dot, norm)
+        .collect()
 }
 
 /// The stillness term (see the distillation's `w_still`): the mean of
@@ -241,7 +265,7 @@ mod tests {
         };
         let before = rising(&model);
         let (first, last) = fit(&mut model, |m, t, vars| {
-            orient_term(m, t, vars, &cfg, &mut rng).expect("on")
+            orient_term(m, t, vars, &cfg, &[], &mut rng).expect("on")
         });
         let after = rising(&model);
         assert!(
@@ -297,7 +321,7 @@ mod tests {
             let batch: Vec<_> = (0..64).map(|_| pose(&mut rng)).collect();
             let (xs, rots) = placed(&batch, 0.0);
             let ev = m.se3(t, vars, &xs, &rots);
-            turn_term(t, ev.gr, &rots, &m.grasp.rot)
+            turn_term(t, ev.gr, &rots, &m.grasp.rot, &[])
         });
         let after = rising(&model);
         assert!(
@@ -321,11 +345,50 @@ mod tests {
         let mut t = Tape::new();
         let vars = model.ps.bind(&mut t);
         let ev = model.se3(&mut t, &vars, &xs, &rots);
-        let loss = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot);
+        let loss = turn_term(&mut t, ev.gr, &rots, &model.grasp.rot, &[]);
         assert_eq!(t.val(loss).d[0], 1.0);
         let g = t.backward(loss);
         let grads = g.of_leaves(&vars, &model.ps.mats);
         assert!(grads.iter().all(|g| g.d.iter().all(|v| *v == 0.0)));
+    }
+
+    #[test]
+    fn the_palm_and_tips_have_one_twin_the_half_turn_about_the_approach_axis_and_a_scalene_none() {
+        use crate::model::GripperPoints;
+        let model = small_model();
+        let twins = model.grasp.half_turn_twins();
+        let rz = nalgebra::Matrix3::from_diagonal(&nalgebra::Vector3::new(-1.0, -1.0, 1.0));
+        assert_eq!(twins, vec![rz]);
+        let (o_l, o_r) = ([0.0, 0.045, 0.0], [0.0, -0.045, 0.0]);
+        let [o_c, l, r] = GripperPoints::Scalene.offsets(o_l, o_r);
+        let scalene = crate::model::GraspBuffer {
+            o_c,
+            o_l: l,
+            o_r: r,
+            ..model.grasp.clone()
+        };
+        assert!(scalene.half_turn_twins().is_empty());
+    }
+
+    #[test]
+    fn with_twins_a_pose_nearer_the_half_turn_is_turned_towards_it_and_one_nearer_q_star_is_not() {
+        let model = small_model();
+        let qs = q_star(&model);
+        let r_star = nalgebra::Matrix3::from_fn(|i, j| model.grasp.rot[i][j] as f64);
+        // Tool z in the world frame: turns about it are turns about the approach axis.
+        let z = Unit::new_normalize(r_star.column(2).into_owned());
+        let turned =
+            |deg: f64| rot_f32(&(UnitQuaternion::from_axis_angle(&z, deg.to_radians()) * qs));
+        let rots = [turned(150.0), turned(30.0)];
+        let twins = model.grasp.half_turn_twins();
+        let alone = turn_directions(&rots, &model.grasp.rot, &[]);
+        let with = turn_directions(&rots, &model.grasp.rot, &twins);
+        let along_z = |d: [f32; 3]| (0..3).map(|j| d[j] as f64 * z[j]).sum::<f64>();
+        // 150° from q* is 30° short of its twin, the other way round.
+        assert!((along_z(alone[0]) - 1.0).abs() < 1e-5, "{:?}", alone[0]);
+        assert!((along_z(with[0]) + 1.0).abs() < 1e-5, "{:?}", with[0]);
+        assert_eq!(alone[1], with[1]);
+        assert!((along_z(with[1]) - 1.0).abs() < 1e-5);
     }
 
     #[test]
@@ -370,7 +433,7 @@ mod tests {
         let mut t = Tape::new();
         let vars = model.ps.bind(&mut t);
         let off = OrientConfig::off();
-        assert!(orient_term(&model, &mut t, &vars, &off, &mut rng).is_none());
+        assert!(orient_term(&model, &mut t, &vars, &off, &[], &mut rng).is_none());
         assert_eq!(rng.uniform(), Rng::new(5).uniform(), "the stream moved");
         for (bad, field) in [
             (

@@ -38,6 +38,10 @@ pub struct RolloutConfig {
     pub bent_ratio: f32,
     /// A visited pose goes astray when ∇ₓφ there is more than this angle from ∇D′.
     pub max_angle_deg: f32,
+    /// A visited pose also goes astray when its orientation is more than this angle (degrees)
+    /// from q* (none: never by its orientation). Descents that end at x* turned by a half turn
+    /// tumble on the way, 26–42 cm from x* on bridge, where their positions go nowhere astray.
+    pub turned_deg: Option<f32>,
     /// Visited poses within this distance of x* (m) are not kept: there the goal-basin
     /// anchor and the goal losses shape φ, and a descent that stalls there stalls on
     /// orientation, which ∇D′ (a direction for the position) cannot teach. Kept, they bent
@@ -79,6 +83,7 @@ impl RolloutConfig {
             bent_fraction: 0.0,
             bent_ratio: 1.25,
             max_angle_deg: 60.0,
+            turned_deg: None,
             goal_exclusion_m: 0.1,
             max_poses: 16_384,
             keep_rounds: 1,
@@ -111,6 +116,9 @@ impl RolloutConfig {
             0.0,
             180.0,
         )?;
+        if let Some(v) = self.turned_deg {
+            within(&name("turned_deg"), v as f64, 0.0, 180.0)?;
+        }
         if self.fraction > 0.0 {
             at_least(&name("starts"), self.starts, 1)?;
             at_least(&name("max_poses"), self.max_poses, 1)?;
@@ -186,6 +194,12 @@ pub fn rollouts(
     let starts = draw_starts(nav, goal, cfg, rng);
     let plan = PlanConfig::default();
     let cos_min = cfg.max_angle_deg.to_radians().cos();
+    let turned = cfg.turned_deg.map(|deg| {
+        (
+            quat_from_wxyz(goal.1),
+            (deg.to_radians() as f64 / 2.0).cos(),
+        )
+    });
     let per_start: Vec<Descent> = starts
         .par_iter()
         .map(|s| {
@@ -195,7 +209,15 @@ pub fn rollouts(
                 (gx.map(|v| v as f64), gr.map(|v| v as f64))
             };
             let r = descend(&grad, s, goal, &plan);
-            astray(eval, nav, &r.path, r.status, plan.stall_window, cos_min)
+            astray(
+                eval,
+                nav,
+                &r.path,
+                r.status,
+                plan.stall_window,
+                cos_min,
+                turned,
+            )
         })
         .collect();
     let n = per_start.len().max(1) as f32;
@@ -275,8 +297,8 @@ fn to_goal(p: &[f32; 3], goal: &Pose) -> f64 {
 }
 
 /// The poses of one descent's `path` that went astray: in a blocked voxel, with ∇ₓφ more than
-/// the angle of `cos_min` from ∇D′, or in the last `stall_window` steps of a descent that did
-/// not reach.
+/// the angle of `cos_min` from ∇D′, with `turned` (q*, cos of half the angle) turned further
+/// than that from q*, or in the last `stall_window` steps of a descent that did not reach.
 fn astray(
     eval: &PsiEval,
     nav: &NavField,
@@ -284,6 +306,7 @@ fn astray(
     status: Status,
     stall_window: usize,
     cos_min: f32,
+    turned: Option<(UnitQuaternion<f64>, f64)>,
 ) -> Descent {
     let tail_from = if status == Status::Reached {
         usize::MAX
@@ -295,7 +318,11 @@ fn astray(
     let mut rising = 0usize;
     let mut last_d: Option<f32> = None;
     for (i, (x, q)) in path.iter().enumerate() {
-        let (xf, rot) = pose_f32(x, &quat_from_wxyz(*q));
+        let q = quat_from_wxyz(*q);
+        let (xf, rot) = pose_f32(x, &q);
+        // |⟨q, q*⟩| = cos of half the angle between them.
+        let far_turned =
+            turned.is_some_and(|(q_goal, cos_half)| q.coords.dot(&q_goal.coords).abs() < cos_half);
         let blocked = nav.is_blocked(&xf);
         entered |= blocked;
         if let Some(d) = nav.extended_value(&xf) {
@@ -309,7 +336,7 @@ fn astray(
             let n = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
             n > 0.0 && (g[0] * dir[0] + g[1] * dir[1] + g[2] * dir[2]) / n < cos_min
         });
-        if blocked || against || i >= tail_from {
+        if blocked || against || far_turned || i >= tail_from {
             out.push((xf, rot));
         }
     }
@@ -400,7 +427,15 @@ mod tests {
     fn a_reaching_descent_keeps_exactly_its_poses_in_blocked_voxels() {
         let (nav, ev) = (half_blocked(), eval());
         // cos_min −1: no pose is "against ∇D′", so only the blocked ones count.
-        let d = astray(&ev, &nav, &path_across_the_wall(), Status::Reached, 5, -1.0);
+        let d = astray(
+            &ev,
+            &nav,
+            &path_across_the_wall(),
+            Status::Reached,
+            5,
+            -1.0,
+            None,
+        );
         assert!(d.entered_blocked);
         assert_eq!(d.astray.len(), 10, "the poses at i < 10: {:?}", d.astray);
         assert!(d.astray.iter().all(|p| p.0[0] < 0.1));
@@ -411,7 +446,16 @@ mod tests {
     #[test]
     fn a_stalled_descent_also_keeps_its_last_window_of_poses() {
         let (nav, ev) = (half_blocked(), eval());
-        let kept = astray(&ev, &nav, &path_across_the_wall(), Status::Stall, 5, -1.0).astray;
+        let kept = astray(
+            &ev,
+            &nav,
+            &path_across_the_wall(),
+            Status::Stall,
+            5,
+            -1.0,
+            None,
+        )
+        .astray;
         // The 10 blocked ones and the last 5 (i = 15..19), all free.
         assert_eq!(kept.len(), 15);
         assert!(kept[10..].iter().all(|p| p.0[0] > 0.15));
@@ -428,13 +472,40 @@ mod tests {
             .filter(|p| nav.direction(&point(&p.0)).is_some())
             .count();
         assert!(defined >= 8, "{defined}");
-        let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0)
+        let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0, None)
             .astray
             .len();
-        let none = astray(&ev, &nav, &path, Status::Reached, 5, -1.0)
+        let none = astray(&ev, &nav, &path, Status::Reached, 5, -1.0, None)
             .astray
             .len();
         assert_eq!((all, none), (defined, 0));
+    }
+
+    #[test]
+    fn a_free_reaching_descent_keeps_exactly_its_poses_turned_further_than_the_limit_from_q_star() {
+        let (nav, ev) = (half_blocked(), eval());
+        // The free half of the path, turned about z by 0°, 10°, …, 90° pose by pose.
+        let path: Vec<Pose> = path_across_the_wall()
+            .into_iter()
+            .skip(10)
+            .enumerate()
+            .map(|(i, (x, _))| {
+                let q = UnitQuaternion::from_axis_angle(
+                    &nalgebra::Vector3::z_axis(),
+                    (10.0 * i as f64).to_radians(),
+                );
+                (x, [q.w, q.i, q.j, q.k])
+            })
+            .collect();
+        let q_star = UnitQuaternion::identity();
+        let limit = |deg: f64| Some((q_star, (deg.to_radians() / 2.0).cos()));
+        let kept = |turned| astray(&ev, &nav, &path, Status::Reached, 5, -1.0, turned).astray;
+        // More than 55°: the turns of 60° to 90°.
+        let far = kept(limit(55.0));
+        assert_eq!(far.len(), 4, "{far:?}");
+        assert!(far.iter().all(|p| p.0[0] > 0.16));
+        assert!(kept(limit(95.0)).is_empty());
+        assert!(kept(None).is_empty());
     }
 
     #[test]
