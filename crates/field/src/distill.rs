@@ -680,9 +680,10 @@ fn step_terms(
     rng: &mut Rng,
 ) -> Vec<(Term, f32, Var)> {
     let mut terms: Vec<(Term, f32, Var)> = Vec::new();
+    let twins = twins(model, cfg);
     direction_terms(t, ev.gx, batch, mean_norm, cfg, &mut terms);
     if cfg.w_turn != 0.0 && !model.cfg.position_only {
-        let v = turn_term(t, ev.gr, rots, &model.grasp.rot, &twins(model, cfg));
+        let v = turn_term(t, ev.gr, rots, &model.grasp.rot, &twins);
         terms.push((Term::Turn, cfg.w_turn, v));
     }
     if cfg.w_still != 0.0 && !model.cfg.position_only {
@@ -706,7 +707,7 @@ fn step_terms(
     for (term, wt, v) in goal_terms(model, t, vars, rng, &cfg.goal) {
         terms.push((Term::from(term), wt, v));
     }
-    if let Some(v) = orient_term(model, t, vars, &cfg.orient, &twins(model, cfg), rng) {
+    if let Some(v) = orient_term(model, t, vars, &cfg.orient, &twins, rng) {
         terms.push((Term::Orient, cfg.orient.weight, v));
     }
     terms

@@ -194,12 +194,9 @@ pub fn rollouts(
     let starts = draw_starts(nav, goal, cfg, rng);
     let plan = PlanConfig::default();
     let cos_min = cfg.max_angle_deg.to_radians().cos();
-    let turned = cfg.turned_deg.map(|deg| {
-        (
-            quat_from_wxyz(goal.1),
-            (deg.to_radians() as f64 / 2.0).cos(),
-        )
-    });
+    let turned = cfg
+        .turned_deg
+        .map(|deg| (quat_from_wxyz(goal.1), (deg as f64).to_radians()));
     let per_start: Vec<Descent> = starts
         .par_iter()
         .map(|s| {
@@ -297,8 +294,8 @@ fn to_goal(p: &[f32; 3], goal: &Pose) -> f64 {
 }
 
 /// The poses of one descent's `path` that went astray: in a blocked voxel, with ∇ₓφ more than
-/// the angle of `cos_min` from ∇D′, with `turned` (q*, cos of half the angle) turned further
-/// than that from q*, or in the last `stall_window` steps of a descent that did not reach.
+/// the angle of `cos_min` from ∇D′, with `turned` (q*, an angle in rad) turned further than
+/// that from q*, or in the last `stall_window` steps of a descent that did not reach.
 fn astray(
     eval: &PsiEval,
     nav: &NavField,
@@ -320,9 +317,7 @@ fn astray(
     for (i, (x, q)) in path.iter().enumerate() {
         let q = quat_from_wxyz(*q);
         let (xf, rot) = pose_f32(x, &q);
-        // |⟨q, q*⟩| = cos of half the angle between them.
-        let far_turned =
-            turned.is_some_and(|(q_goal, cos_half)| q.coords.dot(&q_goal.coords).abs() < cos_half);
+        let far_turned = turned.is_some_and(|(q_goal, limit)| q.angle_to(&q_goal) > limit);
         let blocked = nav.is_blocked(&xf);
         entered |= blocked;
         if let Some(d) = nav.extended_value(&xf) {
@@ -498,7 +493,7 @@ mod tests {
             })
             .collect();
         let q_star = UnitQuaternion::identity();
-        let limit = |deg: f64| Some((q_star, (deg.to_radians() / 2.0).cos()));
+        let limit = |deg: f64| Some((q_star, deg.to_radians()));
         let kept = |turned| astray(&ev, &nav, &path, Status::Reached, 5, -1.0, turned).astray;
         // More than 55°: the turns of 60° to 90°.
         let far = kept(limit(55.0));
