@@ -6,6 +6,7 @@
 //! `rho.L.bias`) and `clearance.json` (config, centre, and how well it predicts clearance).
 
 use anyhow::Result;
+use field::body::BodyConfig;
 use field::clearance::ClearanceConfig;
 use field::distill::{distill, DistillConfig};
 use field::navfield::{Extension, NavField};
@@ -56,7 +57,9 @@ impl TypedStage for Distill {
             field_at("distill.rollout.keep_rounds", 1usize),
             field_at("distill.rollout.keep_best", false),
             field_at("distill.rollout.turned_deg", None::<f32>),
+            field_at("distill.rollout.body_touch_beyond_m", None::<f32>),
             field_at("distill.orient", OrientConfig::off()),
+            field_at("distill.body", BodyConfig::off()),
             field_at("distill.w_turn", 0.0f32),
             field_at("distill.twin_targets", false),
             field_at("distill.lr_final", None::<f32>),

@@ -19,6 +19,7 @@ use geom::checks::{at_least, non_negative, positive, within};
 use geom::rng::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::body::{body_term, BlockedDistance, BodyConfig};
 use crate::goal::{dot_and_norm, goal_terms, mean_one_minus_cos, q_star, sample_pose, GoalConfig};
 use crate::model::Model;
 pub use crate::navfield::Extension;
@@ -60,6 +61,8 @@ pub struct DistillConfig {
     pub rollout: RolloutConfig,
     /// The orientation basin at the grasp ([`OrientConfig`]).
     pub orient: OrientConfig,
+    /// The gripper's body kept out of the hull by the descent ([`BodyConfig`]).
+    pub body: BodyConfig,
     /// Adam's learning rate (at the first step, with `lr_final`).
     pub lr: f32,
     /// The learning rate at the last step (beyond the paper; none: `lr` throughout): it falls
@@ -171,6 +174,7 @@ impl DistillConfig {
         }
         self.rollout.validate()?;
         self.orient.validate()?;
+        self.body.validate()?;
         self.goal.validate("distill.goal")
     }
 
@@ -210,6 +214,7 @@ impl Default for DistillConfig {
             extension: Extension::MinCost,
             rollout: RolloutConfig::default(),
             orient: OrientConfig::default(),
+            body: BodyConfig::off(),
             lr: 5e-4,
             lr_final: None,
             average: None,
@@ -338,12 +343,14 @@ enum Term {
     Turn,
     /// The stillness term: likewise.
     Still,
+    /// The body term: likewise.
+    Body,
 }
 
 crate::goal::from_goal_term!(Term);
 
 impl Term {
-    const ALL: [Term; 13] = [
+    const ALL: [Term; 14] = [
         Term::Direction,
         Term::Progress,
         Term::Scale,
@@ -357,6 +364,7 @@ impl Term {
         Term::Orient,
         Term::Turn,
         Term::Still,
+        Term::Body,
     ];
 
     /// Its curve's name in the report.
@@ -375,6 +383,7 @@ impl Term {
             Term::Orient => "orient",
             Term::Turn => "turn",
             Term::Still => "still",
+            Term::Body => "body",
         }
     }
 }
@@ -677,6 +686,7 @@ fn step_terms(
     frozen: &Model,
     mean_norm: f32,
     cfg: &DistillConfig,
+    (nav, dist): (&NavField, Option<&BlockedDistance>),
     rng: &mut Rng,
 ) -> Vec<(Term, f32, Var)> {
     let mut terms: Vec<(Term, f32, Var)> = Vec::new();
@@ -710,7 +720,43 @@ fn step_terms(
     if let Some(v) = orient_term(model, t, vars, &cfg.orient, &twins, rng) {
         terms.push((Term::Orient, cfg.orient.weight, v));
     }
+    if let Some(dist) = dist {
+        let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
+        let g = (ev.gx, ev.gr);
+        if let Some(v) = body_term(t, g, (&xs, rots), (nav, dist), &cfg.body, mean_norm) {
+            terms.push((Term::Body, cfg.body.weight, v));
+        }
+    }
     terms
+}
+
+/// One step's gradients of the weighted loss on `batch`, clipped (each term's value added to
+/// `sums`); a non-finite one stops the run.
+fn step_gradients(
+    (model, frozen): (&Model, &Model),
+    batch: &[FreePose],
+    mean_norm: f32,
+    cfg: &DistillConfig,
+    geometry: (&NavField, Option<&BlockedDistance>),
+    (sums, round, step): (&mut [f64; Term::ALL.len()], usize, usize),
+    rng: &mut Rng,
+) -> Result<Vec<Mat>> {
+    let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
+    let rots: Vec<[[f32; 3]; 3]> = batch.iter().map(|p| p.1).collect();
+    let mut t = Tape::new();
+    let vars = model.ps.bind(&mut t);
+    let ev = model.se3(&mut t, &vars, &xs, &rots);
+    let terms = step_terms(
+        &mut t, &vars, &ev, batch, &rots, model, frozen, mean_norm, cfg, geometry, rng,
+    );
+    let loss = weighted_total(&mut t, terms, sums, round, step)?;
+    let g = t.backward_to(loss, &vars);
+    let mut grads = g.of_leaves(&vars, &model.ps.mats);
+    if grads.iter().any(|g| g.d.iter().any(|x| !x.is_finite())) {
+        bail!("distill round {round} step {step}: non-finite gradient");
+    }
+    clip_global_norm(&mut grads, cfg.clip);
+    Ok(grads)
 }
 
 pub fn distill(
@@ -739,25 +785,22 @@ pub fn distill(
     let mut kept = KeptRounds::default();
     let mut best = BestRound::default();
     let mut average = cfg.average.map(|d| WeightAverage::new(d, &model.ps.mats));
+    let body = (cfg.body.weight != 0.0 || cfg.rollout.body_touch_beyond_m.is_some())
+        .then(|| BlockedDistance::new(nav));
     for round in 0..cfg.rounds {
         let mut sums = [0f64; Term::ALL.len()];
         for step in 0..cfg.steps_per_round {
             let batch = draw_batch(nav, &pools, round, model, cfg, &mut rng)?;
-            let xs: Vec<[f32; 3]> = batch.iter().map(|p| p.0).collect();
-            let rots: Vec<[[f32; 3]; 3]> = batch.iter().map(|p| p.1).collect();
-            let mut t = Tape::new();
-            let vars = model.ps.bind(&mut t);
-            let ev = model.se3(&mut t, &vars, &xs, &rots);
-            let terms = step_terms(
-                &mut t, &vars, &ev, &batch, &rots, model, &frozen, mean_norm, cfg, &mut rng,
-            );
-            let loss = weighted_total(&mut t, terms, &mut sums, round, step)?;
-            let g = t.backward_to(loss, &vars);
-            let mut grads = g.of_leaves(&vars, &model.ps.mats);
-            if grads.iter().any(|g| g.d.iter().any(|x| !x.is_finite())) {
-                bail!("distill round {round} step {step}: non-finite gradient");
-            }
-            clip_global_norm(&mut grads, cfg.clip);
+            let geometry = (nav, body.as_ref());
+            let grads = step_gradients(
+                (model, &frozen),
+                &batch,
+                mean_norm,
+                cfg,
+                geometry,
+                (&mut sums, round, step),
+                &mut rng,
+            )?;
             let done = round * cfg.steps_per_round + step;
             opt.lr = cfg.lr_at(done, total);
             opt.step(&mut model.ps.mats, &grads);
@@ -770,7 +813,8 @@ pub fn distill(
         pools.hard = hard_examples(nav, model, cfg, &mut rng);
         if cfg.rollout.fraction > 0.0 {
             let eval = crate::eval::PsiEval::new(model);
-            let (visited, figures) = rollouts(&eval, nav, &goal, &cfg.rollout, &mut rng);
+            let touch = body.as_ref().map(|d| (d, &cfg.body));
+            let (visited, figures) = rollouts(&eval, nav, &goal, &cfg.rollout, touch, &mut rng);
             if let Some(score) = figures.reached_clear {
                 best.offer(round, score, &model.ps.mats);
             }
@@ -801,6 +845,7 @@ fn push_curves(report: &mut DistillReport, sums: &[f64], cfg: &DistillConfig) {
         if (term == Term::Orient && cfg.orient.weight == 0.0)
             || (term == Term::Turn && cfg.w_turn == 0.0)
             || (term == Term::Still && cfg.w_still == 0.0)
+            || (term == Term::Body && cfg.body.weight == 0.0)
         {
             continue;
         }

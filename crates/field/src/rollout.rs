@@ -12,6 +12,7 @@ use geom::arm::quat_from_wxyz;
 use geom::checks::{at_least, non_negative, require, within};
 use geom::rng::Rng;
 
+use crate::body::{BlockedDistance, BodyConfig};
 use crate::eval::{pose_f32, PsiEval};
 use crate::navfield::NavField;
 use crate::plan::{descend, PlanConfig, Pose, Status};
@@ -42,6 +43,12 @@ pub struct RolloutConfig {
     /// from q* (none: never by its orientation). Descents that end at x* turned by a half turn
     /// tumble on the way, 26–42 cm from x* on bridge, where their positions go nowhere astray.
     pub turned_deg: Option<f32>,
+    /// A visited pose also goes astray when the gripper's capsule (the body term's points,
+    /// `distill.body`) touches the hull there, if it lies farther than this from x* (m; none:
+    /// never by the body). A reach whose capsule swings into a box while the TCP's path stays
+    /// clear goes astray nowhere else, and most of those touches lie within
+    /// `goal_exclusion_m` of x* (8–10 cm on narrow and dense), hence a limit of its own.
+    pub body_touch_beyond_m: Option<f32>,
     /// Visited poses within this distance of x* (m) are not kept: there the goal-basin
     /// anchor and the goal losses shape φ, and a descent that stalls there stalls on
     /// orientation, which ∇D′ (a direction for the position) cannot teach. Kept, they bent
@@ -84,6 +91,7 @@ impl RolloutConfig {
             bent_ratio: 1.25,
             max_angle_deg: 60.0,
             turned_deg: None,
+            body_touch_beyond_m: None,
             goal_exclusion_m: 0.1,
             max_poses: 16_384,
             keep_rounds: 1,
@@ -118,6 +126,9 @@ impl RolloutConfig {
         )?;
         if let Some(v) = self.turned_deg {
             within(&name("turned_deg"), v as f64, 0.0, 180.0)?;
+        }
+        if let Some(v) = self.body_touch_beyond_m {
+            non_negative(&name("body_touch_beyond_m"), v as f64)?;
         }
         if self.fraction > 0.0 {
             at_least(&name("starts"), self.starts, 1)?;
@@ -155,10 +166,15 @@ pub struct RolloutFigures {
     pub reached_clear: Option<f32>,
 }
 
+/// Whether the gripper's body touches the hull at a pose (position, rotation).
+type Touching<'a> = &'a (dyn Fn(&[f32; 3], &[[f32; 3]; 3]) -> bool + Sync);
+
 /// One descent, as the round's figures need it.
 struct Descent {
     /// Its poses that went astray (see [`astray`]).
     astray: Vec<VisitedPose>,
+    /// Its other poses where the gripper's body touches the hull (see [`astray`]).
+    touching: Vec<VisitedPose>,
     status: Status,
     entered_blocked: bool,
     /// The fraction of its steps on which D′ rose.
@@ -189,6 +205,7 @@ pub fn rollouts(
     nav: &NavField,
     goal: &Pose,
     cfg: &RolloutConfig,
+    body: Option<(&BlockedDistance, &BodyConfig)>,
     rng: &mut Rng,
 ) -> (Vec<VisitedPose>, RolloutFigures) {
     let starts = draw_starts(nav, goal, cfg, rng);
@@ -197,6 +214,11 @@ pub fn rollouts(
     let turned = cfg
         .turned_deg
         .map(|deg| (quat_from_wxyz(goal.1), (deg as f64).to_radians()));
+    let touching = |x: &[f32; 3], rot: &[[f32; 3]; 3]| {
+        body.is_some_and(|(dist, b)| dist.touches(nav, b, x, rot))
+    };
+    let touching =
+        (cfg.body_touch_beyond_m.is_some() && body.is_some()).then_some(&touching as Touching);
     let per_start: Vec<Descent> = starts
         .par_iter()
         .map(|s| {
@@ -214,6 +236,7 @@ pub fn rollouts(
                 plan.stall_window,
                 cos_min,
                 turned,
+                touching,
             )
         })
         .collect();
@@ -231,10 +254,14 @@ pub fn rollouts(
             .then(|| share(&|p| p.status == Status::Reached && !p.entered_blocked)),
     };
     let near_goal = |x: &[f32; 3]| to_goal(x, goal) < cfg.goal_exclusion_m as f64;
+    let body_beyond = cfg.body_touch_beyond_m.unwrap_or(0.0) as f64;
     let all: Vec<VisitedPose> = per_start
         .into_iter()
-        .flat_map(|p| p.astray)
-        .filter(|p| !near_goal(&p.0))
+        .flat_map(|p| {
+            let astray = p.astray.into_iter().filter(|p| !near_goal(&p.0));
+            let touching = p.touching.into_iter();
+            astray.chain(touching.filter(|p| to_goal(&p.0, goal) >= body_beyond))
+        })
         .collect();
     let stride = all.len().div_ceil(cfg.max_poses.max(1)).max(1);
     let kept: Vec<VisitedPose> = all.into_iter().step_by(stride).collect();
@@ -295,7 +322,8 @@ fn to_goal(p: &[f32; 3], goal: &Pose) -> f64 {
 
 /// The poses of one descent's `path` that went astray: in a blocked voxel, with ∇ₓφ more than
 /// the angle of `cos_min` from ∇D′, with `turned` (q*, an angle in rad) turned further than
-/// that from q*, or in the last `stall_window` steps of a descent that did not reach.
+/// that from q*, or in the last `stall_window` steps of a descent that did not reach; apart
+/// from them, those where `touching` says the gripper's body touches the hull.
 fn astray(
     eval: &PsiEval,
     nav: &NavField,
@@ -304,6 +332,7 @@ fn astray(
     stall_window: usize,
     cos_min: f32,
     turned: Option<(UnitQuaternion<f64>, f64)>,
+    touching: Option<Touching>,
 ) -> Descent {
     let tail_from = if status == Status::Reached {
         usize::MAX
@@ -311,6 +340,7 @@ fn astray(
         path.len().saturating_sub(stall_window)
     };
     let mut out = Vec::new();
+    let mut touched = Vec::new();
     let mut entered = false;
     let mut rising = 0usize;
     let mut last_d: Option<f32> = None;
@@ -333,11 +363,14 @@ fn astray(
         });
         if blocked || against || far_turned || i >= tail_from {
             out.push((xf, rot));
+        } else if touching.is_some_and(|f| f(&xf, &rot)) {
+            touched.push((xf, rot));
         }
     }
     let steps = path.len().saturating_sub(1).max(1) as f32;
     Descent {
         astray: out,
+        touching: touched,
         status,
         entered_blocked: entered,
         d_rising: rising as f32 / steps,
@@ -430,6 +463,7 @@ mod tests {
             5,
             -1.0,
             None,
+            None,
         );
         assert!(d.entered_blocked);
         assert_eq!(d.astray.len(), 10, "the poses at i < 10: {:?}", d.astray);
@@ -449,6 +483,7 @@ mod tests {
             5,
             -1.0,
             None,
+            None,
         )
         .astray;
         // The 10 blocked ones and the last 5 (i = 15..19), all free.
@@ -467,13 +502,44 @@ mod tests {
             .filter(|p| nav.direction(&point(&p.0)).is_some())
             .count();
         assert!(defined >= 8, "{defined}");
-        let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0, None)
+        let all = astray(&ev, &nav, &path, Status::Reached, 5, 1.0, None, None)
             .astray
             .len();
-        let none = astray(&ev, &nav, &path, Status::Reached, 5, -1.0, None)
+        let none = astray(&ev, &nav, &path, Status::Reached, 5, -1.0, None, None)
             .astray
             .len();
         assert_eq!((all, none), (defined, 0));
+    }
+
+    #[test]
+    fn a_free_reaching_descent_keeps_exactly_its_poses_where_the_gripper_body_touches_the_hull() {
+        let (nav, ev) = (half_blocked(), eval());
+        let dist = BlockedDistance::new(&nav);
+        let body = BodyConfig::off();
+        // The free half of the path at z = 18 cm, the tool leaning 30° towards +x: body points
+        // at s ≤ 0 along tool z lie at x + s/2, z + 0.866 s, and with the hull's face at
+        // x = 1 cm (see the body term's tests) a point's clearance is x + s/2 − 5 cm; the
+        // table's (z − 4 cm) stays above 1 cm. Touching: the flange (s = −15 cm) for
+        // x < 12.5 cm, and the point at −11.25 cm for x < 10.6 cm.
+        let tilt =
+            UnitQuaternion::from_axis_angle(&nalgebra::Vector3::y_axis(), 30f64.to_radians());
+        let path: Vec<Pose> = path_across_the_wall()
+            .into_iter()
+            .skip(10)
+            .map(|(x, _)| ([x[0], x[1], 0.18], [tilt.w, tilt.i, tilt.j, tilt.k]))
+            .collect();
+        let touches = |x: &[f32; 3], r: &[[f32; 3]; 3]| dist.touches(&nav, &body, x, r);
+        let kept =
+            |t: Option<Touching>| astray(&ev, &nav, &path, Status::Reached, 5, -1.0, None, t);
+        let d = kept(Some(&touches));
+        assert!(d.astray.is_empty());
+        let xs: Vec<f32> = d.touching.iter().map(|p| p.0[0]).collect();
+        assert_eq!(xs.len(), 2, "{xs:?}");
+        assert!(
+            (xs[0] - 0.105).abs() < 1e-6 && (xs[1] - 0.115).abs() < 1e-6,
+            "{xs:?}"
+        );
+        assert!(kept(None).touching.is_empty());
     }
 
     #[test]
@@ -494,7 +560,7 @@ mod tests {
             .collect();
         let q_star = UnitQuaternion::identity();
         let limit = |deg: f64| Some((q_star, deg.to_radians()));
-        let kept = |turned| astray(&ev, &nav, &path, Status::Reached, 5, -1.0, turned).astray;
+        let kept = |turned| astray(&ev, &nav, &path, Status::Reached, 5, -1.0, turned, None).astray;
         // More than 55°: the turns of 60° to 90°.
         let far = kept(limit(55.0));
         assert_eq!(far.len(), 4, "{far:?}");
@@ -596,7 +662,7 @@ mod tests {
                 .num_threads(threads)
                 .build()
                 .unwrap();
-            pool.install(|| rollouts(&ev, &nav, &goal, &cfg, &mut Rng::new(7)))
+            pool.install(|| rollouts(&ev, &nav, &goal, &cfg, None, &mut Rng::new(7)))
         };
         let (a, fa) = run(1);
         let (b, fb) = run(2);
