@@ -137,7 +137,7 @@ fn descent_on_field(
     let goal = model_goal(&model);
     Ok(stages::planning::plan_one(
         &eval,
-        head.as_ref(),
+        (head.as_ref(), None),
         &p,
         start,
         &goal,
@@ -158,9 +158,12 @@ pub fn plan(a: PlanArgs, registry: &Registry) -> Result<i32> {
                 let model = stages::artifacts::load_model(&model_in.files)?;
                 let grasp = stages::artifacts::read_grasp(&q.input("grasp")?.files)?;
                 let head = stages::planning::planner_head(&model_in.files, &p)?.map(|h| h.eval());
+                let body = stages::planning::planner_body_head(&model_in.files, &p)?;
+                let body = body.map(|h| h.eval());
                 let eval = PsiEval::new(&model);
                 let goal = (grasp.position, grasp.quat_wxyz);
-                let r = stages::planning::plan_one(&eval, head.as_ref(), &p, &start, &goal);
+                let heads = (head.as_ref(), body.as_ref());
+                let r = stages::planning::plan_one(&eval, heads, &p, &start, &goal);
                 Ok((p.method.to_string(), r, None))
             }
             "plan_arm" => {

@@ -99,7 +99,7 @@ pub fn plan(registry: &flow::Registry) -> Result<Vec<Figure>> {
         let params: stages::planning::PlanNpfParams = demo.params(plan_npf)?;
         let head = stages::planning::planner_head(&model_files, &params)?.map(|h| h.eval());
         let mut ms = timed(5, &starts, |s| {
-            stages::planning::plan_one(&eval, head.as_ref(), &params, s, &goal)
+            stages::planning::plan_one(&eval, (head.as_ref(), None), &params, s, &goal)
         });
         push_quantiles(&mut figs, "npf", &mut ms);
         bench_arm(&demo, &model_files, &eval, &starts, &goal, &mut figs)?;

@@ -6,7 +6,7 @@
 //! `rho.L.bias`) and `clearance.json` (config, centre, and how well it predicts clearance).
 
 use anyhow::Result;
-use field::body::BodyConfig;
+use field::body::{BlockedDistance, BodyConfig};
 use field::clearance::ClearanceConfig;
 use field::distill::{distill, DistillConfig};
 use field::navfield::{Extension, NavField};
@@ -24,6 +24,11 @@ use crate::common::field_at;
 pub struct DistillParams {
     pub distill: DistillConfig,
     pub clearance: ClearanceConfig,
+    /// The body head (beyond the paper; none: not trained): a clearance head whose obstacle
+    /// distance is a point of the gripper's capsule's, its clearance as `distill.body` defines
+    /// it (the hull's distance less the capsule's radius, or the table's), ρ falling from 1 at
+    /// a touch to 0 at `d_max`. plan_npf's `body` sums it at points along the capsule.
+    pub body_head: Option<ClearanceConfig>,
 }
 
 pub struct Distill;
@@ -43,6 +48,8 @@ impl TypedStage for Distill {
         file(crate::artifacts::DISTILL_REPORT),
         optional(crate::artifacts::CLEARANCE_WEIGHTS),
         optional(crate::artifacts::CLEARANCE_JSON),
+        optional(crate::artifacts::BODY_HEAD_WEIGHTS),
+        optional(crate::artifacts::BODY_HEAD_JSON),
     ];
 
     // Each value is what the stage computed before the field existed, fixed for good: tied
@@ -60,6 +67,7 @@ impl TypedStage for Distill {
             field_at("distill.rollout.body_touch_beyond_m", None::<f32>),
             field_at("distill.orient", OrientConfig::off()),
             field_at("distill.body", BodyConfig::off()),
+            field_at("body_head", None::<ClearanceConfig>),
             field_at("distill.w_turn", 0.0f32),
             field_at("distill.twin_targets", false),
             field_at("distill.lr_final", None::<f32>),
@@ -98,6 +106,9 @@ impl TypedStage for Distill {
 
     fn validate(&self, p: &DistillParams) -> Result<()> {
         p.distill.validate()?;
+        if let Some(b) = &p.body_head {
+            b.validate()?;
+        }
         p.clearance.validate()
     }
 
@@ -140,26 +151,64 @@ impl TypedStage for Distill {
         }
         write_model(ctx, &model)?;
         ctx.write_json(crate::artifacts::DISTILL_REPORT, &report)?;
+        if let Some(cfg) = &p.body_head {
+            write_body_head(ctx, cfg, &nav, &p.distill.body, model.grasp.x)?;
+        }
         if let Some(blocked) = blocked {
             let centre = model.grasp.x;
-            let (head, rep) = field::clearance::fit(&p.clearance, &meta.grid, &blocked, centre)?;
-            tracing::info!(
-                "clearance head: RMSE {:.3} -> {:.3}; within {:.0} cm: distance error {:.1} cm, near recall {:.3}, far specificity {:.3}",
-                rep.rmse_before, rep.rmse_after, p.clearance.d_max * 100.0, rep.distance_mae_in_band * 100.0, rep.near_recall, rep.far_specificity
-            );
-            ctx.write(
+            let fit = field::clearance::fit(&p.clearance, &meta.grid, &blocked, centre)?;
+            let files = (
                 crate::artifacts::CLEARANCE_WEIGHTS,
-                &field::clearance::to_safetensors(&head)?,
-            )?;
-            ctx.write_json(
                 crate::artifacts::CLEARANCE_JSON,
-                &ClearanceJson {
-                    config: p.clearance.clone(),
-                    centre,
-                    report: rep,
-                },
-            )?;
+            );
+            write_head(ctx, "clearance head", files, &p.clearance, centre, fit)?;
         }
         Ok(())
     }
+}
+
+/// The body head ([`DistillParams::body_head`]), trained on the capsule's clearance at every
+/// voxel of the navigation field's grid, and its figures.
+fn write_body_head(
+    ctx: &mut StageCtx,
+    cfg: &ClearanceConfig,
+    nav: &NavField,
+    body: &BodyConfig,
+    centre: [f32; 3],
+) -> Result<()> {
+    let target = BlockedDistance::new(nav).capsule_clearance(nav, body);
+    let fit = field::clearance::fit_to(cfg, &nav.grid, &target, centre)?;
+    let files = (
+        crate::artifacts::BODY_HEAD_WEIGHTS,
+        crate::artifacts::BODY_HEAD_JSON,
+    );
+    write_head(ctx, "body head", files, cfg, centre, fit)
+}
+
+/// A fitted clearance head's weights and its config, centre and figures (`files`: the
+/// safetensors and the json).
+fn write_head(
+    ctx: &mut StageCtx,
+    what: &str,
+    (weights, json): (&str, &str),
+    cfg: &ClearanceConfig,
+    centre: [f32; 3],
+    (head, rep): (
+        field::clearance::Clearance,
+        field::clearance::ClearanceReport,
+    ),
+) -> Result<()> {
+    tracing::info!(
+        "{what}: RMSE {:.3} -> {:.3}; within {:.0} cm: distance error {:.1} cm, near recall {:.3}, far specificity {:.3}",
+        rep.rmse_before, rep.rmse_after, cfg.d_max * 100.0, rep.distance_mae_in_band * 100.0, rep.near_recall, rep.far_specificity
+    );
+    ctx.write(weights, &field::clearance::to_safetensors(&head)?)?;
+    ctx.write_json(
+        json,
+        &ClearanceJson {
+            config: cfg.clone(),
+            centre,
+            report: rep,
+        },
+    )
 }

@@ -60,7 +60,7 @@ pub fn plan_one(
 ) -> StartPlan {
     let cfg = planner_config(eval, &p.field.planner);
     let guarded = std::cell::Cell::new(0);
-    let grad = planner_gradient(eval, head, &p.field, goal, &guarded);
+    let grad = planner_gradient(eval, (head, None), &p.field, goal, &guarded);
     let dist = |x: &nalgebra::Point3<f64>| sdf.at(x);
     let plan = plan_arm(
         scene,
@@ -168,11 +168,15 @@ impl TypedStage for PlanArm {
         vec![
             field_at("field.planner.turn_within_m", None::<f64>),
             field_at("field.guard", None::<GuardConfig>),
+            field_at("field.body", None::<crate::planning::BodyPotential>),
         ]
     }
 
     fn validate(&self, p: &PlanArmParams) -> Result<()> {
         p.field.validate(Planner::FieldArm, Self::NAME)?;
+        if p.field.body.is_some() {
+            anyhow::bail!("plan_arm: field.body is plan_npf's alone (the arm keeps its body clear by its own points)");
+        }
         p.arm.validate()
     }
 

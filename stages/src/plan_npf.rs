@@ -12,7 +12,10 @@ use rayon::prelude::*;
 use crate::artifacts::load_model;
 use crate::artifacts::{Planner, PlansJson, StartPlan};
 use crate::common::field_at;
-use crate::planning::{plan_one, planner_head, reach_of, record_plan_times, PlanNpfParams};
+use crate::planning::{
+    plan_one, planner_body_head, planner_head, reach_of, record_plan_times, BodyPotential,
+    PlanNpfParams,
+};
 use field::plan::GuardConfig;
 
 pub struct PlanNpf;
@@ -32,6 +35,7 @@ impl TypedStage for PlanNpf {
         vec![
             field_at("planner.turn_within_m", None::<f64>),
             field_at("guard", None::<GuardConfig>),
+            field_at("body", None::<BodyPotential>),
         ]
     }
 
@@ -45,12 +49,13 @@ impl TypedStage for PlanNpf {
         let grasp = crate::artifacts::read_grasp(ctx.input("grasp")?)?;
         let eval = PsiEval::new(&model);
         let head = planner_head(ctx.input("model")?, p)?.map(|h| h.eval());
+        let body = planner_body_head(ctx.input("model")?, p)?.map(|h| h.eval());
         let goal = (grasp.position, grasp.quat_wxyz);
         let results: Vec<(StartPlan, f64)> = starts
             .par_iter()
             .map(|s| {
                 let t0 = std::time::Instant::now();
-                let plan = plan_one(&eval, head.as_ref(), p, s, &goal);
+                let plan = plan_one(&eval, (head.as_ref(), body.as_ref()), p, s, &goal);
                 (
                     StartPlan {
                         start_id: s.id,

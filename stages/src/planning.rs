@@ -12,7 +12,7 @@ use geom::audit::Reach;
 use nalgebra::UnitQuaternion;
 use serde::{Deserialize, Serialize};
 
-use crate::artifacts::{load_clearance, Method, Planner};
+use crate::artifacts::{load_body_head, load_clearance, Method, Planner};
 
 /// The clearance head the planner steers with when `repulsive` ≠ 0 or guards with when
 /// `guard` is set (None otherwise).
@@ -29,6 +29,17 @@ pub fn planner_head(
     load_clearance(input).map(Some)
 }
 
+/// The body head the planner sums along the capsule when `body` is set (None otherwise).
+pub fn planner_body_head(
+    input: &flow::InputFiles,
+    p: &PlanNpfParams,
+) -> Result<Option<field::clearance::Clearance>> {
+    match p.body {
+        None => Ok(None),
+        Some(_) => load_body_head(input).map(Some),
+    }
+}
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PlanNpfParams {
@@ -41,8 +52,75 @@ pub struct PlanNpfParams {
     /// The clearance guard (beyond the paper; [`GuardConfig`]): descent may not climb ρ̂ in the
     /// inflation margin. Needs the head.
     pub guard: Option<GuardConfig>,
+    /// The body potential (beyond the paper; none: off): descent on φ + w·Σ_k β̂(x + R a_k),
+    /// β̂ the body head (distill's `body_head`) at points a_k along the gripper's capsule.
+    /// Needs a distill output with that head.
+    pub body: Option<BodyPotential>,
     /// The method in plans and audits: `npf_nav` or `npf_img` (`npf_arm` in plan_arm).
     pub method: Method,
+}
+
+/// The body potential's weight and points ([`PlanNpfParams::body`]).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct BodyPotential {
+    /// w: the weight of Σ_k β̂ beside φ.
+    pub weight: f64,
+    /// Points along the capsule, evenly from the flange towards the TCP (the TCP left out).
+    pub points: usize,
+    /// The capsule's length (m) from the flange to the TCP: the scene's `gripper.tcp_offset`.
+    pub length_m: f64,
+    /// β̂ below this counts as 0 (above it, (β̂ − floor)/(1 − floor)): the head's fit errs by
+    /// a few hundredths in free space, and its gradient there would turn the gripper at the
+    /// goal, where φ's own torque vanishes.
+    pub floor: f64,
+}
+
+impl Default for BodyPotential {
+    fn default() -> Self {
+        BodyPotential {
+            weight: 0.05,
+            points: 4,
+            length_m: 0.15,
+            floor: 0.1,
+        }
+    }
+}
+
+impl BodyPotential {
+    /// Σ_k β̂(x + a_k) at the pose (`x`, `rot`) and its gradients (∇ₓ, ∇_r), a_k = R·(0, 0, s_k):
+    /// a point's turn δω moves it by δω × a_k, so its ∇_r is a_k × ∇β̂.
+    pub fn at(
+        &self,
+        head: &ClearanceEval,
+        x: &[f32; 3],
+        rot: &[[f32; 3]; 3],
+    ) -> (f64, [f64; 3], [f64; 3]) {
+        let n = self.points as f64;
+        let (mut v, mut gx, mut gr) = (0.0, [0.0; 3], [0.0; 3]);
+        for k in 0..self.points {
+            let s = -self.length_m * (n - k as f64) / n;
+            let a: [f64; 3] = std::array::from_fn(|j| rot[j][2] as f64 * s);
+            let p: [f32; 3] = std::array::from_fn(|j| x[j] + a[j] as f32);
+            let (b, g) = head.value_grad(&p);
+            if (b as f64) <= self.floor {
+                continue;
+            }
+            let scale = 1.0 / (1.0 - self.floor);
+            let g = g.map(|c| c as f64 * scale);
+            v += (b as f64 - self.floor) * scale;
+            let axg = [
+                a[1] * g[2] - a[2] * g[1],
+                a[2] * g[0] - a[0] * g[2],
+                a[0] * g[1] - a[1] * g[0],
+            ];
+            for j in 0..3 {
+                gx[j] += g[j];
+                gr[j] += axg[j];
+            }
+        }
+        (v, gx, gr)
+    }
 }
 
 /// The navigation field's planner as deployed (beyond the paper, docs/method.md §6): it turns
@@ -61,6 +139,7 @@ impl Default for PlanNpfParams {
                 ..EscapeConfig::default()
             },
             repulsive: 0.0,
+            body: None,
             guard: Some(GuardConfig {
                 above: 0.5,
                 outside_m: 0.2,
@@ -80,6 +159,17 @@ impl PlanNpfParams {
             g.validate()?;
         }
         self.escape.validate()?;
+        if let Some(b) = &self.body {
+            geom::checks::non_negative("body.weight", b.weight)?;
+            geom::checks::positive("body.length_m", b.length_m)?;
+            geom::checks::at_least("body.points", b.points, 1)?;
+            geom::checks::require(
+                (0.0..1.0).contains(&b.floor),
+                "body.floor",
+                "in [0, 1)",
+                b.floor,
+            )?;
+        }
         geom::checks::non_negative("repulsive", self.repulsive)
     }
 }
@@ -89,17 +179,26 @@ impl PlanNpfParams {
 /// as (∇ₓ, ∇_r). Each step the guard changes counts one in `guarded`.
 pub fn planner_gradient<'a>(
     eval: &'a PsiEval,
-    head: Option<&'a ClearanceEval>,
+    (head, body): (Option<&'a ClearanceEval>, Option<&'a ClearanceEval>),
     p: &'a PlanNpfParams,
     goal: &'a ([f64; 3], [f64; 4]),
     guarded: &'a Cell<usize>,
 ) -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a {
     // The head is evaluated once a step, for the weight and the guard alike.
     let steer = head.filter(|_| p.repulsive != 0.0 || p.guard.is_some());
+    let body = body.zip(p.body.as_ref());
     move |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
         let mut gx = gx.map(|v| v as f64);
+        let mut gr = gr.map(|v| v as f64);
+        if let Some((h, b)) = body {
+            let (_, bx, br) = b.at(h, &xf, &rot);
+            for j in 0..3 {
+                gx[j] += b.weight * bx[j];
+                gr[j] += b.weight * br[j];
+            }
+        }
         if let Some((rho, grad_rho)) = steer.map(|h| h.value_grad(&xf)) {
             let grad_rho = grad_rho.map(|v| v as f64);
             if p.repulsive != 0.0 {
@@ -119,7 +218,7 @@ pub fn planner_gradient<'a>(
                 gx = kept;
             }
         }
-        (gx, gr.map(|v| v as f64))
+        (gx, gr)
     }
 }
 
@@ -140,7 +239,7 @@ pub fn planner_config(eval: &PsiEval, planner: &PlanConfig) -> PlanConfig {
 /// `p.escape`'s escapes from stalls.
 pub fn plan_one(
     eval: &PsiEval,
-    head: Option<&ClearanceEval>,
+    (head, body): (Option<&ClearanceEval>, Option<&ClearanceEval>),
     p: &PlanNpfParams,
     s: &geom::grasp::Start,
     goal: &([f64; 3], [f64; 4]),
@@ -150,12 +249,16 @@ pub fn plan_one(
         .filter(|_| p.repulsive != 0.0)
         .map(|h| (h, p.repulsive));
     let guarded = Cell::new(0);
-    let grad = planner_gradient(eval, head, p, goal, &guarded);
+    let grad = planner_gradient(eval, (head, body), p, goal, &guarded);
+    let body = body.zip(p.body.as_ref());
     let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let mut v = eval.se3(&xf, &rot).0 as f64;
         if let Some((h, w)) = repel {
             v += w * h.value_grad(&xf).0 as f64;
+        }
+        if let Some((h, b)) = body {
+            v += b.weight * b.at(h, &xf, &rot).0;
         }
         v
     };
@@ -199,4 +302,61 @@ pub fn pose_seed(s: &geom::grasp::Start) -> u64 {
         .fold(0x9E37_79B9_7F4A_7C15u64, |h, v| {
             (h ^ v.to_bits()).wrapping_mul(0x0000_0100_0000_01B3)
         })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use field::clearance::{Clearance, ClearanceConfig};
+    use nalgebra::Vector3;
+
+    #[test]
+    fn the_body_potentials_gradients_are_its_finite_differences_in_position_and_turn() {
+        // A random head (its weights untrained): the sum and its chain rule alone are tested.
+        let cfg = ClearanceConfig {
+            d_max: 0.03,
+            ..ClearanceConfig::default()
+        };
+        let head = Clearance::new(&cfg, [0.5, 0.0, 0.2]).unwrap().eval();
+        let body = BodyPotential {
+            floor: 0.0,
+            ..BodyPotential::default()
+        };
+        let q = UnitQuaternion::from_euler_angles(0.7, -0.4, 2.1);
+        let x = [0.55, -0.03, 0.24];
+        let at = |x: [f64; 3], q: &UnitQuaternion<f64>| {
+            let (xf, rot) = pose_f32(&x, q);
+            body.at(&head, &xf, &rot)
+        };
+        let (_, gx, gr) = at(x, &q);
+        let h = 1e-3;
+        for j in 0..3 {
+            let shifted = |d: f64| {
+                let mut y = x;
+                y[j] += d;
+                at(y, &q).0
+            };
+            let fd = (shifted(h) - shifted(-h)) / (2.0 * h);
+            assert!(
+                (fd - gx[j]).abs() < 2e-3 * gx[j].abs().max(1.0),
+                "x{j}: {fd} against {}",
+                gx[j]
+            );
+            // A world-frame turn δω about axis j: R ← exp(δω)·R.
+            let turned = |d: f64| {
+                let w = Vector3::from_fn(|i, _| if i == j { d } else { 0.0 });
+                at(x, &(UnitQuaternion::from_scaled_axis(w) * q)).0
+            };
+            let fd = (turned(h) - turned(-h)) / (2.0 * h);
+            assert!(
+                (fd - gr[j]).abs() < 2e-3 * gr[j].abs().max(1.0),
+                "r{j}: {fd} against {}",
+                gr[j]
+            );
+        }
+        assert!(
+            gx.iter().chain(&gr).any(|v| v.abs() > 1e-3),
+            "{gx:?} {gr:?}"
+        );
+    }
 }

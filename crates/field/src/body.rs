@@ -98,26 +98,31 @@ impl BodyConfig {
     }
 }
 
-/// The distance of every voxel to the blocked set's boundary (m, negative inside it): from the
-/// navigation field's distances to the nearest blocked and the nearest free voxel centre, less
-/// half a voxel (the boundary lies between two centres).
+/// The distance of every voxel to the boundary of the navigation field's blocked set (m,
+/// negative inside it; [`geom::voxel::signed_distance`]).
 pub struct BlockedDistance {
     signed: Vec<f32>,
 }
 
 impl BlockedDistance {
     pub fn new(nav: &NavField) -> BlockedDistance {
-        let half = nav.grid.voxel as f32 / 2.0;
-        let signed = (0..nav.grid.len())
+        let blocked: Vec<bool> = nav.d.iter().map(|v| !v.is_finite()).collect();
+        BlockedDistance {
+            signed: geom::voxel::signed_distance(&blocked, &nav.grid),
+        }
+    }
+
+    /// At every voxel centre of `nav`'s grid, a capsule point's clearance there, as
+    /// [`BlockedDistance::clearance`] gives it: the body head's target.
+    pub fn capsule_clearance(&self, nav: &NavField, cfg: &BodyConfig) -> Vec<f32> {
+        let g = &nav.grid;
+        (0..g.len())
             .map(|n| {
-                if nav.d[n].is_finite() {
-                    nav.to_blocked[n] - half
-                } else {
-                    half - nav.to_free[n]
-                }
+                let [i, j, k] = g.ijk(n);
+                let to_table = g.centre(i, j, k).z as f32 - cfg.radius_m;
+                (cfg.inflation_m + self.signed[n] - cfg.radius_m).min(to_table)
             })
-            .collect();
-        BlockedDistance { signed }
+            .collect()
     }
 
     /// A capsule point's clearance c (m; below 0 it touches) and the unit direction in which
@@ -279,6 +284,23 @@ mod tests {
         let (c, n) = dist.clearance(&nav, &cfg, low).unwrap();
         assert!((c - 0.01).abs() < 1e-6 && n == [0.0, 0.0, 1.0], "{c} {n:?}");
         assert!(dist.clearance(&nav, &cfg, [0.3, 0.1, 0.1]).is_none());
+    }
+
+    #[test]
+    fn the_body_heads_target_is_a_capsule_points_clearance_at_every_voxel_centre() {
+        let nav = half_blocked(4.0);
+        let cfg = BodyConfig::off();
+        let target = BlockedDistance::new(&nav).capsule_clearance(&nav, &cfg);
+        for (n, c) in target.iter().enumerate() {
+            let [i, j, k] = nav.grid.ijk(n);
+            let p = nav.grid.centre(i, j, k);
+            let want = wall_clearance([p.x as f32, p.y as f32, p.z as f32]);
+            assert!(
+                (c - want).abs() < 1e-5,
+                "voxel {:?}: {c} against {want}",
+                [i, j, k]
+            );
+        }
     }
 
     /// The body term's value at one pose for given ∇ₓφ and ∇_r φ, with one body point at the

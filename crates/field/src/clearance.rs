@@ -241,14 +241,31 @@ pub fn fit(
     if !blocked.iter().any(|&b| b) {
         bail!("clearance: the grid has no blocked voxel to keep clear of");
     }
+    fit_to(cfg, grid, &signed_distance(blocked, grid), centre)
+}
+
+/// Trains the head on a given signed distance `sdf` per voxel of `grid` (m, below 0 inside):
+/// [`fit`]'s, or a capsule point's clearance for the body head.
+pub fn fit_to(
+    cfg: &ClearanceConfig,
+    grid: &Grid,
+    sdf: &[f32],
+    centre: [f32; 3],
+) -> Result<(Clearance, ClearanceReport)> {
+    if sdf.len() != grid.len() {
+        bail!(
+            "clearance: {} distances for a {:?} grid",
+            sdf.len(),
+            grid.dims
+        );
+    }
     let mut head = Clearance::new(cfg, centre)?;
-    let sdf = signed_distance(blocked, grid);
     let sampler = Sampler {
         grid,
         band: (0..grid.len())
             .filter(|&n| sdf[n].abs() < cfg.d_max)
             .collect(),
-        sdf: &sdf,
+        sdf,
         band_fraction: cfg.band_fraction,
     };
     let mut rng = Rng::new(cfg.seed ^ 0xC1EA);

@@ -24,7 +24,9 @@ pub use fidelity::{FidelityAggregate, FidelityJson, TrialFidelity};
 pub use hull::{hull_figures, read_hull, write_hull, HullJson};
 pub use masks::{mask_file, read_masks, read_masks_json, Mask, MasksJson};
 pub use method::{Method, Planner};
-pub use model::{load_clearance, load_model, write_model, ClearanceJson, ModelJson};
+pub use model::{
+    load_body_head, load_clearance, load_model, write_model, ClearanceJson, ModelJson,
+};
 pub use plans::{ArmTrace, PlansJson, StartPlan};
 pub use views::{image_file, instance_file, ObjectInfo, ObjectsJson, Views};
 
@@ -83,6 +85,10 @@ pub const DISTILL_REPORT: &str = "distill.json";
 pub const CLEARANCE_WEIGHTS: &str = "clearance.safetensors";
 /// distill: the clearance head's config and figures.
 pub const CLEARANCE_JSON: &str = "clearance.json";
+/// distill with `body_head`: the body head's weights (a clearance head of the capsule's points).
+pub const BODY_HEAD_WEIGHTS: &str = "body_head.safetensors";
+/// distill with `body_head`: its config and figures (as clearance.json).
+pub const BODY_HEAD_JSON: &str = "body_head.json";
 /// preview: the views and masks on one sheet.
 pub const CONTACT_SHEET: &str = "contact_sheet.png";
 

@@ -55,16 +55,41 @@ pub struct ClearanceJson {
 
 /// The clearance head a distill node wrote beside its model.
 pub fn load_clearance(input: &flow::InputFiles) -> Result<field::clearance::Clearance> {
+    let why = "plan_npf: `repulsive` and `guard` need the clearance head, and the model input";
+    let has = "(distill writes it when clearance.enabled)";
+    load_head(
+        input,
+        (super::CLEARANCE_JSON, super::CLEARANCE_WEIGHTS),
+        (why, has),
+    )
+}
+
+/// The body head a distill node wrote beside its model (with `body_head`).
+pub fn load_body_head(input: &flow::InputFiles) -> Result<field::clearance::Clearance> {
+    let why = "plan_npf: `body` needs the body head, and the model input";
+    let has = "(distill writes it when body_head is set)";
+    load_head(
+        input,
+        (super::BODY_HEAD_JSON, super::BODY_HEAD_WEIGHTS),
+        (why, has),
+    )
+}
+
+fn load_head(
+    input: &flow::InputFiles,
+    (json, weights): (&str, &str),
+    (why, has): (&str, &str),
+) -> Result<field::clearance::Clearance> {
     let meta: ClearanceJson = serde_json::from_str(
         &input
-            .read_string(super::CLEARANCE_JSON)
-            .with_context(|| format!("plan_npf: `repulsive` and `guard` need the clearance head, and the model input `{}` has none (distill writes it when clearance.enabled)", input.node_name))?,
+            .read_string(json)
+            .with_context(|| format!("{why} `{}` has none {has}", input.node_name))?,
     )
-    .with_context(|| format!("{}: clearance.json", input.node_name))?;
+    .with_context(|| format!("{}: {json}", input.node_name))?;
     field::clearance::from_safetensors(
         &meta.config,
         meta.centre,
-        &input.read(super::CLEARANCE_WEIGHTS)?,
-        &format!("{}: clearance.safetensors", input.node_name),
+        &input.read(weights)?,
+        &format!("{}: {weights}", input.node_name),
     )
 }
