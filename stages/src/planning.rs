@@ -109,11 +109,7 @@ impl BodyPotential {
             let scale = 1.0 / (1.0 - self.floor);
             let g = g.map(|c| c as f64 * scale);
             v += (b as f64 - self.floor) * scale;
-            let axg = [
-                a[1] * g[2] - a[2] * g[1],
-                a[2] * g[0] - a[0] * g[2],
-                a[0] * g[1] - a[1] * g[0],
-            ];
+            let axg = nalgebra::Vector3::from(a).cross(&nalgebra::Vector3::from(g));
             for j in 0..3 {
                 gx[j] += g[j];
                 gr[j] += axg[j];
