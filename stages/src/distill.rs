@@ -7,7 +7,7 @@
 
 use anyhow::Result;
 use field::body::{BlockedDistance, BodyConfig};
-use field::clearance::ClearanceConfig;
+use field::clearance::{ClearanceConfig, HeadOutput};
 use field::distill::{distill, DistillConfig};
 use field::navfield::{Extension, NavField};
 use field::orient::OrientConfig;
@@ -68,6 +68,14 @@ impl TypedStage for Distill {
             field_at("distill.orient", OrientConfig::off()),
             field_at("distill.body", BodyConfig::off()),
             field_at("body_head", None::<ClearanceConfig>),
+            field_at("body_head.output", HeadOutput::Potential),
+            field_at("body_head.truncate_m", 0.1f32),
+            field_at("body_head.focus_fraction", 0.0f32),
+            field_at("body_head.focus_sigma_m", 0.03f32),
+            field_at("clearance.output", HeadOutput::Potential),
+            field_at("clearance.truncate_m", 0.1f32),
+            field_at("clearance.focus_fraction", 0.0f32),
+            field_at("clearance.focus_sigma_m", 0.03f32),
             field_at("distill.w_turn", 0.0f32),
             field_at("distill.twin_targets", false),
             field_at("distill.lr_final", None::<f32>),
@@ -152,7 +160,7 @@ impl TypedStage for Distill {
         write_model(ctx, &model)?;
         ctx.write_json(crate::artifacts::DISTILL_REPORT, &report)?;
         if let Some(cfg) = &p.body_head {
-            write_body_head(ctx, cfg, &nav, &p.distill.body, model.grasp.x)?;
+            write_body_head(ctx, cfg, &nav, &p.distill.body, &model.grasp)?;
         }
         if let Some(blocked) = blocked {
             let centre = model.grasp.x;
@@ -174,10 +182,12 @@ fn write_body_head(
     cfg: &ClearanceConfig,
     nav: &NavField,
     body: &BodyConfig,
-    centre: [f32; 3],
+    grasp: &field::model::GraspBuffer,
 ) -> Result<()> {
+    let centre = grasp.x;
     let target = BlockedDistance::new(nav).capsule_clearance(nav, body);
-    let fit = field::clearance::fit_to(cfg, &nav.grid, &target, centre)?;
+    let focus = body.axis_points(&grasp.x, &grasp.rot, 16);
+    let fit = field::clearance::fit_to(cfg, &nav.grid, &target, centre, &focus)?;
     let files = (
         crate::artifacts::BODY_HEAD_WEIGHTS,
         crate::artifacts::BODY_HEAD_JSON,

@@ -36,6 +36,7 @@ impl TypedStage for PlanNpf {
             field_at("planner.turn_within_m", None::<f64>),
             field_at("guard", None::<GuardConfig>),
             field_at("body", None::<BodyPotential>),
+            field_at("body.with_tcp", false),
         ]
     }
 

@@ -68,6 +68,9 @@ pub struct BodyPotential {
     pub weight: f64,
     /// Points along the capsule, evenly from the flange towards the TCP (the TCP left out).
     pub points: usize,
+    /// Also the capsule's point at the TCP: φ keeps the TCP out of navfn's inflated hull only
+    /// as well as it is fitted, and where it cuts a corner the capsule's end touches first.
+    pub with_tcp: bool,
     /// The capsule's length (m) from the flange to the TCP: the scene's `gripper.tcp_offset`.
     pub length_m: f64,
     /// β̂ below this counts as 0 (above it, (β̂ − floor)/(1 − floor)): the head's fit errs by
@@ -81,6 +84,7 @@ impl Default for BodyPotential {
         BodyPotential {
             weight: 0.05,
             points: 4,
+            with_tcp: false,
             length_m: 0.15,
             floor: 0.1,
         }
@@ -98,7 +102,7 @@ impl BodyPotential {
     ) -> (f64, [f64; 3], [f64; 3]) {
         let n = self.points as f64;
         let (mut v, mut gx, mut gr) = (0.0, [0.0; 3], [0.0; 3]);
-        for k in 0..self.points {
+        for k in 0..self.points + self.with_tcp as usize {
             let s = -self.length_m * (n - k as f64) / n;
             let a: [f64; 3] = std::array::from_fn(|j| rot[j][2] as f64 * s);
             let p: [f32; 3] = std::array::from_fn(|j| x[j] + a[j] as f32);
@@ -316,6 +320,7 @@ mod tests {
         let head = Clearance::new(&cfg, [0.5, 0.0, 0.2]).unwrap().eval();
         let body = BodyPotential {
             floor: 0.0,
+            with_tcp: true,
             ..BodyPotential::default()
         };
         let q = UnitQuaternion::from_euler_angles(0.7, -0.4, 2.1);

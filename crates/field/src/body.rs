@@ -89,6 +89,17 @@ impl BodyConfig {
         at_least(&name("points"), self.points, 1)
     }
 
+    /// `n` ≥ 2 points evenly along the capsule's axis at the pose (`x`, `rot`), from the flange
+    /// to the TCP: the body head's focus at the grasp.
+    pub fn axis_points(&self, x: &[f32; 3], rot: &[[f32; 3]; 3], n: usize) -> Vec<[f32; 3]> {
+        (0..n)
+            .map(|k| {
+                let s = -self.length_m * (1.0 - k as f32 / (n - 1).max(1) as f32);
+                std::array::from_fn(|j| x[j] + rot[j][2] * s)
+            })
+            .collect()
+    }
+
     /// The body points' offsets from the TCP along tool z (m, negative: behind it).
     fn offsets(&self) -> Vec<f32> {
         let n = self.points as f32;

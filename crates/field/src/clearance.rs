@@ -47,7 +47,30 @@ pub struct ClearanceConfig {
     pub seed: u64,
     /// Held-out points for its validation error.
     pub val_points: usize,
+    /// What the network puts out: `Potential` (ρ̂ itself, through a sigmoid) or `Distance` (the
+    /// truncated clearance, ρ̂ computed from it).
+    pub output: HeadOutput,
+    /// With `Distance`: the clearance is clamped to ±this (m) and divided by it.
+    pub truncate_m: f32,
+    /// Fraction of each batch drawn about focus points (the body head's: its capsule at the
+    /// grasp; the clearance head has none), before the band and the uniform draws share the
+    /// rest. 0: no focus.
+    pub focus_fraction: f32,
+    /// The spread (m, per axis, normal) of the draws about a focus point.
+    pub focus_sigma_m: f32,
 }
+
+/// What the head's network puts out.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize, PartialEq, Eq)]
+pub enum HeadOutput {
+    /// ρ̂ itself, through a sigmoid (the paper's repulsive head).
+    Potential,
+    /// The clearance clamped to ±`truncate_m` and divided by it, a truncated signed distance;
+    /// ρ̂ = ρ(ĉ). ρ̂ is then exactly 0 wherever ĉ ≥ d_max, where a fitted sigmoid is only near
+    /// 0 and blurs a narrow free band between two obstacles' ramps.
+    Distance,
+}
+
 impl ClearanceConfig {
     /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -75,7 +98,36 @@ impl ClearanceConfig {
             "at most 12",
             self.levels,
         )?;
+        positive(&name("truncate_m"), self.truncate_m as f64)?;
+        positive(&name("focus_sigma_m"), self.focus_sigma_m as f64)?;
+        within(
+            &name("focus_fraction"),
+            self.focus_fraction as f64,
+            0.0,
+            1.0,
+        )?;
         within(&name("band_fraction"), self.band_fraction as f64, 0.0, 1.0)
+    }
+
+    /// ρ̂ and dρ̂/d(raw) from the network's raw output.
+    fn rho_of_raw(&self, raw: f32) -> (f32, f32) {
+        match self.output {
+            HeadOutput::Potential => {
+                let s = autodiff::sigmoid(raw);
+                (s, s * (1.0 - s))
+            }
+            HeadOutput::Distance => {
+                let k = self.truncate_m / self.d_max;
+                let u = 1.0 - raw * k;
+                if u <= 0.0 {
+                    (0.0, 0.0)
+                } else if u >= 1.0 {
+                    (1.0, 0.0)
+                } else {
+                    (u * u, -2.0 * u * k)
+                }
+            }
+        }
     }
 }
 
@@ -94,6 +146,10 @@ impl Default for ClearanceConfig {
             band_fraction: 0.5,
             seed: 0,
             val_points: 4096,
+            output: HeadOutput::Potential,
+            truncate_m: 0.1,
+            focus_fraction: 0.0,
+            focus_sigma_m: 0.03,
         }
     }
 }
@@ -163,30 +219,40 @@ impl Clearance {
         let vars = self.ps.bind(&mut t);
         let x = t.leaf(self.encoded(pts));
         let raw = self.mlp.forward(&mut t, &vars, x);
-        let r = t.sigmoid(raw);
-        t.val(r).d.clone()
+        match self.cfg.output {
+            HeadOutput::Potential => {
+                let r = t.sigmoid(raw);
+                t.val(r).d.clone()
+            }
+            HeadOutput::Distance => {
+                let raw = t.val(raw).d.iter();
+                raw.map(|&r| self.cfg.rho_of_raw(r).0).collect()
+            }
+        }
     }
 
     /// The planner's evaluator: ρ̂ and ∇ρ̂ at one point.
     pub fn eval(&self) -> ClearanceEval {
-        ClearanceEval(MlpEval::from_params(
-            &self.ps,
-            "rho",
-            self.cfg.levels,
-            self.centre,
-            self.cfg.scale,
-        ))
+        ClearanceEval(
+            MlpEval::from_params(
+                &self.ps,
+                "rho",
+                self.cfg.levels,
+                self.centre,
+                self.cfg.scale,
+            ),
+            self.cfg.clone(),
+        )
     }
 }
 
-pub struct ClearanceEval(MlpEval);
+pub struct ClearanceEval(MlpEval, ClearanceConfig);
 
 impl ClearanceEval {
     pub fn value_grad(&self, p: &[f32; 3]) -> (f32, [f32; 3]) {
         let (r, g) = self.0.value_grad_n(&[*p])[0];
-        let s = autodiff::sigmoid(r);
-        let ds = s * (1.0 - s);
-        (s, g.map(|v| v * ds))
+        let (rho, d) = self.1.rho_of_raw(r);
+        (rho, g.map(|v| v * d))
     }
 }
 
@@ -197,9 +263,30 @@ struct Sampler<'a> {
     sdf: &'a [f32],
     band: Vec<usize>,
     band_fraction: f32,
+    focus: &'a [[f32; 3]],
+    focus_fraction: f32,
+    focus_sigma: f64,
 }
 
 impl Sampler<'_> {
+    /// A training point and its sdf: about a focus point with probability `focus_fraction`,
+    /// else as [`Sampler::draw`] draws.
+    fn draw_focused(&self, rng: &mut Rng) -> ([f32; 3], f32) {
+        if self.focus.is_empty() || self.focus_fraction == 0.0 {
+            return self.draw(rng);
+        }
+        if (rng.uniform() as f32) >= self.focus_fraction {
+            return self.draw(rng);
+        }
+        let g = self.grid;
+        let f = self.focus[(rng.next_u64() % self.focus.len() as u64) as usize];
+        let at = |a: usize, rng: &mut Rng| {
+            let hi = g.origin[a] + g.voxel * (g.dims[a] - 1) as f64;
+            (f[a] as f64 + self.focus_sigma * rng.normal()).clamp(g.origin[a], hi)
+        };
+        self.at(Point3::new(at(0, rng), at(1, rng), at(2, rng)))
+    }
+
     /// A point and its sdf: within the band with probability `band_fraction`, else uniform.
     fn draw(&self, rng: &mut Rng) -> ([f32; 3], f32) {
         let g = self.grid;
@@ -219,7 +306,11 @@ impl Sampler<'_> {
             };
             Point3::new(at(0, rng), at(1, rng), at(2, rng))
         };
-        let s = trilinear(self.sdf, g, &p).unwrap_or(0.0) as f32;
+        self.at(p)
+    }
+
+    fn at(&self, p: Point3<f64>) -> ([f32; 3], f32) {
+        let s = trilinear(self.sdf, self.grid, &p).unwrap_or(0.0) as f32;
         ([p.x as f32, p.y as f32, p.z as f32], s)
     }
 }
@@ -241,16 +332,19 @@ pub fn fit(
     if !blocked.iter().any(|&b| b) {
         bail!("clearance: the grid has no blocked voxel to keep clear of");
     }
-    fit_to(cfg, grid, &signed_distance(blocked, grid), centre)
+    fit_to(cfg, grid, &signed_distance(blocked, grid), centre, &[])
 }
 
 /// Trains the head on a given signed distance `sdf` per voxel of `grid` (m, below 0 inside):
-/// [`fit`]'s, or a capsule point's clearance for the body head.
+/// [`fit`]'s, or a capsule point's clearance for the body head. `focus`: points where the fit
+/// matters most (the body head's: the capsule at the grasp, which must read clear), a share
+/// `focus_fraction` of each batch drawn about them; the held-out points are drawn without.
 pub fn fit_to(
     cfg: &ClearanceConfig,
     grid: &Grid,
     sdf: &[f32],
     centre: [f32; 3],
+    focus: &[[f32; 3]],
 ) -> Result<(Clearance, ClearanceReport)> {
     if sdf.len() != grid.len() {
         bail!(
@@ -267,6 +361,9 @@ pub fn fit_to(
             .collect(),
         sdf,
         band_fraction: cfg.band_fraction,
+        focus,
+        focus_fraction: cfg.focus_fraction,
+        focus_sigma: cfg.focus_sigma_m as f64,
     };
     let mut rng = Rng::new(cfg.seed ^ 0xC1EA);
     let val: Vec<([f32; 3], f32)> = (0..cfg.val_points.max(1))
@@ -290,7 +387,7 @@ pub fn fit_to(
     let mut acc = 0f64;
     for step in 0..cfg.steps {
         let batch: Vec<([f32; 3], f32)> = (0..cfg.batch.max(1))
-            .map(|_| sampler.draw(&mut rng))
+            .map(|_| sampler.draw_focused(&mut rng))
             .collect();
         let mut t = Tape::new();
         let vars = head.ps.bind(&mut t);
@@ -364,16 +461,26 @@ fn held_out_figures(
 impl Clearance {
     /// mean (ρ̂ − ρ)² over `batch` (point, signed distance) on the tape, the head's weights bound
     /// as `vars`.
+    /// With [`HeadOutput::Distance`], mean (raw − clamp(sdf, ±T) / T)² instead: the network
+    /// regresses the truncated distance.
     fn squared_error(&self, t: &mut Tape, vars: &[Var], batch: &[([f32; 3], f32)]) -> Var {
         let pts: Vec<[f32; 3]> = batch.iter().map(|b| b.0).collect();
+        let trunc = self.cfg.truncate_m;
+        let target_of = |sdf: f32| match self.cfg.output {
+            HeadOutput::Potential => self.target(sdf),
+            HeadOutput::Distance => sdf.clamp(-trunc, trunc) / trunc,
+        };
         let target = Mat::from_vec(
             batch.len(),
             1,
-            batch.iter().map(|b| self.target(b.1)).collect(),
+            batch.iter().map(|b| target_of(b.1)).collect(),
         );
         let x = t.leaf(self.encoded(&pts));
         let raw = self.mlp.forward(t, vars, x);
-        let r = t.sigmoid(raw);
+        let r = match self.cfg.output {
+            HeadOutput::Potential => t.sigmoid(raw),
+            HeadOutput::Distance => raw,
+        };
         let tv = t.leaf(target);
         let d = t.sub(r, tv);
         let d2 = t.mul(d, d);
@@ -396,4 +503,58 @@ pub fn from_safetensors(
     let mut head = Clearance::new(cfg, centre)?;
     crate::model::load_params(&mut head.ps, bytes, what)?;
     Ok(head)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sampler<'a>(grid: &'a Grid, sdf: &'a [f32], focus: &'a [[f32; 3]], f: f32) -> Sampler<'a> {
+        Sampler {
+            grid,
+            sdf,
+            band: (0..grid.len()).filter(|&n| sdf[n] < 0.02).collect(),
+            band_fraction: 0.5,
+            focus,
+            focus_fraction: f,
+            focus_sigma: 0.01,
+        }
+    }
+
+    #[test]
+    fn a_focused_draw_lies_about_a_focus_point_as_often_as_its_fraction_and_no_focus_draws_as_before(
+    ) {
+        let grid = Grid {
+            origin: [0.0, 0.0, 0.0],
+            voxel: 0.01,
+            dims: [30, 30, 30],
+        };
+        let sdf: Vec<f32> = (0..grid.len())
+            .map(|n| grid.ijk(n)[0] as f32 * 0.01 - 0.05)
+            .collect();
+        let focus = [[0.2f32, 0.2, 0.2]];
+        let near = |p: [f32; 3]| (0..3).all(|j| (p[j] - focus[0][j]).abs() < 0.04);
+        let s = sampler(&grid, &sdf, &focus, 0.3);
+        let mut rng = Rng::new(7);
+        let draws: Vec<_> = (0..4000).map(|_| s.draw_focused(&mut rng)).collect();
+        let share = draws.iter().filter(|d| near(d.0)).count() as f32 / 4000.0;
+        // 30 % about the point, and the uniform draws' own share of that 8 cm cube (≈ 1 %).
+        assert!((share - 0.3).abs() < 0.04, "{share}");
+        // Each draw's distance is the field's at the point drawn (sdf = x − 5 cm), where the
+        // point is inside the grid (a band draw can lie half a voxel beyond its edge).
+        for (p, v) in draws.iter().filter(|d| d.0[0] >= 0.0) {
+            assert!((v - (p[0] - 0.05)).abs() < 1e-6, "{p:?}: {v}");
+        }
+        // Without focus, the same stream as the plain draw, bit for bit.
+        let (plain, none) = (
+            sampler(&grid, &sdf, &[], 0.3),
+            sampler(&grid, &sdf, &focus, 0.0),
+        );
+        let (mut a, mut b, mut c) = (Rng::new(3), Rng::new(3), Rng::new(3));
+        for _ in 0..500 {
+            let d = plain.draw(&mut a);
+            assert_eq!(d, plain.draw_focused(&mut b));
+            assert_eq!(d, none.draw_focused(&mut c));
+        }
+    }
 }

@@ -1,7 +1,7 @@
 //! The repulsive clearance head: fitted to ρ(sdf) of a box on a floor, it predicts clearance
 //! on held-out points, its fused evaluator agrees with the tape, and −∇ρ̂ points away.
 
-use field::clearance::{fit, signed_distance, ClearanceConfig};
+use field::clearance::{fit, signed_distance, Clearance, ClearanceConfig, HeadOutput};
 use geom::voxel::Grid;
 
 fn scene() -> (Grid, Vec<bool>) {
@@ -17,6 +17,30 @@ fn scene() -> (Grid, Vec<bool>) {
         })
         .collect();
     (grid, blocked)
+}
+
+/// The evaluator's ρ̂ at `p` against the tape's, and its gradient against central differences
+/// of the tape's; returns the gradient.
+fn assert_evaluator_is_the_tape_and_its_gradient_finite_differences(
+    head: &Clearance,
+    p: [f32; 3],
+) -> [f32; 3] {
+    let (v, g) = head.eval().value_grad(&p);
+    let tape = head.values(&[p])[0];
+    assert!((v - tape).abs() < 1e-5, "{v} vs {tape}");
+    let h = 1e-3f32;
+    for j in 0..3 {
+        let (mut a, mut b) = (p, p);
+        a[j] += h;
+        b[j] -= h;
+        let fd = (head.values(&[a])[0] - head.values(&[b])[0]) / (2.0 * h);
+        assert!(
+            (fd - g[j]).abs() < 2e-2 * (1.0 + fd.abs()),
+            "axis {j}: {fd} vs {}",
+            g[j]
+        );
+    }
+    g
 }
 
 #[test]
@@ -48,23 +72,8 @@ fn the_head_predicts_clearance_and_repels() {
         "{rep:?}"
     );
     // The evaluator against the tape, and its gradient against finite differences.
-    let ev = head.eval();
     let p = [0.29f32, 0.21, 0.09];
-    let (v, g) = ev.value_grad(&p);
-    let tape = head.values(&[p])[0];
-    assert!((v - tape).abs() < 1e-5, "{v} vs {tape}");
-    let h = 1e-3f32;
-    for j in 0..3 {
-        let (mut a, mut b) = (p, p);
-        a[j] += h;
-        b[j] -= h;
-        let fd = (head.values(&[a])[0] - head.values(&[b])[0]) / (2.0 * h);
-        assert!(
-            (fd - g[j]).abs() < 2e-2 * (1.0 + fd.abs()),
-            "axis {j}: {fd} vs {}",
-            g[j]
-        );
-    }
+    let g = assert_evaluator_is_the_tape_and_its_gradient_finite_differences(&head, p);
     // Beside the box's +x face, −∇ρ̂ points away from it (+x).
     assert!(g[0] < 0.0 && g[0].abs() > g[1].abs(), "{g:?}");
     // Stale config: a wrong width is refused with the file named.
@@ -83,4 +92,38 @@ fn the_head_predicts_clearance_and_repels() {
         format!("{err:#}").contains("x/clearance.safetensors"),
         "{err:#}"
     );
+}
+
+#[test]
+fn a_distance_head_reads_exactly_zero_beyond_d_max_and_its_gradient_is_its_finite_differences() {
+    let (grid, blocked) = scene();
+    let cfg = ClearanceConfig {
+        d_max: 0.05,
+        width: 32,
+        steps: 600,
+        batch: 512,
+        val_points: 2000,
+        output: HeadOutput::Distance,
+        ..Default::default()
+    };
+    let (head, rep) = fit(&cfg, &grid, &blocked, [0.2, 0.2, 0.15]).unwrap();
+    eprintln!("{rep:?}");
+    assert!(
+        rep.near_recall > 0.85 && rep.far_specificity > 0.85,
+        "{rep:?}"
+    );
+    assert!(rep.distance_mae_in_band < 0.01, "{rep:?}");
+    // Far from the box and the floor (sdf ≥ 9 cm): ρ̂ and its gradient are exactly 0.
+    let ev = head.eval();
+    for p in [[0.05f32, 0.05, 0.2], [0.35, 0.3, 0.25], [0.2, 0.2, 0.27]] {
+        let (v, g) = ev.value_grad(&p);
+        assert!(v == 0.0 && g == [0.0; 3], "{p:?}: {v} {g:?}");
+        assert_eq!(head.values(&[p])[0], 0.0);
+    }
+    // In the band, 2.5 cm off the box's +x face: the tape's value and finite differences.
+    let p = [0.27f32, 0.2, 0.09];
+    let v = ev.value_grad(&p).0;
+    assert!(v > 0.05 && v < 0.6, "{v}");
+    let g = assert_evaluator_is_the_tape_and_its_gradient_finite_differences(&head, p);
+    assert!(g[0] < 0.0 && g[0].abs() > g[1].abs(), "{g:?}");
 }

@@ -2,7 +2,7 @@
 //! head distill writes beside them (`clearance.json`, `clearance.safetensors`).
 
 use anyhow::{Context, Result};
-use field::clearance::{ClearanceConfig, ClearanceReport};
+use field::clearance::{ClearanceConfig, ClearanceReport, HeadOutput};
 use field::model::{GraspBuffer, Model, ModelConfig};
 use flow::{InputFiles, StageCtx};
 use serde::{Deserialize, Serialize};
@@ -48,9 +48,63 @@ pub fn load_model(input: &InputFiles) -> Result<Model> {
 /// clearance.json: what plan_npf needs to rebuild the head, and its figures.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct ClearanceJson {
+    #[serde(serialize_with = "written_config")]
     pub config: ClearanceConfig,
     pub centre: [f32; 3],
     pub report: ClearanceReport,
+}
+
+/// A head's config as clearance.json holds it: the fields a head had before its output and
+/// focus options existed, then those four only where one of them is not at its default, so
+/// that the files of heads without them keep their bytes (read back, a missing one is its
+/// default).
+fn written_config<S: serde::Serializer>(c: &ClearanceConfig, s: S) -> Result<S::Ok, S::Error> {
+    #[derive(Serialize)]
+    struct Written<'a> {
+        enabled: bool,
+        d_max: f32,
+        width: usize,
+        depth: usize,
+        levels: usize,
+        scale: f32,
+        steps: usize,
+        batch: usize,
+        lr: f32,
+        band_fraction: f32,
+        seed: u64,
+        val_points: usize,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        output: Option<&'a HeadOutput>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        truncate_m: Option<f32>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        focus_fraction: Option<f32>,
+        #[serde(skip_serializing_if = "Option::is_none")]
+        focus_sigma_m: Option<f32>,
+    }
+    let any = c.output != HeadOutput::Potential
+        || c.truncate_m != 0.1
+        || c.focus_fraction != 0.0
+        || c.focus_sigma_m != 0.03;
+    Written {
+        enabled: c.enabled,
+        d_max: c.d_max,
+        width: c.width,
+        depth: c.depth,
+        levels: c.levels,
+        scale: c.scale,
+        steps: c.steps,
+        batch: c.batch,
+        lr: c.lr,
+        band_fraction: c.band_fraction,
+        seed: c.seed,
+        val_points: c.val_points,
+        output: any.then_some(&c.output),
+        truncate_m: any.then_some(c.truncate_m),
+        focus_fraction: any.then_some(c.focus_fraction),
+        focus_sigma_m: any.then_some(c.focus_sigma_m),
+    }
+    .serialize(s)
 }
 
 /// The clearance head a distill node wrote beside its model.
@@ -92,4 +146,41 @@ fn load_head(
         &input.read(weights)?,
         &format!("{}: {weights}", input.node_name),
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn json(config: ClearanceConfig) -> String {
+        let meta = ClearanceJson {
+            config,
+            centre: [0.5, 0.0, 0.1],
+            report: ClearanceReport::default(),
+        };
+        serde_json::to_string(&meta).unwrap()
+    }
+
+    #[test]
+    fn a_heads_json_without_the_output_and_focus_options_is_written_as_before_they_existed_and_reads_back(
+    ) {
+        // The bytes distill wrote for the default head before `output` and the focus existed.
+        let before = r#"{"config":{"enabled":true,"d_max":0.1,"width":64,"depth":3,"levels":6,"scale":1.0,"steps":800,"batch":1024,"lr":0.001,"band_fraction":0.5,"seed":0,"val_points":4096},"centre":[0.5,0.0,0.1],"report":{"d_max":0.0,"curve":[],"rmse_before":0.0,"rmse_after":0.0,"distance_mae_in_band":0.0,"near_recall":0.0,"far_specificity":0.0}}"#;
+        assert_eq!(json(ClearanceConfig::default()), before);
+        let back: ClearanceJson = serde_json::from_str(before).unwrap();
+        assert_eq!(back.config, ClearanceConfig::default());
+        // One option off its default: all four are written, and read back as they were.
+        let focused = ClearanceConfig {
+            output: HeadOutput::Distance,
+            focus_fraction: 0.1,
+            ..ClearanceConfig::default()
+        };
+        let text = json(focused.clone());
+        assert!(
+            text.contains(r#""val_points":4096,"output":"Distance","truncate_m":0.1,"focus_fraction":0.1,"focus_sigma_m":0.03}"#),
+            "{text}"
+        );
+        let back: ClearanceJson = serde_json::from_str(&text).unwrap();
+        assert_eq!(back.config, focused);
+    }
 }
