@@ -305,18 +305,23 @@ mod tests {
     fn the_sampler_sees_cpu_time_a_busy_thread_spends() {
         let t0 = Instant::now();
         let s = CpuSampler::start(t0, Duration::from_millis(5));
+        // Spin for 60 ms of wall time and until the process has spent 30 ms of CPU since the
+        // sampler started: on a busy machine the second takes longer, and a bound on wall
+        // time alone would fail there.
+        let c0 = process_cpu_ms();
         let mut x = 0u64;
-        while t0.elapsed() < Duration::from_millis(60) {
+        while t0.elapsed() < Duration::from_millis(60) || process_cpu_ms() - c0 < 30.0 {
             x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
         }
         let samples = s.finish();
+        let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
         let last = samples.last().expect("samples");
         assert!(samples.len() >= 3, "{samples:?}");
         assert!(samples.windows(2).all(|w| w[0].t_ms <= w[1].t_ms));
-        // One thread spun ~60 ms: at least half of that is CPU time, at most all cores'.
+        // The last sample, taken after the spin, holds those 30 ms; at most all cores' time.
         assert!(
-            last.cpu_ms > 30.0 && last.cpu_ms < 60.0 * 64.0 + 50.0,
-            "{last:?}"
+            last.cpu_ms >= 30.0 && last.cpu_ms < wall_ms * 64.0 + 50.0,
+            "{last:?} after {wall_ms} ms"
         );
     }
 }
