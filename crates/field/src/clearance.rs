@@ -272,10 +272,11 @@ impl Sampler<'_> {
     /// A training point and its sdf: about a focus point with probability `focus_fraction`,
     /// else as [`Sampler::draw`] draws.
     fn draw_focused(&self, rng: &mut Rng) -> ([f32; 3], f32) {
-        if self.focus.is_empty() || self.focus_fraction == 0.0 {
-            return self.draw(rng);
-        }
-        if (rng.uniform() as f32) >= self.focus_fraction {
+        // Without focus no number is drawn here, so the stream stays the plain draw's.
+        if self.focus.is_empty()
+            || self.focus_fraction == 0.0
+            || (rng.uniform() as f32) >= self.focus_fraction
+        {
             return self.draw(rng);
         }
         let g = self.grid;
