@@ -37,6 +37,7 @@ impl TypedStage for PlanNpf {
             field_at("guard", None::<GuardConfig>),
             field_at("body", None::<BodyPotential>),
             field_at("body.with_tcp", false),
+            field_at("body.floor_at_goal", false),
         ]
     }
 

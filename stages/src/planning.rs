@@ -77,6 +77,10 @@ pub struct BodyPotential {
     /// a few hundredths in free space, and its gradient there would turn the gripper at the
     /// goal, where φ's own torque vanishes.
     pub floor: f64,
+    /// Each point's floor is also its β̂ at the goal pose: a point is not kept clearer than the
+    /// grasp itself leaves it (a low grasp has the TCP's point within d_max of the table, and
+    /// its push would stop the descent short of x*).
+    pub floor_at_goal: bool,
 }
 
 impl Default for BodyPotential {
@@ -87,32 +91,58 @@ impl Default for BodyPotential {
             with_tcp: false,
             length_m: 0.15,
             floor: 0.1,
+            floor_at_goal: false,
         }
     }
 }
 
 impl BodyPotential {
-    /// Σ_k β̂(x + a_k) at the pose (`x`, `rot`) and its gradients (∇ₓ, ∇_r), a_k = R·(0, 0, s_k):
-    /// a point's turn δω moves it by δω × a_k, so its ∇_r is a_k × ∇β̂.
+    /// The offsets a_k = R·(0, 0, s_k) of the summed points from the TCP, flange first.
+    fn offsets(&self, rot: &[[f32; 3]; 3]) -> impl Iterator<Item = [f64; 3]> + '_ {
+        let n = self.points as f64;
+        let rot = *rot;
+        (0..self.points + self.with_tcp as usize).map(move |k| {
+            let s = -self.length_m * (n - k as f64) / n;
+            std::array::from_fn(|j| rot[j][2] as f64 * s)
+        })
+    }
+
+    /// The floor below which each point's β̂ counts as 0: `floor`, or with `floor_at_goal`
+    /// the larger of it and the point's β̂ at the goal pose.
+    pub fn floors(&self, head: &ClearanceEval, goal: &([f64; 3], [f64; 4])) -> Vec<f64> {
+        let (x, rot) = pose_f32(&goal.0, &geom::grasp::quat_from_wxyz(goal.1));
+        self.offsets(&rot)
+            .map(|a| {
+                let p: [f32; 3] = std::array::from_fn(|j| x[j] + a[j] as f32);
+                match self.floor_at_goal {
+                    true => self.floor.max(head.value_grad(&p).0 as f64),
+                    false => self.floor,
+                }
+            })
+            .collect()
+    }
+
+    /// Σ_k β̂(x + a_k) at the pose (`x`, `rot`), each point's β̂ counted above its floor
+    /// ([`Self::floors`]), and its gradients (∇ₓ, ∇_r): a point's turn δω moves it by δω × a_k,
+    /// so its ∇_r is a_k × ∇β̂.
     pub fn at(
         &self,
         head: &ClearanceEval,
+        floors: &[f64],
         x: &[f32; 3],
         rot: &[[f32; 3]; 3],
     ) -> (f64, [f64; 3], [f64; 3]) {
-        let n = self.points as f64;
         let (mut v, mut gx, mut gr) = (0.0, [0.0; 3], [0.0; 3]);
-        for k in 0..self.points + self.with_tcp as usize {
-            let s = -self.length_m * (n - k as f64) / n;
-            let a: [f64; 3] = std::array::from_fn(|j| rot[j][2] as f64 * s);
+        for (a, &floor) in self.offsets(rot).zip(floors) {
             let p: [f32; 3] = std::array::from_fn(|j| x[j] + a[j] as f32);
             let (b, g) = head.value_grad(&p);
-            if (b as f64) <= self.floor {
+            // A point touching at the goal itself (floor 1) is where the grasp puts it.
+            if (b as f64) <= floor || floor >= 1.0 {
                 continue;
             }
-            let scale = 1.0 / (1.0 - self.floor);
+            let scale = 1.0 / (1.0 - floor);
             let g = g.map(|c| c as f64 * scale);
-            v += (b as f64 - self.floor) * scale;
+            v += (b as f64 - floor) * scale;
             let axg = nalgebra::Vector3::from(a).cross(&nalgebra::Vector3::from(g));
             for j in 0..3 {
                 gx[j] += g[j];
@@ -186,14 +216,16 @@ pub fn planner_gradient<'a>(
 ) -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a {
     // The head is evaluated once a step, for the weight and the guard alike.
     let steer = head.filter(|_| p.repulsive != 0.0 || p.guard.is_some());
-    let body = body.zip(p.body.as_ref());
+    let body = body
+        .zip(p.body.as_ref())
+        .map(|(h, b)| (h, b, b.floors(h, goal)));
     move |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
         let mut gx = gx.map(|v| v as f64);
         let mut gr = gr.map(|v| v as f64);
-        if let Some((h, b)) = body {
-            let (_, bx, br) = b.at(h, &xf, &rot);
+        if let Some((h, b, floors)) = &body {
+            let (_, bx, br) = b.at(h, floors, &xf, &rot);
             for j in 0..3 {
                 gx[j] += b.weight * bx[j];
                 gr[j] += b.weight * br[j];
@@ -250,15 +282,17 @@ pub fn plan_one(
         .map(|h| (h, p.repulsive));
     let guarded = Cell::new(0);
     let grad = planner_gradient(eval, (head, body), p, goal, &guarded);
-    let body = body.zip(p.body.as_ref());
+    let body = body
+        .zip(p.body.as_ref())
+        .map(|(h, b)| (h, b, b.floors(h, goal)));
     let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let mut v = eval.se3(&xf, &rot).0 as f64;
         if let Some((h, w)) = repel {
             v += w * h.value_grad(&xf).0 as f64;
         }
-        if let Some((h, b)) = body {
-            v += b.weight * b.at(h, &xf, &rot).0;
+        if let Some((h, b, floors)) = &body {
+            v += b.weight * b.at(h, floors, &xf, &rot).0;
         }
         v
     };
@@ -310,24 +344,105 @@ mod tests {
     use field::clearance::{Clearance, ClearanceConfig};
     use nalgebra::Vector3;
 
-    #[test]
-    fn the_body_potentials_gradients_are_its_finite_differences_in_position_and_turn() {
-        // A random head (its weights untrained): the sum and its chain rule alone are tested.
+    /// A random head (its weights untrained), and the capsule's points from the pose's own
+    /// rotation matrix: the floors and the sum are checked point by point.
+    fn random_head() -> ClearanceEval {
         let cfg = ClearanceConfig {
             d_max: 0.03,
             ..ClearanceConfig::default()
         };
-        let head = Clearance::new(&cfg, [0.5, 0.0, 0.2]).unwrap().eval();
+        Clearance::new(&cfg, [0.5, 0.0, 0.2]).unwrap().eval()
+    }
+
+    fn capsule_points(body: &BodyPotential, x: [f64; 3], q: &UnitQuaternion<f64>) -> Vec<[f32; 3]> {
+        let axis = q.to_rotation_matrix() * Vector3::z();
+        let n = body.points as f64;
+        (0..=body.points)
+            .take(body.points + body.with_tcp as usize)
+            .map(|k| {
+                let s = -body.length_m * (1.0 - k as f64 / n);
+                std::array::from_fn(|j| (x[j] + s * axis[j]) as f32)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_point_counts_only_above_its_clearance_at_the_goal_and_the_goal_itself_costs_nothing() {
+        let head = random_head();
         let body = BodyPotential {
             floor: 0.0,
             with_tcp: true,
+            floor_at_goal: true,
+            ..BodyPotential::default()
+        };
+        let goal_q = UnitQuaternion::from_euler_angles(0.2, 0.9, -1.3);
+        let goal = ([0.52, 0.02, 0.21], [goal_q.w, goal_q.i, goal_q.j, goal_q.k]);
+        let floors = body.floors(&head, &goal);
+        let beta = |p: &[f32; 3]| head.value_grad(p).0 as f64;
+        let at_goal = capsule_points(&body, goal.0, &goal_q);
+        assert_eq!(floors.len(), 5);
+        for (f, p) in floors.iter().zip(&at_goal) {
+            // The points here are summed in f64, the planner's in f32: an ulp apart.
+            assert!((f - beta(p)).abs() < 1e-5, "{f} against {}", beta(p));
+        }
+        let (xf, rot) = pose_f32(&goal.0, &goal_q);
+        assert_eq!(
+            body.at(&head, &floors, &xf, &rot),
+            (0.0, [0.0; 3], [0.0; 3])
+        );
+        // Elsewhere each point counts (β̂ − f)/(1 − f) above its own floor f.
+        let mut above = 0;
+        for (i, dx) in [[0.03, 0.0, -0.02], [-0.04, 0.05, 0.01], [0.0, -0.03, 0.04]]
+            .iter()
+            .enumerate()
+        {
+            let q = UnitQuaternion::from_euler_angles(0.3 * i as f64, 0.8, -1.0);
+            let x: [f64; 3] = std::array::from_fn(|j| goal.0[j] + dx[j]);
+            let brute: f64 = capsule_points(&body, x, &q)
+                .iter()
+                .zip(&floors)
+                .map(|(p, f)| ((beta(p) - f) / (1.0 - f)).max(0.0))
+                .sum();
+            above += capsule_points(&body, x, &q)
+                .iter()
+                .zip(&floors)
+                .filter(|(p, f)| beta(p) > **f)
+                .count();
+            let (xf, rot) = pose_f32(&x, &q);
+            let v = body.at(&head, &floors, &xf, &rot).0;
+            assert!(
+                (v - brute).abs() < 1e-6 * brute.max(1.0),
+                "{v} against {brute}"
+            );
+        }
+        assert!(
+            above > 0 && above < 15,
+            "{above} of 15 points above their floors"
+        );
+        // Without the option every floor is `floor`.
+        let plain = BodyPotential {
+            floor_at_goal: false,
+            ..body.clone()
+        };
+        assert_eq!(plain.floors(&head, &goal), vec![0.0; 5]);
+    }
+
+    #[test]
+    fn the_body_potentials_gradients_are_its_finite_differences_in_position_and_turn() {
+        // The sum and its chain rule alone are tested, each point above its floor at a goal.
+        let head = random_head();
+        let body = BodyPotential {
+            floor: 0.0,
+            with_tcp: true,
+            floor_at_goal: true,
             ..BodyPotential::default()
         };
         let q = UnitQuaternion::from_euler_angles(0.7, -0.4, 2.1);
         let x = [0.55, -0.03, 0.24];
+        let floors = body.floors(&head, &([0.53, -0.01, 0.25], [1.0, 0.0, 0.0, 0.0]));
         let at = |x: [f64; 3], q: &UnitQuaternion<f64>| {
             let (xf, rot) = pose_f32(&x, q);
-            body.at(&head, &xf, &rot)
+            body.at(&head, &floors, &xf, &rot)
         };
         let (_, gx, gr) = at(x, &q);
         let h = 1e-3;
