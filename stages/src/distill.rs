@@ -8,7 +8,7 @@
 use anyhow::Result;
 use field::body::{BlockedDistance, BodyConfig};
 use field::clearance::{ClearanceConfig, HeadOutput};
-use field::distill::{distill, DistillConfig};
+use field::distill::{distill, DistillConfig, Hinge, SteepProgress};
 use field::navfield::{Extension, NavField};
 use field::orient::OrientConfig;
 use field::rollout::RolloutConfig;
@@ -79,6 +79,8 @@ impl TypedStage for Distill {
             field_at("distill.w_turn", 0.0f32),
             field_at("distill.twin_targets", false),
             field_at("distill.lr_final", None::<f32>),
+            field_at("distill.progress_slope", None::<SteepProgress>),
+            field_at("distill.progress_slope.hinge", Hinge::Absolute),
             field_at("distill.average", None::<f32>),
             field_at("distill.w_still", 0.0f32),
             field_at("distill.still_beyond_m", 0.2f32),

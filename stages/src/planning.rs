@@ -366,15 +366,20 @@ mod tests {
             .collect()
     }
 
-    #[test]
-    fn a_point_counts_only_above_its_clearance_at_the_goal_and_the_goal_itself_costs_nothing() {
-        let head = random_head();
-        let body = BodyPotential {
+    /// Five points, the TCP's included, each counted above its β̂ at the goal.
+    fn every_point_above_its_goal_floor() -> BodyPotential {
+        BodyPotential {
             floor: 0.0,
             with_tcp: true,
             floor_at_goal: true,
             ..BodyPotential::default()
-        };
+        }
+    }
+
+    #[test]
+    fn a_point_counts_only_above_its_clearance_at_the_goal_and_the_goal_itself_costs_nothing() {
+        let head = random_head();
+        let body = every_point_above_its_goal_floor();
         let goal_q = UnitQuaternion::from_euler_angles(0.2, 0.9, -1.3);
         let goal = ([0.52, 0.02, 0.21], [goal_q.w, goal_q.i, goal_q.j, goal_q.k]);
         let floors = body.floors(&head, &goal);
@@ -431,12 +436,7 @@ mod tests {
     fn the_body_potentials_gradients_are_its_finite_differences_in_position_and_turn() {
         // The sum and its chain rule alone are tested, each point above its floor at a goal.
         let head = random_head();
-        let body = BodyPotential {
-            floor: 0.0,
-            with_tcp: true,
-            floor_at_goal: true,
-            ..BodyPotential::default()
-        };
+        let body = every_point_above_its_goal_floor();
         let q = UnitQuaternion::from_euler_angles(0.7, -0.4, 2.1);
         let x = [0.55, -0.03, 0.24];
         let floors = body.floors(&head, &([0.53, -0.01, 0.25], [1.0, 0.0, 0.0, 0.0]));

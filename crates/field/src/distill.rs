@@ -83,8 +83,11 @@ pub struct DistillConfig {
     pub seed: u64,
     /// Weight of the direction term 1 − cos(∇_x φ, ∇D).
     pub w_direction: f32,
-    /// Weight of the descent-progress term max(0, 1 − ∇_x φ · ∇̂D)².
+    /// Weight of the descent-progress term max(0, m − ∇_x φ · ∇̂D)².
     pub w_progress: f32,
+    /// A steeper progress term far from x* (beyond the paper; none: m = 1 per metre
+    /// everywhere; [`SteepProgress`]).
+    pub progress_slope: Option<SteepProgress>,
     /// Weight of the scale term (‖∇_x φ‖ − s₀)², s₀ the image-trained field's mean slope.
     pub w_scale: f32,
     /// Weight of the goal-basin anchor (φ − φ₀)² within `anchor_radius` of x*.
@@ -120,6 +123,61 @@ pub struct DistillConfig {
     /// Validation points for the agreement figure.
     pub val_points: usize,
 }
+/// The progress term's slope m far from x*: a share of s₀, the image-trained field's mean
+/// slope, instead of 1 per metre. φ's fit ripples: on wall its slope across x wanders by ±0.6
+/// about D's 1 per metre in front of the wall, and where a ripple cancels the slope φ has a
+/// minimum; a slope along ∇̂D near s₀ leaves the ripple less to cancel. Near x* m stays 1:
+/// there the descent must leave the orientation time to turn (asked everywhere, bridge's
+/// descents reached x* before they had turned and stopped at its half turn).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SteepProgress {
+    /// m = this × s₀ from `beyond_m` + `ramp_m` from x* on.
+    pub share: f32,
+    /// Within this distance of x* (m) m = 1.
+    pub beyond_m: f32,
+    /// Over this length (m) beyond `beyond_m` m rises linearly (0: a step; with `beyond_m` 0,
+    /// the steep slope everywhere).
+    pub ramp_m: f32,
+    /// How a slope short of m is counted ([`Hinge`]).
+    pub hinge: Hinge,
+}
+
+/// The progress hinge at a slope m.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Hinge {
+    /// max(0, m − ∇ₓφ·∇̂D)²: a shortfall counts in φ's units, so at m ≈ 5 per metre the term
+    /// outweighs the orientation terms it stood beside at m = 1 (bridge's descents then reach
+    /// x* at its half turn).
+    Absolute,
+    /// max(0, 1 − ∇ₓφ·∇̂D / m)²: a shortfall counts as a share of m, and the term weighs
+    /// against the others as it did at m = 1.
+    Relative,
+}
+
+impl Default for SteepProgress {
+    fn default() -> Self {
+        SteepProgress {
+            share: 0.5,
+            beyond_m: 0.25,
+            ramp_m: 0.1,
+            hinge: Hinge::Absolute,
+        }
+    }
+}
+
+impl SteepProgress {
+    /// m at a pose `d` metres from x*, s₀ = `mean_norm`.
+    pub fn slope(&self, d: f32, mean_norm: f32) -> f32 {
+        let far = self.share * mean_norm;
+        match d - self.beyond_m {
+            e if e >= self.ramp_m => far,
+            e if e <= 0.0 && self.beyond_m > 0.0 => 1.0,
+            e => 1.0 + (e / self.ramp_m) * (far - 1.0),
+        }
+    }
+}
+
 impl DistillConfig {
     /// Ranges serde cannot check: every field, the first one out of range named.
     pub fn validate(&self) -> anyhow::Result<()> {
@@ -161,6 +219,11 @@ impl DistillConfig {
             ("w_still", self.w_still),
         ] {
             non_negative(&name(field), v as f64)?;
+        }
+        if let Some(v) = self.progress_slope {
+            positive(&name("progress_slope.share"), v.share as f64)?;
+            non_negative(&name("progress_slope.beyond_m"), v.beyond_m as f64)?;
+            non_negative(&name("progress_slope.ramp_m"), v.ramp_m as f64)?;
         }
         if let Some(v) = self.lr_final {
             positive(&name("lr_final"), v as f64)?;
@@ -225,6 +288,7 @@ impl Default for DistillConfig {
             // the image field's bowl.
             w_direction: 20.0,
             w_progress: 20.0,
+            progress_slope: None,
             w_scale: 0.1,
             w_anchor: 10.0,
             w_turn: 0.0,
@@ -542,7 +606,7 @@ fn direction_terms(
     t: &mut Tape,
     gx: [Var; 3],
     batch: &[FreePose],
-    mean_norm: f32,
+    (goal, mean_norm): (&[f32; 3], f32),
     cfg: &DistillConfig,
     terms: &mut Vec<(Term, f32, Var)>,
 ) {
@@ -557,7 +621,30 @@ fn direction_terms(
     }
     if cfg.w_progress != 0.0 {
         let neg = t.scale(dot, -1.0);
-        let h = t.add_scalar(neg, 1.0);
+        let h = match cfg.progress_slope {
+            None => t.add_scalar(neg, 1.0),
+            Some(steep) => {
+                let slopes: Vec<f32> = batch
+                    .iter()
+                    .map(|p| {
+                        let d = (0..3).map(|j| (p.0[j] - goal[j]).powi(2)).sum::<f32>();
+                        steep.slope(d.sqrt(), mean_norm)
+                    })
+                    .collect();
+                match steep.hinge {
+                    Hinge::Absolute => {
+                        let slopes = t.leaf(Mat::from_vec(batch.len(), 1, slopes));
+                        t.add(neg, slopes)
+                    }
+                    Hinge::Relative => {
+                        let inv = slopes.iter().map(|m| 1.0 / m).collect();
+                        let inv = t.leaf(Mat::from_vec(batch.len(), 1, inv));
+                        let share = t.mul(neg, inv);
+                        t.add_scalar(share, 1.0)
+                    }
+                }
+            }
+        };
         let r = t.relu(h);
         let r2 = t.mul(r, r);
         terms.push((Term::Progress, cfg.w_progress, t.mean(r2)));
@@ -691,7 +778,14 @@ fn step_terms(
 ) -> Vec<(Term, f32, Var)> {
     let mut terms: Vec<(Term, f32, Var)> = Vec::new();
     let twins = twins(model, cfg);
-    direction_terms(t, ev.gx, batch, mean_norm, cfg, &mut terms);
+    direction_terms(
+        t,
+        ev.gx,
+        batch,
+        (&model.grasp.x, mean_norm),
+        cfg,
+        &mut terms,
+    );
     if cfg.w_turn != 0.0 && !model.cfg.position_only {
         let v = turn_term(t, ev.gr, rots, &model.grasp.rot, &twins);
         terms.push((Term::Turn, cfg.w_turn, v));
@@ -1097,6 +1191,81 @@ mod tests {
             ..Default::default()
         };
         assert!(err(cfg).contains("distill.lr_final"));
+    }
+
+    #[test]
+    fn the_progress_term_asks_for_one_per_metre_near_x_star_and_its_share_of_s0_far_from_it() {
+        // Four gradients against ∇̂D = x̂ (slopes along it 0.5, 1.5, 2.5 and −1), the first
+        // three 0.5 m from x*, the last 5 cm from it.
+        let g = [
+            [0.5f32, 0.3, 0.0],
+            [1.5, 0.0, -2.0],
+            [2.5, 1.0, 1.0],
+            [-1.0, 0.0, 0.0],
+        ];
+        let at = [0.5f32, 0.5, 0.5, 0.05];
+        let goal = [0.1f32, -0.2, 0.3];
+        let eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let batch: Vec<FreePose> = at
+            .iter()
+            .map(|d| ([goal[0], goal[1] + d, goal[2]], eye, [1.0, 0.0, 0.0]))
+            .collect();
+        let progress = |slope: Option<SteepProgress>, mean_norm: f32| {
+            let mut t = Tape::new();
+            let gx: [Var; 3] = std::array::from_fn(|j| {
+                t.leaf(Mat::from_vec(g.len(), 1, g.iter().map(|v| v[j]).collect()))
+            });
+            let cfg = DistillConfig {
+                w_direction: 0.0,
+                w_scale: 0.0,
+                w_progress: 1.0,
+                progress_slope: slope,
+                ..DistillConfig::default()
+            };
+            let mut terms = Vec::new();
+            direction_terms(&mut t, gx, &batch, (&goal, mean_norm), &cfg, &mut terms);
+            assert_eq!(terms.len(), 1);
+            t.val(terms[0].2).d[0]
+        };
+        let by_hand = |far: f32| {
+            let m = |d: f32| if d > 0.3 { far } else { 1.0 };
+            let h = |(v, d): (&[f32; 3], &f32)| (m(*d) - v[0]).max(0.0).powi(2);
+            g.iter().zip(&at).map(h).sum::<f32>() / 4.0
+        };
+        let relative_by_hand = |far: f32| {
+            let m = |d: f32| if d > 0.3 { far } else { 1.0 };
+            let h = |(v, d): (&[f32; 3], &f32)| (1.0 - v[0] / m(*d)).max(0.0).powi(2);
+            g.iter().zip(&at).map(h).sum::<f32>() / 4.0
+        };
+        let steep = SteepProgress {
+            share: 0.8,
+            beyond_m: 0.25,
+            ramp_m: 0.1,
+            hinge: Hinge::Absolute,
+        };
+        assert_eq!(progress(None, 2.5), by_hand(1.0));
+        let (got, want) = (progress(Some(steep), 2.5), by_hand(2.0));
+        assert!((got - want).abs() < 1e-6, "{got} against {want}");
+        assert!(by_hand(2.0) > by_hand(1.0) + 0.5);
+        let relative = SteepProgress {
+            hinge: Hinge::Relative,
+            ..steep
+        };
+        let (got, want) = (progress(Some(relative), 2.5), relative_by_hand(2.0));
+        assert!((got - want).abs() < 1e-6, "{got} against {want}");
+        assert!((want - by_hand(2.0)).abs() > 0.3, "{want} {}", by_hand(2.0));
+        // Between beyond_m and 0.1 m farther m rises on a line.
+        assert_eq!(steep.slope(0.25, 2.5), 1.0);
+        assert!((steep.slope(0.30, 2.5) - 1.5).abs() < 1e-6);
+        assert_eq!(steep.slope(0.35, 2.5), 2.0);
+        // With neither a distance nor a ramp, the steep slope everywhere, x* included.
+        let everywhere = SteepProgress {
+            beyond_m: 0.0,
+            ramp_m: 0.0,
+            ..steep
+        };
+        assert_eq!(everywhere.slope(0.0, 2.5), 2.0);
+        assert_eq!(everywhere.slope(0.05, 2.5), 2.0);
     }
 
     #[test]
