@@ -153,6 +153,37 @@ impl BodyPotential {
     }
 }
 
+/// The body potential of one query: its head and each point's floor, found once per goal.
+pub struct BodyTerm<'a> {
+    head: &'a ClearanceEval,
+    potential: &'a BodyPotential,
+    floors: Vec<f64>,
+}
+
+impl<'a> BodyTerm<'a> {
+    /// The term `p.body` asks for with the body head `head` (None where either is absent).
+    pub fn new(
+        head: Option<&'a ClearanceEval>,
+        p: &'a PlanNpfParams,
+        goal: &([f64; 3], [f64; 4]),
+    ) -> Option<Self> {
+        let (head, potential) = head.zip(p.body.as_ref())?;
+        let floors = potential.floors(head, goal);
+        Some(BodyTerm {
+            head,
+            potential,
+            floors,
+        })
+    }
+
+    /// w·Σ_k β̂ at the pose and its gradients (∇ₓ, ∇_r) ([`BodyPotential::at`]).
+    fn at(&self, x: &[f32; 3], rot: &[[f32; 3]; 3]) -> (f64, [f64; 3], [f64; 3]) {
+        let w = self.potential.weight;
+        let (v, gx, gr) = self.potential.at(self.head, &self.floors, x, rot);
+        (w * v, gx.map(|g| w * g), gr.map(|g| w * g))
+    }
+}
+
 /// The navigation field's planner as deployed (beyond the paper, docs/method.md §6): it turns
 /// the gripper only within 20 cm of x*, may not climb ρ̂ in the inflation margin farther than
 /// 20 cm from x*, and escapes a stall across a rise of φ of at most 0.02. The paper's plain
@@ -209,26 +240,23 @@ impl PlanNpfParams {
 /// as (∇ₓ, ∇_r). Each step the guard changes counts one in `guarded`.
 pub fn planner_gradient<'a>(
     eval: &'a PsiEval,
-    (head, body): (Option<&'a ClearanceEval>, Option<&'a ClearanceEval>),
+    (head, body): (Option<&'a ClearanceEval>, Option<&'a BodyTerm<'a>>),
     p: &'a PlanNpfParams,
     goal: &'a ([f64; 3], [f64; 4]),
     guarded: &'a Cell<usize>,
 ) -> impl Fn(&[f64; 3], &UnitQuaternion<f64>) -> ([f64; 3], [f64; 3]) + 'a {
     // The head is evaluated once a step, for the weight and the guard alike.
     let steer = head.filter(|_| p.repulsive != 0.0 || p.guard.is_some());
-    let body = body
-        .zip(p.body.as_ref())
-        .map(|(h, b)| (h, b, b.floors(h, goal)));
     move |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let (_, gx, gr) = eval.se3(&xf, &rot);
         let mut gx = gx.map(|v| v as f64);
         let mut gr = gr.map(|v| v as f64);
-        if let Some((h, b, floors)) = &body {
-            let (_, bx, br) = b.at(h, floors, &xf, &rot);
+        if let Some(b) = body {
+            let (_, bx, br) = b.at(&xf, &rot);
             for j in 0..3 {
-                gx[j] += b.weight * bx[j];
-                gr[j] += b.weight * br[j];
+                gx[j] += bx[j];
+                gr[j] += br[j];
             }
         }
         if let Some((rho, grad_rho)) = steer.map(|h| h.value_grad(&xf)) {
@@ -281,18 +309,16 @@ pub fn plan_one(
         .filter(|_| p.repulsive != 0.0)
         .map(|h| (h, p.repulsive));
     let guarded = Cell::new(0);
-    let grad = planner_gradient(eval, (head, body), p, goal, &guarded);
-    let body = body
-        .zip(p.body.as_ref())
-        .map(|(h, b)| (h, b, b.floors(h, goal)));
+    let body = BodyTerm::new(body, p, goal);
+    let grad = planner_gradient(eval, (head, body.as_ref()), p, goal, &guarded);
     let value = |x: &[f64; 3], q: &UnitQuaternion<f64>| {
         let (xf, rot) = pose_f32(x, q);
         let mut v = eval.se3(&xf, &rot).0 as f64;
         if let Some((h, w)) = repel {
             v += w * h.value_grad(&xf).0 as f64;
         }
-        if let Some((h, b, floors)) = &body {
-            v += b.weight * b.at(h, floors, &xf, &rot).0;
+        if let Some(b) = &body {
+            v += b.at(&xf, &rot).0;
         }
         v
     };
@@ -357,8 +383,7 @@ mod tests {
     fn capsule_points(body: &BodyPotential, x: [f64; 3], q: &UnitQuaternion<f64>) -> Vec<[f32; 3]> {
         let axis = q.to_rotation_matrix() * Vector3::z();
         let n = body.points as f64;
-        (0..=body.points)
-            .take(body.points + body.with_tcp as usize)
+        (0..body.points + body.with_tcp as usize)
             .map(|k| {
                 let s = -body.length_m * (1.0 - k as f64 / n);
                 std::array::from_fn(|j| (x[j] + s * axis[j]) as f32)
@@ -403,12 +428,13 @@ mod tests {
         {
             let q = UnitQuaternion::from_euler_angles(0.3 * i as f64, 0.8, -1.0);
             let x: [f64; 3] = std::array::from_fn(|j| goal.0[j] + dx[j]);
-            let brute: f64 = capsule_points(&body, x, &q)
+            let points = capsule_points(&body, x, &q);
+            let brute: f64 = points
                 .iter()
                 .zip(&floors)
                 .map(|(p, f)| ((beta(p) - f) / (1.0 - f)).max(0.0))
                 .sum();
-            above += capsule_points(&body, x, &q)
+            above += points
                 .iter()
                 .zip(&floors)
                 .filter(|(p, f)| beta(p) > **f)
