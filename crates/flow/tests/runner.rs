@@ -1934,7 +1934,7 @@ const TIMED: &str = r#"(
     "a": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 1, "sleep_ms": 100 }),
     "b": (stage: "add", inputs: { "x": "a" }, params: { "k": 10, "sleep_ms": 300 }),
     "c": (stage: "add", inputs: { "x": "a" }, params: { "k": 20, "sleep_ms": 50 }),
-    "d": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 7, "sleep_ms": 30 }),
+    "d": (stage: "gen", inputs: { "seed": "seed" }, params: { "value": 7, "sleep_ms": 10 }),
   },
   studies: { "s": (targets: ["b", "c", "d"]) },
 )"#;
@@ -1957,8 +1957,11 @@ fn timings_name_the_critical_path_and_the_slowest_nodes_of_a_hand_made_dag() {
         t.critical_ms >= 400.0 && t.critical_ms < t.wall_ms + 1.0,
         "{t:?}"
     );
+    // The source's ingest is timed too, but how long it takes is the machine's, not the
+    // fixture's: the stages' order is what the sleeps fix.
     let slow: Vec<&str> = t.slowest(5).iter().map(|n| n.name.as_str()).collect();
-    assert_eq!(slow[..3], ["b", "a", "c"], "{slow:?}");
+    let stages: Vec<&str> = slow.iter().copied().filter(|&n| n != "seed").collect();
+    assert_eq!(stages, ["b", "a", "c", "d"], "{slow:?}");
     let at = |name: &str| t.nodes.iter().find(|n| n.name == name).unwrap();
     // b and c wait for a and start after it ends; with two workers they run side by side.
     assert!(at("b").start_ms >= at("a").start_ms + at("a").wall_ms - 1.0);
