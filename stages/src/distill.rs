@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::artifacts::{load_model, write_model, ClearanceJson};
 use crate::common::field_at;
 
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DistillParams {
     pub distill: DistillConfig,
@@ -29,6 +29,26 @@ pub struct DistillParams {
     /// it (the hull's distance less the capsule's radius, or the table's), ρ falling from 1 at
     /// a touch to 0 at `d_max`. plan_npf's `body` sums it at points along the capsule.
     pub body_head: Option<ClearanceConfig>,
+}
+
+impl Default for DistillParams {
+    fn default() -> Self {
+        DistillParams {
+            distill: DistillConfig::default(),
+            clearance: ClearanceConfig::default(),
+            // The capsule's clearance itself, truncated at 3 cm, its draws a tenth about the
+            // capsule at the grasp (study `remedies`).
+            body_head: Some(ClearanceConfig {
+                d_max: 0.03,
+                levels: 8,
+                width: 128,
+                steps: 6000,
+                output: HeadOutput::Distance,
+                focus_fraction: 0.1,
+                ..ClearanceConfig::default()
+            }),
+        }
+    }
 }
 
 pub struct Distill;
@@ -65,6 +85,7 @@ impl TypedStage for Distill {
             field_at("distill.rollout.keep_best", false),
             field_at("distill.rollout.turned_deg", None::<f32>),
             field_at("distill.rollout.body_touch_beyond_m", None::<f32>),
+            field_at("distill.rollout.clip", field::plan::StepClip::Each),
             field_at("distill.orient", OrientConfig::off()),
             field_at("distill.body", BodyConfig::off()),
             field_at("body_head", None::<ClearanceConfig>),

@@ -38,6 +38,8 @@ impl Default for PlanArmParams {
                 // Not used here (a stalled branch gives way to the next): left at the
                 // library's settings, so that every key made before the deployed ones holds.
                 escape: EscapeConfig::default(),
+                // The arm keeps its body clear by its own points.
+                body: None,
                 ..PlanNpfParams::default()
             },
             arm: ArmConfig::default(),
@@ -167,6 +169,7 @@ impl TypedStage for PlanArm {
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
             field_at("field.planner.turn_within_m", None::<f64>),
+            field_at("field.planner.clip", field::plan::StepClip::Each),
             field_at("field.guard", None::<GuardConfig>),
             field_at("field.body", None::<crate::planning::BodyPotential>),
         ]

@@ -34,6 +34,7 @@ impl TypedStage for PlanNpf {
     fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
         vec![
             field_at("planner.turn_within_m", None::<f64>),
+            field_at("planner.clip", field::plan::StepClip::Each),
             field_at("guard", None::<GuardConfig>),
             field_at("body", None::<BodyPotential>),
             field_at("body.with_tcp", false),

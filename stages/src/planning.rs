@@ -200,7 +200,15 @@ impl Default for PlanNpfParams {
                 ..EscapeConfig::default()
             },
             repulsive: 0.0,
-            body: None,
+            // Each capsule point above its clearance at the grasp, the TCP's included (study
+            // `body_potential`).
+            body: Some(BodyPotential {
+                weight: 0.2,
+                floor: 0.0,
+                with_tcp: true,
+                floor_at_goal: true,
+                ..BodyPotential::default()
+            }),
             guard: Some(GuardConfig {
                 above: 0.5,
                 outside_m: 0.2,

@@ -276,11 +276,17 @@ impl Default for DistillConfig {
             extension_slope: 4.0,
             extension: Extension::MinCost,
             rollout: RolloutConfig::default(),
-            orient: OrientConfig::default(),
+            // The orientation basin over the whole of SO(3) (study `average_turn`).
+            orient: OrientConfig {
+                radius_rad: std::f32::consts::PI,
+                ..OrientConfig::default()
+            },
             body: BodyConfig::off(),
             lr: 5e-4,
             lr_final: None,
-            average: None,
+            // The average of the iterates: the last iterate is one draw of Adam's jitter
+            // (row `field=before` and study `average_turn`).
+            average: Some(0.999),
             clip: 1.0,
             seed: 0,
             // 20, not 10: at 10 the SE(3) goal losses bent the fit in front of `wall` towards
@@ -288,11 +294,19 @@ impl Default for DistillConfig {
             // the image field's bowl.
             w_direction: 20.0,
             w_progress: 20.0,
-            progress_slope: None,
+            // A fifth of s₀ everywhere, not 1 per metre: wall's far minima are φ's ripple
+            // against too shallow a slope (study `progress_slope`).
+            progress_slope: Some(SteepProgress {
+                share: 0.2,
+                beyond_m: 0.0,
+                ramp_m: 0.0,
+                hinge: Hinge::Absolute,
+            }),
             w_scale: 0.1,
             w_anchor: 10.0,
-            w_turn: 0.0,
-            twin_targets: false,
+            // The turn term, aimed at the nearer of q* and its twin (study `average_turn`).
+            w_turn: 10.0,
+            twin_targets: true,
             w_still: 0.0,
             still_beyond_m: 0.2,
             still_poses: 128,
@@ -1082,6 +1096,8 @@ mod tests {
                 keep_best,
                 ..Default::default()
             },
+            // Keeping a round's weights and averaging the iterates exclude each other.
+            average: None,
             ..Default::default()
         }
     }

@@ -51,7 +51,25 @@ pub struct PlanConfig {
     /// ψ's curvature beside obstacles torques it round (wall's stalled plans ended 80–98° from
     /// q*).
     pub turn_within_m: Option<f64>,
+    /// How a step longer than `max_step` or `max_rot_step_deg` is shortened ([`StepClip`]).
+    pub clip: StepClip,
 }
+
+/// How the damped step is clipped to `max_step` (m) and `max_rot_step_deg`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum StepClip {
+    /// The translation and the rotation each to its own bound: where the field is steeper than
+    /// the position rate allows (s₀ ≈ 10 per metre against a bound reached at 1), the
+    /// translation is cut and the rotation is not, so the step turns the gripper far more per
+    /// metre than −∇φ does (at ‖∇_r φ‖ = 0.07, with momentum, 2° a centimetre against 0.12°),
+    /// and descents far from x* tumble to its half turn (bridge, fence: study `clip`).
+    Each,
+    /// Both by one factor, the largest that keeps each within its bound: the step stays along
+    /// the damped −∇φ. The paper says only "clipped".
+    #[default]
+    Together,
+}
+
 impl Default for PlanConfig {
     fn default() -> Self {
         PlanConfig {
@@ -72,6 +90,7 @@ impl Default for PlanConfig {
             waypoint_tol: 0.005,
             waypoint_rot_tol_deg: 2.0,
             turn_within_m: None,
+            clip: StepClip::Together,
         }
     }
 }
@@ -319,12 +338,16 @@ impl TaskStep {
             cfg.max_step * shrink,
             cfg.max_rot_step_deg.to_radians() * shrink,
         );
-        if self.vx.norm() > mx {
-            self.vx *= mx / self.vx.norm();
-        }
-        if self.vr.norm() > mr {
-            self.vr *= mr / self.vr.norm();
-        }
+        let (fx, fr) = (
+            (mx / self.vx.norm()).min(1.0),
+            (mr / self.vr.norm()).min(1.0),
+        );
+        let (fx, fr) = match cfg.clip {
+            StepClip::Each => (fx, fr),
+            StepClip::Together => (fx.min(fr), fx.min(fr)),
+        };
+        self.vx *= fx;
+        self.vr *= fr;
         (self.vx, self.vr)
     }
 }

@@ -15,7 +15,7 @@ use geom::rng::Rng;
 use crate::body::{BlockedDistance, BodyConfig};
 use crate::eval::{pose_f32, PsiEval};
 use crate::navfield::NavField;
-use crate::plan::{descend, PlanConfig, Pose, Status};
+use crate::plan::{descend, PlanConfig, Pose, Status, StepClip};
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(default, deny_unknown_fields)]
@@ -66,12 +66,17 @@ pub struct RolloutConfig {
     /// the last round is one draw of that swing. Chosen on the distillation's own descents
     /// from its own starts, so the figures of the probe, whose starts are drawn apart, judge it.
     pub keep_best: bool,
+    /// How the descents clip their steps ([`StepClip`]; as the planners' `planner.clip`: the
+    /// other planner settings are the library's, without turn gate, guard or escapes).
+    pub clip: StepClip,
 }
 
 impl Default for RolloutConfig {
     fn default() -> Self {
         RolloutConfig {
             fraction: 0.15,
+            // The descents the field alone is judged by (study `clip`).
+            clip: StepClip::Together,
             ..RolloutConfig::off()
         }
     }
@@ -96,6 +101,7 @@ impl RolloutConfig {
             max_poses: 16_384,
             keep_rounds: 1,
             keep_best: false,
+            clip: StepClip::Each,
         }
     }
 
@@ -209,7 +215,10 @@ pub fn rollouts(
     rng: &mut Rng,
 ) -> (Vec<VisitedPose>, RolloutFigures) {
     let starts = draw_starts(nav, goal, cfg, rng);
-    let plan = PlanConfig::default();
+    let plan = PlanConfig {
+        clip: cfg.clip,
+        ..PlanConfig::default()
+    };
     let cos_min = cfg.max_angle_deg.to_radians().cos();
     let turned = cfg
         .turned_deg

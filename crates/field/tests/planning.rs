@@ -585,3 +585,91 @@ fn every_planner_setting_out_of_range_is_refused_by_name_and_the_defaults_are_va
         );
     }
 }
+
+/// Per step of a path: (translation m, turn rad).
+fn steps_of(path: &[([f64; 3], [f64; 4])]) -> Vec<(f64, f64)> {
+    let q = |p: &[f64; 4]| {
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(p[0], p[1], p[2], p[3]))
+    };
+    path.windows(2)
+        .map(|w| {
+            let dx = Vector3::from(w[1].0) - Vector3::from(w[0].0);
+            (dx.norm(), q(&w[1].1).angle_to(&q(&w[0].1)))
+        })
+        .collect()
+}
+
+#[test]
+fn a_together_clip_keeps_the_step_along_the_damped_gradient_and_an_each_clip_turns_far_more_per_metre(
+) {
+    use field::plan::StepClip;
+    // Constant gradients, as far from x* on a distilled field: ∇_x φ at 10 per metre (the
+    // position bound binds at 1), ∇_r φ at 0.07 (below the rotation bound's 0.116).
+    let (gx, gr) = (10.0, 0.07);
+    let axis = Vector3::new(0.0, 0.6, 0.8);
+    let grad = move |_: &[f64; 3], _: &UnitQuaternion<f64>| {
+        ([gx, 0.0, 0.0], [gr * axis.x, gr * axis.y, gr * axis.z])
+    };
+    let (xg, qg) = goal();
+    let start = ([xg[0] + 2.0, xg[1], xg[2]], qg);
+    let plan = |clip| {
+        let cfg = PlanConfig {
+            clip,
+            max_iters: 40,
+            ..PlanConfig::default()
+        };
+        descend(&grad, &start, &goal(), &cfg)
+    };
+    let base = PlanConfig::default();
+    // The damped step's own turn per metre: rot_lr ‖∇_r φ‖ / (lr ‖∇_x φ‖) = 0.21 rad/m.
+    let along = base.rot_lr * gr / (base.lr * gx);
+    let bound = base.max_step;
+    let together = steps_of(&plan(StepClip::Together).path);
+    assert_eq!(together.len(), 40);
+    for (i, &(dx, dr)) in together.iter().enumerate() {
+        assert!((dx - bound).abs() < 1e-12, "step {i}: {dx} m");
+        assert!(
+            (dr / dx - along).abs() < 1e-6 * along,
+            "step {i}: {} rad/m, not {along}",
+            dr / dx
+        );
+    }
+    // Each: the translation is cut to its bound and the rotation's momentum is not, so from
+    // the third step on the turn is at its own bound, 2° a centimetre: 17 times −∇φ's.
+    let each = steps_of(&plan(StepClip::Each).path);
+    let turn_bound = base.max_rot_step_deg.to_radians();
+    for (i, &(dx, dr)) in each.iter().enumerate().skip(2) {
+        assert!((dx - bound).abs() < 1e-12, "step {i}: {dx} m");
+        assert!((dr - turn_bound).abs() < 1e-9, "step {i}: {dr} rad");
+    }
+    assert!(turn_bound / bound / along > 16.0);
+
+    // Where the rotation's bound binds, both shrink by its factor; where neither binds, the
+    // two clips take the same steps.
+    let turn = move |_: &[f64; 3], _: &UnitQuaternion<f64>| ([0.2, 0.0, 0.0], [0.0, 0.0, 1.0]);
+    let cfg = PlanConfig {
+        clip: StepClip::Together,
+        max_iters: 1,
+        ..PlanConfig::default()
+    };
+    let (dx, dr) = steps_of(&descend(&turn, &start, &goal(), &cfg).path)[0];
+    let f = base.max_rot_step_deg.to_radians() / base.rot_lr;
+    assert!(
+        (dr - base.max_rot_step_deg.to_radians()).abs() < 1e-12,
+        "{dr}"
+    );
+    assert!((dx - base.lr * 0.2 * f).abs() < 1e-12, "{dx} m");
+    let gentle = |_: &[f64; 3], _: &UnitQuaternion<f64>| ([0.2, 0.0, 0.1], [0.01, 0.02, 0.0]);
+    let each = PlanConfig {
+        max_iters: 30,
+        ..PlanConfig::default()
+    };
+    let together = PlanConfig {
+        clip: StepClip::Together,
+        ..each.clone()
+    };
+    assert_eq!(
+        descend(&gentle, &start, &goal(), &each).path,
+        descend(&gentle, &start, &goal(), &together).path
+    );
+}

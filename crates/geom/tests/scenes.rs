@@ -33,6 +33,14 @@ fn bundled_scenes_validate() {
         ("narrow", include_str!("../../../scenes/narrow.ron")),
         ("clutter", include_str!("../../../scenes/clutter.ron")),
         ("bridge", include_str!("../../../scenes/bridge.ron")),
+        ("fence", include_str!("../../../scenes/fence.ron")),
+        ("can", include_str!("../../../scenes/can.ron")),
+        ("lowwall", include_str!("../../../scenes/lowwall.ron")),
+        ("dense", include_str!("../../../scenes/dense.ron")),
+        ("slot", include_str!("../../../scenes/slot.ron")),
+        ("post", include_str!("../../../scenes/post.ron")),
+        ("highwall", include_str!("../../../scenes/highwall.ron")),
+        ("thicket", include_str!("../../../scenes/thicket.ron")),
     ] {
         let meshes = |p: &str| -> anyhow::Result<String> {
             let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenes/meshes");
