@@ -44,7 +44,7 @@ enum Table {
 }
 
 /// The studies whose scenes the executed and field-alone tables list, in order.
-const STUDIES: [&str; 5] = ["main", "generalise", "heldout", "unseen", "arm"];
+const STUDIES: [&str; 6] = ["main", "generalise", "heldout", "unseen", "fresh", "arm"];
 
 const TABLES: [(&str, Table); 3] = [
     ("paper-scenes", Table::PaperScenes),
