@@ -123,12 +123,12 @@ pub struct DistillConfig {
     /// Validation points for the agreement figure.
     pub val_points: usize,
 }
-/// The progress term's slope m far from x*: a share of s₀, the image-trained field's mean
-/// slope, instead of 1 per metre. φ's fit ripples: on wall its slope across x wanders by ±0.6
-/// about D's 1 per metre in front of the wall, and where a ripple cancels the slope φ has a
-/// minimum; a slope along ∇̂D near s₀ leaves the ripple less to cancel. Near x* m stays 1:
-/// there the descent must leave the orientation time to turn (asked everywhere, bridge's
-/// descents reached x* before they had turned and stopped at its half turn).
+/// The progress term's slope m: a share of s₀, the image-trained field's mean slope, instead of
+/// 1 per metre. φ's fit ripples: on wall its slope across x wanders by ±0.6 about D's 1 per
+/// metre in front of the wall, and where a ripple cancels the slope φ has a minimum; a slope
+/// along ∇̂D near s₀ leaves the ripple less to cancel. The default asks for s₀/5 everywhere;
+/// `beyond_m` and `ramp_m` keep m at 1 near x* (tried when the planners' clip tumbled bridge's
+/// descents, study `progress_slope`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct SteepProgress {
@@ -156,11 +156,12 @@ pub enum Hinge {
 }
 
 impl Default for SteepProgress {
+    /// A fifth of s₀ everywhere (study `progress_slope`).
     fn default() -> Self {
         SteepProgress {
-            share: 0.5,
-            beyond_m: 0.25,
-            ramp_m: 0.1,
+            share: 0.2,
+            beyond_m: 0.0,
+            ramp_m: 0.0,
             hinge: Hinge::Absolute,
         }
     }
@@ -294,14 +295,9 @@ impl Default for DistillConfig {
             // the image field's bowl.
             w_direction: 20.0,
             w_progress: 20.0,
-            // A fifth of s₀ everywhere, not 1 per metre: wall's far minima are φ's ripple
-            // against too shallow a slope (study `progress_slope`).
-            progress_slope: Some(SteepProgress {
-                share: 0.2,
-                beyond_m: 0.0,
-                ramp_m: 0.0,
-                hinge: Hinge::Absolute,
-            }),
+            // Steeper than 1 per metre: wall's far minima are φ's ripple against too shallow
+            // a slope (study `progress_slope`).
+            progress_slope: Some(SteepProgress::default()),
             w_scale: 0.1,
             w_anchor: 10.0,
             // The turn term, aimed at the nearer of q* and its twin (study `average_turn`).
