@@ -13,7 +13,22 @@ use crate::common::load_scene;
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
-pub struct AuditParams {}
+pub struct AuditParams {
+    /// How SR alone judges a trial a rescue acted on.
+    pub alone: AloneRule,
+}
+
+/// How SR alone (what the field reached alone) judges a trial a rescue acted on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum AloneRule {
+    /// Where the rescue left from: an escape from a first stall the audit already counts as
+    /// reached leaves the success the field's ([`artifacts::rescue_needed`]).
+    #[default]
+    WhereRescued,
+    /// Any rescue makes the trial the rescue's (the rule before; preset `field=before`).
+    AnyRescue,
+}
 
 pub struct Audit;
 
@@ -21,6 +36,11 @@ pub struct Audit;
 /// 15°, short of the planner's tighter tolerance, is a reach as the audit counts it).
 fn stopped_short(first_stall: Option<(f64, f64)>, reach: geom::audit::Reach) -> bool {
     first_stall.is_some_and(|(m, deg)| !reach.met(m, deg))
+}
+
+/// Whether a method's rescues are the gripper planner's escapes alone.
+fn method_escapes(method: artifacts::Method) -> bool {
+    method.planner() == artifacts::Planner::Field
 }
 
 /// What the trials are audited against.
@@ -31,7 +51,7 @@ struct Truth<'a> {
 }
 
 /// The executor's trials: the TCP of its joint states and the links at each.
-fn executed_trials(truth: &Truth, ex: &ExecutedJson) -> Vec<TrialAudit> {
+fn executed_trials(truth: &Truth, ex: &ExecutedJson, rule: AloneRule) -> Vec<TrialAudit> {
     ex.trials
         .iter()
         .map(|t| {
@@ -53,6 +73,16 @@ fn executed_trials(truth: &Truth, ex: &ExecutedJson) -> Vec<TrialAudit> {
             );
             TrialAudit {
                 rescued: t.rescued,
+                // Only the gripper's descents escape; a whole-arm plan's rescues are a retried
+                // branch or the fallback.
+                rescue_needed: (rule == AloneRule::WhereRescued).then(|| {
+                    artifacts::rescue_needed(
+                        t.rescued,
+                        method_escapes(ex.method),
+                        t.first_stall,
+                        ex.reach,
+                    )
+                }),
                 stalled_first: stopped_short(t.first_stall, ex.reach),
                 ..audit
             }
@@ -61,7 +91,7 @@ fn executed_trials(truth: &Truth, ex: &ExecutedJson) -> Vec<TrialAudit> {
 }
 
 /// The plans themselves: the dense planned path, and a whole-arm plan's body at its joints.
-fn planned_trials(truth: &Truth, plans: &PlansJson) -> Vec<TrialAudit> {
+fn planned_trials(truth: &Truth, plans: &PlansJson, rule: AloneRule) -> Vec<TrialAudit> {
     plans
         .plans
         .iter()
@@ -83,6 +113,8 @@ fn planned_trials(truth: &Truth, plans: &PlansJson) -> Vec<TrialAudit> {
             );
             TrialAudit {
                 rescued: p.rescued(),
+                rescue_needed: (rule == AloneRule::WhereRescued)
+                    .then(|| p.rescue_needed(plans.reach)),
                 stalled_first: stopped_short(p.first_stall(), plans.reach),
                 ..audit
             }
@@ -99,7 +131,11 @@ impl TypedStage for Audit {
     const INPUTS: &'static [&'static str] = &["trajectories", "scene", "grasp"];
     const OUTPUTS: &'static [Output] = &[file(artifacts::AUDIT)];
 
-    fn run(&self, _: &AuditParams, ctx: &mut StageCtx) -> Result<()> {
+    fn key_omits(&self) -> Vec<(&'static str, serde_json::Value)> {
+        vec![crate::common::field_at("alone", AloneRule::AnyRescue)]
+    }
+
+    fn run(&self, p: &AuditParams, ctx: &mut StageCtx) -> Result<()> {
         let (scene, bodies) = load_scene(ctx)?;
         let goal = crate::artifacts::read_grasp(ctx.input("grasp")?)?.tcp_pose();
         let input = ctx.input("trajectories")?;
@@ -110,11 +146,11 @@ impl TypedStage for Audit {
         };
         let (method, protocol, trials) = if input.files.contains_key(artifacts::EXECUTED) {
             let ex = artifacts::read_executed(input)?;
-            let trials = executed_trials(&truth, &ex);
+            let trials = executed_trials(&truth, &ex, p.alone);
             (ex.method, Protocol::Executed, trials)
         } else if input.files.contains_key(artifacts::PLANS) {
             let plans = artifacts::read_plans(input)?;
-            let trials = planned_trials(&truth, &plans);
+            let trials = planned_trials(&truth, &plans, p.alone);
             (plans.method, Protocol::Planning, trials)
         } else {
             bail!(
@@ -147,6 +183,14 @@ mod tests {
     /// A trial that reached the goal clear of everything (or, `reached` false, one that stalled).
     fn trial(reached: bool, rescued: bool, stalled_first: bool) -> TrialAudit {
         TrialAudit {
+            rescue_needed: Some(rescued),
+            ..judged(reached, rescued, stalled_first)
+        }
+    }
+
+    /// That trial, its rescue not yet judged.
+    fn judged(reached: bool, rescued: bool, stalled_first: bool) -> TrialAudit {
+        TrialAudit {
             start_id: 0,
             blocked: true,
             executed: true,
@@ -166,6 +210,7 @@ mod tests {
             trajectory_m: Some(0.5),
             execution_s: None,
             rescued,
+            rescue_needed: None,
             stalled_first,
         }
     }
@@ -183,6 +228,27 @@ mod tests {
         let a = aggregate(&trials);
         assert_eq!((a.sr_cf, a.sr_alone), (0.75, 0.5));
         assert_eq!((a.stall, a.stall_first, a.rescued), (0.25, 0.5, 0.25));
+    }
+
+    #[test]
+    fn an_escape_from_a_pose_the_audit_counts_as_reached_leaves_the_success_the_fields_alone() {
+        let trials = [
+            // Escaped from a stall 3 mm and 3° from the goal: inside the audit's reach.
+            TrialAudit {
+                rescue_needed: Some(false),
+                ..judged(true, true, false)
+            },
+            // Escaped from a stall 30 cm short.
+            trial(true, true, true),
+        ];
+        let a = aggregate(&trials);
+        assert_eq!((a.sr_cf, a.sr_alone, a.rescued), (1.0, 0.5, 1.0));
+        // Judged by the rule before (`AloneRule::AnyRescue`: not judged), any rescue counts.
+        let before = trials.map(|t| TrialAudit {
+            rescue_needed: None,
+            ..t
+        });
+        assert_eq!(aggregate(&before).sr_alone, 0.0);
     }
 
     #[test]

@@ -8,7 +8,7 @@
 use anyhow::{Context, Result};
 use field::arm_plan::{plan_arm, ArmConfig};
 use field::eval::PsiEval;
-use field::plan::{EscapeConfig, GuardConfig, PlanResult, Status};
+use field::plan::{EscapeConfig, GuardConfig, PlanConfig, PlanResult, Status};
 use flow::{file, Output, StageCtx, TypedStage};
 use geom::voxel::DistanceField;
 use rayon::prelude::*;
@@ -17,8 +17,8 @@ use serde::{Deserialize, Serialize};
 use crate::artifacts::{load_model, ArmTrace, Method, Planner, PlansJson, StartPlan};
 use crate::common::{field_at, load_scene};
 use crate::planning::{
-    planner_config, planner_gradient, planner_head, pose_seed, reach_of, record_plan_times,
-    PlanNpfParams,
+    gated_and_guarded, planner_config, planner_gradient, planner_head, pose_seed, reach_of,
+    record_plan_times, PlanNpfParams,
 };
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -32,9 +32,14 @@ pub struct PlanArmParams {
 
 impl Default for PlanArmParams {
     fn default() -> Self {
+        let (planner, guard) = gated_and_guarded(PlanConfig::default());
         PlanArmParams {
             field: PlanNpfParams {
                 method: Method::NpfArm,
+                // The whole arm's descent keeps the turn gate and the guard: it has not been
+                // measured without them (its field-alone row drops both and its fallback).
+                planner,
+                guard,
                 // Not used here (a stalled branch gives way to the next): left at the
                 // library's settings, so that every key made before the deployed ones holds.
                 escape: EscapeConfig::default(),

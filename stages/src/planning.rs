@@ -184,17 +184,16 @@ impl<'a> BodyTerm<'a> {
     }
 }
 
-/// The navigation field's planner as deployed (beyond the paper, docs/method.md §6): it turns
-/// the gripper only within 20 cm of x*, may not climb ρ̂ in the inflation margin farther than
-/// 20 cm from x*, and escapes a stall across a rise of φ of at most 0.02. The paper's plain
-/// damped descent is `PlanConfig::default()` with no escapes and no guard (rows `field_alone`).
+/// The navigation field's planner as deployed (beyond the paper, docs/method.md §6): the
+/// paper's damped descent, escaping a stall across a rise of φ of at most 0.02, with the body
+/// potential. The turn gate and the clearance guard (`planner.turn_within_m`, `guard`) are off:
+/// on the field-alone default they made stalls the escapes then won back (study `clip`). The
+/// paper's plain damped descent is this with no escapes and no body potential (rows
+/// `field_alone` keep the body potential: it is the field's own head).
 impl Default for PlanNpfParams {
     fn default() -> Self {
         PlanNpfParams {
-            planner: PlanConfig {
-                turn_within_m: Some(0.2),
-                ..PlanConfig::default()
-            },
+            planner: PlanConfig::default(),
             escape: EscapeConfig {
                 max_rise: 0.02,
                 ..EscapeConfig::default()
@@ -209,13 +208,26 @@ impl Default for PlanNpfParams {
                 floor_at_goal: true,
                 ..BodyPotential::default()
             }),
-            guard: Some(GuardConfig {
-                above: 0.5,
-                outside_m: 0.2,
-            }),
+            guard: None,
             method: Method::NpfNav,
         }
     }
+}
+
+/// The turn gate and the clearance guard of the planner before the field-alone default (the
+/// whole-arm planner's still): turning only within 20 cm of x*, and not climbing ρ̂ in the
+/// inflation margin farther than 20 cm from x*.
+pub fn gated_and_guarded(planner: PlanConfig) -> (PlanConfig, Option<GuardConfig>) {
+    (
+        PlanConfig {
+            turn_within_m: Some(0.2),
+            ..planner
+        },
+        Some(GuardConfig {
+            above: 0.5,
+            outside_m: 0.2,
+        }),
+    )
 }
 
 impl PlanNpfParams {

@@ -254,6 +254,11 @@ pub struct TrialAudit {
     /// start branch, a fallback planner): set by the caller from the plan's own record.
     #[serde(default)]
     pub rescued: bool,
+    /// The trajectory is the rescue's: the field alone, judged at the pose its first rescue
+    /// left from, did not reach (set by the caller; false where nothing rescued it; absent
+    /// where not judged, and then any rescue counts).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub rescue_needed: Option<bool>,
     /// The planner's first descent stalled short of the goal (by this audit's reach), before any
     /// escape: set by the caller.
     #[serde(default)]
@@ -358,6 +363,7 @@ pub fn audit_trial(
             trajectory_m: None,
             execution_s: None,
             rescued: false,
+            rescue_needed: None,
             stalled_first: false,
         };
     };
@@ -398,6 +404,7 @@ pub fn audit_trial(
         trajectory_m: Some(pts.windows(2).map(|w| (w[1] - w[0]).norm()).sum()),
         execution_s: t.execution_s,
         rescued: false,
+        rescue_needed: None,
         stalled_first: false,
     }
 }

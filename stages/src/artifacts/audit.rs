@@ -39,14 +39,15 @@ pub struct Aggregate {
     pub band_graze: f64,
     pub band_clear: f64,
     pub stall: f64,
-    /// Reached and collision-free with no rescue (no escape, retried branch or fallback): what
-    /// the field did alone, over all N.
+    /// Reached and collision-free with no rescue that made the result (no retried branch or
+    /// fallback, and no escape but from a first stall already within the audit's reach; by the
+    /// rule `audit.alone: any-rescue`, no rescue at all): what the field did alone, over all N.
     #[serde(default)]
     pub sr_alone: f64,
     /// The first descent stalled, before any escape (over all N).
     #[serde(default)]
     pub stall_first: f64,
-    /// A rescue made the trajectory (over all N).
+    /// A rescue acted on the trajectory, needed or not (over all N).
     #[serde(default)]
     pub rescued: f64,
     /// Over successful trials.
@@ -115,7 +116,7 @@ pub fn aggregate(trials: &[TrialAudit]) -> Aggregate {
         band_graze: of_exec(&|t| t.band == Some(Band::Graze)),
         band_clear: of_exec(&|t| t.band == Some(Band::Clear)),
         stall: of_all(&|t| t.stall),
-        sr_alone: of_all(&|t| t.success_cf && !t.rescued),
+        sr_alone: of_all(&|t| t.success_cf && !t.rescue_needed.unwrap_or(t.rescued)),
         stall_first: of_all(&|t| t.stalled_first),
         rescued: of_all(&|t| t.rescued),
         clearance_m: col(&|t| t.clearance_m),

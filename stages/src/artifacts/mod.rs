@@ -27,7 +27,7 @@ pub use method::{Method, Planner};
 pub use model::{
     load_body_head, load_clearance, load_model, write_model, ClearanceJson, ModelJson,
 };
-pub use plans::{ArmTrace, PlansJson, StartPlan};
+pub use plans::{rescue_needed, ArmTrace, PlansJson, StartPlan};
 pub use views::{image_file, instance_file, ObjectInfo, ObjectsJson, Views};
 
 /// plan_npf and plan_rrt: per start the status, the dense path and the waypoints.
