@@ -40,6 +40,8 @@ fn bundled_scenes_validate() {
         ("slot", include_str!("../../../scenes/slot.ron")),
         ("post", include_str!("../../../scenes/post.ron")),
         ("highwall", include_str!("../../../scenes/highwall.ron")),
+        ("slantwall", include_str!("../../../scenes/slantwall.ron")),
+        ("grove", include_str!("../../../scenes/grove.ron")),
         ("thicket", include_str!("../../../scenes/thicket.ron")),
     ] {
         let meshes = |p: &str| -> anyhow::Result<String> {
