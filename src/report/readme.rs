@@ -41,15 +41,24 @@ enum Table {
     Executed,
     /// The navigation field with and without the planner's rescues, planning-only.
     FieldAlone,
+    /// The 200-start probe of [`PROBE_STUDY`] per scene and distillation seed, both planners.
+    Probe,
 }
 
 /// The studies whose scenes the executed and field-alone tables list, in order.
 const STUDIES: [&str; 6] = ["main", "generalise", "heldout", "unseen", "fresh", "arm"];
 
-const TABLES: [(&str, Table); 3] = [
+/// The study of the probe table: the default's 200-start probe on every scene, seeds 0–2.
+const PROBE_STUDY: &str = "steep";
+
+/// The probe table's seeds: its rows `main` and `field_alone` are seed 0, `seed=K`… seed K.
+const PROBE_SEEDS: [u32; 3] = [0, 1, 2];
+
+const TABLES: [(&str, Table); 4] = [
     ("paper-scenes", Table::PaperScenes),
     ("executed", Table::Executed),
     ("field-alone", Table::FieldAlone),
+    ("probe", Table::Probe),
 ];
 const BEGIN: &str = "<!-- generated: ";
 const END: &str = "<!-- end generated -->";
@@ -162,7 +171,7 @@ struct Rows(Vec<Value>);
 impl Rows {
     fn load(reports: &Path) -> Result<Rows> {
         let mut rows = Vec::new();
-        for study in STUDIES {
+        for study in STUDIES.into_iter().chain([PROBE_STUDY]) {
             let path = reports.join(study).join("results.jsonl");
             let text = std::fs::read_to_string(&path)
                 .with_context(|| format!("reading {}", path.display()))?;
@@ -176,7 +185,8 @@ impl Rows {
         Ok(Rows(rows))
     }
 
-    /// The row of (scene, method, protocol, variant), if the reports have it.
+    /// The row of (scene, method, protocol, variant) among the [`STUDIES`], if the reports
+    /// have it.
     fn get(
         &self,
         scene: &str,
@@ -184,8 +194,21 @@ impl Rows {
         protocol: Protocol,
         variant: &str,
     ) -> Option<&Value> {
+        self.get_in(STUDIES.as_slice(), scene, method, protocol, variant)
+    }
+
+    /// The row of (scene, method, protocol, variant) in one of `studies`.
+    fn get_in(
+        &self,
+        studies: &[&str],
+        scene: &str,
+        method: Method,
+        protocol: Protocol,
+        variant: &str,
+    ) -> Option<&Value> {
         self.0.iter().find(|r| {
-            r["scene"] == scene
+            studies.iter().any(|s| r["study"] == *s)
+                && r["scene"] == scene
                 && r["method"] == method.as_str()
                 && r["protocol"] == protocol.to_string().as_str()
                 && r["variant"] == variant
@@ -212,6 +235,14 @@ fn pct(r: &Value, field: &str) -> String {
         .map_or("–".into(), |v| format!("{:.0}", v * 100.0))
 }
 
+/// A share of 200 starts in per cent: to its half point, without a trailing `.0`.
+fn pct_half(r: &Value, field: &str) -> String {
+    r[field].as_f64().map_or("–".into(), |v| {
+        let p = format!("{:.1}", v * 100.0);
+        p.strip_suffix(".0").map_or(p.clone(), str::to_string)
+    })
+}
+
 fn num(r: &Value, field: &str, scale: f64, digits: usize) -> String {
     r[field]
         .as_f64()
@@ -223,6 +254,7 @@ fn render(table: Table, rows: &Rows) -> Result<String> {
         Table::PaperScenes => paper_scenes(rows),
         Table::Executed => executed(rows),
         Table::FieldAlone => field_alone(rows),
+        Table::Probe => probe(rows),
     })
 }
 
@@ -318,6 +350,45 @@ fn field_alone(rows: &Rows) -> String {
     s
 }
 
+/// The default's probe per scene: SR_CF / SR alone by the default planner and SR_CF / stall
+/// by the plain descent (`field_alone`), one column pair per distillation seed.
+fn probe(rows: &Rows) -> String {
+    let mut s = String::from("| scene |");
+    for seed in PROBE_SEEDS {
+        let _ = write!(
+            s,
+            " seed {seed}: default **SR_CF** / SR alone | `field_alone` **SR_CF** / stall |"
+        );
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(2 * PROBE_SEEDS.len()));
+    s.push('\n');
+    let study = [PROBE_STUDY];
+    for scene in rows.scenes(PROBE_STUDY) {
+        let _ = write!(s, "| {scene} |");
+        for seed in PROBE_SEEDS {
+            let (default, alone) = match seed {
+                0 => ("main".to_string(), "field_alone".to_string()),
+                k => (format!("seed={k}"), format!("seed={k},field_alone")),
+            };
+            let get = |v: &str| rows.get_in(&study, &scene, Method::NpfNav, Protocol::Planning, v);
+            let cell = |r: Option<&Value>, second: &str| {
+                r.map_or("–".into(), |r| {
+                    format!("**{}** / {}", pct_half(r, "sr_cf"), pct_half(r, second))
+                })
+            };
+            let _ = write!(
+                s,
+                " {} | {} |",
+                cell(get(&default), "sr_alone"),
+                cell(get(&alone), "stall")
+            );
+        }
+        s.push('\n');
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -356,6 +427,32 @@ mod tests {
                 && d.contains("**50**"),
             "{d}"
         );
+    }
+
+    #[test]
+    fn the_probe_table_gives_each_seed_its_columns_to_the_half_point_and_a_missing_row_a_dash() {
+        let row = |study: &str, variant: &str, sr_cf: f64, stall: f64| {
+            serde_json::json!({"study": study, "scene": "wall", "method": "npf_nav",
+                "protocol": "planning", "variant": variant, "sr_cf": sr_cf, "sr_alone": sr_cf,
+                "stall": stall})
+        };
+        let rows = Rows(vec![
+            // The same name in another study is not the probe's.
+            row("main", "main", 0.0, 1.0),
+            row(PROBE_STUDY, "main", 1.0, 0.0),
+            row(PROBE_STUDY, "field_alone", 0.985, 0.015),
+            row(PROBE_STUDY, "seed=1", 0.97, 0.0),
+            row(PROBE_STUDY, "seed=1,field_alone", 0.955, 0.045),
+            row(PROBE_STUDY, "seed=2,field_alone", 0.5, 0.5),
+        ]);
+        let table = render(Table::Probe, &rows).unwrap();
+        assert!(
+            table.contains(
+                "| wall | **100** / 100 | **98.5** / 1.5 | **97** / 97 | **95.5** / 4.5 | – | **50** / 50 |"
+            ),
+            "{table}"
+        );
+        assert_eq!(table.lines().count(), 3, "{table}");
     }
 
     #[test]

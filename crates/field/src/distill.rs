@@ -126,7 +126,8 @@ pub struct DistillConfig {
 /// The progress term's slope m: a share of s₀, the image-trained field's mean slope, instead of
 /// 1 per metre. φ's fit ripples: on wall its slope across x wanders by ±0.6 about D's 1 per
 /// metre in front of the wall, and where a ripple cancels the slope φ has a minimum; a slope
-/// along ∇̂D near s₀ leaves the ripple less to cancel. The default asks for s₀/5 everywhere;
+/// along ∇̂D near s₀ leaves the ripple less to cancel. The default asks for s₀/2 everywhere
+/// (at s₀/5 highwall's field kept a minimum 20 cm round the wall's end, study `steep`);
 /// `beyond_m` and `ramp_m` keep m at 1 near x* (tried when the planners' clip tumbled bridge's
 /// descents, study `progress_slope`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -156,10 +157,10 @@ pub enum Hinge {
 }
 
 impl Default for SteepProgress {
-    /// A fifth of s₀ everywhere (study `progress_slope`).
+    /// Half s₀ everywhere (studies `progress_slope`, `steep`).
     fn default() -> Self {
         SteepProgress {
-            share: 0.2,
+            share: 0.5,
             beyond_m: 0.0,
             ramp_m: 0.0,
             hinge: Hinge::Absolute,
