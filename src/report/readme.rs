@@ -239,7 +239,10 @@ fn pct(r: &Value, field: &str) -> String {
 fn pct_half(r: &Value, field: &str) -> String {
     r[field].as_f64().map_or("–".into(), |v| {
         let p = format!("{:.1}", v * 100.0);
-        p.strip_suffix(".0").map_or(p.clone(), str::to_string)
+        match p.strip_suffix(".0") {
+            Some(whole) => whole.to_string(),
+            None => p,
+        }
     })
 }
 
