@@ -93,3 +93,50 @@ pub fn entry(plan: &Plan, ix: NodeIndex, key: Hash, outputs: Outputs) -> LockEnt
         outputs,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Parameters whose f64 a fast, not correctly rounded decimal parse reads one unit in the
+    /// last place off: f32 0.03 and 0.999 widened, as the lock holds every f32 parameter.
+    const HARD_FLOATS: [&str; 2] = ["0.029999999329447746", "0.9990000128746033"];
+
+    fn lock_with_floats() -> LockFile {
+        let params: serde_json::Map<String, Value> = HARD_FLOATS
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (format!("p{i}"), Value::from(s.parse::<f64>().unwrap())))
+            .collect();
+        let entry = LockEntry {
+            key: "ab".repeat(32),
+            stage: "stage".into(),
+            params: Value::Object(params),
+            inputs: BTreeMap::new(),
+            outputs: Outputs::new(),
+        };
+        LockFile {
+            version: 1,
+            nodes: BTreeMap::from([("node".to_string(), entry)]),
+        }
+    }
+
+    #[test]
+    fn a_lock_read_and_written_back_is_the_same_bytes_and_every_float_the_same_value() {
+        let dir = std::env::temp_dir().join(format!("flow-lock-{}", crate::host::nonce()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("pipeline.lock");
+        let lock = lock_with_floats();
+        lock.write(&path).unwrap();
+        let first = std::fs::read(&path).unwrap();
+        let back = LockFile::read(&path).unwrap();
+        for (i, s) in HARD_FLOATS.iter().enumerate() {
+            let read = back.nodes["node"].params[format!("p{i}")].as_f64().unwrap();
+            assert_eq!(read.to_bits(), s.parse::<f64>().unwrap().to_bits(), "{s}");
+        }
+        back.write(&path).unwrap();
+        assert_eq!(std::fs::read(&path).unwrap(), first);
+        assert_eq!(back, lock);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
