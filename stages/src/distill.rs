@@ -7,7 +7,7 @@
 
 use anyhow::Result;
 use field::body::{BlockedDistance, BodyConfig};
-use field::clearance::{ClearanceConfig, HeadOutput};
+use field::clearance::{ClearanceConfig, GoOn, HeadOutput};
 use field::distill::{distill, DistillConfig, Hinge, SteepProgress};
 use field::navfield::{Extension, NavField};
 use field::orient::OrientConfig;
@@ -160,14 +160,26 @@ impl TypedStage for Distill {
         } else {
             None
         };
-        let t0 = std::time::Instant::now();
-        let report = {
-            let c = &*ctx;
-            distill(&mut model, &nav, &p.distill, &mut |s, n| {
+        // The heads depend on the navigation field and the grasp, not on the distilled ψ: they
+        // are fitted beside the distillation, whose steps keep only 1.3 of 2 cores busy (the
+        // body head alone took 22 of a node's 50 s). Each fit is the same for any thread
+        // count, so running them side by side changes no bit.
+        let grasp = model.grasp.clone();
+        let c = &*ctx;
+        let go_on = || c.check_cancelled();
+        let (report, heads, secs) = std::thread::scope(|s| {
+            let heads = s.spawn(|| fit_heads(p, &nav, blocked.as_deref(), &grasp, &go_on));
+            let t0 = std::time::Instant::now();
+            let report = distill(&mut model, &nav, &p.distill, &mut |s, n| {
                 c.progress(s as u64, n as u64, "distill")
-            })?
-        };
-        let secs = t0.elapsed().as_secs_f64();
+            });
+            let secs = t0.elapsed().as_secs_f64();
+            let heads = heads.join().map_err(|_| {
+                anyhow::anyhow!("distill: fitting the body and clearance heads panicked")
+            });
+            (report, heads, secs)
+        });
+        let (report, heads) = (report?, heads??);
         ctx.metric("distill_seconds", secs);
         tracing::info!(
             "distilled in {secs:.1} s: agreement of −∇φ with −∇D {:.3} -> {:.3} (mean cos {:.3} -> {:.3}); where D bends ({} points) {:.3} -> {:.3}; within 10 cm of the inflated hull ({} points) mean cos {:.3} -> {:.3}, cos > 0.9 {:.3} -> {:.3}",
@@ -182,40 +194,75 @@ impl TypedStage for Distill {
         }
         write_model(ctx, &model)?;
         ctx.write_json(crate::artifacts::DISTILL_REPORT, &report)?;
-        if let Some(cfg) = &p.body_head {
-            write_body_head(ctx, cfg, &nav, &p.distill.body, &model.grasp)?;
+        let Heads { body, clearance } = heads;
+        if let (Some(cfg), Some(fit)) = (&p.body_head, body) {
+            let files = (
+                crate::artifacts::BODY_HEAD_WEIGHTS,
+                crate::artifacts::BODY_HEAD_JSON,
+            );
+            write_head(ctx, "body head", files, cfg, grasp.x, fit)?;
         }
-        if let Some(blocked) = blocked {
-            let centre = model.grasp.x;
-            let fit = field::clearance::fit(&p.clearance, &meta.grid, &blocked, centre)?;
+        if let Some(fit) = clearance {
             let files = (
                 crate::artifacts::CLEARANCE_WEIGHTS,
                 crate::artifacts::CLEARANCE_JSON,
             );
-            write_head(ctx, "clearance head", files, &p.clearance, centre, fit)?;
+            write_head(ctx, "clearance head", files, &p.clearance, grasp.x, fit)?;
         }
         Ok(())
     }
 }
 
+/// A fitted head and its figures.
+type Fit = (
+    field::clearance::Clearance,
+    field::clearance::ClearanceReport,
+);
+
+/// The heads a distill node writes beside the field, each where its params ask for it.
+struct Heads {
+    body: Option<Fit>,
+    clearance: Option<Fit>,
+}
+
 /// The body head ([`DistillParams::body_head`]), trained on the capsule's clearance at every
-/// voxel of the navigation field's grid, and its figures.
-fn write_body_head(
-    ctx: &mut StageCtx,
+/// voxel of the navigation field's grid, and the clearance head on navfn's blocked voxels
+/// (`blocked`, where `clearance.enabled`).
+fn fit_heads(
+    p: &DistillParams,
+    nav: &NavField,
+    blocked: Option<&[bool]>,
+    grasp: &field::model::GraspBuffer,
+    go_on: GoOn,
+) -> Result<Heads> {
+    let body = match &p.body_head {
+        Some(cfg) => Some(fit_body_head(cfg, nav, &p.distill.body, grasp, go_on)?),
+        None => None,
+    };
+    let clearance = match blocked {
+        Some(blocked) => Some(field::clearance::fit(
+            &p.clearance,
+            &nav.grid,
+            blocked,
+            grasp.x,
+            go_on,
+        )?),
+        None => None,
+    };
+    Ok(Heads { body, clearance })
+}
+
+/// The body head fitted to the capsule's clearance at every voxel of the grid.
+fn fit_body_head(
     cfg: &ClearanceConfig,
     nav: &NavField,
     body: &BodyConfig,
     grasp: &field::model::GraspBuffer,
-) -> Result<()> {
-    let centre = grasp.x;
+    go_on: GoOn,
+) -> Result<Fit> {
     let target = BlockedDistance::new(nav).capsule_clearance(nav, body);
     let focus = body.axis_points(&grasp.x, &grasp.rot, 16);
-    let fit = field::clearance::fit_to(cfg, &nav.grid, &target, centre, &focus)?;
-    let files = (
-        crate::artifacts::BODY_HEAD_WEIGHTS,
-        crate::artifacts::BODY_HEAD_JSON,
-    );
-    write_head(ctx, "body head", files, cfg, centre, fit)
+    field::clearance::fit_to(cfg, &nav.grid, &target, grasp.x, &focus, go_on)
 }
 
 /// A fitted clearance head's weights and its config, centre and figures (`files`: the
@@ -226,10 +273,7 @@ fn write_head(
     (weights, json): (&str, &str),
     cfg: &ClearanceConfig,
     centre: [f32; 3],
-    (head, rep): (
-        field::clearance::Clearance,
-        field::clearance::ClearanceReport,
-    ),
+    (head, rep): Fit,
 ) -> Result<()> {
     tracing::info!(
         "{what}: RMSE {:.3} -> {:.3}; within {:.0} cm: distance error {:.1} cm, near recall {:.3}, far specificity {:.3}",

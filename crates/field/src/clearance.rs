@@ -316,12 +316,16 @@ impl Sampler<'_> {
     }
 }
 
+/// What a fit asks every 100 steps whether to go on (an error stops it with that error).
+pub type GoOn<'a> = &'a (dyn Fn() -> Result<()> + Sync);
+
 /// Trains the head on the blocked voxels of `grid`.
 pub fn fit(
     cfg: &ClearanceConfig,
     grid: &Grid,
     blocked: &[bool],
     centre: [f32; 3],
+    go_on: GoOn,
 ) -> Result<(Clearance, ClearanceReport)> {
     if blocked.len() != grid.len() {
         bail!(
@@ -333,7 +337,14 @@ pub fn fit(
     if !blocked.iter().any(|&b| b) {
         bail!("clearance: the grid has no blocked voxel to keep clear of");
     }
-    fit_to(cfg, grid, &signed_distance(blocked, grid), centre, &[])
+    fit_to(
+        cfg,
+        grid,
+        &signed_distance(blocked, grid),
+        centre,
+        &[],
+        go_on,
+    )
 }
 
 /// Trains the head on a given signed distance `sdf` per voxel of `grid` (m, below 0 inside):
@@ -346,6 +357,7 @@ pub fn fit_to(
     sdf: &[f32],
     centre: [f32; 3],
     focus: &[[f32; 3]],
+    go_on: GoOn,
 ) -> Result<(Clearance, ClearanceReport)> {
     if sdf.len() != grid.len() {
         bail!(
@@ -406,6 +418,7 @@ pub fn fit_to(
             };
             report.curve.push((acc / n as f64) as f32);
             acc = 0.0;
+            go_on()?;
         }
         let g = t.backward_to(loss, &vars);
         let mut grads = g.of_leaves(&vars, &head.ps.mats);

@@ -63,7 +63,7 @@ fn the_head_predicts_clearance_and_repels() {
         val_points: 2000,
         ..Default::default()
     };
-    let (head, rep) = fit(&cfg, &grid, &blocked, [0.2, 0.2, 0.15]).unwrap();
+    let (head, rep) = fit(&cfg, &grid, &blocked, [0.2, 0.2, 0.15], &|| Ok(())).unwrap();
     eprintln!("{rep:?}");
     assert!(rep.rmse_after < 0.5 * rep.rmse_before, "{rep:?}");
     assert!(rep.rmse_after < 0.12, "{rep:?}");
@@ -106,7 +106,7 @@ fn a_distance_head_reads_exactly_zero_beyond_d_max_and_its_gradient_is_its_finit
         output: HeadOutput::Distance,
         ..Default::default()
     };
-    let (head, rep) = fit(&cfg, &grid, &blocked, [0.2, 0.2, 0.15]).unwrap();
+    let (head, rep) = fit(&cfg, &grid, &blocked, [0.2, 0.2, 0.15], &|| Ok(())).unwrap();
     eprintln!("{rep:?}");
     assert!(
         rep.near_recall > 0.85 && rep.far_specificity > 0.85,
@@ -126,4 +126,29 @@ fn a_distance_head_reads_exactly_zero_beyond_d_max_and_its_gradient_is_its_finit
     assert!(v > 0.05 && v < 0.6, "{v}");
     let g = assert_evaluator_is_the_tape_and_its_gradient_finite_differences(&head, p);
     assert!(g[0] < 0.0 && g[0].abs() > g[1].abs(), "{g:?}");
+}
+
+#[test]
+fn a_fit_told_to_stop_ends_within_a_hundred_steps_with_the_error_it_was_given() {
+    let (grid, blocked) = scene();
+    let cfg = ClearanceConfig {
+        width: 16,
+        steps: 10_000,
+        batch: 64,
+        val_points: 100,
+        ..Default::default()
+    };
+    let asked = std::sync::atomic::AtomicUsize::new(0);
+    let go_on = || {
+        let n = asked.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        if n < 3 {
+            Ok(())
+        } else {
+            anyhow::bail!("stopped by the test")
+        }
+    };
+    let err = fit(&cfg, &grid, &blocked, [0.2, 0.2, 0.15], &go_on).unwrap_err();
+    assert_eq!(err.to_string(), "stopped by the test");
+    // Asked after steps 100, 200 and 300: the third answer ended it.
+    assert_eq!(asked.load(std::sync::atomic::Ordering::Relaxed), 3);
 }
