@@ -162,13 +162,19 @@ impl TypedStage for Distill {
         };
         // The heads depend on the navigation field and the grasp, not on the distilled ψ: they
         // are fitted beside the distillation, whose steps keep only 1.3 of 2 cores busy (the
-        // body head alone took 22 of a node's 50 s). Each fit is the same for any thread
-        // count, so running them side by side changes no bit.
+        // body head alone took 22 of a node's 50 s), and once per run for the distill nodes
+        // that share what they read. Each fit is the same for any thread count, so neither
+        // changes a bit.
         let grasp = model.grasp.clone();
+        let key = heads_key(p, &meta.grid, &d, blocked.as_deref(), &grasp)?;
         let c = &*ctx;
         let go_on = || c.check_cancelled();
         let (report, heads, secs) = std::thread::scope(|s| {
-            let heads = s.spawn(|| fit_heads(p, &nav, blocked.as_deref(), &grasp, &go_on));
+            let heads = s.spawn(|| {
+                crate::once_per_run::once(key, || {
+                    fit_heads(p, &nav, blocked.as_deref(), &grasp, &go_on)
+                })
+            });
             let t0 = std::time::Instant::now();
             let report = distill(&mut model, &nav, &p.distill, &mut |s, n| {
                 c.progress(s as u64, n as u64, "distill")
@@ -179,7 +185,10 @@ impl TypedStage for Distill {
             });
             (report, heads, secs)
         });
-        let (report, heads) = (report?, heads??);
+        let (report, (heads, made)) = (report?, heads??);
+        if made == crate::once_per_run::Made::Earlier {
+            tracing::info!("body and clearance heads: the fit of an earlier node of this run that read the same navigation field, grasp and configs");
+        }
         ctx.metric("distill_seconds", secs);
         tracing::info!(
             "distilled in {secs:.1} s: agreement of −∇φ with −∇D {:.3} -> {:.3} (mean cos {:.3} -> {:.3}); where D bends ({} points) {:.3} -> {:.3}; within 10 cm of the inflated hull ({} points) mean cos {:.3} -> {:.3}, cos > 0.9 {:.3} -> {:.3}",
@@ -213,6 +222,39 @@ impl TypedStage for Distill {
     }
 }
 
+/// What [`fit_heads`] reads, hashed: the navigation field as the node builds it (navfn's grid
+/// and D, the extension's params), the blocked voxels, the grasp, and the heads' and the body's
+/// configs.
+fn heads_key(
+    p: &DistillParams,
+    grid: &geom::voxel::Grid,
+    d: &[f32],
+    blocked: Option<&[bool]>,
+    grasp: &field::model::GraspBuffer,
+) -> Result<crate::once_per_run::Key> {
+    let mut h = blake3::Hasher::new();
+    h.update(b"distill heads\0");
+    let configs = (
+        grid,
+        p.distill.extension_slope,
+        p.distill.extension,
+        &p.distill.body,
+        &p.body_head,
+        &p.clearance,
+        grasp,
+    );
+    h.update(&serde_json::to_vec(&configs)?);
+    for piece in d.chunks(1 << 12) {
+        let bytes: Vec<u8> = piece.iter().flat_map(|v| v.to_le_bytes()).collect();
+        h.update(&bytes);
+    }
+    match blocked {
+        Some(b) => h.update(&b.iter().map(|&v| v as u8).collect::<Vec<u8>>()),
+        None => h.update(b"no clearance head"),
+    };
+    Ok(*h.finalize().as_bytes())
+}
+
 /// A fitted head and its figures.
 type Fit = (
     field::clearance::Clearance,
@@ -220,6 +262,7 @@ type Fit = (
 );
 
 /// The heads a distill node writes beside the field, each where its params ask for it.
+#[derive(Clone)]
 struct Heads {
     body: Option<Fit>,
     clearance: Option<Fit>,

@@ -14,6 +14,7 @@ pub mod hull;
 pub mod import;
 pub mod masks;
 pub mod navfn;
+mod once_per_run;
 pub mod plan_arm;
 pub mod plan_npf;
 pub mod planning;
