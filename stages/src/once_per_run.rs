@@ -69,7 +69,7 @@ mod tests {
             Ok(vec![1.5f32, 2.5])
         };
         let k = key(1);
-        let got: Vec<Vec<f32>> = std::thread::scope(|s| {
+        let got: Vec<(Vec<f32>, Made)> = std::thread::scope(|s| {
             let hs: Vec<_> = (0..4).map(|_| s.spawn(|| once(k, fit).unwrap())).collect();
             hs.into_iter().map(|h| h.join().unwrap()).collect()
         });
