@@ -16,7 +16,7 @@
 //! run on one thread and the weight-gradient partials are summed in block order.
 
 use crate::fastmath::{biased_softplus_sigmoid_slices, dispatch, Kernel};
-use crate::{mm, mm_new, Accumulate, Layout, BLOCK};
+use crate::{mm, mm_new_packed, Accumulate, Layout, PackedB, BLOCK};
 use rayon::prelude::*;
 
 /// What one row block keeps from the forward for the backward.
@@ -38,11 +38,36 @@ pub(crate) struct Saved {
     blocks: Vec<BlockSaved>,
 }
 
-/// The network as slices: `w[l]` is sizes[l] × sizes[l+1] row-major, `b[l]` has sizes[l+1].
+/// The network as slices: `w[l]` is sizes[l] × sizes[l+1] row-major, `b[l]` has sizes[l+1];
+/// each W_l and W_lᵀ packed once for the products of every row block.
 pub(crate) struct Net<'a> {
     pub sizes: Vec<usize>,
     pub w: Vec<&'a [f32]>,
     pub b: Vec<&'a [f32]>,
+    /// W_l as it is, and W_lᵀ.
+    packed: Vec<[PackedB<'a>; 2]>,
+}
+
+impl<'a> Net<'a> {
+    pub(crate) fn new(sizes: Vec<usize>, w: Vec<&'a [f32]>, b: Vec<&'a [f32]>) -> Net<'a> {
+        let packed = w
+            .iter()
+            .enumerate()
+            .map(|(l, w)| {
+                let (r, c) = (sizes[l], sizes[l + 1]);
+                [
+                    PackedB::new(w, r, c, Layout::AsIs),
+                    PackedB::new(w, r, c, Layout::Transposed),
+                ]
+            })
+            .collect();
+        Net {
+            sizes,
+            w,
+            b,
+            packed,
+        }
+    }
 }
 
 /// Gradients of one call's inputs.
@@ -224,12 +249,12 @@ fn biased_softplus_sigmoid(z: &[f32], b: &[f32]) -> (Vec<f32>, Vec<f32>) {
 /// rows × sizes[l] for W_l itself, rows × sizes[l + 1] for W_lᵀ.
 #[inline(always)]
 fn times_w(net: &Net, l: usize, a: &[f32], rows: usize, op: Layout) -> Vec<f32> {
-    let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
     let k = match op {
-        Layout::AsIs => din,
-        Layout::Transposed => dout,
+        Layout::AsIs => net.sizes[l],
+        Layout::Transposed => net.sizes[l + 1],
     };
-    mm_new(a, rows, k, net.w[l], dout, Layout::AsIs, op)
+    let packed = &net.packed[l][usize::from(op == Layout::Transposed)];
+    mm_new_packed(a, rows, k, Layout::AsIs, packed)
 }
 
 /// ḡ₀ = Σ_k t̄ᵏ dxᵏ, and with `inputs` the adjoint of each dxᵏ, t̄ᵏ g₀ (t̄ᵏ: column 1 + k of

@@ -18,7 +18,7 @@ pub mod nn;
 pub mod optim;
 mod product;
 
-pub(crate) use product::{mm, mm_new, Accumulate, Layout, BLOCK};
+pub(crate) use product::{mm, mm_new_packed, Accumulate, Layout, PackedB, BLOCK};
 use rayon::prelude::*;
 
 /// A dense row-major f32 matrix.
@@ -649,11 +649,11 @@ impl Tape {
             assert!(bv.r == 1 && bv.c == wv.c, "mlp_grad: layer {l} bias shape");
             sizes.push(wv.c);
         }
-        fused::Net {
+        fused::Net::new(
             sizes,
-            w: params.iter().map(|p| self.val(p.0).d.as_slice()).collect(),
-            b: params.iter().map(|p| self.val(p.1).d.as_slice()).collect(),
-        }
+            params.iter().map(|p| self.val(p.0).d.as_slice()).collect(),
+            params.iter().map(|p| self.val(p.1).d.as_slice()).collect(),
+        )
     }
 }
 

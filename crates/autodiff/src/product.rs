@@ -1,14 +1,21 @@
-//! The one entry point for matrix products: row-major slices in, faer's kernels underneath.
+//! The one entry point for matrix products: row-major slices in, our AVX-512 tiles or faer's
+//! kernels underneath.
 //!
-//! faer's kernels run near this CPU's FMA peak when the left operand is read as it is stored
-//! (512³ on one AMD EPYC core: 93–96 GFLOP/s of 101), but at about 70 when it is read
-//! transposed — the weight gradients Xᵀ·Ȳ, two of the fused op's six products per layer. Such
-//! an operand is copied into its transpose first (a cache-blocked copy of m·k floats against
-//! m·k·n multiply-adds) and multiplied as it is stored. Every element of a faer product is
-//! dst (+)= one chain of fused multiply-adds from zero over k in order, whichever way an
-//! operand is read, so the copy changes the speed and not a bit (tested below against that
-//! chain written out); so do the column pieces a wide product is cut into on AVX2
-//! ([`column_piece`]).
+//! Where the CPU has AVX-512 the products run on [`avx512`]'s register tiles (6 rows × 64
+//! columns): faer's AVX-512 kernel computes 96 destination columns at a time, so the ψ widths
+//! (64, 256, 512) ran with 64- and 32-wide remainders; and the tiles read a transposed operand
+//! in place, pack a layer's weights once per call ([`PackedB`]) and read a 64-wide right
+//! operand as it is stored. Elsewhere faer's kernels run near the FMA peak when the left
+//! operand is read as it is stored (512³ on one AMD EPYC core: 93–96 GFLOP/s of 101), but at
+//! about 70 when it is read transposed — the weight gradients Xᵀ·Ȳ, two of the fused op's six
+//! products per layer; such an operand is copied into its transpose first and multiplied as
+//! it is stored. On every path each element is dst (+)= one chain of fused multiply-adds from
+//! zero over k in order, whichever way an operand is read, so the tiles, the copy and the
+//! column pieces on AVX2 ([`column_piece`]) change the speed and not a bit (tested below
+//! against that chain written out, and the tiles against faer).
+
+#[cfg(target_arch = "x86_64")]
+mod avx512;
 
 use faer::linalg::matmul::matmul;
 use faer::{Accum, MatMut, MatRef, Par};
@@ -64,8 +71,7 @@ pub(crate) fn mm(
     }
     assert!(dst.len() >= len, "mm: destination too short");
     // SAFETY: dst holds m·n initialised floats, row-major.
-    let dv = unsafe { row_major_mut(dst.as_mut_ptr(), shape.m, shape.n) };
-    product(dv, a, ar, ac, b, bc, &shape, op_a, op_b, acc);
+    unsafe { product(dst.as_mut_ptr(), a, ar, ac, b, bc, &shape, op_a, op_b, acc) };
 }
 
 /// A new row-major m×n destination holding op(A) · op(B), written once: faer's `Replace` does
@@ -84,22 +90,22 @@ pub(crate) fn mm_new(
     let len = shape.m * shape.n;
     let mut out: Vec<f32> = Vec::with_capacity(len);
     if len > 0 {
-        // SAFETY: the view covers the m·n floats of out's capacity, row-major; faer's Replace
-        // and the k = 0 fill write every one of them and read none (faer's views may address
-        // memory not yet initialised so long as nothing reads it before it is written).
-        let dv = unsafe { row_major_mut(out.as_mut_ptr(), shape.m, shape.n) };
-        product(
-            dv,
-            a,
-            ar,
-            ac,
-            b,
-            bc,
-            &shape,
-            op_a,
-            op_b,
-            Accumulate::Replace,
-        );
+        // SAFETY: out's capacity holds the m·n floats; a replacing product writes every one
+        // of them and reads none.
+        unsafe {
+            product(
+                out.as_mut_ptr(),
+                a,
+                ar,
+                ac,
+                b,
+                bc,
+                &shape,
+                op_a,
+                op_b,
+                Accumulate::Replace,
+            )
+        };
     }
     // SAFETY: all len elements were written above.
     unsafe { out.set_len(len) };
@@ -143,10 +149,17 @@ unsafe fn row_major_mut<'a>(ptr: *mut f32, m: usize, n: usize) -> MatMut<'a, f32
     unsafe { MatMut::from_raw_parts_mut(ptr, m, n, n as isize, 1) }
 }
 
-/// dv (+)= op(A) · op(B), dv m×n as `shape` says.
+/// dst (+)= op(A) · op(B), dst m×n row-major as `shape` says: by the AVX-512 tiles where the
+/// CPU has them and the product has several rows, columns and terms, else by faer.
+///
+/// # Safety
+/// `dst` must address m·n floats of one allocation, valid for writes and not aliased; they
+/// are read only with `Accumulate::Add` (else they need not be initialised: faer's `Replace`
+/// and the tiles write every one and read none, and faer's views may address memory not yet
+/// initialised so long as nothing reads it before it is written).
 #[allow(clippy::too_many_arguments)]
-fn product(
-    mut dv: MatMut<'_, f32>,
+unsafe fn product(
+    dst: *mut f32,
     a: &[f32],
     ar: usize,
     ac: usize,
@@ -161,6 +174,17 @@ fn product(
     if m == 0 || n == 0 {
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if k > 1 && m > 1 && n >= COPY_MIN_COLS && avx512::available() {
+        let (sa, sb) = (strides(ac, op_a), strides(bc, op_b));
+        let add = acc == Accumulate::Add;
+        let b = avx512::Source::Strided(b, sb);
+        // SAFETY: as the caller promises.
+        unsafe { avx512::product(dst, a, sa, b, m, k, n, add) };
+        return;
+    }
+    // SAFETY: as the caller promises.
+    let mut dv = unsafe { row_major_mut(dst, m, n) };
     if k == 0 {
         if acc == Accumulate::Replace {
             dv.fill(0.0);
@@ -181,6 +205,82 @@ fn product(
     } else {
         faer_product(dv, view(a, ar, ac, op_a), bv, acc);
     }
+}
+
+/// How the AVX-512 tiles read a row-major operand of `cols` columns through `op`.
+#[cfg(target_arch = "x86_64")]
+fn strides(cols: usize, op: Layout) -> avx512::Strides {
+    match op {
+        Layout::AsIs => avx512::Strides { row: cols, col: 1 },
+        Layout::Transposed => avx512::Strides { row: 1, col: cols },
+    }
+}
+
+/// A right operand that many products read (a layer's weights, read by every row block):
+/// packed once into the AVX-512 tiles' panels where the CPU has them, else kept as it is.
+pub(crate) struct PackedB<'a> {
+    b: &'a [f32],
+    bc: usize,
+    op: Layout,
+    #[cfg(target_arch = "x86_64")]
+    panels: Option<avx512::Panels>,
+}
+
+impl<'a> PackedB<'a> {
+    /// op(B) for the r×c row-major `b`.
+    pub(crate) fn new(b: &'a [f32], r: usize, c: usize, op: Layout) -> PackedB<'a> {
+        assert_eq!(b.len(), r * c, "PackedB: {r}×{c} needs {} values", r * c);
+        let (k, n) = match op {
+            Layout::AsIs => (r, c),
+            Layout::Transposed => (c, r),
+        };
+        PackedB {
+            b,
+            bc: c,
+            op,
+            #[cfg(target_arch = "x86_64")]
+            panels: (n >= COPY_MIN_COLS && k > 1 && avx512::available())
+                .then(|| avx512::Panels::new(b, strides(c, op), k, n)),
+        }
+    }
+}
+
+/// A new row-major destination holding op(A) · op(B) for a packed op(B), written once; the
+/// bits of [`mm_new`] with B as it is stored.
+pub(crate) fn mm_new_packed(
+    a: &[f32],
+    ar: usize,
+    ac: usize,
+    op_a: Layout,
+    b: &PackedB,
+) -> Vec<f32> {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(panels) = &b.panels {
+        let shape = Shape::of(ar, ac, b.b, b.bc, op_a, b.op);
+        if shape.m > 1 {
+            let len = shape.m * shape.n;
+            let mut out: Vec<f32> = Vec::with_capacity(len);
+            let src = avx512::Source::Packed(panels);
+            let sa = strides(ac, op_a);
+            // SAFETY: out's capacity holds the m·n floats; a replacing product writes every
+            // one of them and reads none; then all are set.
+            unsafe {
+                avx512::product(
+                    out.as_mut_ptr(),
+                    a,
+                    sa,
+                    src,
+                    shape.m,
+                    shape.k,
+                    shape.n,
+                    false,
+                );
+                out.set_len(len);
+            }
+            return out;
+        }
+    }
+    mm_new(a, ar, ac, b.b, b.bc, op_a, b.op)
 }
 
 /// The r×c row-major slice `x` as faer reads it: itself, or its transpose.
@@ -441,8 +541,9 @@ mod tests {
     }
 
     /// The fused op's shapes (a 512-row block, the 39-wide encoding, widths 64, 256 and 512) and
-    /// ragged ones, one-column products included.
-    const SHAPES: [(usize, usize, usize); 10] = [
+    /// ragged ones (every remainder of the AVX-512 tiles' 6 rows and 16-wide vectors), one-column
+    /// products included.
+    const SHAPES: [(usize, usize, usize); 12] = [
         (512, 512, 512),
         (512, 256, 256),
         (39, 512, 64),
@@ -453,10 +554,12 @@ mod tests {
         (5, 7, 3),
         (70, 3, 1),
         (1, 9, 20),
+        (7, 1, 130),
+        (13, 70, 100),
     ];
 
     #[test]
-    fn a_product_through_the_transposed_copy_has_the_bits_of_faer_reading_in_place() {
+    fn a_product_by_tiles_or_the_transposed_copy_has_the_bits_of_faer_reading_in_place() {
         for &(m, k, n) in &SHAPES {
             each_layout(m, k, n, |dst, a, b, la, lb, acc| {
                 let (ar, ac) = if la == Layout::Transposed {
@@ -477,7 +580,9 @@ mod tests {
 
     #[test]
     fn every_element_of_a_product_of_several_rows_and_columns_is_one_fma_chain_from_zero() {
-        for &(m, k, n) in SHAPES.iter().filter(|s| s.0 > 1 && s.2 > 1) {
+        // A one-term product stays with faer, whose `Add` fuses it into the destination
+        // (dst = a·b + dst in one rounding): the tiles take it up only from two terms on.
+        for &(m, k, n) in SHAPES.iter().filter(|s| s.0 > 1 && s.1 > 1 && s.2 > 1) {
             each_layout(m, k, n, |dst, a, b, la, lb, acc| {
                 let (ta, tb) = (la == Layout::Transposed, lb == Layout::Transposed);
                 chain(dst, a, b, m, k, n, ta, tb, acc == Accumulate::Add)
@@ -513,6 +618,34 @@ mod tests {
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&nans), bits(&zeros), "{m}×{k}×{n}, A {la:?}, B {lb:?}");
                 assert_eq!(bits(&new), bits(&zeros), "{m}×{k}×{n}, A {la:?}, B {lb:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_product_with_a_packed_right_operand_has_the_bits_of_one_without() {
+        for &(m, k, n) in &SHAPES {
+            for la in [Layout::AsIs, Layout::Transposed] {
+                for lb in [Layout::AsIs, Layout::Transposed] {
+                    let (a, b) = (values(m * k, 1), values(k * n, 2));
+                    let (ar, ac) = if la == Layout::Transposed {
+                        (k, m)
+                    } else {
+                        (m, k)
+                    };
+                    let (br, bc) = if lb == Layout::Transposed {
+                        (n, k)
+                    } else {
+                        (k, n)
+                    };
+                    let packed = PackedB::new(&b, br, bc, lb);
+                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                    assert_eq!(
+                        bits(&mm_new_packed(&a, ar, ac, la, &packed)),
+                        bits(&mm_new(&a, ar, ac, &b, bc, la, lb)),
+                        "{m}×{k}×{n}, A {la:?}, B {lb:?}"
+                    );
+                }
             }
         }
     }
