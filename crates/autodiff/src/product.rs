@@ -175,7 +175,7 @@ unsafe fn product(
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if k > 1 && m > 1 && n >= COPY_MIN_COLS && avx512::available() {
+    if m > 1 && tiles_take(k, n) {
         let (sa, sb) = (strides(ac, op_a), strides(bc, op_b));
         let add = acc == Accumulate::Add;
         let b = avx512::Source::Strided(b, sb);
@@ -205,6 +205,14 @@ unsafe fn product(
     } else {
         faer_product(dv, view(a, ar, ac, op_a), bv, acc);
     }
+}
+
+/// Whether the AVX-512 tiles compute a product of k terms into n columns (of more than one
+/// row: the callers check that): this CPU has them, and the product is one that faer, too,
+/// computes as one FMA chain per element (a one-term `Add` faer fuses into the destination).
+#[cfg(target_arch = "x86_64")]
+fn tiles_take(k: usize, n: usize) -> bool {
+    k > 1 && n >= COPY_MIN_COLS && avx512::available()
 }
 
 /// How the AVX-512 tiles read a row-major operand of `cols` columns through `op`.
@@ -239,8 +247,7 @@ impl<'a> PackedB<'a> {
             bc: c,
             op,
             #[cfg(target_arch = "x86_64")]
-            panels: (n >= COPY_MIN_COLS && k > 1 && avx512::available())
-                .then(|| avx512::Panels::new(b, strides(c, op), k, n)),
+            panels: tiles_take(k, n).then(|| avx512::Panels::new(b, strides(c, op), k, n)),
         }
     }
 }
@@ -500,6 +507,33 @@ mod tests {
         }
     }
 
+    /// Every pair of layouts of A and B.
+    const LAYOUTS: [(Layout, Layout); 4] = [
+        (Layout::AsIs, Layout::AsIs),
+        (Layout::AsIs, Layout::Transposed),
+        (Layout::Transposed, Layout::AsIs),
+        (Layout::Transposed, Layout::Transposed),
+    ];
+
+    /// The stored shapes (rows, columns) of A and B for op(A) m×k and op(B) k×n.
+    fn stored(m: usize, k: usize, n: usize, la: Layout, lb: Layout) -> [(usize, usize); 2] {
+        let a = if la == Layout::Transposed {
+            (k, m)
+        } else {
+            (m, k)
+        };
+        let b = if lb == Layout::Transposed {
+            (n, k)
+        } else {
+            (k, n)
+        };
+        [a, b]
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
     /// Every layout, replacing and adding, of the `m`×`k`×`n` product: `mm`'s result and
     /// `want`'s for the same operands and starting destination.
     fn each_layout(
@@ -508,21 +542,11 @@ mod tests {
         n: usize,
         want: impl Fn(&mut [f32], &[f32], &[f32], Layout, Layout, Accumulate),
     ) {
-        for (la, lb) in [
-            (Layout::AsIs, Layout::AsIs),
-            (Layout::AsIs, Layout::Transposed),
-            (Layout::Transposed, Layout::AsIs),
-            (Layout::Transposed, Layout::Transposed),
-        ] {
+        for (la, lb) in LAYOUTS {
             for acc in [Accumulate::Replace, Accumulate::Add] {
                 let (a, b) = (values(m * k, 1), values(k * n, 2));
                 let start = values(m * n, 3);
-                let (ar, ac) = if la == Layout::Transposed {
-                    (k, m)
-                } else {
-                    (m, k)
-                };
-                let bc = if lb == Layout::Transposed { k } else { n };
+                let [(ar, ac), (_, bc)] = stored(m, k, n, la, lb);
                 let mut got = start.clone();
                 mm(&mut got, &a, ar, ac, &b, bc, la, lb, acc);
                 let mut expected = start;
@@ -562,16 +586,7 @@ mod tests {
     fn a_product_by_tiles_or_the_transposed_copy_has_the_bits_of_faer_reading_in_place() {
         for &(m, k, n) in &SHAPES {
             each_layout(m, k, n, |dst, a, b, la, lb, acc| {
-                let (ar, ac) = if la == Layout::Transposed {
-                    (k, m)
-                } else {
-                    (m, k)
-                };
-                let (br, bc) = if lb == Layout::Transposed {
-                    (n, k)
-                } else {
-                    (k, n)
-                };
+                let [(ar, ac), (br, bc)] = stored(m, k, n, la, lb);
                 let dv = MatMut::from_row_major_slice_mut(dst, m, n);
                 faer_product(dv, view(a, ar, ac, la), view(b, br, bc, lb), acc)
             });
@@ -597,25 +612,14 @@ mod tests {
     #[test]
     fn a_replacing_product_never_reads_its_destination() {
         for &(m, k, n) in &SHAPES {
-            for (la, lb) in [
-                (Layout::AsIs, Layout::AsIs),
-                (Layout::AsIs, Layout::Transposed),
-                (Layout::Transposed, Layout::AsIs),
-                (Layout::Transposed, Layout::Transposed),
-            ] {
+            for (la, lb) in LAYOUTS {
                 let (a, b) = (values(m * k, 1), values(k * n, 2));
-                let (ar, ac) = if la == Layout::Transposed {
-                    (k, m)
-                } else {
-                    (m, k)
-                };
-                let bc = if lb == Layout::Transposed { k } else { n };
+                let [(ar, ac), (_, bc)] = stored(m, k, n, la, lb);
                 let mut zeros = vec![0f32; m * n];
                 mm(&mut zeros, &a, ar, ac, &b, bc, la, lb, Accumulate::Add);
                 let mut nans = vec![f32::NAN; m * n];
                 mm(&mut nans, &a, ar, ac, &b, bc, la, lb, Accumulate::Replace);
                 let new = mm_new(&a, ar, ac, &b, bc, la, lb);
-                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
                 assert_eq!(bits(&nans), bits(&zeros), "{m}×{k}×{n}, A {la:?}, B {lb:?}");
                 assert_eq!(bits(&new), bits(&zeros), "{m}×{k}×{n}, A {la:?}, B {lb:?}");
             }
@@ -625,27 +629,15 @@ mod tests {
     #[test]
     fn a_product_with_a_packed_right_operand_has_the_bits_of_one_without() {
         for &(m, k, n) in &SHAPES {
-            for la in [Layout::AsIs, Layout::Transposed] {
-                for lb in [Layout::AsIs, Layout::Transposed] {
-                    let (a, b) = (values(m * k, 1), values(k * n, 2));
-                    let (ar, ac) = if la == Layout::Transposed {
-                        (k, m)
-                    } else {
-                        (m, k)
-                    };
-                    let (br, bc) = if lb == Layout::Transposed {
-                        (n, k)
-                    } else {
-                        (k, n)
-                    };
-                    let packed = PackedB::new(&b, br, bc, lb);
-                    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-                    assert_eq!(
-                        bits(&mm_new_packed(&a, ar, ac, la, &packed)),
-                        bits(&mm_new(&a, ar, ac, &b, bc, la, lb)),
-                        "{m}×{k}×{n}, A {la:?}, B {lb:?}"
-                    );
-                }
+            for (la, lb) in LAYOUTS {
+                let (a, b) = (values(m * k, 1), values(k * n, 2));
+                let [(ar, ac), (br, bc)] = stored(m, k, n, la, lb);
+                let packed = PackedB::new(&b, br, bc, lb);
+                assert_eq!(
+                    bits(&mm_new_packed(&a, ar, ac, la, &packed)),
+                    bits(&mm_new(&a, ar, ac, &b, bc, la, lb)),
+                    "{m}×{k}×{n}, A {la:?}, B {lb:?}"
+                );
             }
         }
     }
