@@ -200,31 +200,13 @@ unsafe fn panel_rows(
         };
         // SAFETY: as the caller promises, for this tile's rows.
         unsafe {
-            match (rows, vectors) {
-                (6, 4) => t.run::<6, 4>(),
-                (6, 3) => t.run::<6, 3>(),
-                (6, 2) => t.run::<6, 2>(),
-                (6, _) => t.run::<6, 1>(),
-                (5, 4) => t.run::<5, 4>(),
-                (5, 3) => t.run::<5, 3>(),
-                (5, 2) => t.run::<5, 2>(),
-                (5, _) => t.run::<5, 1>(),
-                (4, 4) => t.run::<4, 4>(),
-                (4, 3) => t.run::<4, 3>(),
-                (4, 2) => t.run::<4, 2>(),
-                (4, _) => t.run::<4, 1>(),
-                (3, 4) => t.run::<3, 4>(),
-                (3, 3) => t.run::<3, 3>(),
-                (3, 2) => t.run::<3, 2>(),
-                (3, _) => t.run::<3, 1>(),
-                (2, 4) => t.run::<2, 4>(),
-                (2, 3) => t.run::<2, 3>(),
-                (2, 2) => t.run::<2, 2>(),
-                (2, _) => t.run::<2, 1>(),
-                (_, 4) => t.run::<1, 4>(),
-                (_, 3) => t.run::<1, 3>(),
-                (_, 2) => t.run::<1, 2>(),
-                (_, _) => t.run::<1, 1>(),
+            match rows {
+                6 => t.run_rows::<6>(vectors),
+                5 => t.run_rows::<5>(vectors),
+                4 => t.run_rows::<4>(vectors),
+                3 => t.run_rows::<3>(vectors),
+                2 => t.run_rows::<2>(vectors),
+                _ => t.run_rows::<1>(vectors),
             }
         }
     }
@@ -244,6 +226,20 @@ struct Tile {
 }
 
 impl Tile {
+    /// [`Tile::run`] with R rows and `vectors` (1 to 4) vectors.
+    #[inline(always)]
+    unsafe fn run_rows<const R: usize>(&self, vectors: usize) {
+        // SAFETY: as the caller promises.
+        unsafe {
+            match vectors {
+                4 => self.run::<R, 4>(),
+                3 => self.run::<R, 3>(),
+                2 => self.run::<R, 2>(),
+                _ => self.run::<R, 1>(),
+            }
+        }
+    }
+
     /// acc = 0; acc = fma(A[r][q], B[q][c], acc) for q = 0, 1, …, k − 1; dst = acc or dst + acc.
     #[inline(always)]
     unsafe fn run<const R: usize, const V: usize>(&self) {
